@@ -1,0 +1,547 @@
+//! The traditional potential field controller (PFC) and the extended one (ePFC) of Woods & La, in
+//! the **corrected** form of DESIGN.md. With p_dt = p_d − p_t, p_do = p_d − p_o, v_do = v_d − v_o,
+//! ρ = ‖p_do‖ and ρ̇ = p_do·v_do/ρ (computed analytically, not from noisy differences):
+//!
+//! ```text
+//! v_cmd = v_ff + λ1 (p_t − p_d)                                  attraction           [1]
+//!       − λ2 (v_d − v_t)                                         velocity damping     [2]
+//!       + Σ_i [ρ ≤ P*] g_i η1 p_do/ρ⁴                             position repulsion   [3]
+//!       + Σ_i [‖v_o‖ > ε_v][ρ ≤ P*] η2 v_do / max(‖v_do‖, ε)⁴     moving-obstacle rep. [4]
+//!       − Σ_i [ρ̇ < 0][ρ ≤ P*] η3 ρ̇ p_do/ρ                         approach-rate rep.   [5]
+//! ```
+//! then geofence, speed and acceleration saturation (see [`super::limits`]), and yaw.
+//!
+//! Errata corrected here, term by term:
+//! - [1] the paper writes `−λ1(p_t − p_d)` in its traditional-PFC equation; that drives the drone
+//!   *away* from the target. The gradient it derives, `−λ1(p_d − p_t)`, is the right one.
+//! - [2] uses the **measured** drone velocity v_d (the paper's v_d on the left-hand side is the
+//!   command; on the right it must be the measurement, or the law is implicit).
+//! - [3] `g_i = 1` is the literal equation ([`RepulsionGate::Literal`]); `g_i = [ρ̇ < 0]` is what the
+//!   paper's text and figure describe — ignore obstacles the drone moves away from
+//!   ([`RepulsionGate::Approach`], the default).
+//! - [4] the paper tests ‖v_o‖ ≠ 0 exactly and divides by ‖v_do‖⁴, which blows up as v_d → v_o;
+//!   here the obstacle must move faster than ε_v and ‖v_do‖ is floored at ε.
+//! - [5] ρ̇ is the analytic range rate above.
+//!
+//! The PFC is [1] and [3] with g_i = 1 alone.
+//!
+//! **Obstacle radius.** An obstacle of radius r is handled by measuring the distance to its
+//! surface, ρ_s = max(ρ − r, ρ_min), along the same direction: [3] becomes η1 n̂/ρ_s³ with
+//! n̂ = p_do/ρ (for r = 0 and ρ ≥ ρ_min that is exactly η1 p_do/ρ⁴), and the P* gate tests ρ_s.
+//! Where ρ → 0 the direction n̂ is undefined; it falls back to −v_do/‖v_do‖ (straight back along
+//! the approach) or, with no relative motion, +x. Nothing here divides by a quantity that can be 0.
+//!
+//! **Units.** λ1 1/s, λ2 dimensionless, η1 m⁴/s, η2 (m/s)⁴, η3 dimensionless, P* m.
+
+use super::goal::{Goal, YawGains, DIRECTION_EPS};
+use super::limits::{Fence, Limits};
+use super::{check_nonneg, Command, ParamError};
+use crate::geometry::Vec3;
+use serde::{Deserialize, Serialize};
+
+/// Which control law.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ControllerKind {
+    /// Traditional potential field controller: attraction and position repulsion.
+    Pfc,
+    /// The paper's extended potential field controller.
+    Epfc,
+}
+
+impl ControllerKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            ControllerKind::Pfc => "pfc",
+            ControllerKind::Epfc => "epfc",
+        }
+    }
+}
+
+/// How the position repulsion [3] is gated (see the module docs).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RepulsionGate {
+    /// g_i = 1: the equations as printed.
+    Literal,
+    /// g_i = [ρ̇ < 0]: only obstacles the drone is closing on repel (the paper's text, Fig. 6).
+    Approach,
+}
+
+/// Controller gains (units in the module docs).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Gains {
+    /// λ1, attraction, 1/s.
+    pub lambda1: f64,
+    /// λ2, relative-velocity damping, dimensionless.
+    pub lambda2: f64,
+    /// η1, position repulsion, m⁴/s.
+    pub eta1: f64,
+    /// η2, moving-obstacle repulsion, (m/s)⁴.
+    pub eta2: f64,
+    /// η3, approach-rate repulsion, dimensionless.
+    pub eta3: f64,
+    /// P*, the obstacles' range of influence, m (measured from the obstacle's surface).
+    pub p_star: f64,
+    /// ε_v: an obstacle counts as moving above this speed, m/s.
+    pub moving_threshold: f64,
+    /// ε: floor on ‖v_do‖ in term [4], m/s.
+    pub vdo_floor: f64,
+    /// ρ_min: floor on the distance to an obstacle's surface, m.
+    pub min_distance: f64,
+    /// g_i of term [3] for the ePFC (the PFC is always literal).
+    pub gate: RepulsionGate,
+    /// Adds the target's velocity as feed-forward (v_ff = v_t); off reproduces the paper.
+    pub target_feed_forward: bool,
+}
+
+impl Default for Gains {
+    /// The reproduction parameters of DESIGN.md (λ1 = 3, λ2 = 3, η1 = 1, η3 = 3, P* = 5 m).
+    fn default() -> Self {
+        Gains {
+            lambda1: 3.0,
+            lambda2: 3.0,
+            eta1: 1.0,
+            eta2: 0.001,
+            eta3: 3.0,
+            p_star: 5.0,
+            moving_threshold: 0.05,
+            vdo_floor: 0.2,
+            min_distance: 0.05,
+            gate: RepulsionGate::Approach,
+            target_feed_forward: false,
+        }
+    }
+}
+
+impl Gains {
+    /// Rejects negative or non-finite gains, P* ≤ 0 and zero floors, naming the key.
+    pub fn validate(&self, prefix: &str) -> Result<(), ParamError> {
+        let k = |name: &str| format!("{prefix}.{name}");
+        check_nonneg(&k("lambda1"), self.lambda1, true)?;
+        check_nonneg(&k("lambda2"), self.lambda2, false)?;
+        check_nonneg(&k("eta1"), self.eta1, false)?;
+        check_nonneg(&k("eta2"), self.eta2, false)?;
+        check_nonneg(&k("eta3"), self.eta3, false)?;
+        check_nonneg(&k("p_star"), self.p_star, true)?;
+        check_nonneg(&k("moving_threshold"), self.moving_threshold, false)?;
+        check_nonneg(&k("vdo_floor"), self.vdo_floor, true)?;
+        check_nonneg(&k("min_distance"), self.min_distance, true)?;
+        Ok(())
+    }
+}
+
+/// A (possibly moving) obstacle: a sphere in NED.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Obstacle {
+    /// Centre, NED, m.
+    pub pos: Vec3,
+    /// Velocity, NED, m/s.
+    pub vel: Vec3,
+    /// Radius, m (0 = a point).
+    pub radius: f64,
+}
+
+impl Obstacle {
+    pub fn point(pos: Vec3) -> Obstacle {
+        Obstacle {
+            pos,
+            vel: Vec3::ZERO,
+            radius: 0.0,
+        }
+    }
+}
+
+/// The drone's measured state.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct VehicleState {
+    /// Position, NED, m.
+    pub pos: Vec3,
+    /// Velocity, NED, m/s.
+    pub vel: Vec3,
+    /// Heading, rad.
+    pub yaw: f64,
+}
+
+/// The unsaturated terms of one evaluation, for tests, logs and plots. Their sum is the raw command.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Terms {
+    /// v_ff (zero unless target feed-forward is on).
+    pub feed_forward: Vec3,
+    /// [1] attraction (with standoff).
+    pub attraction: Vec3,
+    /// [2] −λ2 (v_d − v_t).
+    pub damping: Vec3,
+    /// [3] Σ position repulsion.
+    pub rep_position: Vec3,
+    /// [4] Σ moving-obstacle repulsion.
+    pub rep_velocity: Vec3,
+    /// [5] Σ approach-rate repulsion.
+    pub rep_rate: Vec3,
+}
+
+impl Terms {
+    pub fn sum(&self) -> Vec3 {
+        self.feed_forward
+            + self.attraction
+            + self.damping
+            + self.rep_position
+            + self.rep_velocity
+            + self.rep_rate
+    }
+}
+
+/// Geometry of the drone relative to one obstacle.
+#[derive(Clone, Copy, Debug)]
+pub struct Relative {
+    /// Unit vector from the obstacle to the drone.
+    pub n: Vec3,
+    /// Distance to the obstacle's surface, floored at ρ_min, m.
+    pub rho_s: f64,
+    /// Range rate ρ̇ = n̂ · v_do, m/s (negative when closing).
+    pub rho_dot: f64,
+    /// v_do = v_d − v_o.
+    pub v_do: Vec3,
+}
+
+impl Relative {
+    pub fn new(state: &VehicleState, o: &Obstacle, min_distance: f64) -> Relative {
+        let p_do = state.pos - o.pos;
+        let v_do = state.vel - o.vel;
+        let rho = p_do.norm();
+        let n = p_do
+            .try_unit(DIRECTION_EPS)
+            .or_else(|| (-v_do).try_unit(DIRECTION_EPS))
+            .unwrap_or(Vec3::X);
+        Relative {
+            n,
+            rho_s: (rho - o.radius).max(min_distance),
+            rho_dot: n.dot(v_do),
+            v_do,
+        }
+    }
+}
+
+/// Evaluates every term of `kind` (no saturation). Pure.
+pub fn terms(
+    kind: ControllerKind,
+    g: &Gains,
+    state: &VehicleState,
+    goal: &Goal,
+    obstacles: &[Obstacle],
+) -> Terms {
+    let epfc = kind == ControllerKind::Epfc;
+    let mut t = Terms {
+        feed_forward: if g.target_feed_forward {
+            goal.vel
+        } else {
+            Vec3::ZERO
+        },
+        attraction: goal.attraction(state.pos, g.lambda1),
+        damping: if epfc {
+            -g.lambda2 * (state.vel - goal.vel)
+        } else {
+            Vec3::ZERO
+        },
+        ..Terms::default()
+    };
+    for o in obstacles {
+        let r = Relative::new(state, o, g.min_distance);
+        if r.rho_s > g.p_star {
+            continue;
+        }
+        let closing = r.rho_dot < 0.0;
+        let gate = !epfc || g.gate == RepulsionGate::Literal || closing;
+        if gate {
+            t.rep_position += (g.eta1 / (r.rho_s * r.rho_s * r.rho_s)) * r.n;
+        }
+        if !epfc {
+            continue;
+        }
+        if o.vel.norm() > g.moving_threshold {
+            let m = r.v_do.norm().max(g.vdo_floor);
+            t.rep_velocity += (g.eta2 / (m * m * m * m)) * r.v_do;
+        }
+        if closing {
+            t.rep_rate += (-g.eta3 * r.rho_dot) * r.n;
+        }
+    }
+    t
+}
+
+/// A controller instance: parameters plus the previous command (for the slew limit).
+#[derive(Clone, Debug)]
+pub struct Controller {
+    pub kind: ControllerKind,
+    pub gains: Gains,
+    pub limits: Limits,
+    pub yaw: YawGains,
+    pub fence: Option<Fence>,
+    prev: Vec3,
+}
+
+impl Controller {
+    pub fn new(kind: ControllerKind, gains: Gains, limits: Limits) -> Self {
+        Controller {
+            kind,
+            gains,
+            limits,
+            yaw: YawGains::default(),
+            fence: None,
+            prev: Vec3::ZERO,
+        }
+    }
+
+    pub fn with_fence(mut self, fence: Option<Fence>) -> Self {
+        self.fence = fence;
+        self
+    }
+
+    pub fn with_yaw(mut self, yaw: YawGains) -> Self {
+        self.yaw = yaw;
+        self
+    }
+
+    /// Forgets the previous command (after a mode change the slew limit starts from `v`).
+    pub fn reset(&mut self, v: Vec3) {
+        self.prev = if v.is_finite() { v } else { Vec3::ZERO };
+    }
+
+    /// One control step, `dt` seconds after the previous one. Always returns a finite command
+    /// within [`Limits`]; a non-finite intermediate (which finite inputs cannot produce short of
+    /// overflow) yields zero velocity with `sanitized` set.
+    pub fn step(
+        &mut self,
+        state: &VehicleState,
+        goal: &Goal,
+        obstacles: &[Obstacle],
+        dt: f64,
+    ) -> Command {
+        let mut goal = *goal;
+        if let Some(f) = &self.fence {
+            goal.pos = f.clamp_point(goal.pos);
+        }
+        let raw = terms(self.kind, &self.gains, state, &goal, obstacles).sum();
+        self.finish(state, &goal, raw, dt)
+    }
+
+    /// Applies fence, speed cap, slew limit and yaw to a raw velocity. Shared by every control law.
+    pub fn finish(&mut self, state: &VehicleState, goal: &Goal, raw: Vec3, dt: f64) -> Command {
+        let mut sanitized = false;
+        let mut v = if raw.is_finite() {
+            raw
+        } else {
+            sanitized = true;
+            Vec3::ZERO
+        };
+        if let (Some(f), true) = (&self.fence, state.pos.is_finite()) {
+            v = f.limit_velocity(state.pos, v);
+        }
+        v = self.limits.cap_speed(v);
+        v = self.limits.slew(self.prev, v, dt);
+        if !v.is_finite() {
+            sanitized = true;
+            v = Vec3::ZERO;
+        }
+        self.prev = v;
+        let yr = goal.yaw_rate(state.pos, state.yaw, &self.yaw);
+        let yaw_rate = if yr.is_finite() {
+            self.limits.cap_yaw_rate(yr)
+        } else {
+            sanitized = true;
+            0.0
+        };
+        Command {
+            vel_ned: v,
+            yaw_rate,
+            sanitized,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::YawMode;
+
+    fn at(p: Vec3, v: Vec3) -> VehicleState {
+        VehicleState {
+            pos: p,
+            vel: v,
+            yaw: 0.0,
+        }
+    }
+
+    fn close(a: Vec3, b: Vec3) -> bool {
+        (a - b).norm() < 1e-9
+    }
+
+    #[test]
+    fn attraction_and_damping_hand_computed() {
+        let g = Gains::default();
+        let goal = Goal {
+            vel: Vec3::new(0.5, 0.0, 0.0),
+            ..Goal::point(Vec3::new(2.0, 1.0, -1.0), 0.0)
+        };
+        let s = at(Vec3::new(0.0, 0.0, -1.0), Vec3::new(1.0, 0.0, 0.2));
+        let t = terms(ControllerKind::Epfc, &g, &s, &goal, &[]);
+        // [1] λ1 (p_t − p_d) = 3·(2, 1, 0)
+        assert!(close(t.attraction, Vec3::new(6.0, 3.0, 0.0)));
+        // [2] −λ2 (v_d − v_t) = −3·(0.5, 0, 0.2)
+        assert!(close(t.damping, Vec3::new(-1.5, 0.0, -0.6)));
+        assert_eq!(t.feed_forward, Vec3::ZERO);
+        // The PFC has no damping.
+        let t = terms(ControllerKind::Pfc, &g, &s, &goal, &[]);
+        assert_eq!(t.damping, Vec3::ZERO);
+        // Feed-forward adds v_t.
+        let ff = Gains {
+            target_feed_forward: true,
+            ..g
+        };
+        let t = terms(ControllerKind::Epfc, &ff, &s, &goal, &[]);
+        assert!(close(t.feed_forward, Vec3::new(0.5, 0.0, 0.0)));
+    }
+
+    #[test]
+    fn position_repulsion_is_eta1_p_over_rho4() {
+        let g = Gains::default();
+        let goal = Goal::point(Vec3::ZERO, 0.0);
+        let obst = [Obstacle::point(Vec3::new(2.0, 0.0, 0.0))];
+        // Drone at (0,0,0) moving towards the obstacle at 1 m/s: p_do = (−2,0,0), ρ = 2.
+        let s = at(Vec3::ZERO, Vec3::new(1.0, 0.0, 0.0));
+        let t = terms(ControllerKind::Epfc, &g, &s, &goal, &obst);
+        // η1 p_do/ρ⁴ = (−2,0,0)/16
+        assert!(close(t.rep_position, Vec3::new(-0.125, 0.0, 0.0)));
+        // ρ̇ = p_do·v_do/ρ = −1; [5] −η3 ρ̇ p_do/ρ = −3·(−1)·(−1,0,0) = (−3,0,0)
+        assert!(close(t.rep_rate, Vec3::new(-3.0, 0.0, 0.0)));
+        // Static obstacle: no [4].
+        assert_eq!(t.rep_velocity, Vec3::ZERO);
+    }
+
+    #[test]
+    fn approach_gate_vs_literal() {
+        let obst = [Obstacle::point(Vec3::new(2.0, 0.0, 0.0))];
+        let goal = Goal::point(Vec3::new(-5.0, 0.0, 0.0), 0.0);
+        // Moving away from the obstacle: ρ̇ > 0.
+        let s = at(Vec3::ZERO, Vec3::new(-1.0, 0.0, 0.0));
+        let approach = terms(ControllerKind::Epfc, &Gains::default(), &s, &goal, &obst);
+        assert_eq!(approach.rep_position, Vec3::ZERO);
+        assert_eq!(approach.rep_rate, Vec3::ZERO);
+        let literal = Gains {
+            gate: RepulsionGate::Literal,
+            ..Gains::default()
+        };
+        let lit = terms(ControllerKind::Epfc, &literal, &s, &goal, &obst);
+        assert!(close(lit.rep_position, Vec3::new(-0.125, 0.0, 0.0)));
+        // The PFC is always literal.
+        let pfc = terms(ControllerKind::Pfc, &Gains::default(), &s, &goal, &obst);
+        assert!(close(pfc.rep_position, Vec3::new(-0.125, 0.0, 0.0)));
+    }
+
+    #[test]
+    fn p_star_gate_and_radius() {
+        let g = Gains::default();
+        let goal = Goal::point(Vec3::ZERO, 0.0);
+        let s = at(Vec3::ZERO, Vec3::new(1.0, 0.0, 0.0));
+        // 6 m away: outside P* = 5 m.
+        let far = [Obstacle::point(Vec3::new(6.0, 0.0, 0.0))];
+        let t = terms(ControllerKind::Epfc, &g, &s, &goal, &far);
+        assert_eq!(t.rep_position + t.rep_rate + t.rep_velocity, Vec3::ZERO);
+        // Only the damping −λ2 v_d remains.
+        assert!(close(t.sum(), Vec3::new(-3.0, 0.0, 0.0)));
+        // 6 m to the centre but radius 1.5: 4.5 m to the surface, inside; η1/ρ_s³ along −x.
+        let big = [Obstacle {
+            radius: 1.5,
+            ..Obstacle::point(Vec3::new(6.0, 0.0, 0.0))
+        }];
+        let t = terms(ControllerKind::Epfc, &g, &s, &goal, &big);
+        assert!((t.rep_position.x + 1.0 / 4.5f64.powi(3)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn moving_obstacle_term_is_thresholded_and_floored() {
+        let g = Gains {
+            eta2: 0.01,
+            ..Gains::default()
+        };
+        let goal = Goal::point(Vec3::ZERO, 0.0);
+        let s = at(Vec3::ZERO, Vec3::ZERO);
+        // Obstacle at 3 m moving at 0.04 m/s: below ε_v = 0.05, ignored.
+        let slow = [Obstacle {
+            vel: Vec3::new(0.04, 0.0, 0.0),
+            ..Obstacle::point(Vec3::new(3.0, 0.0, 0.0))
+        }];
+        assert_eq!(
+            terms(ControllerKind::Epfc, &g, &s, &goal, &slow).rep_velocity,
+            Vec3::ZERO
+        );
+        // Moving at 1 m/s in +y: v_do = (0,−1,0), ‖v_do‖ = 1 → η2 v_do/1 = (0,−0.01,0).
+        let moving = [Obstacle {
+            vel: Vec3::new(0.0, 1.0, 0.0),
+            ..Obstacle::point(Vec3::new(3.0, 0.0, 0.0))
+        }];
+        let t = terms(ControllerKind::Epfc, &g, &s, &goal, &moving);
+        assert!(close(t.rep_velocity, Vec3::new(0.0, -0.01, 0.0)));
+        // v_do tiny (0.1 m/s < floor 0.2): η2 v_do / 0.2⁴ = 0.01·0.1/0.0016 = 0.625 m/s, not 1e3.
+        let s = at(Vec3::ZERO, Vec3::new(0.0, 0.9, 0.0));
+        let t = terms(ControllerKind::Epfc, &g, &s, &goal, &moving);
+        assert!((t.rep_velocity.y + 0.625).abs() < 1e-9);
+    }
+
+    #[test]
+    fn coincident_positions_are_finite() {
+        let g = Gains::default();
+        let p = Vec3::new(1.0, 1.0, -1.0);
+        let goal = Goal {
+            standoff_m: 1.0,
+            yaw: YawMode::FaceTarget,
+            ..Goal::point(p, 0.0)
+        };
+        let obst = [Obstacle::point(p)];
+        for v in [Vec3::ZERO, Vec3::new(0.5, 0.0, 0.0)] {
+            let mut c = Controller::new(ControllerKind::Epfc, g, Limits::default());
+            let cmd = c.step(&at(p, v), &goal, &obst, 0.065);
+            assert!(cmd.vel_ned.is_finite() && cmd.yaw_rate.is_finite());
+            assert!(cmd.vel_ned.norm_xy() <= 3.5 + 1e-12);
+            assert!(!cmd.sanitized);
+        }
+        // Moving into a coincident obstacle: pushed straight back along −v_do.
+        let t = terms(ControllerKind::Epfc, &g, &at(p, Vec3::X), &goal, &obst);
+        assert!(t.rep_position.x < 0.0 && t.rep_position.y == 0.0);
+    }
+
+    #[test]
+    fn controller_applies_limits_and_fence() {
+        let limits = Limits {
+            max_speed_xy: 1.0,
+            max_speed_z: 0.5,
+            max_accel: Some(10.0),
+            max_yaw_rate: 0.5,
+        };
+        let fence = Fence {
+            min: Vec3::new(-3.0, -3.0, -2.5),
+            max: Vec3::new(3.0, 3.0, 0.0),
+            gain: 1.0,
+        };
+        let mut c =
+            Controller::new(ControllerKind::Epfc, Gains::default(), limits).with_fence(Some(fence));
+        let goal = Goal::point(Vec3::new(10.0, 0.0, -1.0), 3.0);
+        let s = at(Vec3::new(0.0, 0.0, -1.0), Vec3::ZERO);
+        let cmd = c.step(&s, &goal, &[], 0.05);
+        // The slew limit allows 0.5 m/s in the first 50 ms.
+        assert!((cmd.vel_ned.norm() - 0.5).abs() < 1e-9);
+        assert_eq!(cmd.yaw_rate, 0.5);
+        for _ in 0..20 {
+            c.step(&s, &goal, &[], 0.05);
+        }
+        let cmd = c.step(&s, &goal, &[], 0.05);
+        assert!((cmd.vel_ned.x - 1.0).abs() < 1e-9);
+        // 0.2 m from the fence the goal (clamped to the fence) and the barrier hold it to 0.2 m/s.
+        let near = at(Vec3::new(2.8, 0.0, -1.0), Vec3::ZERO);
+        let mut c2 = Controller::new(ControllerKind::Epfc, Gains::default(), Limits::default())
+            .with_fence(Some(fence));
+        let cmd = c2.step(&near, &goal, &[], 0.05);
+        assert!(cmd.vel_ned.x <= 0.2 + 1e-12);
+    }
+}

@@ -1,0 +1,15 @@
+//! # fieldpilot
+//!
+//! A ground-station daemon that flies drones in a motion-capture lab with the extended potential
+//! field controller (ePFC) of Woods & La, in the corrected form of `DESIGN.md`.
+//!
+//! # Layout
+//!
+//! - [`geometry`]: the NED world frame, yaw, quaternions, body ↔ world rotations.
+//! - [`control`]: **pure** controller core — PFC/ePFC terms, goals, limits, estimation, metrics.
+//! - [`config`]: TOML → validated typed configuration; errors name the offending key.
+//! - [`sim`]: plants (lag, ardrone, quadrotor), scenarios and the simulation runner behind
+//!   `fieldpilot sim`.
+
+pub mod control;
+pub mod geometry;
