@@ -295,7 +295,7 @@ impl Quat {
     }
 
     /// Hamilton product `self ⊗ o` (apply `o` first, then `self`).
-    pub fn mul(self, o: Quat) -> Quat {
+    pub fn compose(self, o: Quat) -> Quat {
         Quat::new(
             self.w * o.w - self.x * o.x - self.y * o.y - self.z * o.z,
             self.w * o.x + self.x * o.w + self.y * o.z - self.z * o.y,
@@ -322,7 +322,7 @@ impl Quat {
         if angle < 1e-12 {
             return self;
         }
-        self.mul(Quat::from_axis_angle(omega / omega.norm(), angle))
+        self.compose(Quat::from_axis_angle(omega / omega.norm(), angle))
             .normalized()
     }
 }
@@ -359,7 +359,7 @@ mod tests {
         let qz = Quat::from_axis_angle(Vec3::Z, y);
         let qy = Quat::from_axis_angle(Vec3::Y, p);
         let qx = Quat::from_axis_angle(Vec3::X, r);
-        let q2 = qz.mul(qy).mul(qx);
+        let q2 = qz.compose(qy).compose(qx);
         let v = Vec3::new(0.3, -1.0, 2.0);
         assert!(close(q.rotate(v), q2.rotate(v)));
         assert!(close(q.inverse_rotate(q.rotate(v)), v));
