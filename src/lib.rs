@@ -13,3 +13,4 @@
 
 pub mod control;
 pub mod geometry;
+pub mod sim;
