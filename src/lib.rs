@@ -11,6 +11,7 @@
 //! - [`sim`]: plants (lag, ardrone, quadrotor), scenarios and the simulation runner behind
 //!   `fieldpilot sim`.
 
+pub mod config;
 pub mod control;
 pub mod geometry;
 pub mod sim;

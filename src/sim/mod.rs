@@ -2,4 +2,11 @@
 //! pure controller as the daemon; only the vehicle and the mocap are simulated.
 
 pub mod plant;
+pub mod report;
 pub mod rng;
+pub mod run;
+pub mod scenario;
+
+pub use plant::{PlantKind, PlantParams};
+pub use run::{run, SimResult};
+pub use scenario::{Scenario, ScenarioKind, ScenarioParams};

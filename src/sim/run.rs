@@ -1,0 +1,331 @@
+//! The simulation runner: the pure controller at a fixed period, a plant integrated in substeps
+//! between ticks (zero-order hold on the command), a sensor adding latency and noise, and the
+//! metrics of [`crate::control::metrics`] computed on the true trajectory.
+
+use super::plant::{Plant, PlantKind, SensorParams, TrueState, Wind};
+use super::rng::Rng;
+use super::scenario::{Course, Scenario, ScenarioKind};
+use crate::config::SimConfig;
+use crate::control::estimate::VelocityFilter;
+use crate::control::goal::{LegEvent, WaypointTracker};
+use crate::control::metrics::{rms_max, step_metrics, ClearanceMeter, StepMetrics, Switch};
+use crate::control::{Command, Controller, ControllerKind, Goal, VehicleState, YawMode};
+use crate::geometry::{heading_to, wrap_pi, Vec3};
+use serde::Serialize;
+use std::collections::VecDeque;
+
+/// One controller tick of the run, for the CSV trace and the plots.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Sample {
+    pub t_s: f64,
+    /// True position and velocity, NED.
+    pub pos: Vec3,
+    pub vel: Vec3,
+    pub yaw: f64,
+    /// The command sent at this tick.
+    pub cmd: Command,
+    /// The goal (target) position at this tick.
+    pub goal: Vec3,
+    /// The point the drone should settle at (goal minus standoff) — the metrics' reference.
+    pub reference: Vec3,
+    /// Leg number (waypoint courses) or `None` while tracking.
+    pub leg: Option<usize>,
+}
+
+/// Tracking-error summary of a moving-target scenario.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Tracking {
+    /// RMS and maximum of |‖p_d − p_t‖ − r_s|, m.
+    pub rms_m: f64,
+    pub max_m: f64,
+    /// RMS heading error against the bearing to the target (face-target scenarios), rad.
+    pub yaw_rms_rad: Option<f64>,
+}
+
+/// Everything a run produced.
+#[derive(Clone, Debug)]
+pub struct SimResult {
+    pub scenario: ScenarioKind,
+    pub controller: ControllerKind,
+    pub plant: PlantKind,
+    pub steps: Vec<StepMetrics>,
+    /// Minimum clearance over the run (`None` without obstacles), m.
+    pub min_clearance_m: Option<f64>,
+    /// Mean time of one lap after the first (waypoint courses with ≥ 2 laps), else the time of
+    /// the run, s.
+    pub loop_time_s: f64,
+    pub timeouts: u32,
+    /// Leg numbers (0-based, counting across laps) that timed out.
+    pub timed_out_legs: Vec<usize>,
+    /// Simulated time, s.
+    pub duration_s: f64,
+    pub tracking: Option<Tracking>,
+    /// Commands that had to be replaced by hover because of a non-finite value.
+    pub sanitized: u32,
+    pub log: Vec<Sample>,
+}
+
+impl SimResult {
+    /// True when the vehicle touched an obstacle (clearance ≤ 0).
+    pub fn collided(&self) -> bool {
+        self.min_clearance_m.is_some_and(|c| c <= 0.0)
+    }
+}
+
+/// Mocap-like measurement of the true state: delayed, optionally noisy; velocity from the
+/// estimator when noisy (as the daemon does), the true delayed velocity otherwise.
+struct Sensor {
+    params: SensorParams,
+    rng: Rng,
+    history: VecDeque<(f64, TrueState)>,
+    filter: VelocityFilter,
+    next_sample_s: f64,
+    last: VehicleState,
+}
+
+impl Sensor {
+    fn new(params: SensorParams, seed: u64, t0: f64, truth: TrueState) -> Sensor {
+        let mut s = Sensor {
+            params,
+            rng: Rng::new(seed ^ 0x006D_6F63_6170),
+            history: VecDeque::new(),
+            filter: VelocityFilter::default(),
+            next_sample_s: t0,
+            last: VehicleState {
+                pos: truth.pos,
+                vel: Vec3::ZERO,
+                yaw: truth.yaw(),
+            },
+        };
+        s.record(t0, truth);
+        s
+    }
+
+    fn noisy(&self) -> bool {
+        self.params.noise_pos_m > 0.0 || self.params.noise_yaw_rad > 0.0
+    }
+
+    fn delayed(&self, t: f64) -> TrueState {
+        let when = t - self.params.latency_s + 1e-9;
+        self.history
+            .iter()
+            .rev()
+            .find(|(ts, _)| *ts <= when)
+            .or_else(|| self.history.front())
+            .map(|(_, s)| *s)
+            .unwrap_or_default()
+    }
+
+    fn record(&mut self, t: f64, truth: TrueState) {
+        self.history.push_back((t, truth));
+        let keep_after = t - self.params.latency_s - 0.05;
+        while self.history.len() > 2 && self.history[1].0 < keep_after {
+            self.history.pop_front();
+        }
+        if self.noisy() && t + 1e-9 >= self.next_sample_s {
+            let d = self.delayed(t);
+            let sd = self.params.noise_pos_m;
+            let n = Vec3::new(
+                self.rng.gaussian(),
+                self.rng.gaussian(),
+                self.rng.gaussian(),
+            );
+            let z = d.pos + sd * n;
+            self.filter.update(t, z);
+            self.last.pos = z;
+            self.last.yaw = wrap_pi(d.yaw() + self.params.noise_yaw_rad * self.rng.gaussian());
+            self.last.vel = self.filter.estimate().map_or(Vec3::ZERO, |(_, _, v)| v);
+            self.next_sample_s += 1.0 / self.params.rate_hz;
+        }
+    }
+
+    fn measure(&self, t: f64) -> VehicleState {
+        if self.noisy() {
+            return self.last;
+        }
+        let d = self.delayed(t);
+        VehicleState {
+            pos: d.pos,
+            vel: d.vel,
+            yaw: d.yaw(),
+        }
+    }
+}
+
+/// Runs `scenario` with controller `kind` under `cfg`. Deterministic for a given config.
+pub fn run(cfg: &SimConfig, scenario: &Scenario, kind: ControllerKind) -> SimResult {
+    let period = cfg.sim.period_s;
+    let n_sub = (period / cfg.plant.substep()).round().max(1.0) as usize;
+    let h = period / n_sub as f64;
+    let seed = cfg.scenario.seed;
+    let mut plant = Plant::new(&cfg.plant, scenario.start, scenario.start_yaw);
+    let mut wind = Wind::new(cfg.plant.wind, seed);
+    let mut sensor = Sensor::new(cfg.plant.sensor, seed, 0.0, plant.state());
+    let mut ctrl = Controller::new(kind, cfg.controller, cfg.limits)
+        .with_fence(cfg.fence)
+        .with_yaw(cfg.yaw);
+    let obstacles = &scenario.obstacles;
+    let mut clearance = ClearanceMeter::new(scenario.vehicle_radius_m);
+    clearance.update(scenario.start, obstacles.iter().map(|o| (o.pos, o.radius)));
+
+    let legs = scenario.legs();
+    let (mut tracker, max_time) = match &scenario.course {
+        Course::Legs { legs, loops } => {
+            let settle = legs.iter().map(|l| l.settle).collect();
+            let t_max = (legs.len() as f64 * *loops as f64) * (scenario.rules.timeout_s + period);
+            (
+                Some(WaypointTracker::new(settle, scenario.rules, *loops, 0.0)),
+                t_max + 1.0,
+            )
+        }
+        Course::Track { duration_s, .. } => (None, *duration_s),
+    };
+    let mut switches = Vec::new();
+    if let Some(leg) = legs.first() {
+        switches.push(Switch {
+            t_s: 0.0,
+            from: scenario.start,
+            to: leg.settle,
+        });
+    }
+
+    let mut trace: Vec<(f64, Vec3)> = vec![(0.0, scenario.start)];
+    let mut log = Vec::new();
+    let mut laps_done = Vec::new();
+    let mut timed_out_legs = Vec::new();
+    let mut sanitized = 0u32;
+    let mut dist_err = Vec::new();
+    let mut yaw_err = Vec::new();
+    let mut t;
+    let mut k: u64 = 0;
+    loop {
+        t = k as f64 * period;
+        let meas = sensor.measure(t);
+        let (goal, reference, leg_no, done) = match (&scenario.course, tracker.as_mut()) {
+            (Course::Legs { .. }, Some(tr)) => {
+                let (leg_before, idx_before, timeouts_before) =
+                    (tr.leg(), tr.index(), tr.timeouts());
+                let ev = tr.update(t, meas.pos);
+                if tr.timeouts() > timeouts_before {
+                    timed_out_legs.push(leg_before);
+                }
+                match ev {
+                    LegEvent::Reached | LegEvent::TimedOut => {
+                        switches.push(Switch {
+                            t_s: t,
+                            from: legs[idx_before].settle,
+                            to: legs[tr.index()].settle,
+                        });
+                        if tr.index() == 0 {
+                            laps_done.push(t);
+                        }
+                    }
+                    LegEvent::Finished => laps_done.push(t),
+                    LegEvent::None => {}
+                }
+                let leg = legs[tr.index()];
+                let goal = Goal {
+                    pos: leg.target,
+                    vel: Vec3::ZERO,
+                    standoff_m: leg.standoff_m,
+                    yaw: YawMode::Hold(scenario.start_yaw),
+                };
+                (goal, leg.settle, Some(tr.leg()), tr.is_finished())
+            }
+            (
+                Course::Track {
+                    path,
+                    standoff_m,
+                    face_target,
+                    duration_s,
+                },
+                _,
+            ) => {
+                let (pt, vt) = path.at(t);
+                let goal = Goal {
+                    pos: pt,
+                    vel: vt,
+                    standoff_m: *standoff_m,
+                    yaw: if *face_target {
+                        YawMode::FaceTarget
+                    } else {
+                        YawMode::Hold(scenario.start_yaw)
+                    },
+                };
+                (
+                    goal,
+                    goal.settle_point(meas.pos),
+                    None,
+                    t >= *duration_s - 1e-9,
+                )
+            }
+            (Course::Legs { .. }, None) => break,
+        };
+        if done || t >= max_time {
+            break;
+        }
+        let cmd = ctrl.step(&meas, &goal, obstacles, period);
+        if cmd.sanitized {
+            sanitized += 1;
+        }
+        let truth = plant.state();
+        log.push(Sample {
+            t_s: t,
+            pos: truth.pos,
+            vel: truth.vel,
+            yaw: truth.yaw(),
+            cmd,
+            goal: goal.pos,
+            reference,
+            leg: leg_no,
+        });
+        if let (YawMode::FaceTarget, true) = (
+            goal.yaw,
+            (goal.pos - truth.pos).norm_xy() > cfg.yaw.deadband_m,
+        ) {
+            yaw_err.push(wrap_pi(heading_to(truth.pos, goal.pos) - truth.yaw()));
+        }
+        for i in 1..=n_sub {
+            let ts = t + i as f64 * h;
+            let w = wind.step(h);
+            plant.step(&cmd, w, h);
+            let s = plant.state();
+            trace.push((ts, s.pos));
+            clearance.update(s.pos, obstacles.iter().map(|o| (o.pos, o.radius)));
+            sensor.record(ts, s);
+            if let Course::Track {
+                path, standoff_m, ..
+            } = &scenario.course
+            {
+                let pt = path.at(ts).0;
+                dist_err.push(((s.pos - pt).norm() - standoff_m).abs());
+            }
+        }
+        k += 1;
+    }
+
+    let loop_time_s = match laps_done.as_slice() {
+        [] => t,
+        [only] => *only,
+        many => (many[many.len() - 1] - many[0]) / (many.len() - 1) as f64,
+    };
+    let tracking = rms_max(dist_err.iter().copied()).map(|(rms, max)| Tracking {
+        rms_m: rms,
+        max_m: max,
+        yaw_rms_rad: rms_max(yaw_err.iter().copied()).map(|(r, _)| r),
+    });
+    SimResult {
+        scenario: scenario.kind,
+        controller: kind,
+        plant: cfg.plant.kind,
+        steps: step_metrics(&trace, &switches),
+        min_clearance_m: clearance.min(),
+        loop_time_s,
+        timeouts: tracker.as_ref().map_or(0, |t| t.timeouts()),
+        timed_out_legs,
+        duration_s: t,
+        tracking,
+        sanitized,
+        log,
+    }
+}
