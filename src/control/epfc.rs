@@ -18,7 +18,12 @@
 //!   command; on the right it must be the measurement, or the law is implicit).
 //! - [3] `g_i = 1` is the literal equation ([`RepulsionGate::Literal`]); `g_i = [ρ̇ < 0]` is what the
 //!   paper's text and figure describe — ignore obstacles the drone moves away from
-//!   ([`RepulsionGate::Approach`], the default).
+//!   ([`RepulsionGate::Approach`], the default). The gate switches a term as large as η1/ρ³ on and
+//!   off, so at ρ̇ ≈ 0 it chatters: mocap noise toggles it every tick, and a drone creeping to a
+//!   waypoint with obstacles behind it is pushed back each time it moves and never settles. The
+//!   gate therefore opens only while the drone closes faster than ε_ρ (`approach_threshold`,
+//!   default 0.05 m/s; 0 restores the strict reading). Term [5] keeps the strict `ρ̇ < 0`: it is
+//!   proportional to ρ̇ and so already continuous there.
 //! - [4] the paper tests ‖v_o‖ ≠ 0 exactly and divides by ‖v_do‖⁴, which blows up as v_d → v_o;
 //!   here the obstacle must move faster than ε_v and ‖v_do‖ is floored at ε.
 //! - [5] ρ̇ is the analytic range rate above.
@@ -86,6 +91,9 @@ pub struct Gains {
     pub p_star: f64,
     /// ε_v: an obstacle counts as moving above this speed, m/s.
     pub moving_threshold: f64,
+    /// ε_ρ: with the approach gate, term [3] acts only while the drone closes on the obstacle
+    /// faster than this, m/s (`0` is the paper's strict `ρ̇ < 0`). See the module docs.
+    pub approach_threshold: f64,
     /// ε: floor on ‖v_do‖ in term [4], m/s.
     pub vdo_floor: f64,
     /// ρ_min: floor on the distance to an obstacle's surface, m.
@@ -107,6 +115,7 @@ impl Default for Gains {
             eta3: 3.0,
             p_star: 5.0,
             moving_threshold: 0.05,
+            approach_threshold: 0.05,
             vdo_floor: 0.2,
             min_distance: 0.05,
             gate: RepulsionGate::Approach,
@@ -126,6 +135,7 @@ impl Gains {
         check_nonneg(&k("eta3"), self.eta3, false)?;
         check_nonneg(&k("p_star"), self.p_star, true)?;
         check_nonneg(&k("moving_threshold"), self.moving_threshold, false)?;
+        check_nonneg(&k("approach_threshold"), self.approach_threshold, false)?;
         check_nonneg(&k("vdo_floor"), self.vdo_floor, true)?;
         check_nonneg(&k("min_distance"), self.min_distance, true)?;
         Ok(())
@@ -210,10 +220,11 @@ impl Relative {
         let p_do = state.pos - o.pos;
         let v_do = state.vel - o.vel;
         let rho = p_do.norm();
-        let n = p_do
-            .try_unit(DIRECTION_EPS)
-            .or_else(|| (-v_do).try_unit(DIRECTION_EPS))
-            .unwrap_or(Vec3::X);
+        let n = if rho > DIRECTION_EPS && rho.is_finite() {
+            (1.0 / rho) * p_do
+        } else {
+            (-v_do).try_unit(DIRECTION_EPS).unwrap_or(Vec3::X)
+        };
         Relative {
             n,
             rho_s: (rho - o.radius).max(min_distance),
@@ -251,21 +262,19 @@ pub fn terms(
         if r.rho_s > g.p_star {
             continue;
         }
-        let closing = r.rho_dot < 0.0;
-        let gate = !epfc || g.gate == RepulsionGate::Literal || closing;
-        if gate {
-            t.rep_position += (g.eta1 / (r.rho_s * r.rho_s * r.rho_s)) * r.n;
-        }
+        // Written branch-free where it is cheap: the gates select a weight of 0.
+        let gate = !epfc || g.gate == RepulsionGate::Literal || r.rho_dot < -g.approach_threshold;
+        let w_pos = g.eta1 / (r.rho_s * r.rho_s * r.rho_s);
+        t.rep_position += (if gate { w_pos } else { 0.0 }) * r.n;
         if !epfc {
             continue;
         }
-        if o.vel.norm() > g.moving_threshold {
+        if o.vel.norm_sq() > g.moving_threshold * g.moving_threshold {
             let m = r.v_do.norm().max(g.vdo_floor);
             t.rep_velocity += (g.eta2 / (m * m * m * m)) * r.v_do;
         }
-        if closing {
-            t.rep_rate += (-g.eta3 * r.rho_dot) * r.n;
-        }
+        // [5] acts only while closing (ρ̇ < 0): −η3 min(ρ̇, 0) n̂.
+        t.rep_rate += (-g.eta3 * r.rho_dot.min(0.0)) * r.n;
     }
     t
 }

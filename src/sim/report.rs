@@ -204,7 +204,17 @@ fn plot_top(path: &Path, scenario: &Scenario, r: &SimResult, p_star: f64) -> any
     if !(e0.is_finite() && n0.is_finite()) {
         (e0, e1, n0, n1) = (-1.0, 1.0, -1.0, 1.0);
     }
+    // Equal scales on both axes, so circles are round: widen the narrower range.
     let pad = 0.5;
+    let (w_px, h_px) = (800.0 - 80.0, 700.0 - 90.0);
+    let (mut we, mut hn) = (e1 - e0 + 2.0 * pad, n1 - n0 + 2.0 * pad);
+    let (ce, cn) = (0.5 * (e0 + e1), 0.5 * (n0 + n1));
+    if we / w_px < hn / h_px {
+        we = hn * w_px / h_px;
+    } else {
+        hn = we * h_px / w_px;
+    }
+    let (e0, e1, n0, n1) = (ce - 0.5 * we, ce + 0.5 * we, cn - 0.5 * hn, cn + 0.5 * hn);
     let mut chart = ChartBuilder::on(&root)
         .caption(
             format!(
@@ -218,7 +228,7 @@ fn plot_top(path: &Path, scenario: &Scenario, r: &SimResult, p_star: f64) -> any
         .margin(15)
         .x_label_area_size(40)
         .y_label_area_size(50)
-        .build_cartesian_2d((e0 - pad)..(e1 + pad), (n0 - pad)..(n1 + pad))?;
+        .build_cartesian_2d(e0..e1, n0..n1)?;
     chart
         .configure_mesh()
         .x_desc("east (m)")

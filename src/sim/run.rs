@@ -152,6 +152,24 @@ impl Sensor {
     }
 }
 
+/// The position the waypoint rules and the metrics judge on a leg. Without standoff it is the
+/// position itself. With a standoff every point of the sphere of radius r_s around the target is
+/// an equally good place to be (the drone may have been deflected round an obstacle), so the
+/// error is measured to the nearest point of that sphere and expressed relative to the leg's
+/// nominal settle point: `settle + (p − nearest)`.
+fn on_leg(leg: &super::scenario::Leg, p: Vec3) -> Vec3 {
+    if leg.standoff_m <= 0.0 {
+        return p;
+    }
+    let goal = Goal {
+        pos: leg.target,
+        vel: Vec3::ZERO,
+        standoff_m: leg.standoff_m,
+        yaw: YawMode::Hold(0.0),
+    };
+    leg.settle + (p - goal.settle_point(p))
+}
+
 /// Runs `scenario` with controller `kind` under `cfg`. Deterministic for a given config.
 pub fn run(cfg: &SimConfig, scenario: &Scenario, kind: ControllerKind) -> SimResult {
     let period = cfg.sim.period_s;
@@ -205,7 +223,7 @@ pub fn run(cfg: &SimConfig, scenario: &Scenario, kind: ControllerKind) -> SimRes
             (Course::Legs { .. }, Some(tr)) => {
                 let (leg_before, idx_before, timeouts_before) =
                     (tr.leg(), tr.index(), tr.timeouts());
-                let ev = tr.update(t, meas.pos);
+                let ev = tr.update(t, on_leg(&legs[idx_before], meas.pos));
                 if tr.timeouts() > timeouts_before {
                     timed_out_legs.push(leg_before);
                 }
@@ -290,7 +308,11 @@ pub fn run(cfg: &SimConfig, scenario: &Scenario, kind: ControllerKind) -> SimRes
             let w = wind.step(h);
             plant.step(&cmd, w, h);
             let s = plant.state();
-            trace.push((ts, s.pos));
+            let p_metric = match tracker.as_ref() {
+                Some(tr) => on_leg(&legs[tr.index()], s.pos),
+                None => s.pos,
+            };
+            trace.push((ts, p_metric));
             clearance.update(s.pos, obstacles.iter().map(|o| (o.pos, o.radius)));
             sensor.record(ts, s);
             if let Course::Track {

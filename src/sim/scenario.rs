@@ -74,6 +74,9 @@ pub struct ScenarioParams {
     pub seed: u64,
     /// Vehicle radius for the clearance metric, m.
     pub vehicle_radius_m: f64,
+    /// Random scenario: allow obstacles whose surface comes within [`LINE_CLEARANCE_M`] of a
+    /// leg's straight line (the saddle point the plain ePFC cannot resolve).
+    pub on_path_obstacles: bool,
 }
 
 impl Default for ScenarioParams {
@@ -88,6 +91,7 @@ impl Default for ScenarioParams {
             obstacles: 5,
             seed: 1,
             vehicle_radius_m: 0.0,
+            on_path_obstacles: false,
         }
     }
 }
@@ -312,7 +316,7 @@ impl Scenario {
                 };
             }
             ScenarioKind::Random => {
-                s.obstacles = random_obstacles(p.obstacles, p.seed, z, origin);
+                s.obstacles = random_obstacles(p.obstacles, p.seed, z, origin, p.on_path_obstacles);
                 s.course = Course::Legs {
                     legs: waypoint_legs(&PAPER_WAYPOINTS, z),
                     loops: 1,
@@ -332,9 +336,34 @@ impl Scenario {
 }
 
 /// `k` spheres of radius 0.1–0.3 m in the 6 m × 4 m box around the paper course, each at least
-/// 0.8 m (plus its radius) from the start and every waypoint and 0.1 m from the others, so every
-/// waypoint stays reachable. Deterministic in `seed`.
-pub fn random_obstacles(k: usize, seed: u64, z: f64, start: Vec3) -> Vec<Obstacle> {
+/// 0.8 m (plus its radius) from the start, [`WAYPOINT_CLEARANCE_M`] from every waypoint and 0.1 m
+/// from the others; unless `on_path` is set, the surface also stays [`LINE_CLEARANCE_M`] off
+/// every leg's straight line. Deterministic in `seed`.
+/// Distance from an obstacle's surface to a waypoint in the random scenario, m. A waypoint with an
+/// obstacle behind it is only reachable if the position repulsion there, η1/ρ³, is below what
+/// the attraction gives inside the reach radius, λ1·0.1 m: with the default gains ρ > 1.49 m.
+pub const WAYPOINT_CLEARANCE_M: f64 = 1.5;
+
+/// Smallest distance from an obstacle's surface to a leg's straight line in the random scenario
+/// (unless `on_path_obstacles`), m. Closer, the obstacle sits in the saddle of DESIGN.md, where
+/// attraction and repulsion nearly cancel and the plain ePFC stalls for longer than a leg's
+/// timeout. The obstacles still block the straight path of any vehicle wider than this.
+pub const LINE_CLEARANCE_M: f64 = 0.1;
+
+/// Horizontal distance from `p` to the segment `a`–`b`.
+fn segment_distance_xy(p: Vec3, a: Vec3, b: Vec3) -> f64 {
+    let ab = (b - a).with_z(0.0);
+    let ap = (p - a).with_z(0.0);
+    let len2 = ab.norm_sq();
+    let s = if len2 > 0.0 {
+        (ap.dot(ab) / len2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    (ap - s * ab).norm()
+}
+
+pub fn random_obstacles(k: usize, seed: u64, z: f64, start: Vec3, on_path: bool) -> Vec<Obstacle> {
     let mut rng = Rng::new(seed);
     let keep_clear: Vec<Vec3> = PAPER_WAYPOINTS
         .iter()
@@ -347,11 +376,24 @@ pub fn random_obstacles(k: usize, seed: u64, z: f64, start: Vec3) -> Vec<Obstacl
         attempts += 1;
         let radius = rng.range(0.1, 0.3);
         let pos = Vec3::new(rng.range(-3.0, 3.0), rng.range(-2.0, 2.0), z);
-        let clear_of_course = keep_clear.iter().all(|c| (*c - pos).norm() >= 0.8 + radius);
+        let clear_of_course = keep_clear.iter().enumerate().all(|(i, c)| {
+            let min = if i < PAPER_WAYPOINTS.len() {
+                WAYPOINT_CLEARANCE_M
+            } else {
+                0.8
+            };
+            (*c - pos).norm() >= min + radius
+        });
+        let mut corners = vec![start];
+        corners.extend(keep_clear[..PAPER_WAYPOINTS.len()].iter().copied());
+        let clear_of_lines = on_path
+            || corners
+                .windows(2)
+                .all(|w| segment_distance_xy(pos, w[0], w[1]) >= radius + LINE_CLEARANCE_M);
         let clear_of_others = out
             .iter()
             .all(|o| (o.pos - pos).norm() >= o.radius + radius + 0.1);
-        if clear_of_course && clear_of_others {
+        if clear_of_course && clear_of_lines && clear_of_others {
             out.push(Obstacle {
                 pos,
                 vel: Vec3::ZERO,
@@ -398,15 +440,32 @@ mod tests {
 
     #[test]
     fn random_obstacles_are_deterministic_and_keep_waypoints_clear() {
-        let a = random_obstacles(20, 9, -1.0, Vec3::new(0.0, 0.0, -1.0));
-        let b = random_obstacles(20, 9, -1.0, Vec3::new(0.0, 0.0, -1.0));
+        let start = Vec3::new(0.0, 0.0, -1.0);
+        let a = random_obstacles(20, 9, -1.0, start, false);
+        let b = random_obstacles(20, 9, -1.0, start, false);
         assert_eq!(a, b);
         assert_eq!(a.len(), 20);
-        assert_ne!(a, random_obstacles(20, 10, -1.0, Vec3::new(0.0, 0.0, -1.0)));
+        assert_ne!(a, random_obstacles(20, 10, -1.0, start, false));
+        // Off the legs' lines unless allowed.
+        let legs: Vec<Vec3> = std::iter::once(start)
+            .chain(PAPER_WAYPOINTS.iter().map(|&(x, y)| Vec3::new(x, y, -1.0)))
+            .collect();
+        for o in &a {
+            for w in legs.windows(2) {
+                assert!(segment_distance_xy(o.pos, w[0], w[1]) >= o.radius + LINE_CLEARANCE_M);
+            }
+        }
+        let on_path = random_obstacles(200, 9, -1.0, start, true);
+        let near_line = on_path.iter().any(|o| {
+            legs.windows(2)
+                .any(|w| segment_distance_xy(o.pos, w[0], w[1]) < o.radius)
+        });
+        assert!(near_line, "on_path_obstacles places obstacles on the legs");
         for o in &a {
             assert!((0.1..0.3).contains(&o.radius));
             for &(x, y) in &PAPER_WAYPOINTS {
-                assert!((o.pos - Vec3::new(x, y, -1.0)).norm() >= 0.8 + o.radius);
+                let d = (o.pos - Vec3::new(x, y, -1.0)).norm();
+                assert!(d >= WAYPOINT_CLEARANCE_M + o.radius);
             }
         }
     }

@@ -1,0 +1,218 @@
+//! The `fieldpilot sim` command line, run as a user would: the JSON contract, the table, the
+//! output files, and rejection of bad configuration.
+
+use serde_json::Value;
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+fn fieldpilot(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_fieldpilot"))
+        .args(args)
+        .output()
+        .expect("run fieldpilot")
+}
+
+fn json(args: &[&str]) -> Value {
+    let out = fieldpilot(args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("stdout is one JSON object")
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(name);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn check_run_object(v: &Value, scenario: &str, controller: &str, plant: &str) {
+    assert_eq!(v["scenario"], scenario);
+    assert_eq!(v["controller"], controller);
+    assert_eq!(v["plant"], plant);
+    assert!(v["loop_time_s"].as_f64().unwrap() > 0.0);
+    assert!(v["timeouts"].as_u64().is_some());
+    assert!(v.get("min_clearance_m").is_some());
+    for step in v["steps"].as_array().unwrap() {
+        assert!(step["index"].as_u64().is_some());
+        assert!(step["t_start_s"].as_f64().is_some());
+        assert_eq!(step["from"].as_array().unwrap().len(), 3);
+        assert_eq!(step["to"].as_array().unwrap().len(), 3);
+        let axes = step["axes"].as_object().unwrap();
+        for (name, a) in axes {
+            assert!(["x", "y", "z"].contains(&name.as_str()));
+            assert!(a["overshoot_pct"].as_f64().unwrap() >= 0.0);
+            let s = &a["settling_s"];
+            assert!(s.is_null() || s.as_f64().unwrap() >= 0.0);
+        }
+    }
+}
+
+#[test]
+fn json_has_the_documented_shape() {
+    let v = json(&[
+        "sim",
+        "--scenario",
+        "paper",
+        "--controller",
+        "pfc",
+        "--json",
+    ]);
+    check_run_object(&v, "paper", "pfc", "lag");
+    let steps = v["steps"].as_array().unwrap();
+    assert_eq!(steps.len(), 8);
+    // WP4 → WP1 moves along x only: y and z are absent, not null.
+    let free = &steps[4];
+    assert_eq!(free["from"], serde_json::json!([-2.5, -1.0, -1.0]));
+    let axes = free["axes"].as_object().unwrap();
+    assert_eq!(axes.keys().collect::<Vec<_>>(), vec!["x"]);
+    assert!(axes["x"]["overshoot_pct"].as_f64().unwrap() >= 15.0);
+    assert!(v["min_clearance_m"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn compare_json_has_both_controllers() {
+    let v = json(&["sim", "--scenario", "waypoints", "--compare", "--json"]);
+    let obj = v.as_object().unwrap();
+    assert_eq!(obj.len(), 2);
+    check_run_object(&v["pfc"], "waypoints", "pfc", "lag");
+    check_run_object(&v["epfc"], "waypoints", "epfc", "lag");
+}
+
+#[test]
+fn tracking_scenarios_report_tracking_and_other_plants_run() {
+    let v = json(&[
+        "sim",
+        "--scenario",
+        "dynamic",
+        "--plant",
+        "quadrotor",
+        "--json",
+    ]);
+    check_run_object(&v, "dynamic", "epfc", "quadrotor");
+    assert!(v["tracking"]["rms_m"].as_f64().unwrap() > 0.0);
+    assert!(v["min_clearance_m"].is_null(), "no obstacles, no clearance");
+    let v = json(&[
+        "sim",
+        "--scenario",
+        "random",
+        "--obstacles",
+        "12",
+        "--seed",
+        "4",
+        "--json",
+    ]);
+    check_run_object(&v, "random", "epfc", "lag");
+}
+
+#[test]
+fn compare_prints_the_paper_table() {
+    let out = fieldpilot(&["sim", "--scenario", "paper", "--compare"]);
+    assert!(out.status.success());
+    let text = String::from_utf8(out.stdout).unwrap();
+    for needle in [
+        "pfc",
+        "epfc",
+        "min clearance",
+        "loop time",
+        "leg timeouts",
+        "(-2.5,-1.0) → (2.5,-1.0)",
+    ] {
+        assert!(text.contains(needle), "missing {needle:?} in\n{text}");
+    }
+}
+
+#[test]
+fn out_writes_the_trace_and_plots() {
+    let dir = scratch("out");
+    let out = fieldpilot(&["sim", "--scenario", "paper", "--out", dir.to_str().unwrap()]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let csv = std::fs::read_to_string(dir.join("trace.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<_> = lines.next().unwrap().split(',').collect();
+    for col in ["time_s", "pos_n", "vel_e", "cmd_vel_n", "goal_n", "mode"] {
+        assert!(header.contains(&col), "{col}");
+    }
+    let rows: Vec<_> = lines.collect();
+    assert!(rows.len() > 400, "one row per controller tick");
+    assert!(rows.iter().all(|r| r.split(',').count() == header.len()));
+    assert!(rows[0].ends_with("leg0"));
+    for svg in ["top.svg", "error.svg"] {
+        let s = std::fs::read_to_string(dir.join(svg)).unwrap();
+        assert!(s.contains("<svg") && s.contains("polyline"), "{svg}");
+    }
+    // --compare writes one directory per controller.
+    let dir = scratch("out-compare");
+    let out = fieldpilot(&[
+        "sim",
+        "--scenario",
+        "square",
+        "--compare",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(out.status.success());
+    assert!(dir.join("pfc/trace.csv").exists() && dir.join("epfc/top.svg").exists());
+}
+
+#[test]
+fn bad_config_is_rejected_naming_the_key() {
+    let dir = scratch("configs");
+    let cases = [
+        ("[controller]\nlambda1 = -3.0\n", "controller.lambda1"),
+        ("[controller]\np_star = 0\n", "controller.p_star"),
+        ("[controller]\neta3 = nan\n", "controller.eta3"),
+        ("[controller]\nlamda1 = 3.0\n", "controller.lamda1"),
+        ("[plant]\nkind = \"blimp\"\n", "plant.kind"),
+    ];
+    for (i, (src, key)) in cases.iter().enumerate() {
+        let path = dir.join(format!("bad{i}.toml"));
+        std::fs::write(&path, src).unwrap();
+        let out = fieldpilot(&["sim", "--config", path.to_str().unwrap(), "--json"]);
+        assert!(!out.status.success(), "{src} accepted");
+        assert!(out.stdout.is_empty(), "no partial output");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(key), "{key} not named in: {err}");
+    }
+    let out = fieldpilot(&["sim", "--config", "/nonexistent/fieldpilot.toml"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/fieldpilot.toml"));
+    // A good file is used: a slower controller period changes the result.
+    let good = dir.join("good.toml");
+    std::fs::write(
+        &good,
+        "[sim]\nperiod_s = 0.02\n[controller]\ngate = \"literal\"\n",
+    )
+    .unwrap();
+    let v = json(&["sim", "--config", good.to_str().unwrap(), "--json"]);
+    let default = json(&["sim", "--json"]);
+    assert_ne!(v["steps"], default["steps"]);
+}
+
+#[test]
+fn shipped_configs_load() {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config");
+    let mut n = 0;
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "toml") {
+            fieldpilot::config::SimConfig::load(&path)
+                .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            n += 1;
+        }
+    }
+    assert!(n >= 2);
+    // config/sim.toml documents the defaults: it must be exactly them.
+    let documented = fieldpilot::config::SimConfig::load(
+        &PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config/sim.toml"),
+    )
+    .unwrap();
+    assert_eq!(documented, fieldpilot::config::SimConfig::default());
+}
