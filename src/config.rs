@@ -3,7 +3,7 @@
 //! is caught at load time, not in flight.
 
 use crate::control::goal::YawGains;
-use crate::control::{Fence, Gains, Limits, ParamError};
+use crate::control::{Fence, Gains, Limits, ParamError, SafeParams};
 use crate::sim::plant::PlantParams;
 use crate::sim::scenario::ScenarioParams;
 use serde::{Deserialize, Serialize};
@@ -60,6 +60,8 @@ impl Default for SimParams {
 pub struct SimConfig {
     /// ePFC/PFC gains.
     pub controller: Gains,
+    /// Options of `epfc-safe`.
+    pub safe: SafeParams,
     /// Output saturation.
     pub limits: Limits,
     /// Yaw loop.
@@ -95,6 +97,7 @@ impl SimConfig {
     /// Range checks every value, naming the first offending key.
     pub fn validate(&self) -> Result<(), ParamError> {
         self.controller.validate("controller")?;
+        self.safe.validate("safe")?;
         self.limits.validate("limits")?;
         crate::control::check_nonneg("yaw.k_psi", self.yaw.k_psi, false)?;
         crate::control::check_nonneg("yaw.deadband_m", self.yaw.deadband_m, false)?;

@@ -41,6 +41,7 @@ enum ScenarioArg {
 enum ControllerArg {
     Pfc,
     Epfc,
+    EpfcSafe,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -64,7 +65,7 @@ struct SimArgs {
     /// TOML file with gains, plant parameters, controller period and scenario parameters.
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
-    /// Run the PFC and the ePFC on the same scenario and print the paper-style table.
+    /// Run the PFC, the ePFC and epfc-safe on the same scenario and print the paper-style table.
     #[arg(long)]
     compare: bool,
     /// Print one JSON object to stdout instead of the table.
@@ -114,11 +115,16 @@ fn run_sim(args: SimArgs) -> anyhow::Result<()> {
     cfg.validate()?;
     let scenario = Scenario::build(scenario_kind(args.scenario), &cfg.scenario);
     let kinds: Vec<ControllerKind> = if args.compare {
-        vec![ControllerKind::Pfc, ControllerKind::Epfc]
+        vec![
+            ControllerKind::Pfc,
+            ControllerKind::Epfc,
+            ControllerKind::EpfcSafe,
+        ]
     } else {
         vec![match args.controller {
             ControllerArg::Pfc => ControllerKind::Pfc,
             ControllerArg::Epfc => ControllerKind::Epfc,
+            ControllerArg::EpfcSafe => ControllerKind::EpfcSafe,
         }]
     };
     let results: Vec<_> = kinds

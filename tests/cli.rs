@@ -74,12 +74,13 @@ fn json_has_the_documented_shape() {
 }
 
 #[test]
-fn compare_json_has_both_controllers() {
+fn compare_json_has_every_controller() {
     let v = json(&["sim", "--scenario", "waypoints", "--compare", "--json"]);
     let obj = v.as_object().unwrap();
-    assert_eq!(obj.len(), 2);
+    assert_eq!(obj.len(), 3);
     check_run_object(&v["pfc"], "waypoints", "pfc", "lag");
     check_run_object(&v["epfc"], "waypoints", "epfc", "lag");
+    check_run_object(&v["epfc-safe"], "waypoints", "epfc-safe", "lag");
 }
 
 #[test]

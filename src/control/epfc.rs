@@ -40,6 +40,7 @@
 
 use super::goal::{Goal, YawGains, DIRECTION_EPS};
 use super::limits::{Fence, Limits};
+use super::safe::{self, EscapeMemory, SafeParams};
 use super::{check_nonneg, Command, ParamError};
 use crate::geometry::Vec3;
 use serde::{Deserialize, Serialize};
@@ -52,6 +53,9 @@ pub enum ControllerKind {
     Pfc,
     /// The paper's extended potential field controller.
     Epfc,
+    /// The ePFC plus feed-forward, continuous repulsion, saddle escape and a safety filter
+    /// ([`super::safe`]).
+    EpfcSafe,
 }
 
 impl ControllerKind {
@@ -59,6 +63,7 @@ impl ControllerKind {
         match self {
             ControllerKind::Pfc => "pfc",
             ControllerKind::Epfc => "epfc",
+            ControllerKind::EpfcSafe => "epfc-safe",
         }
     }
 }
@@ -189,6 +194,8 @@ pub struct Terms {
     pub rep_velocity: Vec3,
     /// [5] Σ approach-rate repulsion.
     pub rep_rate: Vec3,
+    /// Saddle escape (`epfc-safe` only).
+    pub escape: Vec3,
 }
 
 impl Terms {
@@ -199,6 +206,7 @@ impl Terms {
             + self.rep_position
             + self.rep_velocity
             + self.rep_rate
+            + self.escape
     }
 }
 
@@ -234,7 +242,8 @@ impl Relative {
     }
 }
 
-/// Evaluates every term of `kind` (no saturation). Pure.
+/// Evaluates every term of `kind` (no saturation). Pure. `EpfcSafe` is evaluated here as the
+/// plain ePFC; its own terms are [`super::safe::terms`], which [`Controller::step`] uses.
 pub fn terms(
     kind: ControllerKind,
     g: &Gains,
@@ -242,7 +251,7 @@ pub fn terms(
     goal: &Goal,
     obstacles: &[Obstacle],
 ) -> Terms {
-    let epfc = kind == ControllerKind::Epfc;
+    let epfc = kind != ControllerKind::Pfc;
     let mut t = Terms {
         feed_forward: if g.target_feed_forward {
             goal.vel
@@ -287,6 +296,9 @@ pub struct Controller {
     pub limits: Limits,
     pub yaw: YawGains,
     pub fence: Option<Fence>,
+    /// Options of `epfc-safe` (ignored by the other laws).
+    pub safe: SafeParams,
+    escape: EscapeMemory,
     prev: Vec3,
 }
 
@@ -298,8 +310,15 @@ impl Controller {
             limits,
             yaw: YawGains::default(),
             fence: None,
+            safe: SafeParams::default(),
+            escape: EscapeMemory::default(),
             prev: Vec3::ZERO,
         }
+    }
+
+    pub fn with_safe(mut self, safe: SafeParams) -> Self {
+        self.safe = safe;
+        self
     }
 
     pub fn with_fence(mut self, fence: Option<Fence>) -> Self {
@@ -315,6 +334,7 @@ impl Controller {
     /// Forgets the previous command (after a mode change the slew limit starts from `v`).
     pub fn reset(&mut self, v: Vec3) {
         self.prev = if v.is_finite() { v } else { Vec3::ZERO };
+        self.escape = EscapeMemory::default();
     }
 
     /// One control step, `dt` seconds after the previous one. Always returns a finite command
@@ -331,8 +351,36 @@ impl Controller {
         if let Some(f) = &self.fence {
             goal.pos = f.clamp_point(goal.pos);
         }
-        let raw = terms(self.kind, &self.gains, state, &goal, obstacles).sum();
-        self.finish(state, &goal, raw, dt)
+        let raw = match self.kind {
+            ControllerKind::EpfcSafe => safe::terms(
+                &self.gains,
+                &self.safe,
+                state,
+                &goal,
+                obstacles,
+                &mut self.escape,
+            )
+            .sum(),
+            kind => terms(kind, &self.gains, state, &goal, obstacles).sum(),
+        };
+        let mut cmd = self.finish(state, &goal, raw, dt);
+        // The safety filter comes last, after every limit, so nothing can undo it.
+        if self.kind == ControllerKind::EpfcSafe
+            && self.safe.safety_filter
+            && state.pos.is_finite()
+            && state.vel.is_finite()
+        {
+            let v = safe::filter(&self.safe, &self.limits, state, obstacles, cmd.vel_ned, dt);
+            if v.is_finite() {
+                cmd.vel_ned = v;
+                self.prev = v;
+            }
+        }
+        if self.kind == ControllerKind::EpfcSafe {
+            self.escape
+                .after_tick(state.vel.norm(), cmd.vel_ned.norm(), dt);
+        }
+        cmd
     }
 
     /// Applies fence, speed cap, slew limit and yaw to a raw velocity. Shared by every control law.

@@ -2,6 +2,8 @@
 //! (`dt`, timestamps), so the same code runs in the simulator, the daemon's tick and the tests.
 //!
 //! - [`epfc`]: the traditional PFC and the extended PFC (corrected form of DESIGN.md), term by term.
+//! - [`safe`]: `epfc-safe`, the project's controller: the ePFC plus feed-forward, continuous
+//!   repulsion, saddle escape and a control-barrier safety filter.
 //! - [`goal`]: what the drone is attracted to: standoff, face-the-target yaw, waypoint sequencing.
 //! - [`limits`]: speed and acceleration saturation, the box geofence.
 //! - [`estimate`]: velocity from timestamped positions.
@@ -12,10 +14,12 @@ pub mod estimate;
 pub mod goal;
 pub mod limits;
 pub mod metrics;
+pub mod safe;
 
 pub use epfc::{Controller, ControllerKind, Gains, Obstacle, RepulsionGate, Terms, VehicleState};
 pub use goal::{Goal, YawMode};
 pub use limits::{Fence, Limits};
+pub use safe::SafeParams;
 
 use crate::geometry::Vec3;
 

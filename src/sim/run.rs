@@ -40,6 +40,8 @@ pub struct Tracking {
     pub max_m: f64,
     /// RMS heading error against the bearing to the target (face-target scenarios), rad.
     pub yaw_rms_rad: Option<f64>,
+    /// The errors are measured from this time on, s.
+    pub from_s: f64,
 }
 
 /// Everything a run produced.
@@ -181,7 +183,8 @@ pub fn run(cfg: &SimConfig, scenario: &Scenario, kind: ControllerKind) -> SimRes
     let mut sensor = Sensor::new(cfg.plant.sensor, seed, 0.0, plant.state());
     let mut ctrl = Controller::new(kind, cfg.controller, cfg.limits)
         .with_fence(cfg.fence)
-        .with_yaw(cfg.yaw);
+        .with_yaw(cfg.yaw)
+        .with_safe(cfg.safe);
     let obstacles = &scenario.obstacles;
     let mut clearance = ClearanceMeter::new(scenario.vehicle_radius_m);
     clearance.update(scenario.start, obstacles.iter().map(|o| (o.pos, o.radius)));
@@ -256,6 +259,7 @@ pub fn run(cfg: &SimConfig, scenario: &Scenario, kind: ControllerKind) -> SimRes
                     standoff_m,
                     face_target,
                     duration_s,
+                    ..
                 },
                 _,
             ) => {
@@ -316,11 +320,16 @@ pub fn run(cfg: &SimConfig, scenario: &Scenario, kind: ControllerKind) -> SimRes
             clearance.update(s.pos, obstacles.iter().map(|o| (o.pos, o.radius)));
             sensor.record(ts, s);
             if let Course::Track {
-                path, standoff_m, ..
+                path,
+                standoff_m,
+                metrics_from_s,
+                ..
             } = &scenario.course
             {
-                let pt = path.at(ts).0;
-                dist_err.push(((s.pos - pt).norm() - standoff_m).abs());
+                if ts >= *metrics_from_s {
+                    let pt = path.at(ts).0;
+                    dist_err.push(((s.pos - pt).norm() - standoff_m).abs());
+                }
             }
         }
         k += 1;
@@ -335,6 +344,10 @@ pub fn run(cfg: &SimConfig, scenario: &Scenario, kind: ControllerKind) -> SimRes
         rms_m: rms,
         max_m: max,
         yaw_rms_rad: rms_max(yaw_err.iter().copied()).map(|(r, _)| r),
+        from_s: match &scenario.course {
+            Course::Track { metrics_from_s, .. } => *metrics_from_s,
+            Course::Legs { .. } => 0.0,
+        },
     });
     SimResult {
         scenario: scenario.kind,

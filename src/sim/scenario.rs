@@ -200,6 +200,8 @@ pub enum Course {
         standoff_m: f64,
         face_target: bool,
         duration_s: f64,
+        /// Tracking error is measured from this time on, s (after the start-up transient).
+        metrics_from_s: f64,
     },
 }
 
@@ -295,6 +297,9 @@ impl Scenario {
                     standoff_m: 0.0,
                     face_target: false,
                     duration_s: p.loops as f64 * 10.0 / p.target_speed,
+                    // The drone starts at rest under a target already moving: judge the tracking
+                    // from the first corner (2 m along the first edge) on.
+                    metrics_from_s: 2.0 / p.target_speed,
                 };
             }
             ScenarioKind::Waypoints => {
@@ -313,6 +318,7 @@ impl Scenario {
                     standoff_m: p.standoff_m,
                     face_target: true,
                     duration_s: p.duration_s,
+                    metrics_from_s: 0.0,
                 };
             }
             ScenarioKind::Random => {

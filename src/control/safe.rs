@@ -1,0 +1,537 @@
+//! `epfc-safe`: the project's own controller, the ePFC plus four separately switchable additions
+//! that remove its known weaknesses (DESIGN.md). `pfc` and `epfc` are untouched.
+//!
+//! With the notation of [`super::epfc`] (n̂ the unit vector obstacle → drone, ρ_s the distance to
+//! the obstacle's surface, ρ̇ = n̂·v_do, â the unit vector drone → goal):
+//!
+//! 1. **Target feed-forward** (`feed_forward`): `v_ff = v_t`, which removes the steady lag v_t/λ1
+//!    when following a moving target.
+//!    **Damping** (`damping_ratio`): for a first-order plant τ v̇ = u − v under
+//!    `u = λ1 e − λ2 v` the damping ratio is ζ = (1 + λ2)/(2√(τλ1)) (DESIGN.md); the paper's λ2 = 3
+//!    gives ζ = 1.15, an over-damped, slow tail. With `damping_ratio = Some(ζ)`, λ2 is
+//!    `max(0, 2ζ√(τλ1) − 1)` with τ = `lag_s`; `None` keeps `gains.lambda2`.
+//! 2. **Continuous, bounded repulsion** (`continuous_repulsion`): the position term becomes the
+//!    gradient of `U = ½ η (1/ρ_s − 1/P*)²`, i.e. `η (1/ρ_s − 1/P*)/ρ_s² n̂` (zero *at* P*, so
+//!    nothing jumps there), capped at `max_repulsion` m/s per obstacle, and weighted by a
+//!    continuous approach gate `w = clamp(−ρ̇/gate_speed, 0, 1)` instead of the step `[ρ̇ < 0]`
+//!    (no chatter at ρ̇ = 0). The approach-rate term [5] is weighted by the proximity
+//!    `f = clamp((1/ρ_s − 1/P*)·1 m, 0, 1)`, so it too fades to zero at P* instead of braking the
+//!    drone at full strength 5 m from an obstacle, and is capped at `max_repulsion`. The
+//!    moving-obstacle term [4] is kept as in the ePFC, capped.
+//! 3. **Saddle escape** (`saddle_escape`): for every obstacle nearer than the goal and ahead of the
+//!    drone (blocking `b = max(0, −n̂·â)`), a tangential velocity
+//!    `escape_gain · b · f · min(‖attraction‖, max_repulsion) · t̂`, with t̂ the horizontal direction
+//!    perpendicular to n̂ on the side the drone already is (the component of n̂ across â). Exactly on
+//!    the line that side is undefined; the controller then keeps the side it chose last (or the
+//!    right-hand side, seen along â), so it never chatters between the two. Only the most
+//!    blocking obstacle (largest `b·f`) steers the escape, so two obstacles cannot cancel it. When
+//!    the safety filter holds a blocked drone still for 1.5 s (a gap too narrow for `r_safe`), it
+//!    switches side and, until nothing blocks it any more, flies round the obstacle at the
+//!    attraction's speed instead of being pulled into the gap (switching again after every further
+//!    1.5 s stall: a slow search, never a tick-to-tick chatter).
+//! 4. **Safety filter** (`safety_filter`), applied **last**, after saturation: with
+//!    `h = ‖p_do‖ − r − r_safe` for every obstacle (other vehicles are obstacles too), a
+//!    second-order control-barrier condition that accounts for the plant's velocity lag τ
+//!    (`lag_s`, plus the controller period, since the command is held for it): for τ v̇ = u − v,
+//!    requiring `ψ = ḣ + αh ≥ 0` to stay invariant (`ψ̇ ≥ −αψ`) gives the half-space
+//!    `n̂·u ≥ n̂·v − τ (2α ḣ + α² h)`, `ḣ = n̂·(v − v_o)` (the centripetal part of ḧ is ≥ 0 and left
+//!    out, which is conservative). The command is projected onto the intersection of all these
+//!    half-spaces and the speed limits (Dykstra's algorithm: the nearest such command), so no other
+//!    term can break the clearance; when the constraints cannot all be met the speed limits win
+//!    and `Command::sanitized` is not set — the result is still the closest admissible command.
+
+use super::epfc::{Gains, Obstacle, Relative, Terms, VehicleState};
+use super::goal::{Goal, DIRECTION_EPS};
+use super::limits::Limits;
+use super::{check_nonneg, ParamError};
+use crate::geometry::Vec3;
+use serde::{Deserialize, Serialize};
+
+/// Reference distance of the proximity weight f, m.
+const PROXIMITY_REF_M: f64 = 1.0;
+
+/// The options of `epfc-safe` (`[safe]` in the config).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SafeParams {
+    /// 1. Add the target's velocity as feed-forward.
+    pub feed_forward: bool,
+    /// 1. Choose λ2 for this damping ratio on a plant with lag `lag_s` (`None`: `lambda2`).
+    pub damping_ratio: Option<f64>,
+    /// 2. Continuous, bounded, smoothly gated repulsion.
+    pub continuous_repulsion: bool,
+    /// 2. η of `U = ½η(1/ρ − 1/P*)²`, m³/s.
+    pub eta: f64,
+    /// 2. Cap on each obstacle's repulsion terms, m/s.
+    pub max_repulsion: f64,
+    /// 2. Closing speed at which the continuous approach gate is fully open, m/s.
+    pub gate_speed: f64,
+    /// 3. Tangential saddle escape.
+    pub saddle_escape: bool,
+    /// 3. Escape speed as a fraction of the (capped) attraction.
+    pub escape_gain: f64,
+    /// 4. The control-barrier safety filter.
+    pub safety_filter: bool,
+    /// 4. Guaranteed clearance from every obstacle's surface, m (include the vehicle's radius).
+    pub r_safe: f64,
+    /// 4. Barrier rate α, 1/s.
+    pub alpha: f64,
+    /// 1, 4. The plant's velocity time constant τ, s (1 s for the `lag` plant).
+    pub lag_s: f64,
+}
+
+impl Default for SafeParams {
+    fn default() -> Self {
+        SafeParams {
+            feed_forward: true,
+            damping_ratio: Some(0.95),
+            continuous_repulsion: true,
+            eta: 1.0,
+            max_repulsion: 2.0,
+            gate_speed: 0.2,
+            saddle_escape: true,
+            escape_gain: 1.0,
+            safety_filter: true,
+            r_safe: 0.5,
+            alpha: 2.0,
+            lag_s: 1.0,
+        }
+    }
+}
+
+impl SafeParams {
+    pub fn validate(&self, prefix: &str) -> Result<(), ParamError> {
+        let k = |n: &str| format!("{prefix}.{n}");
+        if let Some(z) = self.damping_ratio {
+            check_nonneg(&k("damping_ratio"), z, true)?;
+        }
+        check_nonneg(&k("eta"), self.eta, false)?;
+        check_nonneg(&k("max_repulsion"), self.max_repulsion, true)?;
+        check_nonneg(&k("gate_speed"), self.gate_speed, true)?;
+        check_nonneg(&k("escape_gain"), self.escape_gain, false)?;
+        check_nonneg(&k("r_safe"), self.r_safe, false)?;
+        check_nonneg(&k("alpha"), self.alpha, true)?;
+        check_nonneg(&k("lag_s"), self.lag_s, false)
+    }
+
+    /// The damping gain λ2 actually used.
+    pub fn lambda2(&self, g: &Gains) -> f64 {
+        match self.damping_ratio {
+            Some(z) => (2.0 * z * (self.lag_s * g.lambda1).sqrt() - 1.0).max(0.0),
+            None => g.lambda2,
+        }
+    }
+}
+
+/// State `epfc-safe` keeps between ticks for the saddle escape.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct EscapeMemory {
+    /// The side chosen round the blocking obstacle: +1 right, −1 left (seen along â), 0 none.
+    pub side: f64,
+    /// The side was forced by a stall and no longer follows the geometry.
+    pub forced: bool,
+    /// How long the drone has been stalled while blocked, s.
+    pub stalled_s: f64,
+}
+
+impl EscapeMemory {
+    /// Speed under which a blocked drone counts as stalled, m/s.
+    pub const STALL_SPEED: f64 = 0.05;
+    /// A blocked drone stalled this long (s) goes round the other side instead.
+    pub const STALL_FLIP_S: f64 = 1.0;
+
+    /// Called once per tick after the command is known.
+    pub fn after_tick(&mut self, measured_speed: f64, command_speed: f64, dt: f64) {
+        if self.side == 0.0 {
+            self.stalled_s = 0.0;
+            return;
+        }
+        if measured_speed < Self::STALL_SPEED && command_speed < Self::STALL_SPEED {
+            self.stalled_s += dt.max(0.0);
+        } else {
+            self.stalled_s = 0.0;
+        }
+        if self.stalled_s >= Self::STALL_FLIP_S {
+            self.side = -self.side;
+            self.forced = true;
+            self.stalled_s = 0.0;
+        }
+    }
+}
+
+/// Evaluates every `epfc-safe` term (no saturation, no filter). `memory` carries the escape side.
+pub fn terms(
+    g: &Gains,
+    s: &SafeParams,
+    state: &VehicleState,
+    goal: &Goal,
+    obstacles: &[Obstacle],
+    memory: &mut EscapeMemory,
+) -> Terms {
+    let attraction = goal.attraction(state.pos, g.lambda1);
+    let mut t = Terms {
+        feed_forward: if s.feed_forward || g.target_feed_forward {
+            goal.vel
+        } else {
+            Vec3::ZERO
+        },
+        attraction,
+        damping: -s.lambda2(g) * (state.vel - goal.vel),
+        ..Terms::default()
+    };
+    let to_goal = goal.pos - state.pos;
+    let goal_dist = to_goal.norm();
+    let a_hat = attraction.try_unit(DIRECTION_EPS);
+    let a_mag = attraction.norm().min(s.max_repulsion);
+    let mut dominant: Option<(f64, Vec3)> = None;
+    for o in obstacles {
+        let r = Relative::new(state, o, g.min_distance);
+        if r.rho_s > g.p_star {
+            continue;
+        }
+        let inv = 1.0 / r.rho_s - 1.0 / g.p_star;
+        let prox = (inv * PROXIMITY_REF_M).clamp(0.0, 1.0);
+        if s.continuous_repulsion {
+            let w = (-r.rho_dot / s.gate_speed).clamp(0.0, 1.0);
+            let mag = (s.eta * inv / (r.rho_s * r.rho_s)).min(s.max_repulsion);
+            t.rep_position += (w * mag) * r.n;
+            let rate = (-g.eta3 * r.rho_dot.min(0.0) * prox).min(s.max_repulsion);
+            t.rep_rate += rate * r.n;
+        } else {
+            let gate =
+                r.rho_dot < -g.approach_threshold || g.gate == super::epfc::RepulsionGate::Literal;
+            let mag = (g.eta1 / (r.rho_s * r.rho_s * r.rho_s)).min(s.max_repulsion);
+            t.rep_position += (if gate { mag } else { 0.0 }) * r.n;
+            let rate = (-g.eta3 * r.rho_dot.min(0.0)).min(s.max_repulsion);
+            t.rep_rate += rate * r.n;
+        }
+        if o.vel.norm_sq() > g.moving_threshold * g.moving_threshold {
+            let m = r.v_do.norm().max(g.vdo_floor);
+            t.rep_velocity += ((g.eta2 / (m * m * m * m)) * r.v_do).clamp_norm(s.max_repulsion);
+        }
+        // Saddle escape: remember the most blocking obstacle ahead that is nearer than the goal.
+        if let Some(a_hat) = a_hat {
+            let b = (-r.n.dot(a_hat)).max(0.0) * prox;
+            if s.saddle_escape
+                && b > 0.0
+                && (state.pos - o.pos).norm() < goal_dist
+                && dominant.is_none_or(|(best, _)| b > best)
+            {
+                dominant = Some((b, r.n));
+            }
+        }
+    }
+    match (dominant, a_hat) {
+        (Some((b, n)), Some(a_hat)) => {
+            if let Some(tangent) = escape_direction(n, a_hat, memory) {
+                t.escape = if memory.forced {
+                    // Stalled in a gap too narrow: go round at the attraction's speed instead
+                    // of pulling into the gap.
+                    attraction.norm().min(s.max_repulsion) * tangent - attraction
+                } else {
+                    (s.escape_gain * b * a_mag) * tangent
+                };
+            }
+        }
+        _ => *memory = EscapeMemory::default(),
+    }
+    t
+}
+
+/// The horizontal direction round an obstacle (n̂ from it to the drone) for a drone heading along
+/// `a_hat`: perpendicular to n̂, on the side the drone already is, or on the remembered side when
+/// it is on the line or a stall forced the other side.
+fn escape_direction(n: Vec3, a_hat: Vec3, memory: &mut EscapeMemory) -> Option<Vec3> {
+    let right = Vec3::new(-a_hat.y, a_hat.x, 0.0).try_unit(DIRECTION_EPS)?;
+    let mut perp = Vec3::new(-n.y, n.x, 0.0).try_unit(DIRECTION_EPS)?;
+    if perp.dot(right) < 0.0 {
+        perp = -perp;
+    }
+    let across = (n - n.dot(a_hat) * a_hat).with_z(0.0);
+    if !memory.forced {
+        match across.try_unit(1e-3) {
+            Some(u) => memory.side = if u.dot(right) >= 0.0 { 1.0 } else { -1.0 },
+            None if memory.side == 0.0 => memory.side = 1.0,
+            None => {}
+        }
+    }
+    Some(memory.side * perp)
+}
+
+/// One half-space `n·u ≥ b`.
+#[derive(Clone, Copy, Debug)]
+struct HalfSpace {
+    n: Vec3,
+    b: f64,
+}
+
+impl HalfSpace {
+    fn project(&self, u: Vec3) -> Vec3 {
+        let gap = self.b - self.n.dot(u);
+        if gap > 0.0 {
+            u + gap * self.n
+        } else {
+            u
+        }
+    }
+}
+
+/// The barrier half-space of one obstacle for a drone in `state`, with lag `tau` (s).
+fn barrier(s: &SafeParams, state: &VehicleState, o: &Obstacle, tau: f64) -> HalfSpace {
+    let p_do = state.pos - o.pos;
+    let rho = p_do.norm();
+    let n = p_do
+        .try_unit(DIRECTION_EPS)
+        .or_else(|| (o.vel - state.vel).try_unit(DIRECTION_EPS))
+        .unwrap_or(Vec3::X);
+    let h = rho - o.radius - s.r_safe;
+    let h_dot = n.dot(state.vel - o.vel);
+    let a = s.alpha;
+    let b = if tau > 0.0 {
+        n.dot(state.vel) - tau * (2.0 * a * h_dot + a * a * h)
+    } else {
+        n.dot(o.vel) - a * h
+    };
+    HalfSpace { n, b }
+}
+
+/// The speed limits as a projection: horizontal disk and vertical slab.
+fn project_speed(l: &Limits, u: Vec3) -> Vec3 {
+    l.cap_speed(u)
+}
+
+/// Projects `u` onto {barrier half-spaces} ∩ {speed limits} (Dykstra). `dt` is the controller
+/// period (added to the plant lag: the command is held for it).
+pub fn filter(
+    s: &SafeParams,
+    limits: &Limits,
+    state: &VehicleState,
+    obstacles: &[Obstacle],
+    u: Vec3,
+    dt: f64,
+) -> Vec3 {
+    let tau = if s.lag_s > 0.0 {
+        s.lag_s + dt.max(0.0)
+    } else {
+        0.0
+    };
+    let reach = limits.max_speed_xy.hypot(limits.max_speed_z);
+    // A half-space with b ≤ −reach holds for every admissible command: leave it out.
+    let mut sets: Vec<HalfSpace> = obstacles
+        .iter()
+        .map(|o| barrier(s, state, o, tau))
+        .filter(|h| h.b > -reach && h.b.is_finite() && h.n.is_finite())
+        .collect();
+    if sets.is_empty() {
+        return project_speed(limits, u);
+    }
+    // Tightest first: converges faster.
+    sets.sort_by(|a, b| b.b.total_cmp(&a.b));
+    let m = sets.len() + 1;
+    let mut incr = vec![Vec3::ZERO; m];
+    let mut x = u;
+    for _ in 0..200 {
+        let before = x;
+        for (i, set) in sets.iter().enumerate() {
+            let y = x + incr[i];
+            let p = set.project(y);
+            incr[i] = y - p;
+            x = p;
+        }
+        let y = x + incr[m - 1];
+        let p = project_speed(limits, y);
+        incr[m - 1] = y - p;
+        x = p;
+        if (x - before).norm_sq() < 1e-18 {
+            break;
+        }
+    }
+    x
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::{Controller, ControllerKind};
+
+    fn state(p: Vec3, v: Vec3) -> VehicleState {
+        VehicleState {
+            pos: p,
+            vel: v,
+            yaw: 0.0,
+        }
+    }
+
+    #[test]
+    fn critical_damping_gain() {
+        let s = SafeParams::default();
+        // ζ = 0.95, τ = 1, λ1 = 3: λ2 = 1.9√3 − 1.
+        assert!((s.lambda2(&Gains::default()) - (1.9 * 3f64.sqrt() - 1.0)).abs() < 1e-12);
+        let none = SafeParams {
+            damping_ratio: None,
+            ..s
+        };
+        assert_eq!(none.lambda2(&Gains::default()), 3.0);
+    }
+
+    #[test]
+    fn continuous_repulsion_is_zero_at_p_star_and_bounded() {
+        let g = Gains::default();
+        let s = SafeParams::default();
+        let goal = Goal::point(Vec3::new(-10.0, 0.0, 0.0), 0.0);
+        let mut mem = EscapeMemory::default();
+        let closing = Vec3::new(1.0, 0.0, 0.0);
+        let rep = |x: f64, mem: &mut EscapeMemory| {
+            let o = [Obstacle::point(Vec3::new(x, 0.0, 0.0))];
+            terms(&g, &s, &state(Vec3::ZERO, closing), &goal, &o, mem).rep_position
+        };
+        // Just inside P* = 5 m: almost nothing (the ePFC would give η1/125 = 0.008 m/s).
+        assert!(rep(4.999, &mut mem).norm() < 1e-5);
+        assert_eq!(rep(5.001, &mut mem), Vec3::ZERO);
+        // At 2 m: η (1/2 − 1/5)/4 = 0.075 m/s, pointing away (−x).
+        assert!((rep(2.0, &mut mem).x + 0.075).abs() < 1e-12);
+        // Very close: capped.
+        assert!((rep(0.06, &mut mem).norm() - s.max_repulsion).abs() < 1e-12);
+        // Not closing: the continuous gate is shut; half the gate speed: half open.
+        let o = [Obstacle::point(Vec3::new(2.0, 0.0, 0.0))];
+        let slow = state(Vec3::ZERO, Vec3::new(0.1, 0.0, 0.0));
+        let t = terms(&g, &s, &slow, &goal, &o, &mut mem);
+        assert!((t.rep_position.x + 0.5 * 0.075).abs() < 1e-12);
+        let away = state(Vec3::ZERO, Vec3::new(-0.5, 0.0, 0.0));
+        assert_eq!(
+            terms(&g, &s, &away, &goal, &o, &mut mem).rep_position,
+            Vec3::ZERO
+        );
+    }
+
+    #[test]
+    fn approach_rate_term_fades_with_distance() {
+        let g = Gains::default();
+        let s = SafeParams::default();
+        let goal = Goal::point(Vec3::new(-10.0, 0.0, 0.0), 0.0);
+        let mut mem = EscapeMemory::default();
+        let v = state(Vec3::ZERO, Vec3::new(0.5, 0.0, 0.0));
+        // At 4 m: f = (1/4 − 1/5)·1 = 0.05; −η3 ρ̇ f = 3·0.5·0.05 = 0.075 m/s, away.
+        let o = [Obstacle::point(Vec3::new(4.0, 0.0, 0.0))];
+        let t = terms(&g, &s, &v, &goal, &o, &mut mem);
+        assert!((t.rep_rate.x + 0.075).abs() < 1e-12);
+        // At 0.5 m: f = 1, capped at max_repulsion (3·0.5 = 1.5 < 2, so 1.5).
+        let o = [Obstacle::point(Vec3::new(0.5, 0.0, 0.0))];
+        let t = terms(&g, &s, &v, &goal, &o, &mut mem);
+        assert!((t.rep_rate.x + 1.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn escape_goes_round_on_the_drones_side_and_keeps_it_on_the_line() {
+        let g = Gains::default();
+        let s = SafeParams::default();
+        let goal = Goal::point(Vec3::new(5.0, 0.0, 0.0), 0.0);
+        let o = [Obstacle::point(Vec3::new(1.0, 0.0, 0.0))];
+        let mut mem = EscapeMemory::default();
+        // Slightly to the east (+y) of the line: escape pushes further east.
+        let t = terms(
+            &g,
+            &s,
+            &state(Vec3::new(0.0, 0.05, 0.0), Vec3::ZERO),
+            &goal,
+            &o,
+            &mut mem,
+        );
+        assert!(t.escape.y > 0.5, "{:?}", t.escape);
+        assert_eq!(mem.side, 1.0);
+        // Exactly on the line: the remembered side.
+        let t = terms(&g, &s, &state(Vec3::ZERO, Vec3::ZERO), &goal, &o, &mut mem);
+        assert!(t.escape.y > 0.5);
+        let mut west = EscapeMemory {
+            side: -1.0,
+            ..EscapeMemory::default()
+        };
+        let t = terms(&g, &s, &state(Vec3::ZERO, Vec3::ZERO), &goal, &o, &mut west);
+        assert!(t.escape.y < -0.5);
+        // Past the obstacle (it is behind): no escape, memory cleared.
+        let t = terms(
+            &g,
+            &s,
+            &state(Vec3::new(2.0, 0.0, 0.0), Vec3::ZERO),
+            &goal,
+            &o,
+            &mut mem,
+        );
+        assert_eq!(t.escape, Vec3::ZERO);
+        assert_eq!(mem.side, 0.0);
+        // An obstacle beyond the goal does not deflect.
+        let far = [Obstacle::point(Vec3::new(7.0, 0.0, 0.0))];
+        let t = terms(
+            &g,
+            &s,
+            &state(Vec3::ZERO, Vec3::ZERO),
+            &goal,
+            &far,
+            &mut mem,
+        );
+        assert_eq!(t.escape, Vec3::ZERO);
+    }
+
+    #[test]
+    fn filter_projects_onto_the_barrier() {
+        let s = SafeParams {
+            lag_s: 0.0,
+            alpha: 1.0,
+            ..SafeParams::default()
+        };
+        let l = Limits::default();
+        // 1.5 m from a point obstacle ahead: h = 1.0; first order: n·u ≥ −α h = −1 → at most
+        // 1 m/s towards it.
+        let o = [Obstacle::point(Vec3::new(1.5, 0.0, 0.0))];
+        let st = state(Vec3::ZERO, Vec3::ZERO);
+        let u = filter(&s, &l, &st, &o, Vec3::new(3.0, 1.0, 0.0), 0.0);
+        assert!((u - Vec3::new(1.0, 1.0, 0.0)).norm() < 1e-9, "{u:?}");
+        // Away from it: untouched.
+        let u = filter(&s, &l, &st, &o, Vec3::new(-3.0, 0.0, 0.0), 0.0);
+        assert_eq!(u, Vec3::new(-3.0, 0.0, 0.0));
+        // Two obstacles forming a corner: both constraints hold.
+        let o2 = [
+            Obstacle::point(Vec3::new(1.5, 0.0, 0.0)),
+            Obstacle::point(Vec3::new(0.0, 1.5, 0.0)),
+        ];
+        let u = filter(&s, &l, &st, &o2, Vec3::new(3.0, 3.0, 0.0), 0.0);
+        assert!(u.x <= 1.0 + 1e-6 && u.y <= 1.0 + 1e-6, "{u:?}");
+        assert!(u.x > 0.99 && u.y > 0.99, "nearest point, not zero: {u:?}");
+        // Inside the safety radius: must move out.
+        let inside = state(Vec3::new(1.2, 0.0, 0.0), Vec3::ZERO);
+        let u = filter(&s, &l, &inside, &o, Vec3::ZERO, 0.0);
+        assert!(u.x < -0.19, "{u:?}");
+    }
+
+    #[test]
+    fn lag_aware_filter_brakes_early() {
+        let s = SafeParams {
+            alpha: 1.0,
+            ..SafeParams::default()
+        };
+        let l = Limits::default();
+        let o = [Obstacle::point(Vec3::new(3.0, 0.0, 0.0))];
+        // 2.5 m from the safety surface, closing at 3 m/s with a 1 s lag: must command braking.
+        let fast = state(Vec3::ZERO, Vec3::new(3.0, 0.0, 0.0));
+        let u = filter(&s, &l, &fast, &o, Vec3::new(3.5, 0.0, 0.0), 0.0);
+        // n = −x; b = n·v − τ(2α ḣ + α² h) = −3 − (−6 + 2.5) = 0.5 → u.x ≤ −0.5.
+        assert!((u.x + 0.5).abs() < 1e-9, "{u:?}");
+    }
+
+    #[test]
+    fn epfc_safe_controller_is_finite_and_within_limits_when_coincident() {
+        let p = Vec3::new(1.0, 1.0, -1.0);
+        let goal = Goal::point(p, 0.0);
+        let o = [Obstacle::point(p)];
+        let mut c = Controller::new(
+            ControllerKind::EpfcSafe,
+            Gains::default(),
+            Limits::default(),
+        );
+        for v in [Vec3::ZERO, Vec3::X] {
+            let cmd = c.step(&state(p, v), &goal, &o, 0.065);
+            assert!(cmd.vel_ned.is_finite() && cmd.vel_ned.norm_xy() <= 3.5 + 1e-9);
+            assert!(!cmd.sanitized);
+        }
+    }
+}
