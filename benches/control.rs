@@ -43,6 +43,26 @@ fn bench_step(c: &mut Criterion) {
         });
     }
     group.finish();
+    // epfc-safe, safety filter included (target ≤ 20 µs with 100 obstacles).
+    let mut group = c.benchmark_group("epfc_safe_step");
+    for n in [1usize, 10, 100] {
+        let obst = obstacles(n);
+        let state = VehicleState {
+            pos: Vec3::new(-3.0, 0.1, -1.0),
+            vel: Vec3::new(1.0, 0.0, 0.0),
+            yaw: 0.0,
+        };
+        let goal = Goal::point(Vec3::new(2.5, -1.0, -1.0), 0.0);
+        let mut ctrl = Controller::new(
+            ControllerKind::EpfcSafe,
+            Gains::default(),
+            Limits::default(),
+        );
+        group.bench_with_input(BenchmarkId::from_parameter(n), &obst, |b, obst| {
+            b.iter(|| ctrl.step(black_box(&state), black_box(&goal), black_box(obst), 0.065))
+        });
+    }
+    group.finish();
 }
 
 criterion_group!(benches, bench_step);

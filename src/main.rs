@@ -4,6 +4,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand, ValueEnum};
 use fieldpilot::config::SimConfig;
 use fieldpilot::control::ControllerKind;
+use fieldpilot::sim::batch::{batch, batch_table};
 use fieldpilot::sim::report::{compare_table, write_outputs, RunJson};
 use fieldpilot::sim::{self, PlantKind, Scenario, ScenarioKind};
 use std::path::PathBuf;
@@ -78,8 +79,27 @@ struct SimArgs {
     #[arg(long, value_name = "K")]
     obstacles: Option<usize>,
     /// Seed of the random scenario, noise and gusts.
-    #[arg(long, value_name = "N")]
+    #[arg(long, value_name = "N", conflicts_with = "seeds")]
     seed: Option<u64>,
+    /// Batch mode: run every seed A..B (inclusive) and print the success rate (no collision, no
+    /// timeout), worst clearance and median completion time.
+    #[arg(long, value_name = "A..B", value_parser = parse_seeds, conflicts_with = "out")]
+    seeds: Option<(u64, u64)>,
+}
+
+fn parse_seeds(s: &str) -> Result<(u64, u64), String> {
+    let (a, b) = s
+        .split_once("..")
+        .ok_or_else(|| format!("expected A..B, got {s:?}"))?;
+    let a: u64 = a.trim().parse().map_err(|e| format!("{a:?}: {e}"))?;
+    let b: u64 = b.trim().parse().map_err(|e| format!("{b:?}: {e}"))?;
+    if b < a {
+        return Err(format!("{a}..{b}: the last seed is before the first"));
+    }
+    if b - a >= 100_000 {
+        return Err("at most 100000 seeds".into());
+    }
+    Ok((a, b))
 }
 
 fn scenario_kind(a: ScenarioArg) -> ScenarioKind {
@@ -127,6 +147,27 @@ fn run_sim(args: SimArgs) -> anyhow::Result<()> {
             ControllerArg::EpfcSafe => ControllerKind::EpfcSafe,
         }]
     };
+    if let Some((a, b)) = args.seeds {
+        let results: Vec<_> = kinds
+            .iter()
+            .map(|k| batch(&cfg, scenario.kind, *k, a, b))
+            .collect();
+        if args.json {
+            let text = if args.compare {
+                let map: serde_json::Map<String, serde_json::Value> = results
+                    .iter()
+                    .map(|r| Ok((r.controller.to_string(), serde_json::to_value(r)?)))
+                    .collect::<Result<_, serde_json::Error>>()?;
+                serde_json::to_string(&map)?
+            } else {
+                serde_json::to_string(&results[0])?
+            };
+            println!("{text}");
+        } else {
+            print!("{}", batch_table(&results));
+        }
+        return Ok(());
+    }
     let results: Vec<_> = kinds
         .iter()
         .map(|k| sim::run(&cfg, &scenario, *k))

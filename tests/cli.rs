@@ -217,3 +217,48 @@ fn shipped_configs_load() {
     .unwrap();
     assert_eq!(documented, fieldpilot::config::SimConfig::default());
 }
+
+#[test]
+fn seeds_batch_reports_success_rate() {
+    let v = json(&[
+        "sim",
+        "--scenario",
+        "random",
+        "--seeds",
+        "1..6",
+        "--controller",
+        "epfc-safe",
+        "--json",
+    ]);
+    assert_eq!(v["controller"], "epfc-safe");
+    assert_eq!(v["runs"], 6);
+    assert_eq!(v["seeds"], serde_json::json!([1, 6]));
+    let rate = v["success_rate"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&rate));
+    assert_eq!(
+        v["clean"].as_u64().unwrap() as usize + v["failed_seeds"].as_array().unwrap().len(),
+        6
+    );
+    assert!(v["worst_clearance_m"].as_f64().is_some());
+    assert!(v["median_completion_s"].as_f64().unwrap() > 0.0);
+    let v = json(&[
+        "sim",
+        "--scenario",
+        "random",
+        "--seeds",
+        "3..4",
+        "--compare",
+        "--json",
+    ]);
+    assert_eq!(v.as_object().unwrap().len(), 3);
+    let out = fieldpilot(&["sim", "--seeds", "1..6", "--compare"]);
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert!(
+        text.contains("success") && text.contains("epfc-safe"),
+        "{text}"
+    );
+    for bad in ["5..1", "x..3", "7"] {
+        let out = fieldpilot(&["sim", "--seeds", bad]);
+        assert!(!out.status.success(), "{bad} accepted");
+    }
+}

@@ -1,6 +1,7 @@
 //! Property tests of the pure controller: for any finite inputs — including coincident drone,
 //! target and obstacle positions and zero relative velocities — the command is finite and within
-//! the limits, for both control laws, both gate readings and any valid gains.
+//! the limits, for every control law, both gate readings and any valid gains; and the safety
+//! filter of `epfc-safe` meets its barrier whenever that is possible within the speed limits.
 
 use fieldpilot::control::goal::YawGains;
 use fieldpilot::control::{
@@ -105,7 +106,7 @@ struct Case {
 fn case() -> impl Strategy<Value = Case> {
     (vec3(), velocity(), -4.0..4.0f64).prop_flat_map(|(p, v, yaw)| {
         (
-            (any::<bool>(), gains(), limits(), any::<bool>()),
+            (0..3usize, gains(), limits(), any::<bool>()),
             (near(p), velocity(), 0.0..3.0f64, any::<bool>()),
             prop::collection::vec(
                 (near(p), prop_oneof![Just(v), velocity()], 0.0..1.0f64),
@@ -114,12 +115,12 @@ fn case() -> impl Strategy<Value = Case> {
             0.001..0.2f64,
         )
             .prop_map(
-                move |((pfc, gains, limits, fenced), (t, vt, rs, face), obst, dt)| Case {
-                    kind: if pfc {
-                        ControllerKind::Pfc
-                    } else {
-                        ControllerKind::Epfc
-                    },
+                move |((law, gains, limits, fenced), (t, vt, rs, face), obst, dt)| Case {
+                    kind: [
+                        ControllerKind::Pfc,
+                        ControllerKind::Epfc,
+                        ControllerKind::EpfcSafe,
+                    ][law],
                     gains,
                     limits,
                     fence: fenced.then_some(Fence {
@@ -170,7 +171,8 @@ proptest! {
             prop_assert!(v.norm_xy() <= c.limits.max_speed_xy * (1.0 + 1e-12));
             prop_assert!(v.z.abs() <= c.limits.max_speed_z * (1.0 + 1e-12));
             prop_assert!(cmd.yaw_rate.abs() <= c.limits.max_yaw_rate);
-            if let Some(a) = c.limits.max_accel {
+            // The safety filter comes after the slew limit (it must be able to brake harder).
+            if let (Some(a), false) = (c.limits.max_accel, c.kind == ControllerKind::EpfcSafe) {
                 prop_assert!((v - prev).norm() <= a * c.dt * (1.0 + 1e-9) + 1e-12);
             }
             prev = v;
@@ -189,5 +191,38 @@ proptest! {
         let cmd = ctrl.step(&state, &c.goal, &c.obstacles, c.dt);
         prop_assert!(cmd.vel_ned.is_finite() && cmd.yaw_rate.is_finite());
         prop_assert!(cmd.vel_ned.norm_xy() <= c.limits.max_speed_xy * (1.0 + 1e-12));
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(2000))]
+
+    /// One obstacle: the filtered command satisfies the barrier half-space n·u ≥ b whenever a
+    /// command within the speed limits can (it then is the nearest such command).
+    #[test]
+    fn safety_filter_meets_a_feasible_barrier(
+        p in vec3(), v in velocity(), o in vec3(), r in 0.0..1.0f64, u in vec3(), dt in 0.0..0.2f64,
+    ) {
+        use fieldpilot::control::safe::{filter, SafeParams};
+        let s = SafeParams::default();
+        let l = Limits::default();
+        let state = VehicleState { pos: p, vel: v, yaw: 0.0 };
+        let obst = [Obstacle { pos: o, vel: Vec3::ZERO, radius: r }];
+        let out = filter(&s, &l, &state, &obst, u, dt);
+        prop_assert!(out.is_finite());
+        prop_assert!(out.norm_xy() <= l.max_speed_xy * (1.0 + 1e-9));
+        prop_assert!(out.z.abs() <= l.max_speed_z * (1.0 + 1e-9));
+        let d = p - o;
+        if d.norm() > 1e-3 && d.norm() < 1e3 && v.norm() < 1e3 {
+            let n = d / d.norm();
+            let h = d.norm() - r - s.r_safe;
+            let tau = s.lag_s + dt;
+            let b = n.dot(v) - tau * (2.0 * s.alpha * n.dot(v) + s.alpha * s.alpha * h);
+            // The largest n·u any admissible command reaches.
+            let best = l.cap_speed(10.0 * l.max_speed_xy.max(l.max_speed_z) * n).dot(n);
+            if b < best - 1e-6 {
+                prop_assert!(n.dot(out) >= b - 1e-6, "n·u = {} < b = {}", n.dot(out), b);
+            }
+        }
     }
 }

@@ -322,15 +322,17 @@ pub fn filter(
         .map(|o| barrier(s, state, o, tau))
         .filter(|h| h.b > -reach && h.b.is_finite() && h.n.is_finite())
         .collect();
+    // The command arrives saturated; saturating here too keeps Dykstra's start near the answer.
+    let u = project_speed(limits, u);
     if sets.is_empty() {
-        return project_speed(limits, u);
+        return u;
     }
     // Tightest first: converges faster.
     sets.sort_by(|a, b| b.b.total_cmp(&a.b));
     let m = sets.len() + 1;
     let mut incr = vec![Vec3::ZERO; m];
     let mut x = u;
-    for _ in 0..200 {
+    for _ in 0..1000 {
         let before = x;
         for (i, set) in sets.iter().enumerate() {
             let y = x + incr[i];

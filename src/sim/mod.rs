@@ -1,6 +1,7 @@
 //! The simulator: plants, scenarios and the runner behind `fieldpilot sim`. It drives the same
 //! pure controller as the daemon; only the vehicle and the mocap are simulated.
 
+pub mod batch;
 pub mod plant;
 pub mod report;
 pub mod rng;
