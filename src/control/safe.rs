@@ -521,6 +521,33 @@ mod tests {
     }
 
     #[test]
+    fn filter_keeps_clear_of_another_moving_vehicle() {
+        let s = SafeParams {
+            lag_s: 0.0,
+            alpha: 1.0,
+            ..SafeParams::default()
+        };
+        let l = Limits::default();
+        let st = state(Vec3::ZERO, Vec3::ZERO);
+        // Another vehicle 1.5 m north coming south at 1 m/s. n = (−1, 0, 0), h = 1 m,
+        // n·v_o = 1: the barrier n·u ≥ n·v_o − α h = 0 forbids any northward command.
+        let other = [Obstacle {
+            pos: Vec3::new(1.5, 0.0, 0.0),
+            vel: Vec3::new(-1.0, 0.0, 0.0),
+            radius: 0.0,
+        }];
+        let u = filter(&s, &l, &st, &other, Vec3::new(1.0, 0.0, 0.0), 0.0);
+        assert!(u.x <= 1e-9, "{u:?}");
+        // Coming faster (2 m/s): the drone has to retreat at 1 m/s.
+        let fast = [Obstacle {
+            vel: Vec3::new(-2.0, 0.0, 0.0),
+            ..other[0]
+        }];
+        let u = filter(&s, &l, &st, &fast, Vec3::ZERO, 0.0);
+        assert!((u.x + 1.0).abs() < 1e-9, "{u:?}");
+    }
+
+    #[test]
     fn epfc_safe_controller_is_finite_and_within_limits_when_coincident() {
         let p = Vec3::new(1.0, 1.0, -1.0);
         let goal = Goal::point(p, 0.0);
