@@ -327,6 +327,104 @@ impl Quat {
     }
 }
 
+/// Which mocap axis points up. Both mocap conventions are right-handed; the map to NED is a
+/// proper rotation, applied to positions and orientations alike:
+///
+/// | `up_axis` | mocap (x, y, z) → NED (north, east, down) | e.g. mocap (1, 2, 3) → |
+/// |---|---|---|
+/// | `y` (Motive default) | (x, z, −y) | (1, 3, −2) |
+/// | `z` (Motive Z-up, Vicon, Qualisys) | (x, −y, −z) | (1, −2, −3) |
+/// | `ned` (already NED) | (x, y, z) | (1, 2, 3) |
+///
+/// So mocap +x is north in both; "up" becomes −down. The body's own axes map the same way, so
+/// a rigid body whose mocap x axis points along mocap +x has NED heading 0. A yaw offset then
+/// rotates the result about the down axis (to align north with a different mocap axis).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum UpAxis {
+    #[default]
+    Y,
+    Z,
+    Ned,
+}
+
+/// The mapping from a mocap system's frame to NED.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct AxisMap {
+    pub up: UpAxis,
+    /// Added to the NED heading, rad (positive clockwise seen from above).
+    pub yaw_offset: f64,
+}
+
+impl AxisMap {
+    fn permute(&self, v: Vec3) -> Vec3 {
+        match self.up {
+            UpAxis::Y => Vec3::new(v.x, v.z, -v.y),
+            UpAxis::Z => Vec3::new(v.x, -v.y, -v.z),
+            UpAxis::Ned => v,
+        }
+    }
+
+    fn offset(&self) -> Quat {
+        Quat::from_axis_angle(Vec3::Z, self.yaw_offset)
+    }
+
+    /// A mocap position (m) in NED.
+    pub fn position(&self, p: Vec3) -> Vec3 {
+        let v = self.permute(p);
+        if self.yaw_offset == 0.0 {
+            v
+        } else {
+            self.offset().rotate(v)
+        }
+    }
+
+    /// A mocap orientation (body → mocap, quaternion x, y, z, w as NatNet sends it) in NED.
+    pub fn orientation(&self, q_xyzw: [f64; 4]) -> Quat {
+        let [x, y, z, w] = q_xyzw;
+        let v = self.permute(Vec3::new(x, y, z));
+        let q = Quat::new(w, v.x, v.y, v.z).normalized();
+        if self.yaw_offset == 0.0 {
+            q
+        } else {
+            self.offset().compose(q).normalized()
+        }
+    }
+
+    /// The inverse of [`AxisMap::position`] (what the mock rig sends for a NED position).
+    pub fn position_to_mocap(&self, p: Vec3) -> Vec3 {
+        let v = if self.yaw_offset == 0.0 {
+            p
+        } else {
+            self.offset().inverse_rotate(p)
+        };
+        match self.up {
+            UpAxis::Y => Vec3::new(v.x, -v.z, v.y),
+            UpAxis::Z => Vec3::new(v.x, -v.y, -v.z),
+            UpAxis::Ned => v,
+        }
+    }
+
+    /// The inverse of [`AxisMap::orientation`], as x, y, z, w.
+    pub fn orientation_to_mocap(&self, q: Quat) -> [f64; 4] {
+        let q = if self.yaw_offset == 0.0 {
+            q
+        } else {
+            self.offset().conj().compose(q)
+        };
+        let v = self.position_to_mocap_unrotated(Vec3::new(q.x, q.y, q.z));
+        [v.x, v.y, v.z, q.w]
+    }
+
+    fn position_to_mocap_unrotated(&self, v: Vec3) -> Vec3 {
+        match self.up {
+            UpAxis::Y => Vec3::new(v.x, -v.z, v.y),
+            UpAxis::Z => Vec3::new(v.x, -v.y, -v.z),
+            UpAxis::Ned => v,
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -377,5 +475,67 @@ mod tests {
     fn integrate_body_rates() {
         let q = Quat::IDENTITY.integrate(Vec3::new(0.0, 0.0, 1.0), FRAC_PI_2);
         assert!((q.yaw() - FRAC_PI_2).abs() < 1e-9);
+    }
+
+    #[test]
+    fn mocap_axes_map_to_ned() {
+        let y = AxisMap {
+            up: UpAxis::Y,
+            yaw_offset: 0.0,
+        };
+        // Moving along mocap +x, +y (up), +z.
+        assert_eq!(y.position(Vec3::X), Vec3::X);
+        assert_eq!(y.position(Vec3::Y), -Vec3::Z);
+        assert_eq!(y.position(Vec3::Z), Vec3::Y);
+        assert_eq!(
+            y.position(Vec3::new(1.0, 2.0, 3.0)),
+            Vec3::new(1.0, 3.0, -2.0)
+        );
+        let z = AxisMap {
+            up: UpAxis::Z,
+            yaw_offset: 0.0,
+        };
+        assert_eq!(z.position(Vec3::Z), -Vec3::Z);
+        assert_eq!(z.position(Vec3::Y), -Vec3::Y);
+        assert_eq!(
+            z.position(Vec3::new(1.0, 2.0, 3.0)),
+            Vec3::new(1.0, -2.0, -3.0)
+        );
+        // Orientation: a body turned 90° about the mocap up axis, counter-clockwise seen from
+        // above (right-handed about "up"), faces west in NED: heading −90°.
+        let s = std::f64::consts::FRAC_1_SQRT_2;
+        let q = y.orientation([0.0, s, 0.0, s]);
+        assert!(
+            (q.yaw() + std::f64::consts::FRAC_PI_2).abs() < 1e-9,
+            "{}",
+            q.yaw()
+        );
+        let q = z.orientation([0.0, 0.0, s, s]);
+        assert!(
+            (q.yaw() + std::f64::consts::FRAC_PI_2).abs() < 1e-9,
+            "{}",
+            q.yaw()
+        );
+        // The body's nose (its x axis) points where the mapped position of mocap +x... west.
+        let nose = q.rotate(Vec3::X);
+        assert!((nose - (-Vec3::Y)).norm() < 1e-9, "{nose:?}");
+        // Yaw offset: +90° turns mocap +x into east.
+        let off = AxisMap {
+            up: UpAxis::Y,
+            yaw_offset: std::f64::consts::FRAC_PI_2,
+        };
+        assert!((off.position(Vec3::X) - Vec3::Y).norm() < 1e-12);
+        assert!(
+            (off.orientation([0.0, 0.0, 0.0, 1.0]).yaw() - std::f64::consts::FRAC_PI_2).abs()
+                < 1e-12
+        );
+        // Round trips.
+        for m in [y, z, off] {
+            let p = Vec3::new(0.3, -1.2, 2.5);
+            assert!((m.position(m.position_to_mocap(p)) - p).norm() < 1e-12);
+            let q = Quat::from_euler(0.1, -0.2, 2.0);
+            let back = m.orientation(m.orientation_to_mocap(q));
+            assert!((back.compose(q.conj()).w.abs() - 1.0).abs() < 1e-12);
+        }
     }
 }

@@ -1,0 +1,38 @@
+//! Motion-capture ingest: decoders at the edge (NatNet, `fieldpilot-json`), the mapping of every
+//! source's axes to NED, and the world model of tracked bodies.
+//!
+//! - [`natnet`]: PURE OptiTrack NatNet decoder/encoder.
+//! - [`json`]: PURE `fieldpilot-json` datagram decoder.
+//! - [`world`]: PURE world model: roles, velocity filters, rejections with reasons, snapshots.
+//! - [`ingest`]: the socket tasks that feed the world model and publish it on a `watch`.
+
+pub mod ingest;
+pub mod json;
+pub mod natnet;
+pub mod world;
+
+use crate::geometry::{Quat, Vec3};
+
+/// One body as a source reported it, already in NED.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BodySample {
+    /// Streaming id (NatNet), if the source has one.
+    pub id: Option<i32>,
+    /// Name, if known (NatNet: from MODELDEF).
+    pub name: Option<String>,
+    pub pos: Vec3,
+    pub att: Quat,
+    pub tracked: bool,
+}
+
+/// One frame of a source, in NED.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct MocapFrame {
+    /// The source's frame counter, if it has one.
+    pub frame_number: Option<i64>,
+    /// The source's timestamp, s (the velocity filters use it).
+    pub timestamp_s: f64,
+    /// Mid-exposure → transmit, s, when the source reports it.
+    pub latency_s: Option<f64>,
+    pub bodies: Vec<BodySample>,
+}

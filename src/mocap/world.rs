@@ -1,0 +1,473 @@
+//! The world model: which tracked body is what (a vehicle, a target, an obstacle with a radius),
+//! each body's latest pose, its velocity from a filter over the **mocap** timestamps, and why any
+//! sample was refused. **Pure**: time enters as arguments (`received_s` is the caller's
+//! monotonic clock, used for ages; the mocap timestamp is used for velocities).
+//!
+//! Rejected — counted by reason, never fatal: non-finite values, untracked bodies, duplicated
+//! or out-of-order frames and samples, and jumps faster than `max_speed`.
+
+use super::MocapFrame;
+use crate::control::estimate::{Update, VelocityFilter};
+use crate::geometry::{Quat, Vec3};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+/// What a body is for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    /// A vehicle's own body (its pose is also forwarded to the vehicle).
+    Vehicle,
+    Target,
+    Obstacle,
+}
+
+/// One configured body (`[[mocap.bodies]]`): matched by name, or by streaming id.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BodyConfig {
+    #[serde(default)]
+    pub name: Option<String>,
+    #[serde(default)]
+    pub id: Option<i32>,
+    pub role: Role,
+    /// Obstacle radius, m.
+    #[serde(default)]
+    pub radius_m: f64,
+}
+
+/// World-model parameters.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WorldConfig {
+    pub bodies: Vec<BodyConfig>,
+    /// A sample implying a faster motion than this is a jump and rejected, m/s.
+    pub max_speed: f64,
+    /// A body not seen for longer than this is stale, s.
+    pub timeout_s: f64,
+}
+
+impl Default for WorldConfig {
+    fn default() -> Self {
+        WorldConfig {
+            bodies: Vec::new(),
+            max_speed: 10.0,
+            timeout_s: 0.25,
+        }
+    }
+}
+
+impl WorldConfig {
+    pub fn validate(&self, prefix: &str) -> Result<(), crate::control::ParamError> {
+        use crate::control::{check_nonneg, ParamError};
+        check_nonneg(&format!("{prefix}.max_speed"), self.max_speed, true)?;
+        check_nonneg(&format!("{prefix}.timeout_s"), self.timeout_s, true)?;
+        for (i, b) in self.bodies.iter().enumerate() {
+            if b.name.is_none() && b.id.is_none() {
+                return Err(ParamError::new(
+                    format!("{prefix}.bodies[{i}]"),
+                    "needs a name or an id",
+                ));
+            }
+            check_nonneg(&format!("{prefix}.bodies[{i}].radius_m"), b.radius_m, false)?;
+        }
+        Ok(())
+    }
+}
+
+/// Why a sample or frame was refused.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Reject {
+    NonFinite,
+    Untracked,
+    DuplicateFrame,
+    OutOfOrderFrame,
+    OutOfOrderSample,
+    Jump,
+}
+
+/// One body's current state.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct BodyState {
+    /// The name, or `id:N` when the source gave no name.
+    pub key: String,
+    pub id: Option<i32>,
+    /// `None`: seen but not configured (kept, unused).
+    pub role: Option<Role>,
+    pub radius_m: f64,
+    /// NED, m.
+    pub pos: Vec3,
+    /// NED, m/s (filtered over mocap timestamps).
+    pub vel: Vec3,
+    #[serde(skip)]
+    pub att: Quat,
+    /// NED heading, rad.
+    pub yaw: f64,
+    /// Mocap time of the last accepted sample, s.
+    pub t_s: f64,
+    /// Caller's clock when the last accepted sample arrived, s.
+    pub received_s: f64,
+}
+
+impl BodyState {
+    /// Seconds since the last accepted sample, on the caller's clock.
+    pub fn age(&self, now_s: f64) -> f64 {
+        now_s - self.received_s
+    }
+
+    pub fn is_fresh(&self, now_s: f64, timeout_s: f64) -> bool {
+        self.age(now_s) <= timeout_s
+    }
+}
+
+/// Per-source statistics.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct SourceStats {
+    pub frames: u64,
+    /// Frame rate, Hz (smoothed over arrival times).
+    pub rate_hz: f64,
+    pub decode_errors: u64,
+    pub rejected: BTreeMap<Reject, u64>,
+    /// Latest mocap latency (mid-exposure → transmit), s, when the source reports it.
+    pub latency_s: Option<f64>,
+    /// Times the source restarted (frame counter or clock jumped back far).
+    pub restarts: u64,
+}
+
+/// What the world model publishes.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct WorldSnapshot {
+    /// Incremented on every published change.
+    pub seq: u64,
+    pub bodies: Vec<BodyState>,
+    pub stats: SourceStats,
+}
+
+impl WorldSnapshot {
+    pub fn body(&self, key: &str) -> Option<&BodyState> {
+        self.bodies.iter().find(|b| b.key == key)
+    }
+}
+
+struct Track {
+    state: BodyState,
+    filter: VelocityFilter,
+    last_t: f64,
+}
+
+/// The world model.
+pub struct World {
+    cfg: WorldConfig,
+    tracks: Vec<Track>,
+    last_frame: Option<(i64, f64)>,
+    last_arrival: Option<f64>,
+    snapshot: WorldSnapshot,
+}
+
+/// A frame counter or clock that goes back by more than this is a restarted source.
+const RESTART_FRAMES: i64 = 1000;
+const RESTART_SECONDS: f64 = 5.0;
+
+impl World {
+    pub fn new(cfg: WorldConfig) -> World {
+        World {
+            cfg,
+            tracks: Vec::new(),
+            last_frame: None,
+            last_arrival: None,
+            snapshot: WorldSnapshot::default(),
+        }
+    }
+
+    pub fn config(&self) -> &WorldConfig {
+        &self.cfg
+    }
+
+    fn reject(&mut self, r: Reject) {
+        *self.snapshot.stats.rejected.entry(r).or_insert(0) += 1;
+    }
+
+    /// Counts a datagram that could not be decoded.
+    pub fn decode_error(&mut self) {
+        self.snapshot.stats.decode_errors += 1;
+    }
+
+    fn role_of(&self, name: Option<&str>, id: Option<i32>) -> Option<&BodyConfig> {
+        self.cfg
+            .bodies
+            .iter()
+            .find(|b| b.name.is_some() && b.name.as_deref() == name)
+            .or_else(|| {
+                self.cfg
+                    .bodies
+                    .iter()
+                    .find(|b| b.name.is_none() && b.id.is_some() && b.id == id)
+            })
+    }
+
+    /// Ingests one decoded frame that arrived at `received_s`. Returns how many body samples
+    /// were accepted.
+    pub fn ingest(&mut self, frame: &MocapFrame, received_s: f64) -> usize {
+        if !frame.timestamp_s.is_finite() {
+            self.reject(Reject::NonFinite);
+            return 0;
+        }
+        if let (Some(n), Some((last_n, last_t))) = (frame.frame_number, self.last_frame) {
+            let restarted =
+                n < last_n - RESTART_FRAMES || frame.timestamp_s < last_t - RESTART_SECONDS;
+            if restarted {
+                self.snapshot.stats.restarts += 1;
+                for t in &mut self.tracks {
+                    t.filter.reset();
+                    t.last_t = f64::NEG_INFINITY;
+                }
+            } else if n == last_n {
+                self.reject(Reject::DuplicateFrame);
+                return 0;
+            } else if n < last_n {
+                self.reject(Reject::OutOfOrderFrame);
+                return 0;
+            }
+        }
+        if let Some(n) = frame.frame_number {
+            self.last_frame = Some((n, frame.timestamp_s));
+        }
+        let stats = &mut self.snapshot.stats;
+        stats.frames += 1;
+        if let Some(prev) = self.last_arrival {
+            let dt = received_s - prev;
+            if dt > 0.0 {
+                let inst = 1.0 / dt;
+                stats.rate_hz = if stats.rate_hz > 0.0 {
+                    0.9 * stats.rate_hz + 0.1 * inst
+                } else {
+                    inst
+                };
+            }
+        }
+        self.last_arrival = Some(received_s);
+        if frame.latency_s.is_some() {
+            stats.latency_s = frame.latency_s;
+        }
+        let mut accepted = 0;
+        for b in &frame.bodies {
+            if !b.tracked {
+                self.reject(Reject::Untracked);
+                continue;
+            }
+            let att_ok = b.att.w.is_finite()
+                && b.att.x.is_finite()
+                && b.att.y.is_finite()
+                && b.att.z.is_finite();
+            if !b.pos.is_finite() || !att_ok {
+                self.reject(Reject::NonFinite);
+                continue;
+            }
+            let key = match (&b.name, b.id) {
+                (Some(n), _) if !n.is_empty() => n.clone(),
+                (_, Some(id)) => format!("id:{id}"),
+                _ => {
+                    self.reject(Reject::NonFinite);
+                    continue;
+                }
+            };
+            let (role, radius) = self
+                .role_of(b.name.as_deref(), b.id)
+                .map_or((None, 0.0), |c| (Some(c.role), c.radius_m));
+            let idx = match self.tracks.iter().position(|t| t.state.key == key) {
+                Some(i) => i,
+                None => {
+                    self.tracks.push(Track {
+                        state: BodyState {
+                            key,
+                            id: b.id,
+                            role,
+                            radius_m: radius,
+                            pos: b.pos,
+                            vel: Vec3::ZERO,
+                            att: b.att,
+                            yaw: b.att.yaw(),
+                            t_s: f64::NEG_INFINITY,
+                            received_s,
+                        },
+                        filter: VelocityFilter::default(),
+                        last_t: f64::NEG_INFINITY,
+                    });
+                    self.tracks.len() - 1
+                }
+            };
+            let max_speed = self.cfg.max_speed;
+            let t = &mut self.tracks[idx];
+            if frame.timestamp_s <= t.last_t {
+                *self
+                    .snapshot
+                    .stats
+                    .rejected
+                    .entry(Reject::OutOfOrderSample)
+                    .or_insert(0) += 1;
+                continue;
+            }
+            if t.last_t.is_finite() {
+                let dt = frame.timestamp_s - t.last_t;
+                if (b.pos - t.state.pos).norm() > max_speed * dt + 1e-3 {
+                    *self
+                        .snapshot
+                        .stats
+                        .rejected
+                        .entry(Reject::Jump)
+                        .or_insert(0) += 1;
+                    continue;
+                }
+            }
+            match t.filter.update(frame.timestamp_s, b.pos) {
+                Update::Accepted | Update::Initialised => {}
+                Update::NotNewer | Update::NotFinite => continue,
+            }
+            let vel = t.filter.estimate().map_or(Vec3::ZERO, |(_, _, v)| v);
+            t.last_t = frame.timestamp_s;
+            t.state.id = b.id.or(t.state.id);
+            t.state.role = role;
+            t.state.radius_m = radius;
+            t.state.pos = b.pos;
+            t.state.vel = vel;
+            t.state.att = b.att;
+            t.state.yaw = b.att.yaw();
+            t.state.t_s = frame.timestamp_s;
+            t.state.received_s = received_s;
+            accepted += 1;
+        }
+        accepted
+    }
+
+    /// The current snapshot (bodies in first-seen order), with `seq` advanced.
+    pub fn publish(&mut self) -> WorldSnapshot {
+        self.snapshot.seq += 1;
+        self.snapshot.bodies = self.tracks.iter().map(|t| t.state.clone()).collect();
+        self.snapshot.clone()
+    }
+
+    /// Statistics so far.
+    pub fn stats(&self) -> &SourceStats {
+        &self.snapshot.stats
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mocap::BodySample;
+
+    fn sample(name: &str, pos: Vec3) -> BodySample {
+        BodySample {
+            id: None,
+            name: Some(name.into()),
+            pos,
+            att: Quat::IDENTITY,
+            tracked: true,
+        }
+    }
+
+    fn frame(n: i64, t: f64, bodies: Vec<BodySample>) -> MocapFrame {
+        MocapFrame {
+            frame_number: Some(n),
+            timestamp_s: t,
+            latency_s: None,
+            bodies,
+        }
+    }
+
+    fn cfg() -> WorldConfig {
+        WorldConfig {
+            bodies: vec![
+                BodyConfig {
+                    name: Some("cf1".into()),
+                    id: None,
+                    role: Role::Vehicle,
+                    radius_m: 0.0,
+                },
+                BodyConfig {
+                    name: None,
+                    id: Some(9),
+                    role: Role::Obstacle,
+                    radius_m: 0.3,
+                },
+            ],
+            ..WorldConfig::default()
+        }
+    }
+
+    #[test]
+    fn roles_velocity_and_age() {
+        let mut w = World::new(cfg());
+        for k in 0..120 {
+            let t = k as f64 / 120.0;
+            let mut f = frame(k, t, vec![sample("cf1", Vec3::new(0.5 * t, 0.0, -1.0))]);
+            f.bodies.push(BodySample {
+                id: Some(9),
+                name: None,
+                ..sample("", Vec3::new(2.0, 0.0, -1.0))
+            });
+            f.bodies.push(sample("wand", Vec3::ZERO));
+            assert_eq!(w.ingest(&f, 100.0 + t), 3);
+        }
+        let s = w.publish();
+        let cf1 = s.body("cf1").unwrap();
+        assert_eq!(cf1.role, Some(Role::Vehicle));
+        assert!((cf1.vel.x - 0.5).abs() < 0.01, "{:?}", cf1.vel);
+        let obst = s.body("id:9").unwrap();
+        assert_eq!((obst.role, obst.radius_m), (Some(Role::Obstacle), 0.3));
+        assert_eq!(s.body("wand").unwrap().role, None);
+        assert!(cf1.is_fresh(101.0, 0.25));
+        assert!(!cf1.is_fresh(101.3, 0.25));
+        assert!((s.stats.rate_hz - 120.0).abs() < 1.0);
+        assert_eq!(s.stats.frames, 120);
+    }
+
+    #[test]
+    fn rejections_are_counted_by_reason() {
+        let mut w = World::new(cfg());
+        let p = Vec3::new(0.0, 0.0, -1.0);
+        assert_eq!(w.ingest(&frame(1, 0.0, vec![sample("cf1", p)]), 0.0), 1);
+        // Duplicate and out-of-order frames.
+        assert_eq!(w.ingest(&frame(1, 0.0, vec![sample("cf1", p)]), 0.01), 0);
+        assert_eq!(w.ingest(&frame(0, 0.0, vec![sample("cf1", p)]), 0.01), 0);
+        // NaN, untracked, a 5 m jump in 8 ms.
+        let mut nan = sample("cf1", p);
+        nan.pos.x = f64::NAN;
+        let mut untracked = sample("cf1", p);
+        untracked.tracked = false;
+        assert_eq!(w.ingest(&frame(2, 0.008, vec![nan, untracked]), 0.02), 0);
+        assert_eq!(
+            w.ingest(
+                &frame(3, 0.016, vec![sample("cf1", p + 5.0 * Vec3::X)]),
+                0.03
+            ),
+            0
+        );
+        // A good sample is still accepted afterwards.
+        assert_eq!(w.ingest(&frame(4, 0.024, vec![sample("cf1", p)]), 0.04), 1);
+        let r = &w.stats().rejected;
+        assert_eq!(r.get(&Reject::DuplicateFrame), Some(&1));
+        assert_eq!(r.get(&Reject::OutOfOrderFrame), Some(&1));
+        assert_eq!(r.get(&Reject::NonFinite), Some(&1));
+        assert_eq!(r.get(&Reject::Untracked), Some(&1));
+        assert_eq!(r.get(&Reject::Jump), Some(&1));
+        // A restarted source (frame counter back to 0 from 5000) is accepted, not rejected.
+        assert_eq!(w.ingest(&frame(5000, 50.0, vec![sample("cf1", p)]), 1.0), 1);
+        assert_eq!(w.ingest(&frame(0, 0.0, vec![sample("cf1", p)]), 2.0), 1);
+        assert_eq!(w.stats().restarts, 1);
+    }
+
+    #[test]
+    fn bad_config_is_named() {
+        let mut c = cfg();
+        c.bodies.push(BodyConfig {
+            name: None,
+            id: None,
+            role: Role::Target,
+            radius_m: 0.0,
+        });
+        assert_eq!(c.validate("mocap").unwrap_err().key, "mocap.bodies[2]");
+    }
+}
