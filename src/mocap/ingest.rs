@@ -114,17 +114,37 @@ pub fn natnet_to_mocap(
     out.frame_number = Some(f.frame_number.into());
     out.timestamp_s = f.timestamp_s;
     out.latency_s = f.latency_s(clock_hz);
-    out.bodies.clear();
-    for b in &f.bodies {
+    // Update in place: names are cloned into the existing strings, so a steady stream allocates
+    // nothing.
+    out.bodies.truncate(f.bodies.len());
+    for (i, b) in f.bodies.iter().enumerate() {
         let p = Vec3::new(b.pos[0].into(), b.pos[1].into(), b.pos[2].into());
         let q = [b.quat[0], b.quat[1], b.quat[2], b.quat[3]].map(f64::from);
-        out.bodies.push(BodySample {
+        let name = names.get(&b.id);
+        let sample = BodySample {
             id: Some(b.id),
-            name: names.get(&b.id).cloned(),
+            name: None,
             pos: map.position(p),
             att: map.orientation(q),
             tracked: b.tracked,
-        });
+        };
+        match out.bodies.get_mut(i) {
+            Some(dst) => {
+                match (name, &mut dst.name) {
+                    (Some(n), Some(d)) => d.clone_from(n),
+                    (Some(n), d) => *d = Some(n.clone()),
+                    (None, d) => *d = None,
+                }
+                dst.id = sample.id;
+                dst.pos = sample.pos;
+                dst.att = sample.att;
+                dst.tracked = sample.tracked;
+            }
+            None => out.bodies.push(BodySample {
+                name: name.cloned(),
+                ..sample
+            }),
+        }
     }
 }
 
@@ -151,6 +171,7 @@ pub async fn run_natnet(
     };
     let timeout = Duration::from_secs_f64(cfg.server_timeout_s.max(0.1));
     let mut info: Option<natnet::ServerInfo> = None;
+    let mut ever_connected = false;
     let mut version: Option<Version> = None;
     let mut names: HashMap<i32, String> = HashMap::new();
     let mut last_rx: Option<Instant> = None;
@@ -219,6 +240,10 @@ pub async fn run_natnet(
                         continue;
                     }
                     version = Some(v);
+                    if info.is_none() && ever_connected {
+                        world.source_restarted();
+                    }
+                    ever_connected = true;
                     info = Some(i);
                     let _ = sock.send_to(&modeldef_req, cfg.server).await;
                     last_modeldef_req = Some(now);
@@ -253,11 +278,11 @@ pub async fn run_natnet(
                         let clock = info.as_ref().map_or(0, |i| i.clock_hz);
                         natnet_to_mocap(&frame, &names, &map, clock, &mut mframe);
                         world.ingest(&mframe, now.duration_since(base).as_secs_f64());
-                        tx.send_replace(world.publish());
+                        tx.send_modify(|s| world.publish_into(s));
                     }
                     Err(DecodeError::UnsupportedVersion(_)) | Err(_) => {
                         world.decode_error();
-                        tx.send_replace(world.publish());
+                        tx.send_modify(|s| world.publish_into(s));
                     }
                 }
             }
@@ -291,6 +316,6 @@ pub async fn run_json(
             }
             Err(_) => world.decode_error(),
         }
-        tx.send_replace(world.publish());
+        tx.send_modify(|s| world.publish_into(s));
     }
 }

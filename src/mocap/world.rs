@@ -188,6 +188,17 @@ impl World {
         *self.snapshot.stats.rejected.entry(r).or_insert(0) += 1;
     }
 
+    /// The source reconnected (a restarted server): its frame counter and clock start again, so
+    /// forget the last frame and restart every velocity filter.
+    pub fn source_restarted(&mut self) {
+        self.snapshot.stats.restarts += 1;
+        self.last_frame = None;
+        for t in &mut self.tracks {
+            t.filter.reset();
+            t.last_t = f64::NEG_INFINITY;
+        }
+    }
+
     /// Counts a datagram that could not be decoded.
     pub fn decode_error(&mut self) {
         self.snapshot.stats.decode_errors += 1;
@@ -217,11 +228,7 @@ impl World {
             let restarted =
                 n < last_n - RESTART_FRAMES || frame.timestamp_s < last_t - RESTART_SECONDS;
             if restarted {
-                self.snapshot.stats.restarts += 1;
-                for t in &mut self.tracks {
-                    t.filter.reset();
-                    t.last_t = f64::NEG_INFINITY;
-                }
+                self.source_restarted();
             } else if n == last_n {
                 self.reject(Reject::DuplicateFrame);
                 return 0;
@@ -264,9 +271,13 @@ impl World {
                 self.reject(Reject::NonFinite);
                 continue;
             }
-            let key = match (&b.name, b.id) {
-                (Some(n), _) if !n.is_empty() => n.clone(),
-                (_, Some(id)) => format!("id:{id}"),
+            let id_key;
+            let key: &str = match (&b.name, b.id) {
+                (Some(n), _) if !n.is_empty() => n,
+                (_, Some(id)) => {
+                    id_key = format!("id:{id}");
+                    &id_key
+                }
                 _ => {
                     self.reject(Reject::NonFinite);
                     continue;
@@ -275,12 +286,12 @@ impl World {
             let (role, radius) = self
                 .role_of(b.name.as_deref(), b.id)
                 .map_or((None, 0.0), |c| (Some(c.role), c.radius_m));
-            let idx = match self.tracks.iter().position(|t| t.state.key == key) {
+            let idx = match self.tracks.iter().position(|t| t.state.key == *key) {
                 Some(i) => i,
                 None => {
                     self.tracks.push(Track {
                         state: BodyState {
-                            key,
+                            key: key.to_string(),
                             id: b.id,
                             role,
                             radius_m: radius,
@@ -342,9 +353,44 @@ impl World {
 
     /// The current snapshot (bodies in first-seen order), with `seq` advanced.
     pub fn publish(&mut self) -> WorldSnapshot {
+        let mut out = WorldSnapshot::default();
+        self.publish_into(&mut out);
+        out
+    }
+
+    /// Writes the snapshot into `out` in place, reusing its allocations (with
+    /// `watch::Sender::send_modify` nothing is allocated per frame in steady state).
+    pub fn publish_into(&mut self, out: &mut WorldSnapshot) {
         self.snapshot.seq += 1;
-        self.snapshot.bodies = self.tracks.iter().map(|t| t.state.clone()).collect();
-        self.snapshot.clone()
+        out.seq = self.snapshot.seq;
+        out.bodies.truncate(self.tracks.len());
+        for (i, t) in self.tracks.iter().enumerate() {
+            match out.bodies.get_mut(i) {
+                Some(dst) => {
+                    let src = &t.state;
+                    dst.key.clone_from(&src.key);
+                    dst.id = src.id;
+                    dst.role = src.role;
+                    dst.radius_m = src.radius_m;
+                    dst.pos = src.pos;
+                    dst.vel = src.vel;
+                    dst.att = src.att;
+                    dst.yaw = src.yaw;
+                    dst.t_s = src.t_s;
+                    dst.received_s = src.received_s;
+                }
+                None => out.bodies.push(t.state.clone()),
+            }
+        }
+        let st = &self.snapshot.stats;
+        out.stats.frames = st.frames;
+        out.stats.rate_hz = st.rate_hz;
+        out.stats.decode_errors = st.decode_errors;
+        out.stats.latency_s = st.latency_s;
+        out.stats.restarts = st.restarts;
+        if out.stats.rejected != st.rejected {
+            out.stats.rejected.clone_from(&st.rejected);
+        }
     }
 
     /// Statistics so far.

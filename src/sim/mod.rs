@@ -4,6 +4,7 @@
 pub mod batch;
 pub mod plant;
 pub mod report;
+pub mod rig;
 pub mod rng;
 pub mod run;
 pub mod scenario;

@@ -1,0 +1,277 @@
+//! Mocap ingest over real loopback sockets: the NatNet client against the mock rig (handshake,
+//! names, NED mapping, every version, rig restart, dropout), and the fieldpilot-json source.
+//! Every wait is bounded and awaits an event (a new snapshot), never a fixed sleep.
+
+use fieldpilot::geometry::{AxisMap, Quat, UpAxis, Vec3};
+use fieldpilot::mocap::ingest::{run_json, run_natnet, SourceConfig};
+use fieldpilot::mocap::natnet::Version;
+use fieldpilot::mocap::world::{BodyConfig, Reject, Role, World, WorldConfig, WorldSnapshot};
+use fieldpilot::sim::rig::{run_json_emitter, Rig, RigBody, RigConfig};
+use std::time::Duration;
+use tokio::net::UdpSocket;
+use tokio::sync::watch;
+use tokio::time::{timeout, Instant};
+use tokio_util::sync::CancellationToken;
+
+fn world() -> World {
+    World::new(WorldConfig {
+        bodies: vec![
+            BodyConfig {
+                name: Some("drone1".into()),
+                id: None,
+                role: Role::Vehicle,
+                radius_m: 0.0,
+            },
+            BodyConfig {
+                name: Some("pole".into()),
+                id: None,
+                role: Role::Obstacle,
+                radius_m: 0.1,
+            },
+        ],
+        ..WorldConfig::default()
+    })
+}
+
+fn bodies(x: f64) -> Vec<RigBody> {
+    vec![
+        RigBody {
+            id: 1,
+            name: "drone1".into(),
+            pos: Vec3::new(x, 2.0, -1.0),
+            att: Quat::from_euler(0.0, 0.0, 0.5),
+            tracked: true,
+        },
+        RigBody {
+            id: 2,
+            name: "pole".into(),
+            pos: Vec3::new(-1.0, 0.5, -1.5),
+            att: Quat::IDENTITY,
+            tracked: true,
+        },
+    ]
+}
+
+/// Waits (bounded) until a snapshot satisfies `pred`.
+async fn until(
+    rx: &mut watch::Receiver<WorldSnapshot>,
+    what: &str,
+    pred: impl Fn(&WorldSnapshot) -> bool,
+) -> WorldSnapshot {
+    let r = timeout(Duration::from_secs(10), async {
+        loop {
+            if pred(&rx.borrow_and_update()) {
+                return rx.borrow().clone();
+            }
+            if rx.changed().await.is_err() {
+                panic!("publisher gone while waiting for {what}");
+            }
+        }
+    })
+    .await;
+    r.unwrap_or_else(|_| panic!("timed out waiting for {what}"))
+}
+
+struct Client {
+    rx: watch::Receiver<WorldSnapshot>,
+    cancel: CancellationToken,
+    base: Instant,
+}
+
+fn start_client(server: std::net::SocketAddr, version: Option<&str>) -> Client {
+    let cfg = SourceConfig {
+        server,
+        bind: "127.0.0.1:0".parse().unwrap(),
+        version: version.map(str::to_string),
+        server_timeout_s: 0.5,
+        ..SourceConfig::default()
+    };
+    let (tx, rx) = watch::channel(WorldSnapshot::default());
+    let cancel = CancellationToken::new();
+    let base = Instant::now();
+    tokio::spawn(run_natnet(cfg, world(), tx, base, cancel.clone()));
+    Client { rx, cancel, base }
+}
+
+#[tokio::test]
+async fn natnet_handshake_names_and_ned_mapping_for_every_version() {
+    for v in [Version::V3_0, Version::V3_1, Version::V4_0, Version::V4_1] {
+        let rig = Rig::spawn(
+            RigConfig {
+                version: v,
+                ..RigConfig::default()
+            },
+            bodies(1.0),
+        )
+        .await
+        .unwrap();
+        let mut c = start_client(rig.addr, None);
+        let s = until(&mut c.rx, "named bodies", |s| {
+            s.body("drone1").is_some() && s.body("pole").is_some() && s.stats.frames > 30
+        })
+        .await;
+        let d = s.body("drone1").unwrap();
+        assert_eq!(d.role, Some(Role::Vehicle), "{v}");
+        assert!(
+            (d.pos - Vec3::new(1.0, 2.0, -1.0)).norm() < 1e-5,
+            "{v}: {:?}",
+            d.pos
+        );
+        assert!((d.yaw - 0.5).abs() < 1e-5, "{v}: yaw {}", d.yaw);
+        assert!(d.vel.norm() < 0.01);
+        let p = s.body("pole").unwrap();
+        assert_eq!((p.role, p.radius_m), (Some(Role::Obstacle), 0.1));
+        assert!(s.stats.rate_hz > 60.0, "{v}: {} Hz", s.stats.rate_hz);
+        assert_eq!(s.stats.decode_errors, 0, "{v}");
+        c.cancel.cancel();
+        rig.stop().await;
+    }
+}
+
+#[tokio::test]
+async fn a_client_may_ask_for_an_older_bitstream() {
+    let rig = Rig::spawn(RigConfig::default(), bodies(0.0)).await.unwrap();
+    let mut c = start_client(rig.addr, Some("3.0"));
+    let s = until(&mut c.rx, "frames", |s| s.body("drone1").is_some()).await;
+    assert_eq!(s.stats.decode_errors, 0);
+    c.cancel.cancel();
+    rig.stop().await;
+}
+
+#[tokio::test]
+async fn the_client_recovers_when_the_rig_restarts() {
+    let rig = Rig::spawn(RigConfig::default(), bodies(1.0)).await.unwrap();
+    let addr = rig.addr;
+    let mut c = start_client(addr, None);
+    until(&mut c.rx, "first rig", |s| s.body("drone1").is_some()).await;
+    rig.stop().await;
+    // A new Motive on the same port, with the drone elsewhere and its frame counter restarted.
+    let rig = Rig::spawn(
+        RigConfig {
+            bind: addr,
+            ..RigConfig::default()
+        },
+        bodies(3.0),
+    )
+    .await
+    .unwrap();
+    let s = until(&mut c.rx, "second rig", |s| {
+        s.body("drone1")
+            .is_some_and(|d| (d.pos.x - 3.0).abs() < 1e-5)
+    })
+    .await;
+    // The reconnect was recognised as a restarted source, so its restarted frame counter was not
+    // taken for out-of-order frames.
+    assert_eq!(s.stats.restarts, 1);
+    assert_eq!(s.stats.rejected.get(&Reject::OutOfOrderFrame), None);
+    c.cancel.cancel();
+    rig.stop().await;
+}
+
+#[tokio::test]
+async fn a_dropout_makes_the_body_stale_within_a_frame_of_the_timeout() {
+    let rate = 120.0;
+    let rig = Rig::spawn(
+        RigConfig {
+            rate_hz: rate,
+            ..RigConfig::default()
+        },
+        bodies(1.0),
+    )
+    .await
+    .unwrap();
+    let mut c = start_client(rig.addr, None);
+    until(&mut c.rx, "bodies", |s| {
+        s.body("drone1").is_some() && s.stats.frames > 10
+    })
+    .await;
+    let timeout_s = world().config().timeout_s;
+    // The drone's markers are occluded: Motive keeps streaming it, untracked.
+    let mut occluded = bodies(1.0);
+    occluded[0].tracked = false;
+    let dropped_at = c.base.elapsed().as_secs_f64();
+    rig.set_bodies(occluded);
+    // The snapshot keeps coming (the pole is still tracked); wait until the drone is stale.
+    let base = c.base;
+    let s = until(&mut c.rx, "stale drone", move |s| {
+        let now = base.elapsed().as_secs_f64();
+        s.body("drone1")
+            .is_some_and(|d| !d.is_fresh(now, timeout_s))
+    })
+    .await;
+    let d = s.body("drone1").unwrap();
+    // Its last accepted sample arrived no later than one frame period after the dropout began,
+    // so it turns stale within one frame period of the configured timeout.
+    let period = 1.0 / rate;
+    assert!(
+        d.received_s <= dropped_at + period + 0.02,
+        "{} vs {dropped_at}",
+        d.received_s
+    );
+    assert!(
+        s.stats.rejected.values().sum::<u64>() > 0,
+        "untracked samples counted"
+    );
+    assert!(s
+        .body("pole")
+        .unwrap()
+        .is_fresh(c.base.elapsed().as_secs_f64(), timeout_s));
+    c.cancel.cancel();
+    rig.stop().await;
+}
+
+#[tokio::test]
+async fn json_source_over_loopback_and_garbage_is_counted() {
+    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let addr = sock.local_addr().unwrap();
+    let (tx, mut rx) = watch::channel(WorldSnapshot::default());
+    let cancel = CancellationToken::new();
+    let map = AxisMap {
+        up: UpAxis::Z,
+        yaw_offset: 0.0,
+    };
+    tokio::spawn(run_json(
+        sock,
+        map,
+        world(),
+        tx,
+        Instant::now(),
+        cancel.clone(),
+    ));
+    // Garbage first: counted, and the receiver keeps going.
+    let raw = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    for junk in [&b"\xff\xfe garbage"[..], b"{\"t\": 1}", b"[]"] {
+        raw.send_to(junk, addr).await.unwrap();
+    }
+    until(&mut rx, "decode errors", |s| s.stats.decode_errors == 3).await;
+    let (btx, brx) = watch::channel(bodies(0.5));
+    tokio::spawn(run_json_emitter(addr, 100.0, brx, cancel.clone()));
+    let s = until(&mut rx, "json bodies", |s| {
+        s.body("drone1").is_some() && s.stats.frames > 5
+    })
+    .await;
+    // The emitter says its numbers are NED, overriding the receiver's z-up default.
+    let d = s.body("drone1").unwrap();
+    assert!(
+        (d.pos - Vec3::new(0.5, 2.0, -1.0)).norm() < 1e-9,
+        "{:?}",
+        d.pos
+    );
+    assert!((d.yaw - 0.5).abs() < 1e-9);
+    // Motion shows up as velocity: the drone moves north at 1 m/s.
+    let t0 = Instant::now();
+    let mover = tokio::spawn(async move {
+        let mut tick = tokio::time::interval(Duration::from_millis(10));
+        loop {
+            tick.tick().await;
+            btx.send_replace(bodies(0.5 + t0.elapsed().as_secs_f64()));
+        }
+    });
+    until(&mut rx, "velocity", |s| {
+        s.body("drone1")
+            .is_some_and(|d| (d.vel.x - 1.0).abs() < 0.1 && d.vel.y.abs() < 0.1)
+    })
+    .await;
+    mover.abort();
+    cancel.cancel();
+}
