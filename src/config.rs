@@ -77,10 +77,7 @@ pub struct SimConfig {
 impl SimConfig {
     /// Parses and validates a TOML document.
     pub fn from_toml_str(src: &str) -> Result<SimConfig, ConfigError> {
-        let cfg: SimConfig = toml::from_str(src).map_err(|e| ConfigError::Parse {
-            key: e.span().and_then(|s| key_at(src, s.start)),
-            message: e.message().to_string(),
-        })?;
+        let cfg: SimConfig = parse_toml(src)?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -117,6 +114,14 @@ impl SimConfig {
         }
         self.scenario.validate()
     }
+}
+
+/// Parses TOML into `T`, turning errors into [`ConfigError::Parse`] that name the key.
+pub fn parse_toml<T: serde::de::DeserializeOwned>(src: &str) -> Result<T, ConfigError> {
+    toml::from_str(src).map_err(|e| ConfigError::Parse {
+        key: e.span().and_then(|s| key_at(src, s.start)),
+        message: e.message().to_string(),
+    })
 }
 
 /// The dotted key at byte offset `at` of a TOML document: the last `[table]` header above it

@@ -25,6 +25,145 @@ struct Cli {
 enum Command {
     /// Simulate a scenario (no hardware, no network) and report the paper's metrics.
     Sim(SimArgs),
+    /// Run a mock lab: a NatNet server (like Motive) streaming a simulated flight's bodies, and
+    /// optionally a fieldpilot-json emitter.
+    Mock(MockArgs),
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum UpAxisArg {
+    Y,
+    Z,
+}
+
+#[derive(clap::Args)]
+struct MockArgs {
+    /// The rig's NatNet command address (clients send NAT_CONNECT here), e.g. 127.0.0.1:1510.
+    #[arg(long, value_name = "ADDR")]
+    natnet: Option<std::net::SocketAddr>,
+    /// The NatNet bitstream version to stream (3.0, 3.1, 4.0, 4.1).
+    #[arg(long, value_name = "X.Y", default_value = "4.1")]
+    natnet_version: String,
+    /// Also send fieldpilot-json datagrams to this address.
+    #[arg(long, value_name = "ADDR")]
+    json_to: Option<std::net::SocketAddr>,
+    /// Frame rate, Hz.
+    #[arg(long, default_value_t = 120.0)]
+    rate: f64,
+    /// The mocap axes the rig streams in.
+    #[arg(long, value_enum, default_value = "y")]
+    up_axis: UpAxisArg,
+    /// Position noise, m.
+    #[arg(long, default_value_t = 0.0)]
+    noise: f64,
+    /// Latency from exposure to transmission, s.
+    #[arg(long, default_value_t = 0.0)]
+    latency: f64,
+    /// The flight the simulated drone replays.
+    #[arg(long, value_enum, default_value = "paper")]
+    scenario: ScenarioArg,
+    /// Stop after this many seconds (default: run until Ctrl-C).
+    #[arg(long, value_name = "S")]
+    duration: Option<f64>,
+}
+
+fn run_mock(args: MockArgs) -> anyhow::Result<()> {
+    use fieldpilot::geometry::{AxisMap, UpAxis};
+    use fieldpilot::mocap::natnet::Version;
+    use fieldpilot::sim::lab::ReplayLab;
+    use fieldpilot::sim::rig::{run_json_emitter, Rig, RigConfig};
+    if args.natnet.is_none() && args.json_to.is_none() {
+        anyhow::bail!("nothing to run: give --natnet ADDR and/or --json-to ADDR");
+    }
+    let version: Version = args
+        .natnet_version
+        .parse()
+        .map_err(|e: String| anyhow::anyhow!("--natnet-version: {e}"))?;
+    for (name, v) in [
+        ("--rate", args.rate),
+        ("--noise", args.noise),
+        ("--latency", args.latency),
+    ] {
+        if !v.is_finite() || v < 0.0 {
+            anyhow::bail!("{name}: must be a finite number ≥ 0, got {v}");
+        }
+    }
+    if !(1.0..=1000.0).contains(&args.rate) {
+        anyhow::bail!("--rate: must be 1 to 1000 Hz, got {}", args.rate);
+    }
+    let cfg = SimConfig::default();
+    let scenario = Scenario::build(scenario_kind(args.scenario), &cfg.scenario);
+    let lab = ReplayLab::new(&cfg, scenario);
+    let map = AxisMap {
+        up: match args.up_axis {
+            UpAxisArg::Y => UpAxis::Y,
+            UpAxisArg::Z => UpAxis::Z,
+        },
+        yaw_offset: 0.0,
+    };
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    rt.block_on(async move {
+        let cancel = tokio_util::sync::CancellationToken::new();
+        let start = tokio::time::Instant::now();
+        let (tx, rx) = tokio::sync::watch::channel(lab.bodies_at(0.0));
+        let rig = match args.natnet {
+            Some(addr) => {
+                let rig = Rig::spawn(
+                    RigConfig {
+                        bind: addr,
+                        version,
+                        rate_hz: args.rate,
+                        map,
+                        noise_m: args.noise,
+                        latency_s: args.latency,
+                        ..RigConfig::default()
+                    },
+                    lab.bodies_at(0.0),
+                )
+                .await
+                .with_context(|| format!("binding the NatNet rig to {addr}"))?;
+                println!(
+                    "mock rig: NatNet {version} on {} at {} Hz ({}-up); bodies drone1 (id 1), target (id 2), obstacles from id 10",
+                    rig.addr,
+                    args.rate,
+                    if matches!(args.up_axis, UpAxisArg::Y) { "y" } else { "z" }
+                );
+                Some(rig)
+            }
+            None => None,
+        };
+        let emitter = args.json_to.map(|to| {
+            println!("mock rig: fieldpilot-json to {to} at {} Hz (axes ned)", args.rate);
+            tokio::spawn(run_json_emitter(to, args.rate, rx, cancel.clone()))
+        });
+        let mut tick = tokio::time::interval(std::time::Duration::from_secs_f64(1.0 / args.rate));
+        let stop_at = args.duration.map(|d| start + std::time::Duration::from_secs_f64(d.max(0.0)));
+        loop {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => break,
+                _ = async { match stop_at { Some(t) => tokio::time::sleep_until(t).await, None => std::future::pending().await } } => break,
+                _ = tick.tick() => {
+                    let bodies = lab.bodies_at(start.elapsed().as_secs_f64());
+                    if let Some(r) = &rig {
+                        r.set_bodies(bodies.clone());
+                    }
+                    tx.send_replace(bodies);
+                }
+            }
+        }
+        cancel.cancel();
+        if let Some(e) = emitter {
+            let _ = e.await;
+        }
+        if let Some(r) = rig {
+            println!("mock rig: stopped after {} frames", r.frames_sent());
+            r.stop().await;
+        }
+        Ok::<(), anyhow::Error>(())
+    })
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -210,6 +349,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Sim(args) => run_sim(args),
+        Command::Mock(args) => run_mock(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -275,3 +275,65 @@ async fn json_source_over_loopback_and_garbage_is_counted() {
     mover.abort();
     cancel.cancel();
 }
+
+#[test]
+fn the_shipped_mocap_config_loads_and_bad_keys_are_named() {
+    use fieldpilot::mocap::MocapConfig;
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/mocap.toml");
+    let cfg = MocapConfig::from_toml_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    assert_eq!(cfg.world.bodies.len(), 3);
+    assert_eq!(cfg.world.bodies[2].role, Role::Obstacle);
+    assert_eq!(cfg.source.up_axis, UpAxis::Y);
+    for (src, key) in [
+        ("[source]\nup_axis = \"x\"\n", "source.up_axis"),
+        ("[world]\ntimeout_s = -1.0\n", "world.timeout_s"),
+        ("[source]\nversion = \"2.9\"\n", "source.version"),
+        ("[[world.bodies]]\nrole = \"target\"\n", "world.bodies[0]"),
+        ("[world]\ntimeuot_s = 1.0\n", "world.timeuot_s"),
+    ] {
+        let e = MocapConfig::from_toml_str(src).unwrap_err();
+        assert_eq!(e.key(), Some(key), "{src}: {e}");
+    }
+}
+
+#[tokio::test]
+async fn fieldpilot_mock_serves_natnet_to_a_client() {
+    use std::io::{BufRead, BufReader};
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_fieldpilot"))
+        .args([
+            "mock",
+            "--natnet",
+            "127.0.0.1:0",
+            "--natnet-version",
+            "3.1",
+            "--duration",
+            "20",
+        ])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("start fieldpilot mock");
+    let stdout = child.stdout.take().expect("stdout");
+    let line = tokio::task::spawn_blocking(move || {
+        let mut line = String::new();
+        BufReader::new(stdout).read_line(&mut line).map(|_| line)
+    })
+    .await
+    .unwrap()
+    .unwrap();
+    // "mock rig: NatNet 3.1 on 127.0.0.1:PORT at …"
+    let addr: std::net::SocketAddr = line
+        .split_whitespace()
+        .nth(5)
+        .and_then(|a| a.parse().ok())
+        .unwrap_or_else(|| panic!("no address in {line:?}"));
+    let mut c = start_client(addr, None);
+    let s = until(&mut c.rx, "the mock's drone moving", |s| {
+        s.body("drone1").is_some_and(|d| d.vel.norm() > 0.1) && s.body("obstacle1").is_some()
+    })
+    .await;
+    assert_eq!(s.body("drone1").unwrap().role, Some(Role::Vehicle));
+    assert_eq!(s.stats.decode_errors, 0);
+    c.cancel.cancel();
+    let _ = child.kill();
+    let _ = child.wait();
+}

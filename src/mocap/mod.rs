@@ -12,6 +12,43 @@ pub mod natnet;
 pub mod world;
 
 use crate::geometry::{Quat, Vec3};
+use serde::{Deserialize, Serialize};
+
+/// The `[mocap]` configuration: where poses come from and what each body is.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MocapConfig {
+    pub source: ingest::SourceConfig,
+    pub world: world::WorldConfig,
+}
+
+impl MocapConfig {
+    /// Parses and validates a TOML document holding `[source]` and `[world]` tables.
+    pub fn from_toml_str(src: &str) -> Result<MocapConfig, crate::config::ConfigError> {
+        let cfg: MocapConfig = crate::config::parse_toml(src)?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn validate(&self) -> Result<(), crate::control::ParamError> {
+        use crate::control::{check_nonneg, ParamError};
+        self.world.validate("world")?;
+        check_nonneg(
+            "source.yaw_offset_deg",
+            self.source.yaw_offset_deg.abs(),
+            false,
+        )?;
+        check_nonneg(
+            "source.server_timeout_s",
+            self.source.server_timeout_s,
+            true,
+        )?;
+        self.source
+            .requested_version()
+            .map_err(|e| ParamError::new("source.version", e))?;
+        Ok(())
+    }
+}
 
 /// One body as a source reported it, already in NED.
 #[derive(Clone, Debug, PartialEq)]

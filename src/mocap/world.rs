@@ -133,6 +133,8 @@ pub struct SourceStats {
     pub latency_s: Option<f64>,
     /// Times the source restarted (frame counter or clock jumped back far).
     pub restarts: u64,
+    /// Frames missing from the source's frame counter (lost datagrams or dropped frames).
+    pub dropped_frames: u64,
 }
 
 /// What the world model publishes.
@@ -235,6 +237,8 @@ impl World {
             } else if n < last_n {
                 self.reject(Reject::OutOfOrderFrame);
                 return 0;
+            } else {
+                self.snapshot.stats.dropped_frames += (n - last_n - 1) as u64;
             }
         }
         if let Some(n) = frame.frame_number {
@@ -388,6 +392,7 @@ impl World {
         out.stats.decode_errors = st.decode_errors;
         out.stats.latency_s = st.latency_s;
         out.stats.restarts = st.restarts;
+        out.stats.dropped_frames = st.dropped_frames;
         if out.stats.rejected != st.rejected {
             out.stats.rejected.clone_from(&st.rejected);
         }
@@ -491,8 +496,10 @@ mod tests {
             ),
             0
         );
-        // A good sample is still accepted afterwards.
+        // A good sample is still accepted afterwards; frame 5 never came.
         assert_eq!(w.ingest(&frame(4, 0.024, vec![sample("cf1", p)]), 0.04), 1);
+        assert_eq!(w.ingest(&frame(6, 0.040, vec![sample("cf1", p)]), 0.05), 1);
+        assert_eq!(w.stats().dropped_frames, 1);
         let r = &w.stats().rejected;
         assert_eq!(r.get(&Reject::DuplicateFrame), Some(&1));
         assert_eq!(r.get(&Reject::OutOfOrderFrame), Some(&1));
@@ -501,8 +508,10 @@ mod tests {
         assert_eq!(r.get(&Reject::Jump), Some(&1));
         // A restarted source (frame counter back to 0 from 5000) is accepted, not rejected.
         assert_eq!(w.ingest(&frame(5000, 50.0, vec![sample("cf1", p)]), 1.0), 1);
+        let dropped = w.stats().dropped_frames;
         assert_eq!(w.ingest(&frame(0, 0.0, vec![sample("cf1", p)]), 2.0), 1);
         assert_eq!(w.stats().restarts, 1);
+        assert_eq!(w.stats().dropped_frames, dropped, "a restart is not a drop");
     }
 
     #[test]

@@ -2,6 +2,7 @@
 //! pure controller as the daemon; only the vehicle and the mocap are simulated.
 
 pub mod batch;
+pub mod lab;
 pub mod plant;
 pub mod report;
 pub mod rig;
