@@ -104,6 +104,9 @@ pub struct BodyState {
     pub att: Quat,
     /// NED heading, rad.
     pub yaw: f64,
+    /// The latest sample of this body was tracked (false while its markers are occluded: the
+    /// pose is then the last tracked one and ages).
+    pub tracked: bool,
     /// Mocap time of the last accepted sample, s.
     pub t_s: f64,
     /// Caller's clock when the last accepted sample arrived, s.
@@ -154,6 +157,8 @@ impl WorldSnapshot {
 
 struct Track {
     state: BodyState,
+    /// The source gave no name: matched by streaming id.
+    named_by_id: bool,
     filter: VelocityFilter,
     last_t: f64,
 }
@@ -263,7 +268,20 @@ impl World {
         }
         let mut accepted = 0;
         for b in &frame.bodies {
+            let name = b.name.as_deref().filter(|n| !n.is_empty());
+            if name.is_none() && b.id.is_none() {
+                self.reject(Reject::NonFinite);
+                continue;
+            }
+            // Find the track without building a key (no allocation per frame).
+            let found = self.tracks.iter().position(|t| match name {
+                Some(n) => t.state.key == n,
+                None => t.named_by_id && t.state.id == b.id,
+            });
             if !b.tracked {
+                if let Some(i) = found {
+                    self.tracks[i].state.tracked = false;
+                }
                 self.reject(Reject::Untracked);
                 continue;
             }
@@ -275,27 +293,20 @@ impl World {
                 self.reject(Reject::NonFinite);
                 continue;
             }
-            let id_key;
-            let key: &str = match (&b.name, b.id) {
-                (Some(n), _) if !n.is_empty() => n,
-                (_, Some(id)) => {
-                    id_key = format!("id:{id}");
-                    &id_key
-                }
-                _ => {
-                    self.reject(Reject::NonFinite);
-                    continue;
-                }
-            };
             let (role, radius) = self
-                .role_of(b.name.as_deref(), b.id)
+                .role_of(name, b.id)
                 .map_or((None, 0.0), |c| (Some(c.role), c.radius_m));
-            let idx = match self.tracks.iter().position(|t| t.state.key == *key) {
+            let idx = match found {
                 Some(i) => i,
                 None => {
+                    let key = match (name, b.id) {
+                        (Some(n), _) => n.to_string(),
+                        (None, id) => format!("id:{}", id.unwrap_or_default()),
+                    };
                     self.tracks.push(Track {
+                        named_by_id: name.is_none(),
                         state: BodyState {
-                            key: key.to_string(),
+                            key,
                             id: b.id,
                             role,
                             radius_m: radius,
@@ -303,6 +314,7 @@ impl World {
                             vel: Vec3::ZERO,
                             att: b.att,
                             yaw: b.att.yaw(),
+                            tracked: true,
                             t_s: f64::NEG_INFINITY,
                             received_s,
                         },
@@ -350,6 +362,7 @@ impl World {
             t.state.yaw = b.att.yaw();
             t.state.t_s = frame.timestamp_s;
             t.state.received_s = received_s;
+            t.state.tracked = true;
             accepted += 1;
         }
         accepted
@@ -380,6 +393,7 @@ impl World {
                     dst.vel = src.vel;
                     dst.att = src.att;
                     dst.yaw = src.yaw;
+                    dst.tracked = src.tracked;
                     dst.t_s = src.t_s;
                     dst.received_s = src.received_s;
                 }
