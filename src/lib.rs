@@ -7,6 +7,7 @@
 //!
 //! - [`geometry`]: the NED world frame, yaw, quaternions, body ↔ world rotations.
 //! - [`control`]: **pure** controller core — PFC/ePFC terms, goals, limits, estimation, metrics.
+//! - [`link`]: the MAVLink link (flavours, codec, command protocol).
 //! - [`mocap`]: NatNet and `fieldpilot-json` ingest, axes mapped to NED, the world model.
 //! - [`config`]: TOML → validated typed configuration; errors name the offending key.
 //! - [`sim`]: plants (lag, ardrone, quadrotor), scenarios and the simulation runner behind
@@ -15,5 +16,6 @@
 pub mod config;
 pub mod control;
 pub mod geometry;
+pub mod link;
 pub mod mocap;
 pub mod sim;

@@ -1,0 +1,10 @@
+//! The MAVLink link to a vehicle (PX4 or ArduPilot), through the `mavlink` crate.
+//!
+//! - [`flavour`]: PURE — PX4 versus ArduPilot mode encodings.
+//! - [`codec`]: PURE — intents (setpoints, external pose, commands) → MAVLink; MAVLink →
+//!   [`codec::Telemetry`].
+//! - [`command`]: PURE — the command protocol (ACK matching, retries, IN_PROGRESS, timeout).
+
+pub mod codec;
+pub mod command;
+pub mod flavour;
