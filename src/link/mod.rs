@@ -4,7 +4,10 @@
 //! - [`codec`]: PURE — intents (setpoints, external pose, commands) → MAVLink; MAVLink →
 //!   [`codec::Telemetry`].
 //! - [`command`]: PURE — the command protocol (ACK matching, retries, IN_PROGRESS, timeout).
+//! - [`session`]: the task per vehicle — heartbeat, detection, commands, setpoint stream,
+//!   pose forwarding, telemetry on a `watch`.
 
 pub mod codec;
 pub mod command;
 pub mod flavour;
+pub mod session;

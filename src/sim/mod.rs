@@ -9,6 +9,7 @@ pub mod rig;
 pub mod rng;
 pub mod run;
 pub mod scenario;
+pub mod vehicle;
 
 pub use plant::{PlantKind, PlantParams};
 pub use run::{run, SimResult};

@@ -1,0 +1,366 @@
+//! One MAVLink session per vehicle (a task): the GCS heartbeat at 1 Hz, vehicle detection from
+//! its heartbeat (the configured system id, or the first autopilot seen), the flavour from the
+//! heartbeat (or the config), the command protocol with typed results, the setpoint stream, the
+//! vehicle's own mocap pose forwarded to its EKF, and telemetry on a `watch`.
+//!
+//! Messages from any other system are counted and ignored; bytes that are not MAVLink are
+//! counted by the reader. No heartbeat for `link_timeout_s` (3 s) → the link is reported lost and
+//! setpoints stop; when heartbeats return it is reported up again (the supervisor decides what
+//! to do: never resume tracking silently).
+
+use super::codec::{
+    self, CommandOutcome, Identity, SetpointFrame, Target, Telemetry, VehicleCommand,
+};
+use super::command::{CommandTiming, Pending, Step};
+use super::flavour::Flavour;
+use crate::geometry::{Quat, Vec3};
+use mavlink::dialects::common::{MavAutopilot, MavMessage, MavType};
+use mavlink::error::MessageReadError;
+use mavlink::{AsyncMavConnection, MavHeader};
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::{mpsc, oneshot, watch};
+use tokio::time::Instant;
+use tokio_util::sync::CancellationToken;
+
+/// Link configuration (`[[vehicles]]` will embed it).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LinkConfig {
+    /// A `mavlink` crate address: `udpin:0.0.0.0:14550`, `udpout:192.168.4.1:14555`,
+    /// `tcpout:…`.
+    pub address: String,
+    /// Our ids (default 255/190).
+    pub system_id: u8,
+    pub component_id: u8,
+    /// Talk to this vehicle only (default: the first autopilot heard).
+    pub target_system: Option<u8>,
+    /// Override the flavour read from the heartbeat.
+    pub flavour: Option<Flavour>,
+    pub setpoint_frame: SetpointFrame,
+    /// Setpoint stream rate, Hz (PX4 needs > 2; ArduPilot times out after 3 s).
+    pub setpoint_hz: f64,
+    /// No heartbeat for this long = link lost, s.
+    pub link_timeout_s: f64,
+}
+
+impl Default for LinkConfig {
+    fn default() -> Self {
+        LinkConfig {
+            address: "udpin:0.0.0.0:14550".into(),
+            system_id: 255,
+            component_id: 190,
+            target_system: None,
+            flavour: None,
+            setpoint_frame: SetpointFrame::LocalNed,
+            setpoint_hz: 20.0,
+            link_timeout_s: 3.0,
+        }
+    }
+}
+
+/// What the session publishes.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct LinkState {
+    /// A vehicle heartbeat within the timeout.
+    pub connected: bool,
+    #[serde(skip)]
+    pub target: Option<Target>,
+    pub telemetry: Telemetry,
+    /// Messages from systems other than the vehicle.
+    pub foreign_messages: u64,
+    /// Datagrams or frames that were not valid MAVLink.
+    pub decode_errors: u64,
+    /// Times the link was lost.
+    pub outages: u64,
+    pub setpoints_sent: u64,
+}
+
+/// The velocity setpoint being streamed.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StreamSetpoint {
+    pub vel_ned: Vec3,
+    pub yaw_rate: f64,
+}
+
+enum Request {
+    Command(VehicleCommand, oneshot::Sender<CommandOutcome>),
+    Pose {
+        usec: u64,
+        pos: Vec3,
+        att: Quat,
+        vel: Vec3,
+    },
+}
+
+/// Talks to a running session.
+#[derive(Clone)]
+pub struct LinkHandle {
+    requests: mpsc::Sender<Request>,
+    setpoint: Arc<watch::Sender<Option<StreamSetpoint>>>,
+    pub state: watch::Receiver<LinkState>,
+}
+
+impl LinkHandle {
+    /// Sends a command and waits for its typed outcome.
+    pub async fn command(&self, cmd: VehicleCommand) -> CommandOutcome {
+        let (tx, rx) = oneshot::channel();
+        if self.requests.send(Request::Command(cmd, tx)).await.is_err() {
+            return CommandOutcome::NoLink;
+        }
+        rx.await.unwrap_or(CommandOutcome::NoLink)
+    }
+
+    /// Starts (or changes) the setpoint stream. Non-finite setpoints are replaced by zero
+    /// velocity: a NaN is never sent.
+    pub fn set_setpoint(&self, vel_ned: Vec3, yaw_rate: f64) {
+        let sp = if vel_ned.is_finite() && yaw_rate.is_finite() {
+            StreamSetpoint { vel_ned, yaw_rate }
+        } else {
+            StreamSetpoint {
+                vel_ned: Vec3::ZERO,
+                yaw_rate: 0.0,
+            }
+        };
+        self.setpoint.send_replace(Some(sp));
+    }
+
+    /// Stops the setpoint stream.
+    pub fn stop_setpoints(&self) {
+        self.setpoint.send_replace(None);
+    }
+
+    /// Forwards the vehicle's own mocap pose (NED) to its EKF.
+    pub async fn forward_pose(&self, usec: u64, pos: Vec3, att: Quat, vel: Vec3) {
+        let _ = self
+            .requests
+            .send(Request::Pose {
+                usec,
+                pos,
+                att,
+                vel,
+            })
+            .await;
+    }
+}
+
+/// Connects to `cfg.address` and runs the session until `cancel` fires.
+pub async fn spawn(cfg: LinkConfig, cancel: CancellationToken) -> std::io::Result<LinkHandle> {
+    let conn = mavlink::connect_async::<MavMessage>(&cfg.address).await?;
+    Ok(spawn_on(cfg, conn, cancel))
+}
+
+/// Runs a session on an open connection.
+pub fn spawn_on(
+    cfg: LinkConfig,
+    conn: mavlink::AsyncConnection<MavMessage>,
+    cancel: CancellationToken,
+) -> LinkHandle {
+    let (req_tx, req_rx) = mpsc::channel(64);
+    let (sp_tx, sp_rx) = watch::channel(None);
+    let (state_tx, state_rx) = watch::channel(LinkState::default());
+    tokio::spawn(run(cfg, Arc::new(conn), req_rx, sp_rx, state_tx, cancel));
+    LinkHandle {
+        requests: req_tx,
+        setpoint: Arc::new(sp_tx),
+        state: state_rx,
+    }
+}
+
+enum Incoming {
+    Message(MavHeader, Box<MavMessage>),
+    Garbage,
+}
+
+async fn run(
+    cfg: LinkConfig,
+    conn: Arc<mavlink::AsyncConnection<MavMessage>>,
+    mut requests: mpsc::Receiver<Request>,
+    setpoint: watch::Receiver<Option<StreamSetpoint>>,
+    state_tx: watch::Sender<LinkState>,
+    cancel: CancellationToken,
+) {
+    let me = Identity {
+        system_id: cfg.system_id,
+        component_id: cfg.component_id,
+    };
+    let header = MavHeader {
+        system_id: u32::from(me.system_id),
+        component_id: me.component_id,
+        sequence: 0,
+    };
+    let (in_tx, mut in_rx) = mpsc::channel::<Incoming>(512);
+    let reader = {
+        let conn = conn.clone();
+        let cancel = cancel.clone();
+        tokio::spawn(async move {
+            loop {
+                let r = tokio::select! {
+                    _ = cancel.cancelled() => return,
+                    r = conn.try_recv() => r,
+                };
+                let item = match r {
+                    Ok((h, m)) => Incoming::Message(h, Box::new(m)),
+                    Err(MessageReadError::Parse(_)) => Incoming::Garbage,
+                    Err(MessageReadError::Io(_)) => {
+                        tokio::time::sleep(Duration::from_millis(5)).await;
+                        continue;
+                    }
+                };
+                if in_tx.send(item).await.is_err() {
+                    return;
+                }
+            }
+        })
+    };
+    let start = Instant::now();
+    let now_s = || start.elapsed().as_secs_f64();
+    let timing = CommandTiming::default();
+    let mut st = LinkState::default();
+    let mut last_text: Option<(f64, String)> = None;
+    let mut pending: HashMap<u32, (Pending, oneshot::Sender<CommandOutcome>)> = HashMap::new();
+    let mut heartbeat = tokio::time::interval(Duration::from_secs(1));
+    let mut stream = tokio::time::interval(Duration::from_secs_f64(
+        1.0 / cfg.setpoint_hz.clamp(1.0, 100.0),
+    ));
+    let mut tick = tokio::time::interval(Duration::from_millis(50));
+    loop {
+        tokio::select! {
+            _ = cancel.cancelled() => break,
+            _ = heartbeat.tick() => {
+                let _ = conn.send(&header, &codec::gcs_heartbeat()).await;
+            }
+            _ = stream.tick() => {
+                let current = *setpoint.borrow();
+                if let (Some(t), true, Some(sp)) = (st.target, st.connected, current) {
+                    let ms = (now_s() * 1000.0) as u32;
+                    if let Some(m) = codec::velocity_setpoint(&t, ms, sp.vel_ned, sp.yaw_rate, cfg.setpoint_frame) {
+                        if conn.send(&header, &m).await.is_ok() {
+                            st.setpoints_sent += 1;
+                        }
+                    }
+                }
+            }
+            _ = tick.tick() => {
+                let now = now_s();
+                let was = st.connected;
+                st.connected = st.target.is_some() && st.telemetry.heartbeat_age(now) <= cfg.link_timeout_s;
+                if was && !st.connected {
+                    st.outages += 1;
+                }
+                // The command protocol's clock.
+                let mut done = Vec::new();
+                for (id, (p, _)) in pending.iter_mut() {
+                    match p.poll(&timing, now) {
+                        Step::Wait => {}
+                        Step::Send { confirmation } => {
+                            if let Some(t) = st.target {
+                                let _ = conn.send(&header, &codec::command_long(&t, p.cmd, p.params, confirmation)).await;
+                            }
+                        }
+                        Step::Done(outcome) => done.push((*id, outcome)),
+                    }
+                }
+                for (id, outcome) in done {
+                    if let Some((_, reply)) = pending.remove(&id) {
+                        let _ = reply.send(outcome);
+                    }
+                }
+                state_tx.send_replace(st.clone());
+            }
+            r = requests.recv() => {
+                let Some(r) = r else { break };
+                match r {
+                    Request::Command(cmd, reply) => {
+                        let Some(t) = st.target.filter(|_| st.connected) else {
+                            let _ = reply.send(CommandOutcome::NoLink);
+                            continue;
+                        };
+                        let (mav_cmd, params) = cmd.encode(t.flavour);
+                        let id = mav_cmd as u32;
+                        if let Some((_, old)) = pending.remove(&id) {
+                            // One command of a kind in flight: the newer one replaces it.
+                            let _ = old.send(CommandOutcome::TimedOut { attempts: 0 });
+                        }
+                        let _ = conn.send(&header, &codec::command_long(&t, mav_cmd, params, 0)).await;
+                        pending.insert(id, (Pending::new(mav_cmd, params, now_s()), reply));
+                    }
+                    Request::Pose { usec, pos, att, vel } => {
+                        if let Some(t) = st.target {
+                            let m = codec::external_pose(t.flavour, usec, pos, att, vel);
+                            let _ = conn.send(&header, &m).await;
+                        }
+                    }
+                }
+            }
+            m = in_rx.recv() => {
+                let Some(m) = m else { break };
+                let (h, msg) = match m {
+                    Incoming::Garbage => { st.decode_errors += 1; continue; }
+                    Incoming::Message(h, m) => (h, *m),
+                };
+                let now = now_s();
+                let sys = h.system_id;
+                if st.target.is_none() {
+                    if let MavMessage::HEARTBEAT(hb) = &msg {
+                        let is_vehicle = hb.mavtype != MavType::MAV_TYPE_GCS && hb.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID;
+                        let wanted = cfg.target_system.is_none_or(|t| u32::from(t) == sys);
+                        if is_vehicle && wanted && sys <= 255 {
+                            let flavour = cfg.flavour
+                                .or_else(|| Flavour::from_autopilot(hb.autopilot as u8))
+                                .unwrap_or(Flavour::Px4);
+                            st.target = Some(Target { system_id: sys as u8, component_id: h.component_id, flavour });
+                            st.telemetry.system_id = sys as u8;
+                        }
+                    }
+                }
+                // Before a vehicle is chosen, only a configured target makes others "foreign".
+                let Some(t) = st.target else {
+                    if cfg.target_system.is_some_and(|want| u32::from(want) != sys) {
+                        st.foreign_messages += 1;
+                    }
+                    continue;
+                };
+                if sys != u32::from(t.system_id) {
+                    st.foreign_messages += 1;
+                    continue;
+                }
+                st.telemetry.apply(h.sequence, &msg, now);
+                if let Some(f) = cfg.flavour {
+                    st.telemetry.flavour = Some(f);
+                }
+                if let MavMessage::COMMAND_ACK(ack) = &msg {
+                    let id = ack.command as u32;
+                    if let Some((p, _)) = pending.get_mut(&id) {
+                        // The vehicle explains a refusal in a STATUSTEXT sent just before it.
+                        let reason = last_text
+                            .as_ref()
+                            .filter(|(t, _)| now - t <= 1.0)
+                            .map(|(_, text)| text.clone());
+                        if let Step::Done(outcome) = p.on_ack(ack.result, reason, now) {
+                            if let Some((_, reply)) = pending.remove(&id) {
+                                let _ = reply.send(outcome);
+                            }
+                        }
+                    }
+                }
+                if let MavMessage::STATUSTEXT(_) = &msg {
+                    last_text = st.telemetry.last_statustext.clone().map(|t| (now, t));
+                }
+                if let MavMessage::HEARTBEAT(_) = &msg {
+                    let was = st.connected;
+                    st.connected = true;
+                    if !was {
+                        state_tx.send_replace(st.clone());
+                    }
+                }
+            }
+        }
+    }
+    for (_, (_, reply)) in pending.drain() {
+        let _ = reply.send(CommandOutcome::NoLink);
+    }
+    let _ = reader.await;
+}

@@ -1,0 +1,612 @@
+//! The mock vehicle: a MAVLink endpoint (through the `mavlink` crate, like the link) flying the
+//! `quadrotor` plant and behaving, as far as a ground station can see, like the autopilot of its
+//! flavour:
+//!
+//! - HEARTBEAT at 1 Hz with `base_mode` (custom mode enabled, armed) and the flavour's
+//!   `custom_mode` for the mode it is really in; LOCAL_POSITION_NED 30 Hz, ATTITUDE 50 Hz,
+//!   EXTENDED_SYS_STATE 2 Hz, SYS_STATUS 1 Hz.
+//! - COMMAND_ACK for every COMMAND_LONG addressed to it: arm (DENIED with a STATUSTEXT without a
+//!   position estimate — with `external` position source, a pose forwarded in the last 0.5 s),
+//!   disarm, NAV_TAKEOFF, NAV_LAND, DO_SET_MODE; UNSUPPORTED for anything else.
+//! - PX4: OFFBOARD only after setpoints have streamed at > 2 Hz, and back to AUTO.LOITER when
+//!   they stop for `COM_OF_LOSS_T` (1 s). ArduCopter: GUIDED velocity targets time out after 3 s
+//!   (the vehicle stops); NAV_TAKEOFF needs GUIDED, armed and landed.
+//! - Takeoff, hold and land; on touchdown it disarms itself.
+//!
+//! Not yet: the parameter and mission protocols, AUTOPILOT_VERSION / HOME_POSITION requests,
+//! signing, fault injection (see the open items).
+
+use super::plant::{PlantParams, QuadrotorPlant};
+use crate::control::Command as Setpoint;
+use crate::geometry::{wrap_pi, Quat, Vec3};
+use crate::link::flavour::{self, Flavour, FlightMode};
+use mavlink::dialects::common::{
+    MavAutopilot, MavCmd, MavLandedState, MavMessage, MavModeFlag, MavResult, MavSeverity,
+    MavState, MavSysStatusSensor, MavSysStatusSensorExtended, MavType, MavVtolState, ATTITUDE_DATA,
+    COMMAND_ACK_DATA, EXTENDED_SYS_STATE_DATA, HEARTBEAT_DATA, LOCAL_POSITION_NED_DATA,
+    STATUSTEXT_DATA, SYS_STATUS_DATA,
+};
+use mavlink::{AsyncMavConnection, MavHeader};
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::watch;
+use tokio::time::Instant;
+use tokio_util::sync::CancellationToken;
+
+/// Where the vehicle's position estimate comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PositionSource {
+    /// Mocap poses forwarded to it (VISION_POSITION_ESTIMATE / ODOMETRY); without them it has no
+    /// position, refuses to arm and, in flight, falls back to holding then landing.
+    External,
+    /// Its own (perfect) position, so a ground station alone can fly it.
+    Simulated,
+}
+
+#[derive(Clone, Debug)]
+pub struct VehicleConfig {
+    pub flavour: Flavour,
+    pub system_id: u8,
+    pub component_id: u8,
+    pub position_source: PositionSource,
+    /// Where it starts, on the ground, NED.
+    pub start: Vec3,
+    pub plant: PlantParams,
+    /// PX4 COM_OF_LOSS_T, s.
+    pub offboard_loss_s: f64,
+    /// ArduPilot GUID_TIMEOUT, s.
+    pub guided_timeout_s: f64,
+    /// PX4 MIS_TAKEOFF_ALT, m (used when NAV_TAKEOFF gives no altitude).
+    pub takeoff_alt_m: f64,
+}
+
+impl VehicleConfig {
+    pub fn new(flavour: Flavour) -> VehicleConfig {
+        VehicleConfig {
+            flavour,
+            system_id: 1,
+            component_id: 1,
+            position_source: PositionSource::Simulated,
+            start: Vec3::ZERO,
+            plant: PlantParams::default(),
+            offboard_loss_s: 1.0,
+            guided_timeout_s: 3.0,
+            takeoff_alt_m: 2.5,
+        }
+    }
+}
+
+/// What the vehicle is doing, for tests and the mock lab.
+#[derive(Clone, Debug, PartialEq)]
+pub struct VehicleState {
+    pub armed: bool,
+    pub mode: FlightMode,
+    pub custom_mode: u32,
+    pub pos: Vec3,
+    pub vel: Vec3,
+    pub att: Quat,
+    pub in_air: bool,
+    pub setpoints_received: u64,
+}
+
+/// The autopilot's behaviour, pure apart from the plant it flies. Time is an argument.
+pub struct Autopilot {
+    cfg: VehicleConfig,
+    plant: QuadrotorPlant,
+    armed: bool,
+    custom_mode: u32,
+    in_air: bool,
+    hold_point: Vec3,
+    takeoff_alt: f64,
+    setpoint: Option<(f64, Setpoint)>,
+    setpoint_times: std::collections::VecDeque<f64>,
+    setpoints_received: u64,
+    external_pose_s: Option<f64>,
+    touchdown_s: Option<f64>,
+    /// STATUSTEXTs to send.
+    pub outbox: Vec<(MavSeverity, String)>,
+}
+
+impl Autopilot {
+    pub fn new(cfg: VehicleConfig) -> Autopilot {
+        let plant = QuadrotorPlant::new(cfg.plant.quadrotor, cfg.start, 0.0);
+        let idle = flavour::custom_mode(cfg.flavour, FlightMode::Other);
+        Autopilot {
+            hold_point: cfg.start,
+            takeoff_alt: cfg.takeoff_alt_m,
+            plant,
+            armed: false,
+            custom_mode: idle,
+            in_air: false,
+            setpoint: None,
+            setpoint_times: Default::default(),
+            setpoints_received: 0,
+            external_pose_s: None,
+            touchdown_s: None,
+            outbox: Vec::new(),
+            cfg,
+        }
+    }
+
+    pub fn mode(&self) -> FlightMode {
+        flavour::decode_mode(self.cfg.flavour, self.custom_mode)
+    }
+
+    pub fn state(&self) -> VehicleState {
+        let s = self.plant.state();
+        VehicleState {
+            armed: self.armed,
+            mode: self.mode(),
+            custom_mode: self.custom_mode,
+            pos: s.pos,
+            vel: s.vel,
+            att: s.att,
+            in_air: self.in_air,
+            setpoints_received: self.setpoints_received,
+        }
+    }
+
+    fn has_position(&self, now_s: f64) -> bool {
+        match self.cfg.position_source {
+            PositionSource::Simulated => true,
+            PositionSource::External => self.external_pose_s.is_some_and(|t| now_s - t <= 0.5),
+        }
+    }
+
+    fn set_mode(&mut self, mode: FlightMode) {
+        if mode == FlightMode::Hold {
+            self.hold_point = self.plant.state().pos;
+        }
+        self.custom_mode = flavour::custom_mode(self.cfg.flavour, mode);
+    }
+
+    fn deny(&mut self, why: &str) -> MavResult {
+        self.outbox
+            .push((MavSeverity::MAV_SEVERITY_CRITICAL, why.to_string()));
+        MavResult::MAV_RESULT_DENIED
+    }
+
+    fn setpoint_rate_ok(&self, now_s: f64) -> bool {
+        // More than 2 Hz over the last second.
+        self.setpoint_times
+            .iter()
+            .filter(|t| now_s - **t <= 1.0)
+            .count()
+            > 2
+    }
+
+    /// A forwarded external pose arrived.
+    pub fn on_external_pose(&mut self, now_s: f64) {
+        self.external_pose_s = Some(now_s);
+    }
+
+    /// A velocity setpoint arrived.
+    pub fn on_setpoint(&mut self, now_s: f64, vel: Vec3, yaw_rate: f64) {
+        if !vel.is_finite() || !yaw_rate.is_finite() {
+            return;
+        }
+        self.setpoints_received += 1;
+        self.setpoint_times.push_back(now_s);
+        while self.setpoint_times.len() > 64 {
+            self.setpoint_times.pop_front();
+        }
+        self.setpoint = Some((
+            now_s,
+            Setpoint {
+                vel_ned: vel,
+                yaw_rate,
+                sanitized: false,
+            },
+        ));
+    }
+
+    /// A COMMAND_LONG; returns the ACK result.
+    pub fn on_command(&mut self, cmd: MavCmd, p: [f32; 7], now_s: f64) -> MavResult {
+        let f = self.cfg.flavour;
+        match cmd {
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM => {
+                if p[0] >= 0.5 {
+                    if self.armed {
+                        return MavResult::MAV_RESULT_ACCEPTED;
+                    }
+                    if !self.has_position(now_s) {
+                        return self.deny("Arming denied: no position estimate");
+                    }
+                    self.armed = true;
+                    self.touchdown_s = None;
+                    MavResult::MAV_RESULT_ACCEPTED
+                } else {
+                    let forced = (p[1] - 21196.0).abs() < 0.5;
+                    if self.in_air && !forced {
+                        return self.deny("Disarming denied: not landed");
+                    }
+                    self.armed = false;
+                    self.in_air = false;
+                    MavResult::MAV_RESULT_ACCEPTED
+                }
+            }
+            MavCmd::MAV_CMD_NAV_TAKEOFF => {
+                let alt = if p[6].is_finite() && p[6] > 0.0 {
+                    f64::from(p[6])
+                } else {
+                    self.cfg.takeoff_alt_m
+                };
+                match f {
+                    Flavour::Ardupilot => {
+                        if self.mode() != FlightMode::Offboard {
+                            return self.deny("Takeoff denied: not in GUIDED");
+                        }
+                        if !self.armed {
+                            return self.deny("Takeoff denied: not armed");
+                        }
+                        if self.in_air {
+                            return self.deny("Takeoff denied: already flying");
+                        }
+                        self.takeoff_alt = alt;
+                        self.in_air = true;
+                        // GUIDED takeoff: climbs while staying in GUIDED.
+                        self.hold_point = self.plant.state().pos.with_z(self.cfg.start.z - alt);
+                        self.setpoint = None;
+                        MavResult::MAV_RESULT_ACCEPTED
+                    }
+                    Flavour::Px4 => {
+                        if !self.has_position(now_s) {
+                            return self.deny("Takeoff denied: no position estimate");
+                        }
+                        if !self.armed {
+                            return self.deny("Takeoff denied: not armed");
+                        }
+                        self.takeoff_alt = alt;
+                        self.in_air = true;
+                        self.set_mode(FlightMode::Takeoff);
+                        MavResult::MAV_RESULT_ACCEPTED
+                    }
+                }
+            }
+            MavCmd::MAV_CMD_NAV_LAND => {
+                if !self.armed {
+                    return self.deny("Land denied: not armed");
+                }
+                self.set_mode(FlightMode::Land);
+                MavResult::MAV_RESULT_ACCEPTED
+            }
+            MavCmd::MAV_CMD_DO_SET_MODE => {
+                let Some(custom) = flavour::mode_from_set_mode(f, p[1], p[2]) else {
+                    return MavResult::MAV_RESULT_DENIED;
+                };
+                let mode = flavour::decode_mode(f, custom);
+                if mode == FlightMode::Other && custom != flavour::custom_mode(f, FlightMode::Other)
+                {
+                    // An unknown or truncated mode: PX4 silently does nothing.
+                    return MavResult::MAV_RESULT_ACCEPTED;
+                }
+                if f == Flavour::Px4
+                    && mode == FlightMode::Offboard
+                    && !self.setpoint_rate_ok(now_s)
+                {
+                    return self.deny("Switching to Offboard rejected: no setpoints");
+                }
+                if f == Flavour::Px4 && mode == FlightMode::Takeoff {
+                    if !self.armed {
+                        return self.deny("Takeoff denied: not armed");
+                    }
+                    self.in_air = true;
+                }
+                self.set_mode(mode);
+                MavResult::MAV_RESULT_ACCEPTED
+            }
+            _ => MavResult::MAV_RESULT_UNSUPPORTED,
+        }
+    }
+
+    /// The velocity the autopilot commands its own loops this instant.
+    fn guidance(&mut self, now_s: f64) -> Setpoint {
+        let s = self.plant.state();
+        let hold = |target: Vec3| Setpoint {
+            vel_ned: (1.0 * (target - s.pos)).clamp_norm(2.0),
+            yaw_rate: 0.0,
+            sanitized: false,
+        };
+        let f = self.cfg.flavour;
+        match self.mode() {
+            FlightMode::Takeoff => {
+                let target = s.pos.with_z(self.cfg.start.z - self.takeoff_alt);
+                if (s.pos.z - target.z).abs() < 0.1 {
+                    // PX4: AUTO.TAKEOFF ends in AUTO.LOITER.
+                    self.set_mode(FlightMode::Hold);
+                    self.hold_point = target;
+                }
+                hold(target)
+            }
+            FlightMode::Hold => hold(self.hold_point),
+            FlightMode::Land => Setpoint {
+                vel_ned: Vec3::new(0.0, 0.0, 0.6),
+                yaw_rate: 0.0,
+                sanitized: false,
+            },
+            FlightMode::Offboard => {
+                let timeout = match f {
+                    Flavour::Px4 => self.cfg.offboard_loss_s,
+                    Flavour::Ardupilot => self.cfg.guided_timeout_s,
+                };
+                match self.setpoint {
+                    Some((t, sp)) if now_s - t <= timeout => sp,
+                    Some(_) => {
+                        // Setpoints lost.
+                        match f {
+                            Flavour::Px4 => {
+                                self.outbox.push((
+                                    MavSeverity::MAV_SEVERITY_WARNING,
+                                    "Offboard signal lost: holding".into(),
+                                ));
+                                self.set_mode(FlightMode::Hold);
+                            }
+                            Flavour::Ardupilot => {
+                                self.setpoint = None;
+                                self.hold_point = s.pos;
+                            }
+                        }
+                        hold(s.pos)
+                    }
+                    // GUIDED without a target (or after takeoff): hold the last point.
+                    None => hold(self.hold_point),
+                }
+            }
+            FlightMode::Other => hold(self.hold_point),
+        }
+    }
+
+    /// Advances the vehicle by `h` seconds.
+    pub fn step(&mut self, now_s: f64, h: f64) {
+        // In flight without a position estimate: a real EKF would fail; hold, then land.
+        if self.in_air && !self.has_position(now_s) && self.mode() != FlightMode::Land {
+            self.outbox.push((
+                MavSeverity::MAV_SEVERITY_CRITICAL,
+                "Position estimate lost: landing".into(),
+            ));
+            self.set_mode(FlightMode::Land);
+        }
+        if !self.armed || !self.in_air {
+            return;
+        }
+        let sp = self.guidance(now_s);
+        self.plant.step(&sp, Vec3::ZERO, h);
+        let s = self.plant.state();
+        // The ground.
+        if s.pos.z >= self.cfg.start.z && self.mode() == FlightMode::Land {
+            let t0 = *self.touchdown_s.get_or_insert(now_s);
+            if now_s - t0 >= 0.5 {
+                self.in_air = false;
+                self.armed = false;
+                self.touchdown_s = None;
+                self.plant = QuadrotorPlant::new(
+                    self.cfg.plant.quadrotor,
+                    s.pos.with_z(self.cfg.start.z),
+                    s.att.yaw(),
+                );
+                self.set_mode(FlightMode::Other);
+                self.outbox.push((
+                    MavSeverity::MAV_SEVERITY_INFO,
+                    "Landing detected: disarmed".into(),
+                ));
+            }
+        }
+    }
+
+    pub fn heartbeat(&self) -> MavMessage {
+        let mut base = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED;
+        if self.armed {
+            base |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
+        }
+        MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode: self.custom_mode,
+            mavtype: MavType::MAV_TYPE_QUADROTOR,
+            autopilot: match self.cfg.flavour {
+                Flavour::Px4 => MavAutopilot::MAV_AUTOPILOT_PX4,
+                Flavour::Ardupilot => MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+            },
+            base_mode: base,
+            system_status: if self.armed {
+                MavState::MAV_STATE_ACTIVE
+            } else {
+                MavState::MAV_STATE_STANDBY
+            },
+            mavlink_version: 3,
+        })
+    }
+
+    pub fn local_position(&self, time_boot_ms: u32) -> MavMessage {
+        let s = self.plant.state();
+        MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
+            time_boot_ms,
+            x: s.pos.x as f32,
+            y: s.pos.y as f32,
+            z: s.pos.z as f32,
+            vx: s.vel.x as f32,
+            vy: s.vel.y as f32,
+            vz: s.vel.z as f32,
+        })
+    }
+
+    pub fn attitude(&self, time_boot_ms: u32) -> MavMessage {
+        let (roll, pitch, yaw) = self.plant.state().att.to_euler();
+        MavMessage::ATTITUDE(ATTITUDE_DATA {
+            time_boot_ms,
+            roll: roll as f32,
+            pitch: pitch as f32,
+            yaw: wrap_pi(yaw) as f32,
+            rollspeed: 0.0,
+            pitchspeed: 0.0,
+            yawspeed: 0.0,
+        })
+    }
+
+    pub fn extended_sys_state(&self) -> MavMessage {
+        MavMessage::EXTENDED_SYS_STATE(EXTENDED_SYS_STATE_DATA {
+            vtol_state: MavVtolState::MAV_VTOL_STATE_MC,
+            landed_state: match (self.in_air, self.mode()) {
+                (false, _) => MavLandedState::MAV_LANDED_STATE_ON_GROUND,
+                (true, FlightMode::Takeoff) => MavLandedState::MAV_LANDED_STATE_TAKEOFF,
+                (true, FlightMode::Land) => MavLandedState::MAV_LANDED_STATE_LANDING,
+                (true, _) => MavLandedState::MAV_LANDED_STATE_IN_AIR,
+            },
+        })
+    }
+
+    pub fn sys_status(&self) -> MavMessage {
+        MavMessage::SYS_STATUS(SYS_STATUS_DATA {
+            onboard_control_sensors_present: MavSysStatusSensor::empty(),
+            onboard_control_sensors_enabled: MavSysStatusSensor::empty(),
+            onboard_control_sensors_health: MavSysStatusSensor::empty(),
+            load: 200,
+            voltage_battery: 16_200,
+            current_battery: 1_000,
+            battery_remaining: 87,
+            drop_rate_comm: 0,
+            errors_comm: 0,
+            errors_count1: 0,
+            errors_count2: 0,
+            errors_count3: 0,
+            errors_count4: 0,
+            onboard_control_sensors_present_extended: MavSysStatusSensorExtended::empty(),
+            onboard_control_sensors_enabled_extended: MavSysStatusSensorExtended::empty(),
+            onboard_control_sensors_health_extended: MavSysStatusSensorExtended::empty(),
+        })
+    }
+}
+
+/// A running mock vehicle.
+pub struct MockVehicle {
+    pub state: watch::Receiver<VehicleState>,
+    cancel: CancellationToken,
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl MockVehicle {
+    /// Serves `cfg` on a MAVLink address (`udpin:…` to wait for a ground station, or
+    /// `udpout:…` to send to one), or on an already bound std socket (`udpin`, so a test can
+    /// bind port 0 and learn it).
+    pub async fn spawn(
+        cfg: VehicleConfig,
+        socket: std::net::UdpSocket,
+    ) -> std::io::Result<MockVehicle> {
+        socket.set_nonblocking(true)?;
+        let udp = mavlink::UdpConfig::from_socket(socket, mavlink::UdpMode::Udpin)?;
+        let conn = mavlink::AsyncConnectable::connect_async::<MavMessage>(&udp).await?;
+        let ap = Autopilot::new(cfg);
+        let (tx, rx) = watch::channel(ap.state());
+        let cancel = CancellationToken::new();
+        let task = tokio::spawn(run(ap, Arc::new(conn), tx, cancel.clone()));
+        Ok(MockVehicle {
+            state: rx,
+            cancel,
+            task,
+        })
+    }
+
+    /// Stops the vehicle (a link outage, or the end of a test).
+    pub async fn stop(self) {
+        self.cancel.cancel();
+        let _ = self.task.await;
+    }
+}
+
+async fn run(
+    mut ap: Autopilot,
+    conn: Arc<mavlink::AsyncConnection<MavMessage>>,
+    tx: watch::Sender<VehicleState>,
+    cancel: CancellationToken,
+) {
+    let header = MavHeader {
+        system_id: u32::from(ap.cfg.system_id),
+        component_id: ap.cfg.component_id,
+        sequence: 0,
+    };
+    let (in_tx, mut in_rx) = tokio::sync::mpsc::channel::<(MavHeader, MavMessage)>(256);
+    let reader = {
+        let conn = conn.clone();
+        let cancel = cancel.clone();
+        tokio::spawn(async move {
+            loop {
+                tokio::select! {
+                    _ = cancel.cancelled() => return,
+                    r = conn.recv() => match r {
+                        Ok(m) => { if in_tx.send(m).await.is_err() { return; } }
+                        Err(_) => tokio::time::sleep(Duration::from_millis(1)).await,
+                    },
+                }
+            }
+        })
+    };
+    let start = Instant::now();
+    let mut physics = tokio::time::interval(Duration::from_millis(4));
+    physics.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let mut last_physics = 0.0;
+    let (mut next_hb, mut next_pos, mut next_att, mut next_ext, mut next_sys) =
+        (0.0, 0.0, 0.0, 0.0, 0.0);
+    let sysid = ap.cfg.system_id;
+    loop {
+        tokio::select! {
+            _ = cancel.cancelled() => break,
+            m = in_rx.recv() => {
+                let Some((_hdr, msg)) = m else { break };
+                let now = start.elapsed().as_secs_f64();
+                match msg {
+                    MavMessage::COMMAND_LONG(c) if c.target_system == sysid || c.target_system == 0 => {
+                        let result = ap.on_command(c.command, [c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7], now);
+                        flush_text(&conn, &header, &mut ap).await;
+                        let ack = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+                            command: c.command,
+                            result,
+                            progress: 0,
+                            result_param2: 0,
+                            target_system: 0,
+                            target_component: 0,
+                        });
+                        let _ = conn.send(&header, &ack).await;
+                    }
+                    MavMessage::SET_POSITION_TARGET_LOCAL_NED(s) if s.target_system == sysid || s.target_system == 0 => {
+                        ap.on_setpoint(now, Vec3::new(s.vx.into(), s.vy.into(), s.vz.into()), s.yaw_rate.into());
+                    }
+                    MavMessage::VISION_POSITION_ESTIMATE(_) | MavMessage::ODOMETRY(_) => ap.on_external_pose(now),
+                    _ => {}
+                }
+            }
+            _ = physics.tick() => {
+                let now = start.elapsed().as_secs_f64();
+                let mut h = now - last_physics;
+                last_physics = now;
+                while h > 1e-9 {
+                    let dt = h.min(0.001);
+                    ap.step(now, dt);
+                    h -= dt;
+                }
+                flush_text(&conn, &header, &mut ap).await;
+                let ms = (now * 1000.0) as u32;
+                if now >= next_hb { next_hb = now + 1.0; let _ = conn.send(&header, &ap.heartbeat()).await; }
+                if now >= next_pos { next_pos = now + 1.0 / 30.0; let _ = conn.send(&header, &ap.local_position(ms)).await; }
+                if now >= next_att { next_att = now + 1.0 / 50.0; let _ = conn.send(&header, &ap.attitude(ms)).await; }
+                if now >= next_ext { next_ext = now + 0.5; let _ = conn.send(&header, &ap.extended_sys_state()).await; }
+                if now >= next_sys { next_sys = now + 1.0; let _ = conn.send(&header, &ap.sys_status()).await; }
+                tx.send_replace(ap.state());
+            }
+        }
+    }
+    let _ = reader.await;
+}
+
+async fn flush_text(
+    conn: &mavlink::AsyncConnection<MavMessage>,
+    header: &MavHeader,
+    ap: &mut Autopilot,
+) {
+    for (severity, text) in ap.outbox.drain(..) {
+        let m = MavMessage::STATUSTEXT(STATUSTEXT_DATA {
+            severity,
+            text: text.as_str().into(),
+            id: 0,
+            chunk_seq: 0,
+        });
+        let _ = conn.send(header, &m).await;
+    }
+}

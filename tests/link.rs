@@ -1,0 +1,380 @@
+//! The MAVLink link against the mock vehicle over real UDP on 127.0.0.1 (ports chosen by the
+//! OS), for both flavours: detect → arm → take off → offboard/guided velocity → the vehicle moves
+//! → hold → land → disarmed; denied and timed-out commands; setpoint loss; link outage; foreign
+//! systems and garbage. Every wait is bounded and awaits a state change.
+
+use fieldpilot::geometry::Vec3;
+use fieldpilot::link::codec::{CommandOutcome, Landed, VehicleCommand};
+use fieldpilot::link::flavour::{Flavour, FlightMode};
+use fieldpilot::link::session::{self, LinkConfig, LinkHandle, LinkState};
+use fieldpilot::sim::vehicle::{MockVehicle, PositionSource, VehicleConfig};
+use mavlink::dialects::common::{
+    MavAutopilot, MavMessage, MavModeFlag, MavState, MavType, HEARTBEAT_DATA,
+};
+use mavlink::{MavHeader, MavlinkVersion};
+use std::net::{SocketAddr, UdpSocket};
+use std::time::Duration;
+use tokio::sync::watch;
+use tokio::time::timeout;
+use tokio_util::sync::CancellationToken;
+
+async fn vehicle(cfg: VehicleConfig) -> (MockVehicle, SocketAddr) {
+    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let addr = sock.local_addr().unwrap();
+    (MockVehicle::spawn(cfg, sock).await.unwrap(), addr)
+}
+
+async fn link_to(addr: SocketAddr, cancel: &CancellationToken) -> LinkHandle {
+    let cfg = LinkConfig {
+        address: format!("udpout:{addr}"),
+        ..LinkConfig::default()
+    };
+    session::spawn(cfg, cancel.clone()).await.unwrap()
+}
+
+async fn until<T: Clone>(
+    rx: &mut watch::Receiver<T>,
+    what: &str,
+    secs: u64,
+    pred: impl Fn(&T) -> bool,
+) -> T {
+    timeout(Duration::from_secs(secs), async {
+        loop {
+            if pred(&rx.borrow_and_update()) {
+                return rx.borrow().clone();
+            }
+            rx.changed()
+                .await
+                .unwrap_or_else(|_| panic!("publisher gone waiting for {what}"));
+        }
+    })
+    .await
+    .unwrap_or_else(|_| {
+        panic!(
+            "timed out waiting for {what}: {:?}",
+            std::any::type_name::<T>()
+        )
+    })
+}
+
+fn mode(s: &LinkState) -> Option<FlightMode> {
+    s.telemetry.mode
+}
+
+async fn fly(flavour: Flavour) {
+    let (v, addr) = vehicle(VehicleConfig::new(flavour)).await;
+    let cancel = CancellationToken::new();
+    let link = link_to(addr, &cancel).await;
+    let mut st = link.state.clone();
+    let s = until(&mut st, "vehicle detected", 10, |s| s.connected).await;
+    assert_eq!(s.telemetry.flavour, Some(flavour));
+    assert_eq!(s.telemetry.system_id, 1);
+    assert!(!s.telemetry.armed);
+
+    if flavour == Flavour::Ardupilot {
+        // ArduCopter takes off in GUIDED.
+        assert_eq!(
+            link.command(VehicleCommand::SetMode {
+                mode: FlightMode::Offboard
+            })
+            .await,
+            CommandOutcome::Accepted
+        );
+    }
+    assert_eq!(
+        link.command(VehicleCommand::Arm).await,
+        CommandOutcome::Accepted
+    );
+    until(&mut st, "armed", 5, |s| s.telemetry.armed).await;
+    assert_eq!(
+        link.command(VehicleCommand::Takeoff { altitude_m: 1.5 })
+            .await,
+        CommandOutcome::Accepted
+    );
+    let s = until(&mut st, "at altitude", 20, |s| {
+        s.telemetry.pos_ned.is_some_and(|p| p.z < -1.4)
+    })
+    .await;
+    assert_ne!(s.telemetry.landed, Landed::OnGround);
+    if flavour == Flavour::Px4 {
+        until(&mut st, "AUTO.LOITER after takeoff", 10, |s| {
+            mode(s) == Some(FlightMode::Hold)
+        })
+        .await;
+    }
+
+    // Stream setpoints first (PX4 refuses OFFBOARD without them), then switch.
+    link.set_setpoint(Vec3::new(0.8, 0.0, 0.0), 0.0);
+    until(&mut st, "setpoints streaming", 5, |s| s.setpoints_sent > 10).await;
+    assert_eq!(
+        link.command(VehicleCommand::SetMode {
+            mode: FlightMode::Offboard
+        })
+        .await,
+        CommandOutcome::Accepted
+    );
+    let s = until(&mut st, "moving north as commanded", 15, |s| {
+        mode(s) == Some(FlightMode::Offboard)
+            && s.telemetry
+                .vel_ned
+                .is_some_and(|v| v.x > 0.6 && v.y.abs() < 0.1)
+    })
+    .await;
+    let x0 = s.telemetry.pos_ned.unwrap().x;
+    until(&mut st, "a metre further north", 10, |s| {
+        s.telemetry.pos_ned.is_some_and(|p| p.x > x0 + 1.0)
+    })
+    .await;
+
+    // Hold: the autopilot stops the vehicle.
+    assert_eq!(
+        link.command(VehicleCommand::SetMode {
+            mode: FlightMode::Hold
+        })
+        .await,
+        CommandOutcome::Accepted
+    );
+    link.stop_setpoints();
+    until(&mut st, "holding still", 15, |s| {
+        mode(s) == Some(FlightMode::Hold) && s.telemetry.vel_ned.is_some_and(|v| v.norm() < 0.1)
+    })
+    .await;
+
+    // Land: touchdown disarms.
+    assert_eq!(
+        link.command(VehicleCommand::Land).await,
+        CommandOutcome::Accepted
+    );
+    let s = until(&mut st, "landed and disarmed", 20, |s| {
+        !s.telemetry.armed && s.telemetry.landed == Landed::OnGround
+    })
+    .await;
+    assert!(s.telemetry.pos_ned.unwrap().z > -0.05);
+    assert_eq!(s.foreign_messages, 0);
+    assert_eq!(s.decode_errors, 0);
+    cancel.cancel();
+    v.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn px4_full_flight() {
+    fly(Flavour::Px4).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ardupilot_full_flight() {
+    fly(Flavour::Ardupilot).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn arming_without_a_position_estimate_is_denied_with_the_reason() {
+    let cfg = VehicleConfig {
+        position_source: PositionSource::External,
+        ..VehicleConfig::new(Flavour::Px4)
+    };
+    let (v, addr) = vehicle(cfg).await;
+    let cancel = CancellationToken::new();
+    let link = link_to(addr, &cancel).await;
+    let mut st = link.state.clone();
+    until(&mut st, "connected", 10, |s| s.connected).await;
+    match link.command(VehicleCommand::Arm).await {
+        CommandOutcome::Denied { code, reason } => {
+            assert_eq!(code, "MAV_RESULT_DENIED");
+            assert!(reason.unwrap_or_default().contains("no position"));
+        }
+        other => panic!("expected a denial, got {other:?}"),
+    }
+    // Forwarding the mocap pose gives it one; now it arms.
+    for k in 0..5u64 {
+        link.forward_pose(
+            k * 20_000,
+            Vec3::ZERO,
+            fieldpilot::geometry::Quat::IDENTITY,
+            Vec3::ZERO,
+        )
+        .await;
+    }
+    assert_eq!(
+        link.command(VehicleCommand::Arm).await,
+        CommandOutcome::Accepted
+    );
+    // PX4 refuses OFFBOARD without a setpoint stream.
+    assert!(matches!(
+        link.command(VehicleCommand::SetMode {
+            mode: FlightMode::Offboard
+        })
+        .await,
+        CommandOutcome::Denied { .. }
+    ));
+    cancel.cancel();
+    v.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn px4_setpoint_loss_falls_back_to_hold() {
+    let (v, addr) = vehicle(VehicleConfig::new(Flavour::Px4)).await;
+    let cancel = CancellationToken::new();
+    let link = link_to(addr, &cancel).await;
+    let mut st = link.state.clone();
+    until(&mut st, "connected", 10, |s| s.connected).await;
+    assert_eq!(
+        link.command(VehicleCommand::Arm).await,
+        CommandOutcome::Accepted
+    );
+    assert_eq!(
+        link.command(VehicleCommand::Takeoff { altitude_m: 1.0 })
+            .await,
+        CommandOutcome::Accepted
+    );
+    until(&mut st, "hold after takeoff", 20, |s| {
+        mode(s) == Some(FlightMode::Hold)
+    })
+    .await;
+    link.set_setpoint(Vec3::new(0.0, 0.5, 0.0), 0.0);
+    until(&mut st, "stream", 5, |s| s.setpoints_sent > 10).await;
+    assert_eq!(
+        link.command(VehicleCommand::SetMode {
+            mode: FlightMode::Offboard
+        })
+        .await,
+        CommandOutcome::Accepted
+    );
+    until(&mut st, "offboard", 5, |s| {
+        mode(s) == Some(FlightMode::Offboard)
+    })
+    .await;
+    link.stop_setpoints();
+    let s = until(&mut st, "hold after setpoint loss", 5, |s| {
+        mode(s) == Some(FlightMode::Hold)
+    })
+    .await;
+    assert!(s
+        .telemetry
+        .last_statustext
+        .unwrap_or_default()
+        .contains("Offboard"));
+    cancel.cancel();
+    v.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn link_outage_is_detected_and_recovered() {
+    let (v, addr) = vehicle(VehicleConfig::new(Flavour::Ardupilot)).await;
+    let cancel = CancellationToken::new();
+    let link = link_to(addr, &cancel).await;
+    let mut st = link.state.clone();
+    until(&mut st, "connected", 10, |s| s.connected).await;
+    v.stop().await;
+    let lost_at = tokio::time::Instant::now();
+    let s = until(&mut st, "link lost", 10, |s| !s.connected).await;
+    assert!(
+        lost_at.elapsed() <= Duration::from_secs(4),
+        "lost after {:?}",
+        lost_at.elapsed()
+    );
+    assert_eq!(s.outages, 1);
+    assert_eq!(
+        link.command(VehicleCommand::Arm).await,
+        CommandOutcome::NoLink
+    );
+    // The vehicle comes back on the same port.
+    let sock = UdpSocket::bind(addr).unwrap();
+    let v = MockVehicle::spawn(VehicleConfig::new(Flavour::Ardupilot), sock)
+        .await
+        .unwrap();
+    until(&mut st, "link back", 10, |s| s.connected).await;
+    cancel.cancel();
+    v.stop().await;
+}
+
+fn frame(sys: u32, msg: &MavMessage) -> Vec<u8> {
+    let mut out = Vec::new();
+    mavlink::write_versioned_msg(
+        &mut out,
+        MavlinkVersion::V2,
+        MavHeader {
+            system_id: sys,
+            component_id: 1,
+            sequence: 0,
+        },
+        msg,
+    )
+    .unwrap();
+    out
+}
+
+fn heartbeat() -> MavMessage {
+    MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        custom_mode: 0,
+        mavtype: MavType::MAV_TYPE_QUADROTOR,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+        base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+        system_status: MavState::MAV_STATE_STANDBY,
+        mavlink_version: 3,
+    })
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn foreign_systems_garbage_and_silent_vehicles() {
+    // A hand-made "vehicle" that heartbeats but never answers commands.
+    let raw = tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let addr = raw.local_addr().unwrap();
+    let cancel = CancellationToken::new();
+    let link = link_to(addr, &cancel).await;
+    // Learn the link's address from its first GCS heartbeat.
+    let mut buf = [0u8; 512];
+    let (_, gcs) = timeout(Duration::from_secs(5), raw.recv_from(&mut buf))
+        .await
+        .unwrap()
+        .unwrap();
+    let hb1 = frame(1, &heartbeat());
+    raw.send_to(&hb1, gcs).await.unwrap();
+    let mut st = link.state.clone();
+    until(&mut st, "connected", 5, |s| s.connected).await;
+    // Another system and garbage.
+    raw.send_to(&frame(99, &heartbeat()), gcs).await.unwrap();
+    raw.send_to(b"\xfd\x09\x00\x00\x00garbage that is not mavlink", gcs)
+        .await
+        .unwrap();
+    let mut corrupt = hb1.clone();
+    let n = corrupt.len();
+    corrupt[n - 1] ^= 0xff; // bad CRC
+    raw.send_to(&corrupt, gcs).await.unwrap();
+    let keepalive = {
+        let raw_hb = hb1.clone();
+        let cancel = cancel.clone();
+        let sock = std::sync::Arc::new(raw);
+        let s2 = sock.clone();
+        tokio::spawn(async move {
+            let mut t = tokio::time::interval(Duration::from_millis(500));
+            loop {
+                tokio::select! { _ = cancel.cancelled() => return, _ = t.tick() => {} }
+                let _ = s2.send_to(&raw_hb, gcs).await;
+            }
+        });
+        sock
+    };
+    let s = until(&mut st, "foreign system counted", 5, |s| {
+        s.foreign_messages >= 1
+    })
+    .await;
+    // Garbage and a corrupted frame are skipped by the crate's parser (it resynchronises on the
+    // next magic byte; on UDP it does not report them, so `decode_errors` stays 0 here — an open
+    // item): the vehicle's later messages still arrive.
+    let received = s.telemetry.received;
+    let s = until(&mut st, "messages after the garbage", 5, |s| {
+        s.telemetry.received > received + 1
+    })
+    .await;
+    assert!(s.connected);
+    assert_eq!(s.target.unwrap().system_id, 1, "still talking to system 1");
+    // The silent vehicle never ACKs: a typed time-out after the retries.
+    let started = tokio::time::Instant::now();
+    assert_eq!(
+        link.command(VehicleCommand::Arm).await,
+        CommandOutcome::TimedOut { attempts: 4 }
+    );
+    assert!(started.elapsed() >= Duration::from_millis(1500));
+    drop(keepalive);
+    cancel.cancel();
+}
