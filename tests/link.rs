@@ -378,3 +378,142 @@ async fn foreign_systems_garbage_and_silent_vehicles() {
     drop(keepalive);
     cancel.cancel();
 }
+
+#[allow(deprecated)]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_mock_answers_what_ground_stations_ask_on_connect() {
+    use mavlink::dialects::common::*;
+    use mavlink::AsyncMavConnection;
+    let (v, addr) = vehicle(VehicleConfig::new(Flavour::Px4)).await;
+    let conn = mavlink::connect_async::<MavMessage>(&format!("udpout:{addr}"))
+        .await
+        .unwrap();
+    let me = MavHeader {
+        system_id: 255,
+        component_id: 190,
+        sequence: 0,
+    };
+    conn.send(&me, &fieldpilot::link::codec::gcs_heartbeat())
+        .await
+        .unwrap();
+    async fn expect(
+        conn: &mavlink::AsyncConnection<MavMessage>,
+        what: &str,
+        pred: impl Fn(&MavMessage) -> bool,
+    ) -> MavMessage {
+        timeout(Duration::from_secs(5), async {
+            loop {
+                if let Ok((_, m)) = conn.recv().await {
+                    if pred(&m) {
+                        return m;
+                    }
+                }
+            }
+        })
+        .await
+        .unwrap_or_else(|_| panic!("no {what}"))
+    }
+    // Parameters: the whole list, then a set that is echoed.
+    conn.send(
+        &me,
+        &MavMessage::PARAM_REQUEST_LIST(PARAM_REQUEST_LIST_DATA {
+            target_system: 1,
+            target_component: 1,
+        }),
+    )
+    .await
+    .unwrap();
+    let mut names = std::collections::BTreeSet::new();
+    let mut count = usize::MAX;
+    while names.len() < count {
+        if let MavMessage::PARAM_VALUE(p) = expect(&conn, "PARAM_VALUE", |m| {
+            matches!(m, MavMessage::PARAM_VALUE(_))
+        })
+        .await
+        {
+            count = p.param_count as usize;
+            names.insert(
+                p.param_id
+                    .to_str()
+                    .unwrap()
+                    .trim_end_matches('\0')
+                    .to_string(),
+            );
+        }
+    }
+    for n in ["MIS_TAKEOFF_ALT", "COM_OF_LOSS_T"] {
+        assert!(names.contains(n), "{names:?}");
+    }
+    conn.send(
+        &me,
+        &MavMessage::PARAM_SET(PARAM_SET_DATA {
+            param_value: 2.5,
+            target_system: 1,
+            target_component: 1,
+            param_id: "COM_OF_LOSS_T".into(),
+            param_type: MavParamType::MAV_PARAM_TYPE_REAL32,
+        }),
+    )
+    .await
+    .unwrap();
+    expect(&conn, "PARAM_VALUE echo", |m| {
+        matches!(m, MavMessage::PARAM_VALUE(p) if p.param_id.to_str().unwrap().starts_with("COM_OF_LOSS_T") && p.param_value == 2.5)
+    })
+    .await;
+    // AUTOPILOT_VERSION on request, with its ACK.
+    let req = COMMAND_LONG_DATA {
+        param1: 148.0,
+        param2: 0.0,
+        param3: 0.0,
+        param4: 0.0,
+        param5: 0.0,
+        param6: 0.0,
+        param7: 0.0,
+        command: MavCmd::MAV_CMD_REQUEST_MESSAGE,
+        target_system: 1,
+        target_component: 1,
+        confirmation: 0,
+    };
+    conn.send(&me, &MavMessage::COMMAND_LONG(req))
+        .await
+        .unwrap();
+    expect(&conn, "AUTOPILOT_VERSION", |m| {
+        matches!(m, MavMessage::AUTOPILOT_VERSION(_))
+    })
+    .await;
+    // An empty mission, and a ping answered.
+    conn.send(
+        &me,
+        &MavMessage::MISSION_REQUEST_LIST(MISSION_REQUEST_LIST_DATA {
+            target_system: 1,
+            target_component: 1,
+            mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
+        }),
+    )
+    .await
+    .unwrap();
+    expect(
+        &conn,
+        "MISSION_COUNT 0",
+        |m| matches!(m, MavMessage::MISSION_COUNT(c) if c.count == 0),
+    )
+    .await;
+    conn.send(
+        &me,
+        &MavMessage::PING(PING_DATA {
+            time_usec: 42,
+            seq: 7,
+            target_system: 0,
+            target_component: 0,
+        }),
+    )
+    .await
+    .unwrap();
+    expect(
+        &conn,
+        "PING reply",
+        |m| matches!(m, MavMessage::PING(p) if p.seq == 7 && p.target_system == 255),
+    )
+    .await;
+    v.stop().await;
+}

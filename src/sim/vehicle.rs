@@ -13,18 +13,27 @@
 //!   (the vehicle stops); NAV_TAKEOFF needs GUIDED, armed and landed.
 //! - Takeoff, hold and land; on touchdown it disarms itself.
 //!
-//! Not yet: the parameter and mission protocols, AUTOPILOT_VERSION / HOME_POSITION requests,
-//! signing, fault injection (see the open items).
+//! - The requests standard ground stations send on connect: REQUEST_MESSAGE for
+//!   AUTOPILOT_VERSION and HOME_POSITION, SET_MESSAGE_INTERVAL (LOCAL_POSITION_NED, ATTITUDE),
+//!   PING, MISSION_REQUEST_LIST (an empty mission); the parameter protocol (PARAM_REQUEST_LIST /
+//!   READ / SET → PARAM_VALUE) with the parameters of [`default_params`].
+//!
+//! Not yet: signing, fault injection (see the open items).
 
 use super::plant::{PlantParams, QuadrotorPlant};
 use crate::control::Command as Setpoint;
 use crate::geometry::{wrap_pi, Quat, Vec3};
 use crate::link::flavour::{self, Flavour, FlightMode};
+// PING and REQUEST_AUTOPILOT_CAPABILITIES are deprecated in the definitions, but ground stations
+// still send them, so the mock answers them.
+#[allow(deprecated)]
 use mavlink::dialects::common::{
-    MavAutopilot, MavCmd, MavLandedState, MavMessage, MavModeFlag, MavResult, MavSeverity,
-    MavState, MavSysStatusSensor, MavSysStatusSensorExtended, MavType, MavVtolState, ATTITUDE_DATA,
-    COMMAND_ACK_DATA, EXTENDED_SYS_STATE_DATA, HEARTBEAT_DATA, LOCAL_POSITION_NED_DATA,
-    STATUSTEXT_DATA, SYS_STATUS_DATA,
+    MavAutopilot, MavCmd, MavLandedState, MavMessage, MavModeFlag, MavParamType,
+    MavProtocolCapability, MavResult, MavSeverity, MavState, MavSysStatusSensor,
+    MavSysStatusSensorExtended, MavType, MavVtolState, ATTITUDE_DATA, AUTOPILOT_VERSION_DATA,
+    COMMAND_ACK_DATA, EXTENDED_SYS_STATE_DATA, HEARTBEAT_DATA, HOME_POSITION_DATA,
+    LOCAL_POSITION_NED_DATA, MISSION_COUNT_DATA, PARAM_VALUE_DATA, PING_DATA, STATUSTEXT_DATA,
+    SYS_STATUS_DATA,
 };
 use mavlink::{AsyncMavConnection, MavHeader};
 use std::sync::Arc;
@@ -76,6 +85,48 @@ impl VehicleConfig {
     }
 }
 
+/// One autopilot parameter, under its real name.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Param {
+    pub name: &'static str,
+    pub value: f32,
+    pub kind: MavParamType,
+}
+
+/// The parameters that matter here, with the autopilot's names, types and defaults. Setting one
+/// changes the mock's behaviour as it would the real autopilot's.
+pub fn default_params(cfg: &VehicleConfig) -> Vec<Param> {
+    let p = |name, value, kind| Param { name, value, kind };
+    use MavParamType::{
+        MAV_PARAM_TYPE_INT32 as I32, MAV_PARAM_TYPE_INT8 as I8, MAV_PARAM_TYPE_REAL32 as F32,
+    };
+    match cfg.flavour {
+        Flavour::Px4 => vec![
+            // Take-off altitude of AUTO.TAKEOFF (and NAV_TAKEOFF without p7), m.
+            p("MIS_TAKEOFF_ALT", cfg.takeoff_alt_m as f32, F32),
+            // Offboard loss time-out, s.
+            p("COM_OF_LOSS_T", cfg.offboard_loss_s as f32, F32),
+            // Landing descent speed, m/s.
+            p("MPC_LAND_SPEED", 0.7, F32),
+            // Auto-disarm after landing, s.
+            p("COM_DISARM_LAND", 2.0, F32),
+            p("MAV_SYS_ID", f32::from(cfg.system_id), I32),
+        ],
+        Flavour::Ardupilot => vec![
+            // GUIDED position/velocity target time-out, s.
+            p("GUID_TIMEOUT", cfg.guided_timeout_s as f32, F32),
+            // LAND descent speed, cm/s.
+            p("LAND_SPEED", 50.0, I32),
+            // The GCS whose heartbeats reset the GCS failsafe.
+            p("SYSID_MYGCS", 255.0, I32),
+            p("SYSID_THISMAV", f32::from(cfg.system_id), I32),
+            // GCS failsafe: 0 off, 1 land when SYSID_MYGCS's heartbeats stop for FS_GCS_TIMEOUT.
+            p("FS_GCS_ENABLE", 0.0, I8),
+            p("FS_GCS_TIMEOUT", 5.0, F32),
+        ],
+    }
+}
+
 /// What the vehicle is doing, for tests and the mock lab.
 #[derive(Clone, Debug, PartialEq)]
 pub struct VehicleState {
@@ -103,6 +154,11 @@ pub struct Autopilot {
     setpoints_received: u64,
     external_pose_s: Option<f64>,
     touchdown_s: Option<f64>,
+    params: Vec<Param>,
+    /// Last heartbeat from SYSID_MYGCS, s.
+    gcs_heartbeat_s: Option<f64>,
+    /// Message intervals set with SET_MESSAGE_INTERVAL, by message id, s.
+    pub intervals: std::collections::HashMap<u32, f64>,
     /// STATUSTEXTs to send.
     pub outbox: Vec<(MavSeverity, String)>,
 }
@@ -123,9 +179,39 @@ impl Autopilot {
             setpoints_received: 0,
             external_pose_s: None,
             touchdown_s: None,
+            params: default_params(&cfg),
+            gcs_heartbeat_s: None,
+            intervals: Default::default(),
             outbox: Vec::new(),
             cfg,
         }
+    }
+
+    /// A parameter's value (0 for a name this flavour does not have).
+    pub fn param(&self, name: &str) -> f64 {
+        self.params
+            .iter()
+            .find(|p| p.name == name)
+            .map_or(0.0, |p| f64::from(p.value))
+    }
+
+    pub fn params(&self) -> &[Param] {
+        &self.params
+    }
+
+    /// PARAM_SET: returns the index of the parameter set, or `None` (unknown name or a
+    /// non-finite value: refused, as the autopilots do).
+    pub fn set_param(&mut self, name: &str, value: f32) -> Option<usize> {
+        if !value.is_finite() {
+            return None;
+        }
+        let i = self.params.iter().position(|p| p.name == name)?;
+        let p = &mut self.params[i];
+        p.value = match p.kind {
+            MavParamType::MAV_PARAM_TYPE_REAL32 => value,
+            _ => value.round(),
+        };
+        Some(i)
     }
 
     pub fn mode(&self) -> FlightMode {
@@ -229,7 +315,7 @@ impl Autopilot {
                 let alt = if p[6].is_finite() && p[6] > 0.0 {
                     f64::from(p[6])
                 } else {
-                    self.cfg.takeoff_alt_m
+                    self.param("MIS_TAKEOFF_ALT").max(0.5)
                 };
                 match f {
                     Flavour::Ardupilot => {
@@ -320,14 +406,14 @@ impl Autopilot {
             }
             FlightMode::Hold => hold(self.hold_point),
             FlightMode::Land => Setpoint {
-                vel_ned: Vec3::new(0.0, 0.0, 0.6),
+                vel_ned: Vec3::new(0.0, 0.0, self.land_speed()),
                 yaw_rate: 0.0,
                 sanitized: false,
             },
             FlightMode::Offboard => {
                 let timeout = match f {
-                    Flavour::Px4 => self.cfg.offboard_loss_s,
-                    Flavour::Ardupilot => self.cfg.guided_timeout_s,
+                    Flavour::Px4 => self.param("COM_OF_LOSS_T"),
+                    Flavour::Ardupilot => self.param("GUID_TIMEOUT"),
                 };
                 match self.setpoint {
                     Some((t, sp)) if now_s - t <= timeout => sp,
@@ -356,8 +442,35 @@ impl Autopilot {
         }
     }
 
+    fn land_speed(&self) -> f64 {
+        match self.cfg.flavour {
+            Flavour::Px4 => self.param("MPC_LAND_SPEED").clamp(0.1, 3.0),
+            Flavour::Ardupilot => (self.param("LAND_SPEED") / 100.0).clamp(0.1, 3.0),
+        }
+    }
+
+    /// A HEARTBEAT from system `sys` (ArduPilot's GCS failsafe listens to SYSID_MYGCS only).
+    pub fn on_gcs_heartbeat(&mut self, sys: u32, now_s: f64) {
+        if f64::from(sys) == self.param("SYSID_MYGCS") || self.cfg.flavour == Flavour::Px4 {
+            self.gcs_heartbeat_s = Some(now_s);
+        }
+    }
+
     /// Advances the vehicle by `h` seconds.
     pub fn step(&mut self, now_s: f64, h: f64) {
+        if self.cfg.flavour == Flavour::Ardupilot
+            && self.param("FS_GCS_ENABLE") >= 1.0
+            && self.in_air
+            && self.mode() != FlightMode::Land
+            // As ArduPilot: only once SYSID_MYGCS has been heard from at all.
+            && self.gcs_heartbeat_s.is_some_and(|t| now_s - t > self.param("FS_GCS_TIMEOUT"))
+        {
+            self.outbox.push((
+                MavSeverity::MAV_SEVERITY_CRITICAL,
+                "GCS Failsafe: landing".into(),
+            ));
+            self.set_mode(FlightMode::Land);
+        }
         // In flight without a position estimate: a real EKF would fail; hold, then land.
         if self.in_air && !self.has_position(now_s) && self.mode() != FlightMode::Land {
             self.outbox.push((
@@ -375,7 +488,11 @@ impl Autopilot {
         // The ground.
         if s.pos.z >= self.cfg.start.z && self.mode() == FlightMode::Land {
             let t0 = *self.touchdown_s.get_or_insert(now_s);
-            if now_s - t0 >= 0.5 {
+            let delay = match self.cfg.flavour {
+                Flavour::Px4 => self.param("COM_DISARM_LAND").max(0.0),
+                Flavour::Ardupilot => 0.5,
+            };
+            if now_s - t0 >= delay {
                 self.in_air = false;
                 self.armed = false;
                 self.touchdown_s = None;
@@ -391,6 +508,58 @@ impl Autopilot {
                 ));
             }
         }
+    }
+
+    pub fn param_value(&self, i: usize) -> MavMessage {
+        let p = &self.params[i.min(self.params.len().saturating_sub(1))];
+        MavMessage::PARAM_VALUE(PARAM_VALUE_DATA {
+            param_value: p.value,
+            param_count: self.params.len() as u16,
+            param_index: i as u16,
+            param_id: p.name.into(),
+            param_type: p.kind,
+        })
+    }
+
+    pub fn autopilot_version(&self) -> MavMessage {
+        MavMessage::AUTOPILOT_VERSION(AUTOPILOT_VERSION_DATA {
+            capabilities: MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+                | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_MISSION_INT
+                | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_MAVLINK2,
+            uid: 0xF1E1_D000_0000_0000 | u64::from(self.cfg.system_id),
+            flight_sw_version: match self.cfg.flavour {
+                Flavour::Px4 => 0x010F_0000,       // 1.15.0
+                Flavour::Ardupilot => 0x0405_0000, // 4.5.0
+            },
+            middleware_sw_version: 0,
+            os_sw_version: 0,
+            board_version: 0,
+            vendor_id: 0,
+            product_id: 0,
+            flight_custom_version: *b"mocksim\0",
+            middleware_custom_version: [0; 8],
+            os_custom_version: [0; 8],
+            uid2: [0; 18],
+        })
+    }
+
+    pub fn home_position(&self) -> MavMessage {
+        let h = self.cfg.start;
+        MavMessage::HOME_POSITION(HOME_POSITION_DATA {
+            latitude: 0,
+            longitude: 0,
+            altitude: 0,
+            x: h.x as f32,
+            y: h.y as f32,
+            z: h.z as f32,
+            q: [1.0, 0.0, 0.0, 0.0],
+            approach_x: 0.0,
+            approach_y: 0.0,
+            approach_z: 0.0,
+            time_usec: 0,
+        })
     }
 
     pub fn heartbeat(&self) -> MavMessage {
@@ -511,6 +680,7 @@ impl MockVehicle {
     }
 }
 
+#[allow(deprecated)]
 async fn run(
     mut ap: Autopilot,
     conn: Arc<mavlink::AsyncConnection<MavMessage>>,
@@ -549,27 +719,92 @@ async fn run(
         tokio::select! {
             _ = cancel.cancelled() => break,
             m = in_rx.recv() => {
-                let Some((_hdr, msg)) = m else { break };
+                let Some((hdr, msg)) = m else { break };
                 let now = start.elapsed().as_secs_f64();
+                let for_me = |t: u8| t == sysid || t == 0;
+                let mut replies: Vec<MavMessage> = Vec::new();
                 match msg {
-                    MavMessage::COMMAND_LONG(c) if c.target_system == sysid || c.target_system == 0 => {
-                        let result = ap.on_command(c.command, [c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7], now);
+                    MavMessage::HEARTBEAT(_) => ap.on_gcs_heartbeat(hdr.system_id, now),
+                    MavMessage::COMMAND_LONG(c) if for_me(c.target_system) => {
+                        let p = [c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7];
+                        let result = match c.command {
+                            MavCmd::MAV_CMD_REQUEST_MESSAGE => match p[0] as u32 {
+                                148 => { replies.push(ap.autopilot_version()); MavResult::MAV_RESULT_ACCEPTED }
+                                242 => { replies.push(ap.home_position()); MavResult::MAV_RESULT_ACCEPTED }
+                                _ => MavResult::MAV_RESULT_UNSUPPORTED,
+                            },
+                            MavCmd::MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES => {
+                                replies.push(ap.autopilot_version());
+                                MavResult::MAV_RESULT_ACCEPTED
+                            }
+                            MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => {
+                                let id = p[0] as u32;
+                                if p[1] > 0.0 && p[1].is_finite() {
+                                    ap.intervals.insert(id, f64::from(p[1]) * 1e-6);
+                                } else if p[1] == 0.0 {
+                                    ap.intervals.remove(&id);
+                                }
+                                MavResult::MAV_RESULT_ACCEPTED
+                            }
+                            cmd => ap.on_command(cmd, p, now),
+                        };
                         flush_text(&conn, &header, &mut ap).await;
-                        let ack = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+                        replies.insert(0, MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
                             command: c.command,
                             result,
                             progress: 0,
                             result_param2: 0,
-                            target_system: 0,
-                            target_component: 0,
-                        });
-                        let _ = conn.send(&header, &ack).await;
+                            target_system: hdr.system_id as u8,
+                            target_component: hdr.component_id,
+                        }));
                     }
-                    MavMessage::SET_POSITION_TARGET_LOCAL_NED(s) if s.target_system == sysid || s.target_system == 0 => {
+                    MavMessage::SET_POSITION_TARGET_LOCAL_NED(s) if for_me(s.target_system) => {
                         ap.on_setpoint(now, Vec3::new(s.vx.into(), s.vy.into(), s.vz.into()), s.yaw_rate.into());
                     }
                     MavMessage::VISION_POSITION_ESTIMATE(_) | MavMessage::ODOMETRY(_) => ap.on_external_pose(now),
+                    MavMessage::PARAM_REQUEST_LIST(r) if for_me(r.target_system) => {
+                        for i in 0..ap.params().len() {
+                            replies.push(ap.param_value(i));
+                        }
+                    }
+                    MavMessage::PARAM_REQUEST_READ(r) if for_me(r.target_system) => {
+                        let name = r.param_id.to_str().unwrap_or("").trim_end_matches('\0').to_string();
+                        let i = if r.param_index >= 0 {
+                            Some(r.param_index as usize).filter(|i| *i < ap.params().len())
+                        } else {
+                            ap.params().iter().position(|p| p.name == name)
+                        };
+                        if let Some(i) = i {
+                            replies.push(ap.param_value(i));
+                        }
+                    }
+                    MavMessage::PARAM_SET(ps) if for_me(ps.target_system) => {
+                        let name = ps.param_id.to_str().unwrap_or("").trim_end_matches('\0').to_string();
+                        if let Some(i) = ap.set_param(&name, ps.param_value) {
+                            replies.push(ap.param_value(i));
+                        }
+                    }
+                    MavMessage::PING(pg) if pg.target_system == 0 => {
+                        replies.push(MavMessage::PING(PING_DATA {
+                            time_usec: pg.time_usec,
+                            seq: pg.seq,
+                            target_system: hdr.system_id as u8,
+                            target_component: hdr.component_id,
+                        }));
+                    }
+                    MavMessage::MISSION_REQUEST_LIST(m) if for_me(m.target_system) => {
+                        replies.push(MavMessage::MISSION_COUNT(MISSION_COUNT_DATA {
+                            count: 0,
+                            target_system: hdr.system_id as u8,
+                            target_component: hdr.component_id,
+                            mission_type: m.mission_type,
+                            opaque_id: 0,
+                        }));
+                    }
                     _ => {}
+                }
+                for r in &replies {
+                    let _ = conn.send(&header, r).await;
                 }
             }
             _ = physics.tick() => {
@@ -584,8 +819,9 @@ async fn run(
                 flush_text(&conn, &header, &mut ap).await;
                 let ms = (now * 1000.0) as u32;
                 if now >= next_hb { next_hb = now + 1.0; let _ = conn.send(&header, &ap.heartbeat()).await; }
-                if now >= next_pos { next_pos = now + 1.0 / 30.0; let _ = conn.send(&header, &ap.local_position(ms)).await; }
-                if now >= next_att { next_att = now + 1.0 / 50.0; let _ = conn.send(&header, &ap.attitude(ms)).await; }
+                let interval = |id: u32, default: f64| ap.intervals.get(&id).copied().unwrap_or(default);
+                if now >= next_pos { next_pos = now + interval(32, 1.0 / 30.0); let _ = conn.send(&header, &ap.local_position(ms)).await; }
+                if now >= next_att { next_att = now + interval(30, 1.0 / 50.0); let _ = conn.send(&header, &ap.attitude(ms)).await; }
                 if now >= next_ext { next_ext = now + 0.5; let _ = conn.send(&header, &ap.extended_sys_state()).await; }
                 if now >= next_sys { next_sys = now + 1.0; let _ = conn.send(&header, &ap.sys_status()).await; }
                 tx.send_replace(ap.state());
@@ -608,5 +844,162 @@ async fn flush_text(
             chunk_seq: 0,
         });
         let _ = conn.send(header, &m).await;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fly(ap: &mut Autopilot, from: f64, to: f64) {
+        let mut t = from;
+        while t < to {
+            ap.step(t, 0.001);
+            t += 0.001;
+        }
+    }
+
+    fn airborne(flavour: Flavour) -> Autopilot {
+        let mut ap = Autopilot::new(VehicleConfig::new(flavour));
+        if flavour == Flavour::Ardupilot {
+            let [p1, p2, p3] = flavour::set_mode_params(flavour, FlightMode::Offboard);
+            assert_eq!(
+                ap.on_command(
+                    MavCmd::MAV_CMD_DO_SET_MODE,
+                    [p1, p2, p3, 0.0, 0.0, 0.0, 0.0],
+                    0.0
+                ),
+                MavResult::MAV_RESULT_ACCEPTED
+            );
+        }
+        assert_eq!(
+            ap.on_command(
+                MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+                [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                0.0
+            ),
+            MavResult::MAV_RESULT_ACCEPTED
+        );
+        ap
+    }
+
+    #[test]
+    fn mis_takeoff_alt_sets_the_px4_takeoff_altitude() {
+        let mut ap = airborne(Flavour::Px4);
+        assert!(ap.set_param("MIS_TAKEOFF_ALT", 1.2).is_some());
+        let nan = f32::NAN;
+        assert_eq!(
+            ap.on_command(
+                MavCmd::MAV_CMD_NAV_TAKEOFF,
+                [0.0, 0.0, 0.0, nan, nan, nan, nan],
+                0.0
+            ),
+            MavResult::MAV_RESULT_ACCEPTED
+        );
+        fly(&mut ap, 0.0, 8.0);
+        let s = ap.state();
+        assert_eq!(s.mode, FlightMode::Hold, "AUTO.TAKEOFF ends in AUTO.LOITER");
+        assert!((s.pos.z + 1.2).abs() < 0.15, "{:?}", s.pos);
+    }
+
+    #[test]
+    fn com_of_loss_t_sets_the_offboard_loss_timeout() {
+        let mut ap = airborne(Flavour::Px4);
+        ap.set_param("COM_OF_LOSS_T", 3.0);
+        ap.on_command(
+            MavCmd::MAV_CMD_NAV_TAKEOFF,
+            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+            0.0,
+        );
+        fly(&mut ap, 0.0, 5.0);
+        for k in 0..20 {
+            ap.on_setpoint(5.0 + 0.05 * k as f64, Vec3::new(0.5, 0.0, 0.0), 0.0);
+        }
+        let [p1, p2, p3] = flavour::set_mode_params(Flavour::Px4, FlightMode::Offboard);
+        assert_eq!(
+            ap.on_command(
+                MavCmd::MAV_CMD_DO_SET_MODE,
+                [p1, p2, p3, 0.0, 0.0, 0.0, 0.0],
+                6.0
+            ),
+            MavResult::MAV_RESULT_ACCEPTED
+        );
+        // Last setpoint at 5.95 s: still offboard 2 s later, holding after 3 s.
+        fly(&mut ap, 6.0, 7.9);
+        assert_eq!(ap.mode(), FlightMode::Offboard);
+        fly(&mut ap, 7.9, 9.1);
+        assert_eq!(ap.mode(), FlightMode::Hold);
+        // An unknown parameter and a NaN are refused.
+        assert!(ap.set_param("NO_SUCH_PARAM", 1.0).is_none());
+        assert!(ap.set_param("COM_OF_LOSS_T", f32::NAN).is_none());
+    }
+
+    #[test]
+    fn ardupilot_gcs_failsafe_listens_to_sysid_mygcs() {
+        let mut ap = airborne(Flavour::Ardupilot);
+        ap.set_param("FS_GCS_ENABLE", 1.0);
+        ap.set_param("SYSID_MYGCS", 200.0);
+        ap.on_command(
+            MavCmd::MAV_CMD_NAV_TAKEOFF,
+            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+            0.0,
+        );
+        // Heard from 200 once, then only from 255 (not MYGCS): after FS_GCS_TIMEOUT it lands.
+        ap.on_gcs_heartbeat(200, 0.0);
+        let mut t = 0.0;
+        while t < 6.0 {
+            ap.on_gcs_heartbeat(255, t);
+            fly(&mut ap, t, t + 0.5);
+            t += 0.5;
+        }
+        assert_eq!(ap.mode(), FlightMode::Land);
+        // With heartbeats from 200 it would have stayed.
+        let mut ap = airborne(Flavour::Ardupilot);
+        ap.set_param("FS_GCS_ENABLE", 1.0);
+        ap.set_param("SYSID_MYGCS", 200.0);
+        ap.on_command(
+            MavCmd::MAV_CMD_NAV_TAKEOFF,
+            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+            0.0,
+        );
+        let mut t = 0.0;
+        while t < 6.0 {
+            ap.on_gcs_heartbeat(200, t);
+            fly(&mut ap, t, t + 0.5);
+            t += 0.5;
+        }
+        assert_eq!(ap.mode(), FlightMode::Offboard);
+    }
+
+    #[test]
+    fn land_speed_and_guided_takeoff_rules() {
+        let mut ap = Autopilot::new(VehicleConfig::new(Flavour::Ardupilot));
+        // NAV_TAKEOFF needs GUIDED and armed.
+        let r = ap.on_command(
+            MavCmd::MAV_CMD_NAV_TAKEOFF,
+            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+            0.0,
+        );
+        assert_eq!(r, MavResult::MAV_RESULT_DENIED);
+        assert!(ap.outbox.iter().any(|(_, t)| t.contains("GUIDED")));
+        let mut ap = airborne(Flavour::Ardupilot);
+        ap.set_param("LAND_SPEED", 100.0); // cm/s
+        ap.on_command(
+            MavCmd::MAV_CMD_NAV_TAKEOFF,
+            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 2.0],
+            0.0,
+        );
+        fly(&mut ap, 0.0, 8.0);
+        ap.on_command(MavCmd::MAV_CMD_NAV_LAND, [0.0; 7], 8.0);
+        fly(&mut ap, 8.0, 10.0);
+        assert!(
+            ap.state().vel.z > 0.8,
+            "descending at LAND_SPEED: {:?}",
+            ap.state().vel
+        );
+        assert_eq!(
+            ap.on_command(MavCmd::MAV_CMD_DO_REPOSITION, [0.0; 7], 10.0),
+            MavResult::MAV_RESULT_UNSUPPORTED
+        );
     }
 }
