@@ -65,6 +65,54 @@ struct MockArgs {
     /// Stop after this many seconds (default: run until Ctrl-C).
     #[arg(long, value_name = "S")]
     duration: Option<f64>,
+    /// Mock vehicles' MAVLink endpoint (mavlink crate syntax): `udpin:127.0.0.1:14540` waits for
+    /// a ground station (port 0 picks one and prints it), `udpout:127.0.0.1:14550` sends to one.
+    #[arg(long, value_name = "ADDR")]
+    mavlink: Option<String>,
+    /// The autopilot the mock vehicles behave like.
+    #[arg(long, value_enum, default_value = "px4")]
+    flavour: FlavourArg,
+    /// System id of the first vehicle.
+    #[arg(long, default_value_t = 1)]
+    system_id: u8,
+    /// Number of vehicles (consecutive system ids and ports).
+    #[arg(long, default_value_t = 1)]
+    vehicles: u8,
+    /// Where the vehicles' position estimate comes from.
+    #[arg(long, value_enum, default_value = "simulated")]
+    position_source: PositionSourceArg,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum FlavourArg {
+    Px4,
+    Ardupilot,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum PositionSourceArg {
+    Simulated,
+    External,
+}
+
+/// The address of vehicle `i` of `--vehicles`: the same host, port + i.
+fn nth_address(base: &str, i: u8) -> anyhow::Result<String> {
+    if i == 0 {
+        return Ok(base.to_string());
+    }
+    let (head, port) = base
+        .rsplit_once(':')
+        .ok_or_else(|| anyhow::anyhow!("--mavlink {base}: expected KIND:HOST:PORT"))?;
+    let port: u16 = port
+        .parse()
+        .map_err(|_| anyhow::anyhow!("--mavlink {base}: bad port"))?;
+    if port == 0 {
+        return Ok(base.to_string());
+    }
+    let p = port
+        .checked_add(u16::from(i))
+        .ok_or_else(|| anyhow::anyhow!("--mavlink {base}: port range overflows"))?;
+    Ok(format!("{head}:{p}"))
 }
 
 fn run_mock(args: MockArgs) -> anyhow::Result<()> {
@@ -72,8 +120,11 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
     use fieldpilot::mocap::natnet::Version;
     use fieldpilot::sim::lab::ReplayLab;
     use fieldpilot::sim::rig::{run_json_emitter, Rig, RigConfig};
-    if args.natnet.is_none() && args.json_to.is_none() {
-        anyhow::bail!("nothing to run: give --natnet ADDR and/or --json-to ADDR");
+    if args.natnet.is_none() && args.json_to.is_none() && args.mavlink.is_none() {
+        anyhow::bail!("nothing to run: give --mavlink ADDR, --natnet ADDR and/or --json-to ADDR");
+    }
+    if args.vehicles == 0 || u16::from(args.system_id) + u16::from(args.vehicles) > 256 {
+        anyhow::bail!("--vehicles: 1 or more, with system ids up to 255");
     }
     let version: Version = args
         .natnet_version
@@ -126,15 +177,46 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
                 .await
                 .with_context(|| format!("binding the NatNet rig to {addr}"))?;
                 println!(
-                    "mock rig: NatNet {version} on {} at {} Hz ({}-up); bodies drone1 (id 1), target (id 2), obstacles from id 10",
+                    "mock rig: NatNet {version} on {} at {} Hz ({}-up); bodies {}, target (id 2), obstacles from id 10",
                     rig.addr,
                     args.rate,
-                    if matches!(args.up_axis, UpAxisArg::Y) { "y" } else { "z" }
+                    if matches!(args.up_axis, UpAxisArg::Y) { "y" } else { "z" },
+                    if args.mavlink.is_some() { "drone1… (the mock vehicles, ids 100…)" } else { "drone1 (id 1, a replayed flight)" }
                 );
                 Some(rig)
             }
             None => None,
         };
+        let mut vehicles = Vec::new();
+        if let Some(base) = &args.mavlink {
+            use fieldpilot::link::flavour::Flavour;
+            use fieldpilot::sim::vehicle::{MockVehicle, PositionSource, VehicleConfig};
+            for i in 0..args.vehicles {
+                let address = nth_address(base, i)?;
+                let cfg = VehicleConfig {
+                    system_id: args.system_id + i,
+                    position_source: match args.position_source {
+                        PositionSourceArg::Simulated => PositionSource::Simulated,
+                        PositionSourceArg::External => PositionSource::External,
+                    },
+                    start: fieldpilot::geometry::Vec3::new(0.0, f64::from(i), 0.0),
+                    ..VehicleConfig::new(match args.flavour {
+                        FlavourArg::Px4 => Flavour::Px4,
+                        FlavourArg::Ardupilot => Flavour::Ardupilot,
+                    })
+                };
+                let flavour = cfg.flavour.name();
+                let sysid = cfg.system_id;
+                let (v, local) = MockVehicle::spawn_address(cfg, &address)
+                    .await
+                    .with_context(|| format!("starting the mock vehicle on {address}"))?;
+                match local {
+                    Some(a) => println!("mock vehicle {sysid} ({flavour}): MAVLink udpin {a}"),
+                    None => println!("mock vehicle {sysid} ({flavour}): MAVLink {address}"),
+                }
+                vehicles.push(v);
+            }
+        }
         let emitter = args.json_to.map(|to| {
             println!("mock rig: fieldpilot-json to {to} at {} Hz (axes ned)", args.rate);
             tokio::spawn(run_json_emitter(to, args.rate, rx, cancel.clone()))
@@ -146,7 +228,21 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
                 _ = tokio::signal::ctrl_c() => break,
                 _ = async { match stop_at { Some(t) => tokio::time::sleep_until(t).await, None => std::future::pending().await } } => break,
                 _ = tick.tick() => {
-                    let bodies = lab.bodies_at(start.elapsed().as_secs_f64());
+                    let mut bodies = lab.bodies_at(start.elapsed().as_secs_f64());
+                    if !vehicles.is_empty() {
+                        // The mock vehicles replace the replayed drone.
+                        bodies.retain(|b| b.id != fieldpilot::sim::lab::DRONE_ID);
+                        for (i, v) in vehicles.iter().enumerate() {
+                            let s = v.state.borrow().clone();
+                            bodies.push(fieldpilot::sim::rig::RigBody {
+                                id: 100 + i as i32,
+                                name: format!("drone{}", i + 1),
+                                pos: s.pos,
+                                att: s.att,
+                                tracked: true,
+                            });
+                        }
+                    }
                     if let Some(r) = &rig {
                         r.set_bodies(bodies.clone());
                     }
@@ -161,6 +257,9 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
         if let Some(r) = rig {
             println!("mock rig: stopped after {} frames", r.frames_sent());
             r.stop().await;
+        }
+        for v in vehicles {
+            v.stop().await;
         }
         Ok::<(), anyhow::Error>(())
     })

@@ -517,3 +517,60 @@ async fn the_mock_answers_what_ground_stations_ask_on_connect() {
     .await;
     v.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn fieldpilot_mock_serves_several_vehicles() {
+    use std::io::{BufRead, BufReader};
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_fieldpilot"))
+        .args([
+            "mock",
+            "--mavlink",
+            "udpin:127.0.0.1:0",
+            "--flavour",
+            "ardupilot",
+            "--vehicles",
+            "2",
+            "--system-id",
+            "7",
+            "--duration",
+            "30",
+        ])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("start fieldpilot mock");
+    let stdout = child.stdout.take().unwrap();
+    let lines = tokio::task::spawn_blocking(move || {
+        let mut r = BufReader::new(stdout);
+        (0..2)
+            .map(|_| {
+                let mut l = String::new();
+                r.read_line(&mut l).map(|_| l)
+            })
+            .collect::<Result<Vec<_>, _>>()
+    })
+    .await
+    .unwrap()
+    .unwrap();
+    let cancel = CancellationToken::new();
+    for (i, line) in lines.iter().enumerate() {
+        // "mock vehicle 7 (ardupilot): MAVLink udpin 127.0.0.1:PORT"
+        let addr: SocketAddr = line
+            .split_whitespace()
+            .last()
+            .unwrap()
+            .parse()
+            .unwrap_or_else(|_| panic!("{line:?}"));
+        let link = link_to(addr, &cancel).await;
+        let mut st = link.state.clone();
+        let s = until(&mut st, "vehicle detected", 10, |s| s.connected).await;
+        assert_eq!(s.telemetry.system_id, 7 + i as u8);
+        assert_eq!(s.telemetry.flavour, Some(Flavour::Ardupilot));
+        assert_eq!(
+            link.command(VehicleCommand::Arm).await,
+            CommandOutcome::Accepted
+        );
+    }
+    cancel.cancel();
+    let _ = child.kill();
+    let _ = child.wait();
+}

@@ -673,6 +673,32 @@ impl MockVehicle {
         })
     }
 
+    /// Serves `cfg` on a `mavlink` crate address. For `udpin:HOST:PORT` the socket is bound here
+    /// (port 0 picks a free one) and its address is returned; `udpout:`/`tcpout:` connect out.
+    pub async fn spawn_address(
+        cfg: VehicleConfig,
+        address: &str,
+    ) -> std::io::Result<(MockVehicle, Option<std::net::SocketAddr>)> {
+        if let Some(bind) = address.strip_prefix("udpin:") {
+            let sock = std::net::UdpSocket::bind(bind)?;
+            let local = sock.local_addr()?;
+            return Ok((MockVehicle::spawn(cfg, sock).await?, Some(local)));
+        }
+        let conn = mavlink::connect_async::<MavMessage>(address).await?;
+        let ap = Autopilot::new(cfg);
+        let (tx, rx) = watch::channel(ap.state());
+        let cancel = CancellationToken::new();
+        let task = tokio::spawn(run(ap, Arc::new(conn), tx, cancel.clone()));
+        Ok((
+            MockVehicle {
+                state: rx,
+                cancel,
+                task,
+            },
+            None,
+        ))
+    }
+
     /// Stops the vehicle (a link outage, or the end of a test).
     pub async fn stop(self) {
         self.cancel.cancel();
