@@ -574,3 +574,108 @@ async fn fieldpilot_mock_serves_several_vehicles() {
     let _ = child.kill();
     let _ = child.wait();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ardupilot_with_mocap_needs_the_origin_the_link_sends() {
+    let cfg = VehicleConfig {
+        position_source: PositionSource::External,
+        ..VehicleConfig::new(Flavour::Ardupilot)
+    };
+    let (v, addr) = vehicle(cfg).await;
+    let cancel = CancellationToken::new();
+    let link = link_to(addr, &cancel).await;
+    let mut st = link.state.clone();
+    until(&mut st, "connected", 10, |s| s.connected).await;
+    for k in 0..5u64 {
+        link.forward_pose(
+            k * 20_000,
+            Vec3::ZERO,
+            fieldpilot::geometry::Quat::IDENTITY,
+            Vec3::ZERO,
+        )
+        .await;
+    }
+    // The link sent SET_GPS_GLOBAL_ORIGIN at detection, so the mocap pose is usable: it arms.
+    assert_eq!(
+        link.command(VehicleCommand::SetMode {
+            mode: FlightMode::Offboard
+        })
+        .await,
+        CommandOutcome::Accepted
+    );
+    assert_eq!(
+        link.command(VehicleCommand::Arm).await,
+        CommandOutcome::Accepted
+    );
+    cancel.cancel();
+    v.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn commands_get_through_a_lossy_slow_duplicating_link() {
+    use fieldpilot::sim::vehicle::Faults;
+    let (v, addr) = vehicle(VehicleConfig::new(Flavour::Px4)).await;
+    v.set_faults(Faults {
+        loss: 0.2,
+        latency_s: 0.05,
+        duplicate: 0.1,
+    });
+    let cancel = CancellationToken::new();
+    let link = link_to(addr, &cancel).await;
+    let mut st = link.state.clone();
+    until(&mut st, "connected through the faults", 15, |s| s.connected).await;
+    // 20 % loss each way: some commands need retries, none should fail.
+    assert_eq!(
+        link.command(VehicleCommand::Arm).await,
+        CommandOutcome::Accepted
+    );
+    assert_eq!(
+        link.command(VehicleCommand::Takeoff { altitude_m: 1.0 })
+            .await,
+        CommandOutcome::Accepted
+    );
+    let s = until(&mut st, "climbing", 20, |s| {
+        s.telemetry.pos_ned.is_some_and(|p| p.z < -0.8)
+    })
+    .await;
+    // (The injected loss happens before the crate numbers the frames, so it is invisible to the
+    // sequence-number loss count; real in-transit loss is what that count sees — unit-tested in
+    // codec.rs.)
+    assert!(s.connected && s.telemetry.armed);
+    cancel.cancel();
+    v.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_outage_and_a_reboot_are_seen_by_the_link() {
+    let (v, addr) = vehicle(VehicleConfig::new(Flavour::Ardupilot)).await;
+    let cancel = CancellationToken::new();
+    let link = link_to(addr, &cancel).await;
+    let mut st = link.state.clone();
+    until(&mut st, "connected", 10, |s| s.connected).await;
+    v.outage(Duration::from_secs(4));
+    until(&mut st, "lost during the outage", 10, |s| !s.connected).await;
+    let s = until(&mut st, "back after the outage", 10, |s| s.connected).await;
+    assert_eq!(s.outages, 1);
+    // Armed, then the autopilot reboots: it comes back disarmed in its default mode.
+    assert_eq!(
+        link.command(VehicleCommand::SetMode {
+            mode: FlightMode::Offboard
+        })
+        .await,
+        CommandOutcome::Accepted
+    );
+    assert_eq!(
+        link.command(VehicleCommand::Arm).await,
+        CommandOutcome::Accepted
+    );
+    until(&mut st, "armed", 5, |s| s.telemetry.armed).await;
+    v.reboot();
+    let s = until(&mut st, "rebooted: disarmed, default mode", 10, |s| {
+        !s.telemetry.armed && s.telemetry.mode == Some(FlightMode::Other)
+    })
+    .await;
+    assert!(s.connected);
+    cancel.cancel();
+    v.stop().await;
+}

@@ -44,6 +44,8 @@ pub struct LinkConfig {
     pub setpoint_hz: f64,
     /// No heartbeat for this long = link lost, s.
     pub link_timeout_s: f64,
+    /// The EKF origin sent to ArduPilot at detection: latitude, longitude (degrees), altitude (m).
+    pub origin: (f64, f64, f64),
 }
 
 impl Default for LinkConfig {
@@ -57,6 +59,7 @@ impl Default for LinkConfig {
             setpoint_frame: SetpointFrame::LocalNed,
             setpoint_hz: 20.0,
             link_timeout_s: 3.0,
+            origin: (0.0, 0.0, 0.0),
         }
     }
 }
@@ -311,8 +314,15 @@ async fn run(
                             let flavour = cfg.flavour
                                 .or_else(|| Flavour::from_autopilot(hb.autopilot as u8))
                                 .unwrap_or(Flavour::Px4);
-                            st.target = Some(Target { system_id: sys as u8, component_id: h.component_id, flavour });
+                            let t = Target { system_id: sys as u8, component_id: h.component_id, flavour };
+                            st.target = Some(t);
                             st.telemetry.system_id = sys as u8;
+                            if flavour == Flavour::Ardupilot {
+                                // Without GPS, ArduPilot's EKF needs an origin before it estimates
+                                // a position from mocap (PROTOCOLS.md D7).
+                                let (lat, lon, alt) = cfg.origin;
+                                let _ = conn.send(&header, &codec::set_gps_origin(&t, lat, lon, alt)).await;
+                            }
                         }
                     }
                 }

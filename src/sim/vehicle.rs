@@ -155,6 +155,7 @@ pub struct Autopilot {
     external_pose_s: Option<f64>,
     touchdown_s: Option<f64>,
     params: Vec<Param>,
+    origin_set: bool,
     /// Last heartbeat from SYSID_MYGCS, s.
     gcs_heartbeat_s: Option<f64>,
     /// Message intervals set with SET_MESSAGE_INTERVAL, by message id, s.
@@ -180,6 +181,7 @@ impl Autopilot {
             external_pose_s: None,
             touchdown_s: None,
             params: default_params(&cfg),
+            origin_set: false,
             gcs_heartbeat_s: None,
             intervals: Default::default(),
             outbox: Vec::new(),
@@ -235,7 +237,20 @@ impl Autopilot {
     fn has_position(&self, now_s: f64) -> bool {
         match self.cfg.position_source {
             PositionSource::Simulated => true,
-            PositionSource::External => self.external_pose_s.is_some_and(|t| now_s - t <= 0.5),
+            // ArduPilot's EKF also needs an origin (SET_GPS_GLOBAL_ORIGIN) without GPS.
+            PositionSource::External => {
+                self.external_pose_s.is_some_and(|t| now_s - t <= 0.5)
+                    && (self.cfg.flavour == Flavour::Px4 || self.origin_set)
+            }
+        }
+    }
+
+    /// SET_GPS_GLOBAL_ORIGIN arrived (accepted once, as ArduPilot does).
+    pub fn on_origin(&mut self) {
+        if !self.origin_set {
+            self.origin_set = true;
+            self.outbox
+                .push((MavSeverity::MAV_SEVERITY_INFO, "EKF origin set".into()));
         }
     }
 
@@ -644,9 +659,30 @@ impl Autopilot {
     }
 }
 
+/// Link faults the mock vehicle injects, in both directions.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Faults {
+    /// Probability that a message (either way) is lost.
+    pub loss: f64,
+    /// Delay added to every message the vehicle sends, s.
+    pub latency_s: f64,
+    /// Probability that a message the vehicle sends is sent twice.
+    pub duplicate: f64,
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+struct Control {
+    faults: Faults,
+    /// Silent (nothing in or out) for this long from the next tick, s.
+    outage_s: f64,
+    outages: u64,
+    reboots: u64,
+}
+
 /// A running mock vehicle.
 pub struct MockVehicle {
     pub state: watch::Receiver<VehicleState>,
+    control: watch::Sender<Control>,
     cancel: CancellationToken,
     task: tokio::task::JoinHandle<()>,
 }
@@ -664,10 +700,12 @@ impl MockVehicle {
         let conn = mavlink::AsyncConnectable::connect_async::<MavMessage>(&udp).await?;
         let ap = Autopilot::new(cfg);
         let (tx, rx) = watch::channel(ap.state());
+        let (ctl_tx, ctl_rx) = watch::channel(Control::default());
         let cancel = CancellationToken::new();
-        let task = tokio::spawn(run(ap, Arc::new(conn), tx, cancel.clone()));
+        let task = tokio::spawn(run(ap, Arc::new(conn), tx, ctl_rx, cancel.clone()));
         Ok(MockVehicle {
             state: rx,
+            control: ctl_tx,
             cancel,
             task,
         })
@@ -687,16 +725,37 @@ impl MockVehicle {
         let conn = mavlink::connect_async::<MavMessage>(address).await?;
         let ap = Autopilot::new(cfg);
         let (tx, rx) = watch::channel(ap.state());
+        let (ctl_tx, ctl_rx) = watch::channel(Control::default());
         let cancel = CancellationToken::new();
-        let task = tokio::spawn(run(ap, Arc::new(conn), tx, cancel.clone()));
+        let task = tokio::spawn(run(ap, Arc::new(conn), tx, ctl_rx, cancel.clone()));
         Ok((
             MockVehicle {
                 state: rx,
+                control: ctl_tx,
                 cancel,
                 task,
             },
             None,
         ))
+    }
+
+    /// Sets the injected link faults.
+    pub fn set_faults(&self, faults: Faults) {
+        self.control.send_modify(|c| c.faults = faults);
+    }
+
+    /// Goes silent (a Wi-Fi drop-out) for `d`.
+    pub fn outage(&self, d: Duration) {
+        self.control.send_modify(|c| {
+            c.outage_s = d.as_secs_f64();
+            c.outages += 1;
+        });
+    }
+
+    /// Reboots the autopilot: 1.5 s of silence, then it comes back disarmed, on the ground at its
+    /// start position, in its default mode, with default parameters.
+    pub fn reboot(&self) {
+        self.control.send_modify(|c| c.reboots += 1);
     }
 
     /// Stops the vehicle (a link outage, or the end of a test).
@@ -711,8 +770,12 @@ async fn run(
     mut ap: Autopilot,
     conn: Arc<mavlink::AsyncConnection<MavMessage>>,
     tx: watch::Sender<VehicleState>,
+    control: watch::Receiver<Control>,
     cancel: CancellationToken,
 ) {
+    let mut out = Outbound::new(ap.cfg.system_id.into());
+    let (mut seen_outages, mut seen_reboots) = (0u64, 0u64);
+    let mut silent_until = 0.0f64;
     let header = MavHeader {
         system_id: u32::from(ap.cfg.system_id),
         component_id: ap.cfg.component_id,
@@ -747,6 +810,10 @@ async fn run(
             m = in_rx.recv() => {
                 let Some((hdr, msg)) = m else { break };
                 let now = start.elapsed().as_secs_f64();
+                let faults = control.borrow().faults;
+                if now < silent_until || out.rng.uniform() < faults.loss {
+                    continue;
+                }
                 let for_me = |t: u8| t == sysid || t == 0;
                 let mut replies: Vec<MavMessage> = Vec::new();
                 match msg {
@@ -774,8 +841,8 @@ async fn run(
                             }
                             cmd => ap.on_command(cmd, p, now),
                         };
-                        flush_text(&conn, &header, &mut ap).await;
-                        replies.insert(0, MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+                        take_text(&mut ap, &mut replies);
+                        replies.push(MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
                             command: c.command,
                             result,
                             progress: 0,
@@ -788,6 +855,7 @@ async fn run(
                         ap.on_setpoint(now, Vec3::new(s.vx.into(), s.vy.into(), s.vz.into()), s.yaw_rate.into());
                     }
                     MavMessage::VISION_POSITION_ESTIMATE(_) | MavMessage::ODOMETRY(_) => ap.on_external_pose(now),
+                    MavMessage::SET_GPS_GLOBAL_ORIGIN(o) if for_me(o.target_system) => ap.on_origin(),
                     MavMessage::PARAM_REQUEST_LIST(r) if for_me(r.target_system) => {
                         for i in 0..ap.params().len() {
                             replies.push(ap.param_value(i));
@@ -829,12 +897,26 @@ async fn run(
                     }
                     _ => {}
                 }
-                for r in &replies {
-                    let _ = conn.send(&header, r).await;
+                for r in replies {
+                    out.push(now, r, &faults, silent_until);
                 }
+                out.flush(now, &conn, &header).await;
             }
             _ = physics.tick() => {
                 let now = start.elapsed().as_secs_f64();
+                let ctl = *control.borrow();
+                if ctl.outages > seen_outages {
+                    seen_outages = ctl.outages;
+                    silent_until = now + ctl.outage_s;
+                }
+                if ctl.reboots > seen_reboots {
+                    seen_reboots = ctl.reboots;
+                    let cfg = ap.cfg.clone();
+                    ap = Autopilot::new(cfg);
+                    silent_until = now + 1.5;
+                    out.clear();
+                    (next_hb, next_pos, next_att, next_ext, next_sys) = (0.0, 0.0, 0.0, 0.0, 0.0);
+                }
                 let mut h = now - last_physics;
                 last_physics = now;
                 while h > 1e-9 {
@@ -842,14 +924,19 @@ async fn run(
                     ap.step(now, dt);
                     h -= dt;
                 }
-                flush_text(&conn, &header, &mut ap).await;
+                let mut msgs = Vec::new();
+                take_text(&mut ap, &mut msgs);
                 let ms = (now * 1000.0) as u32;
-                if now >= next_hb { next_hb = now + 1.0; let _ = conn.send(&header, &ap.heartbeat()).await; }
+                if now >= next_hb { next_hb = now + 1.0; msgs.push(ap.heartbeat()); }
                 let interval = |id: u32, default: f64| ap.intervals.get(&id).copied().unwrap_or(default);
-                if now >= next_pos { next_pos = now + interval(32, 1.0 / 30.0); let _ = conn.send(&header, &ap.local_position(ms)).await; }
-                if now >= next_att { next_att = now + interval(30, 1.0 / 50.0); let _ = conn.send(&header, &ap.attitude(ms)).await; }
-                if now >= next_ext { next_ext = now + 0.5; let _ = conn.send(&header, &ap.extended_sys_state()).await; }
-                if now >= next_sys { next_sys = now + 1.0; let _ = conn.send(&header, &ap.sys_status()).await; }
+                if now >= next_pos { next_pos = now + interval(32, 1.0 / 30.0); msgs.push(ap.local_position(ms)); }
+                if now >= next_att { next_att = now + interval(30, 1.0 / 50.0); msgs.push(ap.attitude(ms)); }
+                if now >= next_ext { next_ext = now + 0.5; msgs.push(ap.extended_sys_state()); }
+                if now >= next_sys { next_sys = now + 1.0; msgs.push(ap.sys_status()); }
+                for m in msgs {
+                    out.push(now, m, &ctl.faults, silent_until);
+                }
+                out.flush(now, &conn, &header).await;
                 tx.send_replace(ap.state());
             }
         }
@@ -857,19 +944,58 @@ async fn run(
     let _ = reader.await;
 }
 
-async fn flush_text(
-    conn: &mavlink::AsyncConnection<MavMessage>,
-    header: &MavHeader,
-    ap: &mut Autopilot,
-) {
+/// Moves the autopilot's pending STATUSTEXTs into `msgs`.
+fn take_text(ap: &mut Autopilot, msgs: &mut Vec<MavMessage>) {
     for (severity, text) in ap.outbox.drain(..) {
-        let m = MavMessage::STATUSTEXT(STATUSTEXT_DATA {
+        msgs.push(MavMessage::STATUSTEXT(STATUSTEXT_DATA {
             severity,
             text: text.as_str().into(),
             id: 0,
             chunk_seq: 0,
-        });
-        let _ = conn.send(header, &m).await;
+        }));
+    }
+}
+
+/// The vehicle's outgoing messages, through the injected faults.
+struct Outbound {
+    queue: std::collections::VecDeque<(f64, MavMessage)>,
+    rng: super::rng::Rng,
+}
+
+impl Outbound {
+    fn new(seed: u64) -> Outbound {
+        Outbound {
+            queue: Default::default(),
+            rng: super::rng::Rng::new(seed ^ 0x0FA0_17ED),
+        }
+    }
+
+    fn clear(&mut self) {
+        self.queue.clear();
+    }
+
+    fn push(&mut self, now: f64, m: MavMessage, f: &Faults, silent_until: f64) {
+        if now < silent_until || self.rng.uniform() < f.loss {
+            return;
+        }
+        let due = now + f.latency_s.max(0.0);
+        if self.rng.uniform() < f.duplicate {
+            self.queue.push_back((due, m.clone()));
+        }
+        self.queue.push_back((due, m));
+    }
+
+    async fn flush(
+        &mut self,
+        now: f64,
+        conn: &mavlink::AsyncConnection<MavMessage>,
+        header: &MavHeader,
+    ) {
+        while self.queue.front().is_some_and(|(due, _)| *due <= now) {
+            if let Some((_, m)) = self.queue.pop_front() {
+                let _ = conn.send(header, &m).await;
+            }
+        }
     }
 }
 
@@ -995,6 +1121,39 @@ mod tests {
             t += 0.5;
         }
         assert_eq!(ap.mode(), FlightMode::Offboard);
+    }
+
+    #[test]
+    fn ardupilot_external_position_needs_an_origin() {
+        let mut ap = Autopilot::new(VehicleConfig {
+            position_source: PositionSource::External,
+            ..VehicleConfig::new(Flavour::Ardupilot)
+        });
+        let arm = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+        ap.on_external_pose(0.0);
+        assert_eq!(
+            ap.on_command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, arm, 0.1),
+            MavResult::MAV_RESULT_DENIED
+        );
+        ap.on_origin();
+        assert_eq!(
+            ap.on_command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, arm, 0.1),
+            MavResult::MAV_RESULT_ACCEPTED
+        );
+        // A stale pose (older than 0.5 s) is no position.
+        let mut px4 = Autopilot::new(VehicleConfig {
+            position_source: PositionSource::External,
+            ..VehicleConfig::new(Flavour::Px4)
+        });
+        px4.on_external_pose(0.0);
+        assert_eq!(
+            px4.on_command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, arm, 0.6),
+            MavResult::MAV_RESULT_DENIED
+        );
+        assert_eq!(
+            px4.on_command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, arm, 0.4),
+            MavResult::MAV_RESULT_ACCEPTED
+        );
     }
 
     #[test]

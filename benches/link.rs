@@ -1,0 +1,187 @@
+//! MAVLink link and mock-vehicle throughput (own harness; prints its numbers):
+//! - encode + send of one velocity setpoint over UDP loopback (ns per setpoint);
+//! - receive + decode of telemetry (LOCAL_POSITION_NED frames) through the `mavlink` crate
+//!   (messages/s);
+//! - the mock vehicle's autopilot + quadrotor physics (1 ms steps) and telemetry encoding for 50
+//!   vehicles on one core: simulated seconds per wall second (≥ 1 = real time).
+//!
+//! Run: `cargo bench --bench link`.
+
+use fieldpilot::geometry::Vec3;
+use fieldpilot::link::codec::{self, SetpointFrame, Target};
+use fieldpilot::link::flavour::{self, Flavour, FlightMode};
+use fieldpilot::sim::vehicle::{Autopilot, VehicleConfig};
+use mavlink::dialects::common::{MavCmd, MavMessage, LOCAL_POSITION_NED_DATA};
+use mavlink::{AsyncMavConnection, MavHeader, MavlinkVersion};
+use std::time::{Duration, Instant};
+
+fn main() {
+    let quick = !std::env::args().any(|a| a == "--bench");
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .expect("runtime");
+    rt.block_on(async {
+        // 1. encode + send.
+        let sink = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
+        let conn = mavlink::connect_async::<MavMessage>(&format!(
+            "udpout:{}",
+            sink.local_addr().expect("addr")
+        ))
+        .await
+        .expect("connect");
+        let target = Target {
+            system_id: 1,
+            component_id: 1,
+            flavour: Flavour::Px4,
+        };
+        let me = MavHeader {
+            system_id: 255,
+            component_id: 190,
+            sequence: 0,
+        };
+        let n = if quick { 1_000 } else { 200_000 };
+        let t0 = Instant::now();
+        for k in 0..n {
+            let m = codec::velocity_setpoint(
+                &target,
+                k,
+                Vec3::new(0.5, -0.2, 0.0),
+                0.1,
+                SetpointFrame::LocalNed,
+            )
+            .expect("finite");
+            conn.send(&me, &m).await.expect("send");
+        }
+        let per = t0.elapsed().as_nanos() as f64 / f64::from(n);
+        println!(
+            "encode + send one setpoint (UDP loopback): {per:.0} ns ({:.0} setpoints/s)",
+            1e9 / per
+        );
+
+        // 2. receive + decode.
+        let rx_sock = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
+        rx_sock.set_nonblocking(true).expect("nonblocking");
+        let rx_addr = rx_sock.local_addr().expect("addr");
+        let udp =
+            mavlink::UdpConfig::from_socket(rx_sock, mavlink::UdpMode::Udpin).expect("config");
+        let rx = mavlink::AsyncConnectable::connect_async::<MavMessage>(&udp)
+            .await
+            .expect("connect");
+        let mut frame = Vec::new();
+        mavlink::write_versioned_msg(
+            &mut frame,
+            MavlinkVersion::V2,
+            MavHeader {
+                system_id: 1,
+                component_id: 1,
+                sequence: 0,
+            },
+            &MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
+                time_boot_ms: 1,
+                x: 1.0,
+                y: 2.0,
+                z: -1.0,
+                vx: 0.1,
+                vy: 0.0,
+                vz: 0.0,
+            }),
+        )
+        .expect("encode");
+        let secs = if quick { 0.2 } else { 2.0 };
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let sender = {
+            let stop = stop.clone();
+            std::thread::spawn(move || {
+                let s = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    for _ in 0..64 {
+                        let _ = s.send_to(&frame, rx_addr);
+                    }
+                    std::thread::yield_now();
+                }
+            })
+        };
+        let t0 = Instant::now();
+        let mut got = 0u64;
+        while t0.elapsed() < Duration::from_secs_f64(secs) {
+            if let Ok(Ok(_)) = tokio::time::timeout(Duration::from_millis(100), rx.recv()).await {
+                got += 1;
+            }
+        }
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        let _ = sender.join();
+        println!(
+            "receive + decode telemetry (LOCAL_POSITION_NED, UDP loopback): {:.0} messages/s",
+            got as f64 / t0.elapsed().as_secs_f64()
+        );
+    });
+
+    // 3. 50 mock vehicles on one core (this thread).
+    let vehicles = 50;
+    let sim_s = if quick { 0.5 } else { 10.0 };
+    let mut aps: Vec<Autopilot> = (0..vehicles)
+        .map(|i| {
+            let mut ap = Autopilot::new(VehicleConfig {
+                system_id: i as u8 + 1,
+                ..VehicleConfig::new(Flavour::Px4)
+            });
+            let arm = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+            ap.on_command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, arm, 0.0);
+            ap.on_command(
+                MavCmd::MAV_CMD_NAV_TAKEOFF,
+                [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.5],
+                0.0,
+            );
+            ap
+        })
+        .collect();
+    let mut out = Vec::with_capacity(512);
+    let t0 = Instant::now();
+    let steps = (sim_s / 0.001) as usize;
+    for k in 0..steps {
+        let t = k as f64 * 0.001;
+        for (i, ap) in aps.iter_mut().enumerate() {
+            if k % 50 == 0 {
+                ap.on_setpoint(t, Vec3::new(0.3, 0.1 * i as f64 / 50.0, 0.0), 0.0);
+            }
+            if k == 3000 {
+                let [p1, p2, p3] = flavour::set_mode_params(Flavour::Px4, FlightMode::Offboard);
+                ap.on_command(
+                    MavCmd::MAV_CMD_DO_SET_MODE,
+                    [p1, p2, p3, 0.0, 0.0, 0.0, 0.0],
+                    t,
+                );
+            }
+            ap.step(t, 0.001);
+            // Telemetry at the mock's rates: position 30 Hz, attitude 50 Hz, heartbeat 1 Hz.
+            let ms = k as u32;
+            for (every, msg) in [
+                (33, ap.local_position(ms)),
+                (20, ap.attitude(ms)),
+                (1000, ap.heartbeat()),
+            ] {
+                if k % every == 0 {
+                    out.clear();
+                    let _ = mavlink::write_versioned_msg(
+                        &mut out,
+                        MavlinkVersion::V2,
+                        MavHeader {
+                            system_id: 1,
+                            component_id: 1,
+                            sequence: 0,
+                        },
+                        &msg,
+                    );
+                }
+            }
+            ap.outbox.clear();
+        }
+    }
+    let wall = t0.elapsed().as_secs_f64();
+    println!(
+        "{vehicles} mock vehicles, 1 ms physics + telemetry encoding, one core: {sim_s} s simulated in {wall:.2} s ({:.1}x real time)",
+        sim_s / wall
+    );
+}
