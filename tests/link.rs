@@ -679,3 +679,68 @@ async fn an_outage_and_a_reboot_are_seen_by_the_link() {
     cancel.cancel();
     v.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn signed_links_work_and_unsigned_commands_are_rejected() {
+    let key = [7u8; 32];
+    let dir = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR"));
+    let key_file = dir.join("link-test.key");
+    std::fs::write(
+        &key_file,
+        key.iter().map(|b| format!("{b:02x}")).collect::<String>(),
+    )
+    .unwrap();
+    let cfg = VehicleConfig {
+        signing_key: Some(key),
+        ..VehicleConfig::new(Flavour::Px4)
+    };
+    let (v, addr) = vehicle(cfg).await;
+    let cancel = CancellationToken::new();
+    let signed = session::spawn(
+        LinkConfig {
+            address: format!("udpout:{addr}"),
+            signing_key_file: Some(key_file.clone()),
+            ..LinkConfig::default()
+        },
+        cancel.clone(),
+    )
+    .await
+    .unwrap();
+    let mut st = signed.state.clone();
+    until(&mut st, "signed link connected", 10, |s| s.connected).await;
+    assert_eq!(
+        signed.command(VehicleCommand::Arm).await,
+        CommandOutcome::Accepted
+    );
+    let mut vs = v.state.clone();
+    until(&mut vs, "vehicle armed", 5, |s| s.armed).await;
+    // Without the key, the vehicle ignores the commands.
+    let unsigned = link_to(addr, &cancel).await;
+    let outcome = unsigned
+        .command(VehicleCommand::Disarm { force: false })
+        .await;
+    assert!(
+        matches!(
+            outcome,
+            CommandOutcome::TimedOut { .. } | CommandOutcome::NoLink
+        ),
+        "{outcome:?}"
+    );
+    assert!(v.state.borrow().armed, "the unsigned disarm had no effect");
+    // A malformed key file is a clear error.
+    std::fs::write(dir.join("bad.key"), "not a key").unwrap();
+    let err = session::spawn(
+        LinkConfig {
+            address: format!("udpout:{addr}"),
+            signing_key_file: Some(dir.join("bad.key")),
+            ..LinkConfig::default()
+        },
+        cancel.clone(),
+    )
+    .await
+    .err()
+    .expect("a bad key is refused");
+    assert!(err.to_string().contains("32 bytes or 64 hex digits"));
+    cancel.cancel();
+    v.stop().await;
+}

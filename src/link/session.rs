@@ -46,6 +46,42 @@ pub struct LinkConfig {
     pub link_timeout_s: f64,
     /// The EKF origin sent to ArduPilot at detection: latitude, longitude (degrees), altitude (m).
     pub origin: (f64, f64, f64),
+    /// MAVLink 2 signing: a file holding the 32-byte secret key (raw, or 64 hex digits). With a
+    /// key, outgoing messages are signed and unsigned incoming ones rejected.
+    pub signing_key_file: Option<std::path::PathBuf>,
+    /// The signing link id.
+    pub signing_link_id: u8,
+}
+
+/// Reads a signing key: 32 raw bytes, or 64 hexadecimal digits (whitespace ignored).
+pub fn read_signing_key(path: &std::path::Path) -> std::io::Result<[u8; 32]> {
+    let bytes = std::fs::read(path)?;
+    let bad = || {
+        std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!(
+                "{}: a signing key is 32 bytes or 64 hex digits",
+                path.display()
+            ),
+        )
+    };
+    if bytes.len() == 32 {
+        let mut k = [0u8; 32];
+        k.copy_from_slice(&bytes);
+        return Ok(k);
+    }
+    let text: String = String::from_utf8(bytes)
+        .map_err(|_| bad())?
+        .split_whitespace()
+        .collect();
+    if text.len() != 64 {
+        return Err(bad());
+    }
+    let mut k = [0u8; 32];
+    for (i, slot) in k.iter_mut().enumerate() {
+        *slot = u8::from_str_radix(&text[2 * i..2 * i + 2], 16).map_err(|_| bad())?;
+    }
+    Ok(k)
 }
 
 impl Default for LinkConfig {
@@ -60,6 +96,8 @@ impl Default for LinkConfig {
             setpoint_hz: 20.0,
             link_timeout_s: 3.0,
             origin: (0.0, 0.0, 0.0),
+            signing_key_file: None,
+            signing_link_id: 0,
         }
     }
 }
@@ -151,7 +189,16 @@ impl LinkHandle {
 
 /// Connects to `cfg.address` and runs the session until `cancel` fires.
 pub async fn spawn(cfg: LinkConfig, cancel: CancellationToken) -> std::io::Result<LinkHandle> {
-    let conn = mavlink::connect_async::<MavMessage>(&cfg.address).await?;
+    let mut conn = mavlink::connect_async::<MavMessage>(&cfg.address).await?;
+    if let Some(path) = &cfg.signing_key_file {
+        let key = read_signing_key(path)?;
+        conn.setup_signing(Some(mavlink::SigningConfig::new(
+            key,
+            cfg.signing_link_id,
+            true,
+            false,
+        )));
+    }
     Ok(spawn_on(cfg, conn, cancel))
 }
 

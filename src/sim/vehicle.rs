@@ -67,6 +67,8 @@ pub struct VehicleConfig {
     pub guided_timeout_s: f64,
     /// PX4 MIS_TAKEOFF_ALT, m (used when NAV_TAKEOFF gives no altitude).
     pub takeoff_alt_m: f64,
+    /// MAVLink 2 signing key: sign what it sends, reject unsigned or wrongly signed messages.
+    pub signing_key: Option<[u8; 32]>,
 }
 
 impl VehicleConfig {
@@ -81,6 +83,7 @@ impl VehicleConfig {
             offboard_loss_s: 1.0,
             guided_timeout_s: 3.0,
             takeoff_alt_m: 2.5,
+            signing_key: None,
         }
     }
 }
@@ -697,7 +700,10 @@ impl MockVehicle {
     ) -> std::io::Result<MockVehicle> {
         socket.set_nonblocking(true)?;
         let udp = mavlink::UdpConfig::from_socket(socket, mavlink::UdpMode::Udpin)?;
-        let conn = mavlink::AsyncConnectable::connect_async::<MavMessage>(&udp).await?;
+        let mut conn = mavlink::AsyncConnectable::connect_async::<MavMessage>(&udp).await?;
+        if let Some(key) = cfg.signing_key {
+            conn.setup_signing(Some(mavlink::SigningConfig::new(key, 1, true, false)));
+        }
         let ap = Autopilot::new(cfg);
         let (tx, rx) = watch::channel(ap.state());
         let (ctl_tx, ctl_rx) = watch::channel(Control::default());
@@ -722,7 +728,10 @@ impl MockVehicle {
             let local = sock.local_addr()?;
             return Ok((MockVehicle::spawn(cfg, sock).await?, Some(local)));
         }
-        let conn = mavlink::connect_async::<MavMessage>(address).await?;
+        let mut conn = mavlink::connect_async::<MavMessage>(address).await?;
+        if let Some(key) = cfg.signing_key {
+            conn.setup_signing(Some(mavlink::SigningConfig::new(key, 1, true, false)));
+        }
         let ap = Autopilot::new(cfg);
         let (tx, rx) = watch::channel(ap.state());
         let (ctl_tx, ctl_rx) = watch::channel(Control::default());
