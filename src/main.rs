@@ -8,6 +8,16 @@ use fieldpilot::sim::batch::{batch, batch_table};
 use fieldpilot::sim::report::{compare_table, write_outputs, RunJson};
 use fieldpilot::sim::{self, PlantKind, Scenario, ScenarioKind};
 use std::path::PathBuf;
+
+/// Prints a line to stdout. A closed pipe (`fieldpilot sim --json | head`) is not an error worth
+/// a panic: the rest of the output is simply dropped.
+macro_rules! say {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let mut out = std::io::stdout().lock();
+        let _ = writeln!(out, $($arg)*).and_then(|_| out.flush());
+    }};
+}
 use std::process::ExitCode;
 
 #[derive(Parser)]
@@ -176,7 +186,7 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
                 )
                 .await
                 .with_context(|| format!("binding the NatNet rig to {addr}"))?;
-                println!(
+                say!(
                     "mock rig: NatNet {version} on {} at {} Hz ({}-up); bodies {}, target (id 2), obstacles from id 10",
                     rig.addr,
                     args.rate,
@@ -211,14 +221,14 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
                     .await
                     .with_context(|| format!("starting the mock vehicle on {address}"))?;
                 match local {
-                    Some(a) => println!("mock vehicle {sysid} ({flavour}): MAVLink udpin {a}"),
-                    None => println!("mock vehicle {sysid} ({flavour}): MAVLink {address}"),
+                    Some(a) => say!("mock vehicle {sysid} ({flavour}): MAVLink udpin {a}"),
+                    None => say!("mock vehicle {sysid} ({flavour}): MAVLink {address}"),
                 }
                 vehicles.push(v);
             }
         }
         let emitter = args.json_to.map(|to| {
-            println!("mock rig: fieldpilot-json to {to} at {} Hz (axes ned)", args.rate);
+            say!("mock rig: fieldpilot-json to {to} at {} Hz (axes ned)", args.rate);
             tokio::spawn(run_json_emitter(to, args.rate, rx, cancel.clone()))
         });
         let mut tick = tokio::time::interval(std::time::Duration::from_secs_f64(1.0 / args.rate));
@@ -255,7 +265,7 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
             let _ = e.await;
         }
         if let Some(r) = rig {
-            println!("mock rig: stopped after {} frames", r.frames_sent());
+            say!("mock rig: stopped after {} frames", r.frames_sent());
             r.stop().await;
         }
         for v in vehicles {
@@ -400,9 +410,9 @@ fn run_sim(args: SimArgs) -> anyhow::Result<()> {
             } else {
                 serde_json::to_string(&results[0])?
             };
-            println!("{text}");
+            say!("{text}");
         } else {
-            print!("{}", batch_table(&results));
+            say!("{}", batch_table(&results).trim_end());
         }
         return Ok(());
     }
@@ -436,15 +446,32 @@ fn run_sim(args: SimArgs) -> anyhow::Result<()> {
         } else {
             serde_json::to_string(&RunJson::new(&results[0]))?
         };
-        println!("{text}");
+        say!("{text}");
     } else {
         let refs: Vec<_> = results.iter().collect();
-        print!("{}", compare_table(&refs));
+        say!("{}", compare_table(&refs).trim_end());
     }
     Ok(())
 }
 
+/// Logs to stderr; `FIELDPILOT_LOG=debug|info|warn|error` sets the level (default info).
+fn init_logging() {
+    let level = match std::env::var("FIELDPILOT_LOG").as_deref() {
+        Ok("trace") => tracing::Level::TRACE,
+        Ok("debug") => tracing::Level::DEBUG,
+        Ok("warn") => tracing::Level::WARN,
+        Ok("error") => tracing::Level::ERROR,
+        _ => tracing::Level::INFO,
+    };
+    let _ = tracing_subscriber::fmt()
+        .with_max_level(level)
+        .with_writer(std::io::stderr)
+        .with_ansi(false)
+        .try_init();
+}
+
 fn main() -> ExitCode {
+    init_logging();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Sim(args) => run_sim(args),

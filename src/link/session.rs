@@ -299,6 +299,7 @@ async fn run(
                 st.connected = st.target.is_some() && st.telemetry.heartbeat_age(now) <= cfg.link_timeout_s;
                 if was && !st.connected {
                     st.outages += 1;
+                    tracing::warn!(address = %cfg.address, timeout_s = cfg.link_timeout_s, "vehicle link lost: no heartbeat");
                 }
                 // The command protocol's clock.
                 let mut done = Vec::new();
@@ -314,7 +315,8 @@ async fn run(
                     }
                 }
                 for (id, outcome) in done {
-                    if let Some((_, reply)) = pending.remove(&id) {
+                    if let Some((p, reply)) = pending.remove(&id) {
+                        tracing::warn!(command = ?p.cmd, ?outcome, "vehicle command failed");
                         let _ = reply.send(outcome);
                     }
                 }
@@ -348,7 +350,13 @@ async fn run(
             m = in_rx.recv() => {
                 let Some(m) = m else { break };
                 let (h, msg) = match m {
-                    Incoming::Garbage => { st.decode_errors += 1; continue; }
+                    Incoming::Garbage => {
+                        st.decode_errors += 1;
+                        if st.decode_errors.is_power_of_two() {
+                            tracing::warn!(count = st.decode_errors, "invalid MAVLink frame ignored");
+                        }
+                        continue;
+                    }
                     Incoming::Message(h, m) => (h, *m),
                 };
                 let now = now_s();
@@ -362,6 +370,7 @@ async fn run(
                                 .or_else(|| Flavour::from_autopilot(hb.autopilot as u8))
                                 .unwrap_or(Flavour::Px4);
                             let t = Target { system_id: sys as u8, component_id: h.component_id, flavour };
+                            tracing::info!(system_id = sys, flavour = flavour.name(), address = %cfg.address, "vehicle detected");
                             st.target = Some(t);
                             st.telemetry.system_id = sys as u8;
                             if flavour == Flavour::Ardupilot {
@@ -382,6 +391,10 @@ async fn run(
                 };
                 if sys != u32::from(t.system_id) {
                     st.foreign_messages += 1;
+                    // Logged once per power of two, so a chatty neighbour cannot flood the log.
+                    if st.foreign_messages.is_power_of_two() {
+                        tracing::warn!(from_system = sys, vehicle = t.system_id, count = st.foreign_messages, "ignoring MAVLink from an unexpected system");
+                    }
                     continue;
                 }
                 st.telemetry.apply(h.sequence, &msg, now);
@@ -397,6 +410,9 @@ async fn run(
                             .filter(|(t, _)| now - t <= 1.0)
                             .map(|(_, text)| text.clone());
                         if let Step::Done(outcome) = p.on_ack(ack.result, reason, now) {
+                            if outcome != CommandOutcome::Accepted {
+                                tracing::warn!(command = ?ack.command, ?outcome, "vehicle refused a command");
+                            }
                             if let Some((_, reply)) = pending.remove(&id) {
                                 let _ = reply.send(outcome);
                             }
@@ -405,11 +421,17 @@ async fn run(
                 }
                 if let MavMessage::STATUSTEXT(_) = &msg {
                     last_text = st.telemetry.last_statustext.clone().map(|t| (now, t));
+                    if let Some((_, text)) = &last_text {
+                        tracing::info!(system_id = sys, "vehicle says: {text}");
+                    }
                 }
                 if let MavMessage::HEARTBEAT(_) = &msg {
                     let was = st.connected;
                     st.connected = true;
                     if !was {
+                        if st.outages > 0 {
+                            tracing::info!(system_id = sys, "vehicle link back");
+                        }
                         state_tx.send_replace(st.clone());
                     }
                 }

@@ -8,7 +8,7 @@
 //! id appears. With no packet for `server_timeout_s` the client reconnects (a restarted Motive).
 //! With `multicast`, frames are read from a socket bound to the data port that joined the group.
 
-use super::natnet::{self, msg, DecodeError, Frame, ModelName, Version};
+use super::natnet::{self, msg, Frame, ModelName, Version};
 use super::world::{World, WorldSnapshot};
 use super::{json, BodySample, MocapFrame};
 use crate::geometry::{AxisMap, UpAxis, Vec3};
@@ -220,13 +220,19 @@ pub async fn run_natnet(
         // Only the configured server speaks to the command socket.
         if !on_data && from != cfg.server {
             world.decode_error();
+            if world.stats().decode_errors.is_power_of_two() {
+                tracing::warn!(%from, server = %cfg.server, "ignoring a datagram from an unexpected sender");
+            }
             continue;
         }
         let now = Instant::now();
         let (id, payload) = match natnet::split_header(datagram) {
             Ok(x) => x,
-            Err(_) => {
+            Err(e) => {
                 world.decode_error();
+                if world.stats().decode_errors.is_power_of_two() {
+                    tracing::warn!(%from, error = %e, count = world.stats().decode_errors, "undecodable NatNet datagram");
+                }
                 continue;
             }
         };
@@ -241,7 +247,10 @@ pub async fn run_natnet(
                     }
                     version = Some(v);
                     if info.is_none() && ever_connected {
+                        tracing::warn!(server = %cfg.server, "NatNet server reconnected (restarted?)");
                         world.source_restarted();
+                    } else if info.is_none() {
+                        tracing::info!(server = %cfg.server, app = %i.app_name, version = %v, "NatNet server connected");
                     }
                     ever_connected = true;
                     info = Some(i);
@@ -280,8 +289,11 @@ pub async fn run_natnet(
                         world.ingest(&mframe, now.duration_since(base).as_secs_f64());
                         tx.send_modify(|s| world.publish_into(s));
                     }
-                    Err(DecodeError::UnsupportedVersion(_)) | Err(_) => {
+                    Err(e) => {
                         world.decode_error();
+                        if world.stats().decode_errors.is_power_of_two() {
+                            tracing::warn!(error = %e, count = world.stats().decode_errors, "undecodable NatNet frame");
+                        }
                         tx.send_modify(|s| world.publish_into(s));
                     }
                 }
@@ -314,7 +326,12 @@ pub async fn run_json(
             Ok(f) => {
                 world.ingest(&f, now);
             }
-            Err(_) => world.decode_error(),
+            Err(e) => {
+                world.decode_error();
+                if world.stats().decode_errors.is_power_of_two() {
+                    tracing::warn!(error = %e, count = world.stats().decode_errors, "rejected fieldpilot-json datagram");
+                }
+            }
         }
         tx.send_modify(|s| world.publish_into(s));
     }
