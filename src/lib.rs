@@ -10,6 +10,7 @@
 //! - [`link`]: the MAVLink link (flavours, codec, command protocol).
 //! - [`mocap`]: NatNet and `fieldpilot-json` ingest, axes mapped to NED, the world model.
 //! - [`config`]: TOML → validated typed configuration; errors name the offending key.
+//! - [`supervisor`]: the per-vehicle state machine and failsafes (pure).
 //! - [`sim`]: plants (lag, ardrone, quadrotor), scenarios and the simulation runner behind
 //!   `fieldpilot sim`.
 
@@ -19,3 +20,4 @@ pub mod geometry;
 pub mod link;
 pub mod mocap;
 pub mod sim;
+pub mod supervisor;

@@ -1,0 +1,575 @@
+//! The per-vehicle state machine and its failsafes (DESIGN.md), **pure**: it is fed the latest
+//! observations and the operator's requests with the time as an argument, and answers with the
+//! actions for the link. The fixed-rate tick owns the I/O around it.
+//!
+//! ```text
+//! disconnected → landed → taking_off → hovering ⇄ tracking → landing → landed,   and failsafe
+//! ```
+//!
+//! - Mocap lost for the vehicle (age > `mocap_timeout_s`, 0.25 s) → `failsafe`: the autopilot's
+//!   hold mode; still lost after `mocap_land_after_s` (2 s) → `landing`. Mocap back before that →
+//!   `hovering` (never back to tracking silently).
+//! - The tracked target lost → `hovering`.
+//! - Link lost (no heartbeat for 3 s) → `disconnected`: stop commanding, report. On reconnect →
+//!   `hovering` if airborne (never resume tracking silently), `landed` if on the ground.
+//! - Outside the geofence → `hovering` at the nearest point inside it.
+//! - An operator request that the current state does not allow is refused with the state and the
+//!   reason (the API turns it into 409), and nothing changes.
+
+use crate::geometry::Vec3;
+use serde::Serialize;
+
+/// The vehicle's mode as the operator sees it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    Disconnected,
+    Landed,
+    TakingOff,
+    Hovering,
+    Tracking,
+    Landing,
+    Failsafe,
+}
+
+/// Why the vehicle is in `failsafe` (or why a failsafe fired).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Failsafe {
+    MocapLost,
+    TargetLost,
+    LinkLost,
+    Geofence,
+}
+
+/// Thresholds.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Timeouts {
+    pub mocap_timeout_s: f64,
+    pub mocap_land_after_s: f64,
+    pub target_timeout_s: f64,
+    /// Take-off is done at this fraction of the requested altitude.
+    pub takeoff_done_fraction: f64,
+    /// Allowed take-off altitudes, m.
+    pub min_altitude_m: f64,
+    pub max_altitude_m: f64,
+}
+
+impl Default for Timeouts {
+    fn default() -> Self {
+        Timeouts {
+            mocap_timeout_s: 0.25,
+            mocap_land_after_s: 2.0,
+            target_timeout_s: 0.5,
+            takeoff_done_fraction: 0.9,
+            min_altitude_m: 0.2,
+            max_altitude_m: 10.0,
+        }
+    }
+}
+
+/// What the supervisor observed this tick.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Observation {
+    pub now_s: f64,
+    pub link_connected: bool,
+    pub armed: bool,
+    /// The autopilot says it is on the ground.
+    pub on_ground: bool,
+    /// The vehicle's own mocap body: age of its last sample, s (`None`: never seen).
+    pub mocap_age_s: Option<f64>,
+    /// Mocap position, NED.
+    pub position: Option<Vec3>,
+    /// Age of the tracked target body, s (`None` when not tracking a body).
+    pub target_age_s: Option<f64>,
+    /// The position is inside the geofence (true without a fence).
+    pub inside_fence: bool,
+    /// The nearest point inside the fence (for the hover point on a breach).
+    pub fence_point: Option<Vec3>,
+}
+
+/// What the supervisor tells the link to do.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[serde(rename_all = "snake_case", tag = "action")]
+pub enum Action {
+    Arm,
+    /// Climb to this height above the take-off point, m.
+    Takeoff {
+        altitude_m: f64,
+    },
+    /// Start streaming controller setpoints, then switch to the offboard/guided mode.
+    StartOffboard,
+    /// Stop streaming setpoints.
+    StopSetpoints,
+    /// The autopilot's own position hold.
+    AutopilotHold,
+    Land,
+    ForceDisarm,
+}
+
+/// An operator request.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Request {
+    Takeoff { altitude_m: f64 },
+    Hover,
+    Track,
+    Land,
+    EmergencyStop,
+}
+
+/// Why a request was refused.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, thiserror::Error)]
+pub enum Refusal {
+    /// Not allowed in the current mode (HTTP 409).
+    #[error("not allowed while {mode:?}: {why}")]
+    WrongState { mode: Mode, why: &'static str },
+    /// The request itself is invalid (HTTP 422).
+    #[error("invalid: {0}")]
+    Invalid(String),
+    /// No link, or no mocap for the vehicle (HTTP 503).
+    #[error("unavailable: {0}")]
+    Unavailable(&'static str),
+}
+
+/// One vehicle's supervisor state.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Machine {
+    pub mode: Mode,
+    /// Since when (s) the machine is in `mode`.
+    pub since_s: f64,
+    pub failsafe: Option<Failsafe>,
+    /// Where hovering holds, NED.
+    pub hover_point: Option<Vec3>,
+    /// Take-off target height and the ground height it is measured from.
+    takeoff: Option<(f64, f64)>,
+    /// Airborne when the link was lost (decides where a reconnect goes).
+    airborne_at_loss: bool,
+    pub timeouts: Timeouts,
+}
+
+impl Machine {
+    pub fn new(timeouts: Timeouts) -> Machine {
+        Machine {
+            mode: Mode::Disconnected,
+            since_s: 0.0,
+            failsafe: None,
+            hover_point: None,
+            takeoff: None,
+            airborne_at_loss: false,
+            timeouts,
+        }
+    }
+
+    fn enter(&mut self, mode: Mode, now_s: f64) {
+        if self.mode != mode {
+            self.mode = mode;
+            self.since_s = now_s;
+        }
+    }
+
+    fn mocap_fresh(&self, o: &Observation) -> bool {
+        o.mocap_age_s
+            .is_some_and(|a| a <= self.timeouts.mocap_timeout_s)
+    }
+
+    fn hover_here(&mut self, o: &Observation, now_s: f64) -> Vec<Action> {
+        self.hover_point = o.position.or(self.hover_point);
+        self.failsafe = None;
+        self.enter(Mode::Hovering, now_s);
+        vec![Action::StartOffboard]
+    }
+
+    /// An operator request, at `o.now_s`.
+    pub fn request(&mut self, r: Request, o: &Observation) -> Result<Vec<Action>, Refusal> {
+        let now = o.now_s;
+        if !o.link_connected && r != Request::EmergencyStop {
+            return Err(Refusal::Unavailable("no link to the vehicle"));
+        }
+        let wrong = |mode, why| Err(Refusal::WrongState { mode, why });
+        match r {
+            Request::EmergencyStop => {
+                self.takeoff = None;
+                self.failsafe = None;
+                self.enter(Mode::Landed, now);
+                Ok(vec![Action::StopSetpoints, Action::ForceDisarm])
+            }
+            Request::Takeoff { altitude_m } => {
+                let t = &self.timeouts;
+                if !altitude_m.is_finite()
+                    || altitude_m < t.min_altitude_m
+                    || altitude_m > t.max_altitude_m
+                {
+                    return Err(Refusal::Invalid(format!(
+                        "altitude_m must be {} to {} m, got {altitude_m}",
+                        t.min_altitude_m, t.max_altitude_m
+                    )));
+                }
+                if self.mode != Mode::Landed {
+                    return wrong(self.mode, "take-off needs the vehicle landed");
+                }
+                if !self.mocap_fresh(o) {
+                    return Err(Refusal::Unavailable("no fresh mocap pose for the vehicle"));
+                }
+                let ground = o.position.map_or(0.0, |p| -p.z);
+                self.takeoff = Some((altitude_m, ground));
+                self.hover_point = o.position.map(|p| p.with_z(-(ground + altitude_m)));
+                self.enter(Mode::TakingOff, now);
+                Ok(vec![Action::Arm, Action::Takeoff { altitude_m }])
+            }
+            Request::Hover => match self.mode {
+                Mode::Hovering | Mode::Tracking => {
+                    if !self.mocap_fresh(o) {
+                        return Err(Refusal::Unavailable("no fresh mocap pose for the vehicle"));
+                    }
+                    Ok(self.hover_here(o, now))
+                }
+                Mode::Failsafe if self.mocap_fresh(o) => Ok(self.hover_here(o, now)),
+                m => wrong(m, "hover needs the vehicle flying"),
+            },
+            Request::Track => match self.mode {
+                Mode::Hovering | Mode::Tracking => {
+                    if !self.mocap_fresh(o) {
+                        return Err(Refusal::Unavailable("no fresh mocap pose for the vehicle"));
+                    }
+                    if o.target_age_s
+                        .is_some_and(|a| a > self.timeouts.target_timeout_s)
+                    {
+                        return Err(Refusal::Unavailable(
+                            "the target is not tracked by the mocap",
+                        ));
+                    }
+                    self.enter(Mode::Tracking, now);
+                    Ok(vec![Action::StartOffboard])
+                }
+                m => wrong(m, "tracking needs the vehicle hovering or tracking"),
+            },
+            Request::Land => match self.mode {
+                Mode::TakingOff | Mode::Hovering | Mode::Tracking | Mode::Failsafe => {
+                    self.enter(Mode::Landing, now);
+                    Ok(vec![Action::StopSetpoints, Action::Land])
+                }
+                m => wrong(m, "the vehicle is not flying"),
+            },
+        }
+    }
+
+    /// One tick: failsafes and progress. Returns the actions to take now.
+    pub fn tick(&mut self, o: &Observation) -> Vec<Action> {
+        let now = o.now_s;
+        let t = self.timeouts;
+        // Link.
+        if !o.link_connected {
+            if self.mode != Mode::Disconnected {
+                self.airborne_at_loss = !matches!(self.mode, Mode::Landed);
+                self.enter(Mode::Disconnected, now);
+                self.failsafe = Some(Failsafe::LinkLost);
+            }
+            return vec![];
+        }
+        if self.mode == Mode::Disconnected {
+            self.failsafe = None;
+            let airborne = self.airborne_at_loss || (!o.on_ground && o.armed);
+            self.airborne_at_loss = false;
+            if airborne && self.mocap_fresh(o) {
+                return self.hover_here(o, now);
+            }
+            if airborne {
+                self.failsafe = Some(Failsafe::MocapLost);
+                self.enter(Mode::Failsafe, now);
+                return vec![Action::StopSetpoints, Action::AutopilotHold];
+            }
+            self.enter(Mode::Landed, now);
+            return vec![];
+        }
+        let flying = matches!(self.mode, Mode::Hovering | Mode::Tracking | Mode::TakingOff);
+        // Mocap for the vehicle.
+        if flying && !self.mocap_fresh(o) {
+            self.failsafe = Some(Failsafe::MocapLost);
+            self.enter(Mode::Failsafe, now);
+            return vec![Action::StopSetpoints, Action::AutopilotHold];
+        }
+        match self.mode {
+            Mode::Failsafe => {
+                if self.mocap_fresh(o) {
+                    return self.hover_here(o, now);
+                }
+                if now - self.since_s >= t.mocap_land_after_s {
+                    self.enter(Mode::Landing, now);
+                    return vec![Action::Land];
+                }
+                vec![]
+            }
+            Mode::TakingOff => {
+                let (alt, ground) = self.takeoff.unwrap_or((0.0, 0.0));
+                let height = o.position.map_or(0.0, |p| -p.z - ground);
+                if height >= t.takeoff_done_fraction * alt {
+                    self.takeoff = None;
+                    self.enter(Mode::Hovering, now);
+                    return vec![Action::StartOffboard];
+                }
+                vec![]
+            }
+            Mode::Tracking => {
+                if o.target_age_s.is_some_and(|a| a > t.target_timeout_s) {
+                    // Already in offboard: just hold here with the controller.
+                    self.hover_point = o.position.or(self.hover_point);
+                    self.failsafe = Some(Failsafe::TargetLost);
+                    self.enter(Mode::Hovering, now);
+                    return vec![];
+                }
+                if !o.inside_fence {
+                    self.hover_point = o.fence_point.or(o.position);
+                    self.failsafe = Some(Failsafe::Geofence);
+                    self.enter(Mode::Hovering, now);
+                }
+                vec![]
+            }
+            Mode::Hovering => {
+                if !o.inside_fence {
+                    self.hover_point = o.fence_point.or(self.hover_point);
+                    self.failsafe = Some(Failsafe::Geofence);
+                }
+                vec![]
+            }
+            Mode::Landing => {
+                if o.on_ground && !o.armed {
+                    self.failsafe = None;
+                    self.enter(Mode::Landed, now);
+                }
+                vec![]
+            }
+            Mode::Landed => {
+                if o.armed && !o.on_ground {
+                    // Someone else flew it (RC): treat as airborne, hover here.
+                    if self.mocap_fresh(o) {
+                        return self.hover_here(o, now);
+                    }
+                }
+                vec![]
+            }
+            Mode::Disconnected => vec![],
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn obs(now_s: f64) -> Observation {
+        Observation {
+            now_s,
+            link_connected: true,
+            armed: false,
+            on_ground: true,
+            mocap_age_s: Some(0.01),
+            position: Some(Vec3::ZERO),
+            target_age_s: None,
+            inside_fence: true,
+            fence_point: None,
+        }
+    }
+
+    fn airborne(m: &mut Machine) -> Observation {
+        let mut o = obs(0.0);
+        m.tick(&o);
+        assert_eq!(m.mode, Mode::Landed);
+        m.request(Request::Takeoff { altitude_m: 1.0 }, &o).unwrap();
+        o.now_s = 3.0;
+        o.armed = true;
+        o.on_ground = false;
+        o.position = Some(Vec3::new(0.0, 0.0, -0.95));
+        assert_eq!(m.tick(&o), vec![Action::StartOffboard]);
+        assert_eq!(m.mode, Mode::Hovering);
+        o
+    }
+
+    #[test]
+    fn connect_takeoff_hover_track_land() {
+        let mut m = Machine::new(Timeouts::default());
+        assert_eq!(m.mode, Mode::Disconnected);
+        let mut o = obs(0.0);
+        o.link_connected = false;
+        assert!(m.request(Request::Takeoff { altitude_m: 1.0 }, &o).is_err());
+        o.link_connected = true;
+        m.tick(&o);
+        assert_eq!(m.mode, Mode::Landed);
+        let a = m.request(Request::Takeoff { altitude_m: 1.0 }, &o).unwrap();
+        assert_eq!(a, vec![Action::Arm, Action::Takeoff { altitude_m: 1.0 }]);
+        assert_eq!(m.mode, Mode::TakingOff);
+        // Climbing: not yet 90 %.
+        o.armed = true;
+        o.on_ground = false;
+        o.position = Some(Vec3::new(0.0, 0.0, -0.5));
+        assert!(m.tick(&o).is_empty());
+        o.position = Some(Vec3::new(0.0, 0.0, -0.95));
+        assert_eq!(m.tick(&o), vec![Action::StartOffboard]);
+        assert_eq!(m.mode, Mode::Hovering);
+        assert_eq!(m.hover_point, Some(Vec3::new(0.0, 0.0, -1.0)));
+        assert_eq!(
+            m.request(Request::Track, &o).unwrap(),
+            vec![Action::StartOffboard]
+        );
+        assert_eq!(m.mode, Mode::Tracking);
+        assert_eq!(
+            m.request(Request::Hover, &o).unwrap(),
+            vec![Action::StartOffboard]
+        );
+        assert_eq!(
+            m.hover_point,
+            Some(Vec3::new(0.0, 0.0, -0.95)),
+            "hover holds where commanded"
+        );
+        assert_eq!(
+            m.request(Request::Land, &o).unwrap(),
+            vec![Action::StopSetpoints, Action::Land]
+        );
+        assert_eq!(m.mode, Mode::Landing);
+        o.on_ground = true;
+        o.armed = false;
+        m.tick(&o);
+        assert_eq!(m.mode, Mode::Landed);
+    }
+
+    #[test]
+    fn requests_in_the_wrong_state_change_nothing() {
+        let mut m = Machine::new(Timeouts::default());
+        let o = obs(0.0);
+        m.tick(&o);
+        let before = m.clone();
+        for r in [Request::Hover, Request::Track, Request::Land] {
+            assert!(matches!(
+                m.request(r, &o),
+                Err(Refusal::WrongState {
+                    mode: Mode::Landed,
+                    ..
+                })
+            ));
+            assert_eq!(m, before);
+        }
+        // Out-of-range and NaN altitudes are invalid, not state errors.
+        for alt in [0.0, 50.0, f64::NAN, -1.0] {
+            assert!(matches!(
+                m.request(Request::Takeoff { altitude_m: alt }, &o),
+                Err(Refusal::Invalid(_))
+            ));
+            assert_eq!(m, before);
+        }
+        // No mocap: take-off is unavailable.
+        let mut stale = o;
+        stale.mocap_age_s = Some(1.0);
+        assert!(matches!(
+            m.request(Request::Takeoff { altitude_m: 1.0 }, &stale),
+            Err(Refusal::Unavailable(_))
+        ));
+        let mut flying = Machine::new(Timeouts::default());
+        let o = airborne(&mut flying);
+        let before = flying.clone();
+        assert!(matches!(
+            flying.request(Request::Takeoff { altitude_m: 1.0 }, &o),
+            Err(Refusal::WrongState { .. })
+        ));
+        assert_eq!(flying, before);
+    }
+
+    #[test]
+    fn mocap_loss_holds_then_lands_and_recovery_hovers() {
+        let mut m = Machine::new(Timeouts::default());
+        let mut o = airborne(&mut m);
+        m.request(Request::Track, &o).unwrap();
+        o.now_s = 4.0;
+        o.mocap_age_s = Some(0.3);
+        assert_eq!(
+            m.tick(&o),
+            vec![Action::StopSetpoints, Action::AutopilotHold]
+        );
+        assert_eq!(
+            (m.mode, m.failsafe),
+            (Mode::Failsafe, Some(Failsafe::MocapLost))
+        );
+        // Back within 2 s: hovering, not tracking.
+        o.now_s = 5.0;
+        o.mocap_age_s = Some(0.01);
+        assert_eq!(m.tick(&o), vec![Action::StartOffboard]);
+        assert_eq!(m.mode, Mode::Hovering);
+        // Lost for good: land after 2 s.
+        o.now_s = 6.0;
+        o.mocap_age_s = None;
+        m.tick(&o);
+        o.now_s = 7.9;
+        assert!(m.tick(&o).is_empty());
+        o.now_s = 8.0;
+        assert_eq!(m.tick(&o), vec![Action::Land]);
+        assert_eq!(m.mode, Mode::Landing);
+    }
+
+    #[test]
+    fn link_loss_and_reconnect_never_resume_tracking() {
+        let mut m = Machine::new(Timeouts::default());
+        let mut o = airborne(&mut m);
+        m.request(Request::Track, &o).unwrap();
+        o.link_connected = false;
+        assert!(m.tick(&o).is_empty(), "no commands while the link is down");
+        assert_eq!(
+            (m.mode, m.failsafe),
+            (Mode::Disconnected, Some(Failsafe::LinkLost))
+        );
+        assert!(matches!(
+            m.request(Request::Land, &o),
+            Err(Refusal::Unavailable(_))
+        ));
+        o.link_connected = true;
+        assert_eq!(m.tick(&o), vec![Action::StartOffboard]);
+        assert_eq!(m.mode, Mode::Hovering);
+        // On the ground when the link returns: landed.
+        let mut g = Machine::new(Timeouts::default());
+        let mut o = obs(0.0);
+        g.tick(&o);
+        o.link_connected = false;
+        g.tick(&o);
+        o.link_connected = true;
+        g.tick(&o);
+        assert_eq!(g.mode, Mode::Landed);
+    }
+
+    #[test]
+    fn target_loss_hovers_and_geofence_breach_hovers_at_the_fence() {
+        let mut m = Machine::new(Timeouts::default());
+        let mut o = airborne(&mut m);
+        o.target_age_s = Some(0.1);
+        m.request(Request::Track, &o).unwrap();
+        o.target_age_s = Some(0.6);
+        m.tick(&o);
+        assert_eq!(
+            (m.mode, m.failsafe),
+            (Mode::Hovering, Some(Failsafe::TargetLost))
+        );
+        // Tracking refused while the target is lost.
+        assert!(matches!(
+            m.request(Request::Track, &o),
+            Err(Refusal::Unavailable(_))
+        ));
+        o.target_age_s = Some(0.1);
+        m.request(Request::Track, &o).unwrap();
+        o.inside_fence = false;
+        o.fence_point = Some(Vec3::new(3.0, 0.0, -1.0));
+        m.tick(&o);
+        assert_eq!(
+            (m.mode, m.failsafe),
+            (Mode::Hovering, Some(Failsafe::Geofence))
+        );
+        assert_eq!(m.hover_point, Some(Vec3::new(3.0, 0.0, -1.0)));
+    }
+
+    #[test]
+    fn emergency_stop_from_anywhere() {
+        let mut m = Machine::new(Timeouts::default());
+        let mut o = airborne(&mut m);
+        o.link_connected = false;
+        assert_eq!(
+            m.request(Request::EmergencyStop, &o).unwrap(),
+            vec![Action::StopSetpoints, Action::ForceDisarm]
+        );
+        assert_eq!(m.mode, Mode::Landed);
+    }
+}
