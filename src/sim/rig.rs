@@ -102,6 +102,11 @@ impl Rig {
         self.bodies.send_replace(bodies);
     }
 
+    /// A sender for the streamed bodies, for a task that keeps them up to date.
+    pub fn bodies_sender(&self) -> watch::Sender<Vec<RigBody>> {
+        self.bodies.clone()
+    }
+
     pub fn frames_sent(&self) -> u64 {
         self.frames_sent.lock().map_or(0, |n| *n)
     }

@@ -1,8 +1,8 @@
 //! The per-vehicle supervisor.
 //!
 //! - [`machine`]: PURE — the state machine and failsafes of DESIGN.md.
-//!
-//! The fixed-rate tick that drives it (world + telemetry in, setpoints out) comes with the
-//! daemon.
+//! - [`tick`]: the fixed-rate loop that drives the machines: world + telemetry in, setpoints and
+//!   vehicle commands out, operator requests with typed replies.
 
 pub mod machine;
+pub mod tick;

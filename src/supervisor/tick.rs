@@ -1,0 +1,391 @@
+//! The fixed-rate supervisor loop: every tick it reads the latest world (mocap) and each vehicle's
+//! link state, runs each vehicle's [`Machine`], computes the setpoint with the controller
+//! (`epfc-safe` by default) and hands it to the link. Operator requests arrive as typed
+//! [`Operator`] messages with a `oneshot` reply; vehicle commands run in their own tasks so a slow
+//! vehicle never stalls the loop.
+
+use super::machine::{Action, Machine, Mode, Observation, Refusal, Request, Timeouts};
+use crate::control::{
+    Controller, ControllerKind, Gains, Goal, Limits, Obstacle, SafeParams, VehicleState, YawMode,
+};
+use crate::geometry::Vec3;
+use crate::link::codec::{CommandOutcome, Landed, VehicleCommand};
+use crate::link::flavour::{Flavour, FlightMode};
+use crate::link::session::LinkHandle;
+use crate::mocap::world::{Role, WorldSnapshot};
+use serde::{Deserialize, Serialize};
+use std::time::Duration;
+use tokio::sync::{mpsc, oneshot, watch};
+use tokio::time::Instant;
+use tokio_util::sync::CancellationToken;
+
+/// What a vehicle tracks.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum Target {
+    /// A mocap body, by name.
+    Body(String),
+    /// A fixed point, NED.
+    Point([f64; 3]),
+}
+
+/// A track request's options.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrackSpec {
+    pub target: Target,
+    #[serde(default)]
+    pub standoff_m: f64,
+    #[serde(default)]
+    pub face_target: bool,
+}
+
+/// One operator request for one vehicle.
+pub enum Operator {
+    Takeoff { altitude_m: f64 },
+    Hover,
+    Track(TrackSpec),
+    Land,
+    EmergencyStop,
+}
+
+/// Why an operator request failed.
+#[derive(Clone, Debug, PartialEq, Serialize, thiserror::Error)]
+pub enum RequestError {
+    #[error("unknown vehicle {0}")]
+    UnknownVehicle(String),
+    #[error(transparent)]
+    Refused(#[from] Refusal),
+    /// The vehicle refused or did not answer.
+    #[error("vehicle: {0:?}")]
+    Vehicle(CommandOutcome),
+}
+
+/// Per-vehicle configuration of the loop.
+#[derive(Clone, Debug)]
+pub struct VehicleSetup {
+    pub name: String,
+    /// Its mocap body.
+    pub body: String,
+    pub flavour: Flavour,
+    pub controller: ControllerKind,
+    pub gains: Gains,
+    pub safe: SafeParams,
+    pub limits: Limits,
+    pub timeouts: Timeouts,
+    /// Other vehicles count as obstacles of this radius, m.
+    pub vehicle_radius_m: f64,
+}
+
+/// The published state of one vehicle.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct VehicleStatus {
+    pub name: String,
+    pub mode: Mode,
+    pub armed: bool,
+    pub connected: bool,
+    pub position_ned: Option<Vec3>,
+    pub velocity_ned: Option<Vec3>,
+    pub yaw_rad: Option<f64>,
+    pub mocap_age_s: Option<f64>,
+    pub goal: Option<Vec3>,
+    pub setpoint: Option<Vec3>,
+}
+
+struct Vehicle {
+    setup: VehicleSetup,
+    link: LinkHandle,
+    machine: Machine,
+    controller: Controller,
+    track: Option<TrackSpec>,
+    status: VehicleStatus,
+    last_pose_forward: f64,
+}
+
+/// The reply to an operator request.
+type Reply = oneshot::Sender<Result<(), RequestError>>;
+/// An operator request on its way to the loop: vehicle, request, reply.
+type Envelope = (String, Operator, Reply);
+
+/// A handle to the running loop.
+#[derive(Clone)]
+pub struct Supervisor {
+    requests: mpsc::Sender<Envelope>,
+    pub status: watch::Receiver<Vec<VehicleStatus>>,
+}
+
+impl Supervisor {
+    /// Sends a request and waits until the state machine took it and, for take-off, land and
+    /// emergency stop, the vehicle accepted the commands.
+    pub async fn request(&self, vehicle: &str, op: Operator) -> Result<(), RequestError> {
+        let (tx, rx) = oneshot::channel();
+        if self
+            .requests
+            .send((vehicle.to_string(), op, tx))
+            .await
+            .is_err()
+        {
+            return Err(RequestError::Vehicle(CommandOutcome::NoLink));
+        }
+        rx.await
+            .unwrap_or(Err(RequestError::Vehicle(CommandOutcome::NoLink)))
+    }
+}
+
+fn observe(v: &Vehicle, world: &WorldSnapshot, now_s: f64) -> Observation {
+    let link = v.link.state.borrow();
+    let body = world.body(&v.setup.body);
+    let target_age = match &v.track {
+        Some(TrackSpec {
+            target: Target::Body(name),
+            ..
+        }) => Some(world.body(name).map_or(f64::INFINITY, |b| b.age(now_s))),
+        _ => None,
+    };
+    Observation {
+        now_s,
+        link_connected: link.connected,
+        armed: link.telemetry.armed,
+        on_ground: link.telemetry.landed == Landed::OnGround
+            || (link.telemetry.landed == Landed::Unknown && !link.telemetry.armed),
+        mocap_age_s: body.map(|b| b.age(now_s)),
+        position: body.map(|b| b.pos),
+        target_age_s: target_age,
+        inside_fence: true,
+        fence_point: None,
+    }
+}
+
+/// Runs the actions of one transition; commands go to their own task, and `reply` (if any) is
+/// answered with the vehicle's verdict on them.
+fn execute(v: &Vehicle, actions: Vec<Action>, reply: Option<Reply>) {
+    let link = v.link.clone();
+    let flavour = v.setup.flavour;
+    let mut cmds = Vec::new();
+    for a in actions {
+        match a {
+            Action::StopSetpoints => link.stop_setpoints(),
+            Action::StartOffboard => {
+                // The stream must run before the mode switch (PX4); the tick keeps it updated.
+                link.set_setpoint(Vec3::ZERO, 0.0);
+                cmds.push(VehicleCommand::SetMode {
+                    mode: FlightMode::Offboard,
+                });
+            }
+            Action::Arm => {
+                if flavour == Flavour::Ardupilot {
+                    cmds.push(VehicleCommand::SetMode {
+                        mode: FlightMode::Offboard,
+                    });
+                }
+                cmds.push(VehicleCommand::Arm);
+            }
+            Action::Takeoff { altitude_m } => cmds.push(VehicleCommand::Takeoff { altitude_m }),
+            Action::AutopilotHold => cmds.push(VehicleCommand::SetMode {
+                mode: FlightMode::Hold,
+            }),
+            Action::Land => cmds.push(VehicleCommand::Land),
+            Action::ForceDisarm => cmds.push(VehicleCommand::Disarm { force: true }),
+        }
+    }
+    tokio::spawn(async move {
+        let starts_offboard = cmds.iter().any(|c| {
+            matches!(
+                c,
+                VehicleCommand::SetMode {
+                    mode: FlightMode::Offboard
+                }
+            )
+        });
+        if starts_offboard && flavour == Flavour::Px4 {
+            // PX4 wants > 2 Hz of setpoints before OFFBOARD.
+            tokio::time::sleep(Duration::from_millis(600)).await;
+        }
+        for c in cmds {
+            let outcome = link.command(c).await;
+            if outcome != CommandOutcome::Accepted {
+                tracing::warn!(command = ?c, ?outcome, "supervisor command not accepted");
+                if let Some(r) = reply {
+                    let _ = r.send(Err(RequestError::Vehicle(outcome)));
+                }
+                return;
+            }
+        }
+        if let Some(r) = reply {
+            let _ = r.send(Ok(()));
+        }
+    });
+}
+
+/// Starts the loop at `rate_hz` over `vehicles` (each with its link), reading `world`.
+pub fn spawn(
+    vehicles: Vec<(VehicleSetup, LinkHandle)>,
+    world: watch::Receiver<WorldSnapshot>,
+    mocap_base: Instant,
+    rate_hz: f64,
+    cancel: CancellationToken,
+) -> Supervisor {
+    let (req_tx, mut req_rx) =
+        mpsc::channel::<(String, Operator, oneshot::Sender<Result<(), RequestError>>)>(32);
+    let mut vs: Vec<Vehicle> = vehicles
+        .into_iter()
+        .map(|(setup, link)| Vehicle {
+            controller: Controller::new(setup.controller, setup.gains, setup.limits)
+                .with_safe(setup.safe),
+            machine: Machine::new(setup.timeouts),
+            status: VehicleStatus {
+                name: setup.name.clone(),
+                mode: Mode::Disconnected,
+                armed: false,
+                connected: false,
+                position_ned: None,
+                velocity_ned: None,
+                yaw_rad: None,
+                mocap_age_s: None,
+                goal: None,
+                setpoint: None,
+            },
+            setup,
+            link,
+            track: None,
+            last_pose_forward: f64::NEG_INFINITY,
+        })
+        .collect();
+    let (status_tx, status_rx) = watch::channel(vs.iter().map(|v| v.status.clone()).collect());
+    let period = 1.0 / rate_hz.clamp(10.0, 500.0);
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(Duration::from_secs_f64(period));
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+        loop {
+            tokio::select! {
+                _ = cancel.cancelled() => return,
+                r = req_rx.recv() => {
+                    let Some((name, op, reply)) = r else { return };
+                    let now = mocap_base.elapsed().as_secs_f64();
+                    let snapshot = world.borrow().clone();
+                    let Some(v) = vs.iter_mut().find(|v| v.setup.name == name) else {
+                        let _ = reply.send(Err(RequestError::UnknownVehicle(name)));
+                        continue;
+                    };
+                    let mut o = observe(v, &snapshot, now);
+                    let (req, track) = match op {
+                        Operator::Takeoff { altitude_m } => (Request::Takeoff { altitude_m }, None),
+                        Operator::Hover => (Request::Hover, None),
+                        Operator::Track(spec) => {
+                            if let Target::Body(b) = &spec.target {
+                                o.target_age_s = Some(snapshot.body(b).map_or(f64::INFINITY, |x| x.age(now)));
+                            }
+                            (Request::Track, Some(spec))
+                        }
+                        Operator::Land => (Request::Land, None),
+                        Operator::EmergencyStop => (Request::EmergencyStop, None),
+                    };
+                    match v.machine.request(req, &o) {
+                        Ok(actions) => {
+                            if let Some(t) = track {
+                                v.track = Some(t);
+                            }
+                            if req == Request::Hover {
+                                v.track = None;
+                            }
+                            let waits = matches!(req, Request::Takeoff { .. } | Request::Land | Request::EmergencyStop);
+                            if waits {
+                                execute(v, actions, Some(reply));
+                            } else {
+                                execute(v, actions, None);
+                                let _ = reply.send(Ok(()));
+                            }
+                        }
+                        Err(e) => { let _ = reply.send(Err(RequestError::Refused(e))); }
+                    }
+                }
+                _ = tick.tick() => {
+                    let now = mocap_base.elapsed().as_secs_f64();
+                    let snapshot = world.borrow().clone();
+                    // Every vehicle's position, for the others' obstacle lists.
+                    let positions: Vec<(String, Option<(Vec3, Vec3)>)> = vs
+                        .iter()
+                        .map(|v| (v.setup.name.clone(), snapshot.body(&v.setup.body).map(|b| (b.pos, b.vel))))
+                        .collect();
+                    for v in vs.iter_mut() {
+                        let o = observe(v, &snapshot, now);
+                        let before = v.machine.mode;
+                        let actions = v.machine.tick(&o);
+                        if v.machine.mode != before {
+                            tracing::info!(vehicle = %v.setup.name, from = ?before, to = ?v.machine.mode, failsafe = ?v.machine.failsafe, "mode change");
+                        }
+                        if !actions.is_empty() {
+                            execute(v, actions, None);
+                        }
+                        let me = snapshot.body(&v.setup.body);
+                        // Forward the vehicle's own pose to its EKF at ~30 Hz.
+                        if let Some(b) = me {
+                            if b.is_fresh(now, v.setup.timeouts.mocap_timeout_s) && now - v.last_pose_forward >= 1.0 / 30.0 {
+                                v.last_pose_forward = now;
+                                let usec = (b.t_s.max(0.0) * 1e6) as u64;
+                                let link = v.link.clone();
+                                let (p, q, vel) = (b.pos, b.att, b.vel);
+                                tokio::spawn(async move { link.forward_pose(usec, p, q, vel).await });
+                            }
+                        }
+                        let mut setpoint = None;
+                        let mut goal_pos = None;
+                        if let (Some(b), Mode::Hovering | Mode::Tracking) = (me, v.machine.mode) {
+                            let state = VehicleState { pos: b.pos, vel: b.vel, yaw: b.yaw };
+                            let goal = match (&v.track, v.machine.mode) {
+                                (Some(spec), Mode::Tracking) => {
+                                    let (pos, vel) = match &spec.target {
+                                        Target::Body(n) => snapshot.body(n).map_or((b.pos, Vec3::ZERO), |t| (t.pos, t.vel)),
+                                        Target::Point(p) => (Vec3::from(*p), Vec3::ZERO),
+                                    };
+                                    Goal {
+                                        pos,
+                                        vel,
+                                        standoff_m: spec.standoff_m,
+                                        yaw: if spec.face_target { YawMode::FaceTarget } else { YawMode::Hold(b.yaw) },
+                                    }
+                                }
+                                _ => Goal::point(v.machine.hover_point.unwrap_or(b.pos), b.yaw),
+                            };
+                            let mut obstacles: Vec<Obstacle> = snapshot
+                                .bodies
+                                .iter()
+                                .filter(|x| x.role == Some(Role::Obstacle) && x.is_fresh(now, 1.0))
+                                .map(|x| Obstacle { pos: x.pos, vel: x.vel, radius: x.radius_m })
+                                .collect();
+                            for (name, pv) in &positions {
+                                if *name != v.setup.name {
+                                    if let Some((p, vel)) = pv {
+                                        obstacles.push(Obstacle { pos: *p, vel: *vel, radius: v.setup.vehicle_radius_m });
+                                    }
+                                }
+                            }
+                            let cmd = v.controller.step(&state, &goal, &obstacles, period);
+                            v.link.set_setpoint(cmd.vel_ned, cmd.yaw_rate);
+                            setpoint = Some(cmd.vel_ned);
+                            goal_pos = Some(goal.pos);
+                        }
+                        let link = v.link.state.borrow();
+                        v.status = VehicleStatus {
+                            name: v.setup.name.clone(),
+                            mode: v.machine.mode,
+                            armed: link.telemetry.armed,
+                            connected: link.connected,
+                            position_ned: me.map(|b| b.pos),
+                            velocity_ned: me.map(|b| b.vel),
+                            yaw_rad: me.map(|b| b.yaw),
+                            mocap_age_s: me.map(|b| b.age(now)),
+                            goal: goal_pos,
+                            setpoint,
+                        };
+                    }
+                    status_tx.send_replace(vs.iter().map(|v| v.status.clone()).collect());
+                }
+            }
+        }
+    });
+    Supervisor {
+        requests: req_tx,
+        status: status_rx,
+    }
+}
