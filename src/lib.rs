@@ -9,13 +9,17 @@
 //! - [`control`]: **pure** controller core — PFC/ePFC terms, goals, limits, estimation, metrics.
 //! - [`link`]: the MAVLink link (flavours, codec, command protocol).
 //! - [`mocap`]: NatNet and `fieldpilot-json` ingest, axes mapped to NED, the world model.
+//! - [`daemon`]: `fieldpilot run` — configuration and wiring (mock lab included).
+//! - [`api`]: the HTTP API (axum) under `/api/v1`.
 //! - [`config`]: TOML → validated typed configuration; errors name the offending key.
 //! - [`supervisor`]: the per-vehicle state machine and failsafes (pure).
 //! - [`sim`]: plants (lag, ardrone, quadrotor), scenarios and the simulation runner behind
 //!   `fieldpilot sim`.
 
+pub mod api;
 pub mod config;
 pub mod control;
+pub mod daemon;
 pub mod geometry;
 pub mod link;
 pub mod mocap;

@@ -27,12 +27,20 @@ use std::process::ExitCode;
     about = "Fly drones in a motion-capture lab with the ePFC"
 )]
 struct Cli {
+    /// Default: `run` on the built-in demo configuration.
     #[command(subcommand)]
-    command: Command,
+    command: Option<Command>,
 }
 
 #[derive(Subcommand)]
 enum Command {
+    /// Run the daemon (the default): mocap in, ePFC, MAVLink out, HTTP API.
+    Run(RunArgs),
+    /// Validate a daemon configuration file.
+    Config {
+        #[command(subcommand)]
+        what: ConfigCommand,
+    },
     /// Simulate a scenario (no hardware, no network) and report the paper's metrics.
     Sim(SimArgs),
     /// Run a mock lab: a NatNet server (like Motive) streaming a simulated flight's bodies, and
@@ -275,6 +283,130 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
     })
 }
 
+#[derive(Subcommand)]
+enum ConfigCommand {
+    /// Parse and validate FILE; exit 1 with the offending key if it is wrong.
+    Check { file: PathBuf },
+}
+
+#[derive(clap::Args, Default)]
+struct RunArgs {
+    /// Daemon configuration (TOML). Without it: the built-in demo (an in-process mock lab).
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Override the API address (api.listen).
+    #[arg(long, value_name = "ADDR")]
+    listen: Option<std::net::SocketAddr>,
+}
+
+fn load_daemon_config(path: &std::path::Path) -> anyhow::Result<fieldpilot::daemon::DaemonConfig> {
+    let src =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    Ok(fieldpilot::daemon::DaemonConfig::from_toml_str(&src)?)
+}
+
+async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        let mut term =
+            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                Ok(t) => t,
+                Err(_) => {
+                    let _ = tokio::signal::ctrl_c().await;
+                    return;
+                }
+            };
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {}
+            _ = term.recv() => {}
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+}
+
+fn run_daemon(args: RunArgs) -> anyhow::Result<()> {
+    use fieldpilot::supervisor::machine::Mode;
+    use fieldpilot::supervisor::tick::Operator;
+    let mut cfg = match &args.config {
+        Some(p) => load_daemon_config(p)?,
+        None => fieldpilot::daemon::DaemonConfig::demo(),
+    };
+    if let Some(l) = args.listen {
+        cfg.api.listen = l;
+    }
+    cfg.validate()?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    rt.block_on(async move {
+        let cancel = tokio_util::sync::CancellationToken::new();
+        let listener = tokio::net::TcpListener::bind(cfg.api.listen)
+            .await
+            .with_context(|| format!("binding the API to {}", cfg.api.listen))?;
+        let addr = listener.local_addr()?;
+        let (running, mocks, rig) = fieldpilot::daemon::start(cfg.clone(), cancel.clone()).await?;
+        say!(
+            "fieldpilot: API on http://{addr}/api/v1 ({})",
+            if cfg.mock.enabled { "mock lab" } else { "lab" }
+        );
+        let sup = running.supervisor.clone();
+        let server = axum::serve(listener, fieldpilot::api::app(running))
+            .with_graceful_shutdown(shutdown_signal());
+        server.await?;
+        // Ordered shutdown: land whatever flies (bounded), then stop every task.
+        let flying: Vec<String> = sup
+            .status
+            .borrow()
+            .iter()
+            .filter(|s| {
+                matches!(
+                    s.mode,
+                    Mode::TakingOff | Mode::Hovering | Mode::Tracking | Mode::Failsafe
+                )
+            })
+            .map(|s| s.name.clone())
+            .collect();
+        for name in &flying {
+            tracing::info!(vehicle = %name, "shutdown: landing");
+            let _ = sup.request(name, Operator::Land).await;
+        }
+        let mut st = sup.status.clone();
+        let _ = tokio::time::timeout(std::time::Duration::from_secs(20), async {
+            loop {
+                if st.borrow_and_update().iter().all(|s| {
+                    !matches!(
+                        s.mode,
+                        Mode::Landing
+                            | Mode::TakingOff
+                            | Mode::Hovering
+                            | Mode::Tracking
+                            | Mode::Failsafe
+                    )
+                }) {
+                    return;
+                }
+                if st.changed().await.is_err() {
+                    return;
+                }
+            }
+        })
+        .await;
+        cancel.cancel();
+        for m in mocks {
+            m.stop().await;
+        }
+        if let Some(r) = rig {
+            r.stop().await;
+        }
+        say!("fieldpilot: stopped");
+        Ok::<(), anyhow::Error>(())
+    })
+}
+
 #[derive(Clone, Copy, ValueEnum)]
 enum ScenarioArg {
     Paper,
@@ -474,8 +606,15 @@ fn main() -> ExitCode {
     init_logging();
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Sim(args) => run_sim(args),
-        Command::Mock(args) => run_mock(args),
+        None => run_daemon(RunArgs::default()),
+        Some(Command::Run(args)) => run_daemon(args),
+        Some(Command::Config {
+            what: ConfigCommand::Check { file },
+        }) => load_daemon_config(&file).map(|c| {
+            say!("{}: ok ({} vehicle(s))", file.display(), c.vehicles.len());
+        }),
+        Some(Command::Sim(args)) => run_sim(args),
+        Some(Command::Mock(args)) => run_mock(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

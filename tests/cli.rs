@@ -204,9 +204,12 @@ fn shipped_configs_load() {
     for entry in std::fs::read_dir(dir).unwrap() {
         let path = entry.unwrap().path();
         if path.extension().is_some_and(|e| e == "toml") {
+            let src = std::fs::read_to_string(&path).unwrap();
             if path.file_name().is_some_and(|f| f == "mocap.toml") {
-                let src = std::fs::read_to_string(&path).unwrap();
                 fieldpilot::mocap::MocapConfig::from_toml_str(&src)
+                    .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            } else if path.file_name().is_some_and(|f| f == "default.toml") {
+                fieldpilot::daemon::DaemonConfig::from_toml_str(&src)
                     .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
             } else {
                 fieldpilot::config::SimConfig::load(&path)

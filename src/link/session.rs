@@ -116,6 +116,8 @@ pub struct LinkState {
     pub decode_errors: u64,
     /// Times the link was lost.
     pub outages: u64,
+    /// Seconds since the vehicle's last heartbeat (updated every 50 ms).
+    pub heartbeat_age_s: Option<f64>,
     pub setpoints_sent: u64,
 }
 
@@ -296,6 +298,7 @@ async fn run(
             _ = tick.tick() => {
                 let now = now_s();
                 let was = st.connected;
+                st.heartbeat_age_s = st.telemetry.heartbeat_s.map(|t| now - t);
                 st.connected = st.target.is_some() && st.telemetry.heartbeat_age(now) <= cfg.link_timeout_s;
                 if was && !st.connected {
                     st.outages += 1;

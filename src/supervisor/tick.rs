@@ -90,6 +90,10 @@ pub struct VehicleStatus {
     pub mocap_age_s: Option<f64>,
     pub goal: Option<Vec3>,
     pub setpoint: Option<Vec3>,
+    pub heartbeat_age_s: Option<f64>,
+    /// Messages lost on the link, %.
+    pub loss_pct: f64,
+    pub battery_v: Option<f64>,
 }
 
 struct Vehicle {
@@ -244,6 +248,9 @@ pub fn spawn(
                 mocap_age_s: None,
                 goal: None,
                 setpoint: None,
+                heartbeat_age_s: None,
+                loss_pct: 0.0,
+                battery_v: None,
             },
             setup,
             link,
@@ -377,6 +384,13 @@ pub fn spawn(
                             mocap_age_s: me.map(|b| b.age(now)),
                             goal: goal_pos,
                             setpoint,
+                            heartbeat_age_s: link.heartbeat_age_s,
+                            loss_pct: {
+                                let t = &link.telemetry;
+                                let all = t.received + t.lost;
+                                if all > 0 { 100.0 * t.lost as f64 / all as f64 } else { 0.0 }
+                            },
+                            battery_v: link.telemetry.battery_v,
                         };
                     }
                     status_tx.send_replace(vs.iter().map(|v| v.status.clone()).collect());

@@ -1,0 +1,320 @@
+//! The HTTP API (axum), JSON under `/api/v1`. Handlers are thin: they parse, call the
+//! supervisor, and map its typed errors to status codes with a JSON body
+//! `{"error": "<code>", "message": "…"}` — 400 malformed, 422 invalid, 401 missing token, 404
+//! unknown vehicle, 409 wrong state or refused by the vehicle, 503 no link / no mocap, 504 the
+//! vehicle did not answer. Request bodies are limited to 16 KiB.
+
+use crate::daemon::Running;
+use crate::link::codec::CommandOutcome;
+use crate::mocap::world::Role;
+use crate::supervisor::machine::Refusal;
+use crate::supervisor::tick::{Operator, RequestError, TrackSpec, VehicleStatus};
+use axum::body::Bytes;
+use axum::extract::{DefaultBodyLimit, Path, State};
+use axum::http::{HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use serde::Deserialize;
+use serde_json::{json, Value};
+
+/// An API error: status and JSON body.
+pub struct ApiError {
+    status: StatusCode,
+    code: &'static str,
+    message: String,
+}
+
+impl ApiError {
+    fn new(status: StatusCode, code: &'static str, message: impl Into<String>) -> ApiError {
+        ApiError {
+            status,
+            code,
+            message: message.into(),
+        }
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        (
+            self.status,
+            Json(json!({"error": self.code, "message": self.message})),
+        )
+            .into_response()
+    }
+}
+
+impl From<RequestError> for ApiError {
+    fn from(e: RequestError) -> ApiError {
+        let msg = e.to_string();
+        match e {
+            RequestError::UnknownVehicle(_) => {
+                ApiError::new(StatusCode::NOT_FOUND, "unknown_vehicle", msg)
+            }
+            RequestError::Refused(Refusal::WrongState { .. }) => {
+                ApiError::new(StatusCode::CONFLICT, "wrong_state", msg)
+            }
+            RequestError::Refused(Refusal::Invalid(_)) => {
+                ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid", msg)
+            }
+            RequestError::Refused(Refusal::Unavailable(_)) => {
+                ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "unavailable", msg)
+            }
+            RequestError::Vehicle(CommandOutcome::TimedOut { .. }) => {
+                ApiError::new(StatusCode::GATEWAY_TIMEOUT, "vehicle_timeout", msg)
+            }
+            RequestError::Vehicle(CommandOutcome::NoLink) => {
+                ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "no_link", msg)
+            }
+            RequestError::Vehicle(_) => ApiError::new(StatusCode::CONFLICT, "vehicle_refused", msg),
+        }
+    }
+}
+
+/// Parses a JSON body: syntax errors are 400, wrong or unknown fields 422.
+fn parse<T: serde::de::DeserializeOwned>(body: &Bytes) -> Result<T, ApiError> {
+    serde_json::from_slice(body).map_err(|e| {
+        if e.is_data() {
+            ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid", e.to_string())
+        } else {
+            ApiError::new(StatusCode::BAD_REQUEST, "malformed", e.to_string())
+        }
+    })
+}
+
+fn authorize(state: &Running, headers: &HeaderMap) -> Result<(), ApiError> {
+    let Some(token) = &state.token else {
+        return Ok(());
+    };
+    let given = headers
+        .get(axum::http::header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "));
+    if given == Some(token.as_str()) {
+        Ok(())
+    } else {
+        Err(ApiError::new(
+            StatusCode::UNAUTHORIZED,
+            "unauthorized",
+            "a valid bearer token is required",
+        ))
+    }
+}
+
+fn vehicle_json(s: &VehicleStatus, timeout_s: f64) -> Value {
+    json!({
+        "name": s.name,
+        "mode": s.mode,
+        "armed": s.armed,
+        "link": {"connected": s.connected, "heartbeat_age_s": s.heartbeat_age_s, "loss_pct": s.loss_pct},
+        "mocap": {"tracked": s.mocap_age_s.is_some_and(|a| a <= timeout_s), "age_s": s.mocap_age_s},
+        "position_ned": s.position_ned.map(|p| p.to_array()),
+        "velocity_ned": s.velocity_ned.map(|p| p.to_array()),
+        "yaw_rad": s.yaw_rad,
+        "goal": s.goal.map(|p| p.to_array()),
+        "setpoint": s.setpoint.map(|p| p.to_array()),
+        "battery": s.battery_v.map(|v| json!({"voltage_v": v})),
+    })
+}
+
+const MOCAP_TIMEOUT_S: f64 = 0.25;
+
+async fn health() -> Json<Value> {
+    Json(json!({"status": "ok"}))
+}
+
+async fn vehicles(State(st): State<Running>) -> Json<Value> {
+    let list: Vec<Value> = st
+        .supervisor
+        .status
+        .borrow()
+        .iter()
+        .map(|s| vehicle_json(s, MOCAP_TIMEOUT_S))
+        .collect();
+    Json(Value::Array(list))
+}
+
+async fn vehicle(
+    State(st): State<Running>,
+    Path(name): Path<String>,
+) -> Result<Json<Value>, ApiError> {
+    st.supervisor
+        .status
+        .borrow()
+        .iter()
+        .find(|s| s.name == name)
+        .map(|s| Json(vehicle_json(s, MOCAP_TIMEOUT_S)))
+        .ok_or_else(|| {
+            ApiError::new(
+                StatusCode::NOT_FOUND,
+                "unknown_vehicle",
+                format!("unknown vehicle {name}"),
+            )
+        })
+}
+
+async fn world(State(st): State<Running>) -> Json<Value> {
+    let now = st.base.elapsed().as_secs_f64();
+    let w = st.world.borrow();
+    let bodies: Vec<Value> = w
+        .bodies
+        .iter()
+        .map(|b| {
+            json!({
+                "name": b.key, "id": b.id,
+                "role": match b.role { Some(Role::Vehicle) => "vehicle", Some(Role::Target) => "target", Some(Role::Obstacle) => "obstacle", None => "unused" },
+                "position_ned": b.pos.to_array(), "velocity_ned": b.vel.to_array(),
+                "tracked": b.tracked && b.is_fresh(now, MOCAP_TIMEOUT_S), "age_s": b.age(now),
+            })
+        })
+        .collect();
+    Json(json!({"bodies": bodies}))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TakeoffBody {
+    altitude_m: f64,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Empty {}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct StopBody {
+    confirm: bool,
+}
+
+async fn command(
+    st: &Running,
+    headers: &HeaderMap,
+    name: &str,
+    op: Operator,
+) -> Result<Json<Value>, ApiError> {
+    authorize(st, headers)?;
+    st.supervisor.request(name, op).await?;
+    let s = st
+        .supervisor
+        .status
+        .borrow()
+        .iter()
+        .find(|s| s.name == name)
+        .map(|s| vehicle_json(s, MOCAP_TIMEOUT_S));
+    Ok(Json(s.unwrap_or(Value::Null)))
+}
+
+/// An empty body or `{}`.
+fn no_body(body: &Bytes) -> Result<(), ApiError> {
+    if body.iter().all(|b| b.is_ascii_whitespace()) {
+        return Ok(());
+    }
+    parse::<Empty>(body).map(|_| ())
+}
+
+async fn takeoff(
+    State(st): State<Running>,
+    Path(name): Path<String>,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Result<Json<Value>, ApiError> {
+    authorize(&st, &headers)?;
+    let b: TakeoffBody = parse(&body)?;
+    command(
+        &st,
+        &headers,
+        &name,
+        Operator::Takeoff {
+            altitude_m: b.altitude_m,
+        },
+    )
+    .await
+}
+
+async fn hover(
+    State(st): State<Running>,
+    Path(name): Path<String>,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Result<Json<Value>, ApiError> {
+    authorize(&st, &headers)?;
+    no_body(&body)?;
+    command(&st, &headers, &name, Operator::Hover).await
+}
+
+async fn land(
+    State(st): State<Running>,
+    Path(name): Path<String>,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Result<Json<Value>, ApiError> {
+    authorize(&st, &headers)?;
+    no_body(&body)?;
+    command(&st, &headers, &name, Operator::Land).await
+}
+
+async fn track(
+    State(st): State<Running>,
+    Path(name): Path<String>,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Result<Json<Value>, ApiError> {
+    authorize(&st, &headers)?;
+    let spec: TrackSpec = parse(&body)?;
+    if !(spec.standoff_m.is_finite() && (0.0..=10.0).contains(&spec.standoff_m)) {
+        return Err(ApiError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid",
+            "standoff_m must be 0 to 10 m",
+        ));
+    }
+    if let crate::supervisor::tick::Target::Point(p) = spec.target {
+        if p.iter().any(|c| !c.is_finite() || c.abs() > 100.0) {
+            return Err(ApiError::new(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "invalid",
+                "point must be finite and within 100 m",
+            ));
+        }
+    }
+    command(&st, &headers, &name, Operator::Track(spec)).await
+}
+
+async fn emergency_stop(
+    State(st): State<Running>,
+    Path(name): Path<String>,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Result<Json<Value>, ApiError> {
+    authorize(&st, &headers)?;
+    let b: StopBody = parse(&body)?;
+    if !b.confirm {
+        return Err(ApiError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid",
+            "emergency stop needs {\"confirm\": true}",
+        ));
+    }
+    command(&st, &headers, &name, Operator::EmergencyStop).await
+}
+
+/// The router, callable from tests without a server.
+pub fn app(state: Running) -> Router {
+    Router::new()
+        .route("/api/v1/health", get(health))
+        .route("/api/v1/vehicles", get(vehicles))
+        .route("/api/v1/vehicles/{name}", get(vehicle))
+        .route("/api/v1/vehicles/{name}/takeoff", post(takeoff))
+        .route("/api/v1/vehicles/{name}/hover", post(hover))
+        .route("/api/v1/vehicles/{name}/land", post(land))
+        .route("/api/v1/vehicles/{name}/track", post(track))
+        .route(
+            "/api/v1/vehicles/{name}/emergency-stop",
+            post(emergency_stop),
+        )
+        .route("/api/v1/world", get(world))
+        .layer(DefaultBodyLimit::max(16 * 1024))
+        .with_state(state)
+}

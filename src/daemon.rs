@@ -1,0 +1,416 @@
+//! `fieldpilot run`: configuration and wiring. Mocap ingest → world watch; one MAVLink session per
+//! vehicle; the supervisor loop; the HTTP API. With `[mock] enabled` (the built-in default) an
+//! in-process mock lab — mock vehicles, the NatNet rig streaming their poses, a target "wand" on a
+//! rectangle and a static obstacle — stands in for the hardware.
+
+use crate::config::{parse_toml, ConfigError};
+use crate::control::{check_nonneg, ControllerKind, Gains, Limits, ParamError, SafeParams};
+use crate::geometry::{Quat, Vec3};
+use crate::link::flavour::Flavour;
+use crate::link::session::{self, LinkConfig, LinkHandle};
+use crate::mocap::ingest::{run_natnet, SourceConfig};
+use crate::mocap::world::{BodyConfig, Role, World, WorldSnapshot};
+use crate::mocap::MocapConfig;
+use crate::sim::rig::{Rig, RigBody, RigConfig};
+use crate::sim::scenario::TargetPath;
+use crate::sim::vehicle::{MockVehicle, PositionSource, VehicleConfig};
+use crate::supervisor::machine::Timeouts;
+use crate::supervisor::tick::{self, Supervisor, VehicleSetup};
+use serde::{Deserialize, Serialize};
+use std::net::SocketAddr;
+use std::time::Duration;
+use tokio::sync::watch;
+use tokio::time::Instant;
+use tokio_util::sync::CancellationToken;
+
+/// `[api]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ApiConfig {
+    pub listen: SocketAddr,
+    /// Bearer token for mutating endpoints (or `FIELDPILOT_API_TOKEN`).
+    pub token: Option<String>,
+}
+
+impl Default for ApiConfig {
+    fn default() -> Self {
+        ApiConfig {
+            listen: SocketAddr::from(([127, 0, 0, 1], 8080)),
+            token: None,
+        }
+    }
+}
+
+/// One vehicle (`[[vehicles]]`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VehicleEntry {
+    pub name: String,
+    /// Its mocap body (default: its name).
+    #[serde(default)]
+    pub body: Option<String>,
+    #[serde(default)]
+    pub link: LinkConfig,
+    #[serde(default = "default_flavour")]
+    pub flavour: Flavour,
+    #[serde(default = "default_controller")]
+    pub controller: ControllerKind,
+    #[serde(default = "quad_gains")]
+    pub gains: Gains,
+    #[serde(default = "quad_safe")]
+    pub safe: SafeParams,
+    #[serde(default = "lab_limits")]
+    pub limits: Limits,
+    /// Radius other vehicles keep from this one, m.
+    #[serde(default = "default_radius")]
+    pub radius_m: f64,
+}
+
+fn default_flavour() -> Flavour {
+    Flavour::Px4
+}
+fn default_controller() -> ControllerKind {
+    ControllerKind::EpfcSafe
+}
+/// The gains that fly a vehicle with its own velocity loop (config/safe-quadrotor.toml).
+fn quad_gains() -> Gains {
+    Gains {
+        lambda1: 1.2,
+        eta3: 0.3,
+        ..Gains::default()
+    }
+}
+fn quad_safe() -> SafeParams {
+    SafeParams {
+        lag_s: 0.4,
+        damping_ratio: Some(0.8),
+        r_safe: 0.4,
+        ..SafeParams::default()
+    }
+}
+fn lab_limits() -> Limits {
+    Limits {
+        max_speed_xy: 1.5,
+        max_speed_z: 1.0,
+        ..Limits::default()
+    }
+}
+fn default_radius() -> f64 {
+    0.2
+}
+
+/// `[mock]`: the in-process mock lab.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MockConfig {
+    pub enabled: bool,
+    pub flavour: Flavour,
+    /// The wand's speed on its 3 m × 2 m rectangle, m/s (0 = still).
+    pub wand_speed: f64,
+    /// A static obstacle: centre (NED, m) and radius (m).
+    pub obstacle: Option<([f64; 3], f64)>,
+}
+
+impl Default for MockConfig {
+    fn default() -> Self {
+        MockConfig {
+            enabled: false,
+            flavour: Flavour::Px4,
+            wand_speed: 0.3,
+            obstacle: Some(([-1.5, 1.5, -1.0], 0.15)),
+        }
+    }
+}
+
+/// The daemon's whole configuration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DaemonConfig {
+    pub api: ApiConfig,
+    /// Supervisor rate, Hz (10–500).
+    pub rate_hz: f64,
+    pub mocap: MocapConfig,
+    pub vehicles: Vec<VehicleEntry>,
+    pub mock: MockConfig,
+}
+
+impl Default for DaemonConfig {
+    fn default() -> Self {
+        DaemonConfig {
+            api: ApiConfig::default(),
+            rate_hz: 50.0,
+            mocap: MocapConfig::default(),
+            vehicles: Vec::new(),
+            mock: MockConfig::default(),
+        }
+    }
+}
+
+impl DaemonConfig {
+    /// The built-in demo: one PX4 mock vehicle, the mock rig, a moving wand, one obstacle.
+    pub fn demo() -> DaemonConfig {
+        DaemonConfig {
+            mock: MockConfig {
+                enabled: true,
+                ..MockConfig::default()
+            },
+            vehicles: vec![VehicleEntry {
+                name: "drone1".into(),
+                body: None,
+                link: LinkConfig::default(),
+                flavour: Flavour::Px4,
+                controller: default_controller(),
+                gains: quad_gains(),
+                safe: quad_safe(),
+                limits: lab_limits(),
+                radius_m: default_radius(),
+            }],
+            ..DaemonConfig::default()
+        }
+    }
+
+    pub fn from_toml_str(src: &str) -> Result<DaemonConfig, ConfigError> {
+        let cfg: DaemonConfig = parse_toml(src)?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn validate(&self) -> Result<(), ParamError> {
+        check_nonneg("rate_hz", self.rate_hz, true)?;
+        if !(10.0..=500.0).contains(&self.rate_hz) {
+            return Err(ParamError::new("rate_hz", "must be 10 to 500 Hz"));
+        }
+        self.mocap.validate()?;
+        if self.vehicles.is_empty() {
+            return Err(ParamError::new(
+                "vehicles",
+                "at least one [[vehicles]] entry",
+            ));
+        }
+        for (i, v) in self.vehicles.iter().enumerate() {
+            let k = format!("vehicles[{i}]");
+            if v.name.is_empty()
+                || !v
+                    .name
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+            {
+                return Err(ParamError::new(
+                    format!("{k}.name"),
+                    "letters, digits, - and _ only",
+                ));
+            }
+            if self.vehicles[..i].iter().any(|o| o.name == v.name) {
+                return Err(ParamError::new(
+                    format!("{k}.name"),
+                    "duplicate vehicle name",
+                ));
+            }
+            v.gains.validate(&format!("{k}.gains"))?;
+            v.safe.validate(&format!("{k}.safe"))?;
+            v.limits.validate(&format!("{k}.limits"))?;
+            check_nonneg(&format!("{k}.radius_m"), v.radius_m, false)?;
+        }
+        check_nonneg("mock.wand_speed", self.mock.wand_speed, false)?;
+        let token = self
+            .api
+            .token
+            .clone()
+            .or_else(|| std::env::var("FIELDPILOT_API_TOKEN").ok());
+        if !self.api.listen.ip().is_loopback() && token.is_none() {
+            return Err(ParamError::new(
+                "api.listen",
+                "refusing to listen on a non-loopback address without an API token",
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// What `run` hands the API.
+#[derive(Clone)]
+pub struct Running {
+    pub supervisor: Supervisor,
+    pub world: watch::Receiver<WorldSnapshot>,
+    pub base: Instant,
+    pub token: Option<String>,
+}
+
+/// Starts everything but the HTTP server. Tasks stop when `cancel` fires.
+pub async fn start(
+    mut cfg: DaemonConfig,
+    cancel: CancellationToken,
+) -> anyhow::Result<(Running, Vec<MockVehicle>, Option<Rig>)> {
+    let base = Instant::now();
+    let mut mocks = Vec::new();
+    let mut rig = None;
+    if cfg.mock.enabled {
+        // Mock vehicles on free ports, flying on the mocap the daemon forwards to them.
+        for (i, v) in cfg.vehicles.iter_mut().enumerate() {
+            let sock = std::net::UdpSocket::bind("127.0.0.1:0")?;
+            let addr = sock.local_addr()?;
+            let vc = VehicleConfig {
+                system_id: i as u8 + 1,
+                position_source: PositionSource::External,
+                start: Vec3::new(0.0, i as f64, 0.0),
+                ..VehicleConfig::new(cfg.mock.flavour)
+            };
+            mocks.push(MockVehicle::spawn(vc, sock).await?);
+            v.link.address = format!("udpout:{addr}");
+            v.link.target_system = Some(i as u8 + 1);
+            v.flavour = cfg.mock.flavour;
+        }
+        let r = Rig::spawn(RigConfig::default(), Vec::new()).await?;
+        cfg.mocap.source.server = r.addr;
+        cfg.mocap.source.bind = SocketAddr::from(([127, 0, 0, 1], 0));
+        // The rig streams the vehicles' true poses, the wand and the obstacle.
+        let states: Vec<_> = mocks.iter().map(|m| m.state.clone()).collect();
+        let names: Vec<String> = cfg
+            .vehicles
+            .iter()
+            .map(|v| v.body.clone().unwrap_or_else(|| v.name.clone()))
+            .collect();
+        let tx = r.bodies_sender();
+        let wand = TargetPath::Rectangle {
+            half_x: 1.5,
+            half_y: 1.0,
+            speed: cfg.mock.wand_speed.max(1e-6),
+            z: -1.0,
+        };
+        let still = cfg.mock.wand_speed <= 0.0;
+        let obstacle = cfg.mock.obstacle;
+        let c = cancel.clone();
+        let body_names = names.clone();
+        tokio::spawn(async move {
+            let names = body_names;
+            let mut t = tokio::time::interval(Duration::from_millis(5));
+            loop {
+                tokio::select! { _ = c.cancelled() => return, _ = t.tick() => {} }
+                let now = base.elapsed().as_secs_f64();
+                let mut bodies: Vec<RigBody> = states
+                    .iter()
+                    .zip(&names)
+                    .enumerate()
+                    .map(|(i, (s, n))| {
+                        let s = s.borrow();
+                        RigBody {
+                            id: 1 + i as i32,
+                            name: n.clone(),
+                            pos: s.pos,
+                            att: s.att,
+                            tracked: true,
+                        }
+                    })
+                    .collect();
+                let wp = if still {
+                    wand.at(0.0).0
+                } else {
+                    wand.at(now).0
+                };
+                bodies.push(RigBody {
+                    id: 50,
+                    name: "wand".into(),
+                    pos: wp,
+                    att: Quat::IDENTITY,
+                    tracked: true,
+                });
+                if let Some((c, _)) = obstacle {
+                    bodies.push(RigBody {
+                        id: 60,
+                        name: "obstacle1".into(),
+                        pos: Vec3::from(c),
+                        att: Quat::IDENTITY,
+                        tracked: true,
+                    });
+                }
+                tx.send_replace(bodies);
+            }
+        });
+        // And the world knows what they are.
+        let w = &mut cfg.mocap.world;
+        for n in &names {
+            if !w.bodies.iter().any(|b| b.name.as_deref() == Some(n)) {
+                w.bodies.push(BodyConfig {
+                    name: Some(n.clone()),
+                    id: None,
+                    role: Role::Vehicle,
+                    radius_m: 0.0,
+                });
+            }
+        }
+        w.bodies.push(BodyConfig {
+            name: Some("wand".into()),
+            id: None,
+            role: Role::Target,
+            radius_m: 0.0,
+        });
+        if let Some((_, r)) = obstacle {
+            w.bodies.push(BodyConfig {
+                name: Some("obstacle1".into()),
+                id: None,
+                role: Role::Obstacle,
+                radius_m: r,
+            });
+        }
+        rig = Some(r);
+    }
+    let (world_tx, world_rx) = watch::channel(WorldSnapshot::default());
+    let world = World::new(cfg.mocap.world.clone());
+    let source: SourceConfig = cfg.mocap.source.clone();
+    match source.kind {
+        crate::mocap::ingest::SourceKind::Natnet => {
+            tokio::spawn(run_natnet(source, world, world_tx, base, cancel.clone()));
+        }
+        crate::mocap::ingest::SourceKind::Json => {
+            let sock = tokio::net::UdpSocket::bind(source.bind).await?;
+            tokio::spawn(crate::mocap::ingest::run_json(
+                sock,
+                source.axis_map(),
+                world,
+                world_tx,
+                base,
+                cancel.clone(),
+            ));
+        }
+    }
+    let mut vehicles: Vec<(VehicleSetup, LinkHandle)> = Vec::new();
+    for v in &cfg.vehicles {
+        let link = session::spawn(v.link.clone(), cancel.clone()).await?;
+        vehicles.push((
+            VehicleSetup {
+                name: v.name.clone(),
+                body: v.body.clone().unwrap_or_else(|| v.name.clone()),
+                flavour: v.flavour,
+                controller: v.controller,
+                gains: v.gains,
+                safe: v.safe,
+                limits: v.limits,
+                timeouts: Timeouts::default(),
+                vehicle_radius_m: v.radius_m,
+            },
+            link,
+        ));
+    }
+    let supervisor = tick::spawn(
+        vehicles,
+        world_rx.clone(),
+        base,
+        cfg.rate_hz,
+        cancel.clone(),
+    );
+    let token = cfg
+        .api
+        .token
+        .clone()
+        .or_else(|| std::env::var("FIELDPILOT_API_TOKEN").ok());
+    Ok((
+        Running {
+            supervisor,
+            world: world_rx,
+            base,
+            token,
+        },
+        mocks,
+        rig,
+    ))
+}

@@ -1,0 +1,263 @@
+//! The real daemon (`fieldpilot run`, built-in demo: an in-process mock lab), driven only
+//! through its HTTP API over loopback, with a port chosen by the OS.
+
+use serde_json::Value;
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::TcpStream;
+use std::time::{Duration, Instant};
+
+struct Daemon {
+    child: std::process::Child,
+    addr: String,
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn start() -> Daemon {
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_fieldpilot"))
+        .args(["run", "--listen", "127.0.0.1:0"])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("start the daemon");
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    // "fieldpilot: API on http://127.0.0.1:PORT/api/v1 (mock lab)"
+    let url = line
+        .split_whitespace()
+        .nth(3)
+        .unwrap_or_else(|| panic!("{line:?}"));
+    let addr = url
+        .trim_start_matches("http://")
+        .trim_end_matches("/api/v1")
+        .to_string();
+    Daemon { child, addr }
+}
+
+/// A minimal HTTP/1.1 client: one request per connection.
+fn http(d: &Daemon, method: &str, path: &str, body: Option<&str>) -> (u16, Value) {
+    let mut s = TcpStream::connect(&d.addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+    let body = body.unwrap_or("");
+    write!(
+        s,
+        "{method} /api/v1{path} HTTP/1.1\r\nHost: {}\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+        d.addr,
+        body.len()
+    )
+    .unwrap();
+    let mut resp = String::new();
+    s.read_to_string(&mut resp).unwrap();
+    let status: u16 = resp.split_whitespace().nth(1).unwrap().parse().unwrap();
+    let json = resp.split("\r\n\r\n").nth(1).unwrap_or("");
+    (status, serde_json::from_str(json).unwrap_or(Value::Null))
+}
+
+fn wait_for(d: &Daemon, what: &str, secs: u64, pred: impl Fn(&Value) -> bool) -> Value {
+    let t0 = Instant::now();
+    loop {
+        let (code, v) = http(d, "GET", "/vehicles/drone1", None);
+        assert_eq!(code, 200);
+        if pred(&v) {
+            return v;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(secs),
+            "timed out waiting for {what}: {v}"
+        );
+        std::thread::sleep(Duration::from_millis(50)); // polling an HTTP API: there is no event to await
+    }
+}
+
+fn wand(d: &Daemon) -> [f64; 3] {
+    let (_, w) = http(d, "GET", "/world", None);
+    let b = w["bodies"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|b| b["name"] == "wand")
+        .unwrap()
+        .clone();
+    let p = b["position_ned"].as_array().unwrap();
+    [
+        p[0].as_f64().unwrap(),
+        p[1].as_f64().unwrap(),
+        p[2].as_f64().unwrap(),
+    ]
+}
+
+#[test]
+fn the_demo_flies_through_the_api() {
+    let d = start();
+    let (code, h) = http(&d, "GET", "/health", None);
+    assert_eq!((code, h["status"].as_str()), (200, Some("ok")));
+    let v = wait_for(&d, "landed and linked", 20, |v| {
+        v["mode"] == "landed" && v["link"]["connected"] == true
+    });
+    for key in [
+        "name",
+        "mode",
+        "armed",
+        "link",
+        "mocap",
+        "position_ned",
+        "velocity_ned",
+        "yaw_rad",
+        "goal",
+        "setpoint",
+        "battery",
+    ] {
+        assert!(v.get(key).is_some(), "missing {key} in {v}");
+    }
+    let (code, list) = http(&d, "GET", "/vehicles", None);
+    assert_eq!((code, list.as_array().map(Vec::len)), (200, Some(1)));
+    let (_, w) = http(&d, "GET", "/world", None);
+    let roles: Vec<&str> = w["bodies"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|b| b["role"].as_str())
+        .collect();
+    for r in ["vehicle", "target", "obstacle"] {
+        assert!(roles.contains(&r), "{roles:?}");
+    }
+
+    // Bad requests change nothing.
+    for (method, path, body, want) in [
+        (
+            "POST",
+            "/vehicles/drone1/takeoff",
+            Some("{\"altitude_m\": NaN}"),
+            400,
+        ),
+        ("POST", "/vehicles/drone1/takeoff", Some("{not json"), 400),
+        (
+            "POST",
+            "/vehicles/drone1/takeoff",
+            Some("{\"altitude\": 1}"),
+            422,
+        ),
+        (
+            "POST",
+            "/vehicles/drone1/takeoff",
+            Some("{\"altitude_m\": 99}"),
+            422,
+        ),
+        ("POST", "/vehicles/drone1/land", None, 409),
+        ("POST", "/vehicles/drone1/hover", None, 409),
+        ("POST", "/vehicles/nobody/land", None, 404),
+        ("GET", "/vehicles/nobody", None, 404),
+        (
+            "POST",
+            "/vehicles/drone1/emergency-stop",
+            Some("{\"confirm\": false}"),
+            422,
+        ),
+    ] {
+        let (code, e) = http(&d, method, path, body);
+        assert_eq!(code, want, "{method} {path} {body:?}: {e}");
+        assert!(e["error"].is_string() && e["message"].is_string(), "{e}");
+    }
+    assert_eq!(wait_for(&d, "still landed", 1, |_| true)["mode"], "landed");
+
+    // Take off: answered once the vehicle accepted it.
+    let (code, _) = http(
+        &d,
+        "POST",
+        "/vehicles/drone1/takeoff",
+        Some("{\"altitude_m\": 1.0}"),
+    );
+    assert_eq!(code, 200);
+    let v = wait_for(&d, "hovering", 30, |v| v["mode"] == "hovering");
+    assert!(v["position_ned"][2].as_f64().unwrap() < -0.85, "{v}");
+    let (code, _) = http(
+        &d,
+        "POST",
+        "/vehicles/drone1/takeoff",
+        Some("{\"altitude_m\": 1.0}"),
+    );
+    assert_eq!(code, 409, "no second take-off");
+
+    // Track the moving wand from 1 m, facing it.
+    let (code, e) = http(
+        &d,
+        "POST",
+        "/vehicles/drone1/track",
+        Some("{\"target\": {\"body\": \"wand\"}, \"standoff_m\": 1.0, \"face_target\": true}"),
+    );
+    assert_eq!(code, 200, "{e}");
+    let t0 = Instant::now();
+    let mut good = 0;
+    let mut closest = f64::INFINITY;
+    while t0.elapsed() < Duration::from_secs(40) && good < 20 {
+        let (_, v) = http(&d, "GET", "/vehicles/drone1", None);
+        let w = wand(&d);
+        if let Some(p) = v["position_ned"].as_array() {
+            let p: Vec<f64> = p.iter().map(|x| x.as_f64().unwrap()).collect();
+            let dist =
+                ((p[0] - w[0]).powi(2) + (p[1] - w[1]).powi(2) + (p[2] - w[2]).powi(2)).sqrt();
+            closest = closest.min(dist);
+            if v["mode"] == "tracking" && (dist - 1.0).abs() < 0.3 {
+                good += 1;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert!(good >= 20, "did not settle at the standoff");
+    assert!(closest > 0.6, "came within {closest} m of the wand");
+
+    // Land.
+    let (code, _) = http(&d, "POST", "/vehicles/drone1/land", None);
+    assert_eq!(code, 200);
+    let v = wait_for(&d, "landed", 40, |v| v["mode"] == "landed");
+    assert_eq!(v["armed"], false);
+}
+
+#[test]
+fn config_check_accepts_the_shipped_files_and_names_bad_keys() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_fieldpilot"))
+        .args(["config", "check"])
+        .arg(root.join("config/default.toml"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // The file is the built-in demo.
+    let file = fieldpilot::daemon::DaemonConfig::from_toml_str(
+        &std::fs::read_to_string(root.join("config/default.toml")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(file, fieldpilot::daemon::DaemonConfig::demo());
+    let dir = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR"));
+    for (src, key) in [
+        ("rate_hz = 5000.0\n[[vehicles]]\nname = \"a\"\n", "rate_hz"),
+        (
+            "[api]\nlisten = \"0.0.0.0:8080\"\n[[vehicles]]\nname = \"a\"\n",
+            "api.listen",
+        ),
+        ("[[vehicles]]\nname = \"a b\"\n", "vehicles[0].name"),
+        ("[[vehicles]]\nname = \"a\"\nspeed = 3\n", "vehicles.speed"),
+    ] {
+        let p = dir.join("bad-daemon.toml");
+        std::fs::write(&p, src).unwrap();
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_fieldpilot"))
+            .env_remove("FIELDPILOT_API_TOKEN")
+            .args(["config", "check"])
+            .arg(&p)
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{src}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(key), "{key} not named: {err}");
+    }
+}
