@@ -108,7 +108,7 @@ fn vehicle_json(s: &VehicleStatus, timeout_s: f64) -> Value {
         "mode": s.mode,
         "armed": s.armed,
         "link": {"connected": s.connected, "heartbeat_age_s": s.heartbeat_age_s, "loss_pct": s.loss_pct},
-        "mocap": {"tracked": s.mocap_age_s.is_some_and(|a| a <= timeout_s), "age_s": s.mocap_age_s},
+        "mocap": {"tracked": s.mocap_age_s.is_some_and(|a| a <= timeout_s), "age_s": s.mocap_age_s, "forwarded_s": s.pose_forwarded_s},
         "position_ned": s.position_ned.map(|p| p.to_array()),
         "velocity_ned": s.velocity_ned.map(|p| p.to_array()),
         "yaw_rad": s.yaw_rad,

@@ -132,6 +132,8 @@ pub struct DaemonConfig {
     pub mocap: MocapConfig,
     pub vehicles: Vec<VehicleEntry>,
     pub mock: MockConfig,
+    /// Flight logs go here (one CSV + JSON per vehicle per flight); none without it.
+    pub log_dir: Option<std::path::PathBuf>,
 }
 
 impl Default for DaemonConfig {
@@ -142,6 +144,7 @@ impl Default for DaemonConfig {
             mocap: MocapConfig::default(),
             vehicles: Vec::new(),
             mock: MockConfig::default(),
+            log_dir: None,
         }
     }
 }
@@ -387,6 +390,12 @@ pub async fn start(
                 limits: v.limits,
                 timeouts: Timeouts::default(),
                 vehicle_radius_m: v.radius_m,
+                log_dir: cfg.log_dir.clone(),
+                log_meta: serde_json::json!({
+                    "vehicle": v,
+                    "rate_hz": cfg.rate_hz,
+                    "mocap": cfg.mocap,
+                }),
             },
             link,
         ));

@@ -11,6 +11,7 @@
 //! - [`mocap`]: NatNet and `fieldpilot-json` ingest, axes mapped to NED, the world model.
 //! - [`daemon`]: `fieldpilot run` — configuration and wiring (mock lab included).
 //! - [`api`]: the HTTP API (axum) under `/api/v1`.
+//! - [`flightlog`]: per-flight CSV + JSON, flushed every second; `fieldpilot report`.
 //! - [`config`]: TOML → validated typed configuration; errors name the offending key.
 //! - [`supervisor`]: the per-vehicle state machine and failsafes (pure).
 //! - [`sim`]: plants (lag, ardrone, quadrotor), scenarios and the simulation runner behind
@@ -20,6 +21,7 @@ pub mod api;
 pub mod config;
 pub mod control;
 pub mod daemon;
+pub mod flightlog;
 pub mod geometry;
 pub mod link;
 pub mod mocap;

@@ -36,6 +36,14 @@ struct Cli {
 enum Command {
     /// Run the daemon (the default): mocap in, ePFC, MAVLink out, HTTP API.
     Run(RunArgs),
+    /// Summarise a flight log (CSV from `run`) and plot it.
+    Report {
+        /// The flight log.
+        log: PathBuf,
+        /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
     /// Validate a daemon configuration file.
     Config {
         #[command(subcommand)]
@@ -297,6 +305,38 @@ struct RunArgs {
     /// Override the API address (api.listen).
     #[arg(long, value_name = "ADDR")]
     listen: Option<std::net::SocketAddr>,
+    /// Write flight logs into this directory (log_dir).
+    #[arg(long, value_name = "DIR")]
+    log_dir: Option<PathBuf>,
+}
+
+fn run_report(log: &std::path::Path, json: bool) -> anyhow::Result<()> {
+    let (r, track) = fieldpilot::flightlog::report(log).map_err(|e| anyhow::anyhow!(e))?;
+    let svg = fieldpilot::flightlog::plot(log, &track)?;
+    if json {
+        say!("{}", serde_json::to_string(&r)?);
+    } else {
+        let f = |v: Option<f64>| v.map_or_else(|| "—".to_string(), |x| format!("{x:.3}"));
+        say!(
+            "flight log {}: {} rows, {:.1} s",
+            log.display(),
+            r.rows,
+            r.duration_s
+        );
+        for (m, d) in &r.modes {
+            say!("  {m:<12} {d:>7.1} s");
+        }
+        say!(
+            "  goal error (hovering/tracking) rms / max m: {} / {}",
+            f(r.goal_error_rms_m),
+            f(r.goal_error_max_m)
+        );
+        say!("  nearest obstacle m: {}", f(r.min_obstacle_distance_m));
+        say!("  max mocap age s: {}", f(r.max_mocap_age_s));
+        say!("  ticks without link: {}", r.link_lost_ticks);
+        say!("  plot: {}", svg.display());
+    }
+    Ok(())
 }
 
 fn load_daemon_config(path: &std::path::Path) -> anyhow::Result<fieldpilot::daemon::DaemonConfig> {
@@ -336,6 +376,9 @@ fn run_daemon(args: RunArgs) -> anyhow::Result<()> {
     };
     if let Some(l) = args.listen {
         cfg.api.listen = l;
+    }
+    if let Some(d) = args.log_dir {
+        cfg.log_dir = Some(d);
     }
     cfg.validate()?;
     let rt = tokio::runtime::Builder::new_multi_thread()
@@ -614,6 +657,7 @@ fn main() -> ExitCode {
             say!("{}: ok ({} vehicle(s))", file.display(), c.vehicles.len());
         }),
         Some(Command::Sim(args)) => run_sim(args),
+        Some(Command::Report { log, json }) => run_report(&log, json),
         Some(Command::Mock(args)) => run_mock(args),
     };
     match result {

@@ -170,6 +170,8 @@ async fn takeoff_track_a_target_at_a_standoff_then_land_and_mocap_loss_lands() {
         },
         timeouts: Timeouts::default(),
         vehicle_radius_m: 0.2,
+        log_dir: Some(std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("lab-logs")),
+        log_meta: serde_json::json!({"test": "lab"}),
     };
     let sup = tick::spawn(
         vec![(setup, link)],
@@ -181,6 +183,11 @@ async fn takeoff_track_a_target_at_a_standoff_then_land_and_mocap_loss_lands() {
     let mut st = sup.status.clone();
     until(&mut st, "landed and connected", 15, |s| {
         s.mode == Mode::Landed && s.connected
+    })
+    .await;
+    // The vehicle's EKF needs its mocap pose for a moment before it may take off.
+    until(&mut st, "pose forwarded for a second", 15, |s| {
+        s.pose_forwarded_s.is_some_and(|t| t > 1.2)
     })
     .await;
 
@@ -244,6 +251,22 @@ async fn takeoff_track_a_target_at_a_standoff_then_land_and_mocap_loss_lands() {
     .await;
     let s = until(&mut st, "landed", 40, |s| s.mode == Mode::Landed).await;
     assert!(!s.armed);
+    // The flight was logged, take-off to landing, and the report reads it.
+    let logs = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("lab-logs");
+    let newest = std::fs::read_dir(&logs)
+        .unwrap()
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "csv"))
+        .max_by_key(|p| std::fs::metadata(p).and_then(|m| m.modified()).ok())
+        .expect("a flight log");
+    let (r, _) = fieldpilot::flightlog::report(&newest).unwrap();
+    assert!(r.rows > 200, "{} rows", r.rows);
+    let modes: Vec<&str> = r.modes.iter().map(|(m, _)| m.as_str()).collect();
+    for m in ["taking_off", "hovering", "tracking", "failsafe", "landing"] {
+        assert!(modes.contains(&m), "{m} missing from {modes:?}");
+    }
+    assert!(r.min_obstacle_distance_m.unwrap() > 0.3);
+    assert!(newest.with_extension("json").exists());
     cancel.cancel();
     vehicle.stop().await;
     rig.stop().await;

@@ -75,6 +75,10 @@ pub struct VehicleSetup {
     pub timeouts: Timeouts,
     /// Other vehicles count as obstacles of this radius, m.
     pub vehicle_radius_m: f64,
+    /// Where flight logs go (`None`: no logs).
+    pub log_dir: Option<std::path::PathBuf>,
+    /// Written into each log's metadata.
+    pub log_meta: serde_json::Value,
 }
 
 /// The published state of one vehicle.
@@ -94,6 +98,8 @@ pub struct VehicleStatus {
     /// Messages lost on the link, %.
     pub loss_pct: f64,
     pub battery_v: Option<f64>,
+    /// How long the vehicle's own pose has been forwarded to it without a gap, s.
+    pub pose_forwarded_s: Option<f64>,
 }
 
 struct Vehicle {
@@ -104,6 +110,37 @@ struct Vehicle {
     track: Option<TrackSpec>,
     status: VehicleStatus,
     last_pose_forward: f64,
+    /// Since when the vehicle's own pose has been forwarded without a gap (its EKF needs a moment).
+    forwarding_since: Option<f64>,
+    log: Option<crate::flightlog::FlightLog>,
+}
+
+/// How long the pose must have been forwarded before a take-off is accepted, s.
+const POSE_SETTLE_S: f64 = 1.0;
+
+fn mode_name(m: Mode) -> &'static str {
+    match m {
+        Mode::Disconnected => "disconnected",
+        Mode::Landed => "landed",
+        Mode::TakingOff => "taking_off",
+        Mode::Hovering => "hovering",
+        Mode::Tracking => "tracking",
+        Mode::Landing => "landing",
+        Mode::Failsafe => "failsafe",
+    }
+}
+
+fn close_log(v: &mut Vehicle) {
+    if let Some(log) = v.log.take() {
+        match log.close() {
+            Ok(p) => {
+                tracing::info!(vehicle = %v.setup.name, log = %p.display(), "flight log closed")
+            }
+            Err(e) => {
+                tracing::error!(vehicle = %v.setup.name, error = %e, "flight log could not be flushed")
+            }
+        }
+    }
 }
 
 /// The reply to an operator request.
@@ -251,11 +288,14 @@ pub fn spawn(
                 heartbeat_age_s: None,
                 loss_pct: 0.0,
                 battery_v: None,
+                pose_forwarded_s: None,
             },
             setup,
             link,
             track: None,
             last_pose_forward: f64::NEG_INFINITY,
+            forwarding_since: None,
+            log: None,
         })
         .collect();
     let (status_tx, status_rx) = watch::channel(vs.iter().map(|v| v.status.clone()).collect());
@@ -265,7 +305,12 @@ pub fn spawn(
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
         loop {
             tokio::select! {
-                _ = cancel.cancelled() => return,
+                _ = cancel.cancelled() => {
+                    for v in vs.iter_mut() {
+                        close_log(v);
+                    }
+                    return;
+                }
                 r = req_rx.recv() => {
                     let Some((name, op, reply)) = r else { return };
                     let now = mocap_base.elapsed().as_secs_f64();
@@ -287,6 +332,15 @@ pub fn spawn(
                         Operator::Land => (Request::Land, None),
                         Operator::EmergencyStop => (Request::EmergencyStop, None),
                     };
+                    if matches!(req, Request::Takeoff { .. })
+                        && v.machine.mode == Mode::Landed
+                        && v.forwarding_since.is_none_or(|t| now - t < POSE_SETTLE_S)
+                    {
+                        let _ = reply.send(Err(RequestError::Refused(Refusal::Unavailable(
+                            "the vehicle has not had its mocap pose for a second yet",
+                        ))));
+                        continue;
+                    }
                     match v.machine.request(req, &o) {
                         Ok(actions) => {
                             if let Some(t) = track {
@@ -318,16 +372,39 @@ pub fn spawn(
                         let o = observe(v, &snapshot, now);
                         let before = v.machine.mode;
                         let actions = v.machine.tick(&o);
-                        if v.machine.mode != before {
-                            tracing::info!(vehicle = %v.setup.name, from = ?before, to = ?v.machine.mode, failsafe = ?v.machine.failsafe, "mode change");
+                        if v.machine.mode != before || (v.log.is_none() && v.machine.mode == Mode::TakingOff) {
+                            if v.machine.mode != before {
+                                tracing::info!(vehicle = %v.setup.name, from = ?before, to = ?v.machine.mode, failsafe = ?v.machine.failsafe, "mode change");
+                            }
+                            if v.machine.mode == Mode::TakingOff && v.log.is_none() {
+                                if let Some(dir) = &v.setup.log_dir {
+                                    match crate::flightlog::FlightLog::create(dir, &v.setup.name, &v.setup.log_meta) {
+                                        Ok(l) => {
+                                            tracing::info!(vehicle = %v.setup.name, log = %l.path().display(), "flight log opened");
+                                            v.log = Some(l);
+                                        }
+                                        Err(e) => tracing::error!(vehicle = %v.setup.name, error = %e, "cannot open a flight log"),
+                                    }
+                                }
+                            }
+                            if v.machine.mode == Mode::Landed {
+                                close_log(v);
+                            }
                         }
                         if !actions.is_empty() {
                             execute(v, actions, None);
                         }
                         let me = snapshot.body(&v.setup.body);
                         // Forward the vehicle's own pose to its EKF at ~30 Hz.
+                        let fresh = me.is_some_and(|b| b.is_fresh(now, v.setup.timeouts.mocap_timeout_s));
+                        if fresh {
+                            v.forwarding_since.get_or_insert(now);
+                        } else {
+                            v.forwarding_since = None;
+                        }
+                        v.status.pose_forwarded_s = v.forwarding_since.map(|t| now - t);
                         if let Some(b) = me {
-                            if b.is_fresh(now, v.setup.timeouts.mocap_timeout_s) && now - v.last_pose_forward >= 1.0 / 30.0 {
+                            if fresh && now - v.last_pose_forward >= 1.0 / 30.0 {
                                 v.last_pose_forward = now;
                                 let usec = (b.t_s.max(0.0) * 1e6) as u64;
                                 let link = v.link.clone();
@@ -372,6 +449,33 @@ pub fn spawn(
                             setpoint = Some(cmd.vel_ned);
                             goal_pos = Some(goal.pos);
                         }
+                        let nearest = {
+                            let me_pos = me.map(|b| b.pos);
+                            let others = snapshot
+                                .bodies
+                                .iter()
+                                .filter(|x| x.role == Some(Role::Obstacle))
+                                .map(|x| (x.pos, x.radius_m))
+                                .chain(positions.iter().filter(|(n, _)| *n != v.setup.name).filter_map(|(_, pv)| pv.map(|(p, _)| (p, v.setup.vehicle_radius_m))));
+                            me_pos.and_then(|p| others.map(|(o, r)| (p - o).norm() - r).min_by(f64::total_cmp))
+                        };
+                        if let Some(log) = v.log.as_mut() {
+                            let row = crate::flightlog::Row {
+                                t_s: now,
+                                mode: mode_name(v.machine.mode),
+                                pos: me.map(|b| b.pos),
+                                vel: me.map(|b| b.vel),
+                                yaw: me.map(|b| b.yaw),
+                                goal: goal_pos,
+                                setpoint,
+                                nearest_obstacle_m: nearest,
+                                mocap_age_s: me.map(|b| b.age(now)),
+                                link_connected: v.link.state.borrow().connected,
+                            };
+                            if let Err(e) = log.row(&row) {
+                                tracing::error!(vehicle = %v.setup.name, error = %e, "flight log write failed");
+                            }
+                        }
                         let link = v.link.state.borrow();
                         v.status = VehicleStatus {
                             name: v.setup.name.clone(),
@@ -391,6 +495,7 @@ pub fn spawn(
                                 if all > 0 { 100.0 * t.lost as f64 / all as f64 } else { 0.0 }
                             },
                             battery_v: link.telemetry.battery_v,
+                            pose_forwarded_s: v.forwarding_since.map(|t| now - t),
                         };
                     }
                     status_tx.send_replace(vs.iter().map(|v| v.status.clone()).collect());

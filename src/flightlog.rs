@@ -1,0 +1,339 @@
+//! Flight logs: one CSV per vehicle per flight (take-off → landed), a row every supervisor tick,
+//! plus a JSON metadata file. Rows are buffered and flushed at least once a second, on landing
+//! and when the log is dropped (shutdown), so a `kill -9` loses at most the last second.
+
+use crate::geometry::Vec3;
+use serde::Serialize;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// The CSV header; `fieldpilot report` reads files with it.
+pub const HEADER: &str =
+    "time_s,mode,pos_n,pos_e,pos_d,vel_n,vel_e,vel_d,yaw_rad,goal_n,goal_e,goal_d,\
+sp_n,sp_e,sp_d,nearest_obstacle_m,mocap_age_s,link_connected";
+
+/// One tick of a flight.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Row {
+    pub t_s: f64,
+    pub mode: &'static str,
+    pub pos: Option<Vec3>,
+    pub vel: Option<Vec3>,
+    pub yaw: Option<f64>,
+    pub goal: Option<Vec3>,
+    pub setpoint: Option<Vec3>,
+    pub nearest_obstacle_m: Option<f64>,
+    pub mocap_age_s: Option<f64>,
+    pub link_connected: bool,
+}
+
+#[derive(Serialize)]
+struct Metadata<'a> {
+    vehicle: &'a str,
+    started_unix_s: u64,
+    fieldpilot_version: &'static str,
+    csv: String,
+    config: &'a serde_json::Value,
+}
+
+/// An open flight log.
+pub struct FlightLog {
+    path: PathBuf,
+    out: std::io::BufWriter<std::fs::File>,
+    last_flush_s: f64,
+    rows: u64,
+}
+
+fn opt(v: Option<f64>) -> String {
+    v.map_or_else(String::new, |x| format!("{x:.4}"))
+}
+
+fn vec3(v: Option<Vec3>) -> String {
+    v.map_or_else(
+        || ",,".to_string(),
+        |p| format!("{:.4},{:.4},{:.4}", p.x, p.y, p.z),
+    )
+}
+
+impl FlightLog {
+    /// Creates `DIR/VEHICLE-UNIXTIME.csv` and its `.json` metadata.
+    pub fn create(
+        dir: &Path,
+        vehicle: &str,
+        config: &serde_json::Value,
+    ) -> std::io::Result<FlightLog> {
+        std::fs::create_dir_all(dir)?;
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_secs());
+        let mut stem = format!("{vehicle}-{now}");
+        let mut k = 1;
+        while dir.join(format!("{stem}.csv")).exists() {
+            stem = format!("{vehicle}-{now}-{k}");
+            k += 1;
+        }
+        let path = dir.join(format!("{stem}.csv"));
+        let meta = Metadata {
+            vehicle,
+            started_unix_s: now,
+            fieldpilot_version: env!("CARGO_PKG_VERSION"),
+            csv: path.display().to_string(),
+            config,
+        };
+        std::fs::write(
+            dir.join(format!("{stem}.json")),
+            serde_json::to_vec_pretty(&meta).map_err(std::io::Error::other)?,
+        )?;
+        let mut out = std::io::BufWriter::new(std::fs::File::create(&path)?);
+        writeln!(out, "{HEADER}")?;
+        out.flush()?;
+        Ok(FlightLog {
+            path,
+            out,
+            last_flush_s: f64::NEG_INFINITY,
+            rows: 0,
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn rows(&self) -> u64 {
+        self.rows
+    }
+
+    /// Appends a row; flushes when the last flush is a second old.
+    pub fn row(&mut self, r: &Row) -> std::io::Result<()> {
+        writeln!(
+            self.out,
+            "{:.4},{},{},{},{},{},{},{},{},{}",
+            r.t_s,
+            r.mode,
+            vec3(r.pos),
+            vec3(r.vel),
+            opt(r.yaw),
+            vec3(r.goal),
+            vec3(r.setpoint),
+            opt(r.nearest_obstacle_m),
+            opt(r.mocap_age_s),
+            u8::from(r.link_connected)
+        )?;
+        self.rows += 1;
+        if r.t_s - self.last_flush_s >= 1.0 {
+            self.out.flush()?;
+            self.last_flush_s = r.t_s;
+        }
+        Ok(())
+    }
+
+    /// Flushes and syncs (landing, shutdown).
+    pub fn close(mut self) -> std::io::Result<PathBuf> {
+        self.out.flush()?;
+        self.out.get_ref().sync_all()?;
+        Ok(self.path.clone())
+    }
+}
+
+/// What `fieldpilot report` computes from a flight log.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Report {
+    pub rows: usize,
+    pub duration_s: f64,
+    /// While tracking or hovering: distance to the goal, RMS and maximum, m.
+    pub goal_error_rms_m: Option<f64>,
+    pub goal_error_max_m: Option<f64>,
+    pub min_obstacle_distance_m: Option<f64>,
+    pub max_mocap_age_s: Option<f64>,
+    pub link_lost_ticks: usize,
+    pub modes: Vec<(String, f64)>,
+}
+
+/// Parsed rows of a log: (time, mode, pos, goal, nearest obstacle, mocap age, link).
+type Parsed = (
+    f64,
+    String,
+    Option<Vec3>,
+    Option<Vec3>,
+    Option<f64>,
+    Option<f64>,
+    bool,
+);
+
+fn parse_rows(text: &str) -> Result<Vec<Parsed>, String> {
+    let mut lines = text.lines();
+    if lines.next() != Some(HEADER) {
+        return Err("not a fieldpilot flight log (header differs)".into());
+    }
+    let f = |s: &str| -> Option<f64> { s.parse().ok() };
+    let mut out = Vec::new();
+    for (i, line) in lines.enumerate() {
+        let c: Vec<&str> = line.split(',').collect();
+        if c.len() != 18 {
+            // A torn last line after a kill -9: stop there.
+            if i > 0 {
+                break;
+            }
+            return Err(format!("line {}: {} fields", i + 2, c.len()));
+        }
+        let v = |a: usize| match (f(c[a]), f(c[a + 1]), f(c[a + 2])) {
+            (Some(x), Some(y), Some(z)) => Some(Vec3::new(x, y, z)),
+            _ => None,
+        };
+        let Some(t) = f(c[0]) else { break };
+        out.push((
+            t,
+            c[1].to_string(),
+            v(2),
+            v(9),
+            f(c[15]),
+            f(c[16]),
+            c[17] == "1",
+        ));
+    }
+    Ok(out)
+}
+
+/// A flight's track: time, position and goal, NED.
+pub type Track = Vec<(f64, Vec3, Option<Vec3>)>;
+
+/// Reads a flight log and computes its report.
+pub fn report(path: &Path) -> Result<(Report, Track), String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let rows = parse_rows(&text)?;
+    let t0 = rows.first().map_or(0.0, |r| r.0);
+    let t1 = rows.last().map_or(0.0, |r| r.0);
+    let errs: Vec<f64> = rows
+        .iter()
+        .filter(|r| r.1 == "tracking" || r.1 == "hovering")
+        .filter_map(|r| Some((r.2? - r.3?).norm()))
+        .collect();
+    let rms = crate::control::metrics::rms_max(errs.iter().copied());
+    let mut modes: Vec<(String, f64)> = Vec::new();
+    for w in rows.windows(2) {
+        let dt = w[1].0 - w[0].0;
+        match modes.iter_mut().find(|(m, _)| *m == w[0].1) {
+            Some((_, d)) => *d += dt,
+            None => modes.push((w[0].1.clone(), dt)),
+        }
+    }
+    let track = rows.iter().filter_map(|r| Some((r.0, r.2?, r.3))).collect();
+    Ok((
+        Report {
+            rows: rows.len(),
+            duration_s: t1 - t0,
+            goal_error_rms_m: rms.map(|r| r.0),
+            goal_error_max_m: rms.map(|r| r.1),
+            min_obstacle_distance_m: rows.iter().filter_map(|r| r.4).min_by(f64::total_cmp),
+            max_mocap_age_s: rows.iter().filter_map(|r| r.5).max_by(f64::total_cmp),
+            link_lost_ticks: rows.iter().filter(|r| !r.6).count(),
+            modes,
+        },
+        track,
+    ))
+}
+
+/// Writes `top.svg` (path and goal seen from above, north up) next to the log's name.
+pub fn plot(path: &Path, track: &[(f64, Vec3, Option<Vec3>)]) -> anyhow::Result<PathBuf> {
+    use plotters::prelude::*;
+    let out = path.with_extension("top.svg");
+    let root = SVGBackend::new(&out, (700, 700)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let pts: Vec<Vec3> = track
+        .iter()
+        .flat_map(|(_, p, g)| std::iter::once(*p).chain(*g))
+        .collect();
+    let (mut lo, mut hi) = (Vec3::new(-1.0, -1.0, 0.0), Vec3::new(1.0, 1.0, 0.0));
+    for p in &pts {
+        lo = Vec3::new(lo.x.min(p.x), lo.y.min(p.y), 0.0);
+        hi = Vec3::new(hi.x.max(p.x), hi.y.max(p.y), 0.0);
+    }
+    let span = (hi.x - lo.x).max(hi.y - lo.y) + 1.0;
+    let (cx, cy) = (0.5 * (lo.x + hi.x), 0.5 * (lo.y + hi.y));
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            format!("{} — top view, north up", path.display()),
+            ("sans-serif", 16),
+        )
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(50)
+        .build_cartesian_2d(
+            (cy - span / 2.0)..(cy + span / 2.0),
+            (cx - span / 2.0)..(cx + span / 2.0),
+        )?;
+    chart
+        .configure_mesh()
+        .x_desc("east (m)")
+        .y_desc("north (m)")
+        .draw()?;
+    chart
+        .draw_series(LineSeries::new(
+            track.iter().map(|(_, p, _)| (p.y, p.x)),
+            BLUE.stroke_width(2),
+        ))?
+        .label("vehicle")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
+    chart
+        .draw_series(LineSeries::new(
+            track.iter().filter_map(|(_, _, g)| g.map(|g| (g.y, g.x))),
+            GREEN.stroke_width(1),
+        ))?
+        .label("goal")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], GREEN));
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()?;
+    root.present()?;
+    drop(chart);
+    drop(root);
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn write_flush_and_report_round_trip() {
+        let dir = std::env::temp_dir().join(format!("fieldpilot-log-{}", std::process::id()));
+        let mut log =
+            FlightLog::create(&dir, "drone1", &serde_json::json!({"rate_hz": 50})).unwrap();
+        for k in 0..200 {
+            let t = k as f64 * 0.02;
+            log.row(&Row {
+                t_s: t,
+                mode: if k < 50 { "taking_off" } else { "tracking" },
+                pos: Some(Vec3::new(0.01 * k as f64, 0.0, -1.0)),
+                vel: Some(Vec3::new(0.5, 0.0, 0.0)),
+                yaw: Some(0.0),
+                goal: Some(Vec3::new(0.01 * k as f64 + 0.1, 0.0, -1.0)),
+                setpoint: Some(Vec3::ZERO),
+                nearest_obstacle_m: Some(2.0 - 0.005 * k as f64),
+                mocap_age_s: Some(0.008),
+                link_connected: k != 10,
+            })
+            .unwrap();
+        }
+        // More than a second of rows has been flushed before closing.
+        let on_disk = std::fs::read_to_string(log.path()).unwrap();
+        assert!(on_disk.lines().count() > 50);
+        let path = log.close().unwrap();
+        let (r, track) = report(&path).unwrap();
+        assert_eq!(r.rows, 200);
+        assert!((r.duration_s - 3.98).abs() < 1e-9);
+        assert!((r.goal_error_rms_m.unwrap() - 0.1).abs() < 1e-6);
+        assert!((r.min_obstacle_distance_m.unwrap() - 1.005).abs() < 1e-9);
+        assert_eq!(r.link_lost_ticks, 1);
+        assert_eq!(r.modes.len(), 2);
+        assert!(path.with_extension("json").exists());
+        let svg = plot(&path, &track).unwrap();
+        assert!(std::fs::read_to_string(svg).unwrap().contains("<svg"));
+        // A torn last line (kill -9 mid-write) is ignored, not an error.
+        std::fs::write(&path, format!("{on_disk}12.3,track")).unwrap();
+        assert!(report(&path).is_ok());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
