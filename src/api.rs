@@ -300,6 +300,113 @@ async fn emergency_stop(
     command(&st, &headers, &name, Operator::EmergencyStop).await
 }
 
+/// Prometheus text exposition of the vehicles and the mocap source.
+async fn metrics(State(st): State<Running>) -> impl IntoResponse {
+    use std::fmt::Write as _;
+    let mut out = String::new();
+    let _ = writeln!(out, "# TYPE fieldpilot_vehicle_armed gauge");
+    for s in st.supervisor.status.borrow().iter() {
+        let l = format!("vehicle=\"{}\"", s.name);
+        let _ = writeln!(out, "fieldpilot_vehicle_armed{{{l}}} {}", u8::from(s.armed));
+        let _ = writeln!(
+            out,
+            "fieldpilot_vehicle_link_connected{{{l}}} {}",
+            u8::from(s.connected)
+        );
+        let _ = writeln!(
+            out,
+            "fieldpilot_vehicle_link_loss_percent{{{l}}} {}",
+            s.loss_pct
+        );
+        let _ = writeln!(
+            out,
+            "fieldpilot_vehicle_mode{{{l},mode=\"{}\"}} 1",
+            serde_json::to_value(s.mode)
+                .ok()
+                .and_then(|v| v.as_str().map(str::to_string))
+                .unwrap_or_default()
+        );
+        if let Some(a) = s.mocap_age_s {
+            let _ = writeln!(out, "fieldpilot_vehicle_mocap_age_seconds{{{l}}} {a}");
+        }
+    }
+    let w = st.world.borrow();
+    let _ = writeln!(out, "# TYPE fieldpilot_mocap_frames_total counter");
+    let _ = writeln!(out, "fieldpilot_mocap_frames_total {}", w.stats.frames);
+    let _ = writeln!(out, "fieldpilot_mocap_rate_hz {}", w.stats.rate_hz);
+    let _ = writeln!(
+        out,
+        "fieldpilot_mocap_decode_errors_total {}",
+        w.stats.decode_errors
+    );
+    let _ = writeln!(
+        out,
+        "fieldpilot_mocap_dropped_frames_total {}",
+        w.stats.dropped_frames
+    );
+    for (reason, n) in &w.stats.rejected {
+        let r = serde_json::to_value(reason)
+            .ok()
+            .and_then(|v| v.as_str().map(str::to_string))
+            .unwrap_or_default();
+        let _ = writeln!(out, "fieldpilot_mocap_rejected_total{{reason=\"{r}\"}} {n}");
+    }
+    (
+        [(
+            axum::http::header::CONTENT_TYPE,
+            "text/plain; version=0.0.4",
+        )],
+        out,
+    )
+}
+
+/// Server-sent events: every vehicle's state at ~20 Hz, plus a `mode` event on every mode change.
+async fn events(State(st): State<Running>) -> impl IntoResponse {
+    use axum::response::sse::{Event, KeepAlive, Sse};
+    let rx = st.supervisor.status.clone();
+    let stream = futures_util::stream::unfold(
+        (
+            rx,
+            tokio::time::interval(std::time::Duration::from_millis(50)),
+            Vec::<(String, crate::supervisor::machine::Mode)>::new(),
+        ),
+        |(rx, mut tick, mut last)| async move {
+            tick.tick().await;
+            let now: Vec<VehicleStatus> = rx.borrow().clone();
+            let mut events = Vec::new();
+            for s in &now {
+                match last.iter_mut().find(|(n, _)| *n == s.name) {
+                    Some((_, m)) if *m != s.mode => {
+                        events.push(Event::default().event("mode").data(
+                            json!({"vehicle": s.name, "from": *m, "to": s.mode}).to_string(),
+                        ));
+                        *m = s.mode;
+                    }
+                    Some(_) => {}
+                    None => last.push((s.name.clone(), s.mode)),
+                }
+            }
+            let list: Vec<Value> = now
+                .iter()
+                .map(|s| vehicle_json(s, MOCAP_TIMEOUT_S))
+                .collect();
+            events.push(
+                Event::default()
+                    .event("state")
+                    .data(Value::Array(list).to_string()),
+            );
+            Some((
+                futures_util::stream::iter(
+                    events.into_iter().map(Ok::<_, std::convert::Infallible>),
+                ),
+                (rx, tick, last),
+            ))
+        },
+    );
+    use futures_util::StreamExt as _;
+    Sse::new(stream.flatten()).keep_alive(KeepAlive::default())
+}
+
 /// The router, callable from tests without a server.
 pub fn app(state: Running) -> Router {
     Router::new()
@@ -315,6 +422,8 @@ pub fn app(state: Running) -> Router {
             post(emergency_stop),
         )
         .route("/api/v1/world", get(world))
+        .route("/api/v1/metrics", get(metrics))
+        .route("/api/v1/events", get(events))
         .layer(DefaultBodyLimit::max(16 * 1024))
         .with_state(state)
 }

@@ -128,6 +128,41 @@ fn the_demo_flies_through_the_api() {
         assert!(roles.contains(&r), "{roles:?}");
     }
 
+    // Prometheus metrics and the SSE stream.
+    let mut m = TcpStream::connect(&d.addr).unwrap();
+    write!(
+        m,
+        "GET /api/v1/metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut text = String::new();
+    m.read_to_string(&mut text).unwrap();
+    assert!(
+        text.contains("fieldpilot_vehicle_mode{vehicle=\"drone1\",mode=\"landed\"} 1"),
+        "{text}"
+    );
+    assert!(text.contains("fieldpilot_mocap_frames_total"));
+    let sse = std::thread::spawn({
+        let addr = d.addr.clone();
+        move || {
+            let mut s = TcpStream::connect(&addr).unwrap();
+            s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+            write!(s, "GET /api/v1/events HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
+            let mut seen = String::new();
+            let mut buf = [0u8; 4096];
+            let t0 = Instant::now();
+            // Until two takeoff-related mode events arrive (or 40 s).
+            while t0.elapsed() < Duration::from_secs(40) && seen.matches("event: mode").count() < 2
+            {
+                match s.read(&mut buf) {
+                    Ok(0) | Err(_) => break,
+                    Ok(n) => seen.push_str(&String::from_utf8_lossy(&buf[..n])),
+                }
+            }
+            seen
+        }
+    });
+
     // Bad requests change nothing.
     for (method, path, body, want) in [
         (
@@ -166,7 +201,11 @@ fn the_demo_flies_through_the_api() {
     }
     assert_eq!(wait_for(&d, "still landed", 1, |_| true)["mode"], "landed");
 
-    // Take off: answered once the vehicle accepted it.
+    // Take off: answered once the vehicle accepted it (and only once its pose has been
+    // forwarded for a second).
+    wait_for(&d, "pose forwarded", 20, |v| {
+        v["mocap"]["forwarded_s"].as_f64().is_some_and(|t| t > 1.2)
+    });
     let (code, _) = http(
         &d,
         "POST",
@@ -183,6 +222,12 @@ fn the_demo_flies_through_the_api() {
         Some("{\"altitude_m\": 1.0}"),
     );
     assert_eq!(code, 409, "no second take-off");
+    let events = sse.join().unwrap();
+    assert!(events.contains("event: state"), "{events}");
+    assert!(
+        events.contains("\"to\":\"taking_off\"") && events.contains("\"to\":\"hovering\""),
+        "{events}"
+    );
 
     // Track the moving wand from 1 m, facing it.
     let (code, e) = http(

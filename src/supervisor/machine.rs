@@ -179,8 +179,26 @@ impl Machine {
         vec![Action::StartOffboard]
     }
 
+    /// Checks a request's own values (not the state): what makes it invalid whatever the mode.
+    pub fn validate(&self, r: &Request) -> Result<(), Refusal> {
+        if let Request::Takeoff { altitude_m } = *r {
+            let t = &self.timeouts;
+            if !altitude_m.is_finite()
+                || altitude_m < t.min_altitude_m
+                || altitude_m > t.max_altitude_m
+            {
+                return Err(Refusal::Invalid(format!(
+                    "altitude_m must be {} to {} m, got {altitude_m}",
+                    t.min_altitude_m, t.max_altitude_m
+                )));
+            }
+        }
+        Ok(())
+    }
+
     /// An operator request, at `o.now_s`.
     pub fn request(&mut self, r: Request, o: &Observation) -> Result<Vec<Action>, Refusal> {
+        self.validate(&r)?;
         let now = o.now_s;
         if !o.link_connected && r != Request::EmergencyStop {
             return Err(Refusal::Unavailable("no link to the vehicle"));

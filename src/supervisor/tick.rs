@@ -117,6 +117,9 @@ struct Vehicle {
 
 /// How long the pose must have been forwarded before a take-off is accepted, s.
 const POSE_SETTLE_S: f64 = 1.0;
+/// A gap in the vehicle's pose longer than this restarts that second (an autopilot's EKF drops
+/// external vision after about half a second).
+const POSE_GAP_RESET_S: f64 = 0.5;
 
 fn mode_name(m: Mode) -> &'static str {
     match m {
@@ -332,6 +335,10 @@ pub fn spawn(
                         Operator::Land => (Request::Land, None),
                         Operator::EmergencyStop => (Request::EmergencyStop, None),
                     };
+                    if let Err(e) = v.machine.validate(&req) {
+                        let _ = reply.send(Err(RequestError::Refused(e)));
+                        continue;
+                    }
                     if matches!(req, Request::Takeoff { .. })
                         && v.machine.mode == Mode::Landed
                         && v.forwarding_since.is_none_or(|t| now - t < POSE_SETTLE_S)
@@ -399,7 +406,7 @@ pub fn spawn(
                         let fresh = me.is_some_and(|b| b.is_fresh(now, v.setup.timeouts.mocap_timeout_s));
                         if fresh {
                             v.forwarding_since.get_or_insert(now);
-                        } else {
+                        } else if me.is_none_or(|b| !b.is_fresh(now, POSE_GAP_RESET_S)) {
                             v.forwarding_since = None;
                         }
                         v.status.pose_forwarded_s = v.forwarding_since.map(|t| now - t);
