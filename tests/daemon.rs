@@ -257,6 +257,30 @@ fn the_demo_flies_through_the_api() {
     assert!(good >= 20, "did not settle at the standoff");
     assert!(closest > 0.6, "came within {closest} m of the wand");
 
+    // Waypoints: visited in order; malformed targets are 422.
+    for bad in [
+        "{\"target\": {}}",
+        "{\"target\": {\"body\": \"wand\", \"dwell_s\": 1}}",
+        "{\"target\": {\"waypoints\": []}}",
+        "{\"target\": {\"point\": [1e9, 0, -1]}}",
+    ] {
+        let (code, e) = http(&d, "POST", "/vehicles/drone1/track", Some(bad));
+        assert_eq!(code, 422, "{bad}: {e}");
+    }
+    let (code, e) = http(
+        &d,
+        "POST",
+        "/vehicles/drone1/track",
+        Some("{\"target\": {\"waypoints\": [[0.5, -0.5, -1.0], [0.0, 0.5, -1.2]], \"dwell_s\": 0.5, \"loop\": false}}"),
+    );
+    assert_eq!(code, 200, "{e}");
+    wait_for(&d, "at the last waypoint", 40, |v| {
+        v["position_ned"].as_array().is_some_and(|p| {
+            let p: Vec<f64> = p.iter().filter_map(Value::as_f64).collect();
+            (p[0] - 0.0).abs() < 0.15 && (p[1] - 0.5).abs() < 0.15 && (p[2] + 1.2).abs() < 0.15
+        })
+    });
+
     // Land.
     let (code, _) = http(&d, "POST", "/vehicles/drone1/land", None);
     assert_eq!(code, 200);

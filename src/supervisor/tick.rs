@@ -19,14 +19,86 @@ use tokio::sync::{mpsc, oneshot, watch};
 use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
 
-/// What a vehicle tracks.
+/// What a vehicle tracks. In JSON: `{"body": "wand"}`, `{"point": [x, y, z]}` or
+/// `{"waypoints": [[x, y, z], …], "dwell_s": 2, "loop": true}`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case", deny_unknown_fields)]
+#[serde(try_from = "RawTarget", into = "RawTarget")]
 pub enum Target {
     /// A mocap body, by name.
     Body(String),
     /// A fixed point, NED.
     Point([f64; 3]),
+    /// Waypoints (NED) visited in order; each reached after `dwell_s` within 0.1 m.
+    Waypoints {
+        points: Vec<[f64; 3]>,
+        dwell_s: f64,
+        looping: bool,
+    },
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawTarget {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    body: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    point: Option<[f64; 3]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    waypoints: Option<Vec<[f64; 3]>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    dwell_s: Option<f64>,
+    #[serde(default, rename = "loop", skip_serializing_if = "Option::is_none")]
+    looping: Option<bool>,
+}
+
+impl TryFrom<RawTarget> for Target {
+    type Error = String;
+    fn try_from(r: RawTarget) -> Result<Target, String> {
+        match (r.body, r.point, r.waypoints) {
+            (Some(b), None, None) if r.dwell_s.is_none() && r.looping.is_none() => Ok(Target::Body(b)),
+            (None, Some(p), None) if r.dwell_s.is_none() && r.looping.is_none() => Ok(Target::Point(p)),
+            (None, None, Some(points)) => {
+                let dwell_s = r.dwell_s.unwrap_or(2.0);
+                if points.is_empty() || points.len() > 1000 {
+                    return Err("waypoints: 1 to 1000 points".into());
+                }
+                if !(dwell_s.is_finite() && (0.0..=600.0).contains(&dwell_s)) {
+                    return Err("dwell_s must be 0 to 600 s".into());
+                }
+                Ok(Target::Waypoints {
+                    points,
+                    dwell_s,
+                    looping: r.looping.unwrap_or(false),
+                })
+            }
+            _ => Err("target: exactly one of body, point or waypoints (dwell_s and loop only with waypoints)".into()),
+        }
+    }
+}
+
+impl From<Target> for RawTarget {
+    fn from(t: Target) -> RawTarget {
+        match t {
+            Target::Body(b) => RawTarget {
+                body: Some(b),
+                ..RawTarget::default()
+            },
+            Target::Point(p) => RawTarget {
+                point: Some(p),
+                ..RawTarget::default()
+            },
+            Target::Waypoints {
+                points,
+                dwell_s,
+                looping,
+            } => RawTarget {
+                waypoints: Some(points),
+                dwell_s: Some(dwell_s),
+                looping: Some(looping),
+                ..RawTarget::default()
+            },
+        }
+    }
 }
 
 /// A track request's options.
@@ -113,6 +185,7 @@ struct Vehicle {
     /// Since when the vehicle's own pose has been forwarded without a gap (its EKF needs a moment).
     forwarding_since: Option<f64>,
     log: Option<crate::flightlog::FlightLog>,
+    waypoints: Option<crate::control::goal::WaypointTracker>,
 }
 
 /// How long the pose must have been forwarded before a take-off is accepted, s.
@@ -299,6 +372,7 @@ pub fn spawn(
             last_pose_forward: f64::NEG_INFINITY,
             forwarding_since: None,
             log: None,
+            waypoints: None,
         })
         .collect();
     let (status_tx, status_rx) = watch::channel(vs.iter().map(|v| v.status.clone()).collect());
@@ -351,6 +425,15 @@ pub fn spawn(
                     match v.machine.request(req, &o) {
                         Ok(actions) => {
                             if let Some(t) = track {
+                                v.waypoints = match &t.target {
+                                    Target::Waypoints { points, dwell_s, looping } => Some(crate::control::goal::WaypointTracker::new(
+                                        points.iter().map(|p| Vec3::from(*p)).collect(),
+                                        crate::control::goal::WaypointRules { dwell_s: *dwell_s, ..Default::default() },
+                                        if *looping { 0 } else { 1 },
+                                        now,
+                                    )),
+                                    _ => None,
+                                };
                                 v.track = Some(t);
                             }
                             if req == Request::Hover {
@@ -428,6 +511,13 @@ pub fn spawn(
                                     let (pos, vel) = match &spec.target {
                                         Target::Body(n) => snapshot.body(n).map_or((b.pos, Vec3::ZERO), |t| (t.pos, t.vel)),
                                         Target::Point(p) => (Vec3::from(*p), Vec3::ZERO),
+                                        Target::Waypoints { .. } => {
+                                            let wp = v.waypoints.as_mut().map(|w| {
+                                                w.update(now, b.pos);
+                                                w.current()
+                                            });
+                                            (wp.flatten().unwrap_or(b.pos), Vec3::ZERO)
+                                        }
                                     };
                                     Goal {
                                         pos,
