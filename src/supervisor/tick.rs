@@ -452,7 +452,8 @@ pub fn spawn(
                 }
                 _ = tick.tick() => {
                     let now = mocap_base.elapsed().as_secs_f64();
-                    let snapshot = world.borrow().clone();
+                    // Borrowed, not cloned: nothing in this branch awaits, so the read lock is short.
+                    let snapshot = world.borrow();
                     // Every vehicle's position, for the others' obstacle lists.
                     let positions: Vec<(String, Option<(Vec3, Vec3)>)> = vs
                         .iter()
