@@ -169,6 +169,14 @@ async fn world(State(st): State<Running>) -> Json<Value> {
             })
         })
         .collect();
+    let mut bodies = bodies;
+    for o in st.supervisor.virtual_obstacles.borrow().iter() {
+        bodies.push(json!({
+            "name": format!("virtual-{}", o.id), "id": null, "role": "obstacle",
+            "position_ned": o.position_ned, "velocity_ned": [0.0, 0.0, 0.0], "tracked": true, "age_s": 0.0,
+            "radius_m": o.radius_m,
+        }));
+    }
     Json(json!({"bodies": bodies}))
 }
 
@@ -407,6 +415,81 @@ async fn events(State(st): State<Running>) -> impl IntoResponse {
     Sse::new(stream.flatten()).keep_alive(KeepAlive::default())
 }
 
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct NewObstacle {
+    position_ned: [f64; 3],
+    radius_m: f64,
+}
+
+async fn list_obstacles(State(st): State<Running>) -> Json<Value> {
+    Json(json!(*st.supervisor.virtual_obstacles.borrow()))
+}
+
+async fn add_obstacle(
+    State(st): State<Running>,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Result<(StatusCode, Json<Value>), ApiError> {
+    authorize(&st, &headers)?;
+    let o: NewObstacle = parse(&body)?;
+    if o.position_ned
+        .iter()
+        .any(|c| !c.is_finite() || c.abs() > 100.0)
+        || !(o.radius_m.is_finite() && (0.0..=10.0).contains(&o.radius_m))
+    {
+        return Err(ApiError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid",
+            "position_ned within 100 m and radius_m 0 to 10 m",
+        ));
+    }
+    let mut created = None;
+    st.supervisor.virtual_obstacles.send_modify(|list| {
+        if list.len() < 1000 {
+            let id = list.iter().map(|x| x.id).max().map_or(1, |m| m + 1);
+            let v = crate::supervisor::tick::VirtualObstacle {
+                id,
+                position_ned: o.position_ned,
+                radius_m: o.radius_m,
+            };
+            list.push(v);
+            created = Some(v);
+        }
+    });
+    match created {
+        Some(v) => Ok((StatusCode::CREATED, Json(json!(v)))),
+        None => Err(ApiError::new(
+            StatusCode::CONFLICT,
+            "too_many",
+            "at most 1000 virtual obstacles",
+        )),
+    }
+}
+
+async fn delete_obstacle(
+    State(st): State<Running>,
+    headers: HeaderMap,
+    Path(id): Path<u32>,
+) -> Result<StatusCode, ApiError> {
+    authorize(&st, &headers)?;
+    let mut found = false;
+    st.supervisor.virtual_obstacles.send_modify(|list| {
+        let before = list.len();
+        list.retain(|x| x.id != id);
+        found = list.len() != before;
+    });
+    if found {
+        Ok(StatusCode::NO_CONTENT)
+    } else {
+        Err(ApiError::new(
+            StatusCode::NOT_FOUND,
+            "unknown_obstacle",
+            format!("no virtual obstacle {id}"),
+        ))
+    }
+}
+
 /// The router, callable from tests without a server.
 pub fn app(state: Running) -> Router {
     Router::new()
@@ -423,6 +506,11 @@ pub fn app(state: Running) -> Router {
         )
         .route("/api/v1/world", get(world))
         .route("/api/v1/metrics", get(metrics))
+        .route("/api/v1/obstacles", get(list_obstacles).post(add_obstacle))
+        .route(
+            "/api/v1/obstacles/{id}",
+            axum::routing::delete(delete_obstacle),
+        )
         .route("/api/v1/events", get(events))
         .layer(DefaultBodyLimit::max(16 * 1024))
         .with_state(state)

@@ -163,6 +163,42 @@ fn the_demo_flies_through_the_api() {
         }
     });
 
+    // Virtual obstacles: add, list, see in /world, delete.
+    let (code, o) = http(
+        &d,
+        "POST",
+        "/obstacles",
+        Some("{\"position_ned\": [2.0, -2.0, -1.0], \"radius_m\": 0.2}"),
+    );
+    assert_eq!(code, 201, "{o}");
+    let id = o["id"].as_u64().unwrap();
+    let (_, list) = http(&d, "GET", "/obstacles", None);
+    assert_eq!(list.as_array().map(Vec::len), Some(1));
+    let (_, w) = http(&d, "GET", "/world", None);
+    assert!(w["bodies"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|b| b["name"] == format!("virtual-{id}")));
+    let (code, _) = http(
+        &d,
+        "POST",
+        "/obstacles",
+        Some("{\"position_ned\": [2.0, -2.0, -1.0], \"radius_m\": -1}"),
+    );
+    assert_eq!(code, 422);
+    let mut del = TcpStream::connect(&d.addr).unwrap();
+    write!(
+        del,
+        "DELETE /api/v1/obstacles/{id} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut resp = String::new();
+    del.read_to_string(&mut resp).unwrap();
+    assert!(resp.starts_with("HTTP/1.1 204"), "{resp}");
+    let (code, _) = http(&d, "DELETE", "/obstacles/999", None);
+    assert_eq!(code, 404);
+
     // Bad requests change nothing.
     for (method, path, body, want) in [
         (

@@ -229,6 +229,16 @@ type Envelope = (String, Operator, Reply);
 pub struct Supervisor {
     requests: mpsc::Sender<Envelope>,
     pub status: watch::Receiver<Vec<VehicleStatus>>,
+    /// Virtual obstacles (no mocap body), avoided like real ones.
+    pub virtual_obstacles: std::sync::Arc<watch::Sender<Vec<VirtualObstacle>>>,
+}
+
+/// An obstacle the operator placed (`POST /obstacles`).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct VirtualObstacle {
+    pub id: u32,
+    pub position_ned: [f64; 3],
+    pub radius_m: f64,
 }
 
 impl Supervisor {
@@ -376,6 +386,7 @@ pub fn spawn(
         })
         .collect();
     let (status_tx, status_rx) = watch::channel(vs.iter().map(|v| v.status.clone()).collect());
+    let (virt_tx, virt_rx) = watch::channel(Vec::<VirtualObstacle>::new());
     let period = 1.0 / rate_hz.clamp(10.0, 500.0);
     tokio::spawn(async move {
         let mut tick = tokio::time::interval(Duration::from_secs_f64(period));
@@ -535,6 +546,11 @@ pub fn spawn(
                                 .filter(|x| x.role == Some(Role::Obstacle) && x.is_fresh(now, 1.0))
                                 .map(|x| Obstacle { pos: x.pos, vel: x.vel, radius: x.radius_m })
                                 .collect();
+                            obstacles.extend(virt_rx.borrow().iter().map(|o| Obstacle {
+                                pos: Vec3::from(o.position_ned),
+                                vel: Vec3::ZERO,
+                                radius: o.radius_m,
+                            }));
                             for (name, pv) in &positions {
                                 if *name != v.setup.name {
                                     if let Some((p, vel)) = pv {
@@ -604,5 +620,6 @@ pub fn spawn(
     Supervisor {
         requests: req_tx,
         status: status_rx,
+        virtual_obstacles: std::sync::Arc::new(virt_tx),
     }
 }
