@@ -196,13 +196,8 @@ struct StopBody {
     confirm: bool,
 }
 
-async fn command(
-    st: &Running,
-    headers: &HeaderMap,
-    name: &str,
-    op: Operator,
-) -> Result<Json<Value>, ApiError> {
-    authorize(st, headers)?;
+/// Runs an operator request (the handler has authorised and parsed it already).
+async fn command(st: &Running, name: &str, op: Operator) -> Result<Json<Value>, ApiError> {
     st.supervisor.request(name, op).await?;
     let s = st
         .supervisor
@@ -232,7 +227,6 @@ async fn takeoff(
     let b: TakeoffBody = parse(&body)?;
     command(
         &st,
-        &headers,
         &name,
         Operator::Takeoff {
             altitude_m: b.altitude_m,
@@ -249,7 +243,7 @@ async fn hover(
 ) -> Result<Json<Value>, ApiError> {
     authorize(&st, &headers)?;
     no_body(&body)?;
-    command(&st, &headers, &name, Operator::Hover).await
+    command(&st, &name, Operator::Hover).await
 }
 
 async fn land(
@@ -260,7 +254,7 @@ async fn land(
 ) -> Result<Json<Value>, ApiError> {
     authorize(&st, &headers)?;
     no_body(&body)?;
-    command(&st, &headers, &name, Operator::Land).await
+    command(&st, &name, Operator::Land).await
 }
 
 async fn track(
@@ -287,7 +281,7 @@ async fn track(
             ));
         }
     }
-    command(&st, &headers, &name, Operator::Track(spec)).await
+    command(&st, &name, Operator::Track(spec)).await
 }
 
 async fn emergency_stop(
@@ -305,7 +299,7 @@ async fn emergency_stop(
             "emergency stop needs {\"confirm\": true}",
         ));
     }
-    command(&st, &headers, &name, Operator::EmergencyStop).await
+    command(&st, &name, Operator::EmergencyStop).await
 }
 
 /// Prometheus text exposition of the vehicles and the mocap source.

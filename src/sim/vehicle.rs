@@ -700,7 +700,12 @@ impl MockVehicle {
     ) -> std::io::Result<MockVehicle> {
         socket.set_nonblocking(true)?;
         let udp = mavlink::UdpConfig::from_socket(socket, mavlink::UdpMode::Udpin)?;
-        let mut conn = mavlink::AsyncConnectable::connect_async::<MavMessage>(&udp).await?;
+        let conn = mavlink::AsyncConnectable::connect_async::<MavMessage>(&udp).await?;
+        Ok(MockVehicle::start(cfg, conn))
+    }
+
+    /// Runs the vehicle on an open connection (signing set up from `cfg`).
+    fn start(cfg: VehicleConfig, mut conn: mavlink::AsyncConnection<MavMessage>) -> MockVehicle {
         if let Some(key) = cfg.signing_key {
             conn.setup_signing(Some(mavlink::SigningConfig::new(key, 1, true, false)));
         }
@@ -709,12 +714,12 @@ impl MockVehicle {
         let (ctl_tx, ctl_rx) = watch::channel(Control::default());
         let cancel = CancellationToken::new();
         let task = tokio::spawn(run(ap, Arc::new(conn), tx, ctl_rx, cancel.clone()));
-        Ok(MockVehicle {
+        MockVehicle {
             state: rx,
             control: ctl_tx,
             cancel,
             task,
-        })
+        }
     }
 
     /// Serves `cfg` on a `mavlink` crate address. For `udpin:HOST:PORT` the socket is bound here
@@ -728,24 +733,8 @@ impl MockVehicle {
             let local = sock.local_addr()?;
             return Ok((MockVehicle::spawn(cfg, sock).await?, Some(local)));
         }
-        let mut conn = mavlink::connect_async::<MavMessage>(address).await?;
-        if let Some(key) = cfg.signing_key {
-            conn.setup_signing(Some(mavlink::SigningConfig::new(key, 1, true, false)));
-        }
-        let ap = Autopilot::new(cfg);
-        let (tx, rx) = watch::channel(ap.state());
-        let (ctl_tx, ctl_rx) = watch::channel(Control::default());
-        let cancel = CancellationToken::new();
-        let task = tokio::spawn(run(ap, Arc::new(conn), tx, ctl_rx, cancel.clone()));
-        Ok((
-            MockVehicle {
-                state: rx,
-                control: ctl_tx,
-                cancel,
-                task,
-            },
-            None,
-        ))
+        let conn = mavlink::connect_async::<MavMessage>(address).await?;
+        Ok((MockVehicle::start(cfg, conn), None))
     }
 
     /// Sets the injected link faults.
