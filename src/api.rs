@@ -68,6 +68,7 @@ impl From<RequestError> for ApiError {
                 ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "no_link", msg)
             }
             RequestError::Vehicle(_) => ApiError::new(StatusCode::CONFLICT, "vehicle_refused", msg),
+            RequestError::Superseded => ApiError::new(StatusCode::CONFLICT, "superseded", msg),
         }
     }
 }
@@ -106,6 +107,7 @@ fn vehicle_json(s: &VehicleStatus, timeout_s: f64) -> Value {
     json!({
         "name": s.name,
         "mode": s.mode,
+        "failsafe": s.failsafe,
         "armed": s.armed,
         "link": {"connected": s.connected, "heartbeat_age_s": s.heartbeat_age_s, "loss_pct": s.loss_pct},
         "mocap": {"tracked": s.mocap_age_s.is_some_and(|a| a <= timeout_s), "age_s": s.mocap_age_s, "forwarded_s": s.pose_forwarded_s},
@@ -155,6 +157,16 @@ async fn vehicle(
 }
 
 async fn world(State(st): State<Running>) -> Json<Value> {
+    Json(world_json(&st))
+}
+
+/// The static layout: geofence, waypoints, vehicles' radii and influence distances.
+async fn lab(State(st): State<Running>) -> Json<Value> {
+    Json(st.lab.clone())
+}
+
+/// Every mocap body with its role, then the virtual obstacles, and the mocap source's health.
+fn world_json(st: &Running) -> Value {
     let now = st.base.elapsed().as_secs_f64();
     let w = st.world.borrow();
     let bodies: Vec<Value> = w
@@ -166,6 +178,7 @@ async fn world(State(st): State<Running>) -> Json<Value> {
                 "role": match b.role { Some(Role::Vehicle) => "vehicle", Some(Role::Target) => "target", Some(Role::Obstacle) => "obstacle", None => "unused" },
                 "position_ned": b.pos.to_array(), "velocity_ned": b.vel.to_array(),
                 "tracked": b.tracked && b.is_fresh(now, MOCAP_TIMEOUT_S), "age_s": b.age(now),
+                "radius_m": b.radius_m,
             })
         })
         .collect();
@@ -177,7 +190,11 @@ async fn world(State(st): State<Running>) -> Json<Value> {
             "radius_m": o.radius_m,
         }));
     }
-    Json(json!({"bodies": bodies}))
+    json!({
+        "bodies": bodies,
+        "mocap": {"rate_hz": w.stats.rate_hz, "frames": w.stats.frames,
+                  "decode_errors": w.stats.decode_errors, "dropped_frames": w.stats.dropped_frames},
+    })
 }
 
 #[derive(Deserialize)]
@@ -194,6 +211,48 @@ struct Empty {}
 #[serde(deny_unknown_fields)]
 struct StopBody {
     confirm: bool,
+}
+
+/// Wraps the command routes (`POST /vehicles/{name}/{command}`): a refused command is logged,
+/// counted by error code (`/metrics`) and broadcast as an SSE `rejected` event, in one place.
+async fn note_rejections(
+    State(st): State<Running>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    let path = req.uri().path().to_string();
+    let resp = next.run(req).await;
+    if resp.status().is_success() {
+        return resp;
+    }
+    let mut parts = path.trim_start_matches("/api/v1/vehicles/").splitn(2, '/');
+    let vehicle = parts.next().unwrap_or("").to_string();
+    let cmd = parts.next().unwrap_or("").to_string();
+    let (head, body) = resp.into_parts();
+    // Our own error bodies are small JSON; anything larger is passed on unread.
+    let bytes = match axum::body::to_bytes(body, 64 * 1024).await {
+        Ok(b) => b,
+        Err(_) => return Response::from_parts(head, axum::body::Body::empty()),
+    };
+    let err: Value = serde_json::from_slice(&bytes).unwrap_or(Value::Null);
+    let code = err["error"].as_str().unwrap_or("error").to_string();
+    let message = err["message"].as_str().unwrap_or("").to_string();
+    tracing::warn!(
+        vehicle,
+        command = cmd,
+        status = head.status.as_u16(),
+        error = code,
+        message,
+        "command rejected"
+    );
+    if let Ok(mut m) = st.rejections.lock() {
+        *m.entry(code.clone()).or_insert(0) += 1;
+    }
+    let _ = st.notices.send(json!({
+        "vehicle": vehicle, "command": cmd, "status": head.status.as_u16(),
+        "error": code, "message": message,
+    }));
+    Response::from_parts(head, axum::body::Body::from(bytes))
 }
 
 /// Runs an operator request (the handler has authorised and parsed it already).
@@ -332,6 +391,15 @@ async fn metrics(State(st): State<Running>) -> impl IntoResponse {
             let _ = writeln!(out, "fieldpilot_vehicle_mocap_age_seconds{{{l}}} {a}");
         }
     }
+    if let Ok(m) = st.rejections.lock() {
+        let _ = writeln!(out, "# TYPE fieldpilot_api_rejected_commands_total counter");
+        for (code, n) in m.iter() {
+            let _ = writeln!(
+                out,
+                "fieldpilot_api_rejected_commands_total{{error=\"{code}\"}} {n}"
+            );
+        }
+    }
     let w = st.world.borrow();
     let _ = writeln!(out, "# TYPE fieldpilot_mocap_frames_total counter");
     let _ = writeln!(out, "fieldpilot_mocap_frames_total {}", w.stats.frames);
@@ -362,49 +430,68 @@ async fn metrics(State(st): State<Running>) -> impl IntoResponse {
     )
 }
 
-/// Server-sent events: every vehicle's state at ~20 Hz, plus a `mode` event on every mode change.
+/// Server-sent events. Every 50 ms: `state` (the vehicles, as `GET /vehicles`) and `world` (as
+/// `GET /world`); as they happen: `mode` (`{"vehicle", "from", "to", "failsafe"}`), `failsafe`
+/// (`{"vehicle", "failsafe", "mode"}`, when one fires) and `rejected` (a refused command:
+/// `{"vehicle", "command", "status", "error", "message"}`).
 async fn events(State(st): State<Running>) -> impl IntoResponse {
+    use crate::supervisor::machine::{Failsafe, Mode};
     use axum::response::sse::{Event, KeepAlive, Sse};
-    let rx = st.supervisor.status.clone();
-    let stream = futures_util::stream::unfold(
-        (
-            rx,
-            tokio::time::interval(std::time::Duration::from_millis(50)),
-            Vec::<(String, crate::supervisor::machine::Mode)>::new(),
-        ),
-        |(rx, mut tick, mut last)| async move {
-            tick.tick().await;
-            let now: Vec<VehicleStatus> = rx.borrow().clone();
-            let mut events = Vec::new();
-            for s in &now {
-                match last.iter_mut().find(|(n, _)| *n == s.name) {
-                    Some((_, m)) if *m != s.mode => {
-                        events.push(Event::default().event("mode").data(
-                            json!({"vehicle": s.name, "from": *m, "to": s.mode}).to_string(),
-                        ));
-                        *m = s.mode;
-                    }
-                    Some(_) => {}
-                    None => last.push((s.name.clone(), s.mode)),
+    struct Feed {
+        st: Running,
+        tick: tokio::time::Interval,
+        notices: tokio::sync::broadcast::Receiver<Value>,
+        last: Vec<(String, Mode, Option<Failsafe>)>,
+    }
+    let feed = Feed {
+        notices: st.notices.subscribe(),
+        tick: tokio::time::interval(std::time::Duration::from_millis(50)),
+        last: Vec::new(),
+        st,
+    };
+    let stream = futures_util::stream::unfold(feed, |mut f| async move {
+        let mut events = Vec::new();
+        tokio::select! {
+            n = f.notices.recv() => match n {
+                Ok(v) => events.push(Event::default().event("rejected").data(v.to_string())),
+                Err(tokio::sync::broadcast::error::RecvError::Lagged(k)) => {
+                    tracing::warn!(missed = k, "an SSE client fell behind on rejected-command events");
                 }
+                Err(tokio::sync::broadcast::error::RecvError::Closed) => return None,
+            },
+            _ = f.tick.tick() => {
+                let now: Vec<VehicleStatus> = f.st.supervisor.status.borrow().clone();
+                for s in &now {
+                    match f.last.iter_mut().find(|(n, _, _)| *n == s.name) {
+                        Some((_, m, fs)) => {
+                            if *m != s.mode {
+                                events.push(Event::default().event("mode").data(
+                                    json!({"vehicle": s.name, "from": *m, "to": s.mode, "failsafe": s.failsafe}).to_string(),
+                                ));
+                                *m = s.mode;
+                            }
+                            if *fs != s.failsafe {
+                                if s.failsafe.is_some() {
+                                    events.push(Event::default().event("failsafe").data(
+                                        json!({"vehicle": s.name, "failsafe": s.failsafe, "mode": s.mode}).to_string(),
+                                    ));
+                                }
+                                *fs = s.failsafe;
+                            }
+                        }
+                        None => f.last.push((s.name.clone(), s.mode, s.failsafe)),
+                    }
+                }
+                let list: Vec<Value> = now.iter().map(|s| vehicle_json(s, MOCAP_TIMEOUT_S)).collect();
+                events.push(Event::default().event("state").data(Value::Array(list).to_string()));
+                events.push(Event::default().event("world").data(world_json(&f.st).to_string()));
             }
-            let list: Vec<Value> = now
-                .iter()
-                .map(|s| vehicle_json(s, MOCAP_TIMEOUT_S))
-                .collect();
-            events.push(
-                Event::default()
-                    .event("state")
-                    .data(Value::Array(list).to_string()),
-            );
-            Some((
-                futures_util::stream::iter(
-                    events.into_iter().map(Ok::<_, std::convert::Infallible>),
-                ),
-                (rx, tick, last),
-            ))
-        },
-    );
+        }
+        Some((
+            futures_util::stream::iter(events.into_iter().map(Ok::<_, std::convert::Infallible>)),
+            f,
+        ))
+    });
     use futures_util::StreamExt as _;
     Sse::new(stream.flatten()).keep_alive(KeepAlive::default())
 }
@@ -486,10 +573,7 @@ async fn delete_obstacle(
 
 /// The router, callable from tests without a server.
 pub fn app(state: Running) -> Router {
-    Router::new()
-        .route("/api/v1/health", get(health))
-        .route("/api/v1/vehicles", get(vehicles))
-        .route("/api/v1/vehicles/{name}", get(vehicle))
+    let commands = Router::new()
         .route("/api/v1/vehicles/{name}/takeoff", post(takeoff))
         .route("/api/v1/vehicles/{name}/hover", post(hover))
         .route("/api/v1/vehicles/{name}/land", post(land))
@@ -498,6 +582,19 @@ pub fn app(state: Running) -> Router {
             "/api/v1/vehicles/{name}/emergency-stop",
             post(emergency_stop),
         )
+        .route_layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            note_rejections,
+        ));
+    Router::new()
+        .merge(commands)
+        .route("/", get(crate::web::index))
+        .route("/app.js", get(crate::web::app_js))
+        .route("/style.css", get(crate::web::style_css))
+        .route("/api/v1/health", get(health))
+        .route("/api/v1/lab", get(lab))
+        .route("/api/v1/vehicles", get(vehicles))
+        .route("/api/v1/vehicles/{name}", get(vehicle))
         .route("/api/v1/world", get(world))
         .route("/api/v1/metrics", get(metrics))
         .route("/api/v1/obstacles", get(list_obstacles).post(add_obstacle))

@@ -4,6 +4,7 @@
 //! rectangle and a static obstacle — stands in for the hardware.
 
 use crate::config::{parse_toml, ConfigError};
+use crate::control::limits::Fence;
 use crate::control::{check_nonneg, ControllerKind, Gains, Limits, ParamError, SafeParams};
 use crate::geometry::{Quat, Vec3};
 use crate::link::flavour::Flavour;
@@ -122,6 +123,21 @@ impl Default for MockConfig {
     }
 }
 
+/// `[waypoints]`: the lab's waypoint list, offered by the web page's Track button (and usable as
+/// `{"target": {"waypoints": …}}` through the API).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WaypointPlan {
+    /// NED, m.
+    pub points: Vec<[f64; 3]>,
+    /// Wait at each waypoint, s.
+    #[serde(default)]
+    pub dwell_s: f64,
+    /// Start again at the first after the last.
+    #[serde(default, rename = "loop")]
+    pub looping: bool,
+}
+
 /// The daemon's whole configuration.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -134,6 +150,11 @@ pub struct DaemonConfig {
     pub mock: MockConfig,
     /// Flight logs go here (one CSV + JSON per vehicle per flight); none without it.
     pub log_dir: Option<std::path::PathBuf>,
+    /// The lab's box geofence, NED (m), shared by every vehicle: the controller brakes at its
+    /// walls and a vehicle found outside it hovers at the nearest point inside.
+    pub geofence: Option<Fence>,
+    /// The configured waypoint list.
+    pub waypoints: Option<WaypointPlan>,
 }
 
 impl Default for DaemonConfig {
@@ -145,6 +166,8 @@ impl Default for DaemonConfig {
             vehicles: Vec::new(),
             mock: MockConfig::default(),
             log_dir: None,
+            geofence: None,
+            waypoints: None,
         }
     }
 }
@@ -168,6 +191,22 @@ impl DaemonConfig {
                 limits: lab_limits(),
                 radius_m: default_radius(),
             }],
+            geofence: Some(Fence {
+                min: Vec3::new(-3.5, -3.5, -2.5),
+                max: Vec3::new(3.5, 3.5, 0.5),
+                gain: 1.0,
+            }),
+            // Four waypoints round the lab; the first leg runs straight through the obstacle.
+            waypoints: Some(WaypointPlan {
+                points: vec![
+                    [1.5, 1.5, -1.0],
+                    [-2.5, 1.5, -1.0],
+                    [-2.5, -1.5, -1.0],
+                    [1.5, -1.5, -1.0],
+                ],
+                dwell_s: 1.0,
+                looping: true,
+            }),
             ..DaemonConfig::default()
         }
     }
@@ -215,6 +254,21 @@ impl DaemonConfig {
             check_nonneg(&format!("{k}.radius_m"), v.radius_m, false)?;
         }
         check_nonneg("mock.wand_speed", self.mock.wand_speed, false)?;
+        if let Some(f) = &self.geofence {
+            f.validate("geofence")?;
+        }
+        if let Some(w) = &self.waypoints {
+            if w.points.is_empty() || w.points.len() > 1000 {
+                return Err(ParamError::new("waypoints.points", "1 to 1000 points"));
+            }
+            if w.points.iter().flatten().any(|c| !c.is_finite()) {
+                return Err(ParamError::new(
+                    "waypoints.points",
+                    "must be finite numbers",
+                ));
+            }
+            check_nonneg("waypoints.dwell_s", w.dwell_s, false)?;
+        }
         let token = self
             .api
             .token
@@ -237,6 +291,13 @@ pub struct Running {
     pub world: watch::Receiver<WorldSnapshot>,
     pub base: Instant,
     pub token: Option<String>,
+    /// What the web page draws that does not move: geofence, waypoints, the vehicles' radii and
+    /// their controllers' influence distances.
+    pub lab: serde_json::Value,
+    /// Events that are not state (rejected commands), fanned out to every `/events` stream.
+    pub notices: tokio::sync::broadcast::Sender<serde_json::Value>,
+    /// Refused commands by error code.
+    pub rejections: std::sync::Arc<std::sync::Mutex<std::collections::BTreeMap<String, u64>>>,
 }
 
 /// Starts everything but the HTTP server. Tasks stop when `cancel` fires.
@@ -390,6 +451,7 @@ pub async fn start(
                 limits: v.limits,
                 timeouts: Timeouts::default(),
                 vehicle_radius_m: v.radius_m,
+                fence: cfg.geofence,
                 log_dir: cfg.log_dir.clone(),
                 log_meta: serde_json::json!({
                     "vehicle": v,
@@ -412,12 +474,31 @@ pub async fn start(
         .token
         .clone()
         .or_else(|| std::env::var("FIELDPILOT_API_TOKEN").ok());
+    let lab = serde_json::json!({
+        "geofence": cfg.geofence.map(|f| serde_json::json!({"min": f.min.to_array(), "max": f.max.to_array()})),
+        "waypoints": cfg.waypoints,
+        "rate_hz": cfg.rate_hz,
+        "token_required": token.is_some(),
+        "mock": cfg.mock.enabled,
+        "vehicles": cfg.vehicles.iter().map(|v| serde_json::json!({
+            "name": v.name,
+            "flavour": v.flavour,
+            "controller": v.controller,
+            "radius_m": v.radius_m,
+            "influence_m": v.gains.p_star,
+            "safe_distance_m": v.safe.r_safe,
+        })).collect::<Vec<_>>(),
+    });
+    let (notices, _) = tokio::sync::broadcast::channel(64);
     Ok((
         Running {
             supervisor,
             world: world_rx,
             base,
             token,
+            lab,
+            notices,
+            rejections: Default::default(),
         },
         mocks,
         rig,

@@ -27,3 +27,4 @@ pub mod link;
 pub mod mocap;
 pub mod sim;
 pub mod supervisor;
+pub mod web;

@@ -274,10 +274,29 @@ impl World {
                 continue;
             }
             // Find the track without building a key (no allocation per frame).
-            let found = self.tracks.iter().position(|t| match name {
+            let mut found = self.tracks.iter().position(|t| match name {
                 Some(n) => t.state.key == n,
                 None => t.named_by_id && t.state.id == b.id,
             });
+            if let (None, Some(n)) = (found, name) {
+                // The name arrived (NatNet MODELDEF) after frames keyed by id: the `id:N` track
+                // becomes the named one instead of lingering beside it.
+                if let Some(i) = self
+                    .tracks
+                    .iter()
+                    .position(|t| t.named_by_id && b.id.is_some() && t.state.id == b.id)
+                {
+                    let (role, radius) = self
+                        .role_of(Some(n), b.id)
+                        .map_or((None, 0.0), |c| (Some(c.role), c.radius_m));
+                    let t = &mut self.tracks[i];
+                    t.named_by_id = false;
+                    t.state.key = n.to_string();
+                    t.state.role = role;
+                    t.state.radius_m = radius;
+                    found = Some(i);
+                }
+            }
             if !b.tracked {
                 if let Some(i) = found {
                     self.tracks[i].state.tracked = false;
@@ -460,6 +479,29 @@ mod tests {
             ],
             ..WorldConfig::default()
         }
+    }
+
+    #[test]
+    fn a_name_arriving_after_frames_keyed_by_id_renames_the_track() {
+        let mut w = World::new(cfg());
+        let by_id = |n: i64, name: Option<&str>| {
+            frame(
+                n,
+                n as f64 / 100.0,
+                vec![BodySample {
+                    id: Some(1),
+                    name: name.map(str::to_string),
+                    ..sample("", Vec3::new(0.0, 0.0, -1.0))
+                }],
+            )
+        };
+        w.ingest(&by_id(0, None), 1.0);
+        assert!(w.publish().body("id:1").is_some());
+        w.ingest(&by_id(1, Some("cf1")), 1.01);
+        let s = w.publish();
+        let keys: Vec<&str> = s.bodies.iter().map(|b| b.key.as_str()).collect();
+        assert_eq!(keys, ["cf1"]);
+        assert_eq!(s.body("cf1").map(|b| b.role), Some(Some(Role::Vehicle)));
     }
 
     #[test]

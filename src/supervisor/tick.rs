@@ -4,7 +4,7 @@
 //! [`Operator`] messages with a `oneshot` reply; vehicle commands run in their own tasks so a slow
 //! vehicle never stalls the loop.
 
-use super::machine::{Action, Machine, Mode, Observation, Refusal, Request, Timeouts};
+use super::machine::{Action, Failsafe, Machine, Mode, Observation, Refusal, Request, Timeouts};
 use crate::control::{
     Controller, ControllerKind, Gains, Goal, Limits, Obstacle, SafeParams, VehicleState, YawMode,
 };
@@ -131,6 +131,9 @@ pub enum RequestError {
     /// The vehicle refused or did not answer.
     #[error("vehicle: {0:?}")]
     Vehicle(CommandOutcome),
+    /// A later request for the same vehicle took over before these commands were all sent.
+    #[error("superseded by a later command")]
+    Superseded,
 }
 
 /// Per-vehicle configuration of the loop.
@@ -147,6 +150,8 @@ pub struct VehicleSetup {
     pub timeouts: Timeouts,
     /// Other vehicles count as obstacles of this radius, m.
     pub vehicle_radius_m: f64,
+    /// The lab's box geofence (`None`: none).
+    pub fence: Option<crate::control::limits::Fence>,
     /// Where flight logs go (`None`: no logs).
     pub log_dir: Option<std::path::PathBuf>,
     /// Written into each log's metadata.
@@ -158,6 +163,8 @@ pub struct VehicleSetup {
 pub struct VehicleStatus {
     pub name: String,
     pub mode: Mode,
+    /// Why the last failsafe fired (kept until the vehicle lands or is commanded again).
+    pub failsafe: Option<Failsafe>,
     pub armed: bool,
     pub connected: bool,
     pub position_ned: Option<Vec3>,
@@ -186,6 +193,15 @@ struct Vehicle {
     forwarding_since: Option<f64>,
     log: Option<crate::flightlog::FlightLog>,
     waypoints: Option<crate::control::goal::WaypointTracker>,
+    /// Command batches: one at a time per vehicle, and a batch stops as soon as a later one
+    /// exists (a hover's delayed OFFBOARD switch must never land after a later LAND).
+    commands: std::sync::Arc<CommandQueue>,
+}
+
+#[derive(Default)]
+struct CommandQueue {
+    generation: std::sync::atomic::AtomicU64,
+    running: tokio::sync::Mutex<()>,
 }
 
 /// How long the pose must have been forwarded before a take-off is accepted, s.
@@ -278,8 +294,14 @@ fn observe(v: &Vehicle, world: &WorldSnapshot, now_s: f64) -> Observation {
         mocap_age_s: body.map(|b| b.age(now_s)),
         position: body.map(|b| b.pos),
         target_age_s: target_age,
-        inside_fence: true,
-        fence_point: None,
+        inside_fence: match (&v.setup.fence, body) {
+            (Some(f), Some(b)) => f.contains(b.pos),
+            _ => true,
+        },
+        fence_point: match (&v.setup.fence, body) {
+            (Some(f), Some(b)) => Some(f.clamp_point(b.pos)),
+            _ => None,
+        },
     }
 }
 
@@ -315,7 +337,29 @@ fn execute(v: &Vehicle, actions: Vec<Action>, reply: Option<Reply>) {
             Action::ForceDisarm => cmds.push(VehicleCommand::Disarm { force: true }),
         }
     }
+    use std::sync::atomic::Ordering;
+    let queue = v.commands.clone();
+    let generation = queue.generation.fetch_add(1, Ordering::SeqCst) + 1;
     tokio::spawn(async move {
+        let current = || queue.generation.load(Ordering::SeqCst) == generation;
+        let superseded = |reply: Option<Reply>| {
+            tracing::info!("supervisor commands superseded by a later request");
+            if let Some(r) = reply {
+                let _ = r.send(Err(RequestError::Superseded));
+            }
+        };
+        // An emergency stop never queues behind a batch waiting on its acknowledgement.
+        let emergency = cmds
+            .iter()
+            .any(|c| matches!(c, VehicleCommand::Disarm { force: true }));
+        let _one_at_a_time = if emergency {
+            None
+        } else {
+            Some(queue.running.lock().await)
+        };
+        if !current() {
+            return superseded(reply);
+        }
         let starts_offboard = cmds.iter().any(|c| {
             matches!(
                 c,
@@ -329,6 +373,9 @@ fn execute(v: &Vehicle, actions: Vec<Action>, reply: Option<Reply>) {
             tokio::time::sleep(Duration::from_millis(600)).await;
         }
         for c in cmds {
+            if !current() {
+                return superseded(reply);
+            }
             let outcome = link.command(c).await;
             if outcome != CommandOutcome::Accepted {
                 tracing::warn!(command = ?c, ?outcome, "supervisor command not accepted");
@@ -358,11 +405,13 @@ pub fn spawn(
         .into_iter()
         .map(|(setup, link)| Vehicle {
             controller: Controller::new(setup.controller, setup.gains, setup.limits)
-                .with_safe(setup.safe),
+                .with_safe(setup.safe)
+                .with_fence(setup.fence),
             machine: Machine::new(setup.timeouts),
             status: VehicleStatus {
                 name: setup.name.clone(),
                 mode: Mode::Disconnected,
+                failsafe: None,
                 armed: false,
                 connected: false,
                 position_ned: None,
@@ -383,6 +432,7 @@ pub fn spawn(
             forwarding_since: None,
             log: None,
             waypoints: None,
+            commands: Default::default(),
         })
         .collect();
     let (status_tx, status_rx) = watch::channel(vs.iter().map(|v| v.status.clone()).collect());
@@ -594,6 +644,7 @@ pub fn spawn(
                         v.status = VehicleStatus {
                             name: v.setup.name.clone(),
                             mode: v.machine.mode,
+                            failsafe: v.machine.failsafe,
                             armed: link.telemetry.armed,
                             connected: link.connected,
                             position_ned: me.map(|b| b.pos),
