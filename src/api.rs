@@ -404,6 +404,9 @@ async fn metrics(State(st): State<Running>) -> impl IntoResponse {
     let _ = writeln!(out, "# TYPE fieldpilot_mocap_frames_total counter");
     let _ = writeln!(out, "fieldpilot_mocap_frames_total {}", w.stats.frames);
     let _ = writeln!(out, "fieldpilot_mocap_rate_hz {}", w.stats.rate_hz);
+    if let Some(l) = w.stats.latency_s {
+        let _ = writeln!(out, "fieldpilot_mocap_latency_seconds {l}");
+    }
     let _ = writeln!(
         out,
         "fieldpilot_mocap_decode_errors_total {}",

@@ -54,6 +54,15 @@ enum Command {
     /// Run a mock lab: a NatNet server (like Motive) streaming a simulated flight's bodies, and
     /// optionally a fieldpilot-json emitter.
     Mock(MockArgs),
+    /// Ask a running daemon's `/api/v1/health`; exit 0 if it answers ok (container health checks).
+    Health {
+        /// The daemon's API address.
+        #[arg(long, default_value = "127.0.0.1:8080")]
+        api: String,
+        /// Give up after this many seconds.
+        #[arg(long, default_value_t = 3.0)]
+        timeout: f64,
+    },
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -289,6 +298,40 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
         }
         Ok::<(), anyhow::Error>(())
     })
+}
+
+/// `fieldpilot health`: one HTTP/1.1 GET of `/api/v1/health`, no client library needed.
+fn check_health(api: &str, timeout_s: f64) -> anyhow::Result<()> {
+    use std::io::{Read, Write};
+    use std::net::ToSocketAddrs;
+    let t = std::time::Duration::from_secs_f64(timeout_s.clamp(0.1, 60.0));
+    let addr = api
+        .trim_start_matches("http://")
+        .trim_end_matches('/')
+        .to_socket_addrs()
+        .with_context(|| format!("resolving {api}"))?
+        .next()
+        .with_context(|| format!("{api} resolves to no address"))?;
+    let mut s = std::net::TcpStream::connect_timeout(&addr, t)
+        .with_context(|| format!("connecting to {addr}"))?;
+    s.set_read_timeout(Some(t))?;
+    s.set_write_timeout(Some(t))?;
+    write!(
+        s,
+        "GET /api/v1/health HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+    )?;
+    let mut resp = Vec::new();
+    s.take(64 * 1024).read_to_end(&mut resp)?;
+    let resp = String::from_utf8_lossy(&resp);
+    let status = resp.split_whitespace().nth(1).unwrap_or("");
+    let body = resp.split("\r\n\r\n").nth(1).unwrap_or("");
+    let ok = serde_json::from_str::<serde_json::Value>(body).is_ok_and(|v| v["status"] == "ok");
+    if status == "200" && ok {
+        say!("{addr}: ok");
+        Ok(())
+    } else {
+        anyhow::bail!("{addr} answered {status}: {body}")
+    }
 }
 
 #[derive(Subcommand)]
@@ -659,6 +702,7 @@ fn main() -> ExitCode {
         Some(Command::Sim(args)) => run_sim(args),
         Some(Command::Report { log, json }) => run_report(&log, json),
         Some(Command::Mock(args)) => run_mock(args),
+        Some(Command::Health { api, timeout }) => check_health(&api, timeout),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
