@@ -500,6 +500,76 @@ async fn events(State(st): State<Running>) -> impl IntoResponse {
 }
 
 #[derive(Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "snake_case")]
+enum FaultKind {
+    /// The body is reported untracked by the rig (the vehicle: mocap lost; the wand: target lost).
+    MocapDropout,
+    /// The mock vehicle goes silent both ways (a Wi-Fi drop-out).
+    LinkOutage,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FaultBody {
+    fault: FaultKind,
+    /// A body name (mocap_dropout) or a vehicle name (link_outage).
+    target: String,
+    duration_s: f64,
+}
+
+/// `POST /mock/faults`: injects a fault into the in-process mock lab (failsafe drills).
+async fn mock_fault(
+    State(st): State<Running>,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Result<Json<Value>, ApiError> {
+    authorize(&st, &headers)?;
+    let f: FaultBody = parse(&body)?;
+    let Some(lab) = &st.mock else {
+        return Err(ApiError::new(
+            StatusCode::NOT_FOUND,
+            "no_mock_lab",
+            "faults can only be injected into the mock lab",
+        ));
+    };
+    if !(f.duration_s.is_finite() && f.duration_s > 0.0 && f.duration_s <= 60.0) {
+        return Err(ApiError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid",
+            "duration_s must be more than 0 and at most 60 s",
+        ));
+    }
+    let unknown = |what: &str| {
+        ApiError::new(
+            StatusCode::NOT_FOUND,
+            "unknown_target",
+            format!("the mock lab has no {what} {:?}", f.target),
+        )
+    };
+    match f.fault {
+        FaultKind::MocapDropout => {
+            if !lab.bodies.contains(&f.target) {
+                return Err(unknown("body"));
+            }
+            let until = st.base.elapsed().as_secs_f64() + f.duration_s;
+            if let Ok(mut h) = lab.hidden.lock() {
+                h.push((f.target.clone(), until));
+            }
+        }
+        FaultKind::LinkOutage => {
+            let Some((_, v)) = lab.vehicles.iter().find(|(n, _)| *n == f.target) else {
+                return Err(unknown("vehicle"));
+            };
+            v.outage(std::time::Duration::from_secs_f64(f.duration_s));
+        }
+    }
+    tracing::warn!(target_name = %f.target, duration_s = f.duration_s, "mock lab: fault injected");
+    Ok(Json(
+        json!({"injected": true, "target": f.target, "duration_s": f.duration_s}),
+    ))
+}
+
+#[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct NewObstacle {
     position_ned: [f64; 3],
@@ -606,6 +676,7 @@ pub fn app(state: Running) -> Router {
             axum::routing::delete(delete_obstacle),
         )
         .route("/api/v1/events", get(events))
+        .route("/api/v1/mock/faults", post(mock_fault))
         .layer(DefaultBodyLimit::max(16 * 1024))
         .with_state(state)
 }

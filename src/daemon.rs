@@ -100,14 +100,30 @@ fn default_radius() -> f64 {
     0.2
 }
 
+/// The mock wand's path.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WandPath {
+    Rectangle,
+    Irregular,
+}
+
 /// `[mock]`: the in-process mock lab.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MockConfig {
     pub enabled: bool,
     pub flavour: Flavour,
-    /// The wand's speed on its 3 m × 2 m rectangle, m/s (0 = still).
+    /// The wand's speed on its 3 m × 2 m rectangle, m/s (0 = still at the rectangle's first
+    /// corner, (1.5, −1.0, −1.0)).
     pub wand_speed: f64,
+    /// The wand's path: `rectangle` (3 m × 2 m at 1 m height) or `irregular` (a smooth, bounded
+    /// sum of sinusoids within about ±2 m × ±1.6 m at 1 m height; `wand_speed` > 0 moves it).
+    pub wand_path: WandPath,
+    /// The mock vehicles' position estimate: `external` (the mocap the daemon forwards, like a
+    /// real lab: without it they hold, then land) or `simulated` (their own, so they keep
+    /// flying through a link outage).
+    pub position_source: PositionSource,
     /// A static obstacle: centre (NED, m) and radius (m).
     pub obstacle: Option<([f64; 3], f64)>,
 }
@@ -118,6 +134,8 @@ impl Default for MockConfig {
             enabled: false,
             flavour: Flavour::Px4,
             wand_speed: 0.3,
+            wand_path: WandPath::Rectangle,
+            position_source: PositionSource::External,
             obstacle: Some(([-1.5, 1.5, -1.0], 0.15)),
         }
     }
@@ -284,6 +302,18 @@ impl DaemonConfig {
     }
 }
 
+/// The in-process mock lab's fault injection (`POST /api/v1/mock/faults`), for failsafe drills
+/// without hardware.
+#[derive(Clone, Default)]
+pub struct MockLab {
+    /// Mock vehicles by name.
+    pub vehicles: Vec<(String, crate::sim::vehicle::FaultHandle)>,
+    /// Bodies the rig reports untracked until a time (s since the daemon's base instant).
+    pub hidden: std::sync::Arc<std::sync::Mutex<Vec<(String, f64)>>>,
+    /// Every body the rig streams.
+    pub bodies: Vec<String>,
+}
+
 /// What `run` hands the API.
 #[derive(Clone)]
 pub struct Running {
@@ -296,6 +326,8 @@ pub struct Running {
     pub lab: serde_json::Value,
     /// Events that are not state (rejected commands), fanned out to every `/events` stream.
     pub notices: tokio::sync::broadcast::Sender<serde_json::Value>,
+    /// The mock lab's fault injection (`None` against a real lab).
+    pub mock: Option<MockLab>,
     /// Refused commands by error code.
     pub rejections: std::sync::Arc<std::sync::Mutex<std::collections::BTreeMap<String, u64>>>,
 }
@@ -308,6 +340,7 @@ pub async fn start(
     let base = Instant::now();
     let mut mocks = Vec::new();
     let mut rig = None;
+    let mut mock_lab = None;
     if cfg.mock.enabled {
         // Mock vehicles on free ports, flying on the mocap the daemon forwards to them.
         for (i, v) in cfg.vehicles.iter_mut().enumerate() {
@@ -315,7 +348,7 @@ pub async fn start(
             let addr = sock.local_addr()?;
             let vc = VehicleConfig {
                 system_id: i as u8 + 1,
-                position_source: PositionSource::External,
+                position_source: cfg.mock.position_source,
                 start: Vec3::new(0.0, i as f64, 0.0),
                 ..VehicleConfig::new(cfg.mock.flavour)
             };
@@ -335,14 +368,34 @@ pub async fn start(
             .map(|v| v.body.clone().unwrap_or_else(|| v.name.clone()))
             .collect();
         let tx = r.bodies_sender();
-        let wand = TargetPath::Rectangle {
-            half_x: 1.5,
-            half_y: 1.0,
-            speed: cfg.mock.wand_speed.max(1e-6),
-            z: -1.0,
+        let wand = match cfg.mock.wand_path {
+            WandPath::Rectangle => TargetPath::Rectangle {
+                half_x: 1.5,
+                half_y: 1.0,
+                speed: cfg.mock.wand_speed.max(1e-6),
+                z: -1.0,
+            },
+            WandPath::Irregular => TargetPath::Irregular { z: -1.0 },
         };
         let still = cfg.mock.wand_speed <= 0.0;
         let obstacle = cfg.mock.obstacle;
+        let lab = MockLab {
+            vehicles: cfg
+                .vehicles
+                .iter()
+                .zip(&mocks)
+                .map(|(v, m)| (v.name.clone(), m.faults()))
+                .collect(),
+            hidden: Default::default(),
+            bodies: names
+                .iter()
+                .cloned()
+                .chain(["wand".to_string()])
+                .chain(obstacle.map(|_| "obstacle1".to_string()))
+                .collect(),
+        };
+        let hidden = lab.hidden.clone();
+        mock_lab = Some(lab);
         let c = cancel.clone();
         let body_names = names.clone();
         tokio::spawn(async move {
@@ -386,6 +439,14 @@ pub async fn start(
                         att: Quat::IDENTITY,
                         tracked: true,
                     });
+                }
+                if let Ok(mut h) = hidden.lock() {
+                    h.retain(|(_, until)| *until > now);
+                    for b in bodies.iter_mut() {
+                        if h.iter().any(|(n, _)| *n == b.name) {
+                            b.tracked = false;
+                        }
+                    }
                 }
                 tx.send_replace(bodies);
             }
@@ -498,6 +559,7 @@ pub async fn start(
             token,
             lab,
             notices,
+            mock: mock_lab,
             rejections: Default::default(),
         },
         mocks,

@@ -208,11 +208,9 @@ fn shipped_configs_load() {
             if path.file_name().is_some_and(|f| f == "mocap.toml") {
                 fieldpilot::mocap::MocapConfig::from_toml_str(&src)
                     .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-            } else if path
-                .file_name()
-                .and_then(|f| f.to_str())
-                .is_some_and(|f| f == "default.toml" || f.starts_with("lab-"))
-            {
+            } else if path.file_name().and_then(|f| f.to_str()).is_some_and(|f| {
+                f == "default.toml" || f.starts_with("lab-") || f.starts_with("docker-")
+            }) {
                 fieldpilot::daemon::DaemonConfig::from_toml_str(&src)
                     .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
             } else {

@@ -2,61 +2,19 @@
 //! through its HTTP API over loopback, with a port chosen by the OS.
 
 use serde_json::Value;
-use std::io::{BufRead, BufReader, Read, Write};
+use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::time::{Duration, Instant};
 
-struct Daemon {
-    child: std::process::Child,
-    addr: String,
-}
-
-impl Drop for Daemon {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
+mod common;
+use common::Daemon;
 
 fn start() -> Daemon {
-    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_fieldpilot"))
-        .args(["run", "--listen", "127.0.0.1:0"])
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .expect("start the daemon");
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    // "fieldpilot: API on http://127.0.0.1:PORT/api/v1 (mock lab)"
-    let url = line
-        .split_whitespace()
-        .nth(3)
-        .unwrap_or_else(|| panic!("{line:?}"));
-    let addr = url
-        .trim_start_matches("http://")
-        .trim_end_matches("/api/v1")
-        .to_string();
-    Daemon { child, addr }
+    Daemon::start(&[], None)
 }
 
-/// A minimal HTTP/1.1 client: one request per connection.
 fn http(d: &Daemon, method: &str, path: &str, body: Option<&str>) -> (u16, Value) {
-    let mut s = TcpStream::connect(&d.addr).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
-    let body = body.unwrap_or("");
-    write!(
-        s,
-        "{method} /api/v1{path} HTTP/1.1\r\nHost: {}\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
-        d.addr,
-        body.len()
-    )
-    .unwrap();
-    let mut resp = String::new();
-    s.read_to_string(&mut resp).unwrap();
-    let status: u16 = resp.split_whitespace().nth(1).unwrap().parse().unwrap();
-    let json = resp.split("\r\n\r\n").nth(1).unwrap_or("");
-    (status, serde_json::from_str(json).unwrap_or(Value::Null))
+    d.http(method, path, body)
 }
 
 fn wait_for(d: &Daemon, what: &str, secs: u64, pred: impl Fn(&Value) -> bool) -> Value {

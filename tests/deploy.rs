@@ -3,20 +3,13 @@
 //! its addresses pointed at the mock; the Dockerfile builds with the command CI runs; every
 //! config file the compose files and the systemd unit name exists and validates.
 
-use serde_json::Value;
-use std::io::{BufRead, BufReader, Read, Write};
-use std::net::TcpStream;
+use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-struct Killed(Child);
-impl Drop for Killed {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
+mod common;
+use common::{http, Killed};
 
 fn root() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -26,26 +19,10 @@ fn read(p: &str) -> String {
     std::fs::read_to_string(root().join(p)).unwrap_or_else(|e| panic!("{p}: {e}"))
 }
 
-fn http(addr: &str, method: &str, path: &str, body: &str) -> (u16, Value) {
-    let mut s = TcpStream::connect(addr).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
-    write!(
-        s,
-        "{method} /api/v1{path} HTTP/1.1\r\nHost: {addr}\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
-        body.len()
-    )
-    .unwrap();
-    let mut resp = String::new();
-    s.read_to_string(&mut resp).unwrap();
-    let status = resp.split_whitespace().nth(1).unwrap().parse().unwrap();
-    let json = resp.split("\r\n\r\n").nth(1).unwrap_or("");
-    (status, serde_json::from_str(json).unwrap_or(Value::Null))
-}
-
 fn wait_mode(addr: &str, mode: &str, secs: u64) {
     let t0 = Instant::now();
     loop {
-        let (_, v) = http(addr, "GET", "/vehicles/drone1", "");
+        let (_, v) = http(addr, "GET", "/vehicles/drone1", None);
         if v["mode"] == mode && v["link"]["connected"] == true {
             return;
         }
@@ -139,7 +116,7 @@ fn the_compose_topology_flies_on_loopback() {
             &addr,
             "POST",
             "/vehicles/drone1/takeoff",
-            r#"{"altitude_m": 1.0}"#,
+            Some(r#"{"altitude_m": 1.0}"#),
         );
         if code == 200 {
             break;
@@ -151,10 +128,10 @@ fn the_compose_topology_flies_on_loopback() {
         std::thread::sleep(Duration::from_millis(100));
     }
     wait_mode(&addr, "hovering", 30);
-    let (_, v) = http(&addr, "GET", "/vehicles/drone1", "");
+    let (_, v) = http(&addr, "GET", "/vehicles/drone1", None);
     let alt = -v["position_ned"][2].as_f64().unwrap();
     assert!(alt > 0.8, "hovering at {alt} m");
-    let (_, w) = http(&addr, "GET", "/world", "");
+    let (_, w) = http(&addr, "GET", "/world", None);
     let roles: Vec<(String, String)> = w["bodies"]
         .as_array()
         .unwrap()
@@ -176,7 +153,7 @@ fn the_compose_topology_flies_on_loopback() {
             "{n} as {r} in {roles:?}"
         );
     }
-    let (code, _) = http(&addr, "POST", "/vehicles/drone1/land", "");
+    let (code, _) = http(&addr, "POST", "/vehicles/drone1/land", None);
     assert_eq!(code, 200);
     wait_mode(&addr, "landed", 40);
     drop(daemon);

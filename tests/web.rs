@@ -10,42 +10,13 @@ use serde_json::{json, Value};
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::TcpStream;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 const ELEMENT: &str = "element-6066-11e4-a52e-4f735466cecf";
 
-struct Killed(Child);
-impl Drop for Killed {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-/// Starts the daemon; returns it and its base URL.
-fn daemon(token: Option<&str>) -> (Killed, String) {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_fieldpilot"));
-    cmd.args(["run", "--listen", "127.0.0.1:0"])
-        .stdout(Stdio::piped())
-        .env_remove("FIELDPILOT_API_TOKEN");
-    if let Some(t) = token {
-        cmd.env("FIELDPILOT_API_TOKEN", t);
-    }
-    let mut child = cmd.spawn().expect("start the daemon");
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    // "fieldpilot: API on http://127.0.0.1:PORT/api/v1 (mock lab)"
-    let url = line
-        .split_whitespace()
-        .nth(3)
-        .unwrap_or_else(|| panic!("{line:?}"))
-        .trim_end_matches("/api/v1")
-        .to_string();
-    (Killed(child), url)
-}
+mod common;
+use common::{Daemon, Killed};
 
 /// A minimal WebDriver client (HTTP/1.1, one request per connection, JSON).
 struct Driver {
@@ -337,7 +308,8 @@ fn the_page_flies_the_demo() {
         return;
     };
     let out = output_dir();
-    let (_daemon, url) = daemon(None);
+    let daemon = Daemon::start(&[], None);
+    let url = daemon.url();
     let d = Driver::start(&chromedriver, &chromium);
     d.goto(&format!("{url}/"));
     assert_eq!(d.js("return document.title"), "fieldpilot");
@@ -456,7 +428,8 @@ fn the_page_flies_the_demo() {
     d.screenshot(&out, "05-landed.png");
 
     // A daemon with a token: the page asks once, then sends it with every command.
-    let (_guarded, url2) = daemon(Some("s3cret"));
+    let guarded = Daemon::start(&[], Some("s3cret"));
+    let url2 = guarded.url();
     d.js("sessionStorage.clear()");
     d.goto(&format!("{url2}/"));
     d.wait(

@@ -43,7 +43,8 @@ use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
 
 /// Where the vehicle's position estimate comes from.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum PositionSource {
     /// Mocap poses forwarded to it (VISION_POSITION_ESTIMATE / ODOMETRY); without them it has no
     /// position, refuses to arm and, in flight, falls back to holding then landing.
@@ -685,9 +686,34 @@ struct Control {
 /// A running mock vehicle.
 pub struct MockVehicle {
     pub state: watch::Receiver<VehicleState>,
-    control: watch::Sender<Control>,
+    control: FaultHandle,
     cancel: CancellationToken,
     task: tokio::task::JoinHandle<()>,
+}
+
+/// Injects faults into a running mock vehicle from elsewhere (the daemon's mock-lab API).
+#[derive(Clone)]
+pub struct FaultHandle(Arc<watch::Sender<Control>>);
+
+impl FaultHandle {
+    /// Sets the injected link faults.
+    pub fn set_faults(&self, faults: Faults) {
+        self.0.send_modify(|c| c.faults = faults);
+    }
+
+    /// Goes silent (a Wi-Fi drop-out) for `d`.
+    pub fn outage(&self, d: Duration) {
+        self.0.send_modify(|c| {
+            c.outage_s = d.as_secs_f64();
+            c.outages += 1;
+        });
+    }
+
+    /// Reboots the autopilot: 1.5 s of silence, then it comes back disarmed, on the ground at its
+    /// start position, in its default mode, with default parameters.
+    pub fn reboot(&self) {
+        self.0.send_modify(|c| c.reboots += 1);
+    }
 }
 
 impl MockVehicle {
@@ -716,7 +742,7 @@ impl MockVehicle {
         let task = tokio::spawn(run(ap, Arc::new(conn), tx, ctl_rx, cancel.clone()));
         MockVehicle {
             state: rx,
-            control: ctl_tx,
+            control: FaultHandle(Arc::new(ctl_tx)),
             cancel,
             task,
         }
@@ -739,21 +765,22 @@ impl MockVehicle {
 
     /// Sets the injected link faults.
     pub fn set_faults(&self, faults: Faults) {
-        self.control.send_modify(|c| c.faults = faults);
+        self.control.set_faults(faults);
     }
 
     /// Goes silent (a Wi-Fi drop-out) for `d`.
     pub fn outage(&self, d: Duration) {
-        self.control.send_modify(|c| {
-            c.outage_s = d.as_secs_f64();
-            c.outages += 1;
-        });
+        self.control.outage(d);
     }
 
-    /// Reboots the autopilot: 1.5 s of silence, then it comes back disarmed, on the ground at its
-    /// start position, in its default mode, with default parameters.
+    /// Reboots the autopilot (see [`FaultHandle::reboot`]).
     pub fn reboot(&self) {
-        self.control.send_modify(|c| c.reboots += 1);
+        self.control.reboot();
+    }
+
+    /// A handle that injects faults while someone else owns the vehicle.
+    pub fn faults(&self) -> FaultHandle {
+        self.control.clone()
     }
 
     /// Stops the vehicle (a link outage, or the end of a test).

@@ -142,8 +142,6 @@ pub struct Machine {
     pub hover_point: Option<Vec3>,
     /// Take-off target height and the ground height it is measured from.
     takeoff: Option<(f64, f64)>,
-    /// Airborne when the link was lost (decides where a reconnect goes).
-    airborne_at_loss: bool,
     pub timeouts: Timeouts,
 }
 
@@ -155,7 +153,6 @@ impl Machine {
             failsafe: None,
             hover_point: None,
             takeoff: None,
-            airborne_at_loss: false,
             timeouts,
         }
     }
@@ -278,7 +275,6 @@ impl Machine {
         // Link.
         if !o.link_connected {
             if self.mode != Mode::Disconnected {
-                self.airborne_at_loss = !matches!(self.mode, Mode::Landed);
                 self.enter(Mode::Disconnected, now);
                 self.failsafe = Some(Failsafe::LinkLost);
             }
@@ -286,8 +282,9 @@ impl Machine {
         }
         if self.mode == Mode::Disconnected {
             self.failsafe = None;
-            let airborne = self.airborne_at_loss || (!o.on_ground && o.armed);
-            self.airborne_at_loss = false;
+            // What the vehicle says now decides (it may have landed itself during the outage);
+            // the heartbeat that brought the link back carries the armed flag.
+            let airborne = o.armed && !o.on_ground;
             if airborne && self.mocap_fresh(o) {
                 return self.hover_here(o, now);
             }
@@ -548,6 +545,18 @@ mod tests {
         o.link_connected = true;
         g.tick(&o);
         assert_eq!(g.mode, Mode::Landed);
+        // Airborne when the link went, but it landed itself meanwhile (no position over a
+        // dead Wi-Fi): landed, not hovering on the floor.
+        let mut h = Machine::new(Timeouts::default());
+        let mut o = airborne(&mut h);
+        o.link_connected = false;
+        h.tick(&o);
+        o.link_connected = true;
+        o.armed = false;
+        o.on_ground = true;
+        o.position = Some(Vec3::ZERO);
+        assert!(h.tick(&o).is_empty());
+        assert_eq!((h.mode, h.failsafe), (Mode::Landed, None));
     }
 
     #[test]

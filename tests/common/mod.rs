@@ -1,0 +1,272 @@
+//! Shared by the integration tests that drive the real binary: start it, speak HTTP to its API,
+//! and follow its SSE stream.
+#![allow(dead_code)] // each test file uses a different part
+
+use serde_json::Value;
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::TcpStream;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+pub const BIN: &str = env!("CARGO_BIN_EXE_fieldpilot");
+
+/// A child process killed when dropped.
+pub struct Killed(pub Child);
+
+impl Drop for Killed {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// The daemon, on an OS-chosen loopback port.
+pub struct Daemon {
+    pub process: Killed,
+    /// host:port of the API.
+    pub addr: String,
+}
+
+impl Daemon {
+    /// `fieldpilot run --listen 127.0.0.1:0 ARGS…`, with `FIELDPILOT_API_TOKEN` = `token`.
+    pub fn start(args: &[&str], token: Option<&str>) -> Daemon {
+        let mut cmd = Command::new(BIN);
+        cmd.args(["run", "--listen", "127.0.0.1:0"])
+            .args(args)
+            .stdout(Stdio::piped())
+            .env_remove("FIELDPILOT_API_TOKEN");
+        if let Some(t) = token {
+            cmd.env("FIELDPILOT_API_TOKEN", t);
+        }
+        let mut child = cmd.spawn().expect("start the daemon");
+        let mut line = String::new();
+        BufReader::new(child.stdout.take().unwrap())
+            .read_line(&mut line)
+            .unwrap();
+        // "fieldpilot: API on http://127.0.0.1:PORT/api/v1 (mock lab)"
+        let addr = line
+            .split_whitespace()
+            .nth(3)
+            .unwrap_or_else(|| panic!("{line:?}"))
+            .trim_start_matches("http://")
+            .trim_end_matches("/api/v1")
+            .to_string();
+        Daemon {
+            process: Killed(child),
+            addr,
+        }
+    }
+
+    /// With a config file written from `toml` into the test's temporary directory.
+    pub fn with_config(name: &str, toml: &str) -> Daemon {
+        let path = temp_file(name, toml);
+        Daemon::start(&["--config", path.to_str().unwrap()], None)
+    }
+
+    pub fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    pub fn http(&self, method: &str, path: &str, body: Option<&str>) -> (u16, Value) {
+        http(&self.addr, method, path, body)
+    }
+
+    pub fn events(&self) -> Events {
+        Events::open(&self.addr)
+    }
+}
+
+pub fn temp_file(name: &str, text: &str) -> PathBuf {
+    let p = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(name);
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+/// One request per connection to `/api/v1{path}`: status and JSON body (`Null` if none).
+pub fn http(addr: &str, method: &str, path: &str, body: Option<&str>) -> (u16, Value) {
+    let (status, text) = http_text(addr, method, &format!("/api/v1{path}"), body);
+    (status, serde_json::from_str(&text).unwrap_or(Value::Null))
+}
+
+/// The same for any path; the body as text.
+pub fn http_text(addr: &str, method: &str, path: &str, body: Option<&str>) -> (u16, String) {
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+    let body = body.unwrap_or("");
+    write!(
+        s,
+        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+        body.len()
+    )
+    .unwrap();
+    let mut resp = String::new();
+    s.read_to_string(&mut resp).unwrap();
+    let status: u16 = resp.split_whitespace().nth(1).unwrap().parse().unwrap();
+    let text = resp.split_once("\r\n\r\n").map_or("", |x| x.1).to_string();
+    (status, text)
+}
+
+/// A vehicle's state from the SSE stream, with the time it arrived.
+#[derive(Clone, Debug)]
+pub struct Sample {
+    pub t: Instant,
+    pub vehicles: Value,
+    pub world: Value,
+}
+
+impl Sample {
+    pub fn vehicle(&self, name: &str) -> &Value {
+        self.vehicles
+            .as_array()
+            .and_then(|a| a.iter().find(|v| v["name"] == name))
+            .unwrap_or(&Value::Null)
+    }
+
+    pub fn pos(&self, name: &str) -> Option<[f64; 3]> {
+        vec3(&self.vehicle(name)["position_ned"])
+    }
+
+    pub fn body(&self, name: &str) -> Option<[f64; 3]> {
+        self.world["bodies"]
+            .as_array()?
+            .iter()
+            .find(|b| b["name"] == name)
+            .and_then(|b| vec3(&b["position_ned"]))
+    }
+
+    pub fn mode(&self, name: &str) -> String {
+        self.vehicle(name)["mode"]
+            .as_str()
+            .unwrap_or("")
+            .to_string()
+    }
+}
+
+pub fn vec3(v: &Value) -> Option<[f64; 3]> {
+    let a = v.as_array()?;
+    Some([
+        a.first()?.as_f64()?,
+        a.get(1)?.as_f64()?,
+        a.get(2)?.as_f64()?,
+    ])
+}
+
+pub fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// The daemon's `/events` stream, read by a thread: `state` + `world` pairs become samples;
+/// the other events are kept by name.
+pub struct Events {
+    rx: mpsc::Receiver<(String, Value)>,
+    world: Value,
+    pub other: Vec<(String, Value)>,
+}
+
+impl Events {
+    pub fn open(addr: &str) -> Events {
+        let mut s = TcpStream::connect(addr).unwrap();
+        write!(s, "GET /api/v1/events HTTP/1.1\r\nHost: {addr}\r\n\r\n").unwrap();
+        let (tx, rx) = mpsc::channel();
+        std::thread::spawn(move || {
+            let mut event = String::new();
+            for line in BufReader::new(s).lines() {
+                let Ok(line) = line else { return };
+                // Chunked transfer: size lines are hex digits only; SSE lines have a colon.
+                if let Some(e) = line.strip_prefix("event: ") {
+                    event = e.to_string();
+                } else if let Some(d) = line.strip_prefix("data: ") {
+                    let v = serde_json::from_str(d).unwrap_or(Value::Null);
+                    if tx.send((std::mem::take(&mut event), v)).is_err() {
+                        return;
+                    }
+                }
+            }
+        });
+        Events {
+            rx,
+            world: Value::Null,
+            other: Vec::new(),
+        }
+    }
+
+    /// The next state sample (with the latest world), or `None` after `timeout`.
+    pub fn next(&mut self, timeout: Duration) -> Option<Sample> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let left = deadline.checked_duration_since(Instant::now())?;
+            let (name, v) = self.rx.recv_timeout(left).ok()?;
+            match name.as_str() {
+                "world" => self.world = v,
+                "state" => {
+                    return Some(Sample {
+                        t: Instant::now(),
+                        vehicles: v,
+                        world: self.world.clone(),
+                    })
+                }
+                _ => self.other.push((name, v)),
+            }
+        }
+    }
+
+    /// Samples until `pred` holds (returned) or `secs` pass (panics with `what`). Every sample
+    /// seen on the way goes to `each`.
+    pub fn until(
+        &mut self,
+        what: &str,
+        secs: f64,
+        mut each: impl FnMut(&Sample),
+        pred: impl Fn(&Sample) -> bool,
+    ) -> Sample {
+        let deadline = Instant::now() + Duration::from_secs_f64(secs);
+        let mut last = None;
+        while let Some(left) = deadline.checked_duration_since(Instant::now()) {
+            let Some(s) = self.next(left) else { break };
+            each(&s);
+            if pred(&s) {
+                return s;
+            }
+            last = Some(s);
+        }
+        panic!(
+            "timed out after {secs} s waiting for {what}; last state: {}",
+            last.map(|s| s.vehicles.to_string()).unwrap_or_default()
+        );
+    }
+
+    /// Waits until `vehicle` is in `mode`.
+    pub fn mode(&mut self, vehicle: &str, mode: &str, secs: f64) -> Sample {
+        self.until(
+            &format!("{vehicle} {mode}"),
+            secs,
+            |_| {},
+            |s| s.mode(vehicle) == mode,
+        )
+    }
+}
+
+/// Takes off once the daemon accepts it (the pose must have been forwarded for a second: 503
+/// until then), and waits for `hovering`.
+pub fn take_off(d: &Daemon, ev: &mut Events, vehicle: &str, altitude_m: f64) -> Sample {
+    ev.until(
+        &format!("{vehicle} landed with its pose forwarded"),
+        30.0,
+        |_| {},
+        |s| {
+            s.mode(vehicle) == "landed"
+                && s.vehicle(vehicle)["mocap"]["forwarded_s"]
+                    .as_f64()
+                    .is_some_and(|t| t > 1.2)
+        },
+    );
+    let (code, e) = d.http(
+        "POST",
+        &format!("/vehicles/{vehicle}/takeoff"),
+        Some(&format!("{{\"altitude_m\": {altitude_m}}}")),
+    );
+    assert_eq!(code, 200, "take-off: {e}");
+    ev.mode(vehicle, "hovering", 40.0)
+}

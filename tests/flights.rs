@@ -1,0 +1,432 @@
+//! Whole flights of the real daemon on its mock lab, driven only through the HTTP API and
+//! watched on its SSE stream: the paper's five Table I experiments, the failsafes (faults
+//! injected through `POST /mock/faults`) and two vehicles crossing.
+//!
+//! Each test prints what it measured (`cargo test --test flights -- --nocapture`).
+
+mod common;
+
+use common::{dist, take_off, Daemon, Sample};
+use std::time::{Duration, Instant};
+
+/// The demo config with the wand and the obstacle changed.
+fn lab(wand_speed: f64, wand_path: &str, obstacle: [f64; 4], extra: &str) -> String {
+    let base = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/default.toml"),
+    )
+    .unwrap();
+    let mut out = String::new();
+    for line in base.lines() {
+        let l = if line.starts_with("wand_speed =") {
+            format!("wand_speed = {wand_speed}")
+        } else if line.starts_with("wand_path =") {
+            format!("wand_path = \"{wand_path}\"")
+        } else if line.starts_with("obstacle =") {
+            let [n, e, d, r] = obstacle;
+            format!("obstacle = [[{n}, {e}, {d}], {r}]")
+        } else {
+            line.to_string()
+        };
+        out.push_str(&l);
+        out.push('\n');
+    }
+    out.push_str(extra);
+    out
+}
+
+/// Out of the way of every experiment that does not want it.
+const FAR: [f64; 4] = [-3.2, 3.2, -1.0, 0.1];
+/// The still wand's position.
+const WAND: [f64; 3] = [1.5, -1.0, -1.0];
+/// The demo's safety distance (`r_safe`) and vehicle radius.
+const R_SAFE: f64 = 0.4;
+
+fn post(d: &Daemon, path: &str, body: &str) {
+    let (code, e) = d.http("POST", path, Some(body));
+    assert_eq!(code, 200, "POST {path} {body}: {e}");
+}
+
+fn track(d: &Daemon, body: &str) {
+    post(d, "/vehicles/drone1/track", body);
+}
+
+fn percentile(v: &mut [f64], p: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * p).round() as usize]
+}
+
+/// Samples for `secs`, each handed to `f`.
+fn watch(ev: &mut common::Events, secs: f64, mut f: impl FnMut(&Sample)) {
+    let end = Instant::now() + Duration::from_secs_f64(secs);
+    while let Some(left) = end.checked_duration_since(Instant::now()) {
+        match ev.next(left) {
+            Some(s) => f(&s),
+            None => break,
+        }
+    }
+}
+
+/// Table I (1): a static target, a 1 m standoff reached and held, never closer than 0.75 m.
+#[test]
+fn table1_1_static_target_standoff() {
+    let d = Daemon::with_config("t1-1.toml", &lab(0.0, "rectangle", FAR, ""));
+    let mut ev = d.events();
+    take_off(&d, &mut ev, "drone1", 1.0);
+    track(
+        &d,
+        r#"{"target": {"body": "wand"}, "standoff_m": 1.0, "face_target": true}"#,
+    );
+    let t0 = Instant::now();
+    let mut closest = f64::INFINITY;
+    let reached = ev.until(
+        "the standoff",
+        30.0,
+        |s| {
+            if let Some(p) = s.pos("drone1") {
+                closest = closest.min(dist(p, WAND));
+            }
+        },
+        |s| {
+            s.pos("drone1")
+                .is_some_and(|p| (dist(p, WAND) - 1.0).abs() < 0.1)
+        },
+    );
+    let reach_s = (reached.t - t0).as_secs_f64();
+    let mut errs = Vec::new();
+    watch(&mut ev, 5.0, |s| {
+        if let Some(p) = s.pos("drone1") {
+            closest = closest.min(dist(p, WAND));
+            errs.push((dist(p, WAND) - 1.0).abs());
+            assert_eq!(s.mode("drone1"), "tracking");
+        }
+    });
+    let worst = percentile(&mut errs, 1.0);
+    println!("table1-1: standoff reached in {reach_s:.1} s; held 5 s with |error| <= {worst:.3} m; closest {closest:.3} m");
+    assert!(worst < 0.1, "held within 0.1 m: {worst}");
+    assert!(closest >= 0.75, "never closer than 0.75 m: {closest}");
+}
+
+/// Table I (2): a static target with an obstacle between: reached, never closer than the
+/// safety distance to the obstacle.
+#[test]
+fn table1_2_static_target_obstacle_between() {
+    let d = Daemon::with_config("t1-2.toml", &lab(0.0, "rectangle", FAR, ""));
+    let mut ev = d.events();
+    take_off(&d, &mut ev, "drone1", 1.0);
+    // Go to the far side of the lab, then put a virtual obstacle halfway to the wand.
+    let start = [-1.5, 1.0, -1.0];
+    track(&d, r#"{"target": {"point": [-1.5, 1.0, -1.0]}}"#);
+    ev.until(
+        "the start point",
+        30.0,
+        |_| {},
+        |s| s.pos("drone1").is_some_and(|p| dist(p, start) < 0.1),
+    );
+    let mid = [0.0, 0.0, -1.0];
+    let radius = 0.15;
+    let (code, o) = d.http(
+        "POST",
+        "/obstacles",
+        Some(r#"{"position_ned": [0.0, 0.0, -1.0], "radius_m": 0.15}"#),
+    );
+    assert_eq!(code, 201, "{o}");
+    track(
+        &d,
+        r#"{"target": {"body": "wand"}, "standoff_m": 1.0, "face_target": true}"#,
+    );
+    let t0 = Instant::now();
+    let mut clearance = f64::INFINITY;
+    let reached = ev.until(
+        "the standoff past the obstacle",
+        40.0,
+        |s| {
+            if let Some(p) = s.pos("drone1") {
+                clearance = clearance.min(dist(p, mid) - radius);
+            }
+        },
+        |s| {
+            s.pos("drone1")
+                .is_some_and(|p| (dist(p, WAND) - 1.0).abs() < 0.1)
+        },
+    );
+    println!(
+        "table1-2: reached in {:.1} s; closest to the obstacle's surface {clearance:.3} m (safety distance {R_SAFE} m)",
+        (reached.t - t0).as_secs_f64()
+    );
+    assert!(clearance >= R_SAFE - 0.02, "clearance {clearance}");
+}
+
+/// Table I (3): a target moving on a rectangle, tracked at a 1 m standoff.
+#[test]
+fn table1_3_target_on_a_rectangle() {
+    let d = Daemon::with_config("t1-3.toml", &lab(0.3, "rectangle", FAR, ""));
+    let mut ev = d.events();
+    take_off(&d, &mut ev, "drone1", 1.0);
+    track(
+        &d,
+        r#"{"target": {"body": "wand"}, "standoff_m": 1.0, "face_target": true}"#,
+    );
+    // Settle, then a whole lap of the 10 m rectangle at 0.3 m/s would be 33 s: measure 25 s.
+    watch(&mut ev, 8.0, |_| {});
+    let (mut errs, mut closest) = (Vec::new(), f64::INFINITY);
+    watch(&mut ev, 25.0, |s| {
+        if let (Some(p), Some(w)) = (s.pos("drone1"), s.body("wand")) {
+            errs.push((dist(p, w) - 1.0).abs());
+            closest = closest.min(dist(p, w));
+        }
+    });
+    let n = errs.len();
+    let rms = (errs.iter().map(|e| e * e).sum::<f64>() / n as f64).sqrt();
+    let p95 = percentile(&mut errs, 0.95);
+    let worst = percentile(&mut errs, 1.0);
+    println!("table1-3: {n} samples over 25 s: standoff error RMS {rms:.3} m, p95 {p95:.3} m, max {worst:.3} m; closest {closest:.3} m");
+    assert!(n > 300, "samples at ~20 Hz: {n}");
+    assert!(p95 < 0.15 && worst < 0.3, "p95 {p95}, max {worst}");
+    assert!(closest > 0.7);
+}
+
+/// Table I (4): the lab's four waypoints, the first leg straight through an obstacle: all
+/// reached in order, never closer than the safety distance.
+#[test]
+fn table1_4_waypoints_with_an_obstacle() {
+    let obstacle = [-1.5, 1.5, -1.0, 0.15];
+    let d = Daemon::with_config("t1-4.toml", &lab(0.0, "rectangle", obstacle, ""));
+    let (_, labv) = d.http("GET", "/lab", None);
+    let points: Vec<[f64; 3]> = labv["waypoints"]["points"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| common::vec3(p).unwrap())
+        .collect();
+    assert_eq!(points.len(), 4);
+    let mut ev = d.events();
+    take_off(&d, &mut ev, "drone1", 1.0);
+    let body = format!(
+        r#"{{"target": {{"waypoints": {}, "dwell_s": 0.5, "loop": false}}}}"#,
+        serde_json::to_string(&points).unwrap()
+    );
+    track(&d, &body);
+    let o = [obstacle[0], obstacle[1], obstacle[2]];
+    let mut clearance = f64::INFINITY;
+    let t0 = Instant::now();
+    let mut times = Vec::new();
+    for (i, wp) in points.iter().enumerate() {
+        let s = ev.until(
+            &format!("waypoint {}", i + 1),
+            40.0,
+            |s| {
+                if let Some(p) = s.pos("drone1") {
+                    clearance = clearance.min(dist(p, o) - obstacle[3]);
+                }
+            },
+            |s| s.pos("drone1").is_some_and(|p| dist(p, *wp) < 0.15),
+        );
+        times.push((s.t - t0).as_secs_f64());
+    }
+    println!("table1-4: waypoints reached at {times:.1?} s; closest to the obstacle's surface {clearance:.3} m (safety distance {R_SAFE} m)");
+    assert!(clearance >= R_SAFE - 0.02, "clearance {clearance}");
+}
+
+/// Table I (5): a target on an irregular path, tracked while facing it.
+#[test]
+fn table1_5_irregular_target_facing_it() {
+    let d = Daemon::with_config("t1-5.toml", &lab(0.3, "irregular", FAR, ""));
+    let mut ev = d.events();
+    take_off(&d, &mut ev, "drone1", 1.0);
+    track(
+        &d,
+        r#"{"target": {"body": "wand"}, "standoff_m": 1.0, "face_target": true}"#,
+    );
+    watch(&mut ev, 8.0, |_| {});
+    let (mut yaw_errs, mut errs) = (Vec::new(), Vec::new());
+    watch(&mut ev, 25.0, |s| {
+        let v = s.vehicle("drone1");
+        if let (Some(p), Some(w), Some(yaw)) =
+            (s.pos("drone1"), s.body("wand"), v["yaw_rad"].as_f64())
+        {
+            let bearing = (w[1] - p[1]).atan2(w[0] - p[0]);
+            let e = (yaw - bearing + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+                - std::f64::consts::PI;
+            yaw_errs.push(e.abs().to_degrees());
+            errs.push((dist(p, w) - 1.0).abs());
+        }
+    });
+    let n = yaw_errs.len();
+    let yaw_p95 = percentile(&mut yaw_errs, 0.95);
+    let yaw_max = percentile(&mut yaw_errs, 1.0);
+    let p95 = percentile(&mut errs, 0.95);
+    println!("table1-5: {n} samples over 25 s: yaw error p95 {yaw_p95:.1} deg, max {yaw_max:.1} deg; standoff error p95 {p95:.3} m");
+    assert!(n > 300);
+    assert!(
+        yaw_p95 < 10.0 && yaw_max < 20.0,
+        "yaw p95 {yaw_p95}, max {yaw_max}"
+    );
+    assert!(p95 < 0.2, "standoff p95 {p95}");
+}
+
+/// The demo config whose mock vehicle keeps its own position through a link outage.
+fn lab_simulated_position() -> String {
+    lab(0.0, "rectangle", FAR, "").replace(
+        "position_source = \"external\"",
+        "position_source = \"simulated\"",
+    )
+}
+
+/// Failsafes through the API: target lost → hover; mocap lost → hold, then land; link outage →
+/// reported, hover on reconnect; wrong-state commands → 409 and nothing changes.
+#[test]
+fn failsafes_through_the_api() {
+    let cfg = lab_simulated_position();
+    assert!(cfg.contains("position_source = \"simulated\""));
+    let d = Daemon::with_config("failsafes.toml", &cfg);
+    let mut ev = d.events();
+    take_off(&d, &mut ev, "drone1", 1.0);
+    let fault = |kind: &str, target: &str, secs: f64| {
+        post(
+            &d,
+            "/mock/faults",
+            &format!(r#"{{"fault": "{kind}", "target": "{target}", "duration_s": {secs}}}"#),
+        )
+    };
+    // Target lost → hovering, with the reason.
+    track(&d, r#"{"target": {"body": "wand"}, "standoff_m": 1.0}"#);
+    ev.mode("drone1", "tracking", 5.0);
+    fault("mocap_dropout", "wand", 2.0);
+    let s = ev.mode("drone1", "hovering", 3.0);
+    assert_eq!(s.vehicle("drone1")["failsafe"], "target_lost");
+    let (code, e) = d.http(
+        "POST",
+        "/vehicles/drone1/takeoff",
+        Some(r#"{"altitude_m": 1.0}"#),
+    );
+    assert_eq!(code, 409, "{e}");
+    assert_eq!(e["error"], "wrong_state");
+
+    // Link outage (5 s): disconnected within 3 s of heartbeat silence, hovering when it is back.
+    let t0 = Instant::now();
+    fault("link_outage", "drone1", 5.0);
+    let lost = ev.mode("drone1", "disconnected", 6.0);
+    let detected = (lost.t - t0).as_secs_f64();
+    assert_eq!(lost.vehicle("drone1")["link"]["connected"], false);
+    let back = ev.mode("drone1", "hovering", 10.0);
+    let recovered = (back.t - t0).as_secs_f64();
+    let p = back.pos("drone1").unwrap();
+    assert!(-p[2] > 0.5, "still in the air: {p:?}");
+    println!("failsafes: link outage detected after {detected:.1} s, hovering again {recovered:.1} s after it began");
+    assert!(detected <= 4.5, "{detected}");
+
+    // The vehicle's mocap lost → failsafe (hold) within a few ticks, landing after 2 s, landed.
+    let t1 = Instant::now();
+    fault("mocap_dropout", "drone1", 30.0);
+    let fs = ev.mode("drone1", "failsafe", 2.0);
+    assert_eq!(fs.vehicle("drone1")["failsafe"], "mocap_lost");
+    let landing = ev.mode("drone1", "landing", 4.0);
+    let (code, _) = d.http(
+        "POST",
+        "/vehicles/drone1/track",
+        Some(r#"{"target": {"body": "wand"}}"#),
+    );
+    assert_eq!(code, 409, "no tracking while landing");
+    let landed = ev.mode("drone1", "landed", 40.0);
+    println!(
+        "failsafes: mocap lost → failsafe after {:.2} s, landing after {:.2} s, landed after {:.1} s",
+        (fs.t - t1).as_secs_f64(),
+        (landing.t - t1).as_secs_f64(),
+        (landed.t - t1).as_secs_f64()
+    );
+    assert_eq!(landed.vehicle("drone1")["armed"], false);
+    // The events told the operator.
+    let names: Vec<&str> = ev.other.iter().map(|(n, _)| n.as_str()).collect();
+    for n in ["failsafe", "mode", "rejected"] {
+        assert!(names.contains(&n), "an SSE {n} event: {names:?}");
+    }
+    // Bad fault requests.
+    for (body, want) in [
+        (
+            r#"{"fault": "mocap_dropout", "target": "nobody", "duration_s": 1}"#,
+            404,
+        ),
+        (
+            r#"{"fault": "link_outage", "target": "wand", "duration_s": 1}"#,
+            404,
+        ),
+        (
+            r#"{"fault": "mocap_dropout", "target": "wand", "duration_s": 1000}"#,
+            422,
+        ),
+        (
+            r#"{"fault": "meteor", "target": "wand", "duration_s": 1}"#,
+            422,
+        ),
+    ] {
+        let (code, e) = d.http("POST", "/mock/faults", Some(body));
+        assert_eq!(code, want, "{body}: {e}");
+    }
+}
+
+/// A link outage long enough for a vehicle on forwarded mocap to lose its position and land
+/// itself (as a real one does over a dead Wi-Fi): on reconnect it is `landed`, not hovering.
+#[test]
+fn a_vehicle_that_landed_itself_during_an_outage_is_landed_on_reconnect() {
+    let d = Daemon::with_config("outage-lands.toml", &lab(0.0, "rectangle", FAR, ""));
+    let mut ev = d.events();
+    take_off(&d, &mut ev, "drone1", 1.0);
+    post(
+        &d,
+        "/mock/faults",
+        r#"{"fault": "link_outage", "target": "drone1", "duration_s": 8}"#,
+    );
+    ev.mode("drone1", "disconnected", 6.0);
+    let s = ev.mode("drone1", "landed", 15.0);
+    let p = s.pos("drone1").unwrap();
+    assert!(-p[2] < 0.1, "on the floor: {p:?}");
+    assert_eq!(s.vehicle("drone1")["armed"], false);
+    assert_eq!(s.vehicle("drone1")["link"]["connected"], true);
+}
+
+/// Two vehicles swapping places head-on (crossing targets): never closer than the safety
+/// distance, and both arrive.
+#[test]
+fn two_vehicles_crossing_keep_their_distance() {
+    let d = Daemon::with_config(
+        "two.toml",
+        &lab(0.0, "rectangle", FAR, "\n[[vehicles]]\nname = \"drone2\"\n"),
+    );
+    let mut ev = d.events();
+    take_off(&d, &mut ev, "drone1", 1.0);
+    take_off(&d, &mut ev, "drone2", 1.0);
+    // drone1 starts at (0, 0), drone2 at (0, 1): each flies to 1.5 m beyond the other's start.
+    let (a, b) = ([0.0, 2.5, -1.0], [0.0, -1.5, -1.0]);
+    post(
+        &d,
+        "/vehicles/drone1/track",
+        r#"{"target": {"point": [0.0, 2.5, -1.0]}}"#,
+    );
+    post(
+        &d,
+        "/vehicles/drone2/track",
+        r#"{"target": {"point": [0.0, -1.5, -1.0]}}"#,
+    );
+    let mut closest = f64::INFINITY;
+    let t0 = Instant::now();
+    let s = ev.until(
+        "both across",
+        60.0,
+        |s| {
+            if let (Some(p), Some(q)) = (s.pos("drone1"), s.pos("drone2")) {
+                closest = closest.min(dist(p, q));
+            }
+        },
+        |s| {
+            s.pos("drone1").is_some_and(|p| dist(p, a) < 0.15)
+                && s.pos("drone2").is_some_and(|q| dist(q, b) < 0.15)
+        },
+    );
+    // Centre distance: each keeps r_safe from the other's 0.2 m radius.
+    let floor = R_SAFE + 0.2;
+    println!(
+        "two vehicles: swapped in {:.1} s; closest centre distance {closest:.3} m (r_safe + radius = {floor} m)",
+        (s.t - t0).as_secs_f64()
+    );
+    assert!(closest >= floor - 0.03, "closest {closest}");
+}
