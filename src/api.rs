@@ -391,6 +391,39 @@ async fn metrics(State(st): State<Running>) -> impl IntoResponse {
             let _ = writeln!(out, "fieldpilot_vehicle_mocap_age_seconds{{{l}}} {a}");
         }
     }
+    let sup = &st.supervisor;
+    let summary = |out: &mut String, name: &str, labels: &str, s: crate::timing::Summary| {
+        let sep = if labels.is_empty() { "" } else { "," };
+        for (q, v) in [("0.5", s.p50), ("0.99", s.p99), ("1", s.max)] {
+            let _ = writeln!(out, "{name}{{{labels}{sep}quantile=\"{q}\"}} {v}");
+        }
+        let _ = writeln!(out, "{name}_count{{{labels}}} {}", s.count);
+        let _ = writeln!(out, "{name}_max_ever{{{labels}}} {}", s.max_ever);
+    };
+    let _ = writeln!(out, "# TYPE fieldpilot_tick_jitter_seconds summary");
+    let _ = writeln!(out, "fieldpilot_tick_period_seconds {}", sup.period_s);
+    summary(
+        &mut out,
+        "fieldpilot_tick_jitter_seconds",
+        "",
+        sup.tick_jitter.summary(),
+    );
+    let _ = writeln!(out, "# TYPE fieldpilot_tick_busy_seconds summary");
+    summary(
+        &mut out,
+        "fieldpilot_tick_busy_seconds",
+        "",
+        sup.tick_busy.summary(),
+    );
+    let _ = writeln!(out, "# TYPE fieldpilot_mocap_to_setpoint_seconds summary");
+    for (name, l) in &sup.latency {
+        summary(
+            &mut out,
+            "fieldpilot_mocap_to_setpoint_seconds",
+            &format!("vehicle=\"{name}\""),
+            l.summary(),
+        );
+    }
     if let Ok(m) = st.rejections.lock() {
         let _ = writeln!(out, "# TYPE fieldpilot_api_rejected_commands_total counter");
         for (code, n) in m.iter() {

@@ -27,4 +27,5 @@ pub mod link;
 pub mod mocap;
 pub mod sim;
 pub mod supervisor;
+pub mod timing;
 pub mod web;

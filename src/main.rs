@@ -672,20 +672,45 @@ fn run_sim(args: SimArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Logs to stderr; `FIELDPILOT_LOG=debug|info|warn|error` sets the level (default info).
+/// Logs to stderr. `FIELDPILOT_LOG` (or `RUST_LOG`) is an env_logger-style filter — a level
+/// (`debug`), or a default level plus per-module ones (`warn,fieldpilot::link=debug`); default
+/// `info`. `FIELDPILOT_LOG_FORMAT=json` writes one JSON object per line instead of text.
 fn init_logging() {
-    let level = match std::env::var("FIELDPILOT_LOG").as_deref() {
-        Ok("trace") => tracing::Level::TRACE,
-        Ok("debug") => tracing::Level::DEBUG,
-        Ok("warn") => tracing::Level::WARN,
-        Ok("error") => tracing::Level::ERROR,
-        _ => tracing::Level::INFO,
+    use tracing_subscriber::layer::SubscriberExt as _;
+    use tracing_subscriber::util::SubscriberInitExt as _;
+    let spec = std::env::var("FIELDPILOT_LOG")
+        .or_else(|_| std::env::var("RUST_LOG"))
+        .unwrap_or_else(|_| "info".into());
+    let (filter, bad) = match spec.parse::<tracing_subscriber::filter::Targets>() {
+        Ok(f) if !spec.trim().is_empty() => (f, None),
+        Ok(_) | Err(_) => (
+            tracing_subscriber::filter::Targets::new()
+                .with_default(tracing_subscriber::filter::LevelFilter::INFO),
+            Some(spec),
+        ),
     };
-    let _ = tracing_subscriber::fmt()
-        .with_max_level(level)
-        .with_writer(std::io::stderr)
-        .with_ansi(false)
-        .try_init();
+    let json = std::env::var("FIELDPILOT_LOG_FORMAT").is_ok_and(|f| f == "json");
+    let registry = tracing_subscriber::registry().with(filter);
+    let _ = if json {
+        registry
+            .with(
+                tracing_subscriber::fmt::layer()
+                    .json()
+                    .with_writer(std::io::stderr),
+            )
+            .try_init()
+    } else {
+        registry
+            .with(
+                tracing_subscriber::fmt::layer()
+                    .with_writer(std::io::stderr)
+                    .with_ansi(false),
+            )
+            .try_init()
+    };
+    if let Some(spec) = bad {
+        tracing::warn!(filter = %spec, "FIELDPILOT_LOG is not a valid filter; logging at info");
+    }
 }
 
 fn main() -> ExitCode {

@@ -324,3 +324,37 @@ fn config_check_accepts_the_shipped_files_and_names_bad_keys() {
         assert!(err.contains(key), "{key} not named: {err}");
     }
 }
+
+#[test]
+fn logs_can_be_json_lines_filtered_by_module() {
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_fieldpilot"))
+        .args(["run", "--listen", "127.0.0.1:0"])
+        .env("FIELDPILOT_LOG_FORMAT", "json")
+        .env("FIELDPILOT_LOG", "warn,fieldpilot::link=info")
+        .env_remove("FIELDPILOT_API_TOKEN")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let err = child.stderr.take().unwrap();
+    let _kill = common::Killed(child);
+    use std::io::BufRead as _;
+    // The first line is the link's "vehicle detected" (info, fieldpilot::link) as JSON: the
+    // NatNet client's "connected" (info, fieldpilot::mocap), logged about a second earlier, was
+    // filtered out at warn.
+    let line = std::io::BufReader::new(err)
+        .lines()
+        .next()
+        .unwrap()
+        .unwrap();
+    let v: Value = serde_json::from_str(&line).unwrap_or_else(|e| panic!("{line}: {e}"));
+    assert_eq!(v["level"], "INFO", "{v}");
+    assert!(
+        v["target"]
+            .as_str()
+            .unwrap()
+            .starts_with("fieldpilot::link"),
+        "{v}"
+    );
+    assert!(v["fields"]["message"].is_string(), "{v}");
+}

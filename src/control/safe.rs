@@ -300,6 +300,9 @@ fn project_speed(l: &Limits, u: Vec3) -> Vec3 {
     l.cap_speed(u)
 }
 
+/// A barrier short by more than this after Dykstra is repaired, m/s.
+const BARRIER_TOLERANCE: f64 = 1e-9;
+
 /// Projects `u` onto {barrier half-spaces} ∩ {speed limits} (Dykstra). `dt` is the controller
 /// period (added to the plant lag: the command is held for it).
 pub fn filter(
@@ -348,7 +351,35 @@ pub fn filter(
             break;
         }
     }
+    // Dykstra can crawl where a barrier cuts a thin cap off the speed disk and stop short of
+    // it. Repair what is still violated: along the barrier's normal, the smallest push whose
+    // speed-limited result meets it (n·P(x + t·n) never decreases in t, so bisect).
+    for set in &sets {
+        if set.n.dot(x) < set.b - BARRIER_TOLERANCE {
+            x = push_into(limits, set, x, reach);
+        }
+    }
     x
+}
+
+/// The speed-limited point `P(x + t·n)` with the smallest `t ≥ 0` that meets `set` (or, when
+/// no admissible command does, the one that comes closest).
+fn push_into(limits: &Limits, set: &HalfSpace, x: Vec3, reach: f64) -> Vec3 {
+    let at = |t: f64| project_speed(limits, x + t * set.n);
+    let mut hi = 4.0 * reach + (set.b - set.n.dot(x)).abs();
+    if set.n.dot(at(hi)) < set.b {
+        return at(hi);
+    }
+    let mut lo = 0.0;
+    for _ in 0..60 {
+        let mid = 0.5 * (lo + hi);
+        if set.n.dot(at(mid)) >= set.b {
+            hi = mid;
+        } else {
+            lo = mid;
+        }
+    }
+    at(hi)
 }
 
 #[cfg(test)]

@@ -126,6 +126,8 @@ pub struct LinkState {
 pub struct StreamSetpoint {
     pub vel_ned: Vec3,
     pub yaw_rate: f64,
+    /// When the mocap datagram this setpoint was computed from arrived (for the latency).
+    pub mocap_arrival: Option<std::time::Instant>,
 }
 
 enum Request {
@@ -144,6 +146,8 @@ pub struct LinkHandle {
     requests: mpsc::Sender<Request>,
     setpoint: Arc<watch::Sender<Option<StreamSetpoint>>>,
     pub state: watch::Receiver<LinkState>,
+    /// Mocap datagram arrival → the setpoint computed from it written to the socket, s.
+    pub latency: Arc<crate::timing::Samples>,
 }
 
 impl LinkHandle {
@@ -159,12 +163,29 @@ impl LinkHandle {
     /// Starts (or changes) the setpoint stream. Non-finite setpoints are replaced by zero
     /// velocity: a NaN is never sent.
     pub fn set_setpoint(&self, vel_ned: Vec3, yaw_rate: f64) {
+        self.set_setpoint_from(vel_ned, yaw_rate, None);
+    }
+
+    /// The same, computed from the mocap datagram that arrived at `mocap_arrival`: the setpoint
+    /// goes out at once (the stream timer then only keeps the rate up when updates pause), and
+    /// the arrival → send time is recorded in `latency`.
+    pub fn set_setpoint_from(
+        &self,
+        vel_ned: Vec3,
+        yaw_rate: f64,
+        mocap_arrival: Option<std::time::Instant>,
+    ) {
         let sp = if vel_ned.is_finite() && yaw_rate.is_finite() {
-            StreamSetpoint { vel_ned, yaw_rate }
+            StreamSetpoint {
+                vel_ned,
+                yaw_rate,
+                mocap_arrival,
+            }
         } else {
             StreamSetpoint {
                 vel_ned: Vec3::ZERO,
                 yaw_rate: 0.0,
+                mocap_arrival,
             }
         };
         self.setpoint.send_replace(Some(sp));
@@ -213,11 +234,21 @@ pub fn spawn_on(
     let (req_tx, req_rx) = mpsc::channel(64);
     let (sp_tx, sp_rx) = watch::channel(None);
     let (state_tx, state_rx) = watch::channel(LinkState::default());
-    tokio::spawn(run(cfg, Arc::new(conn), req_rx, sp_rx, state_tx, cancel));
+    let latency = Arc::new(crate::timing::Samples::default());
+    tokio::spawn(run(
+        cfg,
+        Arc::new(conn),
+        req_rx,
+        sp_rx,
+        state_tx,
+        latency.clone(),
+        cancel,
+    ));
     LinkHandle {
         requests: req_tx,
         setpoint: Arc::new(sp_tx),
         state: state_rx,
+        latency,
     }
 }
 
@@ -226,12 +257,37 @@ enum Incoming {
     Garbage,
 }
 
+/// Sends one setpoint if there is a vehicle and a link; true when it went out.
+async fn send_setpoint(
+    conn: &mavlink::AsyncConnection<MavMessage>,
+    header: &MavHeader,
+    cfg: &LinkConfig,
+    st: &mut LinkState,
+    sp: &StreamSetpoint,
+    now_s: f64,
+) -> bool {
+    let (Some(t), true) = (st.target, st.connected) else {
+        return false;
+    };
+    let ms = (now_s * 1000.0) as u32;
+    let Some(m) = codec::velocity_setpoint(&t, ms, sp.vel_ned, sp.yaw_rate, cfg.setpoint_frame)
+    else {
+        return false;
+    };
+    let sent = conn.send(header, &m).await.is_ok();
+    if sent {
+        st.setpoints_sent += 1;
+    }
+    sent
+}
+
 async fn run(
     cfg: LinkConfig,
     conn: Arc<mavlink::AsyncConnection<MavMessage>>,
     mut requests: mpsc::Receiver<Request>,
-    setpoint: watch::Receiver<Option<StreamSetpoint>>,
+    mut setpoint: watch::Receiver<Option<StreamSetpoint>>,
     state_tx: watch::Sender<LinkState>,
+    latency: Arc<crate::timing::Samples>,
     cancel: CancellationToken,
 ) {
     let me = Identity {
@@ -278,21 +334,35 @@ async fn run(
         1.0 / cfg.setpoint_hz.clamp(1.0, 100.0),
     ));
     let mut tick = tokio::time::interval(Duration::from_millis(50));
+    let mut setpoint_open = true;
+    let mut last_arrival: Option<std::time::Instant> = None;
     loop {
         tokio::select! {
             _ = cancel.cancelled() => break,
             _ = heartbeat.tick() => {
                 let _ = conn.send(&header, &codec::gcs_heartbeat()).await;
             }
-            _ = stream.tick() => {
-                let current = *setpoint.borrow();
-                if let (Some(t), true, Some(sp)) = (st.target, st.connected, current) {
-                    let ms = (now_s() * 1000.0) as u32;
-                    if let Some(m) = codec::velocity_setpoint(&t, ms, sp.vel_ned, sp.yaw_rate, cfg.setpoint_frame) {
-                        if conn.send(&header, &m).await.is_ok() {
-                            st.setpoints_sent += 1;
+            changed = setpoint.changed(), if setpoint_open => {
+                if changed.is_err() {
+                    setpoint_open = false; // the handle is gone: the timer still streams the last one
+                    continue;
+                }
+                let current = *setpoint.borrow_and_update();
+                if let Some(sp) = current {
+                    if send_setpoint(&conn, &header, &cfg, &mut st, &sp, now_s()).await {
+                        // Only the first setpoint from a mocap sample counts for the latency.
+                        if let Some(a) = sp.mocap_arrival.filter(|a| last_arrival != Some(*a)) {
+                            latency.record(a.elapsed().as_secs_f64());
+                            last_arrival = Some(a);
                         }
                     }
+                    stream.reset();
+                }
+            }
+            _ = stream.tick() => {
+                let current = *setpoint.borrow();
+                if let Some(sp) = current {
+                    send_setpoint(&conn, &header, &cfg, &mut st, &sp, now_s()).await;
                 }
             }
             _ = tick.tick() => {

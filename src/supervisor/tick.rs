@@ -247,6 +247,14 @@ pub struct Supervisor {
     pub status: watch::Receiver<Vec<VehicleStatus>>,
     /// Virtual obstacles (no mocap body), avoided like real ones.
     pub virtual_obstacles: std::sync::Arc<watch::Sender<Vec<VirtualObstacle>>>,
+    /// |actual tick period − nominal|, s.
+    pub tick_jitter: std::sync::Arc<crate::timing::Samples>,
+    /// Time spent in one tick (every vehicle's step), s.
+    pub tick_busy: std::sync::Arc<crate::timing::Samples>,
+    /// The nominal period, s.
+    pub period_s: f64,
+    /// Each vehicle's mocap → setpoint latency, by name.
+    pub latency: Vec<(String, std::sync::Arc<crate::timing::Samples>)>,
 }
 
 /// An obstacle the operator placed (`POST /obstacles`).
@@ -391,6 +399,46 @@ fn execute(v: &Vehicle, actions: Vec<Action>, reply: Option<Reply>) {
     });
 }
 
+/// The loop's clock: an OS thread sleeping to absolute deadlines (tokio's timer wheel has 1 ms
+/// granularity, which alone would be 1 ms of jitter at 100 Hz), waking the loop through a
+/// `Notify`. A deadline missed by more than a period is skipped, not caught up in a burst.
+fn precise_ticker(period_s: f64, cancel: CancellationToken) -> std::sync::Arc<tokio::sync::Notify> {
+    let notify = std::sync::Arc::new(tokio::sync::Notify::new());
+    let n = notify.clone();
+    let period = Duration::from_secs_f64(period_s);
+    let spawned = std::thread::Builder::new()
+        .name("fieldpilot-tick".into())
+        .spawn(move || {
+            let mut next = std::time::Instant::now() + period;
+            while !cancel.is_cancelled() {
+                let now = std::time::Instant::now();
+                if next > now {
+                    std::thread::sleep(next - now);
+                }
+                n.notify_one();
+                next += period;
+                let now = std::time::Instant::now();
+                if now > next + period {
+                    next = now + period;
+                }
+            }
+        });
+    if let Err(e) = spawned {
+        // Without a thread of its own the loop still runs, on tokio's coarser timer.
+        tracing::error!(error = %e, "cannot start the tick thread; using the runtime's timer");
+        let n = notify.clone();
+        tokio::spawn(async move {
+            let mut t = tokio::time::interval(period);
+            t.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+            loop {
+                t.tick().await;
+                n.notify_one();
+            }
+        });
+    }
+    notify
+}
+
 /// Starts the loop at `rate_hz` over `vehicles` (each with its link), reading `world`.
 pub fn spawn(
     vehicles: Vec<(VehicleSetup, LinkHandle)>,
@@ -438,9 +486,16 @@ pub fn spawn(
     let (status_tx, status_rx) = watch::channel(vs.iter().map(|v| v.status.clone()).collect());
     let (virt_tx, virt_rx) = watch::channel(Vec::<VirtualObstacle>::new());
     let period = 1.0 / rate_hz.clamp(10.0, 500.0);
+    let tick_jitter = std::sync::Arc::new(crate::timing::Samples::default());
+    let tick_busy = std::sync::Arc::new(crate::timing::Samples::default());
+    let latency = vs
+        .iter()
+        .map(|v| (v.setup.name.clone(), v.link.latency.clone()))
+        .collect();
+    let (jitter, busy) = (tick_jitter.clone(), tick_busy.clone());
     tokio::spawn(async move {
-        let mut tick = tokio::time::interval(Duration::from_secs_f64(period));
-        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+        let mut last_tick: Option<std::time::Instant> = None;
+        let tick = precise_ticker(period, cancel.clone());
         loop {
             tokio::select! {
                 _ = cancel.cancelled() => {
@@ -511,7 +566,11 @@ pub fn spawn(
                         Err(e) => { let _ = reply.send(Err(RequestError::Refused(e))); }
                     }
                 }
-                _ = tick.tick() => {
+                _ = tick.notified() => {
+                    let started = std::time::Instant::now();
+                    if let Some(prev) = last_tick.replace(started) {
+                        jitter.record(((started - prev).as_secs_f64() - period).abs());
+                    }
                     let now = mocap_base.elapsed().as_secs_f64();
                     // Borrowed, not cloned: nothing in this branch awaits, so the read lock is short.
                     let snapshot = world.borrow();
@@ -609,7 +668,8 @@ pub fn spawn(
                                 }
                             }
                             let cmd = v.controller.step(&state, &goal, &obstacles, period);
-                            v.link.set_setpoint(cmd.vel_ned, cmd.yaw_rate);
+                            let arrival = mocap_base.into_std() + Duration::from_secs_f64(b.received_s.max(0.0));
+                            v.link.set_setpoint_from(cmd.vel_ned, cmd.yaw_rate, Some(arrival));
                             setpoint = Some(cmd.vel_ned);
                             goal_pos = Some(goal.pos);
                         }
@@ -664,6 +724,7 @@ pub fn spawn(
                         };
                     }
                     status_tx.send_replace(vs.iter().map(|v| v.status.clone()).collect());
+                    busy.record(started.elapsed().as_secs_f64());
                 }
             }
         }
@@ -672,5 +733,9 @@ pub fn spawn(
         requests: req_tx,
         status: status_rx,
         virtual_obstacles: std::sync::Arc::new(virt_tx),
+        tick_jitter,
+        tick_busy,
+        period_s: period,
+        latency,
     }
 }

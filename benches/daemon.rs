@@ -1,0 +1,277 @@
+//! The daemon's own timing and footprint: the real binary (`fieldpilot run`) against a separate
+//! mock lab (`fieldpilot mock`: NatNet rig at 120 Hz plus PX4-flavour mock vehicles flying on the
+//! mocap the daemon forwards), all on loopback with OS-chosen ports.
+//!
+//! For 50, 100 and 250 Hz with one vehicle hovering, and 100 Hz with 50 vehicles linked (one
+//! hovering, 49 landed; every one's pose forwarded at 30 Hz): tick period jitter and mocap
+//! datagram → setpoint datagram latency (the daemon's own `/metrics` summaries over its last
+//! 2000 samples: from the UDP receive of the mocap datagram to the write of the MAVLink
+//! setpoint computed from it), and the daemon process's CPU (of one core) and RSS from `/proc`
+//! over a 20 s window.
+//!
+//! `cargo bench --bench daemon` (`FIELDPILOT_BENCH_WINDOW_S` changes the window). Run it on an
+//! idle machine: on a loaded 2-core box the scheduler's time slices show up as ~100 ms stalls.
+
+use serde_json::Value;
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::TcpStream;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const BIN: &str = env!("CARGO_BIN_EXE_fieldpilot");
+
+struct Killed(Child);
+impl Drop for Killed {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn http(addr: &str, method: &str, path: &str, body: &str) -> (u16, String) {
+    let Ok(mut s) = TcpStream::connect(addr) else {
+        return (0, String::new());
+    };
+    let _ = s.set_read_timeout(Some(Duration::from_secs(20)));
+    let _ = write!(
+        s,
+        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+        body.len()
+    );
+    let mut resp = String::new();
+    let _ = s.read_to_string(&mut resp);
+    let status = resp
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
+    (
+        status,
+        resp.split_once("\r\n\r\n").map_or("", |x| x.1).to_string(),
+    )
+}
+
+fn vehicles(addr: &str) -> Vec<Value> {
+    let (_, body) = http(addr, "GET", "/api/v1/vehicles", "");
+    serde_json::from_str::<Value>(&body)
+        .ok()
+        .and_then(|v| v.as_array().cloned())
+        .unwrap_or_default()
+}
+
+fn wait(what: &str, secs: u64, mut f: impl FnMut() -> bool) {
+    let t0 = Instant::now();
+    while !f() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(secs),
+            "timed out: {what}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// utime + stime of a process, s.
+fn cpu_s(pid: u32) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+    // Fields after the command name (which is in parentheses).
+    let rest = stat.rsplit_once(')').map_or("", |x| x.1);
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0);
+    // utime and stime are fields 14 and 15 (1-based), i.e. 11 and 12 after the name.
+    (ticks(11) + ticks(12)) / 100.0 // USER_HZ = 100 on Linux
+}
+
+fn status_kb(pid: u32, key: &str) -> f64 {
+    std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .unwrap_or_default()
+        .lines()
+        .find_map(|l| l.strip_prefix(key))
+        .and_then(|v| v.split_whitespace().next()?.parse().ok())
+        .unwrap_or(0.0)
+}
+
+fn metric(text: &str, name_and_labels: &str) -> f64 {
+    text.lines()
+        .find_map(|l| l.strip_prefix(name_and_labels))
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or(f64::NAN)
+}
+
+struct Row {
+    rate: u32,
+    n: usize,
+    jitter: [f64; 3],
+    latency: [f64; 3],
+    latency_count: f64,
+    cpu_pct: f64,
+    rss_mb: f64,
+    hwm_mb: f64,
+}
+
+fn run(rate: u32, n: usize, window_s: f64) -> Row {
+    let dir = std::env::temp_dir().join(format!("fieldpilot-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut mock = Command::new(BIN)
+        .args([
+            "mock",
+            "--natnet",
+            "127.0.0.1:0",
+            "--mavlink",
+            "udpin:127.0.0.1:0",
+            "--vehicles",
+            &n.to_string(),
+            "--position-source",
+            "external",
+        ])
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let out = BufReader::new(mock.stdout.take().unwrap());
+    let _mock = Killed(mock);
+    let (mut natnet, mut links) = (None, Vec::new());
+    let mut lines = out.lines();
+    for line in lines.by_ref() {
+        let line = line.unwrap();
+        if let Some(rest) = line.strip_prefix("mock rig: NatNet ") {
+            natnet = rest.split_whitespace().nth(2).map(str::to_string);
+        }
+        if let Some(a) = line.split("MAVLink udpin ").nth(1) {
+            links.push(a.trim().to_string());
+        }
+        if natnet.is_some() && links.len() == n {
+            break;
+        }
+    }
+    std::thread::spawn(move || lines.for_each(drop));
+    let mut cfg = format!(
+        "rate_hz = {rate}.0\n[mocap.source]\nkind = \"natnet\"\nserver = \"{}\"\nbind = \"127.0.0.1:0\"\nup_axis = \"y\"\n",
+        natnet.unwrap()
+    );
+    for i in 1..=n {
+        cfg.push_str(&format!(
+            "[[mocap.world.bodies]]\nname = \"drone{i}\"\nrole = \"vehicle\"\n"
+        ));
+    }
+    for (i, a) in links.iter().enumerate() {
+        cfg.push_str(&format!(
+            "[[vehicles]]\nname = \"drone{}\"\n[vehicles.link]\naddress = \"udpout:{a}\"\ntarget_system = {}\n",
+            i + 1,
+            i + 1
+        ));
+    }
+    let path = dir.join(format!("bench-{rate}-{n}.toml"));
+    std::fs::write(&path, cfg).unwrap();
+    let mut daemon = Command::new(BIN)
+        .args(["run", "--listen", "127.0.0.1:0", "--config"])
+        .arg(&path)
+        .env("FIELDPILOT_LOG", "warn")
+        .env_remove("FIELDPILOT_API_TOKEN")
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let pid = daemon.id();
+    let mut line = String::new();
+    BufReader::new(daemon.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let _daemon = Killed(daemon);
+    let addr = line
+        .split_whitespace()
+        .nth(3)
+        .unwrap_or_else(|| panic!("{line:?}"))
+        .trim_start_matches("http://")
+        .trim_end_matches("/api/v1")
+        .to_string();
+    wait("every vehicle linked and landed", 60, || {
+        let v = vehicles(&addr);
+        v.len() == n && v.iter().all(|v| v["mode"] == "landed")
+    });
+    wait("drone1's pose forwarded for a second", 30, || {
+        vehicles(&addr)
+            .first()
+            .and_then(|v| v["mocap"]["forwarded_s"].as_f64())
+            .is_some_and(|t| t > 1.2)
+    });
+    let (code, body) = http(
+        &addr,
+        "POST",
+        "/api/v1/vehicles/drone1/takeoff",
+        r#"{"altitude_m": 1.0}"#,
+    );
+    assert_eq!(code, 200, "{body}");
+    wait("drone1 hovering", 60, || {
+        vehicles(&addr)
+            .first()
+            .is_some_and(|v| v["mode"] == "hovering")
+    });
+    let (c0, t0) = (cpu_s(pid), Instant::now());
+    std::thread::sleep(Duration::from_secs_f64(window_s));
+    let cpu_pct = 100.0 * (cpu_s(pid) - c0) / t0.elapsed().as_secs_f64();
+    let rss_mb = status_kb(pid, "VmRSS:") / 1024.0;
+    let hwm_mb = status_kb(pid, "VmHWM:") / 1024.0;
+    let (_, m) = http(&addr, "GET", "/api/v1/metrics", "");
+    let q = |name: &str, labels: &str| {
+        let sep = if labels.is_empty() { "" } else { "," };
+        ["0.5", "0.99", "1"]
+            .map(|p| metric(&m, &format!("{name}{{{labels}{sep}quantile=\"{p}\"}} ")))
+    };
+    Row {
+        rate,
+        n,
+        jitter: q("fieldpilot_tick_jitter_seconds", ""),
+        latency: q("fieldpilot_mocap_to_setpoint_seconds", "vehicle=\"drone1\""),
+        latency_count: metric(
+            &m,
+            "fieldpilot_mocap_to_setpoint_seconds_count{vehicle=\"drone1\"} ",
+        ),
+        cpu_pct,
+        rss_mb,
+        hwm_mb,
+    }
+}
+
+fn main() {
+    // `cargo bench` passes `--bench`; a filter argument selects runs by "RATE" or "RATExN".
+    let filter: Option<String> = std::env::args().skip(1).find(|a| !a.starts_with('-'));
+    let window_s: f64 = std::env::var("FIELDPILOT_BENCH_WINDOW_S")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(20.0);
+    println!(
+        "daemon bench: real binary vs `fieldpilot mock` on loopback, {window_s} s window per run"
+    );
+    println!(
+        "{:>5} {:>4} | {:>27} | {:>36} | {:>6} {:>8} {:>8}",
+        "Hz",
+        "veh",
+        "tick jitter p50/p99/max ms",
+        "mocap→setpoint p50/p99/max ms (n)",
+        "CPU %",
+        "RSS MB",
+        "peak MB"
+    );
+    for (rate, n) in [(50, 1), (100, 1), (250, 1), (100, 50)] {
+        let key = format!("{rate}x{n}");
+        if filter.as_deref().is_some_and(|f| !key.starts_with(f)) {
+            continue;
+        }
+        let r = run(rate, n, window_s);
+        let ms = |v: [f64; 3]| format!("{:.3}/{:.3}/{:.3}", v[0] * 1e3, v[1] * 1e3, v[2] * 1e3);
+        println!(
+            "{:>5} {:>4} | {:>27} | {:>28} ({:>5}) | {:>6.2} {:>8.1} {:>8.1}",
+            r.rate,
+            r.n,
+            ms(r.jitter),
+            ms(r.latency),
+            r.latency_count,
+            r.cpu_pct,
+            r.rss_mb,
+            r.hwm_mb
+        );
+        let period_ms = 1e3 / f64::from(r.rate);
+        println!(
+            "               targets: jitter p99 <= 0.5 ms at 100 Hz; latency p99 <= {:.3} ms (1 tick + 0.2 ms); 1 vehicle at 100 Hz <= 5 % CPU, <= 30 MB",
+            period_ms + 0.2
+        );
+    }
+}

@@ -1,0 +1,119 @@
+//! Recent-sample statistics for the daemon's own timing (tick jitter, mocap → setpoint
+//! latency), published in `/metrics` as quantiles. A fixed ring of the last samples: recording
+//! never allocates after start-up.
+
+use std::sync::Mutex;
+
+/// The last `capacity` samples (seconds) and the totals since start.
+pub struct Samples {
+    inner: Mutex<Ring>,
+}
+
+struct Ring {
+    buf: Vec<f64>,
+    next: usize,
+    count: u64,
+    max: f64,
+}
+
+/// A summary of the recent samples.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Summary {
+    /// Samples recorded since start.
+    pub count: u64,
+    pub p50: f64,
+    pub p99: f64,
+    /// The largest in the recent window.
+    pub max: f64,
+    /// The largest since start.
+    pub max_ever: f64,
+}
+
+impl Samples {
+    pub fn new(capacity: usize) -> Samples {
+        Samples {
+            inner: Mutex::new(Ring {
+                buf: Vec::with_capacity(capacity.max(1)),
+                next: 0,
+                count: 0,
+                max: 0.0,
+            }),
+        }
+    }
+
+    pub fn record(&self, x: f64) {
+        if !x.is_finite() {
+            return;
+        }
+        if let Ok(mut r) = self.inner.lock() {
+            let cap = r.buf.capacity();
+            if r.buf.len() < cap {
+                r.buf.push(x);
+            } else {
+                let i = r.next;
+                r.buf[i] = x;
+            }
+            r.next = (r.next + 1) % cap;
+            r.count += 1;
+            r.max = r.max.max(x);
+        }
+    }
+
+    /// Quantiles over the recent window (sorts a copy: for `/metrics`, not the hot path).
+    pub fn summary(&self) -> Summary {
+        let Ok(r) = self.inner.lock() else {
+            return Summary::default();
+        };
+        let mut v = r.buf.clone();
+        let (count, max_ever) = (r.count, r.max);
+        drop(r);
+        if v.is_empty() {
+            return Summary {
+                count,
+                max_ever,
+                ..Summary::default()
+            };
+        }
+        v.sort_by(f64::total_cmp);
+        let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+        Summary {
+            count,
+            p50: q(0.5),
+            p99: q(0.99),
+            max: q(1.0),
+            max_ever,
+        }
+    }
+}
+
+impl Default for Samples {
+    fn default() -> Self {
+        Samples::new(2000)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantiles_over_the_recent_window() {
+        let s = Samples::new(100);
+        assert_eq!(s.summary().count, 0);
+        for i in 0..1000 {
+            s.record(f64::from(i % 100));
+        }
+        s.record(f64::NAN);
+        let m = s.summary();
+        assert_eq!(m.count, 1000);
+        assert_eq!((m.p50, m.max), (50.0, 99.0));
+        assert_eq!(m.p99, 98.0);
+        // A spike leaves the window but not the all-time maximum.
+        s.record(1e6);
+        for _ in 0..100 {
+            s.record(1.0);
+        }
+        let m = s.summary();
+        assert_eq!((m.max, m.max_ever), (1.0, 1e6));
+    }
+}
