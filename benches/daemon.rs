@@ -104,6 +104,7 @@ struct Row {
     latency: [f64; 3],
     latency_count: f64,
     cpu_pct: f64,
+    mock_cpu_pct: f64,
     rss_mb: f64,
     hwm_mb: f64,
 }
@@ -127,6 +128,7 @@ fn run(rate: u32, n: usize, window_s: f64) -> Row {
         .spawn()
         .unwrap();
     let out = BufReader::new(mock.stdout.take().unwrap());
+    let mock_pid = mock.id();
     let _mock = Killed(mock);
     let (mut natnet, mut links) = (None, Vec::new());
     let mut lines = out.lines();
@@ -204,9 +206,11 @@ fn run(rate: u32, n: usize, window_s: f64) -> Row {
             .first()
             .is_some_and(|v| v["mode"] == "hovering")
     });
-    let (c0, t0) = (cpu_s(pid), Instant::now());
+    let (c0, m0, t0) = (cpu_s(pid), cpu_s(mock_pid), Instant::now());
     std::thread::sleep(Duration::from_secs_f64(window_s));
-    let cpu_pct = 100.0 * (cpu_s(pid) - c0) / t0.elapsed().as_secs_f64();
+    let wall = t0.elapsed().as_secs_f64();
+    let cpu_pct = 100.0 * (cpu_s(pid) - c0) / wall;
+    let mock_cpu_pct = 100.0 * (cpu_s(mock_pid) - m0) / wall;
     let rss_mb = status_kb(pid, "VmRSS:") / 1024.0;
     let hwm_mb = status_kb(pid, "VmHWM:") / 1024.0;
     let (_, m) = http(&addr, "GET", "/api/v1/metrics", "");
@@ -225,6 +229,7 @@ fn run(rate: u32, n: usize, window_s: f64) -> Row {
             "fieldpilot_mocap_to_setpoint_seconds_count{vehicle=\"drone1\"} ",
         ),
         cpu_pct,
+        mock_cpu_pct,
         rss_mb,
         hwm_mb,
     }
@@ -241,14 +246,15 @@ fn main() {
         "daemon bench: real binary vs `fieldpilot mock` on loopback, {window_s} s window per run"
     );
     println!(
-        "{:>5} {:>4} | {:>27} | {:>36} | {:>6} {:>8} {:>8}",
+        "{:>5} {:>4} | {:>27} | {:>36} | {:>6} {:>8} {:>8} | {:>10}",
         "Hz",
         "veh",
         "tick jitter p50/p99/max ms",
         "mocap→setpoint p50/p99/max ms (n)",
         "CPU %",
         "RSS MB",
-        "peak MB"
+        "peak MB",
+        "mock CPU %"
     );
     for (rate, n) in [(50, 1), (100, 1), (250, 1), (100, 50)] {
         let key = format!("{rate}x{n}");
@@ -258,7 +264,7 @@ fn main() {
         let r = run(rate, n, window_s);
         let ms = |v: [f64; 3]| format!("{:.3}/{:.3}/{:.3}", v[0] * 1e3, v[1] * 1e3, v[2] * 1e3);
         println!(
-            "{:>5} {:>4} | {:>27} | {:>28} ({:>5}) | {:>6.2} {:>8.1} {:>8.1}",
+            "{:>5} {:>4} | {:>27} | {:>28} ({:>5}) | {:>6.2} {:>8.1} {:>8.1} | {:>10.1}",
             r.rate,
             r.n,
             ms(r.jitter),
@@ -266,7 +272,8 @@ fn main() {
             r.latency_count,
             r.cpu_pct,
             r.rss_mb,
-            r.hwm_mb
+            r.hwm_mb,
+            r.mock_cpu_pct
         );
         let period_ms = 1e3 / f64::from(r.rate);
         println!(

@@ -104,8 +104,11 @@ impl Driver {
         // Keep draining its output so that it never blocks on a full pipe.
         std::thread::spawn(move || lines.for_each(drop));
         let addr = format!("127.0.0.1:{}", port.expect("chromedriver's port"));
+        // One profile per browser: two at once on one profile make Chromium quit.
+        static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+        let k = NEXT.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
         let profile =
-            std::env::temp_dir().join(format!("fieldpilot-chromium-{}", std::process::id()));
+            std::env::temp_dir().join(format!("fieldpilot-chromium-{}-{k}", std::process::id()));
         let caps = json!({"capabilities": {"alwaysMatch": {
             "browserName": "chrome",
             "goog:chromeOptions": {
@@ -463,4 +466,65 @@ fn the_page_flies_the_demo() {
     ] {
         assert!(out.join(f).is_file());
     }
+}
+
+/// Two vehicles on a tablet-sized window: both drawn and listed, no sideways scrolling, `2`
+/// selects the second, and the buttons act on the selected one only.
+#[test]
+fn the_page_handles_two_vehicles_on_a_tablet() {
+    let Some((chromedriver, chromium)) = browser() else {
+        return;
+    };
+    let out = output_dir();
+    let cfg =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/default.toml"))
+            .unwrap()
+            + "\n[[vehicles]]\nname = \"drone2\"\n";
+    let path = common::temp_file("web-two.toml", &cfg);
+    let daemon = Daemon::start(&["--config", path.to_str().unwrap()], None);
+    let d = Driver::start(&chromedriver, &chromium);
+    d.cmd(
+        "POST",
+        "/window/rect",
+        Some(json!({"width": 800, "height": 1100})),
+    );
+    d.goto(&format!("{}/", daemon.url()));
+    let card = |n: &str, m: &str| {
+        format!("return document.querySelector('.card[data-name=\"{n}\"]')?.dataset.mode === '{m}'")
+    };
+    d.wait("drone1 landed", 20, &card("drone1", "landed"));
+    d.wait("drone2 landed", 20, &card("drone2", "landed"));
+    d.wait(
+        "both markers",
+        10,
+        "return document.querySelectorAll('g.vehicle').length === 2",
+    );
+    let width = d.js("return [document.documentElement.scrollWidth, window.innerWidth, matchMedia('(max-width: 900px)').matches]");
+    let w = width.as_array().unwrap();
+    assert!(
+        w[0].as_f64() <= w[1].as_f64(),
+        "no horizontal scrolling on a tablet: {width}"
+    );
+    assert_eq!(w[2], true, "the narrow layout applies: {width}");
+    assert_eq!(
+        d.js("return document.getElementById('selected-name').textContent"),
+        "drone1"
+    );
+    d.key("2");
+    d.wait(
+        "drone2 selected",
+        5,
+        "return document.getElementById('selected-name').textContent === 'drone2'",
+    );
+    d.wait(
+        "take-off enabled for drone2",
+        15,
+        "return !document.getElementById('btn-takeoff').disabled",
+    );
+    d.click("#btn-takeoff");
+    d.wait("drone2 hovering", 40, &card("drone2", "hovering"));
+    assert_eq!(d.js(&card("drone1", "landed")), true, "drone1 untouched");
+    d.screenshot(&out, "07-tablet-two-vehicles.png");
+    d.click("#btn-land");
+    d.wait("drone2 landed", 40, &card("drone2", "landed"));
 }
