@@ -101,6 +101,7 @@ struct Row {
     rate: u32,
     n: usize,
     jitter: [f64; 3],
+    clock: [f64; 3],
     latency: [f64; 3],
     latency_count: f64,
     cpu_pct: f64,
@@ -223,6 +224,7 @@ fn run(rate: u32, n: usize, window_s: f64) -> Row {
         rate,
         n,
         jitter: q("fieldpilot_tick_jitter_seconds", ""),
+        clock: q("fieldpilot_tick_clock_lateness_seconds", ""),
         latency: q("fieldpilot_mocap_to_setpoint_seconds", "vehicle=\"drone1\""),
         latency_count: metric(
             &m,
@@ -274,6 +276,10 @@ fn main() {
             r.rss_mb,
             r.hwm_mb,
             r.mock_cpu_pct
+        );
+        println!(
+            "               of which the clock thread's own wake-up lateness p50/p99/max: {} ms",
+            ms(r.clock)
         );
         let period_ms = 1e3 / f64::from(r.rate);
         println!(

@@ -408,6 +408,13 @@ async fn metrics(State(st): State<Running>) -> impl IntoResponse {
         "",
         sup.tick_jitter.summary(),
     );
+    let _ = writeln!(out, "# TYPE fieldpilot_tick_clock_lateness_seconds summary");
+    summary(
+        &mut out,
+        "fieldpilot_tick_clock_lateness_seconds",
+        "",
+        sup.clock_lateness.summary(),
+    );
     let _ = writeln!(out, "# TYPE fieldpilot_tick_busy_seconds summary");
     summary(
         &mut out,

@@ -251,6 +251,8 @@ pub struct Supervisor {
     pub tick_jitter: std::sync::Arc<crate::timing::Samples>,
     /// Time spent in one tick (every vehicle's step), s.
     pub tick_busy: std::sync::Arc<crate::timing::Samples>,
+    /// How late the clock thread woke after each deadline (the OS's part of the jitter), s.
+    pub clock_lateness: std::sync::Arc<crate::timing::Samples>,
     /// The nominal period, s.
     pub period_s: f64,
     /// Each vehicle's mocap → setpoint latency, by name.
@@ -402,7 +404,11 @@ fn execute(v: &Vehicle, actions: Vec<Action>, reply: Option<Reply>) {
 /// The loop's clock: an OS thread sleeping to absolute deadlines (tokio's timer wheel has 1 ms
 /// granularity, which alone would be 1 ms of jitter at 100 Hz), waking the loop through a
 /// `Notify`. A deadline missed by more than a period is skipped, not caught up in a burst.
-fn precise_ticker(period_s: f64, cancel: CancellationToken) -> std::sync::Arc<tokio::sync::Notify> {
+fn precise_ticker(
+    period_s: f64,
+    lateness: std::sync::Arc<crate::timing::Samples>,
+    cancel: CancellationToken,
+) -> std::sync::Arc<tokio::sync::Notify> {
     let notify = std::sync::Arc::new(tokio::sync::Notify::new());
     let n = notify.clone();
     let period = Duration::from_secs_f64(period_s);
@@ -415,6 +421,11 @@ fn precise_ticker(period_s: f64, cancel: CancellationToken) -> std::sync::Arc<to
                 if next > now {
                     std::thread::sleep(next - now);
                 }
+                lateness.record(
+                    std::time::Instant::now()
+                        .saturating_duration_since(next)
+                        .as_secs_f64(),
+                );
                 n.notify_one();
                 next += period;
                 let now = std::time::Instant::now();
@@ -493,9 +504,11 @@ pub fn spawn(
         .map(|v| (v.setup.name.clone(), v.link.latency.clone()))
         .collect();
     let (jitter, busy) = (tick_jitter.clone(), tick_busy.clone());
+    let clock_lateness = std::sync::Arc::new(crate::timing::Samples::default());
+    let clock = clock_lateness.clone();
     tokio::spawn(async move {
         let mut last_tick: Option<std::time::Instant> = None;
-        let tick = precise_ticker(period, cancel.clone());
+        let tick = precise_ticker(period, clock.clone(), cancel.clone());
         loop {
             tokio::select! {
                 _ = cancel.cancelled() => {
@@ -735,6 +748,7 @@ pub fn spawn(
         virtual_obstacles: std::sync::Arc::new(virt_tx),
         tick_jitter,
         tick_busy,
+        clock_lateness,
         period_s: period,
         latency,
     }
