@@ -7,7 +7,10 @@
 use crate::daemon::Running;
 use crate::link::codec::CommandOutcome;
 use crate::mocap::world::Role;
+use crate::openapi::Schema;
 use crate::supervisor::machine::Refusal;
+use crate::supervisor::machine::{Failsafe, Mode};
+use crate::supervisor::tick::VirtualObstacle;
 use crate::supervisor::tick::{Operator, RequestError, TrackSpec, VehicleStatus};
 use axum::body::Bytes;
 use axum::extract::{DefaultBodyLimit, Path, State};
@@ -15,7 +18,7 @@ use axum::http::{HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
 /// An API error: status and JSON body.
@@ -103,27 +106,145 @@ fn authorize(state: &Running, headers: &HeaderMap) -> Result<(), ApiError> {
     }
 }
 
+impl Schema for Mode {
+    fn schema() -> Value {
+        json!({"type": "string", "enum": ["disconnected", "landed", "taking_off", "hovering", "tracking", "landing", "failsafe"]})
+    }
+}
+
+impl Schema for Failsafe {
+    fn schema() -> Value {
+        json!({"type": "string", "enum": ["mocap_lost", "target_lost", "link_lost", "geofence"]})
+    }
+}
+
+crate::api_type! {
+    #[derive(Serialize)]
+    struct LinkView {
+        connected: bool,
+        heartbeat_age_s: Option<f64>,
+        loss_pct: f64,
+    }
+}
+
+crate::api_type! {
+    #[derive(Serialize)]
+    struct MocapView {
+        tracked: bool,
+        age_s: Option<f64>,
+        /// How long the vehicle's own pose has been forwarded to it, s.
+        forwarded_s: Option<f64>,
+    }
+}
+
+crate::api_type! {
+    #[derive(Serialize)]
+    struct BatteryView {
+        voltage_v: f64,
+    }
+}
+
+crate::api_type! {
+    /// One vehicle (`GET /vehicles/{name}`, an element of `GET /vehicles`, SSE `state`).
+    #[derive(Serialize)]
+    struct VehicleView {
+        name: String,
+        mode: Mode,
+        failsafe: Option<Failsafe>,
+        armed: bool,
+        link: LinkView,
+        mocap: MocapView,
+        position_ned: Option<[f64; 3]>,
+        velocity_ned: Option<[f64; 3]>,
+        yaw_rad: Option<f64>,
+        goal: Option<[f64; 3]>,
+        setpoint: Option<[f64; 3]>,
+        battery: Option<BatteryView>,
+    }
+}
+
+crate::api_type! {
+    /// `{"error": "<code>", "message": "…"}`.
+    #[derive(Serialize)]
+    struct ErrorBody {
+        error: String,
+        message: String,
+    }
+}
+
+crate::api_type! {
+    #[derive(Serialize)]
+    struct BodyView {
+        name: String,
+        id: Option<i32>,
+        /// vehicle, target, obstacle or unused.
+        role: String,
+        position_ned: [f64; 3],
+        velocity_ned: [f64; 3],
+        tracked: bool,
+        age_s: f64,
+        radius_m: f64,
+    }
+}
+
+crate::api_type! {
+    #[derive(Serialize)]
+    struct MocapStatsView {
+        rate_hz: f64,
+        frames: u64,
+        decode_errors: u64,
+        dropped_frames: u64,
+    }
+}
+
+crate::api_type! {
+    /// `GET /world`, SSE `world`.
+    #[derive(Serialize)]
+    struct WorldView {
+        bodies: Vec<BodyView>,
+        mocap: MocapStatsView,
+    }
+}
+
+crate::api_type! {
+    #[derive(Serialize)]
+    struct Health {
+        status: String,
+    }
+}
+
 fn vehicle_json(s: &VehicleStatus, timeout_s: f64) -> Value {
-    json!({
-        "name": s.name,
-        "mode": s.mode,
-        "failsafe": s.failsafe,
-        "armed": s.armed,
-        "link": {"connected": s.connected, "heartbeat_age_s": s.heartbeat_age_s, "loss_pct": s.loss_pct},
-        "mocap": {"tracked": s.mocap_age_s.is_some_and(|a| a <= timeout_s), "age_s": s.mocap_age_s, "forwarded_s": s.pose_forwarded_s},
-        "position_ned": s.position_ned.map(|p| p.to_array()),
-        "velocity_ned": s.velocity_ned.map(|p| p.to_array()),
-        "yaw_rad": s.yaw_rad,
-        "goal": s.goal.map(|p| p.to_array()),
-        "setpoint": s.setpoint.map(|p| p.to_array()),
-        "battery": s.battery_v.map(|v| json!({"voltage_v": v})),
-    })
+    let v = VehicleView {
+        name: s.name.clone(),
+        mode: s.mode,
+        failsafe: s.failsafe,
+        armed: s.armed,
+        link: LinkView {
+            connected: s.connected,
+            heartbeat_age_s: s.heartbeat_age_s,
+            loss_pct: s.loss_pct,
+        },
+        mocap: MocapView {
+            tracked: s.mocap_age_s.is_some_and(|a| a <= timeout_s),
+            age_s: s.mocap_age_s,
+            forwarded_s: s.pose_forwarded_s,
+        },
+        position_ned: s.position_ned.map(|p| p.to_array()),
+        velocity_ned: s.velocity_ned.map(|p| p.to_array()),
+        yaw_rad: s.yaw_rad,
+        goal: s.goal.map(|p| p.to_array()),
+        setpoint: s.setpoint.map(|p| p.to_array()),
+        battery: s.battery_v.map(|voltage_v| BatteryView { voltage_v }),
+    };
+    serde_json::to_value(v).unwrap_or(Value::Null)
 }
 
 const MOCAP_TIMEOUT_S: f64 = 0.25;
 
-async fn health() -> Json<Value> {
-    Json(json!({"status": "ok"}))
+async fn health() -> Json<Health> {
+    Json(Health {
+        status: "ok".into(),
+    })
 }
 
 async fn vehicles(State(st): State<Running>) -> Json<Value> {
@@ -169,48 +290,73 @@ async fn lab(State(st): State<Running>) -> Json<Value> {
 fn world_json(st: &Running) -> Value {
     let now = st.base.elapsed().as_secs_f64();
     let w = st.world.borrow();
-    let bodies: Vec<Value> = w
+    let mut bodies: Vec<BodyView> = w
         .bodies
         .iter()
-        .map(|b| {
-            json!({
-                "name": b.key, "id": b.id,
-                "role": match b.role { Some(Role::Vehicle) => "vehicle", Some(Role::Target) => "target", Some(Role::Obstacle) => "obstacle", None => "unused" },
-                "position_ned": b.pos.to_array(), "velocity_ned": b.vel.to_array(),
-                "tracked": b.tracked && b.is_fresh(now, MOCAP_TIMEOUT_S), "age_s": b.age(now),
-                "radius_m": b.radius_m,
-            })
+        .map(|b| BodyView {
+            name: b.key.clone(),
+            id: b.id,
+            role: match b.role {
+                Some(Role::Vehicle) => "vehicle",
+                Some(Role::Target) => "target",
+                Some(Role::Obstacle) => "obstacle",
+                None => "unused",
+            }
+            .into(),
+            position_ned: b.pos.to_array(),
+            velocity_ned: b.vel.to_array(),
+            tracked: b.tracked && b.is_fresh(now, MOCAP_TIMEOUT_S),
+            age_s: b.age(now),
+            radius_m: b.radius_m,
         })
         .collect();
-    let mut bodies = bodies;
     for o in st.supervisor.virtual_obstacles.borrow().iter() {
-        bodies.push(json!({
-            "name": format!("virtual-{}", o.id), "id": null, "role": "obstacle",
-            "position_ned": o.position_ned, "velocity_ned": [0.0, 0.0, 0.0], "tracked": true, "age_s": 0.0,
-            "radius_m": o.radius_m,
-        }));
+        bodies.push(BodyView {
+            name: format!("virtual-{}", o.id),
+            id: None,
+            role: "obstacle".into(),
+            position_ned: o.position_ned,
+            velocity_ned: [0.0; 3],
+            tracked: true,
+            age_s: 0.0,
+            radius_m: o.radius_m,
+        });
     }
-    json!({
-        "bodies": bodies,
-        "mocap": {"rate_hz": w.stats.rate_hz, "frames": w.stats.frames,
-                  "decode_errors": w.stats.decode_errors, "dropped_frames": w.stats.dropped_frames},
-    })
+    let view = WorldView {
+        bodies,
+        mocap: MocapStatsView {
+            rate_hz: w.stats.rate_hz,
+            frames: w.stats.frames,
+            decode_errors: w.stats.decode_errors,
+            dropped_frames: w.stats.dropped_frames,
+        },
+    };
+    serde_json::to_value(view).unwrap_or(Value::Null)
 }
 
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct TakeoffBody {
-    altitude_m: f64,
+crate::api_type! {
+    /// `POST …/takeoff`.
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct TakeoffBody {
+        altitude_m: f64,
+    }
 }
 
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct Empty {}
+crate::api_type! {
+    /// `POST …/hover` and `…/land`: no body, or `{}`.
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct Empty {}
+}
 
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct StopBody {
-    confirm: bool,
+crate::api_type! {
+    /// `POST …/emergency-stop`.
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct StopBody {
+        confirm: bool,
+    }
 }
 
 /// Wraps the command routes (`POST /vehicles/{name}/{command}`): a refused command is logged,
@@ -548,13 +694,22 @@ enum FaultKind {
     LinkOutage,
 }
 
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct FaultBody {
-    fault: FaultKind,
-    /// A body name (mocap_dropout) or a vehicle name (link_outage).
-    target: String,
-    duration_s: f64,
+crate::api_type! {
+    /// `POST /mock/faults`.
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct FaultBody {
+        fault: FaultKind,
+        /// A body name (mocap_dropout) or a vehicle name (link_outage).
+        target: String,
+        duration_s: f64,
+    }
+}
+
+impl Schema for FaultKind {
+    fn schema() -> Value {
+        json!({"type": "string", "enum": ["mocap_dropout", "link_outage"]})
+    }
 }
 
 /// `POST /mock/faults`: injects a fault into the in-process mock lab (failsafe drills).
@@ -609,11 +764,14 @@ async fn mock_fault(
     ))
 }
 
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct NewObstacle {
-    position_ned: [f64; 3],
-    radius_m: f64,
+crate::api_type! {
+    /// `POST /obstacles`.
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct NewObstacle {
+        position_ned: [f64; 3],
+        radius_m: f64,
+    }
 }
 
 async fn list_obstacles(State(st): State<Running>) -> Json<Value> {
@@ -684,6 +842,62 @@ async fn delete_obstacle(
     }
 }
 
+fn schema_of<T: Schema>() -> Value {
+    T::schema()
+}
+
+fn text() -> Value {
+    json!({"type": "string"})
+}
+
+fn list_of<T: Schema>() -> Value {
+    Vec::<T>::schema()
+}
+
+fn injected() -> Value {
+    json!({"type": "object", "properties": {"injected": {"type": "boolean"}, "target": {"type": "string"}, "duration_s": {"type": "number"}}})
+}
+
+fn lab_schema() -> Value {
+    json!({"type": "object", "properties": {
+        "geofence": {"anyOf": [{"type": "object", "properties": {"min": <[f64; 3]>::schema(), "max": <[f64; 3]>::schema()}}, {"type": "null"}]},
+        "waypoints": {"anyOf": [crate::daemon::WaypointPlan::schema(), {"type": "null"}]},
+        "rate_hz": {"type": "number"}, "token_required": {"type": "boolean"}, "mock": {"type": "boolean"},
+        "vehicles": {"type": "array", "items": {"type": "object", "properties": {
+            "name": {"type": "string"}, "flavour": {"type": "string"}, "controller": {"type": "string"},
+            "radius_m": {"type": "number"}, "influence_m": {"type": "number"}, "safe_distance_m": {"type": "number"}}}},
+    }})
+}
+
+/// Every route (the router below and this table are checked against each other in tests).
+pub fn operations() -> Vec<crate::openapi::Operation> {
+    use crate::openapi::Operation as Op;
+    let cmd = &[400, 401, 404, 409, 422, 503, 504][..];
+    vec![
+        Op { method: "get", path: "/health", summary: "liveness", request: None, response: schema_of::<Health>, errors: &[] },
+        Op { method: "get", path: "/lab", summary: "what does not move: geofence, waypoints, vehicles' radii and influence distances", request: None, response: lab_schema, errors: &[] },
+        Op { method: "get", path: "/vehicles", summary: "every vehicle's state", request: None, response: list_of::<VehicleView>, errors: &[] },
+        Op { method: "get", path: "/vehicles/{name}", summary: "one vehicle's state", request: None, response: schema_of::<VehicleView>, errors: &[404] },
+        Op { method: "post", path: "/vehicles/{name}/takeoff", summary: "arm and climb; answers once the vehicle accepted", request: Some(schema_of::<TakeoffBody>), response: schema_of::<VehicleView>, errors: cmd },
+        Op { method: "post", path: "/vehicles/{name}/hover", summary: "hold the current position", request: Some(schema_of::<Empty>), response: schema_of::<VehicleView>, errors: cmd },
+        Op { method: "post", path: "/vehicles/{name}/land", summary: "land; answers once the vehicle accepted", request: Some(schema_of::<Empty>), response: schema_of::<VehicleView>, errors: cmd },
+        Op { method: "post", path: "/vehicles/{name}/track", summary: "follow a body, a point or waypoints", request: Some(schema_of::<crate::supervisor::tick::TrackSpec>), response: schema_of::<VehicleView>, errors: cmd },
+        Op { method: "post", path: "/vehicles/{name}/emergency-stop", summary: "force-disarm, in the air too", request: Some(schema_of::<StopBody>), response: schema_of::<VehicleView>, errors: cmd },
+        Op { method: "get", path: "/world", summary: "every mocap and virtual body with its role", request: None, response: schema_of::<WorldView>, errors: &[] },
+        Op { method: "get", path: "/obstacles", summary: "virtual obstacles", request: None, response: list_of::<VirtualObstacle>, errors: &[] },
+        Op { method: "post", path: "/obstacles", summary: "add a virtual obstacle", request: Some(schema_of::<NewObstacle>), response: schema_of::<VirtualObstacle>, errors: &[400, 401, 409, 422] },
+        Op { method: "delete", path: "/obstacles/{id}", summary: "remove a virtual obstacle", request: None, response: text, errors: &[401, 404] },
+        Op { method: "get", path: "/events", summary: "SSE: state and world at 20 Hz; mode, failsafe and rejected events (text/event-stream)", request: None, response: text, errors: &[] },
+        Op { method: "get", path: "/metrics", summary: "Prometheus text exposition", request: None, response: text, errors: &[] },
+        Op { method: "post", path: "/mock/faults", summary: "inject a fault into the mock lab", request: Some(schema_of::<FaultBody>), response: injected, errors: &[400, 401, 404, 422] },
+        Op { method: "get", path: "/openapi.json", summary: "this document", request: None, response: text, errors: &[] },
+    ]
+}
+
+async fn openapi_json() -> Json<Value> {
+    Json(crate::openapi::document(&operations(), ErrorBody::schema()))
+}
+
 /// The router, callable from tests without a server.
 pub fn app(state: Running) -> Router {
     let commands = Router::new()
@@ -717,6 +931,7 @@ pub fn app(state: Running) -> Router {
         )
         .route("/api/v1/events", get(events))
         .route("/api/v1/mock/faults", post(mock_fault))
+        .route("/api/v1/openapi.json", get(openapi_json))
         .layer(DefaultBodyLimit::max(16 * 1024))
         .with_state(state)
 }

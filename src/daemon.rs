@@ -141,19 +141,21 @@ impl Default for MockConfig {
     }
 }
 
-/// `[waypoints]`: the lab's waypoint list, offered by the web page's Track button (and usable as
-/// `{"target": {"waypoints": …}}` through the API).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct WaypointPlan {
-    /// NED, m.
-    pub points: Vec<[f64; 3]>,
-    /// Wait at each waypoint, s.
-    #[serde(default)]
-    pub dwell_s: f64,
-    /// Start again at the first after the last.
-    #[serde(default, rename = "loop")]
-    pub looping: bool,
+crate::api_type! {
+    /// `[waypoints]`: the lab's waypoint list, offered by the web page's Track button (and
+    /// usable as `{"target": {"waypoints": …}}` through the API).
+    #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct WaypointPlan {
+        /// NED, m.
+        pub points: Vec<[f64; 3]>,
+        /// Wait at each waypoint, s.
+        #[serde(default)]
+        pub dwell_s: f64,
+        /// Start again at the first after the last.
+        #[serde(default, rename = "loop")]
+        pub looping: bool,
+    }
 }
 
 /// The daemon's whole configuration.

@@ -25,6 +25,7 @@ pub mod flightlog;
 pub mod geometry;
 pub mod link;
 pub mod mocap;
+pub mod openapi;
 pub mod sim;
 pub mod supervisor;
 pub mod timing;

@@ -358,3 +358,51 @@ fn logs_can_be_json_lines_filtered_by_module() {
     );
     assert!(v["fields"]["message"].is_string(), "{v}");
 }
+
+#[test]
+fn openapi_describes_every_route_from_the_types() {
+    let d = start();
+    let (code, doc) = http(&d, "GET", "/openapi.json", None);
+    assert_eq!(code, 200);
+    assert_eq!(doc["openapi"], "3.1.0");
+    let paths = doc["paths"].as_object().unwrap();
+    assert!(paths.len() >= 14, "{}", paths.len());
+    for (path, ops) in paths {
+        for (method, op) in ops.as_object().unwrap() {
+            let concrete = path
+                .trim_start_matches("/api/v1")
+                .replace("{name}", "drone1")
+                .replace("{id}", "999");
+            if concrete == "/events" {
+                continue; // a stream: checked in the_demo_flies_through_the_api
+            }
+            let body = op.get("requestBody").map(|_| "{\"bogus\": 1}");
+            let (code, v) = http(&d, &method.to_uppercase(), &concrete, body);
+            // Routed: never 405, and a 404 only as the API's own JSON error.
+            assert_ne!(code, 405, "{method} {path}");
+            assert!(
+                code != 404 || v["error"].is_string(),
+                "{method} {path} is not routed"
+            );
+            if body.is_some() {
+                // deny_unknown_fields in the schema and in the handler alike.
+                let schema = &op["requestBody"]["content"]["application/json"]["schema"];
+                assert_eq!(schema["additionalProperties"], false, "{method} {path}");
+                assert!(code == 422 || code == 404, "{method} {path}: {code} {v}");
+            }
+        }
+    }
+    let vehicle = &paths["/api/v1/vehicles/{name}"]["get"]["responses"]["200"]["content"]
+        ["application/json"]["schema"];
+    let (_, live) = http(&d, "GET", "/vehicles/drone1", None);
+    let documented: Vec<&String> = vehicle["properties"].as_object().unwrap().keys().collect();
+    let sent: Vec<&String> = live.as_object().unwrap().keys().collect();
+    assert_eq!(documented, sent, "the schema lists exactly the fields sent");
+    let takeoff = &paths["/api/v1/vehicles/{name}/takeoff"]["post"]["requestBody"]["content"]
+        ["application/json"]["schema"];
+    assert_eq!(takeoff["required"], serde_json::json!(["altitude_m"]));
+    let track = &paths["/api/v1/vehicles/{name}/track"]["post"]["requestBody"]["content"]
+        ["application/json"]["schema"];
+    assert_eq!(track["required"], serde_json::json!(["target"]));
+    assert!(track["properties"]["target"]["properties"]["loop"].is_object());
+}

@@ -36,19 +36,29 @@ pub enum Target {
     },
 }
 
-#[derive(Clone, Debug, Default, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct RawTarget {
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    body: Option<String>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    point: Option<[f64; 3]>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    waypoints: Option<Vec<[f64; 3]>>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    dwell_s: Option<f64>,
-    #[serde(default, rename = "loop", skip_serializing_if = "Option::is_none")]
-    looping: Option<bool>,
+crate::api_type! {
+    /// A target as JSON: exactly one of `body`, `point` or `waypoints` (with `dwell_s`, `loop`).
+    #[derive(Clone, Debug, Default, Serialize, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct RawTarget {
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        body: Option<String>,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        point: Option<[f64; 3]>,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        waypoints: Option<Vec<[f64; 3]>>,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        dwell_s: Option<f64>,
+        #[serde(default, rename = "loop", skip_serializing_if = "Option::is_none")]
+        looping: Option<bool>,
+    }
+}
+
+/// Parsed through [`RawTarget`], so that is its schema.
+impl crate::openapi::Schema for Target {
+    fn schema() -> serde_json::Value {
+        <RawTarget as crate::openapi::Schema>::schema()
+    }
 }
 
 impl TryFrom<RawTarget> for Target {
@@ -101,15 +111,17 @@ impl From<Target> for RawTarget {
     }
 }
 
-/// A track request's options.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct TrackSpec {
-    pub target: Target,
-    #[serde(default)]
-    pub standoff_m: f64,
-    #[serde(default)]
-    pub face_target: bool,
+crate::api_type! {
+    /// A track request's options.
+    #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct TrackSpec {
+        pub target: Target,
+        #[serde(default)]
+        pub standoff_m: f64,
+        #[serde(default)]
+        pub face_target: bool,
+    }
 }
 
 /// One operator request for one vehicle.
@@ -259,12 +271,14 @@ pub struct Supervisor {
     pub latency: Vec<(String, std::sync::Arc<crate::timing::Samples>)>,
 }
 
-/// An obstacle the operator placed (`POST /obstacles`).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct VirtualObstacle {
-    pub id: u32,
-    pub position_ned: [f64; 3],
-    pub radius_m: f64,
+crate::api_type! {
+    /// An obstacle the operator placed (`POST /obstacles`).
+    #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+    pub struct VirtualObstacle {
+        pub id: u32,
+        pub position_ned: [f64; 3],
+        pub radius_m: f64,
+    }
 }
 
 impl Supervisor {

@@ -1,0 +1,234 @@
+//! `GET /api/v1/openapi.json`: an OpenAPI 3.1 description of the API whose schemas are generated
+//! from the request and response types themselves. Each such type is declared through
+//! [`api_type!`], which emits the struct unchanged and a [`Schema`] impl from the same field list
+//! (names after serde renames, types, and whether serde lets the field be left out), so the
+//! document cannot drift from what the handlers parse and send. The operation table at the end
+//! is checked against the router by `tests/daemon.rs`.
+
+use serde_json::{json, Map, Value};
+
+/// A type's JSON Schema.
+pub trait Schema {
+    fn schema() -> Value;
+    /// Whether a field of this type must be present (an `Option` need not).
+    const REQUIRED: bool = true;
+}
+
+impl Schema for f64 {
+    fn schema() -> Value {
+        json!({"type": "number"})
+    }
+}
+impl Schema for bool {
+    fn schema() -> Value {
+        json!({"type": "boolean"})
+    }
+}
+impl Schema for String {
+    fn schema() -> Value {
+        json!({"type": "string"})
+    }
+}
+impl Schema for u32 {
+    fn schema() -> Value {
+        json!({"type": "integer", "minimum": 0})
+    }
+}
+impl Schema for u64 {
+    fn schema() -> Value {
+        json!({"type": "integer", "minimum": 0})
+    }
+}
+impl Schema for i32 {
+    fn schema() -> Value {
+        json!({"type": "integer"})
+    }
+}
+impl Schema for [f64; 3] {
+    fn schema() -> Value {
+        json!({"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3})
+    }
+}
+impl<T: Schema> Schema for Vec<T> {
+    fn schema() -> Value {
+        json!({"type": "array", "items": T::schema()})
+    }
+}
+impl<T: Schema> Schema for Option<T> {
+    fn schema() -> Value {
+        json!({"anyOf": [T::schema(), {"type": "null"}]})
+    }
+    const REQUIRED: bool = false;
+}
+
+/// The JSON name and optionality of a field from its serde attributes' text.
+/// Only what is inside `serde(…)` counts (doc comments arrive in the same text).
+pub fn field(name: &str, attrs: &str, type_required: bool) -> (String, bool) {
+    let serde: Vec<&str> = attrs
+        .split("serde")
+        .skip(1)
+        .filter_map(|rest| rest.trim_start().strip_prefix('(')?.split(')').next())
+        .collect();
+    let renamed = serde.iter().find_map(|s| {
+        let after = s.split("rename").nth(1)?;
+        after.trim_start().strip_prefix('=')?.split('"').nth(1)
+    });
+    let defaulted = serde
+        .iter()
+        .any(|s| s.split(',').any(|p| p.trim().starts_with("default")));
+    (
+        renamed.map_or_else(|| name.to_string(), str::to_string),
+        type_required && !defaulted,
+    )
+}
+
+/// Declares a struct and derives its [`Schema`] from the same tokens.
+#[macro_export]
+macro_rules! api_type {
+    (
+        $(#[$m:meta])*
+        $vis:vis struct $name:ident {
+            $( $(#[$fm:meta])* $fvis:vis $f:ident : $t:ty ),* $(,)?
+        }
+    ) => {
+        $(#[$m])*
+        $vis struct $name {
+            $( $(#[$fm])* $fvis $f : $t ),*
+        }
+        impl $crate::openapi::Schema for $name {
+            fn schema() -> serde_json::Value {
+                #[allow(unused_mut)]
+                let mut props = serde_json::Map::new();
+                #[allow(unused_mut)]
+                let mut required: Vec<serde_json::Value> = Vec::new();
+                $(
+                    let (n, req) = $crate::openapi::field(
+                        stringify!($f),
+                        stringify!($($fm)*),
+                        <$t as $crate::openapi::Schema>::REQUIRED,
+                    );
+                    props.insert(n.clone(), <$t as $crate::openapi::Schema>::schema());
+                    if req {
+                        required.push(serde_json::Value::String(n));
+                    }
+                )*
+                let deny = stringify!($($m)*).contains("deny_unknown_fields");
+                serde_json::json!({
+                    "type": "object",
+                    "properties": props,
+                    "required": required,
+                    "additionalProperties": !deny,
+                })
+            }
+        }
+    };
+}
+
+/// One operation: method, path, summary, request body schema, response schema, error codes.
+pub struct Operation {
+    pub method: &'static str,
+    pub path: &'static str,
+    pub summary: &'static str,
+    pub request: Option<fn() -> Value>,
+    pub response: fn() -> Value,
+    pub errors: &'static [u16],
+}
+
+fn error_text(code: u16) -> &'static str {
+    match code {
+        400 => "malformed body (not JSON)",
+        401 => "a valid bearer token is required",
+        404 => "unknown vehicle, obstacle or target",
+        409 => "not allowed in the current state, or refused by the vehicle",
+        422 => "invalid: unknown fields, wrong types or out-of-range values",
+        503 => "no link or no mocap for the vehicle",
+        504 => "the vehicle did not answer",
+        _ => "error",
+    }
+}
+
+/// The whole document.
+pub fn document(ops: &[Operation], error_schema: Value) -> Value {
+    let mut paths = Map::new();
+    for op in ops {
+        let mut responses = Map::new();
+        responses.insert(
+            if op.method == "post" && op.path.ends_with("/obstacles") {
+                "201".into()
+            } else if op.method == "delete" {
+                "204".into()
+            } else {
+                "200".into()
+            },
+            json!({"description": "ok", "content": {"application/json": {"schema": (op.response)()}}}),
+        );
+        for &c in op.errors {
+            responses.insert(
+                c.to_string(),
+                json!({"description": error_text(c), "content": {"application/json": {"schema": error_schema.clone()}}}),
+            );
+        }
+        let mut o = json!({"summary": op.summary, "responses": responses});
+        if let Some(req) = op.request {
+            o["requestBody"] =
+                json!({"required": true, "content": {"application/json": {"schema": req()}}});
+        }
+        let params: Vec<Value> = op
+            .path
+            .split('/')
+            .filter_map(|seg| seg.strip_prefix('{').and_then(|s| s.strip_suffix('}')))
+            .map(|p| json!({"name": p, "in": "path", "required": true, "schema": {"type": "string"}}))
+            .collect();
+        if !params.is_empty() {
+            o["parameters"] = Value::Array(params);
+        }
+        if op.method == "post" || op.method == "delete" {
+            o["security"] = json!([{"bearer": []}]);
+        }
+        let entry = paths
+            .entry(format!("/api/v1{}", op.path))
+            .or_insert_with(|| json!({}));
+        entry[op.method] = o;
+    }
+    json!({
+        "openapi": "3.1.0",
+        "info": {
+            "title": "fieldpilot",
+            "version": env!("CARGO_PKG_VERSION"),
+            "description": "Ground-station daemon: mocap in, ePFC, MAVLink out. Mutating endpoints need the bearer token when one is configured.",
+        },
+        "paths": paths,
+        "components": {"securitySchemes": {"bearer": {"type": "http", "scheme": "bearer"}}},
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    crate::api_type! {
+        #[derive(serde::Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct Probe {
+            /// A doc comment that says default and rename = "x" changes nothing.
+            a: f64,
+            #[serde(default)]
+            b: bool,
+            #[serde(default, rename = "loop")]
+            looping: bool,
+            c: Option<[f64; 3]>,
+        }
+    }
+
+    #[test]
+    fn the_schema_follows_the_declaration() {
+        let s = Probe::schema();
+        assert_eq!(s["required"], json!(["a"]));
+        assert_eq!(s["additionalProperties"], false);
+        assert_eq!(s["properties"]["loop"]["type"], "boolean");
+        assert_eq!(s["properties"]["c"]["anyOf"][0]["minItems"], 3);
+        // And serde agrees: `loop` is the field's name, the defaulted ones may be left out.
+        let p: Probe = serde_json::from_str(r#"{"a": 1, "loop": true}"#).unwrap();
+        assert!(p.looping && !p.b && p.c.is_none() && p.a == 1.0);
+    }
+}
