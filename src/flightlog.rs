@@ -147,6 +147,20 @@ pub struct Report {
     pub max_mocap_age_s: Option<f64>,
     pub link_lost_ticks: usize,
     pub modes: Vec<(String, f64)>,
+    /// The sim's step metrics for every jump of the goal (≥ 5 cm between two ticks: a new
+    /// waypoint, a new hover point, a new tracked point), measured until the next jump.
+    pub steps: Vec<StepReport>,
+}
+
+/// One goal step: where it went, the worst overshoot and the slowest settling over its axes.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct StepReport {
+    pub t_start_s: f64,
+    pub from: [f64; 3],
+    pub to: [f64; 3],
+    pub overshoot_pct: f64,
+    /// Into the 2 % band on every evaluated axis; `None`: not settled before the next step.
+    pub settling_s: Option<f64>,
 }
 
 /// Parsed rows of a log: (time, mode, pos, goal, nearest obstacle, mocap age, link).
@@ -217,7 +231,8 @@ pub fn report(path: &Path) -> Result<(Report, Track), String> {
             None => modes.push((w[0].1.clone(), dt)),
         }
     }
-    let track = rows.iter().filter_map(|r| Some((r.0, r.2?, r.3))).collect();
+    let track: Track = rows.iter().filter_map(|r| Some((r.0, r.2?, r.3))).collect();
+    let steps = goal_steps(&rows, &track);
     Ok((
         Report {
             rows: rows.len(),
@@ -228,9 +243,44 @@ pub fn report(path: &Path) -> Result<(Report, Track), String> {
             max_mocap_age_s: rows.iter().filter_map(|r| r.5).max_by(f64::total_cmp),
             link_lost_ticks: rows.iter().filter(|r| !r.6).count(),
             modes,
+            steps,
         },
         track,
     ))
+}
+
+/// Goal jumps of at least [`MIN_STEP_M`](crate::control::metrics::MIN_STEP_M), with the sim's
+/// metrics over the positions that follow each.
+fn goal_steps(rows: &[Parsed], track: &Track) -> Vec<StepReport> {
+    use crate::control::metrics::{step_metrics, Switch, MIN_STEP_M};
+    let switches: Vec<Switch> = rows
+        .windows(2)
+        .filter_map(|w| {
+            let (a, b) = (w[0].3?, w[1].3?);
+            ((b - a).norm() >= MIN_STEP_M).then_some(Switch {
+                t_s: w[1].0,
+                from: a,
+                to: b,
+            })
+        })
+        .collect();
+    let trace: Vec<(f64, Vec3)> = track.iter().map(|(t, p, _)| (*t, *p)).collect();
+    step_metrics(&trace, &switches)
+        .into_iter()
+        .map(|m| {
+            let axes: Vec<_> = m.axes.iter().flatten().collect();
+            StepReport {
+                t_start_s: m.t_start_s,
+                from: m.from.to_array(),
+                to: m.to.to_array(),
+                overshoot_pct: axes.iter().map(|a| a.overshoot_pct).fold(0.0, f64::max),
+                settling_s: axes
+                    .iter()
+                    .map(|a| a.settling_s)
+                    .try_fold(0.0f64, |acc, s| s.map(|s| acc.max(s))),
+            }
+        })
+        .collect()
 }
 
 /// Writes `top.svg` (path and goal seen from above, north up) next to the log's name.
@@ -297,6 +347,49 @@ mod tests {
     use super::*;
 
     #[test]
+    fn report_measures_each_goal_step_like_the_sim() {
+        let dir = std::env::temp_dir().join(format!("fieldpilot-steps-{}", std::process::id()));
+        let mut log = FlightLog::create(&dir, "drone1", &serde_json::json!({})).unwrap();
+        // Hover at x = 0, then the goal jumps to x = 1 at t = 1 s: the vehicle overshoots to
+        // 1.1 m at t = 2 s and is within 2 cm from t = 3 s on.
+        for k in 0..250 {
+            let t = k as f64 * 0.02;
+            let x = if t < 1.0 {
+                0.0
+            } else if t < 2.0 {
+                1.1 * (t - 1.0)
+            } else if t < 3.0 {
+                1.1 - 0.1 * (t - 2.0)
+            } else {
+                1.0
+            };
+            log.row(&Row {
+                t_s: t,
+                mode: "hovering",
+                pos: Some(Vec3::new(x, 0.0, -1.0)),
+                vel: None,
+                yaw: None,
+                goal: Some(Vec3::new(if t < 1.0 { 0.0 } else { 1.0 }, 0.0, -1.0)),
+                setpoint: None,
+                nearest_obstacle_m: None,
+                mocap_age_s: None,
+                link_connected: true,
+            })
+            .unwrap();
+        }
+        let path = log.close().unwrap();
+        let (r, _) = report(&path).unwrap();
+        assert_eq!(r.steps.len(), 1, "{:?}", r.steps);
+        let s = &r.steps[0];
+        assert!((s.t_start_s - 1.0).abs() < 1e-9);
+        assert_eq!((s.from, s.to), ([0.0, 0.0, -1.0], [1.0, 0.0, -1.0]));
+        assert!((s.overshoot_pct - 10.0).abs() < 0.5, "{}", s.overshoot_pct);
+        let settle = s.settling_s.unwrap();
+        assert!((1.8..=2.05).contains(&settle), "{settle}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
     fn write_flush_and_report_round_trip() {
         let dir = std::env::temp_dir().join(format!("fieldpilot-log-{}", std::process::id()));
         let mut log =
@@ -331,6 +424,8 @@ mod tests {
         assert!(path.with_extension("json").exists());
         let svg = plot(&path, &track).unwrap();
         assert!(std::fs::read_to_string(svg).unwrap().contains("<svg"));
+        // The goal moved smoothly (1 cm a tick): no steps.
+        assert!(r.steps.is_empty(), "{:?}", r.steps);
         // A torn last line (kill -9 mid-write) is ignored, not an error.
         std::fs::write(&path, format!("{on_disk}12.3,track")).unwrap();
         assert!(report(&path).is_ok());

@@ -377,6 +377,17 @@ fn run_report(log: &std::path::Path, json: bool) -> anyhow::Result<()> {
         say!("  nearest obstacle m: {}", f(r.min_obstacle_distance_m));
         say!("  max mocap age s: {}", f(r.max_mocap_age_s));
         say!("  ticks without link: {}", r.link_lost_ticks);
+        if !r.steps.is_empty() {
+            say!("  goal steps (as `sim`: worst axis overshoot, 2 % settling):");
+            for st in &r.steps {
+                say!(
+                    "    t {:>7.2} s  ({:.2}, {:.2}, {:.2}) → ({:.2}, {:.2}, {:.2})  overshoot {:>5.1} %  settling {}",
+                    st.t_start_s, st.from[0], st.from[1], st.from[2], st.to[0], st.to[1], st.to[2],
+                    st.overshoot_pct,
+                    st.settling_s.map_or_else(|| "not settled".to_string(), |x| format!("{x:.2} s"))
+                );
+            }
+        }
         say!("  plot: {}", svg.display());
     }
     Ok(())

@@ -621,10 +621,21 @@ async fn commands_get_through_a_lossy_slow_duplicating_link() {
         duplicate: 0.1,
     });
     let cancel = CancellationToken::new();
-    let link = link_to(addr, &cancel).await;
+    // 20 % loss each way: an attempt gets through (command and ACK) with p = 0.64, so 4
+    // attempts all fail with p = 1.7 % — CI saw it. Ten attempts: p = 4e-5 per command.
+    let link = session::spawn(
+        LinkConfig {
+            address: format!("udpout:{addr}"),
+            command_attempts: 10,
+            ..LinkConfig::default()
+        },
+        cancel.clone(),
+    )
+    .await
+    .unwrap();
     let mut st = link.state.clone();
     until(&mut st, "connected through the faults", 15, |s| s.connected).await;
-    // 20 % loss each way: some commands need retries, none should fail.
+    // Some commands need retries; none fails.
     assert_eq!(
         link.command(VehicleCommand::Arm).await,
         CommandOutcome::Accepted

@@ -44,6 +44,9 @@ pub struct LinkConfig {
     pub setpoint_hz: f64,
     /// No heartbeat for this long = link lost, s.
     pub link_timeout_s: f64,
+    /// How often a command is sent before it counts as timed out (0.5 s apart; 4 by default —
+    /// raise it on a lossy radio link).
+    pub command_attempts: u8,
     /// The EKF origin sent to ArduPilot at detection: latitude, longitude (degrees), altitude (m).
     pub origin: (f64, f64, f64),
     /// MAVLink 2 signing: a file holding the 32-byte secret key (raw, or 64 hex digits). With a
@@ -95,6 +98,7 @@ impl Default for LinkConfig {
             setpoint_frame: SetpointFrame::LocalNed,
             setpoint_hz: 20.0,
             link_timeout_s: 3.0,
+            command_attempts: CommandTiming::default().max_attempts,
             origin: (0.0, 0.0, 0.0),
             signing_key_file: None,
             signing_link_id: 0,
@@ -325,7 +329,10 @@ async fn run(
     };
     let start = Instant::now();
     let now_s = || start.elapsed().as_secs_f64();
-    let timing = CommandTiming::default();
+    let timing = CommandTiming {
+        max_attempts: cfg.command_attempts.max(1),
+        ..CommandTiming::default()
+    };
     let mut st = LinkState::default();
     let mut last_text: Option<(f64, String)> = None;
     let mut pending: HashMap<u32, (Pending, oneshot::Sender<CommandOutcome>)> = HashMap::new();
