@@ -283,6 +283,22 @@ fn goal_steps(rows: &[Parsed], track: &Track) -> Vec<StepReport> {
         .collect()
 }
 
+/// Writes `LOG.error.svg` (position minus goal per axis against time, as `sim`'s `error.svg`)
+/// next to the log.
+pub fn plot_error(path: &Path, track: &[(f64, Vec3, Option<Vec3>)]) -> anyhow::Result<PathBuf> {
+    let out = path.with_extension("error.svg");
+    let errs: Vec<(f64, Vec3)> = track
+        .iter()
+        .filter_map(|(t, p, g)| Some((*t, *p - (*g)?)))
+        .collect();
+    crate::sim::report::plot_error_series(
+        &out,
+        &format!("{} — position error against the goal", path.display()),
+        &errs,
+    )?;
+    Ok(out)
+}
+
 /// Writes `top.svg` (path and goal seen from above, north up) next to the log's name.
 pub fn plot(path: &Path, track: &[(f64, Vec3, Option<Vec3>)]) -> anyhow::Result<PathBuf> {
     use plotters::prelude::*;
@@ -424,6 +440,8 @@ mod tests {
         assert!(path.with_extension("json").exists());
         let svg = plot(&path, &track).unwrap();
         assert!(std::fs::read_to_string(svg).unwrap().contains("<svg"));
+        let err = plot_error(&path, &track).unwrap();
+        assert!(std::fs::read_to_string(err).unwrap().contains("<svg"));
         // The goal moved smoothly (1 cm a tick): no steps.
         assert!(r.steps.is_empty(), "{:?}", r.steps);
         // A torn last line (kill -9 mid-write) is ignored, not an error.

@@ -356,6 +356,7 @@ struct RunArgs {
 fn run_report(log: &std::path::Path, json: bool) -> anyhow::Result<()> {
     let (r, track) = fieldpilot::flightlog::report(log).map_err(|e| anyhow::anyhow!(e))?;
     let svg = fieldpilot::flightlog::plot(log, &track)?;
+    let error_svg = fieldpilot::flightlog::plot_error(log, &track)?;
     if json {
         say!("{}", serde_json::to_string(&r)?);
     } else {
@@ -388,7 +389,7 @@ fn run_report(log: &std::path::Path, json: bool) -> anyhow::Result<()> {
                 );
             }
         }
-        say!("  plot: {}", svg.display());
+        say!("  plots: {} {}", svg.display(), error_svg.display());
     }
     Ok(())
 }
