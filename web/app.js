@@ -123,7 +123,10 @@ function updateButtons() {
   const v = vehicleState(app.selected);
   const mode = v ? v.mode : 'disconnected';
   const can = (k) => !app.busy && ALLOWED[k].includes(mode);
-  $('btn-takeoff').disabled = !can('takeoff');
+  // The daemon refuses a take-off until the vehicle's EKF has had its mocap pose for a second.
+  const settled = !!v && !!v.mocap && (v.mocap.forwarded_s || 0) >= 1.0;
+  $('btn-takeoff').disabled = !can('takeoff') || !settled;
+  $('btn-takeoff').title = can('takeoff') && !settled ? 'waiting until the vehicle has had its mocap pose for a second' : '';
   $('btn-hover').disabled = !can('hover');
   $('btn-land').disabled = !can('land');
   $('btn-track').disabled = !can('track') || trackTarget() === null;

@@ -415,55 +415,6 @@ fn execute(v: &Vehicle, actions: Vec<Action>, reply: Option<Reply>) {
     });
 }
 
-/// The loop's clock: an OS thread sleeping to absolute deadlines (tokio's timer wheel has 1 ms
-/// granularity, which alone would be 1 ms of jitter at 100 Hz), waking the loop through a
-/// `Notify`. A deadline missed by more than a period is skipped, not caught up in a burst.
-fn precise_ticker(
-    period_s: f64,
-    lateness: std::sync::Arc<crate::timing::Samples>,
-    cancel: CancellationToken,
-) -> std::sync::Arc<tokio::sync::Notify> {
-    let notify = std::sync::Arc::new(tokio::sync::Notify::new());
-    let n = notify.clone();
-    let period = Duration::from_secs_f64(period_s);
-    let spawned = std::thread::Builder::new()
-        .name("fieldpilot-tick".into())
-        .spawn(move || {
-            let mut next = std::time::Instant::now() + period;
-            while !cancel.is_cancelled() {
-                let now = std::time::Instant::now();
-                if next > now {
-                    std::thread::sleep(next - now);
-                }
-                lateness.record(
-                    std::time::Instant::now()
-                        .saturating_duration_since(next)
-                        .as_secs_f64(),
-                );
-                n.notify_one();
-                next += period;
-                let now = std::time::Instant::now();
-                if now > next + period {
-                    next = now + period;
-                }
-            }
-        });
-    if let Err(e) = spawned {
-        // Without a thread of its own the loop still runs, on tokio's coarser timer.
-        tracing::error!(error = %e, "cannot start the tick thread; using the runtime's timer");
-        let n = notify.clone();
-        tokio::spawn(async move {
-            let mut t = tokio::time::interval(period);
-            t.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-            loop {
-                t.tick().await;
-                n.notify_one();
-            }
-        });
-    }
-    notify
-}
-
 /// Starts the loop at `rate_hz` over `vehicles` (each with its link), reading `world`.
 pub fn spawn(
     vehicles: Vec<(VehicleSetup, LinkHandle)>,
@@ -474,7 +425,7 @@ pub fn spawn(
 ) -> Supervisor {
     let (req_tx, mut req_rx) =
         mpsc::channel::<(String, Operator, oneshot::Sender<Result<(), RequestError>>)>(32);
-    let mut vs: Vec<Vehicle> = vehicles
+    let vs: Vec<Vehicle> = vehicles
         .into_iter()
         .map(|(setup, link)| Vehicle {
             controller: Controller::new(setup.controller, setup.gains, setup.limits)
@@ -520,19 +471,279 @@ pub fn spawn(
     let (jitter, busy) = (tick_jitter.clone(), tick_busy.clone());
     let clock_lateness = std::sync::Arc::new(crate::timing::Samples::default());
     let clock = clock_lateness.clone();
+    // The vehicles' state, shared by the clock thread (which runs every tick) and the request
+    // task below; each holds the lock for one tick or one request (tens of microseconds).
+    let shared = std::sync::Arc::new(std::sync::Mutex::new(vs));
+    {
+        let shared = shared.clone();
+        let world = world.clone();
+        let virt_rx = virt_rx.clone();
+        let cancel = cancel.clone();
+        let runtime = tokio::runtime::Handle::current();
+        let clock = clock.clone();
+        let run_ticks = move || {
+            // Command batches and pose forwards are spawned onto the runtime from here.
+            let _runtime = runtime.enter();
+            let period_d = Duration::from_secs_f64(period);
+            let mut last_tick: Option<std::time::Instant> = None;
+            let mut next = std::time::Instant::now() + period_d;
+            while !cancel.is_cancelled() {
+                let now_i = std::time::Instant::now();
+                if next > now_i {
+                    std::thread::sleep(next - now_i);
+                }
+                clock.record(
+                    std::time::Instant::now()
+                        .saturating_duration_since(next)
+                        .as_secs_f64(),
+                );
+                next += period_d;
+                let now_i = std::time::Instant::now();
+                if now_i > next + period_d {
+                    next = now_i + period_d;
+                }
+                let Ok(mut guard) = shared.lock() else {
+                    tracing::error!("supervisor state poisoned: the loop stops");
+                    return;
+                };
+                let vs: &mut Vec<Vehicle> = &mut guard;
+                let started = std::time::Instant::now();
+                if let Some(prev) = last_tick.replace(started) {
+                    jitter.record(((started - prev).as_secs_f64() - period).abs());
+                }
+                let now = mocap_base.elapsed().as_secs_f64();
+                // Borrowed, not cloned: nothing in this branch awaits, so the read lock is short.
+                let snapshot = world.borrow();
+                // Every vehicle's position, for the others' obstacle lists.
+                let positions: Vec<(String, Option<(Vec3, Vec3)>)> = vs
+                    .iter()
+                    .map(|v| {
+                        (
+                            v.setup.name.clone(),
+                            snapshot.body(&v.setup.body).map(|b| (b.pos, b.vel)),
+                        )
+                    })
+                    .collect();
+                for v in vs.iter_mut() {
+                    let o = observe(v, &snapshot, now);
+                    let before = v.machine.mode;
+                    let actions = v.machine.tick(&o);
+                    if v.machine.mode != before
+                        || (v.log.is_none() && v.machine.mode == Mode::TakingOff)
+                    {
+                        if v.machine.mode != before {
+                            tracing::info!(vehicle = %v.setup.name, from = ?before, to = ?v.machine.mode, failsafe = ?v.machine.failsafe, "mode change");
+                        }
+                        if v.machine.mode == Mode::TakingOff && v.log.is_none() {
+                            if let Some(dir) = &v.setup.log_dir {
+                                match crate::flightlog::FlightLog::create(
+                                    dir,
+                                    &v.setup.name,
+                                    &v.setup.log_meta,
+                                ) {
+                                    Ok(l) => {
+                                        tracing::info!(vehicle = %v.setup.name, log = %l.path().display(), "flight log opened");
+                                        v.log = Some(l);
+                                    }
+                                    Err(e) => {
+                                        tracing::error!(vehicle = %v.setup.name, error = %e, "cannot open a flight log")
+                                    }
+                                }
+                            }
+                        }
+                        if v.machine.mode == Mode::Landed {
+                            close_log(v);
+                        }
+                    }
+                    if !actions.is_empty() {
+                        execute(v, actions, None);
+                    }
+                    let me = snapshot.body(&v.setup.body);
+                    // Forward the vehicle's own pose to its EKF at ~30 Hz.
+                    let fresh =
+                        me.is_some_and(|b| b.is_fresh(now, v.setup.timeouts.mocap_timeout_s));
+                    if fresh {
+                        v.forwarding_since.get_or_insert(now);
+                    } else if me.is_none_or(|b| !b.is_fresh(now, POSE_GAP_RESET_S)) {
+                        v.forwarding_since = None;
+                    }
+                    v.status.pose_forwarded_s = v.forwarding_since.map(|t| now - t);
+                    if let Some(b) = me {
+                        if fresh && now - v.last_pose_forward >= 1.0 / 30.0 {
+                            v.last_pose_forward = now;
+                            let usec = (b.t_s.max(0.0) * 1e6) as u64;
+                            let link = v.link.clone();
+                            let (p, q, vel) = (b.pos, b.att, b.vel);
+                            tokio::spawn(async move { link.forward_pose(usec, p, q, vel).await });
+                        }
+                    }
+                    let mut setpoint = None;
+                    let mut goal_pos = None;
+                    if let (Some(b), Mode::Hovering | Mode::Tracking) = (me, v.machine.mode) {
+                        let state = VehicleState {
+                            pos: b.pos,
+                            vel: b.vel,
+                            yaw: b.yaw,
+                        };
+                        let goal = match (&v.track, v.machine.mode) {
+                            (Some(spec), Mode::Tracking) => {
+                                let (pos, vel) = match &spec.target {
+                                    Target::Body(n) => snapshot
+                                        .body(n)
+                                        .map_or((b.pos, Vec3::ZERO), |t| (t.pos, t.vel)),
+                                    Target::Point(p) => (Vec3::from(*p), Vec3::ZERO),
+                                    Target::Waypoints { .. } => {
+                                        let wp = v.waypoints.as_mut().map(|w| {
+                                            w.update(now, b.pos);
+                                            w.current()
+                                        });
+                                        (wp.flatten().unwrap_or(b.pos), Vec3::ZERO)
+                                    }
+                                };
+                                Goal {
+                                    pos,
+                                    vel,
+                                    standoff_m: spec.standoff_m,
+                                    yaw: if spec.face_target {
+                                        YawMode::FaceTarget
+                                    } else {
+                                        YawMode::Hold(b.yaw)
+                                    },
+                                }
+                            }
+                            _ => Goal::point(v.machine.hover_point.unwrap_or(b.pos), b.yaw),
+                        };
+                        let mut obstacles: Vec<Obstacle> = snapshot
+                            .bodies
+                            .iter()
+                            .filter(|x| x.role == Some(Role::Obstacle) && x.is_fresh(now, 1.0))
+                            .map(|x| Obstacle {
+                                pos: x.pos,
+                                vel: x.vel,
+                                radius: x.radius_m,
+                            })
+                            .collect();
+                        obstacles.extend(virt_rx.borrow().iter().map(|o| Obstacle {
+                            pos: Vec3::from(o.position_ned),
+                            vel: Vec3::ZERO,
+                            radius: o.radius_m,
+                        }));
+                        for (name, pv) in &positions {
+                            if *name != v.setup.name {
+                                if let Some((p, vel)) = pv {
+                                    obstacles.push(Obstacle {
+                                        pos: *p,
+                                        vel: *vel,
+                                        radius: v.setup.vehicle_radius_m,
+                                    });
+                                }
+                            }
+                        }
+                        let cmd = v.controller.step(&state, &goal, &obstacles, period);
+                        let arrival =
+                            mocap_base.into_std() + Duration::from_secs_f64(b.received_s.max(0.0));
+                        v.link
+                            .set_setpoint_from(cmd.vel_ned, cmd.yaw_rate, Some(arrival));
+                        setpoint = Some(cmd.vel_ned);
+                        goal_pos = Some(goal.pos);
+                    }
+                    let nearest = {
+                        let me_pos = me.map(|b| b.pos);
+                        let others = snapshot
+                            .bodies
+                            .iter()
+                            .filter(|x| x.role == Some(Role::Obstacle))
+                            .map(|x| (x.pos, x.radius_m))
+                            .chain(
+                                positions
+                                    .iter()
+                                    .filter(|(n, _)| *n != v.setup.name)
+                                    .filter_map(|(_, pv)| {
+                                        pv.map(|(p, _)| (p, v.setup.vehicle_radius_m))
+                                    }),
+                            );
+                        me_pos.and_then(|p| {
+                            others
+                                .map(|(o, r)| (p - o).norm() - r)
+                                .min_by(f64::total_cmp)
+                        })
+                    };
+                    if let Some(log) = v.log.as_mut() {
+                        let row = crate::flightlog::Row {
+                            t_s: now,
+                            mode: mode_name(v.machine.mode),
+                            pos: me.map(|b| b.pos),
+                            vel: me.map(|b| b.vel),
+                            yaw: me.map(|b| b.yaw),
+                            goal: goal_pos,
+                            setpoint,
+                            nearest_obstacle_m: nearest,
+                            mocap_age_s: me.map(|b| b.age(now)),
+                            link_connected: v.link.state.borrow().connected,
+                        };
+                        if let Err(e) = log.row(&row) {
+                            tracing::error!(vehicle = %v.setup.name, error = %e, "flight log write failed");
+                        }
+                    }
+                    let link = v.link.state.borrow();
+                    v.status = VehicleStatus {
+                        name: v.setup.name.clone(),
+                        mode: v.machine.mode,
+                        failsafe: v.machine.failsafe,
+                        armed: link.telemetry.armed,
+                        connected: link.connected,
+                        position_ned: me.map(|b| b.pos),
+                        velocity_ned: me.map(|b| b.vel),
+                        yaw_rad: me.map(|b| b.yaw),
+                        mocap_age_s: me.map(|b| b.age(now)),
+                        goal: goal_pos,
+                        setpoint,
+                        heartbeat_age_s: link.heartbeat_age_s,
+                        loss_pct: {
+                            let t = &link.telemetry;
+                            let all = t.received + t.lost;
+                            if all > 0 {
+                                100.0 * t.lost as f64 / all as f64
+                            } else {
+                                0.0
+                            }
+                        },
+                        battery_v: link.telemetry.battery_v,
+                        pose_forwarded_s: v.forwarding_since.map(|t| now - t),
+                    };
+                }
+                status_tx.send_replace(vs.iter().map(|v| v.status.clone()).collect());
+                busy.record(started.elapsed().as_secs_f64());
+            }
+        };
+        // The tick runs on a thread of its own, clocked by absolute deadlines: tokio's timer
+        // (1 ms granularity) and the wake-up of an async task (about a millisecond at p99 on a
+        // shared 2-core machine) both stay out of the loop's period.
+        if let Err(e) = std::thread::Builder::new()
+            .name("fieldpilot-tick".into())
+            .spawn(run_ticks)
+        {
+            tracing::error!(error = %e, "cannot start the supervisor's tick thread");
+        }
+    }
     tokio::spawn(async move {
-        let mut last_tick: Option<std::time::Instant> = None;
-        let tick = precise_ticker(period, clock.clone(), cancel.clone());
         loop {
             tokio::select! {
                 _ = cancel.cancelled() => {
-                    for v in vs.iter_mut() {
-                        close_log(v);
+                    if let Ok(mut vs) = shared.lock() {
+                        for v in vs.iter_mut() {
+                            close_log(v);
+                        }
                     }
                     return;
                 }
                 r = req_rx.recv() => {
                     let Some((name, op, reply)) = r else { return };
+                    let Ok(mut guard) = shared.lock() else {
+                        let _ = reply.send(Err(RequestError::Vehicle(CommandOutcome::NoLink)));
+                        continue;
+                    };
+                    let vs: &mut Vec<Vehicle> = &mut guard;
                     let now = mocap_base.elapsed().as_secs_f64();
                     let snapshot = world.borrow().clone();
                     let Some(v) = vs.iter_mut().find(|v| v.setup.name == name) else {
@@ -592,166 +803,6 @@ pub fn spawn(
                         }
                         Err(e) => { let _ = reply.send(Err(RequestError::Refused(e))); }
                     }
-                }
-                _ = tick.notified() => {
-                    let started = std::time::Instant::now();
-                    if let Some(prev) = last_tick.replace(started) {
-                        jitter.record(((started - prev).as_secs_f64() - period).abs());
-                    }
-                    let now = mocap_base.elapsed().as_secs_f64();
-                    // Borrowed, not cloned: nothing in this branch awaits, so the read lock is short.
-                    let snapshot = world.borrow();
-                    // Every vehicle's position, for the others' obstacle lists.
-                    let positions: Vec<(String, Option<(Vec3, Vec3)>)> = vs
-                        .iter()
-                        .map(|v| (v.setup.name.clone(), snapshot.body(&v.setup.body).map(|b| (b.pos, b.vel))))
-                        .collect();
-                    for v in vs.iter_mut() {
-                        let o = observe(v, &snapshot, now);
-                        let before = v.machine.mode;
-                        let actions = v.machine.tick(&o);
-                        if v.machine.mode != before || (v.log.is_none() && v.machine.mode == Mode::TakingOff) {
-                            if v.machine.mode != before {
-                                tracing::info!(vehicle = %v.setup.name, from = ?before, to = ?v.machine.mode, failsafe = ?v.machine.failsafe, "mode change");
-                            }
-                            if v.machine.mode == Mode::TakingOff && v.log.is_none() {
-                                if let Some(dir) = &v.setup.log_dir {
-                                    match crate::flightlog::FlightLog::create(dir, &v.setup.name, &v.setup.log_meta) {
-                                        Ok(l) => {
-                                            tracing::info!(vehicle = %v.setup.name, log = %l.path().display(), "flight log opened");
-                                            v.log = Some(l);
-                                        }
-                                        Err(e) => tracing::error!(vehicle = %v.setup.name, error = %e, "cannot open a flight log"),
-                                    }
-                                }
-                            }
-                            if v.machine.mode == Mode::Landed {
-                                close_log(v);
-                            }
-                        }
-                        if !actions.is_empty() {
-                            execute(v, actions, None);
-                        }
-                        let me = snapshot.body(&v.setup.body);
-                        // Forward the vehicle's own pose to its EKF at ~30 Hz.
-                        let fresh = me.is_some_and(|b| b.is_fresh(now, v.setup.timeouts.mocap_timeout_s));
-                        if fresh {
-                            v.forwarding_since.get_or_insert(now);
-                        } else if me.is_none_or(|b| !b.is_fresh(now, POSE_GAP_RESET_S)) {
-                            v.forwarding_since = None;
-                        }
-                        v.status.pose_forwarded_s = v.forwarding_since.map(|t| now - t);
-                        if let Some(b) = me {
-                            if fresh && now - v.last_pose_forward >= 1.0 / 30.0 {
-                                v.last_pose_forward = now;
-                                let usec = (b.t_s.max(0.0) * 1e6) as u64;
-                                let link = v.link.clone();
-                                let (p, q, vel) = (b.pos, b.att, b.vel);
-                                tokio::spawn(async move { link.forward_pose(usec, p, q, vel).await });
-                            }
-                        }
-                        let mut setpoint = None;
-                        let mut goal_pos = None;
-                        if let (Some(b), Mode::Hovering | Mode::Tracking) = (me, v.machine.mode) {
-                            let state = VehicleState { pos: b.pos, vel: b.vel, yaw: b.yaw };
-                            let goal = match (&v.track, v.machine.mode) {
-                                (Some(spec), Mode::Tracking) => {
-                                    let (pos, vel) = match &spec.target {
-                                        Target::Body(n) => snapshot.body(n).map_or((b.pos, Vec3::ZERO), |t| (t.pos, t.vel)),
-                                        Target::Point(p) => (Vec3::from(*p), Vec3::ZERO),
-                                        Target::Waypoints { .. } => {
-                                            let wp = v.waypoints.as_mut().map(|w| {
-                                                w.update(now, b.pos);
-                                                w.current()
-                                            });
-                                            (wp.flatten().unwrap_or(b.pos), Vec3::ZERO)
-                                        }
-                                    };
-                                    Goal {
-                                        pos,
-                                        vel,
-                                        standoff_m: spec.standoff_m,
-                                        yaw: if spec.face_target { YawMode::FaceTarget } else { YawMode::Hold(b.yaw) },
-                                    }
-                                }
-                                _ => Goal::point(v.machine.hover_point.unwrap_or(b.pos), b.yaw),
-                            };
-                            let mut obstacles: Vec<Obstacle> = snapshot
-                                .bodies
-                                .iter()
-                                .filter(|x| x.role == Some(Role::Obstacle) && x.is_fresh(now, 1.0))
-                                .map(|x| Obstacle { pos: x.pos, vel: x.vel, radius: x.radius_m })
-                                .collect();
-                            obstacles.extend(virt_rx.borrow().iter().map(|o| Obstacle {
-                                pos: Vec3::from(o.position_ned),
-                                vel: Vec3::ZERO,
-                                radius: o.radius_m,
-                            }));
-                            for (name, pv) in &positions {
-                                if *name != v.setup.name {
-                                    if let Some((p, vel)) = pv {
-                                        obstacles.push(Obstacle { pos: *p, vel: *vel, radius: v.setup.vehicle_radius_m });
-                                    }
-                                }
-                            }
-                            let cmd = v.controller.step(&state, &goal, &obstacles, period);
-                            let arrival = mocap_base.into_std() + Duration::from_secs_f64(b.received_s.max(0.0));
-                            v.link.set_setpoint_from(cmd.vel_ned, cmd.yaw_rate, Some(arrival));
-                            setpoint = Some(cmd.vel_ned);
-                            goal_pos = Some(goal.pos);
-                        }
-                        let nearest = {
-                            let me_pos = me.map(|b| b.pos);
-                            let others = snapshot
-                                .bodies
-                                .iter()
-                                .filter(|x| x.role == Some(Role::Obstacle))
-                                .map(|x| (x.pos, x.radius_m))
-                                .chain(positions.iter().filter(|(n, _)| *n != v.setup.name).filter_map(|(_, pv)| pv.map(|(p, _)| (p, v.setup.vehicle_radius_m))));
-                            me_pos.and_then(|p| others.map(|(o, r)| (p - o).norm() - r).min_by(f64::total_cmp))
-                        };
-                        if let Some(log) = v.log.as_mut() {
-                            let row = crate::flightlog::Row {
-                                t_s: now,
-                                mode: mode_name(v.machine.mode),
-                                pos: me.map(|b| b.pos),
-                                vel: me.map(|b| b.vel),
-                                yaw: me.map(|b| b.yaw),
-                                goal: goal_pos,
-                                setpoint,
-                                nearest_obstacle_m: nearest,
-                                mocap_age_s: me.map(|b| b.age(now)),
-                                link_connected: v.link.state.borrow().connected,
-                            };
-                            if let Err(e) = log.row(&row) {
-                                tracing::error!(vehicle = %v.setup.name, error = %e, "flight log write failed");
-                            }
-                        }
-                        let link = v.link.state.borrow();
-                        v.status = VehicleStatus {
-                            name: v.setup.name.clone(),
-                            mode: v.machine.mode,
-                            failsafe: v.machine.failsafe,
-                            armed: link.telemetry.armed,
-                            connected: link.connected,
-                            position_ned: me.map(|b| b.pos),
-                            velocity_ned: me.map(|b| b.vel),
-                            yaw_rad: me.map(|b| b.yaw),
-                            mocap_age_s: me.map(|b| b.age(now)),
-                            goal: goal_pos,
-                            setpoint,
-                            heartbeat_age_s: link.heartbeat_age_s,
-                            loss_pct: {
-                                let t = &link.telemetry;
-                                let all = t.received + t.lost;
-                                if all > 0 { 100.0 * t.lost as f64 / all as f64 } else { 0.0 }
-                            },
-                            battery_v: link.telemetry.battery_v,
-                            pose_forwarded_s: v.forwarding_since.map(|t| now - t),
-                        };
-                    }
-                    status_tx.send_replace(vs.iter().map(|v| v.status.clone()).collect());
-                    busy.record(started.elapsed().as_secs_f64());
                 }
             }
         }
