@@ -209,16 +209,7 @@ impl Machine {
                 Ok(vec![Action::StopSetpoints, Action::ForceDisarm])
             }
             Request::Takeoff { altitude_m } => {
-                let t = &self.timeouts;
-                if !altitude_m.is_finite()
-                    || altitude_m < t.min_altitude_m
-                    || altitude_m > t.max_altitude_m
-                {
-                    return Err(Refusal::Invalid(format!(
-                        "altitude_m must be {} to {} m, got {altitude_m}",
-                        t.min_altitude_m, t.max_altitude_m
-                    )));
-                }
+                // (The altitude's range was checked by `validate` above.)
                 if self.mode != Mode::Landed {
                     return wrong(self.mode, "take-off needs the vehicle landed");
                 }
