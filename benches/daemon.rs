@@ -13,42 +13,20 @@
 //! idle machine: on a loaded 2-core box the scheduler's time slices show up as ~100 ms stalls.
 
 use serde_json::Value;
-use std::io::{BufRead, BufReader, Read, Write};
-use std::net::TcpStream;
-use std::process::{Child, Command, Stdio};
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 const BIN: &str = env!("CARGO_BIN_EXE_fieldpilot");
 
-struct Killed(Child);
-impl Drop for Killed {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
+#[path = "../tests/common/mod.rs"]
+mod common;
+use common::Killed;
 
 fn http(addr: &str, method: &str, path: &str, body: &str) -> (u16, String) {
-    let Ok(mut s) = TcpStream::connect(addr) else {
-        return (0, String::new());
-    };
-    let _ = s.set_read_timeout(Some(Duration::from_secs(20)));
-    let _ = write!(
-        s,
-        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
-        body.len()
-    );
-    let mut resp = String::new();
-    let _ = s.read_to_string(&mut resp);
-    let status = resp
-        .split_whitespace()
-        .nth(1)
-        .and_then(|c| c.parse().ok())
-        .unwrap_or(0);
-    (
-        status,
-        resp.split_once("\r\n\r\n").map_or("", |x| x.1).to_string(),
-    )
+    // `path` is the full path (`/api/v1/...`).
+    let body = (!body.is_empty()).then_some(body);
+    common::http_text(addr, method, path, body)
 }
 
 fn vehicles(addr: &str) -> Vec<Value> {
@@ -164,27 +142,13 @@ fn run(rate: u32, n: usize, window_s: f64) -> Row {
     }
     let path = dir.join(format!("bench-{rate}-{n}.toml"));
     std::fs::write(&path, cfg).unwrap();
-    let mut daemon = Command::new(BIN)
-        .args(["run", "--listen", "127.0.0.1:0", "--config"])
-        .arg(&path)
-        .env("FIELDPILOT_LOG", "warn")
-        .env_remove("FIELDPILOT_API_TOKEN")
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let pid = daemon.id();
-    let mut line = String::new();
-    BufReader::new(daemon.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let _daemon = Killed(daemon);
-    let addr = line
-        .split_whitespace()
-        .nth(3)
-        .unwrap_or_else(|| panic!("{line:?}"))
-        .trim_start_matches("http://")
-        .trim_end_matches("/api/v1")
-        .to_string();
+    let daemon = common::Daemon::start_with_env(
+        &["--config", path.to_str().unwrap()],
+        None,
+        &[("FIELDPILOT_LOG", "warn")],
+    );
+    let pid = daemon.process.0.id();
+    let addr = daemon.addr.clone();
     wait("every vehicle linked and landed", 60, || {
         let v = vehicles(&addr);
         v.len() == n && v.iter().all(|v| v["mode"] == "landed")

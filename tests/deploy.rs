@@ -81,25 +81,8 @@ fn the_compose_topology_flies_on_loopback() {
     std::fs::write(&path, cfg).unwrap();
 
     // The compose file's fieldpilot service.
-    let mut daemon = Command::new(bin)
-        .args(["run", "--listen", "127.0.0.1:0", "--config"])
-        .arg(&path)
-        .stdout(Stdio::piped())
-        .env_remove("FIELDPILOT_API_TOKEN")
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(daemon.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let daemon = Killed(daemon);
-    let addr = line
-        .split_whitespace()
-        .nth(3)
-        .unwrap_or_else(|| panic!("{line:?}"))
-        .trim_start_matches("http://")
-        .trim_end_matches("/api/v1")
-        .to_string();
+    let daemon = common::Daemon::start(&["--config", path.to_str().unwrap()], None);
+    let addr = daemon.addr.clone();
 
     // The image's health check.
     let h = Command::new(bin)

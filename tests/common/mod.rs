@@ -32,7 +32,13 @@ pub struct Daemon {
 impl Daemon {
     /// `fieldpilot run --listen 127.0.0.1:0 ARGS…`, with `FIELDPILOT_API_TOKEN` = `token`.
     pub fn start(args: &[&str], token: Option<&str>) -> Daemon {
+        Daemon::start_with_env(args, token, &[])
+    }
+
+    /// The same with extra environment variables (e.g. `FIELDPILOT_LOG`).
+    pub fn start_with_env(args: &[&str], token: Option<&str>, env: &[(&str, &str)]) -> Daemon {
         let mut cmd = Command::new(BIN);
+        cmd.envs(env.iter().copied());
         cmd.args(["run", "--listen", "127.0.0.1:0"])
             .args(args)
             .stdout(Stdio::piped())
