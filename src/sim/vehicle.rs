@@ -8,7 +8,7 @@
 //! - COMMAND_ACK for every COMMAND_LONG addressed to it: arm (DENIED with a STATUSTEXT without a
 //!   position estimate — with `external` position source, a pose forwarded in the last 0.5 s),
 //!   disarm, NAV_TAKEOFF, NAV_LAND, DO_SET_MODE; UNSUPPORTED for anything else.
-//! - PX4: OFFBOARD only after setpoints have streamed at > 2 Hz, and back to AUTO.LOITER when
+//! - PX4: OFFBOARD only while setpoints stream (the newest < 0.5 s old), and back to AUTO.LOITER when
 //!   they stop for `COM_OF_LOSS_T` (1 s). ArduCopter: GUIDED velocity targets time out after 3 s
 //!   (the vehicle stops); NAV_TAKEOFF needs GUIDED, armed and landed.
 //! - Takeoff, hold and land; on touchdown it disarms itself.
@@ -18,7 +18,10 @@
 //!   PING, MISSION_REQUEST_LIST (an empty mission); the parameter protocol (PARAM_REQUEST_LIST /
 //!   READ / SET → PARAM_VALUE) with the parameters of [`default_params`].
 //!
-//! Not yet: signing, fault injection (see the open items).
+//! - MAVLink 2 signing with a configured key; injected link faults (loss, latency, duplication,
+//!   outages) and reboots.
+//!
+//! Flown by MAVSDK and MAVProxy in `tests/gcs.rs`.
 
 use super::plant::{PlantParams, QuadrotorPlant};
 use crate::control::Command as Setpoint;
@@ -154,7 +157,6 @@ pub struct Autopilot {
     hold_point: Vec3,
     takeoff_alt: f64,
     setpoint: Option<(f64, Setpoint)>,
-    setpoint_times: std::collections::VecDeque<f64>,
     setpoints_received: u64,
     external_pose_s: Option<f64>,
     touchdown_s: Option<f64>,
@@ -180,7 +182,6 @@ impl Autopilot {
             custom_mode: idle,
             in_air: false,
             setpoint: None,
-            setpoint_times: Default::default(),
             setpoints_received: 0,
             external_pose_s: None,
             touchdown_s: None,
@@ -271,13 +272,16 @@ impl Autopilot {
         MavResult::MAV_RESULT_DENIED
     }
 
+    /// PX4's offboard availability: real PX4 (commander's `OffboardChecks`) accepts OFFBOARD while
+    /// the newest setpoint is younger than `COM_OF_LOSS_T`; it does not count a rate. The mock
+    /// asks a little more — a setpoint in the last 0.5 s, the "> 2 Hz" stream the PX4 docs ask
+    /// for — but, like PX4, not several of them: MAVSDK's `offboard.start()` switches right after
+    /// its first setpoint and must be accepted.
     fn setpoint_rate_ok(&self, now_s: f64) -> bool {
-        // More than 2 Hz over the last second.
-        self.setpoint_times
-            .iter()
-            .filter(|t| now_s - **t <= 1.0)
-            .count()
-            > 2
+        let window = 0.5_f64.min(self.param("COM_OF_LOSS_T").max(0.0));
+        self.setpoint
+            .as_ref()
+            .is_some_and(|(t, _)| now_s - *t <= window)
     }
 
     /// A forwarded external pose arrived.
@@ -291,10 +295,6 @@ impl Autopilot {
             return;
         }
         self.setpoints_received += 1;
-        self.setpoint_times.push_back(now_s);
-        while self.setpoint_times.len() > 64 {
-            self.setpoint_times.pop_front();
-        }
         self.setpoint = Some((
             now_s,
             Setpoint {
@@ -520,7 +520,8 @@ impl Autopilot {
                     s.pos.with_z(self.cfg.start.z),
                     s.att.yaw(),
                 );
-                self.set_mode(FlightMode::Other);
+                // The mode stays what it was (LAND): both autopilots report it until the
+                // operator picks another.
                 self.outbox.push((
                     MavSeverity::MAV_SEVERITY_INFO,
                     "Landing detected: disarmed".into(),
@@ -641,11 +642,30 @@ impl Autopilot {
         })
     }
 
-    pub fn sys_status(&self) -> MavMessage {
+    /// SYS_STATUS with the sensor bits ground stations read for "ready to fly" (MAVSDK's
+    /// `health()`, QGC's status): IMU, magnetometer and barometer present, enabled and healthy;
+    /// the vision position sensor with an `external` source, healthy while poses arrive; the
+    /// pre-arm check bit healthy when arming would be accepted.
+    pub fn sys_status(&self, now_s: f64) -> MavMessage {
+        use MavSysStatusSensor as S;
+        let mut present = S::MAV_SYS_STATUS_SENSOR_3D_GYRO
+            | S::MAV_SYS_STATUS_SENSOR_3D_ACCEL
+            | S::MAV_SYS_STATUS_SENSOR_3D_MAG
+            | S::MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+            | S::MAV_SYS_STATUS_AHRS
+            | S::MAV_SYS_STATUS_PREARM_CHECK;
+        if self.cfg.position_source == PositionSource::External {
+            present |= S::MAV_SYS_STATUS_SENSOR_VISION_POSITION;
+        }
+        let mut health = present;
+        if !self.has_position(now_s) {
+            health
+                .remove(S::MAV_SYS_STATUS_SENSOR_VISION_POSITION | S::MAV_SYS_STATUS_PREARM_CHECK);
+        }
         MavMessage::SYS_STATUS(SYS_STATUS_DATA {
-            onboard_control_sensors_present: MavSysStatusSensor::empty(),
-            onboard_control_sensors_enabled: MavSysStatusSensor::empty(),
-            onboard_control_sensors_health: MavSysStatusSensor::empty(),
+            onboard_control_sensors_present: present,
+            onboard_control_sensors_enabled: present,
+            onboard_control_sensors_health: health,
             load: 200,
             voltage_battery: 16_200,
             current_battery: 1_000,
@@ -957,7 +977,7 @@ async fn run(
                 if now >= next_pos { next_pos = now + interval(32, 1.0 / 30.0); msgs.push(ap.local_position(ms)); }
                 if now >= next_att { next_att = now + interval(30, 1.0 / 50.0); msgs.push(ap.attitude(ms)); }
                 if now >= next_ext { next_ext = now + 0.5; msgs.push(ap.extended_sys_state()); }
-                if now >= next_sys { next_sys = now + 1.0; msgs.push(ap.sys_status()); }
+                if now >= next_sys { next_sys = now + 1.0; msgs.push(ap.sys_status(now)); }
                 for m in msgs {
                     out.push(now, m, &ctl.faults, silent_until);
                 }
