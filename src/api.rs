@@ -124,6 +124,10 @@ crate::api_type! {
         connected: bool,
         heartbeat_age_s: Option<f64>,
         loss_pct: f64,
+        /// MAVLink from systems other than the vehicle, ignored.
+        foreign_messages: u64,
+        /// Bytes that were not valid MAVLink (noise, bad CRC or signature), ignored.
+        garbage_bytes: u64,
     }
 }
 
@@ -223,6 +227,8 @@ fn vehicle_json(s: &VehicleStatus, timeout_s: f64) -> Value {
             connected: s.connected,
             heartbeat_age_s: s.heartbeat_age_s,
             loss_pct: s.loss_pct,
+            foreign_messages: s.foreign_messages,
+            garbage_bytes: s.garbage_bytes,
         },
         mocap: MocapView {
             tracked: s.mocap_age_s.is_some_and(|a| a <= timeout_s),
@@ -527,6 +533,16 @@ async fn metrics(State(st): State<Running>) -> impl IntoResponse {
         );
         let _ = writeln!(
             out,
+            "fieldpilot_vehicle_link_foreign_messages_total{{{l}}} {}",
+            s.foreign_messages
+        );
+        let _ = writeln!(
+            out,
+            "fieldpilot_vehicle_link_garbage_bytes_total{{{l}}} {}",
+            s.garbage_bytes
+        );
+        let _ = writeln!(
+            out,
             "fieldpilot_vehicle_mode{{{l},mode=\"{}\"}} 1",
             serde_json::to_value(s.mode)
                 .ok()
@@ -568,6 +584,14 @@ async fn metrics(State(st): State<Running>) -> impl IntoResponse {
         "",
         sup.tick_busy.summary(),
     );
+    if let Some(logs) = &sup.logs {
+        let _ = writeln!(out, "# TYPE fieldpilot_flight_log_dropped_total counter");
+        let _ = writeln!(
+            out,
+            "fieldpilot_flight_log_dropped_total {}",
+            logs.dropped.load(std::sync::atomic::Ordering::Relaxed)
+        );
+    }
     let _ = writeln!(out, "# TYPE fieldpilot_mocap_to_setpoint_seconds summary");
     for (name, l) in &sup.latency {
         summary(
@@ -641,6 +665,7 @@ async fn events(State(st): State<Running>) -> impl IntoResponse {
     let stream = futures_util::stream::unfold(feed, |mut f| async move {
         let mut events = Vec::new();
         tokio::select! {
+            _ = f.st.stopping.cancelled() => return None,
             n = f.notices.recv() => match n {
                 Ok(v) => events.push(Event::default().event("rejected").data(v.to_string())),
                 Err(tokio::sync::broadcast::error::RecvError::Lagged(k)) => {

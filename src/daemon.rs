@@ -165,6 +165,9 @@ pub struct DaemonConfig {
     pub api: ApiConfig,
     /// Supervisor rate, Hz (10–500).
     pub rate_hz: f64,
+    /// How long before each tick the clock thread stops sleeping and spins, µs (0–2000, default
+    /// 250; 0 = sleep only). Buys an exact period (jitter p99 0.5 → ~0.1 ms) for ~1–3 % of a core.
+    pub tick_spin_us: f64,
     pub mocap: MocapConfig,
     pub vehicles: Vec<VehicleEntry>,
     pub mock: MockConfig,
@@ -182,6 +185,7 @@ impl Default for DaemonConfig {
         DaemonConfig {
             api: ApiConfig::default(),
             rate_hz: 50.0,
+            tick_spin_us: 250.0,
             mocap: MocapConfig::default(),
             vehicles: Vec::new(),
             mock: MockConfig::default(),
@@ -241,6 +245,9 @@ impl DaemonConfig {
         check_nonneg("rate_hz", self.rate_hz, true)?;
         if !(10.0..=500.0).contains(&self.rate_hz) {
             return Err(ParamError::new("rate_hz", "must be 10 to 500 Hz"));
+        }
+        if !(0.0..=2000.0).contains(&self.tick_spin_us) {
+            return Err(ParamError::new("tick_spin_us", "must be 0 to 2000 µs"));
         }
         self.mocap.validate()?;
         if self.vehicles.is_empty() {
@@ -332,6 +339,9 @@ pub struct Running {
     pub mock: Option<MockLab>,
     /// Refused commands by error code.
     pub rejections: std::sync::Arc<std::sync::Mutex<std::collections::BTreeMap<String, u64>>>,
+    /// Fires when the daemon stops (after landing): long-lived responses (SSE) end with it, so a
+    /// connected web page cannot hold the shutdown up.
+    pub stopping: CancellationToken,
 }
 
 /// Starts everything but the HTTP server. Tasks stop when `cancel` fires.
@@ -529,7 +539,10 @@ pub async fn start(
         vehicles,
         world_rx.clone(),
         base,
-        cfg.rate_hz,
+        tick::TickClock {
+            rate_hz: cfg.rate_hz,
+            spin_s: cfg.tick_spin_us * 1e-6,
+        },
         cancel.clone(),
     );
     let token = cfg
@@ -563,6 +576,7 @@ pub async fn start(
             notices,
             mock: mock_lab,
             rejections: Default::default(),
+            stopping: cancel.clone(),
         },
         mocks,
         rig,

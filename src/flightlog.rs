@@ -1,6 +1,7 @@
 //! Flight logs: one CSV per vehicle per flight (take-off → landed), a row every supervisor tick,
-//! plus a JSON metadata file. Rows are buffered and flushed at least once a second, on landing
-//! and when the log is dropped (shutdown), so a `kill -9` loses at most the last second.
+//! plus a JSON metadata file. The daemon writes them on a thread of their own ([`LogWriter`]):
+//! rows are flushed at least every half second, on landing and at shutdown, so a `kill -9` loses
+//! at most the last second.
 
 use crate::geometry::Vec3;
 use serde::Serialize;
@@ -103,7 +104,13 @@ impl FlightLog {
         self.rows
     }
 
-    /// Appends a row; flushes when the last flush is a second old.
+    /// Writes what is buffered to the file.
+    pub fn flush(&mut self) -> std::io::Result<()> {
+        self.out.flush()
+    }
+
+    /// Appends a row; flushes when the last flush is a second old (by the rows' clock; the
+    /// daemon's [`LogWriter`] also flushes by the wall clock).
     pub fn row(&mut self, r: &Row) -> std::io::Result<()> {
         writeln!(
             self.out,
@@ -132,6 +139,194 @@ impl FlightLog {
         self.out.flush()?;
         self.out.get_ref().sync_all()?;
         Ok(self.path.clone())
+    }
+}
+
+/// A message to the log thread.
+enum LogMsg {
+    Open {
+        id: usize,
+        dir: PathBuf,
+        vehicle: String,
+        meta: serde_json::Value,
+    },
+    Row {
+        id: usize,
+        row: Row,
+    },
+    Close {
+        id: usize,
+    },
+    /// Everything before this is written and flushed: then tell the sender.
+    Sync(std::sync::mpsc::Sender<()>),
+    Shutdown,
+}
+
+/// Flight logs written on a thread of their own: the supervisor's tick only queues a row (no
+/// formatting, no system call, no allocation); the thread formats, writes, and flushes every
+/// open log at least every half second, and closes (flush + fsync) on landing and shutdown.
+pub struct LogWriter {
+    tx: std::sync::mpsc::SyncSender<LogMsg>,
+    /// Rows (or open/close requests) dropped because the queue was full.
+    pub dropped: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    thread: std::sync::Mutex<Option<std::thread::JoinHandle<()>>>,
+}
+
+impl LogWriter {
+    /// `queue` messages fit in the queue (the daemon sizes it for two seconds of rows, at least
+    /// 256; the queue is allocated up front, ~230 bytes a row): a disk that stalls longer loses
+    /// rows (counted in `dropped`), never the control loop's time.
+    pub fn spawn(queue: usize) -> std::io::Result<LogWriter> {
+        let (tx, rx) = std::sync::mpsc::sync_channel(queue.max(1));
+        let thread = std::thread::Builder::new()
+            .name("fieldpilot-log".into())
+            .spawn(move || write_logs(rx))?;
+        Ok(LogWriter {
+            tx,
+            dropped: Default::default(),
+            thread: std::sync::Mutex::new(Some(thread)),
+        })
+    }
+
+    fn send(&self, m: LogMsg) -> bool {
+        match self.tx.try_send(m) {
+            Ok(()) => true,
+            Err(std::sync::mpsc::TrySendError::Full(_)) => {
+                let n = self
+                    .dropped
+                    .fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+                    + 1;
+                if n.is_power_of_two() {
+                    tracing::error!(
+                        dropped = n,
+                        "flight log queue full (the disk is not keeping up): rows dropped"
+                    );
+                }
+                false
+            }
+            Err(std::sync::mpsc::TrySendError::Disconnected(_)) => false,
+        }
+    }
+
+    /// Starts log `id` (a vehicle's flight) as `DIR/VEHICLE-UNIXTIME.csv` + `.json`.
+    pub fn open(&self, id: usize, dir: &Path, vehicle: &str, meta: &serde_json::Value) {
+        self.send(LogMsg::Open {
+            id,
+            dir: dir.to_path_buf(),
+            vehicle: vehicle.to_string(),
+            meta: meta.clone(),
+        });
+    }
+
+    /// Queues a row of log `id` (ignored if it is not open).
+    pub fn row(&self, id: usize, row: Row) {
+        self.send(LogMsg::Row { id, row });
+    }
+
+    /// Closes log `id`: flushed and synced.
+    pub fn close(&self, id: usize) {
+        self.send(LogMsg::Close { id });
+    }
+
+    /// Waits (up to `timeout`) until everything queued so far is written and flushed.
+    pub fn sync(&self, timeout: std::time::Duration) -> bool {
+        let (tx, rx) = std::sync::mpsc::channel();
+        self.tx.send(LogMsg::Sync(tx)).is_ok() && rx.recv_timeout(timeout).is_ok()
+    }
+
+    /// Writes what is queued, closes every open log and stops the thread (shutdown).
+    pub fn finish(&self) {
+        let _ = self.tx.send(LogMsg::Shutdown);
+        let handle = self.thread.lock().ok().and_then(|mut h| h.take());
+        if let Some(h) = handle {
+            if h.join().is_err() {
+                tracing::error!("the flight log thread panicked");
+            }
+        }
+    }
+}
+
+fn close_one(vehicle: &str, log: FlightLog) {
+    match log.close() {
+        Ok(p) => tracing::info!(vehicle, log = %p.display(), "flight log closed"),
+        Err(e) => tracing::error!(vehicle, error = %e, "flight log could not be flushed"),
+    }
+}
+
+/// The log thread: formats and writes rows, flushes every `FLUSH` at the latest.
+fn write_logs(rx: std::sync::mpsc::Receiver<LogMsg>) {
+    const FLUSH: std::time::Duration = std::time::Duration::from_millis(500);
+    let mut open: Vec<(usize, String, FlightLog, std::time::Instant)> = Vec::new();
+    let flush_due = |open: &mut Vec<(usize, String, FlightLog, std::time::Instant)>| {
+        for (_, vehicle, log, last) in open.iter_mut() {
+            if last.elapsed() >= FLUSH {
+                *last = std::time::Instant::now();
+                if let Err(e) = log.flush() {
+                    tracing::error!(vehicle = %vehicle, error = %e, "flight log flush failed");
+                }
+            }
+        }
+    };
+    loop {
+        let m = match rx.recv_timeout(FLUSH / 2) {
+            Ok(m) => m,
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+                flush_due(&mut open);
+                continue;
+            }
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => LogMsg::Shutdown,
+        };
+        match m {
+            LogMsg::Open {
+                id,
+                dir,
+                vehicle,
+                meta,
+            } => {
+                if let Some(i) = open.iter().position(|o| o.0 == id) {
+                    let (_, name, log, _) = open.swap_remove(i);
+                    close_one(&name, log);
+                }
+                match FlightLog::create(&dir, &vehicle, &meta) {
+                    Ok(l) => {
+                        tracing::info!(vehicle = %vehicle, log = %l.path().display(), "flight log opened");
+                        open.push((id, vehicle, l, std::time::Instant::now()));
+                    }
+                    Err(e) => {
+                        tracing::error!(vehicle = %vehicle, error = %e, "cannot open a flight log")
+                    }
+                }
+            }
+            LogMsg::Row { id, row } => {
+                if let Some((_, vehicle, log, _)) = open.iter_mut().find(|o| o.0 == id) {
+                    if let Err(e) = log.row(&row) {
+                        tracing::error!(vehicle = %vehicle, error = %e, "flight log write failed");
+                    }
+                }
+                flush_due(&mut open);
+            }
+            LogMsg::Close { id } => {
+                if let Some(i) = open.iter().position(|o| o.0 == id) {
+                    let (_, name, log, _) = open.swap_remove(i);
+                    close_one(&name, log);
+                }
+            }
+            LogMsg::Sync(done) => {
+                for (_, vehicle, log, last) in open.iter_mut() {
+                    *last = std::time::Instant::now();
+                    if let Err(e) = log.flush() {
+                        tracing::error!(vehicle = %vehicle, error = %e, "flight log flush failed");
+                    }
+                }
+                let _ = done.send(());
+            }
+            LogMsg::Shutdown => {
+                for (_, name, log, _) in open.drain(..) {
+                    close_one(&name, log);
+                }
+                return;
+            }
+        }
     }
 }
 

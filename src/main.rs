@@ -452,9 +452,17 @@ fn run_daemon(args: RunArgs) -> anyhow::Result<()> {
             if cfg.mock.enabled { "mock lab" } else { "lab" }
         );
         let sup = running.supervisor.clone();
+        // The API keeps serving while the vehicles land (the page shows it); it stops, SSE
+        // streams included, once `cancel` fires below.
         let server = axum::serve(listener, fieldpilot::api::app(running))
-            .with_graceful_shutdown(shutdown_signal());
-        server.await?;
+            .with_graceful_shutdown(cancel.clone().cancelled_owned());
+        let mut server = tokio::spawn(std::future::IntoFuture::into_future(server));
+        tokio::select! {
+            _ = shutdown_signal() => tracing::info!("stop requested"),
+            r = &mut server => {
+                tracing::error!(result = ?r, "the API server stopped by itself");
+            }
+        }
         // Ordered shutdown: land whatever flies (bounded), then stop every task.
         let flying: Vec<String> = sup
             .status
@@ -494,6 +502,18 @@ fn run_daemon(args: RunArgs) -> anyhow::Result<()> {
         })
         .await;
         cancel.cancel();
+        if !server.is_finished()
+            && tokio::time::timeout(std::time::Duration::from_secs(5), &mut server)
+                .await
+                .is_err()
+        {
+            tracing::warn!("the API server did not stop within 5 s");
+            server.abort();
+        }
+        // Every row queued so far written, every open log flushed and synced.
+        if let Some(logs) = &sup.logs {
+            logs.finish();
+        }
         for m in mocks {
             m.stop().await;
         }

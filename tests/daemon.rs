@@ -100,6 +100,10 @@ fn the_demo_flies_through_the_api() {
         "{text}"
     );
     assert!(text.contains("fieldpilot_mocap_frames_total"));
+    assert!(
+        text.contains("fieldpilot_flight_log_dropped_total 0"),
+        "{text}"
+    );
     let sse = std::thread::spawn({
         let addr = d.addr.clone();
         move || {
@@ -405,4 +409,129 @@ fn openapi_describes_every_route_from_the_types() {
         ["application/json"]["schema"];
     assert_eq!(track["required"], serde_json::json!(["target"]));
     assert!(track["properties"]["target"]["properties"]["loop"].is_object());
+}
+
+/// The demo with flight logs into a fresh directory of its own.
+fn logging_daemon(name: &str) -> (Daemon, std::path::PathBuf) {
+    let dir = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("{name}-logs-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let base = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/default.toml"),
+    )
+    .unwrap();
+    let toml = format!("log_dir = {:?}\n{base}", dir.display().to_string());
+    (Daemon::with_config(&format!("{name}.toml"), &toml), dir)
+}
+
+/// The only flight log in `dir`: (time_s, mode, pos_d) of every complete row.
+fn flight_log(dir: &std::path::Path) -> Vec<(f64, String, f64)> {
+    let csvs: Vec<_> = std::fs::read_dir(dir)
+        .unwrap()
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "csv"))
+        .collect();
+    assert_eq!(csvs.len(), 1, "one flight, one log: {csvs:?}");
+    assert!(csvs[0].with_extension("json").exists());
+    std::fs::read_to_string(&csvs[0])
+        .unwrap()
+        .lines()
+        .skip(1)
+        .filter(|l| l.split(',').count() == 18) // a torn last line is not a row
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (
+                f[0].parse().unwrap(),
+                f[1].to_string(),
+                f[4].parse().unwrap(),
+            )
+        })
+        .collect()
+}
+
+/// Waits for the daemon process to exit by itself.
+fn exit_status(d: &mut Daemon, secs: u64) -> std::process::ExitStatus {
+    let end = Instant::now() + Duration::from_secs(secs);
+    loop {
+        if let Some(s) = d.process.0.try_wait().unwrap() {
+            return s;
+        }
+        assert!(Instant::now() < end, "the daemon did not exit in {secs} s");
+        std::thread::sleep(Duration::from_millis(20)); // a child's exit has no event to await here
+    }
+}
+
+#[test]
+fn sigterm_lands_the_vehicle_flushes_the_log_and_exits_0() {
+    let (mut d, dir) = logging_daemon("sigterm");
+    let mut ev = d.events();
+    common::take_off(&d, &mut ev, "drone1", 1.0);
+    let pid = d.process.0.id().to_string();
+    let sent = std::process::Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .unwrap();
+    assert!(sent.success());
+    // It lands first (the SSE stream shows it), then exits 0.
+    ev.mode("drone1", "landing", 10.0);
+    let status = exit_status(&mut d, 40);
+    assert_eq!(status.code(), Some(0), "exit status {status}");
+    let rows = flight_log(&dir);
+    let modes: Vec<&str> = rows.iter().map(|r| r.1.as_str()).collect();
+    for m in ["taking_off", "hovering", "landing"] {
+        assert!(modes.contains(&m), "{m} missing from the log");
+    }
+    let (t, mode, down) = rows.last().unwrap().clone();
+    assert_eq!(mode, "landing", "the log ends with the landing");
+    assert!(
+        down > -0.15,
+        "the last row is on the floor: pos_d {down} at {t} s"
+    );
+    println!(
+        "SIGTERM: landed and exited 0; the log holds {} rows, the last at {down:.3} m down",
+        rows.len()
+    );
+}
+
+#[test]
+fn kill_9_loses_at_most_the_last_second_of_the_log() {
+    let (mut d, dir) = logging_daemon("kill9");
+    let mut ev = d.events();
+    ev.until(
+        "drone1 landed with its pose forwarded",
+        30.0,
+        |_| {},
+        |s| {
+            s.mode("drone1") == "landed"
+                && s.vehicle("drone1")["mocap"]["forwarded_s"]
+                    .as_f64()
+                    .is_some_and(|t| t > 1.2)
+        },
+    );
+    let asked = Instant::now();
+    let (code, e) = d.http(
+        "POST",
+        "/vehicles/drone1/takeoff",
+        Some("{\"altitude_m\": 1.0}"),
+    );
+    assert_eq!(code, 200, "{e}");
+    // Fly a few seconds (hovering), then SIGKILL: no chance to flush anything.
+    let end = Instant::now() + Duration::from_secs(4);
+    while let Some(left) = end.checked_duration_since(Instant::now()) {
+        ev.next(left);
+    }
+    d.process.0.kill().unwrap();
+    let killed = Instant::now();
+    d.process.0.wait().unwrap();
+    let rows = flight_log(&dir);
+    let logged = rows.last().unwrap().0 - rows[0].0;
+    // The log opened after `asked`: what it covers vs what it could have covered.
+    let lost = (killed - asked).as_secs_f64() - logged;
+    println!(
+        "kill -9: {} rows covering {logged:.2} s of a {:.2} s flight on disk (lost at most {lost:.2} s)",
+        rows.len(),
+        (killed - asked).as_secs_f64()
+    );
+    assert!(lost <= 1.0, "lost {lost:.2} s of log");
+    assert!(rows.iter().any(|r| r.1 == "hovering"));
 }

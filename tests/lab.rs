@@ -178,7 +178,7 @@ async fn takeoff_track_a_target_at_a_standoff_then_land_and_mocap_loss_lands() {
         vec![(setup, link)],
         world_rx.clone(),
         base,
-        50.0,
+        tick::TickClock::at(50.0),
         cancel.clone(),
     );
     let mut st = sup.status.clone();
@@ -253,6 +253,12 @@ async fn takeoff_track_a_target_at_a_standoff_then_land_and_mocap_loss_lands() {
     let s = until(&mut st, "landed", 40, |s| s.mode == Mode::Landed).await;
     assert!(!s.armed);
     // The flight was logged, take-off to landing, and the report reads it.
+    // The log thread writes asynchronously: wait until it has written everything queued.
+    assert!(sup
+        .logs
+        .as_ref()
+        .unwrap()
+        .sync(std::time::Duration::from_secs(5)));
     let logs = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("lab-logs");
     let newest = std::fs::read_dir(&logs)
         .unwrap()

@@ -333,9 +333,8 @@ async fn foreign_systems_garbage_and_silent_vehicles() {
     until(&mut st, "connected", 5, |s| s.connected).await;
     // Another system and garbage.
     raw.send_to(&frame(99, &heartbeat()), gcs).await.unwrap();
-    raw.send_to(b"\xfd\x09\x00\x00\x00garbage that is not mavlink", gcs)
-        .await
-        .unwrap();
+    let noise = b"\xfd\x09\x00\x00\x00garbage that is not mavlink";
+    raw.send_to(noise, gcs).await.unwrap();
     let mut corrupt = hb1.clone();
     let n = corrupt.len();
     corrupt[n - 1] ^= 0xff; // bad CRC
@@ -354,13 +353,22 @@ async fn foreign_systems_garbage_and_silent_vehicles() {
         });
         sock
     };
-    let s = until(&mut st, "foreign system counted", 5, |s| {
+    until(&mut st, "foreign system counted", 5, |s| {
         s.foreign_messages >= 1
     })
     .await;
-    // Garbage and a corrupted frame are skipped by the crate's parser (it resynchronises on the
-    // next magic byte; on UDP it does not report them, so `decode_errors` stays 0 here — an open
-    // item): the vehicle's later messages still arrive.
+    // Garbage and a corrupted frame are counted byte for byte (the link's own UDP reader) and
+    // ignored: the vehicle's later messages still arrive.
+    let expected = (noise.len() + corrupt.len()) as u64;
+    let s = until(&mut st, "garbage counted", 5, |s| {
+        s.garbage_bytes >= expected
+    })
+    .await;
+    assert_eq!(
+        s.garbage_bytes, expected,
+        "every byte that was not MAVLink, no more"
+    );
+    assert_eq!(s.decode_errors, 0);
     let received = s.telemetry.received;
     let s = until(&mut st, "messages after the garbage", 5, |s| {
         s.telemetry.received > received + 1
@@ -649,10 +657,20 @@ async fn commands_get_through_a_lossy_slow_duplicating_link() {
         s.telemetry.pos_ned.is_some_and(|p| p.z < -0.8)
     })
     .await;
-    // (The injected loss happens before the crate numbers the frames, so it is invisible to the
-    // sequence-number loss count; real in-transit loss is what that count sees — unit-tested in
-    // codec.rs.)
     assert!(s.connected && s.telemetry.armed);
+    // The mock numbers its messages before the faults drop them, as a radio loses packets: the
+    // link's count from sequence numbers sees the 20 % (duplicates are not counted as loss).
+    let t = &s.telemetry;
+    let pct = 100.0 * t.lost as f64 / (t.received + t.lost) as f64;
+    println!(
+        "injected 20 % loss: the link counts {pct:.1} % ({} lost, {} received)",
+        t.lost, t.received
+    );
+    // ±4 standard deviations of a binomial over ~180 messages.
+    assert!(
+        (8.0..32.0).contains(&pct),
+        "{pct:.1} % lost by sequence numbers"
+    );
     cancel.cancel();
     v.stop().await;
 }

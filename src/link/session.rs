@@ -3,8 +3,9 @@
 //! heartbeat (or the config), the command protocol with typed results, the setpoint stream, the
 //! vehicle's own mocap pose forwarded to its EKF, and telemetry on a `watch`.
 //!
-//! Messages from any other system are counted and ignored; bytes that are not MAVLink are
-//! counted by the reader. No heartbeat for `link_timeout_s` (3 s) → the link is reported lost and
+//! Messages from any other system are counted and ignored; on UDP (the link's own transport,
+//! [`super::udp`]) every byte that is not part of a valid frame is counted too, and setpoints
+//! are written straight from the caller's thread. No heartbeat for `link_timeout_s` (3 s) → the link is reported lost and
 //! setpoints stop; when heartbeats return it is reported up again (the supervisor decides what
 //! to do: never resume tracking silently).
 
@@ -116,8 +117,11 @@ pub struct LinkState {
     pub telemetry: Telemetry,
     /// Messages from systems other than the vehicle.
     pub foreign_messages: u64,
-    /// Datagrams or frames that were not valid MAVLink.
+    /// Valid frames whose message the dialect could not parse.
     pub decode_errors: u64,
+    /// Bytes that were not part of a valid frame: noise, bad CRCs, bad or missing signatures
+    /// (UDP; the crate's TCP and serial readers skip them without telling).
+    pub garbage_bytes: u64,
     /// Times the link was lost.
     pub outages: u64,
     /// Seconds since the vehicle's last heartbeat (updated every 50 ms).
@@ -132,6 +136,45 @@ pub struct StreamSetpoint {
     pub yaw_rate: f64,
     /// When the mocap datagram this setpoint was computed from arrived (for the latency).
     pub mocap_arrival: Option<std::time::Instant>,
+    /// Already written by the caller's thread (UDP): the session only keeps the rate up.
+    pub sent: bool,
+}
+
+/// Setpoints written from the caller's thread on a UDP link.
+struct Direct {
+    udp: Arc<super::udp::Udp>,
+    header: MavHeader,
+    frame: SetpointFrame,
+    start: std::time::Instant,
+    /// The vehicle while its link is up (kept by the session).
+    target: std::sync::Mutex<Option<Target>>,
+    sent: std::sync::atomic::AtomicU64,
+    last_arrival: std::sync::Mutex<Option<std::time::Instant>>,
+}
+
+impl Direct {
+    /// Writes one setpoint now; true if it went out.
+    fn send(&self, sp: &StreamSetpoint, latency: &crate::timing::Samples) -> bool {
+        let Some(t) = self.target.lock().ok().and_then(|t| *t) else {
+            return false;
+        };
+        let ms = self.start.elapsed().as_millis() as u32;
+        let Some(m) = codec::velocity_setpoint(&t, ms, sp.vel_ned, sp.yaw_rate, self.frame) else {
+            return false;
+        };
+        if !matches!(self.udp.send(self.header, &m), Ok(n) if n > 0) {
+            return false;
+        }
+        self.sent.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        if let (Some(a), Ok(mut last)) = (sp.mocap_arrival, self.last_arrival.lock()) {
+            // Only the first setpoint from a mocap sample counts for the latency.
+            if *last != Some(a) {
+                latency.record(a.elapsed().as_secs_f64());
+                *last = Some(a);
+            }
+        }
+        true
+    }
 }
 
 enum Request {
@@ -152,6 +195,7 @@ pub struct LinkHandle {
     pub state: watch::Receiver<LinkState>,
     /// Mocap datagram arrival → the setpoint computed from it written to the socket, s.
     pub latency: Arc<crate::timing::Samples>,
+    direct: Option<Arc<Direct>>,
 }
 
 impl LinkHandle {
@@ -179,19 +223,24 @@ impl LinkHandle {
         yaw_rate: f64,
         mocap_arrival: Option<std::time::Instant>,
     ) {
-        let sp = if vel_ned.is_finite() && yaw_rate.is_finite() {
+        let mut sp = if vel_ned.is_finite() && yaw_rate.is_finite() {
             StreamSetpoint {
                 vel_ned,
                 yaw_rate,
                 mocap_arrival,
+                sent: false,
             }
         } else {
             StreamSetpoint {
                 vel_ned: Vec3::ZERO,
                 yaw_rate: 0.0,
                 mocap_arrival,
+                sent: false,
             }
         };
+        if let Some(d) = &self.direct {
+            sp.sent = d.send(&sp, &self.latency);
+        }
         self.setpoint.send_replace(Some(sp));
     }
 
@@ -214,34 +263,65 @@ impl LinkHandle {
     }
 }
 
-/// Connects to `cfg.address` and runs the session until `cancel` fires.
+/// Connects to `cfg.address` and runs the session until `cancel` fires. `udpin:`/`udpout:` use
+/// the link's own UDP transport ([`super::udp`]); TCP and serial the crate's.
 pub async fn spawn(cfg: LinkConfig, cancel: CancellationToken) -> std::io::Result<LinkHandle> {
-    let mut conn = mavlink::connect_async::<MavMessage>(&cfg.address).await?;
-    if let Some(path) = &cfg.signing_key_file {
-        let key = read_signing_key(path)?;
-        conn.setup_signing(Some(mavlink::SigningConfig::new(
-            key,
+    let signing = match &cfg.signing_key_file {
+        Some(path) => Some(mavlink::SigningConfig::new(
+            read_signing_key(path)?,
             cfg.signing_link_id,
             true,
             false,
-        )));
+        )),
+        None => None,
+    };
+    if let Some(udp) = super::udp::Udp::open(
+        &cfg.address,
+        signing.clone().map(mavlink::SigningData::from_config),
+    ) {
+        return Ok(spawn_conn(cfg, Conn::Udp(Arc::new(udp?)), cancel));
+    }
+    let mut conn = mavlink::connect_async::<MavMessage>(&cfg.address).await?;
+    if signing.is_some() {
+        conn.setup_signing(signing);
     }
     Ok(spawn_on(cfg, conn, cancel))
 }
 
-/// Runs a session on an open connection.
+/// Runs a session on an open connection of the crate's.
 pub fn spawn_on(
     cfg: LinkConfig,
     conn: mavlink::AsyncConnection<MavMessage>,
     cancel: CancellationToken,
 ) -> LinkHandle {
+    spawn_conn(cfg, Conn::Crate(Arc::new(conn)), cancel)
+}
+
+fn spawn_conn(cfg: LinkConfig, conn: Conn, cancel: CancellationToken) -> LinkHandle {
     let (req_tx, req_rx) = mpsc::channel(64);
     let (sp_tx, sp_rx) = watch::channel(None);
     let (state_tx, state_rx) = watch::channel(LinkState::default());
     let latency = Arc::new(crate::timing::Samples::default());
+    let direct = match &conn {
+        Conn::Udp(u) => Some(Arc::new(Direct {
+            udp: u.clone(),
+            header: MavHeader {
+                system_id: u32::from(cfg.system_id),
+                component_id: cfg.component_id,
+                sequence: 0,
+            },
+            frame: cfg.setpoint_frame,
+            start: std::time::Instant::now(),
+            target: std::sync::Mutex::new(None),
+            sent: Default::default(),
+            last_arrival: std::sync::Mutex::new(None),
+        })),
+        Conn::Crate(_) => None,
+    };
     tokio::spawn(run(
         cfg,
-        Arc::new(conn),
+        conn,
+        direct.clone(),
         req_rx,
         sp_rx,
         state_tx,
@@ -253,20 +333,40 @@ pub fn spawn_on(
         setpoint: Arc::new(sp_tx),
         state: state_rx,
         latency,
+        direct,
+    }
+}
+
+/// The session's transport.
+#[derive(Clone)]
+enum Conn {
+    Crate(Arc<mavlink::AsyncConnection<MavMessage>>),
+    Udp(Arc<super::udp::Udp>),
+}
+
+impl Conn {
+    async fn send(&self, header: &MavHeader, m: &MavMessage) -> bool {
+        match self {
+            Conn::Crate(c) => c.send(header, m).await.is_ok(),
+            Conn::Udp(u) => u.send(*header, m).is_ok_and(|n| n > 0),
+        }
     }
 }
 
 enum Incoming {
     Message(MavHeader, Box<MavMessage>),
-    Garbage,
+    /// A frame the dialect could not parse.
+    Undecodable,
+    /// Bytes that were not MAVLink.
+    Garbage(usize),
 }
 
 /// Sends one setpoint if there is a vehicle and a link; true when it went out.
 async fn send_setpoint(
-    conn: &mavlink::AsyncConnection<MavMessage>,
+    conn: &Conn,
     header: &MavHeader,
     cfg: &LinkConfig,
-    st: &mut LinkState,
+    st: &LinkState,
     sp: &StreamSetpoint,
     now_s: f64,
 ) -> bool {
@@ -278,16 +378,14 @@ async fn send_setpoint(
     else {
         return false;
     };
-    let sent = conn.send(header, &m).await.is_ok();
-    if sent {
-        st.setpoints_sent += 1;
-    }
-    sent
+    conn.send(header, &m).await
 }
 
+#[allow(clippy::too_many_arguments)]
 async fn run(
     cfg: LinkConfig,
-    conn: Arc<mavlink::AsyncConnection<MavMessage>>,
+    conn: Conn,
+    direct: Option<Arc<Direct>>,
     mut requests: mpsc::Receiver<Request>,
     mut setpoint: watch::Receiver<Option<StreamSetpoint>>,
     state_tx: watch::Sender<LinkState>,
@@ -305,27 +403,63 @@ async fn run(
     };
     let (in_tx, mut in_rx) = mpsc::channel::<Incoming>(512);
     let reader = {
-        let conn = conn.clone();
         let cancel = cancel.clone();
-        tokio::spawn(async move {
-            loop {
-                let r = tokio::select! {
-                    _ = cancel.cancelled() => return,
-                    r = conn.try_recv() => r,
-                };
-                let item = match r {
-                    Ok((h, m)) => Incoming::Message(h, Box::new(m)),
-                    Err(MessageReadError::Parse(_)) => Incoming::Garbage,
-                    Err(MessageReadError::Io(_)) => {
-                        tokio::time::sleep(Duration::from_millis(5)).await;
-                        continue;
+        match conn.clone() {
+            Conn::Crate(conn) => tokio::spawn(async move {
+                loop {
+                    let r = tokio::select! {
+                        _ = cancel.cancelled() => return,
+                        r = conn.try_recv() => r,
+                    };
+                    let item = match r {
+                        Ok((h, m)) => Incoming::Message(h, Box::new(m)),
+                        Err(MessageReadError::Parse(_)) => Incoming::Undecodable,
+                        Err(MessageReadError::Io(_)) => {
+                            tokio::time::sleep(Duration::from_millis(5)).await;
+                            continue;
+                        }
+                    };
+                    if in_tx.send(item).await.is_err() {
+                        return;
+                    }
+                }
+            }),
+            Conn::Udp(udp) => tokio::spawn(async move {
+                let sock = match udp.async_socket() {
+                    Ok(s) => s,
+                    Err(e) => {
+                        tracing::error!(error = %e, "cannot receive on the vehicle's UDP socket");
+                        return;
                     }
                 };
-                if in_tx.send(item).await.is_err() {
-                    return;
+                let mut buf = vec![0u8; 65_536];
+                loop {
+                    let r = tokio::select! {
+                        _ = cancel.cancelled() => return,
+                        r = sock.recv_from(&mut buf) => r,
+                    };
+                    let Ok((n, from)) = r else {
+                        // ICMP "port unreachable" from a vehicle not up yet, and the like.
+                        tokio::time::sleep(Duration::from_millis(5)).await;
+                        continue;
+                    };
+                    let got = udp.parse(&buf[..n], from);
+                    let items = got
+                        .messages
+                        .into_iter()
+                        .map(|(h, m)| Incoming::Message(h, Box::new(m)))
+                        .chain((0..got.undecodable).map(|_| Incoming::Undecodable))
+                        .chain(
+                            (got.garbage_bytes > 0).then_some(Incoming::Garbage(got.garbage_bytes)),
+                        );
+                    for item in items {
+                        if in_tx.send(item).await.is_err() {
+                            return;
+                        }
+                    }
                 }
-            }
-        })
+            }),
+        }
     };
     let start = Instant::now();
     let now_s = || start.elapsed().as_secs_f64();
@@ -343,6 +477,7 @@ async fn run(
     let mut tick = tokio::time::interval(Duration::from_millis(50));
     let mut setpoint_open = true;
     let mut last_arrival: Option<std::time::Instant> = None;
+    let mut own_sent = 0u64;
     loop {
         tokio::select! {
             _ = cancel.cancelled() => break,
@@ -356,7 +491,13 @@ async fn run(
                 }
                 let current = *setpoint.borrow_and_update();
                 if let Some(sp) = current {
-                    if send_setpoint(&conn, &header, &cfg, &mut st, &sp, now_s()).await {
+                    if sp.sent {
+                        // Written by the caller's thread already: keep the stream's rate from here.
+                        stream.reset();
+                        continue;
+                    }
+                    if send_setpoint(&conn, &header, &cfg, &st, &sp, now_s()).await {
+                        own_sent += 1;
                         // Only the first setpoint from a mocap sample counts for the latency.
                         if let Some(a) = sp.mocap_arrival.filter(|a| last_arrival != Some(*a)) {
                             latency.record(a.elapsed().as_secs_f64());
@@ -369,7 +510,9 @@ async fn run(
             _ = stream.tick() => {
                 let current = *setpoint.borrow();
                 if let Some(sp) = current {
-                    send_setpoint(&conn, &header, &cfg, &mut st, &sp, now_s()).await;
+                    if send_setpoint(&conn, &header, &cfg, &st, &sp, now_s()).await {
+                        own_sent += 1;
+                    }
                 }
             }
             _ = tick.tick() => {
@@ -400,6 +543,13 @@ async fn run(
                         let _ = reply.send(outcome);
                     }
                 }
+                if let Some(d) = &direct {
+                    if let Ok(mut t) = d.target.lock() {
+                        *t = st.target.filter(|_| st.connected);
+                    }
+                }
+                st.setpoints_sent = own_sent
+                    + direct.as_ref().map_or(0, |d| d.sent.load(std::sync::atomic::Ordering::Relaxed));
                 state_tx.send_replace(st.clone());
             }
             r = requests.recv() => {
@@ -430,10 +580,19 @@ async fn run(
             m = in_rx.recv() => {
                 let Some(m) = m else { break };
                 let (h, msg) = match m {
-                    Incoming::Garbage => {
+                    Incoming::Undecodable => {
                         st.decode_errors += 1;
                         if st.decode_errors.is_power_of_two() {
-                            tracing::warn!(count = st.decode_errors, "invalid MAVLink frame ignored");
+                            tracing::warn!(count = st.decode_errors, "undecodable MAVLink frame ignored");
+                        }
+                        continue;
+                    }
+                    Incoming::Garbage(n) => {
+                        let before = st.garbage_bytes;
+                        st.garbage_bytes += n as u64;
+                        // Logged when the total crosses a power of two: noise cannot flood the log.
+                        if before.leading_zeros() != st.garbage_bytes.leading_zeros() {
+                            tracing::warn!(bytes = n, total = st.garbage_bytes, "bytes that are not MAVLink (or fail their CRC or signature) ignored");
                         }
                         continue;
                     }

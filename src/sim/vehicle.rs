@@ -818,14 +818,14 @@ async fn run(
     control: watch::Receiver<Control>,
     cancel: CancellationToken,
 ) {
-    let mut out = Outbound::new(ap.cfg.system_id.into());
-    let (mut seen_outages, mut seen_reboots) = (0u64, 0u64);
-    let mut silent_until = 0.0f64;
     let header = MavHeader {
         system_id: u32::from(ap.cfg.system_id),
         component_id: ap.cfg.component_id,
         sequence: 0,
     };
+    let mut out = Outbound::new(ap.cfg.system_id.into(), header, ap.cfg.signing_key);
+    let (mut seen_outages, mut seen_reboots) = (0u64, 0u64);
+    let mut silent_until = 0.0f64;
     let (in_tx, mut in_rx) = tokio::sync::mpsc::channel::<(MavHeader, MavMessage)>(256);
     let reader = {
         let conn = conn.clone();
@@ -945,7 +945,7 @@ async fn run(
                 for r in replies {
                     out.push(now, r, &faults, silent_until);
                 }
-                out.flush(now, &conn, &header).await;
+                out.flush(now, &conn).await;
             }
             _ = physics.tick() => {
                 let now = start.elapsed().as_secs_f64();
@@ -981,7 +981,7 @@ async fn run(
                 for m in msgs {
                     out.push(now, m, &ctl.faults, silent_until);
                 }
-                out.flush(now, &conn, &header).await;
+                out.flush(now, &conn).await;
                 tx.send_replace(ap.state());
             }
         }
@@ -1002,16 +1002,25 @@ fn take_text(ap: &mut Autopilot, msgs: &mut Vec<MavMessage>) {
 }
 
 /// The vehicle's outgoing messages, through the injected faults.
+/// What the vehicle sends, through the injected faults. Every message is numbered (and signed)
+/// when it is produced, so a message the faults drop leaves a gap in the sequence numbers, as a
+/// lost radio packet does, and a duplicate repeats its number.
 struct Outbound {
-    queue: std::collections::VecDeque<(f64, MavMessage)>,
+    queue: std::collections::VecDeque<(f64, mavlink::MAVLinkV2MessageRaw)>,
     rng: super::rng::Rng,
+    header: MavHeader,
+    signing: Option<mavlink::SigningData>,
 }
 
 impl Outbound {
-    fn new(seed: u64) -> Outbound {
+    fn new(seed: u64, header: MavHeader, key: Option<[u8; 32]>) -> Outbound {
         Outbound {
             queue: Default::default(),
             rng: super::rng::Rng::new(seed ^ 0x0FA0_17ED),
+            header,
+            signing: key.map(|k| {
+                mavlink::SigningData::from_config(mavlink::SigningConfig::new(k, 1, true, false))
+            }),
         }
     }
 
@@ -1020,25 +1029,29 @@ impl Outbound {
     }
 
     fn push(&mut self, now: f64, m: MavMessage, f: &Faults, silent_until: f64) {
+        let mut raw = mavlink::MAVLinkV2MessageRaw::new();
+        match &self.signing {
+            Some(sd) => {
+                raw.serialize_message_for_signing(self.header, &m);
+                sd.sign_message(&mut raw);
+            }
+            None => raw.serialize_message(self.header, &m),
+        }
+        self.header.sequence = self.header.sequence.wrapping_add(1);
         if now < silent_until || self.rng.uniform() < f.loss {
             return;
         }
         let due = now + f.latency_s.max(0.0);
         if self.rng.uniform() < f.duplicate {
-            self.queue.push_back((due, m.clone()));
+            self.queue.push_back((due, raw));
         }
-        self.queue.push_back((due, m));
+        self.queue.push_back((due, raw));
     }
 
-    async fn flush(
-        &mut self,
-        now: f64,
-        conn: &mavlink::AsyncConnection<MavMessage>,
-        header: &MavHeader,
-    ) {
+    async fn flush(&mut self, now: f64, conn: &mavlink::AsyncConnection<MavMessage>) {
         while self.queue.front().is_some_and(|(due, _)| *due <= now) {
-            if let Some((_, m)) = self.queue.pop_front() {
-                let _ = conn.send(header, &m).await;
+            if let Some((_, raw)) = self.queue.pop_front() {
+                let _ = conn.send_raw(&mavlink::MAVLinkMessageRaw::V2(raw)).await;
             }
         }
     }

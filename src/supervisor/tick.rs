@@ -191,6 +191,9 @@ pub struct VehicleStatus {
     pub battery_v: Option<f64>,
     /// How long the vehicle's own pose has been forwarded to it without a gap, s.
     pub pose_forwarded_s: Option<f64>,
+    /// Link rejections: MAVLink from other systems, and bytes that were not MAVLink.
+    pub foreign_messages: u64,
+    pub garbage_bytes: u64,
 }
 
 struct Vehicle {
@@ -203,7 +206,10 @@ struct Vehicle {
     last_pose_forward: f64,
     /// Since when the vehicle's own pose has been forwarded without a gap (its EKF needs a moment).
     forwarding_since: Option<f64>,
-    log: Option<crate::flightlog::FlightLog>,
+    /// Its index: the id of its flight logs on the log thread.
+    index: usize,
+    /// A flight log is open (on the log thread) for the current flight.
+    logging: bool,
     waypoints: Option<crate::control::goal::WaypointTracker>,
     /// Command batches: one at a time per vehicle, and a batch stops as soon as a later one
     /// exists (a hover's delayed OFFBOARD switch must never land after a later LAND).
@@ -234,15 +240,10 @@ fn mode_name(m: Mode) -> &'static str {
     }
 }
 
-fn close_log(v: &mut Vehicle) {
-    if let Some(log) = v.log.take() {
-        match log.close() {
-            Ok(p) => {
-                tracing::info!(vehicle = %v.setup.name, log = %p.display(), "flight log closed")
-            }
-            Err(e) => {
-                tracing::error!(vehicle = %v.setup.name, error = %e, "flight log could not be flushed")
-            }
+fn close_log(v: &mut Vehicle, logs: Option<&crate::flightlog::LogWriter>) {
+    if std::mem::take(&mut v.logging) {
+        if let Some(l) = logs {
+            l.close(v.index);
         }
     }
 }
@@ -255,6 +256,8 @@ type Envelope = (String, Operator, Reply);
 /// A handle to the running loop.
 #[derive(Clone)]
 pub struct Supervisor {
+    /// The flight log thread (none if it could not start).
+    pub logs: Option<std::sync::Arc<crate::flightlog::LogWriter>>,
     requests: mpsc::Sender<Envelope>,
     pub status: watch::Receiver<Vec<VehicleStatus>>,
     /// Virtual obstacles (no mocap body), avoided like real ones.
@@ -415,19 +418,39 @@ fn execute(v: &Vehicle, actions: Vec<Action>, reply: Option<Reply>) {
     });
 }
 
-/// Starts the loop at `rate_hz` over `vehicles` (each with its link), reading `world`.
+/// The loop's clock: its rate, and how long before each deadline the clock thread stops
+/// sleeping and spins (the kernel's wake-up of a sleeping thread is late by 0.1–0.4 ms on a
+/// shared VM; spinning the last part keeps the period exact for a few percent of a core).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TickClock {
+    pub rate_hz: f64,
+    pub spin_s: f64,
+}
+
+impl TickClock {
+    /// `rate_hz` with the default spin (250 µs).
+    pub fn at(rate_hz: f64) -> TickClock {
+        TickClock {
+            rate_hz,
+            spin_s: 250e-6,
+        }
+    }
+}
+
+/// Starts the loop on `clock` over `vehicles` (each with its link), reading `world`.
 pub fn spawn(
     vehicles: Vec<(VehicleSetup, LinkHandle)>,
     world: watch::Receiver<WorldSnapshot>,
     mocap_base: Instant,
-    rate_hz: f64,
+    tick_clock: TickClock,
     cancel: CancellationToken,
 ) -> Supervisor {
     let (req_tx, mut req_rx) =
         mpsc::channel::<(String, Operator, oneshot::Sender<Result<(), RequestError>>)>(32);
     let vs: Vec<Vehicle> = vehicles
         .into_iter()
-        .map(|(setup, link)| Vehicle {
+        .enumerate()
+        .map(|(index, (setup, link))| Vehicle {
             controller: Controller::new(setup.controller, setup.gains, setup.limits)
                 .with_safe(setup.safe)
                 .with_fence(setup.fence),
@@ -448,20 +471,33 @@ pub fn spawn(
                 loss_pct: 0.0,
                 battery_v: None,
                 pose_forwarded_s: None,
+                foreign_messages: 0,
+                garbage_bytes: 0,
             },
             setup,
             link,
             track: None,
             last_pose_forward: f64::NEG_INFINITY,
             forwarding_since: None,
-            log: None,
+            index,
+            logging: false,
             waypoints: None,
             commands: Default::default(),
         })
         .collect();
     let (status_tx, status_rx) = watch::channel(vs.iter().map(|v| v.status.clone()).collect());
+    // Two seconds of every vehicle's rows.
+    let queue = (vs.len() as f64 * tick_clock.rate_hz.clamp(10.0, 500.0) * 2.0) as usize;
+    let logs = match crate::flightlog::LogWriter::spawn(queue.max(256)) {
+        Ok(l) => Some(std::sync::Arc::new(l)),
+        Err(e) => {
+            tracing::error!(error = %e, "cannot start the flight log thread: no flight logs");
+            None
+        }
+    };
     let (virt_tx, virt_rx) = watch::channel(Vec::<VirtualObstacle>::new());
-    let period = 1.0 / rate_hz.clamp(10.0, 500.0);
+    let period = 1.0 / tick_clock.rate_hz.clamp(10.0, 500.0);
+    let spin = Duration::from_secs_f64(tick_clock.spin_s.clamp(0.0, period / 2.0));
     let tick_jitter = std::sync::Arc::new(crate::timing::Samples::default());
     let tick_busy = std::sync::Arc::new(crate::timing::Samples::default());
     let latency = vs
@@ -481,6 +517,7 @@ pub fn spawn(
         let cancel = cancel.clone();
         let runtime = tokio::runtime::Handle::current();
         let clock = clock.clone();
+        let logs = logs.clone();
         let run_ticks = move || {
             // Command batches and pose forwards are spawned onto the runtime from here.
             let _runtime = runtime.enter();
@@ -489,8 +526,11 @@ pub fn spawn(
             let mut next = std::time::Instant::now() + period_d;
             while !cancel.is_cancelled() {
                 let now_i = std::time::Instant::now();
-                if next > now_i {
-                    std::thread::sleep(next - now_i);
+                if next > now_i + spin {
+                    std::thread::sleep(next - spin - now_i);
+                }
+                while std::time::Instant::now() < next {
+                    std::hint::spin_loop();
                 }
                 clock.record(
                     std::time::Instant::now()
@@ -528,31 +568,19 @@ pub fn spawn(
                     let o = observe(v, &snapshot, now);
                     let before = v.machine.mode;
                     let actions = v.machine.tick(&o);
-                    if v.machine.mode != before
-                        || (v.log.is_none() && v.machine.mode == Mode::TakingOff)
+                    if v.machine.mode != before || (!v.logging && v.machine.mode == Mode::TakingOff)
                     {
                         if v.machine.mode != before {
                             tracing::info!(vehicle = %v.setup.name, from = ?before, to = ?v.machine.mode, failsafe = ?v.machine.failsafe, "mode change");
                         }
-                        if v.machine.mode == Mode::TakingOff && v.log.is_none() {
-                            if let Some(dir) = &v.setup.log_dir {
-                                match crate::flightlog::FlightLog::create(
-                                    dir,
-                                    &v.setup.name,
-                                    &v.setup.log_meta,
-                                ) {
-                                    Ok(l) => {
-                                        tracing::info!(vehicle = %v.setup.name, log = %l.path().display(), "flight log opened");
-                                        v.log = Some(l);
-                                    }
-                                    Err(e) => {
-                                        tracing::error!(vehicle = %v.setup.name, error = %e, "cannot open a flight log")
-                                    }
-                                }
+                        if v.machine.mode == Mode::TakingOff && !v.logging {
+                            if let (Some(dir), Some(l)) = (&v.setup.log_dir, logs.as_deref()) {
+                                l.open(v.index, dir, &v.setup.name, &v.setup.log_meta);
+                                v.logging = true;
                             }
                         }
                         if v.machine.mode == Mode::Landed {
-                            close_log(v);
+                            close_log(v, logs.as_deref());
                         }
                     }
                     if !actions.is_empty() {
@@ -668,7 +696,7 @@ pub fn spawn(
                                 .min_by(f64::total_cmp)
                         })
                     };
-                    if let Some(log) = v.log.as_mut() {
+                    if let (true, Some(l)) = (v.logging, logs.as_deref()) {
                         let row = crate::flightlog::Row {
                             t_s: now,
                             mode: mode_name(v.machine.mode),
@@ -681,9 +709,7 @@ pub fn spawn(
                             mocap_age_s: me.map(|b| b.age(now)),
                             link_connected: v.link.state.borrow().connected,
                         };
-                        if let Err(e) = log.row(&row) {
-                            tracing::error!(vehicle = %v.setup.name, error = %e, "flight log write failed");
-                        }
+                        l.row(v.index, row);
                     }
                     let link = v.link.state.borrow();
                     v.status = VehicleStatus {
@@ -710,6 +736,8 @@ pub fn spawn(
                         },
                         battery_v: link.telemetry.battery_v,
                         pose_forwarded_s: v.forwarding_since.map(|t| now - t),
+                        foreign_messages: link.foreign_messages,
+                        garbage_bytes: link.garbage_bytes,
                     };
                 }
                 status_tx.send_replace(vs.iter().map(|v| v.status.clone()).collect());
@@ -726,13 +754,14 @@ pub fn spawn(
             tracing::error!(error = %e, "cannot start the supervisor's tick thread");
         }
     }
+    let req_logs = logs.clone();
     tokio::spawn(async move {
         loop {
             tokio::select! {
                 _ = cancel.cancelled() => {
                     if let Ok(mut vs) = shared.lock() {
                         for v in vs.iter_mut() {
-                            close_log(v);
+                            close_log(v, req_logs.as_deref());
                         }
                     }
                     return;
@@ -808,6 +837,7 @@ pub fn spawn(
         }
     });
     Supervisor {
+        logs,
         requests: req_tx,
         status: status_rx,
         virtual_obstacles: std::sync::Arc::new(virt_tx),
