@@ -1,7 +1,9 @@
 //! MAVLink link and mock-vehicle throughput (own harness; prints its numbers):
-//! - encode + send of one velocity setpoint over UDP loopback (ns per setpoint);
-//! - receive + decode of telemetry (LOCAL_POSITION_NED frames) through the `mavlink` crate
-//!   (messages/s);
+//! - encode + send of one velocity setpoint over UDP loopback (ns per setpoint), through the
+//!   crate's connection and through the link's own UDP transport (what the daemon uses: a
+//!   synchronous send from the tick thread);
+//! - receive + decode of telemetry (LOCAL_POSITION_NED frames) through the `mavlink` crate and
+//!   through the link's transport (messages/s);
 //! - the mock vehicle's autopilot + quadrotor physics (1 ms steps) and telemetry encoding for 50
 //!   vehicles on one core: simulated seconds per wall second (≥ 1 = real time).
 //!
@@ -14,6 +16,29 @@ use fieldpilot::sim::vehicle::{Autopilot, VehicleConfig};
 use mavlink::dialects::common::{MavCmd, MavMessage, LOCAL_POSITION_NED_DATA};
 use mavlink::{AsyncMavConnection, MavHeader, MavlinkVersion};
 use std::time::{Duration, Instant};
+
+/// Sends `frame` to `to` as fast as it goes from a thread of its own, until `stop`.
+fn flood(
+    frame: &[u8],
+    to: std::net::SocketAddr,
+) -> (
+    std::sync::Arc<std::sync::atomic::AtomicBool>,
+    std::thread::JoinHandle<()>,
+) {
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let frame = frame.to_vec();
+    let flag = stop.clone();
+    let sender = std::thread::spawn(move || {
+        let s = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
+        while !flag.load(std::sync::atomic::Ordering::Relaxed) {
+            for _ in 0..64 {
+                let _ = s.send_to(&frame, to);
+            }
+            std::thread::yield_now();
+        }
+    });
+    (stop, sender)
+}
 
 fn main() {
     let quick = !std::env::args().any(|a| a == "--bench");
@@ -60,6 +85,31 @@ fn main() {
             1e9 / per
         );
 
+        // 1b. the same through the link's own transport (a plain sendto from this thread).
+        let udp = fieldpilot::link::udp::Udp::open(
+            &format!("udpout:{}", sink.local_addr().expect("addr")),
+            None,
+        )
+        .expect("udp address")
+        .expect("open");
+        let t0 = Instant::now();
+        for k in 0..n {
+            let m = codec::velocity_setpoint(
+                &target,
+                k,
+                Vec3::new(0.5, -0.2, 0.0),
+                0.1,
+                SetpointFrame::LocalNed,
+            )
+            .expect("finite");
+            udp.send(me, &m).expect("send");
+        }
+        let per = t0.elapsed().as_nanos() as f64 / f64::from(n);
+        println!(
+            "encode + send one setpoint (the link's UDP transport, from the calling thread): {per:.0} ns ({:.0} setpoints/s)",
+            1e9 / per
+        );
+
         // 2. receive + decode.
         let rx_sock = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
         rx_sock.set_nonblocking(true).expect("nonblocking");
@@ -90,19 +140,7 @@ fn main() {
         )
         .expect("encode");
         let secs = if quick { 0.2 } else { 2.0 };
-        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let sender = {
-            let stop = stop.clone();
-            std::thread::spawn(move || {
-                let s = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
-                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
-                    for _ in 0..64 {
-                        let _ = s.send_to(&frame, rx_addr);
-                    }
-                    std::thread::yield_now();
-                }
-            })
-        };
+        let (stop, sender) = flood(&frame, rx_addr);
         let t0 = Instant::now();
         let mut got = 0u64;
         while t0.elapsed() < Duration::from_secs_f64(secs) {
@@ -114,6 +152,33 @@ fn main() {
         let _ = sender.join();
         println!(
             "receive + decode telemetry (LOCAL_POSITION_NED, UDP loopback): {:.0} messages/s",
+            got as f64 / t0.elapsed().as_secs_f64()
+        );
+
+        // 2b. the same through the link's transport: datagram → counted parse.
+        let link_rx = fieldpilot::link::udp::Udp::open("udpin:127.0.0.1:0", None)
+            .expect("udp address")
+            .expect("open");
+        let rx_addr = link_rx.local_addr().expect("addr");
+        let sock = link_rx.async_socket().expect("socket");
+        let (stop, sender) = flood(&frame, rx_addr);
+        let mut buf = vec![0u8; 65_536];
+        let t0 = Instant::now();
+        let (mut got, mut garbage) = (0u64, 0usize);
+        while t0.elapsed() < Duration::from_secs_f64(secs) {
+            if let Ok(Ok((n, from))) =
+                tokio::time::timeout(Duration::from_millis(100), sock.recv_from(&mut buf)).await
+            {
+                let r = link_rx.parse(&buf[..n], from);
+                got += r.messages.len() as u64;
+                garbage += r.garbage_bytes;
+            }
+        }
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        let _ = sender.join();
+        assert_eq!(garbage, 0);
+        println!(
+            "receive + decode telemetry (the link's UDP transport, bytes counted): {:.0} messages/s",
             got as f64 / t0.elapsed().as_secs_f64()
         );
     });
