@@ -9,7 +9,8 @@
 //! setpoint computed from it), and the daemon process's CPU (of one core) and RSS from `/proc`
 //! over a 20 s window.
 //!
-//! `cargo bench --bench daemon` (`FIELDPILOT_BENCH_WINDOW_S` changes the window). Run it on an
+//! `cargo bench --bench daemon` (`FIELDPILOT_BENCH_WINDOW_S` changes the window,
+//! `FIELDPILOT_BENCH_SPIN_US` the clock's `tick_spin_us`). Run it on an
 //! idle machine: on a loaded 2-core box the scheduler's time slices show up as ~100 ms stalls.
 
 use serde_json::Value;
@@ -124,8 +125,13 @@ fn run(rate: u32, n: usize, window_s: f64) -> Row {
         }
     }
     std::thread::spawn(move || lines.for_each(drop));
+    // `FIELDPILOT_BENCH_SPIN_US` overrides the clock's spin (default: the daemon's, 250 µs).
+    let spin: f64 = std::env::var("FIELDPILOT_BENCH_SPIN_US")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(250.0);
     let mut cfg = format!(
-        "rate_hz = {rate}.0\n[mocap.source]\nkind = \"natnet\"\nserver = \"{}\"\nbind = \"127.0.0.1:0\"\nup_axis = \"y\"\n",
+        "rate_hz = {rate}.0\ntick_spin_us = {spin}\n[mocap.source]\nkind = \"natnet\"\nserver = \"{}\"\nbind = \"127.0.0.1:0\"\nup_axis = \"y\"\n",
         natnet.unwrap()
     );
     for i in 1..=n {
