@@ -128,6 +128,8 @@ crate::api_type! {
         foreign_messages: u64,
         /// Bytes that were not valid MAVLink (noise, bad CRC or signature), ignored.
         garbage_bytes: u64,
+        /// The local address of the link's UDP socket (what the vehicle must reach).
+        local_address: Option<String>,
     }
 }
 
@@ -219,7 +221,7 @@ crate::api_type! {
 
 fn vehicle_json(s: &VehicleStatus, timeout_s: f64) -> Value {
     let v = VehicleView {
-        name: s.name.clone(),
+        name: s.name.to_string(),
         mode: s.mode,
         failsafe: s.failsafe,
         armed: s.armed,
@@ -229,6 +231,7 @@ fn vehicle_json(s: &VehicleStatus, timeout_s: f64) -> Value {
             loss_pct: s.loss_pct,
             foreign_messages: s.foreign_messages,
             garbage_bytes: s.garbage_bytes,
+            local_address: s.link_local_addr.map(|a| a.to_string()),
         },
         mocap: MocapView {
             tracked: s.mocap_age_s.is_some_and(|a| a <= timeout_s),
@@ -272,7 +275,7 @@ async fn vehicle(
         .status
         .borrow()
         .iter()
-        .find(|s| s.name == name)
+        .find(|s| *s.name == *name)
         .map(|s| Json(vehicle_json(s, MOCAP_TIMEOUT_S)))
         .ok_or_else(|| {
             ApiError::new(
@@ -415,7 +418,7 @@ async fn command(st: &Running, name: &str, op: Operator) -> Result<Json<Value>, 
         .status
         .borrow()
         .iter()
-        .find(|s| s.name == name)
+        .find(|s| *s.name == *name)
         .map(|s| vehicle_json(s, MOCAP_TIMEOUT_S));
     Ok(Json(s.unwrap_or(Value::Null)))
 }
@@ -676,24 +679,24 @@ async fn events(State(st): State<Running>) -> impl IntoResponse {
             _ = f.tick.tick() => {
                 let now: Vec<VehicleStatus> = f.st.supervisor.status.borrow().clone();
                 for s in &now {
-                    match f.last.iter_mut().find(|(n, _, _)| *n == s.name) {
+                    match f.last.iter_mut().find(|(n, _, _)| **n == *s.name) {
                         Some((_, m, fs)) => {
                             if *m != s.mode {
                                 events.push(Event::default().event("mode").data(
-                                    json!({"vehicle": s.name, "from": *m, "to": s.mode, "failsafe": s.failsafe}).to_string(),
+                                    json!({"vehicle": &*s.name, "from": *m, "to": s.mode, "failsafe": s.failsafe}).to_string(),
                                 ));
                                 *m = s.mode;
                             }
                             if *fs != s.failsafe {
                                 if s.failsafe.is_some() {
                                     events.push(Event::default().event("failsafe").data(
-                                        json!({"vehicle": s.name, "failsafe": s.failsafe, "mode": s.mode}).to_string(),
+                                        json!({"vehicle": &*s.name, "failsafe": s.failsafe, "mode": s.mode}).to_string(),
                                     ));
                                 }
                                 *fs = s.failsafe;
                             }
                         }
-                        None => f.last.push((s.name.clone(), s.mode, s.failsafe)),
+                        None => f.last.push((s.name.to_string(), s.mode, s.failsafe)),
                     }
                 }
                 let list: Vec<Value> = now.iter().map(|s| vehicle_json(s, MOCAP_TIMEOUT_S)).collect();

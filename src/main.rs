@@ -474,7 +474,7 @@ fn run_daemon(args: RunArgs) -> anyhow::Result<()> {
                     Mode::TakingOff | Mode::Hovering | Mode::Tracking | Mode::Failsafe
                 )
             })
-            .map(|s| s.name.clone())
+            .map(|s| s.name.to_string())
             .collect();
         for name in &flying {
             tracing::info!(vehicle = %name, "shutdown: landing");

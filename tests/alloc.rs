@@ -1,6 +1,7 @@
-//! The mocap hot path allocates nothing per frame in steady state: decode → NED mapping → world
-//! model → snapshot written in place. Counted with a global allocator wrapper (this test binary
-//! only).
+//! The hot paths allocate nothing in steady state: the mocap path per frame (decode → NED
+//! mapping → world model → snapshot written in place) and the controller per step (`epfc-safe`
+//! with its safety filter). Counted per thread with a global allocator wrapper (this test
+//! binary only), so tests running in parallel do not count each other.
 
 use fieldpilot::geometry::AxisMap;
 use fieldpilot::mocap::ingest::natnet_to_mocap;
@@ -9,21 +10,33 @@ use fieldpilot::mocap::world::{World, WorldConfig, WorldSnapshot};
 use fieldpilot::mocap::MocapFrame;
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 struct Counting;
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+
+thread_local! {
+    // Const-initialised and without a destructor: safe to touch from inside the allocator.
+    static ALLOCATIONS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+}
+
+fn count() {
+    let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
+}
+
+/// Allocations made by this thread so far.
+fn allocations() -> usize {
+    ALLOCATIONS.with(|c| c.get())
+}
 
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        count();
         unsafe { System.alloc(layout) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
         unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        count();
         unsafe { System.realloc(ptr, layout, new_size) }
     }
 }
@@ -60,13 +73,13 @@ fn the_mocap_hot_path_does_not_allocate_per_frame() {
                 b.pos = [0.001 * k as f32, i as f32, 1.0];
             }
             natnet::encode_frame(&frame, v, &mut wire);
-            let before = ALLOCATIONS.load(Ordering::Relaxed);
+            let before = allocations();
             let (_, payload) = natnet::split_header(&wire).unwrap();
             natnet::decode_frame(payload, v, &mut decoded).unwrap();
             natnet_to_mocap(&decoded, &names, &map, 10_000_000, &mut mocap);
             assert_eq!(world.ingest(&mocap, k as f64 / 120.0), 10);
             world.publish_into(&mut snapshot);
-            let after = ALLOCATIONS.load(Ordering::Relaxed);
+            let after = allocations();
             if count {
                 assert_eq!(
                     after,
@@ -85,4 +98,56 @@ fn the_mocap_hot_path_does_not_allocate_per_frame() {
         assert_eq!(snapshot.bodies.len(), 10);
         assert!(snapshot.body("body0").is_some() && snapshot.body("id:7").is_some());
     }
+}
+
+#[test]
+fn an_epfc_safe_step_does_not_allocate() {
+    use fieldpilot::control::{
+        Controller, ControllerKind, Gains, Goal, Limits, Obstacle, VehicleState,
+    };
+    use fieldpilot::geometry::Vec3;
+    let mut c = Controller::new(
+        ControllerKind::EpfcSafe,
+        Gains::default(),
+        Limits::default(),
+    );
+    // A lab's worth of obstacles around the path, two of them moving (other vehicles).
+    let mut obstacles: Vec<Obstacle> = (0..8)
+        .map(|i| Obstacle {
+            pos: Vec3::new(
+                1.0 + 0.4 * i as f64,
+                if i % 2 == 0 { 0.3 } else { -0.3 },
+                -1.0,
+            ),
+            vel: if i < 2 {
+                Vec3::new(0.0, 0.2, 0.0)
+            } else {
+                Vec3::ZERO
+            },
+            radius: 0.1,
+        })
+        .collect();
+    let goal = Goal::point(Vec3::new(5.0, 0.0, -1.0), 0.0);
+    let mut state = VehicleState {
+        pos: Vec3::new(0.0, 0.0, -1.0),
+        vel: Vec3::ZERO,
+        yaw: 0.0,
+    };
+    let dt = 0.01;
+    let mut step = |state: &mut VehicleState, obstacles: &mut Vec<Obstacle>| {
+        let cmd = c.step(state, &goal, obstacles, dt);
+        state.vel = cmd.vel_ned;
+        state.pos += dt * cmd.vel_ned;
+        for o in obstacles.iter_mut() {
+            o.pos += dt * o.vel;
+        }
+    };
+    for _ in 0..10 {
+        step(&mut state, &mut obstacles);
+    }
+    let before = allocations();
+    for _ in 0..2000 {
+        step(&mut state, &mut obstacles);
+    }
+    assert_eq!(allocations() - before, 0, "allocations in 2000 steps");
 }

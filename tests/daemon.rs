@@ -535,3 +535,67 @@ fn kill_9_loses_at_most_the_last_second_of_the_log() {
     assert!(lost <= 1.0, "lost {lost:.2} s of log");
     assert!(rows.iter().any(|r| r.1 == "hovering"));
 }
+
+#[test]
+fn garbage_and_foreign_mavlink_on_the_vehicle_socket_are_counted_and_ignored() {
+    use mavlink::dialects::common::{
+        MavAutopilot, MavMessage, MavModeFlag, MavState, MavType, HEARTBEAT_DATA,
+    };
+    let d = start();
+    let v = wait_for(&d, "landed and linked", 20, |v| {
+        v["mode"] == "landed" && v["link"]["connected"] == true
+    });
+    // The daemon says where its link to drone1 listens; noise goes there.
+    let local = v["link"]["local_address"].as_str().expect("a UDP link");
+    let port: u16 = local.rsplit(':').next().unwrap().parse().unwrap();
+    let to = std::net::SocketAddr::from(([127, 0, 0, 1], port));
+    let s = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let noise = b"\x00\x01not mavlink \xfd\x05 and a truncated frame";
+    for _ in 0..3 {
+        s.send_to(noise, to).unwrap();
+    }
+    // A well-formed heartbeat from a system the daemon does not fly.
+    let mut frame = Vec::new();
+    mavlink::write_versioned_msg(
+        &mut frame,
+        mavlink::MavlinkVersion::V2,
+        mavlink::MavHeader {
+            system_id: 42,
+            component_id: 1,
+            sequence: 0,
+        },
+        &MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode: 0,
+            mavtype: MavType::MAV_TYPE_QUADROTOR,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+            base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            system_status: MavState::MAV_STATE_STANDBY,
+            mavlink_version: 3,
+        }),
+    )
+    .unwrap();
+    s.send_to(&frame, to).unwrap();
+    let want = 3 * noise.len() as u64;
+    let v = wait_for(&d, "the rejections counted", 10, |v| {
+        v["link"]["garbage_bytes"].as_u64() >= Some(want)
+            && v["link"]["foreign_messages"].as_u64() >= Some(1)
+    });
+    assert_eq!(
+        v["link"]["garbage_bytes"], want,
+        "every bad byte, no more: {v}"
+    );
+    assert_eq!(v["link"]["connected"], true);
+    let (_, metrics) = common::http_text(&d.addr, "GET", "/api/v1/metrics", None);
+    assert!(
+        metrics.contains(&format!(
+            "fieldpilot_vehicle_link_garbage_bytes_total{{vehicle=\"drone1\"}} {want}"
+        )),
+        "{metrics}"
+    );
+    // Nothing else changed: the vehicle still flies.
+    let mut ev = d.events();
+    common::take_off(&d, &mut ev, "drone1", 1.0);
+    let (code, e) = d.http("POST", "/vehicles/drone1/land", Some("{}"));
+    assert_eq!(code, 200, "{e}");
+    ev.mode("drone1", "landed", 30.0);
+}

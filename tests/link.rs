@@ -65,6 +65,11 @@ async fn fly(flavour: Flavour) {
     let (v, addr) = vehicle(VehicleConfig::new(flavour)).await;
     let cancel = CancellationToken::new();
     let link = link_to(addr, &cancel).await;
+    fly_on(flavour, v, link, cancel).await;
+}
+
+/// Detect → arm → take off → offboard/guided velocity → moves as commanded → hold → land.
+async fn fly_on(flavour: Flavour, v: MockVehicle, link: LinkHandle, cancel: CancellationToken) {
     let mut st = link.state.clone();
     let s = until(&mut st, "vehicle detected", 10, |s| s.connected).await;
     assert_eq!(s.telemetry.flavour, Some(flavour));
@@ -164,6 +169,40 @@ async fn px4_full_flight() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ardupilot_full_flight() {
     fly(Flavour::Ardupilot).await;
+}
+
+/// Over TCP (`tcpout:`, as to ArduPilot SITL's port 5760): the mock vehicle serves `tcpin:`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ardupilot_full_flight_over_tcp() {
+    // A free port chosen by the OS (the crate's `tcpin:` binds it again when it starts).
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let address = format!("tcpin:127.0.0.1:{port}");
+    let server = tokio::spawn(async move {
+        MockVehicle::spawn_address(VehicleConfig::new(Flavour::Ardupilot), &address).await
+    });
+    let cancel = CancellationToken::new();
+    let cfg = LinkConfig {
+        address: format!("tcpout:127.0.0.1:{port}"),
+        ..LinkConfig::default()
+    };
+    // The server may not be listening yet: retry the connect for a bounded time.
+    let link = timeout(Duration::from_secs(10), async {
+        loop {
+            match session::spawn(cfg.clone(), cancel.clone()).await {
+                Ok(l) => return l,
+                Err(_) => tokio::time::sleep(Duration::from_millis(20)).await,
+            }
+        }
+    })
+    .await
+    .expect("connected over TCP");
+    let (v, bound) = server.await.unwrap().unwrap();
+    assert_eq!(bound, None, "a tcpin vehicle reports no UDP address");
+    fly_on(Flavour::Ardupilot, v, link, cancel).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

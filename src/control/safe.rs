@@ -319,21 +319,54 @@ pub fn filter(
         0.0
     };
     let reach = limits.max_speed_xy.hypot(limits.max_speed_z);
+    // The barriers and Dykstra's increments live on the stack for up to `INLINE` active
+    // barriers (a lab's worth): a step allocates nothing (`tests/alloc.rs`); more spill to the
+    // heap.
+    const INLINE: usize = 16;
+    let zero = HalfSpace {
+        n: Vec3::ZERO,
+        b: 0.0,
+    };
+    let mut inline = [zero; INLINE];
+    let mut spilled: Vec<HalfSpace> = Vec::new();
+    let mut k = 0;
     // A half-space with b ≤ −reach holds for every admissible command: leave it out.
-    let mut sets: Vec<HalfSpace> = obstacles
+    for h in obstacles
         .iter()
         .map(|o| barrier(s, state, o, tau))
         .filter(|h| h.b > -reach && h.b.is_finite() && h.n.is_finite())
-        .collect();
+    {
+        if k < INLINE {
+            inline[k] = h;
+        } else {
+            if spilled.is_empty() {
+                spilled.extend_from_slice(&inline);
+            }
+            spilled.push(h);
+        }
+        k += 1;
+    }
+    let sets: &mut [HalfSpace] = if k <= INLINE {
+        &mut inline[..k]
+    } else {
+        &mut spilled
+    };
     // The command arrives saturated; saturating here too keeps Dykstra's start near the answer.
     let u = project_speed(limits, u);
     if sets.is_empty() {
         return u;
     }
-    // Tightest first: converges faster.
+    // Tightest first: converges faster. (The standard sort works on the stack for short slices.)
     sets.sort_by(|a, b| b.b.total_cmp(&a.b));
     let m = sets.len() + 1;
-    let mut incr = vec![Vec3::ZERO; m];
+    let mut incr_inline = [Vec3::ZERO; INLINE + 1];
+    let mut incr_spilled = Vec::new();
+    let incr: &mut [Vec3] = if m <= INLINE + 1 {
+        &mut incr_inline[..m]
+    } else {
+        incr_spilled.resize(m, Vec3::ZERO);
+        &mut incr_spilled
+    };
     let mut x = u;
     for _ in 0..1000 {
         let before = x;
@@ -354,7 +387,7 @@ pub fn filter(
     // Dykstra can crawl where a barrier cuts a thin cap off the speed disk and stop short of
     // it. Repair what is still violated: along the barrier's normal, the smallest push whose
     // speed-limited result meets it (n·P(x + t·n) never decreases in t, so bisect).
-    for set in &sets {
+    for set in sets.iter() {
         if set.n.dot(x) < set.b - BARRIER_TOLERANCE {
             x = push_into(limits, set, x, reach);
         }

@@ -122,6 +122,9 @@ pub struct LinkState {
     /// Bytes that were not part of a valid frame: noise, bad CRCs, bad or missing signatures
     /// (UDP; the crate's TCP and serial readers skip them without telling).
     pub garbage_bytes: u64,
+    /// The local address of the vehicle's UDP socket (where it must send; for firewalls).
+    #[serde(skip)]
+    pub local_addr: Option<std::net::SocketAddr>,
     /// Times the link was lost.
     pub outages: u64,
     /// Seconds since the vehicle's last heartbeat (updated every 50 ms).
@@ -247,6 +250,19 @@ impl LinkHandle {
     /// Stops the setpoint stream.
     pub fn stop_setpoints(&self) {
         self.setpoint.send_replace(None);
+    }
+
+    /// The same without waiting (the supervisor's thread): dropped, and false, if the session
+    /// is behind by a whole queue.
+    pub fn try_forward_pose(&self, usec: u64, pos: Vec3, att: Quat, vel: Vec3) -> bool {
+        self.requests
+            .try_send(Request::Pose {
+                usec,
+                pos,
+                att,
+                vel,
+            })
+            .is_ok()
     }
 
     /// Forwards the vehicle's own mocap pose (NED) to its EKF.
@@ -467,7 +483,13 @@ async fn run(
         max_attempts: cfg.command_attempts.max(1),
         ..CommandTiming::default()
     };
-    let mut st = LinkState::default();
+    let mut st = LinkState {
+        local_addr: match &conn {
+            Conn::Udp(u) => u.local_addr().ok(),
+            Conn::Crate(_) => None,
+        },
+        ..LinkState::default()
+    };
     let mut last_text: Option<(f64, String)> = None;
     let mut pending: HashMap<u32, (Pending, oneshot::Sender<CommandOutcome>)> = HashMap::new();
     let mut heartbeat = tokio::time::interval(Duration::from_secs(1));

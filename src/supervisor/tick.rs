@@ -170,10 +170,16 @@ pub struct VehicleSetup {
     pub log_meta: serde_json::Value,
 }
 
-/// The published state of one vehicle.
+fn serialize_str<S: serde::Serializer>(s: &std::sync::Arc<str>, ser: S) -> Result<S::Ok, S::Error> {
+    ser.serialize_str(s)
+}
+
+/// The published state of one vehicle (every tick).
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct VehicleStatus {
-    pub name: String,
+    /// Shared, not copied: publishing the status every tick allocates nothing.
+    #[serde(serialize_with = "serialize_str")]
+    pub name: std::sync::Arc<str>,
     pub mode: Mode,
     /// Why the last failsafe fired (kept until the vehicle lands or is commanded again).
     pub failsafe: Option<Failsafe>,
@@ -194,6 +200,8 @@ pub struct VehicleStatus {
     /// Link rejections: MAVLink from other systems, and bytes that were not MAVLink.
     pub foreign_messages: u64,
     pub garbage_bytes: u64,
+    /// The link's local UDP address, if it has one.
+    pub link_local_addr: Option<std::net::SocketAddr>,
 }
 
 struct Vehicle {
@@ -456,7 +464,7 @@ pub fn spawn(
                 .with_fence(setup.fence),
             machine: Machine::new(setup.timeouts),
             status: VehicleStatus {
-                name: setup.name.clone(),
+                name: setup.name.as_str().into(),
                 mode: Mode::Disconnected,
                 failsafe: None,
                 armed: false,
@@ -473,6 +481,7 @@ pub fn spawn(
                 pose_forwarded_s: None,
                 foreign_messages: 0,
                 garbage_bytes: 0,
+                link_local_addr: None,
             },
             setup,
             link,
@@ -523,6 +532,8 @@ pub fn spawn(
             let _runtime = runtime.enter();
             let period_d = Duration::from_secs_f64(period);
             let mut last_tick: Option<std::time::Instant> = None;
+            let mut positions: Vec<(usize, Option<(Vec3, Vec3)>)> = Vec::new();
+            let mut obstacles: Vec<Obstacle> = Vec::new();
             let mut next = std::time::Instant::now() + period_d;
             while !cancel.is_cancelled() {
                 let now_i = std::time::Instant::now();
@@ -555,15 +566,14 @@ pub fn spawn(
                 // Borrowed, not cloned: nothing in this branch awaits, so the read lock is short.
                 let snapshot = world.borrow();
                 // Every vehicle's position, for the others' obstacle lists.
-                let positions: Vec<(String, Option<(Vec3, Vec3)>)> = vs
-                    .iter()
-                    .map(|v| {
-                        (
-                            v.setup.name.clone(),
-                            snapshot.body(&v.setup.body).map(|b| (b.pos, b.vel)),
-                        )
-                    })
-                    .collect();
+                // (Buffers kept across ticks: a tick allocates nothing in steady state.)
+                positions.clear();
+                positions.extend(vs.iter().map(|v| {
+                    (
+                        v.index,
+                        snapshot.body(&v.setup.body).map(|b| (b.pos, b.vel)),
+                    )
+                }));
                 for v in vs.iter_mut() {
                     let o = observe(v, &snapshot, now);
                     let before = v.machine.mode;
@@ -600,9 +610,7 @@ pub fn spawn(
                         if fresh && now - v.last_pose_forward >= 1.0 / 30.0 {
                             v.last_pose_forward = now;
                             let usec = (b.t_s.max(0.0) * 1e6) as u64;
-                            let link = v.link.clone();
-                            let (p, q, vel) = (b.pos, b.att, b.vel);
-                            tokio::spawn(async move { link.forward_pose(usec, p, q, vel).await });
+                            v.link.try_forward_pose(usec, b.pos, b.att, b.vel);
                         }
                     }
                     let mut setpoint = None;
@@ -641,23 +649,25 @@ pub fn spawn(
                             }
                             _ => Goal::point(v.machine.hover_point.unwrap_or(b.pos), b.yaw),
                         };
-                        let mut obstacles: Vec<Obstacle> = snapshot
-                            .bodies
-                            .iter()
-                            .filter(|x| x.role == Some(Role::Obstacle) && x.is_fresh(now, 1.0))
-                            .map(|x| Obstacle {
-                                pos: x.pos,
-                                vel: x.vel,
-                                radius: x.radius_m,
-                            })
-                            .collect();
+                        obstacles.clear();
+                        obstacles.extend(
+                            snapshot
+                                .bodies
+                                .iter()
+                                .filter(|x| x.role == Some(Role::Obstacle) && x.is_fresh(now, 1.0))
+                                .map(|x| Obstacle {
+                                    pos: x.pos,
+                                    vel: x.vel,
+                                    radius: x.radius_m,
+                                }),
+                        );
                         obstacles.extend(virt_rx.borrow().iter().map(|o| Obstacle {
                             pos: Vec3::from(o.position_ned),
                             vel: Vec3::ZERO,
                             radius: o.radius_m,
                         }));
-                        for (name, pv) in &positions {
-                            if *name != v.setup.name {
+                        for (i, pv) in &positions {
+                            if *i != v.index {
                                 if let Some((p, vel)) = pv {
                                     obstacles.push(Obstacle {
                                         pos: *p,
@@ -682,14 +692,9 @@ pub fn spawn(
                             .iter()
                             .filter(|x| x.role == Some(Role::Obstacle))
                             .map(|x| (x.pos, x.radius_m))
-                            .chain(
-                                positions
-                                    .iter()
-                                    .filter(|(n, _)| *n != v.setup.name)
-                                    .filter_map(|(_, pv)| {
-                                        pv.map(|(p, _)| (p, v.setup.vehicle_radius_m))
-                                    }),
-                            );
+                            .chain(positions.iter().filter(|(i, _)| *i != v.index).filter_map(
+                                |(_, pv)| pv.map(|(p, _)| (p, v.setup.vehicle_radius_m)),
+                            ));
                         me_pos.and_then(|p| {
                             others
                                 .map(|(o, r)| (p - o).norm() - r)
@@ -713,7 +718,7 @@ pub fn spawn(
                     }
                     let link = v.link.state.borrow();
                     v.status = VehicleStatus {
-                        name: v.setup.name.clone(),
+                        name: v.status.name.clone(),
                         mode: v.machine.mode,
                         failsafe: v.machine.failsafe,
                         armed: link.telemetry.armed,
@@ -738,9 +743,15 @@ pub fn spawn(
                         pose_forwarded_s: v.forwarding_since.map(|t| now - t),
                         foreign_messages: link.foreign_messages,
                         garbage_bytes: link.garbage_bytes,
+                        link_local_addr: link.local_addr,
                     };
                 }
-                status_tx.send_replace(vs.iter().map(|v| v.status.clone()).collect());
+                // In place: the list's storage is reused, and a status clone is a reference
+                // count on the name.
+                status_tx.send_modify(|list: &mut Vec<VehicleStatus>| {
+                    list.clear();
+                    list.extend(vs.iter().map(|v| v.status.clone()));
+                });
                 busy.record(started.elapsed().as_secs_f64());
             }
         };
