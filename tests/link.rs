@@ -171,6 +171,65 @@ async fn ardupilot_full_flight() {
     fly(Flavour::Ardupilot).await;
 }
 
+/// A TCP vehicle that goes away (its server closes: a SITL relaunched) is reported lost, and the
+/// link reconnects by itself when the server is back.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_tcp_link_reconnects_after_the_vehicle_server_restarts() {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let serve = || {
+        let address = format!("tcpin:127.0.0.1:{port}");
+        tokio::spawn(async move {
+            MockVehicle::spawn_address(VehicleConfig::new(Flavour::Ardupilot), &address).await
+        })
+    };
+    let server = serve();
+    let cancel = CancellationToken::new();
+    let cfg = LinkConfig {
+        address: format!("tcpout:127.0.0.1:{port}"),
+        ..LinkConfig::default()
+    };
+    let link = timeout(Duration::from_secs(10), async {
+        loop {
+            match session::spawn(cfg.clone(), cancel.clone()).await {
+                Ok(l) => return l,
+                Err(_) => tokio::time::sleep(Duration::from_millis(20)).await,
+            }
+        }
+    })
+    .await
+    .expect("connected over TCP");
+    let (v, _) = server.await.unwrap().unwrap();
+    let mut st = link.state.clone();
+    until(&mut st, "connected", 10, |s| s.connected).await;
+    // The vehicle's server goes away: its connection closes.
+    v.stop().await;
+    let lost = until(&mut st, "reported lost", 10, |s| !s.connected).await;
+    assert_eq!(lost.outages, 1);
+    // It comes back on the same port; the link reopens the connection itself.
+    let v = timeout(Duration::from_secs(20), serve())
+        .await
+        .expect("the link reconnected")
+        .unwrap()
+        .unwrap()
+        .0;
+    let s = until(&mut st, "connected again", 20, |s| s.connected).await;
+    assert_eq!(s.outages, 1);
+    assert_eq!(
+        link.command(VehicleCommand::SetMode {
+            mode: FlightMode::Offboard
+        })
+        .await,
+        CommandOutcome::Accepted,
+        "commands work on the new connection"
+    );
+    cancel.cancel();
+    v.stop().await;
+}
+
 /// Over TCP (`tcpout:`, as to ArduPilot SITL's port 5760): the mock vehicle serves `tcpin:`.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ardupilot_full_flight_over_tcp() {
@@ -692,11 +751,16 @@ async fn commands_get_through_a_lossy_slow_duplicating_link() {
             .await,
         CommandOutcome::Accepted
     );
-    let s = until(&mut st, "climbing", 20, |s| {
+    until(&mut st, "climbing", 20, |s| {
         s.telemetry.pos_ned.is_some_and(|p| p.z < -0.8)
     })
     .await;
-    assert!(s.connected && s.telemetry.armed);
+    // Three heartbeats in a row lost (p = 0.8 % each second at 20 %) is a real link loss for a
+    // moment: wait for the link rather than sample it at one instant.
+    let s = until(&mut st, "linked and armed", 10, |s| {
+        s.connected && s.telemetry.armed
+    })
+    .await;
     // The mock numbers its messages before the faults drop them, as a radio loses packets: the
     // link's count from sequence numbers sees the 20 % (duplicates are not counted as loss).
     let t = &s.telemetry;

@@ -297,20 +297,101 @@ pub async fn spawn(cfg: LinkConfig, cancel: CancellationToken) -> std::io::Resul
     ) {
         return Ok(spawn_conn(cfg, Conn::Udp(Arc::new(udp?)), cancel));
     }
-    let mut conn = mavlink::connect_async::<MavMessage>(&cfg.address).await?;
-    if signing.is_some() {
-        conn.setup_signing(signing);
-    }
-    Ok(spawn_on(cfg, conn, cancel))
+    let conn = open_crate(&cfg.address, signing.clone()).await?;
+    let reopening = Reopening {
+        address: cfg.address.clone(),
+        signing,
+        current: std::sync::RwLock::new(Arc::new(conn)),
+    };
+    Ok(spawn_conn(cfg, Conn::Crate(Arc::new(reopening)), cancel))
 }
 
-/// Runs a session on an open connection of the crate's.
+/// Runs a session on an open connection of the crate's (reopened from `cfg.address` if it
+/// breaks).
 pub fn spawn_on(
     cfg: LinkConfig,
     conn: mavlink::AsyncConnection<MavMessage>,
     cancel: CancellationToken,
 ) -> LinkHandle {
-    spawn_conn(cfg, Conn::Crate(Arc::new(conn)), cancel)
+    let signing = cfg.signing_key_file.as_ref().and_then(|p| {
+        read_signing_key(p)
+            .ok()
+            .map(|k| mavlink::SigningConfig::new(k, cfg.signing_link_id, true, false))
+    });
+    let reopening = Reopening {
+        address: cfg.address.clone(),
+        signing,
+        current: std::sync::RwLock::new(Arc::new(conn)),
+    };
+    spawn_conn(cfg, Conn::Crate(Arc::new(reopening)), cancel)
+}
+
+async fn open_crate(
+    address: &str,
+    signing: Option<mavlink::SigningConfig>,
+) -> std::io::Result<mavlink::AsyncConnection<MavMessage>> {
+    let mut conn = mavlink::connect_async::<MavMessage>(address).await?;
+    if signing.is_some() {
+        conn.setup_signing(signing);
+    }
+    Ok(conn)
+}
+
+/// A connection of the crate's (TCP, serial) that is reopened when it breaks: the vehicle's TCP
+/// server restarted (a SITL relaunched, an autopilot rebooted behind a bridge), a USB radio
+/// unplugged and plugged back.
+struct Reopening {
+    address: String,
+    signing: Option<mavlink::SigningConfig>,
+    current: std::sync::RwLock<Arc<mavlink::AsyncConnection<MavMessage>>>,
+}
+
+impl Reopening {
+    fn get(&self) -> Arc<mavlink::AsyncConnection<MavMessage>> {
+        match self.current.read() {
+            Ok(c) => c.clone(),
+            Err(p) => p.into_inner().clone(),
+        }
+    }
+
+    fn replace(&self, c: mavlink::AsyncConnection<MavMessage>) {
+        match self.current.write() {
+            Ok(mut g) => *g = Arc::new(c),
+            Err(p) => *p.into_inner() = Arc::new(c),
+        }
+    }
+
+    /// Opens the address again until it works (backing off to 2 s; each attempt bounded to
+    /// 3 s) or `cancel` fires; false if cancelled.
+    async fn reopen(&self, cancel: &CancellationToken) -> bool {
+        let mut backoff = Duration::from_millis(100);
+        loop {
+            let attempt = tokio::time::timeout(
+                Duration::from_secs(3),
+                open_crate(&self.address, self.signing.clone()),
+            );
+            let r = tokio::select! {
+                _ = cancel.cancelled() => return false,
+                r = attempt => r,
+            };
+            match r {
+                Ok(Ok(c)) => {
+                    self.replace(c);
+                    tracing::info!(address = %self.address, "vehicle connection reopened");
+                    return true;
+                }
+                Ok(Err(e)) => {
+                    tracing::debug!(address = %self.address, error = %e, "reopening failed")
+                }
+                Err(_) => tracing::debug!(address = %self.address, "reopening timed out"),
+            }
+            tokio::select! {
+                _ = cancel.cancelled() => return false,
+                _ = tokio::time::sleep(backoff) => {}
+            }
+            backoff = (backoff * 2).min(Duration::from_secs(2));
+        }
+    }
 }
 
 fn spawn_conn(cfg: LinkConfig, conn: Conn, cancel: CancellationToken) -> LinkHandle {
@@ -356,14 +437,14 @@ fn spawn_conn(cfg: LinkConfig, conn: Conn, cancel: CancellationToken) -> LinkHan
 /// The session's transport.
 #[derive(Clone)]
 enum Conn {
-    Crate(Arc<mavlink::AsyncConnection<MavMessage>>),
+    Crate(Arc<Reopening>),
     Udp(Arc<super::udp::Udp>),
 }
 
 impl Conn {
     async fn send(&self, header: &MavHeader, m: &MavMessage) -> bool {
         match self {
-            Conn::Crate(c) => c.send(header, m).await.is_ok(),
+            Conn::Crate(c) => c.get().send(header, m).await.is_ok(),
             Conn::Udp(u) => u.send(*header, m).is_ok_and(|n| n > 0),
         }
     }
@@ -422,19 +503,43 @@ async fn run(
         let cancel = cancel.clone();
         match conn.clone() {
             Conn::Crate(conn) => tokio::spawn(async move {
+                // Read errors since the last good read: a closed stream, or a second of
+                // errors, means the connection is broken and is reopened.
+                let mut failing_since: Option<Instant> = None;
                 loop {
+                    let current = conn.get();
                     let r = tokio::select! {
                         _ = cancel.cancelled() => return,
-                        r = conn.try_recv() => r,
+                        r = current.try_recv() => r,
                     };
                     let item = match r {
                         Ok((h, m)) => Incoming::Message(h, Box::new(m)),
                         Err(MessageReadError::Parse(_)) => Incoming::Undecodable,
-                        Err(MessageReadError::Io(_)) => {
-                            tokio::time::sleep(Duration::from_millis(5)).await;
+                        Err(MessageReadError::Io(e)) => {
+                            use std::io::ErrorKind as K;
+                            let closed = matches!(
+                                e.kind(),
+                                K::UnexpectedEof
+                                    | K::ConnectionReset
+                                    | K::ConnectionAborted
+                                    | K::BrokenPipe
+                                    | K::NotConnected
+                            );
+                            let since = *failing_since.get_or_insert_with(Instant::now);
+                            if closed || since.elapsed() > Duration::from_secs(1) {
+                                tracing::warn!(address = %conn.address, error = %e, "vehicle connection broken: reopening it");
+                                drop(current);
+                                if !conn.reopen(&cancel).await {
+                                    return;
+                                }
+                                failing_since = None;
+                            } else {
+                                tokio::time::sleep(Duration::from_millis(5)).await;
+                            }
                             continue;
                         }
                     };
+                    failing_since = None;
                     if in_tx.send(item).await.is_err() {
                         return;
                     }
