@@ -49,24 +49,30 @@ async fn the_link_flies_over_a_serial_line() {
         PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("serial-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let (a, b) = (dir.join("vehicle"), dir.join("gcs"));
-    let _pair = Killed(
-        std::process::Command::new(socat)
-            .arg(format!("pty,raw,echo=0,link={}", a.display()))
-            .arg(format!("pty,raw,echo=0,link={}", b.display()))
-            .stderr(std::process::Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
-    let t0 = Instant::now();
-    while !(a.exists() && b.exists()) {
-        assert!(t0.elapsed() < Duration::from_secs(10), "socat made no ptys");
-        tokio::time::sleep(Duration::from_millis(20)).await; // polling the file system: no event
-    }
+    // The pty pair: a radio link with both ends plugged in.
+    let plug = || {
+        let pair = Killed(
+            std::process::Command::new(&socat)
+                .arg(format!("pty,raw,echo=0,link={}", a.display()))
+                .arg(format!("pty,raw,echo=0,link={}", b.display()))
+                .stderr(std::process::Stdio::null())
+                .spawn()
+                .unwrap(),
+        );
+        let t0 = Instant::now();
+        while !(a.exists() && b.exists()) {
+            assert!(t0.elapsed() < Duration::from_secs(10), "socat made no ptys");
+            std::thread::sleep(Duration::from_millis(20)); // polling the file system: no event
+        }
+        pair
+    };
+    let pair = plug();
     let cfg = VehicleConfig {
         position_source: PositionSource::Simulated,
         ..VehicleConfig::new(Flavour::Px4)
     };
-    let (vehicle, _) = MockVehicle::spawn_address(cfg, &format!("serial:{}:57600", a.display()))
+    let vehicle_at = format!("serial:{}:57600", a.display());
+    let (vehicle, _) = MockVehicle::spawn_address(cfg.clone(), &vehicle_at)
         .await
         .unwrap();
     let cancel = CancellationToken::new();
@@ -102,6 +108,37 @@ async fn the_link_flies_over_a_serial_line() {
     assert_eq!(
         link.command(VehicleCommand::Disarm { force: false }).await,
         CommandOutcome::Accepted
+    );
+
+    // The radio is unplugged (the pty pair goes away, socat removing its links)...
+    let _ = std::process::Command::new("kill")
+        .args(["-TERM", &pair.0.id().to_string()])
+        .status();
+    drop(pair);
+    vehicle.stop().await;
+    tokio::time::timeout(Duration::from_secs(10), async {
+        while st.borrow_and_update().connected {
+            st.changed().await.unwrap();
+        }
+    })
+    .await
+    .expect("the link reported lost");
+    // ...and plugged back in: the same device names, the vehicle on its end again. The link
+    // reopens its device by itself.
+    let _pair = plug();
+    let (vehicle, _) = MockVehicle::spawn_address(cfg, &vehicle_at).await.unwrap();
+    tokio::time::timeout(Duration::from_secs(20), async {
+        while !st.borrow_and_update().connected {
+            st.changed().await.unwrap();
+        }
+    })
+    .await
+    .expect("the link reopened the serial device");
+    assert_eq!(st.borrow().outages, 1);
+    assert_eq!(
+        link.command(VehicleCommand::Arm).await,
+        CommandOutcome::Accepted,
+        "commands work after the replug"
     );
     cancel.cancel();
     vehicle.stop().await;
