@@ -67,23 +67,28 @@ fn main() {
             sequence: 0,
         };
         let n = if quick { 1_000 } else { 200_000 };
-        let t0 = Instant::now();
-        for k in 0..n {
-            let m = codec::velocity_setpoint(
+        let setpoint = |k: u32| {
+            codec::velocity_setpoint(
                 &target,
                 k,
                 Vec3::new(0.5, -0.2, 0.0),
                 0.1,
                 SetpointFrame::LocalNed,
             )
-            .expect("finite");
-            conn.send(&me, &m).await.expect("send");
+            .expect("finite")
+        };
+        let report = |what: &str, t0: Instant| {
+            let per = t0.elapsed().as_nanos() as f64 / f64::from(n);
+            println!(
+                "encode + send one setpoint ({what}): {per:.0} ns ({:.0} setpoints/s)",
+                1e9 / per
+            );
+        };
+        let t0 = Instant::now();
+        for k in 0..n {
+            conn.send(&me, &setpoint(k)).await.expect("send");
         }
-        let per = t0.elapsed().as_nanos() as f64 / f64::from(n);
-        println!(
-            "encode + send one setpoint (UDP loopback): {per:.0} ns ({:.0} setpoints/s)",
-            1e9 / per
-        );
+        report("UDP loopback", t0);
 
         // 1b. the same through the link's own transport (a plain sendto from this thread).
         let udp = fieldpilot::link::udp::Udp::open(
@@ -94,21 +99,9 @@ fn main() {
         .expect("open");
         let t0 = Instant::now();
         for k in 0..n {
-            let m = codec::velocity_setpoint(
-                &target,
-                k,
-                Vec3::new(0.5, -0.2, 0.0),
-                0.1,
-                SetpointFrame::LocalNed,
-            )
-            .expect("finite");
-            udp.send(me, &m).expect("send");
+            udp.send(me, &setpoint(k)).expect("send");
         }
-        let per = t0.elapsed().as_nanos() as f64 / f64::from(n);
-        println!(
-            "encode + send one setpoint (the link's UDP transport, from the calling thread): {per:.0} ns ({:.0} setpoints/s)",
-            1e9 / per
-        );
+        report("the link's UDP transport, from the calling thread", t0);
 
         // 2. receive + decode.
         let rx_sock = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");

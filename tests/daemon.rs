@@ -538,9 +538,6 @@ fn kill_9_loses_at_most_the_last_second_of_the_log() {
 
 #[test]
 fn garbage_and_foreign_mavlink_on_the_vehicle_socket_are_counted_and_ignored() {
-    use mavlink::dialects::common::{
-        MavAutopilot, MavMessage, MavModeFlag, MavState, MavType, HEARTBEAT_DATA,
-    };
     let d = start();
     let v = wait_for(&d, "landed and linked", 20, |v| {
         v["mode"] == "landed" && v["link"]["connected"] == true
@@ -554,7 +551,12 @@ fn garbage_and_foreign_mavlink_on_the_vehicle_socket_are_counted_and_ignored() {
     for _ in 0..3 {
         s.send_to(noise, to).unwrap();
     }
-    // A well-formed heartbeat from a system the daemon does not fly.
+    // A well-formed heartbeat from a system the daemon does not fly (a second mock autopilot's).
+    use fieldpilot::sim::vehicle::{Autopilot, VehicleConfig};
+    let other = Autopilot::new(VehicleConfig {
+        system_id: 42,
+        ..VehicleConfig::new(fieldpilot::link::flavour::Flavour::Px4)
+    });
     let mut frame = Vec::new();
     mavlink::write_versioned_msg(
         &mut frame,
@@ -564,14 +566,7 @@ fn garbage_and_foreign_mavlink_on_the_vehicle_socket_are_counted_and_ignored() {
             component_id: 1,
             sequence: 0,
         },
-        &MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-            custom_mode: 0,
-            mavtype: MavType::MAV_TYPE_QUADROTOR,
-            autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
-            base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-            system_status: MavState::MAV_STATE_STANDBY,
-            mavlink_version: 3,
-        }),
+        &other.heartbeat(),
     )
     .unwrap();
     s.send_to(&frame, to).unwrap();

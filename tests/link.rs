@@ -171,27 +171,30 @@ async fn ardupilot_full_flight() {
     fly(Flavour::Ardupilot).await;
 }
 
-/// A TCP vehicle that goes away (its server closes: a SITL relaunched) is reported lost, and the
-/// link reconnects by itself when the server is back.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_tcp_link_reconnects_after_the_vehicle_server_restarts() {
+/// An ArduPilot mock serving `tcpin:` on `port` (accepting one connection), started now.
+fn tcp_vehicle(
+    port: u16,
+) -> tokio::task::JoinHandle<std::io::Result<(MockVehicle, Option<SocketAddr>)>> {
+    let address = format!("tcpin:127.0.0.1:{port}");
+    tokio::spawn(async move {
+        MockVehicle::spawn_address(VehicleConfig::new(Flavour::Ardupilot), &address).await
+    })
+}
+
+/// A free TCP port chosen by the OS (the crate's `tcpin:` binds it again), a mock vehicle
+/// serving it, and a link connected to it with `tcpout:` (as to ArduPilot SITL's port 5760).
+async fn tcp_pair(cancel: &CancellationToken) -> (u16, MockVehicle, LinkHandle) {
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
         .unwrap()
         .port();
-    let serve = || {
-        let address = format!("tcpin:127.0.0.1:{port}");
-        tokio::spawn(async move {
-            MockVehicle::spawn_address(VehicleConfig::new(Flavour::Ardupilot), &address).await
-        })
-    };
-    let server = serve();
-    let cancel = CancellationToken::new();
+    let server = tcp_vehicle(port);
     let cfg = LinkConfig {
         address: format!("tcpout:127.0.0.1:{port}"),
         ..LinkConfig::default()
     };
+    // The server may not be listening yet: retry the connect for a bounded time.
     let link = timeout(Duration::from_secs(10), async {
         loop {
             match session::spawn(cfg.clone(), cancel.clone()).await {
@@ -202,7 +205,17 @@ async fn a_tcp_link_reconnects_after_the_vehicle_server_restarts() {
     })
     .await
     .expect("connected over TCP");
-    let (v, _) = server.await.unwrap().unwrap();
+    let (v, bound) = server.await.unwrap().unwrap();
+    assert_eq!(bound, None, "a tcpin vehicle reports no UDP address");
+    (port, v, link)
+}
+
+/// A TCP vehicle that goes away (its server closes: a SITL relaunched) is reported lost, and the
+/// link reconnects by itself when the server is back.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_tcp_link_reconnects_after_the_vehicle_server_restarts() {
+    let cancel = CancellationToken::new();
+    let (port, v, link) = tcp_pair(&cancel).await;
     let mut st = link.state.clone();
     until(&mut st, "connected", 10, |s| s.connected).await;
     // The vehicle's server goes away: its connection closes.
@@ -210,7 +223,7 @@ async fn a_tcp_link_reconnects_after_the_vehicle_server_restarts() {
     let lost = until(&mut st, "reported lost", 10, |s| !s.connected).await;
     assert_eq!(lost.outages, 1);
     // It comes back on the same port; the link reopens the connection itself.
-    let v = timeout(Duration::from_secs(20), serve())
+    let v = timeout(Duration::from_secs(20), tcp_vehicle(port))
         .await
         .expect("the link reconnected")
         .unwrap()
@@ -230,37 +243,11 @@ async fn a_tcp_link_reconnects_after_the_vehicle_server_restarts() {
     v.stop().await;
 }
 
-/// Over TCP (`tcpout:`, as to ArduPilot SITL's port 5760): the mock vehicle serves `tcpin:`.
+/// The whole flight over TCP.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ardupilot_full_flight_over_tcp() {
-    // A free port chosen by the OS (the crate's `tcpin:` binds it again when it starts).
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let address = format!("tcpin:127.0.0.1:{port}");
-    let server = tokio::spawn(async move {
-        MockVehicle::spawn_address(VehicleConfig::new(Flavour::Ardupilot), &address).await
-    });
     let cancel = CancellationToken::new();
-    let cfg = LinkConfig {
-        address: format!("tcpout:127.0.0.1:{port}"),
-        ..LinkConfig::default()
-    };
-    // The server may not be listening yet: retry the connect for a bounded time.
-    let link = timeout(Duration::from_secs(10), async {
-        loop {
-            match session::spawn(cfg.clone(), cancel.clone()).await {
-                Ok(l) => return l,
-                Err(_) => tokio::time::sleep(Duration::from_millis(20)).await,
-            }
-        }
-    })
-    .await
-    .expect("connected over TCP");
-    let (v, bound) = server.await.unwrap().unwrap();
-    assert_eq!(bound, None, "a tcpin vehicle reports no UDP address");
+    let (_, v, link) = tcp_pair(&cancel).await;
     fly_on(Flavour::Ardupilot, v, link, cancel).await;
 }
 
