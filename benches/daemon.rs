@@ -14,15 +14,10 @@
 //! idle machine: on a loaded 2-core box the scheduler's time slices show up as ~100 ms stalls.
 
 use serde_json::Value;
-use std::io::{BufRead, BufReader};
-use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-const BIN: &str = env!("CARGO_BIN_EXE_fieldpilot");
 
 #[path = "../tests/common/mod.rs"]
 mod common;
-use common::Killed;
 
 fn http(addr: &str, method: &str, path: &str, body: &str) -> (u16, String) {
     // `path` is the full path (`/api/v1/...`).
@@ -92,39 +87,9 @@ struct Row {
 fn run(rate: u32, n: usize, window_s: f64) -> Row {
     let dir = std::env::temp_dir().join(format!("fieldpilot-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let mut mock = Command::new(BIN)
-        .args([
-            "mock",
-            "--natnet",
-            "127.0.0.1:0",
-            "--mavlink",
-            "udpin:127.0.0.1:0",
-            "--vehicles",
-            &n.to_string(),
-            "--position-source",
-            "external",
-        ])
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let out = BufReader::new(mock.stdout.take().unwrap());
-    let mock_pid = mock.id();
-    let _mock = Killed(mock);
-    let (mut natnet, mut links) = (None, Vec::new());
-    let mut lines = out.lines();
-    for line in lines.by_ref() {
-        let line = line.unwrap();
-        if let Some(rest) = line.strip_prefix("mock rig: NatNet ") {
-            natnet = rest.split_whitespace().nth(2).map(str::to_string);
-        }
-        if let Some(a) = line.split("MAVLink udpin ").nth(1) {
-            links.push(a.trim().to_string());
-        }
-        if natnet.is_some() && links.len() == n {
-            break;
-        }
-    }
-    std::thread::spawn(move || lines.for_each(drop));
+    let lab = common::MockLab::start(n, &["--position-source", "external"]);
+    let mock_pid = lab.process.0.id();
+    let links = &lab.links;
     // `FIELDPILOT_BENCH_SPIN_US` overrides the clock's spin (default: the daemon's, 250 µs).
     let spin: f64 = std::env::var("FIELDPILOT_BENCH_SPIN_US")
         .ok()
@@ -132,7 +97,7 @@ fn run(rate: u32, n: usize, window_s: f64) -> Row {
         .unwrap_or(250.0);
     let mut cfg = format!(
         "rate_hz = {rate}.0\ntick_spin_us = {spin}\n[mocap.source]\nkind = \"natnet\"\nserver = \"{}\"\nbind = \"127.0.0.1:0\"\nup_axis = \"y\"\n",
-        natnet.unwrap()
+        lab.natnet
     );
     for i in 1..=n {
         cfg.push_str(&format!(

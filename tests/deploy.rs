@@ -3,13 +3,12 @@
 //! its addresses pointed at the mock; the Dockerfile builds with the command CI runs; every
 //! config file the compose files and the systemd unit name exists and validates.
 
-use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 mod common;
-use common::{http, Killed};
+use common::http;
 
 fn root() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -38,40 +37,8 @@ fn wait_mode(addr: &str, mode: &str, secs: u64) {
 fn the_compose_topology_flies_on_loopback() {
     let bin = env!("CARGO_BIN_EXE_fieldpilot");
     // The compose file's mock service, on OS-chosen loopback ports.
-    let mut mock = Command::new(bin)
-        .args([
-            "mock",
-            "--natnet",
-            "127.0.0.1:0",
-            "--mavlink",
-            "udpin:127.0.0.1:0",
-            "--flavour",
-            "px4",
-            "--position-source",
-            "external",
-        ])
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let out = BufReader::new(mock.stdout.take().unwrap());
-    let mock = Killed(mock);
-    let (mut natnet, mut mavlink) = (None, None);
-    let mut lines = out.lines();
-    for line in lines.by_ref() {
-        let line = line.unwrap();
-        // "mock rig: NatNet 4.1 on 127.0.0.1:PORT at …" and "… MAVLink udpin 127.0.0.1:PORT"
-        if let Some(rest) = line.strip_prefix("mock rig: NatNet ") {
-            natnet = rest.split_whitespace().nth(2).map(str::to_string);
-        }
-        if let Some(rest) = line.split("MAVLink udpin ").nth(1) {
-            mavlink = Some(rest.trim().to_string());
-        }
-        if natnet.is_some() && mavlink.is_some() {
-            break;
-        }
-    }
-    std::thread::spawn(move || lines.for_each(drop));
-    let (natnet, mavlink) = (natnet.unwrap(), mavlink.unwrap());
+    let mock = common::MockLab::start(1, &["--flavour", "px4", "--position-source", "external"]);
+    let (natnet, mavlink) = (mock.natnet.clone(), mock.links[0].clone());
     let cfg = read("config/docker-mock-lab.toml")
         .replace("172.28.0.11:1510", &natnet)
         .replace("172.28.0.11:14540", &mavlink)

@@ -22,6 +22,60 @@ impl Drop for Killed {
     }
 }
 
+/// A standalone mock lab (`fieldpilot mock`) on OS-chosen loopback ports: its NatNet rig and
+/// `vehicles` mock vehicles waiting on `udpin`.
+pub struct MockLab {
+    pub process: Killed,
+    /// The rig's NatNet command address.
+    pub natnet: String,
+    /// Each vehicle's MAVLink address (`host:port`).
+    pub links: Vec<String>,
+}
+
+impl MockLab {
+    /// `fieldpilot mock --natnet 127.0.0.1:0 --mavlink udpin:127.0.0.1:0 --vehicles N` plus
+    /// `args`; returns once it has printed every address.
+    pub fn start(vehicles: usize, args: &[&str]) -> MockLab {
+        let n = vehicles.to_string();
+        let mut child = Command::new(BIN)
+            .args([
+                "mock",
+                "--natnet",
+                "127.0.0.1:0",
+                "--mavlink",
+                "udpin:127.0.0.1:0",
+            ])
+            .args(["--vehicles", &n])
+            .args(args)
+            .stdout(Stdio::piped())
+            .spawn()
+            .expect("start the mock lab");
+        let out = BufReader::new(child.stdout.take().unwrap());
+        let process = Killed(child);
+        let (mut natnet, mut links) = (None, Vec::new());
+        let mut lines = out.lines();
+        for line in lines.by_ref() {
+            let line = line.unwrap();
+            // "mock rig: NatNet 4.1 on 127.0.0.1:PORT at …" and "… MAVLink udpin 127.0.0.1:PORT"
+            if let Some(rest) = line.strip_prefix("mock rig: NatNet ") {
+                natnet = rest.split_whitespace().nth(2).map(str::to_string);
+            }
+            if let Some(a) = line.split("MAVLink udpin ").nth(1) {
+                links.push(a.trim().to_string());
+            }
+            if natnet.is_some() && links.len() == vehicles {
+                break;
+            }
+        }
+        std::thread::spawn(move || lines.for_each(drop));
+        MockLab {
+            process,
+            natnet: natnet.expect("the mock printed its NatNet address"),
+            links,
+        }
+    }
+}
+
 /// The daemon, on an OS-chosen loopback port.
 pub struct Daemon {
     pub process: Killed,
