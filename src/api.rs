@@ -199,6 +199,8 @@ crate::api_type! {
         rate_hz: f64,
         frames: u64,
         decode_errors: u64,
+        /// Datagrams from senders other than the configured mocap server, dropped.
+        foreign_datagrams: u64,
         dropped_frames: u64,
     }
 }
@@ -337,6 +339,7 @@ fn world_json(st: &Running) -> Value {
             rate_hz: w.stats.rate_hz,
             frames: w.stats.frames,
             decode_errors: w.stats.decode_errors,
+            foreign_datagrams: w.stats.foreign_datagrams,
             dropped_frames: w.stats.dropped_frames,
         },
     };
@@ -624,6 +627,11 @@ async fn metrics(State(st): State<Running>) -> impl IntoResponse {
         out,
         "fieldpilot_mocap_decode_errors_total {}",
         w.stats.decode_errors
+    );
+    let _ = writeln!(
+        out,
+        "fieldpilot_mocap_foreign_datagrams_total {}",
+        w.stats.foreign_datagrams
     );
     let _ = writeln!(
         out,

@@ -76,6 +76,14 @@ struct MockArgs {
     /// The rig's NatNet command address (clients send NAT_CONNECT here), e.g. 127.0.0.1:1510.
     #[arg(long, value_name = "ADDR")]
     natnet: Option<std::net::SocketAddr>,
+    /// The rig's NatNet data port: unicast frames are sent from it, multicast frames to it, and
+    /// SERVERINFO advertises it (Motive: 1511; 0 picks a free one, unicast only).
+    #[arg(long, value_name = "PORT", default_value_t = 1511)]
+    natnet_data_port: u16,
+    /// Stream NatNet frames to this multicast group (e.g. 239.255.42.99), as Motive's default
+    /// Multicast transmission type does, instead of unicast to each connected client.
+    #[arg(long, value_name = "GROUP")]
+    natnet_multicast: Option<std::net::Ipv4Addr>,
     /// The NatNet bitstream version to stream (3.0, 3.1, 4.0, 4.1).
     #[arg(long, value_name = "X.Y", default_value = "4.1")]
     natnet_version: String,
@@ -200,6 +208,8 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
                 let rig = Rig::spawn(
                     RigConfig {
                         bind: addr,
+                        data_port: args.natnet_data_port,
+                        multicast: args.natnet_multicast,
                         version,
                         rate_hz: args.rate,
                         map,
@@ -212,8 +222,12 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
                 .await
                 .with_context(|| format!("binding the NatNet rig to {addr}"))?;
                 say!(
-                    "mock rig: NatNet {version} on {} at {} Hz ({}-up); bodies {}, target (id 2), obstacles from id 10",
+                    "mock rig: NatNet {version} on {} ({}) at {} Hz ({}-up); bodies {}, target (id 2), obstacles from id 10",
                     rig.addr,
+                    match args.natnet_multicast {
+                        Some(g) => format!("multicast to {g}:{}", rig.data_port),
+                        None => format!("unicast from data port {}", rig.data_port),
+                    },
                     args.rate,
                     if matches!(args.up_axis, UpAxisArg::Y) { "y" } else { "z" },
                     if args.mavlink.is_some() { "drone1… (the mock vehicles, ids 100…)" } else { "drone1 (id 1, a replayed flight)" }

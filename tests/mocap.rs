@@ -304,6 +304,8 @@ async fn fieldpilot_mock_serves_natnet_to_a_client() {
             "mock",
             "--natnet",
             "127.0.0.1:0",
+            "--natnet-data-port",
+            "0",
             "--natnet-version",
             "3.1",
             "--duration",
@@ -336,4 +338,138 @@ async fn fieldpilot_mock_serves_natnet_to_a_client() {
     c.cancel.cancel();
     let _ = child.kill();
     let _ = child.wait();
+}
+
+/// A server that behaves as Motive does in unicast: replies from its command socket, frames only
+/// from its data socket (the port SERVERINFO advertises). A third socket on the same host sends
+/// valid frames with another pose: they are dropped and counted, and never reach the world.
+#[tokio::test]
+async fn natnet_frames_from_the_advertised_data_port_are_read_and_a_third_sender_is_not() {
+    use fieldpilot::mocap::natnet::{self, msg, Frame, ModelName, RigidBody, ServerInfo};
+    let cmd = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let data = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let rogue = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let data_port = data.local_addr().unwrap().port();
+    let mut c = start_client(cmd.local_addr().unwrap(), None);
+    let v = Version::V4_1;
+    let mut buf = vec![0u8; 2048];
+    let (_, client) = timeout(Duration::from_secs(5), cmd.recv_from(&mut buf))
+        .await
+        .expect("NAT_CONNECT")
+        .unwrap();
+    let info = ServerInfo {
+        app_name: "Motive".into(),
+        app_version: [3, 1, 0, 0],
+        natnet_version: [4, 1, 0, 0],
+        clock_hz: 10_000_000,
+        data_port,
+        multicast: false,
+        multicast_group: [239, 255, 42, 99],
+    };
+    cmd.send_to(&natnet::encode_server_info(&info), client)
+        .await
+        .unwrap();
+    let models = vec![ModelName {
+        id: 1,
+        name: "drone1".into(),
+    }];
+    let replies = tokio::spawn(async move {
+        let mut buf = vec![0u8; 2048];
+        while let Ok((n, from)) = cmd.recv_from(&mut buf).await {
+            if natnet::split_header(&buf[..n]).is_ok_and(|(id, _)| id == msg::REQUEST_MODELDEF) {
+                let _ = cmd
+                    .send_to(&natnet::encode_modeldef(&models, v), from)
+                    .await;
+            }
+        }
+    });
+    let frame = |n: i32, x: f32| Frame {
+        frame_number: n,
+        bodies: vec![RigidBody {
+            id: 1,
+            pos: [x, 1.0, 0.0],
+            quat: [0.0, 0.0, 0.0, 1.0],
+            error: 0.0,
+            tracked: true,
+        }],
+        timestamp_s: f64::from(n) / 100.0,
+        ..Frame::default()
+    };
+    let streams = tokio::spawn(async move {
+        let mut out = Vec::new();
+        for n in 1..2000 {
+            natnet::encode_frame(&frame(n, 0.5), v, &mut out);
+            let _ = data.send_to(&out, client).await;
+            natnet::encode_frame(&frame(n, 9.0), v, &mut out);
+            rogue.send_to(&out, client).await.expect("rogue send");
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+    });
+    let s = until(&mut c.rx, "frames from the data port", |s| {
+        if let Some(d) = s.body("drone1") {
+            // The server's body is 1.1 m from the origin; the rogue's 9 m must never appear.
+            assert!(
+                d.pos.norm() < 2.0,
+                "a third sender's pose got in: {:?}",
+                d.pos
+            );
+        }
+        s.stats.frames > 50 && s.stats.foreign_datagrams > 50
+    })
+    .await;
+    let d = s.body("drone1").expect("drone1 named from MODELDEF");
+    assert!((d.pos.norm() - 1.25f64.sqrt()).abs() < 1e-6, "{:?}", d.pos);
+    assert_eq!(s.stats.decode_errors, 0);
+    c.cancel.cancel();
+    streams.abort();
+    replies.abort();
+}
+
+#[test]
+fn the_natnet_server_is_its_ip_on_the_command_or_the_data_port() {
+    use fieldpilot::mocap::ingest::is_from_server;
+    let server: std::net::SocketAddr = "10.0.0.5:1510".parse().unwrap();
+    let at = |s: &str| s.parse::<std::net::SocketAddr>().unwrap();
+    assert!(is_from_server(at("10.0.0.5:1510"), server, 1511));
+    assert!(is_from_server(at("10.0.0.5:1511"), server, 1511));
+    assert!(is_from_server(at("[::ffff:10.0.0.5]:1511"), server, 1511));
+    assert!(!is_from_server(at("10.0.0.5:1512"), server, 1511));
+    assert!(!is_from_server(at("10.0.0.6:1510"), server, 1511));
+    assert!(!is_from_server(at("10.0.0.6:1511"), server, 1511));
+}
+
+#[tokio::test]
+async fn the_mock_rig_sends_frames_from_the_data_port_it_advertises() {
+    use fieldpilot::mocap::natnet::{self, msg};
+    let rig = Rig::spawn(RigConfig::default(), bodies(0.0)).await.unwrap();
+    assert_ne!(rig.data_port, rig.addr.port());
+    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    sock.send_to(&natnet::encode_connect("test", None), rig.addr)
+        .await
+        .unwrap();
+    let mut buf = vec![0u8; 65536];
+    let (mut info_from, mut frame_from) = (None, None);
+    timeout(Duration::from_secs(5), async {
+        while info_from.is_none() || frame_from.is_none() {
+            let (n, from) = sock.recv_from(&mut buf).await.unwrap();
+            match natnet::split_header(&buf[..n]).unwrap() {
+                (msg::SERVERINFO, p) => {
+                    let i = natnet::decode_server_info(p).unwrap();
+                    assert_eq!((i.data_port, i.multicast), (rig.data_port, false));
+                    info_from = Some(from);
+                }
+                (msg::FRAMEOFDATA, _) => frame_from = Some(from),
+                _ => {}
+            }
+        }
+    })
+    .await
+    .expect("SERVERINFO and a frame");
+    assert_eq!(info_from, Some(rig.addr), "replies from the command port");
+    assert_eq!(
+        frame_from.map(|a| a.port()),
+        Some(rig.data_port),
+        "frames from the data port, as Motive"
+    );
+    rig.stop().await;
 }

@@ -6,7 +6,12 @@
 //! command port, SERVERINFO gives the version, frames arrive on the same socket, NAT_KEEPALIVE
 //! every second, MODELDEF re-requested when the frame parameters say models changed or an unknown
 //! id appears. With no packet for `server_timeout_s` the client reconnects (a restarted Motive).
-//! With `multicast`, frames are read from a socket bound to the data port that joined the group.
+//! Motive sends its unicast frames *from its data socket* (source port = the DataPort it
+//! advertises in SERVERINFO, 1511 by default) while its replies come from the command port, so the
+//! command socket accepts both ports of the server's IP and nothing else (PROTOCOLS.md A1).
+//! With `multicast`, frames are read from a socket bound to the data port that joined the group
+//! (SO_REUSEADDR, so other clients on this machine can read the same group), again only from the
+//! server's IP.
 
 use super::natnet::{self, msg, Frame, ModelName, Version};
 use super::world::{World, WorldSnapshot};
@@ -148,6 +153,56 @@ pub fn natnet_to_mocap(
     }
 }
 
+/// The DataPort Motive advertises unless configured otherwise.
+pub const NATNET_DEFAULT_DATA_PORT: u16 = 1511;
+
+/// Whether a datagram on the command socket came from the NatNet server: the server's IP, sent
+/// from its command port (replies) or from the data port it advertised (Motive's unicast frames).
+pub fn is_from_server(from: SocketAddr, server: SocketAddr, data_port: u16) -> bool {
+    same_host(from, server) && (from.port() == server.port() || from.port() == data_port)
+}
+
+/// Whether two addresses are the same host (an IPv4-mapped IPv6 address is its IPv4 address).
+pub fn same_host(a: SocketAddr, b: SocketAddr) -> bool {
+    a.ip().to_canonical() == b.ip().to_canonical()
+}
+
+/// Binds the multicast data socket: `0.0.0.0:port` with SO_REUSEADDR (other NatNet clients on this
+/// machine, such as Motive's own tools or a ROS driver, bind the same port), joined to `group` on
+/// `interface` (0.0.0.0 = the interface the routing table picks for the group).
+fn bind_multicast(m: &MulticastConfig) -> std::io::Result<UdpSocket> {
+    use socket2::{Domain, Protocol, Socket, Type};
+    let s = Socket::new(Domain::IPV4, Type::DGRAM, Some(Protocol::UDP))?;
+    s.set_reuse_address(true)?;
+    s.set_nonblocking(true)?;
+    s.bind(&SocketAddr::from((Ipv4Addr::UNSPECIFIED, m.data_port)).into())?;
+    s.join_multicast_v4(&m.group, &m.interface)?;
+    UdpSocket::from_std(s.into())
+}
+
+/// Says once per connection what is wrong when the server's SERVERINFO and our configuration do
+/// not match (the most common reason a lab sees "connected" but no frames).
+fn check_transport(cfg: &SourceConfig, i: &natnet::ServerInfo) {
+    let group = Ipv4Addr::from(i.multicast_group);
+    match (&cfg.multicast, i.multicast) {
+        (None, true) => tracing::warn!(
+            server = %cfg.server, %group, data_port = i.data_port,
+            "the NatNet server streams multicast but fieldpilot is configured for unicast: no frames will arrive; set [mocap.source.multicast] group = \"{group}\", data_port = {}, or switch Motive's Transmission Type to Unicast",
+            i.data_port
+        ),
+        (Some(m), false) => tracing::warn!(
+            server = %cfg.server, group = %m.group,
+            "the NatNet server streams unicast but fieldpilot is configured for multicast: frames will come to the command socket (accepted), the multicast socket stays idle; remove [mocap.source.multicast] to silence this"
+        ),
+        (Some(m), true) if m.group != group || m.data_port != i.data_port => tracing::warn!(
+            server = %cfg.server, configured_group = %m.group, configured_port = m.data_port,
+            server_group = %group, server_port = i.data_port,
+            "the NatNet server multicasts to a different group or data port than configured: no frames will arrive"
+        ),
+        _ => {}
+    }
+}
+
 /// Runs a NatNet client until `cancel` fires.
 pub async fn run_natnet(
     cfg: SourceConfig,
@@ -162,13 +217,25 @@ pub async fn run_natnet(
         .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, e))?;
     let sock = UdpSocket::bind(cfg.bind).await?;
     let data = match &cfg.multicast {
-        Some(m) => {
-            let s = UdpSocket::bind(SocketAddr::from((Ipv4Addr::UNSPECIFIED, m.data_port))).await?;
-            s.join_multicast_v4(m.group, m.interface)?;
-            Some(s)
-        }
+        Some(m) => Some(bind_multicast(m).map_err(|e| {
+            std::io::Error::new(
+                e.kind(),
+                format!(
+                    "joining NatNet multicast group {} on port {} (interface {}): {e}",
+                    m.group, m.data_port, m.interface
+                ),
+            )
+        })?),
         None => None,
     };
+    // The data port unicast frames come from: the server's advertised one once known.
+    let mut data_port = cfg
+        .multicast
+        .as_ref()
+        .map_or(NATNET_DEFAULT_DATA_PORT, |m| m.data_port);
+    let mut connected_at: Option<Instant> = None;
+    let mut frames_since_connect: u64 = 0;
+    let mut warned_no_frames = false;
     let timeout = Duration::from_secs_f64(cfg.server_timeout_s.max(0.1));
     let mut info: Option<natnet::ServerInfo> = None;
     let mut ever_connected = false;
@@ -200,7 +267,20 @@ pub async fn run_natnet(
                 let _ = sock.send_to(&natnet::encode_empty(msg::DISCONNECT), cfg.server).await;
                 return Ok(());
             }
-            _ = ticker.tick() => continue,
+            _ = ticker.tick() => {
+                if let (Some(at), false) = (connected_at, warned_no_frames) {
+                    if frames_since_connect == 0 && at.elapsed() >= Duration::from_secs(3) {
+                        warned_no_frames = true;
+                        match &cfg.multicast {
+                            Some(m) => tracing::warn!(server = %cfg.server, group = %m.group, interface = %m.interface,
+                                "NatNet server answers but no multicast frames arrived in 3 s: is interface the address of the network card facing Motive, and does Motive stream to this group and port?"),
+                            None => tracing::warn!(server = %cfg.server,
+                                "NatNet server answers but no frames arrived in 3 s: is Motive streaming (Broadcast Frame Data on, Transmission Type Unicast), with Local Interface the address this machine reaches it on?"),
+                        }
+                    }
+                }
+                continue;
+            }
             _ = keepalive.tick() => {
                 if info.is_some() {
                     let _ = sock.send_to(&keepalive_msg, cfg.server).await;
@@ -217,12 +297,19 @@ pub async fn run_natnet(
             },
         };
         let datagram = if on_data { &dbuf[..n] } else { &buf[..n] };
-        // Only the configured server speaks to the command socket.
-        if !on_data && from != cfg.server {
-            world.decode_error();
-            if world.stats().decode_errors.is_power_of_two() {
-                tracing::warn!(%from, server = %cfg.server, "ignoring a datagram from an unexpected sender");
+        // Only the configured server speaks to us: its command port and its data port on the
+        // command socket, its IP on the multicast socket.
+        let expected = if on_data {
+            same_host(from, cfg.server)
+        } else {
+            is_from_server(from, cfg.server, data_port)
+        };
+        if !expected {
+            let n = world.foreign_datagram();
+            if n.is_power_of_two() {
+                tracing::warn!(%from, server = %cfg.server, data_port, count = n, "ignoring a datagram from a sender that is not the NatNet server");
             }
+            tx.send_modify(|s| world.publish_into(s));
             continue;
         }
         let now = Instant::now();
@@ -253,6 +340,15 @@ pub async fn run_natnet(
                         tracing::info!(server = %cfg.server, app = %i.app_name, version = %v, "NatNet server connected");
                     }
                     ever_connected = true;
+                    if info.is_none() {
+                        check_transport(&cfg, &i);
+                        connected_at = Some(now);
+                        frames_since_connect = 0;
+                        warned_no_frames = false;
+                    }
+                    if i.data_port != 0 {
+                        data_port = i.data_port;
+                    }
                     info = Some(i);
                     let _ = sock.send_to(&modeldef_req, cfg.server).await;
                     last_modeldef_req = Some(now);
@@ -275,6 +371,7 @@ pub async fn run_natnet(
                 let Some(v) = version else { continue };
                 match natnet::decode_frame(payload, v, &mut frame) {
                     Ok(()) => {
+                        frames_since_connect += 1;
                         let unknown = frame.bodies.iter().any(|b| !names.contains_key(&b.id));
                         let changed = frame.params & natnet::params::MODELS_CHANGED != 0;
                         if (unknown || changed)

@@ -131,6 +131,8 @@ pub struct SourceStats {
     /// Frame rate, Hz (smoothed over arrival times).
     pub rate_hz: f64,
     pub decode_errors: u64,
+    /// Datagrams from a sender that is not the configured source (another host, another port).
+    pub foreign_datagrams: u64,
     pub rejected: BTreeMap<Reject, u64>,
     /// Latest mocap latency (mid-exposure → transmit), s, when the source reports it.
     pub latency_s: Option<f64>,
@@ -209,6 +211,13 @@ impl World {
     /// Counts a datagram that could not be decoded.
     pub fn decode_error(&mut self) {
         self.snapshot.stats.decode_errors += 1;
+    }
+
+    /// Counts a datagram from a sender that is not the source; returns the new total (for
+    /// rate-limited logging).
+    pub fn foreign_datagram(&mut self) -> u64 {
+        self.snapshot.stats.foreign_datagrams += 1;
+        self.snapshot.stats.foreign_datagrams
     }
 
     fn role_of(&self, name: Option<&str>, id: Option<i32>) -> Option<&BodyConfig> {
@@ -423,6 +432,7 @@ impl World {
         out.stats.frames = st.frames;
         out.stats.rate_hz = st.rate_hz;
         out.stats.decode_errors = st.decode_errors;
+        out.stats.foreign_datagrams = st.foreign_datagrams;
         out.stats.latency_s = st.latency_s;
         out.stats.restarts = st.restarts;
         out.stats.dropped_frames = st.dropped_frames;

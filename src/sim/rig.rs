@@ -1,14 +1,17 @@
 //! The mock mocap rig: a NatNet server that behaves like Motive on the wire — answers NAT_CONNECT
 //! with SERVERINFO, REQUEST_MODELDEF with MODELDEF, keeps clients alive on NAT_KEEPALIVE, and
-//! streams FRAMEOFDATA to every unicast client at a fixed rate in its NatNet version (or the one a
-//! client asked for) — plus a `fieldpilot-json` emitter. Bodies are given in NED and sent in the
+//! streams FRAMEOFDATA at a fixed rate in its NatNet version (or the one a client asked for).
+//! As Motive does (PROTOCOLS.md A1): replies come from the command socket, frames from a second
+//! socket bound to the DataPort that SERVERINFO advertises — in unicast to each connected client's
+//! command socket, in multicast to GROUP:DataPort (and SERVERINFO says IsMulticast and the group).
+//! Plus a `fieldpilot-json` emitter. Bodies are given in NED and sent in the
 //! rig's mocap axes (Y-up by default, as Motive), with optional noise, latency and frame drops.
 
 use super::rng::Rng;
 use crate::geometry::{AxisMap, Quat, Vec3};
 use crate::mocap::natnet::{self, msg, Frame, ModelName, RigidBody, ServerInfo, Version};
 use std::collections::{HashMap, VecDeque};
-use std::net::SocketAddr;
+use std::net::{Ipv4Addr, SocketAddr};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use tokio::net::UdpSocket;
@@ -33,6 +36,11 @@ pub struct RigBody {
 pub struct RigConfig {
     /// The command address (Motive: port 1510; tests: `127.0.0.1:0`).
     pub bind: SocketAddr,
+    /// The data port frames are sent from (unicast) or to (multicast), on the command address's
+    /// IP (Motive: 1511; 0 = let the OS pick one, unicast only).
+    pub data_port: u16,
+    /// Stream to this multicast group instead of to each client (Motive's default).
+    pub multicast: Option<Ipv4Addr>,
     pub version: Version,
     pub rate_hz: f64,
     /// The mocap axes the rig sends in.
@@ -50,6 +58,8 @@ impl Default for RigConfig {
     fn default() -> Self {
         RigConfig {
             bind: SocketAddr::from(([127, 0, 0, 1], 0)),
+            data_port: 0,
+            multicast: None,
             version: Version::V4_1,
             rate_hz: 120.0,
             map: AxisMap::default(),
@@ -73,6 +83,9 @@ struct Client {
 pub struct Rig {
     /// The address clients connect to.
     pub addr: SocketAddr,
+    /// The data port it advertises (the source port of unicast frames, the destination port of
+    /// multicast ones).
+    pub data_port: u16,
     bodies: watch::Sender<Vec<RigBody>>,
     frames_sent: Arc<Mutex<u64>>,
     cancel: CancellationToken,
@@ -84,12 +97,42 @@ impl Rig {
     pub async fn spawn(cfg: RigConfig, bodies: Vec<RigBody>) -> std::io::Result<Rig> {
         let sock = UdpSocket::bind(cfg.bind).await?;
         let addr = sock.local_addr()?;
+        let data = match cfg.multicast {
+            // Multicast frames go *to* the data port; they leave from an ephemeral one, so that
+            // clients on this machine can bind the data port themselves.
+            Some(group) => {
+                if cfg.data_port == 0 {
+                    return Err(std::io::Error::new(
+                        std::io::ErrorKind::InvalidInput,
+                        "multicast needs a data port (clients bind it), not 0",
+                    ));
+                }
+                if !group.is_multicast() {
+                    return Err(std::io::Error::new(
+                        std::io::ErrorKind::InvalidInput,
+                        format!("{group} is not a multicast address"),
+                    ));
+                }
+                UdpSocket::bind(SocketAddr::new(addr.ip(), 0)).await?
+            }
+            None => UdpSocket::bind(SocketAddr::new(addr.ip(), cfg.data_port)).await?,
+        };
+        let data_port = match cfg.multicast {
+            Some(_) => cfg.data_port,
+            None => data.local_addr()?.port(),
+        };
         let (tx, rx) = watch::channel(bodies);
         let cancel = CancellationToken::new();
         let frames_sent = Arc::new(Mutex::new(0));
-        let task = tokio::spawn(serve(cfg, sock, rx, frames_sent.clone(), cancel.clone()));
+        let sockets = Sockets {
+            command: sock,
+            data,
+            data_port,
+        };
+        let task = tokio::spawn(serve(cfg, sockets, rx, frames_sent.clone(), cancel.clone()));
         Ok(Rig {
             addr,
+            data_port,
             bodies: tx,
             frames_sent,
             cancel,
@@ -161,9 +204,19 @@ fn to_frame(
     }
 }
 
+struct Sockets {
+    command: UdpSocket,
+    data: UdpSocket,
+    data_port: u16,
+}
+
 async fn serve(
     cfg: RigConfig,
-    sock: UdpSocket,
+    Sockets {
+        command: sock,
+        data,
+        data_port,
+    }: Sockets,
     bodies: watch::Receiver<Vec<RigBody>>,
     frames_sent: Arc<Mutex<u64>>,
     cancel: CancellationToken,
@@ -184,9 +237,12 @@ async fn serve(
         app_version: [3, 1, 0, 0],
         natnet_version: [v.major, v.minor, 0, 0],
         clock_hz: RIG_CLOCK_HZ,
-        data_port: 1511,
-        multicast: false,
-        multicast_group: [239, 255, 42, 99],
+        data_port,
+        multicast: cfg.multicast.is_some(),
+        multicast_group: cfg
+            .multicast
+            .unwrap_or(Ipv4Addr::new(239, 255, 42, 99))
+            .octets(),
     };
     loop {
         tokio::select! {
@@ -196,8 +252,9 @@ async fn serve(
                 let Ok((id, payload)) = natnet::split_header(&buf[..n]) else { continue };
                 match id {
                     msg::CONNECT => {
+                        // The bitstream version can be chosen only in unicast (Motive).
                         let v = natnet::connect_requested_version(payload)
-                            .filter(|v| v.is_supported())
+                            .filter(|v| v.is_supported() && cfg.multicast.is_none())
                             .unwrap_or(cfg.version);
                         clients.insert(from, Client { version: v, last_seen: Instant::now() });
                         let _ = sock.send_to(&natnet::encode_server_info(&info(v)), from).await;
@@ -239,9 +296,17 @@ async fn serve(
                 }
                 while pending.front().is_some_and(|(due, _)| *due <= now) {
                     let Some((_, f)) = pending.pop_front() else { break };
-                    for (addr, c) in &clients {
-                        natnet::encode_frame(&f, c.version, &mut out);
-                        let _ = sock.send_to(&out, *addr).await;
+                    match cfg.multicast {
+                        Some(group) => {
+                            natnet::encode_frame(&f, cfg.version, &mut out);
+                            let _ = data.send_to(&out, SocketAddr::from((group, data_port))).await;
+                        }
+                        None => {
+                            for (addr, c) in &clients {
+                                natnet::encode_frame(&f, c.version, &mut out);
+                                let _ = data.send_to(&out, *addr).await;
+                            }
+                        }
                     }
                     if let Ok(mut n) = frames_sent.lock() {
                         *n += 1;

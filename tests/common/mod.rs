@@ -33,18 +33,24 @@ pub struct MockLab {
 }
 
 impl MockLab {
-    /// `fieldpilot mock --natnet 127.0.0.1:0 --mavlink udpin:127.0.0.1:0 --vehicles N` plus
+    /// `fieldpilot mock --natnet 127.0.0.1:0 --natnet-data-port 0 --mavlink udpin:127.0.0.1:0
+    /// --vehicles N` plus
     /// `args`; returns once it has printed every address.
     pub fn start(vehicles: usize, args: &[&str]) -> MockLab {
+        MockLab::start_with(
+            &["--natnet", "127.0.0.1:0", "--natnet-data-port", "0"],
+            vehicles,
+            args,
+        )
+    }
+
+    /// The same with the rig's own arguments (`natnet`, e.g. a multicast group).
+    pub fn start_with(natnet: &[&str], vehicles: usize, args: &[&str]) -> MockLab {
         let n = vehicles.to_string();
         let mut child = Command::new(BIN)
-            .args([
-                "mock",
-                "--natnet",
-                "127.0.0.1:0",
-                "--mavlink",
-                "udpin:127.0.0.1:0",
-            ])
+            .arg("mock")
+            .args(natnet)
+            .args(["--mavlink", "udpin:127.0.0.1:0"])
             .args(["--vehicles", &n])
             .args(args)
             .stdout(Stdio::piped())
