@@ -87,6 +87,28 @@ fn parse<T: serde::de::DeserializeOwned>(body: &Bytes) -> Result<T, ApiError> {
     })
 }
 
+/// Compares two byte strings in time that depends on their lengths only, not on where they
+/// first differ (a token guessed byte by byte over the network learns nothing from timing).
+pub fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    if a.len() != b.len() {
+        return false;
+    }
+    let diff = a
+        .iter()
+        .zip(b)
+        .fold(0u8, |acc, (x, y)| acc | std::hint::black_box(x ^ y));
+    std::hint::black_box(diff) == 0
+}
+
+/// The token of an `Authorization: Bearer <token>` header (the scheme in any case, RFC 9110).
+pub fn bearer_token(value: &str) -> Option<&str> {
+    let (scheme, token) = value.trim().split_once(char::is_whitespace)?;
+    scheme
+        .eq_ignore_ascii_case("bearer")
+        .then(|| token.trim())
+        .filter(|t| !t.is_empty())
+}
+
 fn authorize(state: &Running, headers: &HeaderMap) -> Result<(), ApiError> {
     let Some(token) = &state.token else {
         return Ok(());
@@ -94,8 +116,8 @@ fn authorize(state: &Running, headers: &HeaderMap) -> Result<(), ApiError> {
     let given = headers
         .get(axum::http::header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "));
-    if given == Some(token.as_str()) {
+        .and_then(bearer_token);
+    if given.is_some_and(|g| constant_time_eq(g.as_bytes(), token.as_bytes())) {
         Ok(())
     } else {
         Err(ApiError::new(
@@ -130,6 +152,10 @@ crate::api_type! {
         garbage_bytes: u64,
         /// The local address of the link's UDP socket (what the vehicle must reach).
         local_address: Option<String>,
+        /// MAVLink claiming the vehicle's system id from another address than its own, ignored.
+        spoofed_messages: u64,
+        /// The address the vehicle's frames are taken from (pinned at its first heartbeat).
+        peer_address: Option<String>,
     }
 }
 
@@ -234,6 +260,8 @@ fn vehicle_json(s: &VehicleStatus, timeout_s: f64) -> Value {
             foreign_messages: s.foreign_messages,
             garbage_bytes: s.garbage_bytes,
             local_address: s.link_local_addr.map(|a| a.to_string()),
+            spoofed_messages: s.spoofed_messages,
+            peer_address: s.link_peer_addr.map(|a| a.to_string()),
         },
         mocap: MocapView {
             tracked: s.mocap_age_s.is_some_and(|a| a <= timeout_s),
@@ -426,10 +454,15 @@ async fn command(st: &Running, name: &str, op: Operator) -> Result<Json<Value>, 
     Ok(Json(s.unwrap_or(Value::Null)))
 }
 
-/// An empty body or `{}`.
+/// `{}`: commands without options still carry a JSON body, so that no HTML form or
+/// `text/plain` request can send them.
 fn no_body(body: &Bytes) -> Result<(), ApiError> {
     if body.iter().all(|b| b.is_ascii_whitespace()) {
-        return Ok(());
+        return Err(ApiError::new(
+            StatusCode::BAD_REQUEST,
+            "malformed",
+            "a JSON body is required: {} for a command without options",
+        ));
     }
     parse::<Empty>(body).map(|_| ())
 }
@@ -482,7 +515,7 @@ async fn track(
 ) -> Result<Json<Value>, ApiError> {
     authorize(&st, &headers)?;
     let spec: TrackSpec = parse(&body)?;
-    if !(spec.standoff_m.is_finite() && (0.0..=10.0).contains(&spec.standoff_m)) {
+    if !(spec.standoff_m.is_finite() && (0.0..=STANDOFF_MAX_M).contains(&spec.standoff_m)) {
         return Err(ApiError::new(
             StatusCode::UNPROCESSABLE_ENTITY,
             "invalid",
@@ -490,7 +523,7 @@ async fn track(
         ));
     }
     if let crate::supervisor::tick::Target::Point(p) = spec.target {
-        if p.iter().any(|c| !c.is_finite() || c.abs() > 100.0) {
+        if p.iter().any(|c| !c.is_finite() || c.abs() > POINT_LIMIT_M) {
             return Err(ApiError::new(
                 StatusCode::UNPROCESSABLE_ENTITY,
                 "invalid",
@@ -541,6 +574,11 @@ async fn metrics(State(st): State<Running>) -> impl IntoResponse {
             out,
             "fieldpilot_vehicle_link_foreign_messages_total{{{l}}} {}",
             s.foreign_messages
+        );
+        let _ = writeln!(
+            out,
+            "fieldpilot_vehicle_link_spoofed_messages_total{{{l}}} {}",
+            s.spoofed_messages
         );
         let _ = writeln!(
             out,
@@ -616,6 +654,27 @@ async fn metrics(State(st): State<Running>) -> impl IntoResponse {
             );
         }
     }
+    if let Ok(m) = st.guard.refused.lock() {
+        let _ = writeln!(out, "# TYPE fieldpilot_api_refused_requests_total counter");
+        for (reason, n) in m.iter() {
+            let _ = writeln!(
+                out,
+                "fieldpilot_api_refused_requests_total{{reason=\"{reason}\"}} {n}"
+            );
+        }
+    }
+    let _ = writeln!(
+        out,
+        "fieldpilot_api_refused_connections_total {}",
+        st.guard
+            .over_limit
+            .load(std::sync::atomic::Ordering::Relaxed)
+    );
+    let _ = writeln!(
+        out,
+        "fieldpilot_api_event_streams {}",
+        st.event_streams.load(std::sync::atomic::Ordering::Relaxed)
+    );
     let w = st.world.borrow();
     let _ = writeln!(out, "# TYPE fieldpilot_mocap_frames_total counter");
     let _ = writeln!(out, "fieldpilot_mocap_frames_total {}", w.stats.frames);
@@ -658,19 +717,45 @@ async fn metrics(State(st): State<Running>) -> impl IntoResponse {
 /// `GET /world`); as they happen: `mode` (`{"vehicle", "from", "to", "failsafe"}`), `failsafe`
 /// (`{"vehicle", "failsafe", "mode"}`, when one fires) and `rejected` (a refused command:
 /// `{"vehicle", "command", "status", "error", "message"}`).
-async fn events(State(st): State<Running>) -> impl IntoResponse {
+async fn events(State(st): State<Running>) -> Response {
     use crate::supervisor::machine::{Failsafe, Mode};
     use axum::response::sse::{Event, KeepAlive, Sse};
+    use std::sync::atomic::Ordering;
+    /// Counts the stream as open until it is dropped (the client went away or the daemon stops).
+    struct Open(std::sync::Arc<std::sync::atomic::AtomicUsize>);
+    impl Drop for Open {
+        fn drop(&mut self) {
+            self.0.fetch_sub(1, Ordering::AcqRel);
+        }
+    }
     struct Feed {
         st: Running,
         tick: tokio::time::Interval,
         notices: tokio::sync::broadcast::Receiver<Value>,
         last: Vec<(String, Mode, Option<Failsafe>)>,
+        _open: Open,
+    }
+    if st.event_streams.fetch_add(1, Ordering::AcqRel) >= st.max_event_streams {
+        st.event_streams.fetch_sub(1, Ordering::AcqRel);
+        tracing::warn!(
+            max = st.max_event_streams,
+            "refusing an event stream: at [api] max_event_streams"
+        );
+        return ApiError::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "too_many_event_streams",
+            format!(
+                "at most {} event streams are served at once ([api] max_event_streams)",
+                st.max_event_streams
+            ),
+        )
+        .into_response();
     }
     let feed = Feed {
         notices: st.notices.subscribe(),
         tick: tokio::time::interval(std::time::Duration::from_millis(50)),
         last: Vec::new(),
+        _open: Open(st.event_streams.clone()),
         st,
     };
     let stream = futures_util::stream::unfold(feed, |mut f| async move {
@@ -718,7 +803,9 @@ async fn events(State(st): State<Running>) -> impl IntoResponse {
         ))
     });
     use futures_util::StreamExt as _;
-    Sse::new(stream.flatten()).keep_alive(KeepAlive::default())
+    Sse::new(stream.flatten())
+        .keep_alive(KeepAlive::default())
+        .into_response()
 }
 
 #[derive(Deserialize)]
@@ -763,7 +850,7 @@ async fn mock_fault(
             "faults can only be injected into the mock lab",
         ));
     };
-    if !(f.duration_s.is_finite() && f.duration_s > 0.0 && f.duration_s <= 60.0) {
+    if !(f.duration_s.is_finite() && f.duration_s > 0.0 && f.duration_s <= FAULT_DURATION_MAX_S) {
         return Err(ApiError::new(
             StatusCode::UNPROCESSABLE_ENTITY,
             "invalid",
@@ -823,8 +910,8 @@ async fn add_obstacle(
     let o: NewObstacle = parse(&body)?;
     if o.position_ned
         .iter()
-        .any(|c| !c.is_finite() || c.abs() > 100.0)
-        || !(o.radius_m.is_finite() && (0.0..=10.0).contains(&o.radius_m))
+        .any(|c| !c.is_finite() || c.abs() > POINT_LIMIT_M)
+        || !(o.radius_m.is_finite() && (0.0..=OBSTACLE_RADIUS_MAX_M).contains(&o.radius_m))
     {
         return Err(ApiError::new(
             StatusCode::UNPROCESSABLE_ENTITY,
@@ -882,10 +969,6 @@ fn schema_of<T: Schema>() -> Value {
     T::schema()
 }
 
-fn text() -> Value {
-    json!({"type": "string"})
-}
-
 fn list_of<T: Schema>() -> Value {
     Vec::<T>::schema()
 }
@@ -905,37 +988,232 @@ fn lab_schema() -> Value {
     }})
 }
 
+/// Limits the handlers enforce, shared with the OpenAPI document.
+const STANDOFF_MAX_M: f64 = 10.0;
+const POINT_LIMIT_M: f64 = 100.0;
+const OBSTACLE_RADIUS_MAX_M: f64 = 10.0;
+const FAULT_DURATION_MAX_S: f64 = 60.0;
+
+fn takeoff_request() -> Value {
+    let t = crate::supervisor::machine::Timeouts::default();
+    let mut s = TakeoffBody::schema();
+    crate::openapi::bound(
+        &mut s,
+        "altitude_m",
+        Some(t.min_altitude_m),
+        Some(t.max_altitude_m),
+        false,
+    );
+    s
+}
+
+fn stop_request() -> Value {
+    let mut s = StopBody::schema();
+    s["properties"]["confirm"] = json!({"const": true});
+    s
+}
+
+fn track_request() -> Value {
+    let mut s = crate::supervisor::tick::TrackSpec::schema();
+    crate::openapi::bound(&mut s, "standoff_m", Some(0.0), Some(STANDOFF_MAX_M), false);
+    s["properties"]["target"] = crate::supervisor::tick::target_one_of(POINT_LIMIT_M);
+    s
+}
+
+fn obstacle_request() -> Value {
+    let mut s = NewObstacle::schema();
+    crate::openapi::bound_items(&mut s, "position_ned", POINT_LIMIT_M);
+    crate::openapi::bound(
+        &mut s,
+        "radius_m",
+        Some(0.0),
+        Some(OBSTACLE_RADIUS_MAX_M),
+        false,
+    );
+    s
+}
+
+fn fault_request() -> Value {
+    let mut s = FaultBody::schema();
+    crate::openapi::bound(
+        &mut s,
+        "duration_s",
+        Some(0.0),
+        Some(FAULT_DURATION_MAX_S),
+        true,
+    );
+    s
+}
+
 /// Every route (the router below and this table are checked against each other in tests).
 pub fn operations() -> Vec<crate::openapi::Operation> {
     use crate::openapi::Operation as Op;
-    let cmd = &[400, 401, 404, 409, 422, 503, 504][..];
+    use crate::openapi::Reply::{Empty as NoBody, Json as J, Text};
+    let cmd = &[404, 409, 422, 503, 504][..];
     vec![
-        Op { method: "get", path: "/health", summary: "liveness", request: None, response: schema_of::<Health>, errors: &[] },
-        Op { method: "get", path: "/lab", summary: "what does not move: geofence, waypoints, vehicles' radii and influence distances", request: None, response: lab_schema, errors: &[] },
-        Op { method: "get", path: "/vehicles", summary: "every vehicle's state", request: None, response: list_of::<VehicleView>, errors: &[] },
-        Op { method: "get", path: "/vehicles/{name}", summary: "one vehicle's state", request: None, response: schema_of::<VehicleView>, errors: &[404] },
-        Op { method: "post", path: "/vehicles/{name}/takeoff", summary: "arm and climb; answers once the vehicle accepted", request: Some(schema_of::<TakeoffBody>), response: schema_of::<VehicleView>, errors: cmd },
-        Op { method: "post", path: "/vehicles/{name}/hover", summary: "hold the current position", request: Some(schema_of::<Empty>), response: schema_of::<VehicleView>, errors: cmd },
-        Op { method: "post", path: "/vehicles/{name}/land", summary: "land; answers once the vehicle accepted", request: Some(schema_of::<Empty>), response: schema_of::<VehicleView>, errors: cmd },
-        Op { method: "post", path: "/vehicles/{name}/track", summary: "follow a body, a point or waypoints", request: Some(schema_of::<crate::supervisor::tick::TrackSpec>), response: schema_of::<VehicleView>, errors: cmd },
-        Op { method: "post", path: "/vehicles/{name}/emergency-stop", summary: "force-disarm, in the air too", request: Some(schema_of::<StopBody>), response: schema_of::<VehicleView>, errors: cmd },
-        Op { method: "get", path: "/world", summary: "every mocap and virtual body with its role", request: None, response: schema_of::<WorldView>, errors: &[] },
-        Op { method: "get", path: "/obstacles", summary: "virtual obstacles", request: None, response: list_of::<VirtualObstacle>, errors: &[] },
-        Op { method: "post", path: "/obstacles", summary: "add a virtual obstacle", request: Some(schema_of::<NewObstacle>), response: schema_of::<VirtualObstacle>, errors: &[400, 401, 409, 422] },
-        Op { method: "delete", path: "/obstacles/{id}", summary: "remove a virtual obstacle", request: None, response: text, errors: &[401, 404] },
-        Op { method: "get", path: "/events", summary: "SSE: state and world at 20 Hz; mode, failsafe and rejected events (text/event-stream)", request: None, response: text, errors: &[] },
-        Op { method: "get", path: "/metrics", summary: "Prometheus text exposition", request: None, response: text, errors: &[] },
-        Op { method: "post", path: "/mock/faults", summary: "inject a fault into the mock lab", request: Some(schema_of::<FaultBody>), response: injected, errors: &[400, 401, 404, 422] },
-        Op { method: "get", path: "/openapi.json", summary: "this document", request: None, response: text, errors: &[] },
+        Op {
+            method: "get",
+            path: "/health",
+            summary: "liveness",
+            request: None,
+            reply: J(200, schema_of::<Health>),
+            errors: &[],
+        },
+        Op {
+            method: "get",
+            path: "/lab",
+            summary:
+                "what does not move: geofence, waypoints, vehicles' radii and influence distances",
+            request: None,
+            reply: J(200, lab_schema),
+            errors: &[],
+        },
+        Op {
+            method: "get",
+            path: "/vehicles",
+            summary: "every vehicle's state",
+            request: None,
+            reply: J(200, list_of::<VehicleView>),
+            errors: &[],
+        },
+        Op {
+            method: "get",
+            path: "/vehicles/{name}",
+            summary: "one vehicle's state",
+            request: None,
+            reply: J(200, schema_of::<VehicleView>),
+            errors: &[404],
+        },
+        Op {
+            method: "post",
+            path: "/vehicles/{name}/takeoff",
+            summary: "arm and climb; answers once the vehicle accepted",
+            request: Some(takeoff_request),
+            reply: J(200, schema_of::<VehicleView>),
+            errors: cmd,
+        },
+        Op {
+            method: "post",
+            path: "/vehicles/{name}/hover",
+            summary: "hold the current position (body {})",
+            request: Some(schema_of::<Empty>),
+            reply: J(200, schema_of::<VehicleView>),
+            errors: cmd,
+        },
+        Op {
+            method: "post",
+            path: "/vehicles/{name}/land",
+            summary: "land; answers once the vehicle accepted (body {})",
+            request: Some(schema_of::<Empty>),
+            reply: J(200, schema_of::<VehicleView>),
+            errors: cmd,
+        },
+        Op {
+            method: "post",
+            path: "/vehicles/{name}/track",
+            summary: "follow a body, a point or waypoints",
+            request: Some(track_request),
+            reply: J(200, schema_of::<VehicleView>),
+            errors: cmd,
+        },
+        Op {
+            method: "post",
+            path: "/vehicles/{name}/emergency-stop",
+            summary: "force-disarm, in the air too",
+            request: Some(stop_request),
+            reply: J(200, schema_of::<VehicleView>),
+            errors: cmd,
+        },
+        Op {
+            method: "get",
+            path: "/world",
+            summary: "every mocap and virtual body with its role",
+            request: None,
+            reply: J(200, schema_of::<WorldView>),
+            errors: &[],
+        },
+        Op {
+            method: "get",
+            path: "/obstacles",
+            summary: "virtual obstacles",
+            request: None,
+            reply: J(200, list_of::<VirtualObstacle>),
+            errors: &[],
+        },
+        Op {
+            method: "post",
+            path: "/obstacles",
+            summary: "add a virtual obstacle",
+            request: Some(obstacle_request),
+            reply: J(201, schema_of::<VirtualObstacle>),
+            errors: &[409, 422],
+        },
+        Op {
+            method: "delete",
+            path: "/obstacles/{id}",
+            summary: "remove a virtual obstacle",
+            request: None,
+            reply: NoBody(204),
+            errors: &[400, 404],
+        },
+        Op {
+            method: "get",
+            path: "/events",
+            summary: "SSE: state and world at 20 Hz; mode, failsafe and rejected events",
+            request: None,
+            reply: Text("text/event-stream"),
+            errors: &[],
+        },
+        Op {
+            method: "get",
+            path: "/metrics",
+            summary: "Prometheus text exposition",
+            request: None,
+            reply: Text("text/plain"),
+            errors: &[],
+        },
+        Op {
+            method: "post",
+            path: "/mock/faults",
+            summary: "inject a fault into the mock lab",
+            request: Some(fault_request),
+            reply: J(200, injected),
+            errors: &[404, 422],
+        },
+        Op {
+            method: "get",
+            path: "/openapi.json",
+            summary: "this document",
+            request: None,
+            reply: J(200, openapi_schema),
+            errors: &[],
+        },
     ]
 }
 
-async fn openapi_json() -> Json<Value> {
-    Json(crate::openapi::document(&operations(), ErrorBody::schema()))
+fn openapi_schema() -> Value {
+    json!({"type": "object", "required": ["openapi", "paths"]})
+}
+
+async fn openapi_json(State(st): State<Running>) -> Json<Value> {
+    Json(crate::openapi::document(
+        &operations(),
+        ErrorBody::schema(),
+        st.token.is_some(),
+    ))
+}
+
+async fn not_found(uri: axum::http::Uri) -> ApiError {
+    ApiError::new(
+        StatusCode::NOT_FOUND,
+        "not_found",
+        format!("no such path: {}", uri.path()),
+    )
 }
 
 /// The router, callable from tests without a server.
 pub fn app(state: Running) -> Router {
+    let guard = state.guard.clone();
     let commands = Router::new()
         .route("/api/v1/vehicles/{name}/takeoff", post(takeoff))
         .route("/api/v1/vehicles/{name}/hover", post(hover))
@@ -968,6 +1246,11 @@ pub fn app(state: Running) -> Router {
         .route("/api/v1/events", get(events))
         .route("/api/v1/mock/faults", post(mock_fault))
         .route("/api/v1/openapi.json", get(openapi_json))
+        .fallback(not_found)
         .layer(DefaultBodyLimit::max(16 * 1024))
+        .layer(axum::middleware::from_fn_with_state(
+            guard,
+            crate::api_guard::guard,
+        ))
         .with_state(state)
 }

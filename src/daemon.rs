@@ -31,6 +31,16 @@ pub struct ApiConfig {
     pub listen: SocketAddr,
     /// Bearer token for mutating endpoints (or `FIELDPILOT_API_TOKEN`).
     pub token: Option<String>,
+    /// DNS names this daemon is reached by, besides IP addresses and `localhost` (requests with
+    /// another `Host` are refused: DNS rebinding).
+    pub allowed_hosts: Vec<String>,
+    /// Web origins besides the daemon's own page allowed to call the API
+    /// (`"http://dashboard.lab:3000"`); they get CORS headers.
+    pub allowed_origins: Vec<String>,
+    /// Open HTTP connections at most; one more is answered 503.
+    pub max_connections: usize,
+    /// `/api/v1/events` streams at most; one more is answered 503.
+    pub max_event_streams: usize,
 }
 
 impl Default for ApiConfig {
@@ -38,7 +48,60 @@ impl Default for ApiConfig {
         ApiConfig {
             listen: SocketAddr::from(([127, 0, 0, 1], 8080)),
             token: None,
+            allowed_hosts: Vec::new(),
+            allowed_origins: Vec::new(),
+            max_connections: 64,
+            max_event_streams: 32,
         }
+    }
+}
+
+impl ApiConfig {
+    /// The token in force: `token` from the file, else `FIELDPILOT_API_TOKEN`. An empty one is an
+    /// error (it would "protect" the API with the empty string).
+    pub fn resolve_token(&self) -> Result<Option<String>, ParamError> {
+        if let Some(t) = &self.token {
+            if t.trim().is_empty() {
+                return Err(ParamError::new(
+                    "api.token",
+                    "is empty: set a real token or remove the key",
+                ));
+            }
+            return Ok(Some(t.clone()));
+        }
+        match std::env::var("FIELDPILOT_API_TOKEN") {
+            Ok(t) if t.trim().is_empty() => Err(ParamError::new(
+                "api.token",
+                "FIELDPILOT_API_TOKEN is set but empty: set a real token or unset it",
+            )),
+            Ok(t) => Ok(Some(t)),
+            Err(_) => Ok(None),
+        }
+    }
+
+    fn validate(&self) -> Result<(), ParamError> {
+        for h in &self.allowed_hosts {
+            crate::api_guard::check_host_entry(h)
+                .map_err(|e| ParamError::new("api.allowed_hosts", e))?;
+        }
+        for o in &self.allowed_origins {
+            crate::api_guard::check_origin_entry(o)
+                .map_err(|e| ParamError::new("api.allowed_origins", e))?;
+        }
+        if !(1..=100_000).contains(&self.max_connections) {
+            return Err(ParamError::new("api.max_connections", "1 to 100000"));
+        }
+        if !(1..=10_000).contains(&self.max_event_streams) {
+            return Err(ParamError::new("api.max_event_streams", "1 to 10000"));
+        }
+        let token = self.resolve_token()?;
+        if !self.listen.ip().to_canonical().is_loopback() && token.is_none() {
+            return Err(ParamError::new(
+                "api.listen",
+                "refusing to listen on a non-loopback address without an API token",
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -296,18 +359,7 @@ impl DaemonConfig {
             }
             check_nonneg("waypoints.dwell_s", w.dwell_s, false)?;
         }
-        let token = self
-            .api
-            .token
-            .clone()
-            .or_else(|| std::env::var("FIELDPILOT_API_TOKEN").ok());
-        if !self.api.listen.ip().is_loopback() && token.is_none() {
-            return Err(ParamError::new(
-                "api.listen",
-                "refusing to listen on a non-loopback address without an API token",
-            ));
-        }
-        Ok(())
+        self.api.validate()
     }
 }
 
@@ -342,6 +394,11 @@ pub struct Running {
     /// Fires when the daemon stops (after landing): long-lived responses (SSE) end with it, so a
     /// connected web page cannot hold the shutdown up.
     pub stopping: CancellationToken,
+    /// Host/Origin/content-type checks and their counters.
+    pub guard: std::sync::Arc<crate::api_guard::Guard>,
+    /// Open `/events` streams, and the most allowed.
+    pub event_streams: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+    pub max_event_streams: usize,
 }
 
 /// Starts everything but the HTTP server. Tasks stop when `cancel` fires.
@@ -545,11 +602,7 @@ pub async fn start(
         },
         cancel.clone(),
     );
-    let token = cfg
-        .api
-        .token
-        .clone()
-        .or_else(|| std::env::var("FIELDPILOT_API_TOKEN").ok());
+    let token = cfg.api.resolve_token()?;
     let lab = serde_json::json!({
         "geofence": cfg.geofence.map(|f| serde_json::json!({"min": f.min.to_array(), "max": f.max.to_array()})),
         "waypoints": cfg.waypoints,
@@ -577,6 +630,12 @@ pub async fn start(
             mock: mock_lab,
             rejections: Default::default(),
             stopping: cancel.clone(),
+            guard: std::sync::Arc::new(crate::api_guard::Guard::new(
+                &cfg.api.allowed_hosts,
+                &cfg.api.allowed_origins,
+            )),
+            event_streams: Default::default(),
+            max_event_streams: cfg.api.max_event_streams,
         },
         mocks,
         rig,

@@ -11,6 +11,7 @@
 //! - [`mocap`]: NatNet and `fieldpilot-json` ingest, axes mapped to NED, the world model.
 //! - [`daemon`]: `fieldpilot run` — configuration and wiring (mock lab included).
 //! - [`api`]: the HTTP API (axum) under `/api/v1`.
+//! - [`api_guard`]: Host, Origin and content-type checks, JSON errors, the connection limit.
 //! - [`flightlog`]: per-flight CSV + JSON, flushed every second; `fieldpilot report`.
 //! - [`config`]: TOML → validated typed configuration; errors name the offending key.
 //! - [`supervisor`]: the per-vehicle state machine and failsafes (pure).
@@ -18,6 +19,7 @@
 //!   `fieldpilot sim`.
 
 pub mod api;
+pub mod api_guard;
 pub mod config;
 pub mod control;
 pub mod daemon;

@@ -456,8 +456,7 @@ fn run_daemon(args: RunArgs) -> anyhow::Result<()> {
         .build()?;
     rt.block_on(async move {
         let cancel = tokio_util::sync::CancellationToken::new();
-        let listener = tokio::net::TcpListener::bind(cfg.api.listen)
-            .await
+        let listener = fieldpilot::api_guard::bind(cfg.api.listen)
             .with_context(|| format!("binding the API to {}", cfg.api.listen))?;
         let addr = listener.local_addr()?;
         let (running, mocks, rig) = fieldpilot::daemon::start(cfg.clone(), cancel.clone()).await?;
@@ -468,6 +467,11 @@ fn run_daemon(args: RunArgs) -> anyhow::Result<()> {
         let sup = running.supervisor.clone();
         // The API keeps serving while the vehicles land (the page shows it); it stops, SSE
         // streams included, once `cancel` fires below.
+        let listener = fieldpilot::api_guard::LimitedListener::new(
+            listener,
+            cfg.api.max_connections,
+            running.guard.clone(),
+        );
         let server = axum::serve(listener, fieldpilot::api::app(running))
             .with_graceful_shutdown(cancel.clone().cancelled_owned());
         let mut server = tokio::spawn(std::future::IntoFuture::into_future(server));

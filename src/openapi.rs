@@ -124,45 +124,90 @@ macro_rules! api_type {
     };
 }
 
-/// One operation: method, path, summary, request body schema, response schema, error codes.
+/// What a successful call returns.
+pub enum Reply {
+    /// This status with a JSON body of this schema.
+    Json(u16, fn() -> Value),
+    /// 200 with a body of this media type (a string).
+    Text(&'static str),
+    /// This status and no body.
+    Empty(u16),
+}
+
+/// One operation: method, path, summary, request body schema, success reply, the error codes
+/// its handler returns (those every request can meet are added by [`document`]).
 pub struct Operation {
     pub method: &'static str,
     pub path: &'static str,
     pub summary: &'static str,
     pub request: Option<fn() -> Value>,
-    pub response: fn() -> Value,
+    pub reply: Reply,
     pub errors: &'static [u16],
 }
 
 fn error_text(code: u16) -> &'static str {
     match code {
-        400 => "malformed body (not JSON)",
+        400 => "malformed: the body is not JSON (or missing: send {}), or a path parameter does not parse",
         401 => "a valid bearer token is required",
+        403 => "the request's Origin is not the daemon's own page nor an allowed origin",
         404 => "unknown vehicle, obstacle or target",
         409 => "not allowed in the current state, or refused by the vehicle",
+        413 => "the body is larger than 16 KiB",
+        415 => "the body must be Content-Type: application/json",
+        421 => "the Host header is not a name of this daemon (DNS rebinding guard)",
         422 => "invalid: unknown fields, wrong types or out-of-range values",
-        503 => "no link or no mocap for the vehicle",
+        503 => "unavailable: no link or no mocap for the vehicle, or the daemon is at its connection or event-stream limit",
         504 => "the vehicle did not answer",
         _ => "error",
     }
 }
 
-/// The whole document.
-pub fn document(ops: &[Operation], error_schema: Value) -> Value {
+/// The error codes of an operation: its own, those of every request (Origin, Host, the
+/// connection limit), those of every request with a body, and 401 only where a token applies.
+fn error_codes(op: &Operation, token_required: bool) -> Vec<u16> {
+    let mutating = op.method != "get";
+    let mut codes: Vec<u16> = op.errors.to_vec();
+    codes.extend([403, 421, 503]);
+    if op.method == "post" {
+        codes.extend([400, 413, 415]);
+    }
+    if mutating && token_required {
+        codes.push(401);
+    } else {
+        codes.retain(|&c| c != 401);
+    }
+    codes.sort_unstable();
+    codes.dedup();
+    codes
+}
+
+fn path_parameter(name: &str) -> Value {
+    let schema = match name {
+        "id" => json!({"type": "integer", "minimum": 0, "maximum": u32::MAX}),
+        _ => json!({"type": "string"}),
+    };
+    json!({"name": name, "in": "path", "required": true, "schema": schema})
+}
+
+/// The whole document. `token_required`: the daemon has a bearer token, so mutating operations
+/// need it (and may answer 401); without one they have no security requirement.
+pub fn document(ops: &[Operation], error_schema: Value, token_required: bool) -> Value {
     let mut paths = Map::new();
     for op in ops {
         let mut responses = Map::new();
-        responses.insert(
-            if op.method == "post" && op.path.ends_with("/obstacles") {
-                "201".into()
-            } else if op.method == "delete" {
-                "204".into()
-            } else {
-                "200".into()
-            },
-            json!({"description": "ok", "content": {"application/json": {"schema": (op.response)()}}}),
-        );
-        for &c in op.errors {
+        let (status, ok) = match &op.reply {
+            Reply::Json(status, schema) => (
+                *status,
+                json!({"description": "ok", "content": {"application/json": {"schema": schema()}}}),
+            ),
+            Reply::Text(media) => (
+                200,
+                json!({"description": "ok", "content": {*media: {"schema": {"type": "string"}}}}),
+            ),
+            Reply::Empty(status) => (*status, json!({"description": "done, no body"})),
+        };
+        responses.insert(status.to_string(), ok);
+        for c in error_codes(op, token_required) {
             responses.insert(
                 c.to_string(),
                 json!({"description": error_text(c), "content": {"application/json": {"schema": error_schema.clone()}}}),
@@ -177,12 +222,12 @@ pub fn document(ops: &[Operation], error_schema: Value) -> Value {
             .path
             .split('/')
             .filter_map(|seg| seg.strip_prefix('{').and_then(|s| s.strip_suffix('}')))
-            .map(|p| json!({"name": p, "in": "path", "required": true, "schema": {"type": "string"}}))
+            .map(path_parameter)
             .collect();
         if !params.is_empty() {
             o["parameters"] = Value::Array(params);
         }
-        if op.method == "post" || op.method == "delete" {
+        if token_required && op.method != "get" {
             o["security"] = json!([{"bearer": []}]);
         }
         let entry = paths
@@ -190,16 +235,47 @@ pub fn document(ops: &[Operation], error_schema: Value) -> Value {
             .or_insert_with(|| json!({}));
         entry[op.method] = o;
     }
-    json!({
+    let mut doc = json!({
         "openapi": "3.1.0",
         "info": {
             "title": "fieldpilot",
             "version": env!("CARGO_PKG_VERSION"),
-            "description": "Ground-station daemon: mocap in, ePFC, MAVLink out. Mutating endpoints need the bearer token when one is configured.",
+            "description": "Ground-station daemon: mocap in, ePFC, MAVLink out. Requests that change something are JSON (Content-Type: application/json, {} where there is nothing to say) and need the bearer token when one is configured; requests from another web origin or with a foreign Host name are refused.",
         },
         "paths": paths,
-        "components": {"securitySchemes": {"bearer": {"type": "http", "scheme": "bearer"}}},
-    })
+    });
+    if token_required {
+        doc["components"] =
+            json!({"securitySchemes": {"bearer": {"type": "http", "scheme": "bearer"}}});
+    }
+    doc
+}
+
+/// Sets `minimum`/`maximum` (or the exclusive forms) of a property of an object schema.
+pub fn bound(
+    schema: &mut Value,
+    property: &str,
+    min: Option<f64>,
+    max: Option<f64>,
+    exclusive_min: bool,
+) {
+    let p = &mut schema["properties"][property];
+    if let Some(m) = min {
+        p[if exclusive_min {
+            "exclusiveMinimum"
+        } else {
+            "minimum"
+        }] = json!(m);
+    }
+    if let Some(m) = max {
+        p["maximum"] = json!(m);
+    }
+}
+
+/// Bounds every number of a `[f64; 3]` property to ±`limit`.
+pub fn bound_items(schema: &mut Value, property: &str, limit: f64) {
+    schema["properties"][property]["items"] =
+        json!({"type": "number", "minimum": -limit, "maximum": limit});
 }
 
 #[cfg(test)]

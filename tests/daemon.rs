@@ -90,7 +90,7 @@ fn the_demo_flies_through_the_api() {
     let mut m = TcpStream::connect(&d.addr).unwrap();
     write!(
         m,
-        "GET /api/v1/metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"
+        "GET /api/v1/metrics HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n"
     )
     .unwrap();
     let mut text = String::new();
@@ -109,7 +109,7 @@ fn the_demo_flies_through_the_api() {
         move || {
             let mut s = TcpStream::connect(&addr).unwrap();
             s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-            write!(s, "GET /api/v1/events HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
+            write!(s, "GET /api/v1/events HTTP/1.1\r\nHost: localhost\r\n\r\n").unwrap();
             let mut seen = String::new();
             let mut buf = [0u8; 4096];
             let t0 = Instant::now();
@@ -152,7 +152,7 @@ fn the_demo_flies_through_the_api() {
     let mut del = TcpStream::connect(&d.addr).unwrap();
     write!(
         del,
-        "DELETE /api/v1/obstacles/{id} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"
+        "DELETE /api/v1/obstacles/{id} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n"
     )
     .unwrap();
     let mut resp = String::new();
@@ -408,7 +408,35 @@ fn openapi_describes_every_route_from_the_types() {
     let track = &paths["/api/v1/vehicles/{name}/track"]["post"]["requestBody"]["content"]
         ["application/json"]["schema"];
     assert_eq!(track["required"], serde_json::json!(["target"]));
-    assert!(track["properties"]["target"]["properties"]["loop"].is_object());
+    // Exactly one of the three target forms, with the handler's ranges.
+    let forms = track["properties"]["target"]["oneOf"].as_array().unwrap();
+    assert_eq!(forms.len(), 3);
+    assert!(forms[2]["properties"]["loop"].is_object());
+    assert_eq!(forms[1]["properties"]["point"]["items"]["maximum"], 100.0);
+    assert_eq!(track["properties"]["standoff_m"]["maximum"], 10.0);
+    assert_eq!(takeoff["properties"]["altitude_m"]["minimum"], 0.2);
+    assert_eq!(takeoff["properties"]["altitude_m"]["maximum"], 10.0);
+    let stop = &paths["/api/v1/vehicles/{name}/emergency-stop"]["post"]["requestBody"]["content"]
+        ["application/json"]["schema"];
+    assert_eq!(stop["properties"]["confirm"]["const"], true);
+    // The real content types, and 204 without a body.
+    assert!(
+        paths["/api/v1/metrics"]["get"]["responses"]["200"]["content"]["text/plain"].is_object()
+    );
+    assert!(
+        paths["/api/v1/events"]["get"]["responses"]["200"]["content"]["text/event-stream"]
+            .is_object()
+    );
+    let deleted = &paths["/api/v1/obstacles/{id}"]["delete"]["responses"]["204"];
+    assert!(
+        deleted.is_object() && deleted.get("content").is_none(),
+        "{deleted}"
+    );
+    // No token here: no security requirement, no 401.
+    assert!(doc.get("components").is_none());
+    assert!(paths["/api/v1/vehicles/{name}/land"]["post"]
+        .get("security")
+        .is_none());
 }
 
 /// The demo with flight logs into a fresh directory of its own.

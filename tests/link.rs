@@ -863,3 +863,101 @@ async fn signed_links_work_and_unsigned_commands_are_rejected() {
     cancel.cancel();
     v.stop().await;
 }
+
+/// A `udpin` link (the vehicle sends to us, as PX4's `MAV_x_CONFIG` towards a ground station):
+/// the link pins the mock vehicle's address at its first heartbeat. A program on the same
+/// network flooding heartbeats at 1 kHz — a foreign system and the vehicle's own system id —
+/// from another port receives nothing, cannot divert commands, and is counted; spoofed
+/// heartbeats during a real outage do not hide it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_udpin_link_is_pinned_to_its_vehicle_and_spoofing_neither_diverts_nor_hides_it() {
+    let cancel = CancellationToken::new();
+    let link = session::spawn(
+        LinkConfig {
+            address: "udpin:127.0.0.1:0".into(),
+            ..LinkConfig::default()
+        },
+        cancel.clone(),
+    )
+    .await
+    .unwrap();
+    let mut st = link.state.clone();
+    let local = until(&mut st, "the link's socket", 5, |s| s.local_addr.is_some())
+        .await
+        .local_addr
+        .unwrap();
+    let (v, _) =
+        MockVehicle::spawn_address(VehicleConfig::new(Flavour::Px4), &format!("udpout:{local}"))
+            .await
+            .unwrap();
+    let s = until(&mut st, "vehicle pinned and connected", 10, |s| {
+        s.connected && s.peer_addr.is_some()
+    })
+    .await;
+    let vehicle_addr = s.peer_addr.unwrap();
+
+    let attacker = std::sync::Arc::new(tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap());
+    let flood = {
+        let attacker = attacker.clone();
+        tokio::spawn(async move {
+            let (foreign, spoofed) = (frame(99, &heartbeat()), frame(1, &heartbeat()));
+            let mut tick = tokio::time::interval(Duration::from_millis(1));
+            for i in 0..3000u32 {
+                tick.tick().await;
+                let f = if i % 2 == 0 { &foreign } else { &spoofed };
+                let _ = attacker.send_to(f, local).await;
+            }
+        })
+    };
+    // Commands still reach the vehicle (and only it) during the flood.
+    assert_eq!(
+        link.command(VehicleCommand::Arm).await,
+        CommandOutcome::Accepted
+    );
+    let mut vs = v.state.clone();
+    until(&mut vs, "the mock vehicle itself armed", 5, |s| s.armed).await;
+    assert_eq!(
+        link.command(VehicleCommand::Disarm { force: false }).await,
+        CommandOutcome::Accepted
+    );
+    flood.await.unwrap();
+    let s = until(&mut st, "the flood counted", 5, |s| {
+        s.spoofed_messages >= 1000 && s.foreign_messages >= 1000
+    })
+    .await;
+    assert!(s.connected && !s.telemetry.armed, "{s:?}");
+    assert_eq!(s.peer_addr, Some(vehicle_addr), "never diverted");
+    let mut buf = [0u8; 2048];
+    assert!(
+        attacker.try_recv_from(&mut buf).is_err(),
+        "the attacker received nothing"
+    );
+
+    // A real outage while someone keeps sending the vehicle's heartbeats from elsewhere.
+    let spoof = {
+        let attacker = attacker.clone();
+        tokio::spawn(async move {
+            let spoofed = frame(1, &heartbeat());
+            let mut tick = tokio::time::interval(Duration::from_millis(10));
+            loop {
+                tick.tick().await;
+                let _ = attacker.send_to(&spoofed, local).await;
+            }
+        })
+    };
+    v.outage(Duration::from_secs(8));
+    let lost_at = tokio::time::Instant::now();
+    let s = until(&mut st, "link lost despite spoofed heartbeats", 6, |s| {
+        !s.connected
+    })
+    .await;
+    assert!(
+        lost_at.elapsed() <= Duration::from_millis(4500),
+        "{:?}",
+        lost_at.elapsed()
+    );
+    assert_eq!(s.outages, 1);
+    spoof.abort();
+    cancel.cancel();
+    v.stop().await;
+}

@@ -29,6 +29,9 @@ const $ = (id) => document.getElementById(id);
 async function call(method, path, body) {
   const headers = { 'Content-Type': 'application/json' };
   if (app.token) headers['Authorization'] = 'Bearer ' + app.token;
+  // The daemon takes only JSON for anything that changes state, `{}` when there is nothing to say
+  // (so no form or text/plain request from another page can command a vehicle).
+  if (body === undefined && method === 'POST') body = {};
   const r = await fetch(API + path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
   let json = null;
   try { json = await r.json(); } catch (_) { /* empty body */ }

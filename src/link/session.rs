@@ -115,8 +115,14 @@ pub struct LinkState {
     #[serde(skip)]
     pub target: Option<Target>,
     pub telemetry: Telemetry,
-    /// Messages from systems other than the vehicle.
+    /// Messages from systems other than the vehicle (or from addresses that are not the vehicle's).
     pub foreign_messages: u64,
+    /// Messages claiming the vehicle's system id from another address than its pinned one
+    /// (UDP): dropped.
+    pub spoofed_messages: u64,
+    /// Where the vehicle's frames come from (UDP: the pinned address or the `udpout` peer).
+    #[serde(skip)]
+    pub peer_addr: Option<std::net::SocketAddr>,
     /// Valid frames whose message the dialect could not parse.
     pub decode_errors: u64,
     /// Bytes that were not part of a valid frame: noise, bad CRCs, bad or missing signatures
@@ -295,7 +301,11 @@ pub async fn spawn(cfg: LinkConfig, cancel: CancellationToken) -> std::io::Resul
         &cfg.address,
         signing.clone().map(mavlink::SigningData::from_config),
     ) {
-        return Ok(spawn_conn(cfg, Conn::Udp(Arc::new(udp?)), cancel));
+        let udp = udp?.with_identity(
+            cfg.target_system,
+            Duration::from_secs_f64(cfg.link_timeout_s.max(0.1)),
+        );
+        return Ok(spawn_conn(cfg, Conn::Udp(Arc::new(udp)), cancel));
     }
     let conn = open_crate(&cfg.address, signing.clone()).await?;
     let reopening = Reopening {
@@ -456,6 +466,14 @@ enum Incoming {
     Undecodable,
     /// Bytes that were not MAVLink.
     Garbage(usize),
+    /// Frames claiming the vehicle from another address, and frames of other systems from
+    /// addresses that are not the vehicle's (UDP), dropped by the transport.
+    Rejected {
+        spoofed: usize,
+        foreign: usize,
+    },
+    /// The transport pinned the vehicle at this address.
+    Pinned(std::net::SocketAddr),
 }
 
 /// Sends one setpoint if there is a vehicle and a link; true when it went out.
@@ -572,7 +590,14 @@ async fn run(
                         .chain((0..got.undecodable).map(|_| Incoming::Undecodable))
                         .chain(
                             (got.garbage_bytes > 0).then_some(Incoming::Garbage(got.garbage_bytes)),
-                        );
+                        )
+                        .chain(
+                            (got.spoofed + got.foreign > 0).then_some(Incoming::Rejected {
+                                spoofed: got.spoofed,
+                                foreign: got.foreign,
+                            }),
+                        )
+                        .chain(got.pinned.map(Incoming::Pinned));
                     for item in items {
                         if in_tx.send(item).await.is_err() {
                             return;
@@ -591,6 +616,10 @@ async fn run(
     let mut st = LinkState {
         local_addr: match &conn {
             Conn::Udp(u) => u.local_addr().ok(),
+            Conn::Crate(_) => None,
+        },
+        peer_addr: match &conn {
+            Conn::Udp(u) => u.peer(),
             Conn::Crate(_) => None,
         },
         ..LinkState::default()
@@ -647,6 +676,10 @@ async fn run(
                 let was = st.connected;
                 st.heartbeat_age_s = st.telemetry.heartbeat_s.map(|t| now - t);
                 st.connected = st.target.is_some() && st.telemetry.heartbeat_age(now) <= cfg.link_timeout_s;
+                if let Conn::Udp(u) = &conn {
+                    // Only a link declared lost may follow its vehicle to a new address.
+                    u.set_lost(st.target.is_some() && !st.connected);
+                }
                 if was && !st.connected {
                     st.outages += 1;
                     tracing::warn!(address = %cfg.address, timeout_s = cfg.link_timeout_s, "vehicle link lost: no heartbeat");
@@ -721,6 +754,23 @@ async fn run(
                         if before.leading_zeros() != st.garbage_bytes.leading_zeros() {
                             tracing::warn!(bytes = n, total = st.garbage_bytes, "bytes that are not MAVLink (or fail their CRC or signature) ignored");
                         }
+                        continue;
+                    }
+                    Incoming::Rejected { spoofed, foreign } => {
+                        st.foreign_messages += foreign as u64;
+                        let before = st.spoofed_messages;
+                        st.spoofed_messages += spoofed as u64;
+                        if spoofed > 0 && before.leading_zeros() != st.spoofed_messages.leading_zeros() {
+                            tracing::warn!(total = st.spoofed_messages, vehicle = ?st.peer_addr, "MAVLink claiming the vehicle's system id from another address ignored (spoofed, or a second vehicle with the same id)");
+                        }
+                        if foreign > 0 && st.foreign_messages.is_power_of_two() {
+                            tracing::warn!(count = st.foreign_messages, "ignoring MAVLink from an address that is not the vehicle's");
+                        }
+                        continue;
+                    }
+                    Incoming::Pinned(a) => {
+                        tracing::info!(address = %a, "vehicle pinned: replies go to this address only");
+                        st.peer_addr = Some(a);
                         continue;
                     }
                     Incoming::Message(h, m) => (h, *m),

@@ -61,6 +61,33 @@ impl crate::openapi::Schema for Target {
     }
 }
 
+/// The track target's schema: exactly one of the three forms, each with [`RawTarget`]'s own
+/// property schemas (a point's coordinates within ±`point_limit_m`, as the handler checks;
+/// waypoints 1 to 1000, `dwell_s` 0 to 600 s, as [`Target::try_from`] checks).
+pub fn target_one_of(point_limit_m: f64) -> serde_json::Value {
+    use serde_json::json;
+    let raw = <RawTarget as crate::openapi::Schema>::schema();
+    let prop = |name: &str| -> serde_json::Value {
+        let p = &raw["properties"][name];
+        // Each property is `anyOf [T, null]` (an Option); the form itself needs T.
+        p["anyOf"][0].clone()
+    };
+    let mut point = prop("point");
+    point["items"] = json!({"type": "number", "minimum": -point_limit_m, "maximum": point_limit_m});
+    let mut waypoints = prop("waypoints");
+    waypoints["minItems"] = json!(1);
+    waypoints["maxItems"] = json!(1000);
+    let mut dwell = prop("dwell_s");
+    dwell["minimum"] = json!(0.0);
+    dwell["maximum"] = json!(600.0);
+    let form = |props: serde_json::Value, required: &str| json!({"type": "object", "properties": props, "required": [required], "additionalProperties": false});
+    json!({"oneOf": [
+        form(json!({"body": prop("body")}), "body"),
+        form(json!({"point": point}), "point"),
+        form(json!({"waypoints": waypoints, "dwell_s": dwell, "loop": prop("loop")}), "waypoints"),
+    ]})
+}
+
 impl TryFrom<RawTarget> for Target {
     type Error = String;
     fn try_from(r: RawTarget) -> Result<Target, String> {
@@ -199,9 +226,13 @@ pub struct VehicleStatus {
     pub pose_forwarded_s: Option<f64>,
     /// Link rejections: MAVLink from other systems, and bytes that were not MAVLink.
     pub foreign_messages: u64,
+    /// MAVLink claiming the vehicle's system id from another address (dropped).
+    pub spoofed_messages: u64,
     pub garbage_bytes: u64,
     /// The link's local UDP address, if it has one.
     pub link_local_addr: Option<std::net::SocketAddr>,
+    /// Where the vehicle's frames come from (the pinned address; UDP).
+    pub link_peer_addr: Option<std::net::SocketAddr>,
 }
 
 struct Vehicle {
@@ -480,8 +511,10 @@ pub fn spawn(
                 battery_v: None,
                 pose_forwarded_s: None,
                 foreign_messages: 0,
+                spoofed_messages: 0,
                 garbage_bytes: 0,
                 link_local_addr: None,
+                link_peer_addr: None,
             },
             setup,
             link,
@@ -742,8 +775,10 @@ pub fn spawn(
                         battery_v: link.telemetry.battery_v,
                         pose_forwarded_s: v.forwarding_since.map(|t| now - t),
                         foreign_messages: link.foreign_messages,
+                        spoofed_messages: link.spoofed_messages,
                         garbage_bytes: link.garbage_bytes,
                         link_local_addr: link.local_addr,
+                        link_peer_addr: link.peer_addr,
                     };
                 }
                 // In place: the list's storage is reused, and a status clone is a reference

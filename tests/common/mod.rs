@@ -160,7 +160,9 @@ pub fn http(addr: &str, method: &str, path: &str, body: Option<&str>) -> (u16, V
 pub fn http_text(addr: &str, method: &str, path: &str, body: Option<&str>) -> (u16, String) {
     let mut s = TcpStream::connect(addr).unwrap();
     s.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
-    let body = body.unwrap_or("");
+    // Commands without options carry `{}` (the API takes JSON only for anything that changes
+    // state); other methods send no body.
+    let body = body.unwrap_or(if method == "POST" { "{}" } else { "" });
     write!(
         s,
         "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
