@@ -679,16 +679,33 @@ async fn ardupilot_with_mocap_needs_the_origin_the_link_sends() {
     let link = link_to(addr, &cancel).await;
     let mut st = link.state.clone();
     until(&mut st, "connected", 10, |s| s.connected).await;
+    // Facing east, drifting north: ArduPilot reads ODOMETRY's velocity in the body frame and
+    // rotates it back by q; the strict mock does the same, and drops other frame ids.
+    let att = fieldpilot::geometry::Quat::from_euler(0.0, 0.0, std::f64::consts::FRAC_PI_2);
+    let vel = Vec3::new(0.3, 0.0, 0.0);
     for k in 0..5u64 {
-        link.forward_pose(
-            k * 20_000,
-            Vec3::ZERO,
-            fieldpilot::geometry::Quat::IDENTITY,
-            Vec3::ZERO,
-        )
-        .await;
+        link.forward_pose(k * 20_000, Vec3::new(1.0, 2.0, -0.1), att, vel)
+            .await;
     }
-    // The link sent SET_GPS_GLOBAL_ORIGIN at detection, so the mocap pose is usable: it arms.
+    let mut vs = v.state.clone();
+    let s = until(&mut vs, "the mock's EKF has the pose", 5, |s| {
+        s.external_pos.is_some()
+    })
+    .await;
+    assert_eq!(
+        s.external_rejected, 0,
+        "ODOMETRY frames as ArduPilot takes them"
+    );
+    let p = s.external_pos.unwrap();
+    assert!((p - Vec3::new(1.0, 2.0, -0.1)).norm() < 1e-5, "{p:?}");
+    let got = s.external_vel_ned.expect("a velocity");
+    assert!(
+        (got - vel).norm() < 1e-5,
+        "the vehicle reads {got:?} for {vel:?}"
+    );
+    // The link sent SET_GPS_GLOBAL_ORIGIN at detection and the mock answered, as ArduPilot does.
+    until(&mut st, "the origin confirmed", 5, |s| s.origin_confirmed).await;
+    // So the mocap pose is usable: it arms.
     assert_eq!(
         link.command(VehicleCommand::SetMode {
             mode: FlightMode::Offboard
@@ -960,4 +977,104 @@ async fn a_udpin_link_is_pinned_to_its_vehicle_and_spoofing_neither_diverts_nor_
     spoof.abort();
     cancel.cancel();
     v.stop().await;
+}
+
+/// ArduPilot answers a new EKF origin with GPS_GLOBAL_ORIGIN and says nothing otherwise; an
+/// origin lost on the way must be sent again. A hand-made ArduPilot that ignores the first two
+/// SET_GPS_GLOBAL_ORIGIN: the link keeps sending it (and asking for GPS_GLOBAL_ORIGIN) once a
+/// second until the vehicle reports it, then stops.
+#[allow(deprecated)]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_ekf_origin_is_sent_again_until_ardupilot_confirms_it() {
+    use mavlink::dialects::common::{GPS_GLOBAL_ORIGIN_DATA, HEARTBEAT_DATA};
+    let raw = std::sync::Arc::new(tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap());
+    let addr = raw.local_addr().unwrap();
+    let cancel = CancellationToken::new();
+    let link = link_to(addr, &cancel).await;
+    let mut st = link.state.clone();
+    let ardupilot_hb = frame(
+        1,
+        &MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode: 0,
+            mavtype: MavType::MAV_TYPE_QUADROTOR,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+            base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            system_status: MavState::MAV_STATE_STANDBY,
+            mavlink_version: 3,
+        }),
+    );
+    // Wait for the link's heartbeat to learn where it is, then heartbeat back at 5 Hz and
+    // count the origins it sends; answer the third.
+    let mut buf = vec![0u8; 2048];
+    let (_, gcs) = timeout(Duration::from_secs(5), raw.recv_from(&mut buf))
+        .await
+        .expect("the link's heartbeat")
+        .unwrap();
+    // Decodes what the link sends (a udpout transport aimed at the link takes its frames).
+    let parser = fieldpilot::link::udp::Udp::open(&format!("udpout:{gcs}"), None)
+        .unwrap()
+        .unwrap();
+    let beat = {
+        let (raw, hb, cancel) = (raw.clone(), ardupilot_hb.clone(), cancel.clone());
+        tokio::spawn(async move {
+            let mut t = tokio::time::interval(Duration::from_millis(200));
+            loop {
+                tokio::select! { _ = cancel.cancelled() => return, _ = t.tick() => {} }
+                let _ = raw.send_to(&hb, gcs).await;
+            }
+        })
+    };
+    let (mut origins, mut requests) = (0u32, 0u32);
+    let t0 = tokio::time::Instant::now();
+    while origins < 3 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "only {origins} origins sent"
+        );
+        let Ok(Ok((n, _))) = timeout(Duration::from_secs(2), raw.recv_from(&mut buf)).await else {
+            continue;
+        };
+        for (_, m) in parser.parse(&buf[..n], gcs).messages {
+            match m {
+                MavMessage::SET_GPS_GLOBAL_ORIGIN(_) => origins += 1,
+                MavMessage::COMMAND_LONG(c)
+                    if c.command == mavlink::dialects::common::MavCmd::MAV_CMD_REQUEST_MESSAGE
+                        && c.param1 == 49.0 =>
+                {
+                    requests += 1
+                }
+                _ => {}
+            }
+        }
+    }
+    assert!(requests >= 1, "it also asks for GPS_GLOBAL_ORIGIN");
+    assert!(!st.borrow().origin_confirmed);
+    let reply = frame(
+        1,
+        &MavMessage::GPS_GLOBAL_ORIGIN(GPS_GLOBAL_ORIGIN_DATA {
+            latitude: 0,
+            longitude: 0,
+            altitude: 0,
+            time_usec: 0,
+        }),
+    );
+    raw.send_to(&reply, gcs).await.unwrap();
+    until(&mut st, "origin confirmed", 5, |s| s.origin_confirmed).await;
+    // No more origins after the confirmation (give it two heartbeat periods).
+    let quiet_from = tokio::time::Instant::now();
+    let mut late = 0;
+    while quiet_from.elapsed() < Duration::from_millis(2500) {
+        let Ok(Ok((n, _))) = timeout(Duration::from_millis(500), raw.recv_from(&mut buf)).await
+        else {
+            continue;
+        };
+        for (_, m) in parser.parse(&buf[..n], gcs).messages {
+            if matches!(m, MavMessage::SET_GPS_GLOBAL_ORIGIN(_)) {
+                late += 1;
+            }
+        }
+    }
+    assert!(late <= 1, "{late} origins sent after the confirmation");
+    beat.abort();
+    cancel.cancel();
 }

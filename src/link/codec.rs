@@ -111,9 +111,17 @@ pub fn velocity_setpoint(
 }
 
 /// The vehicle's own mocap pose for its EKF: VISION_POSITION_ESTIMATE for PX4, ODOMETRY for
-/// ArduPilot (its preferred input), both in NED.
+/// ArduPilot (its preferred input).
+///
+/// ArduPilot's `GCS_MAVLINK::handle_odometry` drops ODOMETRY silently unless `frame_id` is
+/// MAV_FRAME_LOCAL_FRD (20) and `child_frame_id` MAV_FRAME_BODY_FRD (12); it fuses the position
+/// as NED and rotates the velocity by `q`, so the velocity is sent in the body frame
+/// (PROTOCOLS.md D4). A covariance whose first element is NaN means "unknown" (the MAVLink spec;
+/// an all-zero one would claim a perfect measurement).
 pub fn external_pose(flavour: Flavour, usec: u64, pos: Vec3, att: Quat, vel: Vec3) -> MavMessage {
     let (roll, pitch, yaw) = att.to_euler();
+    let mut unknown = [0.0f32; 21];
+    unknown[0] = f32::NAN;
     match flavour {
         Flavour::Px4 => MavMessage::VISION_POSITION_ESTIMATE(VISION_POSITION_ESTIMATE_DATA {
             usec,
@@ -123,27 +131,27 @@ pub fn external_pose(flavour: Flavour, usec: u64, pos: Vec3, att: Quat, vel: Vec
             roll: roll as f32,
             pitch: pitch as f32,
             yaw: yaw as f32,
-            covariance: [0.0; 21],
+            covariance: unknown,
             reset_counter: 0,
         }),
         Flavour::Ardupilot => {
-            let mut cov = [0.0f32; 21];
-            cov[0] = f32::NAN; // "unknown covariance"
+            let cov = unknown;
+            let body = att.inverse_rotate(vel);
             MavMessage::ODOMETRY(ODOMETRY_DATA {
                 time_usec: usec,
                 x: pos.x as f32,
                 y: pos.y as f32,
                 z: pos.z as f32,
                 q: [att.w as f32, att.x as f32, att.y as f32, att.z as f32],
-                vx: vel.x as f32,
-                vy: vel.y as f32,
-                vz: vel.z as f32,
+                vx: body.x as f32,
+                vy: body.y as f32,
+                vz: body.z as f32,
                 rollspeed: f32::NAN,
                 pitchspeed: f32::NAN,
                 yawspeed: f32::NAN,
                 pose_covariance: cov,
                 velocity_covariance: cov,
-                frame_id: MavFrame::MAV_FRAME_LOCAL_NED,
+                frame_id: MavFrame::MAV_FRAME_LOCAL_FRD,
                 child_frame_id: MavFrame::MAV_FRAME_BODY_FRD,
                 reset_counter: 0,
                 estimator_type: MavEstimatorType::MAV_ESTIMATOR_TYPE_VISION,
@@ -245,6 +253,13 @@ pub fn set_gps_origin(target: &Target, lat_deg: f64, lon_deg: f64, alt_m: f64) -
         target_system: target.system_id,
         time_usec: 0,
     })
+}
+
+/// MAV_CMD_REQUEST_MESSAGE for message `id` (GPS_GLOBAL_ORIGIN = 49: ArduPilot answers it once
+/// its EKF origin is set, which confirms an origin we sent).
+pub fn request_message(target: &Target, id: u32) -> MavMessage {
+    let p = [id as f32, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    command_long(target, MavCmd::MAV_CMD_REQUEST_MESSAGE, p, 0)
 }
 
 /// Landed state, as the autopilot reports it.
@@ -472,5 +487,35 @@ mod tests {
         assert_eq!(t.lost, 3);
         assert_eq!(t.received, 4);
         assert_eq!(t.heartbeat_age(4.5), 0.5);
+    }
+    #[test]
+    fn ardupilot_odometry_is_local_frd_to_body_frd_with_body_velocity() {
+        use mavlink::dialects::common::MavFrame;
+        let att = Quat::from_euler(0.0, 0.0, std::f64::consts::FRAC_PI_2);
+        let vel = Vec3::new(0.3, 0.0, -0.1);
+        let MavMessage::ODOMETRY(o) =
+            external_pose(Flavour::Ardupilot, 7, Vec3::new(1.0, 2.0, -3.0), att, vel)
+        else {
+            panic!("ArduPilot gets ODOMETRY");
+        };
+        assert_eq!(o.frame_id, MavFrame::MAV_FRAME_LOCAL_FRD);
+        assert_eq!(o.child_frame_id, MavFrame::MAV_FRAME_BODY_FRD);
+        assert_eq!((o.x, o.y, o.z), (1.0, 2.0, -3.0), "position stays NED");
+        let body = Vec3::new(o.vx.into(), o.vy.into(), o.vz.into());
+        assert!((att.rotate(body) - vel).norm() < 1e-6, "{body:?}");
+        assert!(
+            (body - vel).norm() > 0.1,
+            "facing east, north is not forward"
+        );
+        assert!(o.pose_covariance[0].is_nan() && o.velocity_covariance[0].is_nan());
+        let MavMessage::VISION_POSITION_ESTIMATE(v) =
+            external_pose(Flavour::Px4, 7, Vec3::ZERO, att, vel)
+        else {
+            panic!("PX4 gets VISION_POSITION_ESTIMATE");
+        };
+        assert!(
+            v.covariance[0].is_nan(),
+            "unknown covariance, not a perfect one"
+        );
     }
 }

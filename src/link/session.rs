@@ -123,6 +123,9 @@ pub struct LinkState {
     /// Where the vehicle's frames come from (UDP: the pinned address or the `udpout` peer).
     #[serde(skip)]
     pub peer_addr: Option<std::net::SocketAddr>,
+    /// ArduPilot confirmed the EKF origin we sent (GPS_GLOBAL_ORIGIN or HOME_POSITION); until
+    /// then the origin is sent again every second.
+    pub origin_confirmed: bool,
     /// Valid frames whose message the dialect could not parse.
     pub decode_errors: u64,
     /// Bytes that were not part of a valid frame: noise, bad CRCs, bad or missing signatures
@@ -639,6 +642,15 @@ async fn run(
             _ = cancel.cancelled() => break,
             _ = heartbeat.tick() => {
                 let _ = conn.send(&header, &codec::gcs_heartbeat()).await;
+                // ArduPilot ignores an origin it already has and says nothing when it takes one
+                // but does not answer (a lost datagram): send it again, and ask for it back,
+                // until the vehicle reports it (PROTOCOLS.md D7; GCS_MAVLINK::set_ekf_origin
+                // answers with GPS_GLOBAL_ORIGIN).
+                if let Some(t) = st.target.filter(|t| t.flavour == Flavour::Ardupilot && st.connected && !st.origin_confirmed) {
+                    let (lat, lon, alt) = cfg.origin;
+                    let _ = conn.send(&header, &codec::set_gps_origin(&t, lat, lon, alt)).await;
+                    let _ = conn.send(&header, &codec::request_message(&t, 49)).await;
+                }
             }
             changed = setpoint.changed(), if setpoint_open => {
                 if changed.is_err() {
@@ -682,6 +694,7 @@ async fn run(
                 }
                 if was && !st.connected {
                     st.outages += 1;
+                    st.origin_confirmed = false; // it may come back rebooted, without one
                     tracing::warn!(address = %cfg.address, timeout_s = cfg.link_timeout_s, "vehicle link lost: no heartbeat");
                 }
                 // The command protocol's clock.
@@ -834,6 +847,10 @@ async fn run(
                             }
                         }
                     }
+                }
+                if matches!(msg, MavMessage::GPS_GLOBAL_ORIGIN(_) | MavMessage::HOME_POSITION(_)) && !st.origin_confirmed {
+                    st.origin_confirmed = true;
+                    tracing::info!(system_id = sys, "the vehicle confirmed its EKF origin");
                 }
                 if let MavMessage::STATUSTEXT(_) = &msg {
                     last_text = st.telemetry.last_statustext.clone().map(|t| (now, t));

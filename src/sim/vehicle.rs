@@ -145,6 +145,12 @@ pub struct VehicleState {
     pub att: Quat,
     pub in_air: bool,
     pub setpoints_received: u64,
+    /// The last external (mocap) pose the autopilot accepted: position and velocity as its EKF
+    /// reads them, NED.
+    pub external_pos: Option<Vec3>,
+    pub external_vel_ned: Option<Vec3>,
+    /// External poses dropped as the firmware drops them (wrong ODOMETRY frames).
+    pub external_rejected: u64,
 }
 
 /// The autopilot's behaviour, pure apart from the plant it flies. Time is an argument.
@@ -159,9 +165,14 @@ pub struct Autopilot {
     setpoint: Option<(f64, Setpoint)>,
     setpoints_received: u64,
     external_pose_s: Option<f64>,
+    external_pos: Option<Vec3>,
+    external_vel_ned: Option<Vec3>,
+    external_rejected: u64,
     touchdown_s: Option<f64>,
     params: Vec<Param>,
     origin_set: bool,
+    /// The EKF origin it was given: latitude, longitude (degE7), altitude (mm).
+    origin: (i32, i32, i32),
     /// Last heartbeat from SYSID_MYGCS, s.
     gcs_heartbeat_s: Option<f64>,
     /// Message intervals set with SET_MESSAGE_INTERVAL, by message id, s.
@@ -184,9 +195,13 @@ impl Autopilot {
             setpoint: None,
             setpoints_received: 0,
             external_pose_s: None,
+            external_pos: None,
+            external_vel_ned: None,
+            external_rejected: 0,
             touchdown_s: None,
             params: default_params(&cfg),
             origin_set: false,
+            origin: (0, 0, 0),
             gcs_heartbeat_s: None,
             intervals: Default::default(),
             outbox: Vec::new(),
@@ -236,6 +251,9 @@ impl Autopilot {
             att: s.att,
             in_air: self.in_air,
             setpoints_received: self.setpoints_received,
+            external_pos: self.external_pos,
+            external_vel_ned: self.external_vel_ned,
+            external_rejected: self.external_rejected,
         }
     }
 
@@ -250,13 +268,34 @@ impl Autopilot {
         }
     }
 
-    /// SET_GPS_GLOBAL_ORIGIN arrived (accepted once, as ArduPilot does).
-    pub fn on_origin(&mut self) {
-        if !self.origin_set {
-            self.origin_set = true;
-            self.outbox
-                .push((MavSeverity::MAV_SEVERITY_INFO, "EKF origin set".into()));
+    /// SET_GPS_GLOBAL_ORIGIN arrived: accepted once, as ArduPilot does
+    /// (`GCS_MAVLINK::set_ekf_origin` returns without a word when an origin is already set, and
+    /// answers a new one with GPS_GLOBAL_ORIGIN). Returns the answer, if any.
+    #[allow(deprecated)] // SET_GPS_GLOBAL_ORIGIN: what ArduPilot takes (PROTOCOLS.md D7)
+    pub fn on_origin(
+        &mut self,
+        o: &mavlink::dialects::common::SET_GPS_GLOBAL_ORIGIN_DATA,
+    ) -> Option<MavMessage> {
+        if self.origin_set {
+            return None;
         }
+        self.origin_set = true;
+        self.origin = (o.latitude, o.longitude, o.altitude);
+        self.outbox
+            .push((MavSeverity::MAV_SEVERITY_INFO, "EKF origin set".into()));
+        self.gps_global_origin()
+    }
+
+    /// GPS_GLOBAL_ORIGIN, once the origin is set (`send_ekf_origin` sends nothing before).
+    pub fn gps_global_origin(&self) -> Option<MavMessage> {
+        self.origin_set.then_some(MavMessage::GPS_GLOBAL_ORIGIN(
+            mavlink::dialects::common::GPS_GLOBAL_ORIGIN_DATA {
+                latitude: self.origin.0,
+                longitude: self.origin.1,
+                altitude: self.origin.2,
+                time_usec: 0,
+            },
+        ))
     }
 
     fn set_mode(&mut self, mode: FlightMode) {
@@ -287,6 +326,54 @@ impl Autopilot {
     /// A forwarded external pose arrived.
     pub fn on_external_pose(&mut self, now_s: f64) {
         self.external_pose_s = Some(now_s);
+    }
+
+    /// An external pose message, read as the firmware reads it.
+    ///
+    /// - ArduPilot, ODOMETRY: `GCS_MAVLINK::handle_odometry` returns without a word unless
+    ///   `frame_id` is MAV_FRAME_LOCAL_FRD and `child_frame_id` MAV_FRAME_BODY_FRD; the position
+    ///   is fused as NED, the velocity is body-frame and rotated by `q` (PROTOCOLS.md D4).
+    /// - PX4, ODOMETRY: `frame_id` LOCAL_NED/FRD (ENU/FLU are converted by PX4, not simulated
+    ///   here) with child BODY_FRD, and an estimator type other than MOCAP, which EKF2 does not
+    ///   fuse (PROTOCOLS.md D4). VISION_POSITION_ESTIMATE: position NED, fused by both.
+    pub fn on_external_message(&mut self, msg: &MavMessage, now_s: f64) {
+        use mavlink::dialects::common::{MavEstimatorType, MavFrame};
+        match msg {
+            MavMessage::VISION_POSITION_ESTIMATE(v) => {
+                self.external_pos = Some(Vec3::new(v.x.into(), v.y.into(), v.z.into()));
+                self.external_vel_ned = None;
+                self.on_external_pose(now_s);
+            }
+            MavMessage::ODOMETRY(o) => {
+                let frames_ok = match self.cfg.flavour {
+                    Flavour::Ardupilot => {
+                        o.frame_id == MavFrame::MAV_FRAME_LOCAL_FRD
+                            && o.child_frame_id == MavFrame::MAV_FRAME_BODY_FRD
+                    }
+                    Flavour::Px4 => {
+                        matches!(
+                            o.frame_id,
+                            MavFrame::MAV_FRAME_LOCAL_NED | MavFrame::MAV_FRAME_LOCAL_FRD
+                        ) && o.child_frame_id == MavFrame::MAV_FRAME_BODY_FRD
+                            && o.estimator_type != MavEstimatorType::MAV_ESTIMATOR_TYPE_MOCAP
+                    }
+                };
+                let q = Quat::new(o.q[0].into(), o.q[1].into(), o.q[2].into(), o.q[3].into());
+                let finite = [o.x, o.y, o.z, o.q[0], o.q[1], o.q[2], o.q[3]]
+                    .iter()
+                    .all(|c| c.is_finite());
+                if !frames_ok || !finite {
+                    self.external_rejected += 1;
+                    return;
+                }
+                self.external_pos = Some(Vec3::new(o.x.into(), o.y.into(), o.z.into()));
+                let v = Vec3::new(o.vx.into(), o.vy.into(), o.vz.into());
+                // The velocity is in the child frame (BODY_FRD): rotate it by the attitude.
+                self.external_vel_ned = v.is_finite().then(|| q.normalized().rotate(v));
+                self.on_external_pose(now_s);
+            }
+            _ => {}
+        }
     }
 
     /// A velocity setpoint arrived.
@@ -869,6 +956,8 @@ async fn run(
                             MavCmd::MAV_CMD_REQUEST_MESSAGE => match p[0] as u32 {
                                 148 => { replies.push(ap.autopilot_version()); MavResult::MAV_RESULT_ACCEPTED }
                                 242 => { replies.push(ap.home_position()); MavResult::MAV_RESULT_ACCEPTED }
+                                // Answered only once the origin is set (ArduPilot's MSG_ORIGIN).
+                                49 => { replies.extend(ap.gps_global_origin()); MavResult::MAV_RESULT_ACCEPTED }
                                 _ => MavResult::MAV_RESULT_UNSUPPORTED,
                             },
                             MavCmd::MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES => {
@@ -899,8 +988,10 @@ async fn run(
                     MavMessage::SET_POSITION_TARGET_LOCAL_NED(s) if for_me(s.target_system) => {
                         ap.on_setpoint(now, Vec3::new(s.vx.into(), s.vy.into(), s.vz.into()), s.yaw_rate.into());
                     }
-                    MavMessage::VISION_POSITION_ESTIMATE(_) | MavMessage::ODOMETRY(_) => ap.on_external_pose(now),
-                    MavMessage::SET_GPS_GLOBAL_ORIGIN(o) if for_me(o.target_system) => ap.on_origin(),
+                    m @ (MavMessage::VISION_POSITION_ESTIMATE(_) | MavMessage::ODOMETRY(_)) => ap.on_external_message(&m, now),
+                    MavMessage::SET_GPS_GLOBAL_ORIGIN(o) if for_me(o.target_system) => {
+                        replies.extend(ap.on_origin(&o));
+                    }
                     MavMessage::PARAM_REQUEST_LIST(r) if for_me(r.target_system) => {
                         for i in 0..ap.params().len() {
                             replies.push(ap.param_value(i));
@@ -1193,7 +1284,21 @@ mod tests {
             ap.on_command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, arm, 0.1),
             MavResult::MAV_RESULT_DENIED
         );
-        ap.on_origin();
+        #[allow(deprecated)]
+        let origin = mavlink::dialects::common::SET_GPS_GLOBAL_ORIGIN_DATA {
+            latitude: 473_977_420,
+            longitude: 85_455_940,
+            altitude: 488_000,
+            target_system: 1,
+            time_usec: 0,
+        };
+        // A new origin is answered with GPS_GLOBAL_ORIGIN, a second one with nothing.
+        assert!(matches!(
+            ap.on_origin(&origin),
+            Some(MavMessage::GPS_GLOBAL_ORIGIN(g)) if g.latitude == 473_977_420 && g.altitude == 488_000
+        ));
+        assert!(ap.on_origin(&origin).is_none());
+        assert!(ap.gps_global_origin().is_some());
         assert_eq!(
             ap.on_command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, arm, 0.1),
             MavResult::MAV_RESULT_ACCEPTED
