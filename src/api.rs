@@ -71,6 +71,20 @@ impl From<RequestError> for ApiError {
                 ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "no_link", msg)
             }
             RequestError::Vehicle(_) => ApiError::new(StatusCode::CONFLICT, "vehicle_refused", msg),
+            RequestError::Command {
+                outcome: CommandOutcome::TimedOut { .. },
+                ..
+            } => ApiError::new(StatusCode::GATEWAY_TIMEOUT, "vehicle_timeout", msg),
+            RequestError::Command {
+                outcome: CommandOutcome::NoLink,
+                ..
+            } => ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "no_link", msg),
+            RequestError::Command { .. } => {
+                ApiError::new(StatusCode::CONFLICT, "vehicle_refused", msg)
+            }
+            RequestError::ModeNotReported { .. } => {
+                ApiError::new(StatusCode::GATEWAY_TIMEOUT, "vehicle_mode_unconfirmed", msg)
+            }
             RequestError::Superseded => ApiError::new(StatusCode::CONFLICT, "superseded", msg),
         }
     }
@@ -136,7 +150,7 @@ impl Schema for Mode {
 
 impl Schema for Failsafe {
     fn schema() -> Value {
-        json!({"type": "string", "enum": ["mocap_lost", "target_lost", "link_lost", "geofence"]})
+        json!({"type": "string", "enum": ["mocap_lost", "target_lost", "link_lost", "geofence", "vehicle_mode", "landing_timeout"]})
     }
 }
 
@@ -156,6 +170,8 @@ crate::api_type! {
         spoofed_messages: u64,
         /// The address the vehicle's frames are taken from (pinned at its first heartbeat).
         peer_address: Option<String>,
+        /// Velocity setpoints sent to the vehicle so far.
+        setpoints_sent: u64,
     }
 }
 
@@ -183,6 +199,8 @@ crate::api_type! {
         name: String,
         mode: Mode,
         failsafe: Option<Failsafe>,
+        /// The mode the vehicle's own heartbeat reports (`OFFBOARD`, `AUTO.LOITER`, `GUIDED`, …).
+        vehicle_mode: Option<String>,
         armed: bool,
         link: LinkView,
         mocap: MocapView,
@@ -252,6 +270,7 @@ fn vehicle_json(s: &VehicleStatus, timeout_s: f64) -> Value {
         name: s.name.to_string(),
         mode: s.mode,
         failsafe: s.failsafe,
+        vehicle_mode: s.vehicle_mode.clone(),
         armed: s.armed,
         link: LinkView {
             connected: s.connected,
@@ -262,6 +281,7 @@ fn vehicle_json(s: &VehicleStatus, timeout_s: f64) -> Value {
             local_address: s.link_local_addr.map(|a| a.to_string()),
             spoofed_messages: s.spoofed_messages,
             peer_address: s.link_peer_addr.map(|a| a.to_string()),
+            setpoints_sent: s.setpoints_sent,
         },
         mocap: MocapView {
             tracked: s.mocap_age_s.is_some_and(|a| a <= timeout_s),
@@ -815,6 +835,11 @@ enum FaultKind {
     MocapDropout,
     /// The mock vehicle goes silent both ways (a Wi-Fi drop-out).
     LinkOutage,
+    /// The pilot flips the RC mode switch to position hold: the vehicle leaves offboard/guided
+    /// by itself (`duration_s` is not used).
+    RcModeSwitch,
+    /// The vehicle denies take-offs for `duration_s` (a failing pre-flight check).
+    RefuseTakeoff,
 }
 
 crate::api_type! {
@@ -831,7 +856,7 @@ crate::api_type! {
 
 impl Schema for FaultKind {
     fn schema() -> Value {
-        json!({"type": "string", "enum": ["mocap_dropout", "link_outage"]})
+        json!({"type": "string", "enum": ["mocap_dropout", "link_outage", "rc_mode_switch", "refuse_takeoff"]})
     }
 }
 
@@ -874,11 +899,25 @@ async fn mock_fault(
                 h.push((f.target.clone(), until));
             }
         }
-        FaultKind::LinkOutage => {
+        FaultKind::LinkOutage | FaultKind::RcModeSwitch | FaultKind::RefuseTakeoff => {
             let Some((_, v)) = lab.vehicles.iter().find(|(n, _)| *n == f.target) else {
                 return Err(unknown("vehicle"));
             };
-            v.outage(std::time::Duration::from_secs_f64(f.duration_s));
+            let d = std::time::Duration::from_secs_f64(f.duration_s);
+            match f.fault {
+                FaultKind::LinkOutage => v.outage(d),
+                FaultKind::RcModeSwitch => {
+                    v.rc_mode_switch(crate::link::flavour::FlightMode::Hold);
+                }
+                _ => {
+                    v.refuse_takeoff(true);
+                    let v = v.clone();
+                    tokio::spawn(async move {
+                        tokio::time::sleep(d).await;
+                        v.refuse_takeoff(false);
+                    });
+                }
+            }
         }
     }
     tracing::warn!(target_name = %f.target, duration_s = f.duration_s, "mock lab: fault injected");

@@ -342,6 +342,29 @@ impl DaemonConfig {
             v.safe.validate(&format!("{k}.safe"))?;
             v.limits.validate(&format!("{k}.limits"))?;
             check_nonneg(&format!("{k}.radius_m"), v.radius_m, false)?;
+            // Against a real rig the vehicle's body must be one the world knows (the mock lab
+            // configures its own bodies): a typo would otherwise be a vehicle that never gets
+            // a pose.
+            let body = v.body.as_deref().unwrap_or(&v.name);
+            let known = self.mocap.world.bodies.iter().any(|b| {
+                b.name.as_deref() == Some(body)
+                    || (b.name.is_none() && b.id.is_some_and(|id| format!("id:{id}") == body))
+            });
+            if !self.mock.enabled && !known {
+                return Err(ParamError::new(
+                    format!("{k}.body"),
+                    format!(
+                        "{body:?} is not one of the [[mocap.world.bodies]] (names: {})",
+                        self.mocap
+                            .world
+                            .bodies
+                            .iter()
+                            .filter_map(|b| b.name.clone())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ),
+                ));
+            }
         }
         check_nonneg("mock.wand_speed", self.mock.wand_speed, false)?;
         if let Some(f) = &self.geofence {
@@ -557,9 +580,16 @@ pub async fn start(
         }
         crate::mocap::ingest::SourceKind::Json => {
             let sock = tokio::net::UdpSocket::bind(source.bind).await?;
+            let senders = crate::mocap::ingest::JsonSenders::new(
+                source
+                    .allowed_senders()
+                    .map_err(|e| anyhow::anyhow!("[mocap.source] allow: {e}"))?,
+                source.server_timeout_s,
+            );
             tokio::spawn(crate::mocap::ingest::run_json(
                 sock,
                 source.axis_map(),
+                senders,
                 world,
                 world_tx,
                 base,

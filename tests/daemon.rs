@@ -309,9 +309,16 @@ fn config_check_accepts_the_shipped_files_and_names_bad_keys() {
     for (src, key) in [
         ("rate_hz = 5000.0\n[[vehicles]]\nname = \"a\"\n", "rate_hz"),
         (
-            "[api]\nlisten = \"0.0.0.0:8080\"\n[[vehicles]]\nname = \"a\"\n",
+            "[api]\nlisten = \"0.0.0.0:8080\"\n[[mocap.world.bodies]]\nname = \"a\"\nrole = \"vehicle\"\n[[vehicles]]\nname = \"a\"\n",
             "api.listen",
         ),
+        // A vehicle whose mocap body is not configured would never get a pose.
+        (
+            "[[mocap.world.bodies]]\nname = \"cf1\"\nrole = \"vehicle\"\n[[vehicles]]\nname = \"a\"\nbody = \"cf2\"\n",
+            "vehicles[0].body",
+        ),
+        ("[api]\ntoken = \"\"\n[[vehicles]]\nname = \"a\"\n[mock]\nenabled = true\n", "api.token"),
+        ("[mocap.source]\nkind = \"json\"\nallow = [\"lab-pc\"]\n[[vehicles]]\nname = \"a\"\n", "source.allow"),
         ("[[vehicles]]\nname = \"a b\"\n", "vehicles[0].name"),
         ("[[vehicles]]\nname = \"a\"\nspeed = 3\n", "vehicles.speed"),
     ] {

@@ -430,3 +430,97 @@ fn two_vehicles_crossing_keep_their_distance() {
     );
     assert!(closest >= floor - 0.03, "closest {closest}");
 }
+
+/// The vehicle's own mode is the truth: the pilot's RC switch takes the vehicle out of offboard
+/// mid-track → the API says `failsafe` / `vehicle_mode` with the vehicle's mode name, and no
+/// setpoint is sent any more, until the operator asks for a hover. A take-off the vehicle refuses
+/// is answered with its reason and leaves it disarmed and `landed`.
+#[test]
+fn the_vehicles_own_mode_is_the_truth_and_a_refused_takeoff_disarms() {
+    let d = Daemon::with_config("vehicle-mode.toml", &lab_simulated_position());
+    let mut ev = d.events();
+    take_off(&d, &mut ev, "drone1", 1.0);
+    let fault = |kind: &str, secs: f64| {
+        post(
+            &d,
+            "/mock/faults",
+            &format!(r#"{{"fault": "{kind}", "target": "drone1", "duration_s": {secs}}}"#),
+        )
+    };
+    track(&d, r#"{"target": {"body": "wand"}, "standoff_m": 1.0}"#);
+    // The vehicle's heartbeat (1 Hz) shows OFFBOARD a moment after the switch.
+    ev.until(
+        "tracking, the vehicle in OFFBOARD",
+        5.0,
+        |_| {},
+        |s| s.mode("drone1") == "tracking" && s.vehicle("drone1")["vehicle_mode"] == "OFFBOARD",
+    );
+    let t0 = Instant::now();
+    fault("rc_mode_switch", 1.0);
+    let fs = ev.mode("drone1", "failsafe", 3.0);
+    let seen = (fs.t - t0).as_secs_f64();
+    println!("vehicle mode: RC switch reported as failsafe after {seen:.2} s");
+    let v = fs.vehicle("drone1").clone();
+    assert_eq!(v["failsafe"], "vehicle_mode", "{v}");
+    assert_eq!(v["vehicle_mode"], "AUTO.LOITER", "{v}");
+    // One heartbeat period (1 s, as PX4's) plus a tick.
+    assert!(seen <= 1.5, "{seen}");
+    // Nothing is commanded: the setpoint count stands still.
+    let sent = |s: &Sample| {
+        s.vehicle("drone1")["link"]["setpoints_sent"]
+            .as_u64()
+            .unwrap()
+    };
+    let a = sent(&ev.until(
+        "a second in failsafe",
+        3.0,
+        |_| {},
+        |s| (s.t - fs.t).as_secs_f64() > 0.3,
+    ));
+    let b = sent(&ev.until(
+        "another second",
+        3.0,
+        |_| {},
+        |s| (s.t - fs.t).as_secs_f64() > 1.3,
+    ));
+    assert_eq!(a, b, "no setpoints while the pilot has the vehicle");
+    let s = ev.mode("drone1", "failsafe", 1.0);
+    assert!(
+        -s.pos("drone1").unwrap()[2] > 0.5,
+        "still in the air, holding"
+    );
+    // The operator takes it back.
+    let (code, e) = d.http("POST", "/vehicles/drone1/hover", None);
+    assert_eq!(code, 200, "{e}");
+    let s = ev.until(
+        "hovering in offboard again",
+        5.0,
+        |_| {},
+        |s| s.mode("drone1") == "hovering" && s.vehicle("drone1")["vehicle_mode"] == "OFFBOARD",
+    );
+    assert!(s.vehicle("drone1")["failsafe"].is_null());
+    let (code, e) = d.http("POST", "/vehicles/drone1/land", None);
+    assert_eq!(code, 200, "{e}");
+    ev.mode("drone1", "landed", 30.0);
+
+    // A refused take-off: its reason, disarmed, landed.
+    fault("refuse_takeoff", 30.0);
+    let (code, e) = d.http(
+        "POST",
+        "/vehicles/drone1/takeoff",
+        Some(r#"{"altitude_m": 1.0}"#),
+    );
+    assert_eq!(code, 409, "{e}");
+    let msg = e["message"].as_str().unwrap_or("");
+    assert!(
+        msg.contains("refused the take-off") && msg.contains("pre-flight check failed"),
+        "{msg}"
+    );
+    let s = ev.until(
+        "disarmed and landed again",
+        10.0,
+        |_| {},
+        |s| s.mode("drone1") == "landed" && s.vehicle("drone1")["armed"] == false,
+    );
+    assert!(-s.pos("drone1").unwrap()[2] < 0.2, "never left the ground");
+}

@@ -102,10 +102,15 @@ async fn fly_on(flavour: Flavour, v: MockVehicle, link: LinkHandle, cancel: Canc
     .await;
     assert_ne!(s.telemetry.landed, Landed::OnGround);
     if flavour == Flavour::Px4 {
-        until(&mut st, "AUTO.LOITER after takeoff", 10, |s| {
+        let s = until(&mut st, "AUTO.LOITER after takeoff", 10, |s| {
             mode(s) == Some(FlightMode::Hold)
         })
         .await;
+        // At the height asked for, not MIS_TAKEOFF_ALT's default (2.5 m): the link set
+        // MIS_TAKEOFF_ALT and sent NaN, as the strict mock (home at 488 m AMSL, a finite p7
+        // read as AMSL) requires.
+        let z = s.telemetry.pos_ned.unwrap().z;
+        assert!((z + 1.5).abs() < 0.25, "PX4 took off to {} m", -z);
     }
 
     // Stream setpoints first (PX4 refuses OFFBOARD without them), then switch.

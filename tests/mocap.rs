@@ -233,6 +233,7 @@ async fn json_source_over_loopback_and_garbage_is_counted() {
     tokio::spawn(run_json(
         sock,
         map,
+        fieldpilot::mocap::ingest::JsonSenders::new(Vec::new(), 2.0),
         world(),
         tx,
         Instant::now(),
@@ -472,4 +473,91 @@ async fn the_mock_rig_sends_frames_from_the_data_port_it_advertises() {
         "frames from the data port, as Motive"
     );
     rig.stop().await;
+}
+
+/// `fieldpilot-json` on a shared network: the first sender of a valid datagram is pinned; a
+/// second program sending other poses for the same body is dropped and counted, so a pose cannot
+/// alternate between two sources; an allow list takes only its senders; a pinned sender silent
+/// for `server_timeout_s` (a restarted bridge) is replaced.
+#[tokio::test]
+async fn json_senders_are_pinned_or_allowed_and_others_are_counted() {
+    use fieldpilot::mocap::ingest::{JsonSenders, Sender};
+    let datagram = |x: f64, frame: i64, t: f64| {
+        format!(
+            r#"{{"t": {t}, "frame": {frame}, "axes": "ned", "bodies": [{{"name": "drone1", "pos": [{x}, 0, -1]}}]}}"#
+        )
+    };
+    for allow in [vec![], vec!["127.0.0.1".to_string()]] {
+        let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+        let addr = sock.local_addr().unwrap();
+        let first = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+        let second = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+        let (tx, mut rx) = watch::channel(WorldSnapshot::default());
+        let cancel = CancellationToken::new();
+        let senders = if allow.is_empty() {
+            JsonSenders::new(Vec::new(), 60.0)
+        } else {
+            // Only the first sender's exact address.
+            JsonSenders::new(
+                vec![Sender::parse(&first.local_addr().unwrap().to_string()).unwrap()],
+                60.0,
+            )
+        };
+        tokio::spawn(run_json(
+            sock,
+            AxisMap::default(),
+            senders,
+            world(),
+            tx,
+            Instant::now(),
+            cancel.clone(),
+        ));
+        for k in 0..40i64 {
+            let t = k as f64 * 0.01;
+            first
+                .send_to(datagram(0.5, 2 * k, t).as_bytes(), addr)
+                .await
+                .unwrap();
+            second
+                .send_to(datagram(3.0, 2 * k + 1, t + 0.005).as_bytes(), addr)
+                .await
+                .unwrap();
+            tokio::time::sleep(Duration::from_millis(2)).await;
+        }
+        let s = until(&mut rx, "both senders seen", |s| {
+            if let Some(d) = s.body("drone1") {
+                assert!(
+                    (d.pos.x - 0.5).abs() < 1e-9,
+                    "the second sender's pose got in: {:?}",
+                    d.pos
+                );
+            }
+            s.stats.frames >= 35 && s.stats.foreign_datagrams >= 35
+        })
+        .await;
+        assert_eq!(s.stats.decode_errors, 0);
+        cancel.cancel();
+    }
+    // A silent pinned sender is replaced after the timeout.
+    let mut j = JsonSenders::new(Vec::new(), 2.0);
+    let (a, b): (std::net::SocketAddr, std::net::SocketAddr) = (
+        "127.0.0.1:1000".parse().unwrap(),
+        "127.0.0.1:2000".parse().unwrap(),
+    );
+    assert!(j.admits(a, 0.0));
+    assert_eq!(j.taken(a, 0.0), Some(a));
+    assert!(!j.admits(b, 1.0));
+    assert!(j.admits(a, 1.5));
+    j.taken(a, 1.5);
+    assert!(!j.admits(b, 3.0));
+    assert!(j.admits(b, 3.6));
+    assert_eq!(j.taken(b, 3.6), Some(b));
+    assert!(!j.admits(a, 3.7));
+    assert!(Sender::parse("10.0.0.1")
+        .unwrap()
+        .matches("10.0.0.1:5".parse().unwrap()));
+    assert!(!Sender::parse("10.0.0.1:6")
+        .unwrap()
+        .matches("10.0.0.1:5".parse().unwrap()));
+    assert!(Sender::parse("lab-pc").is_err());
 }

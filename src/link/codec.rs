@@ -199,6 +199,10 @@ impl VehicleCommand {
                     0.0,
                 ],
             ),
+            // ArduCopter: p7 is the height above home. PX4 reads a finite p7 as an AMSL
+            // altitude (Navigator's NAV_TAKEOFF handling): indoors that depends on the EKF
+            // origin's altitude, so PX4 gets NaN ("use MIS_TAKEOFF_ALT"), which the link sets
+            // first and sees confirmed by PARAM_VALUE (PROTOCOLS.md D5).
             VehicleCommand::Takeoff { altitude_m } => (
                 MavCmd::MAV_CMD_NAV_TAKEOFF,
                 [
@@ -208,7 +212,10 @@ impl VehicleCommand {
                     f32::NAN,
                     f32::NAN,
                     f32::NAN,
-                    altitude_m as f32,
+                    match flavour {
+                        Flavour::Ardupilot => altitude_m as f32,
+                        Flavour::Px4 => f32::NAN,
+                    },
                 ],
             ),
             VehicleCommand::Land => (
@@ -252,6 +259,17 @@ pub fn set_gps_origin(target: &Target, lat_deg: f64, lon_deg: f64, alt_m: f64) -
         altitude: (alt_m * 1000.0) as i32,
         target_system: target.system_id,
         time_usec: 0,
+    })
+}
+
+/// PARAM_SET of a REAL32 parameter (the vehicle answers with PARAM_VALUE).
+pub fn param_set(target: &Target, name: &str, value: f32) -> MavMessage {
+    MavMessage::PARAM_SET(mavlink::dialects::common::PARAM_SET_DATA {
+        param_value: value,
+        target_system: target.system_id,
+        target_component: target.component_id,
+        param_id: name.into(),
+        param_type: mavlink::dialects::common::MavParamType::MAV_PARAM_TYPE_REAL32,
     })
 }
 
@@ -461,6 +479,9 @@ mod tests {
         assert_eq!(&p[..3], &[1.0, 4.0, 0.0]);
         let (c, p) = VehicleCommand::Takeoff { altitude_m: 1.5 }.encode(Flavour::Ardupilot);
         assert_eq!((c, p[6]), (MavCmd::MAV_CMD_NAV_TAKEOFF, 1.5));
+        // PX4 reads a finite p7 as AMSL: NaN, the height goes in MIS_TAKEOFF_ALT.
+        let (c, p) = VehicleCommand::Takeoff { altitude_m: 1.5 }.encode(Flavour::Px4);
+        assert!(c == MavCmd::MAV_CMD_NAV_TAKEOFF && p[6].is_nan());
         let (_, p) = VehicleCommand::Disarm { force: true }.encode(Flavour::Px4);
         assert_eq!(p[1], 21196.0);
     }

@@ -130,6 +130,62 @@ pub fn custom_mode(flavour: Flavour, mode: FlightMode) -> u32 {
     }
 }
 
+/// The vehicle's own name for its mode, as its ground stations show it (`OFFBOARD`,
+/// `AUTO.LOITER`, `GUIDED`, `LAND`, …; unknown numbers as `MAIN 9` / `MODE 27`).
+pub fn mode_name(flavour: Flavour, custom_mode: u32) -> String {
+    match flavour {
+        Flavour::Px4 => {
+            let (main, sub) = px4::unpack(custom_mode);
+            let main_name = match main {
+                1 => "MANUAL",
+                2 => "ALTCTL",
+                3 => "POSCTL",
+                4 => "AUTO",
+                5 => "ACRO",
+                6 => "OFFBOARD",
+                7 => "STABILIZED",
+                8 => "RATTITUDE",
+                _ => return format!("MAIN {main}"),
+            };
+            if main != px4::MAIN_AUTO {
+                return main_name.to_string();
+            }
+            let sub_name = match sub {
+                1 => "READY",
+                2 => "TAKEOFF",
+                3 => "LOITER",
+                4 => "MISSION",
+                5 => "RTL",
+                6 => "LAND",
+                7 => "RTGS",
+                8 => "FOLLOW_TARGET",
+                9 => "PRECLAND",
+                _ => return format!("AUTO.{sub}"),
+            };
+            format!("AUTO.{sub_name}")
+        }
+        Flavour::Ardupilot => match custom_mode {
+            0 => "STABILIZE".into(),
+            1 => "ACRO".into(),
+            2 => "ALT_HOLD".into(),
+            3 => "AUTO".into(),
+            4 => "GUIDED".into(),
+            5 => "LOITER".into(),
+            6 => "RTL".into(),
+            7 => "CIRCLE".into(),
+            9 => "LAND".into(),
+            11 => "DRIFT".into(),
+            13 => "SPORT".into(),
+            16 => "POSHOLD".into(),
+            17 => "BRAKE".into(),
+            18 => "THROW".into(),
+            20 => "GUIDED_NOGPS".into(),
+            21 => "SMART_RTL".into(),
+            n => format!("MODE {n}"),
+        },
+    }
+}
+
 /// What a HEARTBEAT's `custom_mode` means.
 pub fn decode_mode(flavour: Flavour, custom_mode: u32) -> FlightMode {
     match flavour {

@@ -191,6 +191,8 @@ impl Direct {
 
 enum Request {
     Command(VehicleCommand, oneshot::Sender<CommandOutcome>),
+    /// PARAM_SET, done when a PARAM_VALUE shows the value.
+    SetParam(&'static str, f32, oneshot::Sender<CommandOutcome>),
     Pose {
         usec: u64,
         pos: Vec3,
@@ -213,8 +215,37 @@ pub struct LinkHandle {
 impl LinkHandle {
     /// Sends a command and waits for its typed outcome.
     pub async fn command(&self, cmd: VehicleCommand) -> CommandOutcome {
+        if let VehicleCommand::Takeoff { altitude_m } = cmd {
+            let px4 = self
+                .state
+                .borrow()
+                .target
+                .is_some_and(|t| t.flavour == Flavour::Px4);
+            if px4 {
+                // PX4 takes the height from MIS_TAKEOFF_ALT (NAV_TAKEOFF's p7 would be AMSL).
+                let set = self.set_param("MIS_TAKEOFF_ALT", altitude_m as f32).await;
+                if set != CommandOutcome::Accepted {
+                    return set;
+                }
+            }
+        }
         let (tx, rx) = oneshot::channel();
         if self.requests.send(Request::Command(cmd, tx)).await.is_err() {
+            return CommandOutcome::NoLink;
+        }
+        rx.await.unwrap_or(CommandOutcome::NoLink)
+    }
+
+    /// Sets a REAL32 parameter: PARAM_SET, resent every 0.5 s (as many times as a command)
+    /// until a PARAM_VALUE shows the value. `Denied` when the vehicle answers another value.
+    pub async fn set_param(&self, name: &'static str, value: f32) -> CommandOutcome {
+        let (tx, rx) = oneshot::channel();
+        if self
+            .requests
+            .send(Request::SetParam(name, value, tx))
+            .await
+            .is_err()
+        {
             return CommandOutcome::NoLink;
         }
         rx.await.unwrap_or(CommandOutcome::NoLink)
@@ -628,7 +659,11 @@ async fn run(
         ..LinkState::default()
     };
     let mut last_text: Option<(f64, String)> = None;
+    // STATUSTEXT log rate limit: window start, logged in it, suppressed in it.
+    let mut text_window: (f64, u32, u64) = (f64::NEG_INFINITY, 0, 0);
     let mut pending: HashMap<u32, (Pending, oneshot::Sender<CommandOutcome>)> = HashMap::new();
+    // One parameter write at a time: name, value, attempts so far, last send, reply.
+    let mut param: Option<(&'static str, f32, u8, f64, oneshot::Sender<CommandOutcome>)> = None;
     let mut heartbeat = tokio::time::interval(Duration::from_secs(1));
     let mut stream = tokio::time::interval(Duration::from_secs_f64(
         1.0 / cfg.setpoint_hz.clamp(1.0, 100.0),
@@ -697,6 +732,22 @@ async fn run(
                     st.origin_confirmed = false; // it may come back rebooted, without one
                     tracing::warn!(address = %cfg.address, timeout_s = cfg.link_timeout_s, "vehicle link lost: no heartbeat");
                 }
+                // The parameter write's clock.
+                if let Some((name, value, attempts, last, _)) = param.as_mut() {
+                    if now - *last >= 0.5 {
+                        if *attempts >= timing.max_attempts {
+                            let tries = *attempts;
+                            if let Some((name, _, _, _, reply)) = param.take() {
+                                tracing::warn!(param = name, attempts = tries, "parameter write not confirmed");
+                                let _ = reply.send(CommandOutcome::TimedOut { attempts: tries });
+                            }
+                        } else if let Some(t) = st.target {
+                            let _ = conn.send(&header, &codec::param_set(&t, name, *value)).await;
+                            *attempts += 1;
+                            *last = now;
+                        }
+                    }
+                }
                 // The command protocol's clock.
                 let mut done = Vec::new();
                 for (id, (p, _)) in pending.iter_mut() {
@@ -741,6 +792,17 @@ async fn run(
                         }
                         let _ = conn.send(&header, &codec::command_long(&t, mav_cmd, params, 0)).await;
                         pending.insert(id, (Pending::new(mav_cmd, params, now_s()), reply));
+                    }
+                    Request::SetParam(name, value, reply) => {
+                        let Some(t) = st.target.filter(|_| st.connected) else {
+                            let _ = reply.send(CommandOutcome::NoLink);
+                            continue;
+                        };
+                        if let Some((_, _, _, _, old)) = param.take() {
+                            let _ = old.send(CommandOutcome::TimedOut { attempts: 0 });
+                        }
+                        let _ = conn.send(&header, &codec::param_set(&t, name, value)).await;
+                        param = Some((name, value, 1, now_s(), reply));
                     }
                     Request::Pose { usec, pos, att, vel } => {
                         if let Some(t) = st.target {
@@ -848,6 +910,22 @@ async fn run(
                         }
                     }
                 }
+                if let MavMessage::PARAM_VALUE(pv) = &msg {
+                    let id = pv.param_id.to_str().unwrap_or("").trim_end_matches('\0').to_string();
+                    if param.as_ref().is_some_and(|(name, ..)| *name == id) {
+                        if let Some((name, want, _, _, reply)) = param.take() {
+                            let close = (pv.param_value - want).abs() <= 1e-4 * want.abs().max(1.0);
+                            let _ = reply.send(if close {
+                                CommandOutcome::Accepted
+                            } else {
+                                CommandOutcome::Denied {
+                                    code: "PARAM_VALUE".into(),
+                                    reason: Some(format!("{name} is {} after setting it to {want}", pv.param_value)),
+                                }
+                            });
+                        }
+                    }
+                }
                 if matches!(msg, MavMessage::GPS_GLOBAL_ORIGIN(_) | MavMessage::HOME_POSITION(_)) && !st.origin_confirmed {
                     st.origin_confirmed = true;
                     tracing::info!(system_id = sys, "the vehicle confirmed its EKF origin");
@@ -855,7 +933,20 @@ async fn run(
                 if let MavMessage::STATUSTEXT(_) = &msg {
                     last_text = st.telemetry.last_statustext.clone().map(|t| (now, t));
                     if let Some((_, text)) = &last_text {
-                        tracing::info!(system_id = sys, "vehicle says: {text}");
+                        // At most 10 a second in the log (a chatty or hostile vehicle cannot
+                        // flood it); the rest are counted and summed up.
+                        if now - text_window.0 >= 1.0 {
+                            if text_window.2 > 0 {
+                                tracing::warn!(system_id = sys, suppressed = text_window.2, "vehicle messages not logged (more than 10 a second)");
+                            }
+                            text_window = (now, 0, 0);
+                        }
+                        if text_window.1 < 10 {
+                            text_window.1 += 1;
+                            tracing::info!(system_id = sys, "vehicle says: {text}");
+                        } else {
+                            text_window.2 += 1;
+                        }
                     }
                 }
                 if let MavMessage::HEARTBEAT(_) = &msg {

@@ -43,8 +43,14 @@ pub struct SourceConfig {
     /// The mocap's up axis and yaw offset (degrees).
     pub up_axis: UpAxis,
     pub yaw_offset_deg: f64,
-    /// Reconnect after this long without a packet from the server, s.
+    /// Reconnect after this long without a packet from the server, s (json: re-pin a silent
+    /// first sender after this long).
     pub server_timeout_s: f64,
+    /// json: the only senders taken, as `"IP"` or `"IP:PORT"`. Empty (default): the first sender
+    /// of a valid datagram is pinned, and another is taken only after it has been silent for
+    /// `server_timeout_s` (a restarted bridge). Datagrams from anyone else are counted
+    /// (`mocap.foreign_datagrams`) and dropped.
+    pub allow: Vec<String>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -86,6 +92,7 @@ impl Default for SourceConfig {
             up_axis: UpAxis::Y,
             yaw_offset_deg: 0.0,
             server_timeout_s: 2.0,
+            allow: Vec::new(),
         }
     }
 }
@@ -100,6 +107,80 @@ impl SourceConfig {
 
     pub fn requested_version(&self) -> Result<Option<Version>, String> {
         self.version.as_deref().map(str::parse).transpose()
+    }
+
+    /// The `allow` list, parsed.
+    pub fn allowed_senders(&self) -> Result<Vec<Sender>, String> {
+        self.allow.iter().map(|a| Sender::parse(a)).collect()
+    }
+}
+
+/// An allowed `fieldpilot-json` sender: a host, or a host and port.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Sender {
+    Host(std::net::IpAddr),
+    Exact(SocketAddr),
+}
+
+impl Sender {
+    pub fn parse(s: &str) -> Result<Sender, String> {
+        if let Ok(a) = s.parse::<SocketAddr>() {
+            return Ok(Sender::Exact(a));
+        }
+        s.parse::<std::net::IpAddr>()
+            .map(Sender::Host)
+            .map_err(|_| {
+                format!(
+                    "{s:?}: an IP address or IP:PORT, e.g. \"192.168.1.20\" or \"127.0.0.1:5006\""
+                )
+            })
+    }
+
+    pub fn matches(&self, from: SocketAddr) -> bool {
+        match self {
+            Sender::Host(ip) => from.ip().to_canonical() == ip.to_canonical(),
+            Sender::Exact(a) => same_host(from, *a) && from.port() == a.port(),
+        }
+    }
+}
+
+/// Which `fieldpilot-json` senders are believed (see [`SourceConfig::allow`]).
+pub struct JsonSenders {
+    allow: Vec<Sender>,
+    pinned: Option<(SocketAddr, f64)>,
+    repin_after_s: f64,
+}
+
+impl JsonSenders {
+    pub fn new(allow: Vec<Sender>, repin_after_s: f64) -> JsonSenders {
+        JsonSenders {
+            allow,
+            pinned: None,
+            repin_after_s,
+        }
+    }
+
+    /// Whether a datagram from `from` at `now_s` may be decoded.
+    pub fn admits(&self, from: SocketAddr, now_s: f64) -> bool {
+        if !self.allow.is_empty() {
+            return self.allow.iter().any(|s| s.matches(from));
+        }
+        match self.pinned {
+            None => true,
+            Some((p, _)) if p == from => true,
+            Some((_, last)) => now_s - last >= self.repin_after_s,
+        }
+    }
+
+    /// A valid datagram from `from` was taken: pin it (or note it is alive). Returns the sender
+    /// newly pinned, if any.
+    pub fn taken(&mut self, from: SocketAddr, now_s: f64) -> Option<SocketAddr> {
+        if !self.allow.is_empty() {
+            return None;
+        }
+        let new = self.pinned.is_none_or(|(p, _)| p != from);
+        self.pinned = Some((from, now_s));
+        new.then_some(from)
     }
 }
 
@@ -400,10 +481,12 @@ pub async fn run_natnet(
     }
 }
 
-/// Runs a `fieldpilot-json` receiver on `socket` until `cancel` fires.
+/// Runs a `fieldpilot-json` receiver on `socket` until `cancel` fires, taking datagrams from
+/// `senders` only.
 pub async fn run_json(
     socket: UdpSocket,
     map: AxisMap,
+    mut senders: JsonSenders,
     mut world: World,
     tx: watch::Sender<WorldSnapshot>,
     base: Instant,
@@ -411,16 +494,27 @@ pub async fn run_json(
 ) {
     let mut buf = vec![0u8; 65536];
     loop {
-        let n = tokio::select! {
+        let (n, from) = tokio::select! {
             _ = cancel.cancelled() => return,
             r = socket.recv_from(&mut buf) => match r {
-                Ok((n, _)) => n,
+                Ok(x) => x,
                 Err(_) => continue,
             },
         };
         let now = seconds_since(base);
+        if !senders.admits(from, now) {
+            let k = world.foreign_datagram();
+            if k.is_power_of_two() {
+                tracing::warn!(%from, count = k, "ignoring fieldpilot-json from a sender that is not the configured (or first) one");
+            }
+            tx.send_modify(|s| world.publish_into(s));
+            continue;
+        }
         match json::decode(&buf[..n], &map) {
             Ok(f) => {
+                if let Some(p) = senders.taken(from, now) {
+                    tracing::info!(sender = %p, "fieldpilot-json: taking poses from this sender only");
+                }
                 world.ingest(&f, now);
             }
             Err(e) => {

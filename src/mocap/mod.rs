@@ -46,6 +46,9 @@ impl MocapConfig {
         self.source
             .requested_version()
             .map_err(|e| ParamError::new("source.version", e))?;
+        self.source
+            .allowed_senders()
+            .map_err(|e| ParamError::new("source.allow", e))?;
         Ok(())
     }
 }

@@ -71,6 +71,9 @@ pub struct VehicleConfig {
     pub guided_timeout_s: f64,
     /// PX4 MIS_TAKEOFF_ALT, m (used when NAV_TAKEOFF gives no altitude).
     pub takeoff_alt_m: f64,
+    /// The altitude of its EKF origin / home, m AMSL (a lab's, e.g. 488 m): what PX4 subtracts
+    /// from a finite NAV_TAKEOFF altitude.
+    pub home_amsl_m: f64,
     /// MAVLink 2 signing key: sign what it sends, reject unsigned or wrongly signed messages.
     pub signing_key: Option<[u8; 32]>,
 }
@@ -87,6 +90,7 @@ impl VehicleConfig {
             offboard_loss_s: 1.0,
             guided_timeout_s: 3.0,
             takeoff_alt_m: 2.5,
+            home_amsl_m: 488.0,
             signing_key: None,
         }
     }
@@ -168,6 +172,8 @@ pub struct Autopilot {
     external_pos: Option<Vec3>,
     external_vel_ned: Option<Vec3>,
     external_rejected: u64,
+    /// Injected: deny take-offs.
+    pub refuse_takeoff: bool,
     touchdown_s: Option<f64>,
     params: Vec<Param>,
     origin_set: bool,
@@ -198,6 +204,7 @@ impl Autopilot {
             external_pos: None,
             external_vel_ned: None,
             external_rejected: 0,
+            refuse_takeoff: false,
             touchdown_s: None,
             params: default_params(&cfg),
             origin_set: false,
@@ -296,6 +303,17 @@ impl Autopilot {
                 time_usec: 0,
             },
         ))
+    }
+
+    /// The pilot's RC mode switch: the mode changes without a ground station's word (a hold
+    /// stops where the vehicle is).
+    pub fn rc_mode_switch(&mut self, mode: FlightMode) {
+        self.outbox.push((
+            MavSeverity::MAV_SEVERITY_INFO,
+            format!("RC: mode changed to {mode:?}"),
+        ));
+        self.set_mode(mode);
+        self.setpoint = None;
     }
 
     fn set_mode(&mut self, mode: FlightMode) {
@@ -417,11 +435,22 @@ impl Autopilot {
                     MavResult::MAV_RESULT_ACCEPTED
                 }
             }
+            MavCmd::MAV_CMD_NAV_TAKEOFF if self.refuse_takeoff => {
+                self.deny("Takeoff denied: pre-flight check failed (injected)")
+            }
             MavCmd::MAV_CMD_NAV_TAKEOFF => {
-                let alt = if p[6].is_finite() && p[6] > 0.0 {
-                    f64::from(p[6])
-                } else {
-                    self.param("MIS_TAKEOFF_ALT").max(0.5)
+                let alt = match f {
+                    // ArduCopter: p7 is the height above home.
+                    Flavour::Ardupilot if p[6].is_finite() && p[6] > 0.0 => f64::from(p[6]),
+                    // PX4's Navigator reads a finite p7 as an AMSL altitude: above home only
+                    // what exceeds the origin's altitude; one not above the vehicle falls back to
+                    // MIS_TAKEOFF_ALT (PROTOCOLS.md D5). NaN = MIS_TAKEOFF_ALT.
+                    Flavour::Px4
+                        if p[6].is_finite() && f64::from(p[6]) - self.cfg.home_amsl_m > 0.5 =>
+                    {
+                        f64::from(p[6]) - self.cfg.home_amsl_m
+                    }
+                    _ => self.param("MIS_TAKEOFF_ALT").max(0.5),
                 };
                 match f {
                     Flavour::Ardupilot => {
@@ -788,6 +817,11 @@ struct Control {
     outage_s: f64,
     outages: u64,
     reboots: u64,
+    /// Deny every take-off (a pre-flight check failing).
+    refuse_takeoff: bool,
+    /// Mode switches from the pilot's RC (counted; the latest mode applies once).
+    rc_switches: u64,
+    rc_mode: Option<FlightMode>,
 }
 
 /// A running mock vehicle.
@@ -820,6 +854,21 @@ impl FaultHandle {
     /// start position, in its default mode, with default parameters.
     pub fn reboot(&self) {
         self.0.send_modify(|c| c.reboots += 1);
+    }
+
+    /// Denies take-offs from now on (`false` allows them again), as a failing pre-flight check.
+    pub fn refuse_takeoff(&self, refuse: bool) {
+        self.0.send_modify(|c| c.refuse_takeoff = refuse);
+    }
+
+    /// The pilot flips the RC mode switch: the autopilot changes to `mode` by itself (PX4 and
+    /// ArduCopter both leave OFFBOARD/GUIDED on an RC mode change), whatever the ground station
+    /// last asked for.
+    pub fn rc_mode_switch(&self, mode: FlightMode) {
+        self.0.send_modify(|c| {
+            c.rc_switches += 1;
+            c.rc_mode = Some(mode);
+        });
     }
 }
 
@@ -911,7 +960,7 @@ async fn run(
         sequence: 0,
     };
     let mut out = Outbound::new(ap.cfg.system_id.into(), header, ap.cfg.signing_key);
-    let (mut seen_outages, mut seen_reboots) = (0u64, 0u64);
+    let (mut seen_outages, mut seen_reboots, mut seen_rc_switches) = (0u64, 0u64, 0u64);
     let mut silent_until = 0.0f64;
     let (in_tx, mut in_rx) = tokio::sync::mpsc::channel::<(MavHeader, MavMessage)>(256);
     let reader = {
@@ -951,6 +1000,8 @@ async fn run(
                 match msg {
                     MavMessage::HEARTBEAT(_) => ap.on_gcs_heartbeat(hdr.system_id, now),
                     MavMessage::COMMAND_LONG(c) if for_me(c.target_system) => {
+                        // An injected refusal applies from the moment it was set.
+                        ap.refuse_takeoff = control.borrow().refuse_takeoff;
                         let p = [c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7];
                         let result = match c.command {
                             MavCmd::MAV_CMD_REQUEST_MESSAGE => match p[0] as u32 {
@@ -1044,6 +1095,13 @@ async fn run(
                 if ctl.outages > seen_outages {
                     seen_outages = ctl.outages;
                     silent_until = now + ctl.outage_s;
+                }
+                ap.refuse_takeoff = ctl.refuse_takeoff;
+                if ctl.rc_switches > seen_rc_switches {
+                    seen_rc_switches = ctl.rc_switches;
+                    if let Some(m) = ctl.rc_mode {
+                        ap.rc_mode_switch(m);
+                    }
                 }
                 if ctl.reboots > seen_reboots {
                     seen_reboots = ctl.reboots;

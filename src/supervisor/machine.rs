@@ -13,6 +13,16 @@
 //! - Link lost (no heartbeat for 3 s) → `disconnected`: stop commanding, report. On reconnect →
 //!   `hovering` if airborne (never resume tracking silently), `landed` if on the ground.
 //! - Outside the geofence → `hovering` at the nearest point inside it.
+//! - **The vehicle's own mode is the truth** (its HEARTBEAT, PROTOCOLS.md D7b): while fieldpilot
+//!   flies it in offboard (hovering, tracking), a vehicle that is not in OFFBOARD/GUIDED
+//!   `mode_switch_timeout_s` after the switch, or that leaves it (an RC mode switch, its own
+//!   failsafe, a stale setpoint stream) → `failsafe` `vehicle_mode`: setpoints stop and nothing is
+//!   commanded until the operator asks (hover takes it back, land lands it). During take-off a
+//!   manual mode is the same; while landing, a vehicle not in its LAND mode after the timeout too.
+//! - A take-off the vehicle refused (or never armed for) → back to `landed` once it is seen on
+//!   the ground disarmed `takeoff_grace_s` after the request.
+//! - Landing that has not ended (the vehicle's landed/disarmed report) within
+//!   `landing_timeout_s` → `failsafe` `landing_timeout`, reported, for the operator.
 //! - An operator request that the current state does not allow is refused with the state and the
 //!   reason (the API turns it into 409), and nothing changes.
 
@@ -38,6 +48,10 @@ pub enum Mode {
 pub enum Failsafe {
     MocapLost,
     TargetLost,
+    /// The vehicle is not in the mode fieldpilot flies it in (its own heartbeat says so).
+    VehicleMode,
+    /// Landing did not end within `landing_timeout_s`.
+    LandingTimeout,
     LinkLost,
     Geofence,
 }
@@ -53,6 +67,13 @@ pub struct Timeouts {
     /// Allowed take-off altitudes, m.
     pub min_altitude_m: f64,
     pub max_altitude_m: f64,
+    /// How long the vehicle may take to report a mode fieldpilot switched it to, s (its
+    /// heartbeat comes once a second).
+    pub mode_switch_timeout_s: f64,
+    /// A take-off not armed (refused) after this long ends back in `landed`, s.
+    pub takeoff_grace_s: f64,
+    /// A landing that has not ended after this long is a failsafe, s.
+    pub landing_timeout_s: f64,
 }
 
 impl Default for Timeouts {
@@ -64,6 +85,9 @@ impl Default for Timeouts {
             takeoff_done_fraction: 0.9,
             min_altitude_m: 0.2,
             max_altitude_m: 10.0,
+            mode_switch_timeout_s: 3.0,
+            takeoff_grace_s: 5.0,
+            landing_timeout_s: 60.0,
         }
     }
 }
@@ -86,6 +110,8 @@ pub struct Observation {
     pub inside_fence: bool,
     /// The nearest point inside the fence (for the hover point on a breach).
     pub fence_point: Option<Vec3>,
+    /// The mode in the vehicle's latest heartbeat (`None`: not known yet).
+    pub vehicle_mode: Option<crate::link::flavour::FlightMode>,
 }
 
 /// What the supervisor tells the link to do.
@@ -142,6 +168,10 @@ pub struct Machine {
     pub hover_point: Option<Vec3>,
     /// Take-off target height and the ground height it is measured from.
     takeoff: Option<(f64, f64)>,
+    /// When fieldpilot last switched the vehicle to offboard, and whether its heartbeat has
+    /// shown offboard since.
+    offboard_since: Option<f64>,
+    offboard_seen: bool,
     pub timeouts: Timeouts,
 }
 
@@ -153,6 +183,8 @@ impl Machine {
             failsafe: None,
             hover_point: None,
             takeoff: None,
+            offboard_since: None,
+            offboard_seen: false,
             timeouts,
         }
     }
@@ -173,7 +205,39 @@ impl Machine {
         self.hover_point = o.position.or(self.hover_point);
         self.failsafe = None;
         self.enter(Mode::Hovering, now_s);
+        self.start_offboard(now_s)
+    }
+
+    /// The switch to offboard: from now on the vehicle's heartbeat must show it.
+    fn start_offboard(&mut self, now_s: f64) -> Vec<Action> {
+        self.offboard_since = Some(now_s);
+        self.offboard_seen = false;
         vec![Action::StartOffboard]
+    }
+
+    /// Stops commanding a vehicle that is not in the mode fieldpilot flies it in.
+    fn vehicle_mode_failsafe(&mut self, now_s: f64) -> Vec<Action> {
+        self.failsafe = Some(Failsafe::VehicleMode);
+        self.offboard_since = None;
+        self.takeoff = None;
+        self.enter(Mode::Failsafe, now_s);
+        vec![Action::StopSetpoints]
+    }
+
+    /// Whether the vehicle's heartbeat contradicts offboard flight (see the module's doc).
+    fn left_offboard(&mut self, o: &Observation, now_s: f64) -> bool {
+        use crate::link::flavour::FlightMode;
+        let Some(vm) = o.vehicle_mode else {
+            return false;
+        };
+        if vm == FlightMode::Offboard {
+            self.offboard_seen = true;
+            return false;
+        }
+        self.offboard_seen
+            || self
+                .offboard_since
+                .is_some_and(|t| now_s - t >= self.timeouts.mode_switch_timeout_s)
     }
 
     /// Checks a request's own values (not the state): what makes it invalid whatever the mode.
@@ -245,7 +309,7 @@ impl Machine {
                         ));
                     }
                     self.enter(Mode::Tracking, now);
-                    Ok(vec![Action::StartOffboard])
+                    Ok(self.start_offboard(now))
                 }
                 m => wrong(m, "tracking needs the vehicle hovering or tracking"),
             },
@@ -294,7 +358,20 @@ impl Machine {
             self.enter(Mode::Failsafe, now);
             return vec![Action::StopSetpoints, Action::AutopilotHold];
         }
+        let left_offboard =
+            matches!(self.mode, Mode::Tracking | Mode::Hovering) && self.left_offboard(o, now);
         match self.mode {
+            Mode::Failsafe
+                if self.failsafe == Some(Failsafe::VehicleMode)
+                    || self.failsafe == Some(Failsafe::LandingTimeout) =>
+            {
+                // Waits for the operator; a vehicle that landed itself is landed.
+                if o.on_ground && !o.armed {
+                    self.failsafe = None;
+                    self.enter(Mode::Landed, now);
+                }
+                vec![]
+            }
             Mode::Failsafe => {
                 if self.mocap_fresh(o) {
                     return self.hover_here(o, now);
@@ -306,15 +383,31 @@ impl Machine {
                 vec![]
             }
             Mode::TakingOff => {
+                use crate::link::flavour::FlightMode;
+                // After the switch time (it may still show the mode it landed in before), a
+                // manual or landing mode means someone else has the vehicle.
+                if now - self.since_s >= t.mode_switch_timeout_s
+                    && o.armed
+                    && matches!(o.vehicle_mode, Some(FlightMode::Other | FlightMode::Land))
+                {
+                    return self.vehicle_mode_failsafe(now);
+                }
+                if !o.armed && o.on_ground && now - self.since_s >= t.takeoff_grace_s {
+                    // Refused, or disarmed again: it never left the ground.
+                    self.takeoff = None;
+                    self.enter(Mode::Landed, now);
+                    return vec![Action::StopSetpoints];
+                }
                 let (alt, ground) = self.takeoff.unwrap_or((0.0, 0.0));
                 let height = o.position.map_or(0.0, |p| -p.z - ground);
                 if height >= t.takeoff_done_fraction * alt {
                     self.takeoff = None;
                     self.enter(Mode::Hovering, now);
-                    return vec![Action::StartOffboard];
+                    return self.start_offboard(now);
                 }
                 vec![]
             }
+            Mode::Tracking | Mode::Hovering if left_offboard => self.vehicle_mode_failsafe(now),
             Mode::Tracking => {
                 if o.target_age_s.is_some_and(|a| a > t.target_timeout_s) {
                     // Already in offboard: just hold here with the controller.
@@ -338,9 +431,21 @@ impl Machine {
                 vec![]
             }
             Mode::Landing => {
+                use crate::link::flavour::FlightMode;
                 if o.on_ground && !o.armed {
                     self.failsafe = None;
                     self.enter(Mode::Landed, now);
+                    return vec![];
+                }
+                let elapsed = now - self.since_s;
+                if elapsed >= t.mode_switch_timeout_s
+                    && o.vehicle_mode.is_some_and(|m| m != FlightMode::Land)
+                {
+                    return self.vehicle_mode_failsafe(now);
+                }
+                if elapsed >= t.landing_timeout_s {
+                    self.failsafe = Some(Failsafe::LandingTimeout);
+                    self.enter(Mode::Failsafe, now);
                 }
                 vec![]
             }
@@ -373,6 +478,7 @@ mod tests {
             target_age_s: None,
             inside_fence: true,
             fence_point: None,
+            vehicle_mode: None,
         }
     }
 
@@ -388,6 +494,95 @@ mod tests {
         assert_eq!(m.tick(&o), vec![Action::StartOffboard]);
         assert_eq!(m.mode, Mode::Hovering);
         o
+    }
+
+    #[test]
+    fn the_vehicle_leaving_offboard_stops_commanding_and_waits_for_the_operator() {
+        use crate::link::flavour::FlightMode;
+        let mut m = Machine::new(Timeouts::default());
+        let mut o = airborne(&mut m);
+        // The switch is seen, then an RC switch to hold.
+        o.vehicle_mode = Some(FlightMode::Offboard);
+        o.now_s = 3.5;
+        assert_eq!(m.tick(&o), vec![]);
+        m.request(Request::Track, &o).unwrap();
+        o.now_s = 4.0;
+        m.tick(&o);
+        assert_eq!(m.mode, Mode::Tracking);
+        o.vehicle_mode = Some(FlightMode::Hold);
+        o.now_s = 4.1;
+        assert_eq!(m.tick(&o), vec![Action::StopSetpoints]);
+        assert_eq!(
+            (m.mode, m.failsafe),
+            (Mode::Failsafe, Some(Failsafe::VehicleMode))
+        );
+        // It stays put (no automatic hover or landing) until the operator asks.
+        o.now_s = 20.0;
+        assert_eq!(m.tick(&o), vec![]);
+        assert_eq!(m.mode, Mode::Failsafe);
+        assert_eq!(
+            m.request(Request::Hover, &o).unwrap(),
+            vec![Action::StartOffboard]
+        );
+        assert_eq!((m.mode, m.failsafe), (Mode::Hovering, None));
+        // A switch the vehicle never shows: failsafe after the timeout, not before.
+        o.now_s = 22.9;
+        assert_eq!(m.tick(&o), vec![]);
+        o.now_s = 23.1;
+        assert_eq!(m.tick(&o), vec![Action::StopSetpoints]);
+        assert_eq!(m.failsafe, Some(Failsafe::VehicleMode));
+        // Land from there; a vehicle that lands by itself is landed.
+        let mut m2 = Machine::new(Timeouts::default());
+        let mut o2 = airborne(&mut m2);
+        o2.vehicle_mode = Some(FlightMode::Other);
+        o2.now_s = 3.2;
+        m2.tick(&o2);
+        assert_eq!(m2.tick(&o2), vec![]);
+        o2.now_s = 6.1; // never shown offboard: failsafe once the switch timeout is over
+        assert_eq!(m2.tick(&o2), vec![Action::StopSetpoints]);
+        o2.on_ground = true;
+        o2.armed = false;
+        o2.now_s = 9.0;
+        m2.tick(&o2);
+        assert_eq!((m2.mode, m2.failsafe), (Mode::Landed, None));
+    }
+
+    #[test]
+    fn a_refused_takeoff_ends_landed_and_a_stuck_landing_is_reported() {
+        use crate::link::flavour::FlightMode;
+        let mut m = Machine::new(Timeouts::default());
+        let mut o = obs(0.0);
+        m.tick(&o);
+        m.request(Request::Takeoff { altitude_m: 1.0 }, &o).unwrap();
+        o.now_s = 4.9;
+        assert_eq!(m.tick(&o), vec![]);
+        assert_eq!(m.mode, Mode::TakingOff);
+        o.now_s = 5.1;
+        assert_eq!(m.tick(&o), vec![Action::StopSetpoints]);
+        assert_eq!(m.mode, Mode::Landed);
+        // Landing: the vehicle acknowledges LAND but keeps loitering → vehicle_mode failsafe;
+        // one in LAND that never reports landed → landing_timeout.
+        let mut o = airborne(&mut m);
+        m.request(Request::Land, &o).unwrap();
+        o.vehicle_mode = Some(FlightMode::Hold);
+        o.now_s = 5.0;
+        assert_eq!(m.tick(&o), vec![]);
+        o.now_s = 6.1;
+        m.tick(&o);
+        assert_eq!(m.failsafe, Some(Failsafe::VehicleMode));
+        let mut m = Machine::new(Timeouts::default());
+        let mut o = airborne(&mut m);
+        m.request(Request::Land, &o).unwrap();
+        o.vehicle_mode = Some(FlightMode::Land);
+        o.now_s = 62.9;
+        m.tick(&o);
+        assert_eq!(m.mode, Mode::Landing);
+        o.now_s = 63.1;
+        m.tick(&o);
+        assert_eq!(
+            (m.mode, m.failsafe),
+            (Mode::Failsafe, Some(Failsafe::LandingTimeout))
+        );
     }
 
     #[test]

@@ -160,6 +160,47 @@ pub enum Operator {
     EmergencyStop,
 }
 
+/// A vehicle's answer as a person reads it.
+fn describe(o: &CommandOutcome) -> String {
+    match o {
+        CommandOutcome::Accepted => "the vehicle accepted".into(),
+        CommandOutcome::Denied { code, reason } => match reason {
+            Some(r) => format!("the vehicle refused ({code}: {r})"),
+            None => format!("the vehicle refused ({code})"),
+        },
+        CommandOutcome::TimedOut { attempts } => {
+            format!("the vehicle did not answer ({attempts} attempts)")
+        }
+        CommandOutcome::NoLink => "no link to the vehicle".into(),
+    }
+}
+
+/// "the vehicle refused arming (MAV_RESULT_DENIED: Arming denied: no position estimate)".
+fn describe_command(command: &str, o: &CommandOutcome) -> String {
+    match o {
+        CommandOutcome::Denied { code, reason } => match reason {
+            Some(r) => format!("the vehicle refused {command} ({code}: {r})"),
+            None => format!("the vehicle refused {command} ({code})"),
+        },
+        CommandOutcome::TimedOut { attempts } => {
+            format!("the vehicle did not answer {command} ({attempts} attempts)")
+        }
+        other => format!("{command}: {}", describe(other)),
+    }
+}
+
+/// What a command is called in a message.
+fn command_name(c: &VehicleCommand) -> &'static str {
+    match c {
+        VehicleCommand::Arm => "arming",
+        VehicleCommand::Disarm { force: true } => "the emergency stop",
+        VehicleCommand::Disarm { force: false } => "disarming",
+        VehicleCommand::Takeoff { .. } => "the take-off",
+        VehicleCommand::Land => "landing",
+        VehicleCommand::SetMode { .. } => "the mode change",
+    }
+}
+
 /// Why an operator request failed.
 #[derive(Clone, Debug, PartialEq, Serialize, thiserror::Error)]
 pub enum RequestError {
@@ -168,11 +209,26 @@ pub enum RequestError {
     #[error(transparent)]
     Refused(#[from] Refusal),
     /// The vehicle refused or did not answer.
-    #[error("vehicle: {0:?}")]
+    #[error("{}", describe(.0))]
     Vehicle(CommandOutcome),
     /// A later request for the same vehicle took over before these commands were all sent.
     #[error("superseded by a later command")]
     Superseded,
+    /// The vehicle refused or did not answer one of the commands of a request.
+    #[error("{}", describe_command(command, outcome))]
+    Command {
+        command: &'static str,
+        outcome: CommandOutcome,
+    },
+    /// The vehicle accepted a mode change but its heartbeat does not show it.
+    #[error(
+        "the vehicle accepted {wanted} but its heartbeat still says {reported} after {after_s} s"
+    )]
+    ModeNotReported {
+        wanted: String,
+        reported: String,
+        after_s: f64,
+    },
 }
 
 /// Per-vehicle configuration of the loop.
@@ -233,6 +289,10 @@ pub struct VehicleStatus {
     pub link_local_addr: Option<std::net::SocketAddr>,
     /// Where the vehicle's frames come from (the pinned address; UDP).
     pub link_peer_addr: Option<std::net::SocketAddr>,
+    /// The mode in the vehicle's own heartbeat, by its name (`OFFBOARD`, `AUTO.LOITER`, `GUIDED`).
+    pub vehicle_mode: Option<String>,
+    /// Velocity setpoints the link has sent.
+    pub setpoints_sent: u64,
 }
 
 struct Vehicle {
@@ -368,6 +428,7 @@ fn observe(v: &Vehicle, world: &WorldSnapshot, now_s: f64) -> Observation {
             (Some(f), Some(b)) => Some(f.clamp_point(b.pos)),
             _ => None,
         },
+        vehicle_mode: link.telemetry.mode,
     }
 }
 
@@ -438,6 +499,7 @@ fn execute(v: &Vehicle, actions: Vec<Action>, reply: Option<Reply>) {
             // PX4 wants > 2 Hz of setpoints before OFFBOARD.
             tokio::time::sleep(Duration::from_millis(600)).await;
         }
+        let mut armed_here = false;
         for c in cmds {
             if !current() {
                 return superseded(reply);
@@ -445,16 +507,77 @@ fn execute(v: &Vehicle, actions: Vec<Action>, reply: Option<Reply>) {
             let outcome = link.command(c).await;
             if outcome != CommandOutcome::Accepted {
                 tracing::warn!(command = ?c, ?outcome, "supervisor command not accepted");
+                if armed_here {
+                    // A refused or failed take-off must not leave the vehicle armed on the
+                    // ground (it is still there: it never took off).
+                    let undo = link.command(VehicleCommand::Disarm { force: false }).await;
+                    tracing::warn!(?undo, "take-off failed: disarming what it armed");
+                }
                 if let Some(r) = reply {
-                    let _ = r.send(Err(RequestError::Vehicle(outcome)));
+                    let _ = r.send(Err(RequestError::Command {
+                        command: command_name(&c),
+                        outcome,
+                    }));
                 }
                 return;
+            }
+            if c == VehicleCommand::Arm {
+                armed_here = true;
+            }
+            // An ACK says the command was taken; the heartbeat says what the vehicle did.
+            if let VehicleCommand::SetMode { mode } = c {
+                if let Err(e) = mode_reported(&link, flavour, mode).await {
+                    tracing::warn!(%e, "mode change not confirmed by the vehicle's heartbeat");
+                    if let Some(r) = reply {
+                        let _ = r.send(Err(e));
+                    }
+                    return;
+                }
             }
         }
         if let Some(r) = reply {
             let _ = r.send(Ok(()));
         }
     });
+}
+
+/// How long a vehicle may take to show a mode it accepted in its heartbeat (1 Hz), s.
+const MODE_REPORT_TIMEOUT_S: f64 = 3.0;
+
+/// Waits until the vehicle's heartbeat shows `mode` (bounded).
+async fn mode_reported(
+    link: &LinkHandle,
+    flavour: Flavour,
+    mode: FlightMode,
+) -> Result<(), RequestError> {
+    let mut st = link.state.clone();
+    let shown = tokio::time::timeout(Duration::from_secs_f64(MODE_REPORT_TIMEOUT_S), async {
+        loop {
+            if st.borrow_and_update().telemetry.mode == Some(mode) {
+                return true;
+            }
+            if st.changed().await.is_err() {
+                return false;
+            }
+        }
+    })
+    .await
+    .unwrap_or(false);
+    if shown {
+        return Ok(());
+    }
+    let t = &link.state.borrow().telemetry;
+    Err(RequestError::ModeNotReported {
+        wanted: crate::link::flavour::mode_name(
+            flavour,
+            crate::link::flavour::custom_mode(flavour, mode),
+        ),
+        reported: t
+            .mode
+            .map(|_| crate::link::flavour::mode_name(flavour, t.custom_mode))
+            .unwrap_or_else(|| "nothing".into()),
+        after_s: MODE_REPORT_TIMEOUT_S,
+    })
 }
 
 /// The loop's clock: its rate, and how long before each deadline the clock thread stops
@@ -515,6 +638,8 @@ pub fn spawn(
                 garbage_bytes: 0,
                 link_local_addr: None,
                 link_peer_addr: None,
+                vehicle_mode: None,
+                setpoints_sent: 0,
             },
             setup,
             link,
@@ -779,6 +904,13 @@ pub fn spawn(
                         garbage_bytes: link.garbage_bytes,
                         link_local_addr: link.local_addr,
                         link_peer_addr: link.peer_addr,
+                        setpoints_sent: link.setpoints_sent,
+                        vehicle_mode: link.telemetry.mode.map(|_| {
+                            crate::link::flavour::mode_name(
+                                link.target.map_or(v.setup.flavour, |t| t.flavour),
+                                link.telemetry.custom_mode,
+                            )
+                        }),
                     };
                 }
                 // In place: the list's storage is reused, and a status clone is a reference
