@@ -1083,3 +1083,89 @@ async fn the_ekf_origin_is_sent_again_until_ardupilot_confirms_it() {
     beat.abort();
     cancel.cancel();
 }
+
+/// A vehicle whose heartbeats arrive as MAVLink 1 (an old radio or firmware) is answered in
+/// MAVLink 1; an ArduPilot on v1 gets its pose as VISION_POSITION_ESTIMATE (ODOMETRY, id 331,
+/// does not exist in v1).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_mavlink_1_vehicle_is_answered_in_mavlink_1() {
+    let raw = std::sync::Arc::new(tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap());
+    let addr = raw.local_addr().unwrap();
+    let cancel = CancellationToken::new();
+    let link = link_to(addr, &cancel).await;
+    let mut st = link.state.clone();
+    let mut v1_hb = Vec::new();
+    mavlink::write_versioned_msg(
+        &mut v1_hb,
+        MavlinkVersion::V1,
+        MavHeader {
+            system_id: 1,
+            component_id: 1,
+            sequence: 0,
+        },
+        &MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode: 0,
+            mavtype: MavType::MAV_TYPE_QUADROTOR,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+            base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            system_status: MavState::MAV_STATE_STANDBY,
+            mavlink_version: 3,
+        }),
+    )
+    .unwrap();
+    let mut buf = vec![0u8; 2048];
+    let (_, gcs) = timeout(Duration::from_secs(5), raw.recv_from(&mut buf))
+        .await
+        .expect("the link's first heartbeat")
+        .unwrap();
+    let beat = {
+        let (raw, hb) = (raw.clone(), v1_hb.clone());
+        tokio::spawn(async move {
+            loop {
+                let _ = raw.send_to(&hb, gcs).await;
+                tokio::time::sleep(Duration::from_millis(200)).await;
+            }
+        })
+    };
+    until(&mut st, "connected", 5, |s| s.connected).await;
+    link.forward_pose(
+        1000,
+        Vec3::new(1.0, 2.0, -0.5),
+        fieldpilot::geometry::Quat::IDENTITY,
+        Vec3::ZERO,
+    )
+    .await;
+    let parser = fieldpilot::link::udp::Udp::open(&format!("udpout:{gcs}"), None)
+        .unwrap()
+        .unwrap();
+    let (mut v1_frames, mut pose) = (0, None);
+    let t0 = tokio::time::Instant::now();
+    while pose.is_none() || v1_frames < 2 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(5),
+            "{v1_frames} v1 frames, pose {pose:?}"
+        );
+        let Ok(Ok((n, _))) = timeout(Duration::from_secs(2), raw.recv_from(&mut buf)).await else {
+            continue;
+        };
+        if buf[0] == 0xFE {
+            v1_frames += 1;
+        } else {
+            // Frames sent before the first v1 heartbeat arrived may be v2; none after.
+            assert!(
+                v1_frames == 0,
+                "a v2 frame after v1 ones: {:02x?}",
+                &buf[..n.min(12)]
+            );
+        }
+        for (_, m) in parser.parse(&buf[..n], gcs).messages {
+            assert!(!matches!(m, MavMessage::ODOMETRY(_)), "ODOMETRY over v1");
+            if let MavMessage::VISION_POSITION_ESTIMATE(v) = m {
+                pose = Some((v.x, v.y, v.z));
+            }
+        }
+    }
+    assert_eq!(pose, Some((1.0, 2.0, -0.5)));
+    beat.abort();
+    cancel.cancel();
+}

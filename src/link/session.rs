@@ -806,7 +806,11 @@ async fn run(
                     }
                     Request::Pose { usec, pos, att, vel } => {
                         if let Some(t) = st.target {
-                            let m = codec::external_pose(t.flavour, usec, pos, att, vel);
+                            // Over MAVLink 1 there is no ODOMETRY (id 331): ArduPilot also fuses
+                            // VISION_POSITION_ESTIMATE (PROTOCOLS.md D4), PX4's own message.
+                            let v1 = matches!(&conn, Conn::Udp(u) if u.speaks_v1());
+                            let as_flavour = if v1 { Flavour::Px4 } else { t.flavour };
+                            let m = codec::external_pose(as_flavour, usec, pos, att, vel);
                             let _ = conn.send(&header, &m).await;
                         }
                     }

@@ -46,6 +46,9 @@ pub struct Udp {
     /// The session declared the link lost: only then may the vehicle be re-pinned (so a spoofer
     /// cannot slip in at the instant the vehicle goes silent and hide the outage).
     lost: std::sync::atomic::AtomicBool,
+    /// The vehicle's heartbeats arrive as MAVLink 1: answer in MAVLink 1 (as MAVROS and
+    /// MAVProxy follow the vehicle's version; some radios and old firmware speak only v1).
+    v1: std::sync::atomic::AtomicBool,
     /// The sequence counter, locked around encode + send so numbers follow write order.
     seq: Mutex<u8>,
     signing: Option<SigningData>,
@@ -105,6 +108,7 @@ impl Udp {
                 want_system: None,
                 repin_after: Duration::from_secs(3),
                 lost: std::sync::atomic::AtomicBool::new(false),
+                v1: std::sync::atomic::AtomicBool::new(false),
                 seq: Mutex::new(0),
                 signing,
             })
@@ -136,6 +140,11 @@ impl Udp {
         self.lost.store(lost, std::sync::atomic::Ordering::Relaxed);
     }
 
+    /// Whether the vehicle speaks MAVLink 1 (its heartbeats arrive as v1).
+    pub fn speaks_v1(&self) -> bool {
+        self.v1.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
     /// The vehicle's pinned address (`udpin`) or the configured peer (`udpout`).
     pub fn peer(&self) -> Option<SocketAddr> {
         self.dest.lock().ok().and_then(|d| *d)
@@ -165,9 +174,19 @@ impl Udp {
             sequence: *seq,
             ..header
         };
+        let v1 = self.speaks_v1() && self.signing.is_none();
+        if v1 && msg.message_id() > 255 {
+            // MAVLink 1 carries message ids up to 255 only.
+            return Ok(0);
+        }
+        let version = if v1 {
+            MavlinkVersion::V1
+        } else {
+            MavlinkVersion::V2
+        };
         let n = mavlink::write_versioned_msg_signed(
             &mut &mut buf[..],
-            MavlinkVersion::V2,
+            version,
             header,
             msg,
             self.signing.as_ref(),
@@ -272,6 +291,10 @@ impl Udp {
             match MavMessage::parse(raw.version(), raw.message_id(), raw.payload()) {
                 Ok(m) => {
                     if self.admit(header.system_id, &m, from, now, &mut out) {
+                        if is_vehicle_heartbeat(&m) {
+                            let v1 = matches!(raw.version(), MavlinkVersion::V1);
+                            self.v1.store(v1, std::sync::atomic::Ordering::Relaxed);
+                        }
                         out.messages.push((header, m));
                     }
                 }
@@ -527,6 +550,41 @@ mod tests {
         assert_eq!((r.messages.len(), r.foreign), (0, 1));
         assert_eq!(b.peer(), Some(peer));
         let _ = b_addr;
+    }
+
+    #[test]
+    fn a_vehicle_that_speaks_mavlink_1_is_answered_in_mavlink_1() {
+        let a = Udp::open("udpin:127.0.0.1:0", None).unwrap().unwrap();
+        let vehicle = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        let mut buf = [0u8; mavlink::consts::MAX_FRAME_SIZE];
+        let n = mavlink::write_versioned_msg_signed(
+            &mut &mut buf[..],
+            MavlinkVersion::V1,
+            from_system(1),
+            &vehicle_heartbeat(),
+            None,
+        )
+        .unwrap();
+        assert_eq!(buf[0], 0xFE, "a v1 frame");
+        let r = a.parse(&buf[..n], vehicle.local_addr().unwrap());
+        assert_eq!(r.messages.len(), 1);
+        assert!(a.speaks_v1());
+        assert!(a.send(from_system(255), &codec::gcs_heartbeat()).unwrap() > 0);
+        vehicle
+            .set_read_timeout(Some(std::time::Duration::from_secs(5)))
+            .unwrap();
+        let mut got = [0u8; 512];
+        let (k, _) = vehicle.recv_from(&mut got).unwrap();
+        assert_eq!(got[0], 0xFE, "answered in v1: {:02x?}", &got[..k]);
+        // ODOMETRY (id 331) does not exist in v1: not sent.
+        let odo = codec::external_pose(
+            crate::link::flavour::Flavour::Ardupilot,
+            0,
+            crate::geometry::Vec3::ZERO,
+            crate::geometry::Quat::IDENTITY,
+            crate::geometry::Vec3::ZERO,
+        );
+        assert_eq!(a.send(from_system(255), &odo).unwrap(), 0);
     }
 
     #[test]

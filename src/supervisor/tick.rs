@@ -302,7 +302,9 @@ struct Vehicle {
     controller: Controller,
     track: Option<TrackSpec>,
     status: VehicleStatus,
-    last_pose_forward: f64,
+    /// When the next pose forward is due (a deadline advanced by the period, so the rate is
+    /// 30 Hz on average whatever the tick rate, not the tick quantised up to 25 Hz).
+    next_pose_forward: f64,
     /// Since when the vehicle's own pose has been forwarded without a gap (its EKF needs a moment).
     forwarding_since: Option<f64>,
     /// Its index: the id of its flight logs on the log thread.
@@ -319,6 +321,20 @@ struct Vehicle {
 struct CommandQueue {
     generation: std::sync::atomic::AtomicU64,
     running: tokio::sync::Mutex<()>,
+}
+
+/// The vehicle's own mocap pose goes to its EKF at this rate (PX4 wants 30–50 Hz).
+pub const POSE_FORWARD_HZ: f64 = 30.0;
+
+/// The next forward deadline after one at `due` was served at `now`: one period later, or one
+/// period from now after a gap (no catching up in bursts).
+pub fn next_forward(due: f64, now: f64) -> f64 {
+    let period = 1.0 / POSE_FORWARD_HZ;
+    if now - due > period {
+        now + period
+    } else {
+        due + period
+    }
 }
 
 /// How long the pose must have been forwarded before a take-off is accepted, s.
@@ -644,7 +660,7 @@ pub fn spawn(
             setup,
             link,
             track: None,
-            last_pose_forward: f64::NEG_INFINITY,
+            next_pose_forward: f64::NEG_INFINITY,
             forwarding_since: None,
             index,
             logging: false,
@@ -765,8 +781,8 @@ pub fn spawn(
                     }
                     v.status.pose_forwarded_s = v.forwarding_since.map(|t| now - t);
                     if let Some(b) = me {
-                        if fresh && now - v.last_pose_forward >= 1.0 / 30.0 {
-                            v.last_pose_forward = now;
+                        if fresh && now >= v.next_pose_forward {
+                            v.next_pose_forward = next_forward(v.next_pose_forward, now);
                             let usec = (b.t_s.max(0.0) * 1e6) as u64;
                             v.link.try_forward_pose(usec, b.pos, b.att, b.vel);
                         }
@@ -1024,5 +1040,37 @@ pub fn spawn(
         clock_lateness,
         period_s: period,
         latency,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Forwards in 10 s of ticks at `rate_hz`.
+    fn forwards(rate_hz: f64) -> u32 {
+        let (mut due, mut n) = (f64::NEG_INFINITY, 0);
+        for k in 0..(10.0 * rate_hz) as u32 {
+            let now = f64::from(k) / rate_hz;
+            if now >= due {
+                due = next_forward(due, now);
+                n += 1;
+            }
+        }
+        n
+    }
+
+    #[test]
+    fn the_pose_goes_out_at_30_hz_whatever_the_tick_rate() {
+        // Tick-quantised, 50 Hz ticks gave every second tick: 25 Hz.
+        for rate in [50.0, 100.0, 120.0, 250.0] {
+            let n = forwards(rate);
+            assert!(
+                (299..=301).contains(&n),
+                "{rate} Hz ticks: {n} forwards in 10 s"
+            );
+        }
+        // After a gap it starts again one period from now, no burst.
+        assert_eq!(next_forward(1.0, 5.0), 5.0 + 1.0 / POSE_FORWARD_HZ);
     }
 }
