@@ -493,3 +493,72 @@ fn empty_tokens_are_refused_at_load_and_in_config_check() {
     let (code, _, resp) = raw(addr, "GET", "/api/v1/health", &[], "");
     assert_eq!(code, 200, "{resp}");
 }
+
+#[test]
+fn the_connection_and_event_stream_limits_answer_503_json() {
+    let toml = std::fs::read_to_string(format!(
+        "{}/config/default.toml",
+        env!("CARGO_MANIFEST_DIR")
+    ))
+    .unwrap()
+    .replace("[api]", "[api]\nmax_connections = 4\nmax_event_streams = 2");
+    let d = Daemon::with_config("limits.toml", &toml);
+    // Two event streams are served; a third is refused at once; closing one frees its place.
+    let open_stream = || {
+        let mut s = TcpStream::connect(&d.addr).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+        write!(s, "GET /api/v1/events HTTP/1.1\r\nHost: {}\r\n\r\n", d.addr).unwrap();
+        let mut head = [0u8; 12];
+        s.read_exact(&mut head).unwrap();
+        (String::from_utf8_lossy(&head).to_string(), s)
+    };
+    let (a, sa) = open_stream();
+    let (b, _sb) = open_stream();
+    assert!(a.contains("200") && b.contains("200"), "{a} {b}");
+    let (code, head, body) = raw(&d.addr, "GET", "/api/v1/events", &[], "");
+    assert_eq!(code, 503, "{body}");
+    assert_eq!(json_error(&head, &body)["error"], "too_many_event_streams");
+    drop(sa);
+    let t0 = std::time::Instant::now();
+    loop {
+        let (code, _, _) = raw(&d.addr, "GET", "/api/v1/health", &[], "");
+        assert_eq!(code, 200);
+        let (_, m) = common::http_text(&d.addr, "GET", "/api/v1/metrics", None);
+        if m.contains("fieldpilot_api_event_streams 1") {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "the closed stream is never let go: {m}"
+        );
+        std::thread::sleep(Duration::from_millis(50)); // polling: no event tells us
+    }
+    drop(_sb);
+    // Four idle connections hold every place: the fifth is answered 503 JSON and closed.
+    let idle: Vec<TcpStream> = (0..4)
+        .map(|_| TcpStream::connect(&d.addr).unwrap())
+        .collect();
+    let t0 = std::time::Instant::now();
+    let refused = loop {
+        let (code, head, body) = raw(&d.addr, "GET", "/api/v1/health", &[], "");
+        if code == 503 {
+            break (head, body);
+        }
+        // The two streams' connections may still be closing.
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "never at the limit: {code}"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert_eq!(
+        json_error(&refused.0, &refused.1)["error"],
+        "too_many_connections"
+    );
+    drop(idle);
+    let t0 = std::time::Instant::now();
+    while raw(&d.addr, "GET", "/api/v1/health", &[], "").0 != 200 {
+        assert!(t0.elapsed() < Duration::from_secs(10), "places never freed");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
