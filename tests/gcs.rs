@@ -9,40 +9,21 @@
 //! `FIELDPILOT_GCS_TESTS=1`, which makes these tests mandatory; without them and without the
 //! variable they say loudly that they skipped.
 
+mod common;
+
 use fieldpilot::link::flavour::{Flavour, FlightMode};
 use fieldpilot::sim::vehicle::{MockVehicle, VehicleConfig, VehicleState};
-use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
 fn python() -> Option<PathBuf> {
-    let py = std::env::var_os("FIELDPILOT_GCS_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from("python3"));
-    let ok = Command::new(&py)
-        .args(["-c", "import mavsdk, MAVProxy, pymavlink"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .is_ok_and(|s| s.success());
-    if ok {
-        return Some(py);
-    }
-    let why = format!(
-        "{} cannot import mavsdk and MAVProxy (pip install mavsdk MAVProxy, or set \
-         FIELDPILOT_GCS_PYTHON to a Python that has them)",
-        py.display()
-    );
-    if std::env::var("FIELDPILOT_GCS_TESTS").as_deref() == Ok("1") {
-        panic!("FIELDPILOT_GCS_TESTS=1 but {why}");
-    }
-    let _ = writeln!(
-        std::io::stderr(),
-        "\n*** SKIPPED tests/gcs.rs (MAVSDK and MAVProxy fly the mock vehicle): {why}. \
-         Set FIELDPILOT_GCS_TESTS=1 to make it mandatory (CI does). ***\n"
-    );
-    None
+    common::python_with(
+        &["FIELDPILOT_GCS_PYTHON"],
+        "mavsdk, MAVProxy, pymavlink",
+        "tests/gcs.rs (MAVSDK and MAVProxy fly the mock vehicle)",
+        "FIELDPILOT_GCS_TESTS",
+    )
 }
 
 /// What the vehicle did while the ground station flew it, from its own state.

@@ -984,21 +984,28 @@ async fn a_udpin_link_is_pinned_to_its_vehicle_and_spoofing_neither_diverts_nor_
     v.stop().await;
 }
 
-/// ArduPilot answers a new EKF origin with GPS_GLOBAL_ORIGIN and says nothing otherwise; an
-/// origin lost on the way must be sent again. A hand-made ArduPilot that ignores the first two
-/// SET_GPS_GLOBAL_ORIGIN: the link keeps sending it (and asking for GPS_GLOBAL_ORIGIN) once a
-/// second until the vehicle reports it, then stops.
-#[allow(deprecated)]
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn the_ekf_origin_is_sent_again_until_ardupilot_confirms_it() {
-    use mavlink::dialects::common::{GPS_GLOBAL_ORIGIN_DATA, HEARTBEAT_DATA};
+/// A hand-made ArduPilot on a raw socket, heartbeating in `version` at 5 Hz to a link that
+/// sends to it: returns its socket, the link, the link's address and the heartbeat task.
+async fn hand_made_ardupilot(
+    version: MavlinkVersion,
+    cancel: &CancellationToken,
+) -> (
+    std::sync::Arc<tokio::net::UdpSocket>,
+    LinkHandle,
+    SocketAddr,
+    tokio::task::JoinHandle<()>,
+) {
     let raw = std::sync::Arc::new(tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap());
-    let addr = raw.local_addr().unwrap();
-    let cancel = CancellationToken::new();
-    let link = link_to(addr, &cancel).await;
-    let mut st = link.state.clone();
-    let ardupilot_hb = frame(
-        1,
+    let link = link_to(raw.local_addr().unwrap(), cancel).await;
+    let mut hb = Vec::new();
+    mavlink::write_versioned_msg(
+        &mut hb,
+        version,
+        MavHeader {
+            system_id: 1,
+            component_id: 1,
+            sequence: 0,
+        },
         &MavMessage::HEARTBEAT(HEARTBEAT_DATA {
             custom_mode: 0,
             mavtype: MavType::MAV_TYPE_QUADROTOR,
@@ -1007,20 +1014,16 @@ async fn the_ekf_origin_is_sent_again_until_ardupilot_confirms_it() {
             system_status: MavState::MAV_STATE_STANDBY,
             mavlink_version: 3,
         }),
-    );
-    // Wait for the link's heartbeat to learn where it is, then heartbeat back at 5 Hz and
-    // count the origins it sends; answer the third.
+    )
+    .unwrap();
+    // The link's first heartbeat says where it is.
     let mut buf = vec![0u8; 2048];
     let (_, gcs) = timeout(Duration::from_secs(5), raw.recv_from(&mut buf))
         .await
-        .expect("the link's heartbeat")
-        .unwrap();
-    // Decodes what the link sends (a udpout transport aimed at the link takes its frames).
-    let parser = fieldpilot::link::udp::Udp::open(&format!("udpout:{gcs}"), None)
-        .unwrap()
+        .expect("the link's first heartbeat")
         .unwrap();
     let beat = {
-        let (raw, hb, cancel) = (raw.clone(), ardupilot_hb.clone(), cancel.clone());
+        let (raw, cancel) = (raw.clone(), cancel.clone());
         tokio::spawn(async move {
             let mut t = tokio::time::interval(Duration::from_millis(200));
             loop {
@@ -1029,6 +1032,25 @@ async fn the_ekf_origin_is_sent_again_until_ardupilot_confirms_it() {
             }
         })
     };
+    (raw, link, gcs, beat)
+}
+
+/// ArduPilot answers a new EKF origin with GPS_GLOBAL_ORIGIN and says nothing otherwise; an
+/// origin lost on the way must be sent again. A hand-made ArduPilot that ignores the first two
+/// SET_GPS_GLOBAL_ORIGIN: the link keeps sending it (and asking for GPS_GLOBAL_ORIGIN) once a
+/// second until the vehicle reports it, then stops.
+#[allow(deprecated)]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_ekf_origin_is_sent_again_until_ardupilot_confirms_it() {
+    use mavlink::dialects::common::GPS_GLOBAL_ORIGIN_DATA;
+    let cancel = CancellationToken::new();
+    let (raw, link, gcs, beat) = hand_made_ardupilot(MavlinkVersion::V2, &cancel).await;
+    let mut st = link.state.clone();
+    let mut buf = vec![0u8; 2048];
+    // Decodes what the link sends (a udpout transport aimed at the link takes its frames).
+    let parser = fieldpilot::link::udp::Udp::open(&format!("udpout:{gcs}"), None)
+        .unwrap()
+        .unwrap();
     let (mut origins, mut requests) = (0u32, 0u32);
     let t0 = tokio::time::Instant::now();
     while origins < 3 {
@@ -1089,44 +1111,10 @@ async fn the_ekf_origin_is_sent_again_until_ardupilot_confirms_it() {
 /// does not exist in v1).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_mavlink_1_vehicle_is_answered_in_mavlink_1() {
-    let raw = std::sync::Arc::new(tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap());
-    let addr = raw.local_addr().unwrap();
     let cancel = CancellationToken::new();
-    let link = link_to(addr, &cancel).await;
+    let (raw, link, gcs, beat) = hand_made_ardupilot(MavlinkVersion::V1, &cancel).await;
     let mut st = link.state.clone();
-    let mut v1_hb = Vec::new();
-    mavlink::write_versioned_msg(
-        &mut v1_hb,
-        MavlinkVersion::V1,
-        MavHeader {
-            system_id: 1,
-            component_id: 1,
-            sequence: 0,
-        },
-        &MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-            custom_mode: 0,
-            mavtype: MavType::MAV_TYPE_QUADROTOR,
-            autopilot: MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
-            base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-            system_status: MavState::MAV_STATE_STANDBY,
-            mavlink_version: 3,
-        }),
-    )
-    .unwrap();
     let mut buf = vec![0u8; 2048];
-    let (_, gcs) = timeout(Duration::from_secs(5), raw.recv_from(&mut buf))
-        .await
-        .expect("the link's first heartbeat")
-        .unwrap();
-    let beat = {
-        let (raw, hb) = (raw.clone(), v1_hb.clone());
-        tokio::spawn(async move {
-            loop {
-                let _ = raw.send_to(&hb, gcs).await;
-                tokio::time::sleep(Duration::from_millis(200)).await;
-            }
-        })
-    };
     until(&mut st, "connected", 5, |s| s.connected).await;
     link.forward_pose(
         1000,

@@ -38,26 +38,12 @@ fn skip(test: &str, why: &str, mandatory_var: &str) {
 }
 
 fn peer_python(test: &str) -> Option<PathBuf> {
-    let py = std::env::var_os("FIELDPILOT_PEER_PYTHON")
-        .or_else(|| std::env::var_os("FIELDPILOT_GCS_PYTHON"))
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from("python3"));
-    let ok = Command::new(&py)
-        .args(["-c", "import natnet, motioncapture, numpy"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .is_ok_and(|s| s.success());
-    if ok {
-        return Some(py);
-    }
-    let why = format!(
-        "{} cannot import natnet, motioncapture and numpy (pip install natnet==0.3.0 \
-         motioncapture==1.1 numpy, or set FIELDPILOT_PEER_PYTHON)",
-        py.display()
-    );
-    skip(test, &why, "FIELDPILOT_MOCAP_PEER_TESTS");
-    None
+    common::python_with(
+        &["FIELDPILOT_PEER_PYTHON", "FIELDPILOT_GCS_PYTHON"],
+        "natnet, motioncapture, numpy",
+        &format!("tests/natnet_peers.rs {test}"),
+        "FIELDPILOT_MOCAP_PEER_TESTS",
+    )
 }
 
 fn script(name: &str) -> String {

@@ -338,3 +338,40 @@ pub fn take_off(d: &Daemon, ev: &mut Events, vehicle: &str, altitude_m: f64) -> 
     assert_eq!(code, 200, "take-off: {e}");
     ev.mode(vehicle, "hovering", 40.0)
 }
+
+/// The first of `env_vars` (else `python3`) that can import `imports` (comma-separated), or
+/// `None` after a loud SKIPPED line for `what` — a panic instead when `mandatory_var` is `1`.
+pub fn python_with(
+    env_vars: &[&str],
+    imports: &str,
+    what: &str,
+    mandatory_var: &str,
+) -> Option<PathBuf> {
+    let py = env_vars
+        .iter()
+        .find_map(std::env::var_os)
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("python3"));
+    let ok = Command::new(&py)
+        .args(["-c", &format!("import {imports}")])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if ok {
+        return Some(py);
+    }
+    let why = format!(
+        "{} cannot import {imports} (pip install them, or set {} to a Python that has them)",
+        py.display(),
+        env_vars.first().copied().unwrap_or("a variable")
+    );
+    if std::env::var(mandatory_var).as_deref() == Ok("1") {
+        panic!("{mandatory_var}=1 but {why}");
+    }
+    let _ = writeln!(
+        std::io::stderr(),
+        "\n*** SKIPPED {what}: {why}. Set {mandatory_var}=1 to make it mandatory (CI does). ***\n"
+    );
+    None
+}
