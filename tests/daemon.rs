@@ -629,3 +629,119 @@ fn garbage_and_foreign_mavlink_on_the_vehicle_socket_are_counted_and_ignored() {
     assert_eq!(code, 200, "{e}");
     ev.mode("drone1", "landed", 30.0);
 }
+
+/// The daemon on a `udpin` link (the vehicle sends to it, as a PX4 `MAV_x_CONFIG` towards a
+/// ground station does), a separate mock lab whose vehicle sends to that port, and a program on
+/// the same network flooding heartbeats at 1 kHz from another port — a foreign system and the
+/// vehicle's own system id: the hovering vehicle keeps hovering at its altitude, the attacker
+/// receives nothing, and the daemon counts both kinds.
+#[test]
+fn a_udpin_link_flooded_by_foreign_and_spoofed_heartbeats_keeps_its_vehicle() {
+    use std::io::BufRead;
+    // The daemon's link port, chosen before either process starts (each needs the other's).
+    let port = std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let mut mock = std::process::Command::new(common::BIN)
+        .args(["mock", "--natnet", "127.0.0.1:0", "--natnet-data-port", "0"])
+        .args(["--mavlink", &format!("udpout:127.0.0.1:{port}")])
+        .args(["--flavour", "px4", "--position-source", "external"])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = std::io::BufReader::new(mock.stdout.take().unwrap()).lines();
+    let natnet = lines
+        .by_ref()
+        .map_while(Result::ok)
+        .find_map(|l| {
+            l.strip_prefix("mock rig: NatNet ")
+                .and_then(|r| r.split_whitespace().nth(2).map(str::to_string))
+        })
+        .expect("the mock rig's address");
+    std::thread::spawn(move || lines.for_each(drop));
+    let _mock = common::Killed(mock);
+    let cfg = std::fs::read_to_string(format!(
+        "{}/config/docker-mock-lab.toml",
+        env!("CARGO_MANIFEST_DIR")
+    ))
+    .unwrap()
+    .replace("172.28.0.11:1510", &natnet)
+    .replace(
+        "udpout:172.28.0.11:14540",
+        &format!("udpin:127.0.0.1:{port}"),
+    )
+    .replace("0.0.0.0:0", "127.0.0.1:0");
+    assert!(cfg.contains("udpin:127.0.0.1:"), "{cfg}");
+    let d = Daemon::with_config("udpin-flood.toml", &cfg);
+    let mut ev = d.events();
+    common::take_off(&d, &mut ev, "drone1", 1.0);
+    let v = wait_for(&d, "linked and pinned", 10, |v| {
+        v["link"]["peer_address"].is_string()
+    });
+    let vehicle_addr = v["link"]["peer_address"].as_str().unwrap().to_string();
+
+    use fieldpilot::sim::vehicle::{Autopilot, VehicleConfig};
+    let hb = |sys: u8| {
+        let ap = Autopilot::new(VehicleConfig {
+            system_id: sys,
+            ..VehicleConfig::new(fieldpilot::link::flavour::Flavour::Px4)
+        });
+        let mut frame = Vec::new();
+        mavlink::write_versioned_msg(
+            &mut frame,
+            mavlink::MavlinkVersion::V2,
+            mavlink::MavHeader {
+                system_id: u32::from(sys),
+                component_id: 1,
+                sequence: 0,
+            },
+            &ap.heartbeat(),
+        )
+        .unwrap();
+        frame
+    };
+    let (foreign, spoofed) = (hb(99), hb(1));
+    let attacker = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    attacker.set_nonblocking(true).unwrap();
+    let to = std::net::SocketAddr::from(([127, 0, 0, 1], port));
+    let t0 = Instant::now();
+    let mut sent = 0u32;
+    let mut lowest = f64::INFINITY;
+    while t0.elapsed() < Duration::from_secs(3) {
+        for f in [&foreign, &spoofed] {
+            let _ = attacker.send_to(f, to);
+        }
+        sent += 1;
+        if sent.is_multiple_of(100) {
+            let (_, v) = http(&d, "GET", "/vehicles/drone1", None);
+            assert_eq!(v["mode"], "hovering", "{v}");
+            lowest = lowest.min(-v["position_ned"][2].as_f64().unwrap_or(0.0));
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let v = wait_for(&d, "the flood counted", 5, |v| {
+        v["link"]["spoofed_messages"].as_u64() >= Some(1000)
+            && v["link"]["foreign_messages"].as_u64() >= Some(1000)
+    });
+    println!(
+        "udpin flood: {sent} pairs sent in 3 s, counted {} spoofed and {} foreign; lowest altitude {lowest:.2} m",
+        v["link"]["spoofed_messages"], v["link"]["foreign_messages"]
+    );
+    assert_eq!(v["mode"], "hovering");
+    assert_eq!(
+        v["link"]["peer_address"],
+        vehicle_addr.as_str(),
+        "never diverted"
+    );
+    assert!(lowest > 0.8, "kept its altitude: lowest {lowest} m");
+    let mut buf = [0u8; 2048];
+    assert!(
+        attacker.recv_from(&mut buf).is_err(),
+        "the attacker received nothing"
+    );
+    let (code, e) = http(&d, "POST", "/vehicles/drone1/land", None);
+    assert_eq!(code, 200, "{e}");
+    ev.mode("drone1", "landed", 30.0);
+}
