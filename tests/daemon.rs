@@ -587,24 +587,7 @@ fn garbage_and_foreign_mavlink_on_the_vehicle_socket_are_counted_and_ignored() {
         s.send_to(noise, to).unwrap();
     }
     // A well-formed heartbeat from a system the daemon does not fly (a second mock autopilot's).
-    use fieldpilot::sim::vehicle::{Autopilot, VehicleConfig};
-    let other = Autopilot::new(VehicleConfig {
-        system_id: 42,
-        ..VehicleConfig::new(fieldpilot::link::flavour::Flavour::Px4)
-    });
-    let mut frame = Vec::new();
-    mavlink::write_versioned_msg(
-        &mut frame,
-        mavlink::MavlinkVersion::V2,
-        mavlink::MavHeader {
-            system_id: 42,
-            component_id: 1,
-            sequence: 0,
-        },
-        &other.heartbeat(),
-    )
-    .unwrap();
-    s.send_to(&frame, to).unwrap();
+    s.send_to(&autopilot_heartbeat(42), to).unwrap();
     let want = 3 * noise.len() as u64;
     let v = wait_for(&d, "the rejections counted", 10, |v| {
         v["link"]["garbage_bytes"].as_u64() >= Some(want)
@@ -682,27 +665,7 @@ fn a_udpin_link_flooded_by_foreign_and_spoofed_heartbeats_keeps_its_vehicle() {
     });
     let vehicle_addr = v["link"]["peer_address"].as_str().unwrap().to_string();
 
-    use fieldpilot::sim::vehicle::{Autopilot, VehicleConfig};
-    let hb = |sys: u8| {
-        let ap = Autopilot::new(VehicleConfig {
-            system_id: sys,
-            ..VehicleConfig::new(fieldpilot::link::flavour::Flavour::Px4)
-        });
-        let mut frame = Vec::new();
-        mavlink::write_versioned_msg(
-            &mut frame,
-            mavlink::MavlinkVersion::V2,
-            mavlink::MavHeader {
-                system_id: u32::from(sys),
-                component_id: 1,
-                sequence: 0,
-            },
-            &ap.heartbeat(),
-        )
-        .unwrap();
-        frame
-    };
-    let (foreign, spoofed) = (hb(99), hb(1));
+    let (foreign, spoofed) = (autopilot_heartbeat(99), autopilot_heartbeat(1));
     let attacker = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     attacker.set_nonblocking(true).unwrap();
     let to = std::net::SocketAddr::from(([127, 0, 0, 1], port));
@@ -744,4 +707,26 @@ fn a_udpin_link_flooded_by_foreign_and_spoofed_heartbeats_keeps_its_vehicle() {
     let (code, e) = http(&d, "POST", "/vehicles/drone1/land", None);
     assert_eq!(code, 200, "{e}");
     ev.mode("drone1", "landed", 30.0);
+}
+
+/// A PX4 mock autopilot's HEARTBEAT from system `sys`, as one MAVLink 2 frame.
+fn autopilot_heartbeat(sys: u8) -> Vec<u8> {
+    use fieldpilot::sim::vehicle::{Autopilot, VehicleConfig};
+    let ap = Autopilot::new(VehicleConfig {
+        system_id: sys,
+        ..VehicleConfig::new(fieldpilot::link::flavour::Flavour::Px4)
+    });
+    let mut frame = Vec::new();
+    mavlink::write_versioned_msg(
+        &mut frame,
+        mavlink::MavlinkVersion::V2,
+        mavlink::MavHeader {
+            system_id: u32::from(sys),
+            component_id: 1,
+            sequence: 0,
+        },
+        &ap.heartbeat(),
+    )
+    .unwrap();
+    frame
 }
