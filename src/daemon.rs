@@ -304,6 +304,57 @@ impl DaemonConfig {
         Ok(cfg)
     }
 
+    /// Vehicles on one `udpin` port (behind a router, or drones that all report to one
+    /// ground-station port) are told apart by system id only: each must name its
+    /// `target_system`, no two the same, and they share one signing key (one socket reads them).
+    fn check_shared_ports(&self) -> Result<(), ParamError> {
+        let udpin = |a: &str| {
+            a.strip_prefix("udpin:")
+                .filter(|hp| !hp.ends_with(":0"))
+                .map(str::to_string)
+        };
+        for (i, v) in self.vehicles.iter().enumerate() {
+            let Some(addr) = udpin(&v.link.address) else {
+                continue;
+            };
+            let others: Vec<_> = self
+                .vehicles
+                .iter()
+                .enumerate()
+                .filter(|(j, o)| *j != i && udpin(&o.link.address).as_deref() == Some(&addr))
+                .collect();
+            if others.is_empty() {
+                continue;
+            }
+            let k = format!("vehicles[{i}].link");
+            let Some(sys) = v.link.target_system else {
+                return Err(ParamError::new(
+                    format!("{k}.target_system"),
+                    format!("vehicles sharing udpin:{addr} are told apart by system id: give each its target_system"),
+                ));
+            };
+            if let Some((j, _)) = others
+                .iter()
+                .find(|(_, o)| o.link.target_system == Some(sys))
+            {
+                return Err(ParamError::new(
+                    format!("{k}.target_system"),
+                    format!("system {sys} is also vehicles[{j}]'s on udpin:{addr}"),
+                ));
+            }
+            if others
+                .iter()
+                .any(|(_, o)| o.link.signing_key_file != v.link.signing_key_file)
+            {
+                return Err(ParamError::new(
+                    format!("{k}.signing_key_file"),
+                    format!("vehicles sharing udpin:{addr} share one socket and one signing key"),
+                ));
+            }
+        }
+        Ok(())
+    }
+
     pub fn validate(&self) -> Result<(), ParamError> {
         check_nonneg("rate_hz", self.rate_hz, true)?;
         if !(10.0..=500.0).contains(&self.rate_hz) {
@@ -365,6 +416,10 @@ impl DaemonConfig {
                     ),
                 ));
             }
+        }
+        if !self.mock.enabled {
+            // (the mock lab gives each of its vehicles a port of its own)
+            self.check_shared_ports()?;
         }
         check_nonneg("mock.wand_speed", self.mock.wand_speed, false)?;
         if let Some(f) = &self.geofence {

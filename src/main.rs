@@ -121,6 +121,11 @@ struct MockArgs {
     /// Number of vehicles (consecutive system ids and ports).
     #[arg(long, default_value_t = 1)]
     vehicles: u8,
+    /// Every vehicle uses the one `--mavlink` address (consecutive system ids, one port): with
+    /// `udpout`, drones that all report to one ground-station port, or to a router in front of
+    /// the swarm.
+    #[arg(long)]
+    shared_port: bool,
     /// Where the vehicles' position estimate comes from.
     #[arg(long, value_enum, default_value = "simulated")]
     position_source: PositionSourceArg,
@@ -165,6 +170,17 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
     use fieldpilot::sim::rig::{run_json_emitter, Rig, RigConfig};
     if args.natnet.is_none() && args.json_to.is_none() && args.mavlink.is_none() {
         anyhow::bail!("nothing to run: give --mavlink ADDR, --natnet ADDR and/or --json-to ADDR");
+    }
+    if args.shared_port
+        && args
+            .mavlink
+            .as_deref()
+            .is_some_and(|m| m.starts_with("udpin:"))
+        && args.vehicles > 1
+    {
+        anyhow::bail!(
+            "--shared-port: with udpout (several mock vehicles cannot listen on one port)"
+        );
     }
     if args.vehicles == 0 || u16::from(args.system_id) + u16::from(args.vehicles) > 256 {
         anyhow::bail!("--vehicles: 1 or more, with system ids up to 255");
@@ -241,7 +257,11 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
             use fieldpilot::link::flavour::Flavour;
             use fieldpilot::sim::vehicle::{MockVehicle, PositionSource, VehicleConfig};
             for i in 0..args.vehicles {
-                let address = nth_address(base, i)?;
+                let address = if args.shared_port {
+                    base.clone()
+                } else {
+                    nth_address(base, i)?
+                };
                 let cfg = VehicleConfig {
                     system_id: args.system_id + i,
                     position_source: match args.position_source {

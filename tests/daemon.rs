@@ -321,6 +321,15 @@ fn config_check_accepts_the_shipped_files_and_names_bad_keys() {
         ("[mocap.source]\nkind = \"json\"\nallow = [\"lab-pc\"]\n[[vehicles]]\nname = \"a\"\n", "source.allow"),
         ("[[vehicles]]\nname = \"a b\"\n", "vehicles[0].name"),
         ("[[vehicles]]\nname = \"a\"\nspeed = 3\n", "vehicles.speed"),
+        // Two vehicles on one udpin port are told apart by their system ids only.
+        (
+            "[[mocap.world.bodies]]\nname = \"a\"\nrole = \"vehicle\"\n[[mocap.world.bodies]]\nname = \"b\"\nrole = \"vehicle\"\n[[vehicles]]\nname = \"a\"\nlink.address = \"udpin:0.0.0.0:14550\"\n[[vehicles]]\nname = \"b\"\nlink.address = \"udpin:0.0.0.0:14550\"\n",
+            "vehicles[0].link.target_system",
+        ),
+        (
+            "[[mocap.world.bodies]]\nname = \"a\"\nrole = \"vehicle\"\n[[mocap.world.bodies]]\nname = \"b\"\nrole = \"vehicle\"\n[[vehicles]]\nname = \"a\"\nlink = { address = \"udpin:0.0.0.0:14550\", target_system = 3 }\n[[vehicles]]\nname = \"b\"\nlink = { address = \"udpin:0.0.0.0:14550\", target_system = 3 }\n",
+            "system 3 is also vehicles[1]",
+        ),
     ] {
         let p = dir.join("bad-daemon.toml");
         std::fs::write(&p, src).unwrap();
@@ -729,4 +738,148 @@ fn autopilot_heartbeat(sys: u8) -> Vec<u8> {
     )
     .unwrap();
     frame
+}
+
+/// A router in front of a swarm, as mavlink-router or `MAVProxy --out` would be on a lab's
+/// companion PC: what the vehicles send to its vehicle side leaves for the daemon from its one
+/// ground-station-side socket, and whatever the daemon sends is handed to every vehicle it has
+/// heard (a vehicle must pick out what is addressed to it).
+struct Router {
+    /// Where the vehicles send.
+    vehicle_side: std::net::SocketAddr,
+    /// The address the daemon sees every vehicle's frames come from.
+    gcs_side: std::net::SocketAddr,
+    done: std::sync::Arc<std::sync::atomic::AtomicBool>,
+}
+
+impl Router {
+    fn start(to: std::net::SocketAddr) -> Router {
+        use std::net::UdpSocket;
+        use std::sync::atomic::{AtomicBool, Ordering};
+        use std::sync::{Arc, Mutex};
+        let v = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let g = UdpSocket::bind("127.0.0.1:0").unwrap();
+        for s in [&v, &g] {
+            s.set_read_timeout(Some(Duration::from_millis(100)))
+                .unwrap();
+        }
+        let router = Router {
+            vehicle_side: v.local_addr().unwrap(),
+            gcs_side: g.local_addr().unwrap(),
+            done: Arc::new(AtomicBool::new(false)),
+        };
+        let heard: Arc<Mutex<Vec<std::net::SocketAddr>>> = Arc::default();
+        let (v2, g2, heard2, done) = (
+            v.try_clone().unwrap(),
+            g.try_clone().unwrap(),
+            heard.clone(),
+            router.done.clone(),
+        );
+        std::thread::spawn(move || {
+            let mut buf = [0u8; 2048];
+            while !done.load(Ordering::Relaxed) {
+                if let Ok((n, from)) = v2.recv_from(&mut buf) {
+                    let mut h = heard2.lock().unwrap();
+                    if !h.contains(&from) {
+                        h.push(from);
+                    }
+                    drop(h);
+                    let _ = g2.send_to(&buf[..n], to);
+                }
+            }
+        });
+        let done = router.done.clone();
+        std::thread::spawn(move || {
+            let mut buf = [0u8; 2048];
+            while !done.load(Ordering::Relaxed) {
+                if let Ok((n, _)) = g.recv_from(&mut buf) {
+                    for to in heard.lock().unwrap().iter() {
+                        let _ = v.send_to(&buf[..n], to);
+                    }
+                }
+            }
+        });
+        router
+    }
+}
+
+impl Drop for Router {
+    fn drop(&mut self) {
+        self.done.store(true, std::sync::atomic::Ordering::Relaxed);
+    }
+}
+
+/// Two vehicles behind one router on one `udpin` port: the daemon sorts the frames by system
+/// id, so one vehicle takes off while the other stays disarmed on the floor, then both fly and
+/// land, each pinned to the router's address.
+#[test]
+fn two_vehicles_behind_one_router_share_a_udpin_port() {
+    use std::io::BufRead;
+    let port = std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let router = Router::start(std::net::SocketAddr::from(([127, 0, 0, 1], port)));
+    let mut mock = std::process::Command::new(common::BIN)
+        .args(["mock", "--natnet", "127.0.0.1:0", "--natnet-data-port", "0"])
+        .args(["--mavlink", &format!("udpout:{}", router.vehicle_side)])
+        .args(["--vehicles", "2", "--shared-port", "--flavour", "px4"])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = std::io::BufReader::new(mock.stdout.take().unwrap()).lines();
+    let natnet = lines
+        .by_ref()
+        .map_while(Result::ok)
+        .find_map(|l| {
+            l.strip_prefix("mock rig: NatNet ")
+                .and_then(|r| r.split_whitespace().nth(2).map(str::to_string))
+        })
+        .expect("the mock rig's address");
+    std::thread::spawn(move || lines.for_each(drop));
+    let _mock = common::Killed(mock);
+    let link = |sys: u8| {
+        format!(
+            "[[vehicles]]\nname = \"drone{sys}\"\nflavour = \"px4\"\n[vehicles.link]\naddress = \"udpin:127.0.0.1:{port}\"\ntarget_system = {sys}\n"
+        )
+    };
+    let cfg = format!(
+        "rate_hz = 50.0\n[api]\nlisten = \"127.0.0.1:0\"\n[mocap.source]\nkind = \"natnet\"\nserver = \"{natnet}\"\nbind = \"127.0.0.1:0\"\nup_axis = \"y\"\n\
+         [[mocap.world.bodies]]\nname = \"drone1\"\nrole = \"vehicle\"\n[[mocap.world.bodies]]\nname = \"drone2\"\nrole = \"vehicle\"\n{}{}",
+        link(1),
+        link(2)
+    );
+    let d = Daemon::with_config("shared-udpin.toml", &cfg);
+    let mut ev = d.events();
+    let s = common::take_off(&d, &mut ev, "drone2", 1.0);
+    let gcs_side = router.gcs_side.to_string();
+    for name in ["drone1", "drone2"] {
+        let v = s.vehicle(name);
+        assert_eq!(v["link"]["peer_address"], gcs_side.as_str(), "{name}: {v}");
+        assert_eq!(v["link"]["spoofed_messages"], 0, "{name}: {v}");
+    }
+    // drone1 heard none of drone2's commands: still disarmed on the floor.
+    let v1 = s.vehicle("drone1");
+    assert_eq!(v1["mode"], "landed", "{v1}");
+    assert_eq!(v1["armed"], false, "{v1}");
+    let z1 = s.pos("drone1").expect("drone1's pose")[2];
+    assert!(z1.abs() < 0.1, "drone1 on the floor: z {z1}");
+    let z2 = s.pos("drone2").expect("drone2's pose")[2];
+    assert!(-z2 > 0.8, "drone2 hovering: z {z2}");
+    // Now both fly, and both land.
+    let (code, e) = d.http(
+        "POST",
+        "/vehicles/drone1/takeoff",
+        Some("{\"altitude_m\": 1.5}"),
+    );
+    assert_eq!(code, 200, "{e}");
+    let s = ev.mode("drone1", "hovering", 40.0);
+    assert_eq!(s.mode("drone2"), "hovering");
+    for name in ["drone1", "drone2"] {
+        let (code, e) = d.http("POST", &format!("/vehicles/{name}/land"), Some("{}"));
+        assert_eq!(code, 200, "{name}: {e}");
+    }
+    ev.mode("drone1", "landed", 30.0);
+    ev.mode("drone2", "landed", 30.0);
 }

@@ -598,25 +598,23 @@ async fn run(
                 }
             }),
             Conn::Udp(udp) => tokio::spawn(async move {
-                let sock = match udp.async_socket() {
+                // The socket's one reader (shared with the other vehicles on its port) hands
+                // this vehicle its own frames.
+                let mut inbox = match udp.subscribe() {
                     Ok(s) => s,
                     Err(e) => {
                         tracing::error!(error = %e, "cannot receive on the vehicle's UDP socket");
                         return;
                     }
                 };
-                let mut buf = vec![0u8; 65_536];
                 loop {
-                    let r = tokio::select! {
+                    let got = tokio::select! {
                         _ = cancel.cancelled() => return,
-                        r = sock.recv_from(&mut buf) => r,
+                        r = inbox.recv() => match r {
+                            Some(got) => got,
+                            None => return,
+                        },
                     };
-                    let Ok((n, from)) = r else {
-                        // ICMP "port unreachable" from a vehicle not up yet, and the like.
-                        tokio::time::sleep(Duration::from_millis(5)).await;
-                        continue;
-                    };
-                    let got = udp.parse(&buf[..n], from);
                     let items = got
                         .messages
                         .into_iter()

@@ -28,12 +28,17 @@
 use mavlink::dialects::common::MavMessage;
 use mavlink::{MavHeader, MavlinkVersion, Message as _, SigningData};
 use std::net::{SocketAddr, ToSocketAddrs, UdpSocket};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex, Weak};
 use std::time::{Duration, Instant};
 
 /// A UDP MAVLink endpoint shared by the session task (receive, send) and the tick thread (send).
 pub struct Udp {
-    socket: UdpSocket,
+    /// The socket, shared with the other vehicles on the same `udpin` port.
+    hub: Arc<Hub>,
+    /// Where the shared socket's reader delivers this vehicle's frames ([`Udp::subscribe`]).
+    inbox: Mutex<Option<tokio::sync::mpsc::Sender<Received>>>,
+    /// Datagrams' worth of frames dropped because this vehicle's session was a whole inbox behind.
+    pub inbox_overflows: std::sync::atomic::AtomicU64,
     /// `udpout`: the configured address. `udpin`: the pinned vehicle's address.
     dest: Mutex<Option<SocketAddr>>,
     fixed_dest: bool,
@@ -98,10 +103,15 @@ impl Udp {
             })
         };
         let open = |bind: SocketAddr, dest: Option<SocketAddr>| -> std::io::Result<Udp> {
-            let socket = UdpSocket::bind(bind)?;
-            socket.set_nonblocking(true)?;
+            let hub = if dest.is_none() {
+                Hub::join(bind)?
+            } else {
+                Hub::own(bind)?
+            };
             Ok(Udp {
-                socket,
+                hub,
+                inbox: Mutex::new(None),
+                inbox_overflows: std::sync::atomic::AtomicU64::new(0),
                 fixed_dest: dest.is_some(),
                 dest: Mutex::new(dest),
                 pin: Mutex::new(Pin::default()),
@@ -151,12 +161,52 @@ impl Udp {
     }
 
     pub fn local_addr(&self) -> std::io::Result<SocketAddr> {
-        self.socket.local_addr()
+        self.hub.socket.local_addr()
     }
 
-    /// A second handle on the socket for the async receive loop.
+    /// How many vehicles' links share this socket (one `udpin` port behind a router, or drones
+    /// that all report to one ground-station port).
+    pub fn sharing(&self) -> usize {
+        self.hub.live_members().len()
+    }
+
+    /// A second handle on the socket, for a receive loop that owns it alone (benchmarks).
     pub fn async_socket(&self) -> std::io::Result<tokio::net::UdpSocket> {
-        tokio::net::UdpSocket::from_std(self.socket.try_clone()?)
+        tokio::net::UdpSocket::from_std(self.hub.socket.try_clone()?)
+    }
+
+    /// This vehicle's frames, read from the (possibly shared) socket by one reader task per
+    /// socket and sorted by system id: each vehicle gets only its own system's frames, admitted
+    /// by its own pin. Call from inside a tokio runtime; the reader ends when the last vehicle
+    /// on the socket is gone.
+    pub fn subscribe(self: &Arc<Self>) -> std::io::Result<tokio::sync::mpsc::Receiver<Received>> {
+        let (tx, rx) = tokio::sync::mpsc::channel(1024);
+        if let Ok(mut inbox) = self.inbox.lock() {
+            *inbox = Some(tx);
+        }
+        self.hub.add_member(self)?;
+        Ok(rx)
+    }
+
+    fn deliver(&self, got: Received) {
+        let Ok(inbox) = self.inbox.lock() else {
+            return;
+        };
+        let Some(tx) = inbox.as_ref() else {
+            return;
+        };
+        if tx.try_send(got).is_err() {
+            let n = self
+                .inbox_overflows
+                .fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+                + 1;
+            if n.is_power_of_two() {
+                tracing::warn!(
+                    dropped = n,
+                    "a vehicle's link session is behind: datagrams dropped"
+                );
+            }
+        }
     }
 
     /// Encodes (MAVLink 2, signed if configured) and sends one message; never blocks. `Ok(0)`
@@ -193,7 +243,7 @@ impl Udp {
         )
         .map_err(|e| std::io::Error::other(format!("encoding: {e}")))?;
         *seq = seq.wrapping_add(1);
-        self.socket.send_to(&buf[..n], dest)
+        self.hub.socket.send_to(&buf[..n], dest)
     }
 
     /// Parses one datagram from `from` and keeps only the frames the link should believe (see the
@@ -263,6 +313,10 @@ impl Udp {
             out.pinned = Some(from);
             return true;
         }
+        if first && claims_vehicle {
+            // The vehicle's telemetry before its first heartbeat: nothing to spoof yet.
+            return false;
+        }
         if claims_vehicle {
             out.spoofed += 1;
         } else {
@@ -274,35 +328,223 @@ impl Udp {
     /// [`Udp::parse`] at a given instant (tests).
     pub fn parse_at(&self, datagram: &[u8], from: SocketAddr, now: Instant) -> Received {
         let mut out = Received::default();
-        let mut reader = mavlink::MavlinkReader::new(datagram);
-        let mut framed = 0usize;
-        // Until the end of the datagram (possibly inside a truncated frame).
-        while let Ok(raw) = reader.read_any_raw_message_signed::<MavMessage>(self.signing.as_ref())
+        let frames = split_frames(datagram, self.signing.as_ref());
+        out.garbage_bytes = frames.garbage_bytes;
+        out.undecodable = frames.undecodable;
+        for (header, m, version) in frames.messages {
+            self.take(header, m, version, from, now, &mut out);
+        }
+        out
+    }
+
+    /// Admits one frame into `out` (or counts it there as spoofed / foreign).
+    fn take(
+        &self,
+        header: MavHeader,
+        m: MavMessage,
+        version: MavlinkVersion,
+        from: SocketAddr,
+        now: Instant,
+        out: &mut Received,
+    ) {
+        if self.admit(header.system_id, &m, from, now, out) {
+            if is_vehicle_heartbeat(&m) {
+                let v1 = matches!(version, MavlinkVersion::V1);
+                self.v1.store(v1, std::sync::atomic::Ordering::Relaxed);
+            }
+            out.messages.push((header, m));
+        }
+    }
+
+    /// The system this link is for: its pinned one, else the configured one.
+    fn system(&self) -> Option<u8> {
+        self.pin
+            .lock()
+            .ok()
+            .and_then(|p| p.system)
+            .or(self.want_system)
+    }
+}
+
+/// The valid frames of one datagram, and what was not.
+struct Frames {
+    messages: Vec<(MavHeader, MavMessage, MavlinkVersion)>,
+    garbage_bytes: usize,
+    undecodable: usize,
+}
+
+/// Splits a datagram into frames with the crate's reader (framing, CRC, signing).
+fn split_frames(datagram: &[u8], signing: Option<&SigningData>) -> Frames {
+    let mut out = Frames {
+        messages: Vec::new(),
+        garbage_bytes: 0,
+        undecodable: 0,
+    };
+    let mut reader = mavlink::MavlinkReader::new(datagram);
+    let mut framed = 0usize;
+    // Until the end of the datagram (possibly inside a truncated frame).
+    while let Ok(raw) = reader.read_any_raw_message_signed::<MavMessage>(signing) {
+        framed += match &raw {
+            mavlink::MAVLinkMessageRaw::V1(m) => m.raw_bytes().len(),
+            mavlink::MAVLinkMessageRaw::V2(m) => m.raw_bytes().len(),
+        };
+        let header = MavHeader {
+            system_id: raw.system_id(),
+            component_id: raw.component_id(),
+            sequence: raw.sequence(),
+        };
+        match MavMessage::parse(raw.version(), raw.message_id(), raw.payload()) {
+            Ok(m) => out.messages.push((header, m, raw.version())),
+            Err(_) => out.undecodable += 1,
+        }
+    }
+    out.garbage_bytes = datagram.len().saturating_sub(framed);
+    out
+}
+
+/// One UDP socket and the vehicles' links on it. A `udpin` port is shared by every link
+/// configured on the same address (a router in front of a swarm, or drones that all report to
+/// one ground-station port): one reader sorts the frames by system id, each link pins its own
+/// vehicle's address and sends from the same socket.
+struct Hub {
+    socket: UdpSocket,
+    members: Mutex<Vec<Weak<Udp>>>,
+    reading: std::sync::atomic::AtomicBool,
+}
+
+/// The shared `udpin` sockets of this process, by bound address.
+static HUBS: Mutex<Vec<(SocketAddr, Weak<Hub>)>> = Mutex::new(Vec::new());
+
+impl Hub {
+    fn own(bind: SocketAddr) -> std::io::Result<Arc<Hub>> {
+        let socket = UdpSocket::bind(bind)?;
+        socket.set_nonblocking(true)?;
+        Ok(Arc::new(Hub {
+            socket,
+            members: Mutex::new(Vec::new()),
+            reading: std::sync::atomic::AtomicBool::new(false),
+        }))
+    }
+
+    /// The hub bound to `bind`, opened if no link has it yet (port 0 always opens a new one).
+    fn join(bind: SocketAddr) -> std::io::Result<Arc<Hub>> {
+        if bind.port() == 0 {
+            return Hub::own(bind);
+        }
+        let mut hubs = HUBS
+            .lock()
+            .map_err(|_| std::io::Error::other("socket registry lock poisoned"))?;
+        hubs.retain(|(_, h)| h.strong_count() > 0);
+        if let Some(h) = hubs
+            .iter()
+            .find(|(a, _)| *a == bind)
+            .and_then(|(_, h)| h.upgrade())
         {
-            framed += match &raw {
-                mavlink::MAVLinkMessageRaw::V1(m) => m.raw_bytes().len(),
-                mavlink::MAVLinkMessageRaw::V2(m) => m.raw_bytes().len(),
-            };
-            let header = MavHeader {
-                system_id: raw.system_id(),
-                component_id: raw.component_id(),
-                sequence: raw.sequence(),
-            };
-            match MavMessage::parse(raw.version(), raw.message_id(), raw.payload()) {
-                Ok(m) => {
-                    if self.admit(header.system_id, &m, from, now, &mut out) {
-                        if is_vehicle_heartbeat(&m) {
-                            let v1 = matches!(raw.version(), MavlinkVersion::V1);
-                            self.v1.store(v1, std::sync::atomic::Ordering::Relaxed);
-                        }
-                        out.messages.push((header, m));
-                    }
-                }
-                Err(_) => out.undecodable += 1,
+            return Ok(h);
+        }
+        let hub = Hub::own(bind)?;
+        hubs.push((bind, Arc::downgrade(&hub)));
+        Ok(hub)
+    }
+
+    fn live_members(&self) -> Vec<Arc<Udp>> {
+        self.members
+            .lock()
+            .map(|m| m.iter().filter_map(Weak::upgrade).collect())
+            .unwrap_or_default()
+    }
+
+    /// Adds a link and starts the socket's reader if it is not running.
+    fn add_member(self: &Arc<Self>, udp: &Arc<Udp>) -> std::io::Result<()> {
+        if let Ok(mut m) = self.members.lock() {
+            m.retain(|w| w.strong_count() > 0);
+            m.push(Arc::downgrade(udp));
+        }
+        if !self.reading.swap(true, std::sync::atomic::Ordering::AcqRel) {
+            let sock = tokio::net::UdpSocket::from_std(self.socket.try_clone()?)?;
+            tokio::spawn(read_loop(Arc::downgrade(self), sock));
+        }
+        Ok(())
+    }
+
+    /// Sorts one datagram's frames to the links on this socket. With one link it takes
+    /// everything (as [`Udp::parse`] does); with several, each system's frames go to the link
+    /// of that system, frames of systems nobody flies are foreign, and noise is counted by the
+    /// link whose vehicle sent it (else the first).
+    fn dispatch(
+        &self,
+        datagram: &[u8],
+        from: SocketAddr,
+        now: Instant,
+    ) -> Vec<(Arc<Udp>, Received)> {
+        let members = self.live_members();
+        match members.len() {
+            0 => return Vec::new(),
+            1 => {
+                let got = members[0].parse_at(datagram, from, now);
+                return vec![(members[0].clone(), got)];
+            }
+            _ => {}
+        }
+        let frames = split_frames(datagram, members[0].signing.as_ref());
+        let systems: Vec<Option<u8>> = members.iter().map(|m| m.system()).collect();
+        let mut outs: Vec<Received> = members.iter().map(|_| Received::default()).collect();
+        let sender = members
+            .iter()
+            .position(|m| m.peer() == Some(from))
+            .unwrap_or(0);
+        outs[sender].garbage_bytes = frames.garbage_bytes;
+        outs[sender].undecodable = frames.undecodable;
+        for (header, m, version) in frames.messages {
+            match systems
+                .iter()
+                .position(|s| s.map(u32::from) == Some(header.system_id))
+            {
+                Some(i) => members[i].take(header, m, version, from, now, &mut outs[i]),
+                None => outs[sender].foreign += 1,
             }
         }
-        out.garbage_bytes = datagram.len().saturating_sub(framed);
-        out
+        members
+            .into_iter()
+            .zip(outs)
+            .filter(|(_, r)| {
+                !r.messages.is_empty()
+                    || r.garbage_bytes + r.undecodable + r.spoofed + r.foreign > 0
+                    || r.pinned.is_some()
+            })
+            .collect()
+    }
+}
+
+/// The one reader of a socket, until the last link on it is gone.
+async fn read_loop(hub: Weak<Hub>, sock: tokio::net::UdpSocket) {
+    let mut buf = vec![0u8; 65_536];
+    loop {
+        let r = tokio::time::timeout(Duration::from_secs(1), sock.recv_from(&mut buf)).await;
+        let Some(hub) = hub.upgrade() else {
+            return;
+        };
+        match r {
+            Err(_) => {
+                if hub.live_members().is_empty() {
+                    hub.reading
+                        .store(false, std::sync::atomic::Ordering::Release);
+                    // A link that joined meanwhile saw the reader running: keep it.
+                    if hub.live_members().is_empty()
+                        || hub.reading.swap(true, std::sync::atomic::Ordering::AcqRel)
+                    {
+                        return;
+                    }
+                }
+            }
+            // ICMP "port unreachable" from a vehicle not up yet, and the like.
+            Ok(Err(_)) => tokio::time::sleep(Duration::from_millis(5)).await,
+            Ok(Ok((n, from))) => {
+                for (udp, got) in hub.dispatch(&buf[..n], from, Instant::now()) {
+                    udp.deliver(got);
+                }
+            }
+        }
     }
 }
 
@@ -320,12 +562,13 @@ mod tests {
     }
 
     fn recv(u: &Udp) -> (Vec<u8>, SocketAddr) {
-        u.socket.set_nonblocking(false).unwrap();
-        u.socket
+        u.hub.socket.set_nonblocking(false).unwrap();
+        u.hub
+            .socket
             .set_read_timeout(Some(std::time::Duration::from_secs(5)))
             .unwrap();
         let mut buf = [0u8; 2048];
-        let (n, from) = u.socket.recv_from(&mut buf).unwrap();
+        let (n, from) = u.hub.socket.recv_from(&mut buf).unwrap();
         (buf[..n].to_vec(), from)
     }
 
@@ -585,6 +828,132 @@ mod tests {
             crate::geometry::Vec3::ZERO,
         );
         assert_eq!(a.send(from_system(255), &odo).unwrap(), 0);
+    }
+
+    fn frames(msgs: &[(u32, MavMessage)]) -> Vec<u8> {
+        let mut d = Vec::new();
+        for (sys, m) in msgs {
+            mavlink::write_versioned_msg(&mut d, MavlinkVersion::V2, from_system(*sys), m).unwrap();
+        }
+        d
+    }
+
+    fn free_port() -> u16 {
+        UdpSocket::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port()
+    }
+
+    /// A router in front of a swarm: every vehicle's frames come from one address. Each link on
+    /// the shared port gets its own system's frames only, pins the router for it, and a frame
+    /// that claims one of the systems from elsewhere is that link's spoof.
+    #[test]
+    fn links_sharing_a_udpin_port_are_sorted_by_system_id() {
+        let addr = format!("udpin:127.0.0.1:{}", free_port());
+        let one = Udp::open(&addr, None)
+            .unwrap()
+            .unwrap()
+            .with_identity(Some(1), Duration::from_secs(3));
+        let two = Udp::open(&addr, None)
+            .unwrap()
+            .unwrap()
+            .with_identity(Some(2), Duration::from_secs(3));
+        let (one, two) = (Arc::new(one), Arc::new(two));
+        one.hub.members.lock().unwrap().push(Arc::downgrade(&one));
+        two.hub.members.lock().unwrap().push(Arc::downgrade(&two));
+        assert_eq!(one.local_addr().unwrap(), two.local_addr().unwrap());
+        assert_eq!((one.sharing(), two.sharing()), (2, 2));
+        let router: SocketAddr = "127.0.0.1:40001".parse().unwrap();
+        let t0 = Instant::now();
+        let d = frames(&[
+            (2, vehicle_heartbeat()),
+            (1, vehicle_heartbeat()),
+            (7, vehicle_heartbeat()),
+        ]);
+        let got = one.hub.dispatch(&d, router, t0);
+        let of = |u: &Arc<Udp>| {
+            got.iter()
+                .find(|(m, _)| Arc::ptr_eq(m, u))
+                .map(|(_, r)| r)
+                .unwrap()
+        };
+        let (r1, r2) = (of(&one), of(&two));
+        assert_eq!(r1.messages.len(), 1);
+        assert_eq!(r1.messages[0].0.system_id, 1);
+        assert_eq!(r2.messages.len(), 1);
+        assert_eq!(r2.messages[0].0.system_id, 2);
+        assert_eq!((r1.pinned, r2.pinned), (Some(router), Some(router)));
+        assert_eq!(r1.foreign + r2.foreign, 1, "system 7 is nobody's");
+        assert_eq!((one.peer(), two.peer()), (Some(router), Some(router)));
+        // System 2 from another address: two's spoof, one never sees it.
+        let elsewhere: SocketAddr = "127.0.0.1:40002".parse().unwrap();
+        let got = one
+            .hub
+            .dispatch(&frames(&[(2, vehicle_heartbeat())]), elsewhere, t0);
+        assert_eq!(got.len(), 1);
+        assert!(Arc::ptr_eq(&got[0].0, &two));
+        assert_eq!((got[0].1.spoofed, got[0].1.messages.len()), (1, 0));
+        assert_eq!(two.peer(), Some(router), "never moved");
+    }
+
+    /// Two vehicles that both report to the ground station's one port, from their own
+    /// addresses, over real sockets: each session's inbox holds its vehicle's frames, and each
+    /// link's sends reach its own vehicle only.
+    #[test]
+    fn two_vehicles_on_one_port_each_get_their_own_traffic() {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async {
+            let addr = format!("udpin:127.0.0.1:{}", free_port());
+            let link = |sys| {
+                Arc::new(
+                    Udp::open(&addr, None)
+                        .unwrap()
+                        .unwrap()
+                        .with_identity(Some(sys), Duration::from_secs(3)),
+                )
+            };
+            let (one, two) = (link(1), link(2));
+            let (mut in1, mut in2) = (one.subscribe().unwrap(), two.subscribe().unwrap());
+            let to = one.local_addr().unwrap();
+            let v1 = UdpSocket::bind("127.0.0.1:0").unwrap();
+            let v2 = UdpSocket::bind("127.0.0.1:0").unwrap();
+            v2.send_to(&frames(&[(2, vehicle_heartbeat())]), to)
+                .unwrap();
+            v1.send_to(&frames(&[(1, vehicle_heartbeat())]), to)
+                .unwrap();
+            let five = Duration::from_secs(5);
+            let r1 = tokio::time::timeout(five, in1.recv())
+                .await
+                .unwrap()
+                .unwrap();
+            let r2 = tokio::time::timeout(five, in2.recv())
+                .await
+                .unwrap()
+                .unwrap();
+            assert_eq!(r1.messages[0].0.system_id, 1);
+            assert_eq!(r1.pinned, Some(v1.local_addr().unwrap()));
+            assert_eq!(r2.messages[0].0.system_id, 2);
+            assert_eq!(r2.pinned, Some(v2.local_addr().unwrap()));
+            let gcs = MavHeader {
+                system_id: 255,
+                component_id: 190,
+                sequence: 0,
+            };
+            assert!(one.send(gcs, &codec::gcs_heartbeat()).unwrap() > 0);
+            v1.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+            let mut buf = [0u8; 512];
+            assert!(
+                v1.recv_from(&mut buf).is_ok(),
+                "vehicle 1 got its link's frame"
+            );
+            v2.set_nonblocking(true).unwrap();
+            assert!(v2.recv_from(&mut buf).is_err(), "vehicle 2 did not");
+        });
     }
 
     #[test]

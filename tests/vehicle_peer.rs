@@ -1,0 +1,208 @@
+//! The daemon flies a vehicle it did not write: `tests/peers/pymavlink_vehicle.py`, a pymavlink
+//! autopilot that behaves as PX4's and ArduCopter's source code do (PROTOCOLS.md D) and is its
+//! own mocap rig (fieldpilot-json). Whole flights for both flavours — take off, hover, fly to a
+//! point, land — checked from the vehicle's side: the height it climbed to, the position fed to
+//! its EKF against its true pose, the frames it was sent, disarmed on the floor at the end.
+//!
+//! Needs Python with pymavlink (CI's venv, `FIELDPILOT_GCS_PYTHON`); mandatory when
+//! `FIELDPILOT_GCS_TESTS=1`, a loud SKIPPED line otherwise.
+
+mod common;
+
+use common::Daemon;
+use serde_json::Value;
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+use std::sync::mpsc;
+use std::time::Duration;
+
+fn free_udp_port() -> u16 {
+    std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// Flies one whole flight against the pymavlink vehicle and returns its summary.
+fn fly(flavour: &str) -> Option<Value> {
+    let py = common::python_with(
+        &["FIELDPILOT_GCS_PYTHON"],
+        "pymavlink",
+        "tests/vehicle_peer.rs (the daemon flies a pymavlink vehicle)",
+        "FIELDPILOT_GCS_TESTS",
+    )?;
+    let (link_port, mocap_port) = (free_udp_port(), free_udp_port());
+    let script = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/peers/pymavlink_vehicle.py"
+    );
+    let mut child = Command::new(py)
+        .arg(script)
+        .args(["--flavour", flavour, "--body", "drone1"])
+        // Facing 57° east of north: body-frame and NED velocities differ.
+        .args(["--yaw", "1.0"])
+        .args(["--gcs", &format!("127.0.0.1:{link_port}")])
+        .args(["--mocap-to", &format!("127.0.0.1:{mocap_port}")])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("start the pymavlink vehicle");
+    let stdin = child.stdin.take();
+    let out = BufReader::new(child.stdout.take().unwrap());
+    let vehicle = common::Killed(child);
+    let (tx, rx) = mpsc::channel::<Value>();
+    std::thread::spawn(move || {
+        for line in out.lines().map_while(Result::ok) {
+            if let Ok(v) = serde_json::from_str::<Value>(&line) {
+                let _ = tx.send(v);
+            }
+        }
+    });
+    let ready = rx
+        .recv_timeout(Duration::from_secs(20))
+        .expect("the vehicle started");
+    assert_eq!(ready["ready"], true, "{ready}");
+    let cfg = format!(
+        r#"rate_hz = 50.0
+[api]
+listen = "127.0.0.1:0"
+[mocap.source]
+kind = "json"
+bind = "127.0.0.1:{mocap_port}"
+[[mocap.world.bodies]]
+name = "drone1"
+role = "vehicle"
+[[vehicles]]
+name = "drone1"
+flavour = "{flavour}"
+[vehicles.link]
+address = "udpin:127.0.0.1:{link_port}"
+target_system = 1
+origin = [47.397742, 8.545594, 488.0]
+"#
+    );
+    let d = Daemon::with_config(&format!("peer-{flavour}.toml"), &cfg);
+    let mut ev = d.events();
+    common::take_off(&d, &mut ev, "drone1", 1.0);
+    // Hovering on setpoints: the vehicle's heartbeat shows the mode within its 1 Hz period.
+    let offboard = if flavour == "px4" {
+        "OFFBOARD"
+    } else {
+        "GUIDED"
+    };
+    let s = ev.until(
+        "the vehicle reports the offboard mode",
+        5.0,
+        |_| {},
+        |s| s.vehicle("drone1")["vehicle_mode"] == offboard,
+    );
+    let v = s.vehicle("drone1");
+    assert_eq!(v["armed"], true, "{v}");
+    assert_eq!(v["mode"], "hovering", "{v}");
+    // Fly 0.6 m north at the same height, then land.
+    let (code, e) = d.http(
+        "POST",
+        "/vehicles/drone1/track",
+        Some(r#"{"target": {"point": [0.6, 0.0, -1.0]}}"#),
+    );
+    assert_eq!(code, 200, "{e}");
+    ev.until(
+        "near the point",
+        30.0,
+        |_| {},
+        |s| {
+            s.pos("drone1")
+                .is_some_and(|p| common::dist(p, [0.6, 0.0, -1.0]) < 0.15)
+        },
+    );
+    let (code, e) = d.http("POST", "/vehicles/drone1/land", Some("{}"));
+    assert_eq!(code, 200, "{e}");
+    let s = ev.mode("drone1", "landed", 40.0);
+    let v = s.vehicle("drone1");
+    assert_eq!(v["armed"], false, "the vehicle's own word: {v}");
+    drop(stdin); // the vehicle prints its summary and exits
+    let summary = loop {
+        let m = rx
+            .recv_timeout(Duration::from_secs(10))
+            .expect("the vehicle's summary");
+        if let Some(s) = m.get("summary") {
+            break s.clone();
+        }
+    };
+    drop(vehicle);
+    println!("{flavour} vehicle: {summary}");
+    let f = |k: &str| summary[k].as_f64().unwrap_or(f64::NAN);
+    let max_alt = f("max_alt_m");
+    assert!(
+        (0.9..1.3).contains(&max_alt),
+        "climbed to the requested 1 m, not its default: {max_alt}"
+    );
+    assert!(summary["vision_used"].as_u64() > Some(100), "{summary}");
+    assert!(
+        f("vision_max_err_m") < 0.1,
+        "the pose fed to the EKF is the vehicle's true pose: {summary}"
+    );
+    assert!(
+        f("vision_max_yaw_err_deg") < 3.0,
+        "the heading fed to the EKF is the vehicle's: {summary}"
+    );
+    assert_eq!(summary["setpoints_rejected"], 0, "{summary}");
+    assert!(summary["setpoints"].as_u64() > Some(20), "{summary}");
+    assert_eq!(summary["armed"], false, "{summary}");
+    assert_eq!(summary["disarmed_on_ground"], true, "{summary}");
+    assert!(f("final_alt_m") < 0.05, "{summary}");
+    Some(summary)
+}
+
+#[test]
+fn the_daemon_flies_a_pymavlink_px4() {
+    let Some(s) = fly("px4") else { return };
+    // MIS_TAKEOFF_ALT set to the requested height, NAV_TAKEOFF p7 NaN (PX4 reads a finite p7
+    // as AMSL).
+    assert_eq!(s["mis_takeoff_alt"], 1.0, "{s}");
+    let p7 = &s["takeoff_p7"];
+    assert!(
+        p7.as_array()
+            .is_some_and(|a| !a.is_empty() && a.iter().all(Value::is_null)),
+        "NaN p7: {s}"
+    );
+    let modes: Vec<&str> = s["modes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(Value::as_str)
+        .collect();
+    for m in ["AUTO.TAKEOFF", "OFFBOARD", "AUTO.LAND"] {
+        assert!(modes.contains(&m), "{m} in {modes:?}");
+    }
+}
+
+#[test]
+fn the_daemon_flies_a_pymavlink_ardupilot() {
+    let Some(s) = fly("ardupilot") else { return };
+    assert_eq!(s["origin_set"], true, "{s}");
+    assert_eq!(
+        s["odometry_frames"]
+            .as_array()
+            .and_then(|a| a.last())
+            .cloned(),
+        Some(serde_json::json!([20, 12])),
+        "ODOMETRY in LOCAL_FRD / BODY_FRD: {s}"
+    );
+    assert_eq!(s["vision_dropped"], 0, "{s}");
+    // While it moves, the body-frame velocity it was sent, rotated by the sent attitude, points
+    // where it really goes (sent in NED instead, it would be 57° off).
+    let angle = s["vision_vel_max_angle_deg"].as_f64().unwrap_or(f64::NAN);
+    assert!(s["vision_vel_compared"].as_u64() > Some(10), "{s}");
+    assert!(angle < 25.0, "body-frame velocity: {s}");
+    let modes: Vec<&str> = s["modes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(Value::as_str)
+        .collect();
+    for m in ["GUIDED", "LAND"] {
+        assert!(modes.contains(&m), "{m} in {modes:?}");
+    }
+}
