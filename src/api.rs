@@ -231,6 +231,10 @@ crate::api_type! {
         role: String,
         position_ned: [f64; 3],
         velocity_ned: [f64; 3],
+        /// Heading, rad, clockwise from north (NED), whatever the rig's axes.
+        yaw_rad: f64,
+        /// Attitude (body → NED) as w, x, y, z.
+        quat_wxyz: [f64; 4],
         tracked: bool,
         age_s: f64,
         radius_m: f64,
@@ -364,6 +368,8 @@ fn world_json(st: &Running) -> Value {
             .into(),
             position_ned: b.pos.to_array(),
             velocity_ned: b.vel.to_array(),
+            yaw_rad: b.yaw,
+            quat_wxyz: [b.att.w, b.att.x, b.att.y, b.att.z],
             tracked: b.tracked && b.is_fresh(now, MOCAP_TIMEOUT_S),
             age_s: b.age(now),
             radius_m: b.radius_m,
@@ -376,6 +382,8 @@ fn world_json(st: &Running) -> Value {
             role: "obstacle".into(),
             position_ned: o.position_ned,
             velocity_ned: [0.0; 3],
+            yaw_rad: 0.0,
+            quat_wxyz: [1.0, 0.0, 0.0, 0.0],
             tracked: true,
             age_s: 0.0,
             radius_m: o.radius_m,

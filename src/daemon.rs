@@ -607,6 +607,7 @@ pub async fn start(
                     id: None,
                     role: Role::Vehicle,
                     radius_m: 0.0,
+                    tracker: None,
                 });
             }
         }
@@ -615,6 +616,7 @@ pub async fn start(
             id: None,
             role: Role::Target,
             radius_m: 0.0,
+            tracker: None,
         });
         if let Some((_, r)) = obstacle {
             w.bodies.push(BodyConfig {
@@ -622,6 +624,7 @@ pub async fn start(
                 id: None,
                 role: Role::Obstacle,
                 radius_m: r,
+                tracker: None,
             });
         }
         rig = Some(r);
@@ -645,6 +648,32 @@ pub async fn start(
                 sock,
                 source.axis_map(),
                 senders,
+                world,
+                world_tx,
+                base,
+                cancel.clone(),
+            ));
+        }
+        crate::mocap::ingest::SourceKind::Qtm => {
+            tokio::spawn(crate::mocap::qtm_source::run_qtm(
+                source,
+                world,
+                world_tx,
+                base,
+                cancel.clone(),
+            ));
+        }
+        crate::mocap::ingest::SourceKind::Vrpn => {
+            let aliases = cfg
+                .mocap
+                .world
+                .bodies
+                .iter()
+                .filter_map(|b| Some((b.tracker.clone()?, b.name.clone()?)))
+                .collect();
+            tokio::spawn(crate::mocap::vrpn_source::run_vrpn(
+                source,
+                aliases,
                 world,
                 world_tx,
                 base,

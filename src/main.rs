@@ -90,12 +90,21 @@ struct MockArgs {
     /// Also send fieldpilot-json datagrams to this address.
     #[arg(long, value_name = "ADDR")]
     json_to: Option<std::net::SocketAddr>,
+    /// Also serve the bodies as a Qualisys QTM real-time server on this TCP address (QTM:
+    /// 22223; port 0 picks one and prints it).
+    #[arg(long, value_name = "ADDR")]
+    qtm: Option<std::net::SocketAddr>,
+    /// Also serve the bodies as a VRPN server on this address, one tracker per body (VRPN:
+    /// 3883; port 0 picks one and prints it).
+    #[arg(long, value_name = "ADDR")]
+    vrpn: Option<std::net::SocketAddr>,
     /// Frame rate, Hz.
     #[arg(long, default_value_t = 120.0)]
     rate: f64,
-    /// The mocap axes the rig streams in.
-    #[arg(long, value_enum, default_value = "y")]
-    up_axis: UpAxisArg,
+    /// The mocap axes the rigs stream in (default: y up for NatNet and VRPN, as Motive; z up
+    /// for QTM, as Qualisys).
+    #[arg(long, value_enum)]
+    up_axis: Option<UpAxisArg>,
     /// Position noise, m.
     #[arg(long, default_value_t = 0.0)]
     noise: f64,
@@ -168,8 +177,13 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
     use fieldpilot::mocap::natnet::Version;
     use fieldpilot::sim::lab::ReplayLab;
     use fieldpilot::sim::rig::{run_json_emitter, Rig, RigConfig};
-    if args.natnet.is_none() && args.json_to.is_none() && args.mavlink.is_none() {
-        anyhow::bail!("nothing to run: give --mavlink ADDR, --natnet ADDR and/or --json-to ADDR");
+    if args.natnet.is_none()
+        && args.json_to.is_none()
+        && args.mavlink.is_none()
+        && args.qtm.is_none()
+        && args.vrpn.is_none()
+    {
+        anyhow::bail!("nothing to run: give --mavlink ADDR, --natnet ADDR, --qtm ADDR, --vrpn ADDR and/or --json-to ADDR");
     }
     if args.shared_port
         && args
@@ -204,13 +218,15 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
     let cfg = SimConfig::default();
     let scenario = Scenario::build(scenario_kind(args.scenario), &cfg.scenario);
     let lab = ReplayLab::new(&cfg, scenario);
-    let map = AxisMap {
+    let axes = |default: UpAxis| AxisMap {
         up: match args.up_axis {
-            UpAxisArg::Y => UpAxis::Y,
-            UpAxisArg::Z => UpAxis::Z,
+            Some(UpAxisArg::Y) => UpAxis::Y,
+            Some(UpAxisArg::Z) => UpAxis::Z,
+            None => default,
         },
         yaw_offset: 0.0,
     };
+    let map = axes(UpAxis::Y);
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -245,7 +261,7 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
                         None => format!("unicast from data port {}", rig.data_port),
                     },
                     args.rate,
-                    if matches!(args.up_axis, UpAxisArg::Y) { "y" } else { "z" },
+                    if map.up == UpAxis::Y { "y" } else { "z" },
                     if args.mavlink.is_some() { "drone1… (the mock vehicles, ids 100…)" } else { "drone1 (id 1, a replayed flight)" }
                 );
                 Some(rig)
@@ -285,6 +301,30 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
                 }
                 vehicles.push(v);
             }
+        }
+        if let Some(addr) = args.qtm {
+            let m = axes(UpAxis::Z);
+            let s = fieldpilot::sim::qtm_server::QtmServer::spawn(addr, args.rate, m, rx.clone(), cancel.clone())
+                .await
+                .with_context(|| format!("binding the QTM server to {addr}"))?;
+            say!(
+                "mock rig: QTM RT on {} at {} Hz ({}-up, mm, 6D/6DRes over TCP or UDP)",
+                s.addr,
+                args.rate,
+                if m.up == UpAxis::Y { "y" } else { "z" }
+            );
+        }
+        if let Some(addr) = args.vrpn {
+            let m = axes(UpAxis::Y);
+            let s = fieldpilot::sim::vrpn_server::VrpnServer::spawn(addr, args.rate, m, rx.clone(), cancel.clone())
+                .await
+                .with_context(|| format!("binding the VRPN server to {addr}"))?;
+            say!(
+                "mock rig: VRPN on {} at {} Hz ({}-up, one tracker per body, sensor 0)",
+                s.addr,
+                args.rate,
+                if m.up == UpAxis::Y { "y" } else { "z" }
+            );
         }
         let emitter = args.json_to.map(|to| {
             say!("mock rig: fieldpilot-json to {to} at {} Hz (axes ned)", args.rate);

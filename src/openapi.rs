@@ -44,9 +44,9 @@ impl Schema for i32 {
         json!({"type": "integer"})
     }
 }
-impl Schema for [f64; 3] {
+impl<const N: usize> Schema for [f64; N] {
     fn schema() -> Value {
-        json!({"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3})
+        json!({"type": "array", "items": {"type": "number"}, "minItems": N, "maxItems": N})
     }
 }
 impl<T: Schema> Schema for Vec<T> {

@@ -115,18 +115,21 @@ async fn takeoff_track_a_target_at_a_standoff_then_land_and_mocap_loss_lands() {
                 id: None,
                 role: Role::Vehicle,
                 radius_m: 0.0,
+                tracker: None,
             },
             BodyConfig {
                 name: Some("wand".into()),
                 id: None,
                 role: Role::Target,
                 radius_m: 0.0,
+                tracker: None,
             },
             BodyConfig {
                 name: Some("pole".into()),
                 id: None,
                 role: Role::Obstacle,
                 radius_m: 0.1,
+                tracker: None,
             },
         ],
         ..WorldConfig::default()

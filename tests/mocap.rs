@@ -21,12 +21,14 @@ fn world() -> World {
                 id: None,
                 role: Role::Vehicle,
                 radius_m: 0.0,
+                tracker: None,
             },
             BodyConfig {
                 name: Some("pole".into()),
                 id: None,
                 role: Role::Obstacle,
                 radius_m: 0.1,
+                tracker: None,
             },
         ],
         ..WorldConfig::default()
@@ -284,7 +286,17 @@ fn the_shipped_mocap_config_loads_and_bad_keys_are_named() {
     let cfg = MocapConfig::from_toml_str(&std::fs::read_to_string(path).unwrap()).unwrap();
     assert_eq!(cfg.world.bodies.len(), 3);
     assert_eq!(cfg.world.bodies[2].role, Role::Obstacle);
-    assert_eq!(cfg.source.up_axis, UpAxis::Y);
+    assert_eq!(cfg.source.axis_map().up, UpAxis::Y);
+    // QTM's axes are z up unless the config says otherwise; VRPN follows Motive (y up).
+    for (src, up) in [
+        ("[source]\nkind = \"qtm\"\n", UpAxis::Z),
+        ("[source]\nkind = \"qtm\"\nup_axis = \"y\"\n", UpAxis::Y),
+        ("[source]\nkind = \"vrpn\"\n", UpAxis::Y),
+        ("[source]\nkind = \"vrpn\"\nup_axis = \"z\"\nsensor = 1\n", UpAxis::Z),
+    ] {
+        let c = MocapConfig::from_toml_str(src).unwrap();
+        assert_eq!(c.source.axis_map().up, up, "{src}");
+    }
     for (src, key) in [
         ("[source]\nup_axis = \"x\"\n", "source.up_axis"),
         ("[world]\ntimeout_s = -1.0\n", "world.timeout_s"),

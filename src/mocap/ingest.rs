@@ -30,18 +30,21 @@ use tokio_util::sync::CancellationToken;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SourceConfig {
-    /// `natnet` or `json`.
+    /// `natnet`, `json`, `qtm` or `vrpn`.
     pub kind: SourceKind,
-    /// NatNet: the server's command address (Motive: port 1510).
+    /// NatNet: the server's command address (Motive: port 1510). QTM: its little-endian RT
+    /// port (22223). VRPN: the server's port (3883).
     pub server: SocketAddr,
-    /// Local address to bind (NatNet: the command socket; json: where datagrams arrive).
+    /// Local address to bind (NatNet: the command socket; json: where datagrams arrive; QTM:
+    /// the UDP socket QTM streams 6D frames to).
     pub bind: SocketAddr,
     /// NatNet: ask the server for this bitstream version (`None`: the server's).
     pub version: Option<String>,
     /// NatNet multicast: join this group and read frames on `data_port`.
     pub multicast: Option<MulticastConfig>,
-    /// The mocap's up axis and yaw offset (degrees).
-    pub up_axis: UpAxis,
+    /// The mocap's up axis (default: `y` for NatNet — Motive's default — and VRPN, `z` for
+    /// QTM) and yaw offset (degrees).
+    pub up_axis: Option<UpAxis>,
     pub yaw_offset_deg: f64,
     /// Reconnect after this long without a packet from the server, s (json: re-pin a silent
     /// first sender after this long).
@@ -51,6 +54,9 @@ pub struct SourceConfig {
     /// `server_timeout_s` (a restarted bridge). Datagrams from anyone else are counted
     /// (`mocap.foreign_datagrams`) and dropped.
     pub allow: Vec<String>,
+    /// VRPN: the sensor of each tracker to read (0 for Motive's and Vicon Tracker's rigid
+    /// bodies).
+    pub sensor: i32,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -58,6 +64,20 @@ pub struct SourceConfig {
 pub enum SourceKind {
     Natnet,
     Json,
+    /// Qualisys Track Manager's real-time protocol.
+    Qtm,
+    /// A VRPN tracker server (Vicon Tracker, Motive, NOKOV, `vrpn_server`).
+    Vrpn,
+}
+
+impl SourceKind {
+    /// The up axis a rig of this kind streams unless configured otherwise.
+    pub fn default_up_axis(self) -> UpAxis {
+        match self {
+            SourceKind::Qtm => UpAxis::Z,
+            _ => UpAxis::Y,
+        }
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -89,10 +109,11 @@ impl Default for SourceConfig {
             bind: SocketAddr::from(([0, 0, 0, 0], 0)),
             version: None,
             multicast: None,
-            up_axis: UpAxis::Y,
+            up_axis: None,
             yaw_offset_deg: 0.0,
             server_timeout_s: 2.0,
             allow: Vec::new(),
+            sensor: 0,
         }
     }
 }
@@ -100,7 +121,7 @@ impl Default for SourceConfig {
 impl SourceConfig {
     pub fn axis_map(&self) -> AxisMap {
         AxisMap {
-            up: self.up_axis,
+            up: self.up_axis.unwrap_or(self.kind.default_up_axis()),
             yaw_offset: self.yaw_offset_deg.to_radians(),
         }
     }

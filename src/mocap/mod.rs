@@ -3,12 +3,18 @@
 //!
 //! - [`natnet`]: PURE OptiTrack NatNet decoder/encoder.
 //! - [`json`]: PURE `fieldpilot-json` datagram decoder.
+//! - [`qtm`]: PURE Qualisys QTM RT packets and 6D frames; [`qtm_source`]: the QTM client.
+//! - [`vrpn`]: PURE VRPN framing and tracker reports; [`vrpn_source`]: the VRPN client.
 //! - [`world`]: PURE world model: roles, velocity filters, rejections with reasons, snapshots.
 //! - [`ingest`]: the socket tasks that feed the world model and publish it on a `watch`.
 
 pub mod ingest;
 pub mod json;
 pub mod natnet;
+pub mod qtm;
+pub mod qtm_source;
+pub mod vrpn;
+pub mod vrpn_source;
 pub mod world;
 
 use crate::geometry::{Quat, Vec3};

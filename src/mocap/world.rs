@@ -34,6 +34,9 @@ pub struct BodyConfig {
     /// Obstacle radius, m.
     #[serde(default)]
     pub radius_m: f64,
+    /// VRPN: the tracker (sender) streaming this body, when its name is not `name`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tracker: Option<String>,
 }
 
 /// World-model parameters.
@@ -479,12 +482,14 @@ mod tests {
                     id: None,
                     role: Role::Vehicle,
                     radius_m: 0.0,
+                    tracker: None,
                 },
                 BodyConfig {
                     name: None,
                     id: Some(9),
                     role: Role::Obstacle,
                     radius_m: 0.3,
+                    tracker: None,
                 },
             ],
             ..WorldConfig::default()
@@ -588,6 +593,7 @@ mod tests {
             id: None,
             role: Role::Target,
             radius_m: 0.0,
+            tracker: None,
         });
         assert_eq!(c.validate("mocap").unwrap_err().key, "mocap.bodies[2]");
     }

@@ -1,0 +1,351 @@
+//! The Qualisys QTM real-time client (`[mocap.source] kind = "qtm"`): a TCP session to QTM's
+//! little-endian port (22223) — `Version 1.25`, `GetParameters 6D` for the body names (index
+//! order), `StreamFrames AllFrames UDP:<port> 6D` — and the 6D frames read from a UDP socket of
+//! ours, taken from QTM's host only. The body names are asked again when QTM says the
+//! measurement restarted (an event) or a frame's body count stops matching them; the session is
+//! reopened (backing off to 5 s) when the TCP connection closes, QTM shuts down, or nothing has
+//! come for `server_timeout_s` (a restarted QTM). Every failure is a sentence a lab can act on.
+
+use super::ingest::{same_host, seconds_since, SourceConfig};
+use super::qtm::{self, packet, Frame6d};
+use super::world::{World, WorldSnapshot};
+use super::{BodySample, MocapFrame};
+use crate::geometry::{AxisMap, Quat, Vec3};
+use std::time::Duration;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::{TcpStream, UdpSocket};
+use tokio::sync::watch;
+use tokio::time::Instant;
+use tokio_util::sync::CancellationToken;
+
+/// Converts a decoded 6D frame to NED body samples: mm → m, the QTM axes mapped by `map`,
+/// NaN = untracked; body `i` is named `names[i]` (else known by its index as id). Updates `out`
+/// in place (no allocation once it holds the rig's bodies and names).
+pub fn qtm_to_mocap(f: &Frame6d, names: &[String], map: &AxisMap, out: &mut MocapFrame) {
+    out.frame_number = Some(f.frame.into());
+    out.timestamp_s = f.timestamp_us as f64 * 1e-6;
+    out.latency_s = None;
+    out.bodies.truncate(f.bodies.len());
+    for (i, b) in f.bodies.iter().enumerate() {
+        let tracked = b.tracked();
+        let (pos, att) = if tracked {
+            let p = b.pos_mm.map(|v| f64::from(v) * 1e-3);
+            (
+                map.position(Vec3::new(p[0], p[1], p[2])),
+                map.orientation(b.quat_xyzw()),
+            )
+        } else {
+            (Vec3::ZERO, Quat::IDENTITY)
+        };
+        let name = names.get(i);
+        match out.bodies.get_mut(i) {
+            Some(dst) => {
+                match (name, &mut dst.name) {
+                    (Some(n), Some(d)) => d.clone_from(n),
+                    (Some(n), d) => *d = Some(n.clone()),
+                    (None, d) => *d = None,
+                }
+                dst.id = Some(i as i32);
+                dst.pos = pos;
+                dst.att = att;
+                dst.tracked = tracked;
+            }
+            None => out.bodies.push(BodySample {
+                id: Some(i as i32),
+                name: name.cloned(),
+                pos,
+                att,
+                tracked,
+            }),
+        }
+    }
+}
+
+/// Why a session ended (each is logged as it reads).
+#[derive(Debug, thiserror::Error)]
+enum SessionEnd {
+    #[error("{0}")]
+    Failed(String),
+    #[error("cancelled")]
+    Cancelled,
+}
+
+fn failed(s: impl Into<String>) -> SessionEnd {
+    SessionEnd::Failed(s.into())
+}
+
+/// The TCP side: packets in, commands out.
+struct Control {
+    stream: TcpStream,
+    buf: Vec<u8>,
+    server: std::net::SocketAddr,
+}
+
+impl Control {
+    async fn send(&mut self, cmd: &str) -> Result<(), SessionEnd> {
+        let mut out = Vec::with_capacity(cmd.len() + 9);
+        qtm::encode_text(packet::COMMAND, cmd, &mut out);
+        self.stream
+            .write_all(&out)
+            .await
+            .map_err(|e| failed(format!("QTM at {}: sending {cmd:?}: {e}", self.server)))
+    }
+
+    /// The next whole packet (type, payload), waiting at most `wait`.
+    async fn next(&mut self, wait: Duration) -> Result<Option<(u32, Vec<u8>)>, SessionEnd> {
+        let deadline = Instant::now() + wait;
+        loop {
+            match qtm::split_packet(&self.buf) {
+                Ok(Some((kind, payload, n))) => {
+                    let p = payload.to_vec();
+                    self.buf.drain(..n);
+                    return Ok(Some((kind, p)));
+                }
+                Ok(None) => {}
+                Err(e) => {
+                    return Err(failed(format!(
+                        "{} does not speak the QTM RT protocol ({e}): is this QTM's little-endian port (22223 by default; 22222 is the legacy port, 22224 big-endian)?",
+                        self.server
+                    )))
+                }
+            }
+            let mut chunk = [0u8; 16_384];
+            let n = match tokio::time::timeout_at(deadline, self.stream.read(&mut chunk)).await {
+                Err(_) => return Ok(None),
+                Ok(Ok(0)) => {
+                    return Err(failed(format!(
+                        "QTM at {} closed the connection",
+                        self.server
+                    )))
+                }
+                Ok(Ok(n)) => n,
+                Ok(Err(e)) => return Err(failed(format!("QTM at {}: {e}", self.server))),
+            };
+            self.buf.extend_from_slice(&chunk[..n]);
+        }
+    }
+
+    /// Sends `cmd` and waits for its answer (a command or XML packet); events met on the way
+    /// are returned too, so the caller can act on them.
+    async fn ask(&mut self, cmd: &str, events: &mut Vec<u8>) -> Result<(u32, String), SessionEnd> {
+        self.send(cmd).await?;
+        let deadline = Instant::now() + Duration::from_secs(5);
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match self.next(left).await? {
+                None => {
+                    return Err(failed(format!(
+                        "QTM at {} did not answer {cmd:?} within 5 s",
+                        self.server
+                    )))
+                }
+                Some((packet::EVENT, p)) => events.extend(p.first().copied()),
+                Some((packet::ERROR, p)) => {
+                    return Err(failed(format!("QTM refused {cmd:?}: {}", qtm::text(&p))))
+                }
+                Some((kind @ (packet::COMMAND | packet::XML), p)) => {
+                    return Ok((kind, qtm::text(&p).to_string()))
+                }
+                Some(_) => {} // data or no-more-data before streaming starts
+            }
+        }
+    }
+}
+
+/// Runs the QTM client until `cancel` fires.
+pub async fn run_qtm(
+    cfg: SourceConfig,
+    mut world: World,
+    tx: watch::Sender<WorldSnapshot>,
+    base: Instant,
+    cancel: CancellationToken,
+) -> std::io::Result<()> {
+    let udp = UdpSocket::bind(cfg.bind).await?;
+    let mut backoff = Duration::from_millis(500);
+    let mut failures = 0u64;
+    let mut ever = false;
+    let mut last_error = String::new();
+    loop {
+        let r = session(&cfg, &udp, &mut world, &tx, base, &cancel, &mut ever).await;
+        match r {
+            Err(SessionEnd::Cancelled) | Ok(()) => return Ok(()),
+            Err(SessionEnd::Failed(why)) => {
+                failures += 1;
+                // Every new reason is said; the same one again at 1, 2, 4, … failures.
+                if why != last_error || failures.is_power_of_two() {
+                    tracing::warn!(server = %cfg.server, failures, "{why}; retrying");
+                    last_error = why;
+                }
+            }
+        }
+        tx.send_modify(|s| world.publish_into(s));
+        tokio::select! {
+            _ = cancel.cancelled() => return Ok(()),
+            _ = tokio::time::sleep(backoff) => {}
+        }
+        backoff = (backoff * 2).min(Duration::from_secs(5));
+    }
+}
+
+async fn session(
+    cfg: &SourceConfig,
+    udp: &UdpSocket,
+    world: &mut World,
+    tx: &watch::Sender<WorldSnapshot>,
+    base: Instant,
+    cancel: &CancellationToken,
+    ever: &mut bool,
+) -> Result<(), SessionEnd> {
+    let map = cfg.axis_map();
+    let stream = tokio::select! {
+        _ = cancel.cancelled() => return Err(SessionEnd::Cancelled),
+        r = tokio::time::timeout(Duration::from_secs(3), TcpStream::connect(cfg.server)) => match r {
+            Err(_) => return Err(failed(format!("no answer from QTM at {} within 3 s (is the address right and the port open?)", cfg.server))),
+            Ok(Err(e)) => return Err(failed(format!("cannot connect to QTM at {}: {e} (is QTM running with real-time output on, and is {} its little-endian port, 22223 by default?)", cfg.server, cfg.server.port()))),
+            Ok(Ok(s)) => s,
+        },
+    };
+    let _ = stream.set_nodelay(true);
+    let mut ctl = Control {
+        stream,
+        buf: Vec::with_capacity(65_536),
+        server: cfg.server,
+    };
+    let mut events = Vec::new();
+    // QTM greets first ("QTM RT Interface connected").
+    match ctl.next(Duration::from_secs(3)).await? {
+        Some((packet::COMMAND, _)) => {}
+        Some((packet::ERROR, p)) => {
+            return Err(failed(format!(
+                "QTM at {} refused the connection: {}",
+                cfg.server,
+                qtm::text(&p)
+            )))
+        }
+        _ => {
+            return Err(failed(format!(
+                "{} did not greet as QTM does (wrong port?)",
+                cfg.server
+            )))
+        }
+    }
+    let (_, v) = ctl
+        .ask(&format!("Version {}", qtm::VERSION), &mut events)
+        .await?;
+    let mut names = ask_names(&mut ctl, &mut events).await?;
+    let port = udp
+        .local_addr()
+        .map_err(|e| failed(format!("the UDP socket: {e}")))?
+        .port();
+    ctl.send(&format!("StreamFrames AllFrames UDP:{port} 6D"))
+        .await?;
+    if *ever {
+        tracing::warn!(server = %cfg.server, "QTM reconnected (restarted?)");
+        world.source_restarted();
+    } else {
+        tracing::info!(server = %cfg.server, answer = %v, bodies = ?names, udp_port = port, "QTM connected: streaming 6D");
+    }
+    *ever = true;
+    let mut frame = Frame6d::default();
+    let mut mframe = MocapFrame::default();
+    let mut dbuf = vec![0u8; 65_536];
+    let mut last_rx = Instant::now();
+    let mut last_names_req = Instant::now();
+    let mut warned_count = false;
+    let timeout = Duration::from_secs_f64(cfg.server_timeout_s.max(0.2));
+    loop {
+        events.clear();
+        tokio::select! {
+            _ = cancel.cancelled() => {
+                let _ = ctl.send("StreamFrames Stop").await;
+                return Err(SessionEnd::Cancelled);
+            }
+            r = ctl.next(Duration::from_millis(250)) => {
+                match r? {
+                    None => {}
+                    Some((packet::EVENT, p)) => events.extend(p.first().copied()),
+                    Some((packet::ERROR, p)) => return Err(failed(format!("QTM refused streaming 6D: {}", qtm::text(&p)))),
+                    Some((packet::XML, p)) => names = qtm::parse_6d_names(qtm::text(&p)).map_err(|e| failed(format!("QTM's 6D parameters: {e}")))?,
+                    Some(_) => last_rx = Instant::now(),
+                }
+            }
+            r = udp.recv_from(&mut dbuf) => {
+                let Ok((n, from)) = r else { continue };
+                if !same_host(from, cfg.server) {
+                    let k = world.foreign_datagram();
+                    if k.is_power_of_two() {
+                        tracing::warn!(%from, server = %cfg.server, count = k, "ignoring a datagram that is not from the QTM host");
+                    }
+                    tx.send_modify(|s| world.publish_into(s));
+                    continue;
+                }
+                last_rx = Instant::now();
+                let decoded = match qtm::split_packet(&dbuf[..n]) {
+                    Ok(Some((packet::DATA, payload, _))) => qtm::decode_6d(payload, &mut frame),
+                    Ok(Some(_)) => continue,
+                    Ok(None) => Err(qtm::QtmError::Truncated("datagram")),
+                    Err(e) => Err(e),
+                };
+                match decoded {
+                    Ok(()) => {
+                        if frame.bodies.len() != names.len() {
+                            if !warned_count {
+                                tracing::warn!(bodies = frame.bodies.len(), names = names.len(), "QTM's 6D frames and its parameters disagree on the body count: asking for the parameters again");
+                                warned_count = true;
+                            }
+                            if last_names_req.elapsed() >= Duration::from_secs(1) {
+                                ctl.send("GetParameters 6D").await?;
+                                last_names_req = Instant::now();
+                            }
+                        }
+                        qtm_to_mocap(&frame, &names, &map, &mut mframe);
+                        world.ingest(&mframe, seconds_since(base));
+                    }
+                    Err(e) => {
+                        world.decode_error();
+                        if world.stats().decode_errors.is_power_of_two() {
+                            tracing::warn!(%from, error = %e, count = world.stats().decode_errors, "undecodable QTM datagram");
+                        }
+                    }
+                }
+                tx.send_modify(|s| world.publish_into(s));
+            }
+        }
+        for e in events.drain(..) {
+            if e == qtm::event::QTM_SHUTTING_DOWN {
+                return Err(failed(format!("QTM at {} is shutting down", cfg.server)));
+            }
+            if qtm::event::restarts_measurement(e) {
+                tracing::info!(
+                    event = e,
+                    "QTM's measurement restarted: asking for the 6D bodies again"
+                );
+                ctl.send("GetParameters 6D").await?;
+                last_names_req = Instant::now();
+            }
+        }
+        if last_rx.elapsed() > timeout {
+            return Err(failed(format!(
+                "nothing from QTM at {} for {:.1} s (measurement stopped, or frames blocked on their way to UDP port {port}?)",
+                cfg.server,
+                timeout.as_secs_f64()
+            )));
+        }
+    }
+}
+
+/// `GetParameters 6D` → the body names, with a clear word when there are none.
+async fn ask_names(ctl: &mut Control, events: &mut Vec<u8>) -> Result<Vec<String>, SessionEnd> {
+    let (kind, xml) = ctl.ask("GetParameters 6D", events).await?;
+    if kind != packet::XML {
+        return Err(failed(format!(
+            "QTM answered GetParameters 6D with {xml:?}, not XML"
+        )));
+    }
+    let names =
+        qtm::parse_6d_names(&xml).map_err(|e| failed(format!("QTM's 6D parameters: {e}")))?;
+    if names.is_empty() {
+        tracing::warn!(server = %ctl.server, "QTM has no 6DOF bodies defined: define the rigid bodies in QTM (Project Options → 6DOF Tracking) and start a measurement");
+    }
+    Ok(names)
+}

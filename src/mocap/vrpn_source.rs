@@ -1,0 +1,227 @@
+//! The VRPN tracker client (`[mocap.source] kind = "vrpn"`): a TCP-only VRPN connection to the
+//! server (Vicon Tracker, Motive, NOKOV, or `vrpn_server`; port 3883), as a VRPN client
+//! connecting with `tcp://` does: both sides write the cookie, the server describes its senders
+//! (one tracker per rigid body, named as the rig names it) and message types, then streams
+//! `vrpn_Tracker Pos_Quat` reports, which become body samples named by the tracker (or by the
+//! `[[mocap.world.bodies]]` entry whose `tracker` names it). Only the configured sensor (0 by
+//! default) is read. The connection is reopened (backing off to 5 s) when it closes or nothing
+//! has come for `server_timeout_s`.
+
+use super::ingest::{seconds_since, SourceConfig};
+use super::vrpn::{self, Names};
+use super::world::{World, WorldSnapshot};
+use super::{BodySample, MocapFrame};
+use std::time::Duration;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::TcpStream;
+use tokio::sync::watch;
+use tokio::time::Instant;
+use tokio_util::sync::CancellationToken;
+
+/// Runs the VRPN client until `cancel` fires. `aliases` maps a tracker name to the body name
+/// the world knows it by.
+pub async fn run_vrpn(
+    cfg: SourceConfig,
+    aliases: Vec<(String, String)>,
+    mut world: World,
+    tx: watch::Sender<WorldSnapshot>,
+    base: Instant,
+    cancel: CancellationToken,
+) -> std::io::Result<()> {
+    let mut backoff = Duration::from_millis(500);
+    let mut failures = 0u64;
+    let mut last_error = String::new();
+    let mut ever = false;
+    loop {
+        match session(&cfg, &aliases, &mut world, &tx, base, &cancel, &mut ever).await {
+            None => return Ok(()),
+            Some(why) => {
+                failures += 1;
+                if why != last_error || failures.is_power_of_two() {
+                    tracing::warn!(server = %cfg.server, failures, "{why}; retrying");
+                    last_error = why;
+                }
+            }
+        }
+        tokio::select! {
+            _ = cancel.cancelled() => return Ok(()),
+            _ = tokio::time::sleep(backoff) => {}
+        }
+        backoff = (backoff * 2).min(Duration::from_secs(5));
+    }
+}
+
+/// One connection; `None` when cancelled, else why it ended.
+async fn session(
+    cfg: &SourceConfig,
+    aliases: &[(String, String)],
+    world: &mut World,
+    tx: &watch::Sender<WorldSnapshot>,
+    base: Instant,
+    cancel: &CancellationToken,
+    ever: &mut bool,
+) -> Option<String> {
+    let map = cfg.axis_map();
+    let server = cfg.server;
+    let mut stream = tokio::select! {
+        _ = cancel.cancelled() => return None,
+        r = tokio::time::timeout(Duration::from_secs(3), TcpStream::connect(server)) => match r {
+            Err(_) => return Some(format!("no answer from the VRPN server at {server} within 3 s")),
+            Ok(Err(e)) => return Some(format!("cannot connect to the VRPN server at {server}: {e} (is the rig's VRPN output on, and is {} its port, 3883 by default?)", server.port())),
+            Ok(Ok(s)) => s,
+        },
+    };
+    let _ = stream.set_nodelay(true);
+    if let Err(e) = stream.write_all(vrpn::COOKIE).await {
+        return Some(format!("VRPN server at {server}: {e}"));
+    }
+    let mut buf: Vec<u8> = Vec::with_capacity(65_536);
+    let mut chunk = vec![0u8; 65_536];
+    let mut cookie_ok = false;
+    let mut names = Names::default();
+    let mut mframe = MocapFrame::default();
+    let timeout = Duration::from_secs_f64(cfg.server_timeout_s.max(0.2));
+    let mut frames = 0u64;
+    loop {
+        let mut frame_len = 0usize;
+        let n = tokio::select! {
+            _ = cancel.cancelled() => return None,
+            r = tokio::time::timeout(timeout, stream.read(&mut chunk)) => match r {
+                Err(_) => return Some(format!("nothing from the VRPN server at {server} for {:.1} s", timeout.as_secs_f64())),
+                Ok(Ok(0)) => return Some(format!("the VRPN server at {server} closed the connection")),
+                Ok(Ok(n)) => n,
+                Ok(Err(e)) => return Some(format!("VRPN server at {server}: {e}")),
+            },
+        };
+        buf.extend_from_slice(&chunk[..n]);
+        if !cookie_ok {
+            if buf.len() < vrpn::COOKIE_LEN {
+                continue;
+            }
+            if let Err(e) = vrpn::check_cookie(&buf[..vrpn::COOKIE_LEN]) {
+                return Some(format!("{server}: {e} (wrong port?)"));
+            }
+            buf.drain(..vrpn::COOKIE_LEN);
+            cookie_ok = true;
+            if *ever {
+                tracing::warn!(%server, "VRPN server reconnected (restarted?)");
+                world.source_restarted();
+            } else {
+                tracing::info!(%server, "VRPN server connected");
+            }
+            *ever = true;
+        }
+        let mut used = 0usize;
+        loop {
+            let (h, payload, len) = match vrpn::split_message(&buf[used..]) {
+                Ok(Some(m)) => m,
+                Ok(None) => break,
+                Err(e) => {
+                    return Some(format!(
+                        "the VRPN server at {server} sent a bad message ({e})"
+                    ))
+                }
+            };
+            used += len;
+            if names.learn(&h, payload) {
+                if h.kind == vrpn::SENDER_DESCRIPTION {
+                    tracing::info!(
+                        tracker = names.sender(h.sender).unwrap_or("?"),
+                        "VRPN tracker announced"
+                    );
+                }
+                continue;
+            }
+            if h.kind < 0 || names.kind(h.kind) != Some(vrpn::POS_QUAT) {
+                continue;
+            }
+            let r = match vrpn::decode_pos_quat(payload) {
+                Ok(r) => r,
+                Err(e) => {
+                    world.decode_error();
+                    if world.stats().decode_errors.is_power_of_two() {
+                        tracing::warn!(error = %e, "undecodable VRPN tracker report");
+                    }
+                    continue;
+                }
+            };
+            if r.sensor != cfg.sensor {
+                continue;
+            }
+            let Some(tracker) = names.sender(h.sender) else {
+                continue;
+            };
+            let name = aliases
+                .iter()
+                .find(|(t, _)| t == tracker)
+                .map_or(tracker, |(_, n)| n.as_str());
+            // The reports of one server cycle arrive together: one frame of several bodies
+            // (a body seen twice starts the next frame).
+            if frame_len > 0
+                && mframe.bodies[..frame_len]
+                    .iter()
+                    .any(|b| b.name.as_deref() == Some(name))
+            {
+                frames += 1;
+                finish_frame(&mut mframe, frame_len, frames);
+                world.ingest(&mframe, seconds_since(base));
+                frame_len = 0;
+            }
+            add_report(&r, name, h.time_s(), &map, &mut mframe, frame_len);
+            frame_len += 1;
+        }
+        if frame_len > 0 {
+            frames += 1;
+            finish_frame(&mut mframe, frame_len, frames);
+            world.ingest(&mframe, seconds_since(base));
+            tx.send_modify(|s| world.publish_into(s));
+        }
+        buf.drain(..used);
+    }
+}
+
+/// Puts a tracker report at `out.bodies[i]` (reusing the slot and its name's string): position
+/// in metres and quaternion x, y, z, w in the rig's axes, mapped to NED.
+pub fn add_report(
+    r: &vrpn::PosQuat,
+    name: &str,
+    time_s: f64,
+    map: &crate::geometry::AxisMap,
+    out: &mut MocapFrame,
+    i: usize,
+) {
+    use crate::geometry::Vec3;
+    out.timestamp_s = time_s;
+    out.latency_s = None;
+    let pos = map.position(Vec3::new(r.pos[0], r.pos[1], r.pos[2]));
+    let att = map.orientation(r.quat);
+    match out.bodies.get_mut(i) {
+        Some(b) => {
+            match &mut b.name {
+                Some(n) if n == name => {}
+                Some(n) => {
+                    n.clear();
+                    n.push_str(name);
+                }
+                n => *n = Some(name.to_string()),
+            }
+            b.id = None;
+            b.pos = pos;
+            b.att = att;
+            b.tracked = true;
+        }
+        None => out.bodies.push(BodySample {
+            id: None,
+            name: Some(name.to_string()),
+            pos,
+            att,
+            tracked: true,
+        }),
+    }
+}
+
+/// Ends a frame of `len` bodies (the slots after it are kept for reuse, not sent).
+fn finish_frame(out: &mut MocapFrame, len: usize, number: u64) {
+    out.frame_number = Some(number as i64);
+    out.bodies.truncate(len);
+}
