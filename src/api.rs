@@ -250,6 +250,9 @@ crate::api_type! {
         /// Datagrams from senders other than the configured mocap server, dropped.
         foreign_datagrams: u64,
         dropped_frames: u64,
+        /// Why the mocap source is not streaming (cannot connect, refused, no bodies), while
+        /// it is not.
+        problem: Option<String>,
     }
 }
 
@@ -397,6 +400,7 @@ fn world_json(st: &Running) -> Value {
             decode_errors: w.stats.decode_errors,
             foreign_datagrams: w.stats.foreign_datagrams,
             dropped_frames: w.stats.dropped_frames,
+            problem: w.stats.problem.clone(),
         },
     };
     serde_json::to_value(view).unwrap_or(Value::Null)

@@ -292,7 +292,10 @@ fn the_shipped_mocap_config_loads_and_bad_keys_are_named() {
         ("[source]\nkind = \"qtm\"\n", UpAxis::Z),
         ("[source]\nkind = \"qtm\"\nup_axis = \"y\"\n", UpAxis::Y),
         ("[source]\nkind = \"vrpn\"\n", UpAxis::Y),
-        ("[source]\nkind = \"vrpn\"\nup_axis = \"z\"\nsensor = 1\n", UpAxis::Z),
+        (
+            "[source]\nkind = \"vrpn\"\nup_axis = \"z\"\nsensor = 1\n",
+            UpAxis::Z,
+        ),
     ] {
         let c = MocapConfig::from_toml_str(src).unwrap();
         assert_eq!(c.source.axis_map().up, up, "{src}");

@@ -404,3 +404,58 @@ fn the_daemon_reads_a_real_vrpn_server_and_sees_it_spin() {
         "{rate} reports/s from a 100 Hz tracker"
     );
 }
+
+/// Pointed at the wrong thing, each client says what to fix, in `/world`'s `mocap.problem`
+/// (and the log): nothing listening, a VRPN server on the QTM source, QTM on the VRPN source.
+#[test]
+fn wrong_ports_say_what_to_fix() {
+    let closed = {
+        let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        l.local_addr().unwrap().to_string()
+    };
+    let (_mock, addrs) = mock(
+        &[
+            "--qtm",
+            "127.0.0.1:0",
+            "--vrpn",
+            "127.0.0.1:0",
+            "--rate",
+            "50",
+        ],
+        &["QTM RT on", "VRPN on"],
+    );
+    let cases = [
+        ("qtm", closed.as_str(), "22223"),
+        (
+            "qtm",
+            addrs[1].as_str(),
+            "does not speak the QTM RT protocol",
+        ),
+        ("vrpn", closed.as_str(), "3883"),
+        ("vrpn", addrs[0].as_str(), "not a VRPN server"),
+    ];
+    for (i, (kind, server, says)) in cases.into_iter().enumerate() {
+        let d = daemon(
+            &format!("wrong-{i}.toml"),
+            kind,
+            server,
+            "",
+            &[("drone1", "vehicle")],
+            free_port(),
+        );
+        let t0 = Instant::now();
+        loop {
+            let w = world(&d);
+            let p = w["mocap"]["problem"].as_str().unwrap_or("").to_string();
+            if p.contains(says) {
+                println!("{kind} → {server}: {p}");
+                break;
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(10),
+                "{kind} → {server}: {p:?} does not say {says:?}"
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+}

@@ -172,6 +172,7 @@ pub async fn run_qtm(
             Err(SessionEnd::Failed(why)) => {
                 failures += 1;
                 // Every new reason is said; the same one again at 1, 2, 4, … failures.
+                world.set_problem(Some(&why));
                 if why != last_error || failures.is_power_of_two() {
                     tracing::warn!(server = %cfg.server, failures, "{why}; retrying");
                     last_error = why;
@@ -298,6 +299,7 @@ async fn session(
                                 last_names_req = Instant::now();
                             }
                         }
+                        world.set_problem(frame.bodies.is_empty().then_some(NO_BODIES));
                         qtm_to_mocap(&frame, &names, &map, &mut mframe);
                         world.ingest(&mframe, seconds_since(base));
                     }
@@ -334,6 +336,8 @@ async fn session(
     }
 }
 
+const NO_BODIES: &str = "QTM has no 6DOF bodies defined: define the rigid bodies in QTM (Project Options → 6DOF Tracking) and start a measurement";
+
 /// `GetParameters 6D` → the body names, with a clear word when there are none.
 async fn ask_names(ctl: &mut Control, events: &mut Vec<u8>) -> Result<Vec<String>, SessionEnd> {
     let (kind, xml) = ctl.ask("GetParameters 6D", events).await?;
@@ -345,7 +349,7 @@ async fn ask_names(ctl: &mut Control, events: &mut Vec<u8>) -> Result<Vec<String
     let names =
         qtm::parse_6d_names(&xml).map_err(|e| failed(format!("QTM's 6D parameters: {e}")))?;
     if names.is_empty() {
-        tracing::warn!(server = %ctl.server, "QTM has no 6DOF bodies defined: define the rigid bodies in QTM (Project Options → 6DOF Tracking) and start a measurement");
+        tracing::warn!(server = %ctl.server, "{NO_BODIES}");
     }
     Ok(names)
 }

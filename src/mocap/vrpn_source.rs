@@ -37,12 +37,14 @@ pub async fn run_vrpn(
             None => return Ok(()),
             Some(why) => {
                 failures += 1;
+                world.set_problem(Some(&why));
                 if why != last_error || failures.is_power_of_two() {
                     tracing::warn!(server = %cfg.server, failures, "{why}; retrying");
                     last_error = why;
                 }
             }
         }
+        tx.send_modify(|s| world.publish_into(s));
         tokio::select! {
             _ = cancel.cancelled() => return Ok(()),
             _ = tokio::time::sleep(backoff) => {}
@@ -171,6 +173,7 @@ async fn session(
             frame_len += 1;
         }
         if frame_len > 0 {
+            world.set_problem(None);
             frames += 1;
             finish_frame(&mut mframe, frame_len, frames);
             world.ingest(&mframe, seconds_since(base));

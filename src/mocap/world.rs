@@ -143,6 +143,9 @@ pub struct SourceStats {
     pub restarts: u64,
     /// Frames missing from the source's frame counter (lost datagrams or dropped frames).
     pub dropped_frames: u64,
+    /// Why the source is not streaming, while it is not (QTM, VRPN: "cannot connect to …",
+    /// "QTM refused …"); `None` once frames flow.
+    pub problem: Option<String>,
 }
 
 /// What the world model publishes.
@@ -208,6 +211,13 @@ impl World {
         for t in &mut self.tracks {
             t.filter.reset();
             t.last_t = f64::NEG_INFINITY;
+        }
+    }
+
+    /// Says why the source is not streaming (`None`: it is).
+    pub fn set_problem(&mut self, why: Option<&str>) {
+        if self.snapshot.stats.problem.as_deref() != why {
+            self.snapshot.stats.problem = why.map(str::to_string);
         }
     }
 
@@ -439,6 +449,9 @@ impl World {
         out.stats.latency_s = st.latency_s;
         out.stats.restarts = st.restarts;
         out.stats.dropped_frames = st.dropped_frames;
+        if out.stats.problem != st.problem {
+            out.stats.problem.clone_from(&st.problem);
+        }
         if out.stats.rejected != st.rejected {
             out.stats.rejected.clone_from(&st.rejected);
         }
