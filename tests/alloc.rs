@@ -100,6 +100,100 @@ fn the_mocap_hot_path_does_not_allocate_per_frame() {
     }
 }
 
+/// QTM 6D packets and VRPN tracker reports: decode → NED → world → snapshot, nothing allocated
+/// per frame once the buffers have grown to the rig's bodies.
+#[test]
+fn the_qtm_and_vrpn_paths_do_not_allocate_per_frame() {
+    use fieldpilot::mocap::qtm::{self, Body6d, Frame6d};
+    use fieldpilot::mocap::qtm_source::qtm_to_mocap;
+    use fieldpilot::mocap::vrpn::{self, Header, PosQuat};
+    use fieldpilot::mocap::vrpn_source::add_report;
+    let map = AxisMap::default();
+    let names: Vec<String> = (0..10).map(|i| format!("body{i}")).collect();
+    let mut frame = Frame6d {
+        bodies: vec![
+            Body6d {
+                rot: qtm::quat_to_columns([0.0, 0.0, 0.0, 1.0]),
+                ..Body6d::default()
+            };
+            10
+        ],
+        ..Frame6d::default()
+    };
+    let (mut wire, mut decoded, mut mocap) = (
+        Vec::with_capacity(4096),
+        Frame6d::default(),
+        MocapFrame::default(),
+    );
+    let mut world = World::new(WorldConfig::default());
+    let mut snapshot = WorldSnapshot::default();
+    for k in 1..2000u32 {
+        frame.frame = k;
+        frame.timestamp_us = i64::from(k) * 10_000;
+        for (i, b) in frame.bodies.iter_mut().enumerate() {
+            b.pos_mm = [k as f32, i as f32 * 100.0, 1000.0];
+        }
+        wire.clear();
+        qtm::encode_6d(&frame, false, &mut wire);
+        let before = allocations();
+        let (_, payload, _) = qtm::split_packet(&wire).unwrap().unwrap();
+        qtm::decode_6d(payload, &mut decoded).unwrap();
+        qtm_to_mocap(&decoded, &names, &map, &mut mocap);
+        assert_eq!(world.ingest(&mocap, f64::from(k) / 100.0), 10);
+        world.publish_into(&mut snapshot);
+        if k > 10 {
+            assert_eq!(allocations(), before, "QTM frame {k}");
+        }
+    }
+    // VRPN: one report per tracker per cycle.
+    let mut world = World::new(WorldConfig::default());
+    let mut stream = Vec::with_capacity(8192);
+    let mut mocap = MocapFrame::default();
+    for k in 1..2000i32 {
+        stream.clear();
+        for i in 0..10 {
+            let r = PosQuat {
+                sensor: 0,
+                pos: [f64::from(k) * 1e-3, f64::from(i), 1.0],
+                quat: [0.0, 0.0, 0.0, 1.0],
+            };
+            vrpn::encode_message(
+                Header {
+                    sec: k / 100,
+                    usec: (k % 100) * 10_000,
+                    sender: i,
+                    kind: 0,
+                },
+                0,
+                &vrpn::encode_pos_quat(&r),
+                &mut stream,
+            );
+        }
+        let before = allocations();
+        let mut at = 0;
+        let mut n = 0;
+        while let Ok(Some((h, payload, used))) = vrpn::split_message(&stream[at..]) {
+            at += used;
+            let r = vrpn::decode_pos_quat(payload).unwrap();
+            add_report(
+                &r,
+                &names[h.sender as usize],
+                h.time_s(),
+                &map,
+                &mut mocap,
+                n,
+            );
+            n += 1;
+        }
+        mocap.bodies.truncate(n);
+        assert_eq!(world.ingest(&mocap, f64::from(k) / 100.0), 10);
+        world.publish_into(&mut snapshot);
+        if k > 10 {
+            assert_eq!(allocations(), before, "VRPN cycle {k}");
+        }
+    }
+}
+
 #[test]
 fn an_epfc_safe_step_does_not_allocate() {
     use fieldpilot::control::{

@@ -109,3 +109,124 @@ proptest! {
         }
     }
 }
+
+/// A valid QTM 6D packet (or VRPN message stream) with bytes flipped and cut.
+fn mutated(valid: Vec<u8>, flips: Vec<(usize, u8)>, cut: usize) -> Vec<u8> {
+    let mut buf = valid;
+    for (at, b) in flips {
+        let i = at % buf.len();
+        buf[i] = b;
+    }
+    buf.truncate(cut % (buf.len() + 1));
+    buf
+}
+
+fn qtm_frame(n: usize, residual: bool) -> Vec<u8> {
+    use fieldpilot::mocap::qtm::{self, Body6d, Frame6d};
+    let frame = Frame6d {
+        timestamp_us: 1,
+        frame: 2,
+        bodies: (0..n)
+            .map(|i| Body6d {
+                pos_mm: [i as f32, 0.0, 1000.0],
+                rot: qtm::quat_to_columns([0.0, 0.0, 0.0, 1.0]),
+                residual: None,
+            })
+            .collect(),
+        ..Frame6d::default()
+    };
+    let mut out = Vec::new();
+    qtm::encode_6d(&frame, residual, &mut out);
+    out
+}
+
+fn vrpn_stream(n: usize) -> Vec<u8> {
+    use fieldpilot::mocap::vrpn::{self, Header, PosQuat};
+    let mut out = Vec::new();
+    vrpn::encode_description(vrpn::TYPE_DESCRIPTION, 0, vrpn::POS_QUAT, 0, 0, &mut out);
+    for i in 0..n as i32 {
+        vrpn::encode_description(
+            vrpn::SENDER_DESCRIPTION,
+            i,
+            &format!("t{i}"),
+            0,
+            0,
+            &mut out,
+        );
+        let r = PosQuat {
+            sensor: 0,
+            pos: [1.0, 2.0, 3.0],
+            quat: [0.0, 0.0, 0.0, 1.0],
+        };
+        vrpn::encode_message(
+            Header {
+                sec: 1,
+                usec: 2,
+                sender: i,
+                kind: 0,
+            },
+            0,
+            &vrpn::encode_pos_quat(&r),
+            &mut out,
+        );
+    }
+    out
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(3000))]
+
+    /// QTM: any bytes, and valid 6D packets mutated, decode or are an error; a decoded frame
+    /// never claims more bodies than its bytes hold; XML of any text never panics.
+    #[test]
+    fn qtm_packets_never_panic(
+        bytes in prop::collection::vec(any::<u8>(), 0..2048),
+        n in 0usize..20,
+        residual in any::<bool>(),
+        flips in prop::collection::vec((any::<usize>(), any::<u8>()), 0..8),
+        cut in any::<usize>(),
+        xml in ".{0,200}",
+    ) {
+        use fieldpilot::mocap::qtm;
+        let mut f = qtm::Frame6d::default();
+        for b in [bytes.clone(), mutated(qtm_frame(n, residual), flips, cut)] {
+            let _ = qtm::decode_6d(&b, &mut f);
+            if let Ok(Some((_, payload, used))) = qtm::split_packet(&b) {
+                prop_assert!(used <= b.len());
+                if qtm::decode_6d(payload, &mut f).is_ok() {
+                    prop_assert!(f.bodies.len() * 48 <= payload.len());
+                    let mut m = MocapFrame::default();
+                    fieldpilot::mocap::qtm_source::qtm_to_mocap(&f, &[], &AxisMap::default(), &mut m);
+                    prop_assert_eq!(m.bodies.len(), f.bodies.len());
+                }
+            }
+        }
+        let _ = qtm::parse_6d_names(&xml);
+        let _ = qtm::parse_6d_names(&format!("<The_6D><Body><Name>{xml}</Body>"));
+        let _ = qtm::parse_stream_command(&xml);
+    }
+
+    /// VRPN: any bytes, and valid message streams mutated, split into messages or are an error,
+    /// never reading past the buffer.
+    #[test]
+    fn vrpn_streams_never_panic(
+        bytes in prop::collection::vec(any::<u8>(), 0..2048),
+        n in 0usize..10,
+        flips in prop::collection::vec((any::<usize>(), any::<u8>()), 0..8),
+        cut in any::<usize>(),
+    ) {
+        use fieldpilot::mocap::vrpn;
+        let _ = vrpn::check_cookie(&bytes);
+        for b in [bytes.clone(), mutated(vrpn_stream(n), flips, cut)] {
+            let mut names = vrpn::Names::default();
+            let mut at = 0;
+            while let Ok(Some((h, payload, used))) = vrpn::split_message(&b[at..]) {
+                prop_assert!(used >= vrpn::HEADER && at + used <= b.len());
+                at += used;
+                if !names.learn(&h, payload) {
+                    let _ = vrpn::decode_pos_quat(payload);
+                }
+            }
+        }
+    }
+}
