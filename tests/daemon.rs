@@ -289,16 +289,26 @@ fn the_demo_flies_through_the_api() {
 #[test]
 fn config_check_accepts_the_shipped_files_and_names_bad_keys() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_fieldpilot"))
-        .args(["config", "check"])
-        .arg(root.join("config/default.toml"))
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    for f in [
+        "default.toml",
+        "lab-px4-optitrack.toml",
+        "lab-ardupilot-json.toml",
+        "lab-qtm.toml",
+        "lab-vicon-vrpn.toml",
+        "docker-mock-lab.toml",
+    ] {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_fieldpilot"))
+            .env_remove("FIELDPILOT_API_TOKEN")
+            .args(["config", "check"])
+            .arg(root.join("config").join(f))
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{f}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
     // The file is the built-in demo.
     let file = fieldpilot::daemon::DaemonConfig::from_toml_str(
         &std::fs::read_to_string(root.join("config/default.toml")).unwrap(),
