@@ -459,3 +459,62 @@ fn wrong_ports_say_what_to_fix() {
         }
     }
 }
+
+/// A rig that restarts (QTM closed and opened again, a VRPN server relaunched) on the same port:
+/// the client notices (the body goes stale, `mocap.problem` says why), reconnects by itself and
+/// the bodies come back.
+#[test]
+fn the_clients_reconnect_when_the_rig_restarts() {
+    for (flag, label, kind) in [("--qtm", "QTM RT on", "qtm"), ("--vrpn", "VRPN on", "vrpn")] {
+        let port = {
+            let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+            l.local_addr().unwrap().port()
+        };
+        let addr = format!("127.0.0.1:{port}");
+        let start = || mock(&[flag, &addr, "--rate", "100"], &[label]).0;
+        let first = start();
+        let d = daemon(
+            &format!("restart-{kind}.toml"),
+            kind,
+            &addr,
+            "server_timeout_s = 0.5",
+            &[("drone1", "vehicle")],
+            free_port(),
+        );
+        let w = tracked(&d, "drone1", 10);
+        let frames = w["mocap"]["frames"].as_u64().unwrap();
+        drop(first);
+        // Gone: the body goes stale and the source says why.
+        let t0 = Instant::now();
+        loop {
+            let w = world(&d);
+            if body(&w, "drone1").is_some_and(|b| b["tracked"] == false)
+                && w["mocap"]["problem"].is_string()
+            {
+                println!("{kind} gone: {}", w["mocap"]["problem"]);
+                break;
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(10),
+                "{kind}: never noticed: {w}"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let _second = start();
+        let t0 = Instant::now();
+        loop {
+            let w = world(&d);
+            let back = body(&w, "drone1").is_some_and(|b| b["tracked"] == true)
+                && w["mocap"]["frames"].as_u64() > Some(frames + 50)
+                && w["mocap"]["problem"].is_null();
+            if back {
+                break;
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(15),
+                "{kind}: never came back: {w}"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
