@@ -228,8 +228,8 @@ pub struct DaemonConfig {
     pub api: ApiConfig,
     /// Supervisor rate, Hz (10–500).
     pub rate_hz: f64,
-    /// How long before each tick the clock thread stops sleeping and spins, µs (0–2000, default
-    /// 250; 0 = sleep only). Buys an exact period (jitter p99 0.5 → ~0.1 ms) for ~1–3 % of a core.
+    /// No longer used (0–2000 still accepted so older files load): the loop once spun this long
+    /// before each tick; it is now woken by each mocap frame and nothing spins.
     pub tick_spin_us: f64,
     pub mocap: MocapConfig,
     pub vehicles: Vec<VehicleEntry>,

@@ -75,15 +75,24 @@ fn the_demo_flies_through_the_api() {
     }
     let (code, list) = http(&d, "GET", "/vehicles", None);
     assert_eq!((code, list.as_array().map(Vec::len)), (200, Some(1)));
-    let (_, w) = http(&d, "GET", "/world", None);
-    let roles: Vec<&str> = w["bodies"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .filter_map(|b| b["role"].as_str())
-        .collect();
-    for r in ["vehicle", "target", "obstacle"] {
-        assert!(roles.contains(&r), "{roles:?}");
+    // Every role is in the world once the mock rig's first frames are in.
+    let t0 = Instant::now();
+    loop {
+        let (_, w) = http(&d, "GET", "/world", None);
+        let roles: Vec<String> = w["bodies"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter_map(|b| b["role"].as_str().map(str::to_string))
+            .collect();
+        if ["vehicle", "target", "obstacle"]
+            .iter()
+            .all(|r| roles.iter().any(|x| x == r))
+        {
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(10), "{roles:?}");
+        std::thread::sleep(Duration::from_millis(50));
     }
 
     // Prometheus metrics and the SSE stream.

@@ -307,6 +307,8 @@ struct Vehicle {
     next_pose_forward: f64,
     /// Since when the vehicle's own pose has been forwarded without a gap (its EKF needs a moment).
     forwarding_since: Option<f64>,
+    /// The mocap timestamp of the sample its last control step used (the next step's `dt`).
+    last_step_t_s: f64,
     /// Its index: the id of its flight logs on the log thread.
     index: usize,
     /// A flight log is open (on the log thread) for the current flight.
@@ -596,9 +598,9 @@ async fn mode_reported(
     })
 }
 
-/// The loop's clock: its rate, and how long before each deadline the clock thread stops
-/// sleeping and spins (the kernel's wake-up of a sleeping thread is late by 0.1–0.4 ms on a
-/// shared VM; spinning the last part keeps the period exact for a few percent of a core).
+/// The loop's clock: its rate (control steps per second, phase-locked to the mocap frames; see
+/// [`Trigger`]). `spin_s` is no longer used (the loop once spun before each deadline; nothing
+/// spins now) and kept so that callers and older configurations still build and load.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct TickClock {
     pub rate_hz: f64,
@@ -613,6 +615,357 @@ impl TickClock {
             spin_s: 250e-6,
         }
     }
+}
+
+/// Why a control step runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StepKind {
+    /// A new mocap frame is in the world (the step runs at once: phase-locked to the mocap).
+    Frame,
+    /// No frame came in time: the deadline clock keeps the rate (and the setpoint stream) up.
+    Deadline,
+}
+
+/// When the control steps run: at `rate_hz` on average, on the mocap frames. A frame starts a
+/// step when the next step is due within half a frame interval, so a faster stream is
+/// decimated evenly (240 Hz for 100 Hz: every 2nd, 3rd, 2nd, … frame) and a stream at the
+/// loop's rate is taken frame by frame; the due time advances by the period (not from the step
+/// time), so the average rate is exact. When no frame has come a period after a step was due,
+/// the deadline clock runs the step. **Pure**: time enters as arguments.
+#[derive(Clone, Debug)]
+pub struct Trigger {
+    period: Duration,
+    due: std::time::Instant,
+    last_deadline: std::time::Instant,
+}
+
+impl Trigger {
+    pub fn new(period_s: f64, now: std::time::Instant) -> Trigger {
+        let period = Duration::from_secs_f64(period_s);
+        Trigger {
+            period,
+            due: now + period,
+            last_deadline: now + period * 2,
+        }
+    }
+
+    /// When the deadline clock runs a step if no frame comes first.
+    pub fn deadline(&self) -> std::time::Instant {
+        self.due + self.period
+    }
+
+    /// The deadline the last deadline step was for (its wake-up lateness is measured from it).
+    pub fn last_deadline(&self) -> std::time::Instant {
+        self.last_deadline
+    }
+
+    /// Whether a step runs now, and why; `new_frame` says a mocap frame arrived since the last
+    /// call, `mocap_hz` is the stream's rate (0 when unknown).
+    pub fn decide(
+        &mut self,
+        now: std::time::Instant,
+        new_frame: bool,
+        mocap_hz: f64,
+    ) -> Option<StepKind> {
+        let half_frame = if mocap_hz > 0.0 && mocap_hz.is_finite() {
+            Duration::from_secs_f64((0.5 / mocap_hz).min(self.period.as_secs_f64()))
+        } else {
+            Duration::ZERO
+        };
+        let kind = if new_frame && now + half_frame >= self.due {
+            StepKind::Frame
+        } else if now >= self.deadline() {
+            self.last_deadline = self.deadline();
+            StepKind::Deadline
+        } else {
+            return None;
+        };
+        self.due += self.period;
+        if self.due + self.period < now {
+            // Far behind (a stall, or a long gap in the frames): start again from now.
+            self.due = now + self.period;
+        }
+        Some(kind)
+    }
+}
+
+/// Buffers kept across steps: a step allocates nothing in steady state.
+#[derive(Default)]
+struct Scratch {
+    /// Every vehicle's position and velocity, for the others' obstacle lists.
+    positions: Vec<(usize, Option<(Vec3, Vec3)>)>,
+    obstacles: Vec<Obstacle>,
+}
+
+/// What every vehicle's step reads.
+struct StepContext<'a> {
+    snapshot: &'a WorldSnapshot,
+    now: f64,
+    mocap_base: Instant,
+    period: f64,
+    virtual_obstacles: &'a [VirtualObstacle],
+    logs: Option<&'a crate::flightlog::LogWriter>,
+}
+
+/// One control step of every vehicle: observe → decide → plan the goal → gather obstacles →
+/// control → command → record → publish.
+fn step_all(vs: &mut [Vehicle], ctx: &StepContext, scratch: &mut Scratch) {
+    scratch.positions.clear();
+    scratch.positions.extend(vs.iter().map(|v| {
+        (
+            v.index,
+            ctx.snapshot.body(&v.setup.body).map(|b| (b.pos, b.vel)),
+        )
+    }));
+    for v in vs.iter_mut() {
+        decide(v, ctx);
+        let me = ctx.snapshot.body(&v.setup.body);
+        forward_pose(v, me, ctx.now);
+        let mut flown = None;
+        if let (Some(b), Mode::Hovering | Mode::Tracking) = (me, v.machine.mode) {
+            let goal = plan_goal(v, b, ctx);
+            gather_obstacles(v, ctx, &scratch.positions, &mut scratch.obstacles);
+            let cmd = control(v, b, &goal, &scratch.obstacles, ctx.period);
+            command(v, b, &cmd, ctx.mocap_base);
+            flown = Some((goal.pos, cmd.vel_ned));
+        }
+        record(v, me, ctx, &scratch.positions, flown);
+        publish(v, me, ctx.now, flown);
+    }
+}
+
+/// Observe → the machine's transition → its actions (commands run in their own tasks); a
+/// take-off opens the flight log, landing closes it.
+fn decide(v: &mut Vehicle, ctx: &StepContext) {
+    let o = observe(v, ctx.snapshot, ctx.now);
+    let before = v.machine.mode;
+    let actions = v.machine.tick(&o);
+    if v.machine.mode != before {
+        tracing::info!(vehicle = %v.setup.name, from = ?before, to = ?v.machine.mode, failsafe = ?v.machine.failsafe, "mode change");
+    }
+    if v.machine.mode == Mode::TakingOff && !v.logging {
+        if let (Some(dir), Some(l)) = (&v.setup.log_dir, ctx.logs) {
+            l.open(v.index, dir, &v.setup.name, &v.setup.log_meta);
+            v.logging = true;
+        }
+    }
+    if v.machine.mode != before && v.machine.mode == Mode::Landed {
+        close_log(v, ctx.logs);
+    }
+    if !actions.is_empty() {
+        execute(v, actions, None);
+    }
+}
+
+/// The vehicle's own pose to its EKF at [`POSE_FORWARD_HZ`] while the mocap has it.
+fn forward_pose(v: &mut Vehicle, me: Option<&crate::mocap::world::BodyState>, now: f64) {
+    let fresh = me.is_some_and(|b| b.is_fresh(now, v.setup.timeouts.mocap_timeout_s));
+    if fresh {
+        v.forwarding_since.get_or_insert(now);
+    } else if me.is_none_or(|b| !b.is_fresh(now, POSE_GAP_RESET_S)) {
+        v.forwarding_since = None;
+    }
+    if let Some(b) = me {
+        if fresh && now >= v.next_pose_forward {
+            v.next_pose_forward = next_forward(v.next_pose_forward, now);
+            let usec = (b.t_s.max(0.0) * 1e6) as u64;
+            v.link.try_forward_pose(usec, b.pos, b.att, b.vel);
+        }
+    }
+}
+
+/// Where the vehicle is going: its track target (a body, a point, the current waypoint) or its
+/// hover point.
+fn plan_goal(v: &mut Vehicle, b: &crate::mocap::world::BodyState, ctx: &StepContext) -> Goal {
+    match (&v.track, v.machine.mode) {
+        (Some(spec), Mode::Tracking) => {
+            let (pos, vel) = match &spec.target {
+                Target::Body(n) => ctx
+                    .snapshot
+                    .body(n)
+                    .map_or((b.pos, Vec3::ZERO), |t| (t.pos, t.vel)),
+                Target::Point(p) => (Vec3::from(*p), Vec3::ZERO),
+                Target::Waypoints { .. } => {
+                    let wp = v.waypoints.as_mut().map(|w| {
+                        w.update(ctx.now, b.pos);
+                        w.current()
+                    });
+                    (wp.flatten().unwrap_or(b.pos), Vec3::ZERO)
+                }
+            };
+            Goal {
+                pos,
+                vel,
+                standoff_m: spec.standoff_m,
+                yaw: if spec.face_target {
+                    YawMode::FaceTarget
+                } else {
+                    YawMode::Hold(b.yaw)
+                },
+            }
+        }
+        _ => Goal::point(v.machine.hover_point.unwrap_or(b.pos), b.yaw),
+    }
+}
+
+/// The obstacles this vehicle avoids: fresh mocap obstacles, the virtual ones, the other
+/// vehicles.
+fn gather_obstacles(
+    v: &Vehicle,
+    ctx: &StepContext,
+    positions: &[(usize, Option<(Vec3, Vec3)>)],
+    out: &mut Vec<Obstacle>,
+) {
+    out.clear();
+    out.extend(
+        ctx.snapshot
+            .bodies
+            .iter()
+            .filter(|x| x.role == Some(Role::Obstacle) && x.is_fresh(ctx.now, 1.0))
+            .map(|x| Obstacle {
+                pos: x.pos,
+                vel: x.vel,
+                radius: x.radius_m,
+            }),
+    );
+    out.extend(ctx.virtual_obstacles.iter().map(|o| Obstacle {
+        pos: Vec3::from(o.position_ned),
+        vel: Vec3::ZERO,
+        radius: o.radius_m,
+    }));
+    for (i, pv) in positions {
+        if let (true, Some((p, vel))) = (*i != v.index, pv) {
+            out.push(Obstacle {
+                pos: *p,
+                vel: *vel,
+                radius: v.setup.vehicle_radius_m,
+            });
+        }
+    }
+}
+
+/// The controller's step, with `dt` from the mocap timestamps of the frames this step and the
+/// last one used (the period when that is unknown or implausible).
+fn control(
+    v: &mut Vehicle,
+    b: &crate::mocap::world::BodyState,
+    goal: &Goal,
+    obstacles: &[Obstacle],
+    period: f64,
+) -> crate::control::Command {
+    let dt = match b.t_s - v.last_step_t_s {
+        d if d > 0.0 && d <= 3.0 * period => d,
+        _ => period,
+    };
+    v.last_step_t_s = b.t_s;
+    let state = VehicleState {
+        pos: b.pos,
+        vel: b.vel,
+        yaw: b.yaw,
+    };
+    v.controller.step(&state, goal, obstacles, dt)
+}
+
+/// The setpoint to the vehicle, at once (UDP: written from this thread), stamped with the
+/// arrival of the mocap datagram it reflects.
+fn command(
+    v: &Vehicle,
+    b: &crate::mocap::world::BodyState,
+    cmd: &crate::control::Command,
+    mocap_base: Instant,
+) {
+    let arrival = mocap_base.into_std() + Duration::from_secs_f64(b.received_s.max(0.0));
+    v.link
+        .set_setpoint_from(cmd.vel_ned, cmd.yaw_rate, Some(arrival));
+}
+
+/// One flight-log row (queued to the log thread) while a flight is logged.
+fn record(
+    v: &Vehicle,
+    me: Option<&crate::mocap::world::BodyState>,
+    ctx: &StepContext,
+    positions: &[(usize, Option<(Vec3, Vec3)>)],
+    flown: Option<(Vec3, Vec3)>,
+) {
+    let (true, Some(l)) = (v.logging, ctx.logs) else {
+        return;
+    };
+    let nearest = me.and_then(|b| {
+        ctx.snapshot
+            .bodies
+            .iter()
+            .filter(|x| x.role == Some(Role::Obstacle))
+            .map(|x| (x.pos, x.radius_m))
+            .chain(
+                positions
+                    .iter()
+                    .filter(|(i, _)| *i != v.index)
+                    .filter_map(|(_, pv)| pv.map(|(p, _)| (p, v.setup.vehicle_radius_m))),
+            )
+            .map(|(o, r)| (b.pos - o).norm() - r)
+            .min_by(f64::total_cmp)
+    });
+    l.row(
+        v.index,
+        crate::flightlog::Row {
+            t_s: ctx.now,
+            mode: mode_name(v.machine.mode),
+            pos: me.map(|b| b.pos),
+            vel: me.map(|b| b.vel),
+            yaw: me.map(|b| b.yaw),
+            goal: flown.map(|f| f.0),
+            setpoint: flown.map(|f| f.1),
+            nearest_obstacle_m: nearest,
+            mocap_age_s: me.map(|b| b.age(ctx.now)),
+            link_connected: v.link.state.borrow().connected,
+        },
+    );
+}
+
+/// The vehicle's status for the API: the machine's state, the mocap's pose, the link's — the
+/// vehicle's own — reports.
+fn publish(
+    v: &mut Vehicle,
+    me: Option<&crate::mocap::world::BodyState>,
+    now: f64,
+    flown: Option<(Vec3, Vec3)>,
+) {
+    let link = v.link.state.borrow();
+    let t = &link.telemetry;
+    let all = t.received + t.lost;
+    v.status = VehicleStatus {
+        name: v.status.name.clone(),
+        mode: v.machine.mode,
+        failsafe: v.machine.failsafe,
+        armed: t.armed,
+        connected: link.connected,
+        position_ned: me.map(|b| b.pos),
+        velocity_ned: me.map(|b| b.vel),
+        yaw_rad: me.map(|b| b.yaw),
+        mocap_age_s: me.map(|b| b.age(now)),
+        goal: flown.map(|f| f.0),
+        setpoint: flown.map(|f| f.1),
+        heartbeat_age_s: link.heartbeat_age_s,
+        loss_pct: if all > 0 {
+            100.0 * t.lost as f64 / all as f64
+        } else {
+            0.0
+        },
+        battery_v: t.battery_v,
+        pose_forwarded_s: v.forwarding_since.map(|s| now - s),
+        foreign_messages: link.foreign_messages,
+        spoofed_messages: link.spoofed_messages,
+        garbage_bytes: link.garbage_bytes,
+        link_local_addr: link.local_addr,
+        link_peer_addr: link.peer_addr,
+        setpoints_sent: link.setpoints_sent,
+        vehicle_mode: t.mode.map(|_| {
+            crate::link::flavour::mode_name(
+                link.target.map_or(v.setup.flavour, |t| t.flavour),
+                t.custom_mode,
+            )
+        }),
+    };
 }
 
 /// Starts the loop on `clock` over `vehicles` (each with its link), reading `world`.
@@ -662,6 +1015,7 @@ pub fn spawn(
             track: None,
             next_pose_forward: f64::NEG_INFINITY,
             forwarding_since: None,
+            last_step_t_s: f64::NEG_INFINITY,
             index,
             logging: false,
             waypoints: None,
@@ -680,7 +1034,6 @@ pub fn spawn(
     };
     let (virt_tx, virt_rx) = watch::channel(Vec::<VirtualObstacle>::new());
     let period = 1.0 / tick_clock.rate_hz.clamp(10.0, 500.0);
-    let spin = Duration::from_secs_f64(tick_clock.spin_s.clamp(0.0, period / 2.0));
     let tick_jitter = std::sync::Arc::new(crate::timing::Samples::default());
     let tick_busy = std::sync::Arc::new(crate::timing::Samples::default());
     let latency = vs
@@ -704,28 +1057,41 @@ pub fn spawn(
         let run_ticks = move || {
             // Command batches and pose forwards are spawned onto the runtime from here.
             let _runtime = runtime.enter();
-            let period_d = Duration::from_secs_f64(period);
-            let mut last_tick: Option<std::time::Instant> = None;
-            let mut positions: Vec<(usize, Option<(Vec3, Vec3)>)> = Vec::new();
-            let mut obstacles: Vec<Obstacle> = Vec::new();
-            let mut next = std::time::Instant::now() + period_d;
+            let mut world = world;
+            let mut trigger = Trigger::new(period, std::time::Instant::now());
+            let mut seen_frames = world.borrow().stats.frames;
+            let mut scratch = Scratch::default();
+            let mut last_step: Option<std::time::Instant> = None;
             while !cancel.is_cancelled() {
-                let now_i = std::time::Instant::now();
-                if next > now_i + spin {
-                    std::thread::sleep(next - spin - now_i);
+                // Sleep until the world has a new mocap frame or the deadline clock is due
+                // (woken at least every 100 ms to see a cancel).
+                let deadline = trigger
+                    .deadline()
+                    .min(std::time::Instant::now() + Duration::from_millis(100));
+                let changed = runtime.block_on(async {
+                    tokio::time::timeout_at(Instant::from_std(deadline), world.changed())
+                        .await
+                        .map_or(Ok(false), |r| r.map(|()| true))
+                });
+                if changed.is_err() {
+                    return; // the world is gone: shutting down
                 }
-                while std::time::Instant::now() < next {
-                    std::hint::spin_loop();
-                }
-                clock.record(
-                    std::time::Instant::now()
-                        .saturating_duration_since(next)
-                        .as_secs_f64(),
-                );
-                next += period_d;
                 let now_i = std::time::Instant::now();
-                if now_i > next + period_d {
-                    next = now_i + period_d;
+                let (frames, mocap_hz) = {
+                    let w = world.borrow_and_update();
+                    (w.stats.frames, w.stats.rate_hz)
+                };
+                let new_frame = frames != seen_frames;
+                seen_frames = frames;
+                let Some(kind) = trigger.decide(now_i, new_frame, mocap_hz) else {
+                    continue;
+                };
+                if kind == StepKind::Deadline {
+                    clock.record(
+                        now_i
+                            .saturating_duration_since(trigger.last_deadline())
+                            .as_secs_f64(),
+                    );
                 }
                 let Ok(mut guard) = shared.lock() else {
                     tracing::error!("supervisor state poisoned: the loop stops");
@@ -733,202 +1099,21 @@ pub fn spawn(
                 };
                 let vs: &mut Vec<Vehicle> = &mut guard;
                 let started = std::time::Instant::now();
-                if let Some(prev) = last_tick.replace(started) {
+                if let Some(prev) = last_step.replace(started) {
                     jitter.record(((started - prev).as_secs_f64() - period).abs());
                 }
-                let now = mocap_base.elapsed().as_secs_f64();
-                // Borrowed, not cloned: nothing in this branch awaits, so the read lock is short.
                 let snapshot = world.borrow();
-                // Every vehicle's position, for the others' obstacle lists.
-                // (Buffers kept across ticks: a tick allocates nothing in steady state.)
-                positions.clear();
-                positions.extend(vs.iter().map(|v| {
-                    (
-                        v.index,
-                        snapshot.body(&v.setup.body).map(|b| (b.pos, b.vel)),
-                    )
-                }));
-                for v in vs.iter_mut() {
-                    let o = observe(v, &snapshot, now);
-                    let before = v.machine.mode;
-                    let actions = v.machine.tick(&o);
-                    if v.machine.mode != before || (!v.logging && v.machine.mode == Mode::TakingOff)
-                    {
-                        if v.machine.mode != before {
-                            tracing::info!(vehicle = %v.setup.name, from = ?before, to = ?v.machine.mode, failsafe = ?v.machine.failsafe, "mode change");
-                        }
-                        if v.machine.mode == Mode::TakingOff && !v.logging {
-                            if let (Some(dir), Some(l)) = (&v.setup.log_dir, logs.as_deref()) {
-                                l.open(v.index, dir, &v.setup.name, &v.setup.log_meta);
-                                v.logging = true;
-                            }
-                        }
-                        if v.machine.mode == Mode::Landed {
-                            close_log(v, logs.as_deref());
-                        }
-                    }
-                    if !actions.is_empty() {
-                        execute(v, actions, None);
-                    }
-                    let me = snapshot.body(&v.setup.body);
-                    // Forward the vehicle's own pose to its EKF at ~30 Hz.
-                    let fresh =
-                        me.is_some_and(|b| b.is_fresh(now, v.setup.timeouts.mocap_timeout_s));
-                    if fresh {
-                        v.forwarding_since.get_or_insert(now);
-                    } else if me.is_none_or(|b| !b.is_fresh(now, POSE_GAP_RESET_S)) {
-                        v.forwarding_since = None;
-                    }
-                    v.status.pose_forwarded_s = v.forwarding_since.map(|t| now - t);
-                    if let Some(b) = me {
-                        if fresh && now >= v.next_pose_forward {
-                            v.next_pose_forward = next_forward(v.next_pose_forward, now);
-                            let usec = (b.t_s.max(0.0) * 1e6) as u64;
-                            v.link.try_forward_pose(usec, b.pos, b.att, b.vel);
-                        }
-                    }
-                    let mut setpoint = None;
-                    let mut goal_pos = None;
-                    if let (Some(b), Mode::Hovering | Mode::Tracking) = (me, v.machine.mode) {
-                        let state = VehicleState {
-                            pos: b.pos,
-                            vel: b.vel,
-                            yaw: b.yaw,
-                        };
-                        let goal = match (&v.track, v.machine.mode) {
-                            (Some(spec), Mode::Tracking) => {
-                                let (pos, vel) = match &spec.target {
-                                    Target::Body(n) => snapshot
-                                        .body(n)
-                                        .map_or((b.pos, Vec3::ZERO), |t| (t.pos, t.vel)),
-                                    Target::Point(p) => (Vec3::from(*p), Vec3::ZERO),
-                                    Target::Waypoints { .. } => {
-                                        let wp = v.waypoints.as_mut().map(|w| {
-                                            w.update(now, b.pos);
-                                            w.current()
-                                        });
-                                        (wp.flatten().unwrap_or(b.pos), Vec3::ZERO)
-                                    }
-                                };
-                                Goal {
-                                    pos,
-                                    vel,
-                                    standoff_m: spec.standoff_m,
-                                    yaw: if spec.face_target {
-                                        YawMode::FaceTarget
-                                    } else {
-                                        YawMode::Hold(b.yaw)
-                                    },
-                                }
-                            }
-                            _ => Goal::point(v.machine.hover_point.unwrap_or(b.pos), b.yaw),
-                        };
-                        obstacles.clear();
-                        obstacles.extend(
-                            snapshot
-                                .bodies
-                                .iter()
-                                .filter(|x| x.role == Some(Role::Obstacle) && x.is_fresh(now, 1.0))
-                                .map(|x| Obstacle {
-                                    pos: x.pos,
-                                    vel: x.vel,
-                                    radius: x.radius_m,
-                                }),
-                        );
-                        obstacles.extend(virt_rx.borrow().iter().map(|o| Obstacle {
-                            pos: Vec3::from(o.position_ned),
-                            vel: Vec3::ZERO,
-                            radius: o.radius_m,
-                        }));
-                        for (i, pv) in &positions {
-                            if *i != v.index {
-                                if let Some((p, vel)) = pv {
-                                    obstacles.push(Obstacle {
-                                        pos: *p,
-                                        vel: *vel,
-                                        radius: v.setup.vehicle_radius_m,
-                                    });
-                                }
-                            }
-                        }
-                        let cmd = v.controller.step(&state, &goal, &obstacles, period);
-                        let arrival =
-                            mocap_base.into_std() + Duration::from_secs_f64(b.received_s.max(0.0));
-                        v.link
-                            .set_setpoint_from(cmd.vel_ned, cmd.yaw_rate, Some(arrival));
-                        setpoint = Some(cmd.vel_ned);
-                        goal_pos = Some(goal.pos);
-                    }
-                    let nearest = {
-                        let me_pos = me.map(|b| b.pos);
-                        let others = snapshot
-                            .bodies
-                            .iter()
-                            .filter(|x| x.role == Some(Role::Obstacle))
-                            .map(|x| (x.pos, x.radius_m))
-                            .chain(positions.iter().filter(|(i, _)| *i != v.index).filter_map(
-                                |(_, pv)| pv.map(|(p, _)| (p, v.setup.vehicle_radius_m)),
-                            ));
-                        me_pos.and_then(|p| {
-                            others
-                                .map(|(o, r)| (p - o).norm() - r)
-                                .min_by(f64::total_cmp)
-                        })
-                    };
-                    if let (true, Some(l)) = (v.logging, logs.as_deref()) {
-                        let row = crate::flightlog::Row {
-                            t_s: now,
-                            mode: mode_name(v.machine.mode),
-                            pos: me.map(|b| b.pos),
-                            vel: me.map(|b| b.vel),
-                            yaw: me.map(|b| b.yaw),
-                            goal: goal_pos,
-                            setpoint,
-                            nearest_obstacle_m: nearest,
-                            mocap_age_s: me.map(|b| b.age(now)),
-                            link_connected: v.link.state.borrow().connected,
-                        };
-                        l.row(v.index, row);
-                    }
-                    let link = v.link.state.borrow();
-                    v.status = VehicleStatus {
-                        name: v.status.name.clone(),
-                        mode: v.machine.mode,
-                        failsafe: v.machine.failsafe,
-                        armed: link.telemetry.armed,
-                        connected: link.connected,
-                        position_ned: me.map(|b| b.pos),
-                        velocity_ned: me.map(|b| b.vel),
-                        yaw_rad: me.map(|b| b.yaw),
-                        mocap_age_s: me.map(|b| b.age(now)),
-                        goal: goal_pos,
-                        setpoint,
-                        heartbeat_age_s: link.heartbeat_age_s,
-                        loss_pct: {
-                            let t = &link.telemetry;
-                            let all = t.received + t.lost;
-                            if all > 0 {
-                                100.0 * t.lost as f64 / all as f64
-                            } else {
-                                0.0
-                            }
-                        },
-                        battery_v: link.telemetry.battery_v,
-                        pose_forwarded_s: v.forwarding_since.map(|t| now - t),
-                        foreign_messages: link.foreign_messages,
-                        spoofed_messages: link.spoofed_messages,
-                        garbage_bytes: link.garbage_bytes,
-                        link_local_addr: link.local_addr,
-                        link_peer_addr: link.peer_addr,
-                        setpoints_sent: link.setpoints_sent,
-                        vehicle_mode: link.telemetry.mode.map(|_| {
-                            crate::link::flavour::mode_name(
-                                link.target.map_or(v.setup.flavour, |t| t.flavour),
-                                link.telemetry.custom_mode,
-                            )
-                        }),
-                    };
-                }
+                let virt = virt_rx.borrow();
+                let ctx = StepContext {
+                    snapshot: &snapshot,
+                    now: mocap_base.elapsed().as_secs_f64(),
+                    mocap_base,
+                    period,
+                    virtual_obstacles: &virt,
+                    logs: logs.as_deref(),
+                };
+                step_all(vs, &ctx, &mut scratch);
+                drop((snapshot, virt));
                 // In place: the list's storage is reused, and a status clone is a reference
                 // count on the name.
                 status_tx.send_modify(|list: &mut Vec<VehicleStatus>| {
@@ -938,9 +1123,9 @@ pub fn spawn(
                 busy.record(started.elapsed().as_secs_f64());
             }
         };
-        // The tick runs on a thread of its own, clocked by absolute deadlines: tokio's timer
-        // (1 ms granularity) and the wake-up of an async task (about a millisecond at p99 on a
-        // shared 2-core machine) both stay out of the loop's period.
+        // The loop runs on a thread of its own, woken by each new mocap frame (and by its
+        // deadline clock when frames stop): the setpoint leaves within microseconds of the
+        // frame that it reflects, and nothing spins.
         if let Err(e) = std::thread::Builder::new()
             .name("fieldpilot-tick".into())
             .spawn(run_ticks)
@@ -1058,6 +1243,69 @@ mod tests {
             }
         }
         n
+    }
+
+    /// Steps over 2 s of frames at `mocap_hz` (none after `stop_s`) with the loop at `rate_hz`:
+    /// (frame steps, deadline steps, the frame gaps between frame steps).
+    fn steps(rate_hz: f64, mocap_hz: f64, stop_s: f64) -> (u32, u32, Vec<u32>) {
+        let t0 = std::time::Instant::now();
+        let at = |s: f64| t0 + Duration::from_secs_f64(s);
+        let mut trig = Trigger::new(1.0 / rate_hz, t0);
+        let (mut frames, mut deadlines, mut gaps) = (0, 0, Vec::new());
+        let mut since = 0u32;
+        let mut k = 1u32;
+        let mut t = 0.0;
+        while t < 2.0 {
+            let next_frame = f64::from(k) / mocap_hz;
+            let frame_due = next_frame < stop_s;
+            // The loop wakes at the next frame or at its deadline, whichever comes first.
+            let deadline = trig.deadline().duration_since(t0).as_secs_f64();
+            let (now, new_frame) = if frame_due && next_frame <= deadline {
+                k += 1;
+                since += 1;
+                (next_frame, true)
+            } else {
+                (deadline, false)
+            };
+            t = now;
+            match trig.decide(at(now), new_frame, mocap_hz) {
+                Some(StepKind::Frame) => {
+                    frames += 1;
+                    gaps.push(since);
+                    since = 0;
+                }
+                Some(StepKind::Deadline) => deadlines += 1,
+                None => {}
+            }
+        }
+        (frames, deadlines, gaps)
+    }
+
+    #[test]
+    fn the_loop_steps_on_the_frames_at_its_own_rate() {
+        // As fast as the mocap: every frame, no deadline steps.
+        let (f, d, gaps) = steps(100.0, 100.0, 9.0);
+        assert!((199..=200).contains(&f) && d == 0, "{f} {d}");
+        assert!(gaps[1..].iter().all(|&g| g == 1), "{gaps:?}");
+        // 240 Hz for 100 Hz: every 2nd or 3rd frame, 100 steps a second on average.
+        let (f, d, gaps) = steps(100.0, 240.0, 9.0);
+        assert!((198..=201).contains(&f) && d == 0, "{f} {d}");
+        assert!(gaps[1..].iter().all(|&g| g == 2 || g == 3), "{gaps:?}");
+        // 120 Hz for 50 Hz: every 2nd or 3rd frame.
+        let (f, _, gaps) = steps(50.0, 120.0, 9.0);
+        assert!((99..=101).contains(&f), "{f}");
+        assert!(gaps[1..].iter().all(|&g| g == 2 || g == 3), "{gaps:?}");
+        // A mocap slower than the loop: every frame, and the deadline clock fills in.
+        let (f, d, _) = steps(250.0, 100.0, 9.0);
+        assert!((199..=200).contains(&f) && d > 100, "{f} {d}");
+    }
+
+    #[test]
+    fn the_deadline_clock_takes_over_when_the_frames_stop() {
+        // Frames for 1 s, then none: 100 frame steps, then ~100 deadline steps in the next second.
+        let (f, d, _) = steps(100.0, 100.0, 1.0);
+        assert!((99..=100).contains(&f), "{f}");
+        assert!((97..=101).contains(&d), "{d}");
     }
 
     #[test]

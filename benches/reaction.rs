@@ -1,0 +1,405 @@
+//! Reaction latency measured from outside the daemon, as a lab would: a step in the drone's mocap
+//! pose → the first velocity setpoint that reflects it, on the wire.
+//!
+//! Processes: the daemon (`fieldpilot run`), a PX4-flavour mock vehicle (`fieldpilot mock`), and
+//! this bench, whose threads are the mocap emitter (fieldpilot-json datagrams of the drone at the
+//! mocap rate, the pose stepping ±2 cm north of the hover point every 200 ms) and the
+//! vehicle-side tap (a UDP relay between the daemon and the mock vehicle that stamps every
+//! SET_POSITION_TARGET_LOCAL_NED as it arrives). Both stamp the same clock (CLOCK_MONOTONIC,
+//! `Instant`), neither is the daemon. A step's reaction = the tap's stamp of the first setpoint
+//! whose north velocity has the new sign − the emitter's stamp of the first datagram with the
+//! new pose. The daemon's CPU (of one core) and RSS come from `/proc` over the measured steps.
+//!
+//! The same harness runs a minimal event-driven bridge (`benches/bridge.py`: pymavlink, one
+//! setpoint per mocap datagram, as a lab's Python glue does) for the ratio, when a Python with
+//! pymavlink is found (`FIELDPILOT_GCS_PYTHON`, else `python3`).
+//!
+//! `cargo bench --bench reaction [-- FILTER]` (FILTER: `RATExMOCAP`, e.g. `100x240`, or
+//! `bridge`); `FIELDPILOT_BENCH_STEPS` (default 100) steps per run.
+
+use fieldpilot::link::udp::Udp;
+use mavlink::dialects::common::MavMessage;
+use std::net::{SocketAddr, UdpSocket};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+#[path = "../tests/common/mod.rs"]
+mod common;
+
+/// The pose steps between ±this, m (small enough for the world's jump filter at 240 Hz:
+/// 4 cm in 4.2 ms is under its 10 m/s).
+const STEP_M: f64 = 0.02;
+
+fn cpu_s(pid: u32) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+    let rest = stat.rsplit_once(')').map_or("", |x| x.1);
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0);
+    (ticks(11) + ticks(12)) / 100.0
+}
+
+fn rss_mb(pid: u32) -> f64 {
+    std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .unwrap_or_default()
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.split_whitespace().next()?.parse::<f64>().ok())
+        .unwrap_or(0.0)
+        / 1024.0
+}
+
+/// The vehicle-side tap: relays between whoever sends setpoints (the daemon or the bridge) and
+/// the mock vehicle, stamping each setpoint's north velocity on arrival.
+struct Tap {
+    addr: SocketAddr,
+    stamps: Arc<Mutex<Vec<(Instant, f32)>>>,
+}
+
+impl Tap {
+    fn start(vehicle: SocketAddr) -> Tap {
+        let gcs_side = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let to_vehicle = UdpSocket::bind("127.0.0.1:0").unwrap();
+        to_vehicle.connect(vehicle).unwrap();
+        let addr = gcs_side.local_addr().unwrap();
+        let stamps: Arc<Mutex<Vec<(Instant, f32)>>> = Arc::default();
+        let gcs: Arc<Mutex<Option<SocketAddr>>> = Arc::default();
+        {
+            let (g, v, stamps, gcs) = (
+                gcs_side.try_clone().unwrap(),
+                to_vehicle.try_clone().unwrap(),
+                stamps.clone(),
+                gcs.clone(),
+            );
+            std::thread::spawn(move || {
+                let mut buf = [0u8; 2048];
+                let mut parser: Option<Udp> = None;
+                while let Ok((n, from)) = g.recv_from(&mut buf) {
+                    let t = Instant::now();
+                    if parser.is_none() {
+                        parser = Udp::open(&format!("udpout:{from}"), None).and_then(Result::ok);
+                        *gcs.lock().unwrap() = Some(from);
+                    }
+                    if let Some(p) = &parser {
+                        for (_, m) in p.parse(&buf[..n], from).messages {
+                            if let MavMessage::SET_POSITION_TARGET_LOCAL_NED(s) = m {
+                                stamps.lock().unwrap().push((t, s.vx));
+                            }
+                        }
+                    }
+                    let _ = v.send(&buf[..n]);
+                }
+            });
+        }
+        std::thread::spawn(move || {
+            let mut buf = [0u8; 2048];
+            while let Ok(n) = to_vehicle.recv(&mut buf) {
+                if let Some(g) = *gcs.lock().unwrap() {
+                    let _ = gcs_side.send_to(&buf[..n], g);
+                }
+            }
+        });
+        Tap { addr, stamps }
+    }
+}
+
+/// Streams the drone's pose at `hz` to `to`; `steps` receives the stamp of every step's first
+/// datagram. Steps start when `go` is set; after `n` steps `done` is set.
+struct Emitter {
+    steps: Arc<Mutex<Vec<(Instant, f64)>>>,
+    /// The drone's down coordinate (f64 bits): on the floor until it "took off".
+    z: Arc<std::sync::atomic::AtomicU64>,
+    go: Arc<std::sync::atomic::AtomicBool>,
+    done: Arc<std::sync::atomic::AtomicBool>,
+}
+
+impl Emitter {
+    fn start(to: SocketAddr, hz: f64, n: usize) -> Emitter {
+        use std::sync::atomic::{AtomicBool, Ordering};
+        let e = Emitter {
+            steps: Arc::default(),
+            z: Arc::new(std::sync::atomic::AtomicU64::new(0f64.to_bits())),
+            go: Arc::new(AtomicBool::new(false)),
+            done: Arc::new(AtomicBool::new(false)),
+        };
+        let (steps, go, done, z) = (e.steps.clone(), e.go.clone(), e.done.clone(), e.z.clone());
+        std::thread::spawn(move || {
+            let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+            let period = Duration::from_secs_f64(1.0 / hz);
+            let t0 = Instant::now();
+            let mut next = t0;
+            let (mut k, mut x, mut last_step) = (0u64, 0.0f64, t0);
+            loop {
+                next += period;
+                if let Some(d) = next.checked_duration_since(Instant::now()) {
+                    std::thread::sleep(d);
+                }
+                k += 1;
+                let stepping = go.load(Ordering::Relaxed) && !done.load(Ordering::Relaxed);
+                let mut stepped = false;
+                if stepping && last_step.elapsed() >= Duration::from_millis(200) {
+                    x = if x > 0.0 { -STEP_M } else { STEP_M };
+                    stepped = true;
+                    last_step = Instant::now();
+                }
+                let d = format!(
+                    "{{\"t\": {:.6}, \"frame\": {k}, \"axes\": \"ned\", \"bodies\": [{{\"name\": \"drone1\", \"pos\": [{x}, 0.0, {}]}}]}}",
+                    t0.elapsed().as_secs_f64(),
+                    f64::from_bits(z.load(Ordering::Relaxed))
+                );
+                let t = Instant::now();
+                let _ = sock.send_to(d.as_bytes(), to);
+                if stepped {
+                    let mut s = steps.lock().unwrap();
+                    s.push((t, x));
+                    if s.len() >= n {
+                        done.store(true, Ordering::Relaxed);
+                    }
+                }
+            }
+        });
+        e
+    }
+}
+
+/// Reactions (s) of every step: the first setpoint after the step whose vx has the sign that
+/// moves the drone back (x = +2 cm → vx < 0).
+fn reactions(steps: &[(Instant, f64)], stamps: &[(Instant, f32)]) -> Vec<f64> {
+    steps
+        .iter()
+        .filter_map(|(t, x)| {
+            stamps
+                .iter()
+                .find(|(s, vx)| s >= t && (f64::from(*vx) * x) < 0.0)
+                .map(|(s, _)| (*s - *t).as_secs_f64())
+        })
+        .collect()
+}
+
+fn percentiles(v: &mut [f64]) -> [f64; 3] {
+    v.sort_by(f64::total_cmp);
+    let at = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+    if v.is_empty() {
+        return [f64::NAN; 3];
+    }
+    [at(0.5), at(0.99), at(1.0)]
+}
+
+struct Row {
+    what: String,
+    latency: [f64; 3],
+    n: usize,
+    cpu_pct: f64,
+    rss_mb: f64,
+}
+
+/// A PX4-flavour mock vehicle waiting on `udpin` (no rig: the bench is the mocap).
+fn mock_vehicle() -> (common::Killed, SocketAddr) {
+    use std::io::BufRead;
+    let mut child = std::process::Command::new(common::BIN)
+        .args(["mock", "--mavlink", "udpin:127.0.0.1:0", "--flavour", "px4"])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("start the mock vehicle");
+    let mut lines = std::io::BufReader::new(child.stdout.take().unwrap()).lines();
+    let addr = lines
+        .by_ref()
+        .map_while(Result::ok)
+        .find_map(|l| {
+            l.split("MAVLink udpin ")
+                .nth(1)
+                .map(|a| a.trim().to_string())
+        })
+        .expect("the mock vehicle's address");
+    std::thread::spawn(move || lines.for_each(drop));
+    (common::Killed(child), addr.parse().unwrap())
+}
+
+fn free_port() -> u16 {
+    UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn wait(what: &str, secs: u64, mut f: impl FnMut() -> bool) {
+    let t0 = Instant::now();
+    while !f() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(secs),
+            "timed out: {what}"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn measure(what: String, emitter: &Emitter, tap: &Tap, pid: u32, n: usize) -> Row {
+    use std::sync::atomic::Ordering;
+    tap.stamps.lock().unwrap().clear();
+    let (c0, t0) = (cpu_s(pid), Instant::now());
+    emitter.go.store(true, Ordering::Relaxed);
+    wait("the steps", 10 + n as u64, || {
+        emitter.done.load(Ordering::Relaxed)
+    });
+    std::thread::sleep(Duration::from_millis(100));
+    let cpu_pct = 100.0 * (cpu_s(pid) - c0) / t0.elapsed().as_secs_f64();
+    let steps = emitter.steps.lock().unwrap().clone();
+    let stamps = tap.stamps.lock().unwrap().clone();
+    let mut r = reactions(&steps, &stamps);
+    Row {
+        what,
+        n: r.len(),
+        latency: percentiles(&mut r),
+        cpu_pct,
+        rss_mb: rss_mb(pid),
+    }
+}
+
+/// The daemon at `rate` Hz with mocap at `mocap` Hz.
+fn daemon_run(rate: u32, mocap: u32, n: usize) -> Row {
+    let (_mock, vehicle) = mock_vehicle();
+    let tap = Tap::start(vehicle);
+    let json_port = free_port();
+    let cfg = format!(
+        "rate_hz = {rate}.0\n[mocap.source]\nkind = \"json\"\nbind = \"127.0.0.1:{json_port}\"\n[[mocap.world.bodies]]\nname = \"drone1\"\nrole = \"vehicle\"\n[[vehicles]]\nname = \"drone1\"\nflavour = \"px4\"\n[vehicles.link]\naddress = \"udpout:{}\"\ntarget_system = 1\n",
+        tap.addr
+    );
+    let path = common::temp_file(&format!("reaction-{rate}-{mocap}.toml"), &cfg);
+    let d = common::Daemon::start_with_env(
+        &["--config", path.to_str().unwrap()],
+        None,
+        &[("FIELDPILOT_LOG", "warn")],
+    );
+    let emitter = Emitter::start(
+        SocketAddr::from(([127, 0, 0, 1], json_port)),
+        f64::from(mocap),
+        n,
+    );
+    let state = |k: &str| {
+        let (_, v) = d.http("GET", "/vehicles/drone1", None);
+        v[k].clone()
+    };
+    wait("landed with its pose forwarded", 30, || {
+        state("mode") == "landed"
+            && state("mocap")["forwarded_s"]
+                .as_f64()
+                .is_some_and(|t| t > 1.2)
+    });
+    let (code, e) = d.http(
+        "POST",
+        "/vehicles/drone1/takeoff",
+        Some(r#"{"altitude_m": 1.0}"#),
+    );
+    assert_eq!(code, 200, "{e}");
+    // It climbs (the mock vehicle flies its own simulation; the bench is its mocap).
+    emitter
+        .z
+        .store((-1.0f64).to_bits(), std::sync::atomic::Ordering::Relaxed);
+    let t0 = Instant::now();
+    while state("mode") != "hovering" {
+        let (_, v) = d.http("GET", "/vehicles/drone1", None);
+        assert!(t0.elapsed() < Duration::from_secs(30), "not hovering: {v}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    std::thread::sleep(Duration::from_secs(1));
+    measure(
+        format!("fieldpilot {rate} Hz / mocap {mocap} Hz"),
+        &emitter,
+        &tap,
+        d.process.0.id(),
+        n,
+    )
+}
+
+/// The pymavlink bridge with mocap at `mocap` Hz (it has no rate of its own).
+fn bridge_run(py: &std::path::Path, mocap: u32, n: usize) -> Row {
+    let (_mock, vehicle) = mock_vehicle();
+    let tap = Tap::start(vehicle);
+    let json_port = free_port();
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/benches/bridge.py");
+    let child = std::process::Command::new(py)
+        .args([
+            script,
+            &format!("127.0.0.1:{json_port}"),
+            &tap.addr.to_string(),
+        ])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("start the bridge");
+    let mut child = common::Killed(child);
+    let mut line = String::new();
+    std::io::BufRead::read_line(
+        &mut std::io::BufReader::new(child.0.stdout.take().unwrap()),
+        &mut line,
+    )
+    .unwrap();
+    let emitter = Emitter::start(
+        SocketAddr::from(([127, 0, 0, 1], json_port)),
+        f64::from(mocap),
+        n,
+    );
+    std::thread::sleep(Duration::from_secs(2));
+    measure(
+        format!("pymavlink bridge / mocap {mocap} Hz"),
+        &emitter,
+        &tap,
+        child.0.id(),
+        n,
+    )
+}
+
+fn main() {
+    let filter: Option<String> = std::env::args().skip(1).find(|a| !a.starts_with('-'));
+    let n: usize = std::env::var("FIELDPILOT_BENCH_STEPS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(100);
+    println!("reaction bench: mocap pose step → setpoint datagram, measured outside the daemon, {n} steps per run");
+    println!(
+        "{:<36} | {:>28} | {:>5} | {:>6} {:>7}",
+        "", "reaction p50/p99/max ms", "n", "CPU %", "RSS MB"
+    );
+    let show = |r: Row| {
+        println!(
+            "{:<36} | {:>8.3} {:>8.3} {:>9.3} | {:>5} | {:>6.2} {:>7.1}",
+            r.what,
+            r.latency[0] * 1e3,
+            r.latency[1] * 1e3,
+            r.latency[2] * 1e3,
+            r.n,
+            r.cpu_pct,
+            r.rss_mb
+        );
+    };
+    for (rate, mocap) in [
+        (50, 100),
+        (50, 120),
+        (100, 100),
+        (100, 120),
+        (100, 240),
+        (250, 100),
+        (250, 120),
+        (250, 240),
+    ] {
+        let key = format!("{rate}x{mocap}");
+        if filter.as_deref().is_some_and(|f| !key.starts_with(f)) {
+            continue;
+        }
+        show(daemon_run(rate, mocap, n));
+    }
+    if filter.as_deref().is_none_or(|f| f == "bridge") {
+        match common::python_with(
+            &["FIELDPILOT_GCS_PYTHON"],
+            "pymavlink",
+            "the pymavlink bridge baseline",
+            "FIELDPILOT_BENCH_BRIDGE",
+        ) {
+            Some(py) => {
+                for mocap in [100, 120, 240] {
+                    show(bridge_run(&py, mocap, n));
+                }
+            }
+            None => println!("(no pymavlink: the bridge baseline was not run)"),
+        }
+    }
+}
