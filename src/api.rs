@@ -172,6 +172,12 @@ crate::api_type! {
         peer_address: Option<String>,
         /// Velocity setpoints sent to the vehicle so far.
         setpoints_sent: u64,
+        /// The vehicle's clock − fieldpilot's, s, from TIMESYNC (null until it answers).
+        clock_offset_s: Option<f64>,
+        /// The last TIMESYNC round trip, ms.
+        timesync_rtt_ms: Option<f64>,
+        /// The vehicle's TIMESYNC requests answered (PX4 converts the vision stamps with them).
+        timesync_answers: u64,
     }
 }
 
@@ -289,6 +295,9 @@ fn vehicle_json(s: &VehicleStatus, timeout_s: f64) -> Value {
             spoofed_messages: s.spoofed_messages,
             peer_address: s.link_peer_addr.map(|a| a.to_string()),
             setpoints_sent: s.setpoints_sent,
+            clock_offset_s: s.clock_offset_s,
+            timesync_rtt_ms: s.timesync_rtt_ms,
+            timesync_answers: s.timesync_answers,
         },
         mocap: MocapView {
             tracked: s.mocap_age_s.is_some_and(|a| a <= timeout_s),

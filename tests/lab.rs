@@ -85,8 +85,12 @@ async fn takeoff_track_a_target_at_a_standoff_then_land_and_mocap_loss_lands() {
     .await
     .unwrap();
     // The rig streams the vehicle's true pose.
+    // Like Motive, it reports 20 ms from mid-exposure to transmission in every frame.
     let rig = Rig::spawn(
-        RigConfig::default(),
+        RigConfig {
+            latency_s: 0.02,
+            ..RigConfig::default()
+        },
         rig_bodies((Vec3::ZERO, Quat::IDENTITY), true),
     )
     .await
@@ -201,6 +205,16 @@ async fn takeoff_track_a_target_at_a_standoff_then_land_and_mocap_loss_lands() {
         .unwrap();
     let s = until(&mut st, "hovering at 1 m", 30, |s| s.mode == Mode::Hovering).await;
     assert!(s.position_ned.unwrap().z < -0.85, "{:?}", s.position_ned);
+    // The vehicle converts the vision stamps with TIMESYNC (the link answers its requests):
+    // stamped with the capture time (arrival − the rig's 20 ms), each pose is 20 ms old and a
+    // little more on the vehicle's clock when it arrives — not 0 (the arrival time).
+    let v = vehicle.state.borrow().clone();
+    assert!(v.timesync_converged && v.vision_stamps > 10, "{v:?}");
+    let age = v.vision_stamp_age_s.unwrap();
+    assert!(
+        (0.019..0.035).contains(&age),
+        "a pose {age} s old on the vehicle's clock"
+    );
     // Wrong-state requests change nothing.
     assert!(sup
         .request("drone1", Operator::Takeoff { altitude_m: 1.0 })

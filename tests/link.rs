@@ -1157,3 +1157,73 @@ async fn a_mavlink_1_vehicle_is_answered_in_mavlink_1() {
     beat.abort();
     cancel.cancel();
 }
+
+/// TIMESYNC both ways with a vehicle whose clock is 1234.5 s ahead and runs 80 ppm fast (the
+/// mock's defaults): the link answers the vehicle's 10 Hz requests, so the vehicle's offset
+/// converges (PX4's `sync_stamp`), and a pose stamped with its capture time on fieldpilot's clock
+/// arrives with the age it really has — 20 ms here — on the vehicle's own clock, whatever the
+/// offset. The link's own requests learn the offset too (shown to the operator).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn timesync_puts_the_vision_stamps_on_the_vehicles_clock() {
+    use fieldpilot::link::timesync;
+    for flavour in [Flavour::Px4, Flavour::Ardupilot] {
+        let (v, addr) = vehicle(VehicleConfig::new(flavour)).await;
+        let cancel = CancellationToken::new();
+        let link = link_to(addr, &cancel).await;
+        let mut st = link.state.clone();
+        until(&mut st, "connected", 10, |s| s.connected).await;
+        let mut vs = v.state.clone();
+        until(&mut vs, "the vehicle's TIMESYNC converged", 10, |s| {
+            s.timesync_converged
+        })
+        .await;
+        let s = until(&mut st, "the link knows the vehicle's clock", 10, |s| {
+            s.clock.samples >= 2
+        })
+        .await;
+        // Theirs − ours, learnt by each side from its own requests: the same to a millisecond.
+        let offset = s.clock.offset_ns.unwrap() * 1e-9;
+        let theirs = v.state.borrow().timesync_offset_s;
+        assert!(
+            (offset - theirs).abs() < 0.002 && offset.abs() > 1000.0,
+            "{flavour:?}: the link says {offset} s, the vehicle {theirs} s"
+        );
+        assert!(s.clock.rtt_ns.unwrap() < 10_000_000, "{:?}", s.clock);
+        assert!(
+            s.timesync_answers >= 5,
+            "answered {} requests",
+            s.timesync_answers
+        );
+        // Poses captured 20 ms before they are sent.
+        let mut ages = Vec::new();
+        for _ in 0..20 {
+            let captured = std::time::Instant::now() - Duration::from_millis(20);
+            let usec = (timesync::instant_ns(captured) / 1000) as u64;
+            let before = v.state.borrow().vision_stamps;
+            link.forward_pose(
+                usec,
+                Vec3::new(0.0, 0.0, -0.1),
+                Default::default(),
+                Vec3::ZERO,
+            )
+            .await;
+            let s = until(&mut vs, "the pose stamped", 5, |s| s.vision_stamps > before).await;
+            ages.push(s.vision_stamp_age_s.unwrap());
+            tokio::time::sleep(Duration::from_millis(30)).await;
+        }
+        ages.sort_by(f64::total_cmp);
+        let median = ages[ages.len() / 2];
+        println!(
+            "{flavour:?}: stamp age on the vehicle's clock, median {:.2} ms (min {:.2}, max {:.2})",
+            median * 1e3,
+            ages[0] * 1e3,
+            ages[ages.len() - 1] * 1e3
+        );
+        assert!(
+            (0.018..0.026).contains(&median),
+            "{flavour:?}: a 20 ms old pose is {median} s old on the vehicle's clock"
+        );
+        cancel.cancel();
+        v.stop().await;
+    }
+}

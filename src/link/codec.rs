@@ -60,6 +60,16 @@ pub struct Target {
 }
 
 /// The GCS heartbeat (1 Hz).
+/// TIMESYNC: a request (`tc1` = 0, `ts1` = our clock) or an answer.
+pub fn timesync(target: &Target, tc1: i64, ts1: i64) -> MavMessage {
+    MavMessage::TIMESYNC(mavlink::dialects::common::TIMESYNC_DATA {
+        tc1,
+        ts1,
+        target_system: target.system_id,
+        target_component: target.component_id,
+    })
+}
+
 pub fn gcs_heartbeat() -> MavMessage {
     MavMessage::HEARTBEAT(HEARTBEAT_DATA {
         custom_mode: 0,

@@ -14,4 +14,5 @@ pub mod codec;
 pub mod command;
 pub mod flavour;
 pub mod session;
+pub mod timesync;
 pub mod udp;

@@ -139,6 +139,11 @@ pub struct LinkState {
     /// Seconds since the vehicle's last heartbeat (updated every 50 ms).
     pub heartbeat_age_s: Option<f64>,
     pub setpoints_sent: u64,
+    /// The vehicle's clock − fieldpilot's, from TIMESYNC (ns), and the last round trip.
+    pub clock: super::timesync::ClockEstimate,
+    /// TIMESYNC requests of the vehicle answered (PX4 learns our clock from them, to convert
+    /// the vision stamps).
+    pub timesync_answers: u64,
 }
 
 /// The velocity setpoint being streamed.
@@ -675,6 +680,10 @@ async fn run(
             _ = cancel.cancelled() => break,
             _ = heartbeat.tick() => {
                 let _ = conn.send(&header, &codec::gcs_heartbeat()).await;
+                if let Some(t) = st.target.filter(|_| st.connected) {
+                    // Our own question: the vehicle's offset and the round trip, for the operator.
+                    let _ = conn.send(&header, &codec::timesync(&t, 0, super::timesync::now_ns())).await;
+                }
                 // ArduPilot ignores an origin it already has and says nothing when it takes one
                 // but does not answer (a lost datagram): send it again, and ask for it back,
                 // until the vehicle reports it (PROTOCOLS.md D7; GCS_MAVLINK::set_ekf_origin
@@ -926,6 +935,18 @@ async fn run(
                                 }
                             });
                         }
+                    }
+                }
+                if let MavMessage::TIMESYNC(ts) = &msg {
+                    let now_ns = super::timesync::now_ns();
+                    if ts.tc1 == 0 {
+                        // The vehicle asks for our clock: answered at once (its round-trip
+                        // limit is 10 ms).
+                        let (tc1, ts1) = super::timesync::answer(ts.ts1, now_ns);
+                        let _ = conn.send(&header, &codec::timesync(&t, tc1, ts1)).await;
+                        st.timesync_answers += 1;
+                    } else {
+                        st.clock.on_answer(ts.tc1, ts.ts1, now_ns);
                     }
                 }
                 if matches!(msg, MavMessage::GPS_GLOBAL_ORIGIN(_) | MavMessage::HOME_POSITION(_)) && !st.origin_confirmed {

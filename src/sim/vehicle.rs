@@ -76,6 +76,11 @@ pub struct VehicleConfig {
     pub home_amsl_m: f64,
     /// MAVLink 2 signing key: sign what it sends, reject unsigned or wrongly signed messages.
     pub signing_key: Option<[u8; 32]>,
+    /// Its clock: the time since it booted, s, when the mock starts (a vehicle's clock is never
+    /// the ground station's) …
+    pub clock_offset_s: f64,
+    /// … running this many parts per million fast (crystal drift).
+    pub clock_drift_ppm: f64,
 }
 
 impl VehicleConfig {
@@ -92,6 +97,8 @@ impl VehicleConfig {
             takeoff_alt_m: 2.5,
             home_amsl_m: 488.0,
             signing_key: None,
+            clock_offset_s: 1234.5,
+            clock_drift_ppm: 80.0,
         }
     }
 }
@@ -155,6 +162,15 @@ pub struct VehicleState {
     pub external_vel_ned: Option<Vec3>,
     /// External poses dropped as the firmware drops them (wrong ODOMETRY frames).
     pub external_rejected: u64,
+    /// Its TIMESYNC with the ground station converged (PX4: the stamps are converted from then).
+    pub timesync_converged: bool,
+    /// The last external pose's age when it arrived, on its own clock: now − the pose's stamp
+    /// converted with TIMESYNC (PX4's `sync_stamp`). `None` before convergence.
+    pub vision_stamp_age_s: Option<f64>,
+    /// External poses whose stamp was converted.
+    pub vision_stamps: u64,
+    /// Its clock − the ground station's, s, as its TIMESYNC learnt it.
+    pub timesync_offset_s: f64,
 }
 
 /// The autopilot's behaviour, pure apart from the plant it flies. Time is an argument.
@@ -185,7 +201,17 @@ pub struct Autopilot {
     pub intervals: std::collections::HashMap<u32, f64>,
     /// STATUSTEXTs to send.
     pub outbox: Vec<(MavSeverity, String)>,
+    /// TIMESYNC, as PX4's `Timesync` does it: its clock − the ground station's, ns, smoothed,
+    /// and the answers taken.
+    ts_offset_ns: f64,
+    ts_samples: u32,
+    vision_stamp_age_s: Option<f64>,
+    vision_stamps: u64,
 }
+
+/// Answers a TIMESYNC needs before the stamps are converted (PX4's CONVERGENCE_WINDOW is 500
+/// at 10 Hz; the mock converges sooner so tests need not wait 50 s).
+pub const TIMESYNC_CONVERGED: u32 = 10;
 
 impl Autopilot {
     pub fn new(cfg: VehicleConfig) -> Autopilot {
@@ -212,6 +238,10 @@ impl Autopilot {
             gcs_heartbeat_s: None,
             intervals: Default::default(),
             outbox: Vec::new(),
+            ts_offset_ns: 0.0,
+            ts_samples: 0,
+            vision_stamp_age_s: None,
+            vision_stamps: 0,
             cfg,
         }
     }
@@ -261,7 +291,66 @@ impl Autopilot {
             external_pos: self.external_pos,
             external_vel_ned: self.external_vel_ned,
             external_rejected: self.external_rejected,
+            timesync_converged: self.ts_samples >= TIMESYNC_CONVERGED,
+            vision_stamp_age_s: self.vision_stamp_age_s,
+            vision_stamps: self.vision_stamps,
+            timesync_offset_s: self.ts_offset_ns * 1e-9,
         }
+    }
+
+    /// Its own clock at `now_s` (mock time), ns.
+    pub fn clock_ns(&self, now_s: f64) -> i64 {
+        ((self.cfg.clock_offset_s + now_s * (1.0 + self.cfg.clock_drift_ppm * 1e-6)) * 1e9) as i64
+    }
+
+    /// Its own TIMESYNC request (both autopilots ask the ground station for its clock).
+    pub fn timesync_request(&self, now_s: f64) -> MavMessage {
+        MavMessage::TIMESYNC(mavlink::dialects::common::TIMESYNC_DATA {
+            tc1: 0,
+            ts1: self.clock_ns(now_s),
+            target_system: 0,
+            target_component: 0,
+        })
+    }
+
+    /// A TIMESYNC arrived: a request is answered with its clock; an answer to its own request
+    /// (its `ts1` echoed, a round trip under 10 ms) updates the offset, as PX4's does.
+    pub fn on_timesync(&mut self, tc1: i64, ts1: i64, now_s: f64) -> Option<MavMessage> {
+        let now = self.clock_ns(now_s);
+        if tc1 == 0 {
+            return Some(MavMessage::TIMESYNC(
+                mavlink::dialects::common::TIMESYNC_DATA {
+                    tc1: now,
+                    ts1,
+                    target_system: 0,
+                    target_component: 0,
+                },
+            ));
+        }
+        let rtt = now - ts1;
+        if !(0..=10_000_000).contains(&rtt) {
+            return None;
+        }
+        // Local − remote, the remote clock read halfway through the round trip.
+        let sample = (ts1 + rtt / 2 - tc1) as f64;
+        self.ts_offset_ns = if self.ts_samples == 0 {
+            sample
+        } else {
+            self.ts_offset_ns + 0.2 * (sample - self.ts_offset_ns)
+        };
+        self.ts_samples = self.ts_samples.saturating_add(1);
+        None
+    }
+
+    /// The age of a pose stamped `usec` on the ground station's clock, on its own clock once
+    /// TIMESYNC converged (PX4: `sync_stamp(usec) = usec + offset`).
+    fn take_stamp(&mut self, usec: u64, now_s: f64) {
+        if self.ts_samples < TIMESYNC_CONVERGED {
+            return;
+        }
+        let local = usec as f64 * 1e3 + self.ts_offset_ns;
+        self.vision_stamp_age_s = Some((self.clock_ns(now_s) as f64 - local) * 1e-9);
+        self.vision_stamps += 1;
     }
 
     fn has_position(&self, now_s: f64) -> bool {
@@ -358,6 +447,7 @@ impl Autopilot {
         use mavlink::dialects::common::{MavEstimatorType, MavFrame};
         match msg {
             MavMessage::VISION_POSITION_ESTIMATE(v) => {
+                self.take_stamp(v.usec, now_s);
                 self.external_pos = Some(Vec3::new(v.x.into(), v.y.into(), v.z.into()));
                 self.external_vel_ned = None;
                 self.on_external_pose(now_s);
@@ -384,6 +474,7 @@ impl Autopilot {
                     self.external_rejected += 1;
                     return;
                 }
+                self.take_stamp(o.time_usec, now_s);
                 self.external_pos = Some(Vec3::new(o.x.into(), o.y.into(), o.z.into()));
                 let v = Vec3::new(o.vx.into(), o.vy.into(), o.vz.into());
                 // The velocity is in the child frame (BODY_FRD): rotate it by the attitude.
@@ -984,6 +1075,7 @@ async fn run(
     let mut last_physics = 0.0;
     let (mut next_hb, mut next_pos, mut next_att, mut next_ext, mut next_sys) =
         (0.0, 0.0, 0.0, 0.0, 0.0);
+    let mut next_ts = 0.0;
     let sysid = ap.cfg.system_id;
     loop {
         tokio::select! {
@@ -999,6 +1091,7 @@ async fn run(
                 let mut replies: Vec<MavMessage> = Vec::new();
                 match msg {
                     MavMessage::HEARTBEAT(_) => ap.on_gcs_heartbeat(hdr.system_id, now),
+                    MavMessage::TIMESYNC(ts) => replies.extend(ap.on_timesync(ts.tc1, ts.ts1, now)),
                     MavMessage::COMMAND_LONG(c) if for_me(c.target_system) => {
                         // An injected refusal applies from the moment it was set.
                         ap.refuse_takeoff = control.borrow().refuse_takeoff;
@@ -1127,6 +1220,8 @@ async fn run(
                 if now >= next_att { next_att = now + interval(30, 1.0 / 50.0); msgs.push(ap.attitude(ms)); }
                 if now >= next_ext { next_ext = now + 0.5; msgs.push(ap.extended_sys_state()); }
                 if now >= next_sys { next_sys = now + 1.0; msgs.push(ap.sys_status(now)); }
+                // PX4 asks at 10 Hz.
+                if now >= next_ts { next_ts = now + 0.1; msgs.push(ap.timesync_request(now)); }
                 for m in msgs {
                     out.push(now, m, &ctl.faults, silent_until);
                 }

@@ -293,6 +293,11 @@ pub struct VehicleStatus {
     pub vehicle_mode: Option<String>,
     /// Velocity setpoints the link has sent.
     pub setpoints_sent: u64,
+    /// The vehicle's clock − fieldpilot's (TIMESYNC), s, and the last round trip, ms.
+    pub clock_offset_s: Option<f64>,
+    pub timesync_rtt_ms: Option<f64>,
+    /// The vehicle's TIMESYNC requests answered.
+    pub timesync_answers: u64,
 }
 
 struct Vehicle {
@@ -720,7 +725,7 @@ fn step_all(vs: &mut [Vehicle], ctx: &StepContext, scratch: &mut Scratch) {
     for v in vs.iter_mut() {
         decide(v, ctx);
         let me = ctx.snapshot.body(&v.setup.body);
-        forward_pose(v, me, ctx.now);
+        forward_pose(v, me, ctx);
         let mut flown = None;
         if let (Some(b), Mode::Hovering | Mode::Tracking) = (me, v.machine.mode) {
             let goal = plan_goal(v, b, ctx);
@@ -757,8 +762,11 @@ fn decide(v: &mut Vehicle, ctx: &StepContext) {
     }
 }
 
-/// The vehicle's own pose to its EKF at [`POSE_FORWARD_HZ`] while the mocap has it.
-fn forward_pose(v: &mut Vehicle, me: Option<&crate::mocap::world::BodyState>, now: f64) {
+/// The vehicle's own pose to its EKF at [`POSE_FORWARD_HZ`] while the mocap has it, stamped
+/// with its capture time on fieldpilot's TIMESYNC clock (the datagram's arrival less the rig's
+/// reported exposure → transmit latency; see [`crate::link::timesync`]).
+fn forward_pose(v: &mut Vehicle, me: Option<&crate::mocap::world::BodyState>, ctx: &StepContext) {
+    let now = ctx.now;
     let fresh = me.is_some_and(|b| b.is_fresh(now, v.setup.timeouts.mocap_timeout_s));
     if fresh {
         v.forwarding_since.get_or_insert(now);
@@ -768,7 +776,14 @@ fn forward_pose(v: &mut Vehicle, me: Option<&crate::mocap::world::BodyState>, no
     if let Some(b) = me {
         if fresh && now >= v.next_pose_forward {
             v.next_pose_forward = next_forward(v.next_pose_forward, now);
-            let usec = (b.t_s.max(0.0) * 1e6) as u64;
+            let latency = ctx
+                .snapshot
+                .stats
+                .latency_s
+                .filter(|l| l.is_finite() && *l >= 0.0);
+            let captured = (b.received_s - latency.unwrap_or(0.0)).max(0.0);
+            let at = ctx.mocap_base.into_std() + Duration::from_secs_f64(captured);
+            let usec = (crate::link::timesync::instant_ns(at) / 1000) as u64;
             v.link.try_forward_pose(usec, b.pos, b.att, b.vel);
         }
     }
@@ -959,6 +974,9 @@ fn publish(
         link_local_addr: link.local_addr,
         link_peer_addr: link.peer_addr,
         setpoints_sent: link.setpoints_sent,
+        clock_offset_s: link.clock.offset_ns.map(|o| o * 1e-9),
+        timesync_rtt_ms: link.clock.rtt_ns.map(|r| r as f64 * 1e-6),
+        timesync_answers: link.timesync_answers,
         vehicle_mode: t.mode.map(|_| {
             crate::link::flavour::mode_name(
                 link.target.map_or(v.setup.flavour, |t| t.flavour),
@@ -1009,6 +1027,9 @@ pub fn spawn(
                 link_peer_addr: None,
                 vehicle_mode: None,
                 setpoints_sent: 0,
+                clock_offset_s: None,
+                timesync_rtt_ms: None,
+                timesync_answers: 0,
             },
             setup,
             link,
