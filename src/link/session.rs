@@ -167,6 +167,9 @@ struct Direct {
     target: std::sync::Mutex<Option<Target>>,
     sent: std::sync::atomic::AtomicU64,
     last_arrival: std::sync::Mutex<Option<std::time::Instant>>,
+    /// When the last setpoint went out from the caller's thread (TIMESYNC clock, ns): the
+    /// stream timer stays quiet while these keep coming.
+    last_send_ns: std::sync::atomic::AtomicI64,
 }
 
 impl Direct {
@@ -183,6 +186,10 @@ impl Direct {
             return false;
         }
         self.sent.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        self.last_send_ns.store(
+            super::timesync::now_ns(),
+            std::sync::atomic::Ordering::Relaxed,
+        );
         if let (Some(a), Ok(mut last)) = (sp.mocap_arrival, self.last_arrival.lock()) {
             // Only the first setpoint from a mocap sample counts for the latency.
             if *last != Some(a) {
@@ -289,7 +296,16 @@ impl LinkHandle {
         if let Some(d) = &self.direct {
             sp.sent = d.send(&sp, &self.latency);
         }
-        self.setpoint.send_replace(Some(sp));
+        if sp.sent {
+            // Already on the wire: stored for the stream timer without waking the session
+            // (100–250 wake-ups a second of an async task for nothing).
+            self.setpoint.send_if_modified(|c| {
+                *c = Some(sp);
+                false
+            });
+        } else {
+            self.setpoint.send_replace(Some(sp));
+        }
     }
 
     /// Stops the setpoint stream.
@@ -461,6 +477,7 @@ fn spawn_conn(cfg: LinkConfig, conn: Conn, cancel: CancellationToken) -> LinkHan
             target: std::sync::Mutex::new(None),
             sent: Default::default(),
             last_arrival: std::sync::Mutex::new(None),
+            last_send_ns: std::sync::atomic::AtomicI64::new(0),
         })),
         Conn::Crate(_) => None,
     };
@@ -668,9 +685,8 @@ async fn run(
     // One parameter write at a time: name, value, attempts so far, last send, reply.
     let mut param: Option<(&'static str, f32, u8, f64, oneshot::Sender<CommandOutcome>)> = None;
     let mut heartbeat = tokio::time::interval(Duration::from_secs(1));
-    let mut stream = tokio::time::interval(Duration::from_secs_f64(
-        1.0 / cfg.setpoint_hz.clamp(1.0, 100.0),
-    ));
+    let stream_period_s = 1.0 / cfg.setpoint_hz.clamp(1.0, 100.0);
+    let mut stream = tokio::time::interval(Duration::from_secs_f64(stream_period_s));
     let mut tick = tokio::time::interval(Duration::from_millis(50));
     let mut setpoint_open = true;
     let mut last_arrival: Option<std::time::Instant> = None;
@@ -719,7 +735,12 @@ async fn run(
             }
             _ = stream.tick() => {
                 let current = *setpoint.borrow();
-                if let Some(sp) = current {
+                // The caller's thread writes them itself while its updates keep coming.
+                let direct_recent = direct.as_ref().is_some_and(|d| {
+                    let last = d.last_send_ns.load(std::sync::atomic::Ordering::Relaxed);
+                    last > 0 && (super::timesync::now_ns() - last) as f64 * 1e-9 < stream_period_s
+                });
+                if let Some(sp) = current.filter(|sp| !(sp.sent && direct_recent)) {
                     if send_setpoint(&conn, &header, &cfg, &st, &sp, now_s()).await {
                         own_sent += 1;
                     }
