@@ -986,7 +986,274 @@ fn publish(
     };
 }
 
-/// Starts the loop on `clock` over `vehicles` (each with its link), reading `world`.
+/// A vehicle as the loop starts it: disconnected, landed, nothing logged.
+fn new_vehicle(index: usize, setup: VehicleSetup, link: LinkHandle) -> Vehicle {
+    Vehicle {
+        controller: Controller::new(setup.controller, setup.gains, setup.limits)
+            .with_safe(setup.safe)
+            .with_fence(setup.fence),
+        machine: Machine::new(setup.timeouts),
+        status: VehicleStatus {
+            name: setup.name.as_str().into(),
+            mode: Mode::Disconnected,
+            failsafe: None,
+            armed: false,
+            connected: false,
+            position_ned: None,
+            velocity_ned: None,
+            yaw_rad: None,
+            mocap_age_s: None,
+            goal: None,
+            setpoint: None,
+            heartbeat_age_s: None,
+            loss_pct: 0.0,
+            battery_v: None,
+            pose_forwarded_s: None,
+            foreign_messages: 0,
+            spoofed_messages: 0,
+            garbage_bytes: 0,
+            link_local_addr: None,
+            link_peer_addr: None,
+            vehicle_mode: None,
+            setpoints_sent: 0,
+            clock_offset_s: None,
+            timesync_rtt_ms: None,
+            timesync_answers: 0,
+        },
+        setup,
+        link,
+        track: None,
+        next_pose_forward: f64::NEG_INFINITY,
+        forwarding_since: None,
+        last_step_t_s: f64::NEG_INFINITY,
+        index,
+        logging: false,
+        waypoints: None,
+        commands: Default::default(),
+    }
+}
+
+/// The vehicles' state, shared by the loop thread (one step at a time) and the request task
+/// (one request at a time); each holds the lock for tens of microseconds.
+type Shared = std::sync::Arc<std::sync::Mutex<Vec<Vehicle>>>;
+
+/// What the loop thread owns.
+struct Loop {
+    shared: Shared,
+    world: watch::Receiver<WorldSnapshot>,
+    virtual_obstacles: watch::Receiver<Vec<VirtualObstacle>>,
+    status: watch::Sender<Vec<VehicleStatus>>,
+    logs: Option<std::sync::Arc<crate::flightlog::LogWriter>>,
+    mocap_base: Instant,
+    period: f64,
+    jitter: std::sync::Arc<crate::timing::Samples>,
+    busy: std::sync::Arc<crate::timing::Samples>,
+    clock: std::sync::Arc<crate::timing::Samples>,
+    cancel: CancellationToken,
+}
+
+impl Loop {
+    /// The clock: sleep until the world has a new mocap frame or the deadline clock is due, ask
+    /// the [`Trigger`] whether a step runs, run it.
+    fn run(mut self, runtime: tokio::runtime::Handle) {
+        // Command batches and pose forwards are spawned onto the runtime from here.
+        let _runtime = runtime.enter();
+        let mut trigger = Trigger::new(self.period, std::time::Instant::now());
+        let mut seen_frames = self.world.borrow().stats.frames;
+        let mut scratch = Scratch::default();
+        let mut last_step: Option<std::time::Instant> = None;
+        while !self.cancel.is_cancelled() {
+            // Woken at least every 100 ms to see a cancel.
+            let deadline = trigger
+                .deadline()
+                .min(std::time::Instant::now() + Duration::from_millis(100));
+            let world = &mut self.world;
+            let changed = runtime.block_on(async {
+                tokio::time::timeout_at(Instant::from_std(deadline), world.changed())
+                    .await
+                    .map_or(Ok(false), |r| r.map(|()| true))
+            });
+            if changed.is_err() {
+                return; // the world is gone: shutting down
+            }
+            let now_i = std::time::Instant::now();
+            let (frames, mocap_hz) = {
+                let w = self.world.borrow_and_update();
+                (w.stats.frames, w.stats.rate_hz)
+            };
+            let new_frame = frames != seen_frames;
+            seen_frames = frames;
+            let Some(kind) = trigger.decide(now_i, new_frame, mocap_hz) else {
+                continue;
+            };
+            if kind == StepKind::Deadline {
+                self.clock.record(
+                    now_i
+                        .saturating_duration_since(trigger.last_deadline())
+                        .as_secs_f64(),
+                );
+            }
+            let started = std::time::Instant::now();
+            if let Some(prev) = last_step.replace(started) {
+                self.jitter
+                    .record(((started - prev).as_secs_f64() - self.period).abs());
+            }
+            if !self.step(&mut scratch) {
+                return;
+            }
+            self.busy.record(started.elapsed().as_secs_f64());
+        }
+    }
+
+    /// One step of every vehicle, then the status list published; false if the state is gone.
+    fn step(&self, scratch: &mut Scratch) -> bool {
+        let Ok(mut guard) = self.shared.lock() else {
+            tracing::error!("supervisor state poisoned: the loop stops");
+            return false;
+        };
+        let vs: &mut Vec<Vehicle> = &mut guard;
+        let snapshot = self.world.borrow();
+        let virt = self.virtual_obstacles.borrow();
+        let ctx = StepContext {
+            snapshot: &snapshot,
+            now: self.mocap_base.elapsed().as_secs_f64(),
+            mocap_base: self.mocap_base,
+            period: self.period,
+            virtual_obstacles: &virt,
+            logs: self.logs.as_deref(),
+        };
+        step_all(vs, &ctx, scratch);
+        drop((snapshot, virt));
+        // In place: the list's storage is reused, and a status clone is a reference count on
+        // the name.
+        self.status.send_modify(|list: &mut Vec<VehicleStatus>| {
+            list.clear();
+            list.extend(vs.iter().map(|v| v.status.clone()));
+        });
+        true
+    }
+}
+
+/// One operator request, with its reply.
+type Queued = (String, Operator, oneshot::Sender<Result<(), RequestError>>);
+
+/// The request task: one operator request at a time, validated by the machine and answered
+/// (at once, or when the vehicle has acted on it); on cancel, every open flight log is closed.
+async fn serve_requests(
+    shared: Shared,
+    mut requests: mpsc::Receiver<Queued>,
+    world: watch::Receiver<WorldSnapshot>,
+    mocap_base: Instant,
+    logs: Option<std::sync::Arc<crate::flightlog::LogWriter>>,
+    cancel: CancellationToken,
+) {
+    loop {
+        tokio::select! {
+            _ = cancel.cancelled() => {
+                if let Ok(mut vs) = shared.lock() {
+                    for v in vs.iter_mut() {
+                        close_log(v, logs.as_deref());
+                    }
+                }
+                return;
+            }
+            r = requests.recv() => {
+                let Some((name, op, reply)) = r else { return };
+                let Ok(mut guard) = shared.lock() else {
+                    let _ = reply.send(Err(RequestError::Vehicle(CommandOutcome::NoLink)));
+                    continue;
+                };
+                let snapshot = world.borrow().clone();
+                let now = mocap_base.elapsed().as_secs_f64();
+                match guard.iter_mut().find(|v| v.setup.name == name) {
+                    Some(v) => handle_request(v, op, reply, &snapshot, now),
+                    None => {
+                        let _ = reply.send(Err(RequestError::UnknownVehicle(name)));
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// A request for one vehicle: the machine decides, the actions run, the reply is sent (by the
+/// command batch when the request waits on the vehicle).
+fn handle_request(
+    v: &mut Vehicle,
+    op: Operator,
+    reply: oneshot::Sender<Result<(), RequestError>>,
+    snapshot: &WorldSnapshot,
+    now: f64,
+) {
+    let mut o = observe(v, snapshot, now);
+    let (req, track) = match op {
+        Operator::Takeoff { altitude_m } => (Request::Takeoff { altitude_m }, None),
+        Operator::Hover => (Request::Hover, None),
+        Operator::Track(spec) => {
+            if let Target::Body(b) = &spec.target {
+                o.target_age_s = Some(snapshot.body(b).map_or(f64::INFINITY, |x| x.age(now)));
+            }
+            (Request::Track, Some(spec))
+        }
+        Operator::Land => (Request::Land, None),
+        Operator::EmergencyStop => (Request::EmergencyStop, None),
+    };
+    if let Err(e) = v.machine.validate(&req) {
+        let _ = reply.send(Err(RequestError::Refused(e)));
+        return;
+    }
+    if matches!(req, Request::Takeoff { .. })
+        && v.machine.mode == Mode::Landed
+        && v.forwarding_since.is_none_or(|t| now - t < POSE_SETTLE_S)
+    {
+        let _ = reply.send(Err(RequestError::Refused(Refusal::Unavailable(
+            "the vehicle has not had its mocap pose for a second yet",
+        ))));
+        return;
+    }
+    let actions = match v.machine.request(req, &o) {
+        Ok(a) => a,
+        Err(e) => {
+            let _ = reply.send(Err(RequestError::Refused(e)));
+            return;
+        }
+    };
+    if let Some(t) = track {
+        v.waypoints = match &t.target {
+            Target::Waypoints {
+                points,
+                dwell_s,
+                looping,
+            } => Some(crate::control::goal::WaypointTracker::new(
+                points.iter().map(|p| Vec3::from(*p)).collect(),
+                crate::control::goal::WaypointRules {
+                    dwell_s: *dwell_s,
+                    ..Default::default()
+                },
+                if *looping { 0 } else { 1 },
+                now,
+            )),
+            _ => None,
+        };
+        v.track = Some(t);
+    }
+    if req == Request::Hover {
+        v.track = None;
+    }
+    let waits = matches!(
+        req,
+        Request::Takeoff { .. } | Request::Land | Request::EmergencyStop
+    );
+    if waits {
+        execute(v, actions, Some(reply));
+    } else {
+        execute(v, actions, None);
+        let _ = reply.send(Ok(()));
+    }
+}
+
+/// Starts the loop on `clock` over `vehicles` (each with its link), reading `world`: the loop
+/// thread ([`Loop`]) and the request task ([`serve_requests`]).
 pub fn spawn(
     vehicles: Vec<(VehicleSetup, LinkHandle)>,
     world: watch::Receiver<WorldSnapshot>,
@@ -994,54 +1261,11 @@ pub fn spawn(
     tick_clock: TickClock,
     cancel: CancellationToken,
 ) -> Supervisor {
-    let (req_tx, mut req_rx) =
-        mpsc::channel::<(String, Operator, oneshot::Sender<Result<(), RequestError>>)>(32);
+    let (req_tx, req_rx) = mpsc::channel::<Queued>(32);
     let vs: Vec<Vehicle> = vehicles
         .into_iter()
         .enumerate()
-        .map(|(index, (setup, link))| Vehicle {
-            controller: Controller::new(setup.controller, setup.gains, setup.limits)
-                .with_safe(setup.safe)
-                .with_fence(setup.fence),
-            machine: Machine::new(setup.timeouts),
-            status: VehicleStatus {
-                name: setup.name.as_str().into(),
-                mode: Mode::Disconnected,
-                failsafe: None,
-                armed: false,
-                connected: false,
-                position_ned: None,
-                velocity_ned: None,
-                yaw_rad: None,
-                mocap_age_s: None,
-                goal: None,
-                setpoint: None,
-                heartbeat_age_s: None,
-                loss_pct: 0.0,
-                battery_v: None,
-                pose_forwarded_s: None,
-                foreign_messages: 0,
-                spoofed_messages: 0,
-                garbage_bytes: 0,
-                link_local_addr: None,
-                link_peer_addr: None,
-                vehicle_mode: None,
-                setpoints_sent: 0,
-                clock_offset_s: None,
-                timesync_rtt_ms: None,
-                timesync_answers: 0,
-            },
-            setup,
-            link,
-            track: None,
-            next_pose_forward: f64::NEG_INFINITY,
-            forwarding_since: None,
-            last_step_t_s: f64::NEG_INFINITY,
-            index,
-            logging: false,
-            waypoints: None,
-            commands: Default::default(),
-        })
+        .map(|(index, (setup, link))| new_vehicle(index, setup, link))
         .collect();
     let (status_tx, status_rx) = watch::channel(vs.iter().map(|v| v.status.clone()).collect());
     // Two seconds of every vehicle's rows.
@@ -1057,185 +1281,43 @@ pub fn spawn(
     let period = 1.0 / tick_clock.rate_hz.clamp(10.0, 500.0);
     let tick_jitter = std::sync::Arc::new(crate::timing::Samples::default());
     let tick_busy = std::sync::Arc::new(crate::timing::Samples::default());
+    let clock_lateness = std::sync::Arc::new(crate::timing::Samples::default());
     let latency = vs
         .iter()
         .map(|v| (v.setup.name.clone(), v.link.latency.clone()))
         .collect();
-    let (jitter, busy) = (tick_jitter.clone(), tick_busy.clone());
-    let clock_lateness = std::sync::Arc::new(crate::timing::Samples::default());
-    let clock = clock_lateness.clone();
-    // The vehicles' state, shared by the clock thread (which runs every tick) and the request
-    // task below; each holds the lock for one tick or one request (tens of microseconds).
-    let shared = std::sync::Arc::new(std::sync::Mutex::new(vs));
+    let shared: Shared = std::sync::Arc::new(std::sync::Mutex::new(vs));
+    let lp = Loop {
+        shared: shared.clone(),
+        world: world.clone(),
+        virtual_obstacles: virt_rx,
+        status: status_tx,
+        logs: logs.clone(),
+        mocap_base,
+        period,
+        jitter: tick_jitter.clone(),
+        busy: tick_busy.clone(),
+        clock: clock_lateness.clone(),
+        cancel: cancel.clone(),
+    };
+    // The loop runs on a thread of its own, woken by each new mocap frame (and by its deadline
+    // clock when frames stop): the setpoint leaves within microseconds of the frame that it
+    // reflects, and nothing spins.
+    let runtime = tokio::runtime::Handle::current();
+    if let Err(e) = std::thread::Builder::new()
+        .name("fieldpilot-tick".into())
+        .spawn(move || lp.run(runtime))
     {
-        let shared = shared.clone();
-        let world = world.clone();
-        let virt_rx = virt_rx.clone();
-        let cancel = cancel.clone();
-        let runtime = tokio::runtime::Handle::current();
-        let clock = clock.clone();
-        let logs = logs.clone();
-        let run_ticks = move || {
-            // Command batches and pose forwards are spawned onto the runtime from here.
-            let _runtime = runtime.enter();
-            let mut world = world;
-            let mut trigger = Trigger::new(period, std::time::Instant::now());
-            let mut seen_frames = world.borrow().stats.frames;
-            let mut scratch = Scratch::default();
-            let mut last_step: Option<std::time::Instant> = None;
-            while !cancel.is_cancelled() {
-                // Sleep until the world has a new mocap frame or the deadline clock is due
-                // (woken at least every 100 ms to see a cancel).
-                let deadline = trigger
-                    .deadline()
-                    .min(std::time::Instant::now() + Duration::from_millis(100));
-                let changed = runtime.block_on(async {
-                    tokio::time::timeout_at(Instant::from_std(deadline), world.changed())
-                        .await
-                        .map_or(Ok(false), |r| r.map(|()| true))
-                });
-                if changed.is_err() {
-                    return; // the world is gone: shutting down
-                }
-                let now_i = std::time::Instant::now();
-                let (frames, mocap_hz) = {
-                    let w = world.borrow_and_update();
-                    (w.stats.frames, w.stats.rate_hz)
-                };
-                let new_frame = frames != seen_frames;
-                seen_frames = frames;
-                let Some(kind) = trigger.decide(now_i, new_frame, mocap_hz) else {
-                    continue;
-                };
-                if kind == StepKind::Deadline {
-                    clock.record(
-                        now_i
-                            .saturating_duration_since(trigger.last_deadline())
-                            .as_secs_f64(),
-                    );
-                }
-                let Ok(mut guard) = shared.lock() else {
-                    tracing::error!("supervisor state poisoned: the loop stops");
-                    return;
-                };
-                let vs: &mut Vec<Vehicle> = &mut guard;
-                let started = std::time::Instant::now();
-                if let Some(prev) = last_step.replace(started) {
-                    jitter.record(((started - prev).as_secs_f64() - period).abs());
-                }
-                let snapshot = world.borrow();
-                let virt = virt_rx.borrow();
-                let ctx = StepContext {
-                    snapshot: &snapshot,
-                    now: mocap_base.elapsed().as_secs_f64(),
-                    mocap_base,
-                    period,
-                    virtual_obstacles: &virt,
-                    logs: logs.as_deref(),
-                };
-                step_all(vs, &ctx, &mut scratch);
-                drop((snapshot, virt));
-                // In place: the list's storage is reused, and a status clone is a reference
-                // count on the name.
-                status_tx.send_modify(|list: &mut Vec<VehicleStatus>| {
-                    list.clear();
-                    list.extend(vs.iter().map(|v| v.status.clone()));
-                });
-                busy.record(started.elapsed().as_secs_f64());
-            }
-        };
-        // The loop runs on a thread of its own, woken by each new mocap frame (and by its
-        // deadline clock when frames stop): the setpoint leaves within microseconds of the
-        // frame that it reflects, and nothing spins.
-        if let Err(e) = std::thread::Builder::new()
-            .name("fieldpilot-tick".into())
-            .spawn(run_ticks)
-        {
-            tracing::error!(error = %e, "cannot start the supervisor's tick thread");
-        }
+        tracing::error!(error = %e, "cannot start the supervisor's tick thread");
     }
-    let req_logs = logs.clone();
-    tokio::spawn(async move {
-        loop {
-            tokio::select! {
-                _ = cancel.cancelled() => {
-                    if let Ok(mut vs) = shared.lock() {
-                        for v in vs.iter_mut() {
-                            close_log(v, req_logs.as_deref());
-                        }
-                    }
-                    return;
-                }
-                r = req_rx.recv() => {
-                    let Some((name, op, reply)) = r else { return };
-                    let Ok(mut guard) = shared.lock() else {
-                        let _ = reply.send(Err(RequestError::Vehicle(CommandOutcome::NoLink)));
-                        continue;
-                    };
-                    let vs: &mut Vec<Vehicle> = &mut guard;
-                    let now = mocap_base.elapsed().as_secs_f64();
-                    let snapshot = world.borrow().clone();
-                    let Some(v) = vs.iter_mut().find(|v| v.setup.name == name) else {
-                        let _ = reply.send(Err(RequestError::UnknownVehicle(name)));
-                        continue;
-                    };
-                    let mut o = observe(v, &snapshot, now);
-                    let (req, track) = match op {
-                        Operator::Takeoff { altitude_m } => (Request::Takeoff { altitude_m }, None),
-                        Operator::Hover => (Request::Hover, None),
-                        Operator::Track(spec) => {
-                            if let Target::Body(b) = &spec.target {
-                                o.target_age_s = Some(snapshot.body(b).map_or(f64::INFINITY, |x| x.age(now)));
-                            }
-                            (Request::Track, Some(spec))
-                        }
-                        Operator::Land => (Request::Land, None),
-                        Operator::EmergencyStop => (Request::EmergencyStop, None),
-                    };
-                    if let Err(e) = v.machine.validate(&req) {
-                        let _ = reply.send(Err(RequestError::Refused(e)));
-                        continue;
-                    }
-                    if matches!(req, Request::Takeoff { .. })
-                        && v.machine.mode == Mode::Landed
-                        && v.forwarding_since.is_none_or(|t| now - t < POSE_SETTLE_S)
-                    {
-                        let _ = reply.send(Err(RequestError::Refused(Refusal::Unavailable(
-                            "the vehicle has not had its mocap pose for a second yet",
-                        ))));
-                        continue;
-                    }
-                    match v.machine.request(req, &o) {
-                        Ok(actions) => {
-                            if let Some(t) = track {
-                                v.waypoints = match &t.target {
-                                    Target::Waypoints { points, dwell_s, looping } => Some(crate::control::goal::WaypointTracker::new(
-                                        points.iter().map(|p| Vec3::from(*p)).collect(),
-                                        crate::control::goal::WaypointRules { dwell_s: *dwell_s, ..Default::default() },
-                                        if *looping { 0 } else { 1 },
-                                        now,
-                                    )),
-                                    _ => None,
-                                };
-                                v.track = Some(t);
-                            }
-                            if req == Request::Hover {
-                                v.track = None;
-                            }
-                            let waits = matches!(req, Request::Takeoff { .. } | Request::Land | Request::EmergencyStop);
-                            if waits {
-                                execute(v, actions, Some(reply));
-                            } else {
-                                execute(v, actions, None);
-                                let _ = reply.send(Ok(()));
-                            }
-                        }
-                        Err(e) => { let _ = reply.send(Err(RequestError::Refused(e))); }
-                    }
-                }
-            }
-        }
-    });
+    tokio::spawn(serve_requests(
+        shared,
+        req_rx,
+        world,
+        mocap_base,
+        logs.clone(),
+        cancel,
+    ));
     Supervisor {
         logs,
         requests: req_tx,
