@@ -518,3 +518,105 @@ fn the_clients_reconnect_when_the_rig_restarts() {
         }
     }
 }
+
+/// QTM's measurement restarts with other bodies (a new project, a file played in real time): QTM
+/// sends an event, fieldpilot asks for the 6D parameters again and names the new bodies by their
+/// new index order. A hand-written QTM server (the crate's pure encoders) streams one body "a",
+/// then announces "RT from file started" and streams "b", "a".
+#[test]
+fn a_restarted_qtm_measurement_renames_the_bodies() {
+    use fieldpilot::mocap::qtm::{self, packet, Body6d, Frame6d};
+    use std::io::{Read, Write};
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let server = listener.local_addr().unwrap().to_string();
+    std::thread::spawn(move || {
+        let (mut tcp, peer) = listener.accept().unwrap();
+        tcp.set_read_timeout(Some(Duration::from_millis(5)))
+            .unwrap();
+        let udp = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        let mut out = Vec::new();
+        qtm::encode_text(packet::COMMAND, "QTM RT Interface connected", &mut out);
+        tcp.write_all(&out).unwrap();
+        let (mut names, mut to, mut buf) = (vec!["a".to_string()], None, Vec::new());
+        let body = |x: f32| Body6d {
+            pos_mm: [x, 0.0, 1000.0],
+            rot: qtm::quat_to_columns([0.0, 0.0, 0.0, 1.0]),
+            residual: None,
+        };
+        let t0 = Instant::now();
+        let mut announced = false;
+        for frame in 1u32.. {
+            let mut chunk = [0u8; 1024];
+            match tcp.read(&mut chunk) {
+                Ok(0) => return,
+                Ok(n) => buf.extend_from_slice(&chunk[..n]),
+                Err(_) => {}
+            }
+            while let Ok(Some((_, p, used))) = qtm::split_packet(&buf) {
+                let cmd = qtm::text(p).to_ascii_lowercase();
+                buf.drain(..used);
+                let mut out = Vec::new();
+                if cmd.starts_with("version") {
+                    qtm::encode_text(packet::COMMAND, "Version set to 1.25", &mut out);
+                } else if cmd.starts_with("getparameters") {
+                    let mut x = qtm::encode_6d_parameters(&names).into_bytes();
+                    x.push(0);
+                    qtm::encode_packet(packet::XML, &x, &mut out);
+                } else if let Some((Some((_, port)), _)) = qtm::parse_stream_command(&cmd) {
+                    to = Some(std::net::SocketAddr::new(peer.ip(), port));
+                }
+                tcp.write_all(&out).unwrap();
+            }
+            if !announced && t0.elapsed() > Duration::from_secs(2) {
+                // The new measurement: "b" comes first now.
+                announced = true;
+                names = vec!["b".to_string(), "a".to_string()];
+                let mut out = Vec::new();
+                qtm::encode_packet(packet::EVENT, &[qtm::event::RT_FROM_FILE_STARTED], &mut out);
+                tcp.write_all(&out).unwrap();
+            }
+            if let Some(to) = to {
+                let bodies = if announced {
+                    vec![body(2000.0), body(1000.0)]
+                } else {
+                    vec![body(1000.0)]
+                };
+                let mut out = Vec::new();
+                qtm::encode_6d(
+                    &Frame6d {
+                        timestamp_us: i64::from(frame) * 10_000,
+                        frame,
+                        bodies,
+                        ..Frame6d::default()
+                    },
+                    false,
+                    &mut out,
+                );
+                let _ = udp.send_to(&out, to);
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    });
+    let d = daemon(
+        "qtm-restart.toml",
+        "qtm",
+        &server,
+        "",
+        &[("a", "vehicle"), ("b", "obstacle")],
+        free_port(),
+    );
+    let w = tracked(&d, "a", 10);
+    assert!(
+        common::dist(
+            vec3(&body(&w, "a").unwrap()["position_ned"]),
+            [1.0, 0.0, -1.0]
+        ) < 1e-3,
+        "{w}"
+    );
+    // After the event: "b" at 2 m, "a" still at 1 m (not swapped by the new index order).
+    let w = tracked(&d, "b", 10);
+    let a = vec3(&body(&w, "a").unwrap()["position_ned"]);
+    let b = vec3(&body(&w, "b").unwrap()["position_ned"]);
+    assert!(common::dist(b, [2.0, 0.0, -1.0]) < 1e-3, "b at {b:?}");
+    assert!(common::dist(a, [1.0, 0.0, -1.0]) < 1e-3, "a at {a:?}");
+}

@@ -2,7 +2,8 @@
 //! little-endian port (22223) — `Version 1.25`, `GetParameters 6D` for the body names (index
 //! order), `StreamFrames AllFrames UDP:<port> 6D` — and the 6D frames read from a UDP socket of
 //! ours, taken from QTM's host only. The body names are asked again when QTM says the
-//! measurement restarted (an event) or a frame's body count stops matching them; the session is
+//! measurement restarted (an event) or a frame's body count stops matching them, and no frame is
+//! taken until they are in (a body never gets another's name); the session is
 //! reopened (backing off to 5 s) when the TCP connection closes, QTM shuts down, or nothing has
 //! come for `server_timeout_s` (a restarted QTM). Every failure is a sentence a lab can act on.
 
@@ -253,6 +254,7 @@ async fn session(
     let mut last_rx = Instant::now();
     let mut last_names_req = Instant::now();
     let mut warned_count = false;
+    let mut awaiting_names = false;
     let timeout = Duration::from_secs_f64(cfg.server_timeout_s.max(0.2));
     loop {
         events.clear();
@@ -266,7 +268,10 @@ async fn session(
                     None => {}
                     Some((packet::EVENT, p)) => events.extend(p.first().copied()),
                     Some((packet::ERROR, p)) => return Err(failed(format!("QTM refused streaming 6D: {}", qtm::text(&p)))),
-                    Some((packet::XML, p)) => names = qtm::parse_6d_names(qtm::text(&p)).map_err(|e| failed(format!("QTM's 6D parameters: {e}")))?,
+                    Some((packet::XML, p)) => {
+                        names = qtm::parse_6d_names(qtm::text(&p)).map_err(|e| failed(format!("QTM's 6D parameters: {e}")))?;
+                        awaiting_names = false;
+                    }
                     Some(_) => last_rx = Instant::now(),
                 }
             }
@@ -288,17 +293,29 @@ async fn session(
                     Err(e) => Err(e),
                 };
                 match decoded {
-                    Ok(()) => {
-                        if frame.bodies.len() != names.len() {
-                            if !warned_count {
-                                tracing::warn!(bodies = frame.bodies.len(), names = names.len(), "QTM's 6D frames and its parameters disagree on the body count: asking for the parameters again");
-                                warned_count = true;
-                            }
-                            if last_names_req.elapsed() >= Duration::from_secs(1) {
-                                ctl.send("GetParameters 6D").await?;
-                                last_names_req = Instant::now();
-                            }
+                    Ok(()) if awaiting_names => {
+                        // A restarted measurement's frames may list other bodies in another
+                        // order: none is named until its new parameters are in.
+                        if last_names_req.elapsed() >= Duration::from_secs(1) {
+                            ctl.send("GetParameters 6D").await?;
+                            last_names_req = Instant::now();
                         }
+                    }
+                    Ok(()) if frame.bodies.len() != names.len() => {
+                        // Not taken until the names fit: a body must never get another's name.
+                        awaiting_names = true;
+                        let why = format!("QTM's 6D frames hold {} bodies but its parameters name {}: waiting for the parameters", frame.bodies.len(), names.len());
+                        if !warned_count {
+                            tracing::warn!("{why}");
+                            warned_count = true;
+                        }
+                        world.set_problem(Some(&why));
+                        if last_names_req.elapsed() >= Duration::from_secs(1) {
+                            ctl.send("GetParameters 6D").await?;
+                            last_names_req = Instant::now();
+                        }
+                    }
+                    Ok(()) => {
                         world.set_problem(frame.bodies.is_empty().then_some(NO_BODIES));
                         qtm_to_mocap(&frame, &names, &map, &mut mframe);
                         world.ingest(&mframe, seconds_since(base));
@@ -324,6 +341,7 @@ async fn session(
                 );
                 ctl.send("GetParameters 6D").await?;
                 last_names_req = Instant::now();
+                awaiting_names = true;
             }
         }
         if last_rx.elapsed() > timeout {
