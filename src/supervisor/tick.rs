@@ -768,9 +768,13 @@ fn decide(v: &mut Vehicle, ctx: &StepContext) {
 fn forward_pose(v: &mut Vehicle, me: Option<&crate::mocap::world::BodyState>, ctx: &StepContext) {
     let now = ctx.now;
     let fresh = me.is_some_and(|b| b.is_fresh(now, v.setup.timeouts.mocap_timeout_s));
-    if fresh {
+    // Forwards reach the vehicle only while its link is up: "forwarded for a second" (what a
+    // take-off waits for) counts from then, or the vehicle could be asked to arm before its
+    // first pose arrived.
+    let linked = v.link.state.borrow().connected;
+    if fresh && linked {
         v.forwarding_since.get_or_insert(now);
-    } else if me.is_none_or(|b| !b.is_fresh(now, POSE_GAP_RESET_S)) {
+    } else if !linked || me.is_none_or(|b| !b.is_fresh(now, POSE_GAP_RESET_S)) {
         v.forwarding_since = None;
     }
     if let Some(b) = me {
