@@ -255,6 +255,51 @@ pub fn natnet_to_mocap(
     }
 }
 
+/// How a TCP rig client (QTM, VRPN) waits between sessions: the reason each time it changes
+/// (and again at 1, 2, 4, … failures) in the log and in `mocap.problem`, backing off from 0.5 s
+/// to 5 s.
+pub struct Reconnect {
+    backoff: Duration,
+    failures: u64,
+    last_error: String,
+}
+
+impl Default for Reconnect {
+    fn default() -> Self {
+        Reconnect {
+            backoff: Duration::from_millis(500),
+            failures: 0,
+            last_error: String::new(),
+        }
+    }
+}
+
+impl Reconnect {
+    /// Reports why a session ended and waits before the next; false when cancelled meanwhile.
+    pub async fn after_failure(
+        &mut self,
+        why: String,
+        server: SocketAddr,
+        world: &mut World,
+        tx: &watch::Sender<WorldSnapshot>,
+        cancel: &CancellationToken,
+    ) -> bool {
+        self.failures += 1;
+        world.set_problem(Some(&why));
+        if why != self.last_error || self.failures.is_power_of_two() {
+            tracing::warn!(%server, failures = self.failures, "{why}; retrying");
+            self.last_error = why;
+        }
+        tx.send_modify(|s| world.publish_into(s));
+        let wait = self.backoff;
+        self.backoff = (self.backoff * 2).min(Duration::from_secs(5));
+        tokio::select! {
+            _ = cancel.cancelled() => false,
+            _ = tokio::time::sleep(wait) => true,
+        }
+    }
+}
+
 /// The DataPort Motive advertises unless configured otherwise.
 pub const NATNET_DEFAULT_DATA_PORT: u16 = 1511;
 

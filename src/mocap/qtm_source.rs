@@ -162,30 +162,19 @@ pub async fn run_qtm(
     cancel: CancellationToken,
 ) -> std::io::Result<()> {
     let udp = UdpSocket::bind(cfg.bind).await?;
-    let mut backoff = Duration::from_millis(500);
-    let mut failures = 0u64;
+    let mut reconnect = super::ingest::Reconnect::default();
     let mut ever = false;
-    let mut last_error = String::new();
     loop {
-        let r = session(&cfg, &udp, &mut world, &tx, base, &cancel, &mut ever).await;
-        match r {
+        let why = match session(&cfg, &udp, &mut world, &tx, base, &cancel, &mut ever).await {
             Err(SessionEnd::Cancelled) | Ok(()) => return Ok(()),
-            Err(SessionEnd::Failed(why)) => {
-                failures += 1;
-                // Every new reason is said; the same one again at 1, 2, 4, … failures.
-                world.set_problem(Some(&why));
-                if why != last_error || failures.is_power_of_two() {
-                    tracing::warn!(server = %cfg.server, failures, "{why}; retrying");
-                    last_error = why;
-                }
-            }
+            Err(SessionEnd::Failed(why)) => why,
+        };
+        if !reconnect
+            .after_failure(why, cfg.server, &mut world, &tx, &cancel)
+            .await
+        {
+            return Ok(());
         }
-        tx.send_modify(|s| world.publish_into(s));
-        tokio::select! {
-            _ = cancel.cancelled() => return Ok(()),
-            _ = tokio::time::sleep(backoff) => {}
-        }
-        backoff = (backoff * 2).min(Duration::from_secs(5));
     }
 }
 

@@ -28,28 +28,19 @@ pub async fn run_vrpn(
     base: Instant,
     cancel: CancellationToken,
 ) -> std::io::Result<()> {
-    let mut backoff = Duration::from_millis(500);
-    let mut failures = 0u64;
-    let mut last_error = String::new();
+    let mut reconnect = super::ingest::Reconnect::default();
     let mut ever = false;
     loop {
-        match session(&cfg, &aliases, &mut world, &tx, base, &cancel, &mut ever).await {
-            None => return Ok(()),
-            Some(why) => {
-                failures += 1;
-                world.set_problem(Some(&why));
-                if why != last_error || failures.is_power_of_two() {
-                    tracing::warn!(server = %cfg.server, failures, "{why}; retrying");
-                    last_error = why;
-                }
-            }
+        let Some(why) = session(&cfg, &aliases, &mut world, &tx, base, &cancel, &mut ever).await
+        else {
+            return Ok(());
+        };
+        if !reconnect
+            .after_failure(why, cfg.server, &mut world, &tx, &cancel)
+            .await
+        {
+            return Ok(());
         }
-        tx.send_modify(|s| world.publish_into(s));
-        tokio::select! {
-            _ = cancel.cancelled() => return Ok(()),
-            _ = tokio::time::sleep(backoff) => {}
-        }
-        backoff = (backoff * 2).min(Duration::from_secs(5));
     }
 }
 
