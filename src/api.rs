@@ -170,8 +170,11 @@ crate::api_type! {
         spoofed_messages: u64,
         /// The address the vehicle's frames are taken from (pinned at its first heartbeat).
         peer_address: Option<String>,
-        /// Velocity setpoints sent to the vehicle so far.
+        /// Velocity setpoints sent to the vehicle so far (the control steps' and, while none
+        /// is running, the stream's repeats).
         setpoints_sent: u64,
+        /// Control steps run for the vehicle so far (each writes one setpoint at once).
+        control_steps: u64,
         /// The vehicle's clock − fieldpilot's, s, from TIMESYNC (null until it answers).
         clock_offset_s: Option<f64>,
         /// The last TIMESYNC round trip, ms.
@@ -295,6 +298,7 @@ fn vehicle_json(s: &VehicleStatus, timeout_s: f64) -> Value {
             spoofed_messages: s.spoofed_messages,
             peer_address: s.link_peer_addr.map(|a| a.to_string()),
             setpoints_sent: s.setpoints_sent,
+            control_steps: s.control_steps,
             clock_offset_s: s.clock_offset_s,
             timesync_rtt_ms: s.timesync_rtt_ms,
             timesync_answers: s.timesync_answers,

@@ -682,6 +682,10 @@ pub async fn start(
         }
     }
     let mut vehicles: Vec<(VehicleSetup, LinkHandle)> = Vec::new();
+    let shared_meta = std::sync::Arc::new(serde_json::json!({
+        "rate_hz": cfg.rate_hz,
+        "mocap": cfg.mocap,
+    }));
     for v in &cfg.vehicles {
         let link = session::spawn(v.link.clone(), cancel.clone()).await?;
         vehicles.push((
@@ -697,11 +701,10 @@ pub async fn start(
                 vehicle_radius_m: v.radius_m,
                 fence: cfg.geofence,
                 log_dir: cfg.log_dir.clone(),
-                log_meta: serde_json::json!({
-                    "vehicle": v,
-                    "rate_hz": cfg.rate_hz,
-                    "mocap": cfg.mocap,
-                }),
+                log_meta: crate::flightlog::LogMeta {
+                    own: serde_json::json!({ "vehicle": v }),
+                    shared: shared_meta.clone(),
+                },
             },
             link,
         ));

@@ -142,6 +142,38 @@ impl FlightLog {
     }
 }
 
+/// What a flight log's metadata says: the vehicle's own part, and the part every vehicle
+/// shares (the rate, the mocap configuration with every body: one copy for the whole swarm, or
+/// 500 vehicles would hold 500 copies of a 500-body list).
+#[derive(Clone, Debug, Default)]
+pub struct LogMeta {
+    pub own: serde_json::Value,
+    pub shared: std::sync::Arc<serde_json::Value>,
+}
+
+impl LogMeta {
+    /// The metadata as written: the shared object's keys, then the vehicle's own.
+    pub fn json(&self) -> serde_json::Value {
+        let mut all = match self.shared.as_ref() {
+            serde_json::Value::Object(m) => m.clone(),
+            _ => serde_json::Map::new(),
+        };
+        if let serde_json::Value::Object(own) = &self.own {
+            all.extend(own.iter().map(|(k, v)| (k.clone(), v.clone())));
+        }
+        serde_json::Value::Object(all)
+    }
+}
+
+impl From<serde_json::Value> for LogMeta {
+    fn from(own: serde_json::Value) -> LogMeta {
+        LogMeta {
+            own,
+            shared: Default::default(),
+        }
+    }
+}
+
 /// A message to the log thread.
 enum LogMsg {
     Open {
@@ -209,12 +241,12 @@ impl LogWriter {
     }
 
     /// Starts log `id` (a vehicle's flight) as `DIR/VEHICLE-UNIXTIME.csv` + `.json`.
-    pub fn open(&self, id: usize, dir: &Path, vehicle: &str, meta: &serde_json::Value) {
+    pub fn open(&self, id: usize, dir: &Path, vehicle: &str, meta: &LogMeta) {
         self.send(LogMsg::Open {
             id,
             dir: dir.to_path_buf(),
             vehicle: vehicle.to_string(),
-            meta: meta.clone(),
+            meta: meta.json(),
         });
     }
 

@@ -127,9 +127,11 @@ struct MockArgs {
     /// System id of the first vehicle.
     #[arg(long, default_value_t = 1)]
     system_id: u8,
-    /// Number of vehicles (consecutive system ids and ports).
+    /// Number of vehicles (consecutive ports; consecutive system ids from `--system-id`, which
+    /// start again at `--system-id` after 255: a MAVLink network holds 255 systems, and each
+    /// vehicle here has its own port). Up to 1000.
     #[arg(long, default_value_t = 1)]
-    vehicles: u8,
+    vehicles: u16,
     /// Every vehicle uses the one `--mavlink` address (consecutive system ids, one port): with
     /// `udpout`, drones that all report to one ground-station port, or to a router in front of
     /// the swarm.
@@ -153,7 +155,7 @@ enum PositionSourceArg {
 }
 
 /// The address of vehicle `i` of `--vehicles`: the same host, port + i.
-fn nth_address(base: &str, i: u8) -> anyhow::Result<String> {
+fn nth_address(base: &str, i: u16) -> anyhow::Result<String> {
     if i == 0 {
         return Ok(base.to_string());
     }
@@ -167,7 +169,7 @@ fn nth_address(base: &str, i: u8) -> anyhow::Result<String> {
         return Ok(base.to_string());
     }
     let p = port
-        .checked_add(u16::from(i))
+        .checked_add(i)
         .ok_or_else(|| anyhow::anyhow!("--mavlink {base}: port range overflows"))?;
     Ok(format!("{head}:{p}"))
 }
@@ -196,8 +198,18 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
             "--shared-port: with udpout (several mock vehicles cannot listen on one port)"
         );
     }
-    if args.vehicles == 0 || u16::from(args.system_id) + u16::from(args.vehicles) > 256 {
-        anyhow::bail!("--vehicles: 1 or more, with system ids up to 255");
+    if args.system_id == 0 {
+        anyhow::bail!("--system-id: 1 to 255 (0 is the broadcast id)");
+    }
+    let ids = 256 - u16::from(args.system_id);
+    if args.vehicles == 0 || args.vehicles > 1000 {
+        anyhow::bail!("--vehicles: 1 to 1000");
+    }
+    if args.shared_port && args.vehicles > ids {
+        anyhow::bail!(
+            "--vehicles: at most {ids} on one --shared-port (system ids {} to 255)",
+            args.system_id
+        );
     }
     let version: Version = args
         .natnet_version
@@ -279,7 +291,8 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
                     nth_address(base, i)?
                 };
                 let cfg = VehicleConfig {
-                    system_id: args.system_id + i,
+                    // In range: `i % ids` < 256 − system_id.
+                    system_id: args.system_id + (i % ids) as u8,
                     position_source: match args.position_source {
                         PositionSourceArg::Simulated => PositionSource::Simulated,
                         PositionSourceArg::External => PositionSource::External,
@@ -366,6 +379,15 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
         if let Some(r) = rig {
             say!("mock rig: stopped after {} frames", r.frames_sent());
             r.stop().await;
+        }
+        if !vehicles.is_empty() {
+            let got: Vec<u64> = vehicles.iter().map(|v| v.state.borrow().setpoints_received).collect();
+            say!(
+                "mock vehicles: {} setpoints received in all, per vehicle min {} max {}",
+                got.iter().sum::<u64>(),
+                got.iter().min().unwrap_or(&0),
+                got.iter().max().unwrap_or(&0)
+            );
         }
         for v in vehicles {
             v.stop().await;

@@ -331,6 +331,40 @@ impl Controller {
         self
     }
 
+    /// The centre distance, m, beyond which an obstacle of radius `radius` moving at up to
+    /// `obstacle_speed` contributes nothing to a step of a vehicle moving at `own_speed`: the
+    /// field terms act within P* of its surface; `epfc-safe`'s safety filter drops a barrier
+    /// with `b ≤ −reach`, which bounds `h` (see [`safe::filter`]). A caller that leaves out
+    /// only obstacles farther than this gets exactly the command it would get with all of them
+    /// (the supervisor's neighbour grid relies on it; tested below). Infinite when no bound
+    /// holds (α = 0).
+    pub fn reach_m(&self, own_speed: f64, obstacle_speed: f64, radius: f64) -> f64 {
+        let field = self.gains.p_star + radius;
+        if self.kind != ControllerKind::EpfcSafe || !self.safe.safety_filter {
+            return field;
+        }
+        let s = &self.safe;
+        let (a, vs, vo) = (s.alpha, own_speed.abs(), obstacle_speed.abs());
+        let reach = self.limits.max_speed_xy.hypot(self.limits.max_speed_z);
+        // b = n·v_o − a·h (no lag) or n·v_s − τ(2a·ḣ + a²h) with τ ≥ lag_s and
+        // |ḣ| ≤ |v_s| + |v_o|; b > −reach bounds h from above, loosest at the smallest τ.
+        let h = if a <= 0.0 {
+            f64::INFINITY
+        } else if s.lag_s > 0.0 {
+            (reach + vs) / (s.lag_s * a * a) + 2.0 * (vs + vo) / a
+        } else {
+            (reach + vo) / a
+        };
+        let filter = h + radius + s.r_safe;
+        // A hair of slack for rounding.
+        let r = field.max(filter);
+        if r.is_finite() {
+            r * (1.0 + 1e-9) + 1e-9
+        } else {
+            f64::INFINITY
+        }
+    }
+
     /// Forgets the previous command (after a mode change the slew limit starts from `v`).
     pub fn reset(&mut self, v: Vec3) {
         self.prev = if v.is_finite() { v } else { Vec3::ZERO };
@@ -432,6 +466,66 @@ mod tests {
 
     fn close(a: Vec3, b: Vec3) -> bool {
         (a - b).norm() < 1e-9
+    }
+
+    /// What the neighbour grid relies on: leaving out the obstacles beyond
+    /// [`Controller::reach_m`] changes no command, bit for bit, for every law.
+    #[test]
+    fn obstacles_beyond_reach_change_nothing() {
+        let mut rng = crate::sim::rng::Rng::new(17);
+        let mut safe_no_lag = Controller::new(
+            ControllerKind::EpfcSafe,
+            Gains::default(),
+            Limits::default(),
+        );
+        safe_no_lag.safe.lag_s = 0.0;
+        let laws = [
+            Controller::new(ControllerKind::Pfc, Gains::default(), Limits::default()),
+            Controller::new(ControllerKind::Epfc, Gains::default(), Limits::default()),
+            Controller::new(
+                ControllerKind::EpfcSafe,
+                Gains::default(),
+                Limits::default(),
+            ),
+            safe_no_lag,
+        ];
+        let (mut kept, mut dropped) = (0, 0);
+        for law in laws {
+            for _ in 0..200 {
+                let mut r = |lo, hi| rng.range(lo, hi);
+                let mut v3 = |m: f64| Vec3::new(r(-m, m), r(-m, m), r(-m, m));
+                let state = at(v3(3.0), v3(2.0));
+                let goal = Goal::point(v3(4.0), 0.0);
+                let obstacles: Vec<Obstacle> = (0..40)
+                    .map(|_| Obstacle {
+                        pos: v3(9.0),
+                        vel: v3(1.5),
+                        radius: 0.3,
+                    })
+                    .collect();
+                let vo = obstacles.iter().map(|o| o.vel.norm()).fold(0.0, f64::max);
+                let reach = law.reach_m(state.vel.norm(), vo, 0.3);
+                let near: Vec<Obstacle> = obstacles
+                    .iter()
+                    .filter(|o| (o.pos - state.pos).norm() <= reach)
+                    .copied()
+                    .collect();
+                kept += near.len();
+                dropped += obstacles.len() - near.len();
+                let (mut all, mut few) = (law.clone(), law.clone());
+                for _ in 0..3 {
+                    let a = all.step(&state, &goal, &obstacles, 0.01);
+                    let b = few.step(&state, &goal, &near, 0.01);
+                    assert_eq!(a.vel_ned, b.vel_ned, "{:?}", law.kind);
+                    assert_eq!(a.yaw_rate, b.yaw_rate);
+                }
+            }
+        }
+        // Both sides were exercised.
+        assert!(
+            kept > 1000 && dropped > 1000,
+            "kept {kept}, dropped {dropped}"
+        );
     }
 
     #[test]

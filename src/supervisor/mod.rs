@@ -5,4 +5,5 @@
 //!   vehicle commands out, operator requests with typed replies.
 
 pub mod machine;
+pub mod neighbours;
 pub mod tick;

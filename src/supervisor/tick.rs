@@ -12,7 +12,7 @@ use crate::geometry::Vec3;
 use crate::link::codec::{CommandOutcome, Landed, VehicleCommand};
 use crate::link::flavour::{Flavour, FlightMode};
 use crate::link::session::LinkHandle;
-use crate::mocap::world::{Role, WorldSnapshot};
+use crate::mocap::world::{BodyState, Role, WorldSnapshot};
 use serde::{Deserialize, Serialize};
 use std::time::Duration;
 use tokio::sync::{mpsc, oneshot, watch};
@@ -250,7 +250,7 @@ pub struct VehicleSetup {
     /// Where flight logs go (`None`: no logs).
     pub log_dir: Option<std::path::PathBuf>,
     /// Written into each log's metadata.
-    pub log_meta: serde_json::Value,
+    pub log_meta: crate::flightlog::LogMeta,
 }
 
 fn serialize_str<S: serde::Serializer>(s: &std::sync::Arc<str>, ser: S) -> Result<S::Ok, S::Error> {
@@ -293,6 +293,8 @@ pub struct VehicleStatus {
     pub vehicle_mode: Option<String>,
     /// Velocity setpoints the link has sent.
     pub setpoints_sent: u64,
+    /// Control steps run for the vehicle (each writes one setpoint).
+    pub control_steps: u64,
     /// The vehicle's clock − fieldpilot's (TIMESYNC), s, and the last round trip, ms.
     pub clock_offset_s: Option<f64>,
     pub timesync_rtt_ms: Option<f64>,
@@ -316,6 +318,8 @@ struct Vehicle {
     last_step_t_s: f64,
     /// Its index: the id of its flight logs on the log thread.
     index: usize,
+    /// Where its body was in the last frame's list (a hint for [`body_of`]).
+    body_slot: usize,
     /// A flight log is open (on the log thread) for the current flight.
     logging: bool,
     waypoints: Option<crate::control::goal::WaypointTracker>,
@@ -697,8 +701,14 @@ impl Trigger {
 /// Buffers kept across steps: a step allocates nothing in steady state.
 #[derive(Default)]
 struct Scratch {
-    /// Every vehicle's position and velocity, for the others' obstacle lists.
-    positions: Vec<(usize, Option<(Vec3, Vec3)>)>,
+    /// Every vehicle the mocap has: its index, position and velocity (the others' obstacles).
+    others: Vec<(usize, Vec3, Vec3)>,
+    /// The same positions, indexed by place: a vehicle's obstacles are the vehicles within its
+    /// controller's reach, so a step costs O(neighbours), not O(vehicles).
+    grid: super::neighbours::Grid,
+    /// The fastest of them, m/s (bounds the safety filter's reach).
+    fastest: f64,
+    near: Vec<u32>,
     obstacles: Vec<Obstacle>,
 }
 
@@ -715,28 +725,50 @@ struct StepContext<'a> {
 /// One control step of every vehicle: observe → decide → plan the goal → gather obstacles →
 /// control → command → record → publish.
 fn step_all(vs: &mut [Vehicle], ctx: &StepContext, scratch: &mut Scratch) {
-    scratch.positions.clear();
-    scratch.positions.extend(vs.iter().map(|v| {
-        (
-            v.index,
-            ctx.snapshot.body(&v.setup.body).map(|b| (b.pos, b.vel)),
-        )
+    scratch.others.clear();
+    scratch.others.extend(vs.iter_mut().filter_map(|v| {
+        let b = body_of(v, ctx.snapshot)?;
+        Some((v.index, b.pos, b.vel))
     }));
+    scratch.fastest = scratch
+        .others
+        .iter()
+        .map(|o| o.2.norm())
+        .fold(0.0, f64::max);
+    let cell = vs.first().map_or(super::neighbours::DEFAULT_CELL_M, |v| {
+        v.controller.gains.p_star + v.setup.vehicle_radius_m
+    });
+    scratch
+        .grid
+        .rebuild(scratch.others.iter().map(|o| o.1), cell);
     for v in vs.iter_mut() {
         decide(v, ctx);
-        let me = ctx.snapshot.body(&v.setup.body);
+        let me = body_of(v, ctx.snapshot);
         forward_pose(v, me, ctx);
         let mut flown = None;
         if let (Some(b), Mode::Hovering | Mode::Tracking) = (me, v.machine.mode) {
             let goal = plan_goal(v, b, ctx);
-            gather_obstacles(v, ctx, &scratch.positions, &mut scratch.obstacles);
+            gather_obstacles(v, b, ctx, scratch);
             let cmd = control(v, b, &goal, &scratch.obstacles, ctx.period);
             command(v, b, &cmd, ctx.mocap_base);
+            v.status.control_steps += 1;
             flown = Some((goal.pos, cmd.vel_ned));
         }
-        record(v, me, ctx, &scratch.positions, flown);
+        record(v, me, ctx, &scratch.others, flown);
         publish(v, me, ctx.now, flown);
     }
+}
+
+/// The vehicle's body in this frame: where it was in the last one, else looked up by name (a
+/// scan of the frame's bodies, once per vehicle while the frame's layout stays the same).
+fn body_of<'a>(v: &mut Vehicle, snapshot: &'a WorldSnapshot) -> Option<&'a BodyState> {
+    let bodies = &snapshot.bodies;
+    if let Some(b) = bodies.get(v.body_slot).filter(|b| b.key == v.setup.body) {
+        return Some(b);
+    }
+    let i = bodies.iter().position(|b| b.key == v.setup.body)?;
+    v.body_slot = i;
+    bodies.get(i)
 }
 
 /// Observe → the machine's transition → its actions (commands run in their own tasks); a
@@ -765,7 +797,7 @@ fn decide(v: &mut Vehicle, ctx: &StepContext) {
 /// The vehicle's own pose to its EKF at [`POSE_FORWARD_HZ`] while the mocap has it, stamped
 /// with its capture time on fieldpilot's TIMESYNC clock (the datagram's arrival less the rig's
 /// reported exposure → transmit latency; see [`crate::link::timesync`]).
-fn forward_pose(v: &mut Vehicle, me: Option<&crate::mocap::world::BodyState>, ctx: &StepContext) {
+fn forward_pose(v: &mut Vehicle, me: Option<&BodyState>, ctx: &StepContext) {
     let now = ctx.now;
     let fresh = me.is_some_and(|b| b.is_fresh(now, v.setup.timeouts.mocap_timeout_s));
     // Forwards reach the vehicle only while its link is up: "forwarded for a second" (what a
@@ -795,7 +827,7 @@ fn forward_pose(v: &mut Vehicle, me: Option<&crate::mocap::world::BodyState>, ct
 
 /// Where the vehicle is going: its track target (a body, a point, the current waypoint) or its
 /// hover point.
-fn plan_goal(v: &mut Vehicle, b: &crate::mocap::world::BodyState, ctx: &StepContext) -> Goal {
+fn plan_goal(v: &mut Vehicle, b: &BodyState, ctx: &StepContext) -> Goal {
     match (&v.track, v.machine.mode) {
         (Some(spec), Mode::Tracking) => {
             let (pos, vel) = match &spec.target {
@@ -829,12 +861,8 @@ fn plan_goal(v: &mut Vehicle, b: &crate::mocap::world::BodyState, ctx: &StepCont
 
 /// The obstacles this vehicle avoids: fresh mocap obstacles, the virtual ones, the other
 /// vehicles.
-fn gather_obstacles(
-    v: &Vehicle,
-    ctx: &StepContext,
-    positions: &[(usize, Option<(Vec3, Vec3)>)],
-    out: &mut Vec<Obstacle>,
-) {
+fn gather_obstacles(v: &Vehicle, b: &BodyState, ctx: &StepContext, scratch: &mut Scratch) {
+    let out = &mut scratch.obstacles;
     out.clear();
     out.extend(
         ctx.snapshot
@@ -852,22 +880,25 @@ fn gather_obstacles(
         vel: Vec3::ZERO,
         radius: o.radius_m,
     }));
-    for (i, pv) in positions {
-        if let (true, Some((p, vel))) = (*i != v.index, pv) {
-            out.push(Obstacle {
-                pos: *p,
-                vel: *vel,
-                radius: v.setup.vehicle_radius_m,
-            });
-        }
-    }
+    // The other vehicles within reach: the rest change nothing (`Controller::reach_m`).
+    let radius = v.setup.vehicle_radius_m;
+    let reach = v.controller.reach_m(b.vel.norm(), scratch.fastest, radius);
+    scratch.grid.within(b.pos, reach, &mut scratch.near);
+    out.extend(
+        scratch
+            .near
+            .iter()
+            .filter_map(|&k| scratch.others.get(k as usize))
+            .filter(|o| o.0 != v.index)
+            .map(|&(_, pos, vel)| Obstacle { pos, vel, radius }),
+    );
 }
 
 /// The controller's step, with `dt` from the mocap timestamps of the frames this step and the
 /// last one used (the period when that is unknown or implausible).
 fn control(
     v: &mut Vehicle,
-    b: &crate::mocap::world::BodyState,
+    b: &BodyState,
     goal: &Goal,
     obstacles: &[Obstacle],
     period: f64,
@@ -887,12 +918,7 @@ fn control(
 
 /// The setpoint to the vehicle, at once (UDP: written from this thread), stamped with the
 /// arrival of the mocap datagram it reflects.
-fn command(
-    v: &Vehicle,
-    b: &crate::mocap::world::BodyState,
-    cmd: &crate::control::Command,
-    mocap_base: Instant,
-) {
+fn command(v: &Vehicle, b: &BodyState, cmd: &crate::control::Command, mocap_base: Instant) {
     let arrival = mocap_base.into_std() + Duration::from_secs_f64(b.received_s.max(0.0));
     v.link
         .set_setpoint_from(cmd.vel_ned, cmd.yaw_rate, Some(arrival));
@@ -901,9 +927,9 @@ fn command(
 /// One flight-log row (queued to the log thread) while a flight is logged.
 fn record(
     v: &Vehicle,
-    me: Option<&crate::mocap::world::BodyState>,
+    me: Option<&BodyState>,
     ctx: &StepContext,
-    positions: &[(usize, Option<(Vec3, Vec3)>)],
+    others: &[(usize, Vec3, Vec3)],
     flown: Option<(Vec3, Vec3)>,
 ) {
     let (true, Some(l)) = (v.logging, ctx.logs) else {
@@ -916,10 +942,10 @@ fn record(
             .filter(|x| x.role == Some(Role::Obstacle))
             .map(|x| (x.pos, x.radius_m))
             .chain(
-                positions
+                others
                     .iter()
-                    .filter(|(i, _)| *i != v.index)
-                    .filter_map(|(_, pv)| pv.map(|(p, _)| (p, v.setup.vehicle_radius_m))),
+                    .filter(|o| o.0 != v.index)
+                    .map(|o| (o.1, v.setup.vehicle_radius_m)),
             )
             .map(|(o, r)| (b.pos - o).norm() - r)
             .min_by(f64::total_cmp)
@@ -943,12 +969,7 @@ fn record(
 
 /// The vehicle's status for the API: the machine's state, the mocap's pose, the link's — the
 /// vehicle's own — reports.
-fn publish(
-    v: &mut Vehicle,
-    me: Option<&crate::mocap::world::BodyState>,
-    now: f64,
-    flown: Option<(Vec3, Vec3)>,
-) {
+fn publish(v: &mut Vehicle, me: Option<&BodyState>, now: f64, flown: Option<(Vec3, Vec3)>) {
     let link = v.link.state.borrow();
     let t = &link.telemetry;
     let all = t.received + t.lost;
@@ -978,6 +999,7 @@ fn publish(
         link_local_addr: link.local_addr,
         link_peer_addr: link.peer_addr,
         setpoints_sent: link.setpoints_sent,
+        control_steps: v.status.control_steps,
         clock_offset_s: link.clock.offset_ns.map(|o| o * 1e-9),
         timesync_rtt_ms: link.clock.rtt_ns.map(|r| r as f64 * 1e-6),
         timesync_answers: link.timesync_answers,
@@ -1020,6 +1042,7 @@ fn new_vehicle(index: usize, setup: VehicleSetup, link: LinkHandle) -> Vehicle {
             link_peer_addr: None,
             vehicle_mode: None,
             setpoints_sent: 0,
+            control_steps: 0,
             clock_offset_s: None,
             timesync_rtt_ms: None,
             timesync_answers: 0,
@@ -1031,6 +1054,7 @@ fn new_vehicle(index: usize, setup: VehicleSetup, link: LinkHandle) -> Vehicle {
         forwarding_since: None,
         last_step_t_s: f64::NEG_INFINITY,
         index,
+        body_slot: 0,
         logging: false,
         waypoints: None,
         commands: Default::default(),
@@ -1272,9 +1296,10 @@ pub fn spawn(
         .map(|(index, (setup, link))| new_vehicle(index, setup, link))
         .collect();
     let (status_tx, status_rx) = watch::channel(vs.iter().map(|v| v.status.clone()).collect());
-    // Two seconds of every vehicle's rows.
+    // Two seconds of every vehicle's rows, up to 32768 (4 MB: the queue is allocated whole; a
+    // swarm of 500 logging at 100 Hz has a third of a second before rows are dropped, counted).
     let queue = (vs.len() as f64 * tick_clock.rate_hz.clamp(10.0, 500.0) * 2.0) as usize;
-    let logs = match crate::flightlog::LogWriter::spawn(queue.max(256)) {
+    let logs = match crate::flightlog::LogWriter::spawn(queue.clamp(256, 32_768)) {
         Ok(l) => Some(std::sync::Arc::new(l)),
         Err(e) => {
             tracing::error!(error = %e, "cannot start the flight log thread: no flight logs");

@@ -1,0 +1,285 @@
+//! A swarm on one machine: the real binary (`fieldpilot run`, 100 Hz) flying N vehicles of a
+//! separate mock process (`fieldpilot mock --vehicles N`: a NatNet rig at 120 Hz streaming every
+//! vehicle's true pose, and N PX4-flavour mock vehicles, each on its own loopback port; system
+//! ids 1…255 and again from 1, since a MAVLink network holds 255 systems). Every vehicle takes
+//! off and hovers 1 m up, 1 m from its neighbours in a line (so each has other vehicles within
+//! P* = 5 m), then over a window:
+//!
+//! - the loop's work per step (`fieldpilot_tick_busy_seconds`, its last 2000 steps) and the
+//!   mocap datagram → setpoint write of drone1 (`fieldpilot_mocap_to_setpoint_seconds`);
+//! - every vehicle's setpoints written vs its control steps (`link.setpoints_sent` and
+//!   `control_steps` of `GET /vehicles`, differences over the window): the worst vehicle's ratio;
+//! - `GET /api/v1/vehicles` from a client thread every 50 ms while an SSE client reads
+//!   `/api/v1/events`: request latency p50/p99/max, and the longest gap between SSE events;
+//! - CPU (of one core) and RSS of the daemon and of the mock process, from `/proc`.
+//!
+//! `cargo bench --bench swarm [N …]` (default 100 250 500); `FIELDPILOT_BENCH_WINDOW_S` sets the
+//! window (default 20 s). Targets (issue 17): 500 vehicles with step work p99 ≤ 2 ms, RSS ≤
+//! 150 MB, every vehicle ≥ 99 % of its steps' setpoints, GET /vehicles p99 ≤ 20 ms.
+
+use serde_json::Value;
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::TcpStream;
+use std::time::{Duration, Instant};
+
+#[path = "../tests/common/mod.rs"]
+mod common;
+
+fn get(addr: &str, path: &str) -> Value {
+    let (_, body) = common::http_text(addr, "GET", path, None);
+    serde_json::from_str(&body).unwrap_or(Value::Null)
+}
+
+fn vehicles(addr: &str) -> Vec<Value> {
+    get(addr, "/api/v1/vehicles")
+        .as_array()
+        .cloned()
+        .unwrap_or_default()
+}
+
+fn wait(what: &str, secs: u64, mut f: impl FnMut() -> bool) {
+    let t0 = Instant::now();
+    while !f() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(secs),
+            "timed out: {what}"
+        );
+        std::thread::sleep(Duration::from_millis(250));
+    }
+}
+
+/// utime + stime of a process, s.
+fn cpu_s(pid: u32) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+    let rest = stat.rsplit_once(')').map_or("", |x| x.1);
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0);
+    (ticks(11) + ticks(12)) / 100.0 // USER_HZ = 100 on Linux
+}
+
+fn rss_mb(pid: u32) -> f64 {
+    std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .unwrap_or_default()
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.split_whitespace().next()?.parse::<f64>().ok())
+        .unwrap_or(0.0)
+        / 1024.0
+}
+
+fn metric(text: &str, name_and_labels: &str) -> f64 {
+    text.lines()
+        .find_map(|l| l.strip_prefix(name_and_labels))
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or(f64::NAN)
+}
+
+fn quantiles(mut v: Vec<f64>) -> [f64; 3] {
+    v.sort_by(f64::total_cmp);
+    let q = |p: f64| {
+        v.get(((v.len() as f64 - 1.0) * p).round() as usize)
+            .copied()
+            .unwrap_or(f64::NAN)
+    };
+    [q(0.5), q(0.99), q(1.0)]
+}
+
+/// Each vehicle's (setpoints_sent, control_steps), by name.
+fn counts(addr: &str) -> Vec<(String, f64, f64)> {
+    vehicles(addr)
+        .iter()
+        .map(|v| {
+            (
+                v["name"].as_str().unwrap_or("").to_string(),
+                v["link"]["setpoints_sent"].as_f64().unwrap_or(0.0),
+                v["link"]["control_steps"].as_f64().unwrap_or(0.0),
+            )
+        })
+        .collect()
+}
+
+/// Reads `/api/v1/events` until told to stop; returns the longest gap between events, s.
+fn sse_gaps(addr: String, stop: std::sync::Arc<std::sync::atomic::AtomicBool>) -> f64 {
+    let mut s = TcpStream::connect(&addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    write!(
+        s,
+        "GET /api/v1/events HTTP/1.1\r\nHost: {addr}\r\nAccept: text/event-stream\r\n\r\n"
+    )
+    .unwrap();
+    let mut r = BufReader::new(s);
+    let (mut last, mut worst) = (None::<Instant>, 0.0f64);
+    let mut line = String::new();
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        line.clear();
+        match r.read_line(&mut line) {
+            Ok(0) | Err(_) => break,
+            Ok(_) => {}
+        }
+        if line.starts_with("data:") {
+            let now = Instant::now();
+            if let Some(t) = last.replace(now) {
+                worst = worst.max((now - t).as_secs_f64());
+            }
+        }
+    }
+    let _ = r.get_mut().read(&mut [0u8; 1]);
+    worst
+}
+
+fn run(n: usize, window_s: f64) {
+    let dir = std::env::temp_dir().join(format!("fieldpilot-swarm-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let lab = common::MockLab::start(n, &["--position-source", "external"]);
+    let mock_pid = lab.process.0.id();
+    let mut cfg = format!(
+        "rate_hz = 100.0\n[mocap.source]\nkind = \"natnet\"\nserver = \"{}\"\nbind = \"127.0.0.1:0\"\nup_axis = \"y\"\n",
+        lab.natnet
+    );
+    for i in 1..=n {
+        cfg.push_str(&format!(
+            "[[mocap.world.bodies]]\nname = \"drone{i}\"\nrole = \"vehicle\"\n"
+        ));
+    }
+    for (i, a) in lab.links.iter().enumerate() {
+        cfg.push_str(&format!(
+            "[[vehicles]]\nname = \"drone{}\"\n[vehicles.link]\naddress = \"udpout:{a}\"\ntarget_system = {}\n",
+            i + 1,
+            1 + i % 255
+        ));
+    }
+    let path = dir.join(format!("swarm-{n}.toml"));
+    std::fs::write(&path, cfg).unwrap();
+    let daemon = common::Daemon::start_with_env(
+        &["--config", path.to_str().unwrap()],
+        None,
+        &[("FIELDPILOT_LOG", "warn")],
+    );
+    let pid = daemon.process.0.id();
+    let addr = daemon.addr.clone();
+    wait(
+        "every vehicle linked, landed, its pose forwarded",
+        180,
+        || {
+            let v = vehicles(&addr);
+            v.len() == n
+                && v.iter().all(|v| {
+                    v["mode"] == "landed"
+                        && v["mocap"]["forwarded_s"].as_f64().is_some_and(|t| t > 1.2)
+                })
+        },
+    );
+    // Take-offs from 8 client threads (each request is answered once the vehicle took it).
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    std::thread::scope(|s| {
+        for _ in 0..8 {
+            s.spawn(|| loop {
+                let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                if i >= n {
+                    return;
+                }
+                let (code, body) = common::http_text(
+                    &addr,
+                    "POST",
+                    &format!("/api/v1/vehicles/drone{}/takeoff", i + 1),
+                    Some(r#"{"altitude_m": 1.0}"#),
+                );
+                assert_eq!(code, 200, "drone{}: {body}", i + 1);
+            });
+        }
+    });
+    wait("every vehicle hovering", 180, || {
+        vehicles(&addr).iter().all(|v| v["mode"] == "hovering")
+    });
+    // Let the step-work window (the last 2000 steps) fill with hovering steps only.
+    std::thread::sleep(Duration::from_secs(3));
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let sse = {
+        let (a, s) = (addr.clone(), stop.clone());
+        std::thread::spawn(move || sse_gaps(a, s))
+    };
+    let before = counts(&addr);
+    let (c0, m0, t0) = (cpu_s(pid), cpu_s(mock_pid), Instant::now());
+    let mut api = Vec::new();
+    while t0.elapsed().as_secs_f64() < window_s {
+        let t = Instant::now();
+        let v = vehicles(&addr);
+        api.push(t.elapsed().as_secs_f64());
+        assert_eq!(v.len(), n);
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let wall = t0.elapsed().as_secs_f64();
+    let (cpu, mock_cpu) = (
+        100.0 * (cpu_s(pid) - c0) / wall,
+        100.0 * (cpu_s(mock_pid) - m0) / wall,
+    );
+    let after = counts(&addr);
+    let (rss, mock_rss) = (rss_mb(pid), rss_mb(mock_pid));
+    let m = common::http_text(&addr, "GET", "/api/v1/metrics", None).1;
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let sse_gap = sse.join().unwrap_or(f64::NAN);
+    let q = |name: &str| {
+        ["0.5", "0.99", "1"].map(|p| 1e3 * metric(&m, &format!("{name}{{quantile=\"{p}\"}} ")))
+    };
+    let busy = q("fieldpilot_tick_busy_seconds");
+    let jitter = q("fieldpilot_tick_jitter_seconds");
+    let lat = ["0.5", "0.99", "1"].map(|p| {
+        1e3 * metric(
+            &m,
+            &format!(
+                "fieldpilot_mocap_to_setpoint_seconds{{vehicle=\"drone1\",quantile=\"{p}\"}} "
+            ),
+        )
+    });
+    let mut worst = (f64::INFINITY, String::new(), 0.0, 0.0);
+    for ((name, s0, k0), (_, s1, k1)) in before.iter().zip(&after) {
+        let (ds, dk) = (s1 - s0, k1 - k0);
+        let r = if dk > 0.0 { ds / dk } else { 0.0 };
+        if r < worst.0 {
+            worst = (r, name.clone(), ds, dk);
+        }
+    }
+    let requests = api.len();
+    let api = quantiles(api).map(|x| x * 1e3);
+    println!(
+        "{n:>4} | step work {:.3}/{:.3}/{:.3} ms | jitter {:.3}/{:.3}/{:.3} ms | drone1 mocap→setpoint {:.3}/{:.3}/{:.3} ms",
+        busy[0], busy[1], busy[2], jitter[0], jitter[1], jitter[2], lat[0], lat[1], lat[2]
+    );
+    println!(
+        "     | daemon CPU {cpu:.1} % RSS {rss:.1} MB ({:.0} kB/vehicle incl. the base) | mock CPU {mock_cpu:.1} % RSS {mock_rss:.1} MB",
+        rss * 1024.0 / n as f64
+    );
+    println!(
+        "     | worst setpoints/steps {:.4} ({}: {} of {}) | GET /vehicles {:.1}/{:.1}/{:.1} ms ({} requests) | longest SSE gap {:.0} ms",
+        worst.0,
+        worst.1,
+        worst.2,
+        worst.3,
+        api[0],
+        api[1],
+        api[2],
+        requests,
+        sse_gap * 1e3
+    );
+}
+
+fn main() {
+    let ns: Vec<usize> = std::env::args()
+        .skip(1)
+        .filter_map(|a| a.parse().ok())
+        .collect();
+    let ns = if ns.is_empty() {
+        vec![100, 250, 500]
+    } else {
+        ns
+    };
+    let window_s: f64 = std::env::var("FIELDPILOT_BENCH_WINDOW_S")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(20.0);
+    println!("swarm bench: real binary at 100 Hz vs `fieldpilot mock --vehicles N` (120 Hz NatNet), every vehicle hovering, {window_s} s window");
+    println!("step work / jitter / latency: p50/p99/max");
+    for n in ns {
+        run(n, window_s);
+    }
+}
