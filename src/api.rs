@@ -282,7 +282,13 @@ crate::api_type! {
 }
 
 fn vehicle_json(s: &VehicleStatus, timeout_s: f64) -> Value {
-    let v = VehicleView {
+    serde_json::to_value(vehicle_view(s, timeout_s)).unwrap_or(Value::Null)
+}
+
+/// A vehicle as the API shows it (serialized straight to text for lists: a swarm's list through
+/// `serde_json::Value` costs a map and a string per field of every vehicle).
+fn vehicle_view(s: &VehicleStatus, timeout_s: f64) -> VehicleView {
+    VehicleView {
         name: s.name.to_string(),
         mode: s.mode,
         failsafe: s.failsafe,
@@ -314,8 +320,7 @@ fn vehicle_json(s: &VehicleStatus, timeout_s: f64) -> Value {
         goal: s.goal.map(|p| p.to_array()),
         setpoint: s.setpoint.map(|p| p.to_array()),
         battery: s.battery_v.map(|voltage_v| BatteryView { voltage_v }),
-    };
-    serde_json::to_value(v).unwrap_or(Value::Null)
+    }
 }
 
 const MOCAP_TIMEOUT_S: f64 = 0.25;
@@ -326,15 +331,15 @@ async fn health() -> Json<Health> {
     })
 }
 
-async fn vehicles(State(st): State<Running>) -> Json<Value> {
-    let list: Vec<Value> = st
+async fn vehicles(State(st): State<Running>) -> Json<Vec<VehicleView>> {
+    let list: Vec<VehicleView> = st
         .supervisor
         .status
         .borrow()
         .iter()
-        .map(|s| vehicle_json(s, MOCAP_TIMEOUT_S))
+        .map(|s| vehicle_view(s, MOCAP_TIMEOUT_S))
         .collect();
-    Json(Value::Array(list))
+    Json(list)
 }
 
 async fn vehicle(
@@ -816,8 +821,13 @@ async fn events(State(st): State<Running>) -> Response {
             },
             _ = f.tick.tick() => {
                 let now: Vec<VehicleStatus> = f.st.supervisor.status.borrow().clone();
-                for s in &now {
-                    match f.last.iter_mut().find(|(n, _, _)| **n == *s.name) {
+                for (i, s) in now.iter().enumerate() {
+                    // The list keeps its order: the vehicle's own place first.
+                    let at = match f.last.get(i) {
+                        Some((n, _, _)) if **n == *s.name => Some(i),
+                        _ => f.last.iter().position(|(n, _, _)| **n == *s.name),
+                    };
+                    match at.and_then(|k| f.last.get_mut(k)) {
                         Some((_, m, fs)) => {
                             if *m != s.mode {
                                 events.push(Event::default().event("mode").data(
@@ -837,8 +847,8 @@ async fn events(State(st): State<Running>) -> Response {
                         None => f.last.push((s.name.to_string(), s.mode, s.failsafe)),
                     }
                 }
-                let list: Vec<Value> = now.iter().map(|s| vehicle_json(s, MOCAP_TIMEOUT_S)).collect();
-                events.push(Event::default().event("state").data(Value::Array(list).to_string()));
+                let list: Vec<VehicleView> = now.iter().map(|s| vehicle_view(s, MOCAP_TIMEOUT_S)).collect();
+                events.push(Event::default().event("state").data(serde_json::to_string(&list).unwrap_or_default()));
                 events.push(Event::default().event("world").data(world_json(&f.st).to_string()));
             }
         }

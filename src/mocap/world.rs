@@ -169,6 +169,8 @@ struct Track {
     named_by_id: bool,
     filter: VelocityFilter,
     last_t: f64,
+    /// The streaming id its `state.role` was looked up for (`None`: not yet).
+    role_for: Option<Option<i32>>,
 }
 
 /// The world model.
@@ -289,17 +291,23 @@ impl World {
             stats.latency_s = frame.latency_s;
         }
         let mut accepted = 0;
-        for b in &frame.bodies {
+        for (k, b) in frame.bodies.iter().enumerate() {
             let name = b.name.as_deref().filter(|n| !n.is_empty());
             if name.is_none() && b.id.is_none() {
                 self.reject(Reject::NonFinite);
                 continue;
             }
             // Find the track without building a key (no allocation per frame).
-            let mut found = self.tracks.iter().position(|t| match name {
+            // Sources list their bodies in the same order frame after frame: the track at the
+            // body's own place is tried first, so a frame of n bodies costs O(n), not O(n²).
+            let is_it = |t: &Track| match name {
                 Some(n) => t.state.key == n,
                 None => t.named_by_id && t.state.id == b.id,
-            });
+            };
+            let mut found = match self.tracks.get(k) {
+                Some(t) if is_it(t) => Some(k),
+                _ => self.tracks.iter().position(is_it),
+            };
             if let (None, Some(n)) = (found, name) {
                 // The name arrived (NatNet MODELDEF) after frames keyed by id: the `id:N` track
                 // becomes the named one instead of lingering beside it.
@@ -313,6 +321,7 @@ impl World {
                         .map_or((None, 0.0), |c| (Some(c.role), c.radius_m));
                     let t = &mut self.tracks[i];
                     t.named_by_id = false;
+                    t.role_for = None;
                     t.state.key = n.to_string();
                     t.state.role = role;
                     t.state.radius_m = radius;
@@ -334,9 +343,15 @@ impl World {
                 self.reject(Reject::NonFinite);
                 continue;
             }
-            let (role, radius) = self
-                .role_of(name, b.id)
-                .map_or((None, 0.0), |c| (Some(c.role), c.radius_m));
+            // The configured role, looked up once per track (a scan of the configured bodies).
+            let cached = found
+                .map(|i| &self.tracks[i])
+                .filter(|t| t.role_for == Some(b.id))
+                .map(|t| (t.state.role, t.state.radius_m));
+            let (role, radius) = cached.unwrap_or_else(|| {
+                self.role_of(name, b.id)
+                    .map_or((None, 0.0), |c| (Some(c.role), c.radius_m))
+            });
             let idx = match found {
                 Some(i) => i,
                 None => {
@@ -361,6 +376,7 @@ impl World {
                         },
                         filter: VelocityFilter::default(),
                         last_t: f64::NEG_INFINITY,
+                        role_for: None,
                     });
                     self.tracks.len() - 1
                 }
@@ -397,6 +413,7 @@ impl World {
             t.state.id = b.id.or(t.state.id);
             t.state.role = role;
             t.state.radius_m = radius;
+            t.role_for = Some(b.id);
             t.state.pos = b.pos;
             t.state.vel = vel;
             t.state.att = b.att;
@@ -530,6 +547,44 @@ mod tests {
         let keys: Vec<&str> = s.bodies.iter().map(|b| b.key.as_str()).collect();
         assert_eq!(keys, ["cf1"]);
         assert_eq!(s.body("cf1").map(|b| b.role), Some(Some(Role::Vehicle)));
+    }
+
+    /// The track at a body's own place is only a first guess: a source that reorders its
+    /// bodies (a body added, one dropped) still gets each sample on its own track and role.
+    #[test]
+    fn bodies_that_change_places_keep_their_tracks_and_roles() {
+        let mut w = World::new(cfg());
+        let obstacle = |x: f64| BodySample {
+            id: Some(9),
+            name: None,
+            ..sample("", Vec3::new(x, 0.0, -1.0))
+        };
+        let cf1 = |x: f64| sample("cf1", Vec3::new(x, 1.0, -1.0));
+        for k in 0..20 {
+            let t = k as f64 / 100.0;
+            let (a, b) = (cf1(0.5 * t), obstacle(2.0 - 0.5 * t));
+            let bodies = if k % 2 == 0 { vec![a, b] } else { vec![b, a] };
+            assert_eq!(w.ingest(&frame(k, t, bodies), 100.0 + t), 2);
+        }
+        let s = w.publish();
+        assert_eq!(s.bodies.len(), 2);
+        let (c, o) = (s.body("cf1").unwrap(), s.body("id:9").unwrap());
+        assert!(
+            (c.pos.x - 0.095).abs() < 1e-9 && c.pos.y == 1.0,
+            "{:?}",
+            c.pos
+        );
+        assert!(
+            (o.pos.x - 1.905).abs() < 1e-9 && o.pos.y == 0.0,
+            "{:?}",
+            o.pos
+        );
+        assert!((c.vel.x - 0.5).abs() < 0.01 && (o.vel.x + 0.5).abs() < 0.01);
+        assert_eq!(
+            (c.role, o.role, o.radius_m),
+            (Some(Role::Vehicle), Some(Role::Obstacle), 0.3)
+        );
+        assert!(s.stats.rejected.is_empty(), "{:?}", s.stats.rejected);
     }
 
     #[test]
