@@ -332,14 +332,20 @@ async fn health() -> Json<Health> {
 }
 
 async fn vehicles(State(st): State<Running>) -> Json<Vec<VehicleView>> {
-    let list: Vec<VehicleView> = st
-        .supervisor
-        .status
-        .borrow()
-        .iter()
-        .map(|s| vehicle_view(s, MOCAP_TIMEOUT_S))
-        .collect();
-    Json(list)
+    // A copy, and the views built after the lock is released: the loop publishes every step
+    // and must not wait for a swarm's worth of formatting.
+    let now = statuses(&st);
+    Json(
+        now.iter()
+            .map(|s| vehicle_view(s, MOCAP_TIMEOUT_S))
+            .collect(),
+    )
+}
+
+/// The vehicles' latest status, copied out of the loop's watch (the read lock is held for the
+/// copy only).
+fn statuses(st: &Running) -> Vec<VehicleStatus> {
+    st.supervisor.status.borrow().clone()
 }
 
 async fn vehicle(
@@ -607,7 +613,7 @@ async fn metrics(State(st): State<Running>) -> impl IntoResponse {
     use std::fmt::Write as _;
     let mut out = String::new();
     let _ = writeln!(out, "# TYPE fieldpilot_vehicle_armed gauge");
-    for s in st.supervisor.status.borrow().iter() {
+    for s in statuses(&st).iter() {
         let l = format!("vehicle=\"{}\"", s.name);
         let _ = writeln!(out, "fieldpilot_vehicle_armed{{{l}}} {}", u8::from(s.armed));
         let _ = writeln!(
@@ -820,7 +826,7 @@ async fn events(State(st): State<Running>) -> Response {
                 Err(tokio::sync::broadcast::error::RecvError::Closed) => return None,
             },
             _ = f.tick.tick() => {
-                let now: Vec<VehicleStatus> = f.st.supervisor.status.borrow().clone();
+                let now = statuses(&f.st);
                 for (i, s) in now.iter().enumerate() {
                     // The list keeps its order: the vehicle's own place first.
                     let at = match f.last.get(i) {

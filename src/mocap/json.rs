@@ -1,5 +1,5 @@
 //! The `fieldpilot-json` source: one UDP datagram = one JSON object, so a lab can bridge Vicon,
-//! Qualisys or ROS with a ten-line script. **Pure** decoder; the schema is in README.md:
+//! Qualisys or ROS with a ten-line script. **Pure** decoder; the schema is in docs/mocap.md:
 //!
 //! ```json
 //! {"t": 12.345, "frame": 1021, "axes": "z",
