@@ -12,7 +12,7 @@
 use fieldpilot::geometry::Vec3;
 use fieldpilot::link::codec::{self, SetpointFrame, Target};
 use fieldpilot::link::flavour::{self, Flavour, FlightMode};
-use fieldpilot::sim::vehicle::{Autopilot, VehicleConfig};
+use fieldpilot::mock::vehicle::{Autopilot, VehicleConfig};
 use mavlink::dialects::common::{MavCmd, MavMessage, LOCAL_POSITION_NED_DATA};
 use mavlink::{AsyncMavConnection, MavHeader, MavlinkVersion};
 use std::time::{Duration, Instant};

@@ -12,9 +12,9 @@ use crate::link::session::{self, LinkConfig, LinkHandle};
 use crate::mocap::ingest::{run_natnet, SourceConfig};
 use crate::mocap::world::{BodyConfig, Role, World, WorldSnapshot};
 use crate::mocap::MocapConfig;
-use crate::sim::rig::{Rig, RigBody, RigConfig};
+use crate::mock::rig::{Rig, RigBody, RigConfig};
+use crate::mock::vehicle::{MockVehicle, PositionSource, VehicleConfig};
 use crate::sim::scenario::TargetPath;
-use crate::sim::vehicle::{MockVehicle, PositionSource, VehicleConfig};
 use crate::supervisor::machine::Timeouts;
 use crate::supervisor::tick::{self, Supervisor, VehicleSetup};
 use serde::{Deserialize, Serialize};
@@ -446,7 +446,7 @@ impl DaemonConfig {
 #[derive(Clone, Default)]
 pub struct MockLab {
     /// Mock vehicles by name.
-    pub vehicles: Vec<(String, crate::sim::vehicle::FaultHandle)>,
+    pub vehicles: Vec<(String, crate::mock::vehicle::FaultHandle)>,
     /// Bodies the rig reports untracked until a time (s since the daemon's base instant).
     pub hidden: std::sync::Arc<std::sync::Mutex<Vec<(String, f64)>>>,
     /// Every body the rig streams.

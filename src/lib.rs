@@ -15,6 +15,8 @@
 //! - [`flightlog`]: per-flight CSV + JSON, flushed every second; `fieldpilot report`.
 //! - [`config`]: TOML → validated typed configuration; errors name the offending key.
 //! - [`supervisor`]: the per-vehicle state machine and failsafes (pure).
+//! - [`mock`]: fake hardware on the wire — the mock PX4/ArduPilot vehicle, the mock NatNet, QTM
+//!   and VRPN rigs, the replayed flight that moves them.
 //! - [`sim`]: plants (lag, ardrone, quadrotor), scenarios and the simulation runner behind
 //!   `fieldpilot sim`.
 
@@ -27,6 +29,7 @@ pub mod flightlog;
 pub mod geometry;
 pub mod link;
 pub mod mocap;
+pub mod mock;
 pub mod openapi;
 pub mod sim;
 pub mod supervisor;

@@ -177,8 +177,8 @@ fn nth_address(base: &str, i: u16) -> anyhow::Result<String> {
 fn run_mock(args: MockArgs) -> anyhow::Result<()> {
     use fieldpilot::geometry::{AxisMap, UpAxis};
     use fieldpilot::mocap::natnet::Version;
-    use fieldpilot::sim::lab::ReplayLab;
-    use fieldpilot::sim::rig::{run_json_emitter, Rig, RigConfig};
+    use fieldpilot::mock::lab::ReplayLab;
+    use fieldpilot::mock::rig::{run_json_emitter, Rig, RigConfig};
     if args.natnet.is_none()
         && args.json_to.is_none()
         && args.mavlink.is_none()
@@ -283,7 +283,7 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
         let mut vehicles = Vec::new();
         if let Some(base) = &args.mavlink {
             use fieldpilot::link::flavour::Flavour;
-            use fieldpilot::sim::vehicle::{MockVehicle, PositionSource, VehicleConfig};
+            use fieldpilot::mock::vehicle::{MockVehicle, PositionSource, VehicleConfig};
             for i in 0..args.vehicles {
                 let address = if args.shared_port {
                     base.clone()
@@ -317,7 +317,7 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
         }
         if let Some(addr) = args.qtm {
             let m = axes(UpAxis::Z);
-            let s = fieldpilot::sim::qtm_server::QtmServer::spawn(addr, args.rate, m, rx.clone(), cancel.clone())
+            let s = fieldpilot::mock::qtm_server::QtmServer::spawn(addr, args.rate, m, rx.clone(), cancel.clone())
                 .await
                 .with_context(|| format!("binding the QTM server to {addr}"))?;
             say!(
@@ -329,7 +329,7 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
         }
         if let Some(addr) = args.vrpn {
             let m = axes(UpAxis::Y);
-            let s = fieldpilot::sim::vrpn_server::VrpnServer::spawn(addr, args.rate, m, rx.clone(), cancel.clone())
+            let s = fieldpilot::mock::vrpn_server::VrpnServer::spawn(addr, args.rate, m, rx.clone(), cancel.clone())
                 .await
                 .with_context(|| format!("binding the VRPN server to {addr}"))?;
             say!(
@@ -353,10 +353,10 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
                     let mut bodies = lab.bodies_at(start.elapsed().as_secs_f64());
                     if !vehicles.is_empty() {
                         // The mock vehicles replace the replayed drone.
-                        bodies.retain(|b| b.id != fieldpilot::sim::lab::DRONE_ID);
+                        bodies.retain(|b| b.id != fieldpilot::mock::lab::DRONE_ID);
                         for (i, v) in vehicles.iter().enumerate() {
                             let s = v.state.borrow().clone();
-                            bodies.push(fieldpilot::sim::rig::RigBody {
+                            bodies.push(fieldpilot::mock::rig::RigBody {
                                 id: 100 + i as i32,
                                 name: format!("drone{}", i + 1),
                                 pos: s.pos,

@@ -739,7 +739,7 @@ fn a_udpin_link_flooded_by_foreign_and_spoofed_heartbeats_keeps_its_vehicle() {
 
 /// A PX4 mock autopilot's HEARTBEAT from system `sys`, as one MAVLink 2 frame.
 fn autopilot_heartbeat(sys: u8) -> Vec<u8> {
-    use fieldpilot::sim::vehicle::{Autopilot, VehicleConfig};
+    use fieldpilot::mock::vehicle::{Autopilot, VehicleConfig};
     let ap = Autopilot::new(VehicleConfig {
         system_id: sys,
         ..VehicleConfig::new(fieldpilot::link::flavour::Flavour::Px4)

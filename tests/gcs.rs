@@ -12,7 +12,7 @@
 mod common;
 
 use fieldpilot::link::flavour::{Flavour, FlightMode};
-use fieldpilot::sim::vehicle::{MockVehicle, VehicleConfig, VehicleState};
+use fieldpilot::mock::vehicle::{MockVehicle, VehicleConfig, VehicleState};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::Duration;

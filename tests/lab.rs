@@ -9,8 +9,8 @@ use fieldpilot::link::flavour::Flavour;
 use fieldpilot::link::session::{self, LinkConfig};
 use fieldpilot::mocap::ingest::{run_natnet, SourceConfig};
 use fieldpilot::mocap::world::{BodyConfig, Role, World, WorldConfig, WorldSnapshot};
-use fieldpilot::sim::rig::{Rig, RigBody, RigConfig};
-use fieldpilot::sim::vehicle::{MockVehicle, PositionSource, VehicleConfig};
+use fieldpilot::mock::rig::{Rig, RigBody, RigConfig};
+use fieldpilot::mock::vehicle::{MockVehicle, PositionSource, VehicleConfig};
 use fieldpilot::supervisor::machine::{Mode, Timeouts};
 use fieldpilot::supervisor::tick::{
     self, Operator, Target, TrackSpec, VehicleSetup, VehicleStatus,

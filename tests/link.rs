@@ -7,7 +7,7 @@ use fieldpilot::geometry::Vec3;
 use fieldpilot::link::codec::{CommandOutcome, Landed, VehicleCommand};
 use fieldpilot::link::flavour::{Flavour, FlightMode};
 use fieldpilot::link::session::{self, LinkConfig, LinkHandle, LinkState};
-use fieldpilot::sim::vehicle::{MockVehicle, PositionSource, VehicleConfig};
+use fieldpilot::mock::vehicle::{MockVehicle, PositionSource, VehicleConfig};
 use mavlink::dialects::common::{
     MavAutopilot, MavMessage, MavModeFlag, MavState, MavType, HEARTBEAT_DATA,
 };
@@ -728,7 +728,7 @@ async fn ardupilot_with_mocap_needs_the_origin_the_link_sends() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn commands_get_through_a_lossy_slow_duplicating_link() {
-    use fieldpilot::sim::vehicle::Faults;
+    use fieldpilot::mock::vehicle::Faults;
     let (v, addr) = vehicle(VehicleConfig::new(Flavour::Px4)).await;
     v.set_faults(Faults {
         loss: 0.2,

@@ -6,7 +6,7 @@ use fieldpilot::geometry::{AxisMap, Quat, UpAxis, Vec3};
 use fieldpilot::mocap::ingest::{run_json, run_natnet, SourceConfig};
 use fieldpilot::mocap::natnet::Version;
 use fieldpilot::mocap::world::{BodyConfig, Reject, Role, World, WorldConfig, WorldSnapshot};
-use fieldpilot::sim::rig::{run_json_emitter, Rig, RigBody, RigConfig};
+use fieldpilot::mock::rig::{run_json_emitter, Rig, RigBody, RigConfig};
 use std::time::Duration;
 use tokio::net::UdpSocket;
 use tokio::sync::watch;

@@ -7,7 +7,7 @@
 use fieldpilot::link::codec::{CommandOutcome, VehicleCommand};
 use fieldpilot::link::flavour::Flavour;
 use fieldpilot::link::session::{self, LinkConfig};
-use fieldpilot::sim::vehicle::{MockVehicle, PositionSource, VehicleConfig};
+use fieldpilot::mock::vehicle::{MockVehicle, PositionSource, VehicleConfig};
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};

@@ -23,10 +23,10 @@
 //!
 //! Flown by MAVSDK and MAVProxy in `tests/gcs.rs`.
 
-use super::plant::{PlantParams, QuadrotorPlant};
 use crate::control::Command as Setpoint;
 use crate::geometry::{wrap_pi, Quat, Vec3};
 use crate::link::flavour::{self, Flavour, FlightMode};
+use crate::sim::plant::{PlantParams, QuadrotorPlant};
 // PING and REQUEST_AUTOPILOT_CAPABILITIES are deprecated in the definitions, but ground stations
 // still send them, so the mock answers them.
 #[allow(deprecated)]
@@ -1251,7 +1251,7 @@ fn take_text(ap: &mut Autopilot, msgs: &mut Vec<MavMessage>) {
 /// lost radio packet does, and a duplicate repeats its number.
 struct Outbound {
     queue: std::collections::VecDeque<(f64, mavlink::MAVLinkV2MessageRaw)>,
-    rng: super::rng::Rng,
+    rng: crate::sim::rng::Rng,
     header: MavHeader,
     signing: Option<mavlink::SigningData>,
 }
@@ -1260,7 +1260,7 @@ impl Outbound {
     fn new(seed: u64, header: MavHeader, key: Option<[u8; 32]>) -> Outbound {
         Outbound {
             queue: Default::default(),
-            rng: super::rng::Rng::new(seed ^ 0x0FA0_17ED),
+            rng: crate::sim::rng::Rng::new(seed ^ 0x0FA0_17ED),
             header,
             signing: key.map(|k| {
                 mavlink::SigningData::from_config(mavlink::SigningConfig::new(k, 1, true, false))

@@ -3,11 +3,11 @@
 //! Mock vehicles flown over MAVLink take the drone's place once they exist.
 
 use super::rig::RigBody;
-use super::run::{run, Sample};
-use super::scenario::{Course, Scenario};
 use crate::config::SimConfig;
 use crate::control::ControllerKind;
 use crate::geometry::{Quat, Vec3};
+use crate::sim::run::{run, Sample};
+use crate::sim::scenario::{Course, Scenario};
 
 /// A recorded flight replayed as mocap bodies.
 pub struct ReplayLab {

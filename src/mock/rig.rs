@@ -7,9 +7,9 @@
 //! Plus a `fieldpilot-json` emitter. Bodies are given in NED and sent in the
 //! rig's mocap axes (Y-up by default, as Motive), with optional noise, latency and frame drops.
 
-use super::rng::Rng;
 use crate::geometry::{AxisMap, Quat, Vec3};
 use crate::mocap::natnet::{self, msg, Frame, ModelName, RigidBody, ServerInfo, Version};
+use crate::sim::rng::Rng;
 use std::collections::{HashMap, VecDeque};
 use std::net::{Ipv4Addr, SocketAddr};
 use std::sync::{Arc, Mutex};
