@@ -5,13 +5,12 @@
 //! vehicle did not answer. Request bodies are limited to 16 KiB.
 
 use crate::daemon::Running;
-use crate::link::codec::CommandOutcome;
 use crate::mocap::world::Role;
 use crate::openapi::Schema;
 use crate::supervisor::machine::Refusal;
 use crate::supervisor::machine::{Failsafe, Mode};
 use crate::supervisor::tick::VirtualObstacle;
-use crate::supervisor::tick::{Operator, RequestError, TrackSpec, VehicleStatus};
+use crate::supervisor::tick::{Operator, RequestError, TrackSpec, VehicleFailure, VehicleStatus};
 use axum::body::Bytes;
 use axum::extract::{DefaultBodyLimit, Path, State};
 use axum::http::{HeaderMap, StatusCode};
@@ -64,24 +63,15 @@ impl From<RequestError> for ApiError {
             RequestError::Refused(Refusal::Unavailable(_)) => {
                 ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "unavailable", msg)
             }
-            RequestError::Vehicle(CommandOutcome::TimedOut { .. }) => {
-                ApiError::new(StatusCode::GATEWAY_TIMEOUT, "vehicle_timeout", msg)
-            }
-            RequestError::Vehicle(CommandOutcome::NoLink) => {
-                ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "no_link", msg)
-            }
-            RequestError::Vehicle(_) => ApiError::new(StatusCode::CONFLICT, "vehicle_refused", msg),
-            RequestError::Command {
-                outcome: CommandOutcome::TimedOut { .. },
-                ..
-            } => ApiError::new(StatusCode::GATEWAY_TIMEOUT, "vehicle_timeout", msg),
-            RequestError::Command {
-                outcome: CommandOutcome::NoLink,
-                ..
-            } => ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "no_link", msg),
-            RequestError::Command { .. } => {
-                ApiError::new(StatusCode::CONFLICT, "vehicle_refused", msg)
-            }
+            RequestError::Vehicle(_) | RequestError::Command { .. } => match e.vehicle_failure() {
+                Some(VehicleFailure::TimedOut) => {
+                    ApiError::new(StatusCode::GATEWAY_TIMEOUT, "vehicle_timeout", msg)
+                }
+                Some(VehicleFailure::NoLink) => {
+                    ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "no_link", msg)
+                }
+                _ => ApiError::new(StatusCode::CONFLICT, "vehicle_refused", msg),
+            },
             RequestError::ModeNotReported { .. } => {
                 ApiError::new(StatusCode::GATEWAY_TIMEOUT, "vehicle_mode_unconfirmed", msg)
             }
@@ -948,7 +938,7 @@ async fn mock_fault(
             match f.fault {
                 FaultKind::LinkOutage => v.outage(d),
                 FaultKind::RcModeSwitch => {
-                    v.rc_mode_switch(crate::link::flavour::FlightMode::Hold);
+                    v.rc_switch_to_hold();
                 }
                 _ => {
                     v.refuse_takeoff(true);

@@ -518,7 +518,7 @@ pub fn plot_error(path: &Path, track: &[(f64, Vec3, Option<Vec3>)]) -> anyhow::R
         .iter()
         .filter_map(|(t, p, g)| Some((*t, *p - (*g)?)))
         .collect();
-    crate::sim::report::plot_error_series(
+    crate::plot::error_series(
         &out,
         &format!("{} — position error against the goal", path.display()),
         &errs,

@@ -13,6 +13,7 @@
 //! - [`api`]: the HTTP API (axum) under `/api/v1`.
 //! - [`api_guard`]: Host, Origin and content-type checks, JSON errors, the connection limit.
 //! - [`flightlog`]: per-flight CSV + JSON, flushed every second; `fieldpilot report`.
+//! - [`plot`]: the SVG charts both `sim` and the flight logs draw.
 //! - [`config`]: TOML → validated typed configuration; errors name the offending key.
 //! - [`supervisor`]: the per-vehicle state machine and failsafes (pure).
 //! - [`mock`]: fake hardware on the wire — the mock PX4/ArduPilot vehicle, the mock NatNet, QTM
@@ -31,6 +32,7 @@ pub mod link;
 pub mod mocap;
 pub mod mock;
 pub mod openapi;
+pub mod plot;
 pub mod sim;
 pub mod supervisor;
 pub mod timing;

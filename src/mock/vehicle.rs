@@ -952,6 +952,11 @@ impl FaultHandle {
         self.0.send_modify(|c| c.refuse_takeoff = refuse);
     }
 
+    /// The pilot flips the switch to hold (what the API's `rc_mode_switch` fault does).
+    pub fn rc_switch_to_hold(&self) {
+        self.rc_mode_switch(FlightMode::Hold);
+    }
+
     /// The pilot flips the RC mode switch: the autopilot changes to `mode` by itself (PX4 and
     /// ArduCopter both leave OFFBOARD/GUIDED on an RC mode change), whatever the ground station
     /// last asked for.

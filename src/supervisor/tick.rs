@@ -231,6 +231,33 @@ pub enum RequestError {
     },
 }
 
+/// How a vehicle failed a request's command (what the API tells the operator), without the
+/// link's own outcome type.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum VehicleFailure {
+    /// It did not answer in time.
+    TimedOut,
+    /// There is no link to it.
+    NoLink,
+    /// It answered no.
+    Refused,
+}
+
+impl RequestError {
+    /// `Some` when the vehicle (not the machine or the request) failed it.
+    pub fn vehicle_failure(&self) -> Option<VehicleFailure> {
+        let o = match self {
+            RequestError::Vehicle(o) | RequestError::Command { outcome: o, .. } => o,
+            _ => return None,
+        };
+        Some(match o {
+            CommandOutcome::TimedOut { .. } => VehicleFailure::TimedOut,
+            CommandOutcome::NoLink => VehicleFailure::NoLink,
+            _ => VehicleFailure::Refused,
+        })
+    }
+}
+
 /// Per-vehicle configuration of the loop.
 #[derive(Clone, Debug)]
 pub struct VehicleSetup {

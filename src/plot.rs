@@ -1,0 +1,50 @@
+//! What both `fieldpilot sim` and the flight logs (`fieldpilot report`) draw: SVG charts with
+//! plotters. The simulator's own top view (scenario, obstacles, P* rings) stays in
+//! [`crate::sim::report`]; the flight log's in [`crate::flightlog`].
+
+use crate::geometry::Vec3;
+use std::path::Path;
+
+/// Per-axis error (north, east, down) against time: `sim`'s `error.svg`, and `report`'s for a
+/// flight log (position minus goal).
+pub fn error_series(path: &Path, title: &str, errs: &[(f64, Vec3)]) -> anyhow::Result<()> {
+    use plotters::prelude::*;
+    let root = SVGBackend::new(path, (900, 500)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let t0 = errs.first().map_or(0.0, |e| e.0);
+    let t1 = errs.last().map_or(t0 + 1.0, |e| e.0.max(t0 + 1.0));
+    let m = errs
+        .iter()
+        .map(|(_, e)| e.x.abs().max(e.y.abs()).max(e.z.abs()))
+        .fold(0.1, f64::max);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 20))
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(50)
+        .build_cartesian_2d(t0..t1, (-1.05 * m)..(1.05 * m))?;
+    chart
+        .configure_mesh()
+        .x_desc("time (s)")
+        .y_desc("error (m)")
+        .draw()?;
+    for (a, (name, colour)) in [("north", RED), ("east", BLUE), ("down", GREEN)]
+        .into_iter()
+        .enumerate()
+    {
+        chart
+            .draw_series(LineSeries::new(
+                errs.iter().map(|(t, e)| (*t, e[a])),
+                colour.stroke_width(2),
+            ))?
+            .label(name)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()?;
+    root.present()?;
+    Ok(())
+}
