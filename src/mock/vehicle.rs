@@ -1081,7 +1081,6 @@ async fn run(
     let (mut next_hb, mut next_pos, mut next_att, mut next_ext, mut next_sys) =
         (0.0, 0.0, 0.0, 0.0, 0.0);
     let mut next_ts = 0.0;
-    let sysid = ap.cfg.system_id;
     loop {
         tokio::select! {
             _ = cancel.cancelled() => break,
@@ -1092,96 +1091,7 @@ async fn run(
                 if now < silent_until || out.rng.uniform() < faults.loss {
                     continue;
                 }
-                let for_me = |t: u8| t == sysid || t == 0;
-                let mut replies: Vec<MavMessage> = Vec::new();
-                match msg {
-                    MavMessage::HEARTBEAT(_) => ap.on_gcs_heartbeat(hdr.system_id, now),
-                    MavMessage::TIMESYNC(ts) => replies.extend(ap.on_timesync(ts.tc1, ts.ts1, now)),
-                    MavMessage::COMMAND_LONG(c) if for_me(c.target_system) => {
-                        // An injected refusal applies from the moment it was set.
-                        ap.refuse_takeoff = control.borrow().refuse_takeoff;
-                        let p = [c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7];
-                        let result = match c.command {
-                            MavCmd::MAV_CMD_REQUEST_MESSAGE => match p[0] as u32 {
-                                148 => { replies.push(ap.autopilot_version()); MavResult::MAV_RESULT_ACCEPTED }
-                                242 => { replies.push(ap.home_position()); MavResult::MAV_RESULT_ACCEPTED }
-                                // Answered only once the origin is set (ArduPilot's MSG_ORIGIN).
-                                49 => { replies.extend(ap.gps_global_origin()); MavResult::MAV_RESULT_ACCEPTED }
-                                _ => MavResult::MAV_RESULT_UNSUPPORTED,
-                            },
-                            MavCmd::MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES => {
-                                replies.push(ap.autopilot_version());
-                                MavResult::MAV_RESULT_ACCEPTED
-                            }
-                            MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => {
-                                let id = p[0] as u32;
-                                if p[1] > 0.0 && p[1].is_finite() {
-                                    ap.intervals.insert(id, f64::from(p[1]) * 1e-6);
-                                } else if p[1] == 0.0 {
-                                    ap.intervals.remove(&id);
-                                }
-                                MavResult::MAV_RESULT_ACCEPTED
-                            }
-                            cmd => ap.on_command(cmd, p, now),
-                        };
-                        take_text(&mut ap, &mut replies);
-                        replies.push(MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
-                            command: c.command,
-                            result,
-                            progress: 0,
-                            result_param2: 0,
-                            target_system: hdr.system_id as u8,
-                            target_component: hdr.component_id,
-                        }));
-                    }
-                    MavMessage::SET_POSITION_TARGET_LOCAL_NED(s) if for_me(s.target_system) => {
-                        ap.on_setpoint(now, Vec3::new(s.vx.into(), s.vy.into(), s.vz.into()), s.yaw_rate.into());
-                    }
-                    m @ (MavMessage::VISION_POSITION_ESTIMATE(_) | MavMessage::ODOMETRY(_)) => ap.on_external_message(&m, now),
-                    MavMessage::SET_GPS_GLOBAL_ORIGIN(o) if for_me(o.target_system) => {
-                        replies.extend(ap.on_origin(&o));
-                    }
-                    MavMessage::PARAM_REQUEST_LIST(r) if for_me(r.target_system) => {
-                        for i in 0..ap.params().len() {
-                            replies.push(ap.param_value(i));
-                        }
-                    }
-                    MavMessage::PARAM_REQUEST_READ(r) if for_me(r.target_system) => {
-                        let name = r.param_id.to_str().unwrap_or("").trim_end_matches('\0').to_string();
-                        let i = if r.param_index >= 0 {
-                            Some(r.param_index as usize).filter(|i| *i < ap.params().len())
-                        } else {
-                            ap.params().iter().position(|p| p.name == name)
-                        };
-                        if let Some(i) = i {
-                            replies.push(ap.param_value(i));
-                        }
-                    }
-                    MavMessage::PARAM_SET(ps) if for_me(ps.target_system) => {
-                        let name = ps.param_id.to_str().unwrap_or("").trim_end_matches('\0').to_string();
-                        if let Some(i) = ap.set_param(&name, ps.param_value) {
-                            replies.push(ap.param_value(i));
-                        }
-                    }
-                    MavMessage::PING(pg) if pg.target_system == 0 => {
-                        replies.push(MavMessage::PING(PING_DATA {
-                            time_usec: pg.time_usec,
-                            seq: pg.seq,
-                            target_system: hdr.system_id as u8,
-                            target_component: hdr.component_id,
-                        }));
-                    }
-                    MavMessage::MISSION_REQUEST_LIST(m) if for_me(m.target_system) => {
-                        replies.push(MavMessage::MISSION_COUNT(MISSION_COUNT_DATA {
-                            count: 0,
-                            target_system: hdr.system_id as u8,
-                            target_component: hdr.component_id,
-                            mission_type: m.mission_type,
-                            opaque_id: 0,
-                        }));
-                    }
-                    _ => {}
-                }
+                let replies = answer(&mut ap, &hdr, msg, now, &control);
                 for r in replies {
                     out.push(now, r, &faults, silent_until);
                 }
@@ -1236,6 +1146,137 @@ async fn run(
         }
     }
     let _ = reader.await;
+}
+
+/// What the vehicle does with one message from the ground station: its state changes, and the
+/// replies it sends (acks, parameters, TIMESYNC answers, STATUSTEXTs).
+#[allow(deprecated)]
+fn answer(
+    ap: &mut Autopilot,
+    hdr: &MavHeader,
+    msg: MavMessage,
+    now: f64,
+    control: &watch::Receiver<Control>,
+) -> Vec<MavMessage> {
+    let sysid = ap.cfg.system_id;
+    let for_me = |t: u8| t == sysid || t == 0;
+    let mut replies: Vec<MavMessage> = Vec::new();
+    match msg {
+        MavMessage::HEARTBEAT(_) => ap.on_gcs_heartbeat(hdr.system_id, now),
+        MavMessage::TIMESYNC(ts) => replies.extend(ap.on_timesync(ts.tc1, ts.ts1, now)),
+        MavMessage::COMMAND_LONG(c) if for_me(c.target_system) => {
+            // An injected refusal applies from the moment it was set.
+            ap.refuse_takeoff = control.borrow().refuse_takeoff;
+            let p = [
+                c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7,
+            ];
+            let result = match c.command {
+                MavCmd::MAV_CMD_REQUEST_MESSAGE => match p[0] as u32 {
+                    148 => {
+                        replies.push(ap.autopilot_version());
+                        MavResult::MAV_RESULT_ACCEPTED
+                    }
+                    242 => {
+                        replies.push(ap.home_position());
+                        MavResult::MAV_RESULT_ACCEPTED
+                    }
+                    // Answered only once the origin is set (ArduPilot's MSG_ORIGIN).
+                    49 => {
+                        replies.extend(ap.gps_global_origin());
+                        MavResult::MAV_RESULT_ACCEPTED
+                    }
+                    _ => MavResult::MAV_RESULT_UNSUPPORTED,
+                },
+                MavCmd::MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES => {
+                    replies.push(ap.autopilot_version());
+                    MavResult::MAV_RESULT_ACCEPTED
+                }
+                MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => {
+                    let id = p[0] as u32;
+                    if p[1] > 0.0 && p[1].is_finite() {
+                        ap.intervals.insert(id, f64::from(p[1]) * 1e-6);
+                    } else if p[1] == 0.0 {
+                        ap.intervals.remove(&id);
+                    }
+                    MavResult::MAV_RESULT_ACCEPTED
+                }
+                cmd => ap.on_command(cmd, p, now),
+            };
+            take_text(ap, &mut replies);
+            replies.push(MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+                command: c.command,
+                result,
+                progress: 0,
+                result_param2: 0,
+                target_system: hdr.system_id as u8,
+                target_component: hdr.component_id,
+            }));
+        }
+        MavMessage::SET_POSITION_TARGET_LOCAL_NED(s) if for_me(s.target_system) => {
+            ap.on_setpoint(
+                now,
+                Vec3::new(s.vx.into(), s.vy.into(), s.vz.into()),
+                s.yaw_rate.into(),
+            );
+        }
+        m @ (MavMessage::VISION_POSITION_ESTIMATE(_) | MavMessage::ODOMETRY(_)) => {
+            ap.on_external_message(&m, now)
+        }
+        MavMessage::SET_GPS_GLOBAL_ORIGIN(o) if for_me(o.target_system) => {
+            replies.extend(ap.on_origin(&o));
+        }
+        MavMessage::PARAM_REQUEST_LIST(r) if for_me(r.target_system) => {
+            for i in 0..ap.params().len() {
+                replies.push(ap.param_value(i));
+            }
+        }
+        MavMessage::PARAM_REQUEST_READ(r) if for_me(r.target_system) => {
+            let name = r
+                .param_id
+                .to_str()
+                .unwrap_or("")
+                .trim_end_matches('\0')
+                .to_string();
+            let i = if r.param_index >= 0 {
+                Some(r.param_index as usize).filter(|i| *i < ap.params().len())
+            } else {
+                ap.params().iter().position(|p| p.name == name)
+            };
+            if let Some(i) = i {
+                replies.push(ap.param_value(i));
+            }
+        }
+        MavMessage::PARAM_SET(ps) if for_me(ps.target_system) => {
+            let name = ps
+                .param_id
+                .to_str()
+                .unwrap_or("")
+                .trim_end_matches('\0')
+                .to_string();
+            if let Some(i) = ap.set_param(&name, ps.param_value) {
+                replies.push(ap.param_value(i));
+            }
+        }
+        MavMessage::PING(pg) if pg.target_system == 0 => {
+            replies.push(MavMessage::PING(PING_DATA {
+                time_usec: pg.time_usec,
+                seq: pg.seq,
+                target_system: hdr.system_id as u8,
+                target_component: hdr.component_id,
+            }));
+        }
+        MavMessage::MISSION_REQUEST_LIST(m) if for_me(m.target_system) => {
+            replies.push(MavMessage::MISSION_COUNT(MISSION_COUNT_DATA {
+                count: 0,
+                target_system: hdr.system_id as u8,
+                target_component: hdr.component_id,
+                mission_type: m.mission_type,
+                opaque_id: 0,
+            }));
+        }
+        _ => {}
+    }
+    replies
 }
 
 /// Moves the autopilot's pending STATUSTEXTs into `msgs`.
