@@ -3,8 +3,8 @@
 //! duration is printed so the real-time factor can be computed. Run: `cargo bench --bench sim`.
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use fieldpilot::config::SimConfig;
 use fieldpilot::control::ControllerKind;
+use fieldpilot::sim::config::SimConfig;
 use fieldpilot::sim::{run, PlantKind, Scenario, ScenarioKind};
 use std::hint::black_box;
 

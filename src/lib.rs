@@ -14,7 +14,7 @@
 //! - [`api_guard`]: Host, Origin and content-type checks, JSON errors, the connection limit.
 //! - [`flightlog`]: per-flight CSV + JSON, flushed every second; `fieldpilot report`.
 //! - [`plot`]: the SVG charts both `sim` and the flight logs draw.
-//! - [`config`]: TOML → validated typed configuration; errors name the offending key.
+//! - [`config`]: TOML parsing shared by every configuration; errors name the offending key.
 //! - [`supervisor`]: the per-vehicle state machine and failsafes (pure).
 //! - [`mock`]: fake hardware on the wire — the mock PX4/ArduPilot vehicle, the mock NatNet, QTM
 //!   and VRPN rigs, the replayed flight that moves them.

@@ -2,9 +2,9 @@
 
 use anyhow::Context;
 use clap::{Parser, Subcommand, ValueEnum};
-use fieldpilot::config::SimConfig;
 use fieldpilot::control::ControllerKind;
 use fieldpilot::sim::batch::{batch, batch_table};
+use fieldpilot::sim::config::SimConfig;
 use fieldpilot::sim::report::{compare_table, write_outputs, RunJson};
 use fieldpilot::sim::{self, PlantKind, Scenario, ScenarioKind};
 use std::path::PathBuf;

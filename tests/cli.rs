@@ -214,7 +214,7 @@ fn shipped_configs_load() {
                 fieldpilot::daemon::DaemonConfig::from_toml_str(&src)
                     .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
             } else {
-                fieldpilot::config::SimConfig::load(&path)
+                fieldpilot::sim::config::SimConfig::load(&path)
                     .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
             }
             n += 1;
@@ -222,11 +222,11 @@ fn shipped_configs_load() {
     }
     assert!(n >= 2);
     // config/sim.toml documents the defaults: it must be exactly them.
-    let documented = fieldpilot::config::SimConfig::load(
+    let documented = fieldpilot::sim::config::SimConfig::load(
         &PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config/sim.toml"),
     )
     .unwrap();
-    assert_eq!(documented, fieldpilot::config::SimConfig::default());
+    assert_eq!(documented, fieldpilot::sim::config::SimConfig::default());
 }
 
 #[test]

@@ -1,9 +1,9 @@
 //! `epfc-safe` against the targets of its issue, on fixed seeds.
 
-use fieldpilot::config::SimConfig;
 use fieldpilot::control::ControllerKind;
 use fieldpilot::geometry::Vec3;
 use fieldpilot::sim::batch::batch;
+use fieldpilot::sim::config::SimConfig;
 use fieldpilot::sim::{run, Scenario, ScenarioKind, SimResult};
 
 fn sim(cfg: &SimConfig, kind: ScenarioKind, ctrl: ControllerKind) -> SimResult {

@@ -1,9 +1,9 @@
 //! The paper's results, asserted on the deterministic `lag` plant with the DESIGN.md parameters.
 
-use fieldpilot::config::SimConfig;
 use fieldpilot::control::metrics::StepMetrics;
 use fieldpilot::control::{ControllerKind, RepulsionGate};
 use fieldpilot::geometry::Vec3;
+use fieldpilot::sim::config::SimConfig;
 use fieldpilot::sim::{run, PlantKind, Scenario, ScenarioKind, SimResult};
 
 fn sim(cfg: &SimConfig, kind: ScenarioKind, ctrl: ControllerKind) -> SimResult {

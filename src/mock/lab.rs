@@ -3,9 +3,9 @@
 //! Mock vehicles flown over MAVLink take the drone's place once they exist.
 
 use super::rig::RigBody;
-use crate::config::SimConfig;
 use crate::control::ControllerKind;
 use crate::geometry::{Quat, Vec3};
+use crate::sim::config::SimConfig;
 use crate::sim::run::{run, Sample};
 use crate::sim::scenario::{Course, Scenario};
 

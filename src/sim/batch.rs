@@ -4,8 +4,8 @@
 
 use super::run::{run, SimResult};
 use super::scenario::{Scenario, ScenarioKind};
-use crate::config::SimConfig;
 use crate::control::ControllerKind;
+use crate::sim::config::SimConfig;
 use serde::Serialize;
 
 /// The summary of a batch.

@@ -3,6 +3,7 @@
 //! on the wire (mock vehicles and rigs) is [`crate::mock`].
 
 pub mod batch;
+pub mod config;
 pub mod plant;
 pub mod report;
 pub mod rng;

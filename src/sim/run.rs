@@ -5,12 +5,12 @@
 use super::plant::{Plant, PlantKind, SensorParams, TrueState, Wind};
 use super::rng::Rng;
 use super::scenario::{Course, Scenario, ScenarioKind};
-use crate::config::SimConfig;
 use crate::control::estimate::VelocityFilter;
 use crate::control::goal::{LegEvent, WaypointTracker};
 use crate::control::metrics::{rms_max, step_metrics, ClearanceMeter, StepMetrics, Switch};
 use crate::control::{Command, Controller, ControllerKind, Goal, VehicleState, YawMode};
 use crate::geometry::{heading_to, wrap_pi, Vec3};
+use crate::sim::config::SimConfig;
 use serde::Serialize;
 use std::collections::VecDeque;
 
