@@ -9,6 +9,7 @@
 //! - [`estimate`]: velocity from timestamped positions.
 //! - [`metrics`]: overshoot, settling time, clearance, tracking error — one definition everywhere.
 
+pub mod controller;
 pub mod epfc;
 pub mod estimate;
 pub mod goal;
@@ -16,7 +17,8 @@ pub mod limits;
 pub mod metrics;
 pub mod safe;
 
-pub use epfc::{Controller, ControllerKind, Gains, Obstacle, RepulsionGate, Terms, VehicleState};
+pub use controller::Controller;
+pub use epfc::{ControllerKind, Gains, Obstacle, RepulsionGate, Terms, VehicleState};
 pub use goal::{Goal, YawMode};
 pub use limits::{Fence, Limits};
 pub use safe::SafeParams;
