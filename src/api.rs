@@ -600,10 +600,25 @@ async fn emergency_stop(
 
 /// Prometheus text exposition of the vehicles and the mocap source.
 async fn metrics(State(st): State<Running>) -> impl IntoResponse {
-    use std::fmt::Write as _;
     let mut out = String::new();
+    write_vehicle_metrics(&mut out, &st);
+    write_loop_metrics(&mut out, &st);
+    write_api_metrics(&mut out, &st);
+    write_mocap_metrics(&mut out, &st);
+    (
+        [(
+            axum::http::header::CONTENT_TYPE,
+            "text/plain; version=0.0.4",
+        )],
+        out,
+    )
+}
+
+/// Per vehicle: armed, link, mocap age (the vehicle's own reports).
+fn write_vehicle_metrics(out: &mut String, st: &Running) {
+    use std::fmt::Write as _;
     let _ = writeln!(out, "# TYPE fieldpilot_vehicle_armed gauge");
-    for s in statuses(&st).iter() {
+    for s in statuses(st).iter() {
         let l = format!("vehicle=\"{}\"", s.name);
         let _ = writeln!(out, "fieldpilot_vehicle_armed{{{l}}} {}", u8::from(s.armed));
         let _ = writeln!(
@@ -643,6 +658,11 @@ async fn metrics(State(st): State<Running>) -> impl IntoResponse {
             let _ = writeln!(out, "fieldpilot_vehicle_mocap_age_seconds{{{l}}} {a}");
         }
     }
+}
+
+/// The loop: period, jitter, clock lateness, step work, flight-log drops, mocap → setpoint.
+fn write_loop_metrics(out: &mut String, st: &Running) {
+    use std::fmt::Write as _;
     let sup = &st.supervisor;
     let summary = |out: &mut String, name: &str, labels: &str, s: crate::timing::Summary| {
         let sep = if labels.is_empty() { "" } else { "," };
@@ -655,21 +675,21 @@ async fn metrics(State(st): State<Running>) -> impl IntoResponse {
     let _ = writeln!(out, "# TYPE fieldpilot_tick_jitter_seconds summary");
     let _ = writeln!(out, "fieldpilot_tick_period_seconds {}", sup.period_s);
     summary(
-        &mut out,
+        out,
         "fieldpilot_tick_jitter_seconds",
         "",
         sup.tick_jitter.summary(),
     );
     let _ = writeln!(out, "# TYPE fieldpilot_tick_clock_lateness_seconds summary");
     summary(
-        &mut out,
+        out,
         "fieldpilot_tick_clock_lateness_seconds",
         "",
         sup.clock_lateness.summary(),
     );
     let _ = writeln!(out, "# TYPE fieldpilot_tick_busy_seconds summary");
     summary(
-        &mut out,
+        out,
         "fieldpilot_tick_busy_seconds",
         "",
         sup.tick_busy.summary(),
@@ -685,12 +705,17 @@ async fn metrics(State(st): State<Running>) -> impl IntoResponse {
     let _ = writeln!(out, "# TYPE fieldpilot_mocap_to_setpoint_seconds summary");
     for (name, l) in &sup.latency {
         summary(
-            &mut out,
+            out,
             "fieldpilot_mocap_to_setpoint_seconds",
             &format!("vehicle=\"{name}\""),
             l.summary(),
         );
     }
+}
+
+/// The API: rejected commands, refused requests and connections, open event streams.
+fn write_api_metrics(out: &mut String, st: &Running) {
+    use std::fmt::Write as _;
     if let Ok(m) = st.rejections.lock() {
         let _ = writeln!(out, "# TYPE fieldpilot_api_rejected_commands_total counter");
         for (code, n) in m.iter() {
@@ -721,6 +746,11 @@ async fn metrics(State(st): State<Running>) -> impl IntoResponse {
         "fieldpilot_api_event_streams {}",
         st.event_streams.load(std::sync::atomic::Ordering::Relaxed)
     );
+}
+
+/// The mocap source: frames, rate, latency, restarts, drops, rejections by reason.
+fn write_mocap_metrics(out: &mut String, st: &Running) {
+    use std::fmt::Write as _;
     let w = st.world.borrow();
     let _ = writeln!(out, "# TYPE fieldpilot_mocap_frames_total counter");
     let _ = writeln!(out, "fieldpilot_mocap_frames_total {}", w.stats.frames);
@@ -750,13 +780,6 @@ async fn metrics(State(st): State<Running>) -> impl IntoResponse {
             .unwrap_or_default();
         let _ = writeln!(out, "fieldpilot_mocap_rejected_total{{reason=\"{r}\"}} {n}");
     }
-    (
-        [(
-            axum::http::header::CONTENT_TYPE,
-            "text/plain; version=0.0.4",
-        )],
-        out,
-    )
 }
 
 /// Server-sent events. Every 50 ms: `state` (the vehicles, as `GET /vehicles`) and `world` (as
