@@ -33,35 +33,8 @@ fn vehicles(addr: &str) -> Vec<Value> {
         .unwrap_or_default()
 }
 
-fn wait(what: &str, secs: u64, mut f: impl FnMut() -> bool) {
-    let t0 = Instant::now();
-    while !f() {
-        assert!(
-            t0.elapsed() < Duration::from_secs(secs),
-            "timed out: {what}"
-        );
-        std::thread::sleep(Duration::from_millis(100));
-    }
-}
-
-/// utime + stime of a process, s.
-fn cpu_s(pid: u32) -> f64 {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
-    // Fields after the command name (which is in parentheses).
-    let rest = stat.rsplit_once(')').map_or("", |x| x.1);
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks = |i: usize| f.get(i).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0);
-    // utime and stime are fields 14 and 15 (1-based), i.e. 11 and 12 after the name.
-    (ticks(11) + ticks(12)) / 100.0 // USER_HZ = 100 on Linux
-}
-
-fn status_kb(pid: u32, key: &str) -> f64 {
-    std::fs::read_to_string(format!("/proc/{pid}/status"))
-        .unwrap_or_default()
-        .lines()
-        .find_map(|l| l.strip_prefix(key))
-        .and_then(|v| v.split_whitespace().next()?.parse().ok())
-        .unwrap_or(0.0)
+fn wait(what: &str, secs: u64, f: impl FnMut() -> bool) {
+    common::wait_until(what, secs, Duration::from_millis(100), f)
 }
 
 fn metric(text: &str, name_and_labels: &str) -> f64 {
@@ -142,13 +115,13 @@ fn run(rate: u32, n: usize, window_s: f64) -> Row {
             .first()
             .is_some_and(|v| v["mode"] == "hovering")
     });
-    let (c0, m0, t0) = (cpu_s(pid), cpu_s(mock_pid), Instant::now());
+    let (c0, m0, t0) = (common::cpu_s(pid), common::cpu_s(mock_pid), Instant::now());
     std::thread::sleep(Duration::from_secs_f64(window_s));
     let wall = t0.elapsed().as_secs_f64();
-    let cpu_pct = 100.0 * (cpu_s(pid) - c0) / wall;
-    let mock_cpu_pct = 100.0 * (cpu_s(mock_pid) - m0) / wall;
-    let rss_mb = status_kb(pid, "VmRSS:") / 1024.0;
-    let hwm_mb = status_kb(pid, "VmHWM:") / 1024.0;
+    let cpu_pct = 100.0 * (common::cpu_s(pid) - c0) / wall;
+    let mock_cpu_pct = 100.0 * (common::cpu_s(mock_pid) - m0) / wall;
+    let rss_mb = common::status_kb(pid, "VmRSS:") / 1024.0;
+    let hwm_mb = common::status_kb(pid, "VmHWM:") / 1024.0;
     let (_, m) = http(&addr, "GET", "/api/v1/metrics", "");
     let q = |name: &str, labels: &str| {
         let sep = if labels.is_empty() { "" } else { "," };

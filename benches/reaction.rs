@@ -30,24 +30,6 @@ mod common;
 /// 4 cm in 4.2 ms is under its 10 m/s).
 const STEP_M: f64 = 0.02;
 
-fn cpu_s(pid: u32) -> f64 {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
-    let rest = stat.rsplit_once(')').map_or("", |x| x.1);
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks = |i: usize| f.get(i).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0);
-    (ticks(11) + ticks(12)) / 100.0
-}
-
-fn rss_mb(pid: u32) -> f64 {
-    std::fs::read_to_string(format!("/proc/{pid}/status"))
-        .unwrap_or_default()
-        .lines()
-        .find_map(|l| l.strip_prefix("VmRSS:"))
-        .and_then(|v| v.split_whitespace().next()?.parse::<f64>().ok())
-        .unwrap_or(0.0)
-        / 1024.0
-}
-
 /// The vehicle-side tap: relays between whoever sends setpoints (the daemon or the bridge) and
 /// the mock vehicle, stamping each setpoint's north velocity on arrival.
 struct Tap {
@@ -222,27 +204,20 @@ fn free_port() -> u16 {
         .port()
 }
 
-fn wait(what: &str, secs: u64, mut f: impl FnMut() -> bool) {
-    let t0 = Instant::now();
-    while !f() {
-        assert!(
-            t0.elapsed() < Duration::from_secs(secs),
-            "timed out: {what}"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+fn wait(what: &str, secs: u64, f: impl FnMut() -> bool) {
+    common::wait_until(what, secs, Duration::from_millis(50), f)
 }
 
 fn measure(what: String, emitter: &Emitter, tap: &Tap, pid: u32, n: usize) -> Row {
     use std::sync::atomic::Ordering;
     tap.stamps.lock().unwrap().clear();
-    let (c0, t0) = (cpu_s(pid), Instant::now());
+    let (c0, t0) = (common::cpu_s(pid), Instant::now());
     emitter.go.store(true, Ordering::Relaxed);
     wait("the steps", 10 + n as u64, || {
         emitter.done.load(Ordering::Relaxed)
     });
     std::thread::sleep(Duration::from_millis(100));
-    let cpu_pct = 100.0 * (cpu_s(pid) - c0) / t0.elapsed().as_secs_f64();
+    let cpu_pct = 100.0 * (common::cpu_s(pid) - c0) / t0.elapsed().as_secs_f64();
     let steps = emitter.steps.lock().unwrap().clone();
     let stamps = tap.stamps.lock().unwrap().clone();
     let mut r = reactions(&steps, &stamps);
@@ -251,7 +226,7 @@ fn measure(what: String, emitter: &Emitter, tap: &Tap, pid: u32, n: usize) -> Ro
         n: r.len(),
         latency: percentiles(&mut r),
         cpu_pct,
-        rss_mb: rss_mb(pid),
+        rss_mb: common::rss_mb(pid),
     }
 }
 

@@ -37,34 +37,8 @@ fn vehicles(addr: &str) -> Vec<Value> {
         .unwrap_or_default()
 }
 
-fn wait(what: &str, secs: u64, mut f: impl FnMut() -> bool) {
-    let t0 = Instant::now();
-    while !f() {
-        assert!(
-            t0.elapsed() < Duration::from_secs(secs),
-            "timed out: {what}"
-        );
-        std::thread::sleep(Duration::from_millis(250));
-    }
-}
-
-/// utime + stime of a process, s.
-fn cpu_s(pid: u32) -> f64 {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
-    let rest = stat.rsplit_once(')').map_or("", |x| x.1);
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks = |i: usize| f.get(i).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0);
-    (ticks(11) + ticks(12)) / 100.0 // USER_HZ = 100 on Linux
-}
-
-fn rss_mb(pid: u32) -> f64 {
-    std::fs::read_to_string(format!("/proc/{pid}/status"))
-        .unwrap_or_default()
-        .lines()
-        .find_map(|l| l.strip_prefix("VmRSS:"))
-        .and_then(|v| v.split_whitespace().next()?.parse::<f64>().ok())
-        .unwrap_or(0.0)
-        / 1024.0
+fn wait(what: &str, secs: u64, f: impl FnMut() -> bool) {
+    common::wait_until(what, secs, Duration::from_millis(250), f)
 }
 
 fn metric(text: &str, name_and_labels: &str) -> f64 {
@@ -199,7 +173,7 @@ fn run(n: usize, window_s: f64) {
         std::thread::spawn(move || sse_gaps(a, s))
     };
     let before = counts(&addr);
-    let (c0, m0, t0) = (cpu_s(pid), cpu_s(mock_pid), Instant::now());
+    let (c0, m0, t0) = (common::cpu_s(pid), common::cpu_s(mock_pid), Instant::now());
     let mut api = Vec::new();
     while t0.elapsed().as_secs_f64() < window_s {
         let t = Instant::now();
@@ -210,11 +184,11 @@ fn run(n: usize, window_s: f64) {
     }
     let wall = t0.elapsed().as_secs_f64();
     let (cpu, mock_cpu) = (
-        100.0 * (cpu_s(pid) - c0) / wall,
-        100.0 * (cpu_s(mock_pid) - m0) / wall,
+        100.0 * (common::cpu_s(pid) - c0) / wall,
+        100.0 * (common::cpu_s(mock_pid) - m0) / wall,
     );
     let after = counts(&addr);
-    let (rss, mock_rss) = (rss_mb(pid), rss_mb(mock_pid));
+    let (rss, mock_rss) = (common::rss_mb(pid), common::rss_mb(mock_pid));
     let m = common::http_text(&addr, "GET", "/api/v1/metrics", None).1;
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     let sse_gap = sse.join().unwrap_or(f64::NAN);
