@@ -19,7 +19,7 @@ fn obstacles(n: usize) -> Vec<Obstacle> {
                 vel: if i % 3 == 0 {
                     Vec3::new(0.2, -0.1, 0.0)
                 } else {
-                    Vec3::ZERO
+                    Vec3::zeros()
                 },
                 radius: 0.1,
             }

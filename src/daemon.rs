@@ -3,481 +3,24 @@
 //! in-process mock lab — mock vehicles, the NatNet rig streaming their poses, a target "wand" on a
 //! rectangle and a static obstacle — stands in for the hardware.
 
-use crate::config::{parse_toml, ConfigError};
-use crate::control::limits::Fence;
-use crate::control::{check_nonneg, ControllerKind, Gains, Limits, ParamError, SafeParams};
-use crate::geometry::{Quat, Vec3};
-use crate::link::flavour::Flavour;
-use crate::link::session::{self, LinkConfig, LinkHandle};
+pub use crate::api::{MockLab, Running};
+pub use crate::config::daemon::{
+    ApiConfig, DaemonConfig, MockConfig, VehicleEntry, WandPath, WaypointPlan,
+};
+use crate::geometry::{Quat, Vec3, Vec3Ext};
+use crate::link::session::{self, LinkHandle};
 use crate::mocap::ingest::{run_natnet, SourceConfig};
 use crate::mocap::world::{BodyConfig, Role, World, WorldSnapshot};
-use crate::mocap::MocapConfig;
 use crate::mock::rig::{Rig, RigBody, RigConfig};
-use crate::mock::vehicle::{MockVehicle, PositionSource, VehicleConfig};
+use crate::mock::vehicle::{MockVehicle, VehicleConfig};
 use crate::sim::scenario::TargetPath;
 use crate::supervisor::machine::Timeouts;
-use crate::supervisor::tick::{self, Supervisor, VehicleSetup};
-use serde::{Deserialize, Serialize};
+use crate::supervisor::tick::{self, VehicleSetup};
 use std::net::SocketAddr;
 use std::time::Duration;
 use tokio::sync::watch;
 use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
-
-/// `[api]`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ApiConfig {
-    pub listen: SocketAddr,
-    /// Bearer token for mutating endpoints (or `FIELDPILOT_API_TOKEN`).
-    pub token: Option<String>,
-    /// DNS names this daemon is reached by, besides IP addresses and `localhost` (requests with
-    /// another `Host` are refused: DNS rebinding).
-    pub allowed_hosts: Vec<String>,
-    /// Web origins besides the daemon's own page allowed to call the API
-    /// (`"http://dashboard.lab:3000"`); they get CORS headers.
-    pub allowed_origins: Vec<String>,
-    /// Open HTTP connections at most; one more is answered 503.
-    pub max_connections: usize,
-    /// `/api/v1/events` streams at most; one more is answered 503.
-    pub max_event_streams: usize,
-}
-
-impl Default for ApiConfig {
-    fn default() -> Self {
-        ApiConfig {
-            listen: SocketAddr::from(([127, 0, 0, 1], 8080)),
-            token: None,
-            allowed_hosts: Vec::new(),
-            allowed_origins: Vec::new(),
-            max_connections: 64,
-            max_event_streams: 32,
-        }
-    }
-}
-
-impl ApiConfig {
-    /// The token in force: `token` from the file, else `FIELDPILOT_API_TOKEN`. An empty one is an
-    /// error (it would "protect" the API with the empty string).
-    pub fn resolve_token(&self) -> Result<Option<String>, ParamError> {
-        if let Some(t) = &self.token {
-            if t.trim().is_empty() {
-                return Err(ParamError::new(
-                    "api.token",
-                    "is empty: set a real token or remove the key",
-                ));
-            }
-            return Ok(Some(t.clone()));
-        }
-        match std::env::var("FIELDPILOT_API_TOKEN") {
-            Ok(t) if t.trim().is_empty() => Err(ParamError::new(
-                "api.token",
-                "FIELDPILOT_API_TOKEN is set but empty: set a real token or unset it",
-            )),
-            Ok(t) => Ok(Some(t)),
-            Err(_) => Ok(None),
-        }
-    }
-
-    fn validate(&self) -> Result<(), ParamError> {
-        for h in &self.allowed_hosts {
-            crate::api_guard::check_host_entry(h)
-                .map_err(|e| ParamError::new("api.allowed_hosts", e))?;
-        }
-        for o in &self.allowed_origins {
-            crate::api_guard::check_origin_entry(o)
-                .map_err(|e| ParamError::new("api.allowed_origins", e))?;
-        }
-        if !(1..=100_000).contains(&self.max_connections) {
-            return Err(ParamError::new("api.max_connections", "1 to 100000"));
-        }
-        if !(1..=10_000).contains(&self.max_event_streams) {
-            return Err(ParamError::new("api.max_event_streams", "1 to 10000"));
-        }
-        let token = self.resolve_token()?;
-        if !self.listen.ip().to_canonical().is_loopback() && token.is_none() {
-            return Err(ParamError::new(
-                "api.listen",
-                "refusing to listen on a non-loopback address without an API token",
-            ));
-        }
-        Ok(())
-    }
-}
-
-/// One vehicle (`[[vehicles]]`).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct VehicleEntry {
-    pub name: String,
-    /// Its mocap body (default: its name).
-    #[serde(default)]
-    pub body: Option<String>,
-    #[serde(default)]
-    pub link: LinkConfig,
-    #[serde(default = "default_flavour")]
-    pub flavour: Flavour,
-    #[serde(default = "default_controller")]
-    pub controller: ControllerKind,
-    #[serde(default = "quad_gains")]
-    pub gains: Gains,
-    #[serde(default = "quad_safe")]
-    pub safe: SafeParams,
-    #[serde(default = "lab_limits")]
-    pub limits: Limits,
-    /// Radius other vehicles keep from this one, m.
-    #[serde(default = "default_radius")]
-    pub radius_m: f64,
-}
-
-fn default_flavour() -> Flavour {
-    Flavour::Px4
-}
-fn default_controller() -> ControllerKind {
-    ControllerKind::EpfcSafe
-}
-/// The gains that fly a vehicle with its own velocity loop (config/safe-quadrotor.toml).
-fn quad_gains() -> Gains {
-    Gains {
-        lambda1: 1.2,
-        eta3: 0.3,
-        ..Gains::default()
-    }
-}
-fn quad_safe() -> SafeParams {
-    SafeParams {
-        lag_s: 0.4,
-        damping_ratio: Some(0.8),
-        r_safe: 0.4,
-        ..SafeParams::default()
-    }
-}
-fn lab_limits() -> Limits {
-    Limits {
-        max_speed_xy: 1.5,
-        max_speed_z: 1.0,
-        ..Limits::default()
-    }
-}
-fn default_radius() -> f64 {
-    0.2
-}
-
-/// The mock wand's path.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum WandPath {
-    Rectangle,
-    Irregular,
-}
-
-/// `[mock]`: the in-process mock lab.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct MockConfig {
-    pub enabled: bool,
-    pub flavour: Flavour,
-    /// The wand's speed on its 3 m × 2 m rectangle, m/s (0 = still at the rectangle's first
-    /// corner, (1.5, −1.0, −1.0)).
-    pub wand_speed: f64,
-    /// The wand's path: `rectangle` (3 m × 2 m at 1 m height) or `irregular` (a smooth, bounded
-    /// sum of sinusoids within about ±2 m × ±1.6 m at 1 m height; `wand_speed` > 0 moves it).
-    pub wand_path: WandPath,
-    /// The mock vehicles' position estimate: `external` (the mocap the daemon forwards, like a
-    /// real lab: without it they hold, then land) or `simulated` (their own, so they keep
-    /// flying through a link outage).
-    pub position_source: PositionSource,
-    /// A static obstacle: centre (NED, m) and radius (m).
-    pub obstacle: Option<([f64; 3], f64)>,
-}
-
-impl Default for MockConfig {
-    fn default() -> Self {
-        MockConfig {
-            enabled: false,
-            flavour: Flavour::Px4,
-            wand_speed: 0.3,
-            wand_path: WandPath::Rectangle,
-            position_source: PositionSource::External,
-            obstacle: Some(([-1.5, 1.5, -1.0], 0.15)),
-        }
-    }
-}
-
-crate::api_type! {
-    /// `[waypoints]`: the lab's waypoint list, offered by the web page's Track button (and
-    /// usable as `{"target": {"waypoints": …}}` through the API).
-    #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-    #[serde(deny_unknown_fields)]
-    pub struct WaypointPlan {
-        /// NED, m.
-        pub points: Vec<[f64; 3]>,
-        /// Wait at each waypoint, s.
-        #[serde(default)]
-        pub dwell_s: f64,
-        /// Start again at the first after the last.
-        #[serde(default, rename = "loop")]
-        pub looping: bool,
-    }
-}
-
-/// The daemon's whole configuration.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct DaemonConfig {
-    pub api: ApiConfig,
-    /// Supervisor rate, Hz (10–500).
-    pub rate_hz: f64,
-    /// No longer used (0–2000 still accepted so older files load): the loop once spun this long
-    /// before each tick; it is now woken by each mocap frame and nothing spins.
-    pub tick_spin_us: f64,
-    pub mocap: MocapConfig,
-    pub vehicles: Vec<VehicleEntry>,
-    pub mock: MockConfig,
-    /// Flight logs go here (one CSV + JSON per vehicle per flight); none without it.
-    pub log_dir: Option<std::path::PathBuf>,
-    /// The lab's box geofence, NED (m), shared by every vehicle: the controller brakes at its
-    /// walls and a vehicle found outside it hovers at the nearest point inside.
-    pub geofence: Option<Fence>,
-    /// The configured waypoint list.
-    pub waypoints: Option<WaypointPlan>,
-}
-
-impl Default for DaemonConfig {
-    fn default() -> Self {
-        DaemonConfig {
-            api: ApiConfig::default(),
-            rate_hz: 50.0,
-            tick_spin_us: 250.0,
-            mocap: MocapConfig::default(),
-            vehicles: Vec::new(),
-            mock: MockConfig::default(),
-            log_dir: None,
-            geofence: None,
-            waypoints: None,
-        }
-    }
-}
-
-impl DaemonConfig {
-    /// The built-in demo: one PX4 mock vehicle, the mock rig, a moving wand, one obstacle.
-    pub fn demo() -> DaemonConfig {
-        DaemonConfig {
-            mock: MockConfig {
-                enabled: true,
-                ..MockConfig::default()
-            },
-            vehicles: vec![VehicleEntry {
-                name: "drone1".into(),
-                body: None,
-                link: LinkConfig::default(),
-                flavour: Flavour::Px4,
-                controller: default_controller(),
-                gains: quad_gains(),
-                safe: quad_safe(),
-                limits: lab_limits(),
-                radius_m: default_radius(),
-            }],
-            geofence: Some(Fence {
-                min: Vec3::new(-3.5, -3.5, -2.5),
-                max: Vec3::new(3.5, 3.5, 0.5),
-                gain: 1.0,
-            }),
-            // Four waypoints round the lab; the first leg runs straight through the obstacle.
-            waypoints: Some(WaypointPlan {
-                points: vec![
-                    [1.5, 1.5, -1.0],
-                    [-2.5, 1.5, -1.0],
-                    [-2.5, -1.5, -1.0],
-                    [1.5, -1.5, -1.0],
-                ],
-                dwell_s: 1.0,
-                looping: true,
-            }),
-            ..DaemonConfig::default()
-        }
-    }
-
-    pub fn from_toml_str(src: &str) -> Result<DaemonConfig, ConfigError> {
-        let cfg: DaemonConfig = parse_toml(src)?;
-        cfg.validate()?;
-        Ok(cfg)
-    }
-
-    /// Vehicles on one `udpin` port (behind a router, or drones that all report to one
-    /// ground-station port) are told apart by system id only: each must name its
-    /// `target_system`, no two the same, and they share one signing key (one socket reads them).
-    fn check_shared_ports(&self) -> Result<(), ParamError> {
-        let udpin = |a: &str| {
-            a.strip_prefix("udpin:")
-                .filter(|hp| !hp.ends_with(":0"))
-                .map(str::to_string)
-        };
-        for (i, v) in self.vehicles.iter().enumerate() {
-            let Some(addr) = udpin(&v.link.address) else {
-                continue;
-            };
-            let others: Vec<_> = self
-                .vehicles
-                .iter()
-                .enumerate()
-                .filter(|(j, o)| *j != i && udpin(&o.link.address).as_deref() == Some(&addr))
-                .collect();
-            if others.is_empty() {
-                continue;
-            }
-            let k = format!("vehicles[{i}].link");
-            let Some(sys) = v.link.target_system else {
-                return Err(ParamError::new(
-                    format!("{k}.target_system"),
-                    format!("vehicles sharing udpin:{addr} are told apart by system id: give each its target_system"),
-                ));
-            };
-            if let Some((j, _)) = others
-                .iter()
-                .find(|(_, o)| o.link.target_system == Some(sys))
-            {
-                return Err(ParamError::new(
-                    format!("{k}.target_system"),
-                    format!("system {sys} is also vehicles[{j}]'s on udpin:{addr}"),
-                ));
-            }
-            if others
-                .iter()
-                .any(|(_, o)| o.link.signing_key_file != v.link.signing_key_file)
-            {
-                return Err(ParamError::new(
-                    format!("{k}.signing_key_file"),
-                    format!("vehicles sharing udpin:{addr} share one socket and one signing key"),
-                ));
-            }
-        }
-        Ok(())
-    }
-
-    pub fn validate(&self) -> Result<(), ParamError> {
-        check_nonneg("rate_hz", self.rate_hz, true)?;
-        if !(10.0..=500.0).contains(&self.rate_hz) {
-            return Err(ParamError::new("rate_hz", "must be 10 to 500 Hz"));
-        }
-        if !(0.0..=2000.0).contains(&self.tick_spin_us) {
-            return Err(ParamError::new("tick_spin_us", "must be 0 to 2000 µs"));
-        }
-        self.mocap.validate()?;
-        if self.vehicles.is_empty() {
-            return Err(ParamError::new(
-                "vehicles",
-                "at least one [[vehicles]] entry",
-            ));
-        }
-        for (i, v) in self.vehicles.iter().enumerate() {
-            let k = format!("vehicles[{i}]");
-            if v.name.is_empty()
-                || !v
-                    .name
-                    .chars()
-                    .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
-            {
-                return Err(ParamError::new(
-                    format!("{k}.name"),
-                    "letters, digits, - and _ only",
-                ));
-            }
-            if self.vehicles[..i].iter().any(|o| o.name == v.name) {
-                return Err(ParamError::new(
-                    format!("{k}.name"),
-                    "duplicate vehicle name",
-                ));
-            }
-            v.gains.validate(&format!("{k}.gains"))?;
-            v.safe.validate(&format!("{k}.safe"))?;
-            v.limits.validate(&format!("{k}.limits"))?;
-            check_nonneg(&format!("{k}.radius_m"), v.radius_m, false)?;
-            // Against a real rig the vehicle's body must be one the world knows (the mock lab
-            // configures its own bodies): a typo would otherwise be a vehicle that never gets
-            // a pose.
-            let body = v.body.as_deref().unwrap_or(&v.name);
-            let known = self.mocap.world.bodies.iter().any(|b| {
-                b.name.as_deref() == Some(body)
-                    || (b.name.is_none() && b.id.is_some_and(|id| format!("id:{id}") == body))
-            });
-            if !self.mock.enabled && !known {
-                return Err(ParamError::new(
-                    format!("{k}.body"),
-                    format!(
-                        "{body:?} is not one of the [[mocap.world.bodies]] (names: {})",
-                        self.mocap
-                            .world
-                            .bodies
-                            .iter()
-                            .filter_map(|b| b.name.clone())
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    ),
-                ));
-            }
-        }
-        if !self.mock.enabled {
-            // (the mock lab gives each of its vehicles a port of its own)
-            self.check_shared_ports()?;
-        }
-        check_nonneg("mock.wand_speed", self.mock.wand_speed, false)?;
-        if let Some(f) = &self.geofence {
-            f.validate("geofence")?;
-        }
-        if let Some(w) = &self.waypoints {
-            if w.points.is_empty() || w.points.len() > 1000 {
-                return Err(ParamError::new("waypoints.points", "1 to 1000 points"));
-            }
-            if w.points.iter().flatten().any(|c| !c.is_finite()) {
-                return Err(ParamError::new(
-                    "waypoints.points",
-                    "must be finite numbers",
-                ));
-            }
-            check_nonneg("waypoints.dwell_s", w.dwell_s, false)?;
-        }
-        self.api.validate()
-    }
-}
-
-/// The in-process mock lab's fault injection (`POST /api/v1/mock/faults`), for failsafe drills
-/// without hardware.
-#[derive(Clone, Default)]
-pub struct MockLab {
-    /// Mock vehicles by name.
-    pub vehicles: Vec<(String, crate::mock::vehicle::FaultHandle)>,
-    /// Bodies the rig reports untracked until a time (s since the daemon's base instant).
-    pub hidden: std::sync::Arc<std::sync::Mutex<Vec<(String, f64)>>>,
-    /// Every body the rig streams.
-    pub bodies: Vec<String>,
-}
-
-/// What `run` hands the API.
-#[derive(Clone)]
-pub struct Running {
-    pub supervisor: Supervisor,
-    pub world: watch::Receiver<WorldSnapshot>,
-    pub base: Instant,
-    pub token: Option<String>,
-    /// What the web page draws that does not move: geofence, waypoints, the vehicles' radii and
-    /// their controllers' influence distances.
-    pub lab: serde_json::Value,
-    /// Events that are not state (rejected commands), fanned out to every `/events` stream.
-    pub notices: tokio::sync::broadcast::Sender<serde_json::Value>,
-    /// The mock lab's fault injection (`None` against a real lab).
-    pub mock: Option<MockLab>,
-    /// Refused commands by error code.
-    pub rejections: std::sync::Arc<std::sync::Mutex<std::collections::BTreeMap<String, u64>>>,
-    /// Fires when the daemon stops (after landing): long-lived responses (SSE) end with it, so a
-    /// connected web page cannot hold the shutdown up.
-    pub stopping: CancellationToken,
-    /// Host/Origin/content-type checks and their counters.
-    pub guard: std::sync::Arc<crate::api_guard::Guard>,
-    /// Open `/events` streams, and the most allowed.
-    pub event_streams: std::sync::Arc<std::sync::atomic::AtomicUsize>,
-    pub max_event_streams: usize,
-}
 
 /// Starts everything but the HTTP server. Tasks stop when `cancel` fires.
 pub async fn start(
@@ -485,158 +28,237 @@ pub async fn start(
     cancel: CancellationToken,
 ) -> anyhow::Result<(Running, Vec<MockVehicle>, Option<Rig>)> {
     let base = Instant::now();
+    let (mocks, rig, mock_lab) = if cfg.mock.enabled {
+        let (mocks, rig, lab) = start_mock_lab(&mut cfg, base, &cancel).await?;
+        (mocks, Some(rig), Some(lab))
+    } else {
+        (Vec::new(), None, None)
+    };
+    let (world_tx, world_rx) = watch::channel(WorldSnapshot::default());
+    start_mocap(&cfg, world_tx, base, &cancel).await?;
+    let vehicles = start_links(&cfg, &cancel).await?;
+    let supervisor = tick::spawn(
+        vehicles,
+        world_rx.clone(),
+        base,
+        tick::TickClock {
+            rate_hz: cfg.rate_hz,
+            spin_s: cfg.tick_spin_us * 1e-6,
+        },
+        cancel.clone(),
+    );
+    let token = cfg.api.resolve_token()?;
+    let (notices, _) = tokio::sync::broadcast::channel(64);
+    Ok((
+        Running {
+            supervisor,
+            world: world_rx,
+            base,
+            lab: lab_json(&cfg, token.is_some()),
+            token,
+            notices,
+            mock: mock_lab,
+            rejections: Default::default(),
+            stopping: cancel.clone(),
+            guard: std::sync::Arc::new(crate::api::guard::Guard::new(
+                &cfg.api.allowed_hosts,
+                &cfg.api.allowed_origins,
+            )),
+            event_streams: Default::default(),
+            max_event_streams: cfg.api.max_event_streams,
+        },
+        mocks,
+        rig,
+    ))
+}
+
+/// The in-process mock lab: a mock vehicle per `[[vehicles]]` entry on a free port (the entry's
+/// link pointed at it), the NatNet rig streaming their true poses, the wand and the obstacle,
+/// and the world told what those bodies are.
+async fn start_mock_lab(
+    cfg: &mut DaemonConfig,
+    base: Instant,
+    cancel: &CancellationToken,
+) -> anyhow::Result<(Vec<MockVehicle>, Rig, MockLab)> {
     let mut mocks = Vec::new();
-    let mut rig = None;
-    let mut mock_lab = None;
-    if cfg.mock.enabled {
-        // Mock vehicles on free ports, flying on the mocap the daemon forwards to them.
-        for (i, v) in cfg.vehicles.iter_mut().enumerate() {
-            let sock = std::net::UdpSocket::bind("127.0.0.1:0")?;
-            let addr = sock.local_addr()?;
-            let vc = VehicleConfig {
-                system_id: i as u8 + 1,
-                position_source: cfg.mock.position_source,
-                start: Vec3::new(0.0, i as f64, 0.0),
-                ..VehicleConfig::new(cfg.mock.flavour)
-            };
-            mocks.push(MockVehicle::spawn(vc, sock).await?);
-            v.link.address = format!("udpout:{addr}");
-            v.link.target_system = Some(i as u8 + 1);
-            v.flavour = cfg.mock.flavour;
-        }
-        let r = Rig::spawn(RigConfig::default(), Vec::new()).await?;
-        cfg.mocap.source.server = r.addr;
-        cfg.mocap.source.bind = SocketAddr::from(([127, 0, 0, 1], 0));
-        // The rig streams the vehicles' true poses, the wand and the obstacle.
-        let states: Vec<_> = mocks.iter().map(|m| m.state.clone()).collect();
-        let names: Vec<String> = cfg
+    // Mock vehicles on free ports, flying on the mocap the daemon forwards to them.
+    for (i, v) in cfg.vehicles.iter_mut().enumerate() {
+        let sock = std::net::UdpSocket::bind("127.0.0.1:0")?;
+        let addr = sock.local_addr()?;
+        let vc = VehicleConfig {
+            system_id: i as u8 + 1,
+            position_source: cfg.mock.position_source,
+            start: Vec3::new(0.0, i as f64, 0.0),
+            ..VehicleConfig::new(cfg.mock.flavour)
+        };
+        mocks.push(MockVehicle::spawn(vc, sock).await?);
+        v.link.address = format!("udpout:{addr}");
+        v.link.target_system = Some(i as u8 + 1);
+        v.flavour = cfg.mock.flavour;
+    }
+    let rig = Rig::spawn(RigConfig::default(), Vec::new()).await?;
+    cfg.mocap.source.server = rig.addr;
+    cfg.mocap.source.bind = SocketAddr::from(([127, 0, 0, 1], 0));
+    let names: Vec<String> = cfg
+        .vehicles
+        .iter()
+        .map(|v| v.body.clone().unwrap_or_else(|| v.name.clone()))
+        .collect();
+    let obstacle = cfg.mock.obstacle;
+    let lab = MockLab {
+        vehicles: cfg
             .vehicles
             .iter()
-            .map(|v| v.body.clone().unwrap_or_else(|| v.name.clone()))
-            .collect();
-        let tx = r.bodies_sender();
-        let wand = match cfg.mock.wand_path {
-            WandPath::Rectangle => TargetPath::Rectangle {
-                half_x: 1.5,
-                half_y: 1.0,
-                speed: cfg.mock.wand_speed.max(1e-6),
-                z: -1.0,
-            },
-            WandPath::Irregular => TargetPath::Irregular { z: -1.0 },
-        };
-        let still = cfg.mock.wand_speed <= 0.0;
-        let obstacle = cfg.mock.obstacle;
-        let lab = MockLab {
-            vehicles: cfg
-                .vehicles
-                .iter()
-                .zip(&mocks)
-                .map(|(v, m)| (v.name.clone(), m.faults()))
-                .collect(),
-            hidden: Default::default(),
-            bodies: names
-                .iter()
-                .cloned()
-                .chain(["wand".to_string()])
-                .chain(obstacle.map(|_| "obstacle1".to_string()))
-                .collect(),
-        };
-        let hidden = lab.hidden.clone();
-        mock_lab = Some(lab);
-        let c = cancel.clone();
-        let body_names = names.clone();
-        tokio::spawn(async move {
-            let names = body_names;
-            let mut t = tokio::time::interval(Duration::from_millis(5));
-            loop {
-                tokio::select! { _ = c.cancelled() => return, _ = t.tick() => {} }
-                let now = base.elapsed().as_secs_f64();
-                let mut bodies: Vec<RigBody> = states
-                    .iter()
-                    .zip(&names)
-                    .enumerate()
-                    .map(|(i, (s, n))| {
-                        let s = s.borrow();
-                        RigBody {
-                            id: 1 + i as i32,
-                            name: n.clone(),
-                            pos: s.pos,
-                            att: s.att,
-                            tracked: true,
-                        }
-                    })
-                    .collect();
-                let wp = if still {
-                    wand.at(0.0).0
-                } else {
-                    wand.at(now).0
-                };
-                bodies.push(RigBody {
-                    id: 50,
-                    name: "wand".into(),
-                    pos: wp,
-                    att: Quat::IDENTITY,
+            .zip(&mocks)
+            .map(|(v, m)| (v.name.clone(), m.faults()))
+            .collect(),
+        hidden: Default::default(),
+        bodies: names
+            .iter()
+            .cloned()
+            .chain(["wand".to_string()])
+            .chain(obstacle.map(|_| "obstacle1".to_string()))
+            .collect(),
+    };
+    let wand = match cfg.mock.wand_path {
+        WandPath::Rectangle => TargetPath::Rectangle {
+            half_x: 1.5,
+            half_y: 1.0,
+            speed: cfg.mock.wand_speed.max(1e-6),
+            z: -1.0,
+        },
+        WandPath::Irregular => TargetPath::Irregular { z: -1.0 },
+    };
+    let scene = MockScene {
+        states: mocks.iter().map(|m| m.state.clone()).collect(),
+        names: names.clone(),
+        wand,
+        still: cfg.mock.wand_speed <= 0.0,
+        obstacle,
+        hidden: lab.hidden.clone(),
+    };
+    tokio::spawn(stream_mock_scene(
+        scene,
+        rig.bodies_sender(),
+        base,
+        cancel.clone(),
+    ));
+    add_mock_bodies(&mut cfg.mocap.world.bodies, &names, obstacle);
+    Ok((mocks, rig, lab))
+}
+
+/// What the mock rig shows: the mock vehicles' true poses, the wand on its path, the obstacle;
+/// a body hidden by a fault reported untracked until its time.
+struct MockScene {
+    states: Vec<watch::Receiver<crate::mock::vehicle::VehicleState>>,
+    names: Vec<String>,
+    wand: TargetPath,
+    still: bool,
+    obstacle: Option<([f64; 3], f64)>,
+    hidden: std::sync::Arc<std::sync::Mutex<Vec<(String, f64)>>>,
+}
+
+impl MockScene {
+    fn bodies(&self, now: f64) -> Vec<RigBody> {
+        let mut bodies: Vec<RigBody> = self
+            .states
+            .iter()
+            .zip(&self.names)
+            .enumerate()
+            .map(|(i, (s, n))| {
+                let s = s.borrow();
+                RigBody {
+                    id: 1 + i as i32,
+                    name: n.clone(),
+                    pos: s.pos,
+                    att: s.att,
                     tracked: true,
-                });
-                if let Some((c, _)) = obstacle {
-                    bodies.push(RigBody {
-                        id: 60,
-                        name: "obstacle1".into(),
-                        pos: Vec3::from(c),
-                        att: Quat::IDENTITY,
-                        tracked: true,
-                    });
                 }
-                if let Ok(mut h) = hidden.lock() {
-                    h.retain(|(_, until)| *until > now);
-                    for b in bodies.iter_mut() {
-                        if h.iter().any(|(n, _)| *n == b.name) {
-                            b.tracked = false;
-                        }
-                    }
-                }
-                tx.send_replace(bodies);
-            }
+            })
+            .collect();
+        bodies.push(RigBody {
+            id: 50,
+            name: "wand".into(),
+            pos: self.wand.at(if self.still { 0.0 } else { now }).0,
+            att: Quat::identity(),
+            tracked: true,
         });
-        // And the world knows what they are.
-        let w = &mut cfg.mocap.world;
-        for n in &names {
-            if !w.bodies.iter().any(|b| b.name.as_deref() == Some(n)) {
-                w.bodies.push(BodyConfig {
-                    name: Some(n.clone()),
-                    id: None,
-                    role: Role::Vehicle,
-                    radius_m: 0.0,
-                    tracker: None,
-                });
-            }
-        }
-        w.bodies.push(BodyConfig {
-            name: Some("wand".into()),
-            id: None,
-            role: Role::Target,
-            radius_m: 0.0,
-            tracker: None,
-        });
-        if let Some((_, r)) = obstacle {
-            w.bodies.push(BodyConfig {
-                name: Some("obstacle1".into()),
-                id: None,
-                role: Role::Obstacle,
-                radius_m: r,
-                tracker: None,
+        if let Some((c, _)) = self.obstacle {
+            bodies.push(RigBody {
+                id: 60,
+                name: "obstacle1".into(),
+                pos: Vec3::from(c),
+                att: Quat::identity(),
+                tracked: true,
             });
         }
-        rig = Some(r);
+        if let Ok(mut h) = self.hidden.lock() {
+            h.retain(|(_, until)| *until > now);
+            for b in bodies.iter_mut() {
+                if h.iter().any(|(n, _)| *n == b.name) {
+                    b.tracked = false;
+                }
+            }
+        }
+        bodies
     }
-    let (world_tx, world_rx) = watch::channel(WorldSnapshot::default());
+}
+
+/// Every 5 ms, the scene to the rig.
+async fn stream_mock_scene(
+    scene: MockScene,
+    tx: watch::Sender<Vec<RigBody>>,
+    base: Instant,
+    cancel: CancellationToken,
+) {
+    let mut t = tokio::time::interval(Duration::from_millis(5));
+    loop {
+        tokio::select! { _ = cancel.cancelled() => return, _ = t.tick() => {} }
+        tx.send_replace(scene.bodies(base.elapsed().as_secs_f64()));
+    }
+}
+
+/// The world knows the mock lab's bodies: the vehicles (unless configured), the wand, the
+/// obstacle.
+fn add_mock_bodies(
+    bodies: &mut Vec<BodyConfig>,
+    names: &[String],
+    obstacle: Option<([f64; 3], f64)>,
+) {
+    let body = |name: &str, role: Role, radius_m: f64| BodyConfig {
+        name: Some(name.to_string()),
+        id: None,
+        role,
+        radius_m,
+        tracker: None,
+    };
+    for n in names {
+        if !bodies.iter().any(|b| b.name.as_deref() == Some(n)) {
+            bodies.push(body(n, Role::Vehicle, 0.0));
+        }
+    }
+    bodies.push(body("wand", Role::Target, 0.0));
+    if let Some((_, r)) = obstacle {
+        bodies.push(body("obstacle1", Role::Obstacle, r));
+    }
+}
+
+/// The mocap source of `[mocap.source]`, streaming into the world.
+async fn start_mocap(
+    cfg: &DaemonConfig,
+    world_tx: watch::Sender<WorldSnapshot>,
+    base: Instant,
+    cancel: &CancellationToken,
+) -> anyhow::Result<()> {
+    use crate::mocap::ingest::SourceKind;
     let world = World::new(cfg.mocap.world.clone());
     let source: SourceConfig = cfg.mocap.source.clone();
+    let cancel = cancel.clone();
     match source.kind {
-        crate::mocap::ingest::SourceKind::Natnet => {
-            tokio::spawn(run_natnet(source, world, world_tx, base, cancel.clone()));
+        SourceKind::Natnet => {
+            tokio::spawn(run_natnet(source, world, world_tx, base, cancel));
         }
-        crate::mocap::ingest::SourceKind::Json => {
+        SourceKind::Json => {
             let sock = tokio::net::UdpSocket::bind(source.bind).await?;
             let senders = crate::mocap::ingest::JsonSenders::new(
                 source
@@ -644,26 +266,17 @@ pub async fn start(
                     .map_err(|e| anyhow::anyhow!("[mocap.source] allow: {e}"))?,
                 source.server_timeout_s,
             );
+            let axes = source.axis_map();
             tokio::spawn(crate::mocap::ingest::run_json(
-                sock,
-                source.axis_map(),
-                senders,
-                world,
-                world_tx,
-                base,
-                cancel.clone(),
+                sock, axes, senders, world, world_tx, base, cancel,
             ));
         }
-        crate::mocap::ingest::SourceKind::Qtm => {
+        SourceKind::Qtm => {
             tokio::spawn(crate::mocap::qtm_source::run_qtm(
-                source,
-                world,
-                world_tx,
-                base,
-                cancel.clone(),
+                source, world, world_tx, base, cancel,
             ));
         }
-        crate::mocap::ingest::SourceKind::Vrpn => {
+        SourceKind::Vrpn => {
             let aliases = cfg
                 .mocap
                 .world
@@ -672,16 +285,20 @@ pub async fn start(
                 .filter_map(|b| Some((b.tracker.clone()?, b.name.clone()?)))
                 .collect();
             tokio::spawn(crate::mocap::vrpn_source::run_vrpn(
-                source,
-                aliases,
-                world,
-                world_tx,
-                base,
-                cancel.clone(),
+                source, aliases, world, world_tx, base, cancel,
             ));
         }
     }
-    let mut vehicles: Vec<(VehicleSetup, LinkHandle)> = Vec::new();
+    Ok(())
+}
+
+/// A MAVLink session per vehicle, and what the supervisor needs to fly it.
+async fn start_links(
+    cfg: &DaemonConfig,
+    cancel: &CancellationToken,
+) -> anyhow::Result<Vec<(VehicleSetup, LinkHandle)>> {
+    let mut vehicles = Vec::new();
+    // One copy of what every vehicle's flight log records about the whole daemon.
     let shared_meta = std::sync::Arc::new(serde_json::json!({
         "rate_hz": cfg.rate_hz,
         "mocap": cfg.mocap,
@@ -709,22 +326,16 @@ pub async fn start(
             link,
         ));
     }
-    let supervisor = tick::spawn(
-        vehicles,
-        world_rx.clone(),
-        base,
-        tick::TickClock {
-            rate_hz: cfg.rate_hz,
-            spin_s: cfg.tick_spin_us * 1e-6,
-        },
-        cancel.clone(),
-    );
-    let token = cfg.api.resolve_token()?;
-    let lab = serde_json::json!({
+    Ok(vehicles)
+}
+
+/// What the web page draws that does not move (`GET /lab`).
+fn lab_json(cfg: &DaemonConfig, token_required: bool) -> serde_json::Value {
+    serde_json::json!({
         "geofence": cfg.geofence.map(|f| serde_json::json!({"min": f.min.to_array(), "max": f.max.to_array()})),
         "waypoints": cfg.waypoints,
         "rate_hz": cfg.rate_hz,
-        "token_required": token.is_some(),
+        "token_required": token_required,
         "mock": cfg.mock.enabled,
         "vehicles": cfg.vehicles.iter().map(|v| serde_json::json!({
             "name": v.name,
@@ -734,27 +345,5 @@ pub async fn start(
             "influence_m": v.gains.p_star,
             "safe_distance_m": v.safe.r_safe,
         })).collect::<Vec<_>>(),
-    });
-    let (notices, _) = tokio::sync::broadcast::channel(64);
-    Ok((
-        Running {
-            supervisor,
-            world: world_rx,
-            base,
-            token,
-            lab,
-            notices,
-            mock: mock_lab,
-            rejections: Default::default(),
-            stopping: cancel.clone(),
-            guard: std::sync::Arc::new(crate::api_guard::Guard::new(
-                &cfg.api.allowed_hosts,
-                &cfg.api.allowed_origins,
-            )),
-            event_streams: Default::default(),
-            max_event_streams: cfg.api.max_event_streams,
-        },
-        mocks,
-        rig,
-    ))
+    })
 }

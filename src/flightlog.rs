@@ -3,7 +3,7 @@
 //! rows are flushed at least every half second, on landing and at shutdown, so a `kill -9` loses
 //! at most the last second.
 
-use crate::geometry::Vec3;
+use crate::geometry::{Vec3, Vec3Ext};
 use serde::Serialize;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -646,7 +646,7 @@ mod tests {
                 vel: Some(Vec3::new(0.5, 0.0, 0.0)),
                 yaw: Some(0.0),
                 goal: Some(Vec3::new(0.01 * k as f64 + 0.1, 0.0, -1.0)),
-                setpoint: Some(Vec3::ZERO),
+                setpoint: Some(Vec3::zeros()),
                 nearest_obstacle_m: Some(2.0 - 0.005 * k as f64),
                 mocap_age_s: Some(0.008),
                 link_connected: k != 10,

@@ -10,11 +10,13 @@
 //! - [`link`]: the MAVLink link (flavours, codec, command protocol).
 //! - [`mocap`]: NatNet and `fieldpilot-json` ingest, axes mapped to NED, the world model.
 //! - [`daemon`]: `fieldpilot run` — configuration and wiring (mock lab included).
-//! - [`api`]: the HTTP API (axum) under `/api/v1`.
-//! - [`api_guard`]: Host, Origin and content-type checks, JSON errors, the connection limit.
+//! - [`api`]: the HTTP API (axum) under `/api/v1`: one file per resource (vehicles, commands,
+//!   world and obstacles, events, metrics, mock faults, the OpenAPI description), its errors, its
+//!   state, and the guard (Host, Origin and content-type checks, the connection limit).
 //! - [`flightlog`]: per-flight CSV + JSON, flushed every second; `fieldpilot report`.
 //! - [`plot`]: the SVG charts both `sim` and the flight logs draw.
-//! - [`config`]: TOML parsing shared by every configuration; errors name the offending key.
+//! - [`config`]: TOML → validated configuration: the shared machinery (errors name the offending
+//!   key), the daemon's configuration, the loading of every configuration file.
 //! - [`supervisor`]: the per-vehicle state machine and failsafes (pure).
 //! - [`mock`]: fake hardware on the wire — the mock PX4/ArduPilot vehicle, the mock NatNet, QTM
 //!   and VRPN rigs, the replayed flight that moves them.
@@ -22,7 +24,6 @@
 //!   `fieldpilot sim`.
 
 pub mod api;
-pub mod api_guard;
 pub mod config;
 pub mod control;
 pub mod daemon;

@@ -174,11 +174,9 @@ fn nth_address(base: &str, i: u16) -> anyhow::Result<String> {
     Ok(format!("{head}:{p}"))
 }
 
-fn run_mock(args: MockArgs) -> anyhow::Result<()> {
-    use fieldpilot::geometry::{AxisMap, UpAxis};
-    use fieldpilot::mocap::natnet::Version;
-    use fieldpilot::mock::lab::ReplayLab;
-    use fieldpilot::mock::rig::{run_json_emitter, Rig, RigConfig};
+/// What `fieldpilot mock`'s arguments allow: the NatNet version asked for and how many system
+/// ids there are from `--system-id` to 255.
+fn check_mock_args(args: &MockArgs) -> anyhow::Result<(fieldpilot::mocap::natnet::Version, u16)> {
     if args.natnet.is_none()
         && args.json_to.is_none()
         && args.mavlink.is_none()
@@ -211,7 +209,7 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
             args.system_id
         );
     }
-    let version: Version = args
+    let version = args
         .natnet_version
         .parse()
         .map_err(|e: String| anyhow::anyhow!("--natnet-version: {e}"))?;
@@ -227,18 +225,196 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
     if !(1.0..=1000.0).contains(&args.rate) {
         anyhow::bail!("--rate: must be 1 to 1000 Hz, got {}", args.rate);
     }
-    let cfg = SimConfig::default();
-    let scenario = Scenario::build(scenario_kind(args.scenario), &cfg.scenario);
-    let lab = ReplayLab::new(&cfg, scenario);
-    let axes = |default: UpAxis| AxisMap {
-        up: match args.up_axis {
+    Ok((version, ids))
+}
+
+/// The mock rig's axes: `--up-axis`, or the rig's own convention.
+fn mock_axes(
+    arg: Option<UpAxisArg>,
+    default: fieldpilot::geometry::UpAxis,
+) -> fieldpilot::geometry::AxisMap {
+    use fieldpilot::geometry::{AxisMap, UpAxis};
+    AxisMap {
+        up: match arg {
             Some(UpAxisArg::Y) => UpAxis::Y,
             Some(UpAxisArg::Z) => UpAxis::Z,
             None => default,
         },
         yaw_offset: 0.0,
+    }
+}
+
+fn up_name(m: fieldpilot::geometry::AxisMap) -> &'static str {
+    if m.up == fieldpilot::geometry::UpAxis::Y {
+        "y"
+    } else {
+        "z"
+    }
+}
+
+/// `--natnet`: the NatNet rig.
+async fn start_natnet_rig(
+    args: &MockArgs,
+    version: fieldpilot::mocap::natnet::Version,
+    first: Vec<fieldpilot::mock::rig::RigBody>,
+) -> anyhow::Result<Option<fieldpilot::mock::rig::Rig>> {
+    use fieldpilot::mock::rig::{Rig, RigConfig};
+    let Some(addr) = args.natnet else {
+        return Ok(None);
     };
-    let map = axes(UpAxis::Y);
+    let map = mock_axes(args.up_axis, fieldpilot::geometry::UpAxis::Y);
+    let rig = Rig::spawn(
+        RigConfig {
+            bind: addr,
+            data_port: args.natnet_data_port,
+            multicast: args.natnet_multicast,
+            version,
+            rate_hz: args.rate,
+            map,
+            noise_m: args.noise,
+            latency_s: args.latency,
+            ..RigConfig::default()
+        },
+        first,
+    )
+    .await
+    .with_context(|| format!("binding the NatNet rig to {addr}"))?;
+    say!(
+        "mock rig: NatNet {version} on {} ({}) at {} Hz ({}-up); bodies {}, target (id 2), obstacles from id 10",
+        rig.addr,
+        match args.natnet_multicast {
+            Some(g) => format!("multicast to {g}:{}", rig.data_port),
+            None => format!("unicast from data port {}", rig.data_port),
+        },
+        args.rate,
+        up_name(map),
+        if args.mavlink.is_some() { "drone1… (the mock vehicles, ids 100…)" } else { "drone1 (id 1, a replayed flight)" }
+    );
+    Ok(Some(rig))
+}
+
+/// `--mavlink`: the mock vehicles, one port each from the address given (or all on it with
+/// `--shared-port`), system ids from `--system-id` starting again after 255.
+async fn start_mock_vehicles(
+    args: &MockArgs,
+    ids: u16,
+) -> anyhow::Result<Vec<fieldpilot::mock::vehicle::MockVehicle>> {
+    use fieldpilot::link::flavour::Flavour;
+    use fieldpilot::mock::vehicle::{MockVehicle, PositionSource, VehicleConfig};
+    let mut vehicles = Vec::new();
+    let Some(base) = &args.mavlink else {
+        return Ok(vehicles);
+    };
+    for i in 0..args.vehicles {
+        let address = if args.shared_port {
+            base.clone()
+        } else {
+            nth_address(base, i)?
+        };
+        let cfg = VehicleConfig {
+            // In range: `i % ids` < 256 − system_id.
+            system_id: args.system_id + (i % ids) as u8,
+            position_source: match args.position_source {
+                PositionSourceArg::Simulated => PositionSource::Simulated,
+                PositionSourceArg::External => PositionSource::External,
+            },
+            start: fieldpilot::geometry::Vec3::new(0.0, f64::from(i), 0.0),
+            ..VehicleConfig::new(match args.flavour {
+                FlavourArg::Px4 => Flavour::Px4,
+                FlavourArg::Ardupilot => Flavour::Ardupilot,
+            })
+        };
+        let flavour = cfg.flavour.name();
+        let sysid = cfg.system_id;
+        let (v, local) = MockVehicle::spawn_address(cfg, &address)
+            .await
+            .with_context(|| format!("starting the mock vehicle on {address}"))?;
+        match local {
+            Some(a) => say!("mock vehicle {sysid} ({flavour}): MAVLink udpin {a}"),
+            None => say!("mock vehicle {sysid} ({flavour}): MAVLink {address}"),
+        }
+        vehicles.push(v);
+    }
+    Ok(vehicles)
+}
+
+/// `--qtm` and `--vrpn`: the mock QTM and VRPN servers, serving the bodies of `rx`.
+async fn start_mock_servers(
+    args: &MockArgs,
+    rx: &tokio::sync::watch::Receiver<Vec<fieldpilot::mock::rig::RigBody>>,
+    cancel: &tokio_util::sync::CancellationToken,
+) -> anyhow::Result<()> {
+    use fieldpilot::geometry::UpAxis;
+    if let Some(addr) = args.qtm {
+        let m = mock_axes(args.up_axis, UpAxis::Z);
+        let s = fieldpilot::mock::qtm_server::QtmServer::spawn(
+            addr,
+            args.rate,
+            m,
+            rx.clone(),
+            cancel.clone(),
+        )
+        .await
+        .with_context(|| format!("binding the QTM server to {addr}"))?;
+        say!(
+            "mock rig: QTM RT on {} at {} Hz ({}-up, mm, 6D/6DRes over TCP or UDP)",
+            s.addr,
+            args.rate,
+            up_name(m)
+        );
+    }
+    if let Some(addr) = args.vrpn {
+        let m = mock_axes(args.up_axis, UpAxis::Y);
+        let s = fieldpilot::mock::vrpn_server::VrpnServer::spawn(
+            addr,
+            args.rate,
+            m,
+            rx.clone(),
+            cancel.clone(),
+        )
+        .await
+        .with_context(|| format!("binding the VRPN server to {addr}"))?;
+        say!(
+            "mock rig: VRPN on {} at {} Hz ({}-up, one tracker per body, sensor 0)",
+            s.addr,
+            args.rate,
+            up_name(m)
+        );
+    }
+    Ok(())
+}
+
+/// The bodies of one instant: the replayed lab, the mock vehicles in place of its drone.
+fn mock_bodies(
+    lab: &fieldpilot::mock::lab::ReplayLab,
+    vehicles: &[fieldpilot::mock::vehicle::MockVehicle],
+    t: f64,
+) -> Vec<fieldpilot::mock::rig::RigBody> {
+    let mut bodies = lab.bodies_at(t);
+    if !vehicles.is_empty() {
+        // The mock vehicles replace the replayed drone.
+        bodies.retain(|b| b.id != fieldpilot::mock::lab::DRONE_ID);
+        for (i, v) in vehicles.iter().enumerate() {
+            let s = v.state.borrow().clone();
+            bodies.push(fieldpilot::mock::rig::RigBody {
+                id: 100 + i as i32,
+                name: format!("drone{}", i + 1),
+                pos: s.pos,
+                att: s.att,
+                tracked: true,
+            });
+        }
+    }
+    bodies
+}
+
+fn run_mock(args: MockArgs) -> anyhow::Result<()> {
+    use fieldpilot::mock::lab::ReplayLab;
+    use fieldpilot::mock::rig::run_json_emitter;
+    let (version, ids) = check_mock_args(&args)?;
+    let cfg = SimConfig::default();
+    let scenario = Scenario::build(scenario_kind(args.scenario), &cfg.scenario);
+    let lab = ReplayLab::new(&cfg, scenario);
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -247,98 +423,9 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
         let cancel = tokio_util::sync::CancellationToken::new();
         let start = tokio::time::Instant::now();
         let (tx, rx) = tokio::sync::watch::channel(lab.bodies_at(0.0));
-        let rig = match args.natnet {
-            Some(addr) => {
-                let rig = Rig::spawn(
-                    RigConfig {
-                        bind: addr,
-                        data_port: args.natnet_data_port,
-                        multicast: args.natnet_multicast,
-                        version,
-                        rate_hz: args.rate,
-                        map,
-                        noise_m: args.noise,
-                        latency_s: args.latency,
-                        ..RigConfig::default()
-                    },
-                    lab.bodies_at(0.0),
-                )
-                .await
-                .with_context(|| format!("binding the NatNet rig to {addr}"))?;
-                say!(
-                    "mock rig: NatNet {version} on {} ({}) at {} Hz ({}-up); bodies {}, target (id 2), obstacles from id 10",
-                    rig.addr,
-                    match args.natnet_multicast {
-                        Some(g) => format!("multicast to {g}:{}", rig.data_port),
-                        None => format!("unicast from data port {}", rig.data_port),
-                    },
-                    args.rate,
-                    if map.up == UpAxis::Y { "y" } else { "z" },
-                    if args.mavlink.is_some() { "drone1… (the mock vehicles, ids 100…)" } else { "drone1 (id 1, a replayed flight)" }
-                );
-                Some(rig)
-            }
-            None => None,
-        };
-        let mut vehicles = Vec::new();
-        if let Some(base) = &args.mavlink {
-            use fieldpilot::link::flavour::Flavour;
-            use fieldpilot::mock::vehicle::{MockVehicle, PositionSource, VehicleConfig};
-            for i in 0..args.vehicles {
-                let address = if args.shared_port {
-                    base.clone()
-                } else {
-                    nth_address(base, i)?
-                };
-                let cfg = VehicleConfig {
-                    // In range: `i % ids` < 256 − system_id.
-                    system_id: args.system_id + (i % ids) as u8,
-                    position_source: match args.position_source {
-                        PositionSourceArg::Simulated => PositionSource::Simulated,
-                        PositionSourceArg::External => PositionSource::External,
-                    },
-                    start: fieldpilot::geometry::Vec3::new(0.0, f64::from(i), 0.0),
-                    ..VehicleConfig::new(match args.flavour {
-                        FlavourArg::Px4 => Flavour::Px4,
-                        FlavourArg::Ardupilot => Flavour::Ardupilot,
-                    })
-                };
-                let flavour = cfg.flavour.name();
-                let sysid = cfg.system_id;
-                let (v, local) = MockVehicle::spawn_address(cfg, &address)
-                    .await
-                    .with_context(|| format!("starting the mock vehicle on {address}"))?;
-                match local {
-                    Some(a) => say!("mock vehicle {sysid} ({flavour}): MAVLink udpin {a}"),
-                    None => say!("mock vehicle {sysid} ({flavour}): MAVLink {address}"),
-                }
-                vehicles.push(v);
-            }
-        }
-        if let Some(addr) = args.qtm {
-            let m = axes(UpAxis::Z);
-            let s = fieldpilot::mock::qtm_server::QtmServer::spawn(addr, args.rate, m, rx.clone(), cancel.clone())
-                .await
-                .with_context(|| format!("binding the QTM server to {addr}"))?;
-            say!(
-                "mock rig: QTM RT on {} at {} Hz ({}-up, mm, 6D/6DRes over TCP or UDP)",
-                s.addr,
-                args.rate,
-                if m.up == UpAxis::Y { "y" } else { "z" }
-            );
-        }
-        if let Some(addr) = args.vrpn {
-            let m = axes(UpAxis::Y);
-            let s = fieldpilot::mock::vrpn_server::VrpnServer::spawn(addr, args.rate, m, rx.clone(), cancel.clone())
-                .await
-                .with_context(|| format!("binding the VRPN server to {addr}"))?;
-            say!(
-                "mock rig: VRPN on {} at {} Hz ({}-up, one tracker per body, sensor 0)",
-                s.addr,
-                args.rate,
-                if m.up == UpAxis::Y { "y" } else { "z" }
-            );
-        }
+        let rig = start_natnet_rig(&args, version, lab.bodies_at(0.0)).await?;
+        let vehicles = start_mock_vehicles(&args, ids).await?;
+        start_mock_servers(&args, &rx, &cancel).await?;
         let emitter = args.json_to.map(|to| {
             say!("mock rig: fieldpilot-json to {to} at {} Hz (axes ned)", args.rate);
             tokio::spawn(run_json_emitter(to, args.rate, rx, cancel.clone()))
@@ -350,21 +437,7 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
                 _ = tokio::signal::ctrl_c() => break,
                 _ = async { match stop_at { Some(t) => tokio::time::sleep_until(t).await, None => std::future::pending().await } } => break,
                 _ = tick.tick() => {
-                    let mut bodies = lab.bodies_at(start.elapsed().as_secs_f64());
-                    if !vehicles.is_empty() {
-                        // The mock vehicles replace the replayed drone.
-                        bodies.retain(|b| b.id != fieldpilot::mock::lab::DRONE_ID);
-                        for (i, v) in vehicles.iter().enumerate() {
-                            let s = v.state.borrow().clone();
-                            bodies.push(fieldpilot::mock::rig::RigBody {
-                                id: 100 + i as i32,
-                                name: format!("drone{}", i + 1),
-                                pos: s.pos,
-                                att: s.att,
-                                tracked: true,
-                            });
-                        }
-                    }
+                    let bodies = mock_bodies(&lab, &vehicles, start.elapsed().as_secs_f64());
                     if let Some(r) = &rig {
                         r.set_bodies(bodies.clone());
                     }
@@ -518,9 +591,50 @@ async fn shutdown_signal() {
     }
 }
 
-fn run_daemon(args: RunArgs) -> anyhow::Result<()> {
+/// Lands every vehicle that flies, and waits (at most 20 s) until none is in the air.
+async fn land_all(sup: &fieldpilot::supervisor::tick::Supervisor) {
     use fieldpilot::supervisor::machine::Mode;
     use fieldpilot::supervisor::tick::Operator;
+    let flying: Vec<String> = sup
+        .status
+        .borrow()
+        .iter()
+        .filter(|s| {
+            matches!(
+                s.mode,
+                Mode::TakingOff | Mode::Hovering | Mode::Tracking | Mode::Failsafe
+            )
+        })
+        .map(|s| s.name.to_string())
+        .collect();
+    for name in &flying {
+        tracing::info!(vehicle = %name, "shutdown: landing");
+        let _ = sup.request(name, Operator::Land).await;
+    }
+    let mut st = sup.status.clone();
+    let _ = tokio::time::timeout(std::time::Duration::from_secs(20), async {
+        loop {
+            if st.borrow_and_update().iter().all(|s| {
+                !matches!(
+                    s.mode,
+                    Mode::Landing
+                        | Mode::TakingOff
+                        | Mode::Hovering
+                        | Mode::Tracking
+                        | Mode::Failsafe
+                )
+            }) {
+                return;
+            }
+            if st.changed().await.is_err() {
+                return;
+            }
+        }
+    })
+    .await;
+}
+
+fn run_daemon(args: RunArgs) -> anyhow::Result<()> {
     let mut cfg = match &args.config {
         Some(p) => load_daemon_config(p)?,
         None => fieldpilot::daemon::DaemonConfig::demo(),
@@ -538,7 +652,7 @@ fn run_daemon(args: RunArgs) -> anyhow::Result<()> {
         .build()?;
     rt.block_on(async move {
         let cancel = tokio_util::sync::CancellationToken::new();
-        let listener = fieldpilot::api_guard::bind(cfg.api.listen)
+        let listener = fieldpilot::api::guard::bind(cfg.api.listen)
             .with_context(|| format!("binding the API to {}", cfg.api.listen))?;
         let addr = listener.local_addr()?;
         let (running, mocks, rig) = fieldpilot::daemon::start(cfg.clone(), cancel.clone()).await?;
@@ -549,7 +663,7 @@ fn run_daemon(args: RunArgs) -> anyhow::Result<()> {
         let sup = running.supervisor.clone();
         // The API keeps serving while the vehicles land (the page shows it); it stops, SSE
         // streams included, once `cancel` fires below.
-        let listener = fieldpilot::api_guard::LimitedListener::new(
+        let listener = fieldpilot::api::guard::LimitedListener::new(
             listener,
             cfg.api.max_connections,
             running.guard.clone(),
@@ -564,43 +678,7 @@ fn run_daemon(args: RunArgs) -> anyhow::Result<()> {
             }
         }
         // Ordered shutdown: land whatever flies (bounded), then stop every task.
-        let flying: Vec<String> = sup
-            .status
-            .borrow()
-            .iter()
-            .filter(|s| {
-                matches!(
-                    s.mode,
-                    Mode::TakingOff | Mode::Hovering | Mode::Tracking | Mode::Failsafe
-                )
-            })
-            .map(|s| s.name.to_string())
-            .collect();
-        for name in &flying {
-            tracing::info!(vehicle = %name, "shutdown: landing");
-            let _ = sup.request(name, Operator::Land).await;
-        }
-        let mut st = sup.status.clone();
-        let _ = tokio::time::timeout(std::time::Duration::from_secs(20), async {
-            loop {
-                if st.borrow_and_update().iter().all(|s| {
-                    !matches!(
-                        s.mode,
-                        Mode::Landing
-                            | Mode::TakingOff
-                            | Mode::Hovering
-                            | Mode::Tracking
-                            | Mode::Failsafe
-                    )
-                }) {
-                    return;
-                }
-                if st.changed().await.is_err() {
-                    return;
-                }
-            }
-        })
-        .await;
+        land_all(&sup).await;
         cancel.cancel();
         if !server.is_finished()
             && tokio::time::timeout(std::time::Duration::from_secs(5), &mut server)

@@ -216,7 +216,7 @@ fn an_epfc_safe_step_does_not_allocate() {
             vel: if i < 2 {
                 Vec3::new(0.0, 0.2, 0.0)
             } else {
-                Vec3::ZERO
+                Vec3::zeros()
             },
             radius: 0.1,
         })
@@ -224,7 +224,7 @@ fn an_epfc_safe_step_does_not_allocate() {
     let goal = Goal::point(Vec3::new(5.0, 0.0, -1.0), 0.0);
     let mut state = VehicleState {
         pos: Vec3::new(0.0, 0.0, -1.0),
-        vel: Vec3::ZERO,
+        vel: Vec3::zeros(),
         yaw: 0.0,
     };
     let dt = 0.01;

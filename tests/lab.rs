@@ -56,14 +56,14 @@ fn rig_bodies(drone: (Vec3, Quat), drone_tracked: bool) -> Vec<RigBody> {
             id: 2,
             name: "wand".into(),
             pos: WAND,
-            att: Quat::IDENTITY,
+            att: Quat::identity(),
             tracked: true,
         },
         RigBody {
             id: 3,
             name: "pole".into(),
             pos: POLE,
-            att: Quat::IDENTITY,
+            att: Quat::identity(),
             tracked: true,
         },
     ]
@@ -91,7 +91,7 @@ async fn takeoff_track_a_target_at_a_standoff_then_land_and_mocap_loss_lands() {
             latency_s: 0.02,
             ..RigConfig::default()
         },
-        rig_bodies((Vec3::ZERO, Quat::IDENTITY), true),
+        rig_bodies((Vec3::zeros(), Quat::identity()), true),
     )
     .await
     .unwrap();

@@ -278,9 +278,9 @@ async fn arming_without_a_position_estimate_is_denied_with_the_reason() {
     for k in 0..5u64 {
         link.forward_pose(
             k * 20_000,
-            Vec3::ZERO,
-            fieldpilot::geometry::Quat::IDENTITY,
-            Vec3::ZERO,
+            Vec3::zeros(),
+            fieldpilot::geometry::Quat::identity(),
+            Vec3::zeros(),
         )
         .await;
     }
@@ -686,7 +686,7 @@ async fn ardupilot_with_mocap_needs_the_origin_the_link_sends() {
     until(&mut st, "connected", 10, |s| s.connected).await;
     // Facing east, drifting north: ArduPilot reads ODOMETRY's velocity in the body frame and
     // rotates it back by q; the strict mock does the same, and drops other frame ids.
-    let att = fieldpilot::geometry::Quat::from_euler(0.0, 0.0, std::f64::consts::FRAC_PI_2);
+    let att = fieldpilot::geometry::Quat::from_euler_angles(0.0, 0.0, std::f64::consts::FRAC_PI_2);
     let vel = Vec3::new(0.3, 0.0, 0.0);
     for k in 0..5u64 {
         link.forward_pose(k * 20_000, Vec3::new(1.0, 2.0, -0.1), att, vel)
@@ -1119,8 +1119,8 @@ async fn a_mavlink_1_vehicle_is_answered_in_mavlink_1() {
     link.forward_pose(
         1000,
         Vec3::new(1.0, 2.0, -0.5),
-        fieldpilot::geometry::Quat::IDENTITY,
-        Vec3::ZERO,
+        fieldpilot::geometry::Quat::identity(),
+        Vec3::zeros(),
     )
     .await;
     let parser = fieldpilot::link::udp::Udp::open(&format!("udpout:{gcs}"), None)
@@ -1204,7 +1204,7 @@ async fn timesync_puts_the_vision_stamps_on_the_vehicles_clock() {
                 usec,
                 Vec3::new(0.0, 0.0, -0.1),
                 Default::default(),
-                Vec3::ZERO,
+                Vec3::zeros(),
             )
             .await;
             let s = until(&mut vs, "the pose stamped", 5, |s| s.vision_stamps > before).await;

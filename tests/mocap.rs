@@ -41,14 +41,14 @@ fn bodies(x: f64) -> Vec<RigBody> {
             id: 1,
             name: "drone1".into(),
             pos: Vec3::new(x, 2.0, -1.0),
-            att: Quat::from_euler(0.0, 0.0, 0.5),
+            att: Quat::from_euler_angles(0.0, 0.0, 0.5),
             tracked: true,
         },
         RigBody {
             id: 2,
             name: "pole".into(),
             pos: Vec3::new(-1.0, 0.5, -1.5),
-            att: Quat::IDENTITY,
+            att: Quat::identity(),
             tracked: true,
         },
     ]

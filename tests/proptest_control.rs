@@ -8,7 +8,7 @@ use fieldpilot::control::{
     Controller, ControllerKind, Fence, Gains, Goal, Limits, Obstacle, RepulsionGate, VehicleState,
     YawMode,
 };
-use fieldpilot::geometry::Vec3;
+use fieldpilot::geometry::{Vec3, Vec3Ext};
 use proptest::prelude::*;
 
 fn coord() -> impl Strategy<Value = f64> {
@@ -33,7 +33,7 @@ fn near(base: Vec3) -> impl Strategy<Value = Vec3> {
 }
 
 fn velocity() -> impl Strategy<Value = Vec3> {
-    prop_oneof![1 => Just(Vec3::ZERO), 3 => vec3()]
+    prop_oneof![1 => Just(Vec3::zeros()), 3 => vec3()]
 }
 
 fn gains() -> impl Strategy<Value = Gains> {
@@ -161,7 +161,7 @@ proptest! {
         let mut ctrl = Controller::new(c.kind, c.gains, c.limits)
             .with_fence(c.fence)
             .with_yaw(YawGains::default());
-        let mut prev = Vec3::ZERO;
+        let mut prev = Vec3::zeros();
         // A few consecutive ticks, so the slew limit is exercised from a non-zero command too.
         for _ in 0..3 {
             let cmd = ctrl.step(&c.state, &c.goal, &c.obstacles, c.dt);
@@ -207,7 +207,7 @@ proptest! {
         let s = SafeParams::default();
         let l = Limits::default();
         let state = VehicleState { pos: p, vel: v, yaw: 0.0 };
-        let obst = [Obstacle { pos: o, vel: Vec3::ZERO, radius: r }];
+        let obst = [Obstacle { pos: o, vel: Vec3::zeros(), radius: r }];
         let out = filter(&s, &l, &state, &obst, u, dt);
         prop_assert!(out.is_finite());
         prop_assert!(out.norm_xy() <= l.max_speed_xy * (1.0 + 1e-9));
@@ -217,11 +217,11 @@ proptest! {
             let n = d / d.norm();
             let h = d.norm() - r - s.r_safe;
             let tau = s.lag_s + dt;
-            let b = n.dot(v) - tau * (2.0 * s.alpha * n.dot(v) + s.alpha * s.alpha * h);
+            let b = n.dot(&v) - tau * (2.0 * s.alpha * n.dot(&v) + s.alpha * s.alpha * h);
             // The largest n·u any admissible command reaches.
-            let best = l.cap_speed(10.0 * l.max_speed_xy.max(l.max_speed_z) * n).dot(n);
+            let best = l.cap_speed(10.0 * l.max_speed_xy.max(l.max_speed_z) * n).dot(&n);
             if b < best - 1e-6 {
-                prop_assert!(n.dot(out) >= b - 1e-6, "n·u = {} < b = {}", n.dot(out), b);
+                prop_assert!(n.dot(&out) >= b - 1e-6, "n·u = {} < b = {}", n.dot(&out), b);
             }
         }
     }

@@ -1,7 +1,7 @@
 //! Random, truncated and oversized datagrams never panic a decoder: they decode or return an
 //! error.
 
-use fieldpilot::geometry::AxisMap;
+use fieldpilot::geometry::{AxisMap, Vec3Ext};
 use fieldpilot::geometry::{Quat, Vec3};
 use fieldpilot::mocap::natnet::{self, Frame, Version};
 use fieldpilot::mocap::{json, world::World, world::WorldConfig, BodySample, MocapFrame};
@@ -97,7 +97,7 @@ proptest! {
                     id: Some(name.into()),
                     name: None,
                     pos: Vec3::new(x, 0.0, -1.0),
-                    att: Quat::IDENTITY,
+                    att: Quat::identity(),
                     tracked,
                 }],
             };

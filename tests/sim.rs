@@ -2,7 +2,7 @@
 
 use fieldpilot::control::metrics::StepMetrics;
 use fieldpilot::control::{ControllerKind, RepulsionGate};
-use fieldpilot::geometry::Vec3;
+use fieldpilot::geometry::{Vec3, Vec3Ext};
 use fieldpilot::sim::config::SimConfig;
 use fieldpilot::sim::{run, PlantKind, Scenario, ScenarioKind, SimResult};
 

@@ -7,7 +7,7 @@ use super::goal::{Goal, YawGains};
 use super::limits::{Fence, Limits};
 use super::safe::{self, EscapeMemory, SafeParams};
 use super::Command;
-use crate::geometry::Vec3;
+use crate::geometry::{Vec3, Vec3Ext};
 
 /// A controller instance: parameters plus the previous command (for the slew limit).
 #[derive(Clone, Debug)]
@@ -33,7 +33,7 @@ impl Controller {
             fence: None,
             safe: SafeParams::default(),
             escape: EscapeMemory::default(),
-            prev: Vec3::ZERO,
+            prev: Vec3::zeros(),
         }
     }
 
@@ -88,7 +88,7 @@ impl Controller {
 
     /// Forgets the previous command (after a mode change the slew limit starts from `v`).
     pub fn reset(&mut self, v: Vec3) {
-        self.prev = if v.is_finite() { v } else { Vec3::ZERO };
+        self.prev = if v.is_finite() { v } else { Vec3::zeros() };
         self.escape = EscapeMemory::default();
     }
 
@@ -145,7 +145,7 @@ impl Controller {
             raw
         } else {
             sanitized = true;
-            Vec3::ZERO
+            Vec3::zeros()
         };
         if let (Some(f), true) = (&self.fence, state.pos.is_finite()) {
             v = f.limit_velocity(state.pos, v);
@@ -154,7 +154,7 @@ impl Controller {
         v = self.limits.slew(self.prev, v, dt);
         if !v.is_finite() {
             sanitized = true;
-            v = Vec3::ZERO;
+            v = Vec3::zeros();
         }
         self.prev = v;
         let yr = goal.yaw_rate(state.pos, state.yaw, &self.yaw);

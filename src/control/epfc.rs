@@ -40,7 +40,7 @@
 
 use super::goal::{Goal, DIRECTION_EPS};
 use super::{check_nonneg, ParamError};
-use crate::geometry::Vec3;
+use crate::geometry::{Vec3, Vec3Ext};
 use serde::{Deserialize, Serialize};
 
 /// Which control law.
@@ -160,7 +160,7 @@ impl Obstacle {
     pub fn point(pos: Vec3) -> Obstacle {
         Obstacle {
             pos,
-            vel: Vec3::ZERO,
+            vel: Vec3::zeros(),
             radius: 0.0,
         }
     }
@@ -222,6 +222,7 @@ pub struct Relative {
 }
 
 impl Relative {
+    #[inline]
     pub fn new(state: &VehicleState, o: &Obstacle, min_distance: f64) -> Relative {
         let p_do = state.pos - o.pos;
         let v_do = state.vel - o.vel;
@@ -229,12 +230,12 @@ impl Relative {
         let n = if rho > DIRECTION_EPS && rho.is_finite() {
             (1.0 / rho) * p_do
         } else {
-            (-v_do).try_unit(DIRECTION_EPS).unwrap_or(Vec3::X)
+            (-v_do).try_unit(DIRECTION_EPS).unwrap_or(Vec3::x())
         };
         Relative {
             n,
             rho_s: (rho - o.radius).max(min_distance),
-            rho_dot: n.dot(v_do),
+            rho_dot: n.dot(&v_do),
             v_do,
         }
     }
@@ -254,16 +255,19 @@ pub fn terms(
         feed_forward: if g.target_feed_forward {
             goal.vel
         } else {
-            Vec3::ZERO
+            Vec3::zeros()
         },
         attraction: goal.attraction(state.pos, g.lambda1),
         damping: if epfc {
             -g.lambda2 * (state.vel - goal.vel)
         } else {
-            Vec3::ZERO
+            Vec3::zeros()
         },
         ..Terms::default()
     };
+    // Summed in locals (the struct's fields are written once, after the loop).
+    let (mut rep_position, mut rep_velocity, mut rep_rate) =
+        (Vec3::zeros(), Vec3::zeros(), Vec3::zeros());
     for o in obstacles {
         let r = Relative::new(state, o, g.min_distance);
         if r.rho_s > g.p_star {
@@ -272,17 +276,20 @@ pub fn terms(
         // Written branch-free where it is cheap: the gates select a weight of 0.
         let gate = !epfc || g.gate == RepulsionGate::Literal || r.rho_dot < -g.approach_threshold;
         let w_pos = g.eta1 / (r.rho_s * r.rho_s * r.rho_s);
-        t.rep_position += (if gate { w_pos } else { 0.0 }) * r.n;
+        rep_position += (if gate { w_pos } else { 0.0 }) * r.n;
         if !epfc {
             continue;
         }
-        if o.vel.norm_sq() > g.moving_threshold * g.moving_threshold {
+        if o.vel.norm_squared() > g.moving_threshold * g.moving_threshold {
             let m = r.v_do.norm().max(g.vdo_floor);
-            t.rep_velocity += (g.eta2 / (m * m * m * m)) * r.v_do;
+            rep_velocity += (g.eta2 / (m * m * m * m)) * r.v_do;
         }
         // [5] acts only while closing (ρ̇ < 0): −η3 min(ρ̇, 0) n̂.
-        t.rep_rate += (-g.eta3 * r.rho_dot.min(0.0)) * r.n;
+        rep_rate += (-g.eta3 * r.rho_dot.min(0.0)) * r.n;
     }
+    t.rep_position = rep_position;
+    t.rep_velocity = rep_velocity;
+    t.rep_rate = rep_rate;
     t
 }
 
@@ -378,10 +385,10 @@ mod tests {
         assert!(close(t.attraction, Vec3::new(6.0, 3.0, 0.0)));
         // [2] −λ2 (v_d − v_t) = −3·(0.5, 0, 0.2)
         assert!(close(t.damping, Vec3::new(-1.5, 0.0, -0.6)));
-        assert_eq!(t.feed_forward, Vec3::ZERO);
+        assert_eq!(t.feed_forward, Vec3::zeros());
         // The PFC has no damping.
         let t = terms(ControllerKind::Pfc, &g, &s, &goal, &[]);
-        assert_eq!(t.damping, Vec3::ZERO);
+        assert_eq!(t.damping, Vec3::zeros());
         // Feed-forward adds v_t.
         let ff = Gains {
             target_feed_forward: true,
@@ -394,17 +401,17 @@ mod tests {
     #[test]
     fn position_repulsion_is_eta1_p_over_rho4() {
         let g = Gains::default();
-        let goal = Goal::point(Vec3::ZERO, 0.0);
+        let goal = Goal::point(Vec3::zeros(), 0.0);
         let obst = [Obstacle::point(Vec3::new(2.0, 0.0, 0.0))];
         // Drone at (0,0,0) moving towards the obstacle at 1 m/s: p_do = (−2,0,0), ρ = 2.
-        let s = at(Vec3::ZERO, Vec3::new(1.0, 0.0, 0.0));
+        let s = at(Vec3::zeros(), Vec3::new(1.0, 0.0, 0.0));
         let t = terms(ControllerKind::Epfc, &g, &s, &goal, &obst);
         // η1 p_do/ρ⁴ = (−2,0,0)/16
         assert!(close(t.rep_position, Vec3::new(-0.125, 0.0, 0.0)));
         // ρ̇ = p_do·v_do/ρ = −1; [5] −η3 ρ̇ p_do/ρ = −3·(−1)·(−1,0,0) = (−3,0,0)
         assert!(close(t.rep_rate, Vec3::new(-3.0, 0.0, 0.0)));
         // Static obstacle: no [4].
-        assert_eq!(t.rep_velocity, Vec3::ZERO);
+        assert_eq!(t.rep_velocity, Vec3::zeros());
     }
 
     #[test]
@@ -412,10 +419,10 @@ mod tests {
         let obst = [Obstacle::point(Vec3::new(2.0, 0.0, 0.0))];
         let goal = Goal::point(Vec3::new(-5.0, 0.0, 0.0), 0.0);
         // Moving away from the obstacle: ρ̇ > 0.
-        let s = at(Vec3::ZERO, Vec3::new(-1.0, 0.0, 0.0));
+        let s = at(Vec3::zeros(), Vec3::new(-1.0, 0.0, 0.0));
         let approach = terms(ControllerKind::Epfc, &Gains::default(), &s, &goal, &obst);
-        assert_eq!(approach.rep_position, Vec3::ZERO);
-        assert_eq!(approach.rep_rate, Vec3::ZERO);
+        assert_eq!(approach.rep_position, Vec3::zeros());
+        assert_eq!(approach.rep_rate, Vec3::zeros());
         let literal = Gains {
             gate: RepulsionGate::Literal,
             ..Gains::default()
@@ -430,12 +437,12 @@ mod tests {
     #[test]
     fn p_star_gate_and_radius() {
         let g = Gains::default();
-        let goal = Goal::point(Vec3::ZERO, 0.0);
-        let s = at(Vec3::ZERO, Vec3::new(1.0, 0.0, 0.0));
+        let goal = Goal::point(Vec3::zeros(), 0.0);
+        let s = at(Vec3::zeros(), Vec3::new(1.0, 0.0, 0.0));
         // 6 m away: outside P* = 5 m.
         let far = [Obstacle::point(Vec3::new(6.0, 0.0, 0.0))];
         let t = terms(ControllerKind::Epfc, &g, &s, &goal, &far);
-        assert_eq!(t.rep_position + t.rep_rate + t.rep_velocity, Vec3::ZERO);
+        assert_eq!(t.rep_position + t.rep_rate + t.rep_velocity, Vec3::zeros());
         // Only the damping −λ2 v_d remains.
         assert!(close(t.sum(), Vec3::new(-3.0, 0.0, 0.0)));
         // 6 m to the centre but radius 1.5: 4.5 m to the surface, inside; η1/ρ_s³ along −x.
@@ -453,8 +460,8 @@ mod tests {
             eta2: 0.01,
             ..Gains::default()
         };
-        let goal = Goal::point(Vec3::ZERO, 0.0);
-        let s = at(Vec3::ZERO, Vec3::ZERO);
+        let goal = Goal::point(Vec3::zeros(), 0.0);
+        let s = at(Vec3::zeros(), Vec3::zeros());
         // Obstacle at 3 m moving at 0.04 m/s: below ε_v = 0.05, ignored.
         let slow = [Obstacle {
             vel: Vec3::new(0.04, 0.0, 0.0),
@@ -462,7 +469,7 @@ mod tests {
         }];
         assert_eq!(
             terms(ControllerKind::Epfc, &g, &s, &goal, &slow).rep_velocity,
-            Vec3::ZERO
+            Vec3::zeros()
         );
         // Moving at 1 m/s in +y: v_do = (0,−1,0), ‖v_do‖ = 1 → η2 v_do/1 = (0,−0.01,0).
         let moving = [Obstacle {
@@ -472,7 +479,7 @@ mod tests {
         let t = terms(ControllerKind::Epfc, &g, &s, &goal, &moving);
         assert!(close(t.rep_velocity, Vec3::new(0.0, -0.01, 0.0)));
         // v_do tiny (0.1 m/s < floor 0.2): η2 v_do / 0.2⁴ = 0.01·0.1/0.0016 = 0.625 m/s, not 1e3.
-        let s = at(Vec3::ZERO, Vec3::new(0.0, 0.9, 0.0));
+        let s = at(Vec3::zeros(), Vec3::new(0.0, 0.9, 0.0));
         let t = terms(ControllerKind::Epfc, &g, &s, &goal, &moving);
         assert!((t.rep_velocity.y + 0.625).abs() < 1e-9);
     }
@@ -487,7 +494,7 @@ mod tests {
             ..Goal::point(p, 0.0)
         };
         let obst = [Obstacle::point(p)];
-        for v in [Vec3::ZERO, Vec3::new(0.5, 0.0, 0.0)] {
+        for v in [Vec3::zeros(), Vec3::new(0.5, 0.0, 0.0)] {
             let mut c = Controller::new(ControllerKind::Epfc, g, Limits::default());
             let cmd = c.step(&at(p, v), &goal, &obst, 0.065);
             assert!(cmd.vel_ned.is_finite() && cmd.yaw_rate.is_finite());
@@ -495,7 +502,7 @@ mod tests {
             assert!(!cmd.sanitized);
         }
         // Moving into a coincident obstacle: pushed straight back along −v_do.
-        let t = terms(ControllerKind::Epfc, &g, &at(p, Vec3::X), &goal, &obst);
+        let t = terms(ControllerKind::Epfc, &g, &at(p, Vec3::x()), &goal, &obst);
         assert!(t.rep_position.x < 0.0 && t.rep_position.y == 0.0);
     }
 
@@ -515,7 +522,7 @@ mod tests {
         let mut c =
             Controller::new(ControllerKind::Epfc, Gains::default(), limits).with_fence(Some(fence));
         let goal = Goal::point(Vec3::new(10.0, 0.0, -1.0), 3.0);
-        let s = at(Vec3::new(0.0, 0.0, -1.0), Vec3::ZERO);
+        let s = at(Vec3::new(0.0, 0.0, -1.0), Vec3::zeros());
         let cmd = c.step(&s, &goal, &[], 0.05);
         // The slew limit allows 0.5 m/s in the first 50 ms.
         assert!((cmd.vel_ned.norm() - 0.5).abs() < 1e-9);
@@ -526,7 +533,7 @@ mod tests {
         let cmd = c.step(&s, &goal, &[], 0.05);
         assert!((cmd.vel_ned.x - 1.0).abs() < 1e-9);
         // 0.2 m from the fence the goal (clamped to the fence) and the barrier hold it to 0.2 m/s.
-        let near = at(Vec3::new(2.8, 0.0, -1.0), Vec3::ZERO);
+        let near = at(Vec3::new(2.8, 0.0, -1.0), Vec3::zeros());
         let mut c2 = Controller::new(ControllerKind::Epfc, Gains::default(), Limits::default())
             .with_fence(Some(fence));
         let cmd = c2.step(&near, &goal, &[], 0.05);

@@ -5,7 +5,7 @@
 //! The defaults (α = 0.5, β = 0.15) give about 40 ms of velocity lag at 120 Hz and attenuate
 //! 2 mm position noise to a few cm/s.
 
-use crate::geometry::Vec3;
+use crate::geometry::{Vec3, Vec3Ext};
 
 /// Outcome of feeding one sample.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -61,7 +61,7 @@ impl VelocityFilter {
                     return Update::NotNewer;
                 }
                 if dt > self.max_gap_s {
-                    self.state = Some((t, z, Vec3::ZERO));
+                    self.state = Some((t, z, Vec3::zeros()));
                     return Update::Initialised;
                 }
                 let pred = p + v * dt;
@@ -70,7 +70,7 @@ impl VelocityFilter {
                 Update::Accepted
             }
             None => {
-                self.state = Some((t, z, Vec3::ZERO));
+                self.state = Some((t, z, Vec3::zeros()));
                 Update::Initialised
             }
         }
@@ -103,15 +103,15 @@ mod tests {
     #[test]
     fn rejects_duplicates_non_finite_and_restarts_after_gap() {
         let mut f = VelocityFilter::default();
-        assert_eq!(f.update(1.0, Vec3::ZERO), Update::Initialised);
-        assert_eq!(f.update(1.0, Vec3::X), Update::NotNewer);
-        assert_eq!(f.update(0.9, Vec3::X), Update::NotNewer);
+        assert_eq!(f.update(1.0, Vec3::zeros()), Update::Initialised);
+        assert_eq!(f.update(1.0, Vec3::x()), Update::NotNewer);
+        assert_eq!(f.update(0.9, Vec3::x()), Update::NotNewer);
         assert_eq!(
             f.update(1.1, Vec3::new(f64::NAN, 0.0, 0.0)),
             Update::NotFinite
         );
-        assert_eq!(f.update(1.1, Vec3::X * 0.1), Update::Accepted);
-        assert_eq!(f.update(5.0, Vec3::X), Update::Initialised);
-        assert_eq!(f.estimate().unwrap().2, Vec3::ZERO);
+        assert_eq!(f.update(1.1, Vec3::x() * 0.1), Update::Accepted);
+        assert_eq!(f.update(5.0, Vec3::x()), Update::Initialised);
+        assert_eq!(f.estimate().unwrap().2, Vec3::zeros());
     }
 }

@@ -10,7 +10,7 @@
 //!   `reach_radius` of it for `dwell` seconds; a leg that takes longer than `timeout` is abandoned
 //!   and counted.
 
-use crate::geometry::{heading_to, wrap_pi, Vec3};
+use crate::geometry::{heading_to, wrap_pi, Vec3, Vec3Ext};
 use serde::{Deserialize, Serialize};
 
 /// Length below which a relative position has no usable direction, m.
@@ -43,7 +43,7 @@ impl Goal {
     pub fn point(pos: Vec3, yaw: f64) -> Goal {
         Goal {
             pos,
-            vel: Vec3::ZERO,
+            vel: Vec3::zeros(),
             standoff_m: 0.0,
             yaw: YawMode::Hold(yaw),
         }
@@ -56,7 +56,7 @@ impl Goal {
             return lambda1 * d;
         }
         let dist = d.norm();
-        let dir = d.try_unit(DIRECTION_EPS).unwrap_or(Vec3::X);
+        let dir = d.try_unit(DIRECTION_EPS).unwrap_or(Vec3::x());
         lambda1 * (dist - self.standoff_m) * dir
     }
 
@@ -66,7 +66,9 @@ impl Goal {
         if self.standoff_m <= 0.0 {
             return self.pos;
         }
-        let away = (p_d - self.pos).try_unit(DIRECTION_EPS).unwrap_or(-Vec3::X);
+        let away = (p_d - self.pos)
+            .try_unit(DIRECTION_EPS)
+            .unwrap_or(-Vec3::x());
         self.pos + self.standoff_m * away
     }
 
@@ -256,7 +258,7 @@ mod tests {
             ..Goal::point(Vec3::new(4.0, 0.0, 0.0), 0.0)
         };
         // 4 m away: λ1 (4 − 1) = 9 m/s towards it.
-        assert_eq!(g.attraction(Vec3::ZERO, 3.0), Vec3::new(9.0, 0.0, 0.0));
+        assert_eq!(g.attraction(Vec3::zeros(), 3.0), Vec3::new(9.0, 0.0, 0.0));
         // On the ring: nothing.
         assert!(g.attraction(Vec3::new(3.0, 0.0, 0.0), 3.0).norm() < 1e-12);
         // Too close (0.5 m): pushed back by λ1·0.5.
@@ -265,7 +267,7 @@ mod tests {
         // Coincident: finite, backs away south.
         let a = g.attraction(Vec3::new(4.0, 0.0, 0.0), 3.0);
         assert_eq!(a, Vec3::new(-3.0, 0.0, 0.0));
-        assert_eq!(g.settle_point(Vec3::ZERO), Vec3::new(3.0, 0.0, 0.0));
+        assert_eq!(g.settle_point(Vec3::zeros()), Vec3::new(3.0, 0.0, 0.0));
     }
 
     #[test]
@@ -276,14 +278,14 @@ mod tests {
             ..Goal::point(Vec3::new(0.0, 3.0, 0.0), 0.0)
         };
         // Target due east (ψ_ref = π/2), heading north: turn clockwise (positive) at k_ψ·π/2.
-        let r = g.yaw_rate(Vec3::ZERO, 0.0, &gains);
+        let r = g.yaw_rate(Vec3::zeros(), 0.0, &gains);
         assert!((r - 1.5 * std::f64::consts::FRAC_PI_2).abs() < 1e-12);
         // Wrap: heading 170°, target at −170° → turn +20°, not −340°.
         let g2 = Goal {
             yaw: YawMode::Hold((-170f64).to_radians()),
             ..g
         };
-        let r = g2.yaw_rate(Vec3::ZERO, 170f64.to_radians(), &gains);
+        let r = g2.yaw_rate(Vec3::zeros(), 170f64.to_radians(), &gains);
         assert!((r - 1.5 * 20f64.to_radians()).abs() < 1e-9);
         // Deadband directly over the target.
         assert_eq!(g.yaw_rate(Vec3::new(0.0, 2.9, -1.0), 0.0, &gains), 0.0);
@@ -298,7 +300,7 @@ mod tests {
         assert_eq!(w.update(0.0, a), LegEvent::None);
         assert_eq!(w.update(1.0, a), LegEvent::None);
         // Leaving the ball resets the dwell clock.
-        assert_eq!(w.update(1.5, Vec3::ZERO), LegEvent::None);
+        assert_eq!(w.update(1.5, Vec3::zeros()), LegEvent::None);
         assert_eq!(w.update(2.0, a), LegEvent::None);
         assert_eq!(w.update(4.0, a), LegEvent::Reached);
         assert_eq!(w.current(), Some(b));
@@ -315,12 +317,12 @@ mod tests {
             dwell_s: 0.0,
             ..WaypointRules::default()
         };
-        let pts = vec![Vec3::X, Vec3::Y];
+        let pts = vec![Vec3::x(), Vec3::y()];
         let mut w = WaypointTracker::new(pts, rules, 2, 0.0);
-        assert_eq!(w.update(0.0, Vec3::X), LegEvent::Reached);
-        assert_eq!(w.update(0.1, Vec3::Y), LegEvent::Reached);
+        assert_eq!(w.update(0.0, Vec3::x()), LegEvent::Reached);
+        assert_eq!(w.update(0.1, Vec3::y()), LegEvent::Reached);
         assert_eq!(w.leg(), 2);
-        assert_eq!(w.update(0.2, Vec3::X), LegEvent::Reached);
-        assert_eq!(w.update(0.3, Vec3::Y), LegEvent::Finished);
+        assert_eq!(w.update(0.2, Vec3::x()), LegEvent::Reached);
+        assert_eq!(w.update(0.3, Vec3::y()), LegEvent::Finished);
     }
 }

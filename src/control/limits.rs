@@ -4,7 +4,7 @@
 //! braking profile, so every limit holds on every command.
 
 use super::{check_nonneg, ParamError};
-use crate::geometry::Vec3;
+use crate::geometry::{Vec3, Vec3Ext};
 use serde::{Deserialize, Serialize};
 
 /// Output limits of the controller.
@@ -165,9 +165,12 @@ mod tests {
             max_accel: Some(2.0),
             ..Limits::default()
         };
-        let v = l.slew(Vec3::ZERO, Vec3::new(3.0, 0.0, 0.0), 0.1);
+        let v = l.slew(Vec3::zeros(), Vec3::new(3.0, 0.0, 0.0), 0.1);
         assert!((v.x - 0.2).abs() < 1e-12);
-        assert_eq!(Limits::default().slew(Vec3::ZERO, Vec3::X, 0.1), Vec3::X);
+        assert_eq!(
+            Limits::default().slew(Vec3::zeros(), Vec3::x(), 0.1),
+            Vec3::x()
+        );
     }
 
     #[test]

@@ -99,9 +99,9 @@ fn axis_metrics(window: &[(f64, Vec3)], t0: f64, r: f64, delta: f64, a: usize) -
 pub fn segment_distance(a0: Vec3, a1: Vec3, o0: Vec3, o1: Vec3) -> f64 {
     let d0 = a0 - o0;
     let dd = (a1 - o1) - d0;
-    let len2 = dd.norm_sq();
+    let len2 = dd.norm_squared();
     let s = if len2 > 0.0 {
-        (-d0.dot(dd) / len2).clamp(0.0, 1.0)
+        (-d0.dot(&dd) / len2).clamp(0.0, 1.0)
     } else {
         0.0
     };
@@ -193,7 +193,7 @@ mod tests {
         );
         let sw = [Switch {
             t_s: 0.0,
-            from: Vec3::ZERO,
+            from: Vec3::zeros(),
             to: Vec3::new(5.0, 0.0, 0.0),
         }];
         let m = step_metrics(&tr, &sw);
@@ -214,11 +214,11 @@ mod tests {
             Switch {
                 t_s: 0.0,
                 from: Vec3::new(2.0, 0.0, 0.0),
-                to: Vec3::ZERO,
+                to: Vec3::zeros(),
             },
             Switch {
                 t_s: 4.0,
-                from: Vec3::ZERO,
+                from: Vec3::zeros(),
                 to: Vec3::new(1.0, 0.0, 0.0),
             },
         ];
@@ -233,14 +233,14 @@ mod tests {
     fn clearance_catches_a_pass_between_samples() {
         // The vehicle jumps from (−1, 0.3) to (1, 0.3) in one sample past a point at the origin.
         let mut c = ClearanceMeter::new(0.1);
-        let obst = [(Vec3::ZERO, 0.05)];
+        let obst = [(Vec3::zeros(), 0.05)];
         c.update(Vec3::new(-1.0, 0.3, 0.0), obst.iter().copied());
         c.update(Vec3::new(1.0, 0.3, 0.0), obst.iter().copied());
         assert!((c.min().unwrap() - (0.3 - 0.05 - 0.1)).abs() < 1e-12);
         // Moving obstacle passing through the vehicle's path.
         let d = segment_distance(
-            Vec3::ZERO,
-            Vec3::ZERO,
+            Vec3::zeros(),
+            Vec3::zeros(),
             Vec3::new(-1.0, 0.0, 0.0),
             Vec3::new(1.0, 0.0, 0.0),
         );

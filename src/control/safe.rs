@@ -44,7 +44,7 @@ use super::epfc::{Gains, Obstacle, Relative, Terms, VehicleState};
 use super::goal::{Goal, DIRECTION_EPS};
 use super::limits::Limits;
 use super::{check_nonneg, ParamError};
-use crate::geometry::Vec3;
+use crate::geometry::{Vec3, Vec3Ext};
 use serde::{Deserialize, Serialize};
 
 /// Reference distance of the proximity weight f, m.
@@ -173,7 +173,7 @@ pub fn terms(
         feed_forward: if s.feed_forward || g.target_feed_forward {
             goal.vel
         } else {
-            Vec3::ZERO
+            Vec3::zeros()
         },
         attraction,
         damping: -s.lambda2(g) * (state.vel - goal.vel),
@@ -205,13 +205,13 @@ pub fn terms(
             let rate = (-g.eta3 * r.rho_dot.min(0.0)).min(s.max_repulsion);
             t.rep_rate += rate * r.n;
         }
-        if o.vel.norm_sq() > g.moving_threshold * g.moving_threshold {
+        if o.vel.norm_squared() > g.moving_threshold * g.moving_threshold {
             let m = r.v_do.norm().max(g.vdo_floor);
             t.rep_velocity += ((g.eta2 / (m * m * m * m)) * r.v_do).clamp_norm(s.max_repulsion);
         }
         // Saddle escape: remember the most blocking obstacle ahead that is nearer than the goal.
         if let Some(a_hat) = a_hat {
-            let b = (-r.n.dot(a_hat)).max(0.0) * prox;
+            let b = (-r.n.dot(&a_hat)).max(0.0) * prox;
             if s.saddle_escape
                 && b > 0.0
                 && (state.pos - o.pos).norm() < goal_dist
@@ -244,13 +244,13 @@ pub fn terms(
 fn escape_direction(n: Vec3, a_hat: Vec3, memory: &mut EscapeMemory) -> Option<Vec3> {
     let right = Vec3::new(-a_hat.y, a_hat.x, 0.0).try_unit(DIRECTION_EPS)?;
     let mut perp = Vec3::new(-n.y, n.x, 0.0).try_unit(DIRECTION_EPS)?;
-    if perp.dot(right) < 0.0 {
+    if perp.dot(&right) < 0.0 {
         perp = -perp;
     }
-    let across = (n - n.dot(a_hat) * a_hat).with_z(0.0);
+    let across = (n - n.dot(&a_hat) * a_hat).with_z(0.0);
     if !memory.forced {
         match across.try_unit(1e-3) {
-            Some(u) => memory.side = if u.dot(right) >= 0.0 { 1.0 } else { -1.0 },
+            Some(u) => memory.side = if u.dot(&right) >= 0.0 { 1.0 } else { -1.0 },
             None if memory.side == 0.0 => memory.side = 1.0,
             None => {}
         }
@@ -267,7 +267,7 @@ struct HalfSpace {
 
 impl HalfSpace {
     fn project(&self, u: Vec3) -> Vec3 {
-        let gap = self.b - self.n.dot(u);
+        let gap = self.b - self.n.dot(&u);
         if gap > 0.0 {
             u + gap * self.n
         } else {
@@ -283,14 +283,14 @@ fn barrier(s: &SafeParams, state: &VehicleState, o: &Obstacle, tau: f64) -> Half
     let n = p_do
         .try_unit(DIRECTION_EPS)
         .or_else(|| (o.vel - state.vel).try_unit(DIRECTION_EPS))
-        .unwrap_or(Vec3::X);
+        .unwrap_or(Vec3::x());
     let h = rho - o.radius - s.r_safe;
-    let h_dot = n.dot(state.vel - o.vel);
+    let h_dot = n.dot(&(state.vel - o.vel));
     let a = s.alpha;
     let b = if tau > 0.0 {
-        n.dot(state.vel) - tau * (2.0 * a * h_dot + a * a * h)
+        n.dot(&state.vel) - tau * (2.0 * a * h_dot + a * a * h)
     } else {
-        n.dot(o.vel) - a * h
+        n.dot(&o.vel) - a * h
     };
     HalfSpace { n, b }
 }
@@ -324,7 +324,7 @@ pub fn filter(
     // heap.
     const INLINE: usize = 16;
     let zero = HalfSpace {
-        n: Vec3::ZERO,
+        n: Vec3::zeros(),
         b: 0.0,
     };
     let mut inline = [zero; INLINE];
@@ -359,12 +359,12 @@ pub fn filter(
     // Tightest first: converges faster. (The standard sort works on the stack for short slices.)
     sets.sort_by(|a, b| b.b.total_cmp(&a.b));
     let m = sets.len() + 1;
-    let mut incr_inline = [Vec3::ZERO; INLINE + 1];
+    let mut incr_inline = [Vec3::zeros(); INLINE + 1];
     let mut incr_spilled = Vec::new();
     let incr: &mut [Vec3] = if m <= INLINE + 1 {
         &mut incr_inline[..m]
     } else {
-        incr_spilled.resize(m, Vec3::ZERO);
+        incr_spilled.resize(m, Vec3::zeros());
         &mut incr_spilled
     };
     let mut x = u;
@@ -380,7 +380,7 @@ pub fn filter(
         let p = project_speed(limits, y);
         incr[m - 1] = y - p;
         x = p;
-        if (x - before).norm_sq() < 1e-18 {
+        if (x - before).norm_squared() < 1e-18 {
             break;
         }
     }
@@ -388,7 +388,7 @@ pub fn filter(
     // it. Repair what is still violated: along the barrier's normal, the smallest push whose
     // speed-limited result meets it (n·P(x + t·n) never decreases in t, so bisect).
     for set in sets.iter() {
-        if set.n.dot(x) < set.b - BARRIER_TOLERANCE {
+        if set.n.dot(&x) < set.b - BARRIER_TOLERANCE {
             x = push_into(limits, set, x, reach);
         }
     }
@@ -399,14 +399,14 @@ pub fn filter(
 /// no admissible command does, the one that comes closest).
 fn push_into(limits: &Limits, set: &HalfSpace, x: Vec3, reach: f64) -> Vec3 {
     let at = |t: f64| project_speed(limits, x + t * set.n);
-    let mut hi = 4.0 * reach + (set.b - set.n.dot(x)).abs();
-    if set.n.dot(at(hi)) < set.b {
+    let mut hi = 4.0 * reach + (set.b - set.n.dot(&x)).abs();
+    if set.n.dot(&at(hi)) < set.b {
         return at(hi);
     }
     let mut lo = 0.0;
     for _ in 0..60 {
         let mid = 0.5 * (lo + hi);
-        if set.n.dot(at(mid)) >= set.b {
+        if set.n.dot(&at(mid)) >= set.b {
             hi = mid;
         } else {
             lo = mid;
@@ -449,24 +449,24 @@ mod tests {
         let closing = Vec3::new(1.0, 0.0, 0.0);
         let rep = |x: f64, mem: &mut EscapeMemory| {
             let o = [Obstacle::point(Vec3::new(x, 0.0, 0.0))];
-            terms(&g, &s, &state(Vec3::ZERO, closing), &goal, &o, mem).rep_position
+            terms(&g, &s, &state(Vec3::zeros(), closing), &goal, &o, mem).rep_position
         };
         // Just inside P* = 5 m: almost nothing (the ePFC would give η1/125 = 0.008 m/s).
         assert!(rep(4.999, &mut mem).norm() < 1e-5);
-        assert_eq!(rep(5.001, &mut mem), Vec3::ZERO);
+        assert_eq!(rep(5.001, &mut mem), Vec3::zeros());
         // At 2 m: η (1/2 − 1/5)/4 = 0.075 m/s, pointing away (−x).
         assert!((rep(2.0, &mut mem).x + 0.075).abs() < 1e-12);
         // Very close: capped.
         assert!((rep(0.06, &mut mem).norm() - s.max_repulsion).abs() < 1e-12);
         // Not closing: the continuous gate is shut; half the gate speed: half open.
         let o = [Obstacle::point(Vec3::new(2.0, 0.0, 0.0))];
-        let slow = state(Vec3::ZERO, Vec3::new(0.1, 0.0, 0.0));
+        let slow = state(Vec3::zeros(), Vec3::new(0.1, 0.0, 0.0));
         let t = terms(&g, &s, &slow, &goal, &o, &mut mem);
         assert!((t.rep_position.x + 0.5 * 0.075).abs() < 1e-12);
-        let away = state(Vec3::ZERO, Vec3::new(-0.5, 0.0, 0.0));
+        let away = state(Vec3::zeros(), Vec3::new(-0.5, 0.0, 0.0));
         assert_eq!(
             terms(&g, &s, &away, &goal, &o, &mut mem).rep_position,
-            Vec3::ZERO
+            Vec3::zeros()
         );
     }
 
@@ -476,7 +476,7 @@ mod tests {
         let s = SafeParams::default();
         let goal = Goal::point(Vec3::new(-10.0, 0.0, 0.0), 0.0);
         let mut mem = EscapeMemory::default();
-        let v = state(Vec3::ZERO, Vec3::new(0.5, 0.0, 0.0));
+        let v = state(Vec3::zeros(), Vec3::new(0.5, 0.0, 0.0));
         // At 4 m: f = (1/4 − 1/5)·1 = 0.05; −η3 ρ̇ f = 3·0.5·0.05 = 0.075 m/s, away.
         let o = [Obstacle::point(Vec3::new(4.0, 0.0, 0.0))];
         let t = terms(&g, &s, &v, &goal, &o, &mut mem);
@@ -498,7 +498,7 @@ mod tests {
         let t = terms(
             &g,
             &s,
-            &state(Vec3::new(0.0, 0.05, 0.0), Vec3::ZERO),
+            &state(Vec3::new(0.0, 0.05, 0.0), Vec3::zeros()),
             &goal,
             &o,
             &mut mem,
@@ -506,36 +506,50 @@ mod tests {
         assert!(t.escape.y > 0.5, "{:?}", t.escape);
         assert_eq!(mem.side, 1.0);
         // Exactly on the line: the remembered side.
-        let t = terms(&g, &s, &state(Vec3::ZERO, Vec3::ZERO), &goal, &o, &mut mem);
+        let t = terms(
+            &g,
+            &s,
+            &state(Vec3::zeros(), Vec3::zeros()),
+            &goal,
+            &o,
+            &mut mem,
+        );
         assert!(t.escape.y > 0.5);
         let mut west = EscapeMemory {
             side: -1.0,
             ..EscapeMemory::default()
         };
-        let t = terms(&g, &s, &state(Vec3::ZERO, Vec3::ZERO), &goal, &o, &mut west);
+        let t = terms(
+            &g,
+            &s,
+            &state(Vec3::zeros(), Vec3::zeros()),
+            &goal,
+            &o,
+            &mut west,
+        );
         assert!(t.escape.y < -0.5);
         // Past the obstacle (it is behind): no escape, memory cleared.
         let t = terms(
             &g,
             &s,
-            &state(Vec3::new(2.0, 0.0, 0.0), Vec3::ZERO),
+            &state(Vec3::new(2.0, 0.0, 0.0), Vec3::zeros()),
             &goal,
             &o,
             &mut mem,
         );
-        assert_eq!(t.escape, Vec3::ZERO);
+        assert_eq!(t.escape, Vec3::zeros());
         assert_eq!(mem.side, 0.0);
         // An obstacle beyond the goal does not deflect.
         let far = [Obstacle::point(Vec3::new(7.0, 0.0, 0.0))];
         let t = terms(
             &g,
             &s,
-            &state(Vec3::ZERO, Vec3::ZERO),
+            &state(Vec3::zeros(), Vec3::zeros()),
             &goal,
             &far,
             &mut mem,
         );
-        assert_eq!(t.escape, Vec3::ZERO);
+        assert_eq!(t.escape, Vec3::zeros());
     }
 
     #[test]
@@ -549,7 +563,7 @@ mod tests {
         // 1.5 m from a point obstacle ahead: h = 1.0; first order: n·u ≥ −α h = −1 → at most
         // 1 m/s towards it.
         let o = [Obstacle::point(Vec3::new(1.5, 0.0, 0.0))];
-        let st = state(Vec3::ZERO, Vec3::ZERO);
+        let st = state(Vec3::zeros(), Vec3::zeros());
         let u = filter(&s, &l, &st, &o, Vec3::new(3.0, 1.0, 0.0), 0.0);
         assert!((u - Vec3::new(1.0, 1.0, 0.0)).norm() < 1e-9, "{u:?}");
         // Away from it: untouched.
@@ -564,8 +578,8 @@ mod tests {
         assert!(u.x <= 1.0 + 1e-6 && u.y <= 1.0 + 1e-6, "{u:?}");
         assert!(u.x > 0.99 && u.y > 0.99, "nearest point, not zero: {u:?}");
         // Inside the safety radius: must move out.
-        let inside = state(Vec3::new(1.2, 0.0, 0.0), Vec3::ZERO);
-        let u = filter(&s, &l, &inside, &o, Vec3::ZERO, 0.0);
+        let inside = state(Vec3::new(1.2, 0.0, 0.0), Vec3::zeros());
+        let u = filter(&s, &l, &inside, &o, Vec3::zeros(), 0.0);
         assert!(u.x < -0.19, "{u:?}");
     }
 
@@ -578,7 +592,7 @@ mod tests {
         let l = Limits::default();
         let o = [Obstacle::point(Vec3::new(3.0, 0.0, 0.0))];
         // 2.5 m from the safety surface, closing at 3 m/s with a 1 s lag: must command braking.
-        let fast = state(Vec3::ZERO, Vec3::new(3.0, 0.0, 0.0));
+        let fast = state(Vec3::zeros(), Vec3::new(3.0, 0.0, 0.0));
         let u = filter(&s, &l, &fast, &o, Vec3::new(3.5, 0.0, 0.0), 0.0);
         // n = −x; b = n·v − τ(2α ḣ + α² h) = −3 − (−6 + 2.5) = 0.5 → u.x ≤ −0.5.
         assert!((u.x + 0.5).abs() < 1e-9, "{u:?}");
@@ -592,7 +606,7 @@ mod tests {
             ..SafeParams::default()
         };
         let l = Limits::default();
-        let st = state(Vec3::ZERO, Vec3::ZERO);
+        let st = state(Vec3::zeros(), Vec3::zeros());
         // Another vehicle 1.5 m north coming south at 1 m/s. n = (−1, 0, 0), h = 1 m,
         // n·v_o = 1: the barrier n·u ≥ n·v_o − α h = 0 forbids any northward command.
         let other = [Obstacle {
@@ -607,7 +621,7 @@ mod tests {
             vel: Vec3::new(-2.0, 0.0, 0.0),
             ..other[0]
         }];
-        let u = filter(&s, &l, &st, &fast, Vec3::ZERO, 0.0);
+        let u = filter(&s, &l, &st, &fast, Vec3::zeros(), 0.0);
         assert!((u.x + 1.0).abs() < 1e-9, "{u:?}");
     }
 
@@ -621,7 +635,7 @@ mod tests {
             Gains::default(),
             Limits::default(),
         );
-        for v in [Vec3::ZERO, Vec3::X] {
+        for v in [Vec3::zeros(), Vec3::x()] {
             let cmd = c.step(&state(p, v), &goal, &o, 0.065);
             assert!(cmd.vel_ned.is_finite() && cmd.vel_ned.norm_xy() <= 3.5 + 1e-9);
             assert!(!cmd.sanitized);

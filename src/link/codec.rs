@@ -3,7 +3,7 @@
 //! (PROTOCOLS.md D1–D7).
 
 use super::flavour::{self, Flavour, FlightMode};
-use crate::geometry::{Quat, Vec3};
+use crate::geometry::{Quat, QuatExt, Vec3, Vec3Ext};
 use mavlink::dialects::common::{
     MavAutopilot, MavCmd, MavEstimatorType, MavFrame, MavLandedState, MavMessage, MavModeFlag,
     MavResult, MavState, MavType, PositionTargetTypemask, COMMAND_LONG_DATA, HEARTBEAT_DATA,
@@ -146,13 +146,13 @@ pub fn external_pose(flavour: Flavour, usec: u64, pos: Vec3, att: Quat, vel: Vec
         }),
         Flavour::Ardupilot => {
             let cov = unknown;
-            let body = att.inverse_rotate(vel);
+            let body = att.inverse_transform_vector(&vel);
             MavMessage::ODOMETRY(ODOMETRY_DATA {
                 time_usec: usec,
                 x: pos.x as f32,
                 y: pos.y as f32,
                 z: pos.z as f32,
-                q: [att.w as f32, att.x as f32, att.y as f32, att.z as f32],
+                q: [att.w as f32, att.i as f32, att.j as f32, att.k as f32],
                 vx: body.x as f32,
                 vy: body.y as f32,
                 vz: body.z as f32,
@@ -467,7 +467,7 @@ mod tests {
         assert!(velocity_setpoint(
             &target(),
             0,
-            Vec3::ZERO,
+            Vec3::zeros(),
             f64::INFINITY,
             SetpointFrame::BodyNed
         )
@@ -522,7 +522,7 @@ mod tests {
     #[test]
     fn ardupilot_odometry_is_local_frd_to_body_frd_with_body_velocity() {
         use mavlink::dialects::common::MavFrame;
-        let att = Quat::from_euler(0.0, 0.0, std::f64::consts::FRAC_PI_2);
+        let att = Quat::from_euler_angles(0.0, 0.0, std::f64::consts::FRAC_PI_2);
         let vel = Vec3::new(0.3, 0.0, -0.1);
         let MavMessage::ODOMETRY(o) =
             external_pose(Flavour::Ardupilot, 7, Vec3::new(1.0, 2.0, -3.0), att, vel)
@@ -533,14 +533,17 @@ mod tests {
         assert_eq!(o.child_frame_id, MavFrame::MAV_FRAME_BODY_FRD);
         assert_eq!((o.x, o.y, o.z), (1.0, 2.0, -3.0), "position stays NED");
         let body = Vec3::new(o.vx.into(), o.vy.into(), o.vz.into());
-        assert!((att.rotate(body) - vel).norm() < 1e-6, "{body:?}");
+        assert!(
+            (att.transform_vector(&body) - vel).norm() < 1e-6,
+            "{body:?}"
+        );
         assert!(
             (body - vel).norm() > 0.1,
             "facing east, north is not forward"
         );
         assert!(o.pose_covariance[0].is_nan() && o.velocity_covariance[0].is_nan());
         let MavMessage::VISION_POSITION_ESTIMATE(v) =
-            external_pose(Flavour::Px4, 7, Vec3::ZERO, att, vel)
+            external_pose(Flavour::Px4, 7, Vec3::zeros(), att, vel)
         else {
             panic!("PX4 gets VISION_POSITION_ESTIMATE");
         };

@@ -9,12 +9,10 @@
 //! setpoints stop; when heartbeats return it is reported up again (the supervisor decides what
 //! to do: never resume tracking silently).
 
-use super::codec::{
-    self, CommandOutcome, Identity, SetpointFrame, Target, Telemetry, VehicleCommand,
-};
+use super::codec::{self, CommandOutcome, SetpointFrame, Target, Telemetry, VehicleCommand};
 use super::command::{CommandTiming, Pending, Step};
 use super::flavour::Flavour;
-use crate::geometry::{Quat, Vec3};
+use crate::geometry::{Quat, Vec3, Vec3Ext};
 use mavlink::dialects::common::{MavAutopilot, MavMessage, MavType};
 use mavlink::error::MessageReadError;
 use mavlink::{AsyncMavConnection, MavHeader};
@@ -287,7 +285,7 @@ impl LinkHandle {
             }
         } else {
             StreamSetpoint {
-                vel_ned: Vec3::ZERO,
+                vel_ned: Vec3::zeros(),
                 yaw_rate: 0.0,
                 mocap_arrival,
                 sent: false,
@@ -552,6 +550,137 @@ async fn send_setpoint(
     conn.send(header, &m).await
 }
 
+/// One parameter write in flight: name, value, attempts so far, last send, reply.
+type ParamWrite = (&'static str, f32, u8, f64, oneshot::Sender<CommandOutcome>);
+
+/// Starts the task that reads the transport and hands the session its frames.
+fn spawn_reader(
+    conn: Conn,
+    cancel: CancellationToken,
+) -> (tokio::task::JoinHandle<()>, mpsc::Receiver<Incoming>) {
+    let (in_tx, in_rx) = mpsc::channel::<Incoming>(512);
+    let task = match conn {
+        Conn::Crate(conn) => tokio::spawn(read_stream(conn, in_tx, cancel)),
+        Conn::Udp(udp) => tokio::spawn(read_udp(udp, in_tx, cancel)),
+    };
+    (task, in_rx)
+}
+
+/// A stream transport (TCP, serial) through the `mavlink` crate: read errors since the last good
+/// read — a closed stream, or a second of errors — mean the connection is broken and is reopened.
+async fn read_stream(
+    conn: Arc<Reopening>,
+    in_tx: mpsc::Sender<Incoming>,
+    cancel: CancellationToken,
+) {
+    let mut failing_since: Option<Instant> = None;
+    loop {
+        let current = conn.get();
+        let r = tokio::select! {
+            _ = cancel.cancelled() => return,
+            r = current.try_recv() => r,
+        };
+        let item = match r {
+            Ok((h, m)) => Incoming::Message(h, Box::new(m)),
+            Err(MessageReadError::Parse(_)) => Incoming::Undecodable,
+            Err(MessageReadError::Io(e)) => {
+                use std::io::ErrorKind as K;
+                let closed = matches!(
+                    e.kind(),
+                    K::UnexpectedEof
+                        | K::ConnectionReset
+                        | K::ConnectionAborted
+                        | K::BrokenPipe
+                        | K::NotConnected
+                );
+                let since = *failing_since.get_or_insert_with(Instant::now);
+                if closed || since.elapsed() > Duration::from_secs(1) {
+                    tracing::warn!(address = %conn.address, error = %e, "vehicle connection broken: reopening it");
+                    drop(current);
+                    if !conn.reopen(&cancel).await {
+                        return;
+                    }
+                    failing_since = None;
+                } else {
+                    tokio::time::sleep(Duration::from_millis(5)).await;
+                }
+                continue;
+            }
+        };
+        failing_since = None;
+        if in_tx.send(item).await.is_err() {
+            return;
+        }
+    }
+}
+
+/// The UDP transport: the socket's one reader (shared with the other vehicles on its port) hands
+/// this vehicle its own frames and the counts of what it dropped.
+async fn read_udp(
+    udp: Arc<super::udp::Udp>,
+    in_tx: mpsc::Sender<Incoming>,
+    cancel: CancellationToken,
+) {
+    let mut inbox = match udp.subscribe() {
+        Ok(s) => s,
+        Err(e) => {
+            tracing::error!(error = %e, "cannot receive on the vehicle's UDP socket");
+            return;
+        }
+    };
+    loop {
+        let got = tokio::select! {
+            _ = cancel.cancelled() => return,
+            r = inbox.recv() => match r {
+                Some(got) => got,
+                None => return,
+            },
+        };
+        let items = got
+            .messages
+            .into_iter()
+            .map(|(h, m)| Incoming::Message(h, Box::new(m)))
+            .chain((0..got.undecodable).map(|_| Incoming::Undecodable))
+            .chain((got.garbage_bytes > 0).then_some(Incoming::Garbage(got.garbage_bytes)))
+            .chain(
+                (got.spoofed + got.foreign > 0).then_some(Incoming::Rejected {
+                    spoofed: got.spoofed,
+                    foreign: got.foreign,
+                }),
+            )
+            .chain(got.pinned.map(Incoming::Pinned));
+        for item in items {
+            if in_tx.send(item).await.is_err() {
+                return;
+            }
+        }
+    }
+}
+
+/// The session's state between events: the link state it publishes, the commands and the
+/// parameter write in flight, and the counters. Each event of the loop in [`run`] is one method.
+struct Session {
+    cfg: LinkConfig,
+    conn: Conn,
+    header: MavHeader,
+    direct: Option<Arc<Direct>>,
+    state_tx: watch::Sender<LinkState>,
+    latency: Arc<crate::timing::Samples>,
+    start: Instant,
+    timing: CommandTiming,
+    st: LinkState,
+    /// The vehicle's last STATUSTEXT and when it came (it explains a refusal that follows).
+    last_text: Option<(f64, String)>,
+    /// STATUSTEXT log rate limit: window start, logged in it, suppressed in it.
+    text_window: (f64, u32, u64),
+    pending: HashMap<u32, (Pending, oneshot::Sender<CommandOutcome>)>,
+    /// One parameter write at a time.
+    param: Option<ParamWrite>,
+    stream_period_s: f64,
+    last_arrival: Option<std::time::Instant>,
+    own_sent: u64,
+}
+
 #[allow(clippy::too_many_arguments)]
 async fn run(
     cfg: LinkConfig,
@@ -563,153 +692,16 @@ async fn run(
     latency: Arc<crate::timing::Samples>,
     cancel: CancellationToken,
 ) {
-    let me = Identity {
-        system_id: cfg.system_id,
-        component_id: cfg.component_id,
-    };
-    let header = MavHeader {
-        system_id: u32::from(me.system_id),
-        component_id: me.component_id,
-        sequence: 0,
-    };
-    let (in_tx, mut in_rx) = mpsc::channel::<Incoming>(512);
-    let reader = {
-        let cancel = cancel.clone();
-        match conn.clone() {
-            Conn::Crate(conn) => tokio::spawn(async move {
-                // Read errors since the last good read: a closed stream, or a second of
-                // errors, means the connection is broken and is reopened.
-                let mut failing_since: Option<Instant> = None;
-                loop {
-                    let current = conn.get();
-                    let r = tokio::select! {
-                        _ = cancel.cancelled() => return,
-                        r = current.try_recv() => r,
-                    };
-                    let item = match r {
-                        Ok((h, m)) => Incoming::Message(h, Box::new(m)),
-                        Err(MessageReadError::Parse(_)) => Incoming::Undecodable,
-                        Err(MessageReadError::Io(e)) => {
-                            use std::io::ErrorKind as K;
-                            let closed = matches!(
-                                e.kind(),
-                                K::UnexpectedEof
-                                    | K::ConnectionReset
-                                    | K::ConnectionAborted
-                                    | K::BrokenPipe
-                                    | K::NotConnected
-                            );
-                            let since = *failing_since.get_or_insert_with(Instant::now);
-                            if closed || since.elapsed() > Duration::from_secs(1) {
-                                tracing::warn!(address = %conn.address, error = %e, "vehicle connection broken: reopening it");
-                                drop(current);
-                                if !conn.reopen(&cancel).await {
-                                    return;
-                                }
-                                failing_since = None;
-                            } else {
-                                tokio::time::sleep(Duration::from_millis(5)).await;
-                            }
-                            continue;
-                        }
-                    };
-                    failing_since = None;
-                    if in_tx.send(item).await.is_err() {
-                        return;
-                    }
-                }
-            }),
-            Conn::Udp(udp) => tokio::spawn(async move {
-                // The socket's one reader (shared with the other vehicles on its port) hands
-                // this vehicle its own frames.
-                let mut inbox = match udp.subscribe() {
-                    Ok(s) => s,
-                    Err(e) => {
-                        tracing::error!(error = %e, "cannot receive on the vehicle's UDP socket");
-                        return;
-                    }
-                };
-                loop {
-                    let got = tokio::select! {
-                        _ = cancel.cancelled() => return,
-                        r = inbox.recv() => match r {
-                            Some(got) => got,
-                            None => return,
-                        },
-                    };
-                    let items = got
-                        .messages
-                        .into_iter()
-                        .map(|(h, m)| Incoming::Message(h, Box::new(m)))
-                        .chain((0..got.undecodable).map(|_| Incoming::Undecodable))
-                        .chain(
-                            (got.garbage_bytes > 0).then_some(Incoming::Garbage(got.garbage_bytes)),
-                        )
-                        .chain(
-                            (got.spoofed + got.foreign > 0).then_some(Incoming::Rejected {
-                                spoofed: got.spoofed,
-                                foreign: got.foreign,
-                            }),
-                        )
-                        .chain(got.pinned.map(Incoming::Pinned));
-                    for item in items {
-                        if in_tx.send(item).await.is_err() {
-                            return;
-                        }
-                    }
-                }
-            }),
-        }
-    };
-    let start = Instant::now();
-    let now_s = || start.elapsed().as_secs_f64();
-    let timing = CommandTiming {
-        max_attempts: cfg.command_attempts.max(1),
-        ..CommandTiming::default()
-    };
-    let mut st = LinkState {
-        local_addr: match &conn {
-            Conn::Udp(u) => u.local_addr().ok(),
-            Conn::Crate(_) => None,
-        },
-        peer_addr: match &conn {
-            Conn::Udp(u) => u.peer(),
-            Conn::Crate(_) => None,
-        },
-        ..LinkState::default()
-    };
-    let mut last_text: Option<(f64, String)> = None;
-    // STATUSTEXT log rate limit: window start, logged in it, suppressed in it.
-    let mut text_window: (f64, u32, u64) = (f64::NEG_INFINITY, 0, 0);
-    let mut pending: HashMap<u32, (Pending, oneshot::Sender<CommandOutcome>)> = HashMap::new();
-    // One parameter write at a time: name, value, attempts so far, last send, reply.
-    let mut param: Option<(&'static str, f32, u8, f64, oneshot::Sender<CommandOutcome>)> = None;
+    let (reader, mut in_rx) = spawn_reader(conn.clone(), cancel.clone());
+    let mut s = Session::new(cfg, conn, direct, state_tx, latency);
     let mut heartbeat = tokio::time::interval(Duration::from_secs(1));
-    let stream_period_s = 1.0 / cfg.setpoint_hz.clamp(1.0, 100.0);
-    let mut stream = tokio::time::interval(Duration::from_secs_f64(stream_period_s));
+    let mut stream = tokio::time::interval(Duration::from_secs_f64(s.stream_period_s));
     let mut tick = tokio::time::interval(Duration::from_millis(50));
     let mut setpoint_open = true;
-    let mut last_arrival: Option<std::time::Instant> = None;
-    let mut own_sent = 0u64;
     loop {
         tokio::select! {
             _ = cancel.cancelled() => break,
-            _ = heartbeat.tick() => {
-                let _ = conn.send(&header, &codec::gcs_heartbeat()).await;
-                if let Some(t) = st.target.filter(|_| st.connected) {
-                    // Our own question: the vehicle's offset and the round trip, for the operator.
-                    let _ = conn.send(&header, &codec::timesync(&t, 0, super::timesync::now_ns())).await;
-                }
-                // ArduPilot ignores an origin it already has and says nothing when it takes one
-                // but does not answer (a lost datagram): send it again, and ask for it back,
-                // until the vehicle reports it (PROTOCOLS.md D7; GCS_MAVLINK::set_ekf_origin
-                // answers with GPS_GLOBAL_ORIGIN).
-                if let Some(t) = st.target.filter(|t| t.flavour == Flavour::Ardupilot && st.connected && !st.origin_confirmed) {
-                    let (lat, lon, alt) = cfg.origin;
-                    let _ = conn.send(&header, &codec::set_gps_origin(&t, lat, lon, alt)).await;
-                    let _ = conn.send(&header, &codec::request_message(&t, 49)).await;
-                }
-            }
+            _ = heartbeat.tick() => s.on_heartbeat_timer().await,
             changed = setpoint.changed(), if setpoint_open => {
                 if changed.is_err() {
                     setpoint_open = false; // the handle is gone: the timer still streams the last one
@@ -717,297 +709,535 @@ async fn run(
                 }
                 let current = *setpoint.borrow_and_update();
                 if let Some(sp) = current {
-                    if sp.sent {
-                        // Written by the caller's thread already: keep the stream's rate from here.
-                        stream.reset();
-                        continue;
-                    }
-                    if send_setpoint(&conn, &header, &cfg, &st, &sp, now_s()).await {
-                        own_sent += 1;
-                        // Only the first setpoint from a mocap sample counts for the latency.
-                        if let Some(a) = sp.mocap_arrival.filter(|a| last_arrival != Some(*a)) {
-                            latency.record(a.elapsed().as_secs_f64());
-                            last_arrival = Some(a);
-                        }
-                    }
+                    s.on_new_setpoint(&sp).await;
                     stream.reset();
                 }
             }
             _ = stream.tick() => {
                 let current = *setpoint.borrow();
-                // The caller's thread writes them itself while its updates keep coming.
-                let direct_recent = direct.as_ref().is_some_and(|d| {
-                    let last = d.last_send_ns.load(std::sync::atomic::Ordering::Relaxed);
-                    last > 0 && (super::timesync::now_ns() - last) as f64 * 1e-9 < stream_period_s
-                });
-                if let Some(sp) = current.filter(|sp| !(sp.sent && direct_recent)) {
-                    if send_setpoint(&conn, &header, &cfg, &st, &sp, now_s()).await {
-                        own_sent += 1;
-                    }
-                }
+                s.on_stream_timer(current).await;
             }
-            _ = tick.tick() => {
-                let now = now_s();
-                let was = st.connected;
-                st.heartbeat_age_s = st.telemetry.heartbeat_s.map(|t| now - t);
-                st.connected = st.target.is_some() && st.telemetry.heartbeat_age(now) <= cfg.link_timeout_s;
-                if let Conn::Udp(u) = &conn {
-                    // Only a link declared lost may follow its vehicle to a new address.
-                    u.set_lost(st.target.is_some() && !st.connected);
-                }
-                if was && !st.connected {
-                    st.outages += 1;
-                    st.origin_confirmed = false; // it may come back rebooted, without one
-                    tracing::warn!(address = %cfg.address, timeout_s = cfg.link_timeout_s, "vehicle link lost: no heartbeat");
-                }
-                // The parameter write's clock.
-                if let Some((name, value, attempts, last, _)) = param.as_mut() {
-                    if now - *last >= 0.5 {
-                        if *attempts >= timing.max_attempts {
-                            let tries = *attempts;
-                            if let Some((name, _, _, _, reply)) = param.take() {
-                                tracing::warn!(param = name, attempts = tries, "parameter write not confirmed");
-                                let _ = reply.send(CommandOutcome::TimedOut { attempts: tries });
-                            }
-                        } else if let Some(t) = st.target {
-                            let _ = conn.send(&header, &codec::param_set(&t, name, *value)).await;
-                            *attempts += 1;
-                            *last = now;
-                        }
-                    }
-                }
-                // The command protocol's clock.
-                let mut done = Vec::new();
-                for (id, (p, _)) in pending.iter_mut() {
-                    match p.poll(&timing, now) {
-                        Step::Wait => {}
-                        Step::Send { confirmation } => {
-                            if let Some(t) = st.target {
-                                let _ = conn.send(&header, &codec::command_long(&t, p.cmd, p.params, confirmation)).await;
-                            }
-                        }
-                        Step::Done(outcome) => done.push((*id, outcome)),
-                    }
-                }
-                for (id, outcome) in done {
-                    if let Some((p, reply)) = pending.remove(&id) {
-                        tracing::warn!(command = ?p.cmd, ?outcome, "vehicle command failed");
-                        let _ = reply.send(outcome);
-                    }
-                }
-                if let Some(d) = &direct {
-                    if let Ok(mut t) = d.target.lock() {
-                        *t = st.target.filter(|_| st.connected);
-                    }
-                }
-                st.setpoints_sent = own_sent
-                    + direct.as_ref().map_or(0, |d| d.sent.load(std::sync::atomic::Ordering::Relaxed));
-                state_tx.send_replace(st.clone());
-            }
+            _ = tick.tick() => s.on_clock().await,
             r = requests.recv() => {
                 let Some(r) = r else { break };
-                match r {
-                    Request::Command(cmd, reply) => {
-                        let Some(t) = st.target.filter(|_| st.connected) else {
-                            let _ = reply.send(CommandOutcome::NoLink);
-                            continue;
-                        };
-                        let (mav_cmd, params) = cmd.encode(t.flavour);
-                        let id = mav_cmd as u32;
-                        if let Some((_, old)) = pending.remove(&id) {
-                            // One command of a kind in flight: the newer one replaces it.
-                            let _ = old.send(CommandOutcome::TimedOut { attempts: 0 });
-                        }
-                        let _ = conn.send(&header, &codec::command_long(&t, mav_cmd, params, 0)).await;
-                        pending.insert(id, (Pending::new(mav_cmd, params, now_s()), reply));
-                    }
-                    Request::SetParam(name, value, reply) => {
-                        let Some(t) = st.target.filter(|_| st.connected) else {
-                            let _ = reply.send(CommandOutcome::NoLink);
-                            continue;
-                        };
-                        if let Some((_, _, _, _, old)) = param.take() {
-                            let _ = old.send(CommandOutcome::TimedOut { attempts: 0 });
-                        }
-                        let _ = conn.send(&header, &codec::param_set(&t, name, value)).await;
-                        param = Some((name, value, 1, now_s(), reply));
-                    }
-                    Request::Pose { usec, pos, att, vel } => {
-                        if let Some(t) = st.target {
-                            // Over MAVLink 1 there is no ODOMETRY (id 331): ArduPilot also fuses
-                            // VISION_POSITION_ESTIMATE (PROTOCOLS.md D4), PX4's own message.
-                            let v1 = matches!(&conn, Conn::Udp(u) if u.speaks_v1());
-                            let as_flavour = if v1 { Flavour::Px4 } else { t.flavour };
-                            let m = codec::external_pose(as_flavour, usec, pos, att, vel);
-                            let _ = conn.send(&header, &m).await;
-                        }
-                    }
-                }
+                s.on_request(r).await;
             }
             m = in_rx.recv() => {
                 let Some(m) = m else { break };
-                let (h, msg) = match m {
-                    Incoming::Undecodable => {
-                        st.decode_errors += 1;
-                        if st.decode_errors.is_power_of_two() {
-                            tracing::warn!(count = st.decode_errors, "undecodable MAVLink frame ignored");
-                        }
-                        continue;
-                    }
-                    Incoming::Garbage(n) => {
-                        let before = st.garbage_bytes;
-                        st.garbage_bytes += n as u64;
-                        // Logged when the total crosses a power of two: noise cannot flood the log.
-                        if before.leading_zeros() != st.garbage_bytes.leading_zeros() {
-                            tracing::warn!(bytes = n, total = st.garbage_bytes, "bytes that are not MAVLink (or fail their CRC or signature) ignored");
-                        }
-                        continue;
-                    }
-                    Incoming::Rejected { spoofed, foreign } => {
-                        st.foreign_messages += foreign as u64;
-                        let before = st.spoofed_messages;
-                        st.spoofed_messages += spoofed as u64;
-                        if spoofed > 0 && before.leading_zeros() != st.spoofed_messages.leading_zeros() {
-                            tracing::warn!(total = st.spoofed_messages, vehicle = ?st.peer_addr, "MAVLink claiming the vehicle's system id from another address ignored (spoofed, or a second vehicle with the same id)");
-                        }
-                        if foreign > 0 && st.foreign_messages.is_power_of_two() {
-                            tracing::warn!(count = st.foreign_messages, "ignoring MAVLink from an address that is not the vehicle's");
-                        }
-                        continue;
-                    }
-                    Incoming::Pinned(a) => {
-                        tracing::info!(address = %a, "vehicle pinned: replies go to this address only");
-                        st.peer_addr = Some(a);
-                        continue;
-                    }
-                    Incoming::Message(h, m) => (h, *m),
-                };
-                let now = now_s();
-                let sys = h.system_id;
-                if st.target.is_none() {
-                    if let MavMessage::HEARTBEAT(hb) = &msg {
-                        let is_vehicle = hb.mavtype != MavType::MAV_TYPE_GCS && hb.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID;
-                        let wanted = cfg.target_system.is_none_or(|t| u32::from(t) == sys);
-                        if is_vehicle && wanted && sys <= 255 {
-                            let flavour = cfg.flavour
-                                .or_else(|| Flavour::from_autopilot(hb.autopilot as u8))
-                                .unwrap_or(Flavour::Px4);
-                            let t = Target { system_id: sys as u8, component_id: h.component_id, flavour };
-                            tracing::info!(system_id = sys, flavour = flavour.name(), address = %cfg.address, "vehicle detected");
-                            st.target = Some(t);
-                            st.telemetry.system_id = sys as u8;
-                            if flavour == Flavour::Ardupilot {
-                                // Without GPS, ArduPilot's EKF needs an origin before it estimates
-                                // a position from mocap (PROTOCOLS.md D7).
-                                let (lat, lon, alt) = cfg.origin;
-                                let _ = conn.send(&header, &codec::set_gps_origin(&t, lat, lon, alt)).await;
-                            }
-                        }
-                    }
-                }
-                // Before a vehicle is chosen, only a configured target makes others "foreign".
-                let Some(t) = st.target else {
-                    if cfg.target_system.is_some_and(|want| u32::from(want) != sys) {
-                        st.foreign_messages += 1;
-                    }
-                    continue;
-                };
-                if sys != u32::from(t.system_id) {
-                    st.foreign_messages += 1;
-                    // Logged once per power of two, so a chatty neighbour cannot flood the log.
-                    if st.foreign_messages.is_power_of_two() {
-                        tracing::warn!(from_system = sys, vehicle = t.system_id, count = st.foreign_messages, "ignoring MAVLink from an unexpected system");
-                    }
-                    continue;
-                }
-                st.telemetry.apply(h.sequence, &msg, now);
-                if let Some(f) = cfg.flavour {
-                    st.telemetry.flavour = Some(f);
-                }
-                if let MavMessage::COMMAND_ACK(ack) = &msg {
-                    let id = ack.command as u32;
-                    if let Some((p, _)) = pending.get_mut(&id) {
-                        // The vehicle explains a refusal in a STATUSTEXT sent just before it.
-                        let reason = last_text
-                            .as_ref()
-                            .filter(|(t, _)| now - t <= 1.0)
-                            .map(|(_, text)| text.clone());
-                        if let Step::Done(outcome) = p.on_ack(ack.result, reason, now) {
-                            if outcome != CommandOutcome::Accepted {
-                                tracing::warn!(command = ?ack.command, ?outcome, "vehicle refused a command");
-                            }
-                            if let Some((_, reply)) = pending.remove(&id) {
-                                let _ = reply.send(outcome);
-                            }
-                        }
-                    }
-                }
-                if let MavMessage::PARAM_VALUE(pv) = &msg {
-                    let id = pv.param_id.to_str().unwrap_or("").trim_end_matches('\0').to_string();
-                    if param.as_ref().is_some_and(|(name, ..)| *name == id) {
-                        if let Some((name, want, _, _, reply)) = param.take() {
-                            let close = (pv.param_value - want).abs() <= 1e-4 * want.abs().max(1.0);
-                            let _ = reply.send(if close {
-                                CommandOutcome::Accepted
-                            } else {
-                                CommandOutcome::Denied {
-                                    code: "PARAM_VALUE".into(),
-                                    reason: Some(format!("{name} is {} after setting it to {want}", pv.param_value)),
-                                }
-                            });
-                        }
-                    }
-                }
-                if let MavMessage::TIMESYNC(ts) = &msg {
-                    let now_ns = super::timesync::now_ns();
-                    if ts.tc1 == 0 {
-                        // The vehicle asks for our clock: answered at once (its round-trip
-                        // limit is 10 ms).
-                        let (tc1, ts1) = super::timesync::answer(ts.ts1, now_ns);
-                        let _ = conn.send(&header, &codec::timesync(&t, tc1, ts1)).await;
-                        st.timesync_answers += 1;
-                    } else {
-                        st.clock.on_answer(ts.tc1, ts.ts1, now_ns);
-                    }
-                }
-                if matches!(msg, MavMessage::GPS_GLOBAL_ORIGIN(_) | MavMessage::HOME_POSITION(_)) && !st.origin_confirmed {
-                    st.origin_confirmed = true;
-                    tracing::info!(system_id = sys, "the vehicle confirmed its EKF origin");
-                }
-                if let MavMessage::STATUSTEXT(_) = &msg {
-                    last_text = st.telemetry.last_statustext.clone().map(|t| (now, t));
-                    if let Some((_, text)) = &last_text {
-                        // At most 10 a second in the log (a chatty or hostile vehicle cannot
-                        // flood it); the rest are counted and summed up.
-                        if now - text_window.0 >= 1.0 {
-                            if text_window.2 > 0 {
-                                tracing::warn!(system_id = sys, suppressed = text_window.2, "vehicle messages not logged (more than 10 a second)");
-                            }
-                            text_window = (now, 0, 0);
-                        }
-                        if text_window.1 < 10 {
-                            text_window.1 += 1;
-                            tracing::info!(system_id = sys, "vehicle says: {text}");
-                        } else {
-                            text_window.2 += 1;
-                        }
-                    }
-                }
-                if let MavMessage::HEARTBEAT(_) = &msg {
-                    let was = st.connected;
-                    st.connected = true;
-                    if !was {
-                        if st.outages > 0 {
-                            tracing::info!(system_id = sys, "vehicle link back");
-                        }
-                        state_tx.send_replace(st.clone());
-                    }
+                if let Some((h, msg)) = s.note_transport(m) {
+                    s.on_message(h, msg).await;
                 }
             }
         }
     }
-    for (_, (_, reply)) in pending.drain() {
+    for (_, (_, reply)) in s.pending.drain() {
         let _ = reply.send(CommandOutcome::NoLink);
     }
     let _ = reader.await;
+}
+
+impl Session {
+    fn new(
+        cfg: LinkConfig,
+        conn: Conn,
+        direct: Option<Arc<Direct>>,
+        state_tx: watch::Sender<LinkState>,
+        latency: Arc<crate::timing::Samples>,
+    ) -> Session {
+        let header = MavHeader {
+            system_id: u32::from(cfg.system_id),
+            component_id: cfg.component_id,
+            sequence: 0,
+        };
+        let timing = CommandTiming {
+            max_attempts: cfg.command_attempts.max(1),
+            ..CommandTiming::default()
+        };
+        let st = LinkState {
+            local_addr: match &conn {
+                Conn::Udp(u) => u.local_addr().ok(),
+                Conn::Crate(_) => None,
+            },
+            peer_addr: match &conn {
+                Conn::Udp(u) => u.peer(),
+                Conn::Crate(_) => None,
+            },
+            ..LinkState::default()
+        };
+        let stream_period_s = 1.0 / cfg.setpoint_hz.clamp(1.0, 100.0);
+        Session {
+            cfg,
+            conn,
+            header,
+            direct,
+            state_tx,
+            latency,
+            start: Instant::now(),
+            timing,
+            st,
+            last_text: None,
+            text_window: (f64::NEG_INFINITY, 0, 0),
+            pending: HashMap::new(),
+            param: None,
+            stream_period_s,
+            last_arrival: None,
+            own_sent: 0,
+        }
+    }
+
+    fn now_s(&self) -> f64 {
+        self.start.elapsed().as_secs_f64()
+    }
+
+    async fn send(&self, m: &MavMessage) -> bool {
+        self.conn.send(&self.header, m).await
+    }
+
+    /// The vehicle while its link is up.
+    fn connected_target(&self) -> Option<Target> {
+        self.st.target.filter(|_| self.st.connected)
+    }
+
+    /// Once a second: our heartbeat, our TIMESYNC question, and ArduPilot's origin until it is
+    /// confirmed.
+    async fn on_heartbeat_timer(&mut self) {
+        let _ = self.send(&codec::gcs_heartbeat()).await;
+        if let Some(t) = self.connected_target() {
+            // Our own question: the vehicle's offset and the round trip, for the operator.
+            let _ = self
+                .send(&codec::timesync(&t, 0, super::timesync::now_ns()))
+                .await;
+        }
+        // ArduPilot ignores an origin it already has and says nothing when it takes one but does
+        // not answer (a lost datagram): send it again, and ask for it back, until the vehicle
+        // reports it (PROTOCOLS.md D7; GCS_MAVLINK::set_ekf_origin answers with
+        // GPS_GLOBAL_ORIGIN).
+        if let Some(t) = self
+            .connected_target()
+            .filter(|t| t.flavour == Flavour::Ardupilot && !self.st.origin_confirmed)
+        {
+            let (lat, lon, alt) = self.cfg.origin;
+            let _ = self.send(&codec::set_gps_origin(&t, lat, lon, alt)).await;
+            let _ = self.send(&codec::request_message(&t, 49)).await;
+        }
+    }
+
+    /// A new setpoint from the loop: sent now (unless the loop's thread wrote it already).
+    async fn on_new_setpoint(&mut self, sp: &StreamSetpoint) {
+        if sp.sent {
+            // Written by the caller's thread already: the stream's rate is kept from here.
+            return;
+        }
+        if send_setpoint(
+            &self.conn,
+            &self.header,
+            &self.cfg,
+            &self.st,
+            sp,
+            self.now_s(),
+        )
+        .await
+        {
+            self.own_sent += 1;
+            // Only the first setpoint from a mocap sample counts for the latency.
+            if let Some(a) = sp.mocap_arrival.filter(|a| self.last_arrival != Some(*a)) {
+                self.latency.record(a.elapsed().as_secs_f64());
+                self.last_arrival = Some(a);
+            }
+        }
+    }
+
+    /// The setpoint stream's timer: the last setpoint again, unless the loop's thread is writing
+    /// them itself while its updates keep coming.
+    async fn on_stream_timer(&mut self, current: Option<StreamSetpoint>) {
+        let direct_recent = self.direct.as_ref().is_some_and(|d| {
+            let last = d.last_send_ns.load(std::sync::atomic::Ordering::Relaxed);
+            last > 0 && (super::timesync::now_ns() - last) as f64 * 1e-9 < self.stream_period_s
+        });
+        if let Some(sp) = current.filter(|sp| !(sp.sent && direct_recent)) {
+            if send_setpoint(
+                &self.conn,
+                &self.header,
+                &self.cfg,
+                &self.st,
+                &sp,
+                self.now_s(),
+            )
+            .await
+            {
+                self.own_sent += 1;
+            }
+        }
+    }
+
+    /// Every 50 ms: the link's health, the parameter write's and the commands' clocks, and the
+    /// published state.
+    async fn on_clock(&mut self) {
+        let now = self.now_s();
+        self.check_link(now);
+        self.param_clock(now).await;
+        self.command_clock(now).await;
+        if let Some(d) = &self.direct {
+            if let Ok(mut t) = d.target.lock() {
+                *t = self.connected_target();
+            }
+        }
+        self.st.setpoints_sent = self.own_sent
+            + self
+                .direct
+                .as_ref()
+                .map_or(0, |d| d.sent.load(std::sync::atomic::Ordering::Relaxed));
+        self.state_tx.send_replace(self.st.clone());
+    }
+
+    /// Connected while the vehicle's heartbeat is younger than the timeout; a lost link is
+    /// counted and logged.
+    fn check_link(&mut self, now: f64) {
+        let st = &mut self.st;
+        let was = st.connected;
+        st.heartbeat_age_s = st.telemetry.heartbeat_s.map(|t| now - t);
+        st.connected =
+            st.target.is_some() && st.telemetry.heartbeat_age(now) <= self.cfg.link_timeout_s;
+        if let Conn::Udp(u) = &self.conn {
+            // Only a link declared lost may follow its vehicle to a new address.
+            u.set_lost(st.target.is_some() && !st.connected);
+        }
+        if was && !st.connected {
+            st.outages += 1;
+            st.origin_confirmed = false; // it may come back rebooted, without one
+            tracing::warn!(address = %self.cfg.address, timeout_s = self.cfg.link_timeout_s, "vehicle link lost: no heartbeat");
+        }
+    }
+
+    /// The parameter write: sent again every 0.5 s until confirmed or out of attempts.
+    async fn param_clock(&mut self, now: f64) {
+        let Some((name, value, attempts, last, _)) = self.param.as_mut() else {
+            return;
+        };
+        if now - *last < 0.5 {
+            return;
+        }
+        if *attempts >= self.timing.max_attempts {
+            let tries = *attempts;
+            if let Some((name, _, _, _, reply)) = self.param.take() {
+                tracing::warn!(
+                    param = name,
+                    attempts = tries,
+                    "parameter write not confirmed"
+                );
+                let _ = reply.send(CommandOutcome::TimedOut { attempts: tries });
+            }
+        } else if let Some(t) = self.st.target {
+            let (name, value) = (*name, *value);
+            *attempts += 1;
+            *last = now;
+            let _ = self.send(&codec::param_set(&t, name, value)).await;
+        }
+    }
+
+    /// The command protocol's clock: retries, and the commands that ran out of them.
+    async fn command_clock(&mut self, now: f64) {
+        let mut done = Vec::new();
+        let mut resend = Vec::new();
+        for (id, (p, _)) in self.pending.iter_mut() {
+            match p.poll(&self.timing, now) {
+                Step::Wait => {}
+                Step::Send { confirmation } => resend.push((p.cmd, p.params, confirmation)),
+                Step::Done(outcome) => done.push((*id, outcome)),
+            }
+        }
+        if let Some(t) = self.st.target {
+            for (cmd, params, confirmation) in resend {
+                let _ = self
+                    .send(&codec::command_long(&t, cmd, params, confirmation))
+                    .await;
+            }
+        }
+        for (id, outcome) in done {
+            if let Some((p, reply)) = self.pending.remove(&id) {
+                tracing::warn!(command = ?p.cmd, ?outcome, "vehicle command failed");
+                let _ = reply.send(outcome);
+            }
+        }
+    }
+
+    /// A request from the supervisor: a command, a parameter write or a pose to forward.
+    async fn on_request(&mut self, r: Request) {
+        match r {
+            Request::Command(cmd, reply) => {
+                let Some(t) = self.connected_target() else {
+                    let _ = reply.send(CommandOutcome::NoLink);
+                    return;
+                };
+                let (mav_cmd, params) = cmd.encode(t.flavour);
+                let id = mav_cmd as u32;
+                if let Some((_, old)) = self.pending.remove(&id) {
+                    // One command of a kind in flight: the newer one replaces it.
+                    let _ = old.send(CommandOutcome::TimedOut { attempts: 0 });
+                }
+                let _ = self
+                    .send(&codec::command_long(&t, mav_cmd, params, 0))
+                    .await;
+                let now = self.now_s();
+                self.pending
+                    .insert(id, (Pending::new(mav_cmd, params, now), reply));
+            }
+            Request::SetParam(name, value, reply) => {
+                let Some(t) = self.connected_target() else {
+                    let _ = reply.send(CommandOutcome::NoLink);
+                    return;
+                };
+                if let Some((_, _, _, _, old)) = self.param.take() {
+                    let _ = old.send(CommandOutcome::TimedOut { attempts: 0 });
+                }
+                let _ = self.send(&codec::param_set(&t, name, value)).await;
+                self.param = Some((name, value, 1, self.now_s(), reply));
+            }
+            Request::Pose {
+                usec,
+                pos,
+                att,
+                vel,
+            } => {
+                if let Some(t) = self.st.target {
+                    // Over MAVLink 1 there is no ODOMETRY (id 331): ArduPilot also fuses
+                    // VISION_POSITION_ESTIMATE (PROTOCOLS.md D4), PX4's own message.
+                    let v1 = matches!(&self.conn, Conn::Udp(u) if u.speaks_v1());
+                    let as_flavour = if v1 { Flavour::Px4 } else { t.flavour };
+                    let m = codec::external_pose(as_flavour, usec, pos, att, vel);
+                    let _ = self.send(&m).await;
+                }
+            }
+        }
+    }
+
+    /// What the transport reports beside messages — undecodable frames, garbage, rejected
+    /// senders, the pinned address — counted and logged (rate-limited); a message is handed on.
+    fn note_transport(&mut self, m: Incoming) -> Option<(MavHeader, MavMessage)> {
+        let st = &mut self.st;
+        match m {
+            Incoming::Undecodable => {
+                st.decode_errors += 1;
+                if st.decode_errors.is_power_of_two() {
+                    tracing::warn!(
+                        count = st.decode_errors,
+                        "undecodable MAVLink frame ignored"
+                    );
+                }
+            }
+            Incoming::Garbage(n) => {
+                let before = st.garbage_bytes;
+                st.garbage_bytes += n as u64;
+                // Logged when the total crosses a power of two: noise cannot flood the log.
+                if before.leading_zeros() != st.garbage_bytes.leading_zeros() {
+                    tracing::warn!(
+                        bytes = n,
+                        total = st.garbage_bytes,
+                        "bytes that are not MAVLink (or fail their CRC or signature) ignored"
+                    );
+                }
+            }
+            Incoming::Rejected { spoofed, foreign } => {
+                st.foreign_messages += foreign as u64;
+                let before = st.spoofed_messages;
+                st.spoofed_messages += spoofed as u64;
+                if spoofed > 0 && before.leading_zeros() != st.spoofed_messages.leading_zeros() {
+                    tracing::warn!(total = st.spoofed_messages, vehicle = ?st.peer_addr, "MAVLink claiming the vehicle's system id from another address ignored (spoofed, or a second vehicle with the same id)");
+                }
+                if foreign > 0 && st.foreign_messages.is_power_of_two() {
+                    tracing::warn!(
+                        count = st.foreign_messages,
+                        "ignoring MAVLink from an address that is not the vehicle's"
+                    );
+                }
+            }
+            Incoming::Pinned(a) => {
+                tracing::info!(address = %a, "vehicle pinned: replies go to this address only");
+                st.peer_addr = Some(a);
+            }
+            Incoming::Message(h, m) => return Some((h, *m)),
+        }
+        None
+    }
+
+    /// The first vehicle heartbeat (of the configured system, if one is) chooses the vehicle.
+    async fn choose_vehicle(&mut self, sys: u32, component_id: u8, msg: &MavMessage) {
+        let MavMessage::HEARTBEAT(hb) = msg else {
+            return;
+        };
+        let is_vehicle = hb.mavtype != MavType::MAV_TYPE_GCS
+            && hb.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID;
+        let wanted = self.cfg.target_system.is_none_or(|t| u32::from(t) == sys);
+        if !(is_vehicle && wanted && sys <= 255) {
+            return;
+        }
+        let flavour = self
+            .cfg
+            .flavour
+            .or_else(|| Flavour::from_autopilot(hb.autopilot as u8))
+            .unwrap_or(Flavour::Px4);
+        let t = Target {
+            system_id: sys as u8,
+            component_id,
+            flavour,
+        };
+        tracing::info!(system_id = sys, flavour = flavour.name(), address = %self.cfg.address, "vehicle detected");
+        self.st.target = Some(t);
+        self.st.telemetry.system_id = sys as u8;
+        if flavour == Flavour::Ardupilot {
+            // Without GPS, ArduPilot's EKF needs an origin before it estimates a position from
+            // mocap (PROTOCOLS.md D7).
+            let (lat, lon, alt) = self.cfg.origin;
+            let _ = self.send(&codec::set_gps_origin(&t, lat, lon, alt)).await;
+        }
+    }
+
+    /// A message from the link: only the vehicle's own are taken, into its telemetry and the
+    /// protocols waiting on it.
+    async fn on_message(&mut self, h: MavHeader, msg: MavMessage) {
+        let now = self.now_s();
+        let sys = h.system_id;
+        if self.st.target.is_none() {
+            self.choose_vehicle(sys, h.component_id, &msg).await;
+        }
+        // Before a vehicle is chosen, only a configured target makes others "foreign".
+        let Some(t) = self.st.target else {
+            if self
+                .cfg
+                .target_system
+                .is_some_and(|want| u32::from(want) != sys)
+            {
+                self.st.foreign_messages += 1;
+            }
+            return;
+        };
+        if sys != u32::from(t.system_id) {
+            self.st.foreign_messages += 1;
+            // Logged once per power of two, so a chatty neighbour cannot flood the log.
+            if self.st.foreign_messages.is_power_of_two() {
+                tracing::warn!(
+                    from_system = sys,
+                    vehicle = t.system_id,
+                    count = self.st.foreign_messages,
+                    "ignoring MAVLink from an unexpected system"
+                );
+            }
+            return;
+        }
+        self.st.telemetry.apply(h.sequence, &msg, now);
+        if let Some(f) = self.cfg.flavour {
+            self.st.telemetry.flavour = Some(f);
+        }
+        match &msg {
+            MavMessage::COMMAND_ACK(ack) => self.on_ack(ack, now),
+            MavMessage::PARAM_VALUE(pv) => self.on_param_value(pv),
+            MavMessage::TIMESYNC(ts) => self.on_timesync(&t, ts).await,
+            MavMessage::GPS_GLOBAL_ORIGIN(_) | MavMessage::HOME_POSITION(_)
+                if !self.st.origin_confirmed =>
+            {
+                self.st.origin_confirmed = true;
+                tracing::info!(system_id = sys, "the vehicle confirmed its EKF origin");
+            }
+            MavMessage::STATUSTEXT(_) => self.on_statustext(sys, now),
+            MavMessage::HEARTBEAT(_) => {
+                let was = self.st.connected;
+                self.st.connected = true;
+                if !was {
+                    if self.st.outages > 0 {
+                        tracing::info!(system_id = sys, "vehicle link back");
+                    }
+                    self.state_tx.send_replace(self.st.clone());
+                }
+            }
+            _ => {}
+        }
+    }
+
+    /// A COMMAND_ACK ends (or advances) the command it answers.
+    fn on_ack(&mut self, ack: &mavlink::dialects::common::COMMAND_ACK_DATA, now: f64) {
+        let id = ack.command as u32;
+        let Some((p, _)) = self.pending.get_mut(&id) else {
+            return;
+        };
+        // The vehicle explains a refusal in a STATUSTEXT sent just before it.
+        let reason = self
+            .last_text
+            .as_ref()
+            .filter(|(t, _)| now - t <= 1.0)
+            .map(|(_, text)| text.clone());
+        if let Step::Done(outcome) = p.on_ack(ack.result, reason, now) {
+            if outcome != CommandOutcome::Accepted {
+                tracing::warn!(command = ?ack.command, ?outcome, "vehicle refused a command");
+            }
+            if let Some((_, reply)) = self.pending.remove(&id) {
+                let _ = reply.send(outcome);
+            }
+        }
+    }
+
+    /// A PARAM_VALUE of the parameter being written confirms (or refuses) the write.
+    fn on_param_value(&mut self, pv: &mavlink::dialects::common::PARAM_VALUE_DATA) {
+        let id = pv
+            .param_id
+            .to_str()
+            .unwrap_or("")
+            .trim_end_matches('\0')
+            .to_string();
+        if self.param.as_ref().is_none_or(|(name, ..)| *name != id) {
+            return;
+        }
+        if let Some((name, want, _, _, reply)) = self.param.take() {
+            let close = (pv.param_value - want).abs() <= 1e-4 * want.abs().max(1.0);
+            let _ = reply.send(if close {
+                CommandOutcome::Accepted
+            } else {
+                CommandOutcome::Denied {
+                    code: "PARAM_VALUE".into(),
+                    reason: Some(format!(
+                        "{name} is {} after setting it to {want}",
+                        pv.param_value
+                    )),
+                }
+            });
+        }
+    }
+
+    /// TIMESYNC: the vehicle's question is answered at once (its round-trip limit is 10 ms);
+    /// the answer to ours updates the clock offset.
+    async fn on_timesync(&mut self, t: &Target, ts: &mavlink::dialects::common::TIMESYNC_DATA) {
+        let now_ns = super::timesync::now_ns();
+        if ts.tc1 == 0 {
+            let (tc1, ts1) = super::timesync::answer(ts.ts1, now_ns);
+            let _ = self.send(&codec::timesync(t, tc1, ts1)).await;
+            self.st.timesync_answers += 1;
+        } else {
+            self.st.clock.on_answer(ts.tc1, ts.ts1, now_ns);
+        }
+    }
+
+    /// The vehicle's text: kept (it explains a refusal), logged at most 10 a second (a chatty or
+    /// hostile vehicle cannot flood the log); the rest are counted and summed up.
+    fn on_statustext(&mut self, sys: u32, now: f64) {
+        self.last_text = self.st.telemetry.last_statustext.clone().map(|t| (now, t));
+        let Some((_, text)) = &self.last_text else {
+            return;
+        };
+        let w = &mut self.text_window;
+        if now - w.0 >= 1.0 {
+            if w.2 > 0 {
+                tracing::warn!(
+                    system_id = sys,
+                    suppressed = w.2,
+                    "vehicle messages not logged (more than 10 a second)"
+                );
+            }
+            *w = (now, 0, 0);
+        }
+        if w.1 < 10 {
+            w.1 += 1;
+            tracing::info!(system_id = sys, "vehicle says: {text}");
+        } else {
+            w.2 += 1;
+        }
+    }
 }

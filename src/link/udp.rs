@@ -823,9 +823,9 @@ mod tests {
         let odo = codec::external_pose(
             crate::link::flavour::Flavour::Ardupilot,
             0,
-            crate::geometry::Vec3::ZERO,
-            crate::geometry::Quat::IDENTITY,
-            crate::geometry::Vec3::ZERO,
+            crate::geometry::Vec3::zeros(),
+            crate::geometry::Quat::identity(),
+            crate::geometry::Vec3::zeros(),
         );
         assert_eq!(a.send(from_system(255), &odo).unwrap(), 0);
     }

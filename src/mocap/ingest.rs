@@ -353,12 +353,11 @@ fn check_transport(cfg: &SourceConfig, i: &natnet::ServerInfo) {
 /// Runs a NatNet client until `cancel` fires.
 pub async fn run_natnet(
     cfg: SourceConfig,
-    mut world: World,
+    world: World,
     tx: watch::Sender<WorldSnapshot>,
     base: Instant,
     cancel: CancellationToken,
 ) -> std::io::Result<()> {
-    let map = cfg.axis_map();
     let requested = cfg
         .requested_version()
         .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, e))?;
@@ -375,62 +374,25 @@ pub async fn run_natnet(
         })?),
         None => None,
     };
-    // The data port unicast frames come from: the server's advertised one once known.
-    let mut data_port = cfg
-        .multicast
-        .as_ref()
-        .map_or(NATNET_DEFAULT_DATA_PORT, |m| m.data_port);
-    let mut connected_at: Option<Instant> = None;
-    let mut frames_since_connect: u64 = 0;
-    let mut warned_no_frames = false;
-    let timeout = Duration::from_secs_f64(cfg.server_timeout_s.max(0.1));
-    let mut info: Option<natnet::ServerInfo> = None;
-    let mut ever_connected = false;
-    let mut version: Option<Version> = None;
-    let mut names: HashMap<i32, String> = HashMap::new();
-    let mut last_rx: Option<Instant> = None;
-    let mut last_connect: Option<Instant> = None;
-    let mut last_modeldef_req: Option<Instant> = None;
+    let mut c = NatnetClient::new(cfg, requested, world, tx, base);
     let mut ticker = tokio::time::interval(Duration::from_millis(250));
     let mut keepalive = tokio::time::interval(Duration::from_secs(1));
     let mut buf = vec![0u8; 65536];
     let mut dbuf = vec![0u8; 65536];
-    let mut frame = Frame::default();
-    let mut mframe = MocapFrame::default();
-    let connect = natnet::encode_connect("fieldpilot", requested);
-    let modeldef_req = natnet::encode_empty(msg::REQUEST_MODELDEF);
-    let keepalive_msg = natnet::encode_empty(msg::KEEPALIVE);
     loop {
-        let online = last_rx.is_some_and(|t| t.elapsed() < timeout) && info.is_some();
-        if !online && last_connect.is_none_or(|t| t.elapsed() >= Duration::from_millis(500)) {
-            if info.is_some() {
-                info = None; // the server went away: reconnect and re-learn its version
-            }
-            let _ = sock.send_to(&connect, cfg.server).await;
-            last_connect = Some(Instant::now());
-        }
+        c.connect_if_offline(&sock).await;
         let (n, from, on_data) = tokio::select! {
             _ = cancel.cancelled() => {
-                let _ = sock.send_to(&natnet::encode_empty(msg::DISCONNECT), cfg.server).await;
+                let _ = sock.send_to(&natnet::encode_empty(msg::DISCONNECT), c.cfg.server).await;
                 return Ok(());
             }
             _ = ticker.tick() => {
-                if let (Some(at), false) = (connected_at, warned_no_frames) {
-                    if frames_since_connect == 0 && at.elapsed() >= Duration::from_secs(3) {
-                        warned_no_frames = true;
-                        match &cfg.multicast {
-                            Some(m) => tracing::warn!(server = %cfg.server, group = %m.group, interface = %m.interface,
-                                "NatNet server answers but no multicast frames arrived in 3 s: is interface the address of the network card facing Motive, and does Motive stream to this group and port?"),
-                            None => tracing::warn!(server = %cfg.server,
-                                "NatNet server answers but no frames arrived in 3 s: is Motive streaming (Broadcast Frame Data on, Transmission Type Unicast), with Local Interface the address this machine reaches it on?"),
-                        }
-                    }
-                }
+                c.warn_if_no_frames();
                 continue;
             }
             _ = keepalive.tick() => {
-                if info.is_some() {
-                    let _ = sock.send_to(&keepalive_msg, cfg.server).await;
+                if c.info.is_some() {
+                    let _ = sock.send_to(&c.keepalive_msg, c.cfg.server).await;
                 }
                 continue;
             }
@@ -444,106 +406,239 @@ pub async fn run_natnet(
             },
         };
         let datagram = if on_data { &dbuf[..n] } else { &buf[..n] };
+        c.on_datagram(&sock, datagram, from, on_data).await;
+    }
+}
+
+/// The NatNet client's state between datagrams: the server as last heard (its SERVERINFO, the
+/// version spoken, the body names of its MODELDEF), the connection's clocks and counters, and
+/// the world the frames go into.
+struct NatnetClient {
+    cfg: SourceConfig,
+    map: AxisMap,
+    requested: Option<Version>,
+    world: World,
+    tx: watch::Sender<WorldSnapshot>,
+    base: Instant,
+    /// The data port unicast frames come from: the server's advertised one once known.
+    data_port: u16,
+    connected_at: Option<Instant>,
+    frames_since_connect: u64,
+    warned_no_frames: bool,
+    timeout: Duration,
+    info: Option<natnet::ServerInfo>,
+    ever_connected: bool,
+    version: Option<Version>,
+    names: HashMap<i32, String>,
+    last_rx: Option<Instant>,
+    last_connect: Option<Instant>,
+    last_modeldef_req: Option<Instant>,
+    frame: Frame,
+    mframe: MocapFrame,
+    connect: Vec<u8>,
+    modeldef_req: Vec<u8>,
+    keepalive_msg: Vec<u8>,
+}
+
+impl NatnetClient {
+    fn new(
+        cfg: SourceConfig,
+        requested: Option<Version>,
+        world: World,
+        tx: watch::Sender<WorldSnapshot>,
+        base: Instant,
+    ) -> NatnetClient {
+        NatnetClient {
+            map: cfg.axis_map(),
+            data_port: cfg
+                .multicast
+                .as_ref()
+                .map_or(NATNET_DEFAULT_DATA_PORT, |m| m.data_port),
+            timeout: Duration::from_secs_f64(cfg.server_timeout_s.max(0.1)),
+            connect: natnet::encode_connect("fieldpilot", requested),
+            modeldef_req: natnet::encode_empty(msg::REQUEST_MODELDEF),
+            keepalive_msg: natnet::encode_empty(msg::KEEPALIVE),
+            cfg,
+            requested,
+            world,
+            tx,
+            base,
+            connected_at: None,
+            frames_since_connect: 0,
+            warned_no_frames: false,
+            info: None,
+            ever_connected: false,
+            version: None,
+            names: HashMap::new(),
+            last_rx: None,
+            last_connect: None,
+            last_modeldef_req: None,
+            frame: Frame::default(),
+            mframe: MocapFrame::default(),
+        }
+    }
+
+    fn publish(&mut self) {
+        let world = &mut self.world;
+        self.tx.send_modify(|s| world.publish_into(s));
+    }
+
+    /// Offline (nothing heard within the timeout, or no SERVERINFO yet): NAT_CONNECT again,
+    /// every 0.5 s.
+    async fn connect_if_offline(&mut self, sock: &UdpSocket) {
+        let online =
+            self.last_rx.is_some_and(|t| t.elapsed() < self.timeout) && self.info.is_some();
+        if online
+            || self
+                .last_connect
+                .is_some_and(|t| t.elapsed() < Duration::from_millis(500))
+        {
+            return;
+        }
+        // The server went away: reconnect and re-learn its version.
+        self.info = None;
+        let _ = sock.send_to(&self.connect, self.cfg.server).await;
+        self.last_connect = Some(Instant::now());
+    }
+
+    /// Says once per connection when the server answers but no frames come.
+    fn warn_if_no_frames(&mut self) {
+        let Some(at) = self.connected_at.filter(|_| !self.warned_no_frames) else {
+            return;
+        };
+        if self.frames_since_connect > 0 || at.elapsed() < Duration::from_secs(3) {
+            return;
+        }
+        self.warned_no_frames = true;
+        match &self.cfg.multicast {
+            Some(m) => {
+                tracing::warn!(server = %self.cfg.server, group = %m.group, interface = %m.interface,
+                "NatNet server answers but no multicast frames arrived in 3 s: is interface the address of the network card facing Motive, and does Motive stream to this group and port?")
+            }
+            None => tracing::warn!(server = %self.cfg.server,
+                "NatNet server answers but no frames arrived in 3 s: is Motive streaming (Broadcast Frame Data on, Transmission Type Unicast), with Local Interface the address this machine reaches it on?"),
+        }
+    }
+
+    /// One datagram from either socket.
+    async fn on_datagram(
+        &mut self,
+        sock: &UdpSocket,
+        datagram: &[u8],
+        from: SocketAddr,
+        on_data: bool,
+    ) {
         // Only the configured server speaks to us: its command port and its data port on the
         // command socket, its IP on the multicast socket.
         let expected = if on_data {
-            same_host(from, cfg.server)
+            same_host(from, self.cfg.server)
         } else {
-            is_from_server(from, cfg.server, data_port)
+            is_from_server(from, self.cfg.server, self.data_port)
         };
         if !expected {
-            let n = world.foreign_datagram();
+            let n = self.world.foreign_datagram();
             if n.is_power_of_two() {
-                tracing::warn!(%from, server = %cfg.server, data_port, count = n, "ignoring a datagram from a sender that is not the NatNet server");
+                tracing::warn!(%from, server = %self.cfg.server, data_port = self.data_port, count = n, "ignoring a datagram from a sender that is not the NatNet server");
             }
-            tx.send_modify(|s| world.publish_into(s));
-            continue;
+            self.publish();
+            return;
         }
         let now = Instant::now();
         let (id, payload) = match natnet::split_header(datagram) {
             Ok(x) => x,
             Err(e) => {
-                world.decode_error();
-                if world.stats().decode_errors.is_power_of_two() {
-                    tracing::warn!(%from, error = %e, count = world.stats().decode_errors, "undecodable NatNet datagram");
+                self.world.decode_error();
+                if self.world.stats().decode_errors.is_power_of_two() {
+                    tracing::warn!(%from, error = %e, count = self.world.stats().decode_errors, "undecodable NatNet datagram");
                 }
-                continue;
+                return;
             }
         };
-        last_rx = Some(now);
+        self.last_rx = Some(now);
         match id {
-            msg::SERVERINFO => match natnet::decode_server_info(payload) {
-                Ok(i) => {
-                    let v = requested.unwrap_or_else(|| i.version());
-                    if !v.is_supported() {
-                        world.decode_error();
-                        continue;
-                    }
-                    version = Some(v);
-                    if info.is_none() && ever_connected {
-                        tracing::warn!(server = %cfg.server, "NatNet server reconnected (restarted?)");
-                        world.source_restarted();
-                    } else if info.is_none() {
-                        tracing::info!(server = %cfg.server, app = %i.app_name, version = %v, "NatNet server connected");
-                    }
-                    ever_connected = true;
-                    if info.is_none() {
-                        check_transport(&cfg, &i);
-                        connected_at = Some(now);
-                        frames_since_connect = 0;
-                        warned_no_frames = false;
-                    }
-                    if i.data_port != 0 {
-                        data_port = i.data_port;
-                    }
-                    info = Some(i);
-                    let _ = sock.send_to(&modeldef_req, cfg.server).await;
-                    last_modeldef_req = Some(now);
-                }
-                Err(_) => world.decode_error(),
-            },
+            msg::SERVERINFO => self.on_server_info(sock, payload, now).await,
             msg::MODELDEF => {
-                let Some(v) = version else { continue };
+                let Some(v) = self.version else { return };
                 match natnet::decode_modeldef(payload, v) {
                     Ok((models, _)) => {
-                        names = models
+                        self.names = models
                             .into_iter()
                             .map(|ModelName { id, name }| (id, name))
                             .collect();
                     }
-                    Err(_) => world.decode_error(),
+                    Err(_) => self.world.decode_error(),
                 }
             }
-            msg::FRAMEOFDATA => {
-                let Some(v) = version else { continue };
-                match natnet::decode_frame(payload, v, &mut frame) {
-                    Ok(()) => {
-                        frames_since_connect += 1;
-                        let unknown = frame.bodies.iter().any(|b| !names.contains_key(&b.id));
-                        let changed = frame.params & natnet::params::MODELS_CHANGED != 0;
-                        if (unknown || changed)
-                            && last_modeldef_req
-                                .is_none_or(|t| t.elapsed() >= Duration::from_secs(1))
-                        {
-                            let _ = sock.send_to(&modeldef_req, cfg.server).await;
-                            last_modeldef_req = Some(now);
-                        }
-                        let clock = info.as_ref().map_or(0, |i| i.clock_hz);
-                        natnet_to_mocap(&frame, &names, &map, clock, &mut mframe);
-                        world.ingest(&mframe, now.duration_since(base).as_secs_f64());
-                        tx.send_modify(|s| world.publish_into(s));
-                    }
-                    Err(e) => {
-                        world.decode_error();
-                        if world.stats().decode_errors.is_power_of_two() {
-                            tracing::warn!(error = %e, count = world.stats().decode_errors, "undecodable NatNet frame");
-                        }
-                        tx.send_modify(|s| world.publish_into(s));
-                    }
-                }
-            }
+            msg::FRAMEOFDATA => self.on_frame(sock, payload, now).await,
             _ => {}
         }
+    }
+
+    /// SERVERINFO: the server (re)connected; its version, its data port; the body names asked.
+    async fn on_server_info(&mut self, sock: &UdpSocket, payload: &[u8], now: Instant) {
+        let Ok(i) = natnet::decode_server_info(payload) else {
+            self.world.decode_error();
+            return;
+        };
+        let v = self.requested.unwrap_or_else(|| i.version());
+        if !v.is_supported() {
+            self.world.decode_error();
+            return;
+        }
+        self.version = Some(v);
+        if self.info.is_none() && self.ever_connected {
+            tracing::warn!(server = %self.cfg.server, "NatNet server reconnected (restarted?)");
+            self.world.source_restarted();
+        } else if self.info.is_none() {
+            tracing::info!(server = %self.cfg.server, app = %i.app_name, version = %v, "NatNet server connected");
+        }
+        self.ever_connected = true;
+        if self.info.is_none() {
+            check_transport(&self.cfg, &i);
+            self.connected_at = Some(now);
+            self.frames_since_connect = 0;
+            self.warned_no_frames = false;
+        }
+        if i.data_port != 0 {
+            self.data_port = i.data_port;
+        }
+        self.info = Some(i);
+        let _ = sock.send_to(&self.modeldef_req, self.cfg.server).await;
+        self.last_modeldef_req = Some(now);
+    }
+
+    /// FRAMEOFDATA: into the world (the names asked again, at most once a second, when a body
+    /// is unknown or the server says its models changed).
+    async fn on_frame(&mut self, sock: &UdpSocket, payload: &[u8], now: Instant) {
+        let Some(v) = self.version else { return };
+        if let Err(e) = natnet::decode_frame(payload, v, &mut self.frame) {
+            self.world.decode_error();
+            if self.world.stats().decode_errors.is_power_of_two() {
+                tracing::warn!(error = %e, count = self.world.stats().decode_errors, "undecodable NatNet frame");
+            }
+            self.publish();
+            return;
+        }
+        self.frames_since_connect += 1;
+        let unknown = self
+            .frame
+            .bodies
+            .iter()
+            .any(|b| !self.names.contains_key(&b.id));
+        let changed = self.frame.params & natnet::params::MODELS_CHANGED != 0;
+        if (unknown || changed)
+            && self
+                .last_modeldef_req
+                .is_none_or(|t| t.elapsed() >= Duration::from_secs(1))
+        {
+            let _ = sock.send_to(&self.modeldef_req, self.cfg.server).await;
+            self.last_modeldef_req = Some(now);
+        }
+        let clock = self.info.as_ref().map_or(0, |i| i.clock_hz);
+        natnet_to_mocap(&self.frame, &self.names, &self.map, clock, &mut self.mframe);
+        self.world
+            .ingest(&self.mframe, now.duration_since(self.base).as_secs_f64());
+        self.publish();
     }
 }
 

@@ -29,12 +29,7 @@ pub struct MocapConfig {
 }
 
 impl MocapConfig {
-    /// Parses and validates a TOML document holding `[source]` and `[world]` tables.
-    pub fn from_toml_str(src: &str) -> Result<MocapConfig, crate::config::ConfigError> {
-        let cfg: MocapConfig = crate::config::parse_toml(src)?;
-        cfg.validate()?;
-        Ok(cfg)
-    }
+    // (loaded from TOML by `MocapConfig::from_toml_str`, in `crate::config::load`)
 
     pub fn validate(&self) -> Result<(), crate::control::ParamError> {
         use crate::control::{check_nonneg, ParamError};

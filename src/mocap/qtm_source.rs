@@ -36,7 +36,7 @@ pub fn qtm_to_mocap(f: &Frame6d, names: &[String], map: &AxisMap, out: &mut Moca
                 map.orientation(b.quat_xyzw()),
             )
         } else {
-            (Vec3::ZERO, Quat::IDENTITY)
+            (Vec3::zeros(), Quat::identity())
         };
         let name = names.get(i);
         match out.bodies.get_mut(i) {
@@ -178,16 +178,8 @@ pub async fn run_qtm(
     }
 }
 
-async fn session(
-    cfg: &SourceConfig,
-    udp: &UdpSocket,
-    world: &mut World,
-    tx: &watch::Sender<WorldSnapshot>,
-    base: Instant,
-    cancel: &CancellationToken,
-    ever: &mut bool,
-) -> Result<(), SessionEnd> {
-    let map = cfg.axis_map();
+/// Connects to QTM's command port and takes its greeting ("QTM RT Interface connected").
+async fn connect(cfg: &SourceConfig, cancel: &CancellationToken) -> Result<Control, SessionEnd> {
     let stream = tokio::select! {
         _ = cancel.cancelled() => return Err(SessionEnd::Cancelled),
         r = tokio::time::timeout(Duration::from_secs(3), TcpStream::connect(cfg.server)) => match r {
@@ -202,28 +194,35 @@ async fn session(
         buf: Vec::with_capacity(65_536),
         server: cfg.server,
     };
-    let mut events = Vec::new();
-    // QTM greets first ("QTM RT Interface connected").
     match ctl.next(Duration::from_secs(3)).await? {
-        Some((packet::COMMAND, _)) => {}
-        Some((packet::ERROR, p)) => {
-            return Err(failed(format!(
-                "QTM at {} refused the connection: {}",
-                cfg.server,
-                qtm::text(&p)
-            )))
-        }
-        _ => {
-            return Err(failed(format!(
-                "{} did not greet as QTM does (wrong port?)",
-                cfg.server
-            )))
-        }
+        Some((packet::COMMAND, _)) => Ok(ctl),
+        Some((packet::ERROR, p)) => Err(failed(format!(
+            "QTM at {} refused the connection: {}",
+            cfg.server,
+            qtm::text(&p)
+        ))),
+        _ => Err(failed(format!(
+            "{} did not greet as QTM does (wrong port?)",
+            cfg.server
+        ))),
     }
+}
+
+async fn session(
+    cfg: &SourceConfig,
+    udp: &UdpSocket,
+    world: &mut World,
+    tx: &watch::Sender<WorldSnapshot>,
+    base: Instant,
+    cancel: &CancellationToken,
+    ever: &mut bool,
+) -> Result<(), SessionEnd> {
+    let mut ctl = connect(cfg, cancel).await?;
+    let mut events = Vec::new();
     let (_, v) = ctl
         .ask(&format!("Version {}", qtm::VERSION), &mut events)
         .await?;
-    let mut names = ask_names(&mut ctl, &mut events).await?;
+    let names = ask_names(&mut ctl, &mut events).await?;
     let port = udp
         .local_addr()
         .map_err(|e| failed(format!("the UDP socket: {e}")))?
@@ -237,13 +236,19 @@ async fn session(
         tracing::info!(server = %cfg.server, answer = %v, bodies = ?names, udp_port = port, "QTM connected: streaming 6D");
     }
     *ever = true;
-    let mut frame = Frame6d::default();
-    let mut mframe = MocapFrame::default();
+    let mut st = Streaming {
+        map: cfg.axis_map(),
+        server: cfg.server,
+        base,
+        names,
+        frame: Frame6d::default(),
+        mframe: MocapFrame::default(),
+        last_rx: Instant::now(),
+        last_names_req: Instant::now(),
+        warned_count: false,
+        awaiting_names: false,
+    };
     let mut dbuf = vec![0u8; 65_536];
-    let mut last_rx = Instant::now();
-    let mut last_names_req = Instant::now();
-    let mut warned_count = false;
-    let mut awaiting_names = false;
     let timeout = Duration::from_secs_f64(cfg.server_timeout_s.max(0.2));
     loop {
         events.clear();
@@ -258,88 +263,128 @@ async fn session(
                     Some((packet::EVENT, p)) => events.extend(p.first().copied()),
                     Some((packet::ERROR, p)) => return Err(failed(format!("QTM refused streaming 6D: {}", qtm::text(&p)))),
                     Some((packet::XML, p)) => {
-                        names = qtm::parse_6d_names(qtm::text(&p)).map_err(|e| failed(format!("QTM's 6D parameters: {e}")))?;
-                        awaiting_names = false;
+                        st.names = qtm::parse_6d_names(qtm::text(&p)).map_err(|e| failed(format!("QTM's 6D parameters: {e}")))?;
+                        st.awaiting_names = false;
                     }
-                    Some(_) => last_rx = Instant::now(),
+                    Some(_) => st.last_rx = Instant::now(),
                 }
             }
             r = udp.recv_from(&mut dbuf) => {
                 let Ok((n, from)) = r else { continue };
-                if !same_host(from, cfg.server) {
-                    let k = world.foreign_datagram();
-                    if k.is_power_of_two() {
-                        tracing::warn!(%from, server = %cfg.server, count = k, "ignoring a datagram that is not from the QTM host");
-                    }
+                if st.on_datagram(&mut ctl, world, &dbuf[..n], from).await? {
                     tx.send_modify(|s| world.publish_into(s));
-                    continue;
                 }
-                last_rx = Instant::now();
-                let decoded = match qtm::split_packet(&dbuf[..n]) {
-                    Ok(Some((packet::DATA, payload, _))) => qtm::decode_6d(payload, &mut frame),
-                    Ok(Some(_)) => continue,
-                    Ok(None) => Err(qtm::QtmError::Truncated("datagram")),
-                    Err(e) => Err(e),
-                };
-                match decoded {
-                    Ok(()) if awaiting_names => {
-                        // A restarted measurement's frames may list other bodies in another
-                        // order: none is named until its new parameters are in.
-                        if last_names_req.elapsed() >= Duration::from_secs(1) {
-                            ctl.send("GetParameters 6D").await?;
-                            last_names_req = Instant::now();
-                        }
-                    }
-                    Ok(()) if frame.bodies.len() != names.len() => {
-                        // Not taken until the names fit: a body must never get another's name.
-                        awaiting_names = true;
-                        let why = format!("QTM's 6D frames hold {} bodies but its parameters name {}: waiting for the parameters", frame.bodies.len(), names.len());
-                        if !warned_count {
-                            tracing::warn!("{why}");
-                            warned_count = true;
-                        }
-                        world.set_problem(Some(&why));
-                        if last_names_req.elapsed() >= Duration::from_secs(1) {
-                            ctl.send("GetParameters 6D").await?;
-                            last_names_req = Instant::now();
-                        }
-                    }
-                    Ok(()) => {
-                        world.set_problem(frame.bodies.is_empty().then_some(NO_BODIES));
-                        qtm_to_mocap(&frame, &names, &map, &mut mframe);
-                        world.ingest(&mframe, seconds_since(base));
-                    }
-                    Err(e) => {
-                        world.decode_error();
-                        if world.stats().decode_errors.is_power_of_two() {
-                            tracing::warn!(%from, error = %e, count = world.stats().decode_errors, "undecodable QTM datagram");
-                        }
-                    }
-                }
-                tx.send_modify(|s| world.publish_into(s));
             }
         }
         for e in events.drain(..) {
-            if e == qtm::event::QTM_SHUTTING_DOWN {
-                return Err(failed(format!("QTM at {} is shutting down", cfg.server)));
-            }
-            if qtm::event::restarts_measurement(e) {
-                tracing::info!(
-                    event = e,
-                    "QTM's measurement restarted: asking for the 6D bodies again"
-                );
-                ctl.send("GetParameters 6D").await?;
-                last_names_req = Instant::now();
-                awaiting_names = true;
-            }
+            st.on_event(&mut ctl, e).await?;
         }
-        if last_rx.elapsed() > timeout {
+        if st.last_rx.elapsed() > timeout {
             return Err(failed(format!(
                 "nothing from QTM at {} for {:.1} s (measurement stopped, or frames blocked on their way to UDP port {port}?)",
                 cfg.server,
                 timeout.as_secs_f64()
             )));
         }
+    }
+}
+
+/// A streaming session's state: the body names in index order (from the last 6D parameters)
+/// and whether frames wait for new ones.
+struct Streaming {
+    map: AxisMap,
+    server: std::net::SocketAddr,
+    base: Instant,
+    names: Vec<String>,
+    frame: Frame6d,
+    mframe: MocapFrame,
+    last_rx: Instant,
+    last_names_req: Instant,
+    warned_count: bool,
+    awaiting_names: bool,
+}
+
+impl Streaming {
+    /// Asks for the 6D parameters again, at most once a second.
+    async fn ask_names_again(&mut self, ctl: &mut Control) -> Result<(), SessionEnd> {
+        if self.last_names_req.elapsed() >= Duration::from_secs(1) {
+            ctl.send("GetParameters 6D").await?;
+            self.last_names_req = Instant::now();
+        }
+        Ok(())
+    }
+
+    /// One datagram on the UDP port: only from QTM's host; a 6D frame goes into the world once
+    /// its bodies and the names fit. True when the world has news to publish.
+    async fn on_datagram(
+        &mut self,
+        ctl: &mut Control,
+        world: &mut World,
+        data: &[u8],
+        from: std::net::SocketAddr,
+    ) -> Result<bool, SessionEnd> {
+        if !same_host(from, self.server) {
+            let k = world.foreign_datagram();
+            if k.is_power_of_two() {
+                tracing::warn!(%from, server = %self.server, count = k, "ignoring a datagram that is not from the QTM host");
+            }
+            return Ok(true);
+        }
+        self.last_rx = Instant::now();
+        let decoded = match qtm::split_packet(data) {
+            Ok(Some((packet::DATA, payload, _))) => qtm::decode_6d(payload, &mut self.frame),
+            Ok(Some(_)) => return Ok(false),
+            Ok(None) => Err(qtm::QtmError::Truncated("datagram")),
+            Err(e) => Err(e),
+        };
+        match decoded {
+            Ok(()) if self.awaiting_names => {
+                // A restarted measurement's frames may list other bodies in another order:
+                // none is named until its new parameters are in.
+                self.ask_names_again(ctl).await?;
+            }
+            Ok(()) if self.frame.bodies.len() != self.names.len() => {
+                // Not taken until the names fit: a body must never get another's name.
+                self.awaiting_names = true;
+                let why = format!("QTM's 6D frames hold {} bodies but its parameters name {}: waiting for the parameters", self.frame.bodies.len(), self.names.len());
+                if !self.warned_count {
+                    tracing::warn!("{why}");
+                    self.warned_count = true;
+                }
+                world.set_problem(Some(&why));
+                self.ask_names_again(ctl).await?;
+            }
+            Ok(()) => {
+                world.set_problem(self.frame.bodies.is_empty().then_some(NO_BODIES));
+                qtm_to_mocap(&self.frame, &self.names, &self.map, &mut self.mframe);
+                world.ingest(&self.mframe, seconds_since(self.base));
+            }
+            Err(e) => {
+                world.decode_error();
+                if world.stats().decode_errors.is_power_of_two() {
+                    tracing::warn!(%from, error = %e, count = world.stats().decode_errors, "undecodable QTM datagram");
+                }
+            }
+        }
+        Ok(true)
+    }
+
+    /// A QTM event: shutting down ends the session; a restarted measurement asks the names
+    /// again.
+    async fn on_event(&mut self, ctl: &mut Control, e: u8) -> Result<(), SessionEnd> {
+        if e == qtm::event::QTM_SHUTTING_DOWN {
+            return Err(failed(format!("QTM at {} is shutting down", self.server)));
+        }
+        if qtm::event::restarts_measurement(e) {
+            tracing::info!(
+                event = e,
+                "QTM's measurement restarted: asking for the 6D bodies again"
+            );
+            ctl.send("GetParameters 6D").await?;
+            self.last_names_req = Instant::now();
+            self.awaiting_names = true;
+        }
+        Ok(())
     }
 }
 

@@ -44,6 +44,26 @@ pub async fn run_vrpn(
     }
 }
 
+/// Connects to the VRPN server and sends our cookie; `Err(None)` when cancelled.
+async fn connect(
+    server: std::net::SocketAddr,
+    cancel: &CancellationToken,
+) -> Result<TcpStream, Option<String>> {
+    let mut stream = tokio::select! {
+        _ = cancel.cancelled() => return Err(None),
+        r = tokio::time::timeout(Duration::from_secs(3), TcpStream::connect(server)) => match r {
+            Err(_) => return Err(Some(format!("no answer from the VRPN server at {server} within 3 s"))),
+            Ok(Err(e)) => return Err(Some(format!("cannot connect to the VRPN server at {server}: {e} (is the rig's VRPN output on, and is {} its port, 3883 by default?)", server.port()))),
+            Ok(Ok(s)) => s,
+        },
+    };
+    let _ = stream.set_nodelay(true);
+    if let Err(e) = stream.write_all(vrpn::COOKIE).await {
+        return Err(Some(format!("VRPN server at {server}: {e}")));
+    }
+    Ok(stream)
+}
+
 /// One connection; `None` when cancelled, else why it ended.
 async fn session(
     cfg: &SourceConfig,
@@ -54,29 +74,26 @@ async fn session(
     cancel: &CancellationToken,
     ever: &mut bool,
 ) -> Option<String> {
-    let map = cfg.axis_map();
     let server = cfg.server;
-    let mut stream = tokio::select! {
-        _ = cancel.cancelled() => return None,
-        r = tokio::time::timeout(Duration::from_secs(3), TcpStream::connect(server)) => match r {
-            Err(_) => return Some(format!("no answer from the VRPN server at {server} within 3 s")),
-            Ok(Err(e)) => return Some(format!("cannot connect to the VRPN server at {server}: {e} (is the rig's VRPN output on, and is {} its port, 3883 by default?)", server.port())),
-            Ok(Ok(s)) => s,
-        },
+    let mut stream = match connect(server, cancel).await {
+        Ok(s) => s,
+        Err(why) => return why,
     };
-    let _ = stream.set_nodelay(true);
-    if let Err(e) = stream.write_all(vrpn::COOKIE).await {
-        return Some(format!("VRPN server at {server}: {e}"));
-    }
     let mut buf: Vec<u8> = Vec::with_capacity(65_536);
     let mut chunk = vec![0u8; 65_536];
     let mut cookie_ok = false;
-    let mut names = Names::default();
-    let mut mframe = MocapFrame::default();
+    let mut reports = Reports {
+        map: cfg.axis_map(),
+        sensor: cfg.sensor,
+        aliases,
+        base,
+        names: Names::default(),
+        mframe: MocapFrame::default(),
+        frame_len: 0,
+        frames: 0,
+    };
     let timeout = Duration::from_secs_f64(cfg.server_timeout_s.max(0.2));
-    let mut frames = 0u64;
     loop {
-        let mut frame_len = 0usize;
         let n = tokio::select! {
             _ = cancel.cancelled() => return None,
             r = tokio::time::timeout(timeout, stream.read(&mut chunk)) => match r {
@@ -104,28 +121,65 @@ async fn session(
             }
             *ever = true;
         }
+        let used = match reports.read(&buf, world) {
+            Ok(used) => used,
+            Err(e) => {
+                return Some(format!(
+                    "the VRPN server at {server} sent a bad message ({e})"
+                ))
+            }
+        };
+        if reports.frame_len > 0 {
+            world.set_problem(None);
+            reports.finish(world);
+            tx.send_modify(|s| world.publish_into(s));
+        }
+        buf.drain(..used);
+    }
+}
+
+/// The tracker reports of a connection, gathered into frames: the reports of one server cycle
+/// arrive together and make one frame of several bodies (a body seen twice starts the next).
+struct Reports<'a> {
+    map: crate::geometry::AxisMap,
+    sensor: i32,
+    aliases: &'a [(String, String)],
+    base: Instant,
+    names: Names,
+    mframe: MocapFrame,
+    /// Bodies in the frame being gathered.
+    frame_len: usize,
+    frames: u64,
+}
+
+impl Reports<'_> {
+    /// The frame gathered so far, into the world.
+    fn finish(&mut self, world: &mut World) {
+        flush(
+            &mut self.mframe,
+            &mut self.frame_len,
+            &mut self.frames,
+            self.base,
+            world,
+        );
+    }
+
+    /// The whole messages at the start of `buf`: descriptions learnt, tracker reports of the
+    /// configured sensor gathered. Returns the bytes used.
+    fn read(&mut self, buf: &[u8], world: &mut World) -> Result<usize, vrpn::VrpnError> {
         let mut used = 0usize;
-        loop {
-            let (h, payload, len) = match vrpn::split_message(&buf[used..]) {
-                Ok(Some(m)) => m,
-                Ok(None) => break,
-                Err(e) => {
-                    return Some(format!(
-                        "the VRPN server at {server} sent a bad message ({e})"
-                    ))
-                }
-            };
+        while let Some((h, payload, len)) = vrpn::split_message(&buf[used..])? {
             used += len;
-            if names.learn(&h, payload) {
+            if self.names.learn(&h, payload) {
                 if h.kind == vrpn::SENDER_DESCRIPTION {
                     tracing::info!(
-                        tracker = names.sender(h.sender).unwrap_or("?"),
+                        tracker = self.names.sender(h.sender).unwrap_or("?"),
                         "VRPN tracker announced"
                     );
                 }
                 continue;
             }
-            if h.kind < 0 || names.kind(h.kind) != Some(vrpn::POS_QUAT) {
+            if h.kind < 0 || self.names.kind(h.kind) != Some(vrpn::POS_QUAT) {
                 continue;
             }
             let r = match vrpn::decode_pos_quat(payload) {
@@ -138,40 +192,55 @@ async fn session(
                     continue;
                 }
             };
-            if r.sensor != cfg.sensor {
+            if r.sensor != self.sensor {
                 continue;
             }
-            let Some(tracker) = names.sender(h.sender) else {
+            let Some(tracker) = self.names.sender(h.sender) else {
                 continue;
             };
-            let name = aliases
+            let name = self
+                .aliases
                 .iter()
                 .find(|(t, _)| t == tracker)
                 .map_or(tracker, |(_, n)| n.as_str());
-            // The reports of one server cycle arrive together: one frame of several bodies
-            // (a body seen twice starts the next frame).
-            if frame_len > 0
-                && mframe.bodies[..frame_len]
-                    .iter()
-                    .any(|b| b.name.as_deref() == Some(name))
-            {
-                frames += 1;
-                finish_frame(&mut mframe, frame_len, frames);
-                world.ingest(&mframe, seconds_since(base));
-                frame_len = 0;
+            let seen = self.mframe.bodies[..self.frame_len]
+                .iter()
+                .any(|b| b.name.as_deref() == Some(name));
+            if self.frame_len > 0 && seen {
+                flush(
+                    &mut self.mframe,
+                    &mut self.frame_len,
+                    &mut self.frames,
+                    self.base,
+                    world,
+                );
             }
-            add_report(&r, name, h.time_s(), &map, &mut mframe, frame_len);
-            frame_len += 1;
+            add_report(
+                &r,
+                name,
+                h.time_s(),
+                &self.map,
+                &mut self.mframe,
+                self.frame_len,
+            );
+            self.frame_len += 1;
         }
-        if frame_len > 0 {
-            world.set_problem(None);
-            frames += 1;
-            finish_frame(&mut mframe, frame_len, frames);
-            world.ingest(&mframe, seconds_since(base));
-            tx.send_modify(|s| world.publish_into(s));
-        }
-        buf.drain(..used);
+        Ok(used)
     }
+}
+
+/// The first `frame_len` bodies of `mframe` as frame number `frames + 1`, into the world.
+fn flush(
+    mframe: &mut MocapFrame,
+    frame_len: &mut usize,
+    frames: &mut u64,
+    base: Instant,
+    world: &mut World,
+) {
+    *frames += 1;
+    finish_frame(mframe, *frame_len, *frames);
+    world.ingest(mframe, seconds_since(base));
+    *frame_len = 0;
 }
 
 /// Puts a tracker report at `out.bodies[i]` (reusing the slot and its name's string): position

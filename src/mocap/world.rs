@@ -6,9 +6,9 @@
 //! Rejected — counted by reason, never fatal: non-finite values, untracked bodies, duplicated
 //! or out-of-order frames and samples, and jumps faster than `max_speed`.
 
-use super::MocapFrame;
+use super::{BodySample, MocapFrame};
 use crate::control::estimate::{Update, VelocityFilter};
-use crate::geometry::{Quat, Vec3};
+use crate::geometry::{Quat, QuatExt, Vec3, Vec3Ext};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
@@ -251,9 +251,24 @@ impl World {
     /// Ingests one decoded frame that arrived at `received_s`. Returns how many body samples
     /// were accepted.
     pub fn ingest(&mut self, frame: &MocapFrame, received_s: f64) -> usize {
+        if !self.accept_frame(frame, received_s) {
+            return 0;
+        }
+        let mut accepted = 0;
+        for (k, b) in frame.bodies.iter().enumerate() {
+            if self.ingest_body(k, b, frame.timestamp_s, received_s) {
+                accepted += 1;
+            }
+        }
+        accepted
+    }
+
+    /// The frame as a whole: a finite timestamp, not a repeat or older than the last (a source
+    /// that restarted starts again), dropped frames counted; the rate and latency noted.
+    fn accept_frame(&mut self, frame: &MocapFrame, received_s: f64) -> bool {
         if !frame.timestamp_s.is_finite() {
             self.reject(Reject::NonFinite);
-            return 0;
+            return false;
         }
         if let (Some(n), Some((last_n, last_t))) = (frame.frame_number, self.last_frame) {
             let restarted =
@@ -262,10 +277,10 @@ impl World {
                 self.source_restarted();
             } else if n == last_n {
                 self.reject(Reject::DuplicateFrame);
-                return 0;
+                return false;
             } else if n < last_n {
                 self.reject(Reject::OutOfOrderFrame);
-                return 0;
+                return false;
             } else {
                 self.snapshot.stats.dropped_frames += (n - last_n - 1) as u64;
             }
@@ -290,140 +305,158 @@ impl World {
         if frame.latency_s.is_some() {
             stats.latency_s = frame.latency_s;
         }
-        let mut accepted = 0;
-        for (k, b) in frame.bodies.iter().enumerate() {
-            let name = b.name.as_deref().filter(|n| !n.is_empty());
-            if name.is_none() && b.id.is_none() {
-                self.reject(Reject::NonFinite);
-                continue;
-            }
-            // Find the track without building a key (no allocation per frame).
-            // Sources list their bodies in the same order frame after frame: the track at the
-            // body's own place is tried first, so a frame of n bodies costs O(n), not O(n²).
-            let is_it = |t: &Track| match name {
-                Some(n) => t.state.key == n,
-                None => t.named_by_id && t.state.id == b.id,
-            };
-            let mut found = match self.tracks.get(k) {
-                Some(t) if is_it(t) => Some(k),
-                _ => self.tracks.iter().position(is_it),
-            };
-            if let (None, Some(n)) = (found, name) {
-                // The name arrived (NatNet MODELDEF) after frames keyed by id: the `id:N` track
-                // becomes the named one instead of lingering beside it.
-                if let Some(i) = self
-                    .tracks
-                    .iter()
-                    .position(|t| t.named_by_id && b.id.is_some() && t.state.id == b.id)
-                {
-                    let (role, radius) = self
-                        .role_of(Some(n), b.id)
-                        .map_or((None, 0.0), |c| (Some(c.role), c.radius_m));
-                    let t = &mut self.tracks[i];
-                    t.named_by_id = false;
-                    t.role_for = None;
-                    t.state.key = n.to_string();
-                    t.state.role = role;
-                    t.state.radius_m = radius;
-                    found = Some(i);
-                }
-            }
-            if !b.tracked {
-                if let Some(i) = found {
-                    self.tracks[i].state.tracked = false;
-                }
-                self.reject(Reject::Untracked);
-                continue;
-            }
-            let att_ok = b.att.w.is_finite()
-                && b.att.x.is_finite()
-                && b.att.y.is_finite()
-                && b.att.z.is_finite();
-            if !b.pos.is_finite() || !att_ok {
-                self.reject(Reject::NonFinite);
-                continue;
-            }
-            // The configured role, looked up once per track (a scan of the configured bodies).
-            let cached = found
-                .map(|i| &self.tracks[i])
-                .filter(|t| t.role_for == Some(b.id))
-                .map(|t| (t.state.role, t.state.radius_m));
-            let (role, radius) = cached.unwrap_or_else(|| {
-                self.role_of(name, b.id)
-                    .map_or((None, 0.0), |c| (Some(c.role), c.radius_m))
-            });
-            let idx = match found {
-                Some(i) => i,
-                None => {
-                    let key = match (name, b.id) {
-                        (Some(n), _) => n.to_string(),
-                        (None, id) => format!("id:{}", id.unwrap_or_default()),
-                    };
-                    self.tracks.push(Track {
-                        named_by_id: name.is_none(),
-                        state: BodyState {
-                            key,
-                            id: b.id,
-                            role,
-                            radius_m: radius,
-                            pos: b.pos,
-                            vel: Vec3::ZERO,
-                            att: b.att,
-                            yaw: b.att.yaw(),
-                            tracked: true,
-                            t_s: f64::NEG_INFINITY,
-                            received_s,
-                        },
-                        filter: VelocityFilter::default(),
-                        last_t: f64::NEG_INFINITY,
-                        role_for: None,
-                    });
-                    self.tracks.len() - 1
-                }
-            };
-            let max_speed = self.cfg.max_speed;
-            let t = &mut self.tracks[idx];
-            if frame.timestamp_s <= t.last_t {
-                *self
-                    .snapshot
-                    .stats
-                    .rejected
-                    .entry(Reject::OutOfOrderSample)
-                    .or_insert(0) += 1;
-                continue;
-            }
-            if t.last_t.is_finite() {
-                let dt = frame.timestamp_s - t.last_t;
-                if (b.pos - t.state.pos).norm() > max_speed * dt + 1e-3 {
-                    *self
-                        .snapshot
-                        .stats
-                        .rejected
-                        .entry(Reject::Jump)
-                        .or_insert(0) += 1;
-                    continue;
-                }
-            }
-            match t.filter.update(frame.timestamp_s, b.pos) {
-                Update::Accepted | Update::Initialised => {}
-                Update::NotNewer | Update::NotFinite => continue,
-            }
-            let vel = t.filter.estimate().map_or(Vec3::ZERO, |(_, _, v)| v);
-            t.last_t = frame.timestamp_s;
-            t.state.id = b.id.or(t.state.id);
-            t.state.role = role;
-            t.state.radius_m = radius;
-            t.role_for = Some(b.id);
-            t.state.pos = b.pos;
-            t.state.vel = vel;
-            t.state.att = b.att;
-            t.state.yaw = b.att.yaw();
-            t.state.t_s = frame.timestamp_s;
-            t.state.received_s = received_s;
-            t.state.tracked = true;
-            accepted += 1;
+        true
+    }
+
+    /// The track of a body (the `k`-th of its frame), without building a key (no allocation
+    /// per frame). Sources list their bodies in the same order frame after frame: the track at
+    /// the body's own place is tried first, so a frame of n bodies costs O(n), not O(n²).
+    fn find_track(&mut self, k: usize, name: Option<&str>, id: Option<i32>) -> Option<usize> {
+        let is_it = |t: &Track| match name {
+            Some(n) => t.state.key == n,
+            None => t.named_by_id && t.state.id == id,
+        };
+        let found = match self.tracks.get(k) {
+            Some(t) if is_it(t) => Some(k),
+            _ => self.tracks.iter().position(is_it),
+        };
+        let (None, Some(n)) = (found, name) else {
+            return found;
+        };
+        // The name arrived (NatNet MODELDEF) after frames keyed by id: the `id:N` track becomes
+        // the named one instead of lingering beside it.
+        let i = self
+            .tracks
+            .iter()
+            .position(|t| t.named_by_id && id.is_some() && t.state.id == id)?;
+        let (role, radius) = self
+            .role_of(Some(n), id)
+            .map_or((None, 0.0), |c| (Some(c.role), c.radius_m));
+        let t = &mut self.tracks[i];
+        t.named_by_id = false;
+        t.role_for = None;
+        t.state.key = n.to_string();
+        t.state.role = role;
+        t.state.radius_m = radius;
+        Some(i)
+    }
+
+    /// One body of a frame: untracked and non-finite samples refused, its track found (or
+    /// started), then updated. True when the sample was taken.
+    fn ingest_body(&mut self, k: usize, b: &BodySample, frame_t: f64, received_s: f64) -> bool {
+        let name = b.name.as_deref().filter(|n| !n.is_empty());
+        if name.is_none() && b.id.is_none() {
+            self.reject(Reject::NonFinite);
+            return false;
         }
-        accepted
+        let found = self.find_track(k, name, b.id);
+        if !b.tracked {
+            if let Some(i) = found {
+                self.tracks[i].state.tracked = false;
+            }
+            self.reject(Reject::Untracked);
+            return false;
+        }
+        let att_ok = b.att.w.is_finite()
+            && b.att.i.is_finite()
+            && b.att.j.is_finite()
+            && b.att.k.is_finite();
+        if !b.pos.is_finite() || !att_ok {
+            self.reject(Reject::NonFinite);
+            return false;
+        }
+        // The configured role, looked up once per track (a scan of the configured bodies).
+        let cached = found
+            .map(|i| &self.tracks[i])
+            .filter(|t| t.role_for == Some(b.id))
+            .map(|t| (t.state.role, t.state.radius_m));
+        let (role, radius) = cached.unwrap_or_else(|| {
+            self.role_of(name, b.id)
+                .map_or((None, 0.0), |c| (Some(c.role), c.radius_m))
+        });
+        let idx = match found {
+            Some(i) => i,
+            None => self.new_track(name, b, role, radius, received_s),
+        };
+        self.update_track(idx, b, frame_t, (role, radius), received_s)
+    }
+
+    fn new_track(
+        &mut self,
+        name: Option<&str>,
+        b: &BodySample,
+        role: Option<Role>,
+        radius_m: f64,
+        received_s: f64,
+    ) -> usize {
+        let key = match (name, b.id) {
+            (Some(n), _) => n.to_string(),
+            (None, id) => format!("id:{}", id.unwrap_or_default()),
+        };
+        self.tracks.push(Track {
+            named_by_id: name.is_none(),
+            state: BodyState {
+                key,
+                id: b.id,
+                role,
+                radius_m,
+                pos: b.pos,
+                vel: Vec3::zeros(),
+                att: b.att,
+                yaw: b.att.yaw(),
+                tracked: true,
+                t_s: f64::NEG_INFINITY,
+                received_s,
+            },
+            filter: VelocityFilter::default(),
+            last_t: f64::NEG_INFINITY,
+            role_for: None,
+        });
+        self.tracks.len() - 1
+    }
+
+    /// A track takes a sample newer than its last and within `max_speed` of it (a jump is a
+    /// mislabelled marker set, refused); its velocity comes from the filter.
+    fn update_track(
+        &mut self,
+        idx: usize,
+        b: &BodySample,
+        frame_t: f64,
+        (role, radius): (Option<Role>, f64),
+        received_s: f64,
+    ) -> bool {
+        let max_speed = self.cfg.max_speed;
+        let t = &mut self.tracks[idx];
+        let rejected = &mut self.snapshot.stats.rejected;
+        if frame_t <= t.last_t {
+            *rejected.entry(Reject::OutOfOrderSample).or_insert(0) += 1;
+            return false;
+        }
+        if t.last_t.is_finite() {
+            let dt = frame_t - t.last_t;
+            if (b.pos - t.state.pos).norm() > max_speed * dt + 1e-3 {
+                *rejected.entry(Reject::Jump).or_insert(0) += 1;
+                return false;
+            }
+        }
+        match t.filter.update(frame_t, b.pos) {
+            Update::Accepted | Update::Initialised => {}
+            Update::NotNewer | Update::NotFinite => return false,
+        }
+        let vel = t.filter.estimate().map_or(Vec3::zeros(), |(_, _, v)| v);
+        t.last_t = frame_t;
+        t.state.id = b.id.or(t.state.id);
+        t.state.role = role;
+        t.state.radius_m = radius;
+        t.role_for = Some(b.id);
+        t.state.pos = b.pos;
+        t.state.vel = vel;
+        t.state.att = b.att;
+        t.state.yaw = b.att.yaw();
+        t.state.t_s = frame_t;
+        t.state.received_s = received_s;
+        t.state.tracked = true;
+        true
     }
 
     /// The current snapshot (bodies in first-seen order), with `seq` advanced.
@@ -490,7 +523,7 @@ mod tests {
             id: None,
             name: Some(name.into()),
             pos,
-            att: Quat::IDENTITY,
+            att: Quat::identity(),
             tracked: true,
         }
     }
@@ -598,7 +631,7 @@ mod tests {
                 name: None,
                 ..sample("", Vec3::new(2.0, 0.0, -1.0))
             });
-            f.bodies.push(sample("wand", Vec3::ZERO));
+            f.bodies.push(sample("wand", Vec3::zeros()));
             assert_eq!(w.ingest(&f, 100.0 + t), 3);
         }
         let s = w.publish();
@@ -630,7 +663,7 @@ mod tests {
         assert_eq!(w.ingest(&frame(2, 0.008, vec![nan, untracked]), 0.02), 0);
         assert_eq!(
             w.ingest(
-                &frame(3, 0.016, vec![sample("cf1", p + 5.0 * Vec3::X)]),
+                &frame(3, 0.016, vec![sample("cf1", p + 5.0 * Vec3::x())]),
                 0.03
             ),
             0

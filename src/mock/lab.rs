@@ -53,7 +53,7 @@ impl ReplayLab {
                 id: DRONE_ID,
                 name: "drone1".into(),
                 pos,
-                att: Quat::from_euler(0.0, 0.0, yaw),
+                att: Quat::from_euler_angles(0.0, 0.0, yaw),
                 tracked: true,
             });
             let target = match &self.scenario.course {
@@ -64,7 +64,7 @@ impl ReplayLab {
                 id: TARGET_ID,
                 name: "target".into(),
                 pos: target,
-                att: Quat::IDENTITY,
+                att: Quat::identity(),
                 tracked: true,
             });
         }
@@ -73,7 +73,7 @@ impl ReplayLab {
                 id: FIRST_OBSTACLE_ID + k as i32,
                 name: format!("obstacle{}", k + 1),
                 pos: o.pos + tl * o.vel,
-                att: Quat::IDENTITY,
+                att: Quat::identity(),
                 tracked: true,
             });
         }

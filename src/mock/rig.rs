@@ -348,7 +348,7 @@ pub async fn run_json_emitter(
                 serde_json::json!({
                     "name": b.name, "id": b.id,
                     "pos": [b.pos.x, b.pos.y, b.pos.z],
-                    "quat": [b.att.x, b.att.y, b.att.z, b.att.w],
+                    "quat": [b.att.i, b.att.j, b.att.k, b.att.w],
                     "tracked": b.tracked,
                 })
             })

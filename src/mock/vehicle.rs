@@ -24,7 +24,7 @@
 //! Flown by MAVSDK and MAVProxy in `tests/gcs.rs`.
 
 use crate::control::Command as Setpoint;
-use crate::geometry::{wrap_pi, Quat, Vec3};
+use crate::geometry::{quat, wrap_pi, Quat, QuatExt, Vec3, Vec3Ext};
 use crate::link::flavour::{self, Flavour, FlightMode};
 use crate::sim::plant::{PlantParams, QuadrotorPlant};
 // PING and REQUEST_AUTOPILOT_CAPABILITIES are deprecated in the definitions, but ground stations
@@ -34,9 +34,9 @@ use mavlink::dialects::common::{
     MavAutopilot, MavCmd, MavLandedState, MavMessage, MavModeFlag, MavParamType,
     MavProtocolCapability, MavResult, MavSeverity, MavState, MavSysStatusSensor,
     MavSysStatusSensorExtended, MavType, MavVtolState, ATTITUDE_DATA, AUTOPILOT_VERSION_DATA,
-    COMMAND_ACK_DATA, EXTENDED_SYS_STATE_DATA, HEARTBEAT_DATA, HOME_POSITION_DATA,
-    LOCAL_POSITION_NED_DATA, MISSION_COUNT_DATA, PARAM_VALUE_DATA, PING_DATA, STATUSTEXT_DATA,
-    SYS_STATUS_DATA,
+    COMMAND_ACK_DATA, COMMAND_LONG_DATA, EXTENDED_SYS_STATE_DATA, HEARTBEAT_DATA,
+    HOME_POSITION_DATA, LOCAL_POSITION_NED_DATA, MISSION_COUNT_DATA, PARAM_VALUE_DATA, PING_DATA,
+    STATUSTEXT_DATA, SYS_STATUS_DATA,
 };
 use mavlink::{AsyncMavConnection, MavHeader};
 use std::sync::Arc;
@@ -90,7 +90,7 @@ impl VehicleConfig {
             system_id: 1,
             component_id: 1,
             position_source: PositionSource::Simulated,
-            start: Vec3::ZERO,
+            start: Vec3::zeros(),
             plant: PlantParams::default(),
             offboard_loss_s: 1.0,
             guided_timeout_s: 3.0,
@@ -466,7 +466,7 @@ impl Autopilot {
                             && o.estimator_type != MavEstimatorType::MAV_ESTIMATOR_TYPE_MOCAP
                     }
                 };
-                let q = Quat::new(o.q[0].into(), o.q[1].into(), o.q[2].into(), o.q[3].into());
+                let q = quat(o.q[0].into(), o.q[1].into(), o.q[2].into(), o.q[3].into());
                 let finite = [o.x, o.y, o.z, o.q[0], o.q[1], o.q[2], o.q[3]]
                     .iter()
                     .all(|c| c.is_finite());
@@ -478,7 +478,7 @@ impl Autopilot {
                 self.external_pos = Some(Vec3::new(o.x.into(), o.y.into(), o.z.into()));
                 let v = Vec3::new(o.vx.into(), o.vy.into(), o.vz.into());
                 // The velocity is in the child frame (BODY_FRD): rotate it by the attitude.
-                self.external_vel_ned = v.is_finite().then(|| q.normalized().rotate(v));
+                self.external_vel_ned = v.is_finite().then(|| q.transform_vector(&v));
                 self.on_external_pose(now_s);
             }
             _ => {}
@@ -503,78 +503,12 @@ impl Autopilot {
 
     /// A COMMAND_LONG; returns the ACK result.
     pub fn on_command(&mut self, cmd: MavCmd, p: [f32; 7], now_s: f64) -> MavResult {
-        let f = self.cfg.flavour;
         match cmd {
-            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM => {
-                if p[0] >= 0.5 {
-                    if self.armed {
-                        return MavResult::MAV_RESULT_ACCEPTED;
-                    }
-                    if !self.has_position(now_s) {
-                        return self.deny("Arming denied: no position estimate");
-                    }
-                    self.armed = true;
-                    self.touchdown_s = None;
-                    MavResult::MAV_RESULT_ACCEPTED
-                } else {
-                    let forced = (p[1] - 21196.0).abs() < 0.5;
-                    if self.in_air && !forced {
-                        return self.deny("Disarming denied: not landed");
-                    }
-                    self.armed = false;
-                    self.in_air = false;
-                    MavResult::MAV_RESULT_ACCEPTED
-                }
-            }
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM => self.on_arm_disarm(p, now_s),
             MavCmd::MAV_CMD_NAV_TAKEOFF if self.refuse_takeoff => {
                 self.deny("Takeoff denied: pre-flight check failed (injected)")
             }
-            MavCmd::MAV_CMD_NAV_TAKEOFF => {
-                let alt = match f {
-                    // ArduCopter: p7 is the height above home.
-                    Flavour::Ardupilot if p[6].is_finite() && p[6] > 0.0 => f64::from(p[6]),
-                    // PX4's Navigator reads a finite p7 as an AMSL altitude: above home only
-                    // what exceeds the origin's altitude; one not above the vehicle falls back to
-                    // MIS_TAKEOFF_ALT (PROTOCOLS.md D5). NaN = MIS_TAKEOFF_ALT.
-                    Flavour::Px4
-                        if p[6].is_finite() && f64::from(p[6]) - self.cfg.home_amsl_m > 0.5 =>
-                    {
-                        f64::from(p[6]) - self.cfg.home_amsl_m
-                    }
-                    _ => self.param("MIS_TAKEOFF_ALT").max(0.5),
-                };
-                match f {
-                    Flavour::Ardupilot => {
-                        if self.mode() != FlightMode::Offboard {
-                            return self.deny("Takeoff denied: not in GUIDED");
-                        }
-                        if !self.armed {
-                            return self.deny("Takeoff denied: not armed");
-                        }
-                        if self.in_air {
-                            return self.deny("Takeoff denied: already flying");
-                        }
-                        self.takeoff_alt = alt;
-                        self.in_air = true;
-                        // GUIDED takeoff: climbs while staying in GUIDED.
-                        self.hold_point = self.plant.state().pos.with_z(self.cfg.start.z - alt);
-                        self.setpoint = None;
-                        MavResult::MAV_RESULT_ACCEPTED
-                    }
-                    Flavour::Px4 => {
-                        if !self.has_position(now_s) {
-                            return self.deny("Takeoff denied: no position estimate");
-                        }
-                        if !self.armed {
-                            return self.deny("Takeoff denied: not armed");
-                        }
-                        self.takeoff_alt = alt;
-                        self.in_air = true;
-                        self.set_mode(FlightMode::Takeoff);
-                        MavResult::MAV_RESULT_ACCEPTED
-                    }
-                }
-            }
+            MavCmd::MAV_CMD_NAV_TAKEOFF => self.on_takeoff(p, now_s),
             MavCmd::MAV_CMD_NAV_LAND => {
                 if !self.armed {
                     return self.deny("Land denied: not armed");
@@ -582,33 +516,104 @@ impl Autopilot {
                 self.set_mode(FlightMode::Land);
                 MavResult::MAV_RESULT_ACCEPTED
             }
-            MavCmd::MAV_CMD_DO_SET_MODE => {
-                let Some(custom) = flavour::mode_from_set_mode(f, p[1], p[2]) else {
-                    return MavResult::MAV_RESULT_DENIED;
-                };
-                let mode = flavour::decode_mode(f, custom);
-                if mode == FlightMode::Other && custom != flavour::custom_mode(f, FlightMode::Other)
-                {
-                    // An unknown or truncated mode: PX4 silently does nothing.
-                    return MavResult::MAV_RESULT_ACCEPTED;
-                }
-                if f == Flavour::Px4
-                    && mode == FlightMode::Offboard
-                    && !self.setpoint_rate_ok(now_s)
-                {
-                    return self.deny("Switching to Offboard rejected: no setpoints");
-                }
-                if f == Flavour::Px4 && mode == FlightMode::Takeoff {
-                    if !self.armed {
-                        return self.deny("Takeoff denied: not armed");
-                    }
-                    self.in_air = true;
-                }
-                self.set_mode(mode);
-                MavResult::MAV_RESULT_ACCEPTED
-            }
+            MavCmd::MAV_CMD_DO_SET_MODE => self.on_set_mode(p, now_s),
             _ => MavResult::MAV_RESULT_UNSUPPORTED,
         }
+    }
+
+    /// MAV_CMD_COMPONENT_ARM_DISARM: arming needs a position estimate; disarming in the air
+    /// needs the force magic number 21196.
+    fn on_arm_disarm(&mut self, p: [f32; 7], now_s: f64) -> MavResult {
+        if p[0] >= 0.5 {
+            if self.armed {
+                return MavResult::MAV_RESULT_ACCEPTED;
+            }
+            if !self.has_position(now_s) {
+                return self.deny("Arming denied: no position estimate");
+            }
+            self.armed = true;
+            self.touchdown_s = None;
+            return MavResult::MAV_RESULT_ACCEPTED;
+        }
+        let forced = (p[1] - 21196.0).abs() < 0.5;
+        if self.in_air && !forced {
+            return self.deny("Disarming denied: not landed");
+        }
+        self.armed = false;
+        self.in_air = false;
+        MavResult::MAV_RESULT_ACCEPTED
+    }
+
+    /// MAV_CMD_NAV_TAKEOFF as each autopilot reads it.
+    fn on_takeoff(&mut self, p: [f32; 7], now_s: f64) -> MavResult {
+        let f = self.cfg.flavour;
+        let alt = match f {
+            // ArduCopter: p7 is the height above home.
+            Flavour::Ardupilot if p[6].is_finite() && p[6] > 0.0 => f64::from(p[6]),
+            // PX4's Navigator reads a finite p7 as an AMSL altitude: above home only what
+            // exceeds the origin's altitude; one not above the vehicle falls back to
+            // MIS_TAKEOFF_ALT (PROTOCOLS.md D5). NaN = MIS_TAKEOFF_ALT.
+            Flavour::Px4 if p[6].is_finite() && f64::from(p[6]) - self.cfg.home_amsl_m > 0.5 => {
+                f64::from(p[6]) - self.cfg.home_amsl_m
+            }
+            _ => self.param("MIS_TAKEOFF_ALT").max(0.5),
+        };
+        match f {
+            Flavour::Ardupilot => {
+                if self.mode() != FlightMode::Offboard {
+                    return self.deny("Takeoff denied: not in GUIDED");
+                }
+                if !self.armed {
+                    return self.deny("Takeoff denied: not armed");
+                }
+                if self.in_air {
+                    return self.deny("Takeoff denied: already flying");
+                }
+                self.takeoff_alt = alt;
+                self.in_air = true;
+                // GUIDED takeoff: climbs while staying in GUIDED.
+                self.hold_point = self.plant.state().pos.with_z(self.cfg.start.z - alt);
+                self.setpoint = None;
+                MavResult::MAV_RESULT_ACCEPTED
+            }
+            Flavour::Px4 => {
+                if !self.has_position(now_s) {
+                    return self.deny("Takeoff denied: no position estimate");
+                }
+                if !self.armed {
+                    return self.deny("Takeoff denied: not armed");
+                }
+                self.takeoff_alt = alt;
+                self.in_air = true;
+                self.set_mode(FlightMode::Takeoff);
+                MavResult::MAV_RESULT_ACCEPTED
+            }
+        }
+    }
+
+    /// MAV_CMD_DO_SET_MODE: p2/p3 as the flavour reads them; PX4's Offboard needs a setpoint
+    /// stream first.
+    fn on_set_mode(&mut self, p: [f32; 7], now_s: f64) -> MavResult {
+        let f = self.cfg.flavour;
+        let Some(custom) = flavour::mode_from_set_mode(f, p[1], p[2]) else {
+            return MavResult::MAV_RESULT_DENIED;
+        };
+        let mode = flavour::decode_mode(f, custom);
+        if mode == FlightMode::Other && custom != flavour::custom_mode(f, FlightMode::Other) {
+            // An unknown or truncated mode: PX4 silently does nothing.
+            return MavResult::MAV_RESULT_ACCEPTED;
+        }
+        if f == Flavour::Px4 && mode == FlightMode::Offboard && !self.setpoint_rate_ok(now_s) {
+            return self.deny("Switching to Offboard rejected: no setpoints");
+        }
+        if f == Flavour::Px4 && mode == FlightMode::Takeoff {
+            if !self.armed {
+                return self.deny("Takeoff denied: not armed");
+            }
+            self.in_air = true;
+        }
+        self.set_mode(mode);
+        MavResult::MAV_RESULT_ACCEPTED
     }
 
     /// The velocity the autopilot commands its own loops this instant.
@@ -709,7 +714,7 @@ impl Autopilot {
             return;
         }
         let sp = self.guidance(now_s);
-        self.plant.step(&sp, Vec3::ZERO, h);
+        self.plant.step(&sp, Vec3::zeros(), h);
         let s = self.plant.state();
         // The ground.
         if s.pos.z >= self.cfg.start.z && self.mode() == FlightMode::Land {
@@ -1042,7 +1047,120 @@ impl MockVehicle {
     }
 }
 
-#[allow(deprecated)]
+/// The task that reads the ground station's messages off the connection.
+fn spawn_reader(
+    conn: Arc<mavlink::AsyncConnection<MavMessage>>,
+    cancel: CancellationToken,
+) -> (
+    tokio::task::JoinHandle<()>,
+    tokio::sync::mpsc::Receiver<(MavHeader, MavMessage)>,
+) {
+    let (in_tx, in_rx) = tokio::sync::mpsc::channel::<(MavHeader, MavMessage)>(256);
+    let task = tokio::spawn(async move {
+        loop {
+            tokio::select! {
+                _ = cancel.cancelled() => return,
+                r = conn.recv() => match r {
+                    Ok(m) => { if in_tx.send(m).await.is_err() { return; } }
+                    Err(_) => tokio::time::sleep(Duration::from_millis(1)).await,
+                },
+            }
+        }
+    });
+    (task, in_rx)
+}
+
+/// When each stream of telemetry is next due (s since start).
+#[derive(Default)]
+struct Due {
+    heartbeat: f64,
+    position: f64,
+    attitude: f64,
+    extended: f64,
+    sys_status: f64,
+    timesync: f64,
+}
+
+impl Due {
+    /// The telemetry due at `now`, at the rates the ground station asked for (or the
+    /// autopilot's defaults).
+    fn messages(&mut self, ap: &Autopilot, now: f64, msgs: &mut Vec<MavMessage>) {
+        let ms = (now * 1000.0) as u32;
+        let interval = |id: u32, default: f64| ap.intervals.get(&id).copied().unwrap_or(default);
+        if now >= self.heartbeat {
+            self.heartbeat = now + 1.0;
+            msgs.push(ap.heartbeat());
+        }
+        if now >= self.position {
+            self.position = now + interval(32, 1.0 / 30.0);
+            msgs.push(ap.local_position(ms));
+        }
+        if now >= self.attitude {
+            self.attitude = now + interval(30, 1.0 / 50.0);
+            msgs.push(ap.attitude(ms));
+        }
+        if now >= self.extended {
+            self.extended = now + 0.5;
+            msgs.push(ap.extended_sys_state());
+        }
+        if now >= self.sys_status {
+            self.sys_status = now + 1.0;
+            msgs.push(ap.sys_status(now));
+        }
+        // PX4 asks at 10 Hz.
+        if now >= self.timesync {
+            self.timesync = now + 0.1;
+            msgs.push(ap.timesync_request(now));
+        }
+    }
+}
+
+/// The faults the test asked for, as far as the vehicle has acted on them.
+#[derive(Default)]
+struct Seen {
+    outages: u64,
+    reboots: u64,
+    rc_switches: u64,
+    /// Deaf and mute until (an outage, a reboot).
+    silent_until: f64,
+}
+
+impl Seen {
+    /// Acts on new faults: an outage silences the vehicle, an RC switch changes its mode, a
+    /// reboot starts it again (its telemetry schedule and queue too).
+    fn apply(
+        &mut self,
+        ctl: &Control,
+        ap: &mut Autopilot,
+        due: &mut Due,
+        out: &mut Outbound,
+        now: f64,
+    ) {
+        if ctl.outages > self.outages {
+            self.outages = ctl.outages;
+            self.silent_until = now + ctl.outage_s;
+        }
+        ap.refuse_takeoff = ctl.refuse_takeoff;
+        if ctl.rc_switches > self.rc_switches {
+            self.rc_switches = ctl.rc_switches;
+            if let Some(m) = ctl.rc_mode {
+                ap.rc_mode_switch(m);
+            }
+        }
+        if ctl.reboots > self.reboots {
+            self.reboots = ctl.reboots;
+            let cfg = ap.cfg.clone();
+            *ap = Autopilot::new(cfg);
+            self.silent_until = now + 1.5;
+            out.clear();
+            *due = Due {
+                timesync: due.timesync,
+                ..Due::default()
+            };
+        }
+    }
+}
+
 async fn run(
     mut ap: Autopilot,
     conn: Arc<mavlink::AsyncConnection<MavMessage>>,
@@ -1056,31 +1174,13 @@ async fn run(
         sequence: 0,
     };
     let mut out = Outbound::new(ap.cfg.system_id.into(), header, ap.cfg.signing_key);
-    let (mut seen_outages, mut seen_reboots, mut seen_rc_switches) = (0u64, 0u64, 0u64);
-    let mut silent_until = 0.0f64;
-    let (in_tx, mut in_rx) = tokio::sync::mpsc::channel::<(MavHeader, MavMessage)>(256);
-    let reader = {
-        let conn = conn.clone();
-        let cancel = cancel.clone();
-        tokio::spawn(async move {
-            loop {
-                tokio::select! {
-                    _ = cancel.cancelled() => return,
-                    r = conn.recv() => match r {
-                        Ok(m) => { if in_tx.send(m).await.is_err() { return; } }
-                        Err(_) => tokio::time::sleep(Duration::from_millis(1)).await,
-                    },
-                }
-            }
-        })
-    };
+    let mut seen = Seen::default();
+    let (reader, mut in_rx) = spawn_reader(conn.clone(), cancel.clone());
     let start = Instant::now();
     let mut physics = tokio::time::interval(Duration::from_millis(4));
     physics.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let mut last_physics = 0.0;
-    let (mut next_hb, mut next_pos, mut next_att, mut next_ext, mut next_sys) =
-        (0.0, 0.0, 0.0, 0.0, 0.0);
-    let mut next_ts = 0.0;
+    let mut due = Due::default();
     loop {
         tokio::select! {
             _ = cancel.cancelled() => break,
@@ -1088,37 +1188,19 @@ async fn run(
                 let Some((hdr, msg)) = m else { break };
                 let now = start.elapsed().as_secs_f64();
                 let faults = control.borrow().faults;
-                if now < silent_until || out.rng.uniform() < faults.loss {
+                if now < seen.silent_until || out.rng.uniform() < faults.loss {
                     continue;
                 }
                 let replies = answer(&mut ap, &hdr, msg, now, &control);
                 for r in replies {
-                    out.push(now, r, &faults, silent_until);
+                    out.push(now, r, &faults, seen.silent_until);
                 }
                 out.flush(now, &conn).await;
             }
             _ = physics.tick() => {
                 let now = start.elapsed().as_secs_f64();
                 let ctl = *control.borrow();
-                if ctl.outages > seen_outages {
-                    seen_outages = ctl.outages;
-                    silent_until = now + ctl.outage_s;
-                }
-                ap.refuse_takeoff = ctl.refuse_takeoff;
-                if ctl.rc_switches > seen_rc_switches {
-                    seen_rc_switches = ctl.rc_switches;
-                    if let Some(m) = ctl.rc_mode {
-                        ap.rc_mode_switch(m);
-                    }
-                }
-                if ctl.reboots > seen_reboots {
-                    seen_reboots = ctl.reboots;
-                    let cfg = ap.cfg.clone();
-                    ap = Autopilot::new(cfg);
-                    silent_until = now + 1.5;
-                    out.clear();
-                    (next_hb, next_pos, next_att, next_ext, next_sys) = (0.0, 0.0, 0.0, 0.0, 0.0);
-                }
+                seen.apply(&ctl, &mut ap, &mut due, &mut out, now);
                 let mut h = now - last_physics;
                 last_physics = now;
                 while h > 1e-9 {
@@ -1128,17 +1210,9 @@ async fn run(
                 }
                 let mut msgs = Vec::new();
                 take_text(&mut ap, &mut msgs);
-                let ms = (now * 1000.0) as u32;
-                if now >= next_hb { next_hb = now + 1.0; msgs.push(ap.heartbeat()); }
-                let interval = |id: u32, default: f64| ap.intervals.get(&id).copied().unwrap_or(default);
-                if now >= next_pos { next_pos = now + interval(32, 1.0 / 30.0); msgs.push(ap.local_position(ms)); }
-                if now >= next_att { next_att = now + interval(30, 1.0 / 50.0); msgs.push(ap.attitude(ms)); }
-                if now >= next_ext { next_ext = now + 0.5; msgs.push(ap.extended_sys_state()); }
-                if now >= next_sys { next_sys = now + 1.0; msgs.push(ap.sys_status(now)); }
-                // PX4 asks at 10 Hz.
-                if now >= next_ts { next_ts = now + 0.1; msgs.push(ap.timesync_request(now)); }
+                due.messages(&ap, now, &mut msgs);
                 for m in msgs {
-                    out.push(now, m, &ctl.faults, silent_until);
+                    out.push(now, m, &ctl.faults, seen.silent_until);
                 }
                 out.flush(now, &conn).await;
                 tx.send_replace(ap.state());
@@ -1167,50 +1241,7 @@ fn answer(
         MavMessage::COMMAND_LONG(c) if for_me(c.target_system) => {
             // An injected refusal applies from the moment it was set.
             ap.refuse_takeoff = control.borrow().refuse_takeoff;
-            let p = [
-                c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7,
-            ];
-            let result = match c.command {
-                MavCmd::MAV_CMD_REQUEST_MESSAGE => match p[0] as u32 {
-                    148 => {
-                        replies.push(ap.autopilot_version());
-                        MavResult::MAV_RESULT_ACCEPTED
-                    }
-                    242 => {
-                        replies.push(ap.home_position());
-                        MavResult::MAV_RESULT_ACCEPTED
-                    }
-                    // Answered only once the origin is set (ArduPilot's MSG_ORIGIN).
-                    49 => {
-                        replies.extend(ap.gps_global_origin());
-                        MavResult::MAV_RESULT_ACCEPTED
-                    }
-                    _ => MavResult::MAV_RESULT_UNSUPPORTED,
-                },
-                MavCmd::MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES => {
-                    replies.push(ap.autopilot_version());
-                    MavResult::MAV_RESULT_ACCEPTED
-                }
-                MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => {
-                    let id = p[0] as u32;
-                    if p[1] > 0.0 && p[1].is_finite() {
-                        ap.intervals.insert(id, f64::from(p[1]) * 1e-6);
-                    } else if p[1] == 0.0 {
-                        ap.intervals.remove(&id);
-                    }
-                    MavResult::MAV_RESULT_ACCEPTED
-                }
-                cmd => ap.on_command(cmd, p, now),
-            };
-            take_text(ap, &mut replies);
-            replies.push(MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
-                command: c.command,
-                result,
-                progress: 0,
-                result_param2: 0,
-                target_system: hdr.system_id as u8,
-                target_component: hdr.component_id,
-            }));
+            answer_command(ap, hdr, &c, now, &mut replies);
         }
         MavMessage::SET_POSITION_TARGET_LOCAL_NED(s) if for_me(s.target_system) => {
             ap.on_setpoint(
@@ -1231,12 +1262,7 @@ fn answer(
             }
         }
         MavMessage::PARAM_REQUEST_READ(r) if for_me(r.target_system) => {
-            let name = r
-                .param_id
-                .to_str()
-                .unwrap_or("")
-                .trim_end_matches('\0')
-                .to_string();
+            let name = param_name(&r.param_id);
             let i = if r.param_index >= 0 {
                 Some(r.param_index as usize).filter(|i| *i < ap.params().len())
             } else {
@@ -1247,13 +1273,7 @@ fn answer(
             }
         }
         MavMessage::PARAM_SET(ps) if for_me(ps.target_system) => {
-            let name = ps
-                .param_id
-                .to_str()
-                .unwrap_or("")
-                .trim_end_matches('\0')
-                .to_string();
-            if let Some(i) = ap.set_param(&name, ps.param_value) {
+            if let Some(i) = ap.set_param(&param_name(&ps.param_id), ps.param_value) {
                 replies.push(ap.param_value(i));
             }
         }
@@ -1277,6 +1297,67 @@ fn answer(
         _ => {}
     }
     replies
+}
+
+/// A parameter name as MAVLink carries it (16 bytes, NUL-padded).
+fn param_name(id: &mavlink::types::CharArray<16>) -> String {
+    id.to_str().unwrap_or("").trim_end_matches('\0').to_string()
+}
+
+/// A COMMAND_LONG for this vehicle: the message requests and intervals answered here, the rest
+/// by the autopilot; its STATUSTEXTs, then the ACK.
+fn answer_command(
+    ap: &mut Autopilot,
+    hdr: &MavHeader,
+    c: &COMMAND_LONG_DATA,
+    now: f64,
+    replies: &mut Vec<MavMessage>,
+) {
+    let p = [
+        c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7,
+    ];
+    let result = match c.command {
+        MavCmd::MAV_CMD_REQUEST_MESSAGE => match p[0] as u32 {
+            148 => {
+                replies.push(ap.autopilot_version());
+                MavResult::MAV_RESULT_ACCEPTED
+            }
+            242 => {
+                replies.push(ap.home_position());
+                MavResult::MAV_RESULT_ACCEPTED
+            }
+            // Answered only once the origin is set (ArduPilot's MSG_ORIGIN).
+            49 => {
+                replies.extend(ap.gps_global_origin());
+                MavResult::MAV_RESULT_ACCEPTED
+            }
+            _ => MavResult::MAV_RESULT_UNSUPPORTED,
+        },
+        #[allow(deprecated)]
+        MavCmd::MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES => {
+            replies.push(ap.autopilot_version());
+            MavResult::MAV_RESULT_ACCEPTED
+        }
+        MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => {
+            let id = p[0] as u32;
+            if p[1] > 0.0 && p[1].is_finite() {
+                ap.intervals.insert(id, f64::from(p[1]) * 1e-6);
+            } else if p[1] == 0.0 {
+                ap.intervals.remove(&id);
+            }
+            MavResult::MAV_RESULT_ACCEPTED
+        }
+        cmd => ap.on_command(cmd, p, now),
+    };
+    take_text(ap, replies);
+    replies.push(MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+        command: c.command,
+        result,
+        progress: 0,
+        result_param2: 0,
+        target_system: hdr.system_id as u8,
+        target_component: hdr.component_id,
+    }));
 }
 
 /// Moves the autopilot's pending STATUSTEXTs into `msgs`.

@@ -1,13 +1,11 @@
 //! `fieldpilot sim`'s configuration: TOML → validated [`SimConfig`] (every key checked, errors
-//! naming it, through [`crate::config::parse_toml`]).
+//! naming it; loaded by `crate::config::load`).
 
 use super::plant::PlantParams;
 use super::scenario::ScenarioParams;
-use crate::config::{parse_toml, ConfigError};
 use crate::control::goal::YawGains;
 use crate::control::{Fence, Gains, Limits, ParamError, SafeParams};
 use serde::{Deserialize, Serialize};
-use std::path::Path;
 
 /// Simulation timing and bookkeeping (`[sim]`).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -44,21 +42,8 @@ pub struct SimConfig {
 }
 
 impl SimConfig {
-    /// Parses and validates a TOML document.
-    pub fn from_toml_str(src: &str) -> Result<SimConfig, ConfigError> {
-        let cfg: SimConfig = parse_toml(src)?;
-        cfg.validate()?;
-        Ok(cfg)
-    }
-
-    /// Reads, parses and validates a TOML file.
-    pub fn load(path: &Path) -> Result<SimConfig, ConfigError> {
-        let src = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        SimConfig::from_toml_str(&src)
-    }
+    // (loaded from TOML by `SimConfig::from_toml_str` and `SimConfig::load`, in
+    // `crate::config::load`)
 
     /// Range checks every value, naming the first offending key.
     pub fn validate(&self) -> Result<(), ParamError> {

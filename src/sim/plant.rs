@@ -17,7 +17,7 @@
 
 use super::rng::Rng;
 use crate::control::{check_nonneg, Command, ParamError};
-use crate::geometry::{body_to_world_xy, world_to_body_xy, wrap_pi, Quat, Vec3};
+use crate::geometry::{body_to_world_xy, world_to_body_xy, wrap_pi, Quat, QuatExt, Vec3, Vec3Ext};
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 
@@ -325,7 +325,7 @@ impl Wind {
     pub fn new(params: WindParams, seed: u64) -> Self {
         Wind {
             params,
-            gust: Vec3::ZERO,
+            gust: Vec3::zeros(),
             rng: Rng::new(seed ^ 0x5749_4E44),
         }
     }
@@ -404,7 +404,7 @@ impl LagPlant {
         LagPlant {
             params,
             pos,
-            vel: Vec3::ZERO,
+            vel: Vec3::zeros(),
             yaw,
             yaw_rate: 0.0,
         }
@@ -430,7 +430,7 @@ impl LagPlant {
         TrueState {
             pos: self.pos,
             vel: self.vel,
-            att: Quat::from_euler(0.0, 0.0, self.yaw),
+            att: Quat::from_euler_angles(0.0, 0.0, self.yaw),
         }
     }
 }
@@ -577,7 +577,7 @@ impl ArdronePlant {
             pos,
             z0: pos.z,
             yaw0: yaw,
-            wind_xy: Vec3::ZERO,
+            wind_xy: Vec3::zeros(),
             last_climb_cmd: 0.0,
         }
     }
@@ -644,7 +644,7 @@ impl ArdronePlant {
         TrueState {
             pos: self.pos,
             vel: Vec3::new(vx + self.wind_xy.x, vy + self.wind_xy.y, -climb),
-            att: Quat::from_euler(roll, pitch, psi),
+            att: Quat::from_euler_angles(roll, pitch, psi),
         }
     }
 }
@@ -671,12 +671,12 @@ impl QuadrotorPlant {
         QuadrotorPlant {
             params,
             pos,
-            vel: Vec3::ZERO,
-            att: Quat::from_euler(0.0, 0.0, yaw),
-            omega: Vec3::ZERO,
+            vel: Vec3::zeros(),
+            att: Quat::from_euler_angles(0.0, 0.0, yaw),
+            omega: Vec3::zeros(),
             thrust: params.mass_kg * GRAVITY,
-            torque: Vec3::ZERO,
-            integ: Vec3::ZERO,
+            torque: Vec3::zeros(),
+            integ: Vec3::zeros(),
             yaw_sp: yaw,
         }
     }
@@ -688,7 +688,7 @@ impl QuadrotorPlant {
         let v_ref = if cmd.vel_ned.is_finite() {
             cmd.vel_ned
         } else {
-            Vec3::ZERO
+            Vec3::zeros()
         };
         let err = v_ref - self.vel;
         let max_i = 3.0;
@@ -716,11 +716,11 @@ impl QuadrotorPlant {
         let ny = -sy * n.x + cy * n.y;
         let roll = ny.clamp(-1.0, 1.0).asin();
         let pitch = (-nx).atan2(-n.z);
-        let q_d = Quat::from_euler(roll, pitch, self.yaw_sp);
+        let q_d = Quat::from_euler_angles(roll, pitch, self.yaw_sp);
         // Attitude error as a rotation vector in the body frame (shortest way).
-        let q_e = self.att.conj().compose(q_d);
+        let q_e = self.att.inverse() * q_d;
         let s = if q_e.w < 0.0 { -2.0 } else { 2.0 };
-        let mut rate_sp = p.att_p * s * Vec3::new(q_e.x, q_e.y, q_e.z);
+        let mut rate_sp = p.att_p * s * Vec3::new(q_e.i, q_e.j, q_e.k);
         rate_sp.x = rate_sp.x.clamp(-p.max_rate, p.max_rate);
         rate_sp.y = rate_sp.y.clamp(-p.max_rate, p.max_rate);
         rate_sp.z = rate_sp.z.clamp(-p.max_rate, p.max_rate);
@@ -732,15 +732,15 @@ impl QuadrotorPlant {
         );
         let de = p.rate_p * (rate_sp - self.omega);
         let tq =
-            Vec3::new(inertia.x * de.x, inertia.y * de.y, inertia.z * de.z) + self.omega.cross(iw);
+            Vec3::new(inertia.x * de.x, inertia.y * de.y, inertia.z * de.z) + self.omega.cross(&iw);
         let tq = Vec3::new(
             tq.x.clamp(-p.max_torque[0], p.max_torque[0]),
             tq.y.clamp(-p.max_torque[1], p.max_torque[1]),
             tq.z.clamp(-p.max_torque[2], p.max_torque[2]),
         );
         // Thrust: the desired force projected on the current body −z axis.
-        let b3 = self.att.rotate(Vec3::new(0.0, 0.0, -1.0));
-        let thrust = f.dot(b3).clamp(0.0, t_max);
+        let b3 = self.att.transform_vector(&Vec3::new(0.0, 0.0, -1.0));
+        let thrust = f.dot(&b3).clamp(0.0, t_max);
         (thrust, tq)
     }
 
@@ -755,7 +755,9 @@ impl QuadrotorPlant {
         self.thrust += a_m * (thrust_sp - self.thrust);
         self.torque += a_m * (torque_sp - self.torque);
         // Translational: m v̇ = R (0,0,−T) + m g ẑ − c_d (v − w).
-        let f = self.att.rotate(Vec3::new(0.0, 0.0, -self.thrust))
+        let f = self
+            .att
+            .transform_vector(&Vec3::new(0.0, 0.0, -self.thrust))
             + Vec3::new(0.0, 0.0, p.mass_kg * GRAVITY)
             - p.drag * (self.vel - wind);
         let acc = f / p.mass_kg;
@@ -768,7 +770,7 @@ impl QuadrotorPlant {
             inertia.y * self.omega.y,
             inertia.z * self.omega.z,
         );
-        let rhs = self.torque - self.omega.cross(iw);
+        let rhs = self.torque - self.omega.cross(&iw);
         let domega = Vec3::new(rhs.x / inertia.x, rhs.y / inertia.y, rhs.z / inertia.z);
         let omega_mid = self.omega + (0.5 * h) * domega;
         self.omega += h * domega;
@@ -814,11 +816,11 @@ mod tests {
     #[test]
     fn lag_is_exact_first_order() {
         let params = PlantParams::default();
-        let mut p = Plant::new(&params, Vec3::ZERO, 0.0);
+        let mut p = Plant::new(&params, Vec3::zeros(), 0.0);
         run(
             &mut p,
             &cmd(Vec3::new(1.0, -2.0, 5.0), 0.0),
-            Vec3::ZERO,
+            Vec3::zeros(),
             0.005,
             1.0,
         );
@@ -831,11 +833,11 @@ mod tests {
         // p(1) = u (t − τ (1 − e^{−t})) = u e^{−1}
         assert!((s.pos.x - e).abs() < 1e-12);
         // The step size does not matter for an exact discretisation.
-        let mut q = Plant::new(&params, Vec3::ZERO, 0.0);
+        let mut q = Plant::new(&params, Vec3::zeros(), 0.0);
         run(
             &mut q,
             &cmd(Vec3::new(1.0, -2.0, 5.0), 0.0),
-            Vec3::ZERO,
+            Vec3::zeros(),
             0.1,
             1.0,
         );
@@ -845,10 +847,10 @@ mod tests {
     #[test]
     fn lag_drifts_with_wind() {
         let params = PlantParams::default();
-        let mut p = Plant::new(&params, Vec3::ZERO, 0.0);
+        let mut p = Plant::new(&params, Vec3::zeros(), 0.0);
         run(
             &mut p,
-            &cmd(Vec3::ZERO, 0.0),
+            &cmd(Vec3::zeros(), 0.0),
             Vec3::new(2.0, 0.0, 0.0),
             0.005,
             20.0,
@@ -866,9 +868,9 @@ mod tests {
         let mut p = Plant::new(&params, Vec3::new(0.0, 0.0, -1.0), 0.0);
         let c = cmd(Vec3::new(1.0, 0.0, -0.5), 0.0);
         // Nothing moves during the 0.26 s delay.
-        run(&mut p, &c, Vec3::ZERO, h, 0.25);
+        run(&mut p, &c, Vec3::zeros(), h, 0.25);
         assert!(p.state().vel.norm() < 1e-9);
-        run(&mut p, &c, Vec3::ZERO, h, 40.0);
+        run(&mut p, &c, Vec3::zeros(), h, 40.0);
         let s = p.state();
         // Kit loop: u = 0.5·9.254·(u_ref − u), so u → 4.627/5.627 u_ref (P-only loop: an offset).
         let k = 0.5 * 6.154 * 4.866 / (11.92 * 0.665);
@@ -886,12 +888,12 @@ mod tests {
             ..PlantParams::default()
         };
         let h = params.substep();
-        let mut p = Plant::new(&params, Vec3::ZERO, std::f64::consts::FRAC_PI_2);
+        let mut p = Plant::new(&params, Vec3::zeros(), std::f64::consts::FRAC_PI_2);
         // Heading east, commanded north: the drone rolls left and moves north.
         run(
             &mut p,
             &cmd(Vec3::new(0.5, 0.0, 0.0), 0.0),
-            Vec3::ZERO,
+            Vec3::zeros(),
             h,
             20.0,
         );
@@ -910,13 +912,13 @@ mod tests {
         let h = params.substep();
         let start = Vec3::new(0.0, 0.0, -1.0);
         let mut p = Plant::new(&params, start, 0.0);
-        run(&mut p, &cmd(Vec3::ZERO, 0.0), Vec3::ZERO, h, 2.0);
+        run(&mut p, &cmd(Vec3::zeros(), 0.0), Vec3::zeros(), h, 2.0);
         assert!((p.state().pos - start).norm() < 1e-6, "hover drifts");
         // Thrust must be rotated by the attitude for the vehicle to move sideways.
         run(
             &mut p,
             &cmd(Vec3::new(0.0, 2.0, 0.0), 0.0),
-            Vec3::ZERO,
+            Vec3::zeros(),
             h,
             0.3,
         );
@@ -926,7 +928,7 @@ mod tests {
         run(
             &mut p,
             &cmd(Vec3::new(0.0, 2.0, 0.0), 0.0),
-            Vec3::ZERO,
+            Vec3::zeros(),
             h,
             5.0,
         );
@@ -934,7 +936,7 @@ mod tests {
         assert!((s.vel.y - 2.0).abs() < 0.02, "{:?}", s.vel);
         assert!((s.pos.z + 1.0).abs() < 0.05, "altitude held: {}", s.pos.z);
         // Yaw follows the yaw-rate command, lagging by rate/att_p = 0.5/6 rad.
-        run(&mut p, &cmd(Vec3::ZERO, 0.5), Vec3::ZERO, h, 2.0);
+        run(&mut p, &cmd(Vec3::zeros(), 0.5), Vec3::zeros(), h, 2.0);
         let lag = 0.5 / params.quadrotor.att_p;
         assert!(
             (p.state().yaw() - (1.0 - lag)).abs() < 0.01,
@@ -949,10 +951,10 @@ mod tests {
             kind: PlantKind::Quadrotor,
             ..PlantParams::default()
         };
-        let mut p = Plant::new(&params, Vec3::ZERO, 0.0);
+        let mut p = Plant::new(&params, Vec3::zeros(), 0.0);
         run(
             &mut p,
-            &cmd(Vec3::ZERO, 0.0),
+            &cmd(Vec3::zeros(), 0.0),
             Vec3::new(3.0, 0.0, 0.0),
             0.001,
             15.0,

@@ -4,7 +4,7 @@
 use super::run::{SimResult, Tracking};
 use super::scenario::{Course, Scenario};
 use crate::control::metrics::AxisMetrics;
-use crate::geometry::Vec3;
+use crate::geometry::{Vec3, Vec3Ext};
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -179,6 +179,31 @@ pub fn write_outputs(
 }
 
 /// Top view, north up (x to the top), east to the right.
+/// East and north ranges (e0, e1, n0, n1) holding every point with a margin, at equal scales
+/// on both axes of the 800 × 700 chart (circles stay round: the narrower range is widened).
+fn top_view_bounds(pts: &[Vec3]) -> (f64, f64, f64, f64) {
+    let (mut e0, mut e1, mut n0, mut n1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for p in pts {
+        e0 = e0.min(p.y);
+        e1 = e1.max(p.y);
+        n0 = n0.min(p.x);
+        n1 = n1.max(p.x);
+    }
+    if !(e0.is_finite() && n0.is_finite()) {
+        (e0, e1, n0, n1) = (-1.0, 1.0, -1.0, 1.0);
+    }
+    let pad = 0.5;
+    let (w_px, h_px) = (800.0 - 80.0, 700.0 - 90.0);
+    let (mut we, mut hn) = (e1 - e0 + 2.0 * pad, n1 - n0 + 2.0 * pad);
+    let (ce, cn) = (0.5 * (e0 + e1), 0.5 * (n0 + n1));
+    if we / w_px < hn / h_px {
+        we = hn * w_px / h_px;
+    } else {
+        hn = we * h_px / w_px;
+    }
+    (ce - 0.5 * we, ce + 0.5 * we, cn - 0.5 * hn, cn + 0.5 * hn)
+}
+
 fn plot_top(path: &Path, scenario: &Scenario, r: &SimResult, p_star: f64) -> anyhow::Result<()> {
     use plotters::prelude::*;
     let root = SVGBackend::new(path, (800, 700)).into_drawing_area();
@@ -194,27 +219,7 @@ fn plot_top(path: &Path, scenario: &Scenario, r: &SimResult, p_star: f64) -> any
         Course::Legs { .. } => Vec::new(),
     };
     pts.extend(target_path.iter().copied());
-    let (mut e0, mut e1, mut n0, mut n1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-    for p in &pts {
-        e0 = e0.min(p.y);
-        e1 = e1.max(p.y);
-        n0 = n0.min(p.x);
-        n1 = n1.max(p.x);
-    }
-    if !(e0.is_finite() && n0.is_finite()) {
-        (e0, e1, n0, n1) = (-1.0, 1.0, -1.0, 1.0);
-    }
-    // Equal scales on both axes, so circles are round: widen the narrower range.
-    let pad = 0.5;
-    let (w_px, h_px) = (800.0 - 80.0, 700.0 - 90.0);
-    let (mut we, mut hn) = (e1 - e0 + 2.0 * pad, n1 - n0 + 2.0 * pad);
-    let (ce, cn) = (0.5 * (e0 + e1), 0.5 * (n0 + n1));
-    if we / w_px < hn / h_px {
-        we = hn * w_px / h_px;
-    } else {
-        hn = we * h_px / w_px;
-    }
-    let (e0, e1, n0, n1) = (ce - 0.5 * we, ce + 0.5 * we, cn - 0.5 * hn, cn + 0.5 * hn);
+    let (e0, e1, n0, n1) = top_view_bounds(&pts);
     let mut chart = ChartBuilder::on(&root)
         .caption(
             format!(

@@ -9,7 +9,7 @@ use crate::control::estimate::VelocityFilter;
 use crate::control::goal::{LegEvent, WaypointTracker};
 use crate::control::metrics::{rms_max, step_metrics, ClearanceMeter, StepMetrics, Switch};
 use crate::control::{Command, Controller, ControllerKind, Goal, VehicleState, YawMode};
-use crate::geometry::{heading_to, wrap_pi, Vec3};
+use crate::geometry::{heading_to, wrap_pi, Vec3, Vec3Ext};
 use crate::sim::config::SimConfig;
 use serde::Serialize;
 use std::collections::VecDeque;
@@ -95,7 +95,7 @@ impl Sensor {
             next_sample_s: t0,
             last: VehicleState {
                 pos: truth.pos,
-                vel: Vec3::ZERO,
+                vel: Vec3::zeros(),
                 yaw: truth.yaw(),
             },
         };
@@ -136,7 +136,7 @@ impl Sensor {
             self.filter.update(t, z);
             self.last.pos = z;
             self.last.yaw = wrap_pi(d.yaw() + self.params.noise_yaw_rad * self.rng.gaussian());
-            self.last.vel = self.filter.estimate().map_or(Vec3::ZERO, |(_, _, v)| v);
+            self.last.vel = self.filter.estimate().map_or(Vec3::zeros(), |(_, _, v)| v);
             self.next_sample_s += 1.0 / self.params.rate_hz;
         }
     }
@@ -165,11 +165,159 @@ fn on_leg(leg: &super::scenario::Leg, p: Vec3) -> Vec3 {
     }
     let goal = Goal {
         pos: leg.target,
-        vel: Vec3::ZERO,
+        vel: Vec3::zeros(),
         standoff_m: leg.standoff_m,
         yaw: YawMode::Hold(0.0),
     };
     leg.settle + (p - goal.settle_point(p))
+}
+
+/// What a run records as it goes, for its metrics and its log.
+#[derive(Default)]
+struct Record {
+    /// (time, position as the metrics see it) at every plant substep.
+    trace: Vec<(f64, Vec3)>,
+    switches: Vec<Switch>,
+    log: Vec<Sample>,
+    laps_done: Vec<f64>,
+    timed_out_legs: Vec<usize>,
+    sanitized: u32,
+    dist_err: Vec<f64>,
+    yaw_err: Vec<f64>,
+}
+
+/// One step's goal: the goal itself, the reference the error is measured to, the leg (waypoint
+/// courses) and whether the course is done.
+struct StepGoal {
+    goal: Goal,
+    reference: Vec3,
+    leg: Option<usize>,
+    done: bool,
+}
+
+/// A waypoint course at `t`: the tracker moves on (a reached or timed-out leg recorded as a
+/// switch, a finished lap as a lap), and the goal is the current leg's target.
+fn legs_goal(
+    scenario: &Scenario,
+    legs: &[super::scenario::Leg],
+    tr: &mut WaypointTracker,
+    t: f64,
+    measured: Vec3,
+    rec: &mut Record,
+) -> StepGoal {
+    let (leg_before, idx_before, timeouts_before) = (tr.leg(), tr.index(), tr.timeouts());
+    let ev = tr.update(t, on_leg(&legs[idx_before], measured));
+    if tr.timeouts() > timeouts_before {
+        rec.timed_out_legs.push(leg_before);
+    }
+    match ev {
+        LegEvent::Reached | LegEvent::TimedOut => {
+            rec.switches.push(Switch {
+                t_s: t,
+                from: legs[idx_before].settle,
+                to: legs[tr.index()].settle,
+            });
+            if tr.index() == 0 {
+                rec.laps_done.push(t);
+            }
+        }
+        LegEvent::Finished => rec.laps_done.push(t),
+        LegEvent::None => {}
+    }
+    let leg = legs[tr.index()];
+    StepGoal {
+        goal: Goal {
+            pos: leg.target,
+            vel: Vec3::zeros(),
+            standoff_m: leg.standoff_m,
+            yaw: YawMode::Hold(scenario.start_yaw),
+        },
+        reference: leg.settle,
+        leg: Some(tr.leg()),
+        done: tr.is_finished(),
+    }
+}
+
+/// A tracking course at `t`: the moving target (with its velocity), faced if asked.
+fn track_goal(scenario: &Scenario, t: f64, measured: Vec3) -> Option<StepGoal> {
+    let Course::Track {
+        path,
+        standoff_m,
+        face_target,
+        duration_s,
+        ..
+    } = &scenario.course
+    else {
+        return None;
+    };
+    let (pt, vt) = path.at(t);
+    let goal = Goal {
+        pos: pt,
+        vel: vt,
+        standoff_m: *standoff_m,
+        yaw: if *face_target {
+            YawMode::FaceTarget
+        } else {
+            YawMode::Hold(scenario.start_yaw)
+        },
+    };
+    Some(StepGoal {
+        reference: goal.settle_point(measured),
+        goal,
+        leg: None,
+        done: t >= *duration_s - 1e-9,
+    })
+}
+
+/// The simulated flight: the plant and what runs beside it for one controller period, in `n_sub` substeps of `h`:
+/// wind, the sensor's history, the clearance, and the metrics' trace and tracking error.
+struct Flight<'a> {
+    scenario: &'a Scenario,
+    legs: &'a [super::scenario::Leg],
+    plant: Plant,
+    wind: Wind,
+    sensor: Sensor,
+    clearance: ClearanceMeter,
+}
+
+impl Flight<'_> {
+    fn advance(
+        &mut self,
+        cmd: &Command,
+        t: f64,
+        n_sub: usize,
+        h: f64,
+        tracker: Option<&WaypointTracker>,
+        rec: &mut Record,
+    ) {
+        let obstacles = &self.scenario.obstacles;
+        for i in 1..=n_sub {
+            let ts = t + i as f64 * h;
+            let w = self.wind.step(h);
+            self.plant.step(cmd, w, h);
+            let s = self.plant.state();
+            let p_metric = match tracker {
+                Some(tr) => on_leg(&self.legs[tr.index()], s.pos),
+                None => s.pos,
+            };
+            rec.trace.push((ts, p_metric));
+            self.clearance
+                .update(s.pos, obstacles.iter().map(|o| (o.pos, o.radius)));
+            self.sensor.record(ts, s);
+            if let Course::Track {
+                path,
+                standoff_m,
+                metrics_from_s,
+                ..
+            } = &self.scenario.course
+            {
+                if ts >= *metrics_from_s {
+                    let pt = path.at(ts).0;
+                    rec.dist_err.push(((s.pos - pt).norm() - standoff_m).abs());
+                }
+            }
+        }
+    }
 }
 
 /// Runs `scenario` with controller `kind` under `cfg`. Deterministic for a given config.
@@ -178,18 +326,24 @@ pub fn run(cfg: &SimConfig, scenario: &Scenario, kind: ControllerKind) -> SimRes
     let n_sub = (period / cfg.plant.substep()).round().max(1.0) as usize;
     let h = period / n_sub as f64;
     let seed = cfg.scenario.seed;
-    let mut plant = Plant::new(&cfg.plant, scenario.start, scenario.start_yaw);
-    let mut wind = Wind::new(cfg.plant.wind, seed);
-    let mut sensor = Sensor::new(cfg.plant.sensor, seed, 0.0, plant.state());
+    let plant = Plant::new(&cfg.plant, scenario.start, scenario.start_yaw);
+    let legs = scenario.legs();
+    let mut world = Flight {
+        scenario,
+        legs,
+        wind: Wind::new(cfg.plant.wind, seed),
+        sensor: Sensor::new(cfg.plant.sensor, seed, 0.0, plant.state()),
+        plant,
+        clearance: ClearanceMeter::new(scenario.vehicle_radius_m),
+    };
     let mut ctrl = Controller::new(kind, cfg.controller, cfg.limits)
         .with_fence(cfg.fence)
         .with_yaw(cfg.yaw)
         .with_safe(cfg.safe);
     let obstacles = &scenario.obstacles;
-    let mut clearance = ClearanceMeter::new(scenario.vehicle_radius_m);
-    clearance.update(scenario.start, obstacles.iter().map(|o| (o.pos, o.radius)));
-
-    let legs = scenario.legs();
+    world
+        .clearance
+        .update(scenario.start, obstacles.iter().map(|o| (o.pos, o.radius)));
     let (mut tracker, max_time) = match &scenario.course {
         Course::Legs { legs, loops } => {
             let settle = legs.iter().map(|l| l.settle).collect();
@@ -201,149 +355,81 @@ pub fn run(cfg: &SimConfig, scenario: &Scenario, kind: ControllerKind) -> SimRes
         }
         Course::Track { duration_s, .. } => (None, *duration_s),
     };
-    let mut switches = Vec::new();
+    let mut rec = Record {
+        trace: vec![(0.0, scenario.start)],
+        ..Record::default()
+    };
     if let Some(leg) = legs.first() {
-        switches.push(Switch {
+        rec.switches.push(Switch {
             t_s: 0.0,
             from: scenario.start,
             to: leg.settle,
         });
     }
-
-    let mut trace: Vec<(f64, Vec3)> = vec![(0.0, scenario.start)];
-    let mut log = Vec::new();
-    let mut laps_done = Vec::new();
-    let mut timed_out_legs = Vec::new();
-    let mut sanitized = 0u32;
-    let mut dist_err = Vec::new();
-    let mut yaw_err = Vec::new();
     let mut t;
     let mut k: u64 = 0;
     loop {
         t = k as f64 * period;
-        let meas = sensor.measure(t);
-        let (goal, reference, leg_no, done) = match (&scenario.course, tracker.as_mut()) {
-            (Course::Legs { .. }, Some(tr)) => {
-                let (leg_before, idx_before, timeouts_before) =
-                    (tr.leg(), tr.index(), tr.timeouts());
-                let ev = tr.update(t, on_leg(&legs[idx_before], meas.pos));
-                if tr.timeouts() > timeouts_before {
-                    timed_out_legs.push(leg_before);
-                }
-                match ev {
-                    LegEvent::Reached | LegEvent::TimedOut => {
-                        switches.push(Switch {
-                            t_s: t,
-                            from: legs[idx_before].settle,
-                            to: legs[tr.index()].settle,
-                        });
-                        if tr.index() == 0 {
-                            laps_done.push(t);
-                        }
-                    }
-                    LegEvent::Finished => laps_done.push(t),
-                    LegEvent::None => {}
-                }
-                let leg = legs[tr.index()];
-                let goal = Goal {
-                    pos: leg.target,
-                    vel: Vec3::ZERO,
-                    standoff_m: leg.standoff_m,
-                    yaw: YawMode::Hold(scenario.start_yaw),
-                };
-                (goal, leg.settle, Some(tr.leg()), tr.is_finished())
-            }
-            (
-                Course::Track {
-                    path,
-                    standoff_m,
-                    face_target,
-                    duration_s,
-                    ..
-                },
-                _,
-            ) => {
-                let (pt, vt) = path.at(t);
-                let goal = Goal {
-                    pos: pt,
-                    vel: vt,
-                    standoff_m: *standoff_m,
-                    yaw: if *face_target {
-                        YawMode::FaceTarget
-                    } else {
-                        YawMode::Hold(scenario.start_yaw)
-                    },
-                };
-                (
-                    goal,
-                    goal.settle_point(meas.pos),
-                    None,
-                    t >= *duration_s - 1e-9,
-                )
-            }
-            (Course::Legs { .. }, None) => break,
+        let meas = world.sensor.measure(t);
+        let step = match tracker.as_mut() {
+            Some(tr) => legs_goal(scenario, legs, tr, t, meas.pos, &mut rec),
+            None => match track_goal(scenario, t, meas.pos) {
+                Some(g) => g,
+                None => break,
+            },
         };
-        if done || t >= max_time {
+        if step.done || t >= max_time {
             break;
         }
+        let goal = step.goal;
         let cmd = ctrl.step(&meas, &goal, obstacles, period);
         if cmd.sanitized {
-            sanitized += 1;
+            rec.sanitized += 1;
         }
-        let truth = plant.state();
-        log.push(Sample {
+        let truth = world.plant.state();
+        rec.log.push(Sample {
             t_s: t,
             pos: truth.pos,
             vel: truth.vel,
             yaw: truth.yaw(),
             cmd,
             goal: goal.pos,
-            reference,
-            leg: leg_no,
+            reference: step.reference,
+            leg: step.leg,
         });
         if let (YawMode::FaceTarget, true) = (
             goal.yaw,
             (goal.pos - truth.pos).norm_xy() > cfg.yaw.deadband_m,
         ) {
-            yaw_err.push(wrap_pi(heading_to(truth.pos, goal.pos) - truth.yaw()));
+            rec.yaw_err
+                .push(wrap_pi(heading_to(truth.pos, goal.pos) - truth.yaw()));
         }
-        for i in 1..=n_sub {
-            let ts = t + i as f64 * h;
-            let w = wind.step(h);
-            plant.step(&cmd, w, h);
-            let s = plant.state();
-            let p_metric = match tracker.as_ref() {
-                Some(tr) => on_leg(&legs[tr.index()], s.pos),
-                None => s.pos,
-            };
-            trace.push((ts, p_metric));
-            clearance.update(s.pos, obstacles.iter().map(|o| (o.pos, o.radius)));
-            sensor.record(ts, s);
-            if let Course::Track {
-                path,
-                standoff_m,
-                metrics_from_s,
-                ..
-            } = &scenario.course
-            {
-                if ts >= *metrics_from_s {
-                    let pt = path.at(ts).0;
-                    dist_err.push(((s.pos - pt).norm() - standoff_m).abs());
-                }
-            }
-        }
+        world.advance(&cmd, t, n_sub, h, tracker.as_ref(), &mut rec);
         k += 1;
     }
+    let timeouts = tracker.as_ref().map_or(0, |t| t.timeouts());
+    result(cfg, scenario, kind, rec, world.clearance.min(), timeouts, t)
+}
 
-    let loop_time_s = match laps_done.as_slice() {
+/// The run's metrics from what it recorded.
+fn result(
+    cfg: &SimConfig,
+    scenario: &Scenario,
+    kind: ControllerKind,
+    rec: Record,
+    min_clearance_m: Option<f64>,
+    timeouts: u32,
+    t: f64,
+) -> SimResult {
+    let loop_time_s = match rec.laps_done.as_slice() {
         [] => t,
         [only] => *only,
         many => (many[many.len() - 1] - many[0]) / (many.len() - 1) as f64,
     };
-    let tracking = rms_max(dist_err.iter().copied()).map(|(rms, max)| Tracking {
+    let tracking = rms_max(rec.dist_err.iter().copied()).map(|(rms, max)| Tracking {
         rms_m: rms,
         max_m: max,
-        yaw_rms_rad: rms_max(yaw_err.iter().copied()).map(|(r, _)| r),
+        yaw_rms_rad: rms_max(rec.yaw_err.iter().copied()).map(|(r, _)| r),
         from_s: match &scenario.course {
             Course::Track { metrics_from_s, .. } => *metrics_from_s,
             Course::Legs { .. } => 0.0,
@@ -353,14 +439,14 @@ pub fn run(cfg: &SimConfig, scenario: &Scenario, kind: ControllerKind) -> SimRes
         scenario: scenario.kind,
         controller: kind,
         plant: cfg.plant.kind,
-        steps: step_metrics(&trace, &switches),
-        min_clearance_m: clearance.min(),
+        steps: step_metrics(&rec.trace, &rec.switches),
+        min_clearance_m,
         loop_time_s,
-        timeouts: tracker.as_ref().map_or(0, |t| t.timeouts()),
-        timed_out_legs,
+        timeouts,
+        timed_out_legs: rec.timed_out_legs,
         duration_s: t,
         tracking,
-        sanitized,
-        log,
+        sanitized: rec.sanitized,
+        log: rec.log,
     }
 }

@@ -5,7 +5,7 @@
 use super::rng::Rng;
 use crate::control::goal::WaypointRules;
 use crate::control::{check_nonneg, Obstacle, ParamError};
-use crate::geometry::Vec3;
+use crate::geometry::{Vec3, Vec3Ext};
 use serde::{Deserialize, Serialize};
 
 /// The scenarios `fieldpilot sim --scenario` accepts.
@@ -234,7 +234,7 @@ fn waypoint_legs(points: &[(f64, f64)], z: f64) -> Vec<Leg> {
 
 /// A static target `target` approached from `start` to `standoff` metres.
 fn standoff_leg(start: Vec3, target: Vec3, standoff: f64) -> Leg {
-    let away = (start - target).try_unit(1e-9).unwrap_or(-Vec3::X);
+    let away = (start - target).try_unit(1e-9).unwrap_or(-Vec3::x());
     Leg {
         target,
         standoff_m: standoff,
@@ -312,7 +312,7 @@ impl Scenario {
             ScenarioKind::Dynamic => {
                 let path = TargetPath::Irregular { z };
                 let t0 = path.at(0.0).0;
-                s.start = t0 - p.standoff_m * Vec3::X;
+                s.start = t0 - p.standoff_m * Vec3::x();
                 s.course = Course::Track {
                     path,
                     standoff_m: p.standoff_m,
@@ -360,9 +360,9 @@ pub const LINE_CLEARANCE_M: f64 = 0.1;
 fn segment_distance_xy(p: Vec3, a: Vec3, b: Vec3) -> f64 {
     let ab = (b - a).with_z(0.0);
     let ap = (p - a).with_z(0.0);
-    let len2 = ab.norm_sq();
+    let len2 = ab.norm_squared();
     let s = if len2 > 0.0 {
-        (ap.dot(ab) / len2).clamp(0.0, 1.0)
+        (ap.dot(&ab) / len2).clamp(0.0, 1.0)
     } else {
         0.0
     };
@@ -402,7 +402,7 @@ pub fn random_obstacles(k: usize, seed: u64, z: f64, start: Vec3, on_path: bool)
         if clear_of_course && clear_of_lines && clear_of_others {
             out.push(Obstacle {
                 pos,
-                vel: Vec3::ZERO,
+                vel: Vec3::zeros(),
                 radius,
             });
         }

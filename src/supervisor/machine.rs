@@ -26,7 +26,7 @@
 //! - An operator request that the current state does not allow is refused with the state and the
 //!   reason (the API turns it into 409), and nothing changes.
 
-use crate::geometry::Vec3;
+use crate::geometry::{Vec3, Vec3Ext};
 use serde::Serialize;
 
 /// The vehicle's mode as the operator sees it.
@@ -326,7 +326,6 @@ impl Machine {
     /// One tick: failsafes and progress. Returns the actions to take now.
     pub fn tick(&mut self, o: &Observation) -> Vec<Action> {
         let now = o.now_s;
-        let t = self.timeouts;
         // Link.
         if !o.link_connected {
             if self.mode != Mode::Disconnected {
@@ -336,20 +335,7 @@ impl Machine {
             return vec![];
         }
         if self.mode == Mode::Disconnected {
-            self.failsafe = None;
-            // What the vehicle says now decides (it may have landed itself during the outage);
-            // the heartbeat that brought the link back carries the armed flag.
-            let airborne = o.armed && !o.on_ground;
-            if airborne && self.mocap_fresh(o) {
-                return self.hover_here(o, now);
-            }
-            if airborne {
-                self.failsafe = Some(Failsafe::MocapLost);
-                self.enter(Mode::Failsafe, now);
-                return vec![Action::StopSetpoints, Action::AutopilotHold];
-            }
-            self.enter(Mode::Landed, now);
-            return vec![];
+            return self.link_back(o, now);
         }
         let flying = matches!(self.mode, Mode::Hovering | Mode::Tracking | Mode::TakingOff);
         // Mocap for the vehicle.
@@ -361,55 +347,13 @@ impl Machine {
         let left_offboard =
             matches!(self.mode, Mode::Tracking | Mode::Hovering) && self.left_offboard(o, now);
         match self.mode {
-            Mode::Failsafe
-                if self.failsafe == Some(Failsafe::VehicleMode)
-                    || self.failsafe == Some(Failsafe::LandingTimeout) =>
-            {
-                // Waits for the operator; a vehicle that landed itself is landed.
-                if o.on_ground && !o.armed {
-                    self.failsafe = None;
-                    self.enter(Mode::Landed, now);
-                }
-                vec![]
-            }
-            Mode::Failsafe => {
-                if self.mocap_fresh(o) {
-                    return self.hover_here(o, now);
-                }
-                if now - self.since_s >= t.mocap_land_after_s {
-                    self.enter(Mode::Landing, now);
-                    return vec![Action::Land];
-                }
-                vec![]
-            }
-            Mode::TakingOff => {
-                use crate::link::flavour::FlightMode;
-                // After the switch time (it may still show the mode it landed in before), a
-                // manual or landing mode means someone else has the vehicle.
-                if now - self.since_s >= t.mode_switch_timeout_s
-                    && o.armed
-                    && matches!(o.vehicle_mode, Some(FlightMode::Other | FlightMode::Land))
-                {
-                    return self.vehicle_mode_failsafe(now);
-                }
-                if !o.armed && o.on_ground && now - self.since_s >= t.takeoff_grace_s {
-                    // Refused, or disarmed again: it never left the ground.
-                    self.takeoff = None;
-                    self.enter(Mode::Landed, now);
-                    return vec![Action::StopSetpoints];
-                }
-                let (alt, ground) = self.takeoff.unwrap_or((0.0, 0.0));
-                let height = o.position.map_or(0.0, |p| -p.z - ground);
-                if height >= t.takeoff_done_fraction * alt {
-                    self.takeoff = None;
-                    self.enter(Mode::Hovering, now);
-                    return self.start_offboard(now);
-                }
-                vec![]
-            }
+            Mode::Failsafe => self.tick_failsafe(o, now),
+            Mode::TakingOff => self.tick_taking_off(o, now),
             Mode::Tracking | Mode::Hovering if left_offboard => self.vehicle_mode_failsafe(now),
             Mode::Tracking => {
-                if o.target_age_s.is_some_and(|a| a > t.target_timeout_s) {
+                if o.target_age_s
+                    .is_some_and(|a| a > self.timeouts.target_timeout_s)
+                {
                     // Already in offboard: just hold here with the controller.
                     self.hover_point = o.position.or(self.hover_point);
                     self.failsafe = Some(Failsafe::TargetLost);
@@ -430,36 +374,109 @@ impl Machine {
                 }
                 vec![]
             }
-            Mode::Landing => {
-                use crate::link::flavour::FlightMode;
-                if o.on_ground && !o.armed {
-                    self.failsafe = None;
-                    self.enter(Mode::Landed, now);
-                    return vec![];
-                }
-                let elapsed = now - self.since_s;
-                if elapsed >= t.mode_switch_timeout_s
-                    && o.vehicle_mode.is_some_and(|m| m != FlightMode::Land)
-                {
-                    return self.vehicle_mode_failsafe(now);
-                }
-                if elapsed >= t.landing_timeout_s {
-                    self.failsafe = Some(Failsafe::LandingTimeout);
-                    self.enter(Mode::Failsafe, now);
-                }
-                vec![]
-            }
+            Mode::Landing => self.tick_landing(o, now),
             Mode::Landed => {
-                if o.armed && !o.on_ground {
+                if o.armed && !o.on_ground && self.mocap_fresh(o) {
                     // Someone else flew it (RC): treat as airborne, hover here.
-                    if self.mocap_fresh(o) {
-                        return self.hover_here(o, now);
-                    }
+                    return self.hover_here(o, now);
                 }
                 vec![]
             }
             Mode::Disconnected => vec![],
         }
+    }
+
+    /// The link is back: what the vehicle says now decides (it may have landed itself during
+    /// the outage); the heartbeat that brought the link back carries the armed flag.
+    fn link_back(&mut self, o: &Observation, now: f64) -> Vec<Action> {
+        self.failsafe = None;
+        let airborne = o.armed && !o.on_ground;
+        if airborne && self.mocap_fresh(o) {
+            return self.hover_here(o, now);
+        }
+        if airborne {
+            self.failsafe = Some(Failsafe::MocapLost);
+            self.enter(Mode::Failsafe, now);
+            return vec![Action::StopSetpoints, Action::AutopilotHold];
+        }
+        self.enter(Mode::Landed, now);
+        vec![]
+    }
+
+    /// In a failsafe: a vehicle-mode or landing-timeout failsafe waits for the operator (a
+    /// vehicle that landed itself is landed); a mocap failsafe hovers when the pose is back and
+    /// lands after `mocap_land_after_s`.
+    fn tick_failsafe(&mut self, o: &Observation, now: f64) -> Vec<Action> {
+        if matches!(
+            self.failsafe,
+            Some(Failsafe::VehicleMode | Failsafe::LandingTimeout)
+        ) {
+            if o.on_ground && !o.armed {
+                self.failsafe = None;
+                self.enter(Mode::Landed, now);
+            }
+            return vec![];
+        }
+        if self.mocap_fresh(o) {
+            return self.hover_here(o, now);
+        }
+        if now - self.since_s >= self.timeouts.mocap_land_after_s {
+            self.enter(Mode::Landing, now);
+            return vec![Action::Land];
+        }
+        vec![]
+    }
+
+    /// Taking off: done at `takeoff_done_fraction` of the altitude (then offboard); refused or
+    /// disarmed on the ground, landed; in a manual or landing mode, someone else has it.
+    fn tick_taking_off(&mut self, o: &Observation, now: f64) -> Vec<Action> {
+        use crate::link::flavour::FlightMode;
+        let t = self.timeouts;
+        // After the switch time (it may still show the mode it landed in before), a manual or
+        // landing mode means someone else has the vehicle.
+        if now - self.since_s >= t.mode_switch_timeout_s
+            && o.armed
+            && matches!(o.vehicle_mode, Some(FlightMode::Other | FlightMode::Land))
+        {
+            return self.vehicle_mode_failsafe(now);
+        }
+        if !o.armed && o.on_ground && now - self.since_s >= t.takeoff_grace_s {
+            // Refused, or disarmed again: it never left the ground.
+            self.takeoff = None;
+            self.enter(Mode::Landed, now);
+            return vec![Action::StopSetpoints];
+        }
+        let (alt, ground) = self.takeoff.unwrap_or((0.0, 0.0));
+        let height = o.position.map_or(0.0, |p| -p.z - ground);
+        if height >= t.takeoff_done_fraction * alt {
+            self.takeoff = None;
+            self.enter(Mode::Hovering, now);
+            return self.start_offboard(now);
+        }
+        vec![]
+    }
+
+    /// Landing: landed when on the ground and disarmed; out of the landing mode, someone else
+    /// has it; too long, a landing-timeout failsafe.
+    fn tick_landing(&mut self, o: &Observation, now: f64) -> Vec<Action> {
+        use crate::link::flavour::FlightMode;
+        let t = self.timeouts;
+        if o.on_ground && !o.armed {
+            self.failsafe = None;
+            self.enter(Mode::Landed, now);
+            return vec![];
+        }
+        let elapsed = now - self.since_s;
+        if elapsed >= t.mode_switch_timeout_s
+            && o.vehicle_mode.is_some_and(|m| m != FlightMode::Land)
+        {
+            return self.vehicle_mode_failsafe(now);
+        }
+        if elapsed >= t.landing_timeout_s {
+            self.failsafe = Some(Failsafe::LandingTimeout);
+            self.enter(Mode::Failsafe, now);
+        }
+        vec![]
     }
 }
 
@@ -474,7 +491,7 @@ mod tests {
             armed: false,
             on_ground: true,
             mocap_age_s: Some(0.01),
-            position: Some(Vec3::ZERO),
+            position: Some(Vec3::zeros()),
             target_age_s: None,
             inside_fence: true,
             fence_point: None,
@@ -740,7 +757,7 @@ mod tests {
         o.link_connected = true;
         o.armed = false;
         o.on_ground = true;
-        o.position = Some(Vec3::ZERO);
+        o.position = Some(Vec3::zeros());
         assert!(h.tick(&o).is_empty());
         assert_eq!((h.mode, h.failsafe), (Mode::Landed, None));
     }

@@ -9,7 +9,7 @@
 //! whose position is not finite is returned by every query (the controller must see it, as it
 //! would without the grid); so is everything when the radius is not finite.
 
-use crate::geometry::Vec3;
+use crate::geometry::{Vec3, Vec3Ext};
 
 /// Cells are cubes of this many metres unless [`Grid::rebuild`] is told otherwise.
 pub const DEFAULT_CELL_M: f64 = 5.0;
@@ -155,9 +155,9 @@ mod tests {
         let mut grid = Grid::default();
         grid.rebuild(ps, 5.0);
         let mut out = Vec::new();
-        grid.within(Vec3::ZERO, 5.0, &mut out);
+        grid.within(Vec3::zeros(), 5.0, &mut out);
         assert_eq!(out, vec![0, 1, 2]);
-        grid.within(Vec3::ZERO, 8.7, &mut out);
+        grid.within(Vec3::zeros(), 8.7, &mut out);
         assert_eq!(out, vec![0, 1, 2, 3]);
         grid.within(Vec3::new(5.0, 0.0, 0.0), 5.1, &mut out);
         assert_eq!(out, vec![0, 1, 2, 4]);

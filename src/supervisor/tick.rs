@@ -491,44 +491,12 @@ fn observe(v: &Vehicle, world: &WorldSnapshot, now_s: f64) -> Observation {
 fn execute(v: &Vehicle, actions: Vec<Action>, reply: Option<Reply>) {
     let link = v.link.clone();
     let flavour = v.setup.flavour;
-    let mut cmds = Vec::new();
-    for a in actions {
-        match a {
-            Action::StopSetpoints => link.stop_setpoints(),
-            Action::StartOffboard => {
-                // The stream must run before the mode switch (PX4); the tick keeps it updated.
-                link.set_setpoint(Vec3::ZERO, 0.0);
-                cmds.push(VehicleCommand::SetMode {
-                    mode: FlightMode::Offboard,
-                });
-            }
-            Action::Arm => {
-                if flavour == Flavour::Ardupilot {
-                    cmds.push(VehicleCommand::SetMode {
-                        mode: FlightMode::Offboard,
-                    });
-                }
-                cmds.push(VehicleCommand::Arm);
-            }
-            Action::Takeoff { altitude_m } => cmds.push(VehicleCommand::Takeoff { altitude_m }),
-            Action::AutopilotHold => cmds.push(VehicleCommand::SetMode {
-                mode: FlightMode::Hold,
-            }),
-            Action::Land => cmds.push(VehicleCommand::Land),
-            Action::ForceDisarm => cmds.push(VehicleCommand::Disarm { force: true }),
-        }
-    }
+    let cmds = commands_for(&link, flavour, actions);
     use std::sync::atomic::Ordering;
     let queue = v.commands.clone();
     let generation = queue.generation.fetch_add(1, Ordering::SeqCst) + 1;
     tokio::spawn(async move {
         let current = || queue.generation.load(Ordering::SeqCst) == generation;
-        let superseded = |reply: Option<Reply>| {
-            tracing::info!("supervisor commands superseded by a later request");
-            if let Some(r) = reply {
-                let _ = r.send(Err(RequestError::Superseded));
-            }
-        };
         // An emergency stop never queues behind a batch waiting on its acknowledgement.
         let emergency = cmds
             .iter()
@@ -553,46 +521,94 @@ fn execute(v: &Vehicle, actions: Vec<Action>, reply: Option<Reply>) {
             // PX4 wants > 2 Hz of setpoints before OFFBOARD.
             tokio::time::sleep(Duration::from_millis(600)).await;
         }
-        let mut armed_here = false;
-        for c in cmds {
-            if !current() {
-                return superseded(reply);
-            }
-            let outcome = link.command(c).await;
-            if outcome != CommandOutcome::Accepted {
-                tracing::warn!(command = ?c, ?outcome, "supervisor command not accepted");
-                if armed_here {
-                    // A refused or failed take-off must not leave the vehicle armed on the
-                    // ground (it is still there: it never took off).
-                    let undo = link.command(VehicleCommand::Disarm { force: false }).await;
-                    tracing::warn!(?undo, "take-off failed: disarming what it armed");
-                }
-                if let Some(r) = reply {
-                    let _ = r.send(Err(RequestError::Command {
-                        command: command_name(&c),
-                        outcome,
-                    }));
-                }
-                return;
-            }
-            if c == VehicleCommand::Arm {
-                armed_here = true;
-            }
-            // An ACK says the command was taken; the heartbeat says what the vehicle did.
-            if let VehicleCommand::SetMode { mode } = c {
-                if let Err(e) = mode_reported(&link, flavour, mode).await {
-                    tracing::warn!(%e, "mode change not confirmed by the vehicle's heartbeat");
-                    if let Some(r) = reply {
-                        let _ = r.send(Err(e));
-                    }
-                    return;
-                }
-            }
-        }
+        let done = run_commands(&link, flavour, cmds, &current).await;
         if let Some(r) = reply {
-            let _ = r.send(Ok(()));
+            let _ = r.send(done);
         }
     });
+}
+
+/// The vehicle commands for the machine's actions (the setpoint stream started or stopped
+/// here, at once).
+fn commands_for(link: &LinkHandle, flavour: Flavour, actions: Vec<Action>) -> Vec<VehicleCommand> {
+    let mut cmds = Vec::new();
+    for a in actions {
+        match a {
+            Action::StopSetpoints => link.stop_setpoints(),
+            Action::StartOffboard => {
+                // The stream must run before the mode switch (PX4); the tick keeps it updated.
+                link.set_setpoint(Vec3::zeros(), 0.0);
+                cmds.push(VehicleCommand::SetMode {
+                    mode: FlightMode::Offboard,
+                });
+            }
+            Action::Arm => {
+                if flavour == Flavour::Ardupilot {
+                    cmds.push(VehicleCommand::SetMode {
+                        mode: FlightMode::Offboard,
+                    });
+                }
+                cmds.push(VehicleCommand::Arm);
+            }
+            Action::Takeoff { altitude_m } => cmds.push(VehicleCommand::Takeoff { altitude_m }),
+            Action::AutopilotHold => cmds.push(VehicleCommand::SetMode {
+                mode: FlightMode::Hold,
+            }),
+            Action::Land => cmds.push(VehicleCommand::Land),
+            Action::ForceDisarm => cmds.push(VehicleCommand::Disarm { force: true }),
+        }
+    }
+    cmds
+}
+
+fn superseded(reply: Option<Reply>) {
+    tracing::info!("supervisor commands superseded by a later request");
+    if let Some(r) = reply {
+        let _ = r.send(Err(RequestError::Superseded));
+    }
+}
+
+/// Sends the commands one after the other while `current` (no later request superseded them):
+/// each must be accepted, and a mode change shown in the vehicle's heartbeat. A take-off that
+/// fails after arming disarms what it armed.
+async fn run_commands(
+    link: &LinkHandle,
+    flavour: Flavour,
+    cmds: Vec<VehicleCommand>,
+    current: &impl Fn() -> bool,
+) -> Result<(), RequestError> {
+    let mut armed_here = false;
+    for c in cmds {
+        if !current() {
+            tracing::info!("supervisor commands superseded by a later request");
+            return Err(RequestError::Superseded);
+        }
+        let outcome = link.command(c).await;
+        if outcome != CommandOutcome::Accepted {
+            tracing::warn!(command = ?c, ?outcome, "supervisor command not accepted");
+            if armed_here {
+                // A refused or failed take-off must not leave the vehicle armed on the ground
+                // (it is still there: it never took off).
+                let undo = link.command(VehicleCommand::Disarm { force: false }).await;
+                tracing::warn!(?undo, "take-off failed: disarming what it armed");
+            }
+            return Err(RequestError::Command {
+                command: command_name(&c),
+                outcome,
+            });
+        }
+        if c == VehicleCommand::Arm {
+            armed_here = true;
+        }
+        // An ACK says the command was taken; the heartbeat says what the vehicle did.
+        if let VehicleCommand::SetMode { mode } = c {
+            if let Err(e) = mode_reported(link, flavour, mode).await {
+                tracing::warn!(%e, "mode change not confirmed by the vehicle's heartbeat");
+                return Err(e);
+            }
+        }
+    }
+    Ok(())
 }
 
 /// How long a vehicle may take to show a mode it accepted in its heartbeat (1 Hz), s.
@@ -861,14 +877,14 @@ fn plan_goal(v: &mut Vehicle, b: &BodyState, ctx: &StepContext) -> Goal {
                 Target::Body(n) => ctx
                     .snapshot
                     .body(n)
-                    .map_or((b.pos, Vec3::ZERO), |t| (t.pos, t.vel)),
-                Target::Point(p) => (Vec3::from(*p), Vec3::ZERO),
+                    .map_or((b.pos, Vec3::zeros()), |t| (t.pos, t.vel)),
+                Target::Point(p) => (Vec3::from(*p), Vec3::zeros()),
                 Target::Waypoints { .. } => {
                     let wp = v.waypoints.as_mut().map(|w| {
                         w.update(ctx.now, b.pos);
                         w.current()
                     });
-                    (wp.flatten().unwrap_or(b.pos), Vec3::ZERO)
+                    (wp.flatten().unwrap_or(b.pos), Vec3::zeros())
                 }
             };
             Goal {
@@ -904,7 +920,7 @@ fn gather_obstacles(v: &Vehicle, b: &BodyState, ctx: &StepContext, scratch: &mut
     );
     out.extend(ctx.virtual_obstacles.iter().map(|o| Obstacle {
         pos: Vec3::from(o.position_ned),
-        vel: Vec3::ZERO,
+        vel: Vec3::zeros(),
         radius: o.radius_m,
     }));
     // The other vehicles within reach: the rest change nothing (`Controller::reach_m`).

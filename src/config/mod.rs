@@ -1,8 +1,13 @@
 //! TOML → validated, typed configuration. Every table denies unknown keys, and every error names
 //! the offending key (`controller.lambda1: must be > 0, got -1`), so a typo in a lab's config file
-//! is caught at load time, not in flight. The shared machinery lives here; each configuration
-//! type lives beside what it configures ([`crate::sim::config`], the daemon's in
-//! [`crate::daemon`], the mocap's in [`crate::mocap`]).
+//! is caught at load time, not in flight. Here: the shared machinery ([`ConfigError`],
+//! [`parse_toml`]), the daemon's configuration ([`daemon`]: `fieldpilot run`'s file), and the
+//! loading of every configuration file (`load`). The simulator's and the mocap's table types live
+//! beside what they configure ([`crate::sim::config`], [`crate::mocap::MocapConfig`]); this module
+//! loads them, and neither imports it.
+
+pub mod daemon;
+mod load;
 
 use crate::control::ParamError;
 use std::path::PathBuf;

@@ -42,30 +42,6 @@ pub struct Guard {
     pub over_limit: AtomicUsize,
 }
 
-/// Why a configured host or origin is not usable.
-pub fn check_host_entry(h: &str) -> Result<(), String> {
-    if h.is_empty() || h.contains(['/', ':', ' ']) {
-        return Err(format!(
-            "{h:?}: a host name without scheme or port, e.g. \"fieldpilot.lab\""
-        ));
-    }
-    Ok(())
-}
-
-pub fn check_origin_entry(o: &str) -> Result<(), String> {
-    let ok = o
-        .strip_prefix("http://")
-        .or_else(|| o.strip_prefix("https://"))
-        .is_some_and(|rest| !rest.is_empty() && !rest.contains('/'));
-    if ok {
-        Ok(())
-    } else {
-        Err(format!(
-            "{o:?}: an origin as a browser sends it, scheme://host[:port] without a path, e.g. \"http://dashboard.lab:3000\""
-        ))
-    }
-}
-
 impl Guard {
     pub fn new(allowed_hosts: &[String], allowed_origins: &[String]) -> Guard {
         Guard {
@@ -493,17 +469,5 @@ mod tests {
         assert!(g.origin_allowed("http://fieldpilot.lab", Some("fieldpilot.lab")));
         assert!(g.origin_allowed("http://[::1]:8080", Some("[::1]:8080")));
         assert!(!g.origin_allowed("http://127.0.0.1:8080", None));
-    }
-
-    #[test]
-    fn configured_entries_are_checked() {
-        assert!(check_host_entry("fieldpilot.lab").is_ok());
-        for bad in ["", "http://x", "x:80", "a b"] {
-            assert!(check_host_entry(bad).is_err(), "{bad}");
-        }
-        assert!(check_origin_entry("http://dash.lab:3000").is_ok());
-        for bad in ["dash.lab", "http://", "http://x/path", "ftp://x"] {
-            assert!(check_origin_entry(bad).is_err(), "{bad}");
-        }
     }
 }

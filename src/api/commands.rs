@@ -1,0 +1,182 @@
+//! `POST /vehicles/{name}/{takeoff,hover,land,track,emergency-stop}`: the operator's commands, and
+//! the one place a refused command is logged, counted and broadcast.
+
+use super::Running;
+use super::*;
+use crate::supervisor::tick::{Operator, TrackSpec};
+use axum::body::Bytes;
+use axum::extract::{Path, State};
+use axum::http::{HeaderMap, StatusCode};
+use axum::response::Response;
+use axum::Json;
+use serde::Deserialize;
+use serde_json::{json, Value};
+
+crate::api_type! {
+    /// `POST …/takeoff`.
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub(super) struct TakeoffBody {
+        altitude_m: f64,
+    }
+}
+
+crate::api_type! {
+    /// `POST …/hover` and `…/land`: no body, or `{}`.
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub(super) struct Empty {}
+}
+
+crate::api_type! {
+    /// `POST …/emergency-stop`.
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub(super) struct StopBody {
+        confirm: bool,
+    }
+}
+
+/// Wraps the command routes (`POST /vehicles/{name}/{command}`): a refused command is logged,
+/// counted by error code (`/metrics`) and broadcast as an SSE `rejected` event, in one place.
+pub(super) async fn note_rejections(
+    State(st): State<Running>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    let path = req.uri().path().to_string();
+    let resp = next.run(req).await;
+    if resp.status().is_success() {
+        return resp;
+    }
+    let mut parts = path.trim_start_matches("/api/v1/vehicles/").splitn(2, '/');
+    let vehicle = parts.next().unwrap_or("").to_string();
+    let cmd = parts.next().unwrap_or("").to_string();
+    let (head, body) = resp.into_parts();
+    // Our own error bodies are small JSON; anything larger is passed on unread.
+    let bytes = match axum::body::to_bytes(body, 64 * 1024).await {
+        Ok(b) => b,
+        Err(_) => return Response::from_parts(head, axum::body::Body::empty()),
+    };
+    let err: Value = serde_json::from_slice(&bytes).unwrap_or(Value::Null);
+    let code = err["error"].as_str().unwrap_or("error").to_string();
+    let message = err["message"].as_str().unwrap_or("").to_string();
+    tracing::warn!(
+        vehicle,
+        command = cmd,
+        status = head.status.as_u16(),
+        error = code,
+        message,
+        "command rejected"
+    );
+    if let Ok(mut m) = st.rejections.lock() {
+        *m.entry(code.clone()).or_insert(0) += 1;
+    }
+    let _ = st.notices.send(json!({
+        "vehicle": vehicle, "command": cmd, "status": head.status.as_u16(),
+        "error": code, "message": message,
+    }));
+    Response::from_parts(head, axum::body::Body::from(bytes))
+}
+
+/// Runs an operator request (the handler has authorised and parsed it already).
+pub(super) async fn command(
+    st: &Running,
+    name: &str,
+    op: Operator,
+) -> Result<Json<Value>, ApiError> {
+    st.supervisor.request(name, op).await?;
+    let s = st
+        .supervisor
+        .status
+        .borrow()
+        .iter()
+        .find(|s| *s.name == *name)
+        .map(|s| vehicle_json(s, MOCAP_TIMEOUT_S));
+    Ok(Json(s.unwrap_or(Value::Null)))
+}
+
+pub(super) async fn takeoff(
+    State(st): State<Running>,
+    Path(name): Path<String>,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Result<Json<Value>, ApiError> {
+    authorize(&st, &headers)?;
+    let b: TakeoffBody = parse(&body)?;
+    command(
+        &st,
+        &name,
+        Operator::Takeoff {
+            altitude_m: b.altitude_m,
+        },
+    )
+    .await
+}
+
+pub(super) async fn hover(
+    State(st): State<Running>,
+    Path(name): Path<String>,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Result<Json<Value>, ApiError> {
+    authorize(&st, &headers)?;
+    no_body(&body)?;
+    command(&st, &name, Operator::Hover).await
+}
+
+pub(super) async fn land(
+    State(st): State<Running>,
+    Path(name): Path<String>,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Result<Json<Value>, ApiError> {
+    authorize(&st, &headers)?;
+    no_body(&body)?;
+    command(&st, &name, Operator::Land).await
+}
+
+pub(super) async fn track(
+    State(st): State<Running>,
+    Path(name): Path<String>,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Result<Json<Value>, ApiError> {
+    authorize(&st, &headers)?;
+    let spec: TrackSpec = parse(&body)?;
+    if !(spec.standoff_m.is_finite() && (0.0..=STANDOFF_MAX_M).contains(&spec.standoff_m)) {
+        return Err(ApiError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid",
+            "standoff_m must be 0 to 10 m",
+        ));
+    }
+    if let crate::supervisor::tick::Target::Point(p) = spec.target {
+        if p.iter().any(|c| !c.is_finite() || c.abs() > POINT_LIMIT_M) {
+            return Err(ApiError::new(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "invalid",
+                "point must be finite and within 100 m",
+            ));
+        }
+    }
+    command(&st, &name, Operator::Track(spec)).await
+}
+
+pub(super) async fn emergency_stop(
+    State(st): State<Running>,
+    Path(name): Path<String>,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Result<Json<Value>, ApiError> {
+    authorize(&st, &headers)?;
+    let b: StopBody = parse(&body)?;
+    if !b.confirm {
+        return Err(ApiError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid",
+            "emergency stop needs {\"confirm\": true}",
+        ));
+    }
+    command(&st, &name, Operator::EmergencyStop).await
+}

@@ -1,0 +1,161 @@
+//! The HTTP API (axum), JSON under `/api/v1`. Handlers are thin: they parse, call the
+//! supervisor, and map its typed errors to status codes with a JSON body
+//! `{"error": "<code>", "message": "…"}` — 400 malformed, 422 invalid, 401 missing token, 404
+//! unknown vehicle, 409 wrong state or refused by the vehicle, 503 no link / no mocap, 504 the
+//! vehicle did not answer. Request bodies are limited to 16 KiB.
+
+mod commands;
+mod error;
+mod events;
+mod faults;
+pub mod guard;
+mod metrics;
+mod spec;
+mod state;
+mod vehicles;
+mod world;
+
+use axum::body::Bytes;
+use axum::extract::DefaultBodyLimit;
+use axum::http::{HeaderMap, StatusCode};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use commands::*;
+use error::*;
+use events::*;
+use faults::*;
+use metrics::*;
+use serde::Serialize;
+use spec::*;
+pub use state::{MockLab, Running};
+use vehicles::*;
+use world::*;
+
+/// Parses a JSON body: syntax errors are 400, wrong or unknown fields 422.
+fn parse<T: serde::de::DeserializeOwned>(body: &Bytes) -> Result<T, ApiError> {
+    serde_json::from_slice(body).map_err(|e| {
+        if e.is_data() {
+            ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid", e.to_string())
+        } else {
+            ApiError::new(StatusCode::BAD_REQUEST, "malformed", e.to_string())
+        }
+    })
+}
+
+/// Compares two byte strings in time that depends on their lengths only, not on where they
+/// first differ (a token guessed byte by byte over the network learns nothing from timing).
+pub fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    if a.len() != b.len() {
+        return false;
+    }
+    let diff = a
+        .iter()
+        .zip(b)
+        .fold(0u8, |acc, (x, y)| acc | std::hint::black_box(x ^ y));
+    std::hint::black_box(diff) == 0
+}
+
+/// The token of an `Authorization: Bearer <token>` header (the scheme in any case, RFC 9110).
+pub fn bearer_token(value: &str) -> Option<&str> {
+    let (scheme, token) = value.trim().split_once(char::is_whitespace)?;
+    scheme
+        .eq_ignore_ascii_case("bearer")
+        .then(|| token.trim())
+        .filter(|t| !t.is_empty())
+}
+
+fn authorize(state: &Running, headers: &HeaderMap) -> Result<(), ApiError> {
+    let Some(token) = &state.token else {
+        return Ok(());
+    };
+    let given = headers
+        .get(axum::http::header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(bearer_token);
+    if given.is_some_and(|g| constant_time_eq(g.as_bytes(), token.as_bytes())) {
+        Ok(())
+    } else {
+        Err(ApiError::new(
+            StatusCode::UNAUTHORIZED,
+            "unauthorized",
+            "a valid bearer token is required",
+        ))
+    }
+}
+
+const MOCAP_TIMEOUT_S: f64 = 0.25;
+
+async fn health() -> Json<Health> {
+    Json(Health {
+        status: "ok".into(),
+    })
+}
+
+/// `{}`: commands without options still carry a JSON body, so that no HTML form or
+/// `text/plain` request can send them.
+fn no_body(body: &Bytes) -> Result<(), ApiError> {
+    if body.iter().all(|b| b.is_ascii_whitespace()) {
+        return Err(ApiError::new(
+            StatusCode::BAD_REQUEST,
+            "malformed",
+            "a JSON body is required: {} for a command without options",
+        ));
+    }
+    parse::<Empty>(body).map(|_| ())
+}
+
+async fn not_found(uri: axum::http::Uri) -> ApiError {
+    ApiError::new(
+        StatusCode::NOT_FOUND,
+        "not_found",
+        format!("no such path: {}", uri.path()),
+    )
+}
+
+/// The router, callable from tests without a server.
+pub fn app(state: Running) -> Router {
+    let guard = state.guard.clone();
+    let commands = Router::new()
+        .route("/api/v1/vehicles/{name}/takeoff", post(takeoff))
+        .route("/api/v1/vehicles/{name}/hover", post(hover))
+        .route("/api/v1/vehicles/{name}/land", post(land))
+        .route("/api/v1/vehicles/{name}/track", post(track))
+        .route(
+            "/api/v1/vehicles/{name}/emergency-stop",
+            post(emergency_stop),
+        )
+        .route_layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            note_rejections,
+        ));
+    Router::new()
+        .merge(commands)
+        .route("/", get(crate::web::index))
+        .route("/app.js", get(crate::web::app_js))
+        .route("/style.css", get(crate::web::style_css))
+        .route("/api/v1/health", get(health))
+        .route("/api/v1/lab", get(lab))
+        .route("/api/v1/vehicles", get(vehicles))
+        .route("/api/v1/vehicles/{name}", get(vehicle))
+        .route("/api/v1/world", get(world))
+        .route("/api/v1/metrics", get(metrics))
+        .route("/api/v1/obstacles", get(list_obstacles).post(add_obstacle))
+        .route(
+            "/api/v1/obstacles/{id}",
+            axum::routing::delete(delete_obstacle),
+        )
+        .route("/api/v1/events", get(events))
+        .route("/api/v1/mock/faults", post(mock_fault))
+        .route("/api/v1/openapi.json", get(openapi_json))
+        .fallback(not_found)
+        .layer(DefaultBodyLimit::max(16 * 1024))
+        .layer(axum::middleware::from_fn_with_state(guard, guard::guard))
+        .with_state(state)
+}
+
+crate::api_type! {
+    #[derive(Serialize)]
+    struct Health {
+        status: String,
+    }
+}

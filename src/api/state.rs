@@ -1,0 +1,46 @@
+//! What the daemon hands the API: the supervisor, the world, the guard and the counters every
+//! handler reads (built by `crate::daemon::start`).
+
+use crate::mocap::world::WorldSnapshot;
+use crate::supervisor::tick::Supervisor;
+use tokio::sync::watch;
+use tokio::time::Instant;
+use tokio_util::sync::CancellationToken;
+
+/// The in-process mock lab's fault injection (`POST /api/v1/mock/faults`), for failsafe drills
+/// without hardware.
+#[derive(Clone, Default)]
+pub struct MockLab {
+    /// Mock vehicles by name.
+    pub vehicles: Vec<(String, crate::mock::vehicle::FaultHandle)>,
+    /// Bodies the rig reports untracked until a time (s since the daemon's base instant).
+    pub hidden: std::sync::Arc<std::sync::Mutex<Vec<(String, f64)>>>,
+    /// Every body the rig streams.
+    pub bodies: Vec<String>,
+}
+
+/// What `run` hands the API.
+#[derive(Clone)]
+pub struct Running {
+    pub supervisor: Supervisor,
+    pub world: watch::Receiver<WorldSnapshot>,
+    pub base: Instant,
+    pub token: Option<String>,
+    /// What the web page draws that does not move: geofence, waypoints, the vehicles' radii and
+    /// their controllers' influence distances.
+    pub lab: serde_json::Value,
+    /// Events that are not state (rejected commands), fanned out to every `/events` stream.
+    pub notices: tokio::sync::broadcast::Sender<serde_json::Value>,
+    /// The mock lab's fault injection (`None` against a real lab).
+    pub mock: Option<MockLab>,
+    /// Refused commands by error code.
+    pub rejections: std::sync::Arc<std::sync::Mutex<std::collections::BTreeMap<String, u64>>>,
+    /// Fires when the daemon stops (after landing): long-lived responses (SSE) end with it, so a
+    /// connected web page cannot hold the shutdown up.
+    pub stopping: CancellationToken,
+    /// Host/Origin/content-type checks and their counters.
+    pub guard: std::sync::Arc<super::guard::Guard>,
+    /// Open `/events` streams, and the most allowed.
+    pub event_streams: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+    pub max_event_streams: usize,
+}

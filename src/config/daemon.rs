@@ -1,0 +1,469 @@
+//! `fieldpilot run`'s configuration: the TOML file's tables (`[api]`, `[[vehicles]]`, `[mock]`,
+//! `[mocap]`, `[geofence]`, `[waypoints]`) as validated types. Every error names its key.
+
+use super::{parse_toml, ConfigError};
+use crate::control::limits::Fence;
+use crate::control::{check_nonneg, ControllerKind, Gains, Limits, ParamError, SafeParams};
+use crate::geometry::Vec3;
+use crate::link::flavour::Flavour;
+use crate::link::session::LinkConfig;
+use crate::mocap::MocapConfig;
+use crate::mock::vehicle::PositionSource;
+use serde::{Deserialize, Serialize};
+use std::net::SocketAddr;
+
+/// `[api]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ApiConfig {
+    pub listen: SocketAddr,
+    /// Bearer token for mutating endpoints (or `FIELDPILOT_API_TOKEN`).
+    pub token: Option<String>,
+    /// DNS names this daemon is reached by, besides IP addresses and `localhost` (requests with
+    /// another `Host` are refused: DNS rebinding).
+    pub allowed_hosts: Vec<String>,
+    /// Web origins besides the daemon's own page allowed to call the API
+    /// (`"http://dashboard.lab:3000"`); they get CORS headers.
+    pub allowed_origins: Vec<String>,
+    /// Open HTTP connections at most; one more is answered 503.
+    pub max_connections: usize,
+    /// `/api/v1/events` streams at most; one more is answered 503.
+    pub max_event_streams: usize,
+}
+
+impl Default for ApiConfig {
+    fn default() -> Self {
+        ApiConfig {
+            listen: SocketAddr::from(([127, 0, 0, 1], 8080)),
+            token: None,
+            allowed_hosts: Vec::new(),
+            allowed_origins: Vec::new(),
+            max_connections: 64,
+            max_event_streams: 32,
+        }
+    }
+}
+
+impl ApiConfig {
+    /// The token in force: `token` from the file, else `FIELDPILOT_API_TOKEN`. An empty one is an
+    /// error (it would "protect" the API with the empty string).
+    pub fn resolve_token(&self) -> Result<Option<String>, ParamError> {
+        if let Some(t) = &self.token {
+            if t.trim().is_empty() {
+                return Err(ParamError::new(
+                    "api.token",
+                    "is empty: set a real token or remove the key",
+                ));
+            }
+            return Ok(Some(t.clone()));
+        }
+        match std::env::var("FIELDPILOT_API_TOKEN") {
+            Ok(t) if t.trim().is_empty() => Err(ParamError::new(
+                "api.token",
+                "FIELDPILOT_API_TOKEN is set but empty: set a real token or unset it",
+            )),
+            Ok(t) => Ok(Some(t)),
+            Err(_) => Ok(None),
+        }
+    }
+
+    fn validate(&self) -> Result<(), ParamError> {
+        for h in &self.allowed_hosts {
+            check_host_entry(h).map_err(|e| ParamError::new("api.allowed_hosts", e))?;
+        }
+        for o in &self.allowed_origins {
+            check_origin_entry(o).map_err(|e| ParamError::new("api.allowed_origins", e))?;
+        }
+        if !(1..=100_000).contains(&self.max_connections) {
+            return Err(ParamError::new("api.max_connections", "1 to 100000"));
+        }
+        if !(1..=10_000).contains(&self.max_event_streams) {
+            return Err(ParamError::new("api.max_event_streams", "1 to 10000"));
+        }
+        let token = self.resolve_token()?;
+        if !self.listen.ip().to_canonical().is_loopback() && token.is_none() {
+            return Err(ParamError::new(
+                "api.listen",
+                "refusing to listen on a non-loopback address without an API token",
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// One vehicle (`[[vehicles]]`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VehicleEntry {
+    pub name: String,
+    /// Its mocap body (default: its name).
+    #[serde(default)]
+    pub body: Option<String>,
+    #[serde(default)]
+    pub link: LinkConfig,
+    #[serde(default = "default_flavour")]
+    pub flavour: Flavour,
+    #[serde(default = "default_controller")]
+    pub controller: ControllerKind,
+    #[serde(default = "quad_gains")]
+    pub gains: Gains,
+    #[serde(default = "quad_safe")]
+    pub safe: SafeParams,
+    #[serde(default = "lab_limits")]
+    pub limits: Limits,
+    /// Radius other vehicles keep from this one, m.
+    #[serde(default = "default_radius")]
+    pub radius_m: f64,
+}
+
+fn default_flavour() -> Flavour {
+    Flavour::Px4
+}
+fn default_controller() -> ControllerKind {
+    ControllerKind::EpfcSafe
+}
+/// The gains that fly a vehicle with its own velocity loop (config/safe-quadrotor.toml).
+fn quad_gains() -> Gains {
+    Gains {
+        lambda1: 1.2,
+        eta3: 0.3,
+        ..Gains::default()
+    }
+}
+fn quad_safe() -> SafeParams {
+    SafeParams {
+        lag_s: 0.4,
+        damping_ratio: Some(0.8),
+        r_safe: 0.4,
+        ..SafeParams::default()
+    }
+}
+fn lab_limits() -> Limits {
+    Limits {
+        max_speed_xy: 1.5,
+        max_speed_z: 1.0,
+        ..Limits::default()
+    }
+}
+fn default_radius() -> f64 {
+    0.2
+}
+
+/// The mock wand's path.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WandPath {
+    Rectangle,
+    Irregular,
+}
+
+/// `[mock]`: the in-process mock lab.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MockConfig {
+    pub enabled: bool,
+    pub flavour: Flavour,
+    /// The wand's speed on its 3 m × 2 m rectangle, m/s (0 = still at the rectangle's first
+    /// corner, (1.5, −1.0, −1.0)).
+    pub wand_speed: f64,
+    /// The wand's path: `rectangle` (3 m × 2 m at 1 m height) or `irregular` (a smooth, bounded
+    /// sum of sinusoids within about ±2 m × ±1.6 m at 1 m height; `wand_speed` > 0 moves it).
+    pub wand_path: WandPath,
+    /// The mock vehicles' position estimate: `external` (the mocap the daemon forwards, like a
+    /// real lab: without it they hold, then land) or `simulated` (their own, so they keep
+    /// flying through a link outage).
+    pub position_source: PositionSource,
+    /// A static obstacle: centre (NED, m) and radius (m).
+    pub obstacle: Option<([f64; 3], f64)>,
+}
+
+impl Default for MockConfig {
+    fn default() -> Self {
+        MockConfig {
+            enabled: false,
+            flavour: Flavour::Px4,
+            wand_speed: 0.3,
+            wand_path: WandPath::Rectangle,
+            position_source: PositionSource::External,
+            obstacle: Some(([-1.5, 1.5, -1.0], 0.15)),
+        }
+    }
+}
+
+crate::api_type! {
+    /// `[waypoints]`: the lab's waypoint list, offered by the web page's Track button (and
+    /// usable as `{"target": {"waypoints": …}}` through the API).
+    #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct WaypointPlan {
+        /// NED, m.
+        pub points: Vec<[f64; 3]>,
+        /// Wait at each waypoint, s.
+        #[serde(default)]
+        pub dwell_s: f64,
+        /// Start again at the first after the last.
+        #[serde(default, rename = "loop")]
+        pub looping: bool,
+    }
+}
+
+/// The daemon's whole configuration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DaemonConfig {
+    pub api: ApiConfig,
+    /// Supervisor rate, Hz (10–500).
+    pub rate_hz: f64,
+    /// No longer used (0–2000 still accepted so older files load): the loop once spun this long
+    /// before each tick; it is now woken by each mocap frame and nothing spins.
+    pub tick_spin_us: f64,
+    pub mocap: MocapConfig,
+    pub vehicles: Vec<VehicleEntry>,
+    pub mock: MockConfig,
+    /// Flight logs go here (one CSV + JSON per vehicle per flight); none without it.
+    pub log_dir: Option<std::path::PathBuf>,
+    /// The lab's box geofence, NED (m), shared by every vehicle: the controller brakes at its
+    /// walls and a vehicle found outside it hovers at the nearest point inside.
+    pub geofence: Option<Fence>,
+    /// The configured waypoint list.
+    pub waypoints: Option<WaypointPlan>,
+}
+
+impl Default for DaemonConfig {
+    fn default() -> Self {
+        DaemonConfig {
+            api: ApiConfig::default(),
+            rate_hz: 50.0,
+            tick_spin_us: 250.0,
+            mocap: MocapConfig::default(),
+            vehicles: Vec::new(),
+            mock: MockConfig::default(),
+            log_dir: None,
+            geofence: None,
+            waypoints: None,
+        }
+    }
+}
+
+impl DaemonConfig {
+    /// The built-in demo: one PX4 mock vehicle, the mock rig, a moving wand, one obstacle.
+    pub fn demo() -> DaemonConfig {
+        DaemonConfig {
+            mock: MockConfig {
+                enabled: true,
+                ..MockConfig::default()
+            },
+            vehicles: vec![VehicleEntry {
+                name: "drone1".into(),
+                body: None,
+                link: LinkConfig::default(),
+                flavour: Flavour::Px4,
+                controller: default_controller(),
+                gains: quad_gains(),
+                safe: quad_safe(),
+                limits: lab_limits(),
+                radius_m: default_radius(),
+            }],
+            geofence: Some(Fence {
+                min: Vec3::new(-3.5, -3.5, -2.5),
+                max: Vec3::new(3.5, 3.5, 0.5),
+                gain: 1.0,
+            }),
+            // Four waypoints round the lab; the first leg runs straight through the obstacle.
+            waypoints: Some(WaypointPlan {
+                points: vec![
+                    [1.5, 1.5, -1.0],
+                    [-2.5, 1.5, -1.0],
+                    [-2.5, -1.5, -1.0],
+                    [1.5, -1.5, -1.0],
+                ],
+                dwell_s: 1.0,
+                looping: true,
+            }),
+            ..DaemonConfig::default()
+        }
+    }
+
+    pub fn from_toml_str(src: &str) -> Result<DaemonConfig, ConfigError> {
+        let cfg: DaemonConfig = parse_toml(src)?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Vehicles on one `udpin` port (behind a router, or drones that all report to one
+    /// ground-station port) are told apart by system id only: each must name its
+    /// `target_system`, no two the same, and they share one signing key (one socket reads them).
+    fn check_shared_ports(&self) -> Result<(), ParamError> {
+        let udpin = |a: &str| {
+            a.strip_prefix("udpin:")
+                .filter(|hp| !hp.ends_with(":0"))
+                .map(str::to_string)
+        };
+        for (i, v) in self.vehicles.iter().enumerate() {
+            let Some(addr) = udpin(&v.link.address) else {
+                continue;
+            };
+            let others: Vec<_> = self
+                .vehicles
+                .iter()
+                .enumerate()
+                .filter(|(j, o)| *j != i && udpin(&o.link.address).as_deref() == Some(&addr))
+                .collect();
+            if others.is_empty() {
+                continue;
+            }
+            let k = format!("vehicles[{i}].link");
+            let Some(sys) = v.link.target_system else {
+                return Err(ParamError::new(
+                    format!("{k}.target_system"),
+                    format!("vehicles sharing udpin:{addr} are told apart by system id: give each its target_system"),
+                ));
+            };
+            if let Some((j, _)) = others
+                .iter()
+                .find(|(_, o)| o.link.target_system == Some(sys))
+            {
+                return Err(ParamError::new(
+                    format!("{k}.target_system"),
+                    format!("system {sys} is also vehicles[{j}]'s on udpin:{addr}"),
+                ));
+            }
+            if others
+                .iter()
+                .any(|(_, o)| o.link.signing_key_file != v.link.signing_key_file)
+            {
+                return Err(ParamError::new(
+                    format!("{k}.signing_key_file"),
+                    format!("vehicles sharing udpin:{addr} share one socket and one signing key"),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    pub fn validate(&self) -> Result<(), ParamError> {
+        check_nonneg("rate_hz", self.rate_hz, true)?;
+        if !(10.0..=500.0).contains(&self.rate_hz) {
+            return Err(ParamError::new("rate_hz", "must be 10 to 500 Hz"));
+        }
+        if !(0.0..=2000.0).contains(&self.tick_spin_us) {
+            return Err(ParamError::new("tick_spin_us", "must be 0 to 2000 µs"));
+        }
+        self.mocap.validate()?;
+        if self.vehicles.is_empty() {
+            return Err(ParamError::new(
+                "vehicles",
+                "at least one [[vehicles]] entry",
+            ));
+        }
+        for (i, v) in self.vehicles.iter().enumerate() {
+            let k = format!("vehicles[{i}]");
+            if v.name.is_empty()
+                || !v
+                    .name
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+            {
+                return Err(ParamError::new(
+                    format!("{k}.name"),
+                    "letters, digits, - and _ only",
+                ));
+            }
+            if self.vehicles[..i].iter().any(|o| o.name == v.name) {
+                return Err(ParamError::new(
+                    format!("{k}.name"),
+                    "duplicate vehicle name",
+                ));
+            }
+            v.gains.validate(&format!("{k}.gains"))?;
+            v.safe.validate(&format!("{k}.safe"))?;
+            v.limits.validate(&format!("{k}.limits"))?;
+            check_nonneg(&format!("{k}.radius_m"), v.radius_m, false)?;
+            // Against a real rig the vehicle's body must be one the world knows (the mock lab
+            // configures its own bodies): a typo would otherwise be a vehicle that never gets
+            // a pose.
+            let body = v.body.as_deref().unwrap_or(&v.name);
+            let known = self.mocap.world.bodies.iter().any(|b| {
+                b.name.as_deref() == Some(body)
+                    || (b.name.is_none() && b.id.is_some_and(|id| format!("id:{id}") == body))
+            });
+            if !self.mock.enabled && !known {
+                return Err(ParamError::new(
+                    format!("{k}.body"),
+                    format!(
+                        "{body:?} is not one of the [[mocap.world.bodies]] (names: {})",
+                        self.mocap
+                            .world
+                            .bodies
+                            .iter()
+                            .filter_map(|b| b.name.clone())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ),
+                ));
+            }
+        }
+        if !self.mock.enabled {
+            // (the mock lab gives each of its vehicles a port of its own)
+            self.check_shared_ports()?;
+        }
+        check_nonneg("mock.wand_speed", self.mock.wand_speed, false)?;
+        if let Some(f) = &self.geofence {
+            f.validate("geofence")?;
+        }
+        if let Some(w) = &self.waypoints {
+            if w.points.is_empty() || w.points.len() > 1000 {
+                return Err(ParamError::new("waypoints.points", "1 to 1000 points"));
+            }
+            if w.points.iter().flatten().any(|c| !c.is_finite()) {
+                return Err(ParamError::new(
+                    "waypoints.points",
+                    "must be finite numbers",
+                ));
+            }
+            check_nonneg("waypoints.dwell_s", w.dwell_s, false)?;
+        }
+        self.api.validate()
+    }
+}
+
+/// Why a configured host or origin is not usable.
+fn check_host_entry(h: &str) -> Result<(), String> {
+    if h.is_empty() || h.contains(['/', ':', ' ']) {
+        return Err(format!(
+            "{h:?}: a host name without scheme or port, e.g. \"fieldpilot.lab\""
+        ));
+    }
+    Ok(())
+}
+
+fn check_origin_entry(o: &str) -> Result<(), String> {
+    let ok = o
+        .strip_prefix("http://")
+        .or_else(|| o.strip_prefix("https://"))
+        .is_some_and(|rest| !rest.is_empty() && !rest.contains('/'));
+    if ok {
+        Ok(())
+    } else {
+        Err(format!(
+            "{o:?}: an origin as a browser sends it, scheme://host[:port] without a path, e.g. \"http://dashboard.lab:3000\""
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn configured_entries_are_checked() {
+        assert!(check_host_entry("fieldpilot.lab").is_ok());
+        for bad in ["", "http://x", "x:80", "a b"] {
+            assert!(check_host_entry(bad).is_err(), "{bad}");
+        }
+        assert!(check_origin_entry("http://dash.lab:3000").is_ok());
+        for bad in ["dash.lab", "http://", "http://x/path", "ftp://x"] {
+            assert!(check_origin_entry(bad).is_err(), "{bad}");
+        }
+    }
+}
