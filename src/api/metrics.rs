@@ -5,186 +5,299 @@ use super::*;
 use axum::extract::State;
 use axum::response::IntoResponse;
 
-/// Prometheus text exposition of the vehicles and the mocap source.
+/// The Prometheus text format's rules, kept in one place: every family's `# HELP` and `# TYPE`
+/// lines come right before all of its samples, and a family appears once (the samples of every
+/// vehicle together). Values and label values are fieldpilot's own (vehicle names are letters,
+/// digits, `-` and `_`; reasons and codes are fixed words), so nothing needs escaping.
+struct Exposition {
+    out: String,
+}
+
+impl Exposition {
+    fn family(&mut self, name: &str, kind: &str, help: &str) {
+        use std::fmt::Write as _;
+        let _ = writeln!(self.out, "# HELP {name} {help}");
+        let _ = writeln!(self.out, "# TYPE {name} {kind}");
+    }
+
+    fn sample(&mut self, name: &str, labels: &str, value: impl std::fmt::Display) {
+        use std::fmt::Write as _;
+        if labels.is_empty() {
+            let _ = writeln!(self.out, "{name} {value}");
+        } else {
+            let _ = writeln!(self.out, "{name}{{{labels}}} {value}");
+        }
+    }
+
+    /// A one-sample family.
+    fn single(&mut self, name: &str, kind: &str, help: &str, value: impl std::fmt::Display) {
+        self.family(name, kind, help);
+        self.sample(name, "", value);
+    }
+
+    /// A summary family (p50, p99 and the window's max as quantiles 0.5, 0.99 and 1, and the
+    /// count since start) over `series` (labels, summary), then `<name>_max_ever`, the largest
+    /// since start, as a gauge family of its own.
+    fn summaries(&mut self, name: &str, help: &str, series: &[(String, crate::timing::Summary)]) {
+        self.family(name, "summary", help);
+        for (labels, s) in series {
+            let sep = if labels.is_empty() { "" } else { "," };
+            for (q, v) in [("0.5", s.p50), ("0.99", s.p99), ("1", s.max)] {
+                self.sample(name, &format!("{labels}{sep}quantile=\"{q}\""), v);
+            }
+            self.sample(&format!("{name}_count"), labels, s.count);
+        }
+        let max_ever = format!("{name}_max_ever");
+        self.family(
+            &max_ever,
+            "gauge",
+            &format!("the largest {name} since start"),
+        );
+        for (labels, s) in series {
+            self.sample(&max_ever, labels, s.max_ever);
+        }
+    }
+}
+
+/// Prometheus text exposition of the vehicles, the loop, the API and the mocap.
 pub(super) async fn metrics(State(st): State<Running>) -> impl IntoResponse {
-    let mut out = String::new();
-    write_vehicle_metrics(&mut out, &st);
-    write_loop_metrics(&mut out, &st);
-    write_api_metrics(&mut out, &st);
-    write_mocap_metrics(&mut out, &st);
+    let mut x = Exposition { out: String::new() };
+    write_vehicle_metrics(&mut x, &st);
+    write_loop_metrics(&mut x, &st);
+    write_api_metrics(&mut x, &st);
+    write_mocap_metrics(&mut x, &st);
     (
         [(
             axum::http::header::CONTENT_TYPE,
             "text/plain; version=0.0.4",
         )],
-        out,
+        x.out,
     )
 }
 
 /// Per vehicle: armed, link, mocap age (the vehicle's own reports).
-pub(super) fn write_vehicle_metrics(out: &mut String, st: &Running) {
-    use std::fmt::Write as _;
-    let _ = writeln!(out, "# TYPE fieldpilot_vehicle_armed gauge");
-    for s in statuses(st).iter() {
-        let l = format!("vehicle=\"{}\"", s.name);
-        let _ = writeln!(out, "fieldpilot_vehicle_armed{{{l}}} {}", u8::from(s.armed));
-        let _ = writeln!(
-            out,
-            "fieldpilot_vehicle_link_connected{{{l}}} {}",
-            u8::from(s.connected)
+fn write_vehicle_metrics(x: &mut Exposition, st: &Running) {
+    let all = statuses(st);
+    let label = |s: &crate::supervisor::tick::VehicleStatus| format!("vehicle=\"{}\"", s.name);
+    type Field = fn(&crate::supervisor::tick::VehicleStatus) -> String;
+    let families: [(&str, &str, &str, Field); 6] = [
+        (
+            "fieldpilot_vehicle_armed",
+            "gauge",
+            "1 while the vehicle's heartbeat says armed",
+            |s| u8::from(s.armed).to_string(),
+        ),
+        (
+            "fieldpilot_vehicle_link_connected",
+            "gauge",
+            "1 while the vehicle's heartbeat is within the link timeout",
+            |s| u8::from(s.connected).to_string(),
+        ),
+        (
+            "fieldpilot_vehicle_link_loss_percent",
+            "gauge",
+            "MAVLink sequence gaps, percent",
+            |s| s.loss_pct.to_string(),
+        ),
+        (
+            "fieldpilot_vehicle_link_foreign_messages_total",
+            "counter",
+            "MAVLink messages from other systems or addresses, ignored",
+            |s| s.foreign_messages.to_string(),
+        ),
+        (
+            "fieldpilot_vehicle_link_spoofed_messages_total",
+            "counter",
+            "MAVLink claiming the vehicle's system id from another address, ignored",
+            |s| s.spoofed_messages.to_string(),
+        ),
+        (
+            "fieldpilot_vehicle_link_garbage_bytes_total",
+            "counter",
+            "bytes that were not MAVLink (or failed CRC or signature), ignored",
+            |s| s.garbage_bytes.to_string(),
+        ),
+    ];
+    for (name, kind, help, value) in families {
+        x.family(name, kind, help);
+        for s in all.iter() {
+            x.sample(name, &label(s), value(s));
+        }
+    }
+    x.family(
+        "fieldpilot_vehicle_mode",
+        "gauge",
+        "1 for the supervisor's mode of the vehicle",
+    );
+    for s in all.iter() {
+        let mode = serde_json::to_value(s.mode)
+            .ok()
+            .and_then(|v| v.as_str().map(str::to_string))
+            .unwrap_or_default();
+        x.sample(
+            "fieldpilot_vehicle_mode",
+            &format!("{},mode=\"{mode}\"", label(s)),
+            1,
         );
-        let _ = writeln!(
-            out,
-            "fieldpilot_vehicle_link_loss_percent{{{l}}} {}",
-            s.loss_pct
-        );
-        let _ = writeln!(
-            out,
-            "fieldpilot_vehicle_link_foreign_messages_total{{{l}}} {}",
-            s.foreign_messages
-        );
-        let _ = writeln!(
-            out,
-            "fieldpilot_vehicle_link_spoofed_messages_total{{{l}}} {}",
-            s.spoofed_messages
-        );
-        let _ = writeln!(
-            out,
-            "fieldpilot_vehicle_link_garbage_bytes_total{{{l}}} {}",
-            s.garbage_bytes
-        );
-        let _ = writeln!(
-            out,
-            "fieldpilot_vehicle_mode{{{l},mode=\"{}\"}} 1",
-            serde_json::to_value(s.mode)
-                .ok()
-                .and_then(|v| v.as_str().map(str::to_string))
-                .unwrap_or_default()
-        );
+    }
+    x.family(
+        "fieldpilot_vehicle_mocap_age_seconds",
+        "gauge",
+        "age of the vehicle's newest mocap pose",
+    );
+    for s in all.iter() {
         if let Some(a) = s.mocap_age_s {
-            let _ = writeln!(out, "fieldpilot_vehicle_mocap_age_seconds{{{l}}} {a}");
+            x.sample("fieldpilot_vehicle_mocap_age_seconds", &label(s), a);
         }
     }
 }
 
 /// The loop: period, jitter, clock lateness, step work, flight-log drops, mocap → setpoint.
-pub(super) fn write_loop_metrics(out: &mut String, st: &Running) {
-    use std::fmt::Write as _;
+fn write_loop_metrics(x: &mut Exposition, st: &Running) {
     let sup = &st.supervisor;
-    let summary = |out: &mut String, name: &str, labels: &str, s: crate::timing::Summary| {
-        let sep = if labels.is_empty() { "" } else { "," };
-        for (q, v) in [("0.5", s.p50), ("0.99", s.p99), ("1", s.max)] {
-            let _ = writeln!(out, "{name}{{{labels}{sep}quantile=\"{q}\"}} {v}");
-        }
-        let _ = writeln!(out, "{name}_count{{{labels}}} {}", s.count);
-        let _ = writeln!(out, "{name}_max_ever{{{labels}}} {}", s.max_ever);
-    };
-    let _ = writeln!(out, "# TYPE fieldpilot_tick_jitter_seconds summary");
-    let _ = writeln!(out, "fieldpilot_tick_period_seconds {}", sup.period_s);
-    summary(
-        out,
+    x.single(
+        "fieldpilot_tick_period_seconds",
+        "gauge",
+        "the control period, 1 / rate_hz",
+        sup.period_s,
+    );
+    let one = |s: crate::timing::Summary| vec![(String::new(), s)];
+    x.summaries(
         "fieldpilot_tick_jitter_seconds",
-        "",
-        sup.tick_jitter.summary(),
+        "|time between control steps − the period|, recent steps",
+        &one(sup.tick_jitter.summary()),
     );
-    let _ = writeln!(out, "# TYPE fieldpilot_tick_clock_lateness_seconds summary");
-    summary(
-        out,
+    x.summaries(
         "fieldpilot_tick_clock_lateness_seconds",
-        "",
-        sup.clock_lateness.summary(),
+        "how late the deadline clock woke after its deadline, recent wake-ups",
+        &one(sup.clock_lateness.summary()),
     );
-    let _ = writeln!(out, "# TYPE fieldpilot_tick_busy_seconds summary");
-    summary(
-        out,
+    x.summaries(
         "fieldpilot_tick_busy_seconds",
-        "",
-        sup.tick_busy.summary(),
+        "work of one control step (every vehicle), recent steps",
+        &one(sup.tick_busy.summary()),
     );
     if let Some(logs) = &sup.logs {
-        let _ = writeln!(out, "# TYPE fieldpilot_flight_log_dropped_total counter");
-        let _ = writeln!(
-            out,
-            "fieldpilot_flight_log_dropped_total {}",
-            logs.dropped.load(std::sync::atomic::Ordering::Relaxed)
+        x.single(
+            "fieldpilot_flight_log_dropped_total",
+            "counter",
+            "flight-log rows dropped because the writer fell behind",
+            logs.dropped.load(std::sync::atomic::Ordering::Relaxed),
         );
     }
-    let _ = writeln!(out, "# TYPE fieldpilot_mocap_to_setpoint_seconds summary");
-    for (name, l) in &sup.latency {
-        summary(
-            out,
-            "fieldpilot_mocap_to_setpoint_seconds",
-            &format!("vehicle=\"{name}\""),
-            l.summary(),
-        );
-    }
+    let per_vehicle: Vec<_> = sup
+        .latency
+        .iter()
+        .map(|(name, l)| (format!("vehicle=\"{name}\""), l.summary()))
+        .collect();
+    x.summaries(
+        "fieldpilot_mocap_to_setpoint_seconds",
+        "mocap datagram arrival → the first setpoint computed from it sent, recent setpoints",
+        &per_vehicle,
+    );
 }
 
 /// The API: rejected commands, refused requests and connections, open event streams.
-pub(super) fn write_api_metrics(out: &mut String, st: &Running) {
-    use std::fmt::Write as _;
+fn write_api_metrics(x: &mut Exposition, st: &Running) {
     if let Ok(m) = st.rejections.lock() {
-        let _ = writeln!(out, "# TYPE fieldpilot_api_rejected_commands_total counter");
+        x.family(
+            "fieldpilot_api_rejected_commands_total",
+            "counter",
+            "refused vehicle commands by error code",
+        );
         for (code, n) in m.iter() {
-            let _ = writeln!(
-                out,
-                "fieldpilot_api_rejected_commands_total{{error=\"{code}\"}} {n}"
+            x.sample(
+                "fieldpilot_api_rejected_commands_total",
+                &format!("error=\"{code}\""),
+                n,
             );
         }
     }
     if let Ok(m) = st.guard.refused.lock() {
-        let _ = writeln!(out, "# TYPE fieldpilot_api_refused_requests_total counter");
+        x.family(
+            "fieldpilot_api_refused_requests_total",
+            "counter",
+            "requests refused by the Host, Origin and content-type checks, by reason",
+        );
         for (reason, n) in m.iter() {
-            let _ = writeln!(
-                out,
-                "fieldpilot_api_refused_requests_total{{reason=\"{reason}\"}} {n}"
+            x.sample(
+                "fieldpilot_api_refused_requests_total",
+                &format!("reason=\"{reason}\""),
+                n,
             );
         }
     }
-    let _ = writeln!(
-        out,
-        "fieldpilot_api_refused_connections_total {}",
+    x.single(
+        "fieldpilot_api_refused_connections_total",
+        "counter",
+        "connections over max_connections, answered 503",
         st.guard
             .over_limit
-            .load(std::sync::atomic::Ordering::Relaxed)
+            .load(std::sync::atomic::Ordering::Relaxed),
     );
-    let _ = writeln!(
-        out,
-        "fieldpilot_api_event_streams {}",
-        st.event_streams.load(std::sync::atomic::Ordering::Relaxed)
+    x.single(
+        "fieldpilot_api_event_streams",
+        "gauge",
+        "open /events streams",
+        st.event_streams.load(std::sync::atomic::Ordering::Relaxed),
     );
 }
 
 /// The mocap source: frames, rate, latency, restarts, drops, rejections by reason.
-pub(super) fn write_mocap_metrics(out: &mut String, st: &Running) {
-    use std::fmt::Write as _;
+fn write_mocap_metrics(x: &mut Exposition, st: &Running) {
     let w = st.world.borrow();
-    let _ = writeln!(out, "# TYPE fieldpilot_mocap_frames_total counter");
-    let _ = writeln!(out, "fieldpilot_mocap_frames_total {}", w.stats.frames);
-    let _ = writeln!(out, "fieldpilot_mocap_rate_hz {}", w.stats.rate_hz);
+    x.single(
+        "fieldpilot_mocap_frames_total",
+        "counter",
+        "mocap frames taken into the world",
+        w.stats.frames,
+    );
+    x.single(
+        "fieldpilot_mocap_rate_hz",
+        "gauge",
+        "mocap frame rate, smoothed",
+        w.stats.rate_hz,
+    );
     if let Some(l) = w.stats.latency_s {
-        let _ = writeln!(out, "fieldpilot_mocap_latency_seconds {l}");
+        x.single(
+            "fieldpilot_mocap_latency_seconds",
+            "gauge",
+            "the rig's own latency report",
+            l,
+        );
     }
-    let _ = writeln!(
-        out,
-        "fieldpilot_mocap_decode_errors_total {}",
-        w.stats.decode_errors
+    x.single(
+        "fieldpilot_mocap_decode_errors_total",
+        "counter",
+        "undecodable mocap datagrams",
+        w.stats.decode_errors,
     );
-    let _ = writeln!(
-        out,
-        "fieldpilot_mocap_foreign_datagrams_total {}",
-        w.stats.foreign_datagrams
+    x.single(
+        "fieldpilot_mocap_foreign_datagrams_total",
+        "counter",
+        "datagrams from senders that are not the mocap server, ignored",
+        w.stats.foreign_datagrams,
     );
-    let _ = writeln!(
-        out,
-        "fieldpilot_mocap_dropped_frames_total {}",
-        w.stats.dropped_frames
+    x.single(
+        "fieldpilot_mocap_dropped_frames_total",
+        "counter",
+        "frame numbers skipped by the source",
+        w.stats.dropped_frames,
+    );
+    x.family(
+        "fieldpilot_mocap_rejected_total",
+        "counter",
+        "body samples refused, by reason",
     );
     for (reason, n) in &w.stats.rejected {
         let r = serde_json::to_value(reason)
             .ok()
             .and_then(|v| v.as_str().map(str::to_string))
             .unwrap_or_default();
-        let _ = writeln!(out, "fieldpilot_mocap_rejected_total{{reason=\"{r}\"}} {n}");
+        x.sample(
+            "fieldpilot_mocap_rejected_total",
+            &format!("reason=\"{r}\""),
+            n,
+        );
     }
 }
