@@ -54,10 +54,10 @@ pub async fn start(
             supervisor,
             world: world_rx,
             base,
-            lab: lab_json(&cfg, token.is_some()),
+            lab: std::sync::Arc::new(lab_json(&cfg, token.is_some())),
             token,
             notices,
-            mock: mock_lab,
+            mock: mock_lab.map(std::sync::Arc::new),
             rejections: Default::default(),
             stopping: cancel.clone(),
             guard: std::sync::Arc::new(crate::api::guard::Guard::new(

@@ -18,7 +18,7 @@ pub(super) async fn world(State(st): State<Running>) -> Json<Value> {
 
 /// The static layout: geofence, waypoints, vehicles' radii and influence distances.
 pub(super) async fn lab(State(st): State<Running>) -> Json<Value> {
-    Json(st.lab.clone())
+    Json(Value::clone(&st.lab))
 }
 
 /// Every mocap body with its role, then the virtual obstacles, and the mocap source's health.

@@ -424,7 +424,7 @@ pub struct Supervisor {
     /// The nominal period, s.
     pub period_s: f64,
     /// Each vehicle's mocap → setpoint latency, by name.
-    pub latency: Vec<(String, std::sync::Arc<crate::timing::Samples>)>,
+    pub latency: std::sync::Arc<[(String, std::sync::Arc<crate::timing::Samples>)]>,
 }
 
 crate::api_type! {
