@@ -81,7 +81,9 @@ async fn start_mock_lab(
     cancel: &CancellationToken,
 ) -> anyhow::Result<(Vec<MockVehicle>, Rig, MockLab)> {
     let mut mocks = Vec::new();
-    // Mock vehicles on free ports, flying on the mocap the daemon forwards to them.
+    // Mock vehicles on free ports, flying on the mocap the daemon forwards to them, on one
+    // physics clock.
+    let fleet = crate::mock::vehicle::Fleet::new();
     for (i, v) in cfg.vehicles.iter_mut().enumerate() {
         let sock = std::net::UdpSocket::bind("127.0.0.1:0")?;
         let addr = sock.local_addr()?;
@@ -91,7 +93,7 @@ async fn start_mock_lab(
             start: Vec3::new(0.0, i as f64, 0.0),
             ..VehicleConfig::new(cfg.mock.flavour)
         };
-        mocks.push(MockVehicle::spawn(vc, sock).await?);
+        mocks.push(MockVehicle::spawn_in(Some(&fleet), vc, sock).await?);
         v.link.address = format!("udpout:{addr}");
         v.link.target_system = Some(i as u8 + 1);
         v.flavour = cfg.mock.flavour;

@@ -305,6 +305,8 @@ async fn start_mock_vehicles(
     let Some(base) = &args.mavlink else {
         return Ok(vehicles);
     };
+    // One physics clock for all of them.
+    let fleet = fieldpilot::mock::vehicle::Fleet::new();
     for i in 0..args.vehicles {
         let address = if args.shared_port {
             base.clone()
@@ -326,7 +328,7 @@ async fn start_mock_vehicles(
         };
         let flavour = cfg.flavour.name();
         let sysid = cfg.system_id;
-        let (v, local) = MockVehicle::spawn_address(cfg, &address)
+        let (v, local) = MockVehicle::spawn_address_in(Some(&fleet), cfg, &address)
             .await
             .with_context(|| format!("starting the mock vehicle on {address}"))?;
         match local {

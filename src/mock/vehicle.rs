@@ -925,7 +925,156 @@ pub struct MockVehicle {
     pub state: watch::Receiver<VehicleState>,
     control: FaultHandle,
     cancel: CancellationToken,
+    /// Reads and answers the ground station's messages.
     task: tokio::task::JoinHandle<()>,
+    /// The physics clock it flies on (it runs while a vehicle or its creator holds it).
+    _clock: Fleet,
+}
+
+/// One physics clock (250 Hz) for many mock vehicles: a single timer task steps every member's
+/// physics and sends its due telemetry, instead of a timer and a task per vehicle (at 250
+/// vehicles those per-vehicle wake-ups were most of a swarm mock's CPU beside the sockets).
+/// `fieldpilot mock --vehicles N` flies all N in one; [`MockVehicle::spawn`] gives a vehicle its
+/// own. The clock ends when every clone of the `Fleet` (each vehicle holds one) is dropped; a
+/// vehicle leaves it when it stops.
+#[derive(Clone)]
+pub struct Fleet {
+    members: Arc<std::sync::Mutex<Vec<std::sync::Weak<Member>>>>,
+}
+
+impl Default for Fleet {
+    fn default() -> Fleet {
+        Fleet::new()
+    }
+}
+
+impl Fleet {
+    /// Starts the clock (on the current tokio runtime).
+    pub fn new() -> Fleet {
+        let members = Arc::new(std::sync::Mutex::new(Vec::new()));
+        tokio::spawn(fleet_clock(Arc::downgrade(&members)));
+        Fleet { members }
+    }
+
+    fn join(&self, m: &Arc<Member>) {
+        if let Ok(mut list) = self.members.lock() {
+            list.push(Arc::downgrade(m));
+        }
+    }
+}
+
+/// A vehicle's simulation, shared by its message reader and the fleet's physics clock.
+struct Member {
+    /// Held while a message is handled or a physics tick runs, and while what it queued is sent,
+    /// so the vehicle's frames leave in the order of their sequence numbers.
+    core: tokio::sync::Mutex<Core>,
+    conn: Arc<mavlink::AsyncConnection<MavMessage>>,
+    /// The vehicle's own clock: it boots when it starts.
+    start: Instant,
+}
+
+struct Core {
+    ap: Autopilot,
+    out: Outbound,
+    seen: Seen,
+    due: Due,
+    last_physics: f64,
+    tx: watch::Sender<VehicleState>,
+    control: watch::Receiver<Control>,
+}
+
+impl Core {
+    /// One message from the ground station (unless the link lost it): the vehicle's answers are
+    /// queued, and those due now taken into `send`.
+    fn on_message(
+        &mut self,
+        hdr: &MavHeader,
+        msg: MavMessage,
+        now: f64,
+        send: &mut Vec<mavlink::MAVLinkV2MessageRaw>,
+    ) {
+        let faults = self.control.borrow().faults;
+        if now < self.seen.silent_until || self.out.rng.uniform() < faults.loss {
+            return;
+        }
+        let replies = answer(&mut self.ap, hdr, msg, now, &self.control);
+        for r in replies {
+            self.out.push(now, r, &faults, self.seen.silent_until);
+        }
+        self.out.take_due(now, send);
+    }
+
+    /// A physics tick: faults acted on, the plant integrated up to `now` in 1 ms steps, the due
+    /// telemetry queued and taken into `send`, the state published.
+    fn on_physics(&mut self, now: f64, send: &mut Vec<mavlink::MAVLinkV2MessageRaw>) {
+        let ctl = *self.control.borrow();
+        self.seen
+            .apply(&ctl, &mut self.ap, &mut self.due, &mut self.out, now);
+        let mut h = now - self.last_physics;
+        self.last_physics = now;
+        while h > 1e-9 {
+            let dt = h.min(0.001);
+            self.ap.step(now, dt);
+            h -= dt;
+        }
+        let mut msgs = Vec::new();
+        take_text(&mut self.ap, &mut msgs);
+        self.due.messages(&self.ap, now, &mut msgs);
+        for m in msgs {
+            self.out.push(now, m, &ctl.faults, self.seen.silent_until);
+        }
+        self.out.take_due(now, send);
+        self.tx.send_replace(self.ap.state());
+    }
+}
+
+impl Member {
+    fn now(&self) -> f64 {
+        self.start.elapsed().as_secs_f64()
+    }
+
+    /// Runs `f` on the vehicle's state, then sends what it queued.
+    async fn act(
+        &self,
+        send: &mut Vec<mavlink::MAVLinkV2MessageRaw>,
+        f: impl FnOnce(&mut Core, f64, &mut Vec<mavlink::MAVLinkV2MessageRaw>),
+    ) {
+        let mut core = self.core.lock().await;
+        f(&mut core, self.now(), send);
+        for raw in send.drain(..) {
+            let _ = self
+                .conn
+                .send_raw(&mavlink::MAVLinkMessageRaw::V2(raw))
+                .await;
+        }
+    }
+}
+
+/// The fleet's physics clock: every 4 ms, each member that still runs steps once.
+async fn fleet_clock(members: std::sync::Weak<std::sync::Mutex<Vec<std::sync::Weak<Member>>>>) {
+    let mut physics = tokio::time::interval(Duration::from_millis(4));
+    physics.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let (mut live, mut send) = (Vec::new(), Vec::new());
+    loop {
+        physics.tick().await;
+        let Some(list) = members.upgrade() else {
+            return;
+        };
+        if let Ok(mut list) = list.lock() {
+            list.retain(|m| match m.upgrade() {
+                Some(m) => {
+                    live.push(m);
+                    true
+                }
+                None => false,
+            });
+        }
+        drop(list);
+        for m in live.drain(..) {
+            m.act(&mut send, |c, now, send| c.on_physics(now, send))
+                .await;
+        }
+    }
 }
 
 /// Injects faults into a running mock vehicle from elsewhere (the daemon's mock-lab API).
@@ -981,14 +1130,28 @@ impl MockVehicle {
         cfg: VehicleConfig,
         socket: std::net::UdpSocket,
     ) -> std::io::Result<MockVehicle> {
+        MockVehicle::spawn_in(None, cfg, socket).await
+    }
+
+    /// [`MockVehicle::spawn`] on `fleet`'s physics clock (its own without one).
+    pub async fn spawn_in(
+        fleet: Option<&Fleet>,
+        cfg: VehicleConfig,
+        socket: std::net::UdpSocket,
+    ) -> std::io::Result<MockVehicle> {
         socket.set_nonblocking(true)?;
         let udp = mavlink::UdpConfig::from_socket(socket, mavlink::UdpMode::Udpin)?;
         let conn = mavlink::AsyncConnectable::connect_async::<MavMessage>(&udp).await?;
-        Ok(MockVehicle::start(cfg, conn))
+        Ok(MockVehicle::start(cfg, conn, fleet))
     }
 
-    /// Runs the vehicle on an open connection (signing set up from `cfg`).
-    fn start(cfg: VehicleConfig, mut conn: mavlink::AsyncConnection<MavMessage>) -> MockVehicle {
+    /// Runs the vehicle on an open connection (signing set up from `cfg`), on `fleet`'s physics
+    /// clock or, without one, on its own.
+    fn start(
+        cfg: VehicleConfig,
+        mut conn: mavlink::AsyncConnection<MavMessage>,
+        fleet: Option<&Fleet>,
+    ) -> MockVehicle {
         if let Some(key) = cfg.signing_key {
             conn.setup_signing(Some(mavlink::SigningConfig::new(key, 1, true, false)));
         }
@@ -996,12 +1159,34 @@ impl MockVehicle {
         let (tx, rx) = watch::channel(ap.state());
         let (ctl_tx, ctl_rx) = watch::channel(Control::default());
         let cancel = CancellationToken::new();
-        let task = tokio::spawn(run(ap, Arc::new(conn), tx, ctl_rx, cancel.clone()));
+        let header = MavHeader {
+            system_id: u32::from(ap.cfg.system_id),
+            component_id: ap.cfg.component_id,
+            sequence: 0,
+        };
+        let out = Outbound::new(ap.cfg.system_id.into(), header, ap.cfg.signing_key);
+        let member = Arc::new(Member {
+            core: tokio::sync::Mutex::new(Core {
+                ap,
+                out,
+                seen: Seen::default(),
+                due: Due::default(),
+                last_physics: 0.0,
+                tx,
+                control: ctl_rx,
+            }),
+            conn: Arc::new(conn),
+            start: Instant::now(),
+        });
+        let clock = fleet.cloned().unwrap_or_else(Fleet::new);
+        clock.join(&member);
+        let task = tokio::spawn(read_and_answer(member, cancel.clone()));
         MockVehicle {
             state: rx,
             control: FaultHandle(Arc::new(ctl_tx)),
             cancel,
             task,
+            _clock: clock,
         }
     }
 
@@ -1011,13 +1196,22 @@ impl MockVehicle {
         cfg: VehicleConfig,
         address: &str,
     ) -> std::io::Result<(MockVehicle, Option<std::net::SocketAddr>)> {
+        MockVehicle::spawn_address_in(None, cfg, address).await
+    }
+
+    /// [`MockVehicle::spawn_address`] on `fleet`'s physics clock (its own without one).
+    pub async fn spawn_address_in(
+        fleet: Option<&Fleet>,
+        cfg: VehicleConfig,
+        address: &str,
+    ) -> std::io::Result<(MockVehicle, Option<std::net::SocketAddr>)> {
         if let Some(bind) = address.strip_prefix("udpin:") {
             let sock = std::net::UdpSocket::bind(bind)?;
             let local = sock.local_addr()?;
-            return Ok((MockVehicle::spawn(cfg, sock).await?, Some(local)));
+            return Ok((MockVehicle::spawn_in(fleet, cfg, sock).await?, Some(local)));
         }
         let conn = mavlink::connect_async::<MavMessage>(address).await?;
-        Ok((MockVehicle::start(cfg, conn), None))
+        Ok((MockVehicle::start(cfg, conn, fleet), None))
     }
 
     /// Sets the injected link faults.
@@ -1047,27 +1241,23 @@ impl MockVehicle {
     }
 }
 
-/// The task that reads the ground station's messages off the connection.
-fn spawn_reader(
-    conn: Arc<mavlink::AsyncConnection<MavMessage>>,
-    cancel: CancellationToken,
-) -> (
-    tokio::task::JoinHandle<()>,
-    tokio::sync::mpsc::Receiver<(MavHeader, MavMessage)>,
-) {
-    let (in_tx, in_rx) = tokio::sync::mpsc::channel::<(MavHeader, MavMessage)>(256);
-    let task = tokio::spawn(async move {
-        loop {
-            tokio::select! {
-                _ = cancel.cancelled() => return,
-                r = conn.recv() => match r {
-                    Ok(m) => { if in_tx.send(m).await.is_err() { return; } }
-                    Err(_) => tokio::time::sleep(Duration::from_millis(1)).await,
-                },
-            }
+/// The vehicle's task: reads the ground station's messages off the connection and answers each
+/// at once (the physics runs on the fleet's clock).
+async fn read_and_answer(member: Arc<Member>, cancel: CancellationToken) {
+    let mut send = Vec::new();
+    loop {
+        tokio::select! {
+            _ = cancel.cancelled() => return,
+            r = member.conn.recv() => match r {
+                Ok((hdr, msg)) => {
+                    member
+                        .act(&mut send, |c, now, send| c.on_message(&hdr, msg, now, send))
+                        .await
+                }
+                Err(_) => tokio::time::sleep(Duration::from_millis(1)).await,
+            },
         }
-    });
-    (task, in_rx)
+    }
 }
 
 /// When each stream of telemetry is next due (s since start).
@@ -1159,67 +1349,6 @@ impl Seen {
             };
         }
     }
-}
-
-async fn run(
-    mut ap: Autopilot,
-    conn: Arc<mavlink::AsyncConnection<MavMessage>>,
-    tx: watch::Sender<VehicleState>,
-    control: watch::Receiver<Control>,
-    cancel: CancellationToken,
-) {
-    let header = MavHeader {
-        system_id: u32::from(ap.cfg.system_id),
-        component_id: ap.cfg.component_id,
-        sequence: 0,
-    };
-    let mut out = Outbound::new(ap.cfg.system_id.into(), header, ap.cfg.signing_key);
-    let mut seen = Seen::default();
-    let (reader, mut in_rx) = spawn_reader(conn.clone(), cancel.clone());
-    let start = Instant::now();
-    let mut physics = tokio::time::interval(Duration::from_millis(4));
-    physics.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-    let mut last_physics = 0.0;
-    let mut due = Due::default();
-    loop {
-        tokio::select! {
-            _ = cancel.cancelled() => break,
-            m = in_rx.recv() => {
-                let Some((hdr, msg)) = m else { break };
-                let now = start.elapsed().as_secs_f64();
-                let faults = control.borrow().faults;
-                if now < seen.silent_until || out.rng.uniform() < faults.loss {
-                    continue;
-                }
-                let replies = answer(&mut ap, &hdr, msg, now, &control);
-                for r in replies {
-                    out.push(now, r, &faults, seen.silent_until);
-                }
-                out.flush(now, &conn).await;
-            }
-            _ = physics.tick() => {
-                let now = start.elapsed().as_secs_f64();
-                let ctl = *control.borrow();
-                seen.apply(&ctl, &mut ap, &mut due, &mut out, now);
-                let mut h = now - last_physics;
-                last_physics = now;
-                while h > 1e-9 {
-                    let dt = h.min(0.001);
-                    ap.step(now, dt);
-                    h -= dt;
-                }
-                let mut msgs = Vec::new();
-                take_text(&mut ap, &mut msgs);
-                due.messages(&ap, now, &mut msgs);
-                for m in msgs {
-                    out.push(now, m, &ctl.faults, seen.silent_until);
-                }
-                out.flush(now, &conn).await;
-                tx.send_replace(ap.state());
-            }
-        }
-    }
-    let _ = reader.await;
 }
 
 /// What the vehicle does with one message from the ground station: its state changes, and the
@@ -1419,10 +1548,11 @@ impl Outbound {
         self.queue.push_back((due, raw));
     }
 
-    async fn flush(&mut self, now: f64, conn: &mavlink::AsyncConnection<MavMessage>) {
+    /// Moves the messages due by `now` into `send`.
+    fn take_due(&mut self, now: f64, send: &mut Vec<mavlink::MAVLinkV2MessageRaw>) {
         while self.queue.front().is_some_and(|(due, _)| *due <= now) {
             if let Some((_, raw)) = self.queue.pop_front() {
-                let _ = conn.send_raw(&mavlink::MAVLinkMessageRaw::V2(raw)).await;
+                send.push(raw);
             }
         }
     }
