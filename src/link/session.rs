@@ -553,17 +553,80 @@ async fn send_setpoint(
 /// One parameter write in flight: name, value, attempts so far, last send, reply.
 type ParamWrite = (&'static str, f32, u8, f64, oneshot::Sender<CommandOutcome>);
 
-/// Starts the task that reads the transport and hands the session its frames.
-fn spawn_reader(
-    conn: Conn,
-    cancel: CancellationToken,
-) -> (tokio::task::JoinHandle<()>, mpsc::Receiver<Incoming>) {
-    let (in_tx, in_rx) = mpsc::channel::<Incoming>(512);
-    let task = match conn {
-        Conn::Crate(conn) => tokio::spawn(read_stream(conn, in_tx, cancel)),
-        Conn::Udp(udp) => tokio::spawn(read_udp(udp, in_tx, cancel)),
-    };
-    (task, in_rx)
+/// Where the session's frames come from.
+enum Inbound {
+    /// UDP: the socket's one reader (shared with the other vehicles on its port) hands this
+    /// vehicle its own datagrams' frames and the counts of what it dropped, straight to the
+    /// session (no task in between: one wake-up per datagram, not two).
+    Udp(mpsc::Receiver<super::udp::Received>),
+    /// A stream transport: its reader task, and what it read.
+    Stream(tokio::task::JoinHandle<()>, mpsc::Receiver<Incoming>),
+    /// The UDP socket could not be read (logged): nothing will come.
+    Closed,
+}
+
+impl Inbound {
+    fn open(conn: &Conn, cancel: CancellationToken) -> Inbound {
+        match conn {
+            Conn::Crate(c) => {
+                let (in_tx, in_rx) = mpsc::channel::<Incoming>(512);
+                Inbound::Stream(tokio::spawn(read_stream(c.clone(), in_tx, cancel)), in_rx)
+            }
+            Conn::Udp(udp) => match udp.subscribe() {
+                Ok(inbox) => Inbound::Udp(inbox),
+                Err(e) => {
+                    tracing::error!(error = %e, "cannot receive on the vehicle's UDP socket");
+                    Inbound::Closed
+                }
+            },
+        }
+    }
+
+    /// What arrived next (cancel-safe); `None` once the transport is gone.
+    async fn recv(&mut self) -> Option<Arrived> {
+        match self {
+            Inbound::Udp(rx) => rx.recv().await.map(Arrived::Datagram),
+            Inbound::Stream(_, rx) => rx.recv().await.map(Arrived::One),
+            Inbound::Closed => None,
+        }
+    }
+
+    /// Waits for the stream reader to end (it ends with the session's cancellation).
+    async fn close(self) {
+        if let Inbound::Stream(task, _) = self {
+            let _ = task.await;
+        }
+    }
+}
+
+enum Arrived {
+    Datagram(super::udp::Received),
+    One(Incoming),
+}
+
+impl Arrived {
+    /// One datagram's frames and counts, or one stream frame, as the session takes them.
+    fn items(self) -> impl Iterator<Item = Incoming> {
+        let (got, one) = match self {
+            Arrived::Datagram(got) => (got, None),
+            Arrived::One(i) => (super::udp::Received::default(), Some(i)),
+        };
+        one.into_iter()
+            .chain(
+                got.messages
+                    .into_iter()
+                    .map(|(h, m)| Incoming::Message(h, Box::new(m))),
+            )
+            .chain((0..got.undecodable).map(|_| Incoming::Undecodable))
+            .chain((got.garbage_bytes > 0).then_some(Incoming::Garbage(got.garbage_bytes)))
+            .chain(
+                (got.spoofed + got.foreign > 0).then_some(Incoming::Rejected {
+                    spoofed: got.spoofed,
+                    foreign: got.foreign,
+                }),
+            )
+            .chain(got.pinned.map(Incoming::Pinned))
+    }
 }
 
 /// A stream transport (TCP, serial) through the `mavlink` crate: read errors since the last good
@@ -614,49 +677,6 @@ async fn read_stream(
     }
 }
 
-/// The UDP transport: the socket's one reader (shared with the other vehicles on its port) hands
-/// this vehicle its own frames and the counts of what it dropped.
-async fn read_udp(
-    udp: Arc<super::udp::Udp>,
-    in_tx: mpsc::Sender<Incoming>,
-    cancel: CancellationToken,
-) {
-    let mut inbox = match udp.subscribe() {
-        Ok(s) => s,
-        Err(e) => {
-            tracing::error!(error = %e, "cannot receive on the vehicle's UDP socket");
-            return;
-        }
-    };
-    loop {
-        let got = tokio::select! {
-            _ = cancel.cancelled() => return,
-            r = inbox.recv() => match r {
-                Some(got) => got,
-                None => return,
-            },
-        };
-        let items = got
-            .messages
-            .into_iter()
-            .map(|(h, m)| Incoming::Message(h, Box::new(m)))
-            .chain((0..got.undecodable).map(|_| Incoming::Undecodable))
-            .chain((got.garbage_bytes > 0).then_some(Incoming::Garbage(got.garbage_bytes)))
-            .chain(
-                (got.spoofed + got.foreign > 0).then_some(Incoming::Rejected {
-                    spoofed: got.spoofed,
-                    foreign: got.foreign,
-                }),
-            )
-            .chain(got.pinned.map(Incoming::Pinned));
-        for item in items {
-            if in_tx.send(item).await.is_err() {
-                return;
-            }
-        }
-    }
-}
-
 /// The session's state between events: the link state it publishes, the commands and the
 /// parameter write in flight, and the counters. Each event of the loop in [`run`] is one method.
 struct Session {
@@ -692,7 +712,7 @@ async fn run(
     latency: Arc<crate::timing::Samples>,
     cancel: CancellationToken,
 ) {
-    let (reader, mut in_rx) = spawn_reader(conn.clone(), cancel.clone());
+    let mut inbound = Inbound::open(&conn, cancel.clone());
     let mut s = Session::new(cfg, conn, direct, state_tx, latency);
     let mut heartbeat = tokio::time::interval(Duration::from_secs(1));
     let mut stream = tokio::time::interval(Duration::from_secs_f64(s.stream_period_s));
@@ -722,10 +742,12 @@ async fn run(
                 let Some(r) = r else { break };
                 s.on_request(r).await;
             }
-            m = in_rx.recv() => {
-                let Some(m) = m else { break };
-                if let Some((h, msg)) = s.note_transport(m) {
-                    s.on_message(h, msg).await;
+            got = inbound.recv() => {
+                let Some(got) = got else { break };
+                for m in got.items() {
+                    if let Some((h, msg)) = s.note_transport(m) {
+                        s.on_message(h, msg).await;
+                    }
                 }
             }
         }
@@ -733,7 +755,7 @@ async fn run(
     for (_, (_, reply)) in s.pending.drain() {
         let _ = reply.send(CommandOutcome::NoLink);
     }
-    let _ = reader.await;
+    inbound.close().await;
 }
 
 impl Session {
