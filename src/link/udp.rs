@@ -516,16 +516,23 @@ impl Hub {
     }
 }
 
-/// The one reader of a socket, until the last link on it is gone.
+/// The one reader of a socket, until the last link on it is gone (checked every second: one
+/// timer for the socket, not one per datagram).
 async fn read_loop(hub: Weak<Hub>, sock: tokio::net::UdpSocket) {
     let mut buf = vec![0u8; 65_536];
+    let mut check = tokio::time::interval(Duration::from_secs(1));
+    check.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    check.reset();
     loop {
-        let r = tokio::time::timeout(Duration::from_secs(1), sock.recv_from(&mut buf)).await;
+        let r = tokio::select! {
+            _ = check.tick() => None,
+            r = sock.recv_from(&mut buf) => Some(r),
+        };
         let Some(hub) = hub.upgrade() else {
             return;
         };
         match r {
-            Err(_) => {
+            None => {
                 if hub.live_members().is_empty() {
                     hub.reading
                         .store(false, std::sync::atomic::Ordering::Release);
@@ -538,8 +545,8 @@ async fn read_loop(hub: Weak<Hub>, sock: tokio::net::UdpSocket) {
                 }
             }
             // ICMP "port unreachable" from a vehicle not up yet, and the like.
-            Ok(Err(_)) => tokio::time::sleep(Duration::from_millis(5)).await,
-            Ok(Ok((n, from))) => {
+            Some(Err(_)) => tokio::time::sleep(Duration::from_millis(5)).await,
+            Some(Ok((n, from))) => {
                 for (udp, got) in hub.dispatch(&buf[..n], from, Instant::now()) {
                     udp.deliver(got);
                 }

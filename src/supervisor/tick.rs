@@ -455,9 +455,15 @@ impl Supervisor {
     }
 }
 
-fn observe(v: &Vehicle, world: &WorldSnapshot, now_s: f64) -> Observation {
+/// What the machine sees of the vehicle; `body` is its body in `world` (from [`body_of`]: no
+/// scan of the frame by name, which was O(vehicles²) a step in a swarm).
+fn observe(
+    v: &Vehicle,
+    body: Option<&BodyState>,
+    world: &WorldSnapshot,
+    now_s: f64,
+) -> Observation {
     let link = v.link.state.borrow();
-    let body = world.body(&v.setup.body);
     let target_age = match &v.track {
         Some(TrackSpec {
             target: Target::Body(name),
@@ -817,7 +823,8 @@ fn body_of<'a>(v: &mut Vehicle, snapshot: &'a WorldSnapshot) -> Option<&'a BodyS
 /// Observe → the machine's transition → its actions (commands run in their own tasks); a
 /// take-off opens the flight log, landing closes it.
 fn decide(v: &mut Vehicle, ctx: &StepContext) {
-    let o = observe(v, ctx.snapshot, ctx.now);
+    let me = body_of(v, ctx.snapshot);
+    let o = observe(v, me, ctx.snapshot, ctx.now);
     let before = v.machine.mode;
     let actions = v.machine.tick(&o);
     if v.machine.mode != before {
@@ -1256,7 +1263,8 @@ fn handle_request(
     snapshot: &WorldSnapshot,
     now: f64,
 ) {
-    let mut o = observe(v, snapshot, now);
+    let me = body_of(v, snapshot);
+    let mut o = observe(v, me, snapshot, now);
     let (req, track) = match op {
         Operator::Takeoff { altitude_m } => (Request::Takeoff { altitude_m }, None),
         Operator::Hover => (Request::Hover, None),
