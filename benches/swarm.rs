@@ -7,11 +7,15 @@
 //!
 //! - the loop's work per step (`fieldpilot_tick_busy_seconds`, its last 2000 steps) and the
 //!   mocap datagram → setpoint write of drone1 (`fieldpilot_mocap_to_setpoint_seconds`);
+//! - the control steps per second a vehicle got (the median vehicle; 100 when the loop keeps up);
 //! - every vehicle's setpoints written vs its control steps (`link.setpoints_sent` and
 //!   `control_steps` of `GET /vehicles`, differences over the window): the worst vehicle's ratio;
 //! - `GET /api/v1/vehicles` from a client thread every 50 ms while an SSE client reads
 //!   `/api/v1/events`: request latency p50/p99/max, and the longest gap between SSE events;
-//! - CPU (of one core) and RSS of the daemon and of the mock process, from `/proc`.
+//! - CPU (of one core) and RSS of the daemon and of the mock process, from `/proc`, and the
+//!   share of the machine's time the hypervisor stole (`/proc/stat`: a loaded host makes every
+//!   figure worse);
+//! - the vehicles that were not hovering at the end (a failsafe in the window), by name.
 //!
 //! `cargo bench --bench swarm [N …]` (default 100 250 500); `FIELDPILOT_BENCH_WINDOW_S` sets the
 //! window (default 20 s). Targets (issue 17): 500 vehicles with step work p99 ≤ 2 ms, RSS ≤
@@ -48,6 +52,20 @@ fn metric(text: &str, name_and_labels: &str) -> f64 {
         .unwrap_or(f64::NAN)
 }
 
+/// The machine's CPU time so far, in ticks: (all, stolen by the hypervisor), from `/proc/stat`.
+fn machine_ticks() -> (f64, f64) {
+    let stat = std::fs::read_to_string("/proc/stat").unwrap_or_default();
+    let f: Vec<f64> = stat
+        .lines()
+        .next()
+        .unwrap_or("")
+        .split_whitespace()
+        .skip(1)
+        .filter_map(|x| x.parse().ok())
+        .collect();
+    (f.iter().take(8).sum(), f.get(7).copied().unwrap_or(0.0))
+}
+
 fn quantiles(mut v: Vec<f64>) -> [f64; 3] {
     v.sort_by(f64::total_cmp);
     let q = |p: f64| {
@@ -60,7 +78,11 @@ fn quantiles(mut v: Vec<f64>) -> [f64; 3] {
 
 /// Each vehicle's (setpoints_sent, control_steps), by name.
 fn counts(addr: &str) -> Vec<(String, f64, f64)> {
-    vehicles(addr)
+    counts_of(&vehicles(addr))
+}
+
+fn counts_of(vehicles: &[Value]) -> Vec<(String, f64, f64)> {
+    vehicles
         .iter()
         .map(|v| {
             (
@@ -124,10 +146,12 @@ fn run(n: usize, window_s: f64) {
     }
     let path = dir.join(format!("swarm-{n}.toml"));
     std::fs::write(&path, cfg).unwrap();
+    // The daemon logs warnings only (to stderr), unless FIELDPILOT_LOG says otherwise.
+    let log = std::env::var("FIELDPILOT_LOG").unwrap_or_else(|_| "warn".into());
     let daemon = common::Daemon::start_with_env(
         &["--config", path.to_str().unwrap()],
         None,
-        &[("FIELDPILOT_LOG", "warn")],
+        &[("FIELDPILOT_LOG", log.as_str())],
     );
     let pid = daemon.process.0.id();
     let addr = daemon.addr.clone();
@@ -174,6 +198,7 @@ fn run(n: usize, window_s: f64) {
     };
     let before = counts(&addr);
     let (c0, m0, t0) = (common::cpu_s(pid), common::cpu_s(mock_pid), Instant::now());
+    let ticks0 = machine_ticks();
     let mut api = Vec::new();
     while t0.elapsed().as_secs_f64() < window_s {
         let t = Instant::now();
@@ -183,11 +208,21 @@ fn run(n: usize, window_s: f64) {
         std::thread::sleep(Duration::from_millis(50));
     }
     let wall = t0.elapsed().as_secs_f64();
+    let ticks1 = machine_ticks();
+    let steal = 100.0 * (ticks1.1 - ticks0.1) / (ticks1.0 - ticks0.0).max(1.0);
     let (cpu, mock_cpu) = (
         100.0 * (common::cpu_s(pid) - c0) / wall,
         100.0 * (common::cpu_s(mock_pid) - m0) / wall,
     );
-    let after = counts(&addr);
+    let end = vehicles(&addr);
+    let after = counts_of(&end);
+    // A vehicle that left hovering in the window (a failsafe, a lost link) has no steps to
+    // count: name them, with what the daemon says about them.
+    let strays: Vec<String> = end
+        .iter()
+        .filter(|v| v["mode"] != "hovering")
+        .map(|v| format!("{} {} (failsafe {})", v["name"], v["mode"], v["failsafe"]))
+        .collect();
     let (rss, mock_rss) = (common::rss_mb(pid), common::rss_mb(mock_pid));
     let m = common::http_text(&addr, "GET", "/api/v1/metrics", None).1;
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
@@ -213,6 +248,17 @@ fn run(n: usize, window_s: f64) {
             worst = (r, name.clone(), ds, dk);
         }
     }
+    // The control steps a vehicle got per second (the median vehicle): 100 when the loop keeps
+    // up; less when a step takes longer than the period.
+    let rate = {
+        let mut r: Vec<f64> = before
+            .iter()
+            .zip(&after)
+            .map(|((_, _, k0), (_, _, k1))| (k1 - k0) / wall)
+            .collect();
+        r.sort_by(f64::total_cmp);
+        r.get(r.len() / 2).copied().unwrap_or(f64::NAN)
+    };
     let requests = api.len();
     let api = quantiles(api).map(|x| x * 1e3);
     println!(
@@ -220,11 +266,11 @@ fn run(n: usize, window_s: f64) {
         busy[0], busy[1], busy[2], jitter[0], jitter[1], jitter[2], lat[0], lat[1], lat[2]
     );
     println!(
-        "     | daemon CPU {cpu:.1} % RSS {rss:.1} MB ({:.0} kB/vehicle incl. the base) | mock CPU {mock_cpu:.1} % RSS {mock_rss:.1} MB",
+        "     | daemon CPU {cpu:.1} % RSS {rss:.1} MB ({:.0} kB/vehicle incl. the base) | mock CPU {mock_cpu:.1} % RSS {mock_rss:.1} MB | stolen {steal:.1} % of the machine",
         rss * 1024.0 / n as f64
     );
     println!(
-        "     | worst setpoints/steps {:.4} ({}: {} of {}) | GET /vehicles {:.1}/{:.1}/{:.1} ms ({} requests) | longest SSE gap {:.0} ms",
+        "     | control steps {rate:.1}/s a vehicle (median) | worst setpoints/steps {:.4} ({}: {} of {}) | GET /vehicles {:.1}/{:.1}/{:.1} ms ({} requests) | longest SSE gap {:.0} ms",
         worst.0,
         worst.1,
         worst.2,
@@ -235,6 +281,18 @@ fn run(n: usize, window_s: f64) {
         requests,
         sse_gap * 1e3
     );
+    if !strays.is_empty() {
+        println!(
+            "     | not hovering at the end: {} of {n}: {}",
+            strays.len(),
+            strays
+                .iter()
+                .take(5)
+                .cloned()
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
 }
 
 fn main() {

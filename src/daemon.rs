@@ -245,38 +245,89 @@ fn add_mock_bodies(
     }
 }
 
-/// The mocap source of `[mocap.source]`, streaming into the world.
+/// The mocap source of `[mocap.source]`, streaming into the world from a thread of its own
+/// ("fieldpilot-mocap", a single-threaded runtime): the loop's input never queues behind the
+/// link sessions and the API on the shared runtime. With 500 vehicles those kept the NatNet
+/// reader from the socket long enough for the kernel to drop a sixth of the frames and for whole
+/// frames to be a quarter second late (every vehicle's mocap-lost failsafe at once). The thread
+/// wakes on the datagram and wakes the loop's thread itself. Fails when a `json` source's socket
+/// cannot be opened (the other sources open theirs in the thread and log why they stopped); the
+/// thread ends when `cancel` fires.
 async fn start_mocap(
     cfg: &DaemonConfig,
     world_tx: watch::Sender<WorldSnapshot>,
     base: Instant,
     cancel: &CancellationToken,
 ) -> anyhow::Result<()> {
+    let cfg = cfg.clone();
+    let cancel = cancel.clone();
+    let (ready_tx, ready_rx) = tokio::sync::oneshot::channel::<anyhow::Result<()>>();
+    std::thread::Builder::new()
+        .name("fieldpilot-mocap".into())
+        .spawn(move || {
+            let runtime = match tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+            {
+                Ok(r) => r,
+                Err(e) => {
+                    let _ = ready_tx.send(Err(anyhow::anyhow!("the mocap thread's runtime: {e}")));
+                    return;
+                }
+            };
+            runtime.block_on(run_mocap(cfg, world_tx, base, cancel, ready_tx));
+        })?;
+    ready_rx
+        .await
+        .map_err(|_| anyhow::anyhow!("the mocap thread ended before it started"))?
+}
+
+/// The body of the mocap thread: opens the source (said on `ready`), then streams until the
+/// source ends or `cancel` fires.
+async fn run_mocap(
+    cfg: DaemonConfig,
+    world_tx: watch::Sender<WorldSnapshot>,
+    base: Instant,
+    cancel: CancellationToken,
+    ready: tokio::sync::oneshot::Sender<anyhow::Result<()>>,
+) {
     use crate::mocap::ingest::SourceKind;
     let world = World::new(cfg.mocap.world.clone());
     let source: SourceConfig = cfg.mocap.source.clone();
-    let cancel = cancel.clone();
-    match source.kind {
+    let kind = source.kind;
+    let ended = match kind {
         SourceKind::Natnet => {
-            tokio::spawn(run_natnet(source, world, world_tx, base, cancel));
+            let _ = ready.send(Ok(()));
+            run_natnet(source, world, world_tx, base, cancel).await
         }
         SourceKind::Json => {
-            let sock = tokio::net::UdpSocket::bind(source.bind).await?;
-            let senders = crate::mocap::ingest::JsonSenders::new(
-                source
-                    .allowed_senders()
-                    .map_err(|e| anyhow::anyhow!("[mocap.source] allow: {e}"))?,
-                source.server_timeout_s,
-            );
+            let opened = async {
+                let sock = tokio::net::UdpSocket::bind(source.bind).await?;
+                let senders = crate::mocap::ingest::JsonSenders::new(
+                    source
+                        .allowed_senders()
+                        .map_err(|e| anyhow::anyhow!("[mocap.source] allow: {e}"))?,
+                    source.server_timeout_s,
+                );
+                anyhow::Ok((sock, senders))
+            }
+            .await;
+            let (sock, senders) = match opened {
+                Ok(o) => o,
+                Err(e) => {
+                    let _ = ready.send(Err(e));
+                    return;
+                }
+            };
+            let _ = ready.send(Ok(()));
             let axes = source.axis_map();
-            tokio::spawn(crate::mocap::ingest::run_json(
-                sock, axes, senders, world, world_tx, base, cancel,
-            ));
+            crate::mocap::ingest::run_json(sock, axes, senders, world, world_tx, base, cancel)
+                .await;
+            Ok(())
         }
         SourceKind::Qtm => {
-            tokio::spawn(crate::mocap::qtm_source::run_qtm(
-                source, world, world_tx, base, cancel,
-            ));
+            let _ = ready.send(Ok(()));
+            crate::mocap::qtm_source::run_qtm(source, world, world_tx, base, cancel).await
         }
         SourceKind::Vrpn => {
             let aliases = cfg
@@ -286,12 +337,14 @@ async fn start_mocap(
                 .iter()
                 .filter_map(|b| Some((b.tracker.clone()?, b.name.clone()?)))
                 .collect();
-            tokio::spawn(crate::mocap::vrpn_source::run_vrpn(
-                source, aliases, world, world_tx, base, cancel,
-            ));
+            let _ = ready.send(Ok(()));
+            crate::mocap::vrpn_source::run_vrpn(source, aliases, world, world_tx, base, cancel)
+                .await
         }
+    };
+    if let Err(e) = ended {
+        tracing::error!(source = ?kind, "the mocap source stopped: {e}");
     }
-    Ok(())
 }
 
 /// A MAVLink session per vehicle, and what the supervisor needs to fly it.

@@ -197,6 +197,23 @@ impl Direct {
         }
         true
     }
+
+    /// Writes the vehicle's mocap pose now (as the session would: ODOMETRY, or
+    /// VISION_POSITION_ESTIMATE to PX4 and over MAVLink 1); true if it went out.
+    fn send_pose(&self, usec: u64, pos: Vec3, att: Quat, vel: Vec3) -> bool {
+        let Some(t) = self.target.lock().ok().and_then(|t| *t) else {
+            return false;
+        };
+        // Over MAVLink 1 there is no ODOMETRY (id 331): ArduPilot also fuses
+        // VISION_POSITION_ESTIMATE (PROTOCOLS.md D4), PX4's own message.
+        let as_flavour = if self.udp.speaks_v1() {
+            Flavour::Px4
+        } else {
+            t.flavour
+        };
+        let m = codec::external_pose(as_flavour, usec, pos, att, vel);
+        matches!(self.udp.send(self.header, &m), Ok(n) if n > 0)
+    }
 }
 
 enum Request {
@@ -311,9 +328,19 @@ impl LinkHandle {
         self.setpoint.send_replace(None);
     }
 
-    /// The same without waiting (the supervisor's thread): dropped, and false, if the session
-    /// is behind by a whole queue.
+    /// The same without waiting (the supervisor's thread): on UDP written at once, else queued
+    /// for the session and dropped, false, if the session is behind by a whole queue.
     pub fn try_forward_pose(&self, usec: u64, pos: Vec3, att: Quat, vel: Vec3) -> bool {
+        // On UDP straight from the caller's thread, as the setpoints: no wake-up of the session
+        // task (30 a second per vehicle), and a busy runtime cannot hold the vehicle's
+        // position estimate back.
+        if self
+            .direct
+            .as_ref()
+            .is_some_and(|d| d.send_pose(usec, pos, att, vel))
+        {
+            return true;
+        }
         self.requests
             .try_send(Request::Pose {
                 usec,
