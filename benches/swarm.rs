@@ -18,8 +18,10 @@
 //! - the vehicles that were not hovering at the end (a failsafe in the window), by name.
 //!
 //! `cargo bench --bench swarm [N …]` (default 100 250 500); `FIELDPILOT_BENCH_WINDOW_S` sets the
-//! window (default 20 s). Targets (issue 17): 500 vehicles with step work p99 ≤ 2 ms, RSS ≤
-//! 150 MB, every vehicle ≥ 99 % of its steps' setpoints, GET /vehicles p99 ≤ 20 ms.
+//! window (default 20 s); `FIELDPILOT_BENCH_TELEMETRY_HZ` gives every vehicle that
+//! `telemetry_hz` (default: the mock's own 30 Hz position, 50 Hz attitude). Targets (issue
+//! 17): 500 vehicles with step work p99 ≤ 2 ms, RSS ≤ 150 MB, every vehicle ≥ 99 % of its
+//! steps' setpoints, GET /vehicles p99 ≤ 20 ms.
 
 use serde_json::Value;
 use std::io::{BufRead, BufReader, Read, Write};
@@ -137,9 +139,14 @@ fn run(n: usize, window_s: f64) {
             "[[mocap.world.bodies]]\nname = \"drone{i}\"\nrole = \"vehicle\"\n"
         ));
     }
+    // FIELDPILOT_BENCH_TELEMETRY_HZ: every vehicle's `telemetry_hz` (default: their own rates).
+    let telemetry = std::env::var("FIELDPILOT_BENCH_TELEMETRY_HZ")
+        .ok()
+        .and_then(|v| v.parse::<f64>().ok())
+        .map_or(String::new(), |hz| format!("telemetry_hz = {hz:?}\n"));
     for (i, a) in lab.links.iter().enumerate() {
         cfg.push_str(&format!(
-            "[[vehicles]]\nname = \"drone{}\"\n[vehicles.link]\naddress = \"udpout:{a}\"\ntarget_system = {}\n",
+            "[[vehicles]]\nname = \"drone{}\"\n[vehicles.link]\naddress = \"udpout:{a}\"\ntarget_system = {}\n{telemetry}",
             i + 1,
             1 + i % 255
         ));

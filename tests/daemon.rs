@@ -339,6 +339,10 @@ fn config_check_accepts_the_shipped_files_and_names_bad_keys() {
         ("[api]\ntoken = \"\"\n[[vehicles]]\nname = \"a\"\n[mock]\nenabled = true\n", "api.token"),
         ("[mocap.source]\nkind = \"json\"\nallow = [\"lab-pc\"]\n[[vehicles]]\nname = \"a\"\n", "source.allow"),
         ("[[vehicles]]\nname = \"a b\"\n", "vehicles[0].name"),
+        (
+            "[[vehicles]]\nname = \"a\"\nlink.telemetry_hz = 0.0\n[mock]\nenabled = true\n",
+            "vehicles[0].link.telemetry_hz",
+        ),
         ("[[vehicles]]\nname = \"a\"\nspeed = 3\n", "vehicles.speed"),
         // Two vehicles on one udpin port are told apart by their system ids only.
         (

@@ -1227,3 +1227,58 @@ async fn timesync_puts_the_vision_stamps_on_the_vehicles_clock() {
         v.stop().await;
     }
 }
+
+/// `telemetry_hz`: the link asks the vehicle (PX4 and ArduPilot alike) for LOCAL_POSITION_NED and
+/// ATTITUDE at that rate, and asks again when the vehicle comes back from a reboot with its
+/// default rates; without it the vehicle's rates are left alone.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn telemetry_hz_sets_the_vehicles_rates_and_again_after_a_reboot() {
+    for flavour in [Flavour::Px4, Flavour::Ardupilot] {
+        let (v, addr) = vehicle(VehicleConfig::new(flavour)).await;
+        let default = v.state.borrow().position_interval_s;
+        assert!((default - 1.0 / 30.0).abs() < 1e-9, "{default}");
+        let cancel = CancellationToken::new();
+        let cfg = LinkConfig {
+            address: format!("udpout:{addr}"),
+            telemetry_hz: Some(5.0),
+            // Beats the mock's 1.5 s of silence in a reboot (its heartbeat is 1 Hz).
+            link_timeout_s: 1.2,
+            ..LinkConfig::default()
+        };
+        let link = session::spawn(cfg, cancel.clone()).await.unwrap();
+        let mut vs = v.state.clone();
+        let rated = |s: &fieldpilot::mock::vehicle::VehicleState| {
+            (s.position_interval_s - 0.2).abs() < 1e-6 && (s.attitude_interval_s - 0.2).abs() < 1e-6
+        };
+        until(&mut vs, "the vehicle at 5 Hz", 10, rated).await;
+        // A reboot forgets the intervals; the link, having lost the vehicle for longer than its
+        // timeout, asks again once it is back.
+        let mut st = link.state.clone();
+        let outages = st.borrow().outages;
+        v.faults().reboot();
+        until(&mut st, "the link lost", 10, |s| s.outages > outages).await;
+        until(&mut vs, "the rebooted vehicle at its defaults", 10, |s| {
+            (s.position_interval_s - 1.0 / 30.0).abs() < 1e-9
+        })
+        .await;
+        until(&mut st, "the link back", 10, |s| s.connected).await;
+        until(&mut vs, "the rebooted vehicle at 5 Hz again", 10, rated).await;
+        cancel.cancel();
+        v.stop().await;
+    }
+    // Not configured: two rounds of the link's once-a-second messages later (our TIMESYNC
+    // question is answered in each), the vehicle still has its own rates.
+    let (v, addr) = vehicle(VehicleConfig::new(Flavour::Px4)).await;
+    let cancel = CancellationToken::new();
+    let link = link_to(addr, &cancel).await;
+    let mut st = link.state.clone();
+    until(&mut st, "two TIMESYNC round trips", 10, |s| {
+        s.clock.samples >= 2
+    })
+    .await;
+    let s = v.state.borrow().clone();
+    assert!((s.position_interval_s - 1.0 / 30.0).abs() < 1e-9, "{s:?}");
+    assert!((s.attitude_interval_s - 1.0 / 50.0).abs() < 1e-9, "{s:?}");
+    cancel.cancel();
+    v.stop().await;
+}

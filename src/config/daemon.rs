@@ -379,6 +379,15 @@ impl DaemonConfig {
             v.safe.validate(&format!("{k}.safe"))?;
             v.limits.validate(&format!("{k}.limits"))?;
             check_nonneg(&format!("{k}.radius_m"), v.radius_m, false)?;
+            if v.link
+                .telemetry_hz
+                .is_some_and(|hz| !(0.2..=500.0).contains(&hz))
+            {
+                return Err(ParamError::new(
+                    format!("{k}.link.telemetry_hz"),
+                    "must be 0.2 to 500 Hz",
+                ));
+            }
             // Against a real rig the vehicle's body must be one the world knows (the mock lab
             // configures its own bodies): a typo would otherwise be a vehicle that never gets
             // a pose.

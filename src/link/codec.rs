@@ -285,6 +285,12 @@ pub fn param_set(target: &Target, name: &str, value: f32) -> MavMessage {
 
 /// MAV_CMD_REQUEST_MESSAGE for message `id` (GPS_GLOBAL_ORIGIN = 49: ArduPilot answers it once
 /// its EKF origin is set, which confirms an origin we sent).
+/// MAV_CMD_SET_MESSAGE_INTERVAL: message `id` at `hz` (param2 is the interval in µs).
+pub fn set_message_interval(target: &Target, id: u32, hz: f64) -> MavMessage {
+    let p = [id as f32, (1e6 / hz) as f32, 0.0, 0.0, 0.0, 0.0, 0.0];
+    command_long(target, MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, p, 0)
+}
+
 pub fn request_message(target: &Target, id: u32) -> MavMessage {
     let p = [id as f32, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
     command_long(target, MavCmd::MAV_CMD_REQUEST_MESSAGE, p, 0)

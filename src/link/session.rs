@@ -53,7 +53,16 @@ pub struct LinkConfig {
     pub signing_key_file: Option<std::path::PathBuf>,
     /// The signing link id.
     pub signing_link_id: u8,
+    /// Ask the vehicle for LOCAL_POSITION_NED and ATTITUDE at this rate, Hz
+    /// (MAV_CMD_SET_MESSAGE_INTERVAL at detection and again after a lost link, until it
+    /// acknowledges both); unset: the vehicle's own rates. The loop flies on mocap, not on
+    /// these (they feed the API and the page): a swarm on one Wi-Fi can ask for less, and an
+    /// ArduPilot whose `SRn_POSITION` and `SRn_EXTRA1` rates are zero gets them at all.
+    pub telemetry_hz: Option<f64>,
 }
+
+/// The telemetry `telemetry_hz` sets: LOCAL_POSITION_NED (32) and ATTITUDE (30).
+pub const RATED_TELEMETRY: [u32; 2] = [32, 30];
 
 /// Reads a signing key: 32 raw bytes, or 64 hexadecimal digits (whitespace ignored).
 pub fn read_signing_key(path: &std::path::Path) -> std::io::Result<[u8; 32]> {
@@ -101,6 +110,7 @@ impl Default for LinkConfig {
             origin: (0.0, 0.0, 0.0),
             signing_key_file: None,
             signing_link_id: 0,
+            telemetry_hz: None,
         }
     }
 }
@@ -726,6 +736,9 @@ struct Session {
     stream_period_s: f64,
     last_arrival: Option<std::time::Instant>,
     own_sent: u64,
+    /// `telemetry_hz`: acknowledgements of this round's interval requests (`None` once the
+    /// vehicle accepted them all, or refused one: asked again only after a lost link).
+    rates_acked: Option<usize>,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -831,6 +844,7 @@ impl Session {
             stream_period_s,
             last_arrival: None,
             own_sent: 0,
+            rates_acked: Some(0),
         }
     }
 
@@ -868,6 +882,18 @@ impl Session {
             let (lat, lon, alt) = self.cfg.origin;
             let _ = self.send(&codec::set_gps_origin(&t, lat, lon, alt)).await;
             let _ = self.send(&codec::request_message(&t, 49)).await;
+        }
+        // The telemetry rates asked for, once a second until the vehicle acknowledges them
+        // (a lost command or ack is simply asked again).
+        if let (Some(t), Some(hz), Some(_)) = (
+            self.connected_target(),
+            self.cfg.telemetry_hz,
+            self.rates_acked,
+        ) {
+            self.rates_acked = Some(0);
+            for id in RATED_TELEMETRY {
+                let _ = self.send(&codec::set_message_interval(&t, id, hz)).await;
+            }
         }
     }
 
@@ -954,6 +980,7 @@ impl Session {
         if was && !st.connected {
             st.outages += 1;
             st.origin_confirmed = false; // it may come back rebooted, without one
+            self.rates_acked = Some(0); // and with its default rates
             tracing::warn!(address = %self.cfg.address, timeout_s = self.cfg.link_timeout_s, "vehicle link lost: no heartbeat");
         }
     }
@@ -1204,6 +1231,23 @@ impl Session {
 
     /// A COMMAND_ACK ends (or advances) the command it answers.
     fn on_ack(&mut self, ack: &mavlink::dialects::common::COMMAND_ACK_DATA, now: f64) {
+        use mavlink::dialects::common::{MavCmd, MavResult};
+        if ack.command == MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL {
+            // Ours, from the heartbeat timer (no one waits for them).
+            if let Some(n) = self.rates_acked {
+                if ack.result == MavResult::MAV_RESULT_ACCEPTED {
+                    let n = n + 1;
+                    self.rates_acked = (n < RATED_TELEMETRY.len()).then_some(n);
+                    if self.rates_acked.is_none() {
+                        tracing::info!(address = %self.cfg.address, hz = ?self.cfg.telemetry_hz, "the vehicle sends its position and attitude at the rate asked for");
+                    }
+                } else {
+                    self.rates_acked = None;
+                    tracing::warn!(address = %self.cfg.address, result = ?ack.result, "the vehicle refused the telemetry rate asked for (telemetry_hz): it keeps its own");
+                }
+            }
+            return;
+        }
         let id = ack.command as u32;
         let Some((p, _)) = self.pending.get_mut(&id) else {
             return;

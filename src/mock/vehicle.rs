@@ -171,6 +171,10 @@ pub struct VehicleState {
     pub vision_stamps: u64,
     /// Its clock − the ground station's, s, as its TIMESYNC learnt it.
     pub timesync_offset_s: f64,
+    /// LOCAL_POSITION_NED's and ATTITUDE's intervals, s (the defaults or what
+    /// SET_MESSAGE_INTERVAL set).
+    pub position_interval_s: f64,
+    pub attitude_interval_s: f64,
 }
 
 /// The autopilot's behaviour, pure apart from the plant it flies. Time is an argument.
@@ -277,6 +281,11 @@ impl Autopilot {
         flavour::decode_mode(self.cfg.flavour, self.custom_mode)
     }
 
+    /// Message `id`'s interval: as the ground station set it, else `default`, s.
+    fn interval(&self, id: u32, default: f64) -> f64 {
+        self.intervals.get(&id).copied().unwrap_or(default)
+    }
+
     pub fn state(&self) -> VehicleState {
         let s = self.plant.state();
         VehicleState {
@@ -295,6 +304,8 @@ impl Autopilot {
             vision_stamp_age_s: self.vision_stamp_age_s,
             vision_stamps: self.vision_stamps,
             timesync_offset_s: self.ts_offset_ns * 1e-9,
+            position_interval_s: self.interval(32, POSITION_INTERVAL_S),
+            attitude_interval_s: self.interval(30, ATTITUDE_INTERVAL_S),
         }
     }
 
@@ -1260,6 +1271,10 @@ async fn read_and_answer(member: Arc<Member>, cancel: CancellationToken) {
     }
 }
 
+/// LOCAL_POSITION_NED and ATTITUDE until the ground station sets their intervals: 30 and 50 Hz.
+const POSITION_INTERVAL_S: f64 = 1.0 / 30.0;
+const ATTITUDE_INTERVAL_S: f64 = 1.0 / 50.0;
+
 /// When each stream of telemetry is next due (s since start).
 #[derive(Default)]
 struct Due {
@@ -1276,17 +1291,17 @@ impl Due {
     /// autopilot's defaults).
     fn messages(&mut self, ap: &Autopilot, now: f64, msgs: &mut Vec<MavMessage>) {
         let ms = (now * 1000.0) as u32;
-        let interval = |id: u32, default: f64| ap.intervals.get(&id).copied().unwrap_or(default);
+        let interval = |id: u32, default: f64| ap.interval(id, default);
         if now >= self.heartbeat {
             self.heartbeat = now + 1.0;
             msgs.push(ap.heartbeat());
         }
         if now >= self.position {
-            self.position = now + interval(32, 1.0 / 30.0);
+            self.position = now + interval(32, POSITION_INTERVAL_S);
             msgs.push(ap.local_position(ms));
         }
         if now >= self.attitude {
-            self.attitude = now + interval(30, 1.0 / 50.0);
+            self.attitude = now + interval(30, ATTITUDE_INTERVAL_S);
             msgs.push(ap.attitude(ms));
         }
         if now >= self.extended {
