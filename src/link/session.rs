@@ -1234,7 +1234,7 @@ impl Session {
         use mavlink::dialects::common::{MavCmd, MavResult};
         if ack.command == MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL {
             // Ours, from the heartbeat timer (no one waits for them).
-            if let Some(n) = self.rates_acked {
+            if let (Some(n), Some(_)) = (self.rates_acked, self.cfg.telemetry_hz) {
                 if ack.result == MavResult::MAV_RESULT_ACCEPTED {
                     let n = n + 1;
                     self.rates_acked = (n < RATED_TELEMETRY.len()).then_some(n);
