@@ -302,7 +302,9 @@ async fn run_mocap(
         }
         SourceKind::Json => {
             let opened = async {
-                let sock = tokio::net::UdpSocket::bind(source.bind).await?;
+                let sock = tokio::net::UdpSocket::bind(source.bind)
+                    .await
+                    .map_err(|e| anyhow::anyhow!("[mocap.source] bind {}: {e}", source.bind))?;
                 let senders = crate::mocap::ingest::JsonSenders::new(
                     source
                         .allowed_senders()
