@@ -1241,6 +1241,11 @@ impl Session {
                     if self.rates_acked.is_none() {
                         tracing::info!(address = %self.cfg.address, hz = ?self.cfg.telemetry_hz, "the vehicle sends its position and attitude at the rate asked for");
                     }
+                } else if matches!(
+                    ack.result,
+                    MavResult::MAV_RESULT_TEMPORARILY_REJECTED | MavResult::MAV_RESULT_IN_PROGRESS
+                ) {
+                    // Not now: the next round asks again.
                 } else {
                     self.rates_acked = None;
                     tracing::warn!(address = %self.cfg.address, result = ?ack.result, "the vehicle refused the telemetry rate asked for (telemetry_hz): it keeps its own");
