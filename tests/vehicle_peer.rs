@@ -80,6 +80,7 @@ flavour = "{flavour}"
 address = "udpin:127.0.0.1:{link_port}"
 target_system = 1
 origin = [47.397742, 8.545594, 488.0]
+telemetry_hz = 10.0
 "#
     );
     let d = Daemon::with_config(&format!("peer-{flavour}.toml"), &cfg);
@@ -151,6 +152,13 @@ origin = [47.397742, 8.545594, 488.0]
     assert!(summary["setpoints"].as_u64() > Some(20), "{summary}");
     assert_eq!(summary["armed"], false, "{summary}");
     assert_eq!(summary["disarmed_on_ground"], true, "{summary}");
+    // telemetry_hz = 10: LOCAL_POSITION_NED (32) and ATTITUDE (30) asked for every 100 ms, as
+    // pymavlink decodes the command.
+    assert_eq!(
+        summary["message_intervals_us"],
+        serde_json::json!({"32": 100000.0, "30": 100000.0}),
+        "{summary}"
+    );
     assert!(f("final_alt_m") < 0.05, "{summary}");
     Some(summary)
 }

@@ -214,16 +214,23 @@ impl Direct {
         let Some(t) = self.target.lock().ok().and_then(|t| *t) else {
             return false;
         };
-        // Over MAVLink 1 there is no ODOMETRY (id 331): ArduPilot also fuses
-        // VISION_POSITION_ESTIMATE (PROTOCOLS.md D4), PX4's own message.
-        let as_flavour = if self.udp.speaks_v1() {
-            Flavour::Px4
-        } else {
-            t.flavour
-        };
-        let m = codec::external_pose(as_flavour, usec, pos, att, vel);
+        let m = pose_message(t.flavour, self.udp.speaks_v1(), usec, pos, att, vel);
         matches!(self.udp.send(self.header, &m), Ok(n) if n > 0)
     }
+}
+
+/// The vehicle's mocap pose as its flavour fuses it. Over MAVLink 1 there is no ODOMETRY
+/// (id 331): ArduPilot also fuses VISION_POSITION_ESTIMATE (PROTOCOLS.md D4), PX4's own message.
+fn pose_message(
+    flavour: Flavour,
+    v1: bool,
+    usec: u64,
+    pos: Vec3,
+    att: Quat,
+    vel: Vec3,
+) -> MavMessage {
+    let as_flavour = if v1 { Flavour::Px4 } else { flavour };
+    codec::external_pose(as_flavour, usec, pos, att, vel)
 }
 
 enum Request {
@@ -736,9 +743,13 @@ struct Session {
     stream_period_s: f64,
     last_arrival: Option<std::time::Instant>,
     own_sent: u64,
-    /// `telemetry_hz`: acknowledgements of this round's interval requests (`None` once the
-    /// vehicle accepted them all, or refused one: asked again only after a lost link).
-    rates_acked: Option<usize>,
+    /// `telemetry_hz`: the message of [`RATED_TELEMETRY`] being asked for, one a second until
+    /// its ACK (an ACK does not say which message it answers); `None` once the vehicle accepted
+    /// them all or refused one (asked again only after a lost link).
+    rates_next: Option<usize>,
+    /// That message was asked for and its ACK has not come: one ACK advances (a duplicated
+    /// one does not skip the next message).
+    rates_awaiting: bool,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -844,7 +855,8 @@ impl Session {
             stream_period_s,
             last_arrival: None,
             own_sent: 0,
-            rates_acked: Some(0),
+            rates_next: Some(0),
+            rates_awaiting: false,
         }
     }
 
@@ -883,17 +895,14 @@ impl Session {
             let _ = self.send(&codec::set_gps_origin(&t, lat, lon, alt)).await;
             let _ = self.send(&codec::request_message(&t, 49)).await;
         }
-        // The telemetry rates asked for, once a second until the vehicle acknowledges them
-        // (a lost command or ack is simply asked again).
-        if let (Some(t), Some(hz), Some(_)) = (
+        // The telemetry rate asked for, a message at a time until the vehicle acknowledges it
+        // (a lost command or ACK is simply asked again next second).
+        if let (Some(t), Some(hz), Some(&id)) = (
             self.connected_target(),
             self.cfg.telemetry_hz,
-            self.rates_acked,
+            self.rates_next.and_then(|i| RATED_TELEMETRY.get(i)),
         ) {
-            self.rates_acked = Some(0);
-            for id in RATED_TELEMETRY {
-                let _ = self.send(&codec::set_message_interval(&t, id, hz)).await;
-            }
+            self.rates_awaiting = self.send(&codec::set_message_interval(&t, id, hz)).await;
         }
     }
 
@@ -980,7 +989,8 @@ impl Session {
         if was && !st.connected {
             st.outages += 1;
             st.origin_confirmed = false; // it may come back rebooted, without one
-            self.rates_acked = Some(0); // and with its default rates
+            self.rates_next = Some(0); // and with its default rates
+            self.rates_awaiting = false;
             tracing::warn!(address = %self.cfg.address, timeout_s = self.cfg.link_timeout_s, "vehicle link lost: no heartbeat");
         }
     }
@@ -1076,12 +1086,10 @@ impl Session {
                 vel,
             } => {
                 if let Some(t) = self.st.target {
-                    // Over MAVLink 1 there is no ODOMETRY (id 331): ArduPilot also fuses
-                    // VISION_POSITION_ESTIMATE (PROTOCOLS.md D4), PX4's own message.
                     let v1 = matches!(&self.conn, Conn::Udp(u) if u.speaks_v1());
-                    let as_flavour = if v1 { Flavour::Px4 } else { t.flavour };
-                    let m = codec::external_pose(as_flavour, usec, pos, att, vel);
-                    let _ = self.send(&m).await;
+                    let _ = self
+                        .send(&pose_message(t.flavour, v1, usec, pos, att, vel))
+                        .await;
                 }
             }
         }
@@ -1234,11 +1242,11 @@ impl Session {
         use mavlink::dialects::common::{MavCmd, MavResult};
         if ack.command == MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL {
             // Ours, from the heartbeat timer (no one waits for them).
-            if let (Some(n), Some(_)) = (self.rates_acked, self.cfg.telemetry_hz) {
+            if let (Some(i), true) = (self.rates_next, std::mem::take(&mut self.rates_awaiting)) {
                 if ack.result == MavResult::MAV_RESULT_ACCEPTED {
-                    let n = n + 1;
-                    self.rates_acked = (n < RATED_TELEMETRY.len()).then_some(n);
-                    if self.rates_acked.is_none() {
+                    let next = i + 1;
+                    self.rates_next = (next < RATED_TELEMETRY.len()).then_some(next);
+                    if self.rates_next.is_none() {
                         tracing::info!(address = %self.cfg.address, hz = ?self.cfg.telemetry_hz, "the vehicle sends its position and attitude at the rate asked for");
                     }
                 } else if matches!(
@@ -1247,7 +1255,7 @@ impl Session {
                 ) {
                     // Not now: the next round asks again.
                 } else {
-                    self.rates_acked = None;
+                    self.rates_next = None;
                     tracing::warn!(address = %self.cfg.address, result = ?ack.result, "the vehicle refused the telemetry rate asked for (telemetry_hz): it keeps its own");
                 }
             }

@@ -1484,10 +1484,13 @@ fn answer_command(
         }
         MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => {
             let id = p[0] as u32;
+            // MAVLink: param2 > 0 the interval in µs, 0 the default, -1 stop sending.
             if p[1] > 0.0 && p[1].is_finite() {
                 ap.intervals.insert(id, f64::from(p[1]) * 1e-6);
             } else if p[1] == 0.0 {
                 ap.intervals.remove(&id);
+            } else if p[1] == -1.0 {
+                ap.intervals.insert(id, f64::INFINITY);
             }
             MavResult::MAV_RESULT_ACCEPTED
         }

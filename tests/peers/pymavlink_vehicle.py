@@ -91,6 +91,11 @@ class Vehicle:
         self.last_slow = 0.0
         self.last_fast = 0.0
         self.last_mocap = 0.0
+        # SET_MESSAGE_INTERVAL, by message id: interval s (None: not sent). Both autopilots take
+        # it (PX4 MavlinkReceiver::set_message_interval, ArduPilot
+        # GCS_MAVLINK::handle_command_set_message_interval); 50 Hz until asked.
+        self.intervals = {}
+        self.last_sent = {}
         self.frame = 0
         self.done = False
         # What the test reads.
@@ -116,6 +121,7 @@ class Vehicle:
             "denied": [],
             "disarmed_on_ground": None,
             "foreign_frames": 0,
+            "message_intervals_us": {},
         }
 
     # -- helpers ---------------------------------------------------------------------------
@@ -171,10 +177,19 @@ class Vehicle:
             mav.MAV_STATE_ACTIVE if self.armed else mav.MAV_STATE_STANDBY,
         )
 
+    def due(self, msg_id, t):
+        """Whether message `msg_id` is due at `t` at the interval the ground station set."""
+        interval = self.intervals.get(msg_id, 0.02)
+        if interval is None or t - self.last_sent.get(msg_id, -1e9) < interval - 1e-3:
+            return False
+        self.last_sent[msg_id] = t
+        return True
+
     def telemetry(self, t):
         ms = int(t * 1000)
-        self.conn.mav.attitude_send(ms, 0.0, 0.0, self.yaw, 0.0, 0.0, 0.0)
-        if self.has_position():
+        if self.due(mav.MAVLINK_MSG_ID_ATTITUDE, t):
+            self.conn.mav.attitude_send(ms, 0.0, 0.0, self.yaw, 0.0, 0.0, 0.0)
+        if self.has_position() and self.due(mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, t):
             # The estimate is the fused vision pose, not the truth.
             p = self.vision_pos
             self.conn.mav.local_position_ned_send(ms, p[0], p[1], p[2], *self.vel)
@@ -359,6 +374,14 @@ class Vehicle:
             return self.ack(c, mav.MAV_RESULT_ACCEPTED)
         if c == mav.MAV_CMD_NAV_LAND:
             self.set_mode(px4_mode("AUTO", "LAND") if self.px4 else COPTER["LAND"])
+            return self.ack(c, mav.MAV_RESULT_ACCEPTED)
+        if c == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
+            msg_id, us = int(m.param1), m.param2
+            if us == 0:
+                self.intervals.pop(msg_id, None)  # the default rate
+            else:
+                self.intervals[msg_id] = None if us < 0 else us * 1e-6  # -1: stop sending
+            self.s["message_intervals_us"][str(msg_id)] = us
             return self.ack(c, mav.MAV_RESULT_ACCEPTED)
         if c == mav.MAV_CMD_REQUEST_MESSAGE:
             want = int(m.param1)
