@@ -35,7 +35,7 @@ pub async fn start(
         (Vec::new(), None, None)
     };
     let (world_tx, world_rx) = watch::channel(WorldSnapshot::default());
-    start_mocap(&cfg, world_tx, base, &cancel).await?;
+    let loop_thread = start_mocap(&cfg, world_tx, base, &cancel).await?;
     let vehicles = start_links(&cfg, &cancel).await?;
     let supervisor = tick::spawn(
         vehicles,
@@ -45,6 +45,7 @@ pub async fn start(
             rate_hz: cfg.rate_hz,
             spin_s: cfg.tick_spin_us * 1e-6,
         },
+        &loop_thread,
         cancel.clone(),
     );
     let token = cfg.api.resolve_token()?;
@@ -246,24 +247,27 @@ fn add_mock_bodies(
 }
 
 /// The mocap source of `[mocap.source]`, streaming into the world from a thread of its own
-/// ("fieldpilot-mocap", a single-threaded runtime): the loop's input never queues behind the
-/// link sessions and the API on the shared runtime. With 500 vehicles those kept the NatNet
-/// reader from the socket long enough for the kernel to drop a sixth of the frames and for whole
-/// frames to be a quarter second late (every vehicle's mocap-lost failsafe at once). The thread
-/// wakes on the datagram and wakes the loop's thread itself. Fails when a `json` source's socket
-/// cannot be opened (the other sources open theirs in the thread and log why they stopped); the
+/// ("fieldpilot-loop", a single-threaded runtime), which also hosts the control loop: a frame's
+/// step runs on the thread that read its datagram, with no wake-up of another thread in
+/// between, and neither queues behind the link sessions and the API on the shared runtime (with
+/// 500 vehicles those kept the NatNet reader from the socket long enough for the kernel to drop
+/// a sixth of the frames and for whole frames to be a quarter second late: every vehicle's
+/// mocap-lost failsafe at once). Returns the thread's runtime, for the loop. Fails when a `json`
+/// source's socket cannot be opened (the other sources open theirs in the thread and log why
+/// they stopped: the thread, and the loop's deadline clock with its failsafes, go on); the
 /// thread ends when `cancel` fires.
 async fn start_mocap(
     cfg: &DaemonConfig,
     world_tx: watch::Sender<WorldSnapshot>,
     base: Instant,
     cancel: &CancellationToken,
-) -> anyhow::Result<()> {
+) -> anyhow::Result<tokio::runtime::Handle> {
     let cfg = cfg.clone();
     let cancel = cancel.clone();
     let (ready_tx, ready_rx) = tokio::sync::oneshot::channel::<anyhow::Result<()>>();
+    let (handle_tx, handle_rx) = tokio::sync::oneshot::channel::<tokio::runtime::Handle>();
     std::thread::Builder::new()
-        .name("fieldpilot-mocap".into())
+        .name("fieldpilot-loop".into())
         .spawn(move || {
             let runtime = match tokio::runtime::Builder::new_current_thread()
                 .enable_all()
@@ -271,26 +275,36 @@ async fn start_mocap(
             {
                 Ok(r) => r,
                 Err(e) => {
-                    let _ = ready_tx.send(Err(anyhow::anyhow!("the mocap thread's runtime: {e}")));
+                    let _ = ready_tx.send(Err(anyhow::anyhow!("the loop thread's runtime: {e}")));
                     return;
                 }
             };
-            runtime.block_on(run_mocap(cfg, world_tx, base, cancel, ready_tx));
+            let _ = handle_tx.send(runtime.handle().clone());
+            runtime.block_on(async {
+                if run_mocap(cfg, world_tx, base, cancel.clone(), ready_tx).await {
+                    // A source that stopped leaves the loop running (its deadline clock flies
+                    // the failsafes) until the daemon stops.
+                    cancel.cancelled().await;
+                }
+            });
         })?;
     ready_rx
         .await
-        .map_err(|_| anyhow::anyhow!("the mocap thread ended before it started"))?
+        .map_err(|_| anyhow::anyhow!("the mocap thread ended before it started"))??;
+    handle_rx
+        .await
+        .map_err(|_| anyhow::anyhow!("the mocap thread ended before it started"))
 }
 
 /// The body of the mocap thread: opens the source (said on `ready`), then streams until the
-/// source ends or `cancel` fires.
+/// source ends or `cancel` fires; false if the source could not be opened (the daemon stops).
 async fn run_mocap(
     cfg: DaemonConfig,
     world_tx: watch::Sender<WorldSnapshot>,
     base: Instant,
     cancel: CancellationToken,
     ready: tokio::sync::oneshot::Sender<anyhow::Result<()>>,
-) {
+) -> bool {
     use crate::mocap::ingest::SourceKind;
     let world = World::new(cfg.mocap.world.clone());
     let source: SourceConfig = cfg.mocap.source.clone();
@@ -318,7 +332,7 @@ async fn run_mocap(
                 Ok(o) => o,
                 Err(e) => {
                     let _ = ready.send(Err(e));
-                    return;
+                    return false;
                 }
             };
             let _ = ready.send(Ok(()));
@@ -347,6 +361,7 @@ async fn run_mocap(
     if let Err(e) = ended {
         tracing::error!(source = ?kind, "the mocap source stopped: {e}");
     }
+    true
 }
 
 /// A MAVLink session per vehicle, and what the supervisor needs to fly it.

@@ -186,6 +186,7 @@ async fn takeoff_track_a_target_at_a_standoff_then_land_and_mocap_loss_lands() {
         world_rx.clone(),
         base,
         tick::TickClock::at(50.0),
+        &tokio::runtime::Handle::current(),
         cancel.clone(),
     );
     let mut st = sup.status.clone();

@@ -181,8 +181,13 @@ struct Direct {
 }
 
 impl Direct {
-    /// Writes one setpoint now; true if it went out.
-    fn send(&self, sp: &StreamSetpoint, latency: &crate::timing::Samples) -> bool {
+    /// Writes one setpoint now, and `pose` with it in the same datagram; true if it went out.
+    fn send(
+        &self,
+        sp: &StreamSetpoint,
+        pose: Option<&VisionPose>,
+        latency: &crate::timing::Samples,
+    ) -> bool {
         let Some(t) = self.target.lock().ok().and_then(|t| *t) else {
             return false;
         };
@@ -190,7 +195,12 @@ impl Direct {
         let Some(m) = codec::velocity_setpoint(&t, ms, sp.vel_ned, sp.yaw_rate, self.frame) else {
             return false;
         };
-        if !matches!(self.udp.send(self.header, &m), Ok(n) if n > 0) {
+        let pose = pose.map(|p| p.message(t.flavour, self.udp.speaks_v1()));
+        let sent = match &pose {
+            Some(p) => self.udp.send_all(self.header, &[&m, p]),
+            None => self.udp.send(self.header, &m),
+        };
+        if !matches!(sent, Ok(n) if n > 0) {
             return false;
         }
         self.sent.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
@@ -210,12 +220,28 @@ impl Direct {
 
     /// Writes the vehicle's mocap pose now (as the session would: ODOMETRY, or
     /// VISION_POSITION_ESTIMATE to PX4 and over MAVLink 1); true if it went out.
-    fn send_pose(&self, usec: u64, pos: Vec3, att: Quat, vel: Vec3) -> bool {
+    fn send_pose(&self, pose: &VisionPose) -> bool {
         let Some(t) = self.target.lock().ok().and_then(|t| *t) else {
             return false;
         };
-        let m = pose_message(t.flavour, self.udp.speaks_v1(), usec, pos, att, vel);
+        let m = pose.message(t.flavour, self.udp.speaks_v1());
         matches!(self.udp.send(self.header, &m), Ok(n) if n > 0)
+    }
+}
+
+/// A vehicle's own mocap pose for its EKF (NED), stamped with its capture time on fieldpilot's
+/// TIMESYNC clock, µs.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct VisionPose {
+    pub usec: u64,
+    pub pos: Vec3,
+    pub att: Quat,
+    pub vel: Vec3,
+}
+
+impl VisionPose {
+    fn message(&self, flavour: Flavour, v1: bool) -> MavMessage {
+        pose_message(flavour, v1, self.usec, self.pos, self.att, self.vel)
     }
 }
 
@@ -310,6 +336,18 @@ impl LinkHandle {
         yaw_rate: f64,
         mocap_arrival: Option<std::time::Instant>,
     ) {
+        self.set_setpoint_with_pose(vel_ned, yaw_rate, mocap_arrival, None);
+    }
+
+    /// The same, with the vehicle's vision pose when one is due: on UDP both in one datagram
+    /// (the setpoint first), else the pose as [`LinkHandle::try_forward_pose`] sends it.
+    pub fn set_setpoint_with_pose(
+        &self,
+        vel_ned: Vec3,
+        yaw_rate: f64,
+        mocap_arrival: Option<std::time::Instant>,
+        pose: Option<VisionPose>,
+    ) {
         let mut sp = if vel_ned.is_finite() && yaw_rate.is_finite() {
             StreamSetpoint {
                 vel_ned,
@@ -326,7 +364,7 @@ impl LinkHandle {
             }
         };
         if let Some(d) = &self.direct {
-            sp.sent = d.send(&sp, &self.latency);
+            sp.sent = d.send(&sp, pose.as_ref(), &self.latency);
         }
         if sp.sent {
             // Already on the wire: stored for the stream timer without waking the session
@@ -337,6 +375,9 @@ impl LinkHandle {
             });
         } else {
             self.setpoint.send_replace(Some(sp));
+            if let Some(p) = pose {
+                self.try_forward_pose(p);
+            }
         }
     }
 
@@ -347,23 +388,19 @@ impl LinkHandle {
 
     /// The same without waiting (the supervisor's thread): on UDP written at once, else queued
     /// for the session and dropped, false, if the session is behind by a whole queue.
-    pub fn try_forward_pose(&self, usec: u64, pos: Vec3, att: Quat, vel: Vec3) -> bool {
+    pub fn try_forward_pose(&self, pose: VisionPose) -> bool {
         // On UDP straight from the caller's thread, as the setpoints: no wake-up of the session
         // task (30 a second per vehicle), and a busy runtime cannot hold the vehicle's
         // position estimate back.
-        if self
-            .direct
-            .as_ref()
-            .is_some_and(|d| d.send_pose(usec, pos, att, vel))
-        {
+        if self.direct.as_ref().is_some_and(|d| d.send_pose(&pose)) {
             return true;
         }
         self.requests
             .try_send(Request::Pose {
-                usec,
-                pos,
-                att,
-                vel,
+                usec: pose.usec,
+                pos: pose.pos,
+                att: pose.att,
+                vel: pose.vel,
             })
             .is_ok()
     }

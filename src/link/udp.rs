@@ -31,6 +31,9 @@ use std::net::{SocketAddr, ToSocketAddrs, UdpSocket};
 use std::sync::{Arc, Mutex, Weak};
 use std::time::{Duration, Instant};
 
+/// The most messages [`Udp::send_all`] puts in one datagram.
+pub const MAX_BUNDLE: usize = 2;
+
 /// A UDP MAVLink endpoint shared by the session task (receive, send) and the tick thread (send).
 pub struct Udp {
     /// The socket, shared with the other vehicles on the same `udpin` port.
@@ -212,37 +215,54 @@ impl Udp {
     /// Encodes (MAVLink 2, signed if configured) and sends one message; never blocks. `Ok(0)`
     /// when there is nobody to send to yet (`udpin` before the vehicle's first frame).
     pub fn send(&self, header: MavHeader, msg: &MavMessage) -> std::io::Result<usize> {
+        self.send_all(header, &[msg])
+    }
+
+    /// The same for up to [`MAX_BUNDLE`] messages in one datagram, in order (one write instead
+    /// of several: a vehicle's setpoint and vision pose of the same step). Autopilots parse
+    /// every byte of a UDP datagram as the MAVLink stream, so a datagram may hold several
+    /// frames (PX4 `MavlinkReceiver::run`: `mavlink_parse_char` over all `nread` bytes of the
+    /// `recvfrom`; MAVSDK's `MavlinkReceiver::parse_message`: "one datagram can contain
+    /// multiple mavlink messages"). A message MAVLink 1 cannot carry is left out.
+    pub fn send_all(&self, header: MavHeader, msgs: &[&MavMessage]) -> std::io::Result<usize> {
         let Some(dest) = self.dest.lock().ok().and_then(|d| *d) else {
             return Ok(0);
         };
-        let mut buf = [0u8; mavlink::consts::MAX_FRAME_SIZE];
+        let mut buf = [0u8; MAX_BUNDLE * mavlink::consts::MAX_FRAME_SIZE];
         let mut seq = self
             .seq
             .lock()
             .map_err(|_| std::io::Error::other("sequence lock poisoned"))?;
-        let header = MavHeader {
-            sequence: *seq,
-            ..header
-        };
         let v1 = self.speaks_v1() && self.signing.is_none();
-        if v1 && msg.message_id() > 255 {
-            // MAVLink 1 carries message ids up to 255 only.
-            return Ok(0);
-        }
         let version = if v1 {
             MavlinkVersion::V1
         } else {
             MavlinkVersion::V2
         };
-        let n = mavlink::write_versioned_msg_signed(
-            &mut &mut buf[..],
-            version,
-            header,
-            msg,
-            self.signing.as_ref(),
-        )
-        .map_err(|e| std::io::Error::other(format!("encoding: {e}")))?;
-        *seq = seq.wrapping_add(1);
+        let mut n = 0;
+        for msg in msgs.iter().take(MAX_BUNDLE) {
+            if v1 && msg.message_id() > 255 {
+                // MAVLink 1 carries message ids up to 255 only.
+                continue;
+            }
+            let header = MavHeader {
+                sequence: *seq,
+                ..header
+            };
+            let mut out = &mut buf[n..];
+            n += mavlink::write_versioned_msg_signed(
+                &mut out,
+                version,
+                header,
+                *msg,
+                self.signing.as_ref(),
+            )
+            .map_err(|e| std::io::Error::other(format!("encoding: {e}")))?;
+            *seq = seq.wrapping_add(1);
+        }
+        if n == 0 {
+            return Ok(0);
+        }
         self.hub.socket.send_to(&buf[..n], dest)
     }
 
@@ -835,6 +855,47 @@ mod tests {
             crate::geometry::Vec3::zeros(),
         );
         assert_eq!(a.send(from_system(255), &odo).unwrap(), 0);
+    }
+
+    /// A setpoint and a vision pose of the same step leave in one datagram, the setpoint first,
+    /// each its own frame with the next sequence number, read back by the mavlink crate's own
+    /// stream reader (as the mock vehicle and the autopilots read a datagram: every byte).
+    #[test]
+    fn a_bundle_is_one_datagram_of_whole_frames_in_order() {
+        let vehicle = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        let b = Udp::open(&format!("udpout:{}", vehicle.local_addr().unwrap()), None)
+            .unwrap()
+            .unwrap();
+        let pose = codec::external_pose(
+            crate::link::flavour::Flavour::Px4,
+            7,
+            crate::geometry::Vec3::new(1.0, 2.0, -1.0),
+            crate::geometry::Quat::identity(),
+            crate::geometry::Vec3::zeros(),
+        );
+        let hb = codec::gcs_heartbeat();
+        let n = b.send_all(from_system(255), &[&hb, &pose]).unwrap();
+        vehicle
+            .set_read_timeout(Some(std::time::Duration::from_secs(5)))
+            .unwrap();
+        let mut got = [0u8; 2048];
+        let (k, _) = vehicle.recv_from(&mut got).unwrap();
+        assert_eq!(k, n, "one datagram holds both");
+        let mut reader = mavlink::MavlinkReader::new(&got[..k]);
+        let (h1, m1) = reader.read_any_message::<MavMessage>().unwrap();
+        let (h2, m2) = reader.read_any_message::<MavMessage>().unwrap();
+        assert!(matches!(m1, MavMessage::HEARTBEAT(_)), "{m1:?}");
+        let MavMessage::VISION_POSITION_ESTIMATE(v) = m2 else {
+            panic!("the pose second: {m2:?}")
+        };
+        assert_eq!((v.usec, v.x, v.y, v.z), (7, 1.0, 2.0, -1.0));
+        assert_eq!(h2.sequence, h1.sequence.wrapping_add(1));
+        // The next datagram carries on the sequence.
+        b.send(from_system(255), &hb).unwrap();
+        let (k, _) = vehicle.recv_from(&mut got).unwrap();
+        let mut reader = mavlink::MavlinkReader::new(&got[..k]);
+        let (h3, _) = reader.read_any_message::<MavMessage>().unwrap();
+        assert_eq!(h3.sequence, h2.sequence.wrapping_add(1));
     }
 
     fn frames(msgs: &[(u32, MavMessage)]) -> Vec<u8> {

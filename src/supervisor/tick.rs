@@ -793,15 +793,17 @@ fn step_all(vs: &mut [Vehicle], ctx: &StepContext, scratch: &mut Scratch) {
     for v in vs.iter_mut() {
         decide(v, ctx);
         let me = body_of(v, ctx.snapshot);
-        forward_pose(v, me, ctx);
+        let pose = pose_due(v, me, ctx);
         let mut flown = None;
         if let (Some(b), Mode::Hovering | Mode::Tracking) = (me, v.machine.mode) {
             let goal = plan_goal(v, b, ctx);
             gather_obstacles(v, b, ctx, scratch);
             let cmd = control(v, b, &goal, &scratch.obstacles, ctx.period);
-            command(v, b, &cmd, ctx.mocap_base);
+            command(v, b, &cmd, pose, ctx.mocap_base);
             v.status.control_steps += 1;
             flown = Some((goal.pos, cmd.vel_ned));
+        } else if let Some(p) = pose {
+            v.link.try_forward_pose(p);
         }
         record(v, me, ctx, &scratch.others, flown);
         publish(v, me, ctx.now, flown);
@@ -844,10 +846,14 @@ fn decide(v: &mut Vehicle, ctx: &StepContext) {
     }
 }
 
-/// The vehicle's own pose to its EKF at [`POSE_FORWARD_HZ`] while the mocap has it, stamped
-/// with its capture time on fieldpilot's TIMESYNC clock (the datagram's arrival less the rig's
-/// reported exposure → transmit latency; see [`crate::link::timesync`]).
-fn forward_pose(v: &mut Vehicle, me: Option<&BodyState>, ctx: &StepContext) {
+/// The vehicle's own pose for its EKF when one is due ([`POSE_FORWARD_HZ`] while the mocap has
+/// it), stamped with its capture time on fieldpilot's TIMESYNC clock (the datagram's arrival
+/// less the rig's reported exposure → transmit latency; see [`crate::link::timesync`]).
+fn pose_due(
+    v: &mut Vehicle,
+    me: Option<&BodyState>,
+    ctx: &StepContext,
+) -> Option<crate::link::session::VisionPose> {
     let now = ctx.now;
     let fresh = me.is_some_and(|b| b.is_fresh(now, v.setup.timeouts.mocap_timeout_s));
     // Forwards reach the vehicle only while its link is up: "forwarded for a second" (what a
@@ -859,20 +865,21 @@ fn forward_pose(v: &mut Vehicle, me: Option<&BodyState>, ctx: &StepContext) {
     } else if !linked || me.is_none_or(|b| !b.is_fresh(now, POSE_GAP_RESET_S)) {
         v.forwarding_since = None;
     }
-    if let Some(b) = me {
-        if fresh && now >= v.next_pose_forward {
-            v.next_pose_forward = next_forward(v.next_pose_forward, now);
-            let latency = ctx
-                .snapshot
-                .stats
-                .latency_s
-                .filter(|l| l.is_finite() && *l >= 0.0);
-            let captured = (b.received_s - latency.unwrap_or(0.0)).max(0.0);
-            let at = ctx.mocap_base.into_std() + Duration::from_secs_f64(captured);
-            let usec = (crate::link::timesync::instant_ns(at) / 1000) as u64;
-            v.link.try_forward_pose(usec, b.pos, b.att, b.vel);
-        }
-    }
+    let b = me.filter(|_| fresh && now >= v.next_pose_forward)?;
+    v.next_pose_forward = next_forward(v.next_pose_forward, now);
+    let latency = ctx
+        .snapshot
+        .stats
+        .latency_s
+        .filter(|l| l.is_finite() && *l >= 0.0);
+    let captured = (b.received_s - latency.unwrap_or(0.0)).max(0.0);
+    let at = ctx.mocap_base.into_std() + Duration::from_secs_f64(captured);
+    Some(crate::link::session::VisionPose {
+        usec: (crate::link::timesync::instant_ns(at) / 1000) as u64,
+        pos: b.pos,
+        att: b.att,
+        vel: b.vel,
+    })
 }
 
 /// Where the vehicle is going: its track target (a body, a point, the current waypoint) or its
@@ -966,12 +973,19 @@ fn control(
     v.controller.step(&state, goal, obstacles, dt)
 }
 
-/// The setpoint to the vehicle, at once (UDP: written from this thread), stamped with the
-/// arrival of the mocap datagram it reflects.
-fn command(v: &Vehicle, b: &BodyState, cmd: &crate::control::Command, mocap_base: Instant) {
+/// The setpoint to the vehicle, at once (UDP: written from this thread, with the vision pose
+/// when one is due in the same datagram), stamped with the arrival of the mocap datagram it
+/// reflects.
+fn command(
+    v: &Vehicle,
+    b: &BodyState,
+    cmd: &crate::control::Command,
+    pose: Option<crate::link::session::VisionPose>,
+    mocap_base: Instant,
+) {
     let arrival = mocap_base.into_std() + Duration::from_secs_f64(b.received_s.max(0.0));
     v.link
-        .set_setpoint_from(cmd.vel_ned, cmd.yaw_rate, Some(arrival));
+        .set_setpoint_with_pose(cmd.vel_ned, cmd.yaw_rate, Some(arrival), pose);
 }
 
 /// One flight-log row (queued to the log thread) while a flight is logged.
@@ -1131,11 +1145,11 @@ struct Loop {
 }
 
 impl Loop {
-    /// The clock: sleep until the world has a new mocap frame or the deadline clock is due, ask
-    /// the [`Trigger`] whether a step runs, run it.
-    fn run(mut self, runtime: tokio::runtime::Handle) {
-        // Command batches and pose forwards are spawned onto the runtime from here.
-        let _runtime = runtime.enter();
+    /// The clock: wait until the world has a new mocap frame or the deadline clock is due, ask
+    /// the [`Trigger`] whether a step runs, run it. Runs as a task of the mocap source's own
+    /// runtime (one thread): a frame's step follows its datagram on the thread that read it,
+    /// with no wake-up of another thread in between. Command batches are spawned onto `main`.
+    async fn run(mut self, main: tokio::runtime::Handle) {
         let mut trigger = Trigger::new(self.period, std::time::Instant::now());
         let mut seen_frames = self.world.borrow().stats.frames;
         let mut scratch = Scratch::default();
@@ -1145,12 +1159,10 @@ impl Loop {
             let deadline = trigger
                 .deadline()
                 .min(std::time::Instant::now() + Duration::from_millis(100));
-            let world = &mut self.world;
-            let changed = runtime.block_on(async {
-                tokio::time::timeout_at(Instant::from_std(deadline), world.changed())
+            let changed =
+                tokio::time::timeout_at(Instant::from_std(deadline), self.world.changed())
                     .await
-                    .map_or(Ok(false), |r| r.map(|()| true))
-            });
+                    .map_or(Ok(false), |r| r.map(|()| true));
             if changed.is_err() {
                 return; // the world is gone: shutting down
             }
@@ -1176,7 +1188,11 @@ impl Loop {
                 self.jitter
                     .record(((started - prev).as_secs_f64() - self.period).abs());
             }
-            if !self.step(&mut scratch) {
+            let stepped = {
+                let _main = main.enter();
+                self.step(&mut scratch)
+            };
+            if !stepped {
                 return;
             }
             self.busy.record(started.elapsed().as_secs_f64());
@@ -1332,12 +1348,14 @@ fn handle_request(
 }
 
 /// Starts the loop on `clock` over `vehicles` (each with its link), reading `world`: the loop
-/// thread ([`Loop`]) and the request task ([`serve_requests`]).
+/// ([`Loop`], a task on `host`, the runtime of the thread that feeds `world`) and the request
+/// task ([`serve_requests`], on the caller's runtime).
 pub fn spawn(
     vehicles: Vec<(VehicleSetup, LinkHandle)>,
     world: watch::Receiver<WorldSnapshot>,
     mocap_base: Instant,
     tick_clock: TickClock,
+    host: &tokio::runtime::Handle,
     cancel: CancellationToken,
 ) -> Supervisor {
     let (req_tx, req_rx) = mpsc::channel::<Queued>(32);
@@ -1380,16 +1398,10 @@ pub fn spawn(
         clock: clock_lateness.clone(),
         cancel: cancel.clone(),
     };
-    // The loop runs on a thread of its own, woken by each new mocap frame (and by its deadline
-    // clock when frames stop): the setpoint leaves within microseconds of the frame that it
-    // reflects, and nothing spins.
-    let runtime = tokio::runtime::Handle::current();
-    if let Err(e) = std::thread::Builder::new()
-        .name("fieldpilot-tick".into())
-        .spawn(move || lp.run(runtime))
-    {
-        tracing::error!(error = %e, "cannot start the supervisor's tick thread");
-    }
+    // The loop runs on `host` (the mocap source's thread), woken by each new mocap frame (and
+    // by its deadline clock when frames stop): the setpoint leaves within microseconds of the
+    // frame that it reflects, and nothing spins.
+    host.spawn(lp.run(tokio::runtime::Handle::current()));
     tokio::spawn(serve_requests(
         shared,
         req_rx,
