@@ -11,14 +11,16 @@
 //! - every vehicle's setpoints written vs its control steps (`link.setpoints_sent` and
 //!   `control_steps` of `GET /vehicles`, differences over the window): the worst vehicle's ratio;
 //! - `GET /api/v1/vehicles` from a client thread every 50 ms while an SSE client reads
-//!   `/api/v1/events`: request latency p50/p99/max, and the longest gap between SSE events;
+//!   `/api/v1/events`: request latency p50/p99/max (request sent → whole response read, as
+//!   curl's `time_total`), and the longest gap between SSE events;
 //! - CPU (of one core) and RSS of the daemon and of the mock process, from `/proc`, and the
 //!   share of the machine's time the hypervisor stole (`/proc/stat`: a loaded host makes every
 //!   figure worse);
 //! - the vehicles that were not hovering at the end (a failsafe in the window), by name.
 //!
 //! `cargo bench --bench swarm [N …]` (default 100 250 500); `FIELDPILOT_BENCH_WINDOW_S` sets the
-//! window (default 20 s); `FIELDPILOT_BENCH_TELEMETRY_HZ` gives every vehicle that
+//! window (default 20 s); the mock runs `SCHED_BATCH` ([`below_the_daemon`]) unless
+//! `FIELDPILOT_BENCH_MOCK_BATCH=0`; `FIELDPILOT_BENCH_TELEMETRY_HZ` gives every vehicle that
 //! `telemetry_hz` (default: the mock's own 30 Hz position, 50 Hz attitude). Targets (issue
 //! 17): 500 vehicles with step work p99 ≤ 2 ms, RSS ≤ 150 MB, every vehicle ≥ 99 % of its
 //! steps' setpoints, GET /vehicles p99 ≤ 20 ms.
@@ -125,11 +127,27 @@ fn sse_gaps(addr: String, stop: std::sync::Arc<std::sync::atomic::AtomicBool>) -
     worst
 }
 
+/// Makes every thread of the mock process `SCHED_BATCH` (`chrt -b -a -p 0`): its wake-ups then
+/// never preempt the daemon's running threads (the kernel's fair scheduler lets no batch thread
+/// preempt on wake-up), though it keeps its fair share of the cores. In a lab the vehicles
+/// compute on their own hardware; here 500 of them share the daemon's two cores, and without
+/// this the mock's threads preempted the daemon's loop ~3000 times a second (its
+/// `nonvoluntary_ctxt_switches`), ~440 with it. True if it took.
+fn below_the_daemon(pid: u32) -> bool {
+    std::process::Command::new("chrt")
+        .args(["-b", "-a", "-p", "0", &pid.to_string()])
+        .stdout(std::process::Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
 fn run(n: usize, window_s: f64) {
     let dir = std::env::temp_dir().join(format!("fieldpilot-swarm-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let lab = common::MockLab::start(n, &["--position-source", "external"]);
     let mock_pid = lab.process.0.id();
+    let mock_batch = std::env::var("FIELDPILOT_BENCH_MOCK_BATCH").map_or(true, |v| v != "0")
+        && below_the_daemon(mock_pid);
     let mut cfg = format!(
         "rate_hz = 100.0\n[mocap.source]\nkind = \"natnet\"\nserver = \"{}\"\nbind = \"127.0.0.1:0\"\nup_axis = \"y\"\n",
         lab.natnet
@@ -208,10 +226,14 @@ fn run(n: usize, window_s: f64) {
     let ticks0 = machine_ticks();
     let mut api = Vec::new();
     while t0.elapsed().as_secs_f64() < window_s {
+        // The request's latency as a client sees it (curl's time_total): request sent → the
+        // whole response read; the bench's own parse of the 370 kB body comes after.
         let t = Instant::now();
-        let v = vehicles(&addr);
+        let (code, body) = common::http_text(&addr, "GET", "/api/v1/vehicles", None);
         api.push(t.elapsed().as_secs_f64());
-        assert_eq!(v.len(), n);
+        assert_eq!(code, 200);
+        let v: Value = serde_json::from_str(&body).unwrap_or(Value::Null);
+        assert_eq!(v.as_array().map_or(0, Vec::len), n);
         std::thread::sleep(Duration::from_millis(50));
     }
     let wall = t0.elapsed().as_secs_f64();
@@ -273,8 +295,9 @@ fn run(n: usize, window_s: f64) {
         busy[0], busy[1], busy[2], jitter[0], jitter[1], jitter[2], lat[0], lat[1], lat[2]
     );
     println!(
-        "     | daemon CPU {cpu:.1} % RSS {rss:.1} MB ({:.0} kB/vehicle incl. the base) | mock CPU {mock_cpu:.1} % RSS {mock_rss:.1} MB | stolen {steal:.1} % of the machine",
-        rss * 1024.0 / n as f64
+        "     | daemon CPU {cpu:.1} % RSS {rss:.1} MB ({:.0} kB/vehicle incl. the base) | mock CPU {mock_cpu:.1} % RSS {mock_rss:.1} MB{} | stolen {steal:.1} % of the machine",
+        rss * 1024.0 / n as f64,
+        if mock_batch { " (SCHED_BATCH)" } else { "" }
     );
     println!(
         "     | control steps {rate:.1}/s a vehicle (median) | worst setpoints/steps {:.4} ({}: {} of {}) | GET /vehicles {:.1}/{:.1}/{:.1} ms ({} requests) | longest SSE gap {:.0} ms",

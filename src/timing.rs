@@ -53,7 +53,7 @@ impl Samples {
                 let i = r.next;
                 r.buf[i] = x;
             }
-            r.next = (r.next + 1) % cap;
+            r.next = if r.next + 1 >= cap { 0 } else { r.next + 1 };
             r.count += 1;
             r.max = r.max.max(x);
         }

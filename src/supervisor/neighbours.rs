@@ -81,17 +81,21 @@ impl Grid {
         }
         let k = span as i32;
         let (cx, cy, cz) = cell_of(centre, self.cell_m);
+        let (y_lo, y_hi) = (cy.saturating_sub(k), cy.saturating_add(k));
         let (z_lo, z_hi) = (cz.saturating_sub(k), cz.saturating_add(k));
+        // The cells of one x within the y and z spans lie together in the sorted list (sorted
+        // by x, then y, then z): one search per x, then a walk to the last y.
         for x in cx.saturating_sub(k)..=cx.saturating_add(k) {
-            for y in cy.saturating_sub(k)..=cy.saturating_add(k) {
-                let lo = self.sorted.partition_point(|e| e.0 < (x, y, z_lo));
-                for &((ex, ey, ez), i) in &self.sorted[lo..] {
-                    if (ex, ey) != (x, y) || ez > z_hi {
-                        break;
-                    }
-                    if (self.positions[i as usize] - centre).norm() <= radius {
-                        out.push(i);
-                    }
+            let lo = self.sorted.partition_point(|e| e.0 < (x, y_lo, z_lo));
+            for &((ex, ey, ez), i) in &self.sorted[lo..] {
+                if ex != x || ey > y_hi || (ey == y_hi && ez > z_hi) {
+                    break;
+                }
+                if ez < z_lo || ez > z_hi {
+                    continue;
+                }
+                if (self.positions[i as usize] - centre).norm() <= radius {
+                    out.push(i);
                 }
             }
         }

@@ -759,6 +759,11 @@ struct Scratch {
     fastest: f64,
     near: Vec<u32>,
     obstacles: Vec<Obstacle>,
+    /// This step's fresh mocap obstacles and the virtual ones: every vehicle's (one scan of
+    /// the frame per step, not per vehicle).
+    fixed: Vec<Obstacle>,
+    /// Every mocap obstacle's position and radius, fresh or not (the flight log's nearest).
+    obstacle_bodies: Vec<(Vec3, f64)>,
 }
 
 /// What every vehicle's step reads.
@@ -790,6 +795,32 @@ fn step_all(vs: &mut [Vehicle], ctx: &StepContext, scratch: &mut Scratch) {
     scratch
         .grid
         .rebuild(scratch.others.iter().map(|o| o.1), cell);
+    let obstacles = ctx
+        .snapshot
+        .bodies
+        .iter()
+        .filter(|x| x.role == Some(Role::Obstacle));
+    scratch.obstacle_bodies.clear();
+    scratch
+        .obstacle_bodies
+        .extend(obstacles.clone().map(|x| (x.pos, x.radius_m)));
+    scratch.fixed.clear();
+    scratch.fixed.extend(
+        obstacles
+            .filter(|x| x.is_fresh(ctx.now, 1.0))
+            .map(|x| Obstacle {
+                pos: x.pos,
+                vel: x.vel,
+                radius: x.radius_m,
+            }),
+    );
+    scratch
+        .fixed
+        .extend(ctx.virtual_obstacles.iter().map(|o| Obstacle {
+            pos: Vec3::from(o.position_ned),
+            vel: Vec3::zeros(),
+            radius: o.radius_m,
+        }));
     for v in vs.iter_mut() {
         decide(v, ctx);
         let me = body_of(v, ctx.snapshot);
@@ -797,7 +828,7 @@ fn step_all(vs: &mut [Vehicle], ctx: &StepContext, scratch: &mut Scratch) {
         let mut flown = None;
         if let (Some(b), Mode::Hovering | Mode::Tracking) = (me, v.machine.mode) {
             let goal = plan_goal(v, b, ctx);
-            gather_obstacles(v, b, ctx, scratch);
+            gather_obstacles(v, b, scratch);
             let cmd = control(v, b, &goal, &scratch.obstacles, ctx.period);
             command(v, b, &cmd, pose, ctx.mocap_base);
             v.status.control_steps += 1;
@@ -805,7 +836,7 @@ fn step_all(vs: &mut [Vehicle], ctx: &StepContext, scratch: &mut Scratch) {
         } else if let Some(p) = pose {
             v.link.try_forward_pose(p);
         }
-        record(v, me, ctx, &scratch.others, flown);
+        record(v, me, ctx, scratch, flown);
         publish(v, me, ctx.now, flown);
     }
 }
@@ -918,25 +949,10 @@ fn plan_goal(v: &mut Vehicle, b: &BodyState, ctx: &StepContext) -> Goal {
 
 /// The obstacles this vehicle avoids: fresh mocap obstacles, the virtual ones, the other
 /// vehicles.
-fn gather_obstacles(v: &Vehicle, b: &BodyState, ctx: &StepContext, scratch: &mut Scratch) {
+fn gather_obstacles(v: &Vehicle, b: &BodyState, scratch: &mut Scratch) {
     let out = &mut scratch.obstacles;
     out.clear();
-    out.extend(
-        ctx.snapshot
-            .bodies
-            .iter()
-            .filter(|x| x.role == Some(Role::Obstacle) && x.is_fresh(ctx.now, 1.0))
-            .map(|x| Obstacle {
-                pos: x.pos,
-                vel: x.vel,
-                radius: x.radius_m,
-            }),
-    );
-    out.extend(ctx.virtual_obstacles.iter().map(|o| Obstacle {
-        pos: Vec3::from(o.position_ned),
-        vel: Vec3::zeros(),
-        radius: o.radius_m,
-    }));
+    out.extend_from_slice(&scratch.fixed);
     // The other vehicles within reach: the rest change nothing (`Controller::reach_m`).
     let radius = v.setup.vehicle_radius_m;
     let reach = v.controller.reach_m(b.vel.norm(), scratch.fastest, radius);
@@ -988,29 +1004,38 @@ fn command(
         .set_setpoint_with_pose(cmd.vel_ned, cmd.yaw_rate, Some(arrival), pose);
 }
 
-/// One flight-log row (queued to the log thread) while a flight is logged.
+/// One flight-log row (queued to the log thread) while a flight is logged. The nearest
+/// vehicle is found among those within the controller's reach when this step gathered them
+/// (`flown`: nothing outside them is nearer), else among all.
 fn record(
     v: &Vehicle,
     me: Option<&BodyState>,
     ctx: &StepContext,
-    others: &[(usize, Vec3, Vec3)],
+    scratch: &Scratch,
     flown: Option<(Vec3, Vec3)>,
 ) {
     let (true, Some(l)) = (v.logging, ctx.logs) else {
         return;
     };
+    let radius = v.setup.vehicle_radius_m;
+    let others = &scratch.others;
+    let near = scratch
+        .near
+        .iter()
+        .filter_map(|&k| others.get(k as usize))
+        .filter(|o| o.0 != v.index);
     let nearest = me.and_then(|b| {
-        ctx.snapshot
-            .bodies
+        let vehicles: &mut dyn Iterator<Item = &(usize, Vec3, Vec3)> =
+            if flown.is_some() && near.clone().next().is_some() {
+                &mut near.clone()
+            } else {
+                &mut others.iter().filter(|o| o.0 != v.index)
+            };
+        scratch
+            .obstacle_bodies
             .iter()
-            .filter(|x| x.role == Some(Role::Obstacle))
-            .map(|x| (x.pos, x.radius_m))
-            .chain(
-                others
-                    .iter()
-                    .filter(|o| o.0 != v.index)
-                    .map(|o| (o.1, v.setup.vehicle_radius_m)),
-            )
+            .copied()
+            .chain(vehicles.map(|o| (o.1, radius)))
             .map(|(o, r)| (b.pos - o).norm() - r)
             .min_by(f64::total_cmp)
     });
