@@ -9,7 +9,7 @@ pub use crate::config::daemon::{
 };
 use crate::geometry::{Quat, Vec3, Vec3Ext};
 use crate::link::session::{self, LinkHandle};
-use crate::mocap::ingest::{run_natnet, SourceConfig};
+use crate::mocap::ingest::SourceConfig;
 use crate::mocap::world::{BodyConfig, Role, World, WorldSnapshot};
 use crate::mock::rig::{Rig, RigBody, RigConfig};
 use crate::mock::vehicle::{MockVehicle, VehicleConfig};
@@ -310,10 +310,17 @@ async fn run_mocap(
     let source: SourceConfig = cfg.mocap.source.clone();
     let kind = source.kind;
     let ended = match kind {
-        SourceKind::Natnet => {
-            let _ = ready.send(Ok(()));
-            run_natnet(source, world, world_tx, base, cancel).await
-        }
+        SourceKind::Natnet => match crate::mocap::ingest::open_natnet(&source).await {
+            Ok(sockets) => {
+                let _ = ready.send(Ok(()));
+                crate::mocap::ingest::run_natnet_on(sockets, source, world, world_tx, base, cancel)
+                    .await
+            }
+            Err(e) => {
+                let _ = ready.send(Err(anyhow::anyhow!("[mocap.source] {e}")));
+                return false;
+            }
+        },
         SourceKind::Json => {
             let opened = async {
                 let sock = tokio::net::UdpSocket::bind(source.bind)
@@ -341,10 +348,17 @@ async fn run_mocap(
                 .await;
             Ok(())
         }
-        SourceKind::Qtm => {
-            let _ = ready.send(Ok(()));
-            crate::mocap::qtm_source::run_qtm(source, world, world_tx, base, cancel).await
-        }
+        SourceKind::Qtm => match crate::mocap::qtm_source::open_qtm(&source).await {
+            Ok(udp) => {
+                let _ = ready.send(Ok(()));
+                crate::mocap::qtm_source::run_qtm_on(udp, source, world, world_tx, base, cancel)
+                    .await
+            }
+            Err(e) => {
+                let _ = ready.send(Err(anyhow::anyhow!("[mocap.source] {e}")));
+                return false;
+            }
+        },
         SourceKind::Vrpn => {
             let aliases = cfg
                 .mocap

@@ -907,42 +907,46 @@ fn two_vehicles_behind_one_router_share_a_udpin_port() {
     ev.mode("drone2", "landed", 30.0);
 }
 
-/// The mocap source opens its socket on its own thread; a port another program holds still stops
-/// the daemon at start, naming the address, instead of a daemon that never sees a pose.
+/// The mocap source opens its socket on its own thread; a port another program holds (say, a
+/// second NatNet client on the lab PC) still stops the daemon at start, naming the address,
+/// instead of a daemon that never sees a pose: for fieldpilot-json, NatNet and QTM alike.
 #[test]
 fn a_mocap_port_in_use_stops_the_daemon_at_start_and_names_it() {
     let held = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     let bind = held.local_addr().unwrap();
-    let src = format!(
-        "[mocap.source]\nkind = \"json\"\nbind = \"{bind}\"\n[[mocap.world.bodies]]\nname = \"a\"\nrole = \"vehicle\"\n[[vehicles]]\nname = \"a\"\nlink.address = \"udpout:127.0.0.1:9\"\n"
-    );
-    let p = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("mocap-port-in-use.toml");
-    std::fs::write(&p, src).unwrap();
-    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_fieldpilot"))
-        .env_remove("FIELDPILOT_API_TOKEN")
-        .args(["run", "--listen", "127.0.0.1:0", "--config"])
-        .arg(&p)
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let t0 = std::time::Instant::now();
-    let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s;
-        }
-        if t0.elapsed() > std::time::Duration::from_secs(20) {
-            let _ = child.kill();
-            panic!("the daemon kept running without its mocap socket");
-        }
-        std::thread::sleep(std::time::Duration::from_millis(50));
-    };
-    let mut err = String::new();
-    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
-    assert!(!status.success(), "{err}");
-    assert!(
-        err.contains(&bind.to_string()),
-        "the address is not named: {err}"
-    );
+    for kind in ["json", "natnet", "qtm"] {
+        let src = format!(
+            "[mocap.source]\nkind = \"{kind}\"\nserver = \"127.0.0.1:9\"\nbind = \"{bind}\"\n[[mocap.world.bodies]]\nname = \"a\"\nrole = \"vehicle\"\n[[vehicles]]\nname = \"a\"\nlink.address = \"udpout:127.0.0.1:9\"\n"
+        );
+        let p = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
+            .join(format!("mocap-port-in-use-{kind}.toml"));
+        std::fs::write(&p, src).unwrap();
+        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_fieldpilot"))
+            .env_remove("FIELDPILOT_API_TOKEN")
+            .args(["run", "--listen", "127.0.0.1:0", "--config"])
+            .arg(&p)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let t0 = std::time::Instant::now();
+        let status = loop {
+            if let Some(s) = child.try_wait().unwrap() {
+                break s;
+            }
+            if t0.elapsed() > std::time::Duration::from_secs(20) {
+                let _ = child.kill();
+                panic!("{kind}: the daemon kept running without its mocap socket");
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        };
+        let mut err = String::new();
+        std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
+        assert!(!status.success(), "{kind}: {err}");
+        assert!(
+            err.contains(&bind.to_string()),
+            "{kind}: the address is not named: {err}"
+        );
+    }
     drop(held);
 }

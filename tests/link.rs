@@ -1158,6 +1158,65 @@ async fn a_mavlink_1_vehicle_is_answered_in_mavlink_1() {
     cancel.cancel();
 }
 
+/// A step's setpoint and the vision pose due with it reach the vehicle in one datagram, the
+/// setpoint first (each frame whole, as PX4 and MAVSDK parse a datagram byte by byte): over
+/// MAVLink 2 to ArduPilot that is ODOMETRY, over MAVLink 1 VISION_POSITION_ESTIMATE.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_setpoint_and_its_vision_pose_share_one_datagram() {
+    for version in [MavlinkVersion::V2, MavlinkVersion::V1] {
+        let cancel = CancellationToken::new();
+        let (raw, link, gcs, beat) = hand_made_ardupilot(version, &cancel).await;
+        let mut st = link.state.clone();
+        until(&mut st, "connected", 5, |s| s.connected).await;
+        let parser = fieldpilot::link::udp::Udp::open(&format!("udpout:{gcs}"), None)
+            .unwrap()
+            .unwrap();
+        let pose = session::VisionPose {
+            usec: 1000,
+            pos: Vec3::new(1.0, 2.0, -0.5),
+            att: fieldpilot::geometry::Quat::identity(),
+            vel: Vec3::zeros(),
+        };
+        let mut buf = vec![0u8; 2048];
+        let t0 = tokio::time::Instant::now();
+        let bundle = loop {
+            assert!(
+                t0.elapsed() < Duration::from_secs(5),
+                "{version:?}: no datagram with the pose"
+            );
+            // Until the session has told the caller's thread the vehicle (just after
+            // "connected"), the setpoint goes through the session and the pose is queued.
+            link.set_setpoint_with_pose(Vec3::new(0.25, 0.0, 0.0), 0.0, None, Some(pose));
+            let Ok(Ok((n, _))) = timeout(Duration::from_millis(500), raw.recv_from(&mut buf)).await
+            else {
+                continue;
+            };
+            let msgs: Vec<MavMessage> = parser
+                .parse(&buf[..n], gcs)
+                .messages
+                .into_iter()
+                .map(|(_, m)| m)
+                .collect();
+            if msgs.len() == 2 {
+                break msgs;
+            }
+        };
+        match &bundle[0] {
+            MavMessage::SET_POSITION_TARGET_LOCAL_NED(sp) => assert_eq!(sp.vx, 0.25),
+            m => panic!("{version:?}: the setpoint first, not {m:?}"),
+        }
+        match (&bundle[1], version) {
+            (MavMessage::ODOMETRY(o), MavlinkVersion::V2) => assert_eq!((o.x, o.y), (1.0, 2.0)),
+            (MavMessage::VISION_POSITION_ESTIMATE(v), MavlinkVersion::V1) => {
+                assert_eq!((v.x, v.y), (1.0, 2.0))
+            }
+            (m, _) => panic!("{version:?}: the pose second, not {m:?}"),
+        }
+        beat.abort();
+        cancel.cancel();
+    }
+}
+
 /// TIMESYNC both ways with a vehicle whose clock is 1234.5 s ahead and runs 80 ppm fast (the
 /// mock's defaults): the link answers the vehicle's 10 Hz requests, so the vehicle's offset
 /// converges (PX4's `sync_stamp`), and a pose stamped with its capture time on fieldpilot's clock

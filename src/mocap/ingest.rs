@@ -358,10 +358,28 @@ pub async fn run_natnet(
     base: Instant,
     cancel: CancellationToken,
 ) -> std::io::Result<()> {
-    let requested = cfg
-        .requested_version()
+    let sockets = open_natnet(&cfg).await?;
+    run_natnet_on(sockets, cfg, world, tx, base, cancel).await
+}
+
+/// The NatNet client's sockets: the command socket (unicast frames too) and, with multicast,
+/// the data group's.
+pub struct NatnetSockets {
+    sock: UdpSocket,
+    data: Option<UdpSocket>,
+}
+
+/// Opens the sockets of `cfg`; the error names the address that could not be bound or the
+/// group that could not be joined.
+pub async fn open_natnet(cfg: &SourceConfig) -> std::io::Result<NatnetSockets> {
+    cfg.requested_version()
         .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, e))?;
-    let sock = UdpSocket::bind(cfg.bind).await?;
+    let sock = UdpSocket::bind(cfg.bind).await.map_err(|e| {
+        std::io::Error::new(
+            e.kind(),
+            format!("binding the NatNet socket {}: {e}", cfg.bind),
+        )
+    })?;
     let data = match &cfg.multicast {
         Some(m) => Some(bind_multicast(m).map_err(|e| {
             std::io::Error::new(
@@ -374,6 +392,22 @@ pub async fn run_natnet(
         })?),
         None => None,
     };
+    Ok(NatnetSockets { sock, data })
+}
+
+/// [`run_natnet`] on sockets already opened ([`open_natnet`]).
+pub async fn run_natnet_on(
+    sockets: NatnetSockets,
+    cfg: SourceConfig,
+    world: World,
+    tx: watch::Sender<WorldSnapshot>,
+    base: Instant,
+    cancel: CancellationToken,
+) -> std::io::Result<()> {
+    let NatnetSockets { sock, data } = sockets;
+    let requested = cfg
+        .requested_version()
+        .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, e))?;
     let mut c = NatnetClient::new(cfg, requested, world, tx, base);
     let mut ticker = tokio::time::interval(Duration::from_millis(250));
     let mut keepalive = tokio::time::interval(Duration::from_secs(1));

@@ -156,12 +156,34 @@ impl Control {
 /// Runs the QTM client until `cancel` fires.
 pub async fn run_qtm(
     cfg: SourceConfig,
+    world: World,
+    tx: watch::Sender<WorldSnapshot>,
+    base: Instant,
+    cancel: CancellationToken,
+) -> std::io::Result<()> {
+    let udp = open_qtm(&cfg).await?;
+    run_qtm_on(udp, cfg, world, tx, base, cancel).await
+}
+
+/// The UDP socket the QTM frames come to; the error names the address.
+pub async fn open_qtm(cfg: &SourceConfig) -> std::io::Result<UdpSocket> {
+    UdpSocket::bind(cfg.bind).await.map_err(|e| {
+        std::io::Error::new(
+            e.kind(),
+            format!("binding the QTM frame socket {}: {e}", cfg.bind),
+        )
+    })
+}
+
+/// [`run_qtm`] on its socket, already opened ([`open_qtm`]).
+pub async fn run_qtm_on(
+    udp: UdpSocket,
+    cfg: SourceConfig,
     mut world: World,
     tx: watch::Sender<WorldSnapshot>,
     base: Instant,
     cancel: CancellationToken,
 ) -> std::io::Result<()> {
-    let udp = UdpSocket::bind(cfg.bind).await?;
     let mut reconnect = super::ingest::Reconnect::default();
     let mut ever = false;
     loop {
