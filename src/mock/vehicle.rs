@@ -1484,15 +1484,17 @@ fn answer_command(
         }
         MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => {
             let id = p[0] as u32;
-            // MAVLink: param2 > 0 the interval in µs, 0 the default, -1 stop sending.
-            if p[1] > 0.0 && p[1].is_finite() {
-                ap.intervals.insert(id, f64::from(p[1]) * 1e-6);
-            } else if p[1] == 0.0 {
-                ap.intervals.remove(&id);
-            } else if p[1] == -1.0 {
-                ap.intervals.insert(id, f64::INFINITY);
+            match message_interval(ap.cfg.flavour, id, p[1]) {
+                Some(Some(s)) => {
+                    ap.intervals.insert(id, s);
+                    MavResult::MAV_RESULT_ACCEPTED
+                }
+                Some(None) => {
+                    ap.intervals.remove(&id);
+                    MavResult::MAV_RESULT_ACCEPTED
+                }
+                None => MavResult::MAV_RESULT_FAILED,
             }
-            MavResult::MAV_RESULT_ACCEPTED
         }
         cmd => ap.on_command(cmd, p, now),
     };
@@ -1505,6 +1507,31 @@ fn answer_command(
         target_system: hdr.system_id as u8,
         target_component: hdr.component_id,
     }));
+}
+
+/// What SET_MESSAGE_INTERVAL's `param2` (µs) sets a message's interval to, s (infinite: stopped;
+/// `Some(None)`: back to its default), as each firmware reads it; `None` is refused (FAILED).
+/// PX4 (`MavlinkReceiver::set_message_interval`): HEARTBEAT refused, any negative value stops
+/// the stream, 0 its default. ArduPilot (`GCS_MAVLINK::set_message_interval`): −1 stops, 0 the
+/// default, anything else under 1000 µs is 1 ms and over 60 s is 60 s, in whole ms. Both answer
+/// FAILED for an id they have no stream for; the mock, which streams only a few, takes every
+/// other id as the real ones would take theirs.
+fn message_interval(flavour: Flavour, id: u32, us: f32) -> Option<Option<f64>> {
+    match flavour {
+        // Float comparisons: a NaN is neither, so the default.
+        Flavour::Px4 if id == 0 => None,
+        Flavour::Px4 if us < -0.00001 => Some(Some(f64::INFINITY)),
+        Flavour::Px4 if us > 0.00001 => Some(Some(f64::from(us) / 1e6)),
+        Flavour::Px4 => Some(None),
+        // `(int32_t)packet.param2`: truncated (a NaN is 0, as on the flight controller's ARM).
+        _ => match us as i32 {
+            0 => Some(None),
+            -1 => Some(Some(f64::INFINITY)),
+            v if v < 1000 => Some(Some(0.001)),
+            v if v > 60_000_000 => Some(Some(60.0)),
+            v => Some(Some(f64::from(v / 1000) / 1e3)),
+        },
+    }
 }
 
 /// Moves the autopilot's pending STATUSTEXTs into `msgs`.
@@ -1578,6 +1605,34 @@ impl Outbound {
 
 #[cfg(test)]
 mod tests {
+    /// SET_MESSAGE_INTERVAL's `param2` as PX4's and ArduPilot's sources read it.
+    #[test]
+    fn message_intervals_are_read_as_each_firmware_reads_them() {
+        use super::{message_interval, Flavour};
+        let (px4, ap) = (Flavour::Px4, Flavour::Ardupilot);
+        assert_eq!(message_interval(px4, 32, 100_000.0), Some(Some(0.1)));
+        assert_eq!(message_interval(px4, 32, 0.0), Some(None));
+        assert_eq!(message_interval(px4, 32, -1.0), Some(Some(f64::INFINITY)));
+        assert_eq!(message_interval(px4, 32, -5.0), Some(Some(f64::INFINITY)));
+        assert_eq!(message_interval(px4, 0, 100_000.0), None, "HEARTBEAT");
+        assert_eq!(message_interval(ap, 32, 100_000.0), Some(Some(0.1)));
+        assert_eq!(message_interval(ap, 32, 0.0), Some(None));
+        assert_eq!(message_interval(ap, 32, -1.0), Some(Some(f64::INFINITY)));
+        assert_eq!(
+            message_interval(ap, 32, -5.0),
+            Some(Some(0.001)),
+            "under 1000 µs: 1 ms"
+        );
+        assert_eq!(
+            message_interval(ap, 32, 2_500.7),
+            Some(Some(0.002)),
+            "whole ms"
+        );
+        assert_eq!(message_interval(ap, 32, 9e7), Some(Some(60.0)));
+        assert_eq!(message_interval(ap, 32, -0.5), Some(None), "truncated to 0");
+        assert_eq!(message_interval(px4, 32, f32::NAN), Some(None));
+    }
+
     use super::*;
 
     fn fly(ap: &mut Autopilot, from: f64, to: f64) {
