@@ -296,6 +296,24 @@ async fn start_mocap(
         .map_err(|_| anyhow::anyhow!("the mocap thread ended before it started"))
 }
 
+/// Tells the daemon's start how opening the source's sockets went (a failure stops it, naming
+/// the address); the sockets if they opened.
+fn opened<T>(
+    r: anyhow::Result<T>,
+    ready: tokio::sync::oneshot::Sender<anyhow::Result<()>>,
+) -> Option<T> {
+    match r {
+        Ok(t) => {
+            let _ = ready.send(Ok(()));
+            Some(t)
+        }
+        Err(e) => {
+            let _ = ready.send(Err(e));
+            None
+        }
+    }
+}
+
 /// The body of the mocap thread: opens the source (said on `ready`), then streams until the
 /// source ends or `cancel` fires; false if the source could not be opened (the daemon stops).
 async fn run_mocap(
@@ -310,19 +328,19 @@ async fn run_mocap(
     let source: SourceConfig = cfg.mocap.source.clone();
     let kind = source.kind;
     let ended = match kind {
-        SourceKind::Natnet => match crate::mocap::ingest::open_natnet(&source).await {
-            Ok(sockets) => {
-                let _ = ready.send(Ok(()));
-                crate::mocap::ingest::run_natnet_on(sockets, source, world, world_tx, base, cancel)
-                    .await
-            }
-            Err(e) => {
-                let _ = ready.send(Err(anyhow::anyhow!("[mocap.source] {e}")));
+        SourceKind::Natnet => {
+            let open = crate::mocap::ingest::open_natnet(&source).await;
+            let Some(sockets) = opened(
+                open.map_err(|e| anyhow::anyhow!("[mocap.source] {e}")),
+                ready,
+            ) else {
                 return false;
-            }
-        },
+            };
+            crate::mocap::ingest::run_natnet_on(sockets, source, world, world_tx, base, cancel)
+                .await
+        }
         SourceKind::Json => {
-            let opened = async {
+            let open = async {
                 let sock = tokio::net::UdpSocket::bind(source.bind)
                     .await
                     .map_err(|e| anyhow::anyhow!("[mocap.source] bind {}: {e}", source.bind))?;
@@ -335,30 +353,24 @@ async fn run_mocap(
                 anyhow::Ok((sock, senders))
             }
             .await;
-            let (sock, senders) = match opened {
-                Ok(o) => o,
-                Err(e) => {
-                    let _ = ready.send(Err(e));
-                    return false;
-                }
+            let Some((sock, senders)) = opened(open, ready) else {
+                return false;
             };
-            let _ = ready.send(Ok(()));
             let axes = source.axis_map();
             crate::mocap::ingest::run_json(sock, axes, senders, world, world_tx, base, cancel)
                 .await;
             Ok(())
         }
-        SourceKind::Qtm => match crate::mocap::qtm_source::open_qtm(&source).await {
-            Ok(udp) => {
-                let _ = ready.send(Ok(()));
-                crate::mocap::qtm_source::run_qtm_on(udp, source, world, world_tx, base, cancel)
-                    .await
-            }
-            Err(e) => {
-                let _ = ready.send(Err(anyhow::anyhow!("[mocap.source] {e}")));
+        SourceKind::Qtm => {
+            let open = crate::mocap::qtm_source::open_qtm(&source).await;
+            let Some(udp) = opened(
+                open.map_err(|e| anyhow::anyhow!("[mocap.source] {e}")),
+                ready,
+            ) else {
                 return false;
-            }
-        },
+            };
+            crate::mocap::qtm_source::run_qtm(udp, source, world, world_tx, base, cancel).await
+        }
         SourceKind::Vrpn => {
             let aliases = cfg
                 .mocap

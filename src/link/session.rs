@@ -240,35 +240,19 @@ pub struct VisionPose {
 }
 
 impl VisionPose {
+    /// The pose as the vehicle's flavour fuses it. Over MAVLink 1 there is no ODOMETRY (id 331):
+    /// ArduPilot also fuses VISION_POSITION_ESTIMATE (PROTOCOLS.md D4), PX4's own message.
     fn message(&self, flavour: Flavour, v1: bool) -> MavMessage {
-        pose_message(flavour, v1, self.usec, self.pos, self.att, self.vel)
+        let as_flavour = if v1 { Flavour::Px4 } else { flavour };
+        codec::external_pose(as_flavour, self.usec, self.pos, self.att, self.vel)
     }
-}
-
-/// The vehicle's mocap pose as its flavour fuses it. Over MAVLink 1 there is no ODOMETRY
-/// (id 331): ArduPilot also fuses VISION_POSITION_ESTIMATE (PROTOCOLS.md D4), PX4's own message.
-fn pose_message(
-    flavour: Flavour,
-    v1: bool,
-    usec: u64,
-    pos: Vec3,
-    att: Quat,
-    vel: Vec3,
-) -> MavMessage {
-    let as_flavour = if v1 { Flavour::Px4 } else { flavour };
-    codec::external_pose(as_flavour, usec, pos, att, vel)
 }
 
 enum Request {
     Command(VehicleCommand, oneshot::Sender<CommandOutcome>),
     /// PARAM_SET, done when a PARAM_VALUE shows the value.
     SetParam(&'static str, f32, oneshot::Sender<CommandOutcome>),
-    Pose {
-        usec: u64,
-        pos: Vec3,
-        att: Quat,
-        vel: Vec3,
-    },
+    Pose(VisionPose),
 }
 
 /// Talks to a running session.
@@ -395,26 +379,19 @@ impl LinkHandle {
         if self.direct.as_ref().is_some_and(|d| d.send_pose(&pose)) {
             return true;
         }
-        self.requests
-            .try_send(Request::Pose {
-                usec: pose.usec,
-                pos: pose.pos,
-                att: pose.att,
-                vel: pose.vel,
-            })
-            .is_ok()
+        self.requests.try_send(Request::Pose(pose)).is_ok()
     }
 
     /// Forwards the vehicle's own mocap pose (NED) to its EKF.
     pub async fn forward_pose(&self, usec: u64, pos: Vec3, att: Quat, vel: Vec3) {
         let _ = self
             .requests
-            .send(Request::Pose {
+            .send(Request::Pose(VisionPose {
                 usec,
                 pos,
                 att,
                 vel,
-            })
+            }))
             .await;
     }
 }
@@ -1116,17 +1093,10 @@ impl Session {
                 let _ = self.send(&codec::param_set(&t, name, value)).await;
                 self.param = Some((name, value, 1, self.now_s(), reply));
             }
-            Request::Pose {
-                usec,
-                pos,
-                att,
-                vel,
-            } => {
+            Request::Pose(pose) => {
                 if let Some(t) = self.st.target {
                     let v1 = matches!(&self.conn, Conn::Udp(u) if u.speaks_v1());
-                    let _ = self
-                        .send(&pose_message(t.flavour, v1, usec, pos, att, vel))
-                        .await;
+                    let _ = self.send(&pose.message(t.flavour, v1)).await;
                 }
             }
         }

@@ -367,12 +367,15 @@ pub async fn run_natnet(
 pub struct NatnetSockets {
     sock: UdpSocket,
     data: Option<UdpSocket>,
+    /// The bitstream version asked for at connect (`version` of the config).
+    requested: Option<Version>,
 }
 
 /// Opens the sockets of `cfg`; the error names the address that could not be bound or the
 /// group that could not be joined.
 pub async fn open_natnet(cfg: &SourceConfig) -> std::io::Result<NatnetSockets> {
-    cfg.requested_version()
+    let requested = cfg
+        .requested_version()
         .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, e))?;
     let sock = UdpSocket::bind(cfg.bind).await.map_err(|e| {
         std::io::Error::new(
@@ -392,7 +395,11 @@ pub async fn open_natnet(cfg: &SourceConfig) -> std::io::Result<NatnetSockets> {
         })?),
         None => None,
     };
-    Ok(NatnetSockets { sock, data })
+    Ok(NatnetSockets {
+        sock,
+        data,
+        requested,
+    })
 }
 
 /// [`run_natnet`] on sockets already opened ([`open_natnet`]).
@@ -404,10 +411,11 @@ pub async fn run_natnet_on(
     base: Instant,
     cancel: CancellationToken,
 ) -> std::io::Result<()> {
-    let NatnetSockets { sock, data } = sockets;
-    let requested = cfg
-        .requested_version()
-        .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, e))?;
+    let NatnetSockets {
+        sock,
+        data,
+        requested,
+    } = sockets;
     let mut c = NatnetClient::new(cfg, requested, world, tx, base);
     let mut ticker = tokio::time::interval(Duration::from_millis(250));
     let mut keepalive = tokio::time::interval(Duration::from_secs(1));

@@ -153,18 +153,6 @@ impl Control {
     }
 }
 
-/// Runs the QTM client until `cancel` fires.
-pub async fn run_qtm(
-    cfg: SourceConfig,
-    world: World,
-    tx: watch::Sender<WorldSnapshot>,
-    base: Instant,
-    cancel: CancellationToken,
-) -> std::io::Result<()> {
-    let udp = open_qtm(&cfg).await?;
-    run_qtm_on(udp, cfg, world, tx, base, cancel).await
-}
-
 /// The UDP socket the QTM frames come to; the error names the address.
 pub async fn open_qtm(cfg: &SourceConfig) -> std::io::Result<UdpSocket> {
     UdpSocket::bind(cfg.bind).await.map_err(|e| {
@@ -175,8 +163,8 @@ pub async fn open_qtm(cfg: &SourceConfig) -> std::io::Result<UdpSocket> {
     })
 }
 
-/// [`run_qtm`] on its socket, already opened ([`open_qtm`]).
-pub async fn run_qtm_on(
+/// Runs the QTM client on its socket ([`open_qtm`]) until `cancel` fires.
+pub async fn run_qtm(
     udp: UdpSocket,
     cfg: SourceConfig,
     mut world: World,

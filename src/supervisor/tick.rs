@@ -1019,24 +1019,22 @@ fn record(
     };
     let radius = v.setup.vehicle_radius_m;
     let others = &scratch.others;
-    let near = scratch
-        .near
-        .iter()
-        .filter_map(|&k| others.get(k as usize))
-        .filter(|o| o.0 != v.index);
     let nearest = me.and_then(|b| {
-        let vehicles: &mut dyn Iterator<Item = &(usize, Vec3, Vec3)> =
-            if flown.is_some() && near.clone().next().is_some() {
-                &mut near.clone()
-            } else {
-                &mut others.iter().filter(|o| o.0 != v.index)
-            };
+        let dist = |o: Vec3, r: f64| (b.pos - o).norm() - r;
+        let nearest_of = |vs: &mut dyn Iterator<Item = &(usize, Vec3, Vec3)>| {
+            vs.filter(|o| o.0 != v.index)
+                .map(|o| dist(o.1, radius))
+                .min_by(f64::total_cmp)
+        };
+        let mut near = scratch.near.iter().filter_map(|&k| others.get(k as usize));
+        let vehicle = flown
+            .and_then(|_| nearest_of(&mut near))
+            .or_else(|| nearest_of(&mut others.iter()));
         scratch
             .obstacle_bodies
             .iter()
-            .copied()
-            .chain(vehicles.map(|o| (o.1, radius)))
-            .map(|(o, r)| (b.pos - o).norm() - r)
+            .map(|&(o, r)| dist(o, r))
+            .chain(vehicle)
             .min_by(f64::total_cmp)
     });
     l.row(
