@@ -481,7 +481,20 @@ impl Hub {
             m.push(Arc::downgrade(udp));
         }
         if !self.reading.swap(true, std::sync::atomic::Ordering::AcqRel) {
-            let sock = tokio::net::UdpSocket::from_std(self.socket.try_clone()?)?;
+            // Registered for reading only: the links send on the socket from other threads
+            // (the control loop), and a registration that also waits for writability would be
+            // woken by every datagram they send (each sent datagram's buffer freed is a new
+            // "writable" edge), a worker thread woken per setpoint for nothing.
+            let sock = self.socket.try_clone()?;
+            // SAFETY: the `AsyncFd` owns the socket, so its descriptor stays open and the same
+            // until the `AsyncFd` is dropped (tokio's condition for registering it).
+            let sock = unsafe {
+                tokio::io::unix::AsyncFd::register_with_interest(
+                    sock,
+                    tokio::io::Interest::READABLE,
+                )
+            }
+            .map_err(std::io::Error::from)?;
             tokio::spawn(read_loop(Arc::downgrade(self), sock));
         }
         Ok(())
@@ -536,9 +549,22 @@ impl Hub {
     }
 }
 
+/// One datagram from a non-blocking socket registered for reading.
+async fn recv_from(
+    sock: &tokio::io::unix::AsyncFd<UdpSocket>,
+    buf: &mut [u8],
+) -> std::io::Result<(usize, SocketAddr)> {
+    loop {
+        let mut ready = sock.readable().await?;
+        if let Ok(r) = ready.try_io(|s| s.get_ref().recv_from(buf)) {
+            return r;
+        }
+    }
+}
+
 /// The one reader of a socket, until the last link on it is gone (checked every second: one
 /// timer for the socket, not one per datagram).
-async fn read_loop(hub: Weak<Hub>, sock: tokio::net::UdpSocket) {
+async fn read_loop(hub: Weak<Hub>, sock: tokio::io::unix::AsyncFd<UdpSocket>) {
     let mut buf = vec![0u8; 65_536];
     let mut check = tokio::time::interval(Duration::from_secs(1));
     check.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -546,7 +572,7 @@ async fn read_loop(hub: Weak<Hub>, sock: tokio::net::UdpSocket) {
     loop {
         let r = tokio::select! {
             _ = check.tick() => None,
-            r = sock.recv_from(&mut buf) => Some(r),
+            r = recv_from(&sock, &mut buf) => Some(r),
         };
         let Some(hub) = hub.upgrade() else {
             return;
