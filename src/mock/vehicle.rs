@@ -1514,7 +1514,8 @@ fn answer_command(
 /// PX4 (`MavlinkReceiver::set_message_interval`): HEARTBEAT refused, any negative value stops
 /// the stream, 0 its default. ArduPilot (`GCS_MAVLINK::set_message_interval`): −1 stops, 0 the
 /// default, anything else under 1000 µs is 1 ms and over 60 s is 60 s, in whole ms. Both refuse
-/// an id they have no stream for (ArduPilot with FAILED, the mock too for PX4's HEARTBEAT); the
+/// an id they have no stream for with FAILED (PX4's `handle_message_command_both`: an error of
+/// `set_message_interval` is VEHICLE_RESULT_FAILED; the mock too for PX4's HEARTBEAT); the
 /// mock, which streams only a few, takes every other id as the real ones would take theirs.
 fn message_interval(flavour: Flavour, id: u32, us: f32) -> Option<Option<f64>> {
     match flavour {
