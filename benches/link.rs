@@ -3,7 +3,8 @@
 //!   crate's connection and through the link's own UDP transport (what the daemon uses: a
 //!   synchronous send from the tick thread);
 //! - receive + decode of telemetry (LOCAL_POSITION_NED frames) through the `mavlink` crate and
-//!   through the link's transport (messages/s);
+//!   through the link's transport (messages/s), and on a `udpin` port shared by 250 links (the
+//!   socket's reader sorting each frame to its system's link);
 //! - the mock vehicle's autopilot + quadrotor physics (1 ms steps) and telemetry encoding for 50
 //!   vehicles on one core: simulated seconds per wall second (≥ 1 = real time).
 //!
@@ -17,8 +18,10 @@ use mavlink::dialects::common::{MavCmd, MavMessage, LOCAL_POSITION_NED_DATA};
 use mavlink::{AsyncMavConnection, MavHeader, MavlinkVersion};
 use std::time::{Duration, Instant};
 
-/// Sends `frame` to `to` as fast as it goes from a thread of its own, until `stop`.
+/// Sends `first` once, then `frame` to `to` as fast as it goes from a thread of its own, until
+/// `stop`.
 fn flood(
+    first: Option<&[u8]>,
     frame: &[u8],
     to: std::net::SocketAddr,
 ) -> (
@@ -26,10 +29,13 @@ fn flood(
     std::thread::JoinHandle<()>,
 ) {
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let frame = frame.to_vec();
+    let (first, frame) = (first.map(<[u8]>::to_vec), frame.to_vec());
     let flag = stop.clone();
     let sender = std::thread::spawn(move || {
         let s = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
+        if let Some(f) = first {
+            let _ = s.send_to(&f, to);
+        }
         while !flag.load(std::sync::atomic::Ordering::Relaxed) {
             for _ in 0..64 {
                 let _ = s.send_to(&frame, to);
@@ -38,6 +44,28 @@ fn flood(
         }
     });
     (stop, sender)
+}
+
+/// One MAVLink 2 frame of `system`.
+fn encode(system: u32, m: &MavMessage) -> Vec<u8> {
+    let mut out = Vec::new();
+    let header = MavHeader {
+        system_id: system,
+        component_id: 1,
+        sequence: 0,
+    };
+    mavlink::write_versioned_msg(&mut out, MavlinkVersion::V2, header, m).expect("encode");
+    out
+}
+
+/// A PX4 quadrotor's heartbeat (what pins a `udpin` link to its vehicle).
+fn vehicle_heartbeat() -> MavMessage {
+    use mavlink::dialects::common::{MavAutopilot, MavType, HEARTBEAT_DATA};
+    MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        mavtype: MavType::MAV_TYPE_QUADROTOR,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+        ..HEARTBEAT_DATA::default()
+    })
 }
 
 fn main() {
@@ -133,7 +161,7 @@ fn main() {
         )
         .expect("encode");
         let secs = if quick { 0.2 } else { 2.0 };
-        let (stop, sender) = flood(&frame, rx_addr);
+        let (stop, sender) = flood(None, &frame, rx_addr);
         let t0 = Instant::now();
         let mut got = 0u64;
         while t0.elapsed() < Duration::from_secs_f64(secs) {
@@ -154,7 +182,9 @@ fn main() {
             .expect("open");
         let rx_addr = link_rx.local_addr().expect("addr");
         let sock = link_rx.async_socket().expect("socket");
-        let (stop, sender) = flood(&frame, rx_addr);
+        // The link takes a vehicle's frames once its heartbeat pinned it.
+        let heartbeat = encode(1, &vehicle_heartbeat());
+        let (stop, sender) = flood(Some(&heartbeat), &frame, rx_addr);
         let mut buf = vec![0u8; 65_536];
         let t0 = Instant::now();
         let (mut got, mut garbage) = (0u64, 0usize);
@@ -174,6 +204,51 @@ fn main() {
             "receive + decode telemetry (the link's UDP transport, bytes counted): {:.0} messages/s",
             got as f64 / t0.elapsed().as_secs_f64()
         );
+
+        // 2c. a shared `udpin` port (a router in front of a swarm): 2 and 250 links on one socket,
+        // system ids 1–N, the socket's own reader sorting every frame to its system's link;
+        // the flood is vehicle N's (a heartbeat to pin it, then telemetry).
+        for links in [2u8, 250] {
+            // A free port (the links join a hub by its address; port 0 would open one each).
+            let port_addr = std::net::UdpSocket::bind("127.0.0.1:0")
+                .and_then(|s| s.local_addr())
+                .expect("a free port");
+            let mut members = Vec::new();
+            for system in 1..=links {
+                let u = fieldpilot::link::udp::Udp::open(&format!("udpin:{port_addr}"), None)
+                    .expect("udp address")
+                    .expect("open");
+                members.push(std::sync::Arc::new(
+                    u.with_identity(Some(system), Duration::from_secs(3)),
+                ));
+            }
+            let mut inboxes: Vec<_> = members
+                .iter()
+                .map(|m| m.subscribe().expect("subscribe"))
+                .collect();
+            let heartbeat = encode(u32::from(links), &vehicle_heartbeat());
+            let telemetry = encode(
+                u32::from(links),
+                &MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA::default()),
+            );
+            let (stop, sender) = flood(Some(&heartbeat), &telemetry, port_addr);
+            let last = inboxes.last_mut().expect("a link");
+            let t0 = Instant::now();
+            let mut got = 0u64;
+            while t0.elapsed() < Duration::from_secs_f64(secs) {
+                if let Ok(Some(r)) = tokio::time::timeout(Duration::from_millis(100), last.recv()).await
+                {
+                    got += r.messages.len() as u64;
+                }
+            }
+            stop.store(true, std::sync::atomic::Ordering::Relaxed);
+            let _ = sender.join();
+            println!(
+                "receive + sort telemetry on a port shared by {links} links (the socket's reader): {:.0} messages/s",
+                got as f64 / t0.elapsed().as_secs_f64()
+            );
+            drop((inboxes, members));
+        }
     });
 
     // 3. 50 mock vehicles on one core (this thread).

@@ -301,6 +301,7 @@ impl Udp {
                 if wanted {
                     pin.system = Some(system as u8);
                     pin.last_heard = Some(now);
+                    self.hub.reroute();
                 }
             }
             return true;
@@ -328,6 +329,9 @@ impl Udp {
                 tracing::warn!(from = ?*dest, to = %from, system, "the vehicle moved to a new address (its old one silent for the link-loss timeout): re-pinned");
             }
             *dest = Some(from);
+            if pin.system != Some(system as u8) {
+                self.hub.reroute();
+            }
             pin.system = Some(system as u8);
             pin.last_heard = Some(now);
             out.pinned = Some(from);
@@ -430,6 +434,18 @@ struct Hub {
     socket: UdpSocket,
     members: Mutex<Vec<Weak<Udp>>>,
     reading: std::sync::atomic::AtomicBool,
+    /// Which link flies which system id, so that a datagram finds its link without visiting
+    /// every other on the port (a router's port may carry 255 vehicles). Rebuilt from `members`
+    /// when `stale`: a link joined, a link's pin took a system id, or a link is gone.
+    route: Mutex<Route>,
+    stale: std::sync::atomic::AtomicBool,
+}
+
+/// The live links of a hub, and the first of them that flies each system id.
+#[derive(Default)]
+struct Route {
+    links: Vec<Weak<Udp>>,
+    by_system: std::collections::HashMap<u8, usize>,
 }
 
 /// The shared `udpin` sockets of this process, by bound address.
@@ -443,6 +459,8 @@ impl Hub {
             socket,
             members: Mutex::new(Vec::new()),
             reading: std::sync::atomic::AtomicBool::new(false),
+            route: Mutex::new(Route::default()),
+            stale: std::sync::atomic::AtomicBool::new(true),
         }))
     }
 
@@ -480,6 +498,7 @@ impl Hub {
             m.retain(|w| w.strong_count() > 0);
             m.push(Arc::downgrade(udp));
         }
+        self.reroute();
         if !self.reading.swap(true, std::sync::atomic::Ordering::AcqRel) {
             // Registered for reading only: the links send on the socket from other threads
             // (the control loop), and a registration that also waits for writability would be
@@ -500,52 +519,123 @@ impl Hub {
         Ok(())
     }
 
+    /// The links' systems changed (a link joined, or a pin took a system id): the next
+    /// datagram rebuilds the route.
+    fn reroute(&self) {
+        self.stale.store(true, std::sync::atomic::Ordering::Release);
+    }
+
+    /// The route, rebuilt first if it is stale (held while a datagram is sorted; a pin taken
+    /// meanwhile marks it stale again, it never waits for this lock).
+    fn route(&self) -> Option<std::sync::MutexGuard<'_, Route>> {
+        let mut route = self.route.lock().ok()?;
+        if self.stale.swap(false, std::sync::atomic::Ordering::AcqRel) {
+            let links: Vec<Arc<Udp>> = self.live_members();
+            route.by_system.clear();
+            for (i, l) in links.iter().enumerate() {
+                if let Some(s) = l.system() {
+                    // The first link of a system takes its frames (as a scan in order would).
+                    route.by_system.entry(s).or_insert(i);
+                }
+            }
+            route.links = links.iter().map(Arc::downgrade).collect();
+        }
+        Some(route)
+    }
+
     /// Sorts one datagram's frames to the links on this socket. With one link it takes
     /// everything (as [`Udp::parse`] does); with several, each system's frames go to the link
     /// of that system, frames of systems nobody flies are foreign, and noise is counted by the
-    /// link whose vehicle sent it (else the first).
+    /// link whose vehicle sent it (else the first). A datagram costs its frames, not the number
+    /// of links on the port: the links are found by system id in the route.
     fn dispatch(
         &self,
         datagram: &[u8],
         from: SocketAddr,
         now: Instant,
     ) -> Vec<(Arc<Udp>, Received)> {
-        let members = self.live_members();
-        match members.len() {
-            0 => return Vec::new(),
-            1 => {
-                let got = members[0].parse_at(datagram, from, now);
-                return vec![(members[0].clone(), got)];
-            }
-            _ => {}
+        let Some(route) = self.route() else {
+            return Vec::new();
+        };
+        let link = |i: usize| route.links.get(i).and_then(Weak::upgrade);
+        if route.links.len() <= 1 {
+            let Some(only) = link(0) else {
+                if !route.links.is_empty() {
+                    self.reroute(); // it is gone
+                }
+                return Vec::new();
+            };
+            drop(route);
+            let got = only.parse_at(datagram, from, now);
+            return vec![(only, got)];
         }
-        let frames = split_frames(datagram, members[0].signing.as_ref());
-        let systems: Vec<Option<u8>> = members.iter().map(|m| m.system()).collect();
-        let mut outs: Vec<Received> = members.iter().map(|_| Received::default()).collect();
-        let sender = members
+        let Some(first) = link(0) else {
+            self.reroute();
+            return Vec::new();
+        };
+        let frames = split_frames(datagram, first.signing.as_ref());
+        // Each frame's link (None: a system nobody flies here), resolved under the route's lock;
+        // the frames are taken after it is released (taking a frame may pin, which reroutes).
+        let targets: Vec<Option<Arc<Udp>>> = frames
+            .messages
             .iter()
-            .position(|m| m.peer() == Some(from))
-            .unwrap_or(0);
-        outs[sender].garbage_bytes = frames.garbage_bytes;
-        outs[sender].undecodable = frames.undecodable;
-        for (header, m, version) in frames.messages {
-            match systems
+            .map(|(h, _, _)| {
+                let i = u8::try_from(h.system_id)
+                    .ok()
+                    .and_then(|s| route.by_system.get(&s).copied())?;
+                let l = link(i);
+                if l.is_none() {
+                    self.reroute();
+                }
+                l
+            })
+            .collect();
+        // Who sent the datagram, for its noise and its foreign frames: only looked up when
+        // there is any (it visits every link).
+        let foreign = targets.iter().any(Option::is_none);
+        let sender = (frames.garbage_bytes > 0 || frames.undecodable > 0 || foreign).then(|| {
+            route
+                .links
                 .iter()
-                .position(|s| s.map(u32::from) == Some(header.system_id))
-            {
-                Some(i) => members[i].take(header, m, version, from, now, &mut outs[i]),
-                None => outs[sender].foreign += 1,
+                .filter_map(Weak::upgrade)
+                .find(|m| m.peer() == Some(from))
+                .unwrap_or_else(|| first.clone())
+        });
+        drop(route);
+        let mut outs: Vec<(Arc<Udp>, Received)> = Vec::with_capacity(1);
+        fn slot(outs: &mut Vec<(Arc<Udp>, Received)>, l: &Arc<Udp>) -> usize {
+            match outs.iter().position(|(o, _)| Arc::ptr_eq(o, l)) {
+                Some(i) => i,
+                None => {
+                    outs.push((l.clone(), Received::default()));
+                    outs.len() - 1
+                }
             }
         }
-        members
-            .into_iter()
-            .zip(outs)
-            .filter(|(_, r)| {
-                !r.messages.is_empty()
-                    || r.garbage_bytes + r.undecodable + r.spoofed + r.foreign > 0
-                    || r.pinned.is_some()
-            })
-            .collect()
+        if let Some(s) = &sender {
+            let i = slot(&mut outs, s);
+            outs[i].1.garbage_bytes = frames.garbage_bytes;
+            outs[i].1.undecodable = frames.undecodable;
+        }
+        for ((header, m, version), target) in frames.messages.into_iter().zip(targets) {
+            match (target, &sender) {
+                (Some(l), _) => {
+                    let i = slot(&mut outs, &l);
+                    l.take(header, m, version, from, now, &mut outs[i].1);
+                }
+                (None, Some(s)) => {
+                    let i = slot(&mut outs, s);
+                    outs[i].1.foreign += 1;
+                }
+                (None, None) => {} // not reached: a foreign frame looks the sender up
+            }
+        }
+        outs.retain(|(_, r)| {
+            !r.messages.is_empty()
+                || r.garbage_bytes + r.undecodable + r.spoofed + r.foreign > 0
+                || r.pinned.is_some()
+        });
+        outs
     }
 }
 
@@ -990,6 +1080,67 @@ mod tests {
         assert!(Arc::ptr_eq(&got[0].0, &two));
         assert_eq!((got[0].1.spoofed, got[0].1.messages.len()), (1, 0));
         assert_eq!(two.peer(), Some(router), "never moved");
+    }
+
+    /// A port with a router's worth of links: each frame still reaches its own system's link
+    /// (found by system id, not by visiting the others), noise is the sender's, and the frames
+    /// of a link that is gone are foreign from then on.
+    #[test]
+    fn a_busy_shared_port_routes_by_system_id_and_forgets_a_link_that_is_gone() {
+        let addr = format!("udpin:127.0.0.1:{}", free_port());
+        let mut links: Vec<Arc<Udp>> = (1..=200u8)
+            .map(|sys| {
+                Arc::new(
+                    Udp::open(&addr, None)
+                        .unwrap()
+                        .unwrap()
+                        .with_identity(Some(sys), Duration::from_secs(3)),
+                )
+            })
+            .collect();
+        let hub = links[0].hub.clone();
+        for l in &links {
+            hub.members.lock().unwrap().push(Arc::downgrade(l));
+        }
+        hub.reroute();
+        let router: SocketAddr = "127.0.0.1:40003".parse().unwrap();
+        let t0 = Instant::now();
+        let only = |got: &[(Arc<Udp>, Received)]| {
+            assert_eq!(got.len(), 1, "one link's datagram");
+            got[0].0.system()
+        };
+        for sys in [137u32, 20, 200] {
+            let got = hub.dispatch(&frames(&[(sys, vehicle_heartbeat())]), router, t0);
+            assert_eq!(only(&got), Some(sys as u8));
+            assert_eq!(
+                (got[0].1.messages.len(), got[0].1.pinned),
+                (1, Some(router))
+            );
+        }
+        // Noise in front of a frame: counted once, by a link pinned to the sender (behind a
+        // router, the first of them); the frame still reaches its own.
+        let mut d = vec![0x55u8; 7];
+        d.extend(frames(&[(137, vehicle_heartbeat())]));
+        let got = hub.dispatch(&d, router, t0);
+        assert_eq!(got.iter().map(|(_, r)| r.garbage_bytes).sum::<usize>(), 7);
+        assert!(got
+            .iter()
+            .all(|(l, r)| r.garbage_bytes == 0 || l.peer() == Some(router)));
+        let to_137: Vec<_> = got.iter().filter(|(_, r)| !r.messages.is_empty()).collect();
+        assert_eq!(to_137.len(), 1);
+        assert_eq!(to_137[0].0.system(), Some(137));
+        drop(to_137);
+        // Vehicle 20's link is gone: its system's frames are nobody's now (foreign, counted by
+        // a link pinned to the sender), and the others still route.
+        drop(got);
+        links.remove(19);
+        let got = hub.dispatch(&frames(&[(20, vehicle_heartbeat())]), router, t0);
+        assert!(got
+            .iter()
+            .all(|(l, r)| l.system() != Some(20) && r.messages.is_empty()));
+        assert_eq!(got.iter().map(|(_, r)| r.foreign).sum::<usize>(), 1);
+        let got = hub.dispatch(&frames(&[(200, vehicle_heartbeat())]), router, t0);
+        assert_eq!(only(&got), Some(200));
     }
 
     /// Two vehicles that both report to the ground station's one port, from their own
