@@ -21,7 +21,10 @@
 //! `cargo bench --bench swarm [N …]` (default 100 250 500); `FIELDPILOT_BENCH_WINDOW_S` sets the
 //! window (default 20 s); the mock runs `SCHED_BATCH` ([`below_the_daemon`]) unless
 //! `FIELDPILOT_BENCH_MOCK_BATCH=0`; `FIELDPILOT_BENCH_TELEMETRY_HZ` gives every vehicle that
-//! `telemetry_hz` (default: the mock's own 30 Hz position, 50 Hz attitude). Targets (issue
+//! `telemetry_hz` (default: the mock's own 30 Hz position, 50 Hz attitude);
+//! `FIELDPILOT_BENCH_SHARED_PORT=1` puts every vehicle on one ground-station port (the daemon's
+//! `udpin`, each vehicle's own `target_system`; the mock vehicles report to it, as drones behind
+//! a router do; at most 255 vehicles, one MAVLink network). Targets (issue
 //! 17): 500 vehicles with step work p99 ≤ 2 ms, RSS ≤ 150 MB, every vehicle ≥ 99 % of its
 //! steps' setpoints, GET /vehicles p99 ≤ 20 ms.
 
@@ -144,7 +147,23 @@ fn below_the_daemon(pid: u32) -> bool {
 fn run(n: usize, window_s: f64) {
     let dir = std::env::temp_dir().join(format!("fieldpilot-swarm-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let lab = common::MockLab::start(n, &["--position-source", "external"]);
+    // FIELDPILOT_BENCH_SHARED_PORT: one ground-station port for all (a free one, chosen first:
+    // the mock vehicles report to it before the daemon is up, as drones do).
+    let shared = std::env::var("FIELDPILOT_BENCH_SHARED_PORT").is_ok_and(|v| v == "1");
+    if shared && n > 255 {
+        println!("{n:>4} | skipped: one port holds one MAVLink network, 255 vehicles at most");
+        return;
+    }
+    let port = shared.then(|| {
+        std::net::UdpSocket::bind("127.0.0.1:0")
+            .and_then(|s| s.local_addr())
+            .expect("a free port")
+    });
+    let external = ["--position-source", "external"];
+    let lab = match port {
+        Some(p) => common::MockLab::start_reporting_to(&p.to_string(), n, &external),
+        None => common::MockLab::start(n, &external),
+    };
     let mock_pid = lab.process.0.id();
     let mock_batch = std::env::var("FIELDPILOT_BENCH_MOCK_BATCH").map_or(true, |v| v != "0")
         && below_the_daemon(mock_pid);
@@ -162,9 +181,13 @@ fn run(n: usize, window_s: f64) {
         .ok()
         .and_then(|v| v.parse::<f64>().ok())
         .map_or(String::new(), |hz| format!("telemetry_hz = {hz:?}\n"));
-    for (i, a) in lab.links.iter().enumerate() {
+    let addresses: Vec<String> = match port {
+        Some(p) => vec![format!("udpin:{p}"); n],
+        None => lab.links.iter().map(|a| format!("udpout:{a}")).collect(),
+    };
+    for (i, a) in addresses.iter().enumerate() {
         cfg.push_str(&format!(
-            "[[vehicles]]\nname = \"drone{}\"\n[vehicles.link]\naddress = \"udpout:{a}\"\ntarget_system = {}\n{telemetry}",
+            "[[vehicles]]\nname = \"drone{}\"\n[vehicles.link]\naddress = \"{a}\"\ntarget_system = {}\n{telemetry}",
             i + 1,
             1 + i % 255
         ));
@@ -339,7 +362,12 @@ fn main() {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(20.0);
-    println!("swarm bench: real binary at 100 Hz vs `fieldpilot mock --vehicles N` (120 Hz NatNet), every vehicle hovering, {window_s} s window");
+    let ports = if std::env::var("FIELDPILOT_BENCH_SHARED_PORT").is_ok_and(|v| v == "1") {
+        "all on one ground-station port"
+    } else {
+        "a port each"
+    };
+    println!("swarm bench: real binary at 100 Hz vs `fieldpilot mock --vehicles N` (120 Hz NatNet), every vehicle hovering, {window_s} s window, vehicles on {ports}");
     println!("step work / jitter / latency: p50/p99/max");
     for n in ns {
         run(n, window_s);

@@ -46,11 +46,27 @@ impl MockLab {
 
     /// The same with the rig's own arguments (`natnet`, e.g. a multicast group).
     pub fn start_with(natnet: &[&str], vehicles: usize, args: &[&str]) -> MockLab {
+        MockLab::spawn(natnet, "udpin:127.0.0.1:0", vehicles, args)
+    }
+
+    /// The mock lab with all its vehicles reporting to one ground-station port, `to` (`udpout`,
+    /// `--shared-port`: as drones behind a router do); `links` stays empty.
+    pub fn start_reporting_to(to: &str, vehicles: usize, args: &[&str]) -> MockLab {
+        let args = [args, &["--shared-port"]].concat();
+        MockLab::spawn(
+            &["--natnet", "127.0.0.1:0", "--natnet-data-port", "0"],
+            &format!("udpout:{to}"),
+            vehicles,
+            &args,
+        )
+    }
+
+    fn spawn(natnet: &[&str], mavlink: &str, vehicles: usize, args: &[&str]) -> MockLab {
         let n = vehicles.to_string();
         let mut child = Command::new(BIN)
             .arg("mock")
             .args(natnet)
-            .args(["--mavlink", "udpin:127.0.0.1:0"])
+            .args(["--mavlink", mavlink])
             .args(["--vehicles", &n])
             .args(args)
             .stdout(Stdio::piped())
@@ -58,18 +74,22 @@ impl MockLab {
             .expect("start the mock lab");
         let out = BufReader::new(child.stdout.take().unwrap());
         let process = Killed(child);
-        let (mut natnet, mut links) = (None, Vec::new());
+        let (mut natnet, mut links, mut started) = (None, Vec::new(), 0);
         let mut lines = out.lines();
         for line in lines.by_ref() {
             let line = line.unwrap();
-            // "mock rig: NatNet 4.1 on 127.0.0.1:PORT at …" and "… MAVLink udpin 127.0.0.1:PORT"
+            // "mock rig: NatNet 4.1 on 127.0.0.1:PORT at …", "mock vehicle N (px4): MAVLink
+            // udpin 127.0.0.1:PORT" or "… MAVLink udpout:HOST:PORT"
             if let Some(rest) = line.strip_prefix("mock rig: NatNet ") {
                 natnet = rest.split_whitespace().nth(2).map(str::to_string);
+            }
+            if line.starts_with("mock vehicle ") && line.contains("): MAVLink ") {
+                started += 1;
             }
             if let Some(a) = line.split("MAVLink udpin ").nth(1) {
                 links.push(a.trim().to_string());
             }
-            if natnet.is_some() && links.len() == vehicles {
+            if natnet.is_some() && started == vehicles {
                 break;
             }
         }
