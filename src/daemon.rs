@@ -297,9 +297,9 @@ async fn start_mocap(
 }
 
 /// Tells the daemon's start how opening the source's sockets went (a failure stops it, naming
-/// the address); the sockets if they opened.
-fn opened<T>(
-    r: anyhow::Result<T>,
+/// the address, under `[mocap.source]`); the sockets if they opened.
+fn opened<T, E: std::fmt::Display>(
+    r: Result<T, E>,
     ready: tokio::sync::oneshot::Sender<anyhow::Result<()>>,
 ) -> Option<T> {
     match r {
@@ -308,7 +308,7 @@ fn opened<T>(
             Some(t)
         }
         Err(e) => {
-            let _ = ready.send(Err(e));
+            let _ = ready.send(Err(anyhow::anyhow!("[mocap.source] {e}")));
             None
         }
     }
@@ -330,10 +330,7 @@ async fn run_mocap(
     let ended = match kind {
         SourceKind::Natnet => {
             let open = crate::mocap::ingest::open_natnet(&source).await;
-            let Some(sockets) = opened(
-                open.map_err(|e| anyhow::anyhow!("[mocap.source] {e}")),
-                ready,
-            ) else {
+            let Some(sockets) = opened(open, ready) else {
                 return false;
             };
             crate::mocap::ingest::run_natnet_on(sockets, source, world, world_tx, base, cancel)
@@ -343,14 +340,14 @@ async fn run_mocap(
             let open = async {
                 let sock = tokio::net::UdpSocket::bind(source.bind)
                     .await
-                    .map_err(|e| anyhow::anyhow!("[mocap.source] bind {}: {e}", source.bind))?;
+                    .map_err(|e| format!("bind {}: {e}", source.bind))?;
                 let senders = crate::mocap::ingest::JsonSenders::new(
                     source
                         .allowed_senders()
-                        .map_err(|e| anyhow::anyhow!("[mocap.source] allow: {e}"))?,
+                        .map_err(|e| format!("allow: {e}"))?,
                     source.server_timeout_s,
                 );
-                anyhow::Ok((sock, senders))
+                Ok::<_, String>((sock, senders))
             }
             .await;
             let Some((sock, senders)) = opened(open, ready) else {
@@ -363,10 +360,7 @@ async fn run_mocap(
         }
         SourceKind::Qtm => {
             let open = crate::mocap::qtm_source::open_qtm(&source).await;
-            let Some(udp) = opened(
-                open.map_err(|e| anyhow::anyhow!("[mocap.source] {e}")),
-                ready,
-            ) else {
+            let Some(udp) = opened(open, ready) else {
                 return false;
             };
             crate::mocap::qtm_source::run_qtm(udp, source, world, world_tx, base, cancel).await
