@@ -5,7 +5,9 @@
 //! off and hovers 1 m up, 1 m from its neighbours in a line (so each has other vehicles within
 //! P* = 5 m), then over a window:
 //!
-//! - the loop's work per step (`fieldpilot_tick_busy_seconds`, its last 2000 steps) and the
+//! - the loop's work per step (`fieldpilot_tick_busy_seconds`, its last 2000 steps; and the loop
+//!   thread's CPU time in them, `fieldpilot_tick_cpu_seconds`: the difference is the time it
+//!   was preempted) and the
 //!   mocap datagram → setpoint write of drone1 (`fieldpilot_mocap_to_setpoint_seconds`);
 //! - the control steps per second a vehicle got (the median vehicle; 100 when the loop keeps up);
 //! - every vehicle's setpoints written vs its control steps (`link.setpoints_sent` and
@@ -283,6 +285,7 @@ fn run(n: usize, window_s: f64) {
         ["0.5", "0.99", "1"].map(|p| 1e3 * metric(&m, &format!("{name}{{quantile=\"{p}\"}} ")))
     };
     let busy = q("fieldpilot_tick_busy_seconds");
+    let step_cpu = q("fieldpilot_tick_cpu_seconds");
     let jitter = q("fieldpilot_tick_jitter_seconds");
     let lat = ["0.5", "0.99", "1"].map(|p| {
         1e3 * metric(
@@ -314,8 +317,8 @@ fn run(n: usize, window_s: f64) {
     let requests = api.len();
     let api = quantiles(api).map(|x| x * 1e3);
     println!(
-        "{n:>4} | step work {:.3}/{:.3}/{:.3} ms | jitter {:.3}/{:.3}/{:.3} ms | drone1 mocap→setpoint {:.3}/{:.3}/{:.3} ms",
-        busy[0], busy[1], busy[2], jitter[0], jitter[1], jitter[2], lat[0], lat[1], lat[2]
+        "{n:>4} | step work {:.3}/{:.3}/{:.3} ms (its CPU time {:.3}/{:.3}/{:.3}) | jitter {:.3}/{:.3}/{:.3} ms | drone1 mocap→setpoint {:.3}/{:.3}/{:.3} ms",
+        busy[0], busy[1], busy[2], step_cpu[0], step_cpu[1], step_cpu[2], jitter[0], jitter[1], jitter[2], lat[0], lat[1], lat[2]
     );
     println!(
         "     | daemon CPU {cpu:.1} % RSS {rss:.1} MB ({:.0} kB/vehicle incl. the base) | mock CPU {mock_cpu:.1} % RSS {mock_rss:.1} MB{} | stolen {steal:.1} % of the machine",

@@ -4,6 +4,19 @@
 
 use std::sync::Mutex;
 
+/// CPU time the calling thread has run (`CLOCK_THREAD_CPUTIME_ID`), s: a step's own work,
+/// without the time the thread waited while preempted; `None` if the clock cannot be read.
+pub fn thread_cpu_s() -> Option<f64> {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec for the call's duration; clock_gettime only
+    // writes it and reports failure in its return value.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    (rc == 0).then_some(ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9)
+}
+
 /// The last `capacity` samples (seconds) and the totals since start.
 pub struct Samples {
     inner: Mutex<Ring>,
@@ -95,6 +108,21 @@ impl Default for Samples {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_thread_clock_counts_work_not_sleep() {
+        let t0 = thread_cpu_s().expect("the thread's CPU clock");
+        std::thread::sleep(std::time::Duration::from_millis(30));
+        let slept = thread_cpu_s().expect("the thread's CPU clock") - t0;
+        let start = std::time::Instant::now();
+        let mut x = 0u64;
+        while start.elapsed() < std::time::Duration::from_millis(30) {
+            x = std::hint::black_box(x.wrapping_add(1));
+        }
+        let worked = thread_cpu_s().expect("the thread's CPU clock") - t0 - slept;
+        assert!(slept < 0.01, "a 30 ms sleep ran {slept} s");
+        assert!(worked > 0.001, "30 ms of work ran {worked} s");
+    }
 
     #[test]
     fn quantiles_over_the_recent_window() {

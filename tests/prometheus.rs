@@ -122,6 +122,7 @@ fn the_official_prometheus_parser_reads_every_family_once_with_its_type() {
     assert!(untyped.is_empty(), "families without a TYPE: {untyped:?}");
     assert_eq!(kind("fieldpilot_vehicle_armed"), "gauge");
     assert_eq!(kind("fieldpilot_tick_busy_seconds"), "summary");
+    assert_eq!(kind("fieldpilot_tick_cpu_seconds"), "summary");
     // (the parser names a counter without its _total suffix)
     assert_eq!(kind("fieldpilot_mocap_frames"), "counter");
     assert_eq!(kind("fieldpilot_api_rejected_commands"), "counter");
@@ -156,6 +157,23 @@ fn the_official_prometheus_parser_reads_every_family_once_with_its_type() {
     assert!(busy_p99 > 0.0 && busy_p99 < 1.0, "{busy_p99}");
     let steps = value(&families, "fieldpilot_tick_busy_seconds_count", &[]).expect("step count");
     assert!(steps > 10.0, "{steps}");
+    // The step's CPU time is never more than its wall time (same steps, same window).
+    let cpu_p50 = value(
+        &families,
+        "fieldpilot_tick_cpu_seconds",
+        &[("quantile", "0.5")],
+    )
+    .expect("step CPU p50");
+    let busy_p50 = value(
+        &families,
+        "fieldpilot_tick_busy_seconds",
+        &[("quantile", "0.5")],
+    )
+    .expect("step work p50");
+    assert!(
+        cpu_p50 > 0.0 && cpu_p50 <= busy_p50 * 1.01 + 1e-5,
+        "{cpu_p50} vs {busy_p50}"
+    );
     let latency = value(
         &families,
         "fieldpilot_mocap_to_setpoint_seconds",

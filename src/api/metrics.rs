@@ -177,6 +177,11 @@ fn write_loop_metrics(x: &mut Exposition, st: &Running) {
         "work of one control step (every vehicle), recent steps",
         &one(sup.tick_busy.summary()),
     );
+    x.summaries(
+        "fieldpilot_tick_cpu_seconds",
+        "the loop thread's CPU time in one control step (the work less the time it was preempted), recent steps",
+        &one(sup.tick_cpu.summary()),
+    );
     if let Some(logs) = &sup.logs {
         x.single(
             "fieldpilot_flight_log_dropped_total",

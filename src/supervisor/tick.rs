@@ -419,6 +419,8 @@ pub struct Supervisor {
     pub tick_jitter: std::sync::Arc<crate::timing::Samples>,
     /// Time spent in one tick (every vehicle's step), s.
     pub tick_busy: std::sync::Arc<crate::timing::Samples>,
+    /// The loop thread's CPU time in one tick, s: `tick_busy` less the time it was preempted.
+    pub tick_cpu: std::sync::Arc<crate::timing::Samples>,
     /// How late the clock thread woke after each deadline (the OS's part of the jitter), s.
     pub clock_lateness: std::sync::Arc<crate::timing::Samples>,
     /// The nominal period, s.
@@ -1163,6 +1165,7 @@ struct Loop {
     period: f64,
     jitter: std::sync::Arc<crate::timing::Samples>,
     busy: std::sync::Arc<crate::timing::Samples>,
+    cpu: std::sync::Arc<crate::timing::Samples>,
     clock: std::sync::Arc<crate::timing::Samples>,
     cancel: CancellationToken,
 }
@@ -1207,6 +1210,7 @@ impl Loop {
                 );
             }
             let started = std::time::Instant::now();
+            let cpu_started = crate::timing::thread_cpu_s();
             if let Some(prev) = last_step.replace(started) {
                 self.jitter
                     .record(((started - prev).as_secs_f64() - self.period).abs());
@@ -1219,6 +1223,9 @@ impl Loop {
                 return;
             }
             self.busy.record(started.elapsed().as_secs_f64());
+            if let (Some(a), Some(b)) = (cpu_started, crate::timing::thread_cpu_s()) {
+                self.cpu.record(b - a);
+            }
         }
     }
 
@@ -1402,6 +1409,7 @@ pub fn spawn(
     let period = 1.0 / tick_clock.rate_hz.clamp(10.0, 500.0);
     let tick_jitter = std::sync::Arc::new(crate::timing::Samples::default());
     let tick_busy = std::sync::Arc::new(crate::timing::Samples::default());
+    let tick_cpu = std::sync::Arc::new(crate::timing::Samples::default());
     let clock_lateness = std::sync::Arc::new(crate::timing::Samples::default());
     let latency = vs
         .iter()
@@ -1418,6 +1426,7 @@ pub fn spawn(
         period,
         jitter: tick_jitter.clone(),
         busy: tick_busy.clone(),
+        cpu: tick_cpu.clone(),
         clock: clock_lateness.clone(),
         cancel: cancel.clone(),
     };
@@ -1440,6 +1449,7 @@ pub fn spawn(
         virtual_obstacles: std::sync::Arc::new(virt_tx),
         tick_jitter,
         tick_busy,
+        tick_cpu,
         clock_lateness,
         period_s: period,
         latency,
