@@ -4,6 +4,8 @@
 //! point, land — checked from the vehicle's side: the height it climbed to, the position fed to
 //! its EKF against its true pose, the frames it was sent, disarmed on the floor at the end.
 //!
+//! And two of them at once on one ground-station port (a PX4 and an ArduCopter).
+//!
 //! Needs Python with pymavlink (CI's venv, `FIELDPILOT_GCS_PYTHON`); mandatory when
 //! `FIELDPILOT_GCS_TESTS=1`, a loud SKIPPED line otherwise.
 
@@ -213,4 +215,178 @@ fn the_daemon_flies_a_pymavlink_ardupilot() {
     for m in ["GUIDED", "LAND"] {
         assert!(modes.contains(&m), "{m} in {modes:?}");
     }
+}
+
+/// Two vehicles the daemon did not write, on one ground-station port (drones behind one router,
+/// or all reporting to one port): a pymavlink PX4 (system 1) and a pymavlink ArduCopter
+/// (system 2, 6 m east: beyond the controller's P*, so neither avoids the other), each its own
+/// socket. Each is flown on its own setpoints, fed its own pose, reports its own mode; nothing
+/// meant for one reaches the other, and neither vehicle's frames count as foreign to the
+/// other's link. (The start-up window, a vehicle's frames before its link reads, is hard to hit
+/// with two links: `link::udp`'s unit test `a_vehicle_whose_link_is_starting_is_not_foreign_to_the_others`
+/// opens it on purpose.)
+#[test]
+fn a_px4_and_an_ardupilot_fly_on_one_ground_station_port() {
+    let Some(py) = common::python_with(
+        &["FIELDPILOT_GCS_PYTHON"],
+        "pymavlink",
+        "tests/vehicle_peer.rs (two pymavlink vehicles on one port)",
+        "FIELDPILOT_GCS_TESTS",
+    ) else {
+        return;
+    };
+    let (link_port, mocap_port) = (free_udp_port(), free_udp_port());
+    let script = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/peers/pymavlink_vehicle.py"
+    );
+    let mut child = Command::new(py)
+        .arg(script)
+        .args(["--flavour", "px4", "--sysid", "1", "--body", "drone1"])
+        .args(["--also", "ardupilot:2:drone2:0:6"])
+        .args(["--gcs", &format!("127.0.0.1:{link_port}")])
+        .args(["--mocap-to", &format!("127.0.0.1:{mocap_port}")])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("start the pymavlink vehicles");
+    let stdin = child.stdin.take();
+    let out = BufReader::new(child.stdout.take().unwrap());
+    let vehicles = common::Killed(child);
+    let (tx, rx) = mpsc::channel::<Value>();
+    std::thread::spawn(move || {
+        for line in out.lines().map_while(Result::ok) {
+            if let Ok(v) = serde_json::from_str::<Value>(&line) {
+                let _ = tx.send(v);
+            }
+        }
+    });
+    let ready = rx
+        .recv_timeout(Duration::from_secs(20))
+        .expect("the vehicles started");
+    assert_eq!(ready["ready"], true, "{ready}");
+    let cfg = format!(
+        r#"rate_hz = 50.0
+[api]
+listen = "127.0.0.1:0"
+[mocap.source]
+kind = "json"
+bind = "127.0.0.1:{mocap_port}"
+[[mocap.world.bodies]]
+name = "drone1"
+role = "vehicle"
+[[mocap.world.bodies]]
+name = "drone2"
+role = "vehicle"
+[[vehicles]]
+name = "drone1"
+flavour = "px4"
+[vehicles.link]
+address = "udpin:127.0.0.1:{link_port}"
+target_system = 1
+telemetry_hz = 10.0
+[[vehicles]]
+name = "drone2"
+flavour = "ardupilot"
+[vehicles.link]
+address = "udpin:127.0.0.1:{link_port}"
+target_system = 2
+origin = [47.397742, 8.545594, 488.0]
+telemetry_hz = 10.0
+"#
+    );
+    let d = Daemon::with_config("peer-shared-port.toml", &cfg);
+    let mut ev = d.events();
+    common::take_off(&d, &mut ev, "drone1", 1.0);
+    common::take_off(&d, &mut ev, "drone2", 1.0);
+    let s = ev.until(
+        "each vehicle reports its own offboard mode",
+        10.0,
+        |_| {},
+        |s| {
+            s.vehicle("drone1")["vehicle_mode"] == "OFFBOARD"
+                && s.vehicle("drone2")["vehicle_mode"] == "GUIDED"
+        },
+    );
+    let (v1, v2) = (s.vehicle("drone1"), s.vehicle("drone2"));
+    for v in [&v1, &v2] {
+        assert_eq!(v["armed"], true, "{v}");
+        assert_eq!(v["mode"], "hovering", "{v}");
+    }
+    let (l1, l2) = (&v1["link"], &v2["link"]);
+    assert_eq!(
+        l1["local_address"], l2["local_address"],
+        "one port: {l1} {l2}"
+    );
+    assert!(
+        l1["peer_address"].is_string() && l1["peer_address"] != l2["peer_address"],
+        "each pinned to its own vehicle: {l1} {l2}"
+    );
+    // Both move 0.6 m north at their own places, then land.
+    for (name, east) in [("drone1", 0.0), ("drone2", 6.0)] {
+        let (code, e) = d.http(
+            "POST",
+            &format!("/vehicles/{name}/track"),
+            Some(&format!(
+                r#"{{"target": {{"point": [0.6, {east:?}, -1.0]}}}}"#
+            )),
+        );
+        assert_eq!(code, 200, "{name}: {e}");
+    }
+    ev.until(
+        "both near their points",
+        30.0,
+        |_| {},
+        |s| {
+            s.pos("drone1")
+                .is_some_and(|p| common::dist(p, [0.6, 0.0, -1.0]) < 0.15)
+                && s.pos("drone2")
+                    .is_some_and(|p| common::dist(p, [0.6, 6.0, -1.0]) < 0.15)
+        },
+    );
+    for name in ["drone1", "drone2"] {
+        let (code, e) = d.http("POST", &format!("/vehicles/{name}/land"), Some("{}"));
+        assert_eq!(code, 200, "{name}: {e}");
+    }
+    ev.mode("drone1", "landed", 40.0);
+    let s = ev.mode("drone2", "landed", 40.0);
+    for name in ["drone1", "drone2"] {
+        let v = s.vehicle(name);
+        assert_eq!(v["armed"], false, "{name}, the vehicle's own word: {v}");
+        let l = &v["link"];
+        assert_eq!(l["foreign_messages"], 0, "{name}: {l}");
+        assert_eq!(l["spoofed_messages"], 0, "{name}: {l}");
+        assert_eq!(l["garbage_bytes"], 0, "{name}: {l}");
+    }
+    drop(stdin); // the vehicles print their summaries and exit
+    let all = loop {
+        let m = rx
+            .recv_timeout(Duration::from_secs(10))
+            .expect("the vehicles' summaries");
+        if let Some(s) = m.get("summaries") {
+            break s.clone();
+        }
+    };
+    drop(vehicles);
+    println!("vehicles: {all}");
+    for (name, flavour) in [("drone1", "px4"), ("drone2", "ardupilot")] {
+        let s = &all[name];
+        assert_eq!(s["flavour"], flavour, "{name}: {s}");
+        let f = |k: &str| s[k].as_f64().unwrap_or(f64::NAN);
+        assert!((0.9..1.3).contains(&f("max_alt_m")), "{name}: {s}");
+        assert!(s["setpoints"].as_u64() > Some(20), "{name}: {s}");
+        assert_eq!(s["setpoints_rejected"], 0, "{name}: {s}");
+        assert_eq!(
+            s["addressed_to_others"], 0,
+            "{name} got nothing of the other's: {s}"
+        );
+        assert!(s["vision_used"].as_u64() > Some(100), "{name}: {s}");
+        assert!(
+            f("vision_max_err_m") < 0.1,
+            "{name} was fed its own pose (the other is 6 m away): {s}"
+        );
+        assert_eq!(s["disarmed_on_ground"], true, "{name}: {s}");
+        assert!(f("final_alt_m") < 0.05, "{name}: {s}");
+    }
+    assert_eq!(all["drone2"]["origin_set"], true, "{all}");
 }

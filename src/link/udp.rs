@@ -49,6 +49,9 @@ pub struct Udp {
     pin: Mutex<Pin>,
     /// Pin only this system (the link's `target_system`).
     want_system: Option<u8>,
+    /// Announced to the hub as `want_system`'s link and not subscribed yet: the system's frames
+    /// that arrive meanwhile are the vehicle's own, early, not foreign ([`Route::pending`]).
+    pending: std::sync::atomic::AtomicBool,
     /// Re-pin after the pinned address has been silent this long (the link-loss timeout).
     repin_after: Duration,
     /// The session declared the link lost: only then may the vehicle be re-pinned (so a spoofer
@@ -119,6 +122,7 @@ impl Udp {
                 dest: Mutex::new(dest),
                 pin: Mutex::new(Pin::default()),
                 want_system: None,
+                pending: std::sync::atomic::AtomicBool::new(false),
                 repin_after: Duration::from_secs(3),
                 lost: std::sync::atomic::AtomicBool::new(false),
                 v1: std::sync::atomic::AtomicBool::new(false),
@@ -143,9 +147,29 @@ impl Udp {
     /// Pins only `system` (when given), and re-pins a vehicle that moved after `repin_after` of
     /// silence from its old address.
     pub fn with_identity(mut self, system: Option<u8>, repin_after: Duration) -> Udp {
+        self.unannounce();
         self.want_system = system;
         self.repin_after = repin_after;
+        if let (Some(s), false) = (system, self.fixed_dest) {
+            // On a shared port the other links may already be reading: tell the hub this system
+            // has a link coming, so its frames before the link subscribes are not foreign.
+            self.hub.announce(s);
+            self.pending
+                .store(true, std::sync::atomic::Ordering::Release);
+        }
         self
+    }
+
+    /// Withdraws this link's announcement from the hub (subscribed, or gone before it did).
+    fn unannounce(&self) {
+        if self
+            .pending
+            .swap(false, std::sync::atomic::Ordering::AcqRel)
+        {
+            if let Some(s) = self.want_system {
+                self.hub.withdraw(s);
+            }
+        }
     }
 
     /// Whether the session has declared the link lost (re-pinning is allowed only then).
@@ -187,7 +211,10 @@ impl Udp {
         if let Ok(mut inbox) = self.inbox.lock() {
             *inbox = Some(tx);
         }
-        self.hub.add_member(self)?;
+        let joined = self.hub.add_member(self);
+        // In the route now (or never, on an error): no longer pending either way.
+        self.unannounce();
+        joined?;
         Ok(rx)
     }
 
@@ -390,6 +417,12 @@ impl Udp {
     }
 }
 
+impl Drop for Udp {
+    fn drop(&mut self) {
+        self.unannounce();
+    }
+}
+
 /// The valid frames of one datagram, and what was not.
 struct Frames {
     messages: Vec<(MavHeader, MavMessage, MavlinkVersion)>,
@@ -446,6 +479,11 @@ struct Hub {
 struct Route {
     links: Vec<Weak<Udp>>,
     by_system: std::collections::HashMap<u8, usize>,
+    /// Systems with a link configured on this port that has not subscribed yet (the daemon
+    /// starts its links one by one while the vehicles already send), with how many: their frames
+    /// meanwhile are dropped quietly, as frames before the daemon started would be, not counted
+    /// as foreign by another vehicle's link.
+    pending: std::collections::HashMap<u8, usize>,
 }
 
 /// The shared `udpin` sockets of this process, by bound address.
@@ -519,6 +557,25 @@ impl Hub {
         Ok(())
     }
 
+    /// A link for `system` is coming (see [`Route::pending`]).
+    fn announce(&self, system: u8) {
+        if let Ok(mut r) = self.route.lock() {
+            *r.pending.entry(system).or_insert(0) += 1;
+        }
+    }
+
+    /// A link announced for `system` subscribed or is gone.
+    fn withdraw(&self, system: u8) {
+        if let Ok(mut r) = self.route.lock() {
+            if let Some(n) = r.pending.get_mut(&system) {
+                *n = n.saturating_sub(1);
+                if *n == 0 {
+                    r.pending.remove(&system);
+                }
+            }
+        }
+    }
+
     /// The links' systems changed (a link joined, or a pin took a system id): the next
     /// datagram rebuilds the route.
     fn reroute(&self) {
@@ -558,7 +615,7 @@ impl Hub {
             return Vec::new();
         };
         let link = |i: usize| route.links.get(i).and_then(Weak::upgrade);
-        if route.links.len() <= 1 {
+        if route.links.len() <= 1 && route.pending.is_empty() {
             let Some(only) = link(0) else {
                 if !route.links.is_empty() {
                     self.reroute(); // it is gone
@@ -574,25 +631,31 @@ impl Hub {
             return Vec::new();
         };
         let frames = split_frames(datagram, first.signing.as_ref());
-        // Each frame's link (None: a system nobody flies here), resolved under the route's lock;
-        // the frames are taken after it is released (taking a frame may pin, which reroutes).
-        let targets: Vec<Option<Arc<Udp>>> = frames
+        // Each frame's link, resolved under the route's lock; the frames are taken after it is
+        // released (taking a frame may pin, which reroutes).
+        let targets: Vec<Dest> = frames
             .messages
             .iter()
             .map(|(h, _, _)| {
-                let i = u8::try_from(h.system_id)
-                    .ok()
-                    .and_then(|s| route.by_system.get(&s).copied())?;
-                let l = link(i);
-                if l.is_none() {
-                    self.reroute();
-                }
-                l
+                let system = u8::try_from(h.system_id).ok();
+                let Some(i) = system.and_then(|s| route.by_system.get(&s).copied()) else {
+                    return match system.is_some_and(|s| route.pending.contains_key(&s)) {
+                        true => Dest::Pending,
+                        false => Dest::Nobody,
+                    };
+                };
+                link(i).map_or_else(
+                    || {
+                        self.reroute();
+                        Dest::Nobody
+                    },
+                    Dest::Link,
+                )
             })
             .collect();
         // Who sent the datagram, for its noise and its foreign frames: only looked up when
         // there is any (it visits every link).
-        let foreign = targets.iter().any(Option::is_none);
+        let foreign = targets.iter().any(|t| matches!(t, Dest::Nobody));
         let sender = (frames.garbage_bytes > 0 || frames.undecodable > 0 || foreign).then(|| {
             route
                 .links
@@ -619,15 +682,17 @@ impl Hub {
         }
         for ((header, m, version), target) in frames.messages.into_iter().zip(targets) {
             match (target, &sender) {
-                (Some(l), _) => {
+                (Dest::Link(l), _) => {
                     let i = slot(&mut outs, &l);
                     l.take(header, m, version, from, now, &mut outs[i].1);
                 }
-                (None, Some(s)) => {
+                (Dest::Nobody, Some(s)) => {
                     let i = slot(&mut outs, s);
                     outs[i].1.foreign += 1;
                 }
-                (None, None) => {} // not reached: a foreign frame looks the sender up
+                // Its link is starting: as if it came before the daemon did.
+                (Dest::Pending, _) => {}
+                (Dest::Nobody, None) => {} // not reached: a foreign frame looks the sender up
             }
         }
         outs.retain(|(_, r)| {
@@ -637,6 +702,16 @@ impl Hub {
         });
         outs
     }
+}
+
+/// Where a frame on a shared port goes.
+enum Dest {
+    /// The link of its system.
+    Link(Arc<Udp>),
+    /// Its system's link is configured and not reading yet: dropped, not counted.
+    Pending,
+    /// A system nobody flies here: foreign.
+    Nobody,
 }
 
 /// One datagram from a non-blocking socket registered for reading.
@@ -1198,6 +1273,64 @@ mod tests {
             );
             v2.set_nonblocking(true).unwrap();
             assert!(v2.recv_from(&mut buf).is_err(), "vehicle 2 did not");
+        });
+    }
+
+    /// The daemon starts the links of a shared port one by one while the vehicles already send:
+    /// a configured vehicle's frames before its link reads are dropped quietly, not foreign to
+    /// the link that is reading; a system nobody configured stays foreign, and so does one whose
+    /// link was dropped before it read.
+    #[test]
+    fn a_vehicle_whose_link_is_starting_is_not_foreign_to_the_others() {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async {
+            let addr = format!("udpin:127.0.0.1:{}", free_port());
+            let link = |sys| {
+                Arc::new(
+                    Udp::open(&addr, None)
+                        .unwrap()
+                        .unwrap()
+                        .with_identity(Some(sys), Duration::from_secs(3)),
+                )
+            };
+            let (one, two, three) = (link(1), link(2), link(3));
+            let mut in1 = one.subscribe().unwrap();
+            let to = one.local_addr().unwrap();
+            let v = UdpSocket::bind("127.0.0.1:0").unwrap();
+            let five = Duration::from_secs(5);
+            // Vehicle 2 (its link not reading yet), then a stranger (system 9): one datagram.
+            v.send_to(
+                &frames(&[(2, vehicle_heartbeat()), (9, vehicle_heartbeat())]),
+                to,
+            )
+            .unwrap();
+            let r = tokio::time::timeout(five, in1.recv())
+                .await
+                .unwrap()
+                .unwrap();
+            assert_eq!(r.foreign, 1, "the stranger only: {r:?}");
+            assert!(r.messages.is_empty(), "{r:?}");
+            // Its link reads now: vehicle 2's next heartbeat pins it there.
+            let mut in2 = two.subscribe().unwrap();
+            v.send_to(&frames(&[(2, vehicle_heartbeat())]), to).unwrap();
+            let r = tokio::time::timeout(five, in2.recv())
+                .await
+                .unwrap()
+                .unwrap();
+            assert_eq!(r.messages.len(), 1, "{r:?}");
+            assert_eq!(r.pinned, Some(v.local_addr().unwrap()));
+            // Link 3 is gone before it read: system 3 is nobody's now.
+            drop(three);
+            v.send_to(&frames(&[(3, vehicle_heartbeat())]), to).unwrap();
+            let r = tokio::time::timeout(five, in2.recv())
+                .await
+                .unwrap()
+                .unwrap();
+            assert_eq!((r.foreign, r.messages.len()), (1, 0), "{r:?}");
+            assert!(in1.try_recv().is_err(), "link 1 got nothing more");
         });
     }
 

@@ -7,10 +7,15 @@ position estimate only from what the ground station forwards back to it — so a
 unit mistake in the forwarded pose shows as a measured error here.
 
     python pymavlink_vehicle.py --flavour px4|ardupilot --gcs 127.0.0.1:14550 \
-        --mocap-to 127.0.0.1:PORT --body drone1 [--sysid 1]
+        --mocap-to 127.0.0.1:PORT --body drone1 [--sysid 1] [--also FLAVOUR:SYSID:BODY:N:E ...]
 
 It prints one JSON line `{"ready": true}` when it starts, a line `{"mode": NAME}` on each mode
 change, and, when its standard input closes, a summary line `{"summary": {...}}` and exits.
+
+`--also` flies more vehicles from this process (each its own MAVLink socket and system id, all
+reporting to the same `--gcs` port, as drones behind one router or on one ground-station port
+do; starting N m north and E m east), and the rig's datagrams then carry every body. The
+summary line is then `{"summaries": {BODY: {...}, ...}}`, mode lines `{"mode": NAME, "body": BODY}`.
 """
 
 import argparse
@@ -69,12 +74,9 @@ class Vehicle:
         self.conn = mavutil.mavlink_connection(
             "udpout:" + args.gcs, source_system=args.sysid, source_component=1
         )
-        self.mocap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        host, port = args.mocap_to.rsplit(":", 1)
-        self.mocap_to = (host, int(port))
         self.t0 = time.monotonic()
         # True state (NED, m, m/s, rad).
-        self.pos = [0.0, 0.0, 0.0]
+        self.pos = [args.north, args.east, 0.0]
         self.vel = [0.0, 0.0, 0.0]
         self.yaw = args.yaw
         self.armed = False
@@ -90,14 +92,11 @@ class Vehicle:
         self.last_hb = 0.0
         self.last_slow = 0.0
         self.last_fast = 0.0
-        self.last_mocap = 0.0
         # SET_MESSAGE_INTERVAL, by message id: interval s (None: not sent). Both autopilots take
         # it (PX4 MavlinkReceiver::set_message_interval, ArduPilot
         # GCS_MAVLINK::handle_command_set_message_interval); 50 Hz until asked.
         self.intervals = {}
         self.last_sent = {}
-        self.frame = 0
-        self.done = False
         # What the test reads.
         self.s = {
             "flavour": args.flavour,
@@ -121,6 +120,7 @@ class Vehicle:
             "denied": [],
             "disarmed_on_ground": None,
             "foreign_frames": 0,
+            "addressed_to_others": 0,
             "message_intervals_us": {},
         }
 
@@ -142,7 +142,10 @@ class Vehicle:
             self.mode = mode
             name = self.mode_name()
             self.s["modes"].append(name)
-            print(json.dumps({"mode": name}), flush=True)
+            line = {"mode": name}
+            if self.args.fleet:
+                line["body"] = self.args.body
+            print(json.dumps(line), flush=True)
             self.heartbeat()  # both autopilots announce a mode change at once
 
     def offboard(self):
@@ -200,16 +203,10 @@ class Vehicle:
         sensors = 0x1 | 0x2 | 0x4 | 0x8 | 0x20 | 0x200000
         self.conn.mav.sys_status_send(sensors, sensors, sensors, 200, 16200, -1, -1, 0, 0, 0, 0, 0, 0)
 
-    def emit_mocap(self, t):
+    def body(self):
+        """This vehicle's true pose, as the rig sees it."""
         w, z = math.cos(self.yaw / 2.0), math.sin(self.yaw / 2.0)
-        self.frame += 1
-        d = {
-            "t": t,
-            "frame": self.frame,
-            "axes": "ned",
-            "bodies": [{"name": self.args.body, "pos": self.pos, "quat": [0.0, 0.0, z, w]}],
-        }
-        self.mocap.sendto(json.dumps(d).encode(), self.mocap_to)
+        return {"name": self.args.body, "pos": self.pos, "quat": [0.0, 0.0, z, w]}
 
     # -- what the vehicle receives ---------------------------------------------------------
     def for_me(self, target):
@@ -236,6 +233,9 @@ class Vehicle:
             return
         if m.get_srcSystem() != 255 and kind != "HEARTBEAT":
             self.s["foreign_frames"] += 1
+        target = getattr(m, "target_system", None)
+        if target is not None and not self.for_me(target):
+            self.s["addressed_to_others"] += 1  # the ground station sent another's to us
         if kind == "VISION_POSITION_ESTIMATE":
             # PX4: fused by EKF2 (vehicle_visual_odometry); ArduPilot: supported.
             if self.px4 or self.origin is not None:
@@ -458,42 +458,64 @@ class Vehicle:
     def setpoint_age(self):
         return math.inf if self.setpoint is None else self.now() - self.setpoint[0]
 
-    def run(self):
-        print(json.dumps({"ready": True}), flush=True)
-        threading.Thread(target=self.wait_stdin, daemon=True).start()
-        last = self.now()
-        while not self.done:
-            r, _, _ = select.select([self.conn.port.fileno()], [], [], 0.005)
-            if r:
-                while True:
-                    m = self.conn.recv_match(blocking=False)
-                    if m is None:
-                        break
-                    self.handle(m)
-            t = self.now()
-            self.step(t - last)
-            last = t
-            if t - self.last_hb >= 1.0:
-                self.last_hb = t
-                self.heartbeat()
-            if t - self.last_fast >= 0.02:
-                self.last_fast = t
-                self.telemetry(t)
-            if t - self.last_slow >= 0.2:
-                self.last_slow = t
-                self.slow()
-            if t - self.last_mocap >= 0.01:
-                self.last_mocap = t
-                self.emit_mocap(t)
+    def tick(self, dt):
+        """Flies one loop iteration: the dynamics, then what is due to send."""
+        t = self.now()
+        self.step(dt)
+        if t - self.last_hb >= 1.0:
+            self.last_hb = t
+            self.heartbeat()
+        if t - self.last_fast >= 0.02:
+            self.last_fast = t
+            self.telemetry(t)
+        if t - self.last_slow >= 0.2:
+            self.last_slow = t
+            self.slow()
+
+    def summary(self):
         self.s["final_mode"] = self.mode_name()
         self.s["armed"] = self.armed
         self.s["final_alt_m"] = -self.pos[2]
         self.s["mis_takeoff_alt"] = self.params.get("MIS_TAKEOFF_ALT")
-        print(json.dumps({"summary": self.s}), flush=True)
+        return self.s
 
-    def wait_stdin(self):
+
+def run(vehicles, mocap_to):
+    """Flies every vehicle until standard input closes; the rig streams all their bodies."""
+    print(json.dumps({"ready": True}), flush=True)
+    done = threading.Event()
+
+    def wait_stdin():
         sys.stdin.read()
-        self.done = True
+        done.set()
+
+    threading.Thread(target=wait_stdin, daemon=True).start()
+    rig = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    by_fd = {v.conn.port.fileno(): v for v in vehicles}
+    t0 = time.monotonic()
+    last, last_mocap, frame = 0.0, 0.0, 0
+    while not done.is_set():
+        ready, _, _ = select.select(list(by_fd), [], [], 0.005)
+        for fd in ready:
+            v = by_fd[fd]
+            while True:
+                m = v.conn.recv_match(blocking=False)
+                if m is None:
+                    break
+                v.handle(m)
+        t = time.monotonic() - t0
+        for v in vehicles:
+            v.tick(t - last)
+        last = t
+        if t - last_mocap >= 0.01:
+            last_mocap = t
+            frame += 1
+            d = {"t": t, "frame": frame, "axes": "ned", "bodies": [v.body() for v in vehicles]}
+            rig.sendto(json.dumps(d).encode(), mocap_to)
+    if len(vehicles) == 1:
+        print(json.dumps({"summary": vehicles[0].summary()}), flush=True)
+    else:
+        print(json.dumps({"summaries": {v.args.body: v.summary() for v in vehicles}}), flush=True)
 
 
 def main():
@@ -504,7 +526,17 @@ def main():
     p.add_argument("--body", default="drone1")
     p.add_argument("--sysid", type=int, default=1)
     p.add_argument("--yaw", type=float, default=0.0, help="initial heading, rad")
-    Vehicle(p.parse_args()).run()
+    p.add_argument("--also", action="append", default=[], metavar="FLAVOUR:SYSID:BODY:N:E",
+                   help="another vehicle on the same ground-station port")
+    args = p.parse_args()
+    args.north, args.east, args.fleet = 0.0, 0.0, bool(args.also)
+    specs = [args]
+    for spec in args.also:
+        flavour, sysid, body, north, east = spec.split(":")
+        specs.append(argparse.Namespace(**{**vars(args), "flavour": flavour, "sysid": int(sysid),
+                                           "body": body, "north": float(north), "east": float(east)}))
+    host, port = args.mocap_to.rsplit(":", 1)
+    run([Vehicle(a) for a in specs], (host, int(port)))
 
 
 if __name__ == "__main__":
