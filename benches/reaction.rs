@@ -15,7 +15,8 @@
 //! pymavlink is found (`FIELDPILOT_GCS_PYTHON`, else `python3`).
 //!
 //! `cargo bench --bench reaction [-- FILTER]` (FILTER: `RATExMOCAP`, e.g. `100x240`, or
-//! `bridge`); `FIELDPILOT_BENCH_STEPS` (default 100) steps per run.
+//! `bridge`); `FIELDPILOT_BENCH_STEPS` (default 100) steps per run; `FIELDPILOT_BENCH_REALTIME=N`
+//! runs the daemon's loop thread `SCHED_FIFO` at N (`realtime_priority`; needs the privilege).
 
 use fieldpilot::link::udp::Udp;
 use mavlink::dialects::common::MavMessage;
@@ -25,6 +26,15 @@ use std::time::{Duration, Instant};
 
 #[path = "../tests/common/mod.rs"]
 mod common;
+
+/// `FIELDPILOT_BENCH_REALTIME=N`: the daemon's `realtime_priority = N` (its loop thread
+/// `SCHED_FIFO`), as a config line; none by default.
+fn realtime() -> String {
+    std::env::var("FIELDPILOT_BENCH_REALTIME")
+        .ok()
+        .and_then(|v| v.parse::<u8>().ok())
+        .map_or(String::new(), |p| format!("realtime_priority = {p}\n"))
+}
 
 /// The pose steps between ±this, m (small enough for the world's jump filter at 240 Hz:
 /// 4 cm in 4.2 ms is under its 10 m/s).
@@ -236,7 +246,8 @@ fn daemon_run(rate: u32, mocap: u32, n: usize) -> Row {
     let tap = Tap::start(vehicle);
     let json_port = free_port();
     let cfg = format!(
-        "rate_hz = {rate}.0\n[mocap.source]\nkind = \"json\"\nbind = \"127.0.0.1:{json_port}\"\n[[mocap.world.bodies]]\nname = \"drone1\"\nrole = \"vehicle\"\n[[vehicles]]\nname = \"drone1\"\nflavour = \"px4\"\n[vehicles.link]\naddress = \"udpout:{}\"\ntarget_system = 1\n",
+        "rate_hz = {rate}.0\n{}[mocap.source]\nkind = \"json\"\nbind = \"127.0.0.1:{json_port}\"\n[[mocap.world.bodies]]\nname = \"drone1\"\nrole = \"vehicle\"\n[[vehicles]]\nname = \"drone1\"\nflavour = \"px4\"\n[vehicles.link]\naddress = \"udpout:{}\"\ntarget_system = 1\n",
+        realtime(),
         tap.addr
     );
     let path = common::temp_file(&format!("reaction-{rate}-{mocap}.toml"), &cfg);

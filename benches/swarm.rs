@@ -24,6 +24,8 @@
 //! window (default 20 s); the mock runs `SCHED_BATCH` ([`below_the_daemon`]) unless
 //! `FIELDPILOT_BENCH_MOCK_BATCH=0`; `FIELDPILOT_BENCH_TELEMETRY_HZ` gives every vehicle that
 //! `telemetry_hz` (default: the mock's own 30 Hz position, 50 Hz attitude);
+//! `FIELDPILOT_BENCH_REALTIME=N` runs the daemon's loop thread `SCHED_FIFO` at N
+//! (`realtime_priority`; needs the privilege, the bench prints what it got);
 //! `FIELDPILOT_BENCH_SHARED_PORT=1` puts every vehicle on one ground-station port (the daemon's
 //! `udpin`, each vehicle's own `target_system`; the mock vehicles report to it, as drones behind
 //! a router do; at most 255 vehicles, one MAVLink network). Targets (issue
@@ -169,8 +171,13 @@ fn run(n: usize, window_s: f64) {
     let mock_pid = lab.process.0.id();
     let mock_batch = std::env::var("FIELDPILOT_BENCH_MOCK_BATCH").map_or(true, |v| v != "0")
         && below_the_daemon(mock_pid);
+    // FIELDPILOT_BENCH_REALTIME=N: the loop thread SCHED_FIFO at N (`realtime_priority`).
+    let realtime = std::env::var("FIELDPILOT_BENCH_REALTIME")
+        .ok()
+        .and_then(|v| v.parse::<u8>().ok())
+        .map_or(String::new(), |p| format!("realtime_priority = {p}\n"));
     let mut cfg = format!(
-        "rate_hz = 100.0\n[mocap.source]\nkind = \"natnet\"\nserver = \"{}\"\nbind = \"127.0.0.1:0\"\nup_axis = \"y\"\n",
+        "rate_hz = 100.0\n{realtime}[mocap.source]\nkind = \"natnet\"\nserver = \"{}\"\nbind = \"127.0.0.1:0\"\nup_axis = \"y\"\n",
         lab.natnet
     );
     for i in 1..=n {
@@ -321,8 +328,12 @@ fn run(n: usize, window_s: f64) {
         busy[0], busy[1], busy[2], step_cpu[0], step_cpu[1], step_cpu[2], jitter[0], jitter[1], jitter[2], lat[0], lat[1], lat[2]
     );
     println!(
-        "     | daemon CPU {cpu:.1} % RSS {rss:.1} MB ({:.0} kB/vehicle incl. the base) | mock CPU {mock_cpu:.1} % RSS {mock_rss:.1} MB{} | stolen {steal:.1} % of the machine",
+        "     | daemon CPU {cpu:.1} % RSS {rss:.1} MB ({:.0} kB/vehicle incl. the base){} | mock CPU {mock_cpu:.1} % RSS {mock_rss:.1} MB{} | stolen {steal:.1} % of the machine",
         rss * 1024.0 / n as f64,
+        match metric(&m, "fieldpilot_loop_realtime_priority ") {
+            p if p > 0.0 => format!(", loop SCHED_FIFO {p}"),
+            _ => String::new(),
+        },
         if mock_batch { " (SCHED_BATCH)" } else { "" }
     );
     println!(

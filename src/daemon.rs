@@ -35,7 +35,7 @@ pub async fn start(
         (Vec::new(), None, None)
     };
     let (world_tx, world_rx) = watch::channel(WorldSnapshot::default());
-    let loop_thread = start_mocap(&cfg, world_tx, base, &cancel).await?;
+    let (loop_thread, loop_realtime_priority) = start_mocap(&cfg, world_tx, base, &cancel).await?;
     let vehicles = start_links(&cfg, &cancel).await?;
     let supervisor = tick::spawn(
         vehicles,
@@ -52,6 +52,7 @@ pub async fn start(
     let (notices, _) = tokio::sync::broadcast::channel(64);
     Ok((
         Running {
+            loop_realtime_priority,
             supervisor,
             world: world_rx,
             base,
@@ -252,7 +253,9 @@ fn add_mock_bodies(
 /// between, and neither queues behind the link sessions and the API on the shared runtime (with
 /// 500 vehicles those kept the NatNet reader from the socket long enough for the kernel to drop
 /// a sixth of the frames and for whole frames to be a quarter second late: every vehicle's
-/// mocap-lost failsafe at once). Returns the thread's runtime, for the loop. Fails when a `json`
+/// mocap-lost failsafe at once). With `realtime_priority` the thread asks for `SCHED_FIFO` first
+/// (a refusal is logged, and it runs at normal priority). Returns the thread's runtime, for the
+/// loop, and the priority it got (0: normal). Fails when a `json`
 /// source's socket cannot be opened (the other sources open theirs in the thread and log why
 /// they stopped: the thread, and the loop's deadline clock with its failsafes, go on); the
 /// thread ends when `cancel` fires.
@@ -261,11 +264,11 @@ async fn start_mocap(
     world_tx: watch::Sender<WorldSnapshot>,
     base: Instant,
     cancel: &CancellationToken,
-) -> anyhow::Result<tokio::runtime::Handle> {
+) -> anyhow::Result<(tokio::runtime::Handle, u8)> {
     let cfg = cfg.clone();
     let cancel = cancel.clone();
     let (ready_tx, ready_rx) = tokio::sync::oneshot::channel::<anyhow::Result<()>>();
-    let (handle_tx, handle_rx) = tokio::sync::oneshot::channel::<tokio::runtime::Handle>();
+    let (handle_tx, handle_rx) = tokio::sync::oneshot::channel::<(tokio::runtime::Handle, u8)>();
     std::thread::Builder::new()
         .name("fieldpilot-loop".into())
         .spawn(move || {
@@ -279,7 +282,20 @@ async fn start_mocap(
                     return;
                 }
             };
-            let _ = handle_tx.send(runtime.handle().clone());
+            let priority = match cfg.realtime_priority {
+                None => 0,
+                Some(p) => match crate::timing::set_realtime(p) {
+                    Ok(()) => {
+                        tracing::info!(priority = p, "the loop thread runs SCHED_FIFO");
+                        p
+                    }
+                    Err(e) => {
+                        tracing::warn!(priority = p, error = %e, "realtime_priority: the OS refused SCHED_FIFO for the loop thread (it needs CAP_SYS_NICE, or an RLIMIT_RTPRIO of at least the priority: systemd LimitRTPRIO=, docker --ulimit rtprio=): it runs at normal priority");
+                        0
+                    }
+                },
+            };
+            let _ = handle_tx.send((runtime.handle().clone(), priority));
             runtime.block_on(async {
                 if run_mocap(cfg, world_tx, base, cancel.clone(), ready_tx).await {
                     // A source that stopped leaves the loop running (its deadline clock flies

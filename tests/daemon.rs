@@ -950,3 +950,87 @@ fn a_mocap_port_in_use_stops_the_daemon_at_start_and_names_it() {
     }
     drop(held);
 }
+
+/// The kernel's word on a thread of `pid` named `name`: its scheduling policy (0 normal,
+/// 1 SCHED_FIFO) and real-time priority, `/proc/PID/task/TID/stat` fields 41 and 40.
+fn thread_sched(pid: u32, name: &str) -> Option<(u32, u32)> {
+    let tasks = std::fs::read_dir(format!("/proc/{pid}/task")).ok()?;
+    for t in tasks.filter_map(Result::ok) {
+        let comm = std::fs::read_to_string(t.path().join("comm")).unwrap_or_default();
+        if comm.trim() != name {
+            continue;
+        }
+        let stat = std::fs::read_to_string(t.path().join("stat")).ok()?;
+        // After "(comm)": field 3 on, so field k is at index k - 3.
+        let rest: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+        let field = |k: usize| rest.get(k - 3).and_then(|v| v.parse::<u32>().ok());
+        return Some((field(41)?, field(40)?));
+    }
+    None
+}
+
+fn loop_priority_metric(d: &Daemon) -> f64 {
+    let (code, text) = common::http_text(&d.addr, "GET", "/api/v1/metrics", None);
+    assert_eq!(code, 200);
+    text.lines()
+        .find_map(|l| l.strip_prefix("fieldpilot_loop_realtime_priority "))
+        .and_then(|v| v.trim().parse().ok())
+        .expect("fieldpilot_loop_realtime_priority in /metrics")
+}
+
+/// `realtime_priority`: where the OS allows it, the loop's thread — and only it — runs
+/// SCHED_FIFO at that priority (the kernel's own report), and `/metrics` says so; where the OS
+/// refuses (no CAP_SYS_NICE, RLIMIT_RTPRIO 0), the daemon says 0 and flies at normal priority.
+#[test]
+fn the_loop_thread_runs_sched_fifo_where_the_os_allows_it() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let demo = std::fs::read_to_string(root.join("config/default.toml")).unwrap();
+    let path = common::temp_file("realtime.toml", &format!("realtime_priority = 7\n{demo}"));
+    let args = ["--config", path.to_str().unwrap()];
+    let check = |d: &Daemon, expect_refused: bool| {
+        let pid = d.process.0.id();
+        let got = loop_priority_metric(d);
+        let (policy, priority) = thread_sched(pid, "fieldpilot-loop").expect("the loop thread");
+        if got > 0.0 {
+            assert!(!expect_refused, "granted without the privilege");
+            assert_eq!(got, 7.0);
+            assert_eq!(
+                (policy, priority),
+                (1, 7),
+                "SCHED_FIFO at 7, as the kernel says"
+            );
+            let others = thread_sched(pid, "tokio-rt-worker").expect("a runtime thread");
+            assert_eq!(others, (0, 0), "the runtime's threads run normally");
+        } else {
+            assert_eq!((policy, priority), (0, 0), "refused: normal scheduling");
+            println!("realtime_priority refused here (not privileged)");
+        }
+        let mut ev = d.events();
+        common::take_off(d, &mut ev, "drone1", 1.0);
+    };
+    check(&Daemon::start(&args, None), false);
+    // Without the privilege, forced: no CAP_SYS_NICE, an RTPRIO limit of 0 (where the tools are
+    // there and this runs as root; otherwise the start above was already the unprivileged case).
+    let root_user = std::fs::read_to_string("/proc/self/status")
+        .unwrap_or_default()
+        .lines()
+        .any(|l| l.starts_with("Uid:") && l.split_whitespace().nth(1) == Some("0"));
+    let tools = ["prlimit", "setpriv"].iter().all(|t| {
+        std::process::Command::new(t)
+            .arg("--version")
+            .output()
+            .is_ok_and(|o| o.status.success())
+    });
+    if root_user && tools {
+        let wrapper = [
+            "prlimit",
+            "--rtprio=0:0",
+            "--",
+            "setpriv",
+            "--inh-caps=-sys_nice",
+            "--bounding-set=-sys_nice",
+            "--",
+        ];
+        check(&Daemon::start_under(&wrapper, &args, None, &[]), true);
+    }
+}

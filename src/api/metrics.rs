@@ -161,6 +161,12 @@ fn write_loop_metrics(x: &mut Exposition, st: &Running) {
         "the control period, 1 / rate_hz",
         sup.period_s,
     );
+    x.single(
+        "fieldpilot_loop_realtime_priority",
+        "gauge",
+        "the loop thread's SCHED_FIFO priority (0: normal scheduling; realtime_priority unset or refused)",
+        st.loop_realtime_priority,
+    );
     let one = |s: crate::timing::Summary| vec![(String::new(), s)];
     x.summaries(
         "fieldpilot_tick_jitter_seconds",

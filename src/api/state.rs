@@ -45,4 +45,7 @@ pub struct Running {
     /// Open `/events` streams, and the most allowed.
     pub event_streams: std::sync::Arc<std::sync::atomic::AtomicUsize>,
     pub max_event_streams: usize,
+    /// The loop thread's `SCHED_FIFO` priority, 0 when it runs at normal priority
+    /// (`realtime_priority` unset, or refused by the OS).
+    pub loop_realtime_priority: u8,
 }

@@ -217,6 +217,11 @@ pub struct DaemonConfig {
     /// No longer used (0–2000 still accepted so older files load): the loop once spun this long
     /// before each tick; it is now woken by each mocap frame and nothing spins.
     pub tick_spin_us: f64,
+    /// `SCHED_FIFO` priority (1–99) for the loop's thread (mocap in → setpoints out), so that
+    /// no other program of the machine delays a step; none: normal scheduling. Needs
+    /// `CAP_SYS_NICE` or an `RLIMIT_RTPRIO` at least this high (systemd `LimitRTPRIO=`); when
+    /// the OS refuses, the daemon says so and runs at normal priority.
+    pub realtime_priority: Option<u8>,
     pub mocap: MocapConfig,
     pub vehicles: Vec<VehicleEntry>,
     pub mock: MockConfig,
@@ -235,6 +240,7 @@ impl Default for DaemonConfig {
             api: ApiConfig::default(),
             rate_hz: 50.0,
             tick_spin_us: 250.0,
+            realtime_priority: None,
             mocap: MocapConfig::default(),
             vehicles: Vec::new(),
             mock: MockConfig::default(),
@@ -345,6 +351,15 @@ impl DaemonConfig {
         check_nonneg("rate_hz", self.rate_hz, true)?;
         if !(10.0..=500.0).contains(&self.rate_hz) {
             return Err(ParamError::new("rate_hz", "must be 10 to 500 Hz"));
+        }
+        if self
+            .realtime_priority
+            .is_some_and(|p| !(1..=99).contains(&p))
+        {
+            return Err(ParamError::new(
+                "realtime_priority",
+                "must be 1 to 99 (SCHED_FIFO), or left out for normal scheduling",
+            ));
         }
         if !(0.0..=2000.0).contains(&self.tick_spin_us) {
             return Err(ParamError::new("tick_spin_us", "must be 0 to 2000 µs"));

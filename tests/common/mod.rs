@@ -117,7 +117,25 @@ impl Daemon {
 
     /// The same with extra environment variables (e.g. `FIELDPILOT_LOG`).
     pub fn start_with_env(args: &[&str], token: Option<&str>, env: &[(&str, &str)]) -> Daemon {
-        let mut cmd = Command::new(BIN);
+        Daemon::start_under(&[], args, token, env)
+    }
+
+    /// Started by `wrapper` (a program and its arguments, e.g. `prlimit --rtprio=0 --`), which
+    /// runs the daemon's command line.
+    pub fn start_under(
+        wrapper: &[&str],
+        args: &[&str],
+        token: Option<&str>,
+        env: &[(&str, &str)],
+    ) -> Daemon {
+        let mut cmd = match wrapper.split_first() {
+            Some((program, rest)) => {
+                let mut c = Command::new(program);
+                c.args(rest).arg(BIN);
+                c
+            }
+            None => Command::new(BIN),
+        };
         cmd.envs(env.iter().copied());
         cmd.args(["run", "--listen", "127.0.0.1:0"])
             .args(args)
