@@ -19,5 +19,8 @@ services:
     volumes:
       - ./lab.toml:/etc/fieldpilot/lab.toml:ro
       - ./logs:/var/log/fieldpilot
+    # `realtime_priority = N` in lab.toml (the loop thread SCHED_FIFO) needs an rtprio limit >= N:
+    # ulimits:
+    #   rtprio: 50
     stop_grace_period: 30s   # SIGTERM lands whatever flies before the daemon exits
     restart: unless-stopped
