@@ -26,6 +26,7 @@
 //! `telemetry_hz` (default: the mock's own 30 Hz position, 50 Hz attitude);
 //! `FIELDPILOT_BENCH_REALTIME=N` runs the daemon's loop thread `SCHED_FIFO` at N
 //! (`realtime_priority`; needs the privilege, the bench prints what it got);
+//! `FIELDPILOT_BENCH_STEP_THREADS=N` steps the fleet on up to N threads (`step_threads`);
 //! `FIELDPILOT_BENCH_SHARED_PORT=1` puts every vehicle on one ground-station port (the daemon's
 //! `udpin`, each vehicle's own `target_system`; the mock vehicles report to it, as drones behind
 //! a router do; at most 255 vehicles, one MAVLink network). Targets (issue
@@ -176,8 +177,13 @@ fn run(n: usize, window_s: f64) {
         .ok()
         .and_then(|v| v.parse::<u8>().ok())
         .map_or(String::new(), |p| format!("realtime_priority = {p}\n"));
+    // FIELDPILOT_BENCH_STEP_THREADS=N: a step on up to N threads (`step_threads`).
+    let threads = std::env::var("FIELDPILOT_BENCH_STEP_THREADS")
+        .ok()
+        .and_then(|v| v.parse::<u8>().ok())
+        .map_or(String::new(), |n| format!("step_threads = {n}\n"));
     let mut cfg = format!(
-        "rate_hz = 100.0\n{realtime}[mocap.source]\nkind = \"natnet\"\nserver = \"{}\"\nbind = \"127.0.0.1:0\"\nup_axis = \"y\"\n",
+        "rate_hz = 100.0\n{realtime}{threads}[mocap.source]\nkind = \"natnet\"\nserver = \"{}\"\nbind = \"127.0.0.1:0\"\nup_axis = \"y\"\n",
         lab.natnet
     );
     for i in 1..=n {

@@ -44,6 +44,7 @@ pub async fn start(
         tick::TickClock {
             rate_hz: cfg.rate_hz,
             spin_s: cfg.tick_spin_us * 1e-6,
+            step_threads: usize::from(cfg.step_threads),
         },
         &loop_thread,
         cancel.clone(),

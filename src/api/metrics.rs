@@ -162,6 +162,12 @@ fn write_loop_metrics(x: &mut Exposition, st: &Running) {
         sup.period_s,
     );
     x.single(
+        "fieldpilot_tick_step_threads",
+        "gauge",
+        "the threads the last control step ran its vehicles on (step_threads; 1: the loop thread)",
+        sup.step_threads.load(std::sync::atomic::Ordering::Relaxed),
+    );
+    x.single(
         "fieldpilot_loop_realtime_priority",
         "gauge",
         "the loop thread's SCHED_FIFO priority (0: normal scheduling; realtime_priority unset or refused)",

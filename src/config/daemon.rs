@@ -222,6 +222,10 @@ pub struct DaemonConfig {
     /// `CAP_SYS_NICE` or an `RLIMIT_RTPRIO` at least this high (systemd `LimitRTPRIO=`); when
     /// the OS refuses, the daemon says so and runs at normal priority.
     pub realtime_priority: Option<u8>,
+    /// The most threads a control step runs its vehicles on (1–64; default 1, the loop thread
+    /// alone): a fleet of at least 64 is split in equal parts of at least 32, the first on the
+    /// loop thread, each other on a thread of the step's own, joined before the step ends.
+    pub step_threads: u8,
     pub mocap: MocapConfig,
     pub vehicles: Vec<VehicleEntry>,
     pub mock: MockConfig,
@@ -241,6 +245,7 @@ impl Default for DaemonConfig {
             rate_hz: 50.0,
             tick_spin_us: 250.0,
             realtime_priority: None,
+            step_threads: 1,
             mocap: MocapConfig::default(),
             vehicles: Vec::new(),
             mock: MockConfig::default(),
@@ -360,6 +365,9 @@ impl DaemonConfig {
                 "realtime_priority",
                 "must be 1 to 99 (SCHED_FIFO), or left out for normal scheduling",
             ));
+        }
+        if !(1..=64).contains(&self.step_threads) {
+            return Err(ParamError::new("step_threads", "must be 1 to 64"));
         }
         if !(0.0..=2000.0).contains(&self.tick_spin_us) {
             return Err(ParamError::new("tick_spin_us", "must be 0 to 2000 µs"));

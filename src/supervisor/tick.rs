@@ -421,6 +421,8 @@ pub struct Supervisor {
     pub tick_busy: std::sync::Arc<crate::timing::Samples>,
     /// The loop thread's CPU time in one tick, s: `tick_busy` less the time it was preempted.
     pub tick_cpu: std::sync::Arc<crate::timing::Samples>,
+    /// The threads the last step ran its vehicles on (0 before the first step).
+    pub step_threads: std::sync::Arc<std::sync::atomic::AtomicUsize>,
     /// How late the clock thread woke after each deadline (the OS's part of the jitter), s.
     pub clock_lateness: std::sync::Arc<crate::timing::Samples>,
     /// The nominal period, s.
@@ -665,14 +667,17 @@ async fn mode_reported(
 pub struct TickClock {
     pub rate_hz: f64,
     pub spin_s: f64,
+    /// The most threads a step runs its vehicles on (`step_threads`; 1: the loop thread only).
+    pub step_threads: usize,
 }
 
 impl TickClock {
-    /// `rate_hz` with the default spin (250 µs).
+    /// `rate_hz` with the default spin (250 µs), on the loop thread only.
     pub fn at(rate_hz: f64) -> TickClock {
         TickClock {
             rate_hz,
             spin_s: 250e-6,
+            step_threads: 1,
         }
     }
 }
@@ -749,9 +754,23 @@ impl Trigger {
     }
 }
 
-/// Buffers kept across steps: a step allocates nothing in steady state.
+/// Buffers kept across steps: a step allocates nothing in steady state (but the list of its
+/// parts when it steps on several threads).
 #[derive(Default)]
 struct Scratch {
+    /// What every vehicle's step reads of this frame.
+    frame: Frame,
+    /// One per thread that steps vehicles ([`lanes_for`]).
+    lanes: Vec<Lane>,
+    /// The most threads a step runs on ([`TickClock::step_threads`]).
+    threads: usize,
+    /// The threads the last step ran on.
+    ran_on: usize,
+}
+
+/// This frame's vehicles and obstacles, gathered once per step and read by every vehicle's.
+#[derive(Default)]
+struct Frame {
     /// Every vehicle the mocap has: its index, position and velocity (the others' obstacles).
     others: Vec<(usize, Vec3, Vec3)>,
     /// The same positions, indexed by place: a vehicle's obstacles are the vehicles within its
@@ -759,13 +778,28 @@ struct Scratch {
     grid: super::neighbours::Grid,
     /// The fastest of them, m/s (bounds the safety filter's reach).
     fastest: f64,
-    near: Vec<u32>,
-    obstacles: Vec<Obstacle>,
     /// This step's fresh mocap obstacles and the virtual ones: every vehicle's (one scan of
     /// the frame per step, not per vehicle).
     fixed: Vec<Obstacle>,
     /// Every mocap obstacle's position and radius, fresh or not (the flight log's nearest).
     obstacle_bodies: Vec<(Vec3, f64)>,
+}
+
+/// A stepping thread's own buffers for the vehicle it is stepping.
+#[derive(Default)]
+struct Lane {
+    near: Vec<u32>,
+    obstacles: Vec<Obstacle>,
+}
+
+/// Vehicles per stepping thread, at least: a thread started for fewer costs more than it saves
+/// (starting and joining one is tens of microseconds; a vehicle's step a few).
+const VEHICLES_PER_LANE: usize = 32;
+
+/// How many threads step `vehicles` vehicles: one per [`VEHICLES_PER_LANE`], at most `threads`.
+/// One vehicle, or a few dozen, step on the loop thread alone.
+fn lanes_for(vehicles: usize, threads: usize) -> usize {
+    (vehicles / VEHICLES_PER_LANE).clamp(1, threads.max(1))
 }
 
 /// What every vehicle's step reads.
@@ -781,48 +815,107 @@ struct StepContext<'a> {
 /// One control step of every vehicle: observe → decide → plan the goal → gather obstacles →
 /// control → command → record → publish.
 fn step_all(vs: &mut [Vehicle], ctx: &StepContext, scratch: &mut Scratch) {
-    scratch.others.clear();
-    scratch.others.extend(vs.iter_mut().filter_map(|v| {
-        let b = body_of(v, ctx.snapshot)?;
-        Some((v.index, b.pos, b.vel))
-    }));
-    scratch.fastest = scratch
-        .others
-        .iter()
-        .map(|o| o.2.norm())
-        .fold(0.0, f64::max);
-    let cell = vs.first().map_or(super::neighbours::DEFAULT_CELL_M, |v| {
-        v.controller.gains.p_star + v.setup.vehicle_radius_m
+    scratch.frame.gather(vs, ctx);
+    let lanes = lanes_for(vs.len(), scratch.threads);
+    scratch.lanes.resize_with(lanes, Lane::default);
+    let (frame, lanes) = (&scratch.frame, &mut scratch.lanes[..lanes]);
+    scratch.ran_on = 1;
+    if let [lane] = lanes {
+        return step_lane(vs, ctx, frame, lane);
+    }
+    let ran_on = &mut scratch.ran_on;
+    // A large fleet steps on `step_threads` cores: the vehicles split into equal parts, the first on
+    // this thread, each other on a thread of this step's own (joined before the step ends, so
+    // the step is still one step of every vehicle). A thread that cannot start leaves its part
+    // to this one.
+    let per_lane = vs.len().div_ceil(lanes.len());
+    let runtime = tokio::runtime::Handle::try_current().ok();
+    // Each part in a slot its thread takes it from: a part whose thread did not start is still
+    // in its slot afterwards.
+    type Part<'v> = std::sync::Mutex<Option<(&'v mut [Vehicle], &'v mut Lane)>>;
+    let parts: Vec<Part> = vs
+        .chunks_mut(per_lane)
+        .zip(lanes.iter_mut())
+        .map(|p| std::sync::Mutex::new(Some(p)))
+        .collect();
+    fn take<'v>(p: &Part<'v>) -> Option<(&'v mut [Vehicle], &'v mut Lane)> {
+        p.lock().ok().and_then(|mut p| p.take())
+    }
+    std::thread::scope(|s| {
+        for part in parts.iter().skip(1) {
+            let runtime = runtime.clone();
+            let started = std::thread::Builder::new()
+                .name("fieldpilot-step".into())
+                .spawn_scoped(s, move || {
+                    // Commands run as tasks of the daemon's runtime, as from the loop thread.
+                    let _runtime = runtime.as_ref().map(tokio::runtime::Handle::enter);
+                    if let Some((vs, lane)) = take(part) {
+                        step_lane(vs, ctx, frame, lane);
+                    }
+                });
+            if started.is_ok() {
+                *ran_on += 1;
+            }
+            if let Err(e) = started {
+                // Logged at the 1st, 2nd, 4th, 8th, … time (it would otherwise be every step).
+                static FAILED: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+                let n = FAILED.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                if n.is_power_of_two() {
+                    tracing::warn!(error = %e, times = n, "a stepping thread did not start: its vehicles step on the loop thread");
+                }
+            }
+        }
+        for part in &parts {
+            if let Some((vs, lane)) = take(part) {
+                step_lane(vs, ctx, frame, lane);
+            }
+        }
     });
-    scratch
-        .grid
-        .rebuild(scratch.others.iter().map(|o| o.1), cell);
-    let obstacles = ctx
-        .snapshot
-        .bodies
-        .iter()
-        .filter(|x| x.role == Some(Role::Obstacle));
-    scratch.obstacle_bodies.clear();
-    scratch
-        .obstacle_bodies
-        .extend(obstacles.clone().map(|x| (x.pos, x.radius_m)));
-    scratch.fixed.clear();
-    scratch.fixed.extend(
-        obstacles
-            .filter(|x| x.is_fresh(ctx.now, 1.0))
-            .map(|x| Obstacle {
-                pos: x.pos,
-                vel: x.vel,
-                radius: x.radius_m,
-            }),
-    );
-    scratch
-        .fixed
-        .extend(ctx.virtual_obstacles.iter().map(|o| Obstacle {
-            pos: Vec3::from(o.position_ned),
-            vel: Vec3::zeros(),
-            radius: o.radius_m,
+}
+
+impl Frame {
+    /// The frame's vehicles (indexed by place) and obstacles.
+    fn gather(&mut self, vs: &mut [Vehicle], ctx: &StepContext) {
+        self.others.clear();
+        self.others.extend(vs.iter_mut().filter_map(|v| {
+            let b = body_of(v, ctx.snapshot)?;
+            Some((v.index, b.pos, b.vel))
         }));
+        self.fastest = self.others.iter().map(|o| o.2.norm()).fold(0.0, f64::max);
+        let cell = vs.first().map_or(super::neighbours::DEFAULT_CELL_M, |v| {
+            v.controller.gains.p_star + v.setup.vehicle_radius_m
+        });
+        self.grid.rebuild(self.others.iter().map(|o| o.1), cell);
+        let obstacles = ctx
+            .snapshot
+            .bodies
+            .iter()
+            .filter(|x| x.role == Some(Role::Obstacle));
+        self.obstacle_bodies.clear();
+        self.obstacle_bodies
+            .extend(obstacles.clone().map(|x| (x.pos, x.radius_m)));
+        self.fixed.clear();
+        self.fixed.extend(
+            obstacles
+                .filter(|x| x.is_fresh(ctx.now, 1.0))
+                .map(|x| Obstacle {
+                    pos: x.pos,
+                    vel: x.vel,
+                    radius: x.radius_m,
+                }),
+        );
+        self.fixed
+            .extend(ctx.virtual_obstacles.iter().map(|o| Obstacle {
+                pos: Vec3::from(o.position_ned),
+                vel: Vec3::zeros(),
+                radius: o.radius_m,
+            }));
+    }
+}
+
+/// One control step of each of `vs`: observe → decide → plan the goal → gather obstacles →
+/// control → command → record → publish.
+fn step_lane(vs: &mut [Vehicle], ctx: &StepContext, frame: &Frame, lane: &mut Lane) {
     for v in vs.iter_mut() {
         decide(v, ctx);
         let me = body_of(v, ctx.snapshot);
@@ -830,15 +923,15 @@ fn step_all(vs: &mut [Vehicle], ctx: &StepContext, scratch: &mut Scratch) {
         let mut flown = None;
         if let (Some(b), Mode::Hovering | Mode::Tracking) = (me, v.machine.mode) {
             let goal = plan_goal(v, b, ctx);
-            gather_obstacles(v, b, scratch);
-            let cmd = control(v, b, &goal, &scratch.obstacles, ctx.period);
+            gather_obstacles(v, b, frame, lane);
+            let cmd = control(v, b, &goal, &lane.obstacles, ctx.period);
             command(v, b, &cmd, pose, ctx.mocap_base);
             v.status.control_steps += 1;
             flown = Some((goal.pos, cmd.vel_ned));
         } else if let Some(p) = pose {
             v.link.try_forward_pose(p);
         }
-        record(v, me, ctx, scratch, flown);
+        record(v, me, ctx, frame, &lane.near, flown);
         publish(v, me, ctx.now, flown);
     }
 }
@@ -951,19 +1044,18 @@ fn plan_goal(v: &mut Vehicle, b: &BodyState, ctx: &StepContext) -> Goal {
 
 /// The obstacles this vehicle avoids: fresh mocap obstacles, the virtual ones, the other
 /// vehicles.
-fn gather_obstacles(v: &Vehicle, b: &BodyState, scratch: &mut Scratch) {
-    let out = &mut scratch.obstacles;
+fn gather_obstacles(v: &Vehicle, b: &BodyState, frame: &Frame, lane: &mut Lane) {
+    let out = &mut lane.obstacles;
     out.clear();
-    out.extend_from_slice(&scratch.fixed);
+    out.extend_from_slice(&frame.fixed);
     // The other vehicles within reach: the rest change nothing (`Controller::reach_m`).
     let radius = v.setup.vehicle_radius_m;
-    let reach = v.controller.reach_m(b.vel.norm(), scratch.fastest, radius);
-    scratch.grid.within(b.pos, reach, &mut scratch.near);
+    let reach = v.controller.reach_m(b.vel.norm(), frame.fastest, radius);
+    frame.grid.within(b.pos, reach, &mut lane.near);
     out.extend(
-        scratch
-            .near
+        lane.near
             .iter()
-            .filter_map(|&k| scratch.others.get(k as usize))
+            .filter_map(|&k| frame.others.get(k as usize))
             .filter(|o| o.0 != v.index)
             .map(|&(_, pos, vel)| Obstacle { pos, vel, radius }),
     );
@@ -1013,14 +1105,15 @@ fn record(
     v: &Vehicle,
     me: Option<&BodyState>,
     ctx: &StepContext,
-    scratch: &Scratch,
+    frame: &Frame,
+    near: &[u32],
     flown: Option<(Vec3, Vec3)>,
 ) {
     let (true, Some(l)) = (v.logging, ctx.logs) else {
         return;
     };
     let radius = v.setup.vehicle_radius_m;
-    let others = &scratch.others;
+    let others = &frame.others;
     let nearest = me.and_then(|b| {
         let dist = |o: Vec3, r: f64| (b.pos - o).norm() - r;
         let nearest_of = |vs: &mut dyn Iterator<Item = &(usize, Vec3, Vec3)>| {
@@ -1028,11 +1121,11 @@ fn record(
                 .map(|o| dist(o.1, radius))
                 .min_by(f64::total_cmp)
         };
-        let mut near = scratch.near.iter().filter_map(|&k| others.get(k as usize));
+        let mut near = near.iter().filter_map(|&k| others.get(k as usize));
         let vehicle = flown
             .and_then(|_| nearest_of(&mut near))
             .or_else(|| nearest_of(&mut others.iter()));
-        scratch
+        frame
             .obstacle_bodies
             .iter()
             .map(|&(o, r)| dist(o, r))
@@ -1167,6 +1260,10 @@ struct Loop {
     busy: std::sync::Arc<crate::timing::Samples>,
     cpu: std::sync::Arc<crate::timing::Samples>,
     clock: std::sync::Arc<crate::timing::Samples>,
+    /// [`TickClock::step_threads`].
+    step_threads: usize,
+    /// The threads the last step ran on.
+    ran_on: std::sync::Arc<std::sync::atomic::AtomicUsize>,
     cancel: CancellationToken,
 }
 
@@ -1178,7 +1275,10 @@ impl Loop {
     async fn run(mut self, main: tokio::runtime::Handle) {
         let mut trigger = Trigger::new(self.period, std::time::Instant::now());
         let mut seen_frames = self.world.borrow().stats.frames;
-        let mut scratch = Scratch::default();
+        let mut scratch = Scratch {
+            threads: self.step_threads,
+            ..Scratch::default()
+        };
         let mut last_step: Option<std::time::Instant> = None;
         while !self.cancel.is_cancelled() {
             // Woken at least every 100 ms to see a cancel.
@@ -1223,6 +1323,8 @@ impl Loop {
                 return;
             }
             self.busy.record(started.elapsed().as_secs_f64());
+            self.ran_on
+                .store(scratch.ran_on, std::sync::atomic::Ordering::Relaxed);
             if let (Some(a), Some(b)) = (cpu_started, crate::timing::thread_cpu_s()) {
                 self.cpu.record(b - a);
             }
@@ -1410,6 +1512,7 @@ pub fn spawn(
     let tick_jitter = std::sync::Arc::new(crate::timing::Samples::default());
     let tick_busy = std::sync::Arc::new(crate::timing::Samples::default());
     let tick_cpu = std::sync::Arc::new(crate::timing::Samples::default());
+    let step_threads = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
     let clock_lateness = std::sync::Arc::new(crate::timing::Samples::default());
     let latency = vs
         .iter()
@@ -1428,6 +1531,8 @@ pub fn spawn(
         busy: tick_busy.clone(),
         cpu: tick_cpu.clone(),
         clock: clock_lateness.clone(),
+        step_threads: tick_clock.step_threads.max(1),
+        ran_on: step_threads.clone(),
         cancel: cancel.clone(),
     };
     // The loop runs on `host` (the mocap source's thread), woken by each new mocap frame (and
@@ -1450,6 +1555,7 @@ pub fn spawn(
         tick_jitter,
         tick_busy,
         tick_cpu,
+        step_threads,
         clock_lateness,
         period_s: period,
         latency,

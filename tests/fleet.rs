@@ -1,0 +1,125 @@
+//! A fleet stepped on two threads (`step_threads = 2`): 64 PX4-flavour mock vehicles of a
+//! separate `fieldpilot mock` process (1 m apart, so every vehicle avoids its neighbours across
+//! the split too), the real binary at 100 Hz. `/metrics` says the steps ran on two threads; every
+//! vehicle takes off and hovers on its own setpoints (a vehicle left out of a step would lose
+//! offboard: the mock holds after 1 s without setpoints, as PX4 does), and each got a setpoint
+//! for each of its control steps.
+
+mod common;
+
+use common::Daemon;
+use serde_json::Value;
+use std::time::Duration;
+
+fn vehicles(d: &Daemon) -> Vec<Value> {
+    let (code, v) = d.http("GET", "/vehicles", None);
+    assert_eq!(code, 200, "{v}");
+    v.as_array().cloned().unwrap_or_default()
+}
+
+fn metric(d: &Daemon, name: &str) -> Option<f64> {
+    let (_, text) = common::http_text(&d.addr, "GET", "/api/v1/metrics", None);
+    text.lines()
+        .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.trim().parse().ok())
+}
+
+/// Each vehicle's (name, setpoints sent, control steps).
+fn counts(vs: &[Value]) -> Vec<(String, u64, u64)> {
+    vs.iter()
+        .map(|v| {
+            let l = &v["link"];
+            (
+                v["name"].as_str().unwrap_or_default().to_string(),
+                l["setpoints_sent"].as_u64().unwrap_or(0),
+                l["control_steps"].as_u64().unwrap_or(0),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn a_fleet_stepped_on_two_threads_flies_every_vehicle() {
+    let n = 64;
+    let lab = common::MockLab::start(n, &["--position-source", "external"]);
+    let mut cfg = format!(
+        "rate_hz = 100.0\nstep_threads = 2\n[api]\nlisten = \"127.0.0.1:0\"\n[mocap.source]\nkind = \"natnet\"\nserver = \"{}\"\nbind = \"127.0.0.1:0\"\nup_axis = \"y\"\n",
+        lab.natnet
+    );
+    for i in 1..=n {
+        cfg.push_str(&format!(
+            "[[mocap.world.bodies]]\nname = \"drone{i}\"\nrole = \"vehicle\"\n"
+        ));
+    }
+    for (i, a) in lab.links.iter().enumerate() {
+        cfg.push_str(&format!(
+            "[[vehicles]]\nname = \"drone{}\"\n[vehicles.link]\naddress = \"udpout:{a}\"\ntarget_system = {}\n",
+            i + 1,
+            i + 1
+        ));
+    }
+    let d = Daemon::with_config("fleet.toml", &cfg);
+    common::wait_until(
+        "every vehicle linked, landed, its pose forwarded",
+        60,
+        Duration::from_millis(200),
+        || {
+            let vs = vehicles(&d);
+            vs.len() == n
+                && vs.iter().all(|v| {
+                    v["mode"] == "landed"
+                        && v["mocap"]["forwarded_s"].as_f64().is_some_and(|t| t > 1.2)
+                })
+        },
+    );
+    assert_eq!(
+        metric(&d, "fieldpilot_tick_step_threads"),
+        Some(2.0),
+        "the steps run on two threads"
+    );
+    std::thread::scope(|s| {
+        for part in 0..4 {
+            let d = &d;
+            s.spawn(move || {
+                for i in (1 + part..=n).step_by(4) {
+                    let (code, e) = d.http(
+                        "POST",
+                        &format!("/vehicles/drone{i}/takeoff"),
+                        Some(r#"{"altitude_m": 1.0}"#),
+                    );
+                    assert_eq!(code, 200, "drone{i}: {e}");
+                }
+            });
+        }
+    });
+    common::wait_until(
+        "every vehicle hovering",
+        60,
+        Duration::from_millis(200),
+        || vehicles(&d).iter().all(|v| v["mode"] == "hovering"),
+    );
+    let before = counts(&vehicles(&d));
+    // A second of steps for every vehicle.
+    let mut after = before.clone();
+    common::wait_until(
+        "100 more control steps for every vehicle",
+        20,
+        Duration::from_millis(200),
+        || {
+            after = counts(&vehicles(&d));
+            after.iter().zip(&before).all(|(a, b)| a.2 >= b.2 + 100)
+        },
+    );
+    let end = vehicles(&d);
+    for (((name, s1, k1), (_, s0, k0)), v) in after.iter().zip(&before).zip(&end) {
+        let (sent, steps) = (s1 - s0, k1 - k0);
+        assert!(
+            sent as f64 >= 0.99 * steps as f64,
+            "{name}: {sent} setpoints for {steps} steps"
+        );
+        assert_eq!(v["mode"], "hovering", "{name}: {v}");
+        assert_eq!(v["vehicle_mode"], "OFFBOARD", "{name}, its own report: {v}");
+        let alt = v["position_ned"][2].as_f64().unwrap_or(f64::NAN);
+        assert!((-1.2..-0.8).contains(&alt), "{name} at 1 m: {v}");
+    }
+    assert_eq!(metric(&d, "fieldpilot_tick_step_threads"), Some(2.0));
+}
