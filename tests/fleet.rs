@@ -2,8 +2,8 @@
 //! separate `fieldpilot mock` process (1 m apart, so every vehicle avoids its neighbours across
 //! the split too), the real binary at 100 Hz. `/metrics` says the steps ran on two threads; every
 //! vehicle takes off and hovers on its own setpoints (a vehicle left out of a step would lose
-//! offboard: the mock holds after 1 s without setpoints, as PX4 does), and each got a setpoint
-//! for each of its control steps.
+//! offboard: the mock holds after 1 s without setpoints, as PX4 does), and each got its
+//! control steps' setpoints.
 
 mod common;
 
@@ -98,22 +98,25 @@ fn a_fleet_stepped_on_two_threads_flies_every_vehicle() {
         || vehicles(&d).iter().all(|v| v["mode"] == "hovering"),
     );
     let before = counts(&vehicles(&d));
-    // A second of steps for every vehicle.
+    // Two seconds of steps for every vehicle.
     let mut after = before.clone();
     common::wait_until(
-        "100 more control steps for every vehicle",
+        "200 more control steps for every vehicle",
         20,
         Duration::from_millis(200),
         || {
             after = counts(&vehicles(&d));
-            after.iter().zip(&before).all(|(a, b)| a.2 >= b.2 + 100)
+            after.iter().zip(&before).all(|(a, b)| a.2 >= b.2 + 200)
         },
     );
     let end = vehicles(&d);
     for (((name, s1, k1), (_, s0, k0)), v) in after.iter().zip(&before).zip(&end) {
         let (sent, steps) = (s1 - s0, k1 - k0);
+        // Each step writes one at once, but the link publishes its count every 50 ms (and later
+        // on a loaded machine), so it lags the steps by a few (a vehicle left out of the steps
+        // would have none).
         assert!(
-            sent as f64 >= 0.99 * steps as f64,
+            sent as f64 >= 0.9 * steps as f64,
             "{name}: {sent} setpoints for {steps} steps"
         );
         assert_eq!(v["mode"], "hovering", "{name}: {v}");
