@@ -352,7 +352,8 @@ impl DaemonConfig {
         Ok(())
     }
 
-    pub fn validate(&self) -> Result<(), ParamError> {
+    /// The loop's keys: its rate, its thread's priority, its step threads.
+    fn check_loop(&self) -> Result<(), ParamError> {
         check_nonneg("rate_hz", self.rate_hz, true)?;
         if !(10.0..=500.0).contains(&self.rate_hz) {
             return Err(ParamError::new("rate_hz", "must be 10 to 500 Hz"));
@@ -372,6 +373,11 @@ impl DaemonConfig {
         if !(0.0..=2000.0).contains(&self.tick_spin_us) {
             return Err(ParamError::new("tick_spin_us", "must be 0 to 2000 µs"));
         }
+        Ok(())
+    }
+
+    pub fn validate(&self) -> Result<(), ParamError> {
+        self.check_loop()?;
         self.mocap.validate()?;
         if self.vehicles.is_empty() {
             return Err(ParamError::new(
