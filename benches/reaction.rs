@@ -30,10 +30,7 @@ mod common;
 /// `FIELDPILOT_BENCH_REALTIME=N`: the daemon's `realtime_priority = N` (its loop thread
 /// `SCHED_FIFO`), as a config line; none by default.
 fn realtime() -> String {
-    std::env::var("FIELDPILOT_BENCH_REALTIME")
-        .ok()
-        .and_then(|v| v.parse::<u8>().ok())
-        .map_or(String::new(), |p| format!("realtime_priority = {p}\n"))
+    common::config_line_from_env("FIELDPILOT_BENCH_REALTIME", "realtime_priority")
 }
 
 /// The pose steps between ±this, m (small enough for the world's jump filter at 240 Hz:

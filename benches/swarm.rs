@@ -173,15 +173,9 @@ fn run(n: usize, window_s: f64) {
     let mock_batch = std::env::var("FIELDPILOT_BENCH_MOCK_BATCH").map_or(true, |v| v != "0")
         && below_the_daemon(mock_pid);
     // FIELDPILOT_BENCH_REALTIME=N: the loop thread SCHED_FIFO at N (`realtime_priority`).
-    let realtime = std::env::var("FIELDPILOT_BENCH_REALTIME")
-        .ok()
-        .and_then(|v| v.parse::<u8>().ok())
-        .map_or(String::new(), |p| format!("realtime_priority = {p}\n"));
+    let realtime = common::config_line_from_env("FIELDPILOT_BENCH_REALTIME", "realtime_priority");
     // FIELDPILOT_BENCH_STEP_THREADS=N: a step on up to N threads (`step_threads`).
-    let threads = std::env::var("FIELDPILOT_BENCH_STEP_THREADS")
-        .ok()
-        .and_then(|v| v.parse::<u8>().ok())
-        .map_or(String::new(), |n| format!("step_threads = {n}\n"));
+    let threads = common::config_line_from_env("FIELDPILOT_BENCH_STEP_THREADS", "step_threads");
     let mut cfg = format!(
         "rate_hz = 100.0\n{realtime}{threads}[mocap.source]\nkind = \"natnet\"\nserver = \"{}\"\nbind = \"127.0.0.1:0\"\nup_axis = \"y\"\n",
         lab.natnet

@@ -26,45 +26,88 @@ fn free_udp_port() -> u16 {
         .port()
 }
 
+/// The pymavlink vehicle process (`tests/peers/pymavlink_vehicle.py`), started with its ports
+/// and `args`, once it has said it is ready; `None` (after a loud SKIPPED line) without
+/// pymavlink.
+struct Peer {
+    stdin: Option<std::process::ChildStdin>,
+    lines: mpsc::Receiver<Value>,
+    process: common::Killed,
+    link_port: u16,
+    mocap_port: u16,
+}
+
+impl Peer {
+    fn start(what: &str, args: &[&str]) -> Option<Peer> {
+        let py = common::python_with(
+            &["FIELDPILOT_GCS_PYTHON"],
+            "pymavlink",
+            what,
+            "FIELDPILOT_GCS_TESTS",
+        )?;
+        let (link_port, mocap_port) = (free_udp_port(), free_udp_port());
+        let script = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/peers/pymavlink_vehicle.py"
+        );
+        let mut child = Command::new(py)
+            .arg(script)
+            .args(args)
+            .args(["--gcs", &format!("127.0.0.1:{link_port}")])
+            .args(["--mocap-to", &format!("127.0.0.1:{mocap_port}")])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .spawn()
+            .expect("start the pymavlink vehicle");
+        let stdin = child.stdin.take();
+        let out = BufReader::new(child.stdout.take().unwrap());
+        let (tx, lines) = mpsc::channel::<Value>();
+        std::thread::spawn(move || {
+            for line in out.lines().map_while(Result::ok) {
+                if let Ok(v) = serde_json::from_str::<Value>(&line) {
+                    let _ = tx.send(v);
+                }
+            }
+        });
+        let ready = lines
+            .recv_timeout(Duration::from_secs(20))
+            .expect("the vehicle started");
+        assert_eq!(ready["ready"], true, "{ready}");
+        Some(Peer {
+            stdin,
+            lines,
+            process: common::Killed(child),
+            link_port,
+            mocap_port,
+        })
+    }
+
+    /// Closes its standard input (it prints its summary and exits) and returns the summary
+    /// line's `key` (`summary`, or `summaries` for several vehicles).
+    fn summary(mut self, key: &str) -> Value {
+        drop(self.stdin.take());
+        let s = loop {
+            let m = self
+                .lines
+                .recv_timeout(Duration::from_secs(10))
+                .expect("the vehicle's summary");
+            if let Some(s) = m.get(key) {
+                break s.clone();
+            }
+        };
+        drop(self.process);
+        s
+    }
+}
+
 /// Flies one whole flight against the pymavlink vehicle and returns its summary.
 fn fly(flavour: &str) -> Option<Value> {
-    let py = common::python_with(
-        &["FIELDPILOT_GCS_PYTHON"],
-        "pymavlink",
+    // Facing 57° east of north: body-frame and NED velocities differ.
+    let peer = Peer::start(
         "tests/vehicle_peer.rs (the daemon flies a pymavlink vehicle)",
-        "FIELDPILOT_GCS_TESTS",
+        &["--flavour", flavour, "--body", "drone1", "--yaw", "1.0"],
     )?;
-    let (link_port, mocap_port) = (free_udp_port(), free_udp_port());
-    let script = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/peers/pymavlink_vehicle.py"
-    );
-    let mut child = Command::new(py)
-        .arg(script)
-        .args(["--flavour", flavour, "--body", "drone1"])
-        // Facing 57° east of north: body-frame and NED velocities differ.
-        .args(["--yaw", "1.0"])
-        .args(["--gcs", &format!("127.0.0.1:{link_port}")])
-        .args(["--mocap-to", &format!("127.0.0.1:{mocap_port}")])
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .spawn()
-        .expect("start the pymavlink vehicle");
-    let stdin = child.stdin.take();
-    let out = BufReader::new(child.stdout.take().unwrap());
-    let vehicle = common::Killed(child);
-    let (tx, rx) = mpsc::channel::<Value>();
-    std::thread::spawn(move || {
-        for line in out.lines().map_while(Result::ok) {
-            if let Ok(v) = serde_json::from_str::<Value>(&line) {
-                let _ = tx.send(v);
-            }
-        }
-    });
-    let ready = rx
-        .recv_timeout(Duration::from_secs(20))
-        .expect("the vehicle started");
-    assert_eq!(ready["ready"], true, "{ready}");
+    let (link_port, mocap_port) = (peer.link_port, peer.mocap_port);
     let cfg = format!(
         r#"rate_hz = 50.0
 [api]
@@ -124,16 +167,7 @@ telemetry_hz = 10.0
     let s = ev.mode("drone1", "landed", 40.0);
     let v = s.vehicle("drone1");
     assert_eq!(v["armed"], false, "the vehicle's own word: {v}");
-    drop(stdin); // the vehicle prints its summary and exits
-    let summary = loop {
-        let m = rx
-            .recv_timeout(Duration::from_secs(10))
-            .expect("the vehicle's summary");
-        if let Some(s) = m.get("summary") {
-            break s.clone();
-        }
-    };
-    drop(vehicle);
+    let summary = peer.summary("summary");
     println!("{flavour} vehicle: {summary}");
     let f = |k: &str| summary[k].as_f64().unwrap_or(f64::NAN);
     let max_alt = f("max_alt_m");
@@ -227,44 +261,22 @@ fn the_daemon_flies_a_pymavlink_ardupilot() {
 /// opens it on purpose.)
 #[test]
 fn a_px4_and_an_ardupilot_fly_on_one_ground_station_port() {
-    let Some(py) = common::python_with(
-        &["FIELDPILOT_GCS_PYTHON"],
-        "pymavlink",
+    let Some(peer) = Peer::start(
         "tests/vehicle_peer.rs (two pymavlink vehicles on one port)",
-        "FIELDPILOT_GCS_TESTS",
+        &[
+            "--flavour",
+            "px4",
+            "--sysid",
+            "1",
+            "--body",
+            "drone1",
+            "--also",
+            "ardupilot:2:drone2:0:6",
+        ],
     ) else {
         return;
     };
-    let (link_port, mocap_port) = (free_udp_port(), free_udp_port());
-    let script = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/peers/pymavlink_vehicle.py"
-    );
-    let mut child = Command::new(py)
-        .arg(script)
-        .args(["--flavour", "px4", "--sysid", "1", "--body", "drone1"])
-        .args(["--also", "ardupilot:2:drone2:0:6"])
-        .args(["--gcs", &format!("127.0.0.1:{link_port}")])
-        .args(["--mocap-to", &format!("127.0.0.1:{mocap_port}")])
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .spawn()
-        .expect("start the pymavlink vehicles");
-    let stdin = child.stdin.take();
-    let out = BufReader::new(child.stdout.take().unwrap());
-    let vehicles = common::Killed(child);
-    let (tx, rx) = mpsc::channel::<Value>();
-    std::thread::spawn(move || {
-        for line in out.lines().map_while(Result::ok) {
-            if let Ok(v) = serde_json::from_str::<Value>(&line) {
-                let _ = tx.send(v);
-            }
-        }
-    });
-    let ready = rx
-        .recv_timeout(Duration::from_secs(20))
-        .expect("the vehicles started");
-    assert_eq!(ready["ready"], true, "{ready}");
+    let (link_port, mocap_port) = (peer.link_port, peer.mocap_port);
     let cfg = format!(
         r#"rate_hz = 50.0
 [api]
@@ -358,16 +370,7 @@ telemetry_hz = 10.0
         assert_eq!(l["spoofed_messages"], 0, "{name}: {l}");
         assert_eq!(l["garbage_bytes"], 0, "{name}: {l}");
     }
-    drop(stdin); // the vehicles print their summaries and exit
-    let all = loop {
-        let m = rx
-            .recv_timeout(Duration::from_secs(10))
-            .expect("the vehicles' summaries");
-        if let Some(s) = m.get("summaries") {
-            break s.clone();
-        }
-    };
-    drop(vehicles);
+    let all = peer.summary("summaries");
     println!("vehicles: {all}");
     for (name, flavour) in [("drone1", "px4"), ("drone2", "ardupilot")] {
         let s = &all[name];

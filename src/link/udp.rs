@@ -50,7 +50,7 @@ pub struct Udp {
     /// Pin only this system (the link's `target_system`).
     want_system: Option<u8>,
     /// Announced to the hub as `want_system`'s link and not subscribed yet: the system's frames
-    /// that arrive meanwhile are the vehicle's own, early, not foreign ([`Route::pending`]).
+    /// that arrive meanwhile are the vehicle's own, early, not foreign ([`Hub::pending`]).
     pending: std::sync::atomic::AtomicBool,
     /// Re-pin after the pinned address has been silent this long (the link-loss timeout).
     repin_after: Duration,
@@ -472,6 +472,13 @@ struct Hub {
     /// when `stale`: a link joined, a link's pin took a system id, or a link is gone.
     route: Mutex<Route>,
     stale: std::sync::atomic::AtomicBool,
+    /// Systems with a link configured on this port that has not subscribed yet (the daemon
+    /// starts its links one by one while the vehicles already send), with how many: their frames
+    /// meanwhile are dropped quietly, as frames before the daemon started would be, not counted
+    /// as foreign by another vehicle's link. A lock of its own, held only to change it or copy it
+    /// (a datagram sorts on a copy: empty, and free, once every link reads), so a link dropped
+    /// anywhere — even while a datagram is being sorted — never waits for a lock held around it.
+    pending: Mutex<std::collections::HashMap<u8, usize>>,
 }
 
 /// The live links of a hub, and the first of them that flies each system id.
@@ -479,11 +486,6 @@ struct Hub {
 struct Route {
     links: Vec<Weak<Udp>>,
     by_system: std::collections::HashMap<u8, usize>,
-    /// Systems with a link configured on this port that has not subscribed yet (the daemon
-    /// starts its links one by one while the vehicles already send), with how many: their frames
-    /// meanwhile are dropped quietly, as frames before the daemon started would be, not counted
-    /// as foreign by another vehicle's link.
-    pending: std::collections::HashMap<u8, usize>,
 }
 
 /// The shared `udpin` sockets of this process, by bound address.
@@ -499,6 +501,7 @@ impl Hub {
             reading: std::sync::atomic::AtomicBool::new(false),
             route: Mutex::new(Route::default()),
             stale: std::sync::atomic::AtomicBool::new(true),
+            pending: Mutex::new(std::collections::HashMap::new()),
         }))
     }
 
@@ -557,20 +560,20 @@ impl Hub {
         Ok(())
     }
 
-    /// A link for `system` is coming (see [`Route::pending`]).
+    /// A link for `system` is coming (see [`Hub::pending`]).
     fn announce(&self, system: u8) {
-        if let Ok(mut r) = self.route.lock() {
-            *r.pending.entry(system).or_insert(0) += 1;
+        if let Ok(mut p) = self.pending.lock() {
+            *p.entry(system).or_insert(0) += 1;
         }
     }
 
     /// A link announced for `system` subscribed or is gone.
     fn withdraw(&self, system: u8) {
-        if let Ok(mut r) = self.route.lock() {
-            if let Some(n) = r.pending.get_mut(&system) {
+        if let Ok(mut p) = self.pending.lock() {
+            if let Some(n) = p.get_mut(&system) {
                 *n = n.saturating_sub(1);
                 if *n == 0 {
-                    r.pending.remove(&system);
+                    p.remove(&system);
                 }
             }
         }
@@ -615,7 +618,8 @@ impl Hub {
             return Vec::new();
         };
         let link = |i: usize| route.links.get(i).and_then(Weak::upgrade);
-        if route.links.len() <= 1 && route.pending.is_empty() {
+        let pending = self.pending.lock().map(|p| p.clone()).unwrap_or_default();
+        if route.links.len() <= 1 && pending.is_empty() {
             let Some(only) = link(0) else {
                 if !route.links.is_empty() {
                     self.reroute(); // it is gone
@@ -639,7 +643,7 @@ impl Hub {
             .map(|(h, _, _)| {
                 let system = u8::try_from(h.system_id).ok();
                 let Some(i) = system.and_then(|s| route.by_system.get(&s).copied()) else {
-                    return match system.is_some_and(|s| route.pending.contains_key(&s)) {
+                    return match system.is_some_and(|s| pending.contains_key(&s)) {
                         true => Dest::Pending,
                         false => Dest::Nobody,
                     };
@@ -1221,22 +1225,32 @@ mod tests {
     /// Two vehicles that both report to the ground station's one port, from their own
     /// addresses, over real sockets: each session's inbox holds its vehicle's frames, and each
     /// link's sends reach its own vehicle only.
-    #[test]
-    fn two_vehicles_on_one_port_each_get_their_own_traffic() {
+    /// Runs `test` in a runtime (the hub's reader is a task) with a maker of links configured
+    /// for a system id, all on one fresh `udpin` port.
+    fn shared_port<F, Fut>(test: F)
+    where
+        F: FnOnce(Box<dyn Fn(u8) -> Arc<Udp>>) -> Fut,
+        Fut: std::future::Future<Output = ()>,
+    {
         let rt = tokio::runtime::Builder::new_current_thread()
             .enable_all()
             .build()
             .unwrap();
-        rt.block_on(async {
-            let addr = format!("udpin:127.0.0.1:{}", free_port());
-            let link = |sys| {
-                Arc::new(
-                    Udp::open(&addr, None)
-                        .unwrap()
-                        .unwrap()
-                        .with_identity(Some(sys), Duration::from_secs(3)),
-                )
-            };
+        let addr = format!("udpin:127.0.0.1:{}", free_port());
+        let link = move |sys: u8| {
+            Arc::new(
+                Udp::open(&addr, None)
+                    .unwrap()
+                    .unwrap()
+                    .with_identity(Some(sys), Duration::from_secs(3)),
+            )
+        };
+        rt.block_on(test(Box::new(link)));
+    }
+
+    #[test]
+    fn two_vehicles_on_one_port_each_get_their_own_traffic() {
+        shared_port(|link| async move {
             let (one, two) = (link(1), link(2));
             let (mut in1, mut in2) = (one.subscribe().unwrap(), two.subscribe().unwrap());
             let to = one.local_addr().unwrap();
@@ -1282,20 +1296,7 @@ mod tests {
     /// link was dropped before it read.
     #[test]
     fn a_vehicle_whose_link_is_starting_is_not_foreign_to_the_others() {
-        let rt = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
-            .unwrap();
-        rt.block_on(async {
-            let addr = format!("udpin:127.0.0.1:{}", free_port());
-            let link = |sys| {
-                Arc::new(
-                    Udp::open(&addr, None)
-                        .unwrap()
-                        .unwrap()
-                        .with_identity(Some(sys), Duration::from_secs(3)),
-                )
-            };
+        shared_port(|link| async move {
             let (one, two, three) = (link(1), link(2), link(3));
             let mut in1 = one.subscribe().unwrap();
             let to = one.local_addr().unwrap();

@@ -377,6 +377,15 @@ pub fn take_off(d: &Daemon, ev: &mut Events, vehicle: &str, altitude_m: f64) -> 
     ev.mode(vehicle, "hovering", 40.0)
 }
 
+/// A daemon config line `key = N` from the environment variable `var` (a bench's knob, e.g.
+/// `FIELDPILOT_BENCH_REALTIME`), or nothing when it is unset or not a small integer.
+pub fn config_line_from_env(var: &str, key: &str) -> String {
+    std::env::var(var)
+        .ok()
+        .and_then(|v| v.parse::<u8>().ok())
+        .map_or(String::new(), |n| format!("{key} = {n}\n"))
+}
+
 /// The first of `env_vars` (else `python3`) that can import `imports` (comma-separated), or
 /// `None` after a loud SKIPPED line for `what` — a panic instead when `mandatory_var` is `1`.
 pub fn python_with(
