@@ -106,6 +106,12 @@ fn counts_of(vehicles: &[Value]) -> Vec<(String, f64, f64)> {
         .collect()
 }
 
+/// `fieldpilot_tick_helper_vehicle_steps_total`: the vehicle steps run off the loop thread.
+fn helper_steps(addr: &str) -> f64 {
+    let m = common::http_text(addr, "GET", "/api/v1/metrics", None).1;
+    metric(&m, "fieldpilot_tick_helper_vehicle_steps_total ")
+}
+
 /// Reads `/api/v1/events` until told to stop; returns the longest gap between events, s.
 fn sse_gaps(addr: String, stop: std::sync::Arc<std::sync::atomic::AtomicBool>) -> f64 {
     let mut s = TcpStream::connect(&addr).unwrap();
@@ -254,6 +260,7 @@ fn run(n: usize, window_s: f64) {
         std::thread::spawn(move || sse_gaps(a, s))
     };
     let before = counts(&addr);
+    let helped0 = helper_steps(&addr);
     let (c0, m0, t0) = (common::cpu_s(pid), common::cpu_s(mock_pid), Instant::now());
     let ticks0 = machine_ticks();
     let mut api = Vec::new();
@@ -286,6 +293,17 @@ fn run(n: usize, window_s: f64) {
         .collect();
     let (rss, mock_rss) = (common::rss_mb(pid), common::rss_mb(mock_pid));
     let m = common::http_text(&addr, "GET", "/api/v1/metrics", None).1;
+    // The share of the window's vehicle steps the loop thread's helpers ran (step_threads > 1).
+    let helped = {
+        let steps: f64 = before.iter().zip(&after).map(|(b, a)| a.2 - b.2).sum();
+        let d = metric(&m, "fieldpilot_tick_helper_vehicle_steps_total ") - helped0;
+        (d > 0.0).then(|| {
+            format!(
+                ", {:.0} % of them on the helper threads",
+                100.0 * d / steps.max(1.0)
+            )
+        })
+    };
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     let sse_gap = sse.join().unwrap_or(f64::NAN);
     let q = |name: &str| {
@@ -337,7 +355,8 @@ fn run(n: usize, window_s: f64) {
         if mock_batch { " (SCHED_BATCH)" } else { "" }
     );
     println!(
-        "     | control steps {rate:.1}/s a vehicle (median) | worst setpoints/steps {:.4} ({}: {} of {}) | GET /vehicles {:.1}/{:.1}/{:.1} ms ({} requests) | longest SSE gap {:.0} ms",
+        "     | control steps {rate:.1}/s a vehicle (median){} | worst setpoints/steps {:.4} ({}: {} of {}) | GET /vehicles {:.1}/{:.1}/{:.1} ms ({} requests) | longest SSE gap {:.0} ms",
+        helped.unwrap_or_default(),
         worst.0,
         worst.1,
         worst.2,

@@ -125,4 +125,8 @@ fn a_fleet_stepped_on_two_threads_flies_every_vehicle() {
         assert!((-1.2..-0.8).contains(&alt), "{name} at 1 m: {v}");
     }
     assert_eq!(metric(&d, "fieldpilot_tick_step_threads"), Some(2.0));
+    // The second thread really stepped vehicles (it claims them a few at a time alongside the
+    // loop thread; on a busy machine it may get fewer than half, never none in 200 steps).
+    let helped = metric(&d, "fieldpilot_tick_helper_vehicle_steps_total").unwrap_or(0.0);
+    assert!(helped > 0.0, "no vehicle stepped off the loop thread");
 }

@@ -168,6 +168,12 @@ fn write_loop_metrics(x: &mut Exposition, st: &Running) {
         sup.step_threads.load(std::sync::atomic::Ordering::Relaxed),
     );
     x.single(
+        "fieldpilot_tick_helper_vehicle_steps_total",
+        "counter",
+        "vehicle steps run by the loop thread's stepping threads (step_threads > 1), not by the loop thread",
+        sup.helper_steps.load(std::sync::atomic::Ordering::Relaxed),
+    );
+    x.single(
         "fieldpilot_loop_realtime_priority",
         "gauge",
         "the loop thread's SCHED_FIFO priority (0: normal scheduling; realtime_priority unset or refused)",

@@ -423,6 +423,8 @@ pub struct Supervisor {
     pub tick_cpu: std::sync::Arc<crate::timing::Samples>,
     /// The threads the last step ran its vehicles on (0 before the first step).
     pub step_threads: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+    /// Vehicle steps the loop thread's helpers ran (`step_threads` > 1), since the start.
+    pub helper_steps: std::sync::Arc<std::sync::atomic::AtomicU64>,
     /// How late the clock thread woke after each deadline (the OS's part of the jitter), s.
     pub clock_lateness: std::sync::Arc<crate::timing::Samples>,
     /// The nominal period, s.
@@ -766,6 +768,8 @@ struct Scratch {
     threads: usize,
     /// The threads the last step ran on.
     ran_on: usize,
+    /// Vehicle steps run on threads other than the loop thread, since the start.
+    off_loop: std::sync::Arc<std::sync::atomic::AtomicU64>,
 }
 
 /// This frame's vehicles and obstacles, gathered once per step and read by every vehicle's.
@@ -812,6 +816,10 @@ struct StepContext<'a> {
     logs: Option<&'a crate::flightlog::LogWriter>,
 }
 
+/// Vehicles a stepping thread claims at a time: small enough that the threads finish within a
+/// few vehicles' steps of each other, large enough that claiming costs nothing next to them.
+const VEHICLES_PER_CLAIM: usize = 8;
+
 /// One control step of every vehicle: observe → decide → plan the goal → gather obstacles →
 /// control → command → record → publish.
 fn step_all(vs: &mut [Vehicle], ctx: &StepContext, scratch: &mut Scratch) {
@@ -820,56 +828,62 @@ fn step_all(vs: &mut [Vehicle], ctx: &StepContext, scratch: &mut Scratch) {
     scratch.lanes.resize_with(lanes, Lane::default);
     let (frame, lanes) = (&scratch.frame, &mut scratch.lanes[..lanes]);
     scratch.ran_on = 1;
-    if let [lane] = lanes {
-        return step_lane(vs, ctx, frame, lane);
+    let Some((mine, helpers)) = lanes.split_first_mut() else {
+        return;
+    };
+    if helpers.is_empty() {
+        return step_lane(vs, ctx, frame, mine);
     }
-    let ran_on = &mut scratch.ran_on;
-    // A large fleet steps on `step_threads` cores: the vehicles split into equal parts, the first on
-    // this thread, each other on a thread of this step's own (joined before the step ends, so
-    // the step is still one step of every vehicle). A thread that cannot start leaves its part
-    // to this one.
-    let per_lane = vs.len().div_ceil(lanes.len());
-    let runtime = tokio::runtime::Handle::try_current().ok();
-    // Each part in a slot its thread takes it from: a part whose thread did not start is still
-    // in its slot afterwards.
-    type Part<'v> = std::sync::Mutex<Option<(&'v mut [Vehicle], &'v mut Lane)>>;
-    let parts: Vec<Part> = vs
-        .chunks_mut(per_lane)
-        .zip(lanes.iter_mut())
-        .map(|p| std::sync::Mutex::new(Some(p)))
+    // A large fleet steps on `step_threads` cores: the loop thread and threads of this step's own
+    // (joined before the step ends, so the step is still one step of every vehicle) claim the
+    // vehicles a few at a time until none is left. A thread that starts late, is preempted or
+    // cannot start at all leaves its share to the others instead of holding the step up.
+    let claims: Vec<std::sync::Mutex<Option<&mut [Vehicle]>>> = vs
+        .chunks_mut(VEHICLES_PER_CLAIM)
+        .map(|c| std::sync::Mutex::new(Some(c)))
         .collect();
-    fn take<'v>(p: &Part<'v>) -> Option<(&'v mut [Vehicle], &'v mut Lane)> {
-        p.lock().ok().and_then(|mut p| p.take())
-    }
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let claim_and_step = |lane: &mut Lane| -> u64 {
+        let mut stepped = 0;
+        loop {
+            let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let Some(slot) = claims.get(i) else {
+                return stepped;
+            };
+            if let Some(part) = slot.lock().ok().and_then(|mut p| p.take()) {
+                stepped += part.len() as u64;
+                step_lane(part, ctx, frame, lane);
+            }
+        }
+    };
+    let runtime = tokio::runtime::Handle::try_current().ok();
+    let ran_on = &mut scratch.ran_on;
+    let off_loop = &scratch.off_loop;
     std::thread::scope(|s| {
-        for part in parts.iter().skip(1) {
-            let runtime = runtime.clone();
+        for lane in helpers.iter_mut() {
+            let (runtime, claim_and_step) = (runtime.clone(), &claim_and_step);
             let started = std::thread::Builder::new()
                 .name("fieldpilot-step".into())
                 .spawn_scoped(s, move || {
                     // Commands run as tasks of the daemon's runtime, as from the loop thread.
                     let _runtime = runtime.as_ref().map(tokio::runtime::Handle::enter);
-                    if let Some((vs, lane)) = take(part) {
-                        step_lane(vs, ctx, frame, lane);
-                    }
+                    let n = claim_and_step(lane);
+                    off_loop.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
                 });
-            if started.is_ok() {
-                *ran_on += 1;
-            }
-            if let Err(e) = started {
-                // Logged at the 1st, 2nd, 4th, 8th, … time (it would otherwise be every step).
-                static FAILED: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-                let n = FAILED.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-                if n.is_power_of_two() {
-                    tracing::warn!(error = %e, times = n, "a stepping thread did not start: its vehicles step on the loop thread");
+            match started {
+                Ok(_) => *ran_on += 1,
+                Err(e) => {
+                    // Logged at the 1st, 2nd, 4th, 8th, … time (it would otherwise be every step).
+                    static FAILED: std::sync::atomic::AtomicU64 =
+                        std::sync::atomic::AtomicU64::new(0);
+                    let n = FAILED.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                    if n.is_power_of_two() {
+                        tracing::warn!(error = %e, times = n, "a stepping thread did not start: its vehicles step on the loop thread");
+                    }
                 }
             }
         }
-        for part in &parts {
-            if let Some((vs, lane)) = take(part) {
-                step_lane(vs, ctx, frame, lane);
-            }
-        }
+        claim_and_step(mine);
     });
 }
 
@@ -1264,6 +1278,8 @@ struct Loop {
     step_threads: usize,
     /// The threads the last step ran on.
     ran_on: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+    /// [`Supervisor::helper_steps`].
+    helper_steps: std::sync::Arc<std::sync::atomic::AtomicU64>,
     cancel: CancellationToken,
 }
 
@@ -1277,6 +1293,7 @@ impl Loop {
         let mut seen_frames = self.world.borrow().stats.frames;
         let mut scratch = Scratch {
             threads: self.step_threads,
+            off_loop: self.helper_steps.clone(),
             ..Scratch::default()
         };
         let mut last_step: Option<std::time::Instant> = None;
@@ -1513,6 +1530,7 @@ pub fn spawn(
     let tick_busy = std::sync::Arc::new(crate::timing::Samples::default());
     let tick_cpu = std::sync::Arc::new(crate::timing::Samples::default());
     let step_threads = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let helper_steps = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
     let clock_lateness = std::sync::Arc::new(crate::timing::Samples::default());
     let latency = vs
         .iter()
@@ -1533,6 +1551,7 @@ pub fn spawn(
         clock: clock_lateness.clone(),
         step_threads: tick_clock.step_threads.max(1),
         ran_on: step_threads.clone(),
+        helper_steps: helper_steps.clone(),
         cancel: cancel.clone(),
     };
     // The loop runs on `host` (the mocap source's thread), woken by each new mocap frame (and
@@ -1556,6 +1575,7 @@ pub fn spawn(
         tick_busy,
         tick_cpu,
         step_threads,
+        helper_steps,
         clock_lateness,
         period_s: period,
         latency,
