@@ -969,8 +969,11 @@ async fn a_udpin_link_is_pinned_to_its_vehicle_and_spoofing_neither_diverts_nor_
     };
     v.outage(Duration::from_secs(8));
     let lost_at = tokio::time::Instant::now();
+    // Awaited on the outage count, not on `connected`: once the link is lost the spoofer's
+    // next heartbeat (10 ms later) may re-pin it as the vehicle that moved, so `connected` can
+    // be false for less time than this task takes to look at it on a loaded machine (CI).
     let s = until(&mut st, "link lost despite spoofed heartbeats", 6, |s| {
-        !s.connected
+        s.outages >= 1
     })
     .await;
     assert!(
