@@ -16,7 +16,8 @@
 //!
 //! `cargo bench --bench reaction [-- FILTER]` (FILTER: `RATExMOCAP`, e.g. `100x240`, or
 //! `bridge`); `FIELDPILOT_BENCH_STEPS` (default 100) steps per run; `FIELDPILOT_BENCH_REALTIME=N`
-//! runs the daemon's loop thread `SCHED_FIFO` at N (`realtime_priority`; needs the privilege).
+//! runs the daemon's loop thread `SCHED_FIFO` at N (`realtime_priority`; needs the privilege);
+//! `FIELDPILOT_BENCH_TELEMETRY_HZ=N` asks the vehicle for its telemetry at N Hz (`telemetry_hz`).
 
 use fieldpilot::link::udp::Udp;
 use mavlink::dialects::common::MavMessage;
@@ -31,6 +32,16 @@ mod common;
 /// `SCHED_FIFO`), as a config line; none by default.
 fn realtime() -> String {
     common::config_line_from_env("FIELDPILOT_BENCH_REALTIME", "realtime_priority")
+}
+
+/// `FIELDPILOT_BENCH_TELEMETRY_HZ=N`: the vehicle's `telemetry_hz = N` (the daemon asks the mock
+/// vehicle for its position and attitude at N Hz instead of its own 30 and 50 Hz: the bridge
+/// reads none of it), as a config line; none by default.
+fn telemetry() -> String {
+    std::env::var("FIELDPILOT_BENCH_TELEMETRY_HZ")
+        .ok()
+        .and_then(|v| v.parse::<f64>().ok())
+        .map_or(String::new(), |hz| format!("telemetry_hz = {hz:?}\n"))
 }
 
 /// The pose steps between ±this, m (small enough for the world's jump filter at 240 Hz:
@@ -243,9 +254,10 @@ fn daemon_run(rate: u32, mocap: u32, n: usize) -> Row {
     let tap = Tap::start(vehicle);
     let json_port = free_port();
     let cfg = format!(
-        "rate_hz = {rate}.0\n{}[mocap.source]\nkind = \"json\"\nbind = \"127.0.0.1:{json_port}\"\n[[mocap.world.bodies]]\nname = \"drone1\"\nrole = \"vehicle\"\n[[vehicles]]\nname = \"drone1\"\nflavour = \"px4\"\n[vehicles.link]\naddress = \"udpout:{}\"\ntarget_system = 1\n",
+        "rate_hz = {rate}.0\n{}[mocap.source]\nkind = \"json\"\nbind = \"127.0.0.1:{json_port}\"\n[[mocap.world.bodies]]\nname = \"drone1\"\nrole = \"vehicle\"\n[[vehicles]]\nname = \"drone1\"\nflavour = \"px4\"\n[vehicles.link]\naddress = \"udpout:{}\"\ntarget_system = 1\n{}",
         realtime(),
-        tap.addr
+        tap.addr,
+        telemetry()
     );
     let path = common::temp_file(&format!("reaction-{rate}-{mocap}.toml"), &cfg);
     let d = common::Daemon::start_with_env(
