@@ -524,3 +524,82 @@ fn the_vehicles_own_mode_is_the_truth_and_a_refused_takeoff_disarms() {
     );
     assert!(-s.pos("drone1").unwrap()[2] < 0.2, "never left the ground");
 }
+
+/// The daemon's own control loop hangs (the `loop_stall` drill: its thread blocks for 5 s, as
+/// on a bug or a stuck call) while the vehicle flies towards a point: the link's watchdog holds
+/// the vehicle at zero velocity half a second after the last step, instead of streaming its
+/// last velocity on, and commands it to land after 2 s; `/metrics` shows the stall while it
+/// lasts; when the loop is back it finds the vehicle landing by itself and lets it land.
+#[test]
+fn a_stalled_control_loop_holds_the_vehicle_then_lands_it() {
+    let d = Daemon::with_config("loop-stall.toml", &lab_simulated_position());
+    let mut ev = d.events();
+    take_off(&d, &mut ev, "drone1", 1.0);
+    let start = ev.mode("drone1", "hovering", 1.0).pos("drone1").unwrap();
+    // 3 m away: it is still on its way when the loop stalls.
+    let far = [start[0] + 3.0, start[1], -1.0];
+    track(
+        &d,
+        &format!(
+            r#"{{"target": {{"point": [{}, {}, {}]}}}}"#,
+            far[0], far[1], far[2]
+        ),
+    );
+    let speed = |s: &Sample| {
+        let v = &s.vehicle("drone1")["velocity_ned"];
+        (0..2)
+            .map(|i| v[i].as_f64().unwrap_or(0.0).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    };
+    let moving = ev.until("on its way at 0.6 m/s", 10.0, |_| {}, |s| speed(s) > 0.6);
+    let (p0, v0) = (moving.pos("drone1").unwrap(), speed(&moving));
+    post(
+        &d,
+        "/mock/faults",
+        r#"{"fault": "loop_stall", "target": "loop", "duration_s": 5}"#,
+    );
+    let t0 = Instant::now();
+    // While it lasts, the API (on its own threads) says so.
+    std::thread::sleep(Duration::from_millis(1500));
+    let (_, m) = common::http_text(&d.addr, "GET", "/api/v1/metrics", None);
+    let age: f64 = m
+        .lines()
+        .find_map(|l| l.strip_prefix("fieldpilot_loop_step_age_seconds "))
+        .and_then(|v| v.trim().parse().ok())
+        .expect("fieldpilot_loop_step_age_seconds in /metrics");
+    assert!(
+        age >= 1.0,
+        "the loop's last step {age} s ago, 1.5 s into the stall"
+    );
+    // The loop is back after 5 s: the vehicle was told to land by its link, and is landing
+    // where it was held.
+    let back = ev.until(
+        "the vehicle in AUTO.LAND, from its own heartbeat",
+        15.0,
+        |_| {},
+        |s| s.vehicle("drone1")["vehicle_mode"] == "AUTO.LAND",
+    );
+    let p1 = back.pos("drone1").unwrap();
+    let moved = ((p1[0] - p0[0]).powi(2) + (p1[1] - p0[1]).powi(2)).sqrt();
+    println!(
+        "loop stall: at {v0:.2} m/s, held within {moved:.2} m, landing seen {:.1} s after the stall began",
+        (back.t - t0).as_secs_f64()
+    );
+    // On its last velocity it would have flown on for 5 s, past its point into the geofence
+    // (≥ 2.5 m from here; measured without the watchdog: to 3.5 m, then `geofence`); held, it
+    // stops within half a second's flight and its braking (1.3–1.4 m at 0.7 m/s and rising).
+    assert!(moved < 2.0, "moved {moved} m at {v0} m/s");
+    let landed = ev.until(
+        "landed and disarmed",
+        40.0,
+        |_| {},
+        |s| s.vehicle("drone1")["armed"] == false && -s.pos("drone1").unwrap()[2] < 0.2,
+    );
+    let p2 = landed.pos("drone1").unwrap();
+    assert!(
+        ((p2[0] - p1[0]).powi(2) + (p2[1] - p1[1]).powi(2)).sqrt() < 0.3,
+        "landed where it was held: {p2:?} (held at {p1:?})"
+    );
+    assert_ne!(landed.mode("drone1"), "tracking");
+}

@@ -22,6 +22,10 @@ pub(super) enum FaultKind {
     RcModeSwitch,
     /// The vehicle denies take-offs for `duration_s` (a failing pre-flight check).
     RefuseTakeoff,
+    /// The daemon's own control loop hangs for `duration_s` (target `"loop"`): its thread
+    /// blocks, as on a bug or a stuck system call, and the links' watchdog holds the vehicles,
+    /// then lands them.
+    LoopStall,
 }
 
 crate::api_type! {
@@ -38,7 +42,7 @@ crate::api_type! {
 
 impl Schema for FaultKind {
     fn schema() -> Value {
-        json!({"type": "string", "enum": ["mocap_dropout", "link_outage", "rc_mode_switch", "refuse_takeoff"]})
+        json!({"type": "string", "enum": ["mocap_dropout", "link_outage", "rc_mode_switch", "refuse_takeoff", "loop_stall"]})
     }
 }
 
@@ -72,6 +76,16 @@ pub(super) async fn mock_fault(
         )
     };
     match f.fault {
+        FaultKind::LoopStall => {
+            if f.target != "loop" {
+                return Err(ApiError::new(
+                    StatusCode::NOT_FOUND,
+                    "unknown_target",
+                    format!("a loop stall's target is \"loop\", not {:?}", f.target),
+                ));
+            }
+            st.supervisor.stall_loop(f.duration_s);
+        }
         FaultKind::MocapDropout => {
             if !lab.bodies.contains(&f.target) {
                 return Err(unknown("body"));

@@ -167,6 +167,14 @@ fn write_loop_metrics(x: &mut Exposition, st: &Running) {
         "the threads the last control step ran its vehicles on (step_threads; 1: the loop thread)",
         sup.step_threads.load(std::sync::atomic::Ordering::Relaxed),
     );
+    if let Some(age) = sup.step_age_s() {
+        x.single(
+            "fieldpilot_loop_step_age_seconds",
+            "gauge",
+            "since the control loop last finished a step (over 0.5 s: stalled, the links hold the vehicles, then land them)",
+            age,
+        );
+    }
     x.single(
         "fieldpilot_tick_helper_vehicle_steps_total",
         "counter",

@@ -152,7 +152,19 @@ pub struct LinkState {
     /// TIMESYNC requests of the vehicle answered (PX4 learns our clock from them, to convert
     /// the vision stamps).
     pub timesync_answers: u64,
+    /// The control loop has not stepped this vehicle for [`LOOP_STALL_S`]: the session holds it
+    /// (zero velocity) and lands it after [`LOOP_STALL_LAND_S`].
+    pub loop_stalled: bool,
+    /// Times that happened.
+    pub loop_stalls: u64,
 }
+
+/// The control loop steps every vehicle at `rate_hz` (10–500 Hz), frames or not: a vehicle it
+/// has not stepped for this long is flown by nothing, and its stream would repeat the last
+/// velocity. The session then streams zero velocity instead (the vehicle brakes and holds).
+pub const LOOP_STALL_S: f64 = 0.5;
+/// ... and after this long, with the vehicle armed, commands it to land (once a stall).
+pub const LOOP_STALL_LAND_S: f64 = 2.0;
 
 /// The velocity setpoint being streamed.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -264,9 +276,20 @@ pub struct LinkHandle {
     /// Mocap datagram arrival → the setpoint computed from it written to the socket, s.
     pub latency: Arc<crate::timing::Samples>,
     direct: Option<Arc<Direct>>,
+    /// When the control loop last stepped this vehicle ([`super::timesync::now_ns`]; 0: never).
+    loop_seen: Arc<std::sync::atomic::AtomicI64>,
 }
 
 impl LinkHandle {
+    /// The control loop stepped this vehicle (every step, whatever its mode): the session's
+    /// watchdog on the loop (see [`LOOP_STALL_S`]) starts with the first.
+    pub fn note_step(&self) {
+        self.loop_seen.store(
+            super::timesync::now_ns(),
+            std::sync::atomic::Ordering::Relaxed,
+        );
+    }
+
     /// Sends a command and waits for its typed outcome.
     pub async fn command(&self, cmd: VehicleCommand) -> CommandOutcome {
         if let VehicleCommand::Takeoff { altitude_m } = cmd {
@@ -520,6 +543,7 @@ fn spawn_conn(cfg: LinkConfig, conn: Conn, cancel: CancellationToken) -> LinkHan
     let (sp_tx, sp_rx) = watch::channel(None);
     let (state_tx, state_rx) = watch::channel(LinkState::default());
     let latency = Arc::new(crate::timing::Samples::default());
+    let loop_seen = Arc::new(std::sync::atomic::AtomicI64::new(0));
     let direct = match &conn {
         Conn::Udp(u) => Some(Arc::new(Direct {
             udp: u.clone(),
@@ -544,7 +568,7 @@ fn spawn_conn(cfg: LinkConfig, conn: Conn, cancel: CancellationToken) -> LinkHan
         req_rx,
         sp_rx,
         state_tx,
-        latency.clone(),
+        (latency.clone(), loop_seen.clone()),
         cancel,
     ));
     LinkHandle {
@@ -553,6 +577,7 @@ fn spawn_conn(cfg: LinkConfig, conn: Conn, cancel: CancellationToken) -> LinkHan
         state: state_rx,
         latency,
         direct,
+        loop_seen,
     }
 }
 
@@ -764,6 +789,10 @@ struct Session {
     /// That message was asked for and its ACK has not come: one ACK advances (a duplicated
     /// one does not skip the next message).
     rates_awaiting: bool,
+    /// [`LinkHandle::note_step`]'s clock.
+    loop_seen: Arc<std::sync::atomic::AtomicI64>,
+    /// This stall's land command was sent.
+    stall_landing: bool,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -774,11 +803,15 @@ async fn run(
     mut requests: mpsc::Receiver<Request>,
     mut setpoint: watch::Receiver<Option<StreamSetpoint>>,
     state_tx: watch::Sender<LinkState>,
-    latency: Arc<crate::timing::Samples>,
+    (latency, loop_seen): (
+        Arc<crate::timing::Samples>,
+        Arc<std::sync::atomic::AtomicI64>,
+    ),
     cancel: CancellationToken,
 ) {
     let mut inbound = Inbound::open(&conn, cancel.clone());
     let mut s = Session::new(cfg, conn, direct, state_tx, latency);
+    s.loop_seen = loop_seen;
     let mut heartbeat = tokio::time::interval(Duration::from_secs(1));
     let mut stream = tokio::time::interval(Duration::from_secs_f64(s.stream_period_s));
     let mut tick = tokio::time::interval(Duration::from_millis(50));
@@ -871,6 +904,8 @@ impl Session {
             own_sent: 0,
             rates_next: Some(0),
             rates_awaiting: false,
+            loop_seen: Arc::default(),
+            stall_landing: false,
         }
     }
 
@@ -952,6 +987,16 @@ impl Session {
             let last = d.last_send_ns.load(std::sync::atomic::Ordering::Relaxed);
             last > 0 && (super::timesync::now_ns() - last) as f64 * 1e-9 < self.stream_period_s
         });
+        // The loop stalled: the vehicle is held, not flown on its last velocity.
+        let current = match current {
+            Some(_) if self.st.loop_stalled => Some(StreamSetpoint {
+                vel_ned: Vec3::zeros(),
+                yaw_rate: 0.0,
+                mocap_arrival: None,
+                sent: false,
+            }),
+            c => c,
+        };
         if let Some(sp) = current.filter(|sp| !(sp.sent && direct_recent)) {
             if send_setpoint(
                 &self.conn,
@@ -968,11 +1013,43 @@ impl Session {
         }
     }
 
+    /// The watchdog on the control loop: a vehicle it has not stepped for [`LOOP_STALL_S`] is
+    /// held at zero velocity; after [`LOOP_STALL_LAND_S`], armed, commanded to land (once).
+    async fn check_loop(&mut self) {
+        let seen = self.loop_seen.load(std::sync::atomic::Ordering::Relaxed);
+        if seen == 0 {
+            return; // not stepped yet: the loop is starting, or there is none (a bare link)
+        }
+        let age_s = (super::timesync::now_ns() - seen) as f64 * 1e-9;
+        if age_s < LOOP_STALL_S {
+            if self.st.loop_stalled {
+                tracing::warn!(address = %self.cfg.address, "the control loop steps the vehicle again");
+                self.st.loop_stalled = false;
+                self.stall_landing = false;
+            }
+            return;
+        }
+        if !self.st.loop_stalled {
+            self.st.loop_stalled = true;
+            self.st.loop_stalls += 1;
+            tracing::error!(address = %self.cfg.address, stalled_s = age_s, "the control loop has stopped stepping the vehicle: holding it at zero velocity");
+        }
+        let linked = self.connected_target().is_some();
+        if age_s >= LOOP_STALL_LAND_S && !self.stall_landing && self.st.telemetry.armed && linked {
+            self.stall_landing = true;
+            tracing::error!(address = %self.cfg.address, stalled_s = age_s, "the control loop is still stalled: landing the vehicle");
+            let (tx, _) = oneshot::channel();
+            self.on_request(Request::Command(VehicleCommand::Land, tx))
+                .await;
+        }
+    }
+
     /// Every 50 ms: the link's health, the parameter write's and the commands' clocks, and the
     /// published state.
     async fn on_clock(&mut self) {
         let now = self.now_s();
         self.check_link(now);
+        self.check_loop().await;
         self.param_clock(now).await;
         self.command_clock(now).await;
         if let Some(d) = &self.direct {

@@ -425,6 +425,10 @@ pub struct Supervisor {
     pub step_threads: std::sync::Arc<std::sync::atomic::AtomicUsize>,
     /// Vehicle steps the loop thread's helpers ran (`step_threads` > 1), since the start.
     pub helper_steps: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    /// When the loop last finished a step ([`crate::link::timesync::now_ns`]; 0: not yet).
+    last_step_ns: std::sync::Arc<std::sync::atomic::AtomicI64>,
+    /// A drill (`POST /mock/faults` `loop_stall`): the loop thread blocks until then (ns).
+    stall_until_ns: std::sync::Arc<std::sync::atomic::AtomicI64>,
     /// How late the clock thread woke after each deadline (the OS's part of the jitter), s.
     pub clock_lateness: std::sync::Arc<crate::timing::Samples>,
     /// The nominal period, s.
@@ -444,6 +448,19 @@ crate::api_type! {
 }
 
 impl Supervisor {
+    /// Seconds since the loop last finished a step (`None` before the first).
+    pub fn step_age_s(&self) -> Option<f64> {
+        let last = self.last_step_ns.load(std::sync::atomic::Ordering::Relaxed);
+        (last > 0).then(|| (crate::link::timesync::now_ns() - last) as f64 * 1e-9)
+    }
+
+    /// The `loop_stall` drill: the loop thread blocks for `duration_s` after its next step.
+    pub fn stall_loop(&self, duration_s: f64) {
+        let until = crate::link::timesync::now_ns() + (duration_s * 1e9) as i64;
+        self.stall_until_ns
+            .store(until, std::sync::atomic::Ordering::Relaxed);
+    }
+
     /// Sends a request and waits until the state machine took it and, for take-off, land and
     /// emergency stop, the vehicle accepted the commands.
     pub async fn request(&self, vehicle: &str, op: Operator) -> Result<(), RequestError> {
@@ -931,6 +948,7 @@ impl Frame {
 /// control → command → record → publish.
 fn step_lane(vs: &mut [Vehicle], ctx: &StepContext, frame: &Frame, lane: &mut Lane) {
     for v in vs.iter_mut() {
+        v.link.note_step();
         decide(v, ctx);
         let me = body_of(v, ctx.snapshot);
         let pose = pose_due(v, me, ctx);
@@ -1280,6 +1298,10 @@ struct Loop {
     ran_on: std::sync::Arc<std::sync::atomic::AtomicUsize>,
     /// [`Supervisor::helper_steps`].
     helper_steps: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    /// [`Supervisor::last_step_ns`].
+    last_step_ns: std::sync::Arc<std::sync::atomic::AtomicI64>,
+    /// [`Supervisor::stall_until_ns`].
+    stall_until_ns: std::sync::Arc<std::sync::atomic::AtomicI64>,
     cancel: CancellationToken,
 }
 
@@ -1340,11 +1362,32 @@ impl Loop {
                 return;
             }
             self.busy.record(started.elapsed().as_secs_f64());
+            self.last_step_ns.store(
+                crate::link::timesync::now_ns(),
+                std::sync::atomic::Ordering::Relaxed,
+            );
+            self.drill_stall();
             self.ran_on
                 .store(scratch.ran_on, std::sync::atomic::Ordering::Relaxed);
             if let (Some(a), Some(b)) = (cpu_started, crate::timing::thread_cpu_s()) {
                 self.cpu.record(b - a);
             }
+        }
+    }
+
+    /// The `loop_stall` drill: blocks the loop thread (mocap ingest, steps, setpoints, vision
+    /// poses) until its end, as a hung step would.
+    fn drill_stall(&self) {
+        let until = self
+            .stall_until_ns
+            .swap(0, std::sync::atomic::Ordering::Relaxed);
+        let left = until - crate::link::timesync::now_ns();
+        if left > 0 {
+            tracing::warn!(
+                stall_s = left as f64 * 1e-9,
+                "drill: the control loop stalls"
+            );
+            std::thread::sleep(Duration::from_nanos(left as u64));
         }
     }
 
@@ -1531,6 +1574,8 @@ pub fn spawn(
     let tick_cpu = std::sync::Arc::new(crate::timing::Samples::default());
     let step_threads = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
     let helper_steps = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let last_step_ns = std::sync::Arc::new(std::sync::atomic::AtomicI64::new(0));
+    let stall_until_ns = std::sync::Arc::new(std::sync::atomic::AtomicI64::new(0));
     let clock_lateness = std::sync::Arc::new(crate::timing::Samples::default());
     let latency = vs
         .iter()
@@ -1552,6 +1597,8 @@ pub fn spawn(
         step_threads: tick_clock.step_threads.max(1),
         ran_on: step_threads.clone(),
         helper_steps: helper_steps.clone(),
+        last_step_ns: last_step_ns.clone(),
+        stall_until_ns: stall_until_ns.clone(),
         cancel: cancel.clone(),
     };
     // The loop runs on `host` (the mocap source's thread), woken by each new mocap frame (and
@@ -1576,6 +1623,8 @@ pub fn spawn(
         tick_cpu,
         step_threads,
         helper_steps,
+        last_step_ns,
+        stall_until_ns,
         clock_lateness,
         period_s: period,
         latency,
