@@ -530,9 +530,11 @@ fn the_vehicles_own_mode_is_the_truth_and_a_refused_takeoff_disarms() {
 /// the vehicle at zero velocity half a second after the last step, instead of streaming its
 /// last velocity on, and commands it to land after 2 s; `/metrics` shows the stall while it
 /// lasts; when the loop is back it finds the vehicle landing by itself and lets it land.
-#[test]
-fn a_stalled_control_loop_holds_the_vehicle_then_lands_it() {
-    let d = Daemon::with_config("loop-stall.toml", &lab_simulated_position());
+fn stalled_loop(flavour: &str, land_mode: &str) {
+    let cfg =
+        lab_simulated_position().replace("flavour = \"px4\"", &format!("flavour = \"{flavour}\""));
+    assert!(cfg.contains(&format!("flavour = \"{flavour}\"")));
+    let d = Daemon::with_config(&format!("loop-stall-{flavour}.toml"), &cfg);
     let mut ev = d.events();
     take_off(&d, &mut ev, "drone1", 1.0);
     let start = ev.mode("drone1", "hovering", 1.0).pos("drone1").unwrap();
@@ -575,15 +577,15 @@ fn a_stalled_control_loop_holds_the_vehicle_then_lands_it() {
     // The loop is back after 5 s: the vehicle was told to land by its link, and is landing
     // where it was held.
     let back = ev.until(
-        "the vehicle in AUTO.LAND, from its own heartbeat",
+        &format!("the vehicle in {land_mode}, from its own heartbeat"),
         15.0,
         |_| {},
-        |s| s.vehicle("drone1")["vehicle_mode"] == "AUTO.LAND",
+        |s| s.vehicle("drone1")["vehicle_mode"] == land_mode,
     );
     let p1 = back.pos("drone1").unwrap();
     let moved = ((p1[0] - p0[0]).powi(2) + (p1[1] - p0[1]).powi(2)).sqrt();
     println!(
-        "loop stall: at {v0:.2} m/s, held within {moved:.2} m, landing seen {:.1} s after the stall began",
+        "loop stall ({flavour}): at {v0:.2} m/s, held within {moved:.2} m, landing seen {:.1} s after the stall began",
         (back.t - t0).as_secs_f64()
     );
     // On its last velocity it would have flown on for 5 s, past its point into the geofence
@@ -602,4 +604,14 @@ fn a_stalled_control_loop_holds_the_vehicle_then_lands_it() {
         "landed where it was held: {p2:?} (held at {p1:?})"
     );
     assert_ne!(landed.mode("drone1"), "tracking");
+}
+
+#[test]
+fn a_stalled_control_loop_holds_a_px4_then_lands_it() {
+    stalled_loop("px4", "AUTO.LAND");
+}
+
+#[test]
+fn a_stalled_control_loop_holds_an_ardupilot_then_lands_it() {
+    stalled_loop("ardupilot", "LAND");
 }
