@@ -281,13 +281,12 @@ pub struct LinkHandle {
 }
 
 impl LinkHandle {
-    /// The control loop stepped this vehicle (every step, whatever its mode): the session's
-    /// watchdog on the loop (see [`LOOP_STALL_S`]) starts with the first.
-    pub fn note_step(&self) {
-        self.loop_seen.store(
-            super::timesync::now_ns(),
-            std::sync::atomic::Ordering::Relaxed,
-        );
+    /// The control loop stepped this vehicle at `at_ns` ([`super::timesync::now_ns`]; every
+    /// step, whatever its mode): the session's watchdog on the loop (see [`LOOP_STALL_S`])
+    /// starts with the first.
+    pub fn note_step(&self, at_ns: i64) {
+        self.loop_seen
+            .store(at_ns, std::sync::atomic::Ordering::Relaxed);
     }
 
     /// Sends a command and waits for its typed outcome.

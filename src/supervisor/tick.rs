@@ -947,8 +947,9 @@ impl Frame {
 /// One control step of each of `vs`: observe → decide → plan the goal → gather obstacles →
 /// control → command → record → publish.
 fn step_lane(vs: &mut [Vehicle], ctx: &StepContext, frame: &Frame, lane: &mut Lane) {
+    let stepped_at = crate::link::timesync::now_ns();
     for v in vs.iter_mut() {
-        v.link.note_step();
+        v.link.note_step(stepped_at);
         decide(v, ctx);
         let me = body_of(v, ctx.snapshot);
         let pose = pose_due(v, me, ctx);
