@@ -6,4 +6,5 @@
 
 pub mod machine;
 pub mod neighbours;
+pub mod pool;
 pub mod tick;

@@ -779,8 +779,10 @@ impl Trigger {
 struct Scratch {
     /// What every vehicle's step reads of this frame.
     frame: Frame,
-    /// One per thread that steps vehicles ([`lanes_for`]).
-    lanes: Vec<Lane>,
+    /// The loop thread's own buffers (each helper has its own).
+    lane: Lane,
+    /// The threads that step a large fleet's other parts ([`lanes_for`]).
+    pool: super::pool::Pool<Lane>,
     /// The most threads a step runs on ([`TickClock::step_threads`]).
     threads: usize,
     /// The threads the last step ran on.
@@ -841,20 +843,17 @@ const VEHICLES_PER_CLAIM: usize = 8;
 /// control → command → record → publish.
 fn step_all(vs: &mut [Vehicle], ctx: &StepContext, scratch: &mut Scratch) {
     scratch.frame.gather(vs, ctx);
-    let lanes = lanes_for(vs.len(), scratch.threads);
-    scratch.lanes.resize_with(lanes, Lane::default);
-    let (frame, lanes) = (&scratch.frame, &mut scratch.lanes[..lanes]);
+    let helpers = lanes_for(vs.len(), scratch.threads) - 1;
+    let (frame, mine) = (&scratch.frame, &mut scratch.lane);
     scratch.ran_on = 1;
-    let Some((mine, helpers)) = lanes.split_first_mut() else {
-        return;
-    };
-    if helpers.is_empty() {
+    if helpers == 0 {
         return step_lane(vs, ctx, frame, mine);
     }
-    // A large fleet steps on `step_threads` cores: the loop thread and threads of this step's own
-    // (joined before the step ends, so the step is still one step of every vehicle) claim the
-    // vehicles a few at a time until none is left. A thread that starts late, is preempted or
-    // cannot start at all leaves its share to the others instead of holding the step up.
+    // A large fleet steps on `step_threads` cores: the loop thread and its helpers (kept from
+    // step to step, done before the step ends, so the step is still one step of every vehicle)
+    // claim the vehicles a few at a time until none is left. A thread that wakes late, is
+    // preempted or cannot start at all leaves its share to the others instead of holding the
+    // step up.
     let claims: Vec<std::sync::Mutex<Option<&mut [Vehicle]>>> = vs
         .chunks_mut(VEHICLES_PER_CLAIM)
         .map(|c| std::sync::Mutex::new(Some(c)))
@@ -873,35 +872,17 @@ fn step_all(vs: &mut [Vehicle], ctx: &StepContext, scratch: &mut Scratch) {
             }
         }
     };
-    let runtime = tokio::runtime::Handle::try_current().ok();
-    let ran_on = &mut scratch.ran_on;
-    let off_loop = &scratch.off_loop;
-    std::thread::scope(|s| {
-        for lane in helpers.iter_mut() {
-            let (runtime, claim_and_step) = (runtime.clone(), &claim_and_step);
-            let started = std::thread::Builder::new()
-                .name("fieldpilot-step".into())
-                .spawn_scoped(s, move || {
-                    // Commands run as tasks of the daemon's runtime, as from the loop thread.
-                    let _runtime = runtime.as_ref().map(tokio::runtime::Handle::enter);
-                    let n = claim_and_step(lane);
-                    off_loop.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
-                });
-            match started {
-                Ok(_) => *ran_on += 1,
-                Err(e) => {
-                    // Logged at the 1st, 2nd, 4th, 8th, … time (it would otherwise be every step).
-                    static FAILED: std::sync::atomic::AtomicU64 =
-                        std::sync::atomic::AtomicU64::new(0);
-                    let n = FAILED.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-                    if n.is_power_of_two() {
-                        tracing::warn!(error = %e, times = n, "a stepping thread did not start: its vehicles step on the loop thread");
-                    }
-                }
-            }
-        }
-        claim_and_step(mine);
-    });
+    let ran = scratch.pool.run(helpers, &claim_and_step, mine);
+    scratch.ran_on = ran.threads;
+    scratch
+        .off_loop
+        .fetch_add(ran.helper_steps, std::sync::atomic::Ordering::Relaxed);
+    if ran.panicked > 0 {
+        tracing::error!(
+            threads = ran.panicked,
+            "a stepping thread's step panicked: some vehicles missed this step"
+        );
+    }
 }
 
 impl Frame {
