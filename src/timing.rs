@@ -6,7 +6,7 @@ use std::sync::Mutex;
 
 /// Puts the calling thread under `SCHED_FIFO` at `priority` (1–99): it then runs whenever it is
 /// ready, ahead of every normal thread of the machine (the kernel's real-time throttling still
-/// keeps 5 % of each second for them). Threads it starts inherit it (a step's own threads, see
+/// keeps 5 % of each second for them). Threads it starts inherit it (the step's helpers, see
 /// `step_threads`; the runtime's blocking threads, which resolve a host name). The OS's refusal
 /// (no `CAP_SYS_NICE`, and a `RLIMIT_RTPRIO` below `priority`) as its text.
 pub fn set_realtime(priority: u8) -> Result<(), String> {
