@@ -157,22 +157,23 @@ fn the_official_prometheus_parser_reads_every_family_once_with_its_type() {
     assert!(busy_p99 > 0.0 && busy_p99 < 1.0, "{busy_p99}");
     let steps = value(&families, "fieldpilot_tick_busy_seconds_count", &[]).expect("step count");
     assert!(steps > 10.0, "{steps}");
-    // The step's CPU time is never more than its wall time (same steps, same window).
+    // A step's CPU time is never more than its wall time: the CPU time is measured in one step
+    // of four, so its median is within the steps' spread of wall times.
     let cpu_p50 = value(
         &families,
         "fieldpilot_tick_cpu_seconds",
         &[("quantile", "0.5")],
     )
     .expect("step CPU p50");
-    let busy_p50 = value(
-        &families,
-        "fieldpilot_tick_busy_seconds",
-        &[("quantile", "0.5")],
-    )
-    .expect("step work p50");
     assert!(
-        cpu_p50 > 0.0 && cpu_p50 <= busy_p50 * 1.01 + 1e-5,
-        "{cpu_p50} vs {busy_p50}"
+        cpu_p50 > 0.0 && cpu_p50 <= busy_p99 * 1.01 + 1e-5,
+        "{cpu_p50} vs {busy_p99}"
+    );
+    let cpu_steps =
+        value(&families, "fieldpilot_tick_cpu_seconds_count", &[]).expect("CPU sample count");
+    assert!(
+        (cpu_steps - steps / 4.0).abs() <= 2.0,
+        "{cpu_steps} CPU samples for {steps} steps"
     );
     let latency = value(
         &families,

@@ -205,7 +205,7 @@ fn write_loop_metrics(x: &mut Exposition, st: &Running) {
     );
     x.summaries(
         "fieldpilot_tick_cpu_seconds",
-        "the loop thread's CPU time in one control step (the work less the time it was preempted), recent steps",
+        "the loop thread's CPU time in one control step (the work less the time it was preempted), one recent step in four",
         &one(sup.tick_cpu.summary()),
     );
     if let Some(logs) = &sup.logs {

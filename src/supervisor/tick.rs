@@ -1287,6 +1287,10 @@ struct Loop {
     cancel: CancellationToken,
 }
 
+/// The loop thread's CPU time is measured for one step in this many
+/// (`fieldpilot_tick_cpu_seconds`).
+const CPU_SAMPLE_EVERY: u64 = 4;
+
 impl Loop {
     /// The clock: wait until the world has a new mocap frame or the deadline clock is due, ask
     /// the [`Trigger`] whether a step runs, run it. Runs as a task of the mocap source's own
@@ -1301,6 +1305,7 @@ impl Loop {
             ..Scratch::default()
         };
         let mut last_step: Option<std::time::Instant> = None;
+        let mut steps: u64 = 0;
         while !self.cancel.is_cancelled() {
             // Woken at least every 100 ms to see a cancel.
             let deadline = trigger
@@ -1331,7 +1336,14 @@ impl Loop {
                 );
             }
             let started = std::time::Instant::now();
-            let cpu_started = crate::timing::thread_cpu_s();
+            // The thread's CPU clock is a system call (no vDSO): read around one step in
+            // `CPU_SAMPLE_EVERY`, not two more calls beside a frame's three.
+            steps += 1;
+            let cpu_started = if steps % CPU_SAMPLE_EVERY == 1 {
+                crate::timing::thread_cpu_s()
+            } else {
+                None
+            };
             if let Some(prev) = last_step.replace(started) {
                 self.jitter
                     .record(((started - prev).as_secs_f64() - self.period).abs());
@@ -1351,8 +1363,10 @@ impl Loop {
             self.drill_stall();
             self.ran_on
                 .store(scratch.ran_on, std::sync::atomic::Ordering::Relaxed);
-            if let (Some(a), Some(b)) = (cpu_started, crate::timing::thread_cpu_s()) {
-                self.cpu.record(b - a);
+            if let Some(a) = cpu_started {
+                if let Some(b) = crate::timing::thread_cpu_s() {
+                    self.cpu.record(b - a);
+                }
             }
         }
     }
