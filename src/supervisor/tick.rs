@@ -878,10 +878,17 @@ fn step_all(vs: &mut [Vehicle], ctx: &StepContext, scratch: &mut Scratch) {
         .off_loop
         .fetch_add(ran.helper_steps, std::sync::atomic::Ordering::Relaxed);
     if ran.panicked > 0 {
-        tracing::error!(
-            threads = ran.panicked,
-            "a stepping thread's step panicked: some vehicles missed this step"
-        );
+        // Logged at the 1st, 2nd, 4th, 8th, … step it happens in (not every step of a fault that
+        // repeats).
+        static PANICKED: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let n = PANICKED.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+        if n.is_power_of_two() {
+            tracing::error!(
+                threads = ran.panicked,
+                steps = n,
+                "a stepping thread's step panicked: some vehicles missed this step"
+            );
+        }
     }
 }
 
