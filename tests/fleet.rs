@@ -3,7 +3,7 @@
 //! the split too), the real binary at 100 Hz. `/metrics` says the steps ran on two threads; every
 //! vehicle takes off and hovers on its own setpoints (a vehicle left out of a step would lose
 //! offboard: the mock holds after 1 s without setpoints, as PX4 does), and each got its
-//! control steps' setpoints.
+//! control steps' setpoints; the helper thread is the same one from step to step.
 
 mod common;
 
@@ -21,6 +21,25 @@ fn metric(d: &Daemon, name: &str) -> Option<f64> {
     let (_, text) = common::http_text(&d.addr, "GET", "/api/v1/metrics", None);
     text.lines()
         .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.trim().parse().ok())
+}
+
+/// The thread ids of the daemon's stepping helpers (`/proc/PID/task/*/comm`).
+fn helper_threads(d: &Daemon) -> Vec<String> {
+    let dir = format!("/proc/{}/task", d.process.0.id());
+    let mut tids: Vec<String> = std::fs::read_dir(dir)
+        .map(|tasks| {
+            tasks
+                .filter_map(Result::ok)
+                .filter(|t| {
+                    std::fs::read_to_string(t.path().join("comm"))
+                        .is_ok_and(|c| c.trim() == "fieldpilot-step")
+                })
+                .map(|t| t.file_name().to_string_lossy().into_owned())
+                .collect()
+        })
+        .unwrap_or_default();
+    tids.sort();
+    tids
 }
 
 /// Each vehicle's (name, setpoints sent, control steps).
@@ -98,6 +117,12 @@ fn a_fleet_stepped_on_two_threads_flies_every_vehicle() {
         || vehicles(&d).iter().all(|v| v["mode"] == "hovering"),
     );
     let before = counts(&vehicles(&d));
+    let helpers = helper_threads(&d);
+    assert_eq!(
+        helpers.len(),
+        1,
+        "one helper beside the loop thread: {helpers:?}"
+    );
     // Two seconds of steps for every vehicle.
     let mut after = before.clone();
     common::wait_until(
@@ -129,4 +154,10 @@ fn a_fleet_stepped_on_two_threads_flies_every_vehicle() {
     // loop thread; on a busy machine it may get fewer than half, never none in 200 steps).
     let helped = metric(&d, "fieldpilot_tick_helper_vehicle_steps_total").unwrap_or(0.0);
     assert!(helped > 0.0, "no vehicle stepped off the loop thread");
+    // ... and it is the same thread 200 steps later: kept between steps, not started per step.
+    assert_eq!(
+        helper_threads(&d),
+        helpers,
+        "the helper thread was replaced"
+    );
 }
