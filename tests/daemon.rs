@@ -951,24 +951,6 @@ fn a_mocap_port_in_use_stops_the_daemon_at_start_and_names_it() {
     drop(held);
 }
 
-/// The kernel's word on a thread of `pid` named `name`: its scheduling policy (0 normal,
-/// 1 SCHED_FIFO) and real-time priority, `/proc/PID/task/TID/stat` fields 41 and 40.
-fn thread_sched(pid: u32, name: &str) -> Option<(u32, u32)> {
-    let tasks = std::fs::read_dir(format!("/proc/{pid}/task")).ok()?;
-    for t in tasks.filter_map(Result::ok) {
-        let comm = std::fs::read_to_string(t.path().join("comm")).unwrap_or_default();
-        if comm.trim() != name {
-            continue;
-        }
-        let stat = std::fs::read_to_string(t.path().join("stat")).ok()?;
-        // After "(comm)": field 3 on, so field k is at index k - 3.
-        let rest: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
-        let field = |k: usize| rest.get(k - 3).and_then(|v| v.parse::<u32>().ok());
-        return Some((field(41)?, field(40)?));
-    }
-    None
-}
-
 fn loop_priority_metric(d: &Daemon) -> f64 {
     let (code, text) = common::http_text(&d.addr, "GET", "/api/v1/metrics", None);
     assert_eq!(code, 200);
@@ -990,7 +972,8 @@ fn the_loop_thread_runs_sched_fifo_where_the_os_allows_it() {
     let check = |d: &Daemon, expect_refused: bool| {
         let pid = d.process.0.id();
         let got = loop_priority_metric(d);
-        let (policy, priority) = thread_sched(pid, "fieldpilot-loop").expect("the loop thread");
+        let (policy, priority) =
+            common::thread_sched(pid, "fieldpilot-loop").expect("the loop thread");
         if got > 0.0 {
             assert!(!expect_refused, "granted without the privilege");
             assert_eq!(got, 7.0);
@@ -999,7 +982,7 @@ fn the_loop_thread_runs_sched_fifo_where_the_os_allows_it() {
                 (1, 7),
                 "SCHED_FIFO at 7, as the kernel says"
             );
-            let others = thread_sched(pid, "tokio-rt-worker").expect("a runtime thread");
+            let others = common::thread_sched(pid, "tokio-rt-worker").expect("a runtime thread");
             assert_eq!(others, (0, 0), "the runtime's threads run normally");
         } else {
             assert_eq!((policy, priority), (0, 0), "refused: normal scheduling");

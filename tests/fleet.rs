@@ -3,7 +3,8 @@
 //! the split too), the real binary at 100 Hz. `/metrics` says the steps ran on two threads; every
 //! vehicle takes off and hovers on its own setpoints (a vehicle left out of a step would lose
 //! offboard: the mock holds after 1 s without setpoints, as PX4 does), and each got its
-//! control steps' setpoints; the helper thread is the same one from step to step.
+//! control steps' setpoints; the helper thread is the same one from step to step and, where
+//! the OS grants `realtime_priority`, runs SCHED_FIFO like the loop thread.
 
 mod common;
 
@@ -21,25 +22,6 @@ fn metric(d: &Daemon, name: &str) -> Option<f64> {
     let (_, text) = common::http_text(&d.addr, "GET", "/api/v1/metrics", None);
     text.lines()
         .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.trim().parse().ok())
-}
-
-/// The thread ids of the daemon's stepping helpers (`/proc/PID/task/*/comm`).
-fn helper_threads(d: &Daemon) -> Vec<String> {
-    let dir = format!("/proc/{}/task", d.process.0.id());
-    let mut tids: Vec<String> = std::fs::read_dir(dir)
-        .map(|tasks| {
-            tasks
-                .filter_map(Result::ok)
-                .filter(|t| {
-                    std::fs::read_to_string(t.path().join("comm"))
-                        .is_ok_and(|c| c.trim() == "fieldpilot-step")
-                })
-                .map(|t| t.file_name().to_string_lossy().into_owned())
-                .collect()
-        })
-        .unwrap_or_default();
-    tids.sort();
-    tids
 }
 
 /// Each vehicle's (name, setpoints sent, control steps).
@@ -61,7 +43,7 @@ fn a_fleet_stepped_on_two_threads_flies_every_vehicle() {
     let n = 64;
     let lab = common::MockLab::start(n, &["--position-source", "external"]);
     let mut cfg = format!(
-        "rate_hz = 100.0\nstep_threads = 2\n[api]\nlisten = \"127.0.0.1:0\"\n[mocap.source]\nkind = \"natnet\"\nserver = \"{}\"\nbind = \"127.0.0.1:0\"\nup_axis = \"y\"\n",
+        "rate_hz = 100.0\nstep_threads = 2\nrealtime_priority = 7\n[api]\nlisten = \"127.0.0.1:0\"\n[mocap.source]\nkind = \"natnet\"\nserver = \"{}\"\nbind = \"127.0.0.1:0\"\nup_axis = \"y\"\n",
         lab.natnet
     );
     for i in 1..=n {
@@ -117,12 +99,25 @@ fn a_fleet_stepped_on_two_threads_flies_every_vehicle() {
         || vehicles(&d).iter().all(|v| v["mode"] == "hovering"),
     );
     let before = counts(&vehicles(&d));
-    let helpers = helper_threads(&d);
+    let pid = d.process.0.id();
+    let helpers = common::threads_named(pid, "fieldpilot-step");
     assert_eq!(
         helpers.len(),
         1,
         "one helper beside the loop thread: {helpers:?}"
     );
+    // Where the OS grants the loop thread SCHED_FIFO, its helper has it too (it inherits it).
+    if metric(&d, "fieldpilot_loop_realtime_priority").is_some_and(|p| p > 0.0) {
+        assert_eq!(
+            common::thread_sched(pid, "fieldpilot-step"),
+            Some((1, 7)),
+            "the helper runs SCHED_FIFO at 7, as the kernel says"
+        );
+    } else {
+        println!(
+            "realtime_priority refused here (not privileged): the helper's policy not checked"
+        );
+    }
     // Two seconds of steps for every vehicle.
     let mut after = before.clone();
     common::wait_until(
@@ -156,7 +151,7 @@ fn a_fleet_stepped_on_two_threads_flies_every_vehicle() {
     assert!(helped > 0.0, "no vehicle stepped off the loop thread");
     // ... and it is the same thread 200 steps later: kept between steps, not started per step.
     assert_eq!(
-        helper_threads(&d),
+        common::threads_named(pid, "fieldpilot-step"),
         helpers,
         "the helper thread was replaced"
     );

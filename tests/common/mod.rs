@@ -434,6 +434,34 @@ pub fn cpu_s(pid: u32) -> f64 {
     (ticks(11) + ticks(12)) / 100.0 // USER_HZ = 100 on Linux
 }
 
+/// The ids of a process's threads named `name` (`/proc/PID/task/*/comm`), sorted.
+pub fn threads_named(pid: u32, name: &str) -> Vec<u32> {
+    let mut tids: Vec<u32> = std::fs::read_dir(format!("/proc/{pid}/task"))
+        .map(|tasks| {
+            tasks
+                .filter_map(Result::ok)
+                .filter(|t| {
+                    std::fs::read_to_string(t.path().join("comm")).is_ok_and(|c| c.trim() == name)
+                })
+                .filter_map(|t| t.file_name().to_str()?.parse().ok())
+                .collect()
+        })
+        .unwrap_or_default();
+    tids.sort_unstable();
+    tids
+}
+
+/// The scheduling policy (0 normal, 1 `SCHED_FIFO`) and real-time priority of a process's first
+/// thread named `name`, as the kernel reports them (`/proc/PID/task/TID/stat`).
+pub fn thread_sched(pid: u32, name: &str) -> Option<(u32, u32)> {
+    let tid = *threads_named(pid, name).first()?;
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/task/{tid}/stat")).ok()?;
+    // After "(comm)": field 3 on, so field k is at index k - 3.
+    let rest: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+    let field = |k: usize| rest.get(k - 3).and_then(|v| v.parse::<u32>().ok());
+    Some((field(41)?, field(40)?))
+}
+
 /// A field of `/proc/PID/status` in kB (`"VmRSS:"`, `"VmHWM:"`); 0 if absent.
 pub fn status_kb(pid: u32, key: &str) -> f64 {
     std::fs::read_to_string(format!("/proc/{pid}/status"))
