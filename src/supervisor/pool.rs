@@ -76,10 +76,12 @@ impl<L: Default + Send + 'static> Pool<L> {
     pub fn run(&mut self, helpers: usize, work: &Work<'_, L>, mine: &mut L) -> Ran {
         self.start(helpers);
         let posted = &self.helpers[..helpers.min(self.helpers.len())];
-        // SAFETY: `work` is only borrowed for this call. Each helper drops its copy of the
-        // reference before it reports `Done`, and `Finish` (below) waits for every posted
-        // helper's `Done` before this function returns or unwinds, so no helper can use it after
-        // its real lifetime ends. The lifetime is the only thing changed: same type, same layout.
+        // SAFETY: `work` is only borrowed for this call. A helper holds its copy of the
+        // reference from `Posted` until just before it reports `Done` (`serve`), the slot's own
+        // copy is overwritten when the helper takes it, and `Finish` (below) waits for every
+        // posted helper's `Done` before this function returns or unwinds, so no helper can use
+        // it after its real lifetime ends. The lifetime is the only thing changed: same type,
+        // same layout.
         let work_static: &'static Work<'static, L> =
             unsafe { std::mem::transmute::<&Work<'_, L>, &'static Work<'static, L>>(work) };
         let mut finish = Finish {
@@ -184,21 +186,24 @@ fn serve<L: Default>(slot: &Slot<L>, runtime: Option<tokio::runtime::Handle>) {
     let _runtime = runtime.as_ref().map(tokio::runtime::Handle::enter);
     let mut lane = L::default();
     loop {
-        let work = {
-            let mut s = slot.lock();
-            loop {
-                match *s {
-                    State::Posted(w) => {
-                        *s = State::Running;
-                        break w;
+        // The work's reference lives in this block only: it is gone before `Done` lets the
+        // caller's borrow end.
+        let stepped = {
+            let work = {
+                let mut s = slot.lock();
+                loop {
+                    match *s {
+                        State::Posted(w) => {
+                            *s = State::Running;
+                            break w;
+                        }
+                        State::Quit => return,
+                        _ => s = slot.wake.wait(s).unwrap_or_else(PoisonError::into_inner),
                     }
-                    State::Quit => return,
-                    _ => s = slot.wake.wait(s).unwrap_or_else(PoisonError::into_inner),
                 }
-            }
+            };
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| work(&mut lane))).ok()
         };
-        let stepped =
-            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| work(&mut lane))).ok();
         if stepped.is_none() {
             lane = L::default();
         }
