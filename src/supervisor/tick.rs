@@ -1344,7 +1344,8 @@ impl Loop {
             }
             let started = std::time::Instant::now();
             // The thread's CPU clock is a system call (no vDSO): read around one step in
-            // `CPU_SAMPLE_EVERY`, not two more calls beside a frame's three.
+            // `CPU_SAMPLE_EVERY`, not two more calls beside a frame's four (`epoll_wait`, two
+            // `recvfrom`, `sendto`).
             steps += 1;
             let cpu_started = if steps % CPU_SAMPLE_EVERY == 1 {
                 crate::timing::thread_cpu_s()
