@@ -12,10 +12,13 @@
 //!
 //! The same harness runs a minimal event-driven bridge (`benches/bridge.py`: pymavlink, one
 //! setpoint per mocap datagram, as a lab's Python glue does) for the ratio, when a Python with
-//! pymavlink is found (`FIELDPILOT_GCS_PYTHON`, else `python3`).
+//! pymavlink is found (`FIELDPILOT_GCS_PYTHON`, else `python3`), and the floor: the same loop
+//! in Rust (this bench binary again, as its own process: a blocking socket, `serde_json`, the
+//! `mavlink` crate, [`relay`]) — what any program that reads a datagram and writes one takes on
+//! this machine, the two loopback hops and their wake-ups.
 //!
-//! `cargo bench --bench reaction [-- FILTER]` (FILTER: `RATExMOCAP`, e.g. `100x240`, or
-//! `bridge`); `FIELDPILOT_BENCH_STEPS` (default 100) steps per run; `FIELDPILOT_BENCH_REALTIME=N`
+//! `cargo bench --bench reaction [-- FILTER]` (FILTER: `RATExMOCAP`, e.g. `100x240`, `bridge`
+//! or `relay`); `FIELDPILOT_BENCH_STEPS` (default 100) steps per run; `FIELDPILOT_BENCH_REALTIME=N`
 //! runs the daemon's loop thread `SCHED_FIFO` at N (`realtime_priority`; needs the privilege);
 //! `FIELDPILOT_BENCH_TELEMETRY_HZ=N` asks the vehicle for its telemetry at N Hz (`telemetry_hz`).
 
@@ -308,19 +311,49 @@ fn daemon_run(rate: u32, mocap: u32, n: usize) -> Row {
 
 /// The pymavlink bridge with mocap at `mocap` Hz (it has no rate of its own).
 fn bridge_run(py: &std::path::Path, mocap: u32, n: usize) -> Row {
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/benches/bridge.py");
+    baseline_run(
+        &format!("pymavlink bridge / mocap {mocap} Hz"),
+        |listen, tap| {
+            let mut c = std::process::Command::new(py);
+            c.args([script, listen, tap]);
+            c
+        },
+        mocap,
+        n,
+    )
+}
+
+/// The floor ([`relay`]) with mocap at `mocap` Hz.
+fn relay_run(mocap: u32, n: usize) -> Row {
+    baseline_run(
+        &format!("Rust relay (floor) / mocap {mocap} Hz"),
+        |listen, tap| {
+            let exe = std::env::current_exe().expect("the bench's own path");
+            let mut c = std::process::Command::new(exe);
+            c.env(RELAY_ENV, format!("{listen},{tap}"));
+            c
+        },
+        mocap,
+        n,
+    )
+}
+
+/// A baseline program (`command(LISTEN, VEHICLE)`; it prints a line once it listens) between
+/// the emitter and the tap, measured as the daemon is.
+fn baseline_run(
+    what: &str,
+    command: impl FnOnce(&str, &str) -> std::process::Command,
+    mocap: u32,
+    n: usize,
+) -> Row {
     let (_mock, vehicle) = mock_vehicle();
     let tap = Tap::start(vehicle);
     let json_port = free_port();
-    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/benches/bridge.py");
-    let child = std::process::Command::new(py)
-        .args([
-            script,
-            &format!("127.0.0.1:{json_port}"),
-            &tap.addr.to_string(),
-        ])
+    let child = command(&format!("127.0.0.1:{json_port}"), &tap.addr.to_string())
         .stdout(std::process::Stdio::piped())
         .spawn()
-        .expect("start the bridge");
+        .expect("start the baseline");
     let mut child = common::Killed(child);
     let mut line = String::new();
     std::io::BufRead::read_line(
@@ -334,16 +367,65 @@ fn bridge_run(py: &std::path::Path, mocap: u32, n: usize) -> Row {
         n,
     );
     std::thread::sleep(Duration::from_secs(2));
-    measure(
-        format!("pymavlink bridge / mocap {mocap} Hz"),
-        &emitter,
-        &tap,
-        child.0.id(),
-        n,
-    )
+    measure(what.to_string(), &emitter, &tap, child.0.id(), n)
+}
+
+/// Set in the environment of this binary run as the floor: `LISTEN,VEHICLE`.
+const RELAY_ENV: &str = "FIELDPILOT_BENCH_RELAY";
+
+/// The floor: `benches/bridge.py`'s loop in Rust — a blocking receive of each fieldpilot-json
+/// datagram, the same P controller on the first body, one SET_POSITION_TARGET_LOCAL_NED
+/// (MAVLink 2, the bridge's type mask) written at once. Nothing else: no telemetry read, no
+/// heartbeat, no checks. Runs until killed.
+fn relay(spec: &str) -> ! {
+    use mavlink::dialects::common::{
+        MavFrame, PositionTargetTypemask, SET_POSITION_TARGET_LOCAL_NED_DATA,
+    };
+    let (listen, vehicle) = spec.split_once(',').expect("LISTEN,VEHICLE");
+    let sock = UdpSocket::bind(listen).expect("bind the relay");
+    let out = UdpSocket::bind("127.0.0.1:0").expect("the relay's sending socket");
+    out.connect(vehicle).expect("connect to the vehicle");
+    println!("ready");
+    let hover = [0.0, 0.0, -1.0];
+    let (mut buf, mut frame) = (vec![0u8; 65536], Vec::with_capacity(64));
+    let t0 = Instant::now();
+    for sequence in (0..=255u8).cycle() {
+        let Ok(n) = sock.recv(&mut buf) else { continue };
+        let Ok(v) = serde_json::from_slice::<serde_json::Value>(&buf[..n]) else {
+            continue;
+        };
+        let p = |i: usize| v["bodies"][0]["pos"][i].as_f64().unwrap_or(hover[i]);
+        let vel = [hover[0] - p(0), hover[1] - p(1), hover[2] - p(2)];
+        let msg = MavMessage::SET_POSITION_TARGET_LOCAL_NED(SET_POSITION_TARGET_LOCAL_NED_DATA {
+            time_boot_ms: t0.elapsed().as_millis() as u32,
+            target_system: 1,
+            target_component: 1,
+            coordinate_frame: MavFrame::MAV_FRAME_LOCAL_NED,
+            type_mask: PositionTargetTypemask::from_bits_truncate(0x05C7),
+            vx: vel[0] as f32,
+            vy: vel[1] as f32,
+            vz: vel[2] as f32,
+            ..Default::default()
+        });
+        let header = mavlink::MavHeader {
+            system_id: 255,
+            component_id: 190,
+            sequence,
+        };
+        frame.clear();
+        if mavlink::write_versioned_msg(&mut frame, mavlink::MavlinkVersion::V2, header, &msg)
+            .is_ok()
+        {
+            let _ = out.send(&frame);
+        }
+    }
+    unreachable!("the sequence cycles forever")
 }
 
 fn main() {
+    if let Ok(spec) = std::env::var(RELAY_ENV) {
+        relay(&spec);
+    }
     let filter: Option<String> = std::env::args().skip(1).find(|a| !a.starts_with('-'));
     let n: usize = std::env::var("FIELDPILOT_BENCH_STEPS")
         .ok()
@@ -395,6 +477,11 @@ fn main() {
                 }
             }
             None => println!("(no pymavlink: the bridge baseline was not run)"),
+        }
+    }
+    if filter.as_deref().is_none_or(|f| f == "relay") {
+        for mocap in [100, 120, 240] {
+            show(relay_run(mocap, n));
         }
     }
 }
