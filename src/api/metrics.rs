@@ -276,20 +276,21 @@ fn write_api_metrics(x: &mut Exposition, st: &Running) {
 
 /// The mocap source: frames, rate, latency, restarts, drops, rejections by reason.
 fn write_mocap_metrics(x: &mut Exposition, st: &Running) {
-    let w = st.world.borrow();
+    // A copy: the loop's mocap source writes the snapshot at the rig's rate.
+    let w = st.world.borrow().stats.clone();
     x.single(
         "fieldpilot_mocap_frames_total",
         "counter",
         "mocap frames taken into the world",
-        w.stats.frames,
+        w.frames,
     );
     x.single(
         "fieldpilot_mocap_rate_hz",
         "gauge",
         "mocap frame rate, smoothed",
-        w.stats.rate_hz,
+        w.rate_hz,
     );
-    if let Some(l) = w.stats.latency_s {
+    if let Some(l) = w.latency_s {
         x.single(
             "fieldpilot_mocap_latency_seconds",
             "gauge",
@@ -301,26 +302,26 @@ fn write_mocap_metrics(x: &mut Exposition, st: &Running) {
         "fieldpilot_mocap_decode_errors_total",
         "counter",
         "undecodable mocap datagrams",
-        w.stats.decode_errors,
+        w.decode_errors,
     );
     x.single(
         "fieldpilot_mocap_foreign_datagrams_total",
         "counter",
         "datagrams from senders that are not the mocap server, ignored",
-        w.stats.foreign_datagrams,
+        w.foreign_datagrams,
     );
     x.single(
         "fieldpilot_mocap_dropped_frames_total",
         "counter",
         "frame numbers skipped by the source",
-        w.stats.dropped_frames,
+        w.dropped_frames,
     );
     x.family(
         "fieldpilot_mocap_rejected_total",
         "counter",
         "body samples refused, by reason",
     );
-    for (reason, n) in &w.stats.rejected {
+    for (reason, n) in &w.rejected {
         let r = serde_json::to_value(reason)
             .ok()
             .and_then(|v| v.as_str().map(str::to_string))

@@ -24,6 +24,9 @@ pub(super) async fn lab(State(st): State<Running>) -> Json<Value> {
 /// Every mocap body with its role, then the virtual obstacles, and the mocap source's health.
 pub(super) fn world_json(st: &Running) -> Value {
     let now = st.base.elapsed().as_secs_f64();
+    // The loop's mocap source writes this snapshot at the rig's rate: the read lock is held
+    // for the copy into the views only, not for the JSON (with 500 bodies, formatting them
+    // under it kept the loop thread waiting to publish a frame).
     let w = st.world.borrow();
     let mut bodies: Vec<BodyView> = w
         .bodies
@@ -47,6 +50,15 @@ pub(super) fn world_json(st: &Running) -> Value {
             radius_m: b.radius_m,
         })
         .collect();
+    let mocap = MocapStatsView {
+        rate_hz: w.stats.rate_hz,
+        frames: w.stats.frames,
+        decode_errors: w.stats.decode_errors,
+        foreign_datagrams: w.stats.foreign_datagrams,
+        dropped_frames: w.stats.dropped_frames,
+        problem: w.stats.problem.clone(),
+    };
+    drop(w);
     for o in st.supervisor.virtual_obstacles.borrow().iter() {
         bodies.push(BodyView {
             name: format!("virtual-{}", o.id),
@@ -61,17 +73,7 @@ pub(super) fn world_json(st: &Running) -> Value {
             radius_m: o.radius_m,
         });
     }
-    let view = WorldView {
-        bodies,
-        mocap: MocapStatsView {
-            rate_hz: w.stats.rate_hz,
-            frames: w.stats.frames,
-            decode_errors: w.stats.decode_errors,
-            foreign_datagrams: w.stats.foreign_datagrams,
-            dropped_frames: w.stats.dropped_frames,
-            problem: w.stats.problem.clone(),
-        },
-    };
+    let view = WorldView { bodies, mocap };
     serde_json::to_value(view).unwrap_or(Value::Null)
 }
 
