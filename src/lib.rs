@@ -20,6 +20,8 @@
 //! - [`supervisor`]: the per-vehicle state machine and failsafes (pure).
 //! - [`mock`]: fake hardware on the wire — the mock PX4/ArduPilot vehicle, the mock NatNet, QTM
 //!   and VRPN rigs, the replayed flight that moves them.
+//! - [`sync`]: the priority-inheriting mutex for what the (real-time) loop shares with normal
+//!   threads.
 //! - [`sim`]: plants (lag, ardrone, quadrotor), scenarios and the simulation runner behind
 //!   `fieldpilot sim`.
 
@@ -36,5 +38,6 @@ pub mod openapi;
 pub mod plot;
 pub mod sim;
 pub mod supervisor;
+pub mod sync;
 pub mod timing;
 pub mod web;

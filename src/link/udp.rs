@@ -60,8 +60,11 @@ pub struct Udp {
     /// The vehicle's heartbeats arrive as MAVLink 1: answer in MAVLink 1 (as MAVROS and
     /// MAVProxy follow the vehicle's version; some radios and old firmware speak only v1).
     v1: std::sync::atomic::AtomicBool,
-    /// The sequence counter, locked around encode + send so numbers follow write order.
-    seq: Mutex<u8>,
+    /// The sequence counter, locked around encode + send so numbers follow write order. The
+    /// loop thread (a setpoint a step) and the session (heartbeats, TIMESYNC answers) both
+    /// send: priority-inheriting, so a session preempted inside its `sendto` does not keep a
+    /// `SCHED_FIFO` loop waiting ([`crate::sync`]).
+    seq: crate::sync::PiMutex<u8>,
     signing: Option<SigningData>,
 }
 
@@ -126,7 +129,7 @@ impl Udp {
                 repin_after: Duration::from_secs(3),
                 lost: std::sync::atomic::AtomicBool::new(false),
                 v1: std::sync::atomic::AtomicBool::new(false),
-                seq: Mutex::new(0),
+                seq: crate::sync::PiMutex::new(0),
                 signing,
             })
         };
@@ -259,7 +262,7 @@ impl Udp {
         let mut seq = self
             .seq
             .lock()
-            .map_err(|_| std::io::Error::other("sequence lock poisoned"))?;
+            .ok_or_else(|| std::io::Error::other("the sequence lock failed"))?;
         let v1 = self.speaks_v1() && self.signing.is_none();
         let version = if v1 {
             MavlinkVersion::V1
