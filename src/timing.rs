@@ -2,8 +2,6 @@
 //! latency), published in `/metrics` as quantiles. A fixed ring of the last samples: recording
 //! never allocates after start-up.
 
-use std::sync::Mutex;
-
 /// Puts the calling thread under `SCHED_FIFO` at `priority` (1–99): it then runs whenever it is
 /// ready, ahead of every normal thread of the machine (the kernel's real-time throttling still
 /// keeps 5 % of each second for them). Threads it starts inherit it (the step's helpers, see
@@ -35,9 +33,10 @@ pub fn thread_cpu_s() -> Option<f64> {
     (rc == 0).then_some(ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9)
 }
 
-/// The last `capacity` samples (seconds) and the totals since start.
+/// The last `capacity` samples (seconds) and the totals since start. Recorded by the loop
+/// thread, summarised by `/metrics`: priority-inheriting ([`crate::sync`]).
 pub struct Samples {
-    inner: Mutex<Ring>,
+    inner: crate::sync::PiMutex<Ring>,
 }
 
 struct Ring {
@@ -63,7 +62,7 @@ pub struct Summary {
 impl Samples {
     pub fn new(capacity: usize) -> Samples {
         Samples {
-            inner: Mutex::new(Ring {
+            inner: crate::sync::PiMutex::new(Ring {
                 buf: Vec::with_capacity(capacity.max(1)),
                 next: 0,
                 count: 0,
@@ -76,7 +75,7 @@ impl Samples {
         if !x.is_finite() {
             return;
         }
-        if let Ok(mut r) = self.inner.lock() {
+        if let Some(mut r) = self.inner.lock() {
             let cap = r.buf.capacity();
             if r.buf.len() < cap {
                 r.buf.push(x);
@@ -92,7 +91,7 @@ impl Samples {
 
     /// Quantiles over the recent window (sorts a copy: for `/metrics`, not the hot path).
     pub fn summary(&self) -> Summary {
-        let Ok(r) = self.inner.lock() else {
+        let Some(r) = self.inner.lock() else {
             return Summary::default();
         };
         let mut v = r.buf.clone();

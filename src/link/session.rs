@@ -183,8 +183,9 @@ struct Direct {
     header: MavHeader,
     frame: SetpointFrame,
     start: std::time::Instant,
-    /// The vehicle while its link is up (kept by the session).
-    target: std::sync::Mutex<Option<Target>>,
+    /// The vehicle while its link is up (kept by the session; read by the loop thread's every
+    /// setpoint: priority-inheriting, see [`crate::sync`]).
+    target: crate::sync::PiMutex<Option<Target>>,
     sent: std::sync::atomic::AtomicU64,
     last_arrival: std::sync::Mutex<Option<std::time::Instant>>,
     /// When the last setpoint went out from the caller's thread (TIMESYNC clock, ns): the
@@ -200,7 +201,7 @@ impl Direct {
         pose: Option<&VisionPose>,
         latency: &crate::timing::Samples,
     ) -> bool {
-        let Some(t) = self.target.lock().ok().and_then(|t| *t) else {
+        let Some(t) = self.target.lock().and_then(|t| *t) else {
             return false;
         };
         let ms = self.start.elapsed().as_millis() as u32;
@@ -233,7 +234,7 @@ impl Direct {
     /// Writes the vehicle's mocap pose now (as the session would: ODOMETRY, or
     /// VISION_POSITION_ESTIMATE to PX4 and over MAVLink 1); true if it went out.
     fn send_pose(&self, pose: &VisionPose) -> bool {
-        let Some(t) = self.target.lock().ok().and_then(|t| *t) else {
+        let Some(t) = self.target.lock().and_then(|t| *t) else {
             return false;
         };
         let m = pose.message(t.flavour, self.udp.speaks_v1());
@@ -553,7 +554,7 @@ fn spawn_conn(cfg: LinkConfig, conn: Conn, cancel: CancellationToken) -> LinkHan
             },
             frame: cfg.setpoint_frame,
             start: std::time::Instant::now(),
-            target: std::sync::Mutex::new(None),
+            target: crate::sync::PiMutex::new(None),
             sent: Default::default(),
             last_arrival: std::sync::Mutex::new(None),
             last_send_ns: std::sync::atomic::AtomicI64::new(0),
@@ -1052,7 +1053,7 @@ impl Session {
         self.param_clock(now).await;
         self.command_clock(now).await;
         if let Some(d) = &self.direct {
-            if let Ok(mut t) = d.target.lock() {
+            if let Some(mut t) = d.target.lock() {
                 *t = self.connected_target();
             }
         }

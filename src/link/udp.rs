@@ -42,8 +42,10 @@ pub struct Udp {
     inbox: Mutex<Option<tokio::sync::mpsc::Sender<Received>>>,
     /// Datagrams' worth of frames dropped because this vehicle's session was a whole inbox behind.
     pub inbox_overflows: std::sync::atomic::AtomicU64,
-    /// `udpout`: the configured address. `udpin`: the pinned vehicle's address.
-    dest: Mutex<Option<SocketAddr>>,
+    /// `udpout`: the configured address. `udpin`: the pinned vehicle's address. Read by every
+    /// send (the loop thread's setpoints) and every received frame (the socket's reader):
+    /// priority-inheriting, as `seq`.
+    dest: crate::sync::PiMutex<Option<SocketAddr>>,
     fixed_dest: bool,
     /// `udpin`: who the vehicle is, once its first heartbeat arrived.
     pin: Mutex<Pin>,
@@ -122,7 +124,7 @@ impl Udp {
                 inbox: Mutex::new(None),
                 inbox_overflows: std::sync::atomic::AtomicU64::new(0),
                 fixed_dest: dest.is_some(),
-                dest: Mutex::new(dest),
+                dest: crate::sync::PiMutex::new(dest),
                 pin: Mutex::new(Pin::default()),
                 want_system: None,
                 pending: std::sync::atomic::AtomicBool::new(false),
@@ -187,7 +189,7 @@ impl Udp {
 
     /// The vehicle's pinned address (`udpin`) or the configured peer (`udpout`).
     pub fn peer(&self) -> Option<SocketAddr> {
-        self.dest.lock().ok().and_then(|d| *d)
+        self.dest.lock().and_then(|d| *d)
     }
 
     pub fn local_addr(&self) -> std::io::Result<SocketAddr> {
@@ -255,7 +257,7 @@ impl Udp {
     /// `recvfrom`; MAVSDK's `MavlinkReceiver::parse_message`: "one datagram can contain
     /// multiple mavlink messages"). A message MAVLink 1 cannot carry is left out.
     pub fn send_all(&self, header: MavHeader, msgs: &[&MavMessage]) -> std::io::Result<usize> {
-        let Some(dest) = self.dest.lock().ok().and_then(|d| *d) else {
+        let Some(dest) = self.dest.lock().and_then(|d| *d) else {
             return Ok(0);
         };
         let mut buf = [0u8; MAX_BUNDLE * mavlink::consts::MAX_FRAME_SIZE];
@@ -311,7 +313,7 @@ impl Udp {
         now: Instant,
         out: &mut Received,
     ) -> bool {
-        let Ok(mut dest) = self.dest.lock() else {
+        let Some(mut dest) = self.dest.lock() else {
             return false;
         };
         let Ok(mut pin) = self.pin.lock() else {
