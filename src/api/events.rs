@@ -93,7 +93,10 @@ pub(super) async fn events(State(st): State<Running>) -> Response {
                 }
                 let list: Vec<VehicleView> = now.iter().map(|s| vehicle_view(s, MOCAP_TIMEOUT_S)).collect();
                 events.push(Event::default().event("state").data(serde_json::to_string(&list).unwrap_or_default()));
-                events.push(Event::default().event("world").data(world_json(&f.st).to_string()));
+                // Straight to text (no `Value` tree in between: 500 bodies, 20 times a second).
+                events.push(Event::default().event("world").data(
+                    serde_json::to_string(&world_json(&f.st)).unwrap_or_else(|_| "null".into()),
+                ));
             }
         }
         Some((

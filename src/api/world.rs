@@ -12,7 +12,7 @@ use axum::Json;
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
-pub(super) async fn world(State(st): State<Running>) -> Json<Value> {
+pub(super) async fn world(State(st): State<Running>) -> Json<WorldView> {
     Json(world_json(&st))
 }
 
@@ -22,7 +22,7 @@ pub(super) async fn lab(State(st): State<Running>) -> Json<Value> {
 }
 
 /// Every mocap body with its role, then the virtual obstacles, and the mocap source's health.
-pub(super) fn world_json(st: &Running) -> Value {
+pub(super) fn world_json(st: &Running) -> WorldView {
     let now = st.base.elapsed().as_secs_f64();
     // The loop's mocap source writes this snapshot at the rig's rate: the read lock is held
     // for the copy into the views only, not for the JSON (with 500 bodies, formatting them
@@ -73,8 +73,7 @@ pub(super) fn world_json(st: &Running) -> Value {
             radius_m: o.radius_m,
         });
     }
-    let view = WorldView { bodies, mocap };
-    serde_json::to_value(view).unwrap_or(Value::Null)
+    WorldView { bodies, mocap }
 }
 
 crate::api_type! {
