@@ -442,7 +442,11 @@ fn split_frames(datagram: &[u8], signing: Option<&SigningData>) -> Frames {
         garbage_bytes: 0,
         undecodable: 0,
     };
-    let mut reader = mavlink::MavlinkReader::new(datagram);
+    // One frame of read-ahead is all a reader needs (it refills from the datagram): its
+    // default, 16 KiB allocated and zeroed for each datagram, was 2–3 % of the runtime's CPU
+    // with 500 vehicles' telemetry (40 000 datagrams a second).
+    let mut reader =
+        mavlink::MavlinkReader::with_capacity(mavlink::consts::MAX_FRAME_SIZE, datagram);
     let mut framed = 0usize;
     // Until the end of the datagram (possibly inside a truncated frame).
     while let Ok(raw) = reader.read_any_raw_message_signed::<MavMessage>(signing) {
