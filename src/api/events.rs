@@ -95,7 +95,7 @@ pub(super) async fn events(State(st): State<Running>) -> Response {
                 events.push(Event::default().event("state").data(serde_json::to_string(&list).unwrap_or_default()));
                 // Straight to text (no `Value` tree in between: 500 bodies, 20 times a second).
                 events.push(Event::default().event("world").data(
-                    serde_json::to_string(&world_json(&f.st)).unwrap_or_else(|_| "null".into()),
+                    serde_json::to_string(&world_view(&f.st)).unwrap_or_else(|_| "null".into()),
                 ));
             }
         }

@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
 pub(super) async fn world(State(st): State<Running>) -> Json<WorldView> {
-    Json(world_json(&st))
+    Json(world_view(&st))
 }
 
 /// The static layout: geofence, waypoints, vehicles' radii and influence distances.
@@ -22,7 +22,7 @@ pub(super) async fn lab(State(st): State<Running>) -> Json<Value> {
 }
 
 /// Every mocap body with its role, then the virtual obstacles, and the mocap source's health.
-pub(super) fn world_json(st: &Running) -> WorldView {
+pub(super) fn world_view(st: &Running) -> WorldView {
     let now = st.base.elapsed().as_secs_f64();
     // The loop's mocap source writes this snapshot at the rig's rate: the read lock is held
     // for the copy into the views only, not for the JSON (with 500 bodies, formatting them
