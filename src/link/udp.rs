@@ -859,6 +859,33 @@ mod tests {
         assert_eq!(*a.dest.lock().unwrap(), Some(from));
     }
 
+    /// A datagram many frames long (far past the reader's one frame of read-ahead), with noise
+    /// between some of them: every frame comes out, in order, every other byte is counted.
+    #[test]
+    fn a_datagram_longer_than_the_readers_buffer_gives_every_frame() {
+        let (a, b) = pair();
+        let h = MavHeader {
+            system_id: 1,
+            component_id: 1,
+            sequence: 0,
+        };
+        b.send(h, &vehicle_heartbeat()).unwrap();
+        let (frame, from) = recv(&a);
+        let (mut d, mut noise) = (Vec::new(), 0);
+        for k in 0..100 {
+            d.extend_from_slice(&frame);
+            if k % 7 == 3 {
+                d.extend_from_slice(b"noise");
+                noise += 5;
+            }
+        }
+        assert!(d.len() > 4 * mavlink::consts::MAX_FRAME_SIZE);
+        let r = a.parse(&d, from);
+        assert_eq!(r.messages.len(), 100);
+        assert_eq!(r.garbage_bytes, noise);
+        assert_eq!(r.undecodable, 0);
+    }
+
     #[test]
     fn with_a_key_unsigned_frames_count_as_garbage() {
         let key = [7u8; 32];
