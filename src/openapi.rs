@@ -29,6 +29,11 @@ impl Schema for String {
         json!({"type": "string"})
     }
 }
+impl Schema for std::borrow::Cow<'static, str> {
+    fn schema() -> Value {
+        String::schema()
+    }
+}
 impl Schema for u32 {
     fn schema() -> Value {
         json!({"type": "integer", "minimum": 0})

@@ -80,7 +80,7 @@ crate::api_type! {
         mode: Mode,
         failsafe: Option<Failsafe>,
         /// The mode the vehicle's own heartbeat reports (`OFFBOARD`, `AUTO.LOITER`, `GUIDED`, …).
-        vehicle_mode: Option<String>,
+        vehicle_mode: Option<std::borrow::Cow<'static, str>>,
         armed: bool,
         link: LinkView,
         mocap: MocapView,

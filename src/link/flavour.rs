@@ -7,6 +7,7 @@
 //! - ArduCopter's `custom_mode` is a plain number in both: GUIDED 4, LOITER 5, LAND 9, BRAKE 17.
 
 use serde::{Deserialize, Serialize};
+use std::borrow::Cow;
 
 /// The autopilot family, from the HEARTBEAT's `autopilot` field (PX4 12, ArduPilot 3) or the
 /// config.
@@ -131,59 +132,54 @@ pub fn custom_mode(flavour: Flavour, mode: FlightMode) -> u32 {
 }
 
 /// The vehicle's own name for its mode, as its ground stations show it (`OFFBOARD`,
-/// `AUTO.LOITER`, `GUIDED`, `LAND`, …; unknown numbers as `MAIN 9` / `MODE 27`).
-pub fn mode_name(flavour: Flavour, custom_mode: u32) -> String {
-    match flavour {
+/// `AUTO.LOITER`, `GUIDED`, `LAND`, …; unknown numbers as `MAIN 9` / `MODE 27`). A known mode's
+/// name is a static string: the loop names every vehicle's mode every step.
+pub fn mode_name(flavour: Flavour, custom_mode: u32) -> Cow<'static, str> {
+    let name = match flavour {
         Flavour::Px4 => {
             let (main, sub) = px4::unpack(custom_mode);
-            let main_name = match main {
-                1 => "MANUAL",
-                2 => "ALTCTL",
-                3 => "POSCTL",
-                4 => "AUTO",
-                5 => "ACRO",
-                6 => "OFFBOARD",
-                7 => "STABILIZED",
-                8 => "RATTITUDE",
-                _ => return format!("MAIN {main}"),
-            };
-            if main != px4::MAIN_AUTO {
-                return main_name.to_string();
+            match (main, sub) {
+                (1, _) => "MANUAL",
+                (2, _) => "ALTCTL",
+                (3, _) => "POSCTL",
+                (px4::MAIN_AUTO, 1) => "AUTO.READY",
+                (px4::MAIN_AUTO, 2) => "AUTO.TAKEOFF",
+                (px4::MAIN_AUTO, 3) => "AUTO.LOITER",
+                (px4::MAIN_AUTO, 4) => "AUTO.MISSION",
+                (px4::MAIN_AUTO, 5) => "AUTO.RTL",
+                (px4::MAIN_AUTO, 6) => "AUTO.LAND",
+                (px4::MAIN_AUTO, 7) => "AUTO.RTGS",
+                (px4::MAIN_AUTO, 8) => "AUTO.FOLLOW_TARGET",
+                (px4::MAIN_AUTO, 9) => "AUTO.PRECLAND",
+                (px4::MAIN_AUTO, sub) => return Cow::Owned(format!("AUTO.{sub}")),
+                (5, _) => "ACRO",
+                (6, _) => "OFFBOARD",
+                (7, _) => "STABILIZED",
+                (8, _) => "RATTITUDE",
+                (main, _) => return Cow::Owned(format!("MAIN {main}")),
             }
-            let sub_name = match sub {
-                1 => "READY",
-                2 => "TAKEOFF",
-                3 => "LOITER",
-                4 => "MISSION",
-                5 => "RTL",
-                6 => "LAND",
-                7 => "RTGS",
-                8 => "FOLLOW_TARGET",
-                9 => "PRECLAND",
-                _ => return format!("AUTO.{sub}"),
-            };
-            format!("AUTO.{sub_name}")
         }
         Flavour::Ardupilot => match custom_mode {
-            0 => "STABILIZE".into(),
-            1 => "ACRO".into(),
-            2 => "ALT_HOLD".into(),
-            3 => "AUTO".into(),
-            4 => "GUIDED".into(),
-            5 => "LOITER".into(),
-            6 => "RTL".into(),
-            7 => "CIRCLE".into(),
-            9 => "LAND".into(),
-            11 => "DRIFT".into(),
-            13 => "SPORT".into(),
-            16 => "POSHOLD".into(),
-            17 => "BRAKE".into(),
-            18 => "THROW".into(),
-            20 => "GUIDED_NOGPS".into(),
-            21 => "SMART_RTL".into(),
-            n => format!("MODE {n}"),
+            0 => "STABILIZE",
+            1 => "ACRO",
+            2 => "ALT_HOLD",
+            3 => "AUTO",
+            4 => "GUIDED",
+            5 => "LOITER",
+            6 => "RTL",
+            7 => "CIRCLE",
+            9 => "LAND",
+            11 => "DRIFT",
+            13 => "SPORT",
+            16 => "POSHOLD",
+            17 => "BRAKE",
+            18 => "THROW",
+            20 => "GUIDED_NOGPS",
+            21 => "SMART_RTL",
+            n => return Cow::Owned(format!("MODE {n}")),
         },
-    }
+    };
+    Cow::Borrowed(name)
 }
 
 /// What a HEARTBEAT's `custom_mode` means.
@@ -278,5 +274,41 @@ mod tests {
         assert_eq!(Flavour::from_autopilot(3), Some(Flavour::Ardupilot));
         assert_eq!(Flavour::from_autopilot(8), None);
         assert_eq!(mode_from_set_mode(Flavour::Ardupilot, f32::NAN, 0.0), None);
+    }
+
+    #[test]
+    fn modes_are_named_as_the_ground_stations_name_them() {
+        let px4 = |main: u32, sub: u32| mode_name(Flavour::Px4, (main << 16) | (sub << 24));
+        assert_eq!(px4(6, 0), "OFFBOARD");
+        assert_eq!(px4(3, 0), "POSCTL");
+        assert_eq!(px4(4, 3), "AUTO.LOITER");
+        assert_eq!(px4(4, 6), "AUTO.LAND");
+        assert_eq!(px4(4, 42), "AUTO.42");
+        assert_eq!(px4(9, 0), "MAIN 9");
+        for m in [
+            FlightMode::Offboard,
+            FlightMode::Takeoff,
+            FlightMode::Hold,
+            FlightMode::Land,
+        ] {
+            // What the loop names every step is a static string, not an allocation.
+            assert!(
+                matches!(
+                    mode_name(Flavour::Px4, custom_mode(Flavour::Px4, m)),
+                    Cow::Borrowed(_)
+                ),
+                "{m:?}"
+            );
+            assert!(
+                matches!(
+                    mode_name(Flavour::Ardupilot, custom_mode(Flavour::Ardupilot, m)),
+                    Cow::Borrowed(_)
+                ),
+                "{m:?}"
+            );
+        }
+        assert_eq!(mode_name(Flavour::Ardupilot, 4), "GUIDED");
+        assert_eq!(mode_name(Flavour::Ardupilot, 21), "SMART_RTL");
+        assert_eq!(mode_name(Flavour::Ardupilot, 27), "MODE 27");
     }
 }

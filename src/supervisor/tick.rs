@@ -317,7 +317,7 @@ pub struct VehicleStatus {
     /// Where the vehicle's frames come from (the pinned address; UDP).
     pub link_peer_addr: Option<std::net::SocketAddr>,
     /// The mode in the vehicle's own heartbeat, by its name (`OFFBOARD`, `AUTO.LOITER`, `GUIDED`).
-    pub vehicle_mode: Option<String>,
+    pub vehicle_mode: Option<std::borrow::Cow<'static, str>>,
     /// Velocity setpoints the link has sent.
     pub setpoints_sent: u64,
     /// Control steps run for the vehicle (each writes one setpoint).
@@ -670,11 +670,12 @@ async fn mode_reported(
         wanted: crate::link::flavour::mode_name(
             flavour,
             crate::link::flavour::custom_mode(flavour, mode),
+        )
+        .into_owned(),
+        reported: t.mode.map_or_else(
+            || "nothing".into(),
+            |_| crate::link::flavour::mode_name(flavour, t.custom_mode).into_owned(),
         ),
-        reported: t
-            .mode
-            .map(|_| crate::link::flavour::mode_name(flavour, t.custom_mode))
-            .unwrap_or_else(|| "nothing".into()),
         after_s: MODE_REPORT_TIMEOUT_S,
     })
 }
