@@ -8,7 +8,9 @@
 //! SET_POSITION_TARGET_LOCAL_NED as it arrives). Both stamp the same clock (CLOCK_MONOTONIC,
 //! `Instant`), neither is the daemon. A step's reaction = the tap's stamp of the first setpoint
 //! whose north velocity has the new sign − the emitter's stamp of the first datagram with the
-//! new pose. The daemon's CPU (of one core) and RSS come from `/proc` over the measured steps.
+//! new pose. The daemon's CPU (of one core) and RSS come from `/proc` over the measured steps;
+//! beside them, the daemon's own figure for the same path (`fieldpilot_mocap_to_setpoint_seconds`
+//! from `/metrics`: the datagram's receive → the setpoint's write, without the two loopback hops).
 //!
 //! The same harness runs a minimal event-driven bridge (`benches/bridge.py`: pymavlink, one
 //! setpoint per mocap datagram, as a lab's Python glue does) for the ratio, when a Python with
@@ -193,6 +195,10 @@ struct Row {
     n: usize,
     cpu_pct: f64,
     rss_mb: f64,
+    /// The daemon's own `fieldpilot_mocap_to_setpoint_seconds` p50 / p99 after the run (its
+    /// last 2000 setpoints: datagram received → setpoint written), to set beside the outside
+    /// figure (which adds the two loopback hops).
+    own: Option<[f64; 2]>,
 }
 
 /// A PX4-flavour mock vehicle waiting on `udpin` (no rig: the bench is the mocap).
@@ -248,7 +254,21 @@ fn measure(what: String, emitter: &Emitter, tap: &Tap, pid: u32, n: usize) -> Ro
         latency: percentiles(&mut r),
         cpu_pct,
         rss_mb: common::rss_mb(pid),
+        own: None,
     }
+}
+
+/// The daemon's own reaction figure for drone1 (p50, p99, s) from `/metrics`.
+fn own_latency(d: &common::Daemon) -> Option<[f64; 2]> {
+    let (_, text) = common::http_text(&d.addr, "GET", "/api/v1/metrics", None);
+    let q = |p: &str| {
+        let key =
+            format!("fieldpilot_mocap_to_setpoint_seconds{{vehicle=\"drone1\",quantile=\"{p}\"}} ");
+        text.lines()
+            .find_map(|l| l.strip_prefix(key.as_str()))
+            .and_then(|v| v.trim().parse::<f64>().ok())
+    };
+    Some([q("0.5")?, q("0.99")?])
 }
 
 /// The daemon at `rate` Hz with mocap at `mocap` Hz.
@@ -300,13 +320,15 @@ fn daemon_run(rate: u32, mocap: u32, n: usize) -> Row {
         std::thread::sleep(Duration::from_millis(100));
     }
     std::thread::sleep(Duration::from_secs(1));
-    measure(
+    let mut row = measure(
         format!("fieldpilot {rate} Hz / mocap {mocap} Hz"),
         &emitter,
         &tap,
         d.process.0.id(),
         n,
-    )
+    );
+    row.own = own_latency(&d);
+    row
 }
 
 /// The pymavlink bridge with mocap at `mocap` Hz (it has no rate of its own).
@@ -433,19 +455,23 @@ fn main() {
         .unwrap_or(100);
     println!("reaction bench: mocap pose step → setpoint datagram, measured outside the daemon, {n} steps per run");
     println!(
-        "{:<36} | {:>28} | {:>5} | {:>6} {:>7}",
-        "", "reaction p50/p99/max ms", "n", "CPU %", "RSS MB"
+        "{:<36} | {:>28} | {:>5} | {:>6} {:>7} | {:>17}",
+        "", "reaction p50/p99/max ms", "n", "CPU %", "RSS MB", "own p50/p99 ms"
     );
     let show = |r: Row| {
+        let own = r.own.map_or("—".to_string(), |[p50, p99]| {
+            format!("{:>8.3} {:>8.3}", p50 * 1e3, p99 * 1e3)
+        });
         println!(
-            "{:<36} | {:>8.3} {:>8.3} {:>9.3} | {:>5} | {:>6.2} {:>7.1}",
+            "{:<36} | {:>8.3} {:>8.3} {:>9.3} | {:>5} | {:>6.2} {:>7.1} | {:>17}",
             r.what,
             r.latency[0] * 1e3,
             r.latency[1] * 1e3,
             r.latency[2] * 1e3,
             r.n,
             r.cpu_pct,
-            r.rss_mb
+            r.rss_mb,
+            own
         );
     };
     for (rate, mocap) in [
