@@ -652,10 +652,18 @@ fn run_daemon(args: RunArgs) -> anyhow::Result<()> {
         .worker_threads(2)
         .enable_all()
         .build()?;
-    rt.block_on(async move {
+    // Outside the async block: a runtime must not be dropped inside another's (an early error
+    // return would).
+    let api_rt = api_runtime()?;
+    let api = api_rt.handle().clone();
+    let ran = rt.block_on(async move {
         let cancel = tokio_util::sync::CancellationToken::new();
-        let listener = fieldpilot::api::guard::bind(cfg.api.listen)
-            .with_context(|| format!("binding the API to {}", cfg.api.listen))?;
+        // Registered with the API's own runtime, as the connections it accepts.
+        let listener = {
+            let _api = api.enter();
+            fieldpilot::api::guard::bind(cfg.api.listen)
+        }
+        .with_context(|| format!("binding the API to {}", cfg.api.listen))?;
         let addr = listener.local_addr()?;
         let (running, mocks, rig) = fieldpilot::daemon::start(cfg.clone(), cancel.clone()).await?;
         say!(
@@ -672,7 +680,7 @@ fn run_daemon(args: RunArgs) -> anyhow::Result<()> {
         );
         let server = axum::serve(listener, fieldpilot::api::app(running))
             .with_graceful_shutdown(cancel.clone().cancelled_owned());
-        let mut server = tokio::spawn(std::future::IntoFuture::into_future(server));
+        let mut server = api.spawn(std::future::IntoFuture::into_future(server));
         tokio::select! {
             _ = shutdown_signal() => tracing::info!("stop requested"),
             r = &mut server => {
@@ -702,7 +710,21 @@ fn run_daemon(args: RunArgs) -> anyhow::Result<()> {
         }
         say!("fieldpilot: stopped");
         Ok::<(), anyhow::Error>(())
-    })
+    });
+    api_rt.shutdown_background();
+    ran
+}
+
+/// The API's own runtime, on its own thread (`fieldpilot-api`): a swarm's link sessions keep the
+/// main runtime's workers busy (hundreds of tasks woken by the vehicles' telemetry), and a
+/// request queued behind them waited its turn among them; on a thread of its own the kernel
+/// schedules the API as it schedules any other program.
+fn api_runtime() -> std::io::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .thread_name("fieldpilot-api")
+        .enable_all()
+        .build()
 }
 
 #[derive(Clone, Copy, ValueEnum)]

@@ -963,6 +963,7 @@ fn loop_priority_metric(d: &Daemon) -> f64 {
 /// `realtime_priority`: where the OS allows it, the loop's thread — and only it — runs
 /// SCHED_FIFO at that priority (the kernel's own report), and `/metrics` says so; where the OS
 /// refuses (no CAP_SYS_NICE, RLIMIT_RTPRIO 0), the daemon says 0 and flies at normal priority.
+/// Either way the API is served on a thread of its own (`fieldpilot-api`), at normal priority.
 #[test]
 fn the_loop_thread_runs_sched_fifo_where_the_os_allows_it() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
@@ -984,8 +985,15 @@ fn the_loop_thread_runs_sched_fifo_where_the_os_allows_it() {
             );
             let others = common::thread_sched(pid, "tokio-rt-worker").expect("a runtime thread");
             assert_eq!(others, (0, 0), "the runtime's threads run normally");
+            let api = common::thread_sched(pid, "fieldpilot-api").expect("the API's own thread");
+            assert_eq!(api, (0, 0), "the API's thread runs normally");
         } else {
             assert_eq!((policy, priority), (0, 0), "refused: normal scheduling");
+            assert_eq!(
+                common::thread_sched(pid, "fieldpilot-api"),
+                Some((0, 0)),
+                "the API on its own thread, at normal priority"
+            );
             println!("realtime_priority refused here (not privileged)");
         }
         let mut ev = d.events();
