@@ -985,17 +985,15 @@ fn the_loop_thread_runs_sched_fifo_where_the_os_allows_it() {
             );
             let others = common::thread_sched(pid, "tokio-rt-worker").expect("a runtime thread");
             assert_eq!(others, (0, 0), "the runtime's threads run normally");
-            let api = common::thread_sched(pid, "fieldpilot-api").expect("the API's own thread");
-            assert_eq!(api, (0, 0), "the API's thread runs normally");
         } else {
             assert_eq!((policy, priority), (0, 0), "refused: normal scheduling");
-            assert_eq!(
-                common::thread_sched(pid, "fieldpilot-api"),
-                Some((0, 0)),
-                "the API on its own thread, at normal priority"
-            );
             println!("realtime_priority refused here (not privileged)");
         }
+        assert_eq!(
+            common::thread_sched(pid, "fieldpilot-api"),
+            Some((0, 0)),
+            "the API on its own thread, at normal priority"
+        );
         let mut ev = d.events();
         common::take_off(d, &mut ev, "drone1", 1.0);
     };
