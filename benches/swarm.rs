@@ -14,7 +14,7 @@
 //!   `control_steps` of `GET /vehicles`, differences over the window): the worst vehicle's ratio;
 //! - `GET /api/v1/vehicles` from a client thread every 50 ms while an SSE client reads
 //!   `/api/v1/events`: request latency p50/p99/max (request sent → whole response read, as
-//!   curl's `time_total`), and the longest gap between SSE events;
+//!   curl's `time_total`), the API thread's CPU share, and the longest gap between SSE events;
 //! - CPU (of one core) and RSS of the daemon and of the mock process, from `/proc`, and the
 //!   share of the machine's time the hypervisor stole (`/proc/stat`: a loaded host makes every
 //!   figure worse);
@@ -27,6 +27,7 @@
 //! `FIELDPILOT_BENCH_REALTIME=N` runs the daemon's loop thread `SCHED_FIFO` at N
 //! (`realtime_priority`; needs the privilege, the bench prints what it got);
 //! `FIELDPILOT_BENCH_STEP_THREADS=N` steps the fleet on up to N threads (`step_threads`);
+//! `FIELDPILOT_BENCH_SSE_CLIENTS=N` opens N event streams (pages) instead of one;
 //! `FIELDPILOT_BENCH_SHARED_PORT=1` puts every vehicle on one ground-station port (the daemon's
 //! `udpin`, each vehicle's own `target_system`; the mock vehicles report to it, as drones behind
 //! a router do; at most 255 vehicles, one MAVLink network). Targets (issue
@@ -255,13 +256,22 @@ fn run(n: usize, window_s: f64) {
     // Let the step-work window (the last 2000 steps) fill with hovering steps only.
     std::thread::sleep(Duration::from_secs(3));
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let sse = {
-        let (a, s) = (addr.clone(), stop.clone());
-        std::thread::spawn(move || sse_gaps(a, s))
-    };
+    // FIELDPILOT_BENCH_SSE_CLIENTS: as many pages open at once (default 1).
+    let pages = std::env::var("FIELDPILOT_BENCH_SSE_CLIENTS")
+        .ok()
+        .and_then(|v| v.parse::<usize>().ok())
+        .unwrap_or(1)
+        .max(1);
+    let sse: Vec<_> = (0..pages)
+        .map(|_| {
+            let (a, s) = (addr.clone(), stop.clone());
+            std::thread::spawn(move || sse_gaps(a, s))
+        })
+        .collect();
     let before = counts(&addr);
     let helped0 = helper_steps(&addr);
     let (c0, m0, t0) = (common::cpu_s(pid), common::cpu_s(mock_pid), Instant::now());
+    let api0 = common::threads_cpu_s(pid, "fieldpilot-api");
     let ticks0 = machine_ticks();
     let mut api = Vec::new();
     while t0.elapsed().as_secs_f64() < window_s {
@@ -278,6 +288,7 @@ fn run(n: usize, window_s: f64) {
     let wall = t0.elapsed().as_secs_f64();
     let ticks1 = machine_ticks();
     let steal = 100.0 * (ticks1.1 - ticks0.1) / (ticks1.0 - ticks0.0).max(1.0);
+    let api_cpu = 100.0 * (common::threads_cpu_s(pid, "fieldpilot-api") - api0) / wall;
     let (cpu, mock_cpu) = (
         100.0 * (common::cpu_s(pid) - c0) / wall,
         100.0 * (common::cpu_s(mock_pid) - m0) / wall,
@@ -305,7 +316,10 @@ fn run(n: usize, window_s: f64) {
         })
     };
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    let sse_gap = sse.join().unwrap_or(f64::NAN);
+    let sse_gap = sse
+        .into_iter()
+        .map(|t| t.join().unwrap_or(f64::NAN))
+        .fold(0.0, f64::max);
     let q = |name: &str| {
         ["0.5", "0.99", "1"].map(|p| 1e3 * metric(&m, &format!("{name}{{quantile=\"{p}\"}} ")))
     };
@@ -355,7 +369,7 @@ fn run(n: usize, window_s: f64) {
         if mock_batch { " (SCHED_BATCH)" } else { "" }
     );
     println!(
-        "     | control steps {rate:.1}/s a vehicle (median){} | worst setpoints/steps {:.4} ({}: {} of {}) | GET /vehicles {:.1}/{:.1}/{:.1} ms ({} requests) | longest SSE gap {:.0} ms",
+        "     | control steps {rate:.1}/s a vehicle (median){} | worst setpoints/steps {:.4} ({}: {} of {}) | GET /vehicles {:.1}/{:.1}/{:.1} ms ({} requests; the API thread {api_cpu:.1} % CPU) | longest SSE gap {:.0} ms ({pages} stream{})",
         helped.unwrap_or_default(),
         worst.0,
         worst.1,
@@ -365,7 +379,8 @@ fn run(n: usize, window_s: f64) {
         api[1],
         api[2],
         requests,
-        sse_gap * 1e3
+        sse_gap * 1e3,
+        if pages == 1 { "" } else { "s" }
     );
     if !strays.is_empty() {
         println!(

@@ -54,6 +54,13 @@ pub async fn start(
     Ok((
         Running {
             loop_realtime_priority,
+            fleet: std::sync::Arc::new(std::sync::Mutex::new(crate::api::FleetJson::new(
+                supervisor.status.clone(),
+            ))),
+            world_json: std::sync::Arc::new(std::sync::Mutex::new(crate::api::WorldJson::new(
+                world_rx.clone(),
+                supervisor.virtual_obstacles.subscribe(),
+            ))),
             supervisor,
             world: world_rx,
             base,

@@ -47,7 +47,7 @@ pub(super) async fn events(State(st): State<Running>) -> Response {
     }
     let feed = Feed {
         notices: st.notices.subscribe(),
-        tick: tokio::time::interval(std::time::Duration::from_millis(50)),
+        tick: together(st.base, std::time::Duration::from_millis(50)),
         last: Vec::new(),
         _open: Open(st.event_streams.clone()),
         st,
@@ -64,8 +64,8 @@ pub(super) async fn events(State(st): State<Running>) -> Response {
                 Err(tokio::sync::broadcast::error::RecvError::Closed) => return None,
             },
             _ = f.tick.tick() => {
-                let now = statuses(&f.st);
-                for (i, s) in now.iter().enumerate() {
+                let fleet = fleet(&f.st);
+                for (i, s) in fleet.statuses.iter().enumerate() {
                     // The list keeps its order: the vehicle's own place first.
                     let at = match f.last.get(i) {
                         Some((n, _, _)) if **n == *s.name => Some(i),
@@ -91,11 +91,13 @@ pub(super) async fn events(State(st): State<Running>) -> Response {
                         None => f.last.push((s.name.to_string(), s.mode, s.failsafe)),
                     }
                 }
-                let list: Vec<VehicleView> = now.iter().map(|s| vehicle_view(s, MOCAP_TIMEOUT_S)).collect();
-                events.push(Event::default().event("state").data(serde_json::to_string(&list).unwrap_or_default()));
-                // Straight to text (no `Value` tree in between: 500 bodies, 20 times a second).
+                // The list as `GET /vehicles` sends it, shared with the other streams (they tick
+                // together) and with requests for the same status.
+                events.push(Event::default().event("state").data(std::str::from_utf8(&fleet.json).unwrap_or("[]")));
+                // Straight to text (no `Value` tree in between: 500 bodies, 20 times a second),
+                // shared with the streams of the same tick.
                 events.push(Event::default().event("world").data(
-                    serde_json::to_string(&world_view(&f.st)).unwrap_or_else(|_| "null".into()),
+                    std::str::from_utf8(&world_json(&f.st)).unwrap_or("null"),
                 ));
             }
         }
@@ -108,4 +110,33 @@ pub(super) async fn events(State(st): State<Running>) -> Response {
     Sse::new(stream.flatten())
         .keep_alive(KeepAlive::default())
         .into_response()
+}
+
+/// A 50 ms tick on the grid every stream shares (multiples of `period` since the daemon's base
+/// instant), so that the streams open at once make the vehicles' list once per tick between
+/// them, not once each; a stream that falls behind skips ticks rather than bursting them.
+fn together(base: tokio::time::Instant, period: std::time::Duration) -> tokio::time::Interval {
+    let since = base.elapsed().as_nanos();
+    let p = period.as_nanos().max(1);
+    let next = u64::try_from((since / p + 1) * p).unwrap_or(u64::MAX);
+    let mut tick = tokio::time::interval_at(base + std::time::Duration::from_nanos(next), period);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    tick
+}
+
+#[cfg(test)]
+mod tests {
+    #[tokio::test]
+    async fn streams_opened_at_different_times_tick_together() {
+        let period = std::time::Duration::from_millis(50);
+        let base = tokio::time::Instant::now() - std::time::Duration::from_millis(130);
+        let mut a = super::together(base, period);
+        std::thread::sleep(std::time::Duration::from_millis(3));
+        let mut b = super::together(base, period);
+        // On the grid since the base instant (150 ms), not at once as `interval` would.
+        let (ta, tb) = (a.tick().await, b.tick().await);
+        assert_eq!(ta, tb);
+        assert_eq!(ta - base, 3 * period);
+        assert_eq!(a.tick().await - base, 4 * period);
+    }
 }

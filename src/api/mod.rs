@@ -28,7 +28,9 @@ use metrics::*;
 use serde::Serialize;
 use spec::*;
 pub use state::{MockLab, Running};
+pub use vehicles::FleetJson;
 use vehicles::*;
+pub use world::WorldJson;
 use world::*;
 
 /// Parses a JSON body: syntax errors are 400, wrong or unknown fields 422.

@@ -25,7 +25,11 @@ pub struct MockLab {
 #[derive(Clone)]
 pub struct Running {
     pub supervisor: Supervisor,
+    /// The vehicles' list as JSON, made once for each status the loop publishes.
+    pub fleet: std::sync::Arc<std::sync::Mutex<super::FleetJson>>,
     pub world: watch::Receiver<WorldSnapshot>,
+    /// `GET /world`'s JSON, shared by the requests and event streams of one moment.
+    pub world_json: std::sync::Arc<std::sync::Mutex<super::WorldJson>>,
     pub base: Instant,
     pub token: Option<String>,
     /// What the web page draws that does not move: geofence, waypoints, the vehicles' radii and

@@ -9,6 +9,7 @@ use crate::supervisor::machine::{Failsafe, Mode};
 use crate::supervisor::tick::VehicleStatus;
 use axum::extract::{Path, State};
 use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::Serialize;
 use serde_json::{json, Value};
@@ -36,11 +37,11 @@ crate::api_type! {
         /// Bytes that were not valid MAVLink (noise, bad CRC or signature), ignored.
         garbage_bytes: u64,
         /// The local address of the link's UDP socket (what the vehicle must reach).
-        local_address: Option<String>,
+        local_address: Option<Shown<std::net::SocketAddr>>,
         /// MAVLink claiming the vehicle's system id from another address than its own, ignored.
         spoofed_messages: u64,
         /// The address the vehicle's frames are taken from (pinned at its first heartbeat).
-        peer_address: Option<String>,
+        peer_address: Option<Shown<std::net::SocketAddr>>,
         /// Velocity setpoints sent to the vehicle so far (the control steps' and, while none
         /// is running, the stream's repeats).
         setpoints_sent: u64,
@@ -76,7 +77,7 @@ crate::api_type! {
     /// One vehicle (`GET /vehicles/{name}`, an element of `GET /vehicles`, SSE `state`).
     #[derive(Serialize)]
     pub(super) struct VehicleView {
-        name: String,
+        name: Shown<std::sync::Arc<str>>,
         mode: Mode,
         failsafe: Option<Failsafe>,
         /// The mode the vehicle's own heartbeat reports (`OFFBOARD`, `AUTO.LOITER`, `GUIDED`, …).
@@ -101,7 +102,7 @@ pub(super) fn vehicle_json(s: &VehicleStatus, timeout_s: f64) -> Value {
 /// `serde_json::Value` costs a map and a string per field of every vehicle).
 pub(super) fn vehicle_view(s: &VehicleStatus, timeout_s: f64) -> VehicleView {
     VehicleView {
-        name: s.name.to_string(),
+        name: Shown(s.name.clone()),
         mode: s.mode,
         failsafe: s.failsafe,
         vehicle_mode: s.vehicle_mode.clone(),
@@ -112,9 +113,9 @@ pub(super) fn vehicle_view(s: &VehicleStatus, timeout_s: f64) -> VehicleView {
             loss_pct: s.loss_pct,
             foreign_messages: s.foreign_messages,
             garbage_bytes: s.garbage_bytes,
-            local_address: s.link_local_addr.map(|a| a.to_string()),
+            local_address: s.link_local_addr.map(Shown),
             spoofed_messages: s.spoofed_messages,
-            peer_address: s.link_peer_addr.map(|a| a.to_string()),
+            peer_address: s.link_peer_addr.map(Shown),
             setpoints_sent: s.setpoints_sent,
             control_steps: s.control_steps,
             clock_offset_s: s.clock_offset_s,
@@ -135,21 +136,103 @@ pub(super) fn vehicle_view(s: &VehicleStatus, timeout_s: f64) -> VehicleView {
     }
 }
 
-pub(super) async fn vehicles(State(st): State<Running>) -> Json<Vec<VehicleView>> {
-    // A copy, and the views built after the lock is released: the loop publishes every step
-    // and must not wait for a swarm's worth of formatting.
-    let now = statuses(&st);
-    Json(
-        now.iter()
-            .map(|s| vehicle_view(s, MOCAP_TIMEOUT_S))
-            .collect(),
+pub(super) async fn vehicles(State(st): State<Running>) -> Response {
+    (
+        [(axum::http::header::CONTENT_TYPE, "application/json")],
+        fleet(&st).json,
     )
+        .into_response()
 }
 
 /// The vehicles' latest status, copied out of the loop's watch (the read lock is held for the
 /// copy only).
 pub(super) fn statuses(st: &Running) -> Vec<VehicleStatus> {
     st.supervisor.status.borrow().clone()
+}
+
+/// A value shown as its text in JSON (`Display`: a socket address, a name), with no `String`
+/// made for it on the way.
+pub(super) struct Shown<T>(pub T);
+
+impl<T: std::fmt::Display> Serialize for Shown<T> {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(&self.0)
+    }
+}
+
+impl<T> Schema for Shown<T> {
+    fn schema() -> Value {
+        String::schema()
+    }
+}
+
+/// The vehicles as `GET /vehicles` lists them and the SSE `state` event sends them, made once
+/// for each status the loop publishes and shared by every request and event stream that asks
+/// while it is the latest (the streams tick together, [`super::events`]): at 500 vehicles the
+/// list is 380 kB of JSON, about 2 ms of the API thread on the 2-core VM each time it is made.
+pub struct FleetJson {
+    rx: tokio::sync::watch::Receiver<Vec<VehicleStatus>>,
+    last: Option<Fleet>,
+}
+
+impl FleetJson {
+    pub fn new(rx: tokio::sync::watch::Receiver<Vec<VehicleStatus>>) -> FleetJson {
+        FleetJson { rx, last: None }
+    }
+}
+
+/// One published status of the fleet and its JSON.
+#[derive(Clone)]
+pub(super) struct Fleet {
+    pub statuses: std::sync::Arc<Vec<VehicleStatus>>,
+    pub json: axum::body::Bytes,
+}
+
+impl FleetJson {
+    /// The latest status of the fleet and its JSON, made now if the loop published since it
+    /// was last made.
+    fn latest(&mut self) -> Fleet {
+        // A stopped loop (`Err`) publishes no more: the last one stays the latest.
+        let changed = self.rx.has_changed().unwrap_or(false);
+        if let (false, Some(f)) = (changed, &self.last) {
+            return f.clone();
+        }
+        // A copy, and the JSON made after the watch's read lock is released: the loop
+        // publishes every step and must not wait for a swarm's worth of formatting.
+        let now = self.rx.borrow_and_update().clone();
+        let hint = self.last.as_ref().map_or(0, |f| f.json.len());
+        let f = Fleet {
+            json: fleet_json(&now, hint + hint / 8 + 2),
+            statuses: std::sync::Arc::new(now),
+        };
+        self.last = Some(f.clone());
+        f
+    }
+}
+
+/// [`FleetJson::latest`] of the daemon's.
+pub(super) fn fleet(st: &Running) -> Fleet {
+    st.fleet
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+        .latest()
+}
+
+/// The list's JSON, into a buffer of `capacity` bytes (the last list's size and some: no
+/// copying as it grows).
+fn fleet_json(now: &[VehicleStatus], capacity: usize) -> axum::body::Bytes {
+    use serde::Serializer as _;
+    let mut out = Vec::with_capacity(capacity);
+    let mut ser = serde_json::Serializer::new(&mut out);
+    // Writing into a `Vec` does not fail, nor do these types (a non-finite number is `null`).
+    if ser
+        .collect_seq(now.iter().map(|s| vehicle_view(s, MOCAP_TIMEOUT_S)))
+        .is_err()
+    {
+        out.clear();
+        out.extend_from_slice(b"[]");
+    }
+    out.into()
 }
 
 pub(super) async fn vehicle(
@@ -169,4 +252,33 @@ pub(super) async fn vehicle(
                 format!("unknown vehicle {name}"),
             )
         })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_list_is_made_again_only_when_the_loop_publishes() {
+        let (tx, rx) = tokio::sync::watch::channel(vec![VehicleStatus::disconnected("drone1")]);
+        let mut cache = FleetJson::new(rx);
+        let first = cache.latest();
+        let v: Value = serde_json::from_slice(&first.json).unwrap();
+        assert_eq!(v[0]["name"], "drone1");
+        assert_eq!(v[0]["mode"], "disconnected");
+        assert_eq!(v[0]["link"]["peer_address"], Value::Null);
+        // Nothing published since: the same bytes, not made again.
+        assert_eq!(cache.latest().json.as_ptr(), first.json.as_ptr());
+        tx.send_modify(|l| {
+            l[0].armed = true;
+            l[0].link_peer_addr = Some("127.0.0.1:14550".parse().unwrap());
+        });
+        let next = cache.latest();
+        let v: Value = serde_json::from_slice(&next.json).unwrap();
+        assert_eq!(v[0]["armed"], true);
+        assert_eq!(v[0]["link"]["peer_address"], "127.0.0.1:14550");
+        // The list's element is what `GET /vehicles/{name}` sends for the vehicle.
+        assert_eq!(v[0], vehicle_json(&next.statuses[0], MOCAP_TIMEOUT_S));
+        assert!(next.statuses[0].armed);
+    }
 }

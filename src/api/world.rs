@@ -8,12 +8,75 @@ use crate::mocap::world::Role;
 use axum::body::Bytes;
 use axum::extract::{Path, State};
 use axum::http::{HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
-pub(super) async fn world(State(st): State<Running>) -> Json<WorldView> {
-    Json(world_view(&st))
+pub(super) async fn world(State(st): State<Running>) -> Response {
+    (
+        [(axum::http::header::CONTENT_TYPE, "application/json")],
+        world_json(&st),
+    )
+        .into_response()
+}
+
+/// `GET /world`'s JSON as the SSE `world` event sends it too, shared by the requests and streams
+/// of one moment: made again once the mocap world or the virtual obstacles changed, or after
+/// [`WorldJson::FOR`] (the bodies' ages move on). The page's streams tick together, so with
+/// several open the 500 bodies are formatted once a tick, not once a stream.
+pub struct WorldJson {
+    world: tokio::sync::watch::Receiver<crate::mocap::world::WorldSnapshot>,
+    obstacles: tokio::sync::watch::Receiver<Vec<crate::supervisor::tick::VirtualObstacle>>,
+    last: Option<(std::time::Instant, Bytes)>,
+}
+
+impl WorldJson {
+    /// How long one made is shared at most: the streams of one tick.
+    const FOR: std::time::Duration = std::time::Duration::from_millis(5);
+
+    pub fn new(
+        world: tokio::sync::watch::Receiver<crate::mocap::world::WorldSnapshot>,
+        obstacles: tokio::sync::watch::Receiver<Vec<crate::supervisor::tick::VirtualObstacle>>,
+    ) -> WorldJson {
+        WorldJson {
+            world,
+            obstacles,
+            last: None,
+        }
+    }
+}
+
+impl WorldJson {
+    /// The JSON as of `now`: the one made last if nothing changed and it is younger than
+    /// [`WorldJson::FOR`], else `make`'s.
+    fn latest(&mut self, now: std::time::Instant, make: impl FnOnce() -> Bytes) -> Bytes {
+        let changed = self.world.has_changed().unwrap_or(false)
+            || self.obstacles.has_changed().unwrap_or(false);
+        if let (false, Some((made, json))) = (changed, &self.last) {
+            if now.saturating_duration_since(*made) < WorldJson::FOR {
+                return json.clone();
+            }
+        }
+        // Seen before it is made: a change meanwhile makes the next one anew.
+        self.world.mark_unchanged();
+        self.obstacles.mark_unchanged();
+        let json = make();
+        self.last = Some((now, json.clone()));
+        json
+    }
+}
+
+/// [`WorldJson::latest`] of the daemon's.
+pub(super) fn world_json(st: &Running) -> Bytes {
+    st.world_json
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+        .latest(std::time::Instant::now(), || {
+            serde_json::to_vec(&world_view(st))
+                .map(Bytes::from)
+                .unwrap_or_else(|_| Bytes::from_static(b"null"))
+        })
 }
 
 /// The static layout: geofence, waypoints, vehicles' radii and influence distances.
@@ -194,5 +257,35 @@ crate::api_type! {
     pub(super) struct WorldView {
         bodies: Vec<BodyView>,
         mocap: MocapStatsView,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_world_is_shared_for_one_moment_and_made_again_on_a_change() {
+        let (world, wrx) = tokio::sync::watch::channel(Default::default());
+        let (obstacles, orx) = tokio::sync::watch::channel(Vec::new());
+        let mut cache = WorldJson::new(wrx, orx);
+        let t0 = std::time::Instant::now();
+        let made = std::cell::Cell::new(0);
+        let mut at = |t: std::time::Instant| {
+            cache.latest(t, || {
+                made.set(made.get() + 1);
+                Bytes::from(made.get().to_string())
+            })
+        };
+        assert_eq!(at(t0), "1");
+        assert_eq!(at(t0 + std::time::Duration::from_millis(4)), "1");
+        // The bodies' ages move on.
+        assert_eq!(at(t0 + std::time::Duration::from_millis(6)), "2");
+        let t1 = t0 + std::time::Duration::from_millis(7);
+        world.send_modify(|w: &mut crate::mocap::world::WorldSnapshot| w.seq += 1);
+        assert_eq!(at(t1), "3");
+        obstacles.send_modify(|o: &mut Vec<crate::supervisor::tick::VirtualObstacle>| o.clear());
+        assert_eq!(at(t1), "4");
+        assert_eq!(at(t1), "4");
     }
 }

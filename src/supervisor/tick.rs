@@ -329,6 +329,40 @@ pub struct VehicleStatus {
     pub timesync_answers: u64,
 }
 
+impl VehicleStatus {
+    /// A vehicle as the loop starts it: disconnected, landed, nothing heard.
+    pub fn disconnected(name: &str) -> VehicleStatus {
+        VehicleStatus {
+            name: name.into(),
+            mode: Mode::Disconnected,
+            failsafe: None,
+            armed: false,
+            connected: false,
+            position_ned: None,
+            velocity_ned: None,
+            yaw_rad: None,
+            mocap_age_s: None,
+            goal: None,
+            setpoint: None,
+            heartbeat_age_s: None,
+            loss_pct: 0.0,
+            battery_v: None,
+            pose_forwarded_s: None,
+            foreign_messages: 0,
+            spoofed_messages: 0,
+            garbage_bytes: 0,
+            link_local_addr: None,
+            link_peer_addr: None,
+            vehicle_mode: None,
+            setpoints_sent: 0,
+            control_steps: 0,
+            clock_offset_s: None,
+            timesync_rtt_ms: None,
+            timesync_answers: 0,
+        }
+    }
+}
+
 struct Vehicle {
     setup: VehicleSetup,
     link: LinkHandle,
@@ -1223,34 +1257,7 @@ fn new_vehicle(index: usize, setup: VehicleSetup, link: LinkHandle) -> Vehicle {
             .with_safe(setup.safe)
             .with_fence(setup.fence),
         machine: Machine::new(setup.timeouts),
-        status: VehicleStatus {
-            name: setup.name.as_str().into(),
-            mode: Mode::Disconnected,
-            failsafe: None,
-            armed: false,
-            connected: false,
-            position_ned: None,
-            velocity_ned: None,
-            yaw_rad: None,
-            mocap_age_s: None,
-            goal: None,
-            setpoint: None,
-            heartbeat_age_s: None,
-            loss_pct: 0.0,
-            battery_v: None,
-            pose_forwarded_s: None,
-            foreign_messages: 0,
-            spoofed_messages: 0,
-            garbage_bytes: 0,
-            link_local_addr: None,
-            link_peer_addr: None,
-            vehicle_mode: None,
-            setpoints_sent: 0,
-            control_steps: 0,
-            clock_offset_s: None,
-            timesync_rtt_ms: None,
-            timesync_answers: 0,
-        },
+        status: VehicleStatus::disconnected(&setup.name),
         setup,
         link,
         track: None,

@@ -451,6 +451,17 @@ pub fn threads_named(pid: u32, name: &str) -> Vec<u32> {
     tids
 }
 
+/// The CPU time of a process's threads named `name`, s (`/proc/PID/task/TID/schedstat`: in ns,
+/// where `stat` counts 10 ms ticks).
+pub fn threads_cpu_s(pid: u32, name: &str) -> f64 {
+    threads_named(pid, name)
+        .iter()
+        .filter_map(|t| std::fs::read_to_string(format!("/proc/{pid}/task/{t}/schedstat")).ok())
+        .filter_map(|s| s.split_whitespace().next()?.parse::<f64>().ok())
+        .sum::<f64>()
+        / 1e9
+}
+
 /// The scheduling policy (0 normal, 1 `SCHED_FIFO`) and real-time priority of a process's first
 /// thread named `name`, as the kernel reports them (`/proc/PID/task/TID/stat`).
 pub fn thread_sched(pid: u32, name: &str) -> Option<(u32, u32)> {
