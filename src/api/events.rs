@@ -13,7 +13,6 @@ use serde_json::{json, Value};
 /// `{"vehicle", "command", "status", "error", "message"}`).
 pub(super) async fn events(State(st): State<Running>) -> Response {
     use crate::supervisor::machine::{Failsafe, Mode};
-    use axum::response::sse::{Event, KeepAlive, Sse};
     use std::sync::atomic::Ordering;
     /// Counts the stream as open until it is dropped (the client went away or the daemon stops).
     pub(super) struct Open(std::sync::Arc<std::sync::atomic::AtomicUsize>);
@@ -57,7 +56,7 @@ pub(super) async fn events(State(st): State<Running>) -> Response {
         tokio::select! {
             _ = f.st.stopping.cancelled() => return None,
             n = f.notices.recv() => match n {
-                Ok(v) => events.push(Event::default().event("rejected").data(v.to_string())),
+                Ok(v) => events.push(event("rejected", &v)),
                 Err(tokio::sync::broadcast::error::RecvError::Lagged(k)) => {
                     tracing::warn!(missed = k, "an SSE client fell behind on rejected-command events");
                 }
@@ -74,16 +73,12 @@ pub(super) async fn events(State(st): State<Running>) -> Response {
                     match at.and_then(|k| f.last.get_mut(k)) {
                         Some((_, m, fs)) => {
                             if *m != s.mode {
-                                events.push(Event::default().event("mode").data(
-                                    json!({"vehicle": &*s.name, "from": *m, "to": s.mode, "failsafe": s.failsafe}).to_string(),
-                                ));
+                                events.push(event("mode", &json!({"vehicle": &*s.name, "from": *m, "to": s.mode, "failsafe": s.failsafe})));
                                 *m = s.mode;
                             }
                             if *fs != s.failsafe {
                                 if s.failsafe.is_some() {
-                                    events.push(Event::default().event("failsafe").data(
-                                        json!({"vehicle": &*s.name, "failsafe": s.failsafe, "mode": s.mode}).to_string(),
-                                    ));
+                                    events.push(event("failsafe", &json!({"vehicle": &*s.name, "failsafe": s.failsafe, "mode": s.mode})));
                                 }
                                 *fs = s.failsafe;
                             }
@@ -91,25 +86,74 @@ pub(super) async fn events(State(st): State<Running>) -> Response {
                         None => f.last.push((s.name.to_string(), s.mode, s.failsafe)),
                     }
                 }
-                // The list as `GET /vehicles` sends it, shared with the other streams (they tick
-                // together) and with requests for the same status.
-                events.push(Event::default().event("state").data(std::str::from_utf8(&fleet.json).unwrap_or("[]")));
-                // Straight to text (no `Value` tree in between: 500 bodies, 20 times a second),
-                // shared with the streams of the same tick.
-                events.push(Event::default().event("world").data(
-                    std::str::from_utf8(&world_json(&f.st)).unwrap_or("null"),
-                ));
+                // The list as `GET /vehicles` sends it and the world as `GET /world` does,
+                // framed once and shared with the other streams (they tick together) and with
+                // the requests of the same moment: a stream sends them without a copy.
+                events.push(Ok(fleet.event));
+                events.push(Ok(world_json(&f.st).0));
             }
         }
-        Some((
-            futures_util::stream::iter(events.into_iter().map(Ok::<_, std::convert::Infallible>)),
-            f,
-        ))
+        Some((futures_util::stream::iter(events), f))
     });
     use futures_util::StreamExt as _;
-    Sse::new(stream.flatten())
-        .keep_alive(KeepAlive::default())
+    // The events are framed here (`EventBuf`), so the body is their bytes as they are; the
+    // 50 ms tick keeps the stream alive (no keep-alive comments needed).
+    (
+        [
+            (axum::http::header::CONTENT_TYPE, "text/event-stream"),
+            (axum::http::header::CACHE_CONTROL, "no-cache"),
+        ],
+        axum::body::Body::from_stream(stream.flatten()),
+    )
         .into_response()
+}
+
+/// One Server-Sent Event being written: `event: NAME`, then its data — compact JSON, which has
+/// no line breaks (serde_json escapes them inside strings), so one `data:` line — then the
+/// blank line that ends it.
+pub(super) struct EventBuf {
+    buf: Vec<u8>,
+    start: usize,
+}
+
+impl EventBuf {
+    pub(super) fn new(name: &str, capacity: usize) -> EventBuf {
+        let mut buf = Vec::with_capacity(capacity.max(name.len() + 16));
+        buf.extend_from_slice(b"event: ");
+        buf.extend_from_slice(name.as_bytes());
+        buf.extend_from_slice(b"\ndata: ");
+        let start = buf.len();
+        EventBuf { buf, start }
+    }
+
+    /// Where the data (one line of compact JSON) is written.
+    pub(super) fn data(&mut self) -> &mut Vec<u8> {
+        &mut self.buf
+    }
+
+    /// The data written so far replaced by `data` (a serializer that failed midway).
+    pub(super) fn replace_data(&mut self, data: &[u8]) {
+        self.buf.truncate(self.start);
+        self.buf.extend_from_slice(data);
+    }
+
+    /// The whole event, and its data: a slice of the same buffer.
+    pub(super) fn finish(mut self) -> (Bytes, Bytes) {
+        let end = self.buf.len();
+        self.buf.extend_from_slice(b"\n\n");
+        let all = Bytes::from(self.buf);
+        let data = all.slice(self.start..end);
+        (all, data)
+    }
+}
+
+/// A small event (`mode`, `failsafe`, `rejected`) framed at once.
+fn event(name: &str, v: &Value) -> Result<Bytes, std::convert::Infallible> {
+    let mut ev = EventBuf::new(name, 256);
+    if serde_json::to_writer(ev.data(), v).is_err() {
+        ev.replace_data(b"null");
+    }
+    Ok(ev.finish().0)
 }
 
 /// A 50 ms tick on the grid every stream shares (multiples of `period` since the daemon's base
@@ -126,6 +170,24 @@ fn together(base: tokio::time::Instant, period: std::time::Duration) -> tokio::t
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn an_event_is_one_data_line_of_json_even_when_its_strings_hold_line_breaks() {
+        let v = serde_json::json!({"vehicle": "a\nb\r\nc", "to": "landed"});
+        let ev = super::event("mode", &v).unwrap();
+        let text = std::str::from_utf8(&ev).unwrap();
+        assert_eq!(text.matches('\n').count(), 3, "{text:?}");
+        let data = text
+            .strip_prefix("event: mode\ndata: ")
+            .and_then(|t| t.strip_suffix("\n\n"))
+            .unwrap();
+        assert_eq!(serde_json::from_str::<serde_json::Value>(data).unwrap(), v);
+        let (all, data) = super::EventBuf::new("state", 0).finish();
+        assert_eq!(
+            (&all[..], &data[..]),
+            (&b"event: state\ndata: \n\n"[..], &b""[..])
+        );
+    }
+
     #[tokio::test]
     async fn streams_opened_at_different_times_tick_together() {
         let period = std::time::Duration::from_millis(50);

@@ -181,11 +181,13 @@ impl FleetJson {
     }
 }
 
-/// One published status of the fleet and its JSON.
+/// One published status of the fleet, its JSON, and the SSE `state` event carrying it (one
+/// buffer: the JSON is a slice of the event, neither is copied per request or stream).
 #[derive(Clone)]
 pub(super) struct Fleet {
     pub statuses: std::sync::Arc<Vec<VehicleStatus>>,
     pub json: axum::body::Bytes,
+    pub event: axum::body::Bytes,
 }
 
 impl FleetJson {
@@ -200,9 +202,11 @@ impl FleetJson {
         // A copy, and the JSON made after the watch's read lock is released: the loop
         // publishes every step and must not wait for a swarm's worth of formatting.
         let now = self.rx.borrow_and_update().clone();
-        let hint = self.last.as_ref().map_or(0, |f| f.json.len());
+        let hint = self.last.as_ref().map_or(0, |f| f.event.len());
+        let (event, json) = fleet_json(&now, hint + hint / 8 + 64);
         let f = Fleet {
-            json: fleet_json(&now, hint + hint / 8 + 2),
+            json,
+            event,
             statuses: std::sync::Arc::new(now),
         };
         self.last = Some(f.clone());
@@ -218,21 +222,20 @@ pub(super) fn fleet(st: &Running) -> Fleet {
         .latest()
 }
 
-/// The list's JSON, into a buffer of `capacity` bytes (the last list's size and some: no
-/// copying as it grows).
-fn fleet_json(now: &[VehicleStatus], capacity: usize) -> axum::body::Bytes {
+/// The SSE `state` event and the list's JSON inside it, made in a buffer of `capacity` bytes
+/// (the last one's size and some: no copying as it grows).
+fn fleet_json(now: &[VehicleStatus], capacity: usize) -> (axum::body::Bytes, axum::body::Bytes) {
     use serde::Serializer as _;
-    let mut out = Vec::with_capacity(capacity);
-    let mut ser = serde_json::Serializer::new(&mut out);
+    let mut ev = super::events::EventBuf::new("state", capacity);
+    let mut ser = serde_json::Serializer::new(ev.data());
     // Writing into a `Vec` does not fail, nor do these types (a non-finite number is `null`).
     if ser
         .collect_seq(now.iter().map(|s| vehicle_view(s, MOCAP_TIMEOUT_S)))
         .is_err()
     {
-        out.clear();
-        out.extend_from_slice(b"[]");
+        ev.replace_data(b"[]");
     }
-    out.into()
+    ev.finish()
 }
 
 pub(super) async fn vehicle(

@@ -16,7 +16,7 @@ use serde_json::{json, Value};
 pub(super) async fn world(State(st): State<Running>) -> Response {
     (
         [(axum::http::header::CONTENT_TYPE, "application/json")],
-        world_json(&st),
+        world_json(&st).1,
     )
         .into_response()
 }
@@ -28,7 +28,8 @@ pub(super) async fn world(State(st): State<Running>) -> Response {
 pub struct WorldJson {
     world: tokio::sync::watch::Receiver<crate::mocap::world::WorldSnapshot>,
     obstacles: tokio::sync::watch::Receiver<Vec<crate::supervisor::tick::VirtualObstacle>>,
-    last: Option<(std::time::Instant, Bytes)>,
+    /// When the last one was made, the SSE `world` event, and the JSON in it.
+    last: Option<(std::time::Instant, Bytes, Bytes)>,
 }
 
 impl WorldJson {
@@ -48,34 +49,42 @@ impl WorldJson {
 }
 
 impl WorldJson {
-    /// The JSON as of `now`: the one made last if nothing changed and it is younger than
-    /// [`WorldJson::FOR`], else `make`'s.
-    fn latest(&mut self, now: std::time::Instant, make: impl FnOnce() -> Bytes) -> Bytes {
+    /// The SSE `world` event and its JSON as of `now`: the ones made last if nothing changed
+    /// and they are younger than [`WorldJson::FOR`], else made now with `make` (which writes
+    /// the JSON into the event).
+    fn latest(
+        &mut self,
+        now: std::time::Instant,
+        make: impl FnOnce(&mut Vec<u8>) -> serde_json::Result<()>,
+    ) -> (Bytes, Bytes) {
         let changed = self.world.has_changed().unwrap_or(false)
             || self.obstacles.has_changed().unwrap_or(false);
-        if let (false, Some((made, json))) = (changed, &self.last) {
+        if let (false, Some((made, event, json))) = (changed, &self.last) {
             if now.saturating_duration_since(*made) < WorldJson::FOR {
-                return json.clone();
+                return (event.clone(), json.clone());
             }
         }
         // Seen before it is made: a change meanwhile makes the next one anew.
         self.world.mark_unchanged();
         self.obstacles.mark_unchanged();
-        let json = make();
-        self.last = Some((now, json.clone()));
-        json
+        let hint = self.last.as_ref().map_or(0, |l| l.1.len());
+        let mut ev = super::events::EventBuf::new("world", hint + hint / 8 + 64);
+        if make(ev.data()).is_err() {
+            ev.replace_data(b"null");
+        }
+        let (event, json) = ev.finish();
+        self.last = Some((now, event.clone(), json.clone()));
+        (event, json)
     }
 }
 
-/// [`WorldJson::latest`] of the daemon's.
-pub(super) fn world_json(st: &Running) -> Bytes {
+/// [`WorldJson::latest`] of the daemon's: the SSE `world` event and `GET /world`'s JSON.
+pub(super) fn world_json(st: &Running) -> (Bytes, Bytes) {
     st.world_json
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner)
-        .latest(std::time::Instant::now(), || {
-            serde_json::to_vec(&world_view(st))
-                .map(Bytes::from)
-                .unwrap_or_else(|_| Bytes::from_static(b"null"))
+        .latest(std::time::Instant::now(), |out| {
+            serde_json::to_writer(out, &world_view(st))
         })
 }
 
@@ -272,10 +281,12 @@ mod tests {
         let t0 = std::time::Instant::now();
         let made = std::cell::Cell::new(0);
         let mut at = |t: std::time::Instant| {
-            cache.latest(t, || {
+            let (event, json) = cache.latest(t, |out| {
                 made.set(made.get() + 1);
-                Bytes::from(made.get().to_string())
-            })
+                serde_json::to_writer(out, &made.get())
+            });
+            assert_eq!(event, format!("event: world\ndata: {}\n\n", made.get()));
+            json
         };
         assert_eq!(at(t0), "1");
         assert_eq!(at(t0 + std::time::Duration::from_millis(4)), "1");
