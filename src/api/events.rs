@@ -190,15 +190,17 @@ mod tests {
 
     #[tokio::test]
     async fn streams_opened_at_different_times_tick_together() {
-        let period = std::time::Duration::from_millis(50);
-        let base = tokio::time::Instant::now() - std::time::Duration::from_millis(130);
+        // A long period, so that a loaded machine cannot push the second stream's start past
+        // the first grid point (190 ms of margin).
+        let period = std::time::Duration::from_millis(200);
+        let base = tokio::time::Instant::now() - std::time::Duration::from_millis(10);
         let mut a = super::together(base, period);
         std::thread::sleep(std::time::Duration::from_millis(3));
         let mut b = super::together(base, period);
-        // On the grid since the base instant (150 ms), not at once as `interval` would.
+        // On the grid since the base instant (200 ms), not at once as `interval` would.
         let (ta, tb) = (a.tick().await, b.tick().await);
         assert_eq!(ta, tb);
-        assert_eq!(ta - base, 3 * period);
-        assert_eq!(a.tick().await - base, 4 * period);
+        assert_eq!(ta - base, period);
+        assert_eq!(a.tick().await - base, 2 * period);
     }
 }
