@@ -162,8 +162,12 @@ fn event(name: &str, v: &Value) -> Result<Bytes, std::convert::Infallible> {
 fn together(base: tokio::time::Instant, period: std::time::Duration) -> tokio::time::Interval {
     let since = base.elapsed().as_nanos();
     let p = period.as_nanos().max(1);
-    let next = u64::try_from((since / p + 1) * p).unwrap_or(u64::MAX);
-    let mut tick = tokio::time::interval_at(base + std::time::Duration::from_nanos(next), period);
+    // Past the clock's range (centuries up): from now, off the grid, rather than a panic.
+    let start = u64::try_from((since / p + 1) * p)
+        .ok()
+        .and_then(|n| base.checked_add(std::time::Duration::from_nanos(n)))
+        .unwrap_or_else(tokio::time::Instant::now);
+    let mut tick = tokio::time::interval_at(start, period);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     tick
 }

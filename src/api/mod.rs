@@ -33,6 +33,16 @@ use vehicles::*;
 pub use world::WorldJson;
 use world::*;
 
+/// A JSON body made already (the shared vehicles' list, the world), sent as it is.
+fn json_bytes(body: Bytes) -> axum::response::Response {
+    use axum::response::IntoResponse as _;
+    (
+        [(axum::http::header::CONTENT_TYPE, "application/json")],
+        body,
+    )
+        .into_response()
+}
+
 /// Parses a JSON body: syntax errors are 400, wrong or unknown fields 422.
 fn parse<T: serde::de::DeserializeOwned>(body: &Bytes) -> Result<T, ApiError> {
     serde_json::from_slice(body).map_err(|e| {

@@ -9,7 +9,7 @@ use crate::supervisor::machine::{Failsafe, Mode};
 use crate::supervisor::tick::VehicleStatus;
 use axum::extract::{Path, State};
 use axum::http::StatusCode;
-use axum::response::{IntoResponse, Response};
+use axum::response::Response;
 use axum::Json;
 use serde::Serialize;
 use serde_json::{json, Value};
@@ -137,11 +137,7 @@ pub(super) fn vehicle_view(s: &VehicleStatus, timeout_s: f64) -> VehicleView {
 }
 
 pub(super) async fn vehicles(State(st): State<Running>) -> Response {
-    (
-        [(axum::http::header::CONTENT_TYPE, "application/json")],
-        fleet(&st).json,
-    )
-        .into_response()
+    json_bytes(fleet(&st).json)
 }
 
 /// The vehicles' latest status, copied out of the loop's watch (the read lock is held for the

@@ -8,17 +8,13 @@ use crate::mocap::world::Role;
 use axum::body::Bytes;
 use axum::extract::{Path, State};
 use axum::http::{HeaderMap, StatusCode};
-use axum::response::{IntoResponse, Response};
+use axum::response::Response;
 use axum::Json;
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
 pub(super) async fn world(State(st): State<Running>) -> Response {
-    (
-        [(axum::http::header::CONTENT_TYPE, "application/json")],
-        world_json(&st).1,
-    )
-        .into_response()
+    json_bytes(world_json(&st).1)
 }
 
 /// `GET /world`'s JSON as the SSE `world` event sends it too, shared by the requests and streams
