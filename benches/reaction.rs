@@ -199,6 +199,8 @@ struct Row {
     /// last 2000 setpoints: datagram received → setpoint written), to set beside the outside
     /// figure (which adds the two loopback hops).
     own: Option<[f64; 2]>,
+    /// The CPU % of one core by thread name over the measured steps, busiest first.
+    threads: Vec<(String, f64)>,
 }
 
 /// A PX4-flavour mock vehicle waiting on `udpin` (no rig: the bench is the mocap).
@@ -239,12 +241,23 @@ fn measure(what: String, emitter: &Emitter, tap: &Tap, pid: u32, n: usize) -> Ro
     use std::sync::atomic::Ordering;
     tap.stamps.lock().unwrap().clear();
     let (c0, t0) = (common::cpu_s(pid), Instant::now());
+    let by0 = common::cpu_by_thread_name(pid);
     emitter.go.store(true, Ordering::Relaxed);
     wait("the steps", 10 + n as u64, || {
         emitter.done.load(Ordering::Relaxed)
     });
     std::thread::sleep(Duration::from_millis(100));
-    let cpu_pct = 100.0 * (common::cpu_s(pid) - c0) / t0.elapsed().as_secs_f64();
+    let wall = t0.elapsed().as_secs_f64();
+    let cpu_pct = 100.0 * (common::cpu_s(pid) - c0) / wall;
+    let mut threads: Vec<(String, f64)> = common::cpu_by_thread_name(pid)
+        .into_iter()
+        .map(|(name, s)| {
+            let pct = 100.0 * (s - by0.get(&name).copied().unwrap_or(0.0)) / wall;
+            (name, pct)
+        })
+        .filter(|(_, pct)| *pct >= 0.005)
+        .collect();
+    threads.sort_by(|a, b| b.1.total_cmp(&a.1));
     let steps = emitter.steps.lock().unwrap().clone();
     let stamps = tap.stamps.lock().unwrap().clone();
     let mut r = reactions(&steps, &stamps);
@@ -255,6 +268,7 @@ fn measure(what: String, emitter: &Emitter, tap: &Tap, pid: u32, n: usize) -> Ro
         cpu_pct,
         rss_mb: common::rss_mb(pid),
         own: None,
+        threads,
     }
 }
 
@@ -473,6 +487,14 @@ fn main() {
             r.rss_mb,
             own
         );
+        if !r.threads.is_empty() {
+            let by: Vec<String> = r
+                .threads
+                .iter()
+                .map(|(name, pct)| format!("{name} {pct:.2}"))
+                .collect();
+            println!("{:<36}   CPU % by thread: {}", "", by.join(", "));
+        }
     };
     for (rate, mocap) in [
         (50, 100),

@@ -462,6 +462,29 @@ pub fn threads_cpu_s(pid: u32, name: &str) -> f64 {
         / 1e9
 }
 
+/// The CPU time of each of a process's threads, s, summed by thread name
+/// (`/proc/PID/task/TID/comm` and `schedstat`), for a breakdown of where its CPU goes.
+pub fn cpu_by_thread_name(pid: u32) -> std::collections::BTreeMap<String, f64> {
+    let mut by = std::collections::BTreeMap::new();
+    let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else {
+        return by;
+    };
+    for t in tasks.filter_map(Result::ok) {
+        let (Ok(name), Ok(stat)) = (
+            std::fs::read_to_string(t.path().join("comm")),
+            std::fs::read_to_string(t.path().join("schedstat")),
+        ) else {
+            continue;
+        };
+        let ns = stat
+            .split_whitespace()
+            .next()
+            .and_then(|v| v.parse::<f64>().ok());
+        *by.entry(name.trim().to_string()).or_insert(0.0) += ns.unwrap_or(0.0) / 1e9;
+    }
+    by
+}
+
 /// The scheduling policy (0 normal, 1 `SCHED_FIFO`) and real-time priority of a process's first
 /// thread named `name`, as the kernel reports them (`/proc/PID/task/TID/stat`).
 pub fn thread_sched(pid: u32, name: &str) -> Option<(u32, u32)> {
