@@ -279,6 +279,55 @@ async fn json_source_over_loopback_and_garbage_is_counted() {
     cancel.cancel();
 }
 
+/// A frame that waited in the socket while the reader's thread was busy (a long step, a
+/// preemption) is timed at its arrival, not when it was read: its age, the mocap-loss clocks
+/// and `fieldpilot_mocap_to_setpoint_seconds` count the wait.
+#[tokio::test]
+async fn a_frame_that_waited_to_be_read_is_timed_at_its_arrival() {
+    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let addr = sock.local_addr().unwrap();
+    let (tx, mut rx) = watch::channel(WorldSnapshot::default());
+    let cancel = CancellationToken::new();
+    let base = Instant::now();
+    tokio::spawn(run_json(
+        sock,
+        AxisMap {
+            up: UpAxis::Z,
+            yaw_offset: 0.0,
+        },
+        fieldpilot::mocap::ingest::JsonSenders::new(Vec::new(), 2.0),
+        world(),
+        tx,
+        base,
+        cancel.clone(),
+    ));
+    let emitter = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut late_by = Vec::new();
+    // Linux switches its receive stamping on a moment after the first socket asks for it (a
+    // deferred switch: until then a datagram is stamped when read), so a few frames.
+    for frame in 1..=50 {
+        let datagram = format!(
+            r#"{{"t": {frame}.0, "frame": {frame}, "axes": "ned", "bodies": [{{"name": "drone1", "pos": [{frame}.0, 0.0, -1.0]}}]}}"#
+        );
+        emitter.send_to(datagram.as_bytes(), addr).unwrap();
+        let sent_s = base.elapsed().as_secs_f64();
+        // The receiving task shares this thread: it cannot read the frame for 40 ms.
+        std::thread::sleep(Duration::from_millis(40));
+        let s = until(&mut rx, "the frame", |s| {
+            s.body("drone1")
+                .is_some_and(|d| (d.pos.x - f64::from(frame)).abs() < 1e-9)
+        })
+        .await;
+        let late = s.body("drone1").unwrap().received_s - sent_s;
+        if late < 0.01 {
+            cancel.cancel();
+            return;
+        }
+        late_by.push(late);
+    }
+    panic!("every frame was timed when read, not on arrival: {late_by:?}");
+}
+
 #[test]
 fn the_shipped_mocap_config_loads_and_bad_keys_are_named() {
     use fieldpilot::mocap::MocapConfig;

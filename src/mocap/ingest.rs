@@ -300,6 +300,14 @@ impl Reconnect {
     }
 }
 
+/// Asks the kernel to stamp `sock`'s datagrams with their arrival ([`super::arrival`]); where
+/// it cannot, frames are timed when read, as before (logged once).
+pub fn stamp_arrivals(sock: &UdpSocket, what: &str) {
+    if let Err(e) = super::arrival::enable(sock) {
+        tracing::warn!(source = what, error = %e, "no kernel receive timestamps on the mocap socket: frames are timed when read");
+    }
+}
+
 /// The DataPort Motive advertises unless configured otherwise.
 pub const NATNET_DEFAULT_DATA_PORT: u16 = 1511;
 
@@ -421,9 +429,13 @@ pub async fn run_natnet_on(
     let mut keepalive = tokio::time::interval(Duration::from_secs(1));
     let mut buf = vec![0u8; 65536];
     let mut dbuf = vec![0u8; 65536];
+    stamp_arrivals(&sock, "NatNet");
+    if let Some(d) = &data {
+        stamp_arrivals(d, "NatNet multicast");
+    }
     loop {
         c.connect_if_offline(&sock).await;
-        let (n, from, on_data) = tokio::select! {
+        let (got, on_data) = tokio::select! {
             _ = cancel.cancelled() => {
                 let _ = sock.send_to(&natnet::encode_empty(msg::DISCONNECT), c.cfg.server).await;
                 return Ok(());
@@ -438,17 +450,27 @@ pub async fn run_natnet_on(
                 }
                 continue;
             }
-            r = sock.recv_from(&mut buf) => match r {
-                Ok((n, from)) => (n, from, false),
+            r = super::arrival::recv_from(&sock, &mut buf) => match r {
+                Ok(got) => (got, false),
                 Err(_) => continue,
             },
-            r = async { match &data { Some(d) => d.recv_from(&mut dbuf).await, None => std::future::pending().await } } => match r {
-                Ok((n, from)) => (n, from, true),
+            r = async { match &data { Some(d) => super::arrival::recv_from(d, &mut dbuf).await, None => std::future::pending().await } } => match r {
+                Ok(got) => (got, true),
                 Err(_) => continue,
             },
         };
-        let datagram = if on_data { &dbuf[..n] } else { &buf[..n] };
-        c.on_datagram(&sock, datagram, from, on_data).await;
+        let datagram = if on_data {
+            &dbuf[..got.len]
+        } else {
+            &buf[..got.len]
+        };
+        c.on_datagram(
+            &sock,
+            datagram,
+            (got.from, Instant::from_std(got.at)),
+            on_data,
+        )
+        .await;
     }
 }
 
@@ -567,7 +589,7 @@ impl NatnetClient {
         &mut self,
         sock: &UdpSocket,
         datagram: &[u8],
-        from: SocketAddr,
+        (from, now): (SocketAddr, Instant),
         on_data: bool,
     ) {
         // Only the configured server speaks to us: its command port and its data port on the
@@ -585,7 +607,6 @@ impl NatnetClient {
             self.publish();
             return;
         }
-        let now = Instant::now();
         let (id, payload) = match natnet::split_header(datagram) {
             Ok(x) => x,
             Err(e) => {
@@ -696,15 +717,15 @@ pub async fn run_json(
     cancel: CancellationToken,
 ) {
     let mut buf = vec![0u8; 65536];
+    stamp_arrivals(&socket, "fieldpilot-json");
     loop {
-        let (n, from) = tokio::select! {
+        let (n, from, now) = tokio::select! {
             _ = cancel.cancelled() => return,
-            r = socket.recv_from(&mut buf) => match r {
-                Ok(x) => x,
+            r = super::arrival::recv_from(&socket, &mut buf) => match r {
+                Ok(got) => (got.len, got.from, got.at_s(base)),
                 Err(_) => continue,
             },
         };
-        let now = seconds_since(base);
         if !senders.admits(from, now) {
             let k = world.foreign_datagram();
             if k.is_power_of_two() {

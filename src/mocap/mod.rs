@@ -6,8 +6,10 @@
 //! - [`qtm`]: PURE Qualisys QTM RT packets and 6D frames; [`qtm_source`]: the QTM client.
 //! - [`vrpn`]: PURE VRPN framing and tracker reports; [`vrpn_source`]: the VRPN client.
 //! - [`world`]: PURE world model: roles, velocity filters, rejections with reasons, snapshots.
+//! - [`arrival`]: datagrams with the kernel's receive time.
 //! - [`ingest`]: the socket tasks that feed the world model and publish it on a `watch`.
 
+pub mod arrival;
 pub mod ingest;
 pub mod json;
 pub mod natnet;

@@ -7,7 +7,7 @@
 //! reopened (backing off to 5 s) when the TCP connection closes, QTM shuts down, or nothing has
 //! come for `server_timeout_s` (a restarted QTM). Every failure is a sentence a lab can act on.
 
-use super::ingest::{same_host, seconds_since, SourceConfig};
+use super::ingest::{same_host, SourceConfig};
 use super::qtm::{self, packet, Frame6d};
 use super::world::{World, WorldSnapshot};
 use super::{BodySample, MocapFrame};
@@ -155,12 +155,14 @@ impl Control {
 
 /// The UDP socket the QTM frames come to; the error names the address.
 pub async fn open_qtm(cfg: &SourceConfig) -> std::io::Result<UdpSocket> {
-    UdpSocket::bind(cfg.bind).await.map_err(|e| {
+    let sock = UdpSocket::bind(cfg.bind).await.map_err(|e| {
         std::io::Error::new(
             e.kind(),
             format!("binding the QTM frame socket {}: {e}", cfg.bind),
         )
-    })
+    })?;
+    super::ingest::stamp_arrivals(&sock, "QTM");
+    Ok(sock)
 }
 
 /// Runs the QTM client on its socket ([`open_qtm`]) until `cancel` fires.
@@ -279,9 +281,9 @@ async fn session(
                     Some(_) => st.last_rx = Instant::now(),
                 }
             }
-            r = udp.recv_from(&mut dbuf) => {
-                let Ok((n, from)) = r else { continue };
-                if st.on_datagram(&mut ctl, world, &dbuf[..n], from).await? {
+            r = super::arrival::recv_from(udp, &mut dbuf) => {
+                let Ok(got) = r else { continue };
+                if st.on_datagram(&mut ctl, world, &dbuf[..got.len], (got.from, got.at_s(st.base))).await? {
                     tx.send_modify(|s| world.publish_into(s));
                 }
             }
@@ -331,7 +333,7 @@ impl Streaming {
         ctl: &mut Control,
         world: &mut World,
         data: &[u8],
-        from: std::net::SocketAddr,
+        (from, received_s): (std::net::SocketAddr, f64),
     ) -> Result<bool, SessionEnd> {
         if !same_host(from, self.server) {
             let k = world.foreign_datagram();
@@ -367,7 +369,7 @@ impl Streaming {
             Ok(()) => {
                 world.set_problem(self.frame.bodies.is_empty().then_some(NO_BODIES));
                 qtm_to_mocap(&self.frame, &self.names, &self.map, &mut self.mframe);
-                world.ingest(&self.mframe, seconds_since(self.base));
+                world.ingest(&self.mframe, received_s);
             }
             Err(e) => {
                 world.decode_error();
