@@ -615,3 +615,50 @@ fn a_stalled_control_loop_holds_a_px4_then_lands_it() {
 fn a_stalled_control_loop_holds_an_ardupilot_then_lands_it() {
     stalled_loop("ardupilot", "LAND");
 }
+
+/// A loop slower than the mocap decimates it: the demo's 120 Hz rig stepped at 20 Hz, every
+/// sixth frame. A setpoint then reflects the five frames skipped since the previous step as well
+/// as the one it steps on, and the daemon's own reaction figure
+/// (`fieldpilot_mocap_to_setpoint_seconds`) is timed from the first of them, as a pose change
+/// that arrives in a skipped frame waits (five frames, 42 ms): the figure the bench measures from
+/// outside, not 0.1 ms.
+#[test]
+fn a_decimating_loop_times_its_reaction_from_the_first_frame_it_skipped() {
+    let cfg = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/default.toml"),
+    )
+    .unwrap()
+    .replacen("rate_hz = 50.0", "rate_hz = 20.0", 1);
+    assert!(
+        cfg.contains("rate_hz = 20.0"),
+        "the demo config's rate line"
+    );
+    let d = Daemon::with_config("decimating.toml", &cfg);
+    let mut ev = d.events();
+    take_off(&d, &mut ev, "drone1", 1.0);
+    let p50 = || {
+        let (code, text) = common::http_text(&d.addr, "GET", "/api/v1/metrics", None);
+        assert_eq!(code, 200);
+        let key = "fieldpilot_mocap_to_setpoint_seconds{vehicle=\"drone1\",quantile=\"0.5\"} ";
+        let count = "fieldpilot_mocap_to_setpoint_seconds_count{vehicle=\"drone1\"} ";
+        let find = |k: &str| {
+            text.lines()
+                .find_map(|l| l.strip_prefix(k))
+                .and_then(|v| v.trim().parse::<f64>().ok())
+        };
+        (find(key), find(count))
+    };
+    // Two seconds of hovering: 40 setpoints.
+    common::wait_until("40 timed setpoints", 30, Duration::from_millis(100), || {
+        p50().1.is_some_and(|n| n >= 40.0)
+    });
+    let latency = p50().0.expect("drone1's mocap → setpoint p50");
+    println!(
+        "20 Hz loop on 120 Hz mocap: mocap → setpoint p50 {:.1} ms",
+        latency * 1e3
+    );
+    assert!(
+        (0.030..0.2).contains(&latency),
+        "p50 {latency} s: five skipped frames are 42 ms"
+    );
+}

@@ -146,6 +146,34 @@ pub struct SourceStats {
     /// Why the source is not streaming, while it is not (QTM, VRPN: "cannot connect to …",
     /// "QTM refused …"); `None` once frames flow.
     pub problem: Option<String>,
+    /// When the last few frames arrived (the control loop's reaction is timed from the first
+    /// frame since its previous step).
+    #[serde(skip)]
+    pub arrivals: FrameArrivals,
+}
+
+/// The arrival of the last [`FrameArrivals::HELD`] accepted frames, by their count
+/// ([`SourceStats::frames`]), s on the caller's clock.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct FrameArrivals([f64; FrameArrivals::HELD]);
+
+impl FrameArrivals {
+    /// 16 frames: 67 ms at 240 Hz, more than a control step waits for a frame it skipped.
+    pub const HELD: usize = 16;
+
+    fn note(&mut self, frame: u64, received_s: f64) {
+        self.0[(frame % Self::HELD as u64) as usize] = received_s;
+    }
+
+    /// When frame `frame` arrived, `frames` having been counted: `None` if it has not; the
+    /// oldest held if it is older than those (a lower bound on its age).
+    pub fn of(&self, frame: u64, frames: u64) -> Option<f64> {
+        if frame == 0 || frame > frames {
+            return None;
+        }
+        let held = frames.saturating_sub(Self::HELD as u64 - 1).max(1);
+        Some(self.0[(frame.max(held) % Self::HELD as u64) as usize])
+    }
 }
 
 /// What the world model publishes.
@@ -290,6 +318,7 @@ impl World {
         }
         let stats = &mut self.snapshot.stats;
         stats.frames += 1;
+        stats.arrivals.note(stats.frames, received_s);
         if let Some(prev) = self.last_arrival {
             let dt = received_s - prev;
             if dt > 0.0 {
@@ -499,6 +528,7 @@ impl World {
         out.stats.latency_s = st.latency_s;
         out.stats.restarts = st.restarts;
         out.stats.dropped_frames = st.dropped_frames;
+        out.stats.arrivals = st.arrivals;
         if out.stats.problem != st.problem {
             out.stats.problem.clone_from(&st.problem);
         }
@@ -557,6 +587,41 @@ mod tests {
             ],
             ..WorldConfig::default()
         }
+    }
+
+    #[test]
+    fn the_arrival_of_each_of_the_last_frames_is_kept_by_its_count() {
+        let mut w = World::new(cfg());
+        let at = |w: &World, k: u64| w.stats().arrivals.of(k, w.stats().frames);
+        assert_eq!(at(&w, 1), None, "no frame yet");
+        for n in 1..=40i64 {
+            // Frame n arrives at n ms; a duplicate is not a frame.
+            w.ingest(
+                &frame(n, n as f64 / 100.0, vec![sample("cf1", Vec3::zeros())]),
+                n as f64 * 1e-3,
+            );
+            w.ingest(
+                &frame(n, n as f64 / 100.0, vec![sample("cf1", Vec3::zeros())]),
+                1.0,
+            );
+        }
+        assert_eq!(w.stats().frames, 40);
+        assert_eq!(at(&w, 40), Some(0.040));
+        assert_eq!(at(&w, 25), Some(0.025), "the 16th latest");
+        assert_eq!(
+            at(&w, 3),
+            Some(0.025),
+            "older than those held: the oldest held"
+        );
+        assert_eq!(at(&w, 41), None, "not yet counted");
+        assert_eq!(at(&w, 0), None);
+        // And as the world publishes them.
+        let mut published = WorldSnapshot::default();
+        w.publish_into(&mut published);
+        assert_eq!(
+            published.stats.arrivals.of(40, published.stats.frames),
+            Some(0.040)
+        );
     }
 
     #[test]

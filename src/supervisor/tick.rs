@@ -824,6 +824,10 @@ struct Scratch {
     ran_on: usize,
     /// Vehicle steps run on threads other than the loop thread, since the start.
     off_loop: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    /// The mocap frames counted when the last step ran ([`SourceStats::frames`]).
+    ///
+    /// [`SourceStats::frames`]: crate::mocap::world::SourceStats::frames
+    stepped_frames: u64,
 }
 
 /// This frame's vehicles and obstacles, gathered once per step and read by every vehicle's.
@@ -868,6 +872,10 @@ struct StepContext<'a> {
     period: f64,
     virtual_obstacles: &'a [VirtualObstacle],
     logs: Option<&'a crate::flightlog::LogWriter>,
+    /// When the first mocap frame since the previous step arrived (s on the mocap clock): a
+    /// setpoint reflects it, and the frames the loop skipped after it (a loop slower than the
+    /// mocap decimates it), as well as the frame it steps on.
+    first_new_frame_s: Option<f64>,
 }
 
 /// Vehicles a stepping thread claims at a time: small enough that the threads finish within a
@@ -981,7 +989,7 @@ fn step_lane(vs: &mut [Vehicle], ctx: &StepContext, frame: &Frame, lane: &mut La
             let goal = plan_goal(v, b, ctx);
             gather_obstacles(v, b, frame, lane);
             let cmd = control(v, b, &goal, &lane.obstacles, ctx.period);
-            command(v, b, &cmd, pose, ctx.mocap_base);
+            command(v, reflected_from(b, ctx), &cmd, pose, ctx.mocap_base);
             v.status.control_steps += 1;
             flown = Some((goal.pos, cmd.vel_ned));
         } else if let Some(p) = pose {
@@ -1139,17 +1147,27 @@ fn control(
     v.controller.step(&state, goal, obstacles, dt)
 }
 
+/// The arrival of the first mocap datagram a setpoint from `b` reflects (s on the mocap clock):
+/// the first frame since the previous step when `b`'s sample is of it or later (the skipped
+/// frames in between moved the vehicle's body, or its velocity estimate, too), else the
+/// arrival of `b`'s own sample (a sample already reflected: the latency is not counted again).
+fn reflected_from(b: &BodyState, ctx: &StepContext) -> f64 {
+    ctx.first_new_frame_s
+        .filter(|f| *f <= b.received_s)
+        .unwrap_or(b.received_s)
+}
+
 /// The setpoint to the vehicle, at once (UDP: written from this thread, with the vision pose
-/// when one is due in the same datagram), stamped with the arrival of the mocap datagram it
-/// reflects.
+/// when one is due in the same datagram), stamped with the arrival (`arrival_s`, s on the mocap
+/// clock) of the first mocap datagram it reflects ([`reflected_from`]).
 fn command(
     v: &Vehicle,
-    b: &BodyState,
+    arrival_s: f64,
     cmd: &crate::control::Command,
     pose: Option<crate::link::session::VisionPose>,
     mocap_base: Instant,
 ) {
-    let arrival = mocap_base.into_std() + Duration::from_secs_f64(b.received_s.max(0.0));
+    let arrival = mocap_base.into_std() + Duration::from_secs_f64(arrival_s.max(0.0));
     v.link
         .set_setpoint_with_pose(cmd.vel_ned, cmd.yaw_rate, Some(arrival), pose);
 }
@@ -1317,6 +1335,7 @@ impl Loop {
         let mut scratch = Scratch {
             threads: self.step_threads,
             off_loop: self.helper_steps.clone(),
+            stepped_frames: seen_frames,
             ..Scratch::default()
         };
         let mut last_step: Option<std::time::Instant> = None;
@@ -1412,6 +1431,11 @@ impl Loop {
         let vs: &mut Vec<Vehicle> = &mut guard;
         let snapshot = self.world.borrow();
         let virt = self.virtual_obstacles.borrow();
+        let stats = &snapshot.stats;
+        let first_new_frame_s = (stats.frames > scratch.stepped_frames)
+            .then(|| stats.arrivals.of(scratch.stepped_frames + 1, stats.frames))
+            .flatten();
+        scratch.stepped_frames = stats.frames;
         let ctx = StepContext {
             snapshot: &snapshot,
             now: self.mocap_base.elapsed().as_secs_f64(),
@@ -1419,6 +1443,7 @@ impl Loop {
             period: self.period,
             virtual_obstacles: &virt,
             logs: self.logs.as_deref(),
+            first_new_frame_s,
         };
         step_all(vs, &ctx, scratch);
         drop((snapshot, virt));
