@@ -148,6 +148,14 @@ fn age(stamp: libc::timespec, now: libc::timespec) -> Option<Duration> {
 mod tests {
     use super::*;
 
+    fn block_on(test: impl std::future::Future<Output = ()>) {
+        tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap()
+            .block_on(test);
+    }
+
     fn ts(sec: i64, nsec: i64) -> libc::timespec {
         libc::timespec {
             tv_sec: sec,
@@ -170,11 +178,7 @@ mod tests {
 
     #[test]
     fn a_datagram_that_waited_to_be_read_arrived_when_the_kernel_stamped_it() {
-        let rt = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
-            .unwrap();
-        rt.block_on(async {
+        block_on(async {
             let rx = tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap();
             enable(&rx).unwrap();
             let tx = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
@@ -213,11 +217,7 @@ mod tests {
 
     #[test]
     fn a_datagram_longer_than_the_buffer_is_cut_to_it() {
-        let rt = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
-            .unwrap();
-        rt.block_on(async {
+        block_on(async {
             let rx = tokio::net::UdpSocket::bind("[::1]:0").await.unwrap();
             enable(&rx).unwrap();
             let tx = std::net::UdpSocket::bind("[::1]:0").unwrap();
