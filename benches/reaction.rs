@@ -10,7 +10,8 @@
 //! whose north velocity has the new sign − the emitter's stamp of the first datagram with the
 //! new pose. The daemon's CPU (of one core) and RSS come from `/proc` over the measured steps;
 //! beside them, the daemon's own figure for the same path (`fieldpilot_mocap_to_setpoint_seconds`
-//! from `/metrics`: the datagram's receive → the setpoint's write, without the two loopback hops).
+//! from `/metrics`: the kernel's arrival of the first datagram a setpoint reflects → the
+//! setpoint's write, without the two loopback hops).
 //!
 //! The same harness runs a minimal event-driven bridge (`benches/bridge.py`: pymavlink, one
 //! setpoint per mocap datagram, as a lab's Python glue does) for the ratio, when a Python with
@@ -196,8 +197,8 @@ struct Row {
     cpu_pct: f64,
     rss_mb: f64,
     /// The daemon's own `fieldpilot_mocap_to_setpoint_seconds` p50 / p99 after the run (its
-    /// last 2000 setpoints: datagram received → setpoint written), to set beside the outside
-    /// figure (which adds the two loopback hops).
+    /// last 2000 setpoints: the first datagram each reflects arrived → it was written), to set
+    /// beside the outside figure (which adds the two loopback hops).
     own: Option<[f64; 2]>,
     /// The CPU % of one core by thread name over the measured steps, busiest first.
     threads: Vec<(String, f64)>,

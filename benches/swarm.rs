@@ -8,7 +8,8 @@
 //! - the loop's work per step (`fieldpilot_tick_busy_seconds`, its last 2000 steps; and the loop
 //!   thread's CPU time in them, `fieldpilot_tick_cpu_seconds`: the difference is the time it
 //!   was preempted) and the
-//!   mocap datagram → setpoint write of drone1 (`fieldpilot_mocap_to_setpoint_seconds`);
+//!   mocap → setpoint of drone1 (`fieldpilot_mocap_to_setpoint_seconds`: the kernel's arrival of
+//!   the first frame a setpoint reflects → its write);
 //! - the control steps per second a vehicle got (the median vehicle; 100 when the loop keeps up);
 //! - every vehicle's setpoints written vs its control steps (`link.setpoints_sent` and
 //!   `control_steps` of `GET /vehicles`, differences over the window): the worst vehicle's ratio;
