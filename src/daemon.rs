@@ -35,7 +35,9 @@ pub async fn start(
         (Vec::new(), None, None)
     };
     let (world_tx, world_rx) = watch::channel(WorldSnapshot::default());
-    let (loop_thread, loop_realtime_priority) = start_mocap(&cfg, world_tx, base, &cancel).await?;
+    let read_waits = std::sync::Arc::new(crate::timing::Samples::default());
+    let (loop_thread, loop_realtime_priority) =
+        start_mocap(&cfg, (world_tx, read_waits.clone()), base, &cancel).await?;
     let vehicles = start_links(&cfg, &cancel).await?;
     let supervisor = tick::spawn(
         vehicles,
@@ -54,6 +56,7 @@ pub async fn start(
     Ok((
         Running {
             loop_realtime_priority,
+            mocap_read_waits: read_waits,
             fleet: std::sync::Arc::new(std::sync::Mutex::new(crate::api::FleetJson::new(
                 supervisor.status.clone(),
             ))),
@@ -269,7 +272,10 @@ fn add_mock_bodies(
 /// thread ends when `cancel` fires.
 async fn start_mocap(
     cfg: &DaemonConfig,
-    world_tx: watch::Sender<WorldSnapshot>,
+    (world_tx, read_waits): (
+        watch::Sender<WorldSnapshot>,
+        std::sync::Arc<crate::timing::Samples>,
+    ),
     base: Instant,
     cancel: &CancellationToken,
 ) -> anyhow::Result<(tokio::runtime::Handle, u8)> {
@@ -305,7 +311,8 @@ async fn start_mocap(
             };
             let _ = handle_tx.send((runtime.handle().clone(), priority));
             runtime.block_on(async {
-                if run_mocap(cfg, world_tx, base, cancel.clone(), ready_tx).await {
+                let world = World::new(cfg.mocap.world.clone()).with_read_waits(read_waits);
+                if run_mocap(cfg, (world, world_tx), base, cancel.clone(), ready_tx).await {
                     // A source that stopped leaves the loop running (its deadline clock flies
                     // the failsafes) until the daemon stops.
                     cancel.cancelled().await;
@@ -342,13 +349,12 @@ fn opened<T, E: std::fmt::Display>(
 /// source ends or `cancel` fires; false if the source could not be opened (the daemon stops).
 async fn run_mocap(
     cfg: DaemonConfig,
-    world_tx: watch::Sender<WorldSnapshot>,
+    (world, world_tx): (World, watch::Sender<WorldSnapshot>),
     base: Instant,
     cancel: CancellationToken,
     ready: tokio::sync::oneshot::Sender<anyhow::Result<()>>,
 ) -> bool {
     use crate::mocap::ingest::SourceKind;
-    let world = World::new(cfg.mocap.world.clone());
     let source: SourceConfig = cfg.mocap.source.clone();
     let kind = source.kind;
     let ended = match kind {

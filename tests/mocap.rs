@@ -289,6 +289,7 @@ async fn a_frame_that_waited_to_be_read_is_timed_at_its_arrival() {
     let (tx, mut rx) = watch::channel(WorldSnapshot::default());
     let cancel = CancellationToken::new();
     let base = Instant::now();
+    let waits = std::sync::Arc::new(fieldpilot::timing::Samples::default());
     tokio::spawn(run_json(
         sock,
         AxisMap {
@@ -296,7 +297,7 @@ async fn a_frame_that_waited_to_be_read_is_timed_at_its_arrival() {
             yaw_offset: 0.0,
         },
         fieldpilot::mocap::ingest::JsonSenders::new(Vec::new(), 2.0),
-        world(),
+        world().with_read_waits(waits.clone()),
         tx,
         base,
         cancel.clone(),
@@ -320,6 +321,9 @@ async fn a_frame_that_waited_to_be_read_is_timed_at_its_arrival() {
         .await;
         let late = s.body("drone1").unwrap().received_s - sent_s;
         if late < 0.01 {
+            // And the wait is counted (`fieldpilot_mocap_read_wait_seconds`).
+            let w = waits.summary();
+            assert!(w.max_ever >= 0.039, "{w:?}");
             cancel.cancel();
             return;
         }

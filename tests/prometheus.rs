@@ -182,6 +182,11 @@ fn the_official_prometheus_parser_reads_every_family_once_with_its_type() {
     )
     .expect("drone1's mocap → setpoint p50");
     assert!(latency > 0.0 && latency < 0.1, "{latency}");
+    let waits = value(&families, "fieldpilot_mocap_read_wait_seconds_count", &[]);
+    assert!(
+        waits.is_some_and(|n| n > 10.0),
+        "the mocap datagrams' waits in their socket: {waits:?}"
+    );
     assert!(value(&families, "fieldpilot_mocap_frames_total", &[]).is_some_and(|n| n > 10.0));
     assert!(
         value(&families, "fieldpilot_api_rejected_commands_total", &[]).is_some_and(|n| n >= 1.0),

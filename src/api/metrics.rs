@@ -223,7 +223,7 @@ fn write_loop_metrics(x: &mut Exposition, st: &Running) {
         .collect();
     x.summaries(
         "fieldpilot_mocap_to_setpoint_seconds",
-        "mocap datagram arrival → the first setpoint computed from it sent, recent setpoints",
+        "the first mocap frame a setpoint reflects (the frames a decimating loop skipped count), from its arrival at the socket (the kernel's stamp) to the setpoint sent, recent setpoints",
         &per_vehicle,
     );
 }
@@ -283,6 +283,11 @@ fn write_mocap_metrics(x: &mut Exposition, st: &Running) {
         "counter",
         "mocap frames taken into the world",
         w.frames,
+    );
+    x.summaries(
+        "fieldpilot_mocap_read_wait_seconds",
+        "how long a mocap datagram waited in the daemon's socket before the loop's thread read it (the kernel's receive stamp to the read: the thread asleep, preempted or still stepping), recent datagrams",
+        &[(String::new(), st.mocap_read_waits.summary())],
     );
     x.single(
         "fieldpilot_mocap_rate_hz",

@@ -52,4 +52,6 @@ pub struct Running {
     /// The loop thread's `SCHED_FIFO` priority, 0 when it runs at normal priority
     /// (`realtime_priority` unset, or refused by the OS).
     pub loop_realtime_priority: u8,
+    /// How long mocap datagrams waited in their socket before the loop's thread read them.
+    pub mocap_read_waits: std::sync::Arc<crate::timing::Samples>,
 }

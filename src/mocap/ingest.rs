@@ -459,6 +459,7 @@ pub async fn run_natnet_on(
                 Err(_) => continue,
             },
         };
+        c.world.note_read_wait(got.waited);
         let datagram = if on_data {
             &dbuf[..got.len]
         } else {
@@ -722,7 +723,10 @@ pub async fn run_json(
         let (n, from, now) = tokio::select! {
             _ = cancel.cancelled() => return,
             r = super::arrival::recv_from(&socket, &mut buf) => match r {
-                Ok(got) => (got.len, got.from, got.at_s(base)),
+                Ok(got) => {
+                    world.note_read_wait(got.waited);
+                    (got.len, got.from, got.at_s(base))
+                }
                 Err(_) => continue,
             },
         };

@@ -208,6 +208,8 @@ pub struct World {
     last_frame: Option<(i64, f64)>,
     last_arrival: Option<f64>,
     snapshot: WorldSnapshot,
+    /// How long each datagram waited in the source's socket before it was read, s.
+    read_waits: Option<std::sync::Arc<crate::timing::Samples>>,
 }
 
 /// A frame counter or clock that goes back by more than this is a restarted source.
@@ -222,6 +224,22 @@ impl World {
             last_frame: None,
             last_arrival: None,
             snapshot: WorldSnapshot::default(),
+            read_waits: None,
+        }
+    }
+
+    /// The same, recording each datagram's wait in its socket ([`World::note_read_wait`]) into
+    /// `waits` (`fieldpilot_mocap_read_wait_seconds`).
+    pub fn with_read_waits(mut self, waits: std::sync::Arc<crate::timing::Samples>) -> World {
+        self.read_waits = Some(waits);
+        self
+    }
+
+    /// A datagram of the source waited this long in its socket before its thread read it (the
+    /// kernel's stamp → the read; `None`: the socket gives no stamp).
+    pub fn note_read_wait(&self, waited: Option<std::time::Duration>) {
+        if let (Some(s), Some(w)) = (&self.read_waits, waited) {
+            s.record(w.as_secs_f64());
         }
     }
 
