@@ -9,7 +9,8 @@
 //!   thread's CPU time in them, `fieldpilot_tick_cpu_seconds`: the difference is the time it
 //!   was preempted) and the
 //!   mocap → setpoint of drone1 (`fieldpilot_mocap_to_setpoint_seconds`: the kernel's arrival of
-//!   the first frame a setpoint reflects → its write);
+//!   the first frame a setpoint reflects → its write), and the frames' wait in the socket before
+//!   the loop's thread read them (`fieldpilot_mocap_read_wait_seconds`);
 //! - the control steps per second a vehicle got (the median vehicle; 100 when the loop keeps up);
 //! - every vehicle's setpoints written vs its control steps (`link.setpoints_sent` and
 //!   `control_steps` of `GET /vehicles`, differences over the window): the worst vehicle's ratio;
@@ -327,6 +328,7 @@ fn run(n: usize, window_s: f64) {
     let busy = q("fieldpilot_tick_busy_seconds");
     let step_cpu = q("fieldpilot_tick_cpu_seconds");
     let jitter = q("fieldpilot_tick_jitter_seconds");
+    let read_wait = q("fieldpilot_mocap_read_wait_seconds");
     let lat = ["0.5", "0.99", "1"].map(|p| {
         1e3 * metric(
             &m,
@@ -357,8 +359,8 @@ fn run(n: usize, window_s: f64) {
     let requests = api.len();
     let api = quantiles(api).map(|x| x * 1e3);
     println!(
-        "{n:>4} | step work {:.3}/{:.3}/{:.3} ms (its CPU time {:.3}/{:.3}/{:.3}) | jitter {:.3}/{:.3}/{:.3} ms | drone1 mocap→setpoint {:.3}/{:.3}/{:.3} ms",
-        busy[0], busy[1], busy[2], step_cpu[0], step_cpu[1], step_cpu[2], jitter[0], jitter[1], jitter[2], lat[0], lat[1], lat[2]
+        "{n:>4} | step work {:.3}/{:.3}/{:.3} ms (its CPU time {:.3}/{:.3}/{:.3}) | jitter {:.3}/{:.3}/{:.3} ms | drone1 mocap→setpoint {:.3}/{:.3}/{:.3} ms (the frames' wait to be read {:.3}/{:.3}/{:.3})",
+        busy[0], busy[1], busy[2], step_cpu[0], step_cpu[1], step_cpu[2], jitter[0], jitter[1], jitter[2], lat[0], lat[1], lat[2], read_wait[0], read_wait[1], read_wait[2]
     );
     println!(
         "     | daemon CPU {cpu:.1} % RSS {rss:.1} MB ({:.0} kB/vehicle incl. the base){} | mock CPU {mock_cpu:.1} % RSS {mock_rss:.1} MB{} | stolen {steal:.1} % of the machine",
