@@ -308,6 +308,15 @@ pub fn stamp_arrivals(sock: &UdpSocket, what: &str) {
     }
 }
 
+/// Notes a datagram's wait in its socket ([`World::note_read_wait`]) and says, at the 1st, 2nd,
+/// 4th, … datagram that waited over a control period, that the loop's thread is late to read.
+pub fn note_read_wait(world: &mut World, waited: Option<Duration>) {
+    if let Some(n) = world.note_read_wait(waited).filter(|n| n.is_power_of_two()) {
+        let ms = waited.unwrap_or_default().as_secs_f64() * 1e3;
+        tracing::warn!(waited_ms = format!("{ms:.1}"), count = n, "a mocap frame waited in its socket before the loop's thread read it (the thread preempted by other work, or a step longer than the frame period): poses reach the vehicles that much later; on a busy machine set realtime_priority (docs/daemon.md)");
+    }
+}
+
 /// The DataPort Motive advertises unless configured otherwise.
 pub const NATNET_DEFAULT_DATA_PORT: u16 = 1511;
 
@@ -459,7 +468,7 @@ pub async fn run_natnet_on(
                 Err(_) => continue,
             },
         };
-        c.world.note_read_wait(got.waited);
+        note_read_wait(&mut c.world, got.waited);
         let datagram = if on_data {
             &dbuf[..got.len]
         } else {
@@ -724,7 +733,7 @@ pub async fn run_json(
             _ = cancel.cancelled() => return,
             r = super::arrival::recv_from(&socket, &mut buf) => match r {
                 Ok(got) => {
-                    world.note_read_wait(got.waited);
+                    note_read_wait(&mut world, got.waited);
                     (got.len, got.from, got.at_s(base))
                 }
                 Err(_) => continue,

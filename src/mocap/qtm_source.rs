@@ -283,7 +283,7 @@ async fn session(
             }
             r = super::arrival::recv_from(udp, &mut dbuf) => {
                 let Ok(got) = r else { continue };
-                world.note_read_wait(got.waited);
+                super::ingest::note_read_wait(world, got.waited);
                 if st.on_datagram(&mut ctl, world, &dbuf[..got.len], (got.from, got.at_s(st.base))).await? {
                     tx.send_modify(|s| world.publish_into(s));
                 }

@@ -210,6 +210,8 @@ pub struct World {
     snapshot: WorldSnapshot,
     /// How long each datagram waited in the source's socket before it was read, s.
     read_waits: Option<std::sync::Arc<crate::timing::Samples>>,
+    /// Datagrams that waited over [`World::LONG_READ_WAIT_S`].
+    long_read_waits: u64,
 }
 
 /// A frame counter or clock that goes back by more than this is a restarted source.
@@ -225,6 +227,7 @@ impl World {
             last_arrival: None,
             snapshot: WorldSnapshot::default(),
             read_waits: None,
+            long_read_waits: 0,
         }
     }
 
@@ -237,11 +240,22 @@ impl World {
 
     /// A datagram of the source waited this long in its socket before its thread read it (the
     /// kernel's stamp → the read; `None`: the socket gives no stamp).
-    pub fn note_read_wait(&self, waited: Option<std::time::Duration>) {
-        if let (Some(s), Some(w)) = (&self.read_waits, waited) {
-            s.record(w.as_secs_f64());
+    /// Returns how many datagrams have waited over [`World::LONG_READ_WAIT_S`] (counted only
+    /// then: the caller says so, rate-limited).
+    pub fn note_read_wait(&mut self, waited: Option<std::time::Duration>) -> Option<u64> {
+        let w = waited?.as_secs_f64();
+        if let Some(s) = &self.read_waits {
+            s.record(w);
         }
+        (w > Self::LONG_READ_WAIT_S).then(|| {
+            self.long_read_waits += 1;
+            self.long_read_waits
+        })
     }
+
+    /// A datagram that waited longer than this in its socket was late to be read: a whole
+    /// control period at 100 Hz.
+    pub const LONG_READ_WAIT_S: f64 = 0.010;
 
     pub fn config(&self) -> &WorldConfig {
         &self.cfg
@@ -605,6 +619,20 @@ mod tests {
             ],
             ..WorldConfig::default()
         }
+    }
+
+    #[test]
+    fn a_datagram_late_to_be_read_is_recorded_and_a_long_wait_counted() {
+        let waits = std::sync::Arc::new(crate::timing::Samples::default());
+        let mut w = World::new(cfg()).with_read_waits(waits.clone());
+        let ms = |m: u64| Some(std::time::Duration::from_millis(m));
+        assert_eq!(w.note_read_wait(ms(1)), None, "a millisecond is not late");
+        assert_eq!(w.note_read_wait(None), None, "no stamp: nothing known");
+        assert_eq!(w.note_read_wait(ms(25)), Some(1));
+        assert_eq!(w.note_read_wait(ms(11)), Some(2));
+        let s = waits.summary();
+        assert_eq!(s.count, 3);
+        assert!((s.max_ever - 0.025).abs() < 1e-12, "{s:?}");
     }
 
     #[test]
