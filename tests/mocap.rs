@@ -332,6 +332,86 @@ async fn a_frame_that_waited_to_be_read_is_timed_at_its_arrival() {
     panic!("every frame was timed when read, not on arrival: {late_by:?}");
 }
 
+/// The same over VRPN's TCP: a report that waited in the socket while the reader's thread was
+/// busy is timed at its arrival (the kernel's stamp of the segment), not at the read.
+#[tokio::test(flavor = "current_thread")]
+async fn a_vrpn_report_that_waited_to_be_read_is_timed_at_its_arrival() {
+    use fieldpilot::mocap::vrpn::{self, Header, PosQuat};
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let server = listener.local_addr().unwrap();
+    // The server: its own thread (not this runtime's), one report per frame asked for.
+    let (ask, asked) = std::sync::mpsc::channel::<i32>();
+    std::thread::spawn(move || {
+        use std::io::{Read, Write};
+        let (mut s, _) = listener.accept().unwrap();
+        s.set_nodelay(true).unwrap();
+        let mut cookie = [0u8; vrpn::COOKIE_LEN];
+        s.write_all(vrpn::COOKIE).unwrap();
+        s.read_exact(&mut cookie).unwrap();
+        let mut out = Vec::new();
+        vrpn::encode_description(vrpn::TYPE_DESCRIPTION, 0, vrpn::POS_QUAT, 0, 0, &mut out);
+        vrpn::encode_description(vrpn::SENDER_DESCRIPTION, 0, "drone1", 0, 0, &mut out);
+        s.write_all(&out).unwrap();
+        while let Ok(frame) = asked.recv() {
+            out.clear();
+            let r = PosQuat {
+                sensor: 0,
+                pos: [f64::from(frame) * 0.01, 0.0, 1.0],
+                quat: [0.0, 0.0, 0.0, 1.0],
+            };
+            let h = Header {
+                sec: frame,
+                usec: 0,
+                sender: 0,
+                kind: 0,
+            };
+            vrpn::encode_message(h, frame as u32, &vrpn::encode_pos_quat(&r), &mut out);
+            if s.write_all(&out).is_err() {
+                return;
+            }
+        }
+    });
+    let cfg = fieldpilot::mocap::MocapConfig::from_toml_str(&format!(
+        "[source]\nkind = \"vrpn\"\nserver = \"{server}\"\nup_axis = \"z\"\n"
+    ))
+    .unwrap();
+    let (tx, mut rx) = watch::channel(WorldSnapshot::default());
+    let cancel = CancellationToken::new();
+    let base = Instant::now();
+    let waits = std::sync::Arc::new(fieldpilot::timing::Samples::default());
+    tokio::spawn(fieldpilot::mocap::vrpn_source::run_vrpn(
+        cfg.source,
+        Vec::new(),
+        world().with_read_waits(waits.clone()),
+        tx,
+        base,
+        cancel.clone(),
+    ));
+    let north = |s: &WorldSnapshot| s.body("drone1").map(|d| d.pos.x);
+    let mut late_by = Vec::new();
+    // As over UDP, Linux stamps on arrival a moment after the first socket asks: a few frames.
+    for frame in 1..=50 {
+        ask.send(frame).unwrap();
+        let sent_s = base.elapsed().as_secs_f64();
+        // The reading task shares this thread: it cannot read the report for 40 ms.
+        std::thread::sleep(Duration::from_millis(40));
+        let want = f64::from(frame) * 0.01;
+        let s = until(&mut rx, "the report", |s| {
+            north(s).is_some_and(|x| (x - want).abs() < 1e-9)
+        })
+        .await;
+        let late = s.body("drone1").unwrap().received_s - sent_s;
+        if late < 0.01 {
+            let w = waits.summary();
+            assert!(w.max_ever >= 0.039, "the wait is counted: {w:?}");
+            cancel.cancel();
+            return;
+        }
+        late_by.push(late);
+    }
+    panic!("every report was timed when read, not on arrival: {late_by:?}");
+}
+
 #[test]
 fn the_shipped_mocap_config_loads_and_bad_keys_are_named() {
     use fieldpilot::mocap::MocapConfig;

@@ -1,6 +1,6 @@
-//! Mocap datagrams with the kernel's receive time (`SO_TIMESTAMPNS`). A frame's arrival is the
-//! moment it reached the daemon's socket, not the moment the loop's thread got round to reading
-//! it: the wake-up of a sleeping thread, a preemption by another program, a step of 500 vehicles
+//! Mocap datagrams (and VRPN's TCP reads, [`read_stream`]) with the kernel's receive time
+//! (`SO_TIMESTAMPNS`). A frame's arrival is the moment it reached the daemon's socket, not the
+//! moment the loop's thread got round to reading it: the wake-up of a sleeping thread, a preemption by another program, a step of 500 vehicles
 //! still running — each is time the frame spent waiting, and the daemon's
 //! `fieldpilot_mocap_to_setpoint_seconds`, the mocap-loss clocks and a pose's capture time (for a
 //! source without timestamps of its own) now count it.
@@ -65,8 +65,49 @@ pub async fn recv_from(sock: &tokio::net::UdpSocket, buf: &mut [u8]) -> io::Resu
         .await
 }
 
+/// Reads what a stream socket (VRPN's TCP) has, as `read` does, with the kernel's stamp of the
+/// last segment the read took (`from`: the connection's peer, as the caller knows it). A read
+/// that takes several segments is timed by the last: no earlier than it arrived, and never later
+/// than the read.
+pub async fn read_stream(
+    sock: &tokio::net::TcpStream,
+    buf: &mut [u8],
+    from: SocketAddr,
+) -> io::Result<Received> {
+    sock.async_io(tokio::io::Interest::READABLE, || {
+        // SAFETY: a stream socket has no sender's address to write (none is asked for).
+        let (len, stamp) = unsafe { recvmsg_into(sock.as_raw_fd(), buf, None)? };
+        Ok(received(len, from, stamp))
+    })
+    .await
+}
+
 /// A non-blocking `recvmsg` with room for the stamp's control message.
 fn recv_stamped(sock: &tokio::net::UdpSocket, buf: &mut [u8]) -> io::Result<Received> {
+    let fd = sock.as_raw_fd();
+    // SAFETY: `try_init` gives storage for an address of `storage_len` bytes, which is all that
+    // `recvmsg_into` lets the kernel write, and the length it leaves there is the kernel's.
+    let ((len, stamp), from) = unsafe {
+        socket2::SockAddr::try_init(|storage, storage_len| {
+            recvmsg_into(fd, buf, Some((storage.cast(), storage_len)))
+        })?
+    };
+    let from = from
+        .as_socket()
+        .ok_or_else(|| io::Error::other("a datagram from an address that is not IP"))?;
+    Ok(received(len, from, stamp))
+}
+
+/// One non-blocking `recvmsg` of `fd` into `buf`, the sender's address into `name` (storage and
+/// its length, updated) when given: the bytes read and the kernel's stamp, if any.
+///
+/// # Safety
+/// `name`'s storage holds as many bytes as its length says.
+unsafe fn recvmsg_into(
+    fd: std::os::fd::RawFd,
+    buf: &mut [u8],
+    name: Option<(*mut libc::c_void, *mut libc::socklen_t)>,
+) -> io::Result<(usize, Option<libc::timespec>)> {
     // Room for one `SCM_TIMESTAMPNS` (a cmsghdr and a timespec, 32 bytes on 64-bit Linux) and
     // then some, 8-aligned as a cmsghdr must be.
     let mut control = [0u64; 16];
@@ -74,38 +115,38 @@ fn recv_stamped(sock: &tokio::net::UdpSocket, buf: &mut [u8]) -> io::Result<Rece
         iov_base: buf.as_mut_ptr().cast(),
         iov_len: buf.len(),
     };
-    let fd = sock.as_raw_fd();
-    // SAFETY: `recvmsg` writes at most `msg_namelen` bytes of address into the storage
-    // `try_init` gives, at most `iov_len` into `buf` and at most `msg_controllen` into
-    // `control`, all of which outlive the call; the message header is zeroed first.
-    let ((len, stamp), from) = unsafe {
-        socket2::SockAddr::try_init(|storage, storage_len| {
-            let mut msg: libc::msghdr = std::mem::zeroed();
-            msg.msg_name = storage.cast();
-            msg.msg_namelen = *storage_len;
-            msg.msg_iov = &mut iov;
-            msg.msg_iovlen = 1;
-            msg.msg_control = control.as_mut_ptr().cast();
-            msg.msg_controllen = std::mem::size_of_val(&control) as _;
-            let n = libc::recvmsg(fd, &mut msg, libc::MSG_DONTWAIT);
-            if n < 0 {
-                return Err(io::Error::last_os_error());
-            }
-            *storage_len = msg.msg_namelen;
-            Ok((n as usize, stamp_of(&msg)))
-        })?
-    };
-    let from = from
-        .as_socket()
-        .ok_or_else(|| io::Error::other("a datagram from an address that is not IP"))?;
+    // SAFETY: `recvmsg` writes at most `msg_namelen` bytes of address into `name` (the caller's
+    // promise), at most `iov_len` into `buf` and at most `msg_controllen` into `control`, all of
+    // which outlive the call; the message header is zeroed first.
+    let mut msg: libc::msghdr = std::mem::zeroed();
+    if let Some((storage, len)) = name {
+        msg.msg_name = storage;
+        msg.msg_namelen = *len;
+    }
+    msg.msg_iov = &mut iov;
+    msg.msg_iovlen = 1;
+    msg.msg_control = control.as_mut_ptr().cast();
+    msg.msg_controllen = std::mem::size_of_val(&control) as _;
+    let n = libc::recvmsg(fd, &mut msg, libc::MSG_DONTWAIT);
+    if n < 0 {
+        return Err(io::Error::last_os_error());
+    }
+    if let Some((_, len)) = name {
+        *len = msg.msg_namelen;
+    }
+    Ok(((n as usize).min(buf.len()), stamp_of(&msg)))
+}
+
+/// What was read, timed by its stamp where believable, else now.
+fn received(len: usize, from: SocketAddr, stamp: Option<libc::timespec>) -> Received {
     let read = std::time::Instant::now();
     let waited = stamp.and_then(|s| age(s, realtime_now()));
-    Ok(Received {
-        len: len.min(buf.len()),
+    Received {
+        len,
         from,
         at: waited.and_then(|w| read.checked_sub(w)).unwrap_or(read),
         waited,
-    })
+    }
 }
 
 /// The `SCM_TIMESTAMPNS` of a message `recvmsg` filled in, if it carries one.

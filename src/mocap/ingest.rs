@@ -302,7 +302,7 @@ impl Reconnect {
 
 /// Asks the kernel to stamp `sock`'s datagrams with their arrival ([`super::arrival`]); where
 /// it cannot, frames are timed when read, as before (logged once).
-pub fn stamp_arrivals(sock: &UdpSocket, what: &str) {
+pub fn stamp_arrivals(sock: &impl std::os::fd::AsFd, what: &str) {
     if let Err(e) = super::arrival::enable(sock) {
         tracing::warn!(source = what, error = %e, "no kernel receive timestamps on the mocap socket: frames are timed when read");
     }

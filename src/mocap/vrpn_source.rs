@@ -7,12 +7,12 @@
 //! default) is read. The connection is reopened (backing off to 5 s) when it closes or nothing
 //! has come for `server_timeout_s`.
 
-use super::ingest::{seconds_since, SourceConfig};
+use super::ingest::SourceConfig;
 use super::vrpn::{self, Names};
 use super::world::{World, WorldSnapshot};
 use super::{BodySample, MocapFrame};
 use std::time::Duration;
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::io::AsyncWriteExt;
 use tokio::net::TcpStream;
 use tokio::sync::watch;
 use tokio::time::Instant;
@@ -58,6 +58,7 @@ async fn connect(
         },
     };
     let _ = stream.set_nodelay(true);
+    super::ingest::stamp_arrivals(&stream, "vrpn");
     if let Err(e) = stream.write_all(vrpn::COOKIE).await {
         return Err(Some(format!("VRPN server at {server}: {e}")));
     }
@@ -75,7 +76,7 @@ async fn session(
     ever: &mut bool,
 ) -> Option<String> {
     let server = cfg.server;
-    let mut stream = match connect(server, cancel).await {
+    let stream = match connect(server, cancel).await {
         Ok(s) => s,
         Err(why) => return why,
     };
@@ -86,24 +87,27 @@ async fn session(
         map: cfg.axis_map(),
         sensor: cfg.sensor,
         aliases,
-        base,
         names: Names::default(),
         mframe: MocapFrame::default(),
         frame_len: 0,
         frames: 0,
+        received_s: 0.0,
     };
     let timeout = Duration::from_secs_f64(cfg.server_timeout_s.max(0.2));
     loop {
-        let n = tokio::select! {
+        let got = tokio::select! {
             _ = cancel.cancelled() => return None,
-            r = tokio::time::timeout(timeout, stream.read(&mut chunk)) => match r {
+            r = tokio::time::timeout(timeout, super::arrival::read_stream(&stream, &mut chunk, server)) => match r {
                 Err(_) => return Some(format!("nothing from the VRPN server at {server} for {:.1} s", timeout.as_secs_f64())),
-                Ok(Ok(0)) => return Some(format!("the VRPN server at {server} closed the connection")),
-                Ok(Ok(n)) => n,
+                Ok(Ok(got)) if got.len == 0 => return Some(format!("the VRPN server at {server} closed the connection")),
+                Ok(Ok(got)) => got,
                 Ok(Err(e)) => return Some(format!("VRPN server at {server}: {e}")),
             },
         };
-        buf.extend_from_slice(&chunk[..n]);
+        // The reports read now arrived with the last segment of this read.
+        super::ingest::note_read_wait(world, got.waited);
+        reports.received_s = got.at_s(base);
+        buf.extend_from_slice(&chunk[..got.len]);
         if !cookie_ok {
             if buf.len() < vrpn::COOKIE_LEN {
                 continue;
@@ -144,12 +148,13 @@ struct Reports<'a> {
     map: crate::geometry::AxisMap,
     sensor: i32,
     aliases: &'a [(String, String)],
-    base: Instant,
     names: Names,
     mframe: MocapFrame,
     /// Bodies in the frame being gathered.
     frame_len: usize,
     frames: u64,
+    /// When the bytes being read reached the socket, s after `base` (the kernel's stamp).
+    received_s: f64,
 }
 
 impl Reports<'_> {
@@ -159,7 +164,7 @@ impl Reports<'_> {
             &mut self.mframe,
             &mut self.frame_len,
             &mut self.frames,
-            self.base,
+            self.received_s,
             world,
         );
     }
@@ -211,7 +216,7 @@ impl Reports<'_> {
                     &mut self.mframe,
                     &mut self.frame_len,
                     &mut self.frames,
-                    self.base,
+                    self.received_s,
                     world,
                 );
             }
@@ -229,17 +234,18 @@ impl Reports<'_> {
     }
 }
 
-/// The first `frame_len` bodies of `mframe` as frame number `frames + 1`, into the world.
+/// The first `frame_len` bodies of `mframe` as frame number `frames + 1`, received at
+/// `received_s`, into the world.
 fn flush(
     mframe: &mut MocapFrame,
     frame_len: &mut usize,
     frames: &mut u64,
-    base: Instant,
+    received_s: f64,
     world: &mut World,
 ) {
     *frames += 1;
     finish_frame(mframe, *frame_len, *frames);
-    world.ingest(mframe, seconds_since(base));
+    world.ingest(mframe, received_s);
     *frame_len = 0;
 }
 
