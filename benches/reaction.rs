@@ -8,7 +8,8 @@
 //! SET_POSITION_TARGET_LOCAL_NED as it arrives). Both stamp the same clock (CLOCK_MONOTONIC,
 //! `Instant`), neither is the daemon. A step's reaction = the tap's stamp of the first setpoint
 //! whose north velocity has the new sign − the emitter's stamp of the first datagram with the
-//! new pose. The daemon's CPU (of one core) and RSS come from `/proc` over the measured steps;
+//! new pose. The daemon's CPU (of one core) and RSS come from `/proc` over the measured steps
+//! (and by thread: each thread's CPU, wake-ups a second and CPU per wake-up, for the baselines too);
 //! beside them, the daemon's own figure for the same path (`fieldpilot_mocap_to_setpoint_seconds`
 //! from `/metrics`: the kernel's arrival of the first datagram a setpoint reflects → the
 //! setpoint's write, without the two loopback hops).
@@ -200,8 +201,9 @@ struct Row {
     /// last 2000 setpoints: the first datagram each reflects arrived → it was written), to set
     /// beside the outside figure (which adds the two loopback hops).
     own: Option<[f64; 2]>,
-    /// The CPU % of one core by thread name over the measured steps, busiest first.
-    threads: Vec<(String, f64)>,
+    /// The CPU % of one core by thread name over the measured steps, busiest first, and the
+    /// wake-ups a second of those threads.
+    threads: Vec<(String, f64, f64)>,
 }
 
 /// A PX4-flavour mock vehicle waiting on `udpin` (no rig: the bench is the mocap).
@@ -250,13 +252,14 @@ fn measure(what: String, emitter: &Emitter, tap: &Tap, pid: u32, n: usize) -> Ro
     std::thread::sleep(Duration::from_millis(100));
     let wall = t0.elapsed().as_secs_f64();
     let cpu_pct = 100.0 * (common::cpu_s(pid) - c0) / wall;
-    let mut threads: Vec<(String, f64)> = common::cpu_by_thread_name(pid)
+    let mut threads: Vec<(String, f64, f64)> = common::cpu_by_thread_name(pid)
         .into_iter()
-        .map(|(name, s)| {
-            let pct = 100.0 * (s - by0.get(&name).copied().unwrap_or(0.0)) / wall;
-            (name, pct)
+        .map(|(name, (s, sleeps))| {
+            let (s0, sleeps0) = by0.get(&name).copied().unwrap_or((0.0, 0));
+            let pct = 100.0 * (s - s0) / wall;
+            (name, pct, (sleeps - sleeps0.min(sleeps)) as f64 / wall)
         })
-        .filter(|(_, pct)| *pct >= 0.005)
+        .filter(|(_, pct, _)| *pct >= 0.005)
         .collect();
     threads.sort_by(|a, b| b.1.total_cmp(&a.1));
     let steps = emitter.steps.lock().unwrap().clone();
@@ -489,10 +492,14 @@ fn main() {
             own
         );
         if !r.threads.is_empty() {
+            // A wake-up's CPU: what each time a thread is woken (a datagram, a timer) costs it.
             let by: Vec<String> = r
                 .threads
                 .iter()
-                .map(|(name, pct)| format!("{name} {pct:.2}"))
+                .map(|(name, pct, hz)| {
+                    let per = if *hz > 0.0 { pct * 1e4 / hz } else { f64::NAN };
+                    format!("{name} {pct:.2} ({hz:.0} wake-ups/s, {per:.0} µs each)")
+                })
                 .collect();
             println!("{:<36}   CPU % by thread: {}", "", by.join(", "));
         }

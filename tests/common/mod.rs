@@ -462,17 +462,19 @@ pub fn threads_cpu_s(pid: u32, name: &str) -> f64 {
         / 1e9
 }
 
-/// The CPU time of each of a process's threads, s, summed by thread name
-/// (`/proc/PID/task/TID/comm` and `schedstat`), for a breakdown of where its CPU goes.
-pub fn cpu_by_thread_name(pid: u32) -> std::collections::BTreeMap<String, f64> {
+/// The CPU time of each of a process's threads, s, and the times they went to sleep (voluntary
+/// context switches: each is a wake-up later), summed by thread name (`/proc/PID/task/TID/comm`,
+/// `schedstat` and `status`), for a breakdown of where its CPU goes.
+pub fn cpu_by_thread_name(pid: u32) -> std::collections::BTreeMap<String, (f64, u64)> {
     let mut by = std::collections::BTreeMap::new();
     let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else {
         return by;
     };
     for t in tasks.filter_map(Result::ok) {
-        let (Ok(name), Ok(stat)) = (
+        let (Ok(name), Ok(stat), Ok(status)) = (
             std::fs::read_to_string(t.path().join("comm")),
             std::fs::read_to_string(t.path().join("schedstat")),
+            std::fs::read_to_string(t.path().join("status")),
         ) else {
             continue;
         };
@@ -480,7 +482,13 @@ pub fn cpu_by_thread_name(pid: u32) -> std::collections::BTreeMap<String, f64> {
             .split_whitespace()
             .next()
             .and_then(|v| v.parse::<f64>().ok());
-        *by.entry(name.trim().to_string()).or_insert(0.0) += ns.unwrap_or(0.0) / 1e9;
+        let sleeps = status
+            .lines()
+            .find_map(|l| l.strip_prefix("voluntary_ctxt_switches:"))
+            .and_then(|v| v.trim().parse::<u64>().ok());
+        let e = by.entry(name.trim().to_string()).or_insert((0.0, 0));
+        e.0 += ns.unwrap_or(0.0) / 1e9;
+        e.1 += sleeps.unwrap_or(0);
     }
     by
 }
