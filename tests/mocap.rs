@@ -312,24 +312,37 @@ async fn a_frame_that_waited_to_be_read_is_timed_at_its_arrival() {
         );
         emitter.send_to(datagram.as_bytes(), addr).unwrap();
         let sent_s = base.elapsed().as_secs_f64();
-        // The receiving task shares this thread: it cannot read the frame for 40 ms.
-        std::thread::sleep(Duration::from_millis(40));
-        let s = until(&mut rx, "the frame", |s| {
-            s.body("drone1")
-                .is_some_and(|d| (d.pos.x - f64::from(frame)).abs() < 1e-9)
-        })
-        .await;
-        let late = s.body("drone1").unwrap().received_s - sent_s;
-        if late < 0.01 {
-            // And the wait is counted (`fieldpilot_mocap_read_wait_seconds`).
-            let w = waits.summary();
-            assert!(w.max_ever >= 0.039, "{w:?}");
-            cancel.cancel();
-            return;
+        match read_40ms_late(&mut rx, sent_s, f64::from(frame), &waits).await {
+            Ok(()) => return cancel.cancel(),
+            Err(late) => late_by.push(late),
         }
-        late_by.push(late);
     }
     panic!("every frame was timed when read, not on arrival: {late_by:?}");
+}
+
+/// Blocks this thread — the reading task's — for 40 ms after the frame putting drone1
+/// `north_m` north was sent (at `sent_s`), then waits for the frame: `Ok` when it was timed at
+/// its arrival (within 10 ms of its send), its wait then counted
+/// (`fieldpilot_mocap_read_wait_seconds`); else how late it was timed.
+async fn read_40ms_late(
+    rx: &mut watch::Receiver<WorldSnapshot>,
+    sent_s: f64,
+    north_m: f64,
+    waits: &fieldpilot::timing::Samples,
+) -> Result<(), f64> {
+    std::thread::sleep(Duration::from_millis(40));
+    let s = until(rx, "the frame", |s| {
+        s.body("drone1")
+            .is_some_and(|d| (d.pos.x - north_m).abs() < 1e-9)
+    })
+    .await;
+    let late = s.body("drone1").unwrap().received_s - sent_s;
+    if late >= 0.01 {
+        return Err(late);
+    }
+    let w = waits.summary();
+    assert!(w.max_ever >= 0.039, "the wait is counted: {w:?}");
+    Ok(())
 }
 
 /// The same over VRPN's TCP: a report that waited in the socket while the reader's thread was
@@ -387,27 +400,15 @@ async fn a_vrpn_report_that_waited_to_be_read_is_timed_at_its_arrival() {
         base,
         cancel.clone(),
     ));
-    let north = |s: &WorldSnapshot| s.body("drone1").map(|d| d.pos.x);
     let mut late_by = Vec::new();
     // As over UDP, Linux stamps on arrival a moment after the first socket asks: a few frames.
     for frame in 1..=50 {
         ask.send(frame).unwrap();
         let sent_s = base.elapsed().as_secs_f64();
-        // The reading task shares this thread: it cannot read the report for 40 ms.
-        std::thread::sleep(Duration::from_millis(40));
-        let want = f64::from(frame) * 0.01;
-        let s = until(&mut rx, "the report", |s| {
-            north(s).is_some_and(|x| (x - want).abs() < 1e-9)
-        })
-        .await;
-        let late = s.body("drone1").unwrap().received_s - sent_s;
-        if late < 0.01 {
-            let w = waits.summary();
-            assert!(w.max_ever >= 0.039, "the wait is counted: {w:?}");
-            cancel.cancel();
-            return;
+        match read_40ms_late(&mut rx, sent_s, f64::from(frame) * 0.01, &waits).await {
+            Ok(()) => return cancel.cancel(),
+            Err(late) => late_by.push(late),
         }
-        late_by.push(late);
     }
     panic!("every report was timed when read, not on arrival: {late_by:?}");
 }
