@@ -204,6 +204,21 @@ mod tests {
         }
     }
 
+    /// Whether `got`, sent at `sent_s` (s after `base`) and read 30 ms later, was timed at its
+    /// send; else the wait it was given (none before Linux stamps on arrival: see the tests).
+    fn timed_at_send(got: &Received, sent_s: f64, base: std::time::Instant) -> Result<(), f64> {
+        let waited = got.waited.map_or(0.0, |w| w.as_secs_f64());
+        if waited < 0.029 {
+            return Err(waited);
+        }
+        let at = got.at_s(base);
+        assert!(
+            (at - sent_s).abs() < 0.005,
+            "arrived at {at} s, sent at {sent_s} s"
+        );
+        Ok(())
+    }
+
     #[test]
     fn an_age_is_believed_from_zero_to_a_second() {
         let now = ts(1_000, 500);
@@ -236,16 +251,11 @@ mod tests {
                 let got = recv_from(&rx, &mut buf).await.unwrap();
                 assert_eq!(&buf[..got.len], b"frame");
                 assert_eq!(got.from, tx.local_addr().unwrap());
-                let waited = got.waited.expect("a stamp").as_secs_f64();
-                let at = got.at_s(base);
-                if waited >= 0.029 {
-                    assert!(
-                        (at - sent_s).abs() < 0.005,
-                        "arrived at {at} s, sent at {sent_s} s"
-                    );
-                    break;
+                assert!(got.waited.is_some(), "a stamp");
+                match timed_at_send(&got, sent_s, base) {
+                    Ok(()) => break,
+                    Err(waited) => tries.push(waited),
                 }
-                tries.push(waited);
             }
             assert!(tries.len() < 50, "never stamped on arrival: {tries:?}");
             // Without stamps the read's own time.
@@ -253,6 +263,36 @@ mod tests {
             tx.send_to(b"x", plain.local_addr().unwrap()).unwrap();
             let got = recv_from(&plain, &mut buf).await.unwrap();
             assert_eq!((got.len, got.waited), (1, None));
+        });
+    }
+
+    #[test]
+    fn a_stream_read_is_timed_by_its_segment_and_an_end_reads_zero() {
+        block_on(async {
+            let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+            let server = listener.local_addr().unwrap();
+            let rx = tokio::net::TcpStream::connect(server).await.unwrap();
+            enable(&rx).unwrap();
+            let (mut tx, _) = listener.accept().unwrap();
+            let base = std::time::Instant::now();
+            let mut buf = [0u8; 64];
+            let mut tries = Vec::new();
+            for _ in 0..50 {
+                std::io::Write::write_all(&mut tx, b"report").unwrap();
+                let sent_s = base.elapsed().as_secs_f64();
+                std::thread::sleep(Duration::from_millis(30));
+                let got = read_stream(&rx, &mut buf, server).await.unwrap();
+                assert_eq!((&buf[..got.len], got.from), (&b"report"[..], server));
+                match timed_at_send(&got, sent_s, base) {
+                    Ok(()) => break,
+                    Err(waited) => tries.push(waited),
+                }
+            }
+            assert!(tries.len() < 50, "never stamped on arrival: {tries:?}");
+            // The other side closed: a read of nothing, as `read` gives.
+            drop(tx);
+            let got = read_stream(&rx, &mut buf, server).await.unwrap();
+            assert_eq!(got.len, 0);
         });
     }
 
