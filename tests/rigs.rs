@@ -319,7 +319,8 @@ fn vrpn_print_devices_reads_the_mock_vrpn_server() {
 /// The daemon reads a real `vrpn_server` running `vrpn_Tracker_Spin` (100 Hz reports, turning
 /// about the rig's z axis at 0.1 revolutions per second): with `up_axis = "z"` the body's yaw
 /// turns at −2π·0.1 rad/s (z up is −down: counter-clockwise seen from above is a falling NED
-/// heading), reported at about the server's rate.
+/// heading), reported at about the server's rate, each read of the stream timed by the kernel's
+/// stamp of its segment.
 #[test]
 fn the_daemon_reads_a_real_vrpn_server_and_sees_it_spin() {
     let Some(bin) = vrpn_bin() else { return };
@@ -402,6 +403,18 @@ fn the_daemon_reads_a_real_vrpn_server_and_sees_it_spin() {
     assert!(
         (70.0..=110.0).contains(&rate),
         "{rate} reports/s from a 100 Hz tracker"
+    );
+    // The server's reports are timed by the kernel's stamp of their TCP segments: each read's
+    // wait in the socket is a sample of `fieldpilot_mocap_read_wait_seconds` (none without one).
+    let (_, text) = common::http_text(&d.addr, "GET", "/api/v1/metrics", None);
+    let stamped = text
+        .lines()
+        .find_map(|l| l.strip_prefix("fieldpilot_mocap_read_wait_seconds_count "))
+        .and_then(|v| v.trim().parse::<f64>().ok())
+        .unwrap_or(0.0);
+    assert!(
+        stamped >= 100.0,
+        "{stamped} stamped reads in 3 s of reports"
     );
 }
 
