@@ -286,7 +286,7 @@ fn write_mocap_metrics(x: &mut Exposition, st: &Running) {
     );
     x.summaries(
         "fieldpilot_mocap_read_wait_seconds",
-        "how long a mocap datagram waited in the daemon's socket before the loop's thread read it (the kernel's receive stamp to the read: the thread asleep, preempted or still stepping), recent datagrams",
+        "how long a mocap datagram (or VRPN's TCP read) waited in the daemon's socket before the loop's thread read it (the kernel's receive stamp to the read: the thread asleep, preempted or still stepping), recent reads",
         &[(String::new(), st.mocap_read_waits.summary())],
     );
     x.single(
