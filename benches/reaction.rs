@@ -9,7 +9,7 @@
 //! `Instant`), neither is the daemon. A step's reaction = the tap's stamp of the first setpoint
 //! whose north velocity has the new sign − the emitter's stamp of the first datagram with the
 //! new pose. The daemon's CPU (of one core) and RSS come from `/proc` over the measured steps
-//! (and by thread: each thread's CPU, wake-ups a second and CPU per wake-up, for the baselines too);
+//! (and by thread: each thread's CPU, wake-ups a second and CPU per wake-up, the baselines' too);
 //! beside them, the daemon's own figure for the same path (`fieldpilot_mocap_to_setpoint_seconds`
 //! from `/metrics`: the kernel's arrival of the first datagram a setpoint reflects → the
 //! setpoint's write, without the two loopback hops).

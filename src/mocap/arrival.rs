@@ -1,9 +1,9 @@
 //! Mocap datagrams (and VRPN's TCP reads, [`read_stream`]) with the kernel's receive time
 //! (`SO_TIMESTAMPNS`). A frame's arrival is the moment it reached the daemon's socket, not the
-//! moment the loop's thread got round to reading it: the wake-up of a sleeping thread, a preemption by another program, a step of 500 vehicles
-//! still running — each is time the frame spent waiting, and the daemon's
-//! `fieldpilot_mocap_to_setpoint_seconds`, the mocap-loss clocks and a pose's capture time (for a
-//! source without timestamps of its own) now count it.
+//! moment the loop's thread got round to reading it: the wake-up of a sleeping thread, a
+//! preemption by another program, a step of 500 vehicles still running — each is time the frame
+//! spent waiting, and the daemon's `fieldpilot_mocap_to_setpoint_seconds`, the mocap-loss
+//! clocks and a pose's capture time (for a source without timestamps of its own) now count it.
 //!
 //! The kernel stamps on `CLOCK_REALTIME`; the daemon's clocks are monotonic. A datagram's age is
 //! the realtime clock now less its stamp, taken from the monotonic clock now: exact but for the

@@ -308,8 +308,8 @@ pub fn stamp_arrivals(sock: &impl std::os::fd::AsFd, what: &str) {
     }
 }
 
-/// Notes a datagram's wait in its socket ([`World::note_read_wait`]) and says, at the 1st, 2nd,
-/// 4th, … datagram that waited over a control period, that the loop's thread is late to read.
+/// Notes a read's wait in its socket ([`World::note_read_wait`]) and says, at the 1st, 2nd,
+/// 4th, … read that waited over [`World::LONG_READ_WAIT_S`], that the loop's thread is late.
 pub fn note_read_wait(world: &mut World, waited: Option<Duration>) {
     if let Some(n) = world.note_read_wait(waited).filter(|n| n.is_power_of_two()) {
         let ms = waited.unwrap_or_default().as_secs_f64() * 1e3;
