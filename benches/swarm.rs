@@ -35,6 +35,13 @@
 //! a router do; at most 255 vehicles, one MAVLink network). Targets (issue
 //! 17): 500 vehicles with step work p99 ≤ 2 ms, RSS ≤ 150 MB, every vehicle ≥ 99 % of its
 //! steps' setpoints, GET /vehicles p99 ≤ 20 ms.
+//!
+//! `cargo bench --bench swarm -- floor N …` runs the sending floor instead of the daemon
+//! ([`floor`]: this binary as its own process, one setpoint to each mock vehicle every 10 ms
+//! and nothing else, on `FIELDPILOT_BENCH_STEP_THREADS` threads, `SCHED_FIFO` with
+//! `FIELDPILOT_BENCH_REALTIME`; `FIELDPILOT_BENCH_FLOOR_CONNECTED=1` connects its sockets): what
+//! the writes alone cost a round on this machine, beside the daemon's step work in the same
+//! sitting.
 
 use serde_json::Value;
 use std::io::{BufRead, BufReader, Read, Write};
@@ -399,7 +406,247 @@ fn run(n: usize, window_s: f64) {
     }
 }
 
+/// Set in the environment of this binary run as the sending floor: `ADDRESSES,THREADS,PRIORITY,WINDOW_S`
+/// (`ADDRESSES`: a file of the mock vehicles' addresses, one a line; `PRIORITY` 0: normal).
+const FLOOR_ENV: &str = "FIELDPILOT_BENCH_SWARM_FLOOR";
+
+/// The sending floor for N vehicles: what a 100 Hz step of the fleet costs on this machine before
+/// any control — every 10 ms, one SET_POSITION_TARGET_LOCAL_NED (MAVLink 2, the `mavlink`
+/// crate) to each mock vehicle from its own socket, unconnected (as the daemon's `udpout`),
+/// the vehicles claimed 8 at a time by `THREADS` threads woken on a barrier (as the daemon's
+/// step helpers), `SCHED_FIFO` at `PRIORITY` when asked; one more thread (normal priority)
+/// drains the vehicles' telemetry with `epoll`, so their sockets never fill. No mocap, no
+/// control, no checks, no flight state: a lower bound. After 3 s it times `WINDOW_S` seconds
+/// of rounds (wake → every vehicle's datagram written) and prints them; then it exits.
+fn floor(spec: &str) -> ! {
+    let f: Vec<&str> = spec.split(',').collect();
+    let [path, threads, priority, window] = f[..] else {
+        panic!("{FLOOR_ENV}: ADDRESSES,THREADS,PRIORITY,WINDOW_S");
+    };
+    let dests: Vec<std::net::SocketAddr> = std::fs::read_to_string(path)
+        .expect("the addresses")
+        .lines()
+        .map(|l| l.parse().expect("an address"))
+        .collect();
+    let (threads, priority): (usize, u8) = (threads.parse().unwrap(), priority.parse().unwrap());
+    let window_s: f64 = window.parse().unwrap();
+    // FIELDPILOT_BENCH_FLOOR_CONNECTED=1: each socket `connect`ed to its vehicle (the route
+    // looked up once, not every write; the daemon does not, to count foreign datagrams).
+    let connected = std::env::var("FIELDPILOT_BENCH_FLOOR_CONNECTED").is_ok_and(|v| v == "1");
+    let socks: Vec<std::net::UdpSocket> = dests
+        .iter()
+        .map(|d| {
+            let s = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+            s.set_nonblocking(true).unwrap();
+            if connected {
+                s.connect(d).unwrap();
+            }
+            s
+        })
+        .collect();
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    let received = std::sync::atomic::AtomicU64::new(0);
+    let seqs: Vec<std::sync::Mutex<u8>> = dests.iter().map(|_| std::sync::Mutex::new(0)).collect();
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let (start, end) = (
+        std::sync::Barrier::new(threads),
+        std::sync::Barrier::new(threads),
+    );
+    let send_claims = || loop {
+        let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed) * 8;
+        if i >= dests.len() {
+            return;
+        }
+        for j in i..(i + 8).min(dests.len()) {
+            let mut frame = Vec::with_capacity(64);
+            let mut seq = seqs[j].lock().unwrap();
+            let _ = floor_setpoint(&mut frame, *seq, 1 + (j % 255) as u8);
+            *seq = seq.wrapping_add(1);
+            let _ = if connected {
+                socks[j].send(&frame)
+            } else {
+                socks[j].send_to(&frame, dests[j])
+            };
+        }
+    };
+    let out = std::thread::scope(|s| {
+        s.spawn(|| drain(&socks, &stop, &received));
+        s.spawn(|| {
+            if priority > 0 {
+                fieldpilot::timing::set_realtime(priority).expect("SCHED_FIFO for the floor");
+            }
+            for _ in 1..threads {
+                s.spawn(|| loop {
+                    start.wait();
+                    if stop.load(std::sync::atomic::Ordering::Relaxed) {
+                        return;
+                    }
+                    send_claims();
+                    end.wait();
+                });
+            }
+            println!("ready");
+            let t0 = Instant::now();
+            let (mut wall, mut cpu) = (Vec::new(), Vec::new());
+            let mut due = t0;
+            while t0.elapsed().as_secs_f64() < 3.0 + window_s {
+                due += Duration::from_millis(10);
+                std::thread::sleep(due.saturating_duration_since(Instant::now()));
+                let (woke, c0) = (Instant::now(), fieldpilot::timing::thread_cpu_s());
+                next.store(0, std::sync::atomic::Ordering::Relaxed);
+                start.wait();
+                send_claims();
+                end.wait();
+                if t0.elapsed().as_secs_f64() > 3.0 {
+                    wall.push(woke.elapsed().as_secs_f64());
+                    let c1 = fieldpilot::timing::thread_cpu_s();
+                    cpu.push(c1.zip(c0).map_or(f64::NAN, |(b, a)| b - a));
+                }
+            }
+            stop.store(true, std::sync::atomic::Ordering::Relaxed);
+            start.wait();
+            (wall, cpu)
+        })
+        .join()
+        .unwrap()
+    });
+    let (w, c) = (quantiles(out.0), quantiles(out.1));
+    println!(
+        "rounds {:.3} {:.3} {:.3} cpu {:.3} {:.3} {:.3} received {}",
+        w[0] * 1e3,
+        w[1] * 1e3,
+        w[2] * 1e3,
+        c[0] * 1e3,
+        c[1] * 1e3,
+        c[2] * 1e3,
+        received.load(std::sync::atomic::Ordering::Relaxed)
+    );
+    std::process::exit(0)
+}
+
+/// One hover setpoint (zero velocity) to `system`, MAVLink 2.
+fn floor_setpoint(frame: &mut Vec<u8>, sequence: u8, system: u8) -> bool {
+    use mavlink::dialects::common::{
+        MavFrame, MavMessage, PositionTargetTypemask, SET_POSITION_TARGET_LOCAL_NED_DATA,
+    };
+    let msg = MavMessage::SET_POSITION_TARGET_LOCAL_NED(SET_POSITION_TARGET_LOCAL_NED_DATA {
+        target_system: system,
+        target_component: 1,
+        coordinate_frame: MavFrame::MAV_FRAME_LOCAL_NED,
+        type_mask: PositionTargetTypemask::from_bits_truncate(0x05C7),
+        ..Default::default()
+    });
+    let header = mavlink::MavHeader {
+        system_id: 255,
+        component_id: 190,
+        sequence,
+    };
+    mavlink::write_versioned_msg(frame, mavlink::MavlinkVersion::V2, header, &msg).is_ok()
+}
+
+/// Reads every datagram that arrives on `socks` until `stop`, counting them.
+fn drain(
+    socks: &[std::net::UdpSocket],
+    stop: &std::sync::atomic::AtomicBool,
+    received: &std::sync::atomic::AtomicU64,
+) {
+    use std::os::fd::AsRawFd;
+    // SAFETY: a plain syscall with no pointer arguments.
+    let ep = unsafe { libc::epoll_create1(0) };
+    assert!(ep >= 0, "epoll_create1");
+    for (i, s) in socks.iter().enumerate() {
+        let mut ev = libc::epoll_event {
+            events: libc::EPOLLIN as u32,
+            u64: i as u64,
+        };
+        // SAFETY: `ep` and the socket's descriptor are open for the whole call; `ev` is a
+        // valid event the call only reads.
+        let rc = unsafe { libc::epoll_ctl(ep, libc::EPOLL_CTL_ADD, s.as_raw_fd(), &mut ev) };
+        assert_eq!(rc, 0, "epoll_ctl");
+    }
+    let mut events = vec![libc::epoll_event { events: 0, u64: 0 }; 64];
+    let mut buf = [0u8; 2048];
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        // SAFETY: `events` is valid and writable for the 64 entries the call may write.
+        let n = unsafe { libc::epoll_wait(ep, events.as_mut_ptr(), 64, 100) };
+        for e in events.iter().take(n.max(0) as usize) {
+            while socks[e.u64 as usize].recv(&mut buf).is_ok() {
+                received.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            }
+        }
+    }
+    // SAFETY: `ep` is this function's own descriptor, closed once.
+    unsafe { libc::close(ep) };
+}
+
+/// The sending floor beside the daemon's step (`cargo bench --bench swarm -- floor N`): the
+/// same mock process, [`floor`] as its own process in the daemon's place.
+fn floor_run(n: usize, window_s: f64) {
+    let dir = std::env::temp_dir().join(format!("fieldpilot-swarm-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let lab = common::MockLab::start(n, &["--position-source", "external"]);
+    let mock_pid = lab.process.0.id();
+    let mock_batch = std::env::var("FIELDPILOT_BENCH_MOCK_BATCH").map_or(true, |v| v != "0")
+        && below_the_daemon(mock_pid);
+    let path = dir.join(format!("floor-{n}.txt"));
+    std::fs::write(&path, lab.links.join("\n")).unwrap();
+    let env = |k: &str, d: &str| std::env::var(k).unwrap_or_else(|_| d.to_string());
+    let (threads, priority) = (
+        env("FIELDPILOT_BENCH_STEP_THREADS", "1"),
+        env("FIELDPILOT_BENCH_REALTIME", "0"),
+    );
+    let mut child = common::Killed(
+        std::process::Command::new(std::env::current_exe().expect("the bench's own path"))
+            .env(
+                FLOOR_ENV,
+                format!("{},{threads},{priority},{window_s}", path.display()),
+            )
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .expect("start the floor"),
+    );
+    let pid = child.0.id();
+    let mut lines = BufReader::new(child.0.stdout.take().unwrap()).lines();
+    assert_eq!(lines.next().and_then(Result::ok).as_deref(), Some("ready"));
+    std::thread::sleep(Duration::from_secs(3));
+    let (c0, m0, t0) = (common::cpu_s(pid), common::cpu_s(mock_pid), Instant::now());
+    let ticks0 = machine_ticks();
+    let result = lines.next().and_then(Result::ok).unwrap_or_default();
+    let wall = t0.elapsed().as_secs_f64();
+    let ticks1 = machine_ticks();
+    let steal = 100.0 * (ticks1.1 - ticks0.1) / (ticks1.0 - ticks0.0).max(1.0);
+    let (cpu, mock_cpu) = (
+        100.0 * (common::cpu_s(pid) - c0) / wall,
+        100.0 * (common::cpu_s(mock_pid) - m0) / wall,
+    );
+    let v: Vec<f64> = result
+        .split_whitespace()
+        .filter_map(|x| x.parse().ok())
+        .collect();
+    let [w50, w99, wmax, c50, c99, cmax, rx] = v[..] else {
+        panic!("the floor printed {result:?}");
+    };
+    println!(
+        "{n:>4} | floor: sends alone {w50:.3}/{w99:.3}/{wmax:.3} ms a round (its CPU time {c50:.3}/{c99:.3}/{cmax:.3}) on {threads} thread(s){}{}",
+        if priority == "0" { String::new() } else { format!(", SCHED_FIFO {priority}") },
+        if std::env::var("FIELDPILOT_BENCH_FLOOR_CONNECTED").is_ok_and(|v| v == "1") {
+            ", sockets connected"
+        } else {
+            ""
+        }
+    );
+    println!(
+        "     | floor CPU {cpu:.1} % | mock CPU {mock_cpu:.1} %{} | telemetry drained {:.0} datagrams/s | stolen {steal:.1} % of the machine",
+        if mock_batch { " (SCHED_BATCH)" } else { "" },
+        rx / (3.0 + window_s)
+    );
+}
+
 fn main() {
+    if let Ok(spec) = std::env::var(FLOOR_ENV) {
+        floor(&spec);
+    }
+    let floor_only = std::env::args().skip(1).any(|a| a == "floor");
     let ns: Vec<usize> = std::env::args()
         .skip(1)
         .filter_map(|a| a.parse().ok())
@@ -418,9 +665,17 @@ fn main() {
     } else {
         "a port each"
     };
-    println!("swarm bench: real binary at 100 Hz vs `fieldpilot mock --vehicles N` (120 Hz NatNet), every vehicle hovering, {window_s} s window, vehicles on {ports}");
+    if floor_only {
+        println!("swarm bench, the sending floor: a setpoint to each of `fieldpilot mock --vehicles N` every 10 ms and nothing else, {window_s} s window, a socket each");
+    } else {
+        println!("swarm bench: real binary at 100 Hz vs `fieldpilot mock --vehicles N` (120 Hz NatNet), every vehicle hovering, {window_s} s window, vehicles on {ports}");
+    }
     println!("step work / jitter / latency: p50/p99/max");
     for n in ns {
-        run(n, window_s);
+        if floor_only {
+            floor_run(n, window_s);
+        } else {
+            run(n, window_s);
+        }
     }
 }
