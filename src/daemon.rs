@@ -36,8 +36,14 @@ pub async fn start(
     };
     let (world_tx, world_rx) = watch::channel(WorldSnapshot::default());
     let read_waits = std::sync::Arc::new(crate::timing::Samples::default());
-    let (loop_thread, loop_realtime_priority) =
-        start_mocap(&cfg, (world_tx, read_waits.clone()), base, &cancel).await?;
+    let jitter = std::sync::Arc::new(crate::timing::Samples::default());
+    let (loop_thread, loop_realtime_priority) = start_mocap(
+        &cfg,
+        (world_tx, read_waits.clone(), jitter.clone()),
+        base,
+        &cancel,
+    )
+    .await?;
     let vehicles = start_links(&cfg, &cancel).await?;
     let supervisor = tick::spawn(
         vehicles,
@@ -57,6 +63,7 @@ pub async fn start(
         Running {
             loop_realtime_priority,
             mocap_read_waits: read_waits,
+            mocap_arrival_jitter: jitter,
             fleet: std::sync::Arc::new(std::sync::Mutex::new(crate::api::FleetJson::new(
                 supervisor.status.clone(),
             ))),
@@ -272,8 +279,9 @@ fn add_mock_bodies(
 /// thread ends when `cancel` fires.
 async fn start_mocap(
     cfg: &DaemonConfig,
-    (world_tx, read_waits): (
+    (world_tx, read_waits, jitter): (
         watch::Sender<WorldSnapshot>,
+        std::sync::Arc<crate::timing::Samples>,
         std::sync::Arc<crate::timing::Samples>,
     ),
     base: Instant,
@@ -311,7 +319,9 @@ async fn start_mocap(
             };
             let _ = handle_tx.send((runtime.handle().clone(), priority));
             runtime.block_on(async {
-                let world = World::new(cfg.mocap.world.clone()).with_read_waits(read_waits);
+                let world = World::new(cfg.mocap.world.clone())
+                    .with_read_waits(read_waits)
+                    .with_arrival_jitter(jitter);
                 if run_mocap(cfg, (world, world_tx), base, cancel.clone(), ready_tx).await {
                     // A source that stopped leaves the loop running (its deadline clock flies
                     // the failsafes) until the daemon stops.

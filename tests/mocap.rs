@@ -413,6 +413,93 @@ async fn a_vrpn_report_that_waited_to_be_read_is_timed_at_its_arrival() {
     panic!("every report was timed when read, not on arrival: {late_by:?}");
 }
 
+/// A VRPN server that stamps its reports with its own clock (a different epoch): a report sent
+/// 15 ms after it was captured is timed at its capture on the daemon's clock — its arrival less
+/// the delay it had beyond the fastest reports — once the server's clock is known
+/// (`mocap::capture`), where the arrival alone would put it 15 ms late.
+#[tokio::test(flavor = "current_thread")]
+async fn a_vrpn_report_sent_late_is_timed_by_its_own_timestamp() {
+    use fieldpilot::mocap::vrpn::{self, Header, PosQuat};
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let server = listener.local_addr().unwrap();
+    // The server's thread: 150 reports at 100 Hz stamped when taken, then a last one (1 cm
+    // further north) held 15 ms between its stamp and its write.
+    std::thread::spawn(move || {
+        use std::io::{Read, Write};
+        let (mut s, _) = listener.accept().unwrap();
+        s.set_nodelay(true).unwrap();
+        let mut cookie = [0u8; vrpn::COOKIE_LEN];
+        s.write_all(vrpn::COOKIE).unwrap();
+        s.read_exact(&mut cookie).unwrap();
+        let mut out = Vec::new();
+        vrpn::encode_description(vrpn::TYPE_DESCRIPTION, 0, vrpn::POS_QUAT, 0, 0, &mut out);
+        vrpn::encode_description(vrpn::SENDER_DESCRIPTION, 0, "drone1", 0, 0, &mut out);
+        s.write_all(&out).unwrap();
+        // The server's clock: Unix time, as `vrpn_gettimeofday`.
+        let epoch = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap();
+        let t0 = std::time::Instant::now();
+        for i in 0..=150u32 {
+            let taken = epoch + t0.elapsed();
+            if i == 150 {
+                std::thread::sleep(Duration::from_millis(15));
+            }
+            let r = PosQuat {
+                sensor: 0,
+                pos: [if i == 150 { 1.01 } else { 1.0 }, 0.0, 1.0],
+                quat: [0.0, 0.0, 0.0, 1.0],
+            };
+            let h = Header {
+                sec: taken.as_secs() as i32,
+                usec: taken.subsec_micros() as i32,
+                sender: 0,
+                kind: 0,
+            };
+            out.clear();
+            vrpn::encode_message(h, i, &vrpn::encode_pos_quat(&r), &mut out);
+            if s.write_all(&out).is_err() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        std::thread::sleep(Duration::from_secs(10));
+    });
+    let cfg = fieldpilot::mocap::MocapConfig::from_toml_str(&format!(
+        "[source]\nkind = \"vrpn\"\nserver = \"{server}\"\nup_axis = \"z\"\n"
+    ))
+    .unwrap();
+    let (tx, mut rx) = watch::channel(WorldSnapshot::default());
+    let cancel = CancellationToken::new();
+    tokio::spawn(fieldpilot::mocap::vrpn_source::run_vrpn(
+        cfg.source,
+        Vec::new(),
+        world(),
+        tx,
+        Instant::now(),
+        cancel.clone(),
+    ));
+    // Before it: the reports that came at once are timed at their arrival (to rounding).
+    let s = until(&mut rx, "the server's clock known", |s| {
+        s.stats.frames > 120
+    })
+    .await;
+    let d = s.body("drone1").unwrap();
+    assert!((d.received_s - d.captured_s).abs() < 0.003, "{d:?}");
+    let s = until(&mut rx, "the late report", |s| {
+        s.body("drone1")
+            .is_some_and(|d| (d.pos.x - 1.01).abs() < 1e-9)
+    })
+    .await;
+    let d = s.body("drone1").unwrap();
+    let late = d.received_s - d.captured_s;
+    assert!(
+        (0.012..=fieldpilot::mocap::capture::MAX_CORRECTION_S).contains(&late),
+        "the report held 15 ms is timed {late} s before its arrival"
+    );
+    cancel.cancel();
+}
+
 #[test]
 fn the_shipped_mocap_config_loads_and_bad_keys_are_named() {
     use fieldpilot::mocap::MocapConfig;

@@ -416,6 +416,25 @@ fn the_daemon_reads_a_real_vrpn_server_and_sees_it_spin() {
         stamped >= 100.0,
         "{stamped} stamped reads in 3 s of reports"
     );
+    // The server's own timestamps (`vrpn_gettimeofday` at each report) keep time: its clock is
+    // believed, and each report's capture time comes from it (`mocap::capture`), each a sample
+    // of `fieldpilot_mocap_arrival_jitter_seconds`.
+    let count = |name: &str| {
+        text.lines()
+            .find_map(|l| l.strip_prefix(name))
+            .and_then(|v| v.trim().parse::<f64>().ok())
+            .unwrap_or(0.0)
+    };
+    let timed = count("fieldpilot_mocap_arrival_jitter_seconds_count ");
+    let jitter_p99 = count("fieldpilot_mocap_arrival_jitter_seconds{quantile=\"0.99\"} ");
+    println!(
+        "vrpn_Tracker_Spin: {timed} reports timed by the server's clock, jitter p99 {jitter_p99} s"
+    );
+    assert!(
+        timed >= 100.0,
+        "{timed} reports timed by the server's clock in 3 s"
+    );
+    assert!((0.0..=0.05).contains(&jitter_p99), "{jitter_p99}");
 }
 
 /// Pointed at the wrong thing, each client says what to fix, in `/world`'s `mocap.problem`

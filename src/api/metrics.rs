@@ -289,6 +289,11 @@ fn write_mocap_metrics(x: &mut Exposition, st: &Running) {
         "how long a mocap datagram (or VRPN's TCP read) waited in the daemon's socket before the loop's thread read it (the kernel's receive stamp to the read: the thread asleep, preempted or still stepping), recent reads",
         &[(String::new(), st.mocap_read_waits.summary())],
     );
+    x.summaries(
+        "fieldpilot_mocap_arrival_jitter_seconds",
+        "how much later than the fastest frames of the last two seconds a mocap frame arrived, judged by the source's own timestamps (QTM, VRPN, fieldpilot-json; NatNet reports its latency instead) and taken out of the vision pose's capture time; frames whose source clock is believed only, recent frames",
+        &[(String::new(), st.mocap_arrival_jitter.summary())],
+    );
     x.single(
         "fieldpilot_mocap_rate_hz",
         "gauge",

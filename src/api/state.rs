@@ -54,4 +54,6 @@ pub struct Running {
     pub loop_realtime_priority: u8,
     /// How long mocap datagrams waited in their socket before the loop's thread read them.
     pub mocap_read_waits: std::sync::Arc<crate::timing::Samples>,
+    /// How much later than the fastest frames mocap frames arrived, by the source's own clock.
+    pub mocap_arrival_jitter: std::sync::Arc<crate::timing::Samples>,
 }

@@ -7,9 +7,12 @@
 //! - [`vrpn`]: PURE VRPN framing and tracker reports; [`vrpn_source`]: the VRPN client.
 //! - [`world`]: PURE world model: roles, velocity filters, rejections with reasons, snapshots.
 //! - [`arrival`]: datagrams with the kernel's receive time.
+//! - [`capture`]: PURE capture times from a source's own clock (the jitter of its delivery
+//!   taken out).
 //! - [`ingest`]: the socket tasks that feed the world model and publish it on a `watch`.
 
 pub mod arrival;
+pub mod capture;
 pub mod ingest;
 pub mod json;
 pub mod natnet;

@@ -114,6 +114,13 @@ pub struct BodyState {
     pub t_s: f64,
     /// Caller's clock when the last accepted sample arrived, s.
     pub received_s: f64,
+    /// When the last accepted sample was captured, on the caller's clock, s: its arrival less
+    /// the rig's reported exposure → transmit latency (NatNet), or less the delay it had
+    /// beyond the fastest frames, judged from the source's own timestamps
+    /// ([`super::capture`]: QTM, VRPN, fieldpilot-json with a `t` that keeps time); else its
+    /// arrival. The vision pose sent to the vehicle's EKF is stamped with it.
+    #[serde(skip)]
+    pub captured_s: f64,
 }
 
 impl BodyState {
@@ -212,7 +219,23 @@ pub struct World {
     read_waits: Option<std::sync::Arc<crate::timing::Samples>>,
     /// Datagrams that waited over [`World::LONG_READ_WAIT_S`].
     long_read_waits: u64,
+    /// The source's clock against the caller's, for the capture times of sources that report
+    /// no latency.
+    capture: super::capture::Clock,
+    /// How much later than the fastest frames each frame arrived, by the source's own clock
+    /// (while it is believed), s.
+    arrival_jitter: Option<std::sync::Arc<crate::timing::Samples>>,
 }
+
+/// When a frame arrived and when it was captured, both on the caller's clock, s.
+#[derive(Clone, Copy, Debug)]
+struct Arrival {
+    received_s: f64,
+    captured_s: f64,
+}
+
+/// A reported exposure → transmit latency beyond this is not believed, s.
+const MAX_LATENCY_S: f64 = 1.0;
 
 /// A frame counter or clock that goes back by more than this is a restarted source.
 const RESTART_FRAMES: i64 = 1000;
@@ -228,6 +251,8 @@ impl World {
             snapshot: WorldSnapshot::default(),
             read_waits: None,
             long_read_waits: 0,
+            capture: super::capture::Clock::default(),
+            arrival_jitter: None,
         }
     }
 
@@ -235,6 +260,14 @@ impl World {
     /// `waits` (`fieldpilot_mocap_read_wait_seconds`).
     pub fn with_read_waits(mut self, waits: std::sync::Arc<crate::timing::Samples>) -> World {
         self.read_waits = Some(waits);
+        self
+    }
+
+    /// The same, recording into `jitter` how much later than the fastest frames of the last two
+    /// seconds each frame arrived, judged by the source's own timestamps and taken out of its
+    /// capture time ([`super::capture`]; `fieldpilot_mocap_arrival_jitter_seconds`).
+    pub fn with_arrival_jitter(mut self, jitter: std::sync::Arc<crate::timing::Samples>) -> World {
+        self.arrival_jitter = Some(jitter);
         self
     }
 
@@ -270,6 +303,7 @@ impl World {
     pub fn source_restarted(&mut self) {
         self.snapshot.stats.restarts += 1;
         self.last_frame = None;
+        self.capture = super::capture::Clock::default();
         for t in &mut self.tracks {
             t.filter.reset();
             t.last_t = f64::NEG_INFINITY;
@@ -314,9 +348,28 @@ impl World {
         if !self.accept_frame(frame, received_s) {
             return 0;
         }
+        let latency = frame
+            .latency_s
+            .filter(|l| (0.0..=MAX_LATENCY_S).contains(l));
+        let captured_s = match latency {
+            Some(l) => received_s - l,
+            None => match self.capture.captured(frame.timestamp_s, received_s) {
+                Some(c) => {
+                    if let Some(j) = &self.arrival_jitter {
+                        j.record(received_s - c);
+                    }
+                    c
+                }
+                None => received_s,
+            },
+        };
+        let at = Arrival {
+            received_s,
+            captured_s,
+        };
         let mut accepted = 0;
         for (k, b) in frame.bodies.iter().enumerate() {
-            if self.ingest_body(k, b, frame.timestamp_s, received_s) {
+            if self.ingest_body(k, b, frame.timestamp_s, at) {
                 accepted += 1;
             }
         }
@@ -404,7 +457,7 @@ impl World {
 
     /// One body of a frame: untracked and non-finite samples refused, its track found (or
     /// started), then updated. True when the sample was taken.
-    fn ingest_body(&mut self, k: usize, b: &BodySample, frame_t: f64, received_s: f64) -> bool {
+    fn ingest_body(&mut self, k: usize, b: &BodySample, frame_t: f64, at: Arrival) -> bool {
         let name = b.name.as_deref().filter(|n| !n.is_empty());
         if name.is_none() && b.id.is_none() {
             self.reject(Reject::NonFinite);
@@ -437,9 +490,9 @@ impl World {
         });
         let idx = match found {
             Some(i) => i,
-            None => self.new_track(name, b, role, radius, received_s),
+            None => self.new_track(name, b, role, radius, at),
         };
-        self.update_track(idx, b, frame_t, (role, radius), received_s)
+        self.update_track(idx, b, frame_t, (role, radius), at)
     }
 
     fn new_track(
@@ -448,7 +501,7 @@ impl World {
         b: &BodySample,
         role: Option<Role>,
         radius_m: f64,
-        received_s: f64,
+        at: Arrival,
     ) -> usize {
         let key = match (name, b.id) {
             (Some(n), _) => n.to_string(),
@@ -467,7 +520,8 @@ impl World {
                 yaw: b.att.yaw(),
                 tracked: true,
                 t_s: f64::NEG_INFINITY,
-                received_s,
+                received_s: at.received_s,
+                captured_s: at.captured_s,
             },
             filter: VelocityFilter::default(),
             last_t: f64::NEG_INFINITY,
@@ -484,7 +538,7 @@ impl World {
         b: &BodySample,
         frame_t: f64,
         (role, radius): (Option<Role>, f64),
-        received_s: f64,
+        at: Arrival,
     ) -> bool {
         let max_speed = self.cfg.max_speed;
         let t = &mut self.tracks[idx];
@@ -515,7 +569,8 @@ impl World {
         t.state.att = b.att;
         t.state.yaw = b.att.yaw();
         t.state.t_s = frame_t;
-        t.state.received_s = received_s;
+        t.state.received_s = at.received_s;
+        t.state.captured_s = at.captured_s;
         t.state.tracked = true;
         true
     }
@@ -548,6 +603,7 @@ impl World {
                     dst.tracked = src.tracked;
                     dst.t_s = src.t_s;
                     dst.received_s = src.received_s;
+                    dst.captured_s = src.captured_s;
                 }
                 None => out.bodies.push(t.state.clone()),
             }
@@ -633,6 +689,44 @@ mod tests {
         let s = waits.summary();
         assert_eq!(s.count, 3);
         assert!((s.max_ever - 0.025).abs() < 1e-12, "{s:?}");
+    }
+
+    #[test]
+    fn a_body_is_captured_by_the_rigs_latency_or_by_its_clock() {
+        let mut w = World::new(cfg());
+        let body = |w: &mut World| w.publish().body("cf1").cloned().unwrap();
+        // A source with timestamps on its own clock (QTM, VRPN): 100 Hz, 3 ms on the way; after
+        // two seconds a frame 12 ms late is timed at its capture plus those 3 ms.
+        for n in 1..=200i64 {
+            let t = n as f64 / 100.0;
+            w.ingest(
+                &frame(n, 500.0 + t, vec![sample("cf1", Vec3::zeros())]),
+                t + 0.003,
+            );
+            let b = body(&mut w);
+            assert!((b.captured_s - b.received_s).abs() < 1e-9, "{b:?}");
+        }
+        w.ingest(
+            &frame(201, 502.01, vec![sample("cf1", Vec3::zeros())]),
+            2.01 + 0.003 + 0.012,
+        );
+        let b = body(&mut w);
+        assert!((b.received_s - 2.025).abs() < 1e-9);
+        assert!((b.captured_s - 2.013).abs() < 1e-9, "{b:?}");
+        // A frame that reports its latency (NatNet) is captured that long before its arrival;
+        // one out of reason (NaN, over a second) is not believed.
+        let mut f = frame(202, 502.02, vec![sample("cf1", Vec3::zeros())]);
+        f.latency_s = Some(0.020);
+        w.ingest(&f, 2.023);
+        assert!((body(&mut w).captured_s - 2.003).abs() < 1e-9);
+        for (n, bad) in [(203, f64::NAN), (204, 5.0), (205, -0.1)] {
+            let t = n as f64 / 100.0;
+            let mut f = frame(n, 500.0 + t, vec![sample("cf1", Vec3::zeros())]);
+            f.latency_s = Some(bad);
+            w.ingest(&f, t + 0.003);
+            let b = body(&mut w);
+            assert!((b.captured_s - b.received_s).abs() < 1e-9, "{bad}: {b:?}");
+        }
     }
 
     #[test]

@@ -1057,13 +1057,7 @@ fn pose_due(
     }
     let b = me.filter(|_| fresh && now >= v.next_pose_forward)?;
     v.next_pose_forward = next_forward(v.next_pose_forward, now);
-    let latency = ctx
-        .snapshot
-        .stats
-        .latency_s
-        .filter(|l| l.is_finite() && *l >= 0.0);
-    let captured = (b.received_s - latency.unwrap_or(0.0)).max(0.0);
-    let at = ctx.mocap_base.into_std() + Duration::from_secs_f64(captured);
+    let at = ctx.mocap_base.into_std() + Duration::from_secs_f64(b.captured_s.max(0.0));
     Some(crate::link::session::VisionPose {
         usec: (crate::link::timesync::instant_ns(at) / 1000) as u64,
         pos: b.pos,
