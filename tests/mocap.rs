@@ -345,6 +345,23 @@ async fn read_40ms_late(
     Ok(())
 }
 
+/// A hand-written VRPN server's side of a session (on the test's own thread): the client
+/// accepted, cookies exchanged, tracker `drone1` (sender 0, type 0 Pos_Quat) announced.
+fn vrpn_session(listener: &std::net::TcpListener) -> std::net::TcpStream {
+    use fieldpilot::mocap::vrpn;
+    use std::io::{Read, Write};
+    let (mut s, _) = listener.accept().unwrap();
+    s.set_nodelay(true).unwrap();
+    let mut cookie = [0u8; vrpn::COOKIE_LEN];
+    s.write_all(vrpn::COOKIE).unwrap();
+    s.read_exact(&mut cookie).unwrap();
+    let mut out = Vec::new();
+    vrpn::encode_description(vrpn::TYPE_DESCRIPTION, 0, vrpn::POS_QUAT, 0, 0, &mut out);
+    vrpn::encode_description(vrpn::SENDER_DESCRIPTION, 0, "drone1", 0, 0, &mut out);
+    s.write_all(&out).unwrap();
+    s
+}
+
 /// The same over VRPN's TCP: a report that waited in the socket while the reader's thread was
 /// busy is timed at its arrival (the kernel's stamp of the segment), not at the read.
 #[tokio::test(flavor = "current_thread")]
@@ -355,16 +372,8 @@ async fn a_vrpn_report_that_waited_to_be_read_is_timed_at_its_arrival() {
     // The server: its own thread (not this runtime's), one report per frame asked for.
     let (ask, asked) = std::sync::mpsc::channel::<i32>();
     std::thread::spawn(move || {
-        use std::io::{Read, Write};
-        let (mut s, _) = listener.accept().unwrap();
-        s.set_nodelay(true).unwrap();
-        let mut cookie = [0u8; vrpn::COOKIE_LEN];
-        s.write_all(vrpn::COOKIE).unwrap();
-        s.read_exact(&mut cookie).unwrap();
-        let mut out = Vec::new();
-        vrpn::encode_description(vrpn::TYPE_DESCRIPTION, 0, vrpn::POS_QUAT, 0, 0, &mut out);
-        vrpn::encode_description(vrpn::SENDER_DESCRIPTION, 0, "drone1", 0, 0, &mut out);
-        s.write_all(&out).unwrap();
+        use std::io::Write;
+        let (mut s, mut out) = (vrpn_session(&listener), Vec::new());
         while let Ok(frame) = asked.recv() {
             out.clear();
             let r = PosQuat {
@@ -425,16 +434,8 @@ async fn a_vrpn_report_sent_late_is_timed_by_its_own_timestamp() {
     // The server's thread: 150 reports at 100 Hz stamped when taken, then a last one (1 cm
     // further north) held 15 ms between its stamp and its write.
     std::thread::spawn(move || {
-        use std::io::{Read, Write};
-        let (mut s, _) = listener.accept().unwrap();
-        s.set_nodelay(true).unwrap();
-        let mut cookie = [0u8; vrpn::COOKIE_LEN];
-        s.write_all(vrpn::COOKIE).unwrap();
-        s.read_exact(&mut cookie).unwrap();
-        let mut out = Vec::new();
-        vrpn::encode_description(vrpn::TYPE_DESCRIPTION, 0, vrpn::POS_QUAT, 0, 0, &mut out);
-        vrpn::encode_description(vrpn::SENDER_DESCRIPTION, 0, "drone1", 0, 0, &mut out);
-        s.write_all(&out).unwrap();
+        use std::io::Write;
+        let (mut s, mut out) = (vrpn_session(&listener), Vec::new());
         // The server's clock: Unix time, as `vrpn_gettimeofday`.
         let epoch = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
