@@ -160,6 +160,19 @@ fn fly_on(rig_flag: &str, label: &str, kind: &str) {
         (70.0..130.0).contains(&rate),
         "{kind}: {rate} Hz from a 100 Hz rig"
     );
+    // The mock QTM stamps each frame with its capture (µs since its start) and the mock VRPN
+    // each report with Unix time: both clocks are believed, and the vision poses the vehicle
+    // flew on were stamped from them (`fieldpilot_mocap_arrival_jitter_seconds` counts them).
+    let (_, text) = common::http_text(&d.addr, "GET", "/api/v1/metrics", None);
+    let timed = text
+        .lines()
+        .find_map(|l| l.strip_prefix("fieldpilot_mocap_arrival_jitter_seconds_count "))
+        .and_then(|v| v.trim().parse::<f64>().ok())
+        .unwrap_or(0.0);
+    assert!(
+        timed >= 200.0,
+        "{kind}: {timed} frames timed by the rig's clock"
+    );
 }
 
 #[test]
