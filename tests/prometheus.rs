@@ -187,14 +187,17 @@ fn the_official_prometheus_parser_reads_every_family_once_with_its_type() {
         waits.is_some_and(|n| n > 10.0),
         "the mocap datagrams' waits in their socket: {waits:?}"
     );
-    // The mock rig is NatNet, which reports each frame's latency: its capture times come from
-    // that, not from the arrival jitter of its clock.
+    // The mock rig is NatNet: each frame's transmit time on its clock judges the network's
+    // delay (a sample of the arrival jitter), its latency the rest.
     let jitter = value(
         &families,
         "fieldpilot_mocap_arrival_jitter_seconds_count",
         &[],
     );
-    assert_eq!(jitter, Some(0.0), "NatNet frames timed by their clock");
+    assert!(
+        jitter.is_some_and(|n| n > 10.0),
+        "NatNet frames timed by their transmit time: {jitter:?}"
+    );
     assert!(value(&families, "fieldpilot_mocap_frames_total", &[]).is_some_and(|n| n > 10.0));
     assert!(
         value(&families, "fieldpilot_api_rejected_commands_total", &[]).is_some_and(|n| n >= 1.0),

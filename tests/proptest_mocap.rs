@@ -93,6 +93,7 @@ proptest! {
                 frame_number: Some(dn),
                 timestamp_s: t,
                 latency_s: None,
+                sent_s: None,
                 bodies: vec![BodySample {
                     id: Some(name.into()),
                     name: None,

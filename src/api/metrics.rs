@@ -291,7 +291,7 @@ fn write_mocap_metrics(x: &mut Exposition, st: &Running) {
     );
     x.summaries(
         "fieldpilot_mocap_arrival_jitter_seconds",
-        "how much later than the fastest frames of the last two seconds a mocap frame arrived, judged by the source's own timestamps (QTM, VRPN, fieldpilot-json; NatNet reports its latency instead) and taken out of the vision pose's capture time; frames whose source clock is believed only, recent frames",
+        "how much later than the fastest frames of the last two seconds a mocap frame arrived, judged by the source's own timestamps (QTM, VRPN, fieldpilot-json: their capture times; NatNet: its transmit times) and taken out of the vision pose's capture time; frames whose source clock is believed only, recent frames",
         &[(String::new(), st.mocap_arrival_jitter.summary())],
     );
     x.single(

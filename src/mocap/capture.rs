@@ -11,7 +11,9 @@
 //! ([`Clock::captured`]); a frame's capture time is then `timestamp + that minimum`, its arrival
 //! less the delay it had beyond the fastest frame's. The constant part of the delay (exposure,
 //! processing, the wire) stays unknown, as it was with the arrival alone; what is removed is the
-//! jitter, which is what `EKF2_EV_DELAY` cannot model.
+//! jitter, which is what `EKF2_EV_DELAY` cannot model. NatNet reports its exposure → transmit
+//! latency and stamps its transmit on Motive's clock: there the same judges the network's
+//! delay alone, from the transmit timestamps, and the latency reaches back to the exposure.
 //!
 //! Believed only when the source's clock is believable: a timestamp that does not advance, or
 //! advances at a rate more than 2000 ppm from fieldpilot's clock over the window (a sender that

@@ -221,6 +221,7 @@ pub fn natnet_to_mocap(
     out.frame_number = Some(f.frame_number.into());
     out.timestamp_s = f.timestamp_s;
     out.latency_s = f.latency_s(clock_hz);
+    out.sent_s = f.sent_s(clock_hz);
     // Update in place: names are cloned into the existing strings, so a steady stream allocates
     // nothing.
     out.bodies.truncate(f.bodies.len());

@@ -74,6 +74,7 @@ pub fn decode(datagram: &[u8], default_map: &AxisMap) -> Result<MocapFrame, Json
         frame_number: d.frame,
         timestamp_s: d.t,
         latency_s: None,
+        sent_s: None,
         bodies: d
             .bodies
             .into_iter()

@@ -80,5 +80,8 @@ pub struct MocapFrame {
     pub timestamp_s: f64,
     /// Mid-exposure → transmit, s, when the source reports it.
     pub latency_s: Option<f64>,
+    /// The source's clock when it sent the frame, s, when the source reports it (NatNet's
+    /// transmit timestamp): the delivery's jitter is judged on it ([`capture`]).
+    pub sent_s: Option<f64>,
     pub bodies: Vec<BodySample>,
 }

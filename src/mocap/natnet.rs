@@ -277,6 +277,12 @@ impl Frame {
             && self.mid_exposure_ticks > 0)
             .then(|| (self.transmit_ticks - self.mid_exposure_ticks) as f64 / clock_hz as f64)
     }
+
+    /// The transmit time on the server's clock, s, given its clock frequency.
+    pub fn sent_s(&self, clock_hz: u64) -> Option<f64> {
+        (clock_hz > 0 && self.transmit_ticks > 0)
+            .then(|| self.transmit_ticks as f64 / clock_hz as f64)
+    }
 }
 
 fn read_rigid_body(r: &mut Reader<'_>) -> Result<RigidBody, DecodeError> {

@@ -26,6 +26,7 @@ pub fn qtm_to_mocap(f: &Frame6d, names: &[String], map: &AxisMap, out: &mut Moca
     out.frame_number = Some(f.frame.into());
     out.timestamp_s = f.timestamp_us as f64 * 1e-6;
     out.latency_s = None;
+    out.sent_s = None;
     out.bodies.truncate(f.bodies.len());
     for (i, b) in f.bodies.iter().enumerate() {
         let tracked = b.tracked();

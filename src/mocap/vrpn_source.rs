@@ -262,6 +262,7 @@ pub fn add_report(
     use crate::geometry::Vec3;
     out.timestamp_s = time_s;
     out.latency_s = None;
+    out.sent_s = None;
     let pos = map.position(Vec3::new(r.pos[0], r.pos[1], r.pos[2]));
     let att = map.orientation(r.quat);
     match out.bodies.get_mut(i) {

@@ -115,10 +115,10 @@ pub struct BodyState {
     /// Caller's clock when the last accepted sample arrived, s.
     pub received_s: f64,
     /// When the last accepted sample was captured, on the caller's clock, s: its arrival less
-    /// the rig's reported exposure → transmit latency (NatNet), or less the delay it had
-    /// beyond the fastest frames, judged from the source's own timestamps
-    /// ([`super::capture`]: QTM, VRPN, fieldpilot-json with a `t` that keeps time); else its
-    /// arrival. The vision pose sent to the vehicle's EKF is stamped with it.
+    /// the delay it had beyond the fastest frames, judged from the source's own timestamps
+    /// ([`super::capture`]: QTM's, VRPN's, fieldpilot-json's `t` if it keeps time, NatNet's
+    /// transmit time), and less the rig's reported exposure → transmit latency (NatNet); the
+    /// arrival when neither is known. The vision pose sent to the vehicle's EKF is stamped with it.
     #[serde(skip)]
     pub captured_s: f64,
 }
@@ -351,17 +351,12 @@ impl World {
         let latency = frame
             .latency_s
             .filter(|l| (0.0..=MAX_LATENCY_S).contains(l));
+        // NatNet: its transmit time on its clock judges the network's delay, and its latency
+        // reaches back from the transmit to the exposure. The others: their timestamp is the
+        // capture itself, judging the rig PC's delay and the network's together.
         let captured_s = match latency {
-            Some(l) => received_s - l,
-            None => match self.capture.captured(frame.timestamp_s, received_s) {
-                Some(c) => {
-                    if let Some(j) = &self.arrival_jitter {
-                        j.record(received_s - c);
-                    }
-                    c
-                }
-                None => received_s,
-            },
+            Some(l) => self.delivered(frame.sent_s, received_s) - l,
+            None => self.delivered(Some(frame.timestamp_s), received_s),
         };
         let at = Arrival {
             received_s,
@@ -420,6 +415,21 @@ impl World {
             stats.latency_s = frame.latency_s;
         }
         true
+    }
+
+    /// When a frame the source stamped `stamp_s` on its own clock left it (its stamp's moment),
+    /// on the caller's clock: its arrival less the delay it had beyond the fastest frames,
+    /// which is recorded; the arrival while the source's clock is not believed.
+    fn delivered(&mut self, stamp_s: Option<f64>, received_s: f64) -> f64 {
+        match stamp_s.and_then(|t| self.capture.captured(t, received_s)) {
+            Some(c) => {
+                if let Some(j) = &self.arrival_jitter {
+                    j.record(received_s - c);
+                }
+                c
+            }
+            None => received_s,
+        }
     }
 
     /// The track of a body (the `k`-th of its frame), without building a key (no allocation
@@ -651,6 +661,7 @@ mod tests {
             frame_number: Some(n),
             timestamp_s: t,
             latency_s: None,
+            sent_s: None,
             bodies,
         }
     }
@@ -727,6 +738,28 @@ mod tests {
             let b = body(&mut w);
             assert!((b.captured_s - b.received_s).abs() < 1e-9, "{bad}: {b:?}");
         }
+    }
+
+    #[test]
+    fn a_natnet_frame_late_on_the_network_is_captured_by_its_transmit_time() {
+        let mut w = World::new(cfg());
+        let natnet = |n: i64, t: f64| {
+            let mut f = frame(n, t, vec![sample("cf1", Vec3::zeros())]);
+            // 6 ms from mid-exposure to transmit; transmitted on Motive's clock at t + 70 s.
+            f.latency_s = Some(0.006);
+            f.sent_s = Some(70.0 + t);
+            f
+        };
+        for n in 1..=200i64 {
+            let t = n as f64 / 100.0;
+            w.ingest(&natnet(n, t), t + 0.001);
+        }
+        let b = w.publish().body("cf1").cloned().unwrap();
+        assert!((b.captured_s - (2.001 - 0.006)).abs() < 1e-9, "{b:?}");
+        // The next one 8 ms late between Motive's send and ours.
+        w.ingest(&natnet(201, 2.01), 2.01 + 0.001 + 0.008);
+        let b = w.publish().body("cf1").cloned().unwrap();
+        assert!((b.captured_s - (2.011 - 0.006)).abs() < 1e-9, "{b:?}");
     }
 
     #[test]
