@@ -91,6 +91,15 @@ fn world(d: &Daemon) -> Value {
     v
 }
 
+/// The value of the `/metrics` line that starts with `series` (a name and its labels, then a
+/// space), 0 when there is none.
+fn metric(text: &str, series: &str) -> f64 {
+    text.lines()
+        .find_map(|l| l.strip_prefix(series))
+        .and_then(|v| v.trim().parse::<f64>().ok())
+        .unwrap_or(0.0)
+}
+
 fn body<'a>(w: &'a Value, name: &str) -> Option<&'a Value> {
     w["bodies"].as_array()?.iter().find(|b| b["name"] == name)
 }
@@ -164,11 +173,7 @@ fn fly_on(rig_flag: &str, label: &str, kind: &str) {
     // each report with Unix time: both clocks are believed, and the vision poses the vehicle
     // flew on were stamped from them (`fieldpilot_mocap_arrival_jitter_seconds` counts them).
     let (_, text) = common::http_text(&d.addr, "GET", "/api/v1/metrics", None);
-    let timed = text
-        .lines()
-        .find_map(|l| l.strip_prefix("fieldpilot_mocap_arrival_jitter_seconds_count "))
-        .and_then(|v| v.trim().parse::<f64>().ok())
-        .unwrap_or(0.0);
+    let timed = metric(&text, "fieldpilot_mocap_arrival_jitter_seconds_count ");
     assert!(
         timed >= 200.0,
         "{kind}: {timed} frames timed by the rig's clock"
@@ -420,11 +425,7 @@ fn the_daemon_reads_a_real_vrpn_server_and_sees_it_spin() {
     // The server's reports are timed by the kernel's stamp of their TCP segments: each read's
     // wait in the socket is a sample of `fieldpilot_mocap_read_wait_seconds` (none without one).
     let (_, text) = common::http_text(&d.addr, "GET", "/api/v1/metrics", None);
-    let stamped = text
-        .lines()
-        .find_map(|l| l.strip_prefix("fieldpilot_mocap_read_wait_seconds_count "))
-        .and_then(|v| v.trim().parse::<f64>().ok())
-        .unwrap_or(0.0);
+    let stamped = metric(&text, "fieldpilot_mocap_read_wait_seconds_count ");
     assert!(
         stamped >= 100.0,
         "{stamped} stamped reads in 3 s of reports"
@@ -432,14 +433,11 @@ fn the_daemon_reads_a_real_vrpn_server_and_sees_it_spin() {
     // The server's own timestamps (`vrpn_gettimeofday` at each report) keep time: its clock is
     // believed, and each report's capture time comes from it (`mocap::capture`), each a sample
     // of `fieldpilot_mocap_arrival_jitter_seconds`.
-    let count = |name: &str| {
-        text.lines()
-            .find_map(|l| l.strip_prefix(name))
-            .and_then(|v| v.trim().parse::<f64>().ok())
-            .unwrap_or(0.0)
-    };
-    let timed = count("fieldpilot_mocap_arrival_jitter_seconds_count ");
-    let jitter_p99 = count("fieldpilot_mocap_arrival_jitter_seconds{quantile=\"0.99\"} ");
+    let timed = metric(&text, "fieldpilot_mocap_arrival_jitter_seconds_count ");
+    let jitter_p99 = metric(
+        &text,
+        "fieldpilot_mocap_arrival_jitter_seconds{quantile=\"0.99\"} ",
+    );
     println!(
         "vrpn_Tracker_Spin: {timed} reports timed by the server's clock, jitter p99 {jitter_p99} s"
     );
