@@ -111,6 +111,49 @@ proptest! {
     }
 }
 
+proptest! {
+    /// Whatever a source stamps its frames with (its clock stepping, NaN, the same time again,
+    /// going back) and however late they arrive, a capture time is never later than the
+    /// arrival nor more than `MAX_CORRECTION_S` before it, and it is finite.
+    #[test]
+    fn a_capture_time_stays_within_its_bound_of_the_arrival(
+        frames in prop::collection::vec(
+            (
+                0.0..0.02f64,
+                prop_oneof![12 => Just(0u8), 1 => Just(1), 1 => Just(2), 1 => Just(3)],
+                -2.0..2.0f64,
+                prop_oneof![4 => Just(0.0), 1 => 0.0..0.3f64],
+            ),
+            1..400,
+        )
+    ) {
+        use fieldpilot::mocap::capture::{Clock, MAX_CORRECTION_S};
+        let mut c = Clock::default();
+        let (mut clock, mut sent) = (100.0, 5.0);
+        for (dt, odd, jump, late) in frames {
+            clock += dt;
+            sent += dt;
+            let stamp = match odd {
+                1 => f64::NAN,
+                2 => clock - dt, // the same time as the last
+                3 => {
+                    clock += jump; // the source's clock steps
+                    clock
+                }
+                _ => clock,
+            };
+            let arrival = sent + late;
+            if let Some(got) = c.captured(stamp, arrival) {
+                prop_assert!(got.is_finite());
+                prop_assert!(
+                    got <= arrival && got >= arrival - MAX_CORRECTION_S - 1e-9,
+                    "{got} for an arrival at {arrival}"
+                );
+            }
+        }
+    }
+}
+
 /// A valid QTM 6D packet (or VRPN message stream) with bytes flipped and cut.
 fn mutated(valid: Vec<u8>, flips: Vec<(usize, u8)>, cut: usize) -> Vec<u8> {
     let mut buf = valid;
