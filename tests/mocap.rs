@@ -480,13 +480,14 @@ async fn a_vrpn_report_sent_late_is_timed_by_its_own_timestamp() {
         Instant::now(),
         cancel.clone(),
     ));
-    // Before it: the reports that came at once are timed at their arrival (to rounding).
+    // Before it: the reports written as they were stamped are timed at their arrival (to
+    // within a preemption of the server's thread between its stamp and its write).
     let s = until(&mut rx, "the server's clock known", |s| {
         s.stats.frames > 120
     })
     .await;
     let d = s.body("drone1").unwrap();
-    assert!((d.received_s - d.captured_s).abs() < 0.003, "{d:?}");
+    assert!((d.received_s - d.captured_s).abs() < 0.010, "{d:?}");
     let s = until(&mut rx, "the late report", |s| {
         s.body("drone1")
             .is_some_and(|d| (d.pos.x - 1.01).abs() < 1e-9)
