@@ -7,7 +7,8 @@
 //! (`Timesync::sync_stamp(usec) = usec + offset` once converged; PX4's arrival time before). So
 //! the stamps go out **in fieldpilot's clock** — the one its TIMESYNC answers give — and PX4 puts
 //! them in its own: stamped with the capture time (NatNet's mid-exposure time where the rig
-//! reports it), the pose is fused at the time it was taken, which is what `EKF2_EV_DELAY = 0`
+//! reports it, the other rigs' own capture stamps where their clock keeps time:
+//! `crate::mocap::capture`), the pose is fused at the time it was taken, which is what `EKF2_EV_DELAY = 0`
 //! assumes. ArduPilot answers TIMESYNC too and corrects offboard stamps itself
 //! (`correct_offboard_timestamp_usec_to_ms`), which needs only that one clock be used throughout.
 //!

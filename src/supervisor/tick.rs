@@ -1037,8 +1037,9 @@ fn decide(v: &mut Vehicle, ctx: &StepContext) {
 }
 
 /// The vehicle's own pose for its EKF when one is due ([`POSE_FORWARD_HZ`] while the mocap has
-/// it), stamped with its capture time on fieldpilot's TIMESYNC clock (the datagram's arrival
-/// less the rig's reported exposure → transmit latency; see [`crate::link::timesync`]).
+/// it), stamped with its capture time on fieldpilot's TIMESYNC clock (the body's
+/// [`BodyState::captured_s`]: its arrival less the delay beyond the fastest frames and the rig's
+/// reported latency, [`crate::mocap::capture`]; see [`crate::link::timesync`]).
 fn pose_due(
     v: &mut Vehicle,
     me: Option<&BodyState>,
