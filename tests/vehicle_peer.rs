@@ -4,10 +4,12 @@
 //! point, land — checked from the vehicle's side: the height it climbed to, the position fed to
 //! its EKF against its true pose, the frames it was sent, disarmed on the floor at the end.
 //!
-//! And two of them at once on one ground-station port (a PX4 and an ArduCopter).
+//! And two of them at once on one ground-station port (a PX4 and an ArduCopter); and TIMESYNC
+//! with MAVSDK as the vehicle's side (`tests/peers/mavsdk_vehicle.py`).
 //!
-//! Needs Python with pymavlink (CI's venv, `FIELDPILOT_GCS_PYTHON`); mandatory when
-//! `FIELDPILOT_GCS_TESTS=1`, a loud SKIPPED line otherwise.
+//! Needs Python with pymavlink (and `mavsdk` for the TIMESYNC test: CI's venv,
+//! `FIELDPILOT_GCS_PYTHON`); mandatory when `FIELDPILOT_GCS_TESTS=1`, a loud SKIPPED line
+//! otherwise.
 
 mod common;
 
@@ -38,27 +40,47 @@ struct Peer {
 }
 
 impl Peer {
+    /// The pymavlink vehicle with `args`.
     fn start(what: &str, args: &[&str]) -> Option<Peer> {
+        let (link_port, mocap_port) = (free_udp_port(), free_udp_port());
+        let (gcs, mocap) = (
+            format!("127.0.0.1:{link_port}"),
+            format!("127.0.0.1:{mocap_port}"),
+        );
+        let mut all = args.to_vec();
+        all.extend(["--gcs", &gcs, "--mocap-to", &mocap]);
+        Peer::spawn(
+            "pymavlink_vehicle.py",
+            "pymavlink",
+            what,
+            &all,
+            (link_port, mocap_port),
+        )
+    }
+
+    /// `tests/peers/{script}` (which needs `imports`) with `args`, the daemon's link and mocap
+    /// on `ports`.
+    fn spawn(
+        script: &str,
+        imports: &str,
+        what: &str,
+        args: &[&str],
+        (link_port, mocap_port): (u16, u16),
+    ) -> Option<Peer> {
         let py = common::python_with(
             &["FIELDPILOT_GCS_PYTHON"],
-            "pymavlink",
+            imports,
             what,
             "FIELDPILOT_GCS_TESTS",
         )?;
-        let (link_port, mocap_port) = (free_udp_port(), free_udp_port());
-        let script = concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/tests/peers/pymavlink_vehicle.py"
-        );
+        let script = format!("{}/tests/peers/{script}", env!("CARGO_MANIFEST_DIR"));
         let mut child = Command::new(py)
             .arg(script)
             .args(args)
-            .args(["--gcs", &format!("127.0.0.1:{link_port}")])
-            .args(["--mocap-to", &format!("127.0.0.1:{mocap_port}")])
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .spawn()
-            .expect("start the pymavlink vehicle");
+            .expect("start the peer vehicle");
         let stdin = child.stdin.take();
         let out = BufReader::new(child.stdout.take().unwrap());
         let (tx, lines) = mpsc::channel::<Value>();
@@ -249,6 +271,72 @@ fn the_daemon_flies_a_pymavlink_ardupilot() {
     for m in ["GUIDED", "LAND"] {
         assert!(modes.contains(&m), "{m} in {modes:?}");
     }
+}
+
+/// TIMESYNC against an implementation the project did not write: MAVSDK (its C++ core) as the
+/// vehicle's side (`tests/peers/mavsdk_vehicle.py`). MAVSDK's own `Timesync` asks the daemon for
+/// its clock, takes an answer only if its round trip (`ts1` echoed, ns) is under 10 ms, shifts
+/// its clock to the daemon's, and only then answers the daemon's questions. So the daemon learns
+/// an offset at all only if MAVSDK took its answers, and one near zero only if both sides read
+/// the fields and units alike (MAVSDK's clock then follows the daemon's).
+#[test]
+fn timesync_with_mavsdk_as_the_vehicle() {
+    let (link_port, mocap_port) = (free_udp_port(), free_udp_port());
+    let cfg = format!(
+        r#"[api]
+listen = "127.0.0.1:0"
+[mocap.source]
+kind = "json"
+bind = "127.0.0.1:{mocap_port}"
+[[mocap.world.bodies]]
+name = "drone1"
+role = "vehicle"
+[[vehicles]]
+name = "drone1"
+flavour = "px4"
+[vehicles.link]
+address = "udpin:127.0.0.1:{link_port}"
+target_system = 1
+"#
+    );
+    let d = Daemon::with_config("peer-mavsdk-timesync.toml", &cfg);
+    let gcs = format!("127.0.0.1:{link_port}");
+    let Some(peer) = Peer::spawn(
+        "mavsdk_vehicle.py",
+        "mavsdk",
+        "tests/vehicle_peer.rs (TIMESYNC with MAVSDK as the vehicle)",
+        &["--gcs", &gcs],
+        (link_port, mocap_port),
+    ) else {
+        return;
+    };
+    let mut ev = d.events();
+    let s = ev.until(
+        "the daemon knows MAVSDK's clock",
+        20.0,
+        |_| {},
+        |s| !s.vehicle("drone1")["link"]["clock_offset_s"].is_null(),
+    );
+    let link = s.vehicle("drone1")["link"].clone();
+    println!("link with MAVSDK: {link}");
+    let f = |k: &str| link[k].as_f64().unwrap_or(f64::NAN);
+    assert!(
+        f("clock_offset_s").abs() < 0.002,
+        "MAVSDK's clock follows the daemon's: {link}"
+    );
+    assert!(f("timesync_rtt_ms") < 10.0, "{link}");
+    assert!(
+        link["timesync_answers"].as_u64() >= Some(1),
+        "MAVSDK's questions answered: {link}"
+    );
+    let summary = peer.summary("summary");
+    println!("MAVSDK vehicle: {summary}");
+    assert!(
+        summary["requests"].as_u64() >= Some(1),
+        "MAVSDK decoded the daemon's questions: {summary}"
+    );
+    assert_eq!(summary["bad"], 0, "{summary}");
+    assert_eq!(summary["connected"], true, "{summary}");
 }
 
 /// Two vehicles the daemon did not write, on one ground-station port (drones behind one router,
