@@ -352,11 +352,15 @@ impl World {
             .latency_s
             .filter(|l| (0.0..=MAX_LATENCY_S).contains(l));
         // NatNet: its transmit time on its clock judges the network's delay, and its latency
-        // reaches back from the transmit to the exposure. The others: their timestamp is the
-        // capture itself, judging the rig PC's delay and the network's together.
-        let captured_s = match latency {
-            Some(l) => self.delivered(frame.sent_s, received_s) - l,
-            None => self.delivered(Some(frame.timestamp_s), received_s),
+        // reaches back from the transmit to the exposure (a latency out of reason is left out,
+        // and the clock still judges by the transmit time: one time base per source, not two
+        // taking turns and restarting it). NatNet 2 (no transmit time): the arrival less the
+        // latency. The others: their timestamp is the capture itself, judging the rig PC's
+        // delay and the network's together.
+        let captured_s = match (frame.sent_s, latency) {
+            (Some(sent), l) => self.delivered(Some(sent), received_s) - l.unwrap_or(0.0),
+            (None, Some(l)) => received_s - l,
+            (None, None) => self.delivered(Some(frame.timestamp_s), received_s),
         };
         let at = Arrival {
             received_s,
@@ -760,6 +764,16 @@ mod tests {
         w.ingest(&natnet(201, 2.01), 2.01 + 0.001 + 0.008);
         let b = w.publish().body("cf1").cloned().unwrap();
         assert!((b.captured_s - (2.011 - 0.006)).abs() < 1e-9, "{b:?}");
+        // One whose latency is out of reason, 3 ms late: timed by its transmit time alone, and
+        // the clock keeps its time base (the next is still judged by it, not by the arrival).
+        let mut f = natnet(202, 2.02);
+        f.latency_s = Some(5.0);
+        w.ingest(&f, 2.02 + 0.001 + 0.003);
+        let b = w.publish().body("cf1").cloned().unwrap();
+        assert!((b.captured_s - 2.021).abs() < 1e-9, "{b:?}");
+        w.ingest(&natnet(203, 2.03), 2.03 + 0.001 + 0.004);
+        let b = w.publish().body("cf1").cloned().unwrap();
+        assert!((b.captured_s - (2.031 - 0.006)).abs() < 1e-9, "{b:?}");
     }
 
     #[test]

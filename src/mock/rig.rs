@@ -169,8 +169,11 @@ fn to_frame(
     t: f64,
     models_changed: bool,
 ) -> Frame {
-    let ticks = (t * RIG_CLOCK_HZ as f64) as u64;
-    let exposure = ticks.saturating_sub((cfg.latency_s * RIG_CLOCK_HZ as f64) as u64);
+    // As Motive stamps a frame: the pose is the bodies at mid-exposure (`t`), the cameras' data
+    // is in 1 ms later, and the frame goes out `latency_s` after the exposure (`serve` sends it
+    // then), stamped with that transmit time.
+    let exposure = (t * RIG_CLOCK_HZ as f64) as u64;
+    let transmit = exposure + (cfg.latency_s.max(0.0) * RIG_CLOCK_HZ as f64) as u64;
     Frame {
         frame_number: number,
         bodies: bodies
@@ -190,10 +193,10 @@ fn to_frame(
             .collect(),
         timecode: 0,
         timecode_sub: 0,
-        timestamp_s: t - cfg.latency_s,
+        timestamp_s: t,
         mid_exposure_ticks: exposure,
-        data_received_ticks: exposure + (0.001 * RIG_CLOCK_HZ as f64) as u64,
-        transmit_ticks: ticks,
+        data_received_ticks: (exposure + (0.001 * RIG_CLOCK_HZ as f64) as u64).min(transmit),
+        transmit_ticks: transmit,
         precision_s: 0,
         precision_frac: 0,
         params: if models_changed {
