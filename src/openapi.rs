@@ -1,6 +1,6 @@
 //! `GET /api/v1/openapi.json`: an OpenAPI 3.1 description of the API whose schemas are generated
 //! from the request and response types themselves. Each such type is declared through
-//! [`api_type!`], which emits the struct unchanged and a [`Schema`] impl from the same field list
+//! `api_type!`, which emits the struct unchanged and a [`Schema`] impl from the same field list
 //! (names after serde renames, types, and whether serde lets the field be left out), so the
 //! document cannot drift from what the handlers parse and send. The operation table at the end
 //! is checked against the router by `tests/daemon.rs`.

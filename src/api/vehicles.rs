@@ -164,7 +164,7 @@ impl<T> Schema for Shown<T> {
 
 /// The vehicles as `GET /vehicles` lists them and the SSE `state` event sends them, made once
 /// for each status the loop publishes and shared by every request and event stream that asks
-/// while it is the latest (the streams tick together, [`super::events`]): at 500 vehicles the
+/// while it is the latest (the streams tick together, `api::events`): at 500 vehicles the
 /// list is 380 kB of JSON, about 2 ms of the API thread on the 2-core VM each time it is made.
 pub struct FleetJson {
     rx: tokio::sync::watch::Receiver<Vec<VehicleStatus>>,

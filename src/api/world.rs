@@ -19,7 +19,7 @@ pub(super) async fn world(State(st): State<Running>) -> Response {
 
 /// `GET /world`'s JSON as the SSE `world` event sends it too, shared by the requests and streams
 /// of one moment: made again once the mocap world or the virtual obstacles changed, or after
-/// [`WorldJson::FOR`] (the bodies' ages move on). The page's streams tick together, so with
+/// `WorldJson::FOR` (the bodies' ages move on). The page's streams tick together, so with
 /// several open the 500 bodies are formatted once a tick, not once a stream.
 pub struct WorldJson {
     world: tokio::sync::watch::Receiver<crate::mocap::world::WorldSnapshot>,
@@ -46,7 +46,7 @@ impl WorldJson {
 
 impl WorldJson {
     /// The SSE `world` event and its JSON as of `now`: the ones made last if nothing changed
-    /// and they are younger than [`WorldJson::FOR`], else made now with `make` (which writes
+    /// and they are younger than `WorldJson::FOR`, else made now with `make` (which writes
     /// the JSON into the event).
     fn latest(
         &mut self,

@@ -3,35 +3,35 @@
 //! ρ = ‖p_do‖ and ρ̇ = p_do·v_do/ρ (computed analytically, not from noisy differences):
 //!
 //! ```text
-//! v_cmd = v_ff + λ1 (p_t − p_d)                                  attraction           [1]
-//!       − λ2 (v_d − v_t)                                         velocity damping     [2]
-//!       + Σ_i [ρ ≤ P*] g_i η1 p_do/ρ⁴                             position repulsion   [3]
-//!       + Σ_i [‖v_o‖ > ε_v][ρ ≤ P*] η2 v_do / max(‖v_do‖, ε)⁴     moving-obstacle rep. [4]
-//!       − Σ_i [ρ̇ < 0][ρ ≤ P*] η3 ρ̇ p_do/ρ                         approach-rate rep.   [5]
+//! v_cmd = v_ff + λ1 (p_t − p_d)                                  attraction           \[1\]
+//!       − λ2 (v_d − v_t)                                         velocity damping     \[2\]
+//!       + Σ_i [ρ ≤ P*] g_i η1 p_do/ρ⁴                             position repulsion   \[3\]
+//!       + Σ_i [‖v_o‖ > ε_v][ρ ≤ P*] η2 v_do / max(‖v_do‖, ε)⁴     moving-obstacle rep. \[4\]
+//!       − Σ_i [ρ̇ < 0][ρ ≤ P*] η3 ρ̇ p_do/ρ                         approach-rate rep.   \[5\]
 //! ```
 //! then geofence, speed and acceleration saturation (see [`super::limits`]), and yaw.
 //!
 //! Errata corrected here, term by term:
-//! - [1] the paper writes `−λ1(p_t − p_d)` in its traditional-PFC equation; that drives the drone
+//! - \[1\] the paper writes `−λ1(p_t − p_d)` in its traditional-PFC equation; that drives the drone
 //!   *away* from the target. The gradient it derives, `−λ1(p_d − p_t)`, is the right one.
-//! - [2] uses the **measured** drone velocity v_d (the paper's v_d on the left-hand side is the
+//! - \[2\] uses the **measured** drone velocity v_d (the paper's v_d on the left-hand side is the
 //!   command; on the right it must be the measurement, or the law is implicit).
-//! - [3] `g_i = 1` is the literal equation ([`RepulsionGate::Literal`]); `g_i = [ρ̇ < 0]` is what the
+//! - \[3\] `g_i = 1` is the literal equation ([`RepulsionGate::Literal`]); `g_i = [ρ̇ < 0]` is what the
 //!   paper's text and figure describe — ignore obstacles the drone moves away from
 //!   ([`RepulsionGate::Approach`], the default). The gate switches a term as large as η1/ρ³ on and
 //!   off, so at ρ̇ ≈ 0 it chatters: mocap noise toggles it every tick, and a drone creeping to a
 //!   waypoint with obstacles behind it is pushed back each time it moves and never settles. The
 //!   gate therefore opens only while the drone closes faster than ε_ρ (`approach_threshold`,
-//!   default 0.05 m/s; 0 restores the strict reading). Term [5] keeps the strict `ρ̇ < 0`: it is
+//!   default 0.05 m/s; 0 restores the strict reading). Term \[5\] keeps the strict `ρ̇ < 0`: it is
 //!   proportional to ρ̇ and so already continuous there.
-//! - [4] the paper tests ‖v_o‖ ≠ 0 exactly and divides by ‖v_do‖⁴, which blows up as v_d → v_o;
+//! - \[4\] the paper tests ‖v_o‖ ≠ 0 exactly and divides by ‖v_do‖⁴, which blows up as v_d → v_o;
 //!   here the obstacle must move faster than ε_v and ‖v_do‖ is floored at ε.
-//! - [5] ρ̇ is the analytic range rate above.
+//! - \[5\] ρ̇ is the analytic range rate above.
 //!
-//! The PFC is [1] and [3] with g_i = 1 alone.
+//! The PFC is \[1\] and \[3\] with g_i = 1 alone.
 //!
 //! **Obstacle radius.** An obstacle of radius r is handled by measuring the distance to its
-//! surface, ρ_s = max(ρ − r, ρ_min), along the same direction: [3] becomes η1 n̂/ρ_s³ with
+//! surface, ρ_s = max(ρ − r, ρ_min), along the same direction: \[3\] becomes η1 n̂/ρ_s³ with
 //! n̂ = p_do/ρ (for r = 0 and ρ ≥ ρ_min that is exactly η1 p_do/ρ⁴), and the P* gate tests ρ_s.
 //! Where ρ → 0 the direction n̂ is undefined; it falls back to −v_do/‖v_do‖ (straight back along
 //! the approach) or, with no relative motion, +x. Nothing here divides by a quantity that can be 0.
@@ -66,7 +66,7 @@ impl ControllerKind {
     }
 }
 
-/// How the position repulsion [3] is gated (see the module docs).
+/// How the position repulsion \[3\] is gated (see the module docs).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum RepulsionGate {
@@ -94,14 +94,14 @@ pub struct Gains {
     pub p_star: f64,
     /// ε_v: an obstacle counts as moving above this speed, m/s.
     pub moving_threshold: f64,
-    /// ε_ρ: with the approach gate, term [3] acts only while the drone closes on the obstacle
+    /// ε_ρ: with the approach gate, term \[3\] acts only while the drone closes on the obstacle
     /// faster than this, m/s (`0` is the paper's strict `ρ̇ < 0`). See the module docs.
     pub approach_threshold: f64,
-    /// ε: floor on ‖v_do‖ in term [4], m/s.
+    /// ε: floor on ‖v_do‖ in term \[4\], m/s.
     pub vdo_floor: f64,
     /// ρ_min: floor on the distance to an obstacle's surface, m.
     pub min_distance: f64,
-    /// g_i of term [3] for the ePFC (the PFC is always literal).
+    /// g_i of term \[3\] for the ePFC (the PFC is always literal).
     pub gate: RepulsionGate,
     /// Adds the target's velocity as feed-forward (v_ff = v_t); off reproduces the paper.
     pub target_feed_forward: bool,
@@ -182,15 +182,15 @@ pub struct VehicleState {
 pub struct Terms {
     /// v_ff (zero unless target feed-forward is on).
     pub feed_forward: Vec3,
-    /// [1] attraction (with standoff).
+    /// \[1\] attraction (with standoff).
     pub attraction: Vec3,
-    /// [2] −λ2 (v_d − v_t).
+    /// \[2\] −λ2 (v_d − v_t).
     pub damping: Vec3,
-    /// [3] Σ position repulsion.
+    /// \[3\] Σ position repulsion.
     pub rep_position: Vec3,
-    /// [4] Σ moving-obstacle repulsion.
+    /// \[4\] Σ moving-obstacle repulsion.
     pub rep_velocity: Vec3,
-    /// [5] Σ approach-rate repulsion.
+    /// \[5\] Σ approach-rate repulsion.
     pub rep_rate: Vec3,
     /// Saddle escape (`epfc-safe` only).
     pub escape: Vec3,

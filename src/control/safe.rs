@@ -14,10 +14,10 @@
 //!    gradient of `U = ½ η (1/ρ_s − 1/P*)²`, i.e. `η (1/ρ_s − 1/P*)/ρ_s² n̂` (zero *at* P*, so
 //!    nothing jumps there), capped at `max_repulsion` m/s per obstacle, and weighted by a
 //!    continuous approach gate `w = clamp(−ρ̇/gate_speed, 0, 1)` instead of the step `[ρ̇ < 0]`
-//!    (no chatter at ρ̇ = 0). The approach-rate term [5] is weighted by the proximity
+//!    (no chatter at ρ̇ = 0). The approach-rate term \[5\] is weighted by the proximity
 //!    `f = clamp((1/ρ_s − 1/P*)·1 m, 0, 1)`, so it too fades to zero at P* instead of braking the
 //!    drone at full strength 5 m from an obstacle, and is capped at `max_repulsion`. The
-//!    moving-obstacle term [4] is kept as in the ePFC, capped.
+//!    moving-obstacle term \[4\] is kept as in the ePFC, capped.
 //! 3. **Saddle escape** (`saddle_escape`): for every obstacle nearer than the goal and ahead of the
 //!    drone (blocking `b = max(0, −n̂·â)`), a tangential velocity
 //!    `escape_gain · b · f · min(‖attraction‖, max_repulsion) · t̂`, with t̂ the horizontal direction

@@ -9,7 +9,7 @@
 //! `u32 body count · u16 2D drop rate · u16 out-of-sync rate` and per body 3 × f32 position (mm)
 //! and a 3 × 3 rotation matrix (9 × f32) **stored column by column** (the body's x axis in the
 //! QTM frame first: Qualisys' LiveLink plugin builds the rotation from R[0..3] and R[3..6] as
-//! the x and y axes, and mocap4r2's qualisys_driver reads R[5] − R[7] as 2·w·x). An untracked
+//! the x and y axes, and mocap4r2's qualisys_driver reads `R[5] − R[7]` as 2·w·x). An untracked
 //! body has NaN position and matrix.
 
 /// Packet types.

@@ -54,14 +54,14 @@ crate::api_type! {
     }
 }
 
-/// Parsed through [`RawTarget`], so that is its schema.
+/// Parsed through `RawTarget`, so that is its schema.
 impl crate::openapi::Schema for Target {
     fn schema() -> serde_json::Value {
         <RawTarget as crate::openapi::Schema>::schema()
     }
 }
 
-/// The track target's schema: exactly one of the three forms, each with [`RawTarget`]'s own
+/// The track target's schema: exactly one of the three forms, each with `RawTarget`'s own
 /// property schemas (a point's coordinates within ±`point_limit_m`, as the handler checks;
 /// waypoints 1 to 1000, `dwell_s` 0 to 600 s, as [`Target::try_from`] checks).
 pub fn target_one_of(point_limit_m: f64) -> serde_json::Value {
@@ -1572,8 +1572,8 @@ fn handle_request(
 }
 
 /// Starts the loop on `clock` over `vehicles` (each with its link), reading `world`: the loop
-/// ([`Loop`], a task on `host`, the runtime of the thread that feeds `world`) and the request
-/// task ([`serve_requests`], on the caller's runtime).
+/// (`Loop`, a task on `host`, the runtime of the thread that feeds `world`) and the request
+/// task (`serve_requests`, on the caller's runtime).
 pub fn spawn(
     vehicles: Vec<(VehicleSetup, LinkHandle)>,
     world: watch::Receiver<WorldSnapshot>,
