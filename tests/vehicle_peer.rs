@@ -320,8 +320,10 @@ target_system = 1
     let link = s.vehicle("drone1")["link"].clone();
     println!("link with MAVSDK: {link}");
     let f = |k: &str| link[k].as_f64().unwrap_or(f64::NAN);
+    // MAVSDK's shift and the daemon's estimate each take a round trip under 10 ms as two equal
+    // halves: each can be off by half of it at most (63–96 µs here; a wrong unit is ~1 s off).
     assert!(
-        f("clock_offset_s").abs() < 0.002,
+        f("clock_offset_s").abs() < 0.005,
         "MAVSDK's clock follows the daemon's: {link}"
     );
     assert!(f("timesync_rtt_ms") < 10.0, "{link}");
