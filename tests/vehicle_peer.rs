@@ -28,6 +28,26 @@ fn free_udp_port() -> u16 {
         .port()
 }
 
+/// The daemon's configuration for vehicles on the ground-station port `link_port` and a
+/// fieldpilot-json rig on `mocap_port`: each vehicle `(name, flavour, system id, its
+/// `[vehicles.link]` lines beyond the address and system)`, a vehicle body of its name.
+fn config(link_port: u16, mocap_port: u16, vehicles: &[(&str, &str, u8, &str)]) -> String {
+    let mut cfg = format!(
+        "rate_hz = 50.0\n[api]\nlisten = \"127.0.0.1:0\"\n[mocap.source]\nkind = \"json\"\n\
+         bind = \"127.0.0.1:{mocap_port}\"\n"
+    );
+    for (name, _, _, _) in vehicles {
+        cfg += &format!("[[mocap.world.bodies]]\nname = \"{name}\"\nrole = \"vehicle\"\n");
+    }
+    for (name, flavour, system, link) in vehicles {
+        cfg += &format!(
+            "[[vehicles]]\nname = \"{name}\"\nflavour = \"{flavour}\"\n[vehicles.link]\n\
+             address = \"udpin:127.0.0.1:{link_port}\"\ntarget_system = {system}\n{link}"
+        );
+    }
+    cfg
+}
+
 /// The pymavlink vehicle process (`tests/peers/pymavlink_vehicle.py`), started with its ports
 /// and `args`, once it has said it is ready; `None` (after a loud SKIPPED line) without
 /// pymavlink.
@@ -130,26 +150,8 @@ fn fly(flavour: &str) -> Option<Value> {
         &["--flavour", flavour, "--body", "drone1", "--yaw", "1.0"],
     )?;
     let (link_port, mocap_port) = (peer.link_port, peer.mocap_port);
-    let cfg = format!(
-        r#"rate_hz = 50.0
-[api]
-listen = "127.0.0.1:0"
-[mocap.source]
-kind = "json"
-bind = "127.0.0.1:{mocap_port}"
-[[mocap.world.bodies]]
-name = "drone1"
-role = "vehicle"
-[[vehicles]]
-name = "drone1"
-flavour = "{flavour}"
-[vehicles.link]
-address = "udpin:127.0.0.1:{link_port}"
-target_system = 1
-origin = [47.397742, 8.545594, 488.0]
-telemetry_hz = 10.0
-"#
-    );
+    let origin = "origin = [47.397742, 8.545594, 488.0]\ntelemetry_hz = 10.0\n";
+    let cfg = config(link_port, mocap_port, &[("drone1", flavour, 1, origin)]);
     let d = Daemon::with_config(&format!("peer-{flavour}.toml"), &cfg);
     let mut ev = d.events();
     common::take_off(&d, &mut ev, "drone1", 1.0);
@@ -282,23 +284,7 @@ fn the_daemon_flies_a_pymavlink_ardupilot() {
 #[test]
 fn timesync_with_mavsdk_as_the_vehicle() {
     let (link_port, mocap_port) = (free_udp_port(), free_udp_port());
-    let cfg = format!(
-        r#"[api]
-listen = "127.0.0.1:0"
-[mocap.source]
-kind = "json"
-bind = "127.0.0.1:{mocap_port}"
-[[mocap.world.bodies]]
-name = "drone1"
-role = "vehicle"
-[[vehicles]]
-name = "drone1"
-flavour = "px4"
-[vehicles.link]
-address = "udpin:127.0.0.1:{link_port}"
-target_system = 1
-"#
-    );
+    let cfg = config(link_port, mocap_port, &[("drone1", "px4", 1, "")]);
     let d = Daemon::with_config("peer-mavsdk-timesync.toml", &cfg);
     let gcs = format!("127.0.0.1:{link_port}");
     let Some(peer) = Peer::spawn(
@@ -367,35 +353,15 @@ fn a_px4_and_an_ardupilot_fly_on_one_ground_station_port() {
         return;
     };
     let (link_port, mocap_port) = (peer.link_port, peer.mocap_port);
-    let cfg = format!(
-        r#"rate_hz = 50.0
-[api]
-listen = "127.0.0.1:0"
-[mocap.source]
-kind = "json"
-bind = "127.0.0.1:{mocap_port}"
-[[mocap.world.bodies]]
-name = "drone1"
-role = "vehicle"
-[[mocap.world.bodies]]
-name = "drone2"
-role = "vehicle"
-[[vehicles]]
-name = "drone1"
-flavour = "px4"
-[vehicles.link]
-address = "udpin:127.0.0.1:{link_port}"
-target_system = 1
-telemetry_hz = 10.0
-[[vehicles]]
-name = "drone2"
-flavour = "ardupilot"
-[vehicles.link]
-address = "udpin:127.0.0.1:{link_port}"
-target_system = 2
-origin = [47.397742, 8.545594, 488.0]
-telemetry_hz = 10.0
-"#
+    let rates = "telemetry_hz = 10.0\n";
+    let ardupilot = "origin = [47.397742, 8.545594, 488.0]\ntelemetry_hz = 10.0\n";
+    let cfg = config(
+        link_port,
+        mocap_port,
+        &[
+            ("drone1", "px4", 1, rates),
+            ("drone2", "ardupilot", 2, ardupilot),
+        ],
     );
     let d = Daemon::with_config("peer-shared-port.toml", &cfg);
     let mut ev = d.events();
