@@ -3,11 +3,11 @@
 //! ρ = ‖p_do‖ and ρ̇ = p_do·v_do/ρ (computed analytically, not from noisy differences):
 //!
 //! ```text
-//! v_cmd = v_ff + λ1 (p_t − p_d)                                  attraction           \[1\]
-//!       − λ2 (v_d − v_t)                                         velocity damping     \[2\]
-//!       + Σ_i [ρ ≤ P*] g_i η1 p_do/ρ⁴                             position repulsion   \[3\]
-//!       + Σ_i [‖v_o‖ > ε_v][ρ ≤ P*] η2 v_do / max(‖v_do‖, ε)⁴     moving-obstacle rep. \[4\]
-//!       − Σ_i [ρ̇ < 0][ρ ≤ P*] η3 ρ̇ p_do/ρ                         approach-rate rep.   \[5\]
+//! v_cmd = v_ff + λ1 (p_t − p_d)                                  attraction           [1]
+//!       − λ2 (v_d − v_t)                                         velocity damping     [2]
+//!       + Σ_i [ρ ≤ P*] g_i η1 p_do/ρ⁴                             position repulsion   [3]
+//!       + Σ_i [‖v_o‖ > ε_v][ρ ≤ P*] η2 v_do / max(‖v_do‖, ε)⁴     moving-obstacle rep. [4]
+//!       − Σ_i [ρ̇ < 0][ρ ≤ P*] η3 ρ̇ p_do/ρ                         approach-rate rep.   [5]
 //! ```
 //! then geofence, speed and acceleration saturation (see [`super::limits`]), and yaw.
 //!
