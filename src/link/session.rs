@@ -927,10 +927,11 @@ impl Session {
     async fn on_heartbeat_timer(&mut self) {
         let _ = self.send(&codec::gcs_heartbeat()).await;
         if let Some(t) = self.connected_target() {
-            // Our own question: the vehicle's offset and the round trip, for the operator.
-            let _ = self
-                .send(&codec::timesync(&t, 0, super::timesync::now_ns()))
-                .await;
+            // Our own question: the vehicle's offset and the round trip, for the operator (only
+            // an answer echoing one of these is taken).
+            let ts1 = super::timesync::now_ns().max(1);
+            self.st.clock.asking(ts1);
+            let _ = self.send(&codec::timesync(&t, 0, ts1)).await;
         }
         // ArduPilot ignores an origin it already has and says nothing when it takes one but does
         // not answer (a lost datagram): send it again, and ask for it back, until the vehicle

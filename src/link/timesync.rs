@@ -36,6 +36,10 @@ pub fn instant_ns(i: Instant) -> i64 {
 /// Round trips longer than this say nothing useful about the offset (PX4 uses 10 ms too).
 pub const MAX_RTT_NS: i64 = 10_000_000;
 
+/// Our questions whose answers are still taken: the last few (one a second), so an answer that
+/// is late by a question or two still counts, and nothing else does.
+const OUTSTANDING: usize = 4;
+
 /// The other side's clock as learnt from our requests: offset (theirs − ours) and round trip.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
 pub struct ClockEstimate {
@@ -44,13 +48,28 @@ pub struct ClockEstimate {
     /// The last accepted round trip, ns.
     pub rtt_ns: Option<i64>,
     pub samples: u64,
+    /// The `ts1` of our questions not answered yet (0: none), oldest replaced first.
+    #[serde(skip)]
+    asked: [i64; OUTSTANDING],
 }
 
 impl ClockEstimate {
+    /// Notes a question we send with `ts1` (our clock, ns, > 0).
+    pub fn asking(&mut self, ts1: i64) {
+        self.asked.rotate_right(1);
+        self.asked[0] = ts1;
+    }
+
     /// Takes an answer to one of our requests (`ts1` = our send time, `tc1` = their clock at
-    /// the answer) received at `now_ns`; false when it is not one (a stale or foreign echo, a
-    /// round trip too long to trust).
+    /// the answer) received at `now_ns`; false when it is not one: a `ts1` we did not ask with
+    /// (another ground station's question answered, one already answered — a duplicate —, a
+    /// forgery), a round trip too long to trust. As ArduPilot's `GCS_MAVLINK::handle_timesync`
+    /// takes only the answer to its own last question.
     pub fn on_answer(&mut self, tc1: i64, ts1: i64, now_ns: i64) -> bool {
+        let Some(k) = self.asked.iter().position(|&a| a != 0 && a == ts1) else {
+            return false;
+        };
+        self.asked[k] = 0;
         let rtt = now_ns - ts1;
         if tc1 <= 0 || !(0..=MAX_RTT_NS).contains(&rtt) {
             return false;
@@ -88,15 +107,45 @@ mod tests {
             let ts1 = 1_000_000_000 + k * 1_000_000_000;
             let rtt = 2_000_000; // 2 ms, 1 ms each way
             let tc1 = ts1 + rtt / 2 + offset;
+            c.asking(ts1);
             assert!(c.on_answer(tc1, ts1, ts1 + rtt));
         }
         assert!((c.offset_ns.unwrap() - offset as f64).abs() < 1.0);
         assert_eq!(c.rtt_ns, Some(2_000_000));
         // A round trip of 50 ms, an echo from the future, a zero tc1: refused.
-        assert!(!c.on_answer(offset, 0, 50_000_000));
-        assert!(!c.on_answer(offset, 10, 5));
-        assert!(!c.on_answer(0, 0, 1000));
+        for (tc1, ts1, now) in [(offset, 1, 50_000_001), (offset, 10, 5), (0, 3, 1000)] {
+            c.asking(ts1);
+            assert!(!c.on_answer(tc1, ts1, now), "{tc1} {ts1} {now}");
+        }
         assert_eq!(c.samples, 20);
+    }
+
+    #[test]
+    fn only_answers_to_our_own_questions_are_taken() {
+        let mut c = ClockEstimate::default();
+        let (ts1, offset) = (7_000_000_000i64, 3_000_000_000i64);
+        let answer_at = |ts1: i64| (ts1 + 500_000 + offset, ts1, ts1 + 1_000_000);
+        // Nothing asked: an answer is someone else's (another ground station's question, a
+        // router's) or forged, even with a plausible round trip.
+        let (tc1, t, now) = answer_at(ts1);
+        assert!(!c.on_answer(tc1, t, now));
+        // Asked: taken once; the same answer again (a duplicated datagram) is not.
+        c.asking(ts1);
+        assert!(c.on_answer(tc1, t, now));
+        assert!(!c.on_answer(tc1, t, now));
+        assert_eq!(c.samples, 1);
+        // An answer late by three more questions is still ours; one older is forgotten.
+        let asked: Vec<i64> = (1..=5).map(|k| ts1 + k * 1_000_000_000).collect();
+        for &a in &asked {
+            c.asking(a);
+        }
+        let (tc1, t, _) = answer_at(asked[0]);
+        assert!(!c.on_answer(tc1, t, t + 1_000_000), "forgotten");
+        let (tc1, t, now) = answer_at(asked[1]);
+        assert!(c.on_answer(tc1, t, now), "the oldest still held");
+        assert_eq!(c.samples, 2);
+        // A 0 `ts1` never matches the empty places.
+        assert!(!c.on_answer(offset, 0, 1_000_000));
     }
 
     #[test]
