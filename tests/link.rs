@@ -1109,6 +1109,98 @@ async fn the_ekf_origin_is_sent_again_until_ardupilot_confirms_it() {
     cancel.cancel();
 }
 
+/// Behind a router (mavlink-router, MAVProxy) or beside QGroundControl, the vehicle's answers to
+/// another ground station reach the link too: PX4 and ArduPilot address each COMMAND_ACK to the
+/// command's sender, PX4 its TIMESYNC answers to the asker. A hand-made ArduPilot answers the
+/// link's ARM with another station's refusals first — DENIED to system 254, FAILED to our
+/// system's component 191 (MAVROS's) — asks another station (and then everyone) for its
+/// clock, and only then accepts the link's own: the arm is accepted, the three are set aside and
+/// counted, and only the question to everyone is answered.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn answers_addressed_to_another_ground_station_are_set_aside() {
+    use mavlink::dialects::common::{MavCmd, MavResult, COMMAND_ACK_DATA, TIMESYNC_DATA};
+    let cancel = CancellationToken::new();
+    let (raw, link, gcs, beat) = hand_made_ardupilot(MavlinkVersion::V2, &cancel).await;
+    let mut st = link.state.clone();
+    until(&mut st, "vehicle detected", 5, |s| s.connected).await;
+    let parser = fieldpilot::link::udp::Udp::open(&format!("udpout:{gcs}"), None)
+        .unwrap()
+        .unwrap();
+    let arm = {
+        let link = link.clone();
+        tokio::spawn(async move { link.command(VehicleCommand::Arm).await })
+    };
+    let mut buf = vec![0u8; 2048];
+    let t0 = tokio::time::Instant::now();
+    'asked: loop {
+        assert!(
+            t0.elapsed() < Duration::from_secs(5),
+            "no ARM from the link"
+        );
+        let Ok(Ok((n, _))) = timeout(Duration::from_secs(1), raw.recv_from(&mut buf)).await else {
+            continue;
+        };
+        for (_, m) in parser.parse(&buf[..n], gcs).messages {
+            if matches!(m, MavMessage::COMMAND_LONG(c) if c.command == MavCmd::MAV_CMD_COMPONENT_ARM_DISARM)
+            {
+                break 'asked;
+            }
+        }
+    }
+    let ack = |result, target_system, target_component| {
+        MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+            command: MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            result,
+            progress: 0,
+            result_param2: 0,
+            target_system,
+            target_component,
+        })
+    };
+    let question = |ts1, target_system| {
+        MavMessage::TIMESYNC(TIMESYNC_DATA {
+            tc1: 0,
+            ts1,
+            target_system,
+            target_component: 0,
+        })
+    };
+    for m in [
+        ack(MavResult::MAV_RESULT_DENIED, 254, 190),
+        ack(MavResult::MAV_RESULT_FAILED, 255, 191),
+        question(111, 254),
+        question(222, 0),
+        ack(MavResult::MAV_RESULT_ACCEPTED, 255, 190),
+    ] {
+        raw.send_to(&frame(1, &m), gcs).await.unwrap();
+    }
+    let outcome = timeout(Duration::from_secs(5), arm)
+        .await
+        .expect("the arm ends")
+        .unwrap();
+    assert_eq!(outcome, CommandOutcome::Accepted);
+    let s = until(&mut st, "the answers counted", 5, |s| {
+        s.timesync_answers >= 1
+    })
+    .await;
+    assert_eq!(s.for_other_stations, 3, "{s:?}");
+    // The link's TIMESYNC answers: the question to everyone only.
+    let mut answered = Vec::new();
+    while let Ok(Ok((n, _))) = timeout(Duration::from_millis(300), raw.recv_from(&mut buf)).await {
+        for (_, m) in parser.parse(&buf[..n], gcs).messages {
+            if let MavMessage::TIMESYNC(t) = m {
+                if t.tc1 != 0 {
+                    answered.push(t.ts1);
+                }
+            }
+        }
+    }
+    assert_eq!(answered, vec![222]);
+    assert_eq!(st.borrow().timesync_answers, 1);
+    beat.abort();
+    cancel.cancel();
+}
+
 /// A vehicle whose heartbeats arrive as MAVLink 1 (an old radio or firmware) is answered in
 /// MAVLink 1; an ArduPilot on v1 gets its pose as VISION_POSITION_ESTIMATE (ODOMETRY, id 331,
 /// does not exist in v1).

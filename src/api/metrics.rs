@@ -80,7 +80,7 @@ fn write_vehicle_metrics(x: &mut Exposition, st: &Running) {
     let all = statuses(st);
     let label = |s: &crate::supervisor::tick::VehicleStatus| format!("vehicle=\"{}\"", s.name);
     type Field = fn(&crate::supervisor::tick::VehicleStatus) -> String;
-    let families: [(&str, &str, &str, Field); 6] = [
+    let families: [(&str, &str, &str, Field); 7] = [
         (
             "fieldpilot_vehicle_armed",
             "gauge",
@@ -110,6 +110,12 @@ fn write_vehicle_metrics(x: &mut Exposition, st: &Running) {
             "counter",
             "MAVLink claiming the vehicle's system id from another address, ignored",
             |s| s.spoofed_messages.to_string(),
+        ),
+        (
+            "fieldpilot_vehicle_link_for_other_stations_total",
+            "counter",
+            "The vehicle's command acks and TIMESYNCs addressed to another ground station, set aside",
+            |s| s.for_other_stations.to_string(),
         ),
         (
             "fieldpilot_vehicle_link_garbage_bytes_total",

@@ -128,6 +128,11 @@ pub struct LinkState {
     /// Messages claiming the vehicle's system id from another address than its pinned one
     /// (UDP): dropped.
     pub spoofed_messages: u64,
+    /// The vehicle's messages addressed to another ground station or component (its
+    /// COMMAND_ACKs and TIMESYNCs for a QGroundControl, MAVROS or router on the same vehicle:
+    /// PX4 and ArduPilot address both to the asker), set aside: another station's refused
+    /// command must not end ours.
+    pub for_other_stations: u64,
     /// Where the vehicle's frames come from (UDP: the pinned address or the `udpout` peer).
     #[serde(skip)]
     pub peer_addr: Option<std::net::SocketAddr>,
@@ -1297,6 +1302,17 @@ impl Session {
         if let Some(f) = self.cfg.flavour {
             self.st.telemetry.flavour = Some(f);
         }
+        if !self.addressed_to_us(&msg) {
+            self.st.for_other_stations += 1;
+            if self.st.for_other_stations.is_power_of_two() {
+                tracing::info!(
+                    system_id = sys,
+                    count = self.st.for_other_stations,
+                    "the vehicle answers another ground station too (its acks and TIMESYNCs for it are set aside)"
+                );
+            }
+            return;
+        }
         match &msg {
             MavMessage::COMMAND_ACK(ack) => self.on_ack(ack, now),
             MavMessage::PARAM_VALUE(pv) => self.on_param_value(pv),
@@ -1320,6 +1336,24 @@ impl Session {
             }
             _ => {}
         }
+    }
+
+    /// Whether an answer of the vehicle is for us: a COMMAND_ACK or TIMESYNC addressed to our
+    /// system and component, or to everyone (0: MAVLink 1 has no target fields, TIMESYNC v1
+    /// none either). PX4 addresses its acks to the command's sender
+    /// (`MavlinkReceiver::acknowledge`, `answer_command`: `target_system = source_system`) and
+    /// its TIMESYNC answers to the asker (`mavlink_timesync.cpp`), ArduPilot its acks too
+    /// (`GCS_MAVLINK::handle_command_long`: `msg.sysid, msg.compid`); the TIMESYNC protocol v2
+    /// says to ignore answers addressed elsewhere, and a question addressed elsewhere is not
+    /// ours to answer. Other messages are the vehicle's reports to everyone.
+    fn addressed_to_us(&self, msg: &MavMessage) -> bool {
+        let (system, component) = match msg {
+            MavMessage::COMMAND_ACK(a) => (a.target_system, a.target_component),
+            MavMessage::TIMESYNC(t) => (t.target_system, t.target_component),
+            _ => return true,
+        };
+        (system == 0 || system == self.cfg.system_id)
+            && (component == 0 || component == self.cfg.component_id)
     }
 
     /// A COMMAND_ACK ends (or advances) the command it answers.

@@ -23,12 +23,21 @@ static BASE: OnceLock<Instant> = OnceLock::new();
 /// fieldpilot's clock for TIMESYNC and vision stamps: ns since the process first asked
 /// (monotonic).
 pub fn now_ns() -> i64 {
-    instant_ns(Instant::now())
+    // The base first: read after it, the first reading is not before it (which would be 0).
+    let base = base();
+    since(base, Instant::now())
 }
 
 /// An instant on that clock (0 for instants before its base).
 pub fn instant_ns(i: Instant) -> i64 {
-    let base = *BASE.get_or_init(Instant::now);
+    since(base(), i)
+}
+
+fn base() -> Instant {
+    *BASE.get_or_init(Instant::now)
+}
+
+fn since(base: Instant, i: Instant) -> i64 {
     i.checked_duration_since(base)
         .map_or(0, |d| d.as_nanos().min(i64::MAX as u128) as i64)
 }
@@ -90,9 +99,10 @@ impl ClockEstimate {
     }
 }
 
-/// What a vehicle's request gets: our clock in `tc1`, its `ts1` echoed.
+/// What a vehicle's request gets: our clock in `tc1`, its `ts1` echoed. `tc1` is at least 1:
+/// 0 would make the answer a question (the clock reads 0 at its base).
 pub fn answer(their_ts1: i64, now_ns: i64) -> (i64, i64) {
-    (now_ns, their_ts1)
+    (now_ns.max(1), their_ts1)
 }
 
 #[cfg(test)]
@@ -118,6 +128,13 @@ mod tests {
             assert!(!c.on_answer(tc1, ts1, now), "{tc1} {ts1} {now}");
         }
         assert_eq!(c.samples, 20);
+    }
+
+    #[test]
+    fn an_answer_is_never_a_question() {
+        // At the clock's base it reads 0; tc1 = 0 would ask instead of answering.
+        assert_eq!(answer(42, 0), (1, 42));
+        assert_eq!(answer(42, 7), (7, 42));
     }
 
     #[test]

@@ -324,17 +324,31 @@ impl Autopilot {
         })
     }
 
-    /// A TIMESYNC arrived: a request is answered with its clock; an answer to its own request
-    /// (its `ts1` echoed, a round trip under 10 ms) updates the offset, as PX4's does.
-    pub fn on_timesync(&mut self, tc1: i64, ts1: i64, now_s: f64) -> Option<MavMessage> {
+    /// A TIMESYNC arrived from `asker` (system, component): a request is answered with its
+    /// clock; an answer to its own request (its `ts1` echoed, a round trip under 10 ms) updates
+    /// the offset, as PX4's does. PX4 addresses the answer to the asker
+    /// (`MavlinkTimesync::handle_message`: `target_component = msg->compid`, sent to
+    /// `msg->sysid`), so behind a router every other ground station sees it is not theirs;
+    /// ArduPilot's `GCS_MAVLINK::handle_timesync` sends it to everyone (no target).
+    pub fn on_timesync(
+        &mut self,
+        tc1: i64,
+        ts1: i64,
+        now_s: f64,
+        asker: (u8, u8),
+    ) -> Option<MavMessage> {
         let now = self.clock_ns(now_s);
         if tc1 == 0 {
+            let (target_system, target_component) = match self.cfg.flavour {
+                Flavour::Px4 => asker,
+                Flavour::Ardupilot => (0, 0),
+            };
             return Some(MavMessage::TIMESYNC(
                 mavlink::dialects::common::TIMESYNC_DATA {
                     tc1: now,
                     ts1,
-                    target_system: 0,
-                    target_component: 0,
+                    target_system,
+                    target_component,
                 },
             ));
         }
@@ -1381,7 +1395,12 @@ fn answer(
     let mut replies: Vec<MavMessage> = Vec::new();
     match msg {
         MavMessage::HEARTBEAT(_) => ap.on_gcs_heartbeat(hdr.system_id, now),
-        MavMessage::TIMESYNC(ts) => replies.extend(ap.on_timesync(ts.tc1, ts.ts1, now)),
+        MavMessage::TIMESYNC(ts) => replies.extend(ap.on_timesync(
+            ts.tc1,
+            ts.ts1,
+            now,
+            (hdr.system_id as u8, hdr.component_id),
+        )),
         MavMessage::COMMAND_LONG(c) if for_me(c.target_system) => {
             // An injected refusal applies from the moment it was set.
             ap.refuse_takeoff = control.borrow().refuse_takeoff;

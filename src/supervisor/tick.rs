@@ -311,6 +311,8 @@ pub struct VehicleStatus {
     pub foreign_messages: u64,
     /// MAVLink claiming the vehicle's system id from another address (dropped).
     pub spoofed_messages: u64,
+    /// The vehicle's answers addressed to another ground station (set aside).
+    pub for_other_stations: u64,
     pub garbage_bytes: u64,
     /// The link's local UDP address, if it has one.
     pub link_local_addr: Option<std::net::SocketAddr>,
@@ -350,6 +352,7 @@ impl VehicleStatus {
             pose_forwarded_s: None,
             foreign_messages: 0,
             spoofed_messages: 0,
+            for_other_stations: 0,
             garbage_bytes: 0,
             link_local_addr: None,
             link_peer_addr: None,
@@ -1246,6 +1249,7 @@ fn publish(v: &mut Vehicle, me: Option<&BodyState>, now: f64, flown: Option<(Vec
         pose_forwarded_s: v.forwarding_since.map(|s| now - s),
         foreign_messages: link.foreign_messages,
         spoofed_messages: link.spoofed_messages,
+        for_other_stations: link.for_other_stations,
         garbage_bytes: link.garbage_bytes,
         link_local_addr: link.local_addr,
         link_peer_addr: link.peer_addr,

@@ -163,7 +163,11 @@ class Vehicle:
         self.conn.mav.statustext_send(severity, msg.encode()[:50])
 
     def ack(self, cmd, result):
-        self.conn.mav.command_ack_send(cmd, result)
+        # Addressed to the command's sender, as both firmwares do (PX4's
+        # MavlinkReceiver::acknowledge, ArduPilot's GCS_MAVLINK::handle_command_long: msg.sysid,
+        # msg.compid): behind a router, every other ground station sees the ack is not theirs.
+        sys, comp = self.asker
+        self.conn.mav.command_ack_send(cmd, result, 0, 0, sys, comp)
         if result != mav.MAV_RESULT_ACCEPTED:
             self.s["denied"].append([cmd, result])
 
@@ -310,6 +314,7 @@ class Vehicle:
 
     def command(self, m):
         c = m.command
+        self.asker = (m.get_srcSystem(), m.get_srcComponent())
         self.s["commands"].append(c)
         self.s["commands"] = self.s["commands"][-40:]
         if c == mav.MAV_CMD_COMPONENT_ARM_DISARM:
