@@ -4,8 +4,9 @@
 //! point, land — checked from the vehicle's side: the height it climbed to, the position fed to
 //! its EKF against its true pose, the frames it was sent, disarmed on the floor at the end.
 //!
-//! And two of them at once on one ground-station port (a PX4 and an ArduCopter); and TIMESYNC
-//! with MAVSDK as the vehicle's side (`tests/peers/mavsdk_vehicle.py`).
+//! And two of them at once on one ground-station port (a PX4 and an ArduCopter); TIMESYNC with
+//! MAVSDK as the vehicle's side (`tests/peers/mavsdk_vehicle.py`); and the daemon beside another
+//! ground station (`tests/peers/other_station.py`), both behind MAVProxy as a router.
 //!
 //! Needs Python with pymavlink (and `mavsdk` for the TIMESYNC test: CI's venv,
 //! `FIELDPILOT_GCS_PYTHON`); mandatory when `FIELDPILOT_GCS_TESTS=1`, a loud SKIPPED line
@@ -448,4 +449,105 @@ fn a_px4_and_an_ardupilot_fly_on_one_ground_station_port() {
         assert!(f("final_alt_m") < 0.05, "{name}: {s}");
     }
     assert_eq!(all["drone2"]["origin_set"], true, "{all}");
+}
+
+/// MAVProxy (ArduPilot's ground station) started as a router between the vehicle (its master,
+/// `udpin` on `master_port`) and the ground stations (`outs`, `udpout`), without its own
+/// modules; killed when dropped. `None` after a loud SKIPPED line without MAVProxy.
+fn mavproxy_router(master_port: u16, outs: &[u16]) -> Option<common::Killed> {
+    let py = common::python_with(
+        &["FIELDPILOT_GCS_PYTHON"],
+        "MAVProxy",
+        "tests/vehicle_peer.rs (a second ground station behind MAVProxy)",
+        "FIELDPILOT_GCS_TESTS",
+    )?;
+    let exe = py.with_file_name("mavproxy.py");
+    let dir = std::env::temp_dir().join(format!("fieldpilot-mavproxy-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut c = Command::new(&py);
+    c.arg(exe)
+        .arg(format!("--master=udpin:127.0.0.1:{master_port}"))
+        .args(outs.iter().map(|p| format!("--out=udpout:127.0.0.1:{p}")))
+        .args([
+            "--source-system=253",
+            "--nowait",
+            "--daemon",
+            "--default-modules=",
+        ])
+        .current_dir(&dir)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null());
+    Some(common::Killed(c.spawn().expect("start MAVProxy")))
+}
+
+/// The daemon beside another ground station, both behind MAVProxy as a router (the lab guide's
+/// QGroundControl-and-fieldpilot setup): the other station (`tests/peers/other_station.py`,
+/// pymavlink, system 254) asks the pymavlink PX4 every 5 ms for a mode that does not exist, and
+/// the vehicle refuses each, addressed to it — and MAVProxy hands those refusals to the daemon
+/// as well. The daemon takes off, hovers in OFFBOARD and lands on its own commands, and sets
+/// every refusal aside as another station's (`link.for_other_stations`: 0 when the link takes
+/// them as its own). The vehicle's acks to the daemon and to the other station are each
+/// addressed to their asker. (A refusal taken as the daemon's own would end that command as
+/// refused — the operator's request failing and its remaining commands not sent, though the
+/// vehicle acted on it — but it must land in the millisecond between the daemon's command and
+/// its ack, which this flight does not reliably hit; `tests/link.rs`'s
+/// `answers_addressed_to_another_ground_station_are_set_aside` shows that case exactly.)
+#[test]
+fn the_daemon_flies_beside_another_ground_station_behind_mavproxy() {
+    let Some(vehicle) = Peer::start(
+        "tests/vehicle_peer.rs (a second ground station behind MAVProxy)",
+        &["--flavour", "px4", "--body", "drone1"],
+    ) else {
+        return;
+    };
+    // The vehicle talks to MAVProxy's master port; MAVProxy to the daemon and the other station.
+    let (daemon_port, other_port) = (free_udp_port(), free_udp_port());
+    let other = format!("127.0.0.1:{other_port}");
+    let Some(other) = Peer::spawn(
+        "other_station.py",
+        "pymavlink",
+        "tests/vehicle_peer.rs (a second ground station behind MAVProxy)",
+        &["--listen", &other, "--period-ms", "5"],
+        (other_port, 0),
+    ) else {
+        return;
+    };
+    let Some(_router) = mavproxy_router(vehicle.link_port, &[daemon_port, other_port]) else {
+        return;
+    };
+    let cfg = config(daemon_port, vehicle.mocap_port, &[("drone1", "px4", 1, "")]);
+    let d = Daemon::with_config("peer-beside-another-station.toml", &cfg);
+    let mut ev = d.events();
+    common::take_off(&d, &mut ev, "drone1", 1.0);
+    ev.until(
+        "the vehicle reports OFFBOARD",
+        5.0,
+        |_| {},
+        |s| s.vehicle("drone1")["vehicle_mode"] == "OFFBOARD",
+    );
+    let (code, e) = d.http("POST", "/vehicles/drone1/land", Some("{}"));
+    assert_eq!(code, 200, "{e}");
+    let s = ev.mode("drone1", "landed", 40.0);
+    let link = s.vehicle("drone1")["link"].clone();
+    println!("the daemon's link behind MAVProxy: {link}");
+    let station = other.summary("summary");
+    println!("the other station: {station}");
+    let summary = vehicle.summary("summary");
+    println!("the vehicle: {summary}");
+    assert_eq!(summary["disarmed_on_ground"], true, "{summary}");
+    // The refusals really went through the router both ways, addressed to the other station.
+    let refused = station["refused"].as_u64().unwrap_or(0);
+    assert!(refused >= 200, "{station}");
+    assert_eq!(station["acks_to_us"], station["refused"], "{station}");
+    assert!(
+        summary["acks_to"]["254"].as_u64() >= Some(refused),
+        "{summary}"
+    );
+    assert!(summary["acks_to"]["255"].as_u64() >= Some(3), "{summary}");
+    // ... and reached the daemon, which set them aside.
+    assert!(
+        link["for_other_stations"].as_u64() >= Some(refused / 2),
+        "{link}"
+    );
 }

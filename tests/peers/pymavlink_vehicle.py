@@ -117,7 +117,8 @@ class Vehicle:
             "takeoff_target_m": None,
             "origin_set": False,
             "commands": [],
-            "denied": [],
+            "denied": [],  # the last 40 refusals: [command, result]
+            "acks_to": {},  # acks sent, by the system they are addressed to
             "disarmed_on_ground": None,
             "foreign_frames": 0,
             "addressed_to_others": 0,
@@ -168,8 +169,9 @@ class Vehicle:
         # msg.compid): behind a router, every other ground station sees the ack is not theirs.
         sys, comp = self.asker
         self.conn.mav.command_ack_send(cmd, result, 0, 0, sys, comp)
+        self.s["acks_to"][str(sys)] = self.s["acks_to"].get(str(sys), 0) + 1
         if result != mav.MAV_RESULT_ACCEPTED:
-            self.s["denied"].append([cmd, result])
+            self.s["denied"] = (self.s["denied"] + [[cmd, result]])[-40:]
 
     # -- what the vehicle sends ------------------------------------------------------------
     def heartbeat(self):
