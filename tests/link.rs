@@ -1201,6 +1201,141 @@ async fn answers_addressed_to_another_ground_station_are_set_aside() {
     cancel.cancel();
 }
 
+/// A drone's other components share its system id and its link: a companion computer running
+/// MAVROS (component 191, an ONBOARD_CONTROLLER heartbeat: no autopilot, disarmed, mode 0) and a
+/// camera (component 100), each with its own sequence numbers, forwarded by the autopilot. Only
+/// the autopilot (component 1, whose heartbeat detected the vehicle) says whether it is armed,
+/// its mode and its losses; and when the autopilot falls silent while the others keep beating,
+/// the link is lost.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_vehicles_other_components_are_not_its_autopilot() {
+    let cancel = CancellationToken::new();
+    let (raw, link, gcs, beat) = hand_made_ardupilot(MavlinkVersion::V2, &cancel).await;
+    beat.abort();
+    let mut st = link.state.clone();
+    let heartbeat = |mavtype, autopilot, base_mode, custom_mode| {
+        MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode,
+            mavtype,
+            autopilot,
+            base_mode,
+            system_status: MavState::MAV_STATE_ACTIVE,
+            mavlink_version: 3,
+        })
+    };
+    let armed =
+        MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
+    let autopilot = heartbeat(
+        MavType::MAV_TYPE_QUADROTOR,
+        MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+        armed,
+        4,
+    );
+    let others = [
+        (
+            191,
+            heartbeat(
+                MavType::MAV_TYPE_ONBOARD_CONTROLLER,
+                MavAutopilot::MAV_AUTOPILOT_INVALID,
+                MavModeFlag::empty(),
+                0,
+            ),
+        ),
+        (
+            100,
+            heartbeat(
+                MavType::MAV_TYPE_CAMERA,
+                MavAutopilot::MAV_AUTOPILOT_INVALID,
+                MavModeFlag::empty(),
+                0,
+            ),
+        ),
+    ];
+    let send = |component: u8, sequence: u8, m: &MavMessage| {
+        let mut out = Vec::new();
+        mavlink::write_versioned_msg(
+            &mut out,
+            MavlinkVersion::V2,
+            MavHeader {
+                system_id: 1,
+                component_id: component,
+                sequence,
+            },
+            m,
+        )
+        .unwrap();
+        let raw = raw.clone();
+        async move { raw.send_to(&out, gcs).await.unwrap() }
+    };
+    send(1, 0, &autopilot).await;
+    let s = until(&mut st, "armed, in GUIDED", 5, |s| s.telemetry.armed).await;
+    let guided = mode(&s);
+    // 2 s at 10 Hz, the others' heartbeats after each of the autopilot's: every state
+    // published in between is the autopilot's.
+    let mut wrong = Vec::new();
+    for k in 1..=20u8 {
+        send(1, k, &autopilot).await;
+        for (i, (component, m)) in others.iter().enumerate() {
+            send(
+                *component,
+                k.wrapping_mul(37).wrapping_add(i as u8 * 100),
+                m,
+            )
+            .await;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await; // the heartbeats' own pace
+        let s = st.borrow().clone();
+        if !s.telemetry.armed || mode(&s) != guided || !s.connected {
+            wrong.push((k, s.telemetry.armed, mode(&s)));
+        }
+    }
+    let s = st.borrow().clone();
+    assert!(
+        wrong.is_empty(),
+        "the others' heartbeats taken as the autopilot's: {wrong:?}"
+    );
+    assert_eq!(
+        s.telemetry.lost, 0,
+        "their sequence numbers are their own: {s:?}"
+    );
+    assert_eq!(s.other_components, 40, "{s:?}");
+    // The autopilot falls silent (a reboot); the companion and the camera beat on.
+    let beating = {
+        let (raw, cancel) = (raw.clone(), cancel.clone());
+        let frames: Vec<Vec<u8>> = others
+            .iter()
+            .map(|(component, m)| {
+                let mut out = Vec::new();
+                mavlink::write_versioned_msg(
+                    &mut out,
+                    MavlinkVersion::V2,
+                    MavHeader {
+                        system_id: 1,
+                        component_id: *component,
+                        sequence: 0,
+                    },
+                    m,
+                )
+                .unwrap();
+                out
+            })
+            .collect();
+        tokio::spawn(async move {
+            let mut t = tokio::time::interval(Duration::from_millis(100));
+            loop {
+                tokio::select! { _ = cancel.cancelled() => return, _ = t.tick() => {} }
+                for f in &frames {
+                    let _ = raw.send_to(f, gcs).await;
+                }
+            }
+        })
+    };
+    let s = until(&mut st, "the link lost", 6, |s| !s.connected).await;
+    assert_eq!(s.outages, 1, "{s:?}");
+    beating.abort();
+    cancel.cancel();
+}
+
 /// A vehicle whose heartbeats arrive as MAVLink 1 (an old radio or firmware) is answered in
 /// MAVLink 1; an ArduPilot on v1 gets its pose as VISION_POSITION_ESTIMATE (ODOMETRY, id 331,
 /// does not exist in v1).

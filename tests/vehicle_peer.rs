@@ -145,10 +145,19 @@ impl Peer {
 
 /// Flies one whole flight against the pymavlink vehicle and returns its summary.
 fn fly(flavour: &str) -> Option<Value> {
-    // Facing 57° east of north: body-frame and NED velocities differ.
+    // Facing 57° east of north: body-frame and NED velocities differ. With a companion
+    // computer and a camera on board: their heartbeats share the vehicle's system id and link.
     let peer = Peer::start(
         "tests/vehicle_peer.rs (the daemon flies a pymavlink vehicle)",
-        &["--flavour", flavour, "--body", "drone1", "--yaw", "1.0"],
+        &[
+            "--flavour",
+            flavour,
+            "--body",
+            "drone1",
+            "--yaw",
+            "1.0",
+            "--companion",
+        ],
     )?;
     let (link_port, mocap_port) = (peer.link_port, peer.mocap_port);
     let origin = "origin = [47.397742, 8.545594, 488.0]\ntelemetry_hz = 10.0\n";
@@ -192,6 +201,11 @@ fn fly(flavour: &str) -> Option<Value> {
     let s = ev.mode("drone1", "landed", 40.0);
     let v = s.vehicle("drone1");
     assert_eq!(v["armed"], false, "the vehicle's own word: {v}");
+    // The companion's and the camera's heartbeats (disarmed, mode 0, their own sequence
+    // numbers) were seen and not taken for the autopilot's: no failsafe above, no losses.
+    let link = &v["link"];
+    assert!(link["other_components"].as_u64() >= Some(4), "{link}");
+    assert_eq!(link["loss_pct"], 0.0, "{link}");
     let summary = peer.summary("summary");
     println!("{flavour} vehicle: {summary}");
     let f = |k: &str| summary[k].as_f64().unwrap_or(f64::NAN);

@@ -80,7 +80,7 @@ fn write_vehicle_metrics(x: &mut Exposition, st: &Running) {
     let all = statuses(st);
     let label = |s: &crate::supervisor::tick::VehicleStatus| format!("vehicle=\"{}\"", s.name);
     type Field = fn(&crate::supervisor::tick::VehicleStatus) -> String;
-    let families: [(&str, &str, &str, Field); 7] = [
+    let families: [(&str, &str, &str, Field); 8] = [
         (
             "fieldpilot_vehicle_armed",
             "gauge",
@@ -116,6 +116,12 @@ fn write_vehicle_metrics(x: &mut Exposition, st: &Running) {
             "counter",
             "The vehicle's command acks and TIMESYNCs addressed to another ground station, set aside",
             |s| s.for_other_stations.to_string(),
+        ),
+        (
+            "fieldpilot_vehicle_link_other_components_total",
+            "counter",
+            "Messages of the vehicle's other components (companion computer, camera), ignored",
+            |s| s.other_components.to_string(),
         ),
         (
             "fieldpilot_vehicle_link_garbage_bytes_total",

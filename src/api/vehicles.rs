@@ -43,6 +43,9 @@ crate::api_type! {
         /// The vehicle's command acks and TIMESYNCs addressed to another ground station or
         /// component (a QGroundControl or MAVROS on the same vehicle), set aside.
         for_other_stations: u64,
+        /// Messages of the vehicle's system from another component than its autopilot (a
+        /// companion computer, a camera), ignored.
+        other_components: u64,
         /// The address the vehicle's frames are taken from (pinned at its first heartbeat).
         peer_address: Option<Shown<std::net::SocketAddr>>,
         /// Velocity setpoints sent to the vehicle so far (the control steps' and, while none
@@ -119,6 +122,7 @@ pub(super) fn vehicle_view(s: &VehicleStatus, timeout_s: f64) -> VehicleView {
             local_address: s.link_local_addr.map(Shown),
             spoofed_messages: s.spoofed_messages,
             for_other_stations: s.for_other_stations,
+            other_components: s.other_components,
             peer_address: s.link_peer_addr.map(Shown),
             setpoints_sent: s.setpoints_sent,
             control_steps: s.control_steps,

@@ -133,6 +133,9 @@ pub struct LinkState {
     /// PX4 and ArduPilot address both to the asker), set aside: another station's refused
     /// command must not end ours.
     pub for_other_stations: u64,
+    /// Messages of the vehicle's system from another component than its autopilot's (the one
+    /// whose heartbeat detected it): a companion computer, a camera, a gimbal. Ignored.
+    pub other_components: u64,
     /// Where the vehicle's frames come from (UDP: the pinned address or the `udpout` peer).
     #[serde(skip)]
     pub peer_addr: Option<std::net::SocketAddr>,
@@ -1294,6 +1297,23 @@ impl Session {
                     vehicle = t.system_id,
                     count = self.st.foreign_messages,
                     "ignoring MAVLink from an unexpected system"
+                );
+            }
+            return;
+        }
+        if h.component_id != t.component_id {
+            // The drone's other components share its system id: a companion computer (MAVROS,
+            // a router's own heartbeat), a camera, a gimbal, forwarded by the autopilot. Their
+            // heartbeats say "disarmed" and another mode, their sequence numbers are their own,
+            // and they keep beating while the autopilot reboots: none of it is the vehicle's.
+            self.st.other_components += 1;
+            if self.st.other_components.is_power_of_two() {
+                tracing::info!(
+                    system_id = sys,
+                    component_id = h.component_id,
+                    autopilot = t.component_id,
+                    count = self.st.other_components,
+                    "ignoring the vehicle's other components (only its autopilot's messages are taken)"
                 );
             }
             return;

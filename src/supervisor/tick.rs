@@ -313,6 +313,8 @@ pub struct VehicleStatus {
     pub spoofed_messages: u64,
     /// The vehicle's answers addressed to another ground station (set aside).
     pub for_other_stations: u64,
+    /// Messages of the vehicle's other components (companion, camera), ignored.
+    pub other_components: u64,
     pub garbage_bytes: u64,
     /// The link's local UDP address, if it has one.
     pub link_local_addr: Option<std::net::SocketAddr>,
@@ -353,6 +355,7 @@ impl VehicleStatus {
             foreign_messages: 0,
             spoofed_messages: 0,
             for_other_stations: 0,
+            other_components: 0,
             garbage_bytes: 0,
             link_local_addr: None,
             link_peer_addr: None,
@@ -1250,6 +1253,7 @@ fn publish(v: &mut Vehicle, me: Option<&BodyState>, now: f64, flown: Option<(Vec
         foreign_messages: link.foreign_messages,
         spoofed_messages: link.spoofed_messages,
         for_other_stations: link.for_other_stations,
+        other_components: link.other_components,
         garbage_bytes: link.garbage_bytes,
         link_local_addr: link.local_addr,
         link_peer_addr: link.peer_addr,

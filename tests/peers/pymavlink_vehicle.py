@@ -75,6 +75,10 @@ class Vehicle:
             "udpout:" + args.gcs, source_system=args.sysid, source_component=1
         )
         self.t0 = time.monotonic()
+        self.components = [
+            (mavutil.mavlink.MAVLink(self.conn, srcSystem=args.sysid, srcComponent=c), t)
+            for c, t in ((191, mav.MAV_TYPE_ONBOARD_CONTROLLER), (100, mav.MAV_TYPE_CAMERA))
+        ] if args.companion else []
         # True state (NED, m, m/s, rad).
         self.pos = [args.north, args.east, 0.0]
         self.vel = [0.0, 0.0, 0.0]
@@ -185,6 +189,14 @@ class Vehicle:
             self.mode,
             mav.MAV_STATE_ACTIVE if self.armed else mav.MAV_STATE_STANDBY,
         )
+
+    def other_components(self):
+        """--companion: the drone's other components on the same link, as the autopilot
+        forwards them (PX4 MAV_x_FORWARD, ArduPilot's routing): a companion computer running
+        MAVROS (component 191, ONBOARD_CONTROLLER) and a camera (100), each with its own
+        sequence numbers, no autopilot, disarmed, mode 0."""
+        for mav_, mavtype in self.components:
+            mav_.heartbeat_send(mavtype, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE)
 
     def due(self, msg_id, t):
         """Whether message `msg_id` is due at `t` at the interval the ground station set."""
@@ -472,6 +484,7 @@ class Vehicle:
         if t - self.last_hb >= 1.0:
             self.last_hb = t
             self.heartbeat()
+            self.other_components()
         if t - self.last_fast >= 0.02:
             self.last_fast = t
             self.telemetry(t)
@@ -533,6 +546,8 @@ def main():
     p.add_argument("--body", default="drone1")
     p.add_argument("--sysid", type=int, default=1)
     p.add_argument("--yaw", type=float, default=0.0, help="initial heading, rad")
+    p.add_argument("--companion", action="store_true",
+                   help="a companion computer's and a camera's heartbeats on the link too")
     p.add_argument("--also", action="append", default=[], metavar="FLAVOUR:SYSID:BODY:N:E",
                    help="another vehicle on the same ground-station port")
     args = p.parse_args()
