@@ -467,8 +467,9 @@ fn a_px4_and_an_ardupilot_fly_on_one_ground_station_port() {
 
 /// MAVProxy (ArduPilot's ground station) started as a router between the vehicle (its master,
 /// `udpin` on `master_port`) and the ground stations (`outs`, `udpout`), without its own
-/// modules; killed when dropped. `None` after a loud SKIPPED line without MAVProxy.
-fn mavproxy_router(master_port: u16, outs: &[u16]) -> Option<common::Killed> {
+/// modules; killed (and its working directory removed) when dropped. `None` after a loud SKIPPED
+/// line without MAVProxy.
+fn mavproxy_router(master_port: u16, outs: &[u16]) -> Option<Router> {
     let py = common::python_with(
         &["FIELDPILOT_GCS_PYTHON"],
         "MAVProxy",
@@ -492,7 +493,21 @@ fn mavproxy_router(master_port: u16, outs: &[u16]) -> Option<common::Killed> {
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(Stdio::null());
-    Some(common::Killed(c.spawn().expect("start MAVProxy")))
+    Some(Router(
+        common::Killed(c.spawn().expect("start MAVProxy")),
+        dir,
+    ))
+}
+
+/// A running MAVProxy and its working directory (its telemetry log).
+struct Router(common::Killed, std::path::PathBuf);
+
+impl Drop for Router {
+    fn drop(&mut self) {
+        let _ = self.0 .0.kill();
+        let _ = self.0 .0.wait();
+        let _ = std::fs::remove_dir_all(&self.1);
+    }
 }
 
 /// The daemon beside another ground station, both behind MAVProxy as a router (the lab guide's
