@@ -1380,6 +1380,25 @@ impl Seen {
     }
 }
 
+/// Whether the autopilot executes a COMMAND_LONG. PX4 (`MavlinkReceiver::evaluate_target_ok`)
+/// wants its own system id exactly — 0 only for REQUEST_AUTOPILOT_CAPABILITIES and
+/// REQUEST_PROTOCOL_VERSION, whatever the component — and its component or 0; ArduPilot
+/// routes commands like any addressed message (its system or 0, its component or 0).
+#[allow(deprecated)] // PX4's two exceptions are deprecated in the dialect
+fn command_for_me(flavour: Flavour, c: &COMMAND_LONG_DATA, sysid: u8, compid: u8) -> bool {
+    let component = c.target_component == compid || c.target_component == 0;
+    match flavour {
+        Flavour::Px4 => match c.command {
+            MavCmd::MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES
+            | MavCmd::MAV_CMD_REQUEST_PROTOCOL_VERSION => {
+                c.target_system == sysid || c.target_system == 0
+            }
+            _ => c.target_system == sysid && component,
+        },
+        Flavour::Ardupilot => (c.target_system == sysid || c.target_system == 0) && component,
+    }
+}
+
 /// What the vehicle does with one message from the ground station: its state changes, and the
 /// replies it sends (acks, parameters, TIMESYNC answers, STATUSTEXTs).
 #[allow(deprecated)]
@@ -1390,8 +1409,11 @@ fn answer(
     now: f64,
     control: &watch::Receiver<Control>,
 ) -> Vec<MavMessage> {
-    let sysid = ap.cfg.system_id;
-    let for_me = |t: u8| t == sysid || t == 0;
+    let (sysid, compid) = (ap.cfg.system_id, ap.cfg.component_id);
+    // Both firmwares take a message addressed to their system and component, or to everyone
+    // (ArduPilot's MAVLink_routing::check_and_forward: `process_locally`; PX4's handlers of
+    // SET_POSITION_TARGET_LOCAL_NED and the like). Other components' messages are theirs.
+    let for_me = |t: u8, c: u8| (t == sysid || t == 0) && (c == compid || c == 0);
     let mut replies: Vec<MavMessage> = Vec::new();
     match msg {
         MavMessage::HEARTBEAT(_) => ap.on_gcs_heartbeat(hdr.system_id, now),
@@ -1401,12 +1423,14 @@ fn answer(
             now,
             (hdr.system_id as u8, hdr.component_id),
         )),
-        MavMessage::COMMAND_LONG(c) if for_me(c.target_system) => {
+        MavMessage::COMMAND_LONG(c) if command_for_me(ap.cfg.flavour, &c, sysid, compid) => {
             // An injected refusal applies from the moment it was set.
             ap.refuse_takeoff = control.borrow().refuse_takeoff;
             answer_command(ap, hdr, &c, now, &mut replies);
         }
-        MavMessage::SET_POSITION_TARGET_LOCAL_NED(s) if for_me(s.target_system) => {
+        MavMessage::SET_POSITION_TARGET_LOCAL_NED(s)
+            if for_me(s.target_system, s.target_component) =>
+        {
             ap.on_setpoint(
                 now,
                 Vec3::new(s.vx.into(), s.vy.into(), s.vz.into()),
@@ -1416,15 +1440,15 @@ fn answer(
         m @ (MavMessage::VISION_POSITION_ESTIMATE(_) | MavMessage::ODOMETRY(_)) => {
             ap.on_external_message(&m, now)
         }
-        MavMessage::SET_GPS_GLOBAL_ORIGIN(o) if for_me(o.target_system) => {
+        MavMessage::SET_GPS_GLOBAL_ORIGIN(o) if for_me(o.target_system, 0) => {
             replies.extend(ap.on_origin(&o));
         }
-        MavMessage::PARAM_REQUEST_LIST(r) if for_me(r.target_system) => {
+        MavMessage::PARAM_REQUEST_LIST(r) if for_me(r.target_system, r.target_component) => {
             for i in 0..ap.params().len() {
                 replies.push(ap.param_value(i));
             }
         }
-        MavMessage::PARAM_REQUEST_READ(r) if for_me(r.target_system) => {
+        MavMessage::PARAM_REQUEST_READ(r) if for_me(r.target_system, r.target_component) => {
             let name = param_name(&r.param_id);
             let i = if r.param_index >= 0 {
                 Some(r.param_index as usize).filter(|i| *i < ap.params().len())
@@ -1435,7 +1459,7 @@ fn answer(
                 replies.push(ap.param_value(i));
             }
         }
-        MavMessage::PARAM_SET(ps) if for_me(ps.target_system) => {
+        MavMessage::PARAM_SET(ps) if for_me(ps.target_system, ps.target_component) => {
             if let Some(i) = ap.set_param(&param_name(&ps.param_id), ps.param_value) {
                 replies.push(ap.param_value(i));
             }
@@ -1448,7 +1472,7 @@ fn answer(
                 target_component: hdr.component_id,
             }));
         }
-        MavMessage::MISSION_REQUEST_LIST(m) if for_me(m.target_system) => {
+        MavMessage::MISSION_REQUEST_LIST(m) if for_me(m.target_system, m.target_component) => {
             replies.push(MavMessage::MISSION_COUNT(MISSION_COUNT_DATA {
                 count: 0,
                 target_system: hdr.system_id as u8,
@@ -1654,6 +1678,47 @@ mod tests {
     }
 
     use super::*;
+
+    /// The commands each firmware executes, by their address (PX4's `evaluate_target_ok`,
+    /// ArduPilot's routing); the rest are another system's or component's, and unanswered.
+    #[test]
+    #[allow(deprecated)]
+    fn commands_are_taken_by_their_address_as_each_firmware_does() {
+        let cmd = |command, target_system, target_component| COMMAND_LONG_DATA {
+            param1: 0.0,
+            param2: 0.0,
+            param3: 0.0,
+            param4: 0.0,
+            param5: 0.0,
+            param6: 0.0,
+            param7: 0.0,
+            command,
+            target_system,
+            target_component,
+            confirmation: 0,
+        };
+        let arm = MavCmd::MAV_CMD_COMPONENT_ARM_DISARM;
+        let caps = MavCmd::MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES;
+        for (flavour, c, taken) in [
+            (Flavour::Px4, cmd(arm, 1, 1), true),
+            (Flavour::Px4, cmd(arm, 1, 0), true),
+            (Flavour::Px4, cmd(arm, 0, 0), false), // PX4 wants its own id
+            (Flavour::Px4, cmd(arm, 1, 100), false), // the camera's
+            (Flavour::Px4, cmd(arm, 2, 1), false),
+            (Flavour::Px4, cmd(caps, 0, 0), true),
+            (Flavour::Px4, cmd(caps, 1, 100), true),
+            (Flavour::Ardupilot, cmd(arm, 1, 1), true),
+            (Flavour::Ardupilot, cmd(arm, 0, 0), true), // broadcast is processed locally
+            (Flavour::Ardupilot, cmd(arm, 1, 100), false),
+            (Flavour::Ardupilot, cmd(arm, 2, 0), false),
+        ] {
+            assert_eq!(
+                command_for_me(flavour, &c, 1, 1),
+                taken,
+                "{flavour:?} {c:?}"
+            );
+        }
+    }
 
     fn fly(ap: &mut Autopilot, from: f64, to: f64) {
         let mut t = from;
