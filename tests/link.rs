@@ -378,14 +378,19 @@ async fn link_outage_is_detected_and_recovered() {
 }
 
 fn frame(sys: u32, msg: &MavMessage) -> Vec<u8> {
+    frame_of(sys, 1, 0, msg)
+}
+
+/// A MAVLink 2 frame of `msg` from `sys`'s component `component`, numbered `sequence`.
+fn frame_of(sys: u32, component: u8, sequence: u8, msg: &MavMessage) -> Vec<u8> {
     let mut out = Vec::new();
     mavlink::write_versioned_msg(
         &mut out,
         MavlinkVersion::V2,
         MavHeader {
             system_id: sys,
-            component_id: 1,
-            sequence: 0,
+            component_id: component,
+            sequence,
         },
         msg,
     )
@@ -1252,19 +1257,7 @@ async fn the_vehicles_other_components_are_not_its_autopilot() {
         ),
     ];
     let send = |component: u8, sequence: u8, m: &MavMessage| {
-        let mut out = Vec::new();
-        mavlink::write_versioned_msg(
-            &mut out,
-            MavlinkVersion::V2,
-            MavHeader {
-                system_id: 1,
-                component_id: component,
-                sequence,
-            },
-            m,
-        )
-        .unwrap();
-        let raw = raw.clone();
+        let (raw, out) = (raw.clone(), frame_of(1, component, sequence, m));
         async move { raw.send_to(&out, gcs).await.unwrap() }
     };
     send(1, 0, &autopilot).await;
@@ -1304,21 +1297,7 @@ async fn the_vehicles_other_components_are_not_its_autopilot() {
         let (raw, cancel) = (raw.clone(), cancel.clone());
         let frames: Vec<Vec<u8>> = others
             .iter()
-            .map(|(component, m)| {
-                let mut out = Vec::new();
-                mavlink::write_versioned_msg(
-                    &mut out,
-                    MavlinkVersion::V2,
-                    MavHeader {
-                        system_id: 1,
-                        component_id: *component,
-                        sequence: 0,
-                    },
-                    m,
-                )
-                .unwrap();
-                out
-            })
+            .map(|(component, m)| frame_of(1, *component, 0, m))
             .collect();
         tokio::spawn(async move {
             let mut t = tokio::time::interval(Duration::from_millis(100));
