@@ -49,6 +49,14 @@ pub const MAX_RTT_NS: i64 = 10_000_000;
 /// is late by a question or two still counts, and nothing else does.
 const OUTSTANDING: usize = 4;
 
+/// A sample this far from the estimate is not noise but a jump of the other clock (a vehicle
+/// rebooted behind a link too short to be lost, a clock set); PX4's `Timesync` uses the same
+/// 100 ms (`MAX_DEVIATION_SAMPLE`).
+const MAX_DEVIATION_NS: f64 = 100e6;
+/// ... and after more than this many in a row, the estimate restarts from them (PX4:
+/// `MAX_CONSECUTIVE_HIGH_DEVIATION`, "Time jump detected. Resetting time synchroniser.").
+const MAX_CONSECUTIVE_DEVIATIONS: u32 = 5;
+
 /// The other side's clock as learnt from our requests: offset (theirs − ours) and round trip.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
 pub struct ClockEstimate {
@@ -60,6 +68,12 @@ pub struct ClockEstimate {
     /// The `ts1` of our questions not answered yet (0: none), oldest replaced first.
     #[serde(skip)]
     asked: [i64; OUTSTANDING],
+    /// Samples in a row beyond [`MAX_DEVIATION_NS`] of the estimate.
+    #[serde(skip)]
+    deviating: u32,
+    /// Samples in the estimate since it (re)started (the first ten weigh more).
+    #[serde(skip)]
+    settling: u32,
 }
 
 impl ClockEstimate {
@@ -85,17 +99,38 @@ impl ClockEstimate {
         }
         // Their clock read halfway through the round trip.
         let sample = tc1 as f64 - (ts1 as f64 + rtt as f64 / 2.0);
-        self.offset_ns = Some(match self.offset_ns {
-            // Fast at first, then smooth (the offset moves only by drift: ppm).
-            Some(o) => {
-                let alpha = if self.samples < 10 { 0.5 } else { 0.1 };
-                o + alpha * (sample - o)
-            }
-            None => sample,
-        });
         self.rtt_ns = Some(rtt);
         self.samples += 1;
+        let Some(o) = self.offset_ns else {
+            self.restart(sample);
+            return true;
+        };
+        if (sample - o).abs() > MAX_DEVIATION_NS {
+            // One is an outlier and leaves the estimate alone; more in a row are a new clock.
+            self.deviating += 1;
+            if self.deviating > MAX_CONSECUTIVE_DEVIATIONS {
+                tracing::warn!(
+                    from_s = o * 1e-9,
+                    to_s = sample * 1e-9,
+                    "the vehicle's clock jumped (a reboot?): TIMESYNC starts again"
+                );
+                self.restart(sample);
+            }
+            return true;
+        }
+        self.deviating = 0;
+        // Fast at first, then smooth (the offset moves only by drift: ppm).
+        let alpha = if self.settling < 10 { 0.5 } else { 0.1 };
+        self.settling += 1;
+        self.offset_ns = Some(o + alpha * (sample - o));
         true
+    }
+
+    /// The estimate starts from `sample`.
+    fn restart(&mut self, sample: f64) {
+        self.offset_ns = Some(sample);
+        self.deviating = 0;
+        self.settling = 1;
     }
 }
 
@@ -128,6 +163,37 @@ mod tests {
             assert!(!c.on_answer(tc1, ts1, now), "{tc1} {ts1} {now}");
         }
         assert_eq!(c.samples, 20);
+    }
+
+    #[test]
+    fn a_jump_of_the_vehicles_clock_restarts_the_estimate_and_one_outlier_does_not() {
+        let mut c = ClockEstimate::default();
+        let rtt = 1_000_000;
+        let mut k = 0i64;
+        let mut answer = |c: &mut ClockEstimate, offset: i64| {
+            k += 1;
+            let ts1 = k * 1_000_000_000;
+            c.asking(ts1);
+            assert!(c.on_answer(ts1 + rtt / 2 + offset, ts1, ts1 + rtt));
+        };
+        for _ in 0..20 {
+            answer(&mut c, 5_000_000_000);
+        }
+        let near = |c: &ClockEstimate, want: f64| (c.offset_ns.unwrap() - want).abs() < 1e3;
+        assert!(near(&c, 5e9));
+        // One answer 2 s off (a delayed or corrupted one): ignored.
+        answer(&mut c, 7_000_000_000);
+        answer(&mut c, 5_000_000_000);
+        assert!(near(&c, 5e9), "{:?}", c.offset_ns);
+        // The vehicle rebooted: its clock is 4.9 s behind from now on. Five are outliers still,
+        // the sixth restarts the estimate there.
+        for _ in 0..5 {
+            answer(&mut c, 100_000_000);
+            assert!(near(&c, 5e9), "{:?}", c.offset_ns);
+        }
+        answer(&mut c, 100_000_000);
+        assert!(near(&c, 1e8), "{:?}", c.offset_ns);
+        assert_eq!(c.samples, 28);
     }
 
     #[test]
