@@ -815,13 +815,27 @@ async fn an_outage_and_a_reboot_are_seen_by_the_link() {
         link.command(VehicleCommand::Arm).await,
         CommandOutcome::Accepted
     );
-    until(&mut st, "armed", 5, |s| s.telemetry.armed).await;
+    // Its clock known and settled (past the estimate's first ten, faster samples).
+    let s = until(&mut st, "armed, its clock settled", 20, |s| {
+        s.telemetry.armed && s.clock.samples >= 12
+    })
+    .await;
+    let before = s.clock.offset_ns.unwrap_or(f64::NAN);
     v.reboot();
     let s = until(&mut st, "rebooted: disarmed, default mode", 10, |s| {
         !s.telemetry.armed && s.telemetry.mode == Some(FlightMode::Other)
     })
     .await;
     assert!(s.connected);
+    // Its clock restarted from 0 (1234.5 s ahead of ours before): a jump the estimate follows
+    // after more than five answers in a row, one a second.
+    let s = until(&mut st, "the new clock learnt", 12, |s| {
+        s.clock
+            .offset_ns
+            .is_some_and(|o| (o - before).abs() > 1000e9)
+    })
+    .await;
+    assert!(s.connected, "a reboot shorter than the link timeout: {s:?}");
     cancel.cancel();
     v.stop().await;
 }

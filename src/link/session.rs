@@ -1089,6 +1089,7 @@ impl Session {
         if was && !st.connected {
             st.outages += 1;
             st.origin_confirmed = false; // it may come back rebooted, without one
+            st.clock = super::timesync::ClockEstimate::default(); // and with its clock from 0
             self.rates_next = Some(0); // and with its default rates
             self.rates_awaiting = false;
             tracing::warn!(address = %self.cfg.address, timeout_s = self.cfg.link_timeout_s, "vehicle link lost: no heartbeat");

@@ -1368,7 +1368,10 @@ impl Seen {
         }
         if ctl.reboots > self.reboots {
             self.reboots = ctl.reboots;
-            let cfg = ap.cfg.clone();
+            let mut cfg = ap.cfg.clone();
+            // Its clock is time since boot (PX4's hrt_absolute_time, ArduPilot's micros64):
+            // it starts again from 0.
+            cfg.clock_offset_s = -now * (1.0 + cfg.clock_drift_ppm * 1e-6);
             *ap = Autopilot::new(cfg);
             self.silent_until = now + 1.5;
             out.clear();
