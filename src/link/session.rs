@@ -13,7 +13,7 @@ use super::codec::{self, CommandOutcome, SetpointFrame, Target, Telemetry, Vehic
 use super::command::{CommandTiming, Pending, Step};
 use super::flavour::Flavour;
 use crate::geometry::{Quat, Vec3, Vec3Ext};
-use mavlink::dialects::common::{MavAutopilot, MavMessage, MavType};
+use mavlink::dialects::common::MavMessage;
 use mavlink::error::MessageReadError;
 use mavlink::{AsyncMavConnection, MavHeader};
 use serde::{Deserialize, Serialize};
@@ -1243,8 +1243,7 @@ impl Session {
         let MavMessage::HEARTBEAT(hb) = msg else {
             return;
         };
-        let is_vehicle = hb.mavtype != MavType::MAV_TYPE_GCS
-            && hb.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID;
+        let is_vehicle = super::udp::is_vehicle_heartbeat(msg);
         let wanted = self.cfg.target_system.is_none_or(|t| u32::from(t) == sys);
         if !(is_vehicle && wanted && sys <= 255) {
             return;
