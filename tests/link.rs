@@ -1134,7 +1134,8 @@ async fn the_ekf_origin_is_sent_again_until_ardupilot_confirms_it() {
 /// link's ARM with another station's refusals first — DENIED to system 254, FAILED to our
 /// system's component 191 (MAVROS's) — asks another station (and then everyone) for its
 /// clock, and only then accepts the link's own: the arm is accepted, the three are set aside and
-/// counted, and only the question to everyone is answered.
+/// counted, and only the question to everyone is answered. A station heartbeating with the
+/// link's own ids is counted apart.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn answers_addressed_to_another_ground_station_are_set_aside() {
     use mavlink::dialects::common::{MavCmd, MavResult, COMMAND_ACK_DATA, TIMESYNC_DATA};
@@ -1216,6 +1217,21 @@ async fn answers_addressed_to_another_ground_station_are_set_aside() {
     }
     assert_eq!(answered, vec![222]);
     assert_eq!(st.borrow().timesync_answers, 1);
+    // That station's heartbeats through the router: one with another system id is only
+    // foreign; one with our own ids (QGroundControl's defaults are fieldpilot's, 255/190)
+    // makes its answers indistinguishable from ours, and is counted apart.
+    let gcs_beat = fieldpilot::link::codec::gcs_heartbeat();
+    let foreign = st.borrow().foreign_messages;
+    for (system, component) in [(254, 190), (255, 190), (255, 191)] {
+        raw.send_to(&frame_of(system, component, 0, &gcs_beat), gcs)
+            .await
+            .unwrap();
+    }
+    let s = until(&mut st, "the station's heartbeats seen", 5, |s| {
+        s.foreign_messages >= foreign + 3
+    })
+    .await;
+    assert_eq!(s.same_id_stations, 1, "{s:?}");
     beat.abort();
     cancel.cancel();
 }

@@ -379,7 +379,7 @@ function card(v) {
   const p = v.position_ned;
   const rows = [
     ['vehicle', `mode ${v.vehicle_mode || '–'} (its own heartbeat)`],
-    ['link', `<span class="${cls(l.connected)}">${l.connected ? 'connected' : 'lost'}</span> · heartbeat ${fmt(l.heartbeat_age_s, 1)} s · loss ${fmt(l.loss_pct, 1)} %${(l.foreign_messages || l.garbage_bytes) ? ` · ignored ${l.foreign_messages || 0} foreign msgs, ${l.garbage_bytes || 0} bad bytes` : ''}${l.spoofed_messages ? ` · <span class="badc">${l.spoofed_messages} spoofed</span>` : ''}`],
+    ['link', `<span class="${cls(l.connected)}">${l.connected ? 'connected' : 'lost'}</span> · heartbeat ${fmt(l.heartbeat_age_s, 1)} s · loss ${fmt(l.loss_pct, 1)} %${(l.foreign_messages || l.garbage_bytes) ? ` · ignored ${l.foreign_messages || 0} foreign msgs, ${l.garbage_bytes || 0} bad bytes` : ''}${l.spoofed_messages ? ` · <span class="badc">${l.spoofed_messages} spoofed</span>` : ''}${l.same_id_stations ? ` · <span class="badc">another ground station uses our MAVLink ids</span>` : ''}`],
     ['mocap', `<span class="${cls(m.tracked)}">${m.tracked ? 'tracked' : 'not tracked'}</span> · age ${m.age_s === null || m.age_s === undefined ? '–' : (m.age_s * 1000).toFixed(0) + ' ms'} · ${fmt(rate, 0)} Hz`],
     ['position', p ? `N ${fmt(p[0], 2)} E ${fmt(p[1], 2)} alt ${fmt(-p[2], 2)} m` : '–'],
     ['goal', v.goal ? `N ${fmt(v.goal[0], 2)} E ${fmt(v.goal[1], 2)} alt ${fmt(-v.goal[2], 2)} m` : '–'],

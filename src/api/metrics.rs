@@ -80,7 +80,7 @@ fn write_vehicle_metrics(x: &mut Exposition, st: &Running) {
     let all = statuses(st);
     let label = |s: &crate::supervisor::tick::VehicleStatus| format!("vehicle=\"{}\"", s.name);
     type Field = fn(&crate::supervisor::tick::VehicleStatus) -> String;
-    let families: [(&str, &str, &str, Field); 8] = [
+    let families: [(&str, &str, &str, Field); 9] = [
         (
             "fieldpilot_vehicle_armed",
             "gauge",
@@ -122,6 +122,12 @@ fn write_vehicle_metrics(x: &mut Exposition, st: &Running) {
             "counter",
             "Messages of the vehicle's other components (companion computer, camera), ignored",
             |s| s.other_components.to_string(),
+        ),
+        (
+            "fieldpilot_vehicle_link_same_id_stations_total",
+            "counter",
+            "Heartbeats of another ground station with fieldpilot's own MAVLink ids",
+            |s| s.same_id_stations.to_string(),
         ),
         (
             "fieldpilot_vehicle_link_garbage_bytes_total",

@@ -46,6 +46,9 @@ crate::api_type! {
         /// Messages of the vehicle's system from another component than its autopilot (a
         /// companion computer, a camera), ignored.
         other_components: u64,
+        /// Heartbeats of another ground station with fieldpilot's own system and component
+        /// ids (the vehicle's answers to it look like answers to us: give one another id).
+        same_id_stations: u64,
         /// The address the vehicle's frames are taken from (pinned at its first heartbeat).
         peer_address: Option<Shown<std::net::SocketAddr>>,
         /// Velocity setpoints sent to the vehicle so far (the control steps' and, while none
@@ -123,6 +126,7 @@ pub(super) fn vehicle_view(s: &VehicleStatus, timeout_s: f64) -> VehicleView {
             spoofed_messages: s.spoofed_messages,
             for_other_stations: s.for_other_stations,
             other_components: s.other_components,
+            same_id_stations: s.same_id_stations,
             peer_address: s.link_peer_addr.map(Shown),
             setpoints_sent: s.setpoints_sent,
             control_steps: s.control_steps,

@@ -136,6 +136,9 @@ pub struct LinkState {
     /// Messages of the vehicle's system from another component than its autopilot's (the one
     /// whose heartbeat detected it): a companion computer, a camera, a gimbal. Ignored.
     pub other_components: u64,
+    /// Heartbeats of another ground station using our own system and component ids (the
+    /// vehicle's answers to it would look like answers to us).
+    pub same_id_stations: u64,
     /// Where the vehicle's frames come from (UDP: the pinned address or the `udpout` peer).
     #[serde(skip)]
     pub peer_addr: Option<std::net::SocketAddr>,
@@ -1290,6 +1293,12 @@ impl Session {
         };
         if sys != u32::from(t.system_id) {
             self.st.foreign_messages += 1;
+            if sys == u32::from(self.cfg.system_id)
+                && h.component_id == self.cfg.component_id
+                && matches!(msg, MavMessage::HEARTBEAT(_))
+            {
+                self.on_station_with_our_ids();
+            }
             // Logged once per power of two, so a chatty neighbour cannot flood the log.
             if self.st.foreign_messages.is_power_of_two() {
                 tracing::warn!(
@@ -1355,6 +1364,22 @@ impl Session {
                 }
             }
             _ => {}
+        }
+    }
+
+    /// Another ground station's heartbeat with our own system and component ids (both
+    /// QGroundControl's and fieldpilot's defaults are 255/190) reaches the link, as behind a
+    /// router: the vehicle's answers to it cannot be told from its answers to us. Counted, and
+    /// logged at 1, 2, 4, … with what to do.
+    fn on_station_with_our_ids(&mut self) {
+        self.st.same_id_stations += 1;
+        if self.st.same_id_stations.is_power_of_two() {
+            tracing::warn!(
+                system_id = self.cfg.system_id,
+                component_id = self.cfg.component_id,
+                count = self.st.same_id_stations,
+                "another ground station uses fieldpilot's own MAVLink ids: the vehicle's answers to it look like answers to us; give one of them another system id ([vehicles.link] system_id)"
+            );
         }
     }
 

@@ -315,6 +315,8 @@ pub struct VehicleStatus {
     pub for_other_stations: u64,
     /// Messages of the vehicle's other components (companion, camera), ignored.
     pub other_components: u64,
+    /// Heartbeats of another ground station with our own MAVLink ids.
+    pub same_id_stations: u64,
     pub garbage_bytes: u64,
     /// The link's local UDP address, if it has one.
     pub link_local_addr: Option<std::net::SocketAddr>,
@@ -356,6 +358,7 @@ impl VehicleStatus {
             spoofed_messages: 0,
             for_other_stations: 0,
             other_components: 0,
+            same_id_stations: 0,
             garbage_bytes: 0,
             link_local_addr: None,
             link_peer_addr: None,
@@ -1254,6 +1257,7 @@ fn publish(v: &mut Vehicle, me: Option<&BodyState>, now: f64, flown: Option<(Vec
         spoofed_messages: link.spoofed_messages,
         for_other_stations: link.for_other_stations,
         other_components: link.other_components,
+        same_id_stations: link.same_id_stations,
         garbage_bytes: link.garbage_bytes,
         link_local_addr: link.local_addr,
         link_peer_addr: link.peer_addr,
