@@ -227,8 +227,18 @@ class Vehicle:
         return {"name": self.args.body, "pos": self.pos, "quat": [0.0, 0.0, z, w]}
 
     # -- what the vehicle receives ---------------------------------------------------------
-    def for_me(self, target):
-        return target in (0, self.args.sysid)
+    def for_me(self, target, component=0):
+        """Addressed to this autopilot (system and component 1) or to everyone, as ArduPilot's
+        routing (MAVLink_routing::check_and_forward) and PX4's handlers take messages."""
+        return target in (0, self.args.sysid) and component in (0, 1)
+
+    def command_for_me(self, m):
+        """PX4's MavlinkReceiver::evaluate_target_ok wants its own system id exactly (0 only
+        for two capability requests); ArduPilot routes commands like any message."""
+        if self.px4 and m.command not in (mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+                                          mav.MAV_CMD_REQUEST_PROTOCOL_VERSION):
+            return m.target_system == self.args.sysid and m.target_component in (0, 1)
+        return self.for_me(m.target_system, m.target_component)
 
     def take_vision(self, pos, yaw, vel_ned=None):
         dyaw = math.degrees(abs(math.atan2(math.sin(yaw - self.yaw), math.cos(yaw - self.yaw))))
@@ -281,18 +291,18 @@ class Vehicle:
                 self.origin = (m.latitude, m.longitude, m.altitude)
                 self.s["origin_set"] = True
                 self.conn.mav.gps_global_origin_send(*self.origin)
-        elif kind == "PARAM_SET" and self.for_me(m.target_system):
+        elif kind == "PARAM_SET" and self.for_me(m.target_system, m.target_component):
             name = m.param_id.rstrip("\x00") if isinstance(m.param_id, str) else m.param_id.decode().rstrip("\x00")
             if name in self.params:
                 self.params[name] = m.param_value
                 self.param_value(name)
-        elif kind == "PARAM_REQUEST_READ" and self.for_me(m.target_system):
+        elif kind == "PARAM_REQUEST_READ" and self.for_me(m.target_system, m.target_component):
             name = m.param_id.rstrip("\x00") if isinstance(m.param_id, str) else m.param_id.decode().rstrip("\x00")
             if name in self.params:
                 self.param_value(name)
-        elif kind == "SET_POSITION_TARGET_LOCAL_NED" and self.for_me(m.target_system):
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED" and self.for_me(m.target_system, m.target_component):
             self.setpoint_msg(m)
-        elif kind == "COMMAND_LONG" and self.for_me(m.target_system):
+        elif kind == "COMMAND_LONG" and self.command_for_me(m):
             self.command(m)
 
     def param_value(self, name):
