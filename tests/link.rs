@@ -1236,6 +1236,77 @@ async fn answers_addressed_to_another_ground_station_are_set_aside() {
     cancel.cancel();
 }
 
+/// A PARAM_VALUE has no addressee: while the link waits for the vehicle's confirmation of its
+/// write, another station's parameter download (QGroundControl or MAVProxy connecting) can hand
+/// it the old value first. The link sends the write again and takes the vehicle's next answer;
+/// only a vehicle that keeps answering with another value (its refusal) refuses the write —
+/// once the attempts are spent, with the value it kept.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stale_parameter_value_does_not_refuse_a_write() {
+    use mavlink::dialects::common::{MavParamType, PARAM_VALUE_DATA};
+    let cancel = CancellationToken::new();
+    let (raw, link, gcs, beat) = hand_made_ardupilot(MavlinkVersion::V2, &cancel).await;
+    let mut st = link.state.clone();
+    until(&mut st, "vehicle detected", 5, |s| s.connected).await;
+    let value = |v: f32| {
+        frame(
+            1,
+            &MavMessage::PARAM_VALUE(PARAM_VALUE_DATA {
+                param_value: v,
+                param_count: 1,
+                param_index: 0,
+                param_id: "GUID_TIMEOUT".into(),
+                param_type: MavParamType::MAV_PARAM_TYPE_REAL32,
+            }),
+        )
+    };
+    // The vehicle's answers to the writes it receives, in turn (the last one repeats), and how
+    // many writes it received.
+    let vehicle = |answers: Vec<f32>| {
+        let writes = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let (raw, n_writes) = (raw.clone(), writes.clone());
+        let parser = fieldpilot::link::udp::Udp::open(&format!("udpout:{gcs}"), None)
+            .unwrap()
+            .unwrap();
+        let task = tokio::spawn(async move {
+            let mut buf = vec![0u8; 2048];
+            while let Ok((n, _)) = raw.recv_from(&mut buf).await {
+                for (_, m) in parser.parse(&buf[..n], gcs).messages {
+                    if matches!(m, MavMessage::PARAM_SET(_)) {
+                        let k = n_writes.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                        let v = answers[k.min(answers.len() - 1)];
+                        raw.send_to(&value(v), gcs).await.unwrap();
+                    }
+                }
+            }
+        });
+        (task, writes)
+    };
+    let written = |w: &std::sync::Arc<std::sync::atomic::AtomicUsize>| {
+        w.load(std::sync::atomic::Ordering::SeqCst)
+    };
+    // The old value first (another station's download), then the vehicle's own confirmation.
+    let (task, writes) = vehicle(vec![3.0, 1.5]);
+    let outcome = link.set_param("GUID_TIMEOUT", 1.5).await;
+    task.abort();
+    assert_eq!(outcome, CommandOutcome::Accepted);
+    assert_eq!(written(&writes), 2, "written again after the stale value");
+    // A vehicle that keeps its value refuses the write, with it, after the attempts.
+    let (task, writes) = vehicle(vec![3.0]);
+    let outcome = link.set_param("GUID_TIMEOUT", 9.0).await;
+    task.abort();
+    assert_eq!(
+        outcome,
+        CommandOutcome::Denied {
+            code: "PARAM_VALUE".into(),
+            reason: Some("GUID_TIMEOUT is 3 after setting it to 9".into())
+        }
+    );
+    assert_eq!(written(&writes), 4, "the default four attempts");
+    beat.abort();
+    cancel.cancel();
+}
+
 /// A drone's other components share its system id and its link: a companion computer running
 /// MAVROS (component 191, an ONBOARD_CONTROLLER heartbeat: no autopilot, disarmed, mode 0) and a
 /// camera (component 100), each with its own sequence numbers, forwarded by the autopilot. Only

@@ -644,8 +644,38 @@ async fn send_setpoint(
     conn.send(header, &m).await
 }
 
-/// One parameter write in flight: name, value, attempts so far, last send, reply.
-type ParamWrite = (&'static str, f32, u8, f64, oneshot::Sender<CommandOutcome>);
+/// One parameter write in flight.
+struct ParamWrite {
+    name: &'static str,
+    value: f32,
+    /// Sends so far, and the last one's time (session clock, s).
+    attempts: u8,
+    last: f64,
+    /// Another value the vehicle reported for it since: its refusal (PX4 and ArduPilot answer
+    /// a write they refuse with the value they keep), or a PARAM_VALUE of the old value for
+    /// another station's download (a PARAM_VALUE has no addressee). The write is sent again,
+    /// and this is the answer only if no attempt confirms ours.
+    seen: Option<f32>,
+    reply: oneshot::Sender<CommandOutcome>,
+}
+
+impl ParamWrite {
+    /// What the operator is told when the attempts are spent.
+    fn outcome(&self) -> CommandOutcome {
+        match self.seen {
+            Some(v) => CommandOutcome::Denied {
+                code: "PARAM_VALUE".into(),
+                reason: Some(format!(
+                    "{} is {v} after setting it to {}",
+                    self.name, self.value
+                )),
+            },
+            None => CommandOutcome::TimedOut {
+                attempts: self.attempts,
+            },
+        }
+    }
+}
 
 /// Where the session's frames come from.
 enum Inbound {
@@ -1101,26 +1131,27 @@ impl Session {
 
     /// The parameter write: sent again every 0.5 s until confirmed or out of attempts.
     async fn param_clock(&mut self, now: f64) {
-        let Some((name, value, attempts, last, _)) = self.param.as_mut() else {
+        let Some(w) = self.param.as_mut() else {
             return;
         };
-        if now - *last < 0.5 {
+        if now - w.last < 0.5 {
             return;
         }
-        if *attempts >= self.timing.max_attempts {
-            let tries = *attempts;
-            if let Some((name, _, _, _, reply)) = self.param.take() {
+        if w.attempts >= self.timing.max_attempts {
+            if let Some(w) = self.param.take() {
+                let outcome = w.outcome();
                 tracing::warn!(
-                    param = name,
-                    attempts = tries,
+                    param = w.name,
+                    attempts = w.attempts,
+                    ?outcome,
                     "parameter write not confirmed"
                 );
-                let _ = reply.send(CommandOutcome::TimedOut { attempts: tries });
+                let _ = w.reply.send(outcome);
             }
         } else if let Some(t) = self.st.target {
-            let (name, value) = (*name, *value);
-            *attempts += 1;
-            *last = now;
+            let (name, value) = (w.name, w.value);
+            w.attempts += 1;
+            w.last = now;
             let _ = self.send(&codec::param_set(&t, name, value)).await;
         }
     }
@@ -1177,11 +1208,18 @@ impl Session {
                     let _ = reply.send(CommandOutcome::NoLink);
                     return;
                 };
-                if let Some((_, _, _, _, old)) = self.param.take() {
-                    let _ = old.send(CommandOutcome::TimedOut { attempts: 0 });
+                if let Some(old) = self.param.take() {
+                    let _ = old.reply.send(CommandOutcome::TimedOut { attempts: 0 });
                 }
                 let _ = self.send(&codec::param_set(&t, name, value)).await;
-                self.param = Some((name, value, 1, self.now_s(), reply));
+                self.param = Some(ParamWrite {
+                    name,
+                    value,
+                    attempts: 1,
+                    last: self.now_s(),
+                    seen: None,
+                    reply,
+                });
             }
             Request::Pose(pose) => {
                 if let Some(t) = self.st.target {
@@ -1453,22 +1491,17 @@ impl Session {
             .unwrap_or("")
             .trim_end_matches('\0')
             .to_string();
-        if self.param.as_ref().is_none_or(|(name, ..)| *name != id) {
+        let Some(w) = self.param.as_mut().filter(|w| w.name == id) else {
+            return;
+        };
+        let close = (pv.param_value - w.value).abs() <= 1e-4 * w.value.abs().max(1.0);
+        if !close {
+            // Not (yet) ours: kept as the answer should the attempts run out (see `seen`).
+            w.seen = Some(pv.param_value);
             return;
         }
-        if let Some((name, want, _, _, reply)) = self.param.take() {
-            let close = (pv.param_value - want).abs() <= 1e-4 * want.abs().max(1.0);
-            let _ = reply.send(if close {
-                CommandOutcome::Accepted
-            } else {
-                CommandOutcome::Denied {
-                    code: "PARAM_VALUE".into(),
-                    reason: Some(format!(
-                        "{name} is {} after setting it to {want}",
-                        pv.param_value
-                    )),
-                }
-            });
+        if let Some(w) = self.param.take() {
+            let _ = w.reply.send(CommandOutcome::Accepted);
         }
     }
 
