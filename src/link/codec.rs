@@ -433,9 +433,85 @@ impl CommandOutcome {
     }
 }
 
+/// A vehicle's own heartbeat: an autopilot's, of an airframe — not a ground station's, and not
+/// one of the peripherals that share a drone's system id (a companion computer, a camera, a
+/// gimbal, …), even one that names an autopilot.
+pub fn is_vehicle_heartbeat(m: &MavMessage) -> bool {
+    use mavlink::dialects::common::{MavAutopilot, MavType as T};
+    let MavMessage::HEARTBEAT(hb) = m else {
+        return false;
+    };
+    let peripheral = matches!(
+        hb.mavtype,
+        T::MAV_TYPE_GCS
+            | T::MAV_TYPE_ONBOARD_CONTROLLER
+            | T::MAV_TYPE_GIMBAL
+            | T::MAV_TYPE_CAMERA
+            | T::MAV_TYPE_ADSB
+            | T::MAV_TYPE_ANTENNA_TRACKER
+            | T::MAV_TYPE_SERVO
+            | T::MAV_TYPE_ODID
+            | T::MAV_TYPE_FLARM
+            | T::MAV_TYPE_CHARGING_STATION
+            | T::MAV_TYPE_BATTERY
+            | T::MAV_TYPE_IMU
+            | T::MAV_TYPE_GPS
+            | T::MAV_TYPE_WINCH
+            | T::MAV_TYPE_GRIPPER
+            | T::MAV_TYPE_RADIO
+            | T::MAV_TYPE_OSD
+            | T::MAV_TYPE_LOG
+            | T::MAV_TYPE_ILLUMINATOR
+            | T::MAV_TYPE_PARACHUTE
+    );
+    !peripheral && hb.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Only an airframe's autopilot is a vehicle: not a ground station, and not a peripheral on
+    /// the drone's system id, even one that names an autopilot.
+    #[test]
+    fn a_vehicle_is_an_airframes_autopilot() {
+        use mavlink::dialects::common::{
+            MavAutopilot as A, MavModeFlag, MavState, MavType as T, HEARTBEAT_DATA,
+        };
+        let hb = |mavtype, autopilot| {
+            MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+                custom_mode: 0,
+                mavtype,
+                autopilot,
+                base_mode: MavModeFlag::empty(),
+                system_status: MavState::MAV_STATE_ACTIVE,
+                mavlink_version: 3,
+            })
+        };
+        for (mavtype, autopilot, vehicle) in [
+            (T::MAV_TYPE_QUADROTOR, A::MAV_AUTOPILOT_PX4, true),
+            (T::MAV_TYPE_HEXAROTOR, A::MAV_AUTOPILOT_ARDUPILOTMEGA, true),
+            (T::MAV_TYPE_GENERIC_MULTIROTOR, A::MAV_AUTOPILOT_PX4, true),
+            (T::MAV_TYPE_GCS, A::MAV_AUTOPILOT_INVALID, false),
+            (T::MAV_TYPE_GCS, A::MAV_AUTOPILOT_ARDUPILOTMEGA, false),
+            (
+                T::MAV_TYPE_ONBOARD_CONTROLLER,
+                A::MAV_AUTOPILOT_INVALID,
+                false,
+            ),
+            (T::MAV_TYPE_ONBOARD_CONTROLLER, A::MAV_AUTOPILOT_PX4, false),
+            (T::MAV_TYPE_CAMERA, A::MAV_AUTOPILOT_INVALID, false),
+            (T::MAV_TYPE_GIMBAL, A::MAV_AUTOPILOT_ARDUPILOTMEGA, false),
+            (T::MAV_TYPE_QUADROTOR, A::MAV_AUTOPILOT_INVALID, false),
+        ] {
+            assert_eq!(
+                is_vehicle_heartbeat(&hb(mavtype, autopilot)),
+                vehicle,
+                "{mavtype:?} {autopilot:?}"
+            );
+        }
+        assert!(!is_vehicle_heartbeat(&gcs_heartbeat()));
+    }
 
     fn target() -> Target {
         Target {

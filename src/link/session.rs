@@ -1284,7 +1284,7 @@ impl Session {
         let MavMessage::HEARTBEAT(hb) = msg else {
             return;
         };
-        let is_vehicle = super::udp::is_vehicle_heartbeat(msg);
+        let is_vehicle = codec::is_vehicle_heartbeat(msg);
         let wanted = self.cfg.target_system.is_none_or(|t| u32::from(t) == sys);
         if !(is_vehicle && wanted && sys <= 255) {
             return;

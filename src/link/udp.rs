@@ -93,40 +93,6 @@ pub struct Received {
     pub pinned: Option<SocketAddr>,
 }
 
-/// A vehicle's own heartbeat: an autopilot's, of an airframe — not a ground station's, and not
-/// one of the peripherals that share a drone's system id (a companion computer, a camera, a
-/// gimbal, …), even one that names an autopilot.
-pub(crate) fn is_vehicle_heartbeat(m: &MavMessage) -> bool {
-    use mavlink::dialects::common::{MavAutopilot, MavType as T};
-    let MavMessage::HEARTBEAT(hb) = m else {
-        return false;
-    };
-    let peripheral = matches!(
-        hb.mavtype,
-        T::MAV_TYPE_GCS
-            | T::MAV_TYPE_ONBOARD_CONTROLLER
-            | T::MAV_TYPE_GIMBAL
-            | T::MAV_TYPE_CAMERA
-            | T::MAV_TYPE_ADSB
-            | T::MAV_TYPE_ANTENNA_TRACKER
-            | T::MAV_TYPE_SERVO
-            | T::MAV_TYPE_ODID
-            | T::MAV_TYPE_FLARM
-            | T::MAV_TYPE_CHARGING_STATION
-            | T::MAV_TYPE_BATTERY
-            | T::MAV_TYPE_IMU
-            | T::MAV_TYPE_GPS
-            | T::MAV_TYPE_WINCH
-            | T::MAV_TYPE_GRIPPER
-            | T::MAV_TYPE_RADIO
-            | T::MAV_TYPE_OSD
-            | T::MAV_TYPE_LOG
-            | T::MAV_TYPE_ILLUMINATOR
-            | T::MAV_TYPE_PARACHUTE
-    );
-    !peripheral && hb.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID
-}
-
 impl Udp {
     /// `udpin:HOST:PORT` (wait for the vehicle) or `udpout:HOST:PORT` (send to it); `None` for
     /// any other address (the crate's transports handle those).
@@ -353,7 +319,7 @@ impl Udp {
                 pin.last_heard = Some(now);
             } else if self.fixed_dest
                 && pin.system.is_none()
-                && is_vehicle_heartbeat(msg)
+                && super::codec::is_vehicle_heartbeat(msg)
                 && system <= 255
             {
                 let wanted = self.want_system.is_none_or(|w| u32::from(w) == system);
@@ -383,7 +349,7 @@ impl Udp {
             && pin.system.map(u32::from) == Some(system)
             && silent
             && self.lost.load(std::sync::atomic::Ordering::Relaxed);
-        if is_vehicle_heartbeat(msg) && wanted && (first || moved) {
+        if super::codec::is_vehicle_heartbeat(msg) && wanted && (first || moved) {
             if moved {
                 tracing::warn!(from = ?*dest, to = %from, system, "the vehicle moved to a new address (its old one silent for the link-loss timeout): re-pinned");
             }
@@ -431,7 +397,7 @@ impl Udp {
         out: &mut Received,
     ) {
         if self.admit(header.system_id, &m, from, now, out) {
-            if is_vehicle_heartbeat(&m) {
+            if super::codec::is_vehicle_heartbeat(&m) {
                 let v1 = matches!(version, MavlinkVersion::V1);
                 self.v1.store(v1, std::sync::atomic::Ordering::Relaxed);
             }
@@ -810,48 +776,6 @@ async fn read_loop(hub: Weak<Hub>, sock: tokio::io::unix::AsyncFd<UdpSocket>) {
 mod tests {
     use super::*;
     use crate::link::codec;
-
-    /// Only an airframe's autopilot is a vehicle: not a ground station, and not a peripheral on
-    /// the drone's system id, even one that names an autopilot.
-    #[test]
-    fn a_vehicle_is_an_airframes_autopilot() {
-        use mavlink::dialects::common::{
-            MavAutopilot as A, MavModeFlag, MavState, MavType as T, HEARTBEAT_DATA,
-        };
-        let hb = |mavtype, autopilot| {
-            MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-                custom_mode: 0,
-                mavtype,
-                autopilot,
-                base_mode: MavModeFlag::empty(),
-                system_status: MavState::MAV_STATE_ACTIVE,
-                mavlink_version: 3,
-            })
-        };
-        for (mavtype, autopilot, vehicle) in [
-            (T::MAV_TYPE_QUADROTOR, A::MAV_AUTOPILOT_PX4, true),
-            (T::MAV_TYPE_HEXAROTOR, A::MAV_AUTOPILOT_ARDUPILOTMEGA, true),
-            (T::MAV_TYPE_GENERIC_MULTIROTOR, A::MAV_AUTOPILOT_PX4, true),
-            (T::MAV_TYPE_GCS, A::MAV_AUTOPILOT_INVALID, false),
-            (T::MAV_TYPE_GCS, A::MAV_AUTOPILOT_ARDUPILOTMEGA, false),
-            (
-                T::MAV_TYPE_ONBOARD_CONTROLLER,
-                A::MAV_AUTOPILOT_INVALID,
-                false,
-            ),
-            (T::MAV_TYPE_ONBOARD_CONTROLLER, A::MAV_AUTOPILOT_PX4, false),
-            (T::MAV_TYPE_CAMERA, A::MAV_AUTOPILOT_INVALID, false),
-            (T::MAV_TYPE_GIMBAL, A::MAV_AUTOPILOT_ARDUPILOTMEGA, false),
-            (T::MAV_TYPE_QUADROTOR, A::MAV_AUTOPILOT_INVALID, false),
-        ] {
-            assert_eq!(
-                is_vehicle_heartbeat(&hb(mavtype, autopilot)),
-                vehicle,
-                "{mavtype:?} {autopilot:?}"
-            );
-        }
-        assert!(!is_vehicle_heartbeat(&codec::gcs_heartbeat()));
-    }
 
     fn pair() -> (Udp, Udp) {
         let a = Udp::open("udpin:127.0.0.1:0", None).unwrap().unwrap();
