@@ -592,6 +592,64 @@ fn spawn_conn(cfg: LinkConfig, conn: Conn, cancel: CancellationToken) -> LinkHan
     }
 }
 
+/// The other end of a handle with no session behind it ([`DetachedLink::new`]), for the
+/// supervisor's unit tests: the link state the loop reads is the test's to set, and what the
+/// loop writes to the link (setpoints, vision poses, commands) is the test's to read.
+#[cfg(test)]
+pub(crate) struct DetachedLink {
+    pub state: watch::Sender<LinkState>,
+    pub setpoint: watch::Receiver<Option<StreamSetpoint>>,
+    requests: mpsc::Receiver<Request>,
+}
+
+#[cfg(test)]
+impl DetachedLink {
+    pub fn new() -> (LinkHandle, DetachedLink) {
+        let (req_tx, req_rx) = mpsc::channel(64);
+        let (sp_tx, sp_rx) = watch::channel(None);
+        let (state_tx, state_rx) = watch::channel(LinkState::default());
+        let handle = LinkHandle {
+            requests: req_tx,
+            setpoint: Arc::new(sp_tx),
+            state: state_rx,
+            latency: Default::default(),
+            direct: None,
+            loop_seen: Default::default(),
+        };
+        let link = DetachedLink {
+            state: state_tx,
+            setpoint: sp_rx,
+            requests: req_rx,
+        };
+        (handle, link)
+    }
+
+    /// The vision poses handed to the session since the last call, in order.
+    pub fn poses(&mut self) -> Vec<VisionPose> {
+        std::iter::from_fn(|| self.requests.try_recv().ok())
+            .filter_map(|r| match r {
+                Request::Pose(p) => Some(p),
+                _ => None,
+            })
+            .collect()
+    }
+
+    /// The next command sent to the vehicle, answered `outcome`; `None` if none comes within 2 s.
+    pub async fn next_command(&mut self, outcome: CommandOutcome) -> Option<VehicleCommand> {
+        let deadline = Instant::now() + Duration::from_secs(2);
+        loop {
+            match tokio::time::timeout_at(deadline, self.requests.recv()).await {
+                Ok(Some(Request::Command(c, reply))) => {
+                    let _ = reply.send(outcome);
+                    return Some(c);
+                }
+                Ok(Some(_)) => {}
+                Ok(None) | Err(_) => return None,
+            }
+        }
+    }
+}
+
 /// The session's transport.
 #[derive(Clone)]
 enum Conn {

@@ -1769,3 +1769,6 @@ mod tests {
         assert_eq!(next_forward(1.0, 5.0), 5.0 + 1.0 / POSE_FORWARD_HZ);
     }
 }
+
+#[cfg(test)]
+mod step_tests;
