@@ -466,3 +466,65 @@ fn publish_reports_the_vehicle_as_the_vehicle_reports_itself() {
     assert_eq!(v.status.vehicle_mode.as_deref(), Some("GUIDED"));
     assert_eq!((v.status.position_ned, v.status.mocap_age_s), (None, None));
 }
+
+#[tokio::test(start_paused = true)]
+async fn the_request_path_waits_on_the_vehicle_and_a_refused_take_off_disarms_it() {
+    let mut s = setup(NAME);
+    s.flavour = Flavour::Ardupilot;
+    let (mut v, mut link) = vehicle(0, s);
+    report(&link, |s| {
+        s.telemetry.landed = Landed::OnGround;
+        s.telemetry.mode = Some(FlightMode::Other);
+    });
+    let w = world(vec![body(NAME, Role::Vehicle, [0.0, 0.0, -0.05], 10.0)]);
+    decide(&mut v, &context(&w, 10.0, Instant::now()));
+    assert_eq!(v.machine.mode, Mode::Landed);
+    let takeoff = || Operator::Takeoff { altitude_m: 1.0 };
+    // Its pose has not been forwarded for a second: refused at once, nothing sent.
+    let (tx, rx) = oneshot::channel();
+    handle_request(&mut v, takeoff(), tx, &w, 10.0);
+    assert!(matches!(
+        rx.await,
+        Ok(Err(RequestError::Refused(Refusal::Unavailable(_))))
+    ));
+    assert_eq!(v.machine.mode, Mode::Landed);
+    v.forwarding_since = Some(8.0);
+    let (tx, mut rx) = oneshot::channel();
+    handle_request(&mut v, takeoff(), tx, &w, 10.0);
+    assert_eq!(v.machine.mode, Mode::TakingOff);
+    // ArduCopter arms in GUIDED: the mode first, and the reply waits for the vehicle.
+    let guided = VehicleCommand::SetMode {
+        mode: FlightMode::Offboard,
+    };
+    assert_eq!(
+        link.next_command(CommandOutcome::Accepted).await,
+        Some(guided)
+    );
+    assert!(rx.try_recv().is_err(), "answered before the vehicle was");
+    // The ACK is not enough: nothing more is sent until its heartbeat shows GUIDED (the test's
+    // clock is paused: the 2 s this waits are not spent).
+    assert_eq!(link.next_command(CommandOutcome::Accepted).await, None);
+    report(&link, |s| s.telemetry.mode = Some(FlightMode::Offboard));
+    assert_eq!(
+        link.next_command(CommandOutcome::Accepted).await,
+        Some(VehicleCommand::Arm)
+    );
+    let denied = CommandOutcome::Denied {
+        code: "MAV_RESULT_DENIED".into(),
+        reason: None,
+    };
+    assert_eq!(
+        link.next_command(denied.clone()).await,
+        Some(VehicleCommand::Takeoff { altitude_m: 1.0 })
+    );
+    // What it armed for a take-off that did not happen is disarmed.
+    assert_eq!(
+        link.next_command(CommandOutcome::Accepted).await,
+        Some(VehicleCommand::Disarm { force: false })
+    );
+    let reply = rx.await.expect("a reply");
+    assert!(
+        matches!(&reply, Err(RequestError::Command { outcome, .. }) if *outcome == denied),
+        "{reply:?}"
+    );
+}
