@@ -713,7 +713,18 @@ impl NatnetClient {
         self.world
             .ingest(&self.mframe, now.duration_since(self.base).as_secs_f64());
         self.publish();
+        let_the_loop_step().await;
     }
+}
+
+/// Lets the control loop step on the frame just published before the reader reads its socket
+/// again. The loop is a task of the reader's own runtime (one thread), woken by the publish:
+/// without this, the reader first tries the socket once more (a `recvmsg` that finds it
+/// empty, and the runtime's bookkeeping) and only then gives the thread to the loop; with it,
+/// the step and its setpoint come first (the publish → step hand-off 5.2–5.8 µs → 2.8–3.1 µs,
+/// p50 of 300 frames, 2026-12-24; docs/performance.md).
+pub(crate) async fn let_the_loop_step() {
+    tokio::task::yield_now().await;
 }
 
 /// Runs a `fieldpilot-json` receiver on `socket` until `cancel` fires, taking datagrams from
@@ -763,5 +774,6 @@ pub async fn run_json(
             }
         }
         tx.send_modify(|s| world.publish_into(s));
+        let_the_loop_step().await;
     }
 }

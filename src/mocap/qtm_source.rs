@@ -287,6 +287,7 @@ async fn session(
                 super::ingest::note_read_wait(world, got.waited);
                 if st.on_datagram(&mut ctl, world, &dbuf[..got.len], (got.from, got.at_s(st.base))).await? {
                     tx.send_modify(|s| world.publish_into(s));
+                    super::ingest::let_the_loop_step().await;
                 }
             }
         }

@@ -137,6 +137,7 @@ async fn session(
             world.set_problem(None);
             reports.finish(world);
             tx.send_modify(|s| world.publish_into(s));
+            super::ingest::let_the_loop_step().await;
         }
         buf.drain(..used);
     }
