@@ -13,7 +13,8 @@
 //! (`correct_offboard_timestamp_usec_to_ms`), which needs only that one clock be used throughout.
 //!
 //! fieldpilot also asks each vehicle (once a second) to know its offset and the round trip, for
-//! the operator (`link.clock_offset_s`, `link.timesync_rtt_ms`). **Pure** but for [`now_ns`] and a warning when the vehicle's clock jumps.
+//! the operator (`link.clock_offset_s`, `link.timesync_rtt_ms`). **Pure** but for [`now_ns`] and
+//! a warning when the vehicle's clock jumps.
 
 use std::sync::OnceLock;
 use std::time::Instant;

@@ -63,6 +63,14 @@ fn body(key: &str, role: Role, pos: [f64; 3], t: f64) -> BodyState {
     }
 }
 
+/// An empty directory of this test process's own, for flight logs.
+fn fresh_dir(test: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("fieldpilot-{test}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
 fn world(bodies: Vec<BodyState>) -> WorldSnapshot {
     WorldSnapshot {
         seq: 1,
@@ -127,9 +135,7 @@ fn observe_reads_the_vehicle_from_its_own_reports_and_the_mocap() {
 
 #[tokio::test]
 async fn decide_holds_a_vehicle_whose_mocap_went_stale_and_logs_its_flight() {
-    let dir = std::env::temp_dir().join(format!("fieldpilot-decide-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = fresh_dir("decide");
     let logs = crate::flightlog::LogWriter::spawn(64).unwrap();
     let mut s = setup(NAME);
     s.log_dir = Some(dir.clone());
@@ -385,9 +391,7 @@ fn command_writes_the_setpoint_stamped_with_the_first_frame_it_reflects() {
 
 #[test]
 fn record_writes_a_row_only_while_a_flight_is_logged_with_the_nearest_obstacle() {
-    let dir = std::env::temp_dir().join(format!("fieldpilot-record-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = fresh_dir("record");
     let logs = crate::flightlog::LogWriter::spawn(64).unwrap();
     let mut vs: Vec<Vehicle> = ["drone1", "drone2"]
         .iter()
