@@ -24,7 +24,8 @@
 //! `cargo bench --bench reaction [-- FILTER]` (FILTER: `RATExMOCAP`, e.g. `100x240`, `bridge`
 //! or `relay`); `FIELDPILOT_BENCH_STEPS` (default 100) steps per run; `FIELDPILOT_BENCH_REALTIME=N`
 //! runs the daemon's loop thread `SCHED_FIFO` at N (`realtime_priority`; needs the privilege);
-//! `FIELDPILOT_BENCH_TELEMETRY_HZ=N` asks the vehicle for its telemetry at N Hz (`telemetry_hz`).
+//! `FIELDPILOT_BENCH_TELEMETRY_HZ=N` asks the vehicle for its telemetry at N Hz (`telemetry_hz`);
+//! `FIELDPILOT_BENCH_RECORD=0` turns the session recording off (`[record] enabled = false`).
 
 use fieldpilot::link::udp::Udp;
 use mavlink::dialects::common::MavMessage;
@@ -299,7 +300,7 @@ fn daemon_run(rate: u32, mocap: u32, n: usize) -> Row {
         realtime(),
         tap.addr,
         telemetry()
-    );
+    ) + common::record_table_from_env();
     let path = common::temp_file(&format!("reaction-{rate}-{mocap}.toml"), &cfg);
     let d = common::Daemon::start_with_env(
         &["--config", path.to_str().unwrap()],
@@ -339,7 +340,10 @@ fn daemon_run(rate: u32, mocap: u32, n: usize) -> Row {
     }
     std::thread::sleep(Duration::from_secs(1));
     let mut row = measure(
-        format!("fieldpilot {rate} Hz / mocap {mocap} Hz"),
+        format!(
+            "fieldpilot {rate} Hz / mocap {mocap} Hz, {}",
+            common::record_label()
+        ),
         &emitter,
         &tap,
         d.process.0.id(),
@@ -507,6 +511,7 @@ fn main() {
     for (rate, mocap) in [
         (50, 100),
         (50, 120),
+        (50, 240),
         (100, 100),
         (100, 120),
         (100, 240),

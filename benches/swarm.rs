@@ -30,6 +30,11 @@
 //! (`realtime_priority`; needs the privilege, the bench prints what it got);
 //! `FIELDPILOT_BENCH_STEP_THREADS=N` steps the fleet on up to N threads (`step_threads`);
 //! `FIELDPILOT_BENCH_SSE_CLIENTS=N` opens N event streams (pages) instead of one;
+//! `FIELDPILOT_BENCH_MOCAP_HZ=N` runs the rig at N Hz (default 120) and
+//! `FIELDPILOT_BENCH_RATE_HZ=N` the loop at `rate_hz = N` (default 100; `default` leaves it to
+//! the daemon: a step on every frame, up to 250 Hz) — the default configuration at 100 Hz is
+//! `FIELDPILOT_BENCH_MOCAP_HZ=100 FIELDPILOT_BENCH_RATE_HZ=default`;
+//! `FIELDPILOT_BENCH_RECORD=0` turns the session recording off (`[record] enabled = false`);
 //! `FIELDPILOT_BENCH_SHARED_PORT=1` puts every vehicle on one ground-station port (the daemon's
 //! `udpin`, each vehicle's own `target_system`; the mock vehicles report to it, as drones behind
 //! a router do; at most 255 vehicles, one MAVLink network). Targets (issue
@@ -39,7 +44,9 @@
 //! `cargo bench --bench swarm -- floor N …` runs the sending floor instead of the daemon
 //! ([`floor`]: this binary as its own process, one setpoint to each mock vehicle every 10 ms
 //! and nothing else, on `FIELDPILOT_BENCH_STEP_THREADS` threads, `SCHED_FIFO` with
-//! `FIELDPILOT_BENCH_REALTIME`; `FIELDPILOT_BENCH_FLOOR_CONNECTED=1` connects its sockets): what
+//! `FIELDPILOT_BENCH_REALTIME`; `FIELDPILOT_BENCH_FLOOR_CONNECTED=1` connects its sockets;
+//! `FIELDPILOT_BENCH_FLOOR_BATCHED=1` sends each claim of eight in one `sendmmsg` from one
+//! shared socket): what
 //! the writes alone cost a round on this machine, beside the daemon's step work in the same
 //! sitting.
 
@@ -180,7 +187,12 @@ fn run(n: usize, window_s: f64) {
             .and_then(|s| s.local_addr())
             .expect("a free port")
     });
-    let external = ["--position-source", "external"];
+    // FIELDPILOT_BENCH_MOCAP_HZ: the rig's rate (default the mock's 120 Hz).
+    let mocap_hz = std::env::var("FIELDPILOT_BENCH_MOCAP_HZ").ok();
+    let mut external = vec!["--position-source", "external"];
+    if let Some(hz) = &mocap_hz {
+        external.extend(["--rate", hz.as_str()]);
+    }
     let lab = match port {
         Some(p) => common::MockLab::start_reporting_to(&p.to_string(), n, &external),
         None => common::MockLab::start(n, &external),
@@ -192,8 +204,15 @@ fn run(n: usize, window_s: f64) {
     let realtime = common::config_line_from_env("FIELDPILOT_BENCH_REALTIME", "realtime_priority");
     // FIELDPILOT_BENCH_STEP_THREADS=N: a step on up to N threads (`step_threads`).
     let threads = common::config_line_from_env("FIELDPILOT_BENCH_STEP_THREADS", "step_threads");
+    // FIELDPILOT_BENCH_RATE_HZ: the loop's `rate_hz` (default 100; `default`: the daemon's own,
+    // a step on every frame up to 250 Hz).
+    let rate = match std::env::var("FIELDPILOT_BENCH_RATE_HZ").as_deref() {
+        Ok("default") => String::new(),
+        Ok(hz) => format!("rate_hz = {hz}\n"),
+        Err(_) => "rate_hz = 100.0\n".to_string(),
+    };
     let mut cfg = format!(
-        "rate_hz = 100.0\n{realtime}{threads}[mocap.source]\nkind = \"natnet\"\nserver = \"{}\"\nbind = \"127.0.0.1:0\"\nup_axis = \"y\"\n",
+        "{rate}{realtime}{threads}[mocap.source]\nkind = \"natnet\"\nserver = \"{}\"\nbind = \"127.0.0.1:0\"\nup_axis = \"y\"\n",
         lab.natnet
     );
     for i in 1..=n {
@@ -217,6 +236,7 @@ fn run(n: usize, window_s: f64) {
             1 + i % 255
         ));
     }
+    cfg.push_str(common::record_table_from_env());
     let path = dir.join(format!("swarm-{n}.toml"));
     std::fs::write(&path, cfg).unwrap();
     // The daemon logs warnings only (to stderr), unless FIELDPILOT_LOG says otherwise.
@@ -344,6 +364,26 @@ fn run(n: usize, window_s: f64) {
             ),
         )
     });
+    // Every vehicle's mocap → setpoint p99: the worst (the last vehicles a step reaches wait for
+    // every one before them).
+    let worst_lat = m
+        .lines()
+        .filter(|l| {
+            l.starts_with("fieldpilot_mocap_to_setpoint_seconds{")
+                && l.contains("quantile=\"0.99\"")
+        })
+        .filter_map(|l| {
+            let name = l.split("vehicle=\"").nth(1)?.split('"').next()?.to_string();
+            let v: f64 = l.rsplit(' ').next()?.parse().ok()?;
+            Some((v * 1e3, name))
+        })
+        .fold((f64::NAN, String::new()), |a, b| {
+            if a.0.is_nan() || b.0 > a.0 {
+                b
+            } else {
+                a
+            }
+        });
     let mut worst = (f64::INFINITY, String::new(), 0.0, 0.0);
     for ((name, s0, k0), (_, s1, k1)) in before.iter().zip(&after) {
         let (ds, dk) = (s1 - s0, k1 - k0);
@@ -366,8 +406,8 @@ fn run(n: usize, window_s: f64) {
     let requests = api.len();
     let api = quantiles(api).map(|x| x * 1e3);
     println!(
-        "{n:>4} | step work {:.3}/{:.3}/{:.3} ms (its CPU time {:.3}/{:.3}/{:.3}) | jitter {:.3}/{:.3}/{:.3} ms | drone1 mocap→setpoint {:.3}/{:.3}/{:.3} ms (the frames' wait to be read {:.3}/{:.3}/{:.3})",
-        busy[0], busy[1], busy[2], step_cpu[0], step_cpu[1], step_cpu[2], jitter[0], jitter[1], jitter[2], lat[0], lat[1], lat[2], read_wait[0], read_wait[1], read_wait[2]
+        "{n:>4} | step work {:.3}/{:.3}/{:.3} ms (its CPU time {:.3}/{:.3}/{:.3}) | jitter {:.3}/{:.3}/{:.3} ms | drone1 mocap→setpoint {:.3}/{:.3}/{:.3} ms (the frames' wait to be read {:.3}/{:.3}/{:.3}); the worst vehicle's p99 {:.3} ms ({})",
+        busy[0], busy[1], busy[2], step_cpu[0], step_cpu[1], step_cpu[2], jitter[0], jitter[1], jitter[2], lat[0], lat[1], lat[2], read_wait[0], read_wait[1], read_wait[2], worst_lat.0, worst_lat.1
     );
     println!(
         "     | daemon CPU {cpu:.1} % RSS {rss:.1} MB ({:.0} kB/vehicle incl. the base){} | mock CPU {mock_cpu:.1} % RSS {mock_rss:.1} MB{} | stolen {steal:.1} % of the machine",
@@ -391,6 +431,15 @@ fn run(n: usize, window_s: f64) {
         requests,
         sse_gap * 1e3,
         if pages == 1 { "" } else { "s" }
+    );
+    let (_, h) = common::http(&addr, "GET", "/health", None);
+    let r = &h["recording"];
+    println!(
+        "     | {}: {} messages, {:.1} MB, {} dropped",
+        common::record_label(),
+        r["messages"],
+        r["bytes"].as_f64().unwrap_or(0.0) / 1e6,
+        r["dropped"]
     );
     if !strays.is_empty() {
         println!(
@@ -452,21 +501,33 @@ fn floor(spec: &str) -> ! {
         std::sync::Barrier::new(threads),
         std::sync::Barrier::new(threads),
     );
+    // FIELDPILOT_BENCH_FLOOR_BATCHED=1: each claim's eight datagrams leave in one `sendmmsg`
+    // from one shared socket (what a daemon with one socket for every vehicle could do).
+    let batched = std::env::var("FIELDPILOT_BENCH_FLOOR_BATCHED").is_ok_and(|v| v == "1");
     let send_claims = || loop {
         let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed) * 8;
         if i >= dests.len() {
             return;
         }
-        for j in i..(i + 8).min(dests.len()) {
+        let claim = i..(i + 8).min(dests.len());
+        let mut frames: Vec<Vec<u8>> = Vec::with_capacity(8);
+        for j in claim.clone() {
             let mut frame = Vec::with_capacity(64);
             let mut seq = seqs[j].lock().unwrap();
             let _ = floor_setpoint(&mut frame, *seq, 1 + (j % 255) as u8);
             *seq = seq.wrapping_add(1);
+            if batched {
+                frames.push(frame);
+                continue;
+            }
             let _ = if connected {
                 socks[j].send(&frame)
             } else {
                 socks[j].send_to(&frame, dests[j])
             };
+        }
+        if batched {
+            send_batch(&socks[0], &frames, &dests[claim]);
         }
     };
     let out = std::thread::scope(|s| {
@@ -542,6 +603,59 @@ fn floor_setpoint(frame: &mut Vec<u8>, sequence: u8, system: u8) -> bool {
         sequence,
     };
     mavlink::write_versioned_msg(frame, mavlink::MavlinkVersion::V2, header, &msg).is_ok()
+}
+
+/// One `sendmmsg` of `frames[k]` to `dests[k]` (IPv4) from `sock`.
+fn send_batch(sock: &std::net::UdpSocket, frames: &[Vec<u8>], dests: &[std::net::SocketAddr]) {
+    use std::os::fd::AsRawFd;
+    let addrs: Vec<libc::sockaddr_in> = dests
+        .iter()
+        .map(|d| {
+            let std::net::SocketAddr::V4(v4) = d else {
+                panic!("IPv4 vehicles only");
+            };
+            libc::sockaddr_in {
+                sin_family: libc::AF_INET as libc::sa_family_t,
+                sin_port: v4.port().to_be(),
+                sin_addr: libc::in_addr {
+                    s_addr: u32::from(*v4.ip()).to_be(),
+                },
+                sin_zero: [0; 8],
+            }
+        })
+        .collect();
+    let mut iovs: Vec<libc::iovec> = frames
+        .iter()
+        .map(|f| libc::iovec {
+            iov_base: f.as_ptr() as *mut libc::c_void,
+            iov_len: f.len(),
+        })
+        .collect();
+    let mut msgs: Vec<libc::mmsghdr> = (0..frames.len())
+        .map(|k| {
+            // SAFETY: an all-zero msghdr is valid (no name, no control data); the fields set
+            // below point into `addrs` and `iovs`, which outlive the call.
+            let mut h: libc::msghdr = unsafe { std::mem::zeroed() };
+            h.msg_name = std::ptr::addr_of!(addrs[k]) as *mut libc::c_void;
+            h.msg_namelen = std::mem::size_of::<libc::sockaddr_in>() as libc::socklen_t;
+            h.msg_iov = std::ptr::addr_of_mut!(iovs[k]);
+            h.msg_iovlen = 1;
+            libc::mmsghdr {
+                msg_hdr: h,
+                msg_len: 0,
+            }
+        })
+        .collect();
+    // SAFETY: `msgs` holds `msgs.len()` valid headers whose buffers and addresses live until the
+    // call returns; the socket is open.
+    let _ = unsafe {
+        libc::sendmmsg(
+            sock.as_raw_fd(),
+            msgs.as_mut_ptr(),
+            msgs.len() as libc::c_uint,
+            0,
+        )
+    };
 }
 
 /// Reads every datagram that arrives on `socks` until `stop`, counting them.
@@ -631,6 +745,8 @@ fn floor_run(n: usize, window_s: f64) {
         if priority == "0" { String::new() } else { format!(", SCHED_FIFO {priority}") },
         if std::env::var("FIELDPILOT_BENCH_FLOOR_CONNECTED").is_ok_and(|v| v == "1") {
             ", sockets connected"
+        } else if std::env::var("FIELDPILOT_BENCH_FLOOR_BATCHED").is_ok_and(|v| v == "1") {
+            ", sendmmsg of 8 from one socket"
         } else {
             ""
         }

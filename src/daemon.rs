@@ -28,23 +28,31 @@ pub async fn start(
     cancel: CancellationToken,
 ) -> anyhow::Result<(Running, Vec<MockVehicle>, Option<Rig>)> {
     let base = Instant::now();
+    for w in cfg.warnings() {
+        tracing::warn!("{w}");
+    }
+    if cfg.vehicles.is_empty() {
+        tracing::info!("no [[vehicles]]: the world, the page, the API and the metrics only");
+    }
     let (mocks, rig, mock_lab) = if cfg.mock.enabled {
         let (mocks, rig, lab) = start_mock_lab(&mut cfg, base, &cancel).await?;
         (mocks, Some(rig), Some(lab))
     } else {
         (Vec::new(), None, None)
     };
+    let recorder = start_recorder(&cfg, base);
+    let raw_mocap = recorder.as_ref().map(|r| raw_mocap_channel(r, &cfg));
     let (world_tx, world_rx) = watch::channel(WorldSnapshot::default());
     let read_waits = std::sync::Arc::new(crate::timing::Samples::default());
     let jitter = std::sync::Arc::new(crate::timing::Samples::default());
     let (loop_thread, loop_realtime_priority) = start_mocap(
         &cfg,
-        (world_tx, read_waits.clone(), jitter.clone()),
+        (world_tx, read_waits.clone(), jitter.clone(), raw_mocap),
         base,
         &cancel,
     )
     .await?;
-    let vehicles = start_links(&cfg, &cancel).await?;
+    let vehicles = start_links(&cfg, recorder.as_ref(), &cancel).await?;
     let supervisor = tick::spawn(
         vehicles,
         world_rx.clone(),
@@ -52,11 +60,21 @@ pub async fn start(
         tick::TickClock {
             rate_hz: cfg.rate_hz,
             spin_s: cfg.tick_spin_us * 1e-6,
-            step_threads: usize::from(cfg.step_threads),
+            step_threads: cfg.step_threads(),
         },
         &loop_thread,
         cancel.clone(),
     );
+    if let Some(r) = &recorder {
+        tokio::spawn(record_scene(
+            r.clone(),
+            world_rx.clone(),
+            supervisor.status.clone(),
+            scene_layout(&cfg),
+            cfg.record.scene_hz,
+            cancel.clone(),
+        ));
+    }
     let token = cfg.api.resolve_token()?;
     let (notices, _) = tokio::sync::broadcast::channel(64);
     Ok((
@@ -86,6 +104,14 @@ pub async fn start(
             )),
             event_streams: Default::default(),
             max_event_streams: cfg.api.max_event_streams,
+            requests_chan: recorder.as_ref().map(|r| {
+                r.channel(crate::record::Topic::json(
+                    "/api/requests",
+                    "fieldpilot.ApiRequest",
+                    crate::record::REQUEST_SCHEMA,
+                ))
+            }),
+            recorder,
         },
         mocks,
         rig,
@@ -279,10 +305,11 @@ fn add_mock_bodies(
 /// thread ends when `cancel` fires.
 async fn start_mocap(
     cfg: &DaemonConfig,
-    (world_tx, read_waits, jitter): (
+    (world_tx, read_waits, jitter, raw): (
         watch::Sender<WorldSnapshot>,
         std::sync::Arc<crate::timing::Samples>,
         std::sync::Arc<crate::timing::Samples>,
+        Option<crate::record::Chan>,
     ),
     base: Instant,
     cancel: &CancellationToken,
@@ -320,6 +347,7 @@ async fn start_mocap(
             let _ = handle_tx.send((runtime.handle().clone(), priority));
             runtime.block_on(async {
                 let world = World::new(cfg.mocap.world.clone())
+                    .with_recording(raw)
                     .with_read_waits(read_waits)
                     .with_arrival_jitter(jitter);
                 if run_mocap(cfg, (world, world_tx), base, cancel.clone(), ready_tx).await {
@@ -427,6 +455,7 @@ async fn run_mocap(
 /// A MAVLink session per vehicle, and what the supervisor needs to fly it.
 async fn start_links(
     cfg: &DaemonConfig,
+    recorder: Option<&crate::record::Recorder>,
     cancel: &CancellationToken,
 ) -> anyhow::Result<Vec<(VehicleSetup, LinkHandle)>> {
     let mut vehicles = Vec::new();
@@ -436,29 +465,229 @@ async fn start_links(
         "mocap": cfg.mocap,
     }));
     for v in &cfg.vehicles {
-        let link = session::spawn(v.link.clone(), cancel.clone()).await?;
-        vehicles.push((
-            VehicleSetup {
-                name: v.name.clone(),
-                body: v.body.clone().unwrap_or_else(|| v.name.clone()),
-                flavour: v.flavour,
-                controller: v.controller,
-                gains: v.gains,
-                safe: v.safe,
-                limits: v.limits,
-                timeouts: Timeouts::default(),
-                vehicle_radius_m: v.radius_m,
-                fence: cfg.geofence,
-                log_dir: cfg.log_dir.clone(),
-                log_meta: crate::flightlog::LogMeta {
-                    own: serde_json::json!({ "vehicle": v }),
-                    shared: shared_meta.clone(),
-                },
-            },
-            link,
-        ));
+        let raw = recorder.map(|r| {
+            let topic = |dir: &str| {
+                crate::record::Topic::raw(format!("/mavlink/{}/{dir}", v.name), "mavlink")
+                    .with("address", v.link.address.clone())
+                    .with(
+                        "direction",
+                        if dir == "rx" {
+                            "from the vehicle"
+                        } else {
+                            "to the vehicle"
+                        },
+                    )
+            };
+            (r.channel(topic("rx")), r.channel(topic("tx")))
+        });
+        let rec = recorder.map(|r| tick::VehicleRec {
+            step: r.channel(crate::record::Topic::json(
+                format!("/vehicles/{}/step", v.name),
+                "fieldpilot.Step",
+                crate::record::STEP_SCHEMA,
+            )),
+            mode: r.channel(crate::record::Topic::json(
+                format!("/vehicles/{}/mode", v.name),
+                "fieldpilot.ModeChange",
+                crate::record::MODE_SCHEMA,
+            )),
+        });
+        let link = session::spawn_recorded(v.link.clone(), cancel.clone(), raw).await?;
+        vehicles.push((vehicle_setup(cfg, v, shared_meta.clone(), rec), link));
     }
     Ok(vehicles)
+}
+
+/// What the loop needs to fly vehicle `v` of `cfg` (the daemon's, and `fieldpilot replay`'s).
+pub fn vehicle_setup(
+    cfg: &DaemonConfig,
+    v: &VehicleEntry,
+    shared_meta: std::sync::Arc<serde_json::Value>,
+    rec: Option<tick::VehicleRec>,
+) -> VehicleSetup {
+    VehicleSetup {
+        name: v.name.clone(),
+        body: v.body.clone().unwrap_or_else(|| v.name.clone()),
+        flavour: v.flavour,
+        controller: v.controller,
+        gains: v.gains,
+        safe: v.safe,
+        limits: v.limits,
+        timeouts: Timeouts::default(),
+        vehicle_radius_m: v.radius_m,
+        fence: cfg.geofence,
+        log_dir: cfg.log_dir.clone(),
+        log_meta: crate::flightlog::LogMeta {
+            own: serde_json::json!({ "vehicle": v }),
+            shared: shared_meta,
+        },
+        rec,
+    }
+}
+
+/// The recording's channel of the mocap source's raw bytes (`/mocap/KIND/raw`).
+fn raw_mocap_channel(r: &crate::record::Recorder, cfg: &DaemonConfig) -> crate::record::Chan {
+    let kind = match cfg.mocap.source.kind {
+        crate::mocap::ingest::SourceKind::Natnet => "natnet",
+        crate::mocap::ingest::SourceKind::Json => "fieldpilot-json",
+        crate::mocap::ingest::SourceKind::Qtm => "qtm-rt",
+        crate::mocap::ingest::SourceKind::Vrpn => "vrpn",
+    };
+    r.channel(
+        crate::record::Topic::raw(format!("/mocap/{kind}/raw"), kind)
+            .with("server", cfg.mocap.source.server.to_string()),
+    )
+}
+
+/// The session recording, when `[record] enabled`: its `fieldpilot` metadata holds the whole
+/// configuration (the API token left out), the version, and the clocks.
+fn start_recorder(cfg: &DaemonConfig, base: Instant) -> Option<crate::record::Recorder> {
+    if !cfg.record.enabled {
+        tracing::info!("recording off ([record] enabled = false)");
+        return None;
+    }
+    let mut shown = cfg.clone();
+    if shown.api.token.is_some() {
+        shown.api.token = Some("(set, not recorded)".into());
+    }
+    let mut meta = std::collections::BTreeMap::new();
+    meta.insert("version".into(), env!("CARGO_PKG_VERSION").to_string());
+    meta.insert(
+        "format_version".into(),
+        crate::record::FORMAT_VERSION.to_string(),
+    );
+    meta.insert(
+        "config".into(),
+        serde_json::to_string(&shown).unwrap_or_default(),
+    );
+    meta.insert(
+        "clock".into(),
+        "log time = wall_base_ns + (the loop's monotonic clock − its start)".into(),
+    );
+    meta.insert(
+        "monotonic_base_ns".into(),
+        monotonic_ns_at(base.into_std()).to_string(),
+    );
+    match crate::record::Recorder::start(&cfg.record, base.into_std(), meta) {
+        Ok(r) => {
+            let mut clocks = std::collections::BTreeMap::new();
+            clocks.insert("wall_base_ns".into(), r.wall_base_ns().to_string());
+            r.metadata("clocks", clocks);
+            Some(r)
+        }
+        Err(e) => {
+            tracing::error!(error = %e, "cannot start the recording thread: this session is not recorded");
+            None
+        }
+    }
+}
+
+/// `CLOCK_MONOTONIC` at `at`, ns (the clock `Instant` reads on Linux).
+fn monotonic_ns_at(at: std::time::Instant) -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec; clock_gettime only writes it.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    if rc != 0 {
+        return 0;
+    }
+    let now = ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64;
+    let ago = std::time::Instant::now().saturating_duration_since(at);
+    now.saturating_sub(ago.as_nanos() as u64)
+}
+
+/// What the scene channels draw that does not move: the geofence, each vehicle's P*.
+fn scene_layout(cfg: &DaemonConfig) -> crate::record::foxglove::SceneInput {
+    crate::record::foxglove::SceneInput {
+        log_ns: 0,
+        with_scene: true,
+        bodies: Vec::new(),
+        vehicles: cfg
+            .vehicles
+            .iter()
+            .map(|v| crate::record::foxglove::SceneVehicle {
+                name: v.body.clone().unwrap_or_else(|| v.name.clone()),
+                goal: None,
+                influence_m: v.gains.p_star,
+            })
+            .collect(),
+        fence: cfg.geofence.map(|f| (f.min, f.max)),
+    }
+}
+
+/// The scene (`/scene`) goes with every this many transform updates: its bodies move with `/tf`.
+const SCENE_EVERY: u64 = 3;
+
+/// Foxglove's scene channels, at most `hz` times a second while the world changes: every
+/// body's transform and pose, and the scene (vehicles with their goals, obstacles, geofence).
+/// The snapshot is copied here, on the main runtime; the writer thread formats it.
+async fn record_scene(
+    rec: crate::record::Recorder,
+    mut world: watch::Receiver<WorldSnapshot>,
+    status: watch::Receiver<Vec<tick::VehicleStatus>>,
+    layout: crate::record::foxglove::SceneInput,
+    hz: f64,
+    cancel: CancellationToken,
+) {
+    use crate::record::foxglove::{SceneBody, SceneInput};
+    let chan = rec.channel(crate::record::Topic::json(
+        "/scene",
+        "foxglove.SceneUpdate",
+        crate::record::foxglove::SCENE_UPDATE_SCHEMA,
+    ));
+    let mut every = tokio::time::interval(Duration::from_secs_f64(1.0 / hz.max(1.0)));
+    every.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut last_seq = u64::MAX;
+    let mut n = 0u64;
+    loop {
+        tokio::select! {
+            _ = cancel.cancelled() => return,
+            _ = every.tick() => {}
+        }
+        let mut input = SceneInput {
+            log_ns: 0,
+            with_scene: n.is_multiple_of(SCENE_EVERY),
+            bodies: Vec::new(),
+            vehicles: layout.vehicles.clone(),
+            fence: layout.fence,
+        };
+        {
+            let w = world.borrow_and_update();
+            if w.seq == last_seq {
+                continue;
+            }
+            last_seq = w.seq;
+            input.bodies = w
+                .bodies
+                .iter()
+                .map(|b| SceneBody {
+                    name: b.key.clone(),
+                    role: match b.role {
+                        Some(Role::Vehicle) => "vehicle",
+                        Some(Role::Target) => "target",
+                        Some(Role::Obstacle) => "obstacle",
+                        None => "unused",
+                    },
+                    pos: b.pos,
+                    att: b.att,
+                    radius_m: b.radius_m,
+                    tracked: b.tracked,
+                })
+                .collect();
+        }
+        {
+            let st = status.borrow();
+            for (v, s) in input.vehicles.iter_mut().zip(st.iter()) {
+                v.goal = s.goal;
+            }
+        }
+        n += 1;
+        let now = std::time::Instant::now();
+        input.log_ns = rec.log_ns(now);
+        chan.log(now, crate::record::Payload::Scene(Box::new(input)));
+    }
 }
 
 /// What the web page draws that does not move (`GET /lab`).

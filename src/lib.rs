@@ -14,6 +14,9 @@
 //!   world and obstacles, events, metrics, mock faults, the OpenAPI description), its errors, its
 //!   state, and the guard (Host, Origin and content-type checks, the connection limit).
 //! - [`flightlog`]: per-flight CSV + JSON, flushed every second; `fieldpilot report`.
+//! - [`record`]: the session recording (MCAP, Foxglove's channels), reading it back, tlog export.
+//! - [`replay`]: `fieldpilot replay`: a recording's mocap and control steps through the same
+//!   decoders, world and controller again, compared bit for bit; what-ifs with `--set`.
 //! - [`plot`]: the SVG charts both `sim` and the flight logs draw.
 //! - [`config`]: TOML → validated configuration: the shared machinery (errors name the offending
 //!   key), the daemon's configuration, the loading of every configuration file.
@@ -36,6 +39,8 @@ pub mod mocap;
 pub mod mock;
 pub mod openapi;
 pub mod plot;
+pub mod record;
+pub mod replay;
 pub mod sim;
 pub mod supervisor;
 pub mod sync;

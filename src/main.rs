@@ -36,9 +36,10 @@ struct Cli {
 enum Command {
     /// Run the daemon (the default): mocap in, ePFC, MAVLink out, HTTP API.
     Run(RunArgs),
-    /// Summarise a flight log (CSV from `run`) and plot it.
+    /// Summarise a flight log (CSV from `run`) and plot it; a recording (`.mcap`): each of its
+    /// flights, exported as flight logs beside it.
     Report {
-        /// The flight log.
+        /// The flight log, or a recording.
         log: PathBuf,
         /// Print JSON instead of text.
         #[arg(long)]
@@ -54,6 +55,30 @@ enum Command {
     /// Run a mock lab: a NatNet server (like Motive) streaming a simulated flight's bodies, and
     /// optionally a fieldpilot-json emitter.
     Mock(MockArgs),
+    /// Export a session recording (MCAP) for other tools.
+    Export {
+        #[command(subcommand)]
+        what: ExportCommand,
+    },
+    /// Session recordings: what one holds, or recover one cut short.
+    Record {
+        #[command(subcommand)]
+        what: RecordCommand,
+    },
+    /// Run a recording's mocap through the decoders and its control steps through the
+    /// controller again, and compare each command with the recorded one (exit 1 on a
+    /// difference); with --set, the same inputs through a changed configuration.
+    Replay {
+        /// The recording.
+        file: PathBuf,
+        /// Change the configuration first: KEY=VALUE, a dotted path
+        /// (`vehicles.drone1.gains.lambda1=1.5`, `vehicles.*.limits.max_speed_xy=1.0`).
+        #[arg(long, value_name = "KEY=VALUE")]
+        set: Vec<String>,
+        /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
     /// Ask a running daemon's `/api/v1/health`; exit 0 if it answers ok (container health checks).
     Health {
         /// The daemon's API address.
@@ -434,9 +459,12 @@ fn run_mock(args: MockArgs) -> anyhow::Result<()> {
         });
         let mut tick = tokio::time::interval(std::time::Duration::from_secs_f64(1.0 / args.rate));
         let stop_at = args.duration.map(|d| start + std::time::Duration::from_secs_f64(d.max(0.0)));
+        // Ctrl-C or SIGTERM (`docker compose stop`, systemd) stops it cleanly.
+        let stop = shutdown_signal();
+        tokio::pin!(stop);
         loop {
             tokio::select! {
-                _ = tokio::signal::ctrl_c() => break,
+                _ = &mut stop => break,
                 _ = async { match stop_at { Some(t) => tokio::time::sleep_until(t).await, None => std::future::pending().await } } => break,
                 _ = tick.tick() => {
                     let bodies = mock_bodies(&lab, &vehicles, start.elapsed().as_secs_f64());
@@ -511,6 +539,47 @@ enum ConfigCommand {
     Check { file: PathBuf },
 }
 
+#[derive(Subcommand)]
+enum ExportCommand {
+    /// One MAVLink telemetry log per vehicle (`STEM-VEHICLE.tlog`): pymavlink, MAVExplorer,
+    /// UAV Log Viewer and QGroundControl open it.
+    Tlog {
+        /// The recording.
+        file: PathBuf,
+        /// Write the tlogs here (default: beside the recording).
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+    },
+    /// One flight log per flight of each vehicle (`VEHICLE-UNIXTIME.csv` and `.json`, as
+    /// `log_dir` writes them): `fieldpilot report` reads them.
+    Csv {
+        /// The recording.
+        file: PathBuf,
+        /// Write the logs here (default: beside the recording).
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+    },
+}
+
+#[derive(Subcommand)]
+enum RecordCommand {
+    /// Its channels with their message counts, its time span, and whether it is complete.
+    Info {
+        file: PathBuf,
+        /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Rewrite a recording cut short (a `kill -9`, a full disk) up to its last complete chunk
+    /// as a whole file, with its indexes and summary.
+    Recover {
+        file: PathBuf,
+        /// The recovered file (default: FILE with `-recovered.mcap`).
+        #[arg(long, value_name = "FILE")]
+        out: Option<PathBuf>,
+    },
+}
+
 #[derive(clap::Args, Default)]
 struct RunArgs {
     /// Daemon configuration (TOML). Without it: the built-in demo (an in-process mock lab).
@@ -525,6 +594,13 @@ struct RunArgs {
 }
 
 fn run_report(log: &std::path::Path, json: bool) -> anyhow::Result<()> {
+    if log.extension().is_some_and(|e| e == "mcap") {
+        // A recording: each of its flights as the flight log `export csv` writes beside it.
+        for csv in export_csv(log, None)? {
+            run_report(&csv, json)?;
+        }
+        return Ok(());
+    }
     let (r, track) = fieldpilot::flightlog::report(log).map_err(|e| anyhow::anyhow!(e))?;
     let svg = fieldpilot::flightlog::plot(log, &track)?;
     let error_svg = fieldpilot::flightlog::plot_error(log, &track)?;
@@ -671,6 +747,7 @@ fn run_daemon(args: RunArgs) -> anyhow::Result<()> {
             if cfg.mock.enabled { "mock lab" } else { "lab" }
         );
         let sup = running.supervisor.clone();
+        let recorder = running.recorder.clone();
         // The API keeps serving while the vehicles land (the page shows it); it stops, SSE
         // streams included, once `cancel` fires below.
         let listener = fieldpilot::api::guard::LimitedListener::new(
@@ -678,8 +755,12 @@ fn run_daemon(args: RunArgs) -> anyhow::Result<()> {
             cfg.api.max_connections,
             running.guard.clone(),
         );
-        let server = axum::serve(listener, fieldpilot::api::app(running))
-            .with_graceful_shutdown(cancel.clone().cancelled_owned());
+        let server = axum::serve(
+            listener,
+            fieldpilot::api::app(running)
+                .into_make_service_with_connect_info::<fieldpilot::api::guard::Remote>(),
+        )
+        .with_graceful_shutdown(cancel.clone().cancelled_owned());
         let mut server = api.spawn(std::future::IntoFuture::into_future(server));
         tokio::select! {
             _ = shutdown_signal() => tracing::info!("stop requested"),
@@ -701,6 +782,21 @@ fn run_daemon(args: RunArgs) -> anyhow::Result<()> {
         // Every row queued so far written, every open log flushed and synced.
         if let Some(logs) = &sup.logs {
             logs.finish();
+        }
+        // The recording's last records, its summary and end written (its thread stops); with
+        // each vehicle's clock against ours as TIMESYNC last measured it.
+        if let Some(r) = &recorder {
+            let mut clocks = std::collections::BTreeMap::new();
+            for v in sup.status.borrow().iter() {
+                if let Some(o) = v.clock_offset_s {
+                    clocks.insert(format!("{}.clock_offset_s", v.name), format!("{o:.9}"));
+                }
+                if let Some(rtt) = v.timesync_rtt_ms {
+                    clocks.insert(format!("{}.timesync_rtt_ms", v.name), format!("{rtt:.6}"));
+                }
+            }
+            r.metadata("timesync", clocks);
+            r.close(std::time::Duration::from_secs(10));
         }
         for m in mocks {
             m.stop().await;
@@ -947,6 +1043,174 @@ fn init_logging() {
     }
 }
 
+/// Reads a recording of `fieldpilot run`, refusing another program's or another layout's.
+fn read_recording(file: &std::path::Path) -> anyhow::Result<fieldpilot::record::read::Recording> {
+    let rec = fieldpilot::record::read::read_file(file)?;
+    rec.fieldpilot_meta()
+        .map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
+    if let Some(t) = &rec.truncated {
+        eprintln!(
+            "fieldpilot: warning: {}: {t}; read {} messages before it",
+            file.display(),
+            rec.messages.len()
+        );
+    }
+    Ok(rec)
+}
+
+fn export_csv(file: &std::path::Path, out: Option<PathBuf>) -> anyhow::Result<Vec<PathBuf>> {
+    let rec = read_recording(file)?;
+    let dir = out.unwrap_or_else(|| {
+        file.parent()
+            .map(std::path::Path::to_path_buf)
+            .unwrap_or_default()
+    });
+    let logs = fieldpilot::record::csv::export(&rec, &dir)?;
+    if logs.is_empty() {
+        anyhow::bail!("{}: no flight in it (no take-off)", file.display());
+    }
+    Ok(logs)
+}
+
+fn export_tlog(file: &std::path::Path, out: Option<PathBuf>) -> anyhow::Result<()> {
+    let rec = read_recording(file)?;
+    let dir = out.unwrap_or_else(|| {
+        file.parent()
+            .map(std::path::Path::to_path_buf)
+            .unwrap_or_default()
+    });
+    let stem = file
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "recording".into());
+    let tlogs = fieldpilot::record::tlog::export(&rec, &stem, &dir)?;
+    if tlogs.is_empty() {
+        anyhow::bail!("{}: no vehicle's MAVLink in it", file.display());
+    }
+    for t in tlogs {
+        say!(
+            "{}: {} frames from the vehicle, {} to it",
+            t.path.display(),
+            t.rx_frames,
+            t.tx_frames
+        );
+    }
+    Ok(())
+}
+
+fn run_replay(file: &std::path::Path, sets: &[String], json: bool) -> anyhow::Result<()> {
+    let rec = read_recording(file)?;
+    let started = std::time::Instant::now();
+    let r = fieldpilot::replay::replay(&rec, sets)?;
+    let took = started.elapsed().as_secs_f64();
+    if json {
+        let mut v = serde_json::to_value(&r)?;
+        v["replay_s"] = serde_json::json!(took);
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        say!(
+            "{}: {:.1} s of recording replayed in {took:.2} s ({:.0}x real time): {} mocap messages, {} frames; hash {}",
+            file.display(),
+            r.span_s,
+            r.span_s / took.max(1e-9),
+            r.mocap_messages,
+            r.frames,
+            r.hash
+        );
+        for v in &r.vehicles {
+            say!(
+                "  {}: {} steps, {} flown, {} identical; setpoint difference RMS {:.6} m/s, max {:.6} m/s; fastest setpoint {:.3} m/s recorded, {:.3} m/s replayed",
+                v.name,
+                v.steps,
+                v.flown,
+                v.identical,
+                v.setpoint_diff_rms,
+                v.setpoint_diff_max,
+                v.recorded_speed_max,
+                v.replayed_speed_max
+            );
+        }
+    }
+    match (&r.first_difference, sets.is_empty()) {
+        (Some(d), true) => anyhow::bail!("the replay differs from the recording: {d}"),
+        (Some(d), false) => {
+            if !json {
+                say!("with {}: first difference {d}", sets.join(" "));
+            }
+            Ok(())
+        }
+        (None, _) => Ok(()),
+    }
+}
+
+fn record_info(file: &std::path::Path, json: bool) -> anyhow::Result<()> {
+    let rec = fieldpilot::record::read::read_file(file)?;
+    let meta = rec.fieldpilot_meta().ok();
+    let span = rec
+        .messages
+        .iter()
+        .map(|m| m.log_ns)
+        .fold(None, |acc: Option<(u64, u64)>, t| {
+            Some(acc.map_or((t, t), |(a, b)| (a.min(t), b.max(t))))
+        });
+    let counts = rec.counts();
+    if json {
+        let v = serde_json::json!({
+            "profile": rec.profile,
+            "library": rec.library,
+            "version": meta.and_then(|m| m.get("version")),
+            "complete": rec.complete,
+            "truncated": rec.truncated,
+            "messages": rec.messages.len(),
+            "start_ns": span.map(|s| s.0),
+            "end_ns": span.map(|s| s.1),
+            "channels": counts,
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    say!(
+        "{}: {} messages over {:.1} s, {}",
+        file.display(),
+        rec.messages.len(),
+        span.map_or(0.0, |(a, b)| (b - a) as f64 * 1e-9),
+        match &rec.truncated {
+            None => "complete".to_string(),
+            Some(t) => format!("cut short ({t})"),
+        }
+    );
+    for (topic, n) in counts {
+        let enc = rec
+            .channels
+            .get(&topic)
+            .map(|c| c.encoding.as_str())
+            .unwrap_or("");
+        say!("  {topic:<32} {n:>9}  {enc}");
+    }
+    Ok(())
+}
+
+fn record_recover(file: &std::path::Path, out: Option<PathBuf>) -> anyhow::Result<()> {
+    let out = out.unwrap_or_else(|| {
+        let stem = file
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "recording".into());
+        file.with_file_name(format!("{stem}-recovered.mcap"))
+    });
+    let rec = fieldpilot::record::read::recover(file, &out)?;
+    say!(
+        "{}: {} messages recovered{}",
+        out.display(),
+        rec.messages.len(),
+        rec.truncated
+            .as_deref()
+            .map(|t| format!(" (the original {t})"))
+            .unwrap_or_default()
+    );
+    Ok(())
+}
+
 fn main() -> ExitCode {
     init_logging();
     let cli = Cli::parse();
@@ -956,12 +1220,32 @@ fn main() -> ExitCode {
         Some(Command::Config {
             what: ConfigCommand::Check { file },
         }) => load_daemon_config(&file).map(|c| {
+            for w in c.warnings() {
+                eprintln!("fieldpilot: warning: {w}");
+            }
             say!("{}: ok ({} vehicle(s))", file.display(), c.vehicles.len());
         }),
         Some(Command::Sim(args)) => run_sim(args),
         Some(Command::Report { log, json }) => run_report(&log, json),
         Some(Command::Mock(args)) => run_mock(args),
         Some(Command::Health { api, timeout }) => check_health(&api, timeout),
+        Some(Command::Export {
+            what: ExportCommand::Tlog { file, out },
+        }) => export_tlog(&file, out),
+        Some(Command::Export {
+            what: ExportCommand::Csv { file, out },
+        }) => export_csv(&file, out).map(|logs| {
+            for l in logs {
+                say!("{}", l.display());
+            }
+        }),
+        Some(Command::Replay { file, set, json }) => run_replay(&file, &set, json),
+        Some(Command::Record {
+            what: RecordCommand::Info { file, json },
+        }) => record_info(&file, json),
+        Some(Command::Record {
+            what: RecordCommand::Recover { file, out },
+        }) => record_recover(&file, out),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -152,16 +152,16 @@ pub struct Operation {
 
 fn error_text(code: u16) -> &'static str {
     match code {
-        400 => "malformed: the body is not JSON (or missing: send {}), or a path parameter does not parse",
+        400 => "malformed: the body is not JSON, or a path parameter does not parse",
         401 => "a valid bearer token is required",
         403 => "the request's Origin is not the daemon's own page nor an allowed origin",
         404 => "unknown vehicle, obstacle or target",
-        409 => "not allowed in the current state, or refused by the vehicle",
+        409 => "not allowed in the current state (wrong_state, no_link, no_mocap, target_not_tracked), or refused by the vehicle",
         413 => "the body is larger than 16 KiB",
         415 => "the body must be Content-Type: application/json",
         421 => "the Host header is not a name of this daemon (DNS rebinding guard)",
-        422 => "invalid: unknown fields, wrong types or out-of-range values",
-        503 => "unavailable: no link or no mocap for the vehicle, or the daemon is at its connection or event-stream limit",
+        422 => "invalid: unknown fields, wrong types or out-of-range values; unknown_target names the bodies the mocap knows",
+        503 => "the daemon's own passing state, with Retry-After: the vehicle's pose not settled yet (settling), or at its connection or event-stream limit",
         504 => "the vehicle did not answer",
         _ => "error",
     }
@@ -213,15 +213,25 @@ pub fn document(ops: &[Operation], error_schema: Value, token_required: bool) ->
         };
         responses.insert(status.to_string(), ok);
         for c in error_codes(op, token_required) {
-            responses.insert(
-                c.to_string(),
-                json!({"description": error_text(c), "content": {"application/json": {"schema": error_schema.clone()}}}),
-            );
+            let mut r = json!({"description": error_text(c), "content": {"application/json": {"schema": error_schema.clone()}}});
+            if c == 503 {
+                r["headers"] = json!({"Retry-After": {
+                    "description": "seconds until the passing state is expected to be over",
+                    "required": true,
+                    "schema": {"type": "integer", "minimum": 1},
+                }});
+            }
+            responses.insert(c.to_string(), r);
         }
         let mut o = json!({"summary": op.summary, "responses": responses});
         if let Some(req) = op.request {
+            let schema = req();
+            // A body with nothing to say (`{}`) may be left out.
+            let optional = schema["properties"]
+                .as_object()
+                .is_some_and(serde_json::Map::is_empty);
             o["requestBody"] =
-                json!({"required": true, "content": {"application/json": {"schema": req()}}});
+                json!({"required": !optional, "content": {"application/json": {"schema": schema}}});
         }
         let params: Vec<Value> = op
             .path
@@ -245,7 +255,7 @@ pub fn document(ops: &[Operation], error_schema: Value, token_required: bool) ->
         "info": {
             "title": "fieldpilot",
             "version": env!("CARGO_PKG_VERSION"),
-            "description": "Ground-station daemon: mocap in, ePFC, MAVLink out. Requests that change something are JSON (Content-Type: application/json, {} where there is nothing to say) and need the bearer token when one is configured; requests from another web origin or with a foreign Host name are refused.",
+            "description": "Ground-station daemon: mocap in, ePFC, MAVLink out. Requests that change something are JSON (Content-Type: application/json; an empty body or {} where there is nothing to say) and need the bearer token when one is configured; requests from another web origin or with a foreign Host name are refused.",
         },
         "paths": paths,
     });

@@ -184,11 +184,19 @@ fn cross_site_requests_are_refused_and_change_nothing() {
         );
     }
 
-    // JSON commands need a JSON body: `{}` for those without options.
+    // Commands without options take an empty JSON-typed body as they take `{}`: the answer is
+    // the same (here the landed vehicle's 409 for hover), never a 400 for the missing `{}`.
     for path in [
         "/api/v1/vehicles/drone1/hover",
         "/api/v1/vehicles/drone1/land",
     ] {
+        let (with_braces, _, _) = raw(
+            &d.addr,
+            "POST",
+            path,
+            &["Content-Type: application/json"],
+            "{}",
+        );
         let (code, head, resp) = raw(
             &d.addr,
             "POST",
@@ -196,11 +204,26 @@ fn cross_site_requests_are_refused_and_change_nothing() {
             &["Content-Type: application/json"],
             "",
         );
-        assert_eq!(code, 400, "{path}: {resp}");
-        assert!(json_error(&head, &resp)["message"]
-            .as_str()
-            .unwrap()
-            .contains("{}"));
+        assert_eq!(code, with_braces, "{path}: {resp}");
+        assert_ne!(code, 400, "{path}: {resp}");
+        if code >= 400 {
+            assert_ne!(
+                json_error(&head, &resp)["error"],
+                "malformed",
+                "{path}: {resp}"
+            );
+        }
+        // A body with something in it is still checked.
+        for (body, want) in [("{\"x\": 1}", 422), ("{", 400)] {
+            let (code, _, resp) = raw(
+                &d.addr,
+                "POST",
+                path,
+                &["Content-Type: application/json"],
+                body,
+            );
+            assert_eq!(code, want, "{path} {body}: {resp}");
+        }
     }
 
     // The page's own origin, JSON: accepted (the obstacle is added).

@@ -193,6 +193,13 @@ fn the_demo_flies_through_the_api() {
         ),
         ("POST", "/vehicles/drone1/land", None, 409),
         ("POST", "/vehicles/drone1/hover", None, 409),
+        // A track target the mocap does not know is the client's mistake, whatever the state.
+        (
+            "POST",
+            "/vehicles/drone1/track",
+            Some("{\"target\": {\"body\": \"\"}}"),
+            422,
+        ),
         ("POST", "/vehicles/nobody/land", None, 404),
         ("GET", "/vehicles/nobody", None, 404),
         (
@@ -288,9 +295,10 @@ fn the_demo_flies_through_the_api() {
         })
     });
 
-    // Land.
-    let (code, _) = http(&d, "POST", "/vehicles/drone1/land", None);
-    assert_eq!(code, 200);
+    // Land, with an empty JSON-typed body (as `curl --json ''` or a client with no body sends):
+    // a land is never refused for a missing `{}`.
+    let (code, e) = http(&d, "POST", "/vehicles/drone1/land", Some(""));
+    assert_eq!(code, 200, "{e}");
     let v = wait_for(&d, "landed", 40, |v| v["mode"] == "landed");
     assert_eq!(v["armed"], false);
 }
@@ -324,7 +332,6 @@ fn config_check_accepts_the_shipped_files_and_names_bad_keys() {
     )
     .unwrap();
     assert_eq!(file, fieldpilot::daemon::DaemonConfig::demo());
-    let dir = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR"));
     for (src, key) in [
         ("rate_hz = 5000.0\n[[vehicles]]\nname = \"a\"\n", "rate_hz"),
         (
@@ -354,18 +361,96 @@ fn config_check_accepts_the_shipped_files_and_names_bad_keys() {
             "system 3 is also vehicles[1]",
         ),
     ] {
-        let p = dir.join("bad-daemon.toml");
-        std::fs::write(&p, src).unwrap();
-        let out = std::process::Command::new(env!("CARGO_BIN_EXE_fieldpilot"))
-            .env_remove("FIELDPILOT_API_TOKEN")
-            .args(["config", "check"])
-            .arg(&p)
-            .output()
-            .unwrap();
-        assert!(!out.status.success(), "{src}");
-        let err = String::from_utf8_lossy(&out.stderr);
+        let (ok, err) = config_check("bad-daemon.toml", src);
+        assert!(!ok, "{src}");
         assert!(err.contains(key), "{key} not named: {err}");
     }
+}
+
+/// `config check` on a file: (success, stderr).
+fn config_check(name: &str, toml: &str) -> (bool, String) {
+    let p = common::temp_file(name, toml);
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_fieldpilot"))
+        .env_remove("FIELDPILOT_API_TOKEN")
+        .args(["config", "check"])
+        .arg(&p)
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// A telemetry radio at 57 600 baud carries about 5 kB/s: a setpoint on every frame of a fast rig
+/// and the 30 Hz vision poses do not fit. `config check` accepts the file but says so, with the
+/// rate that fits; at that rate, or on a faster line, it says nothing.
+#[test]
+fn config_check_warns_when_a_serial_link_cannot_carry_the_rates() {
+    let file = |rate: &str, baud: u32| {
+        format!(
+            "{rate}[[mocap.world.bodies]]\nname = \"cf1\"\nrole = \"vehicle\"\n[[vehicles]]\nname = \"cf1\"\nlink.address = \"serial:/dev/ttyUSB0:{baud}\"\n"
+        )
+    };
+    let (ok, err) = config_check("radio.toml", &file("", 57_600));
+    assert!(ok, "{err}");
+    assert!(
+        err.contains("warning:") && err.contains("57600 baud") && err.contains("250 Hz"),
+        "{err}"
+    );
+    let fits: f64 = err
+        .split("set rate_hz to at most ")
+        .nth(1)
+        .and_then(|r| r.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no rate that fits in: {err}"));
+    assert!((10.0..100.0).contains(&fits), "{fits}");
+    let (ok, err) = config_check(
+        "radio-fits.toml",
+        &file(&format!("rate_hz = {fits}\n"), 57_600),
+    );
+    assert!(ok && !err.contains("warning"), "at {fits} Hz: {err}");
+    let (ok, err) = config_check("usb.toml", &file("", 921_600));
+    assert!(ok && !err.contains("warning"), "921600 baud: {err}");
+}
+
+/// Without `[[vehicles]]` the daemon is the lab's world alone (a mocap bridge, a rig check): the
+/// API, the page and the metrics serve the rig's bodies; there is nothing to fly.
+#[test]
+fn a_daemon_without_vehicles_serves_the_world() {
+    let demo = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/default.toml"),
+    )
+    .unwrap();
+    let cfg = demo.split("[[vehicles]]").next().unwrap().to_string();
+    let (ok, err) = config_check("no-vehicles.toml", &cfg);
+    assert!(ok, "{err}");
+    let d = Daemon::with_config("no-vehicles.toml", &cfg);
+    let (code, v) = d.http("GET", "/vehicles", None);
+    assert_eq!((code, v), (200, serde_json::json!([])));
+    let (code, e) = d.http("POST", "/vehicles/drone1/land", Some(""));
+    assert_eq!(
+        (code, e["error"].as_str()),
+        (404, Some("unknown_vehicle")),
+        "{e}"
+    );
+    common::wait_until(
+        "the wand in the world",
+        20,
+        Duration::from_millis(100),
+        || {
+            let (_, w) = d.http("GET", "/world", None);
+            w["bodies"]
+                .as_array()
+                .is_some_and(|b| b.iter().any(|b| b["name"] == "wand"))
+        },
+    );
+    let (code, text) = common::http_text(&d.addr, "GET", "/api/v1/metrics", None);
+    assert_eq!(code, 200);
+    assert!(text.contains("fieldpilot_mocap_frames_total"), "{text}");
+    let (code, page) = common::http_text(&d.addr, "GET", "/", None);
+    assert_eq!(code, 200);
+    assert!(page.contains("<html"), "{page}");
 }
 
 #[test]

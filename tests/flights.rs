@@ -294,6 +294,35 @@ fn failsafes_through_the_api() {
     fault("mocap_dropout", "wand", 2.0);
     let s = ev.mode("drone1", "hovering", 3.0);
     assert_eq!(s.vehicle("drone1")["failsafe"], "target_lost");
+    // While the wand is hidden, tracking it is the vehicle's state (409), not a server error;
+    // an empty or unknown body is the client's mistake (422), naming the bodies the mocap knows.
+    let (code, e) = d.http(
+        "POST",
+        "/vehicles/drone1/track",
+        Some(r#"{"target": {"body": "wand"}}"#),
+    );
+    assert_eq!(
+        (code, e["error"].as_str()),
+        (409, Some("target_not_tracked")),
+        "{e}"
+    );
+    for name in ["", "wnad"] {
+        let (code, e) = d.http(
+            "POST",
+            "/vehicles/drone1/track",
+            Some(&format!(r#"{{"target": {{"body": "{name}"}}}}"#)),
+        );
+        assert_eq!(
+            (code, e["error"].as_str()),
+            (422, Some("unknown_target")),
+            "{e}"
+        );
+        let msg = e["message"].as_str().unwrap_or("");
+        assert!(
+            msg.contains("\"wand\"") && msg.contains("\"drone1\""),
+            "{msg}"
+        );
+    }
     let (code, e) = d.http(
         "POST",
         "/vehicles/drone1/takeoff",
@@ -575,12 +604,31 @@ fn stalled_loop(flavour: &str, land_mode: &str) {
         "the loop's last step {age} s ago, 1.5 s into the stall"
     );
     // The loop is back after 5 s: the vehicle was told to land by its link, and is landing
-    // where it was held.
+    // where it was held. Its held position is the one that stays put for 0.3 s in that mode:
+    // the loop's first steps after the stall read the frames queued in the socket during it,
+    // which show the vehicle still braking (received now, so `mocap.age_s` cannot tell them).
+    let still = std::cell::Cell::new(None::<(Instant, [f64; 3])>);
     let back = ev.until(
-        &format!("the vehicle in {land_mode}, from its own heartbeat"),
+        &format!("the vehicle in {land_mode}, from its own heartbeat, standing still"),
         15.0,
         |_| {},
-        |s| s.vehicle("drone1")["vehicle_mode"] == land_mode,
+        |s| {
+            if s.vehicle("drone1")["vehicle_mode"] != land_mode {
+                return false;
+            }
+            let Some(p) = s.pos("drone1") else {
+                return false;
+            };
+            match still.get() {
+                Some((t, q)) if ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt() < 0.03 => {
+                    s.t.duration_since(t) >= Duration::from_millis(300)
+                }
+                _ => {
+                    still.set(Some((s.t, p)));
+                    false
+                }
+            }
+        },
     );
     let p1 = back.pos("drone1").unwrap();
     let moved = ((p1[0] - p0[0]).powi(2) + (p1[1] - p0[1]).powi(2)).sqrt();
@@ -628,7 +676,7 @@ fn a_decimating_loop_times_its_reaction_from_the_first_frame_it_skipped() {
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/default.toml"),
     )
     .unwrap()
-    .replacen("rate_hz = 50.0", "rate_hz = 20.0", 1);
+    .replacen("rate_hz = 250.0", "rate_hz = 20.0", 1);
     assert!(
         cfg.contains("rate_hz = 20.0"),
         "the demo config's rate line"

@@ -180,6 +180,7 @@ async fn takeoff_track_a_target_at_a_standoff_then_land_and_mocap_loss_lands() {
         fence: None,
         log_dir: Some(std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("lab-logs")),
         log_meta: serde_json::json!({"test": "lab"}).into(),
+        rec: None,
     };
     let sup = tick::spawn(
         vec![(setup, link)],

@@ -1008,15 +1008,24 @@ async fn a_udpin_link_is_pinned_to_its_vehicle_and_spoofing_neither_diverts_nor_
 
 /// A hand-made ArduPilot on a raw socket, heartbeating in `version` at 5 Hz to a link that
 /// sends to it: returns its socket, the link, the link's address and the heartbeat task.
-async fn hand_made_ardupilot(
-    version: MavlinkVersion,
-    cancel: &CancellationToken,
-) -> (
+async fn hand_made_ardupilot(version: MavlinkVersion, cancel: &CancellationToken) -> HandMade {
+    hand_made(version, MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA, cancel).await
+}
+
+/// A hand-made vehicle: its raw socket, the link to it, the link's address, its heartbeat task.
+type HandMade = (
     std::sync::Arc<tokio::net::UdpSocket>,
     LinkHandle,
     SocketAddr,
     tokio::task::JoinHandle<()>,
-) {
+);
+
+/// The same for any autopilot.
+async fn hand_made(
+    version: MavlinkVersion,
+    autopilot: MavAutopilot,
+    cancel: &CancellationToken,
+) -> HandMade {
     let raw = std::sync::Arc::new(tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap());
     let link = link_to(raw.local_addr().unwrap(), cancel).await;
     let mut hb = Vec::new();
@@ -1031,7 +1040,7 @@ async fn hand_made_ardupilot(
         &MavMessage::HEARTBEAT(HEARTBEAT_DATA {
             custom_mode: 0,
             mavtype: MavType::MAV_TYPE_QUADROTOR,
-            autopilot: MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+            autopilot,
             base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
             system_status: MavState::MAV_STATE_STANDBY,
             mavlink_version: 3,
@@ -1303,6 +1312,75 @@ async fn a_stale_parameter_value_does_not_refuse_a_write() {
         }
     );
     assert_eq!(written(&writes), 4, "the default four attempts");
+    beat.abort();
+    cancel.cancel();
+}
+
+/// PX4 takes its take-off height from MIS_TAKEOFF_ALT, which the link writes before NAV_TAKEOFF.
+/// A PX4 that never confirms the write: the take-off is not sent, and what the operator is told
+/// names the parameter (not "the vehicle did not answer the take-off", which sends a user looking
+/// at the wrong command).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_takeoff_whose_height_parameter_is_not_confirmed_names_it() {
+    use fieldpilot::supervisor::tick::RequestError;
+    let cancel = CancellationToken::new();
+    let (raw, link, gcs, beat) =
+        hand_made(MavlinkVersion::V2, MavAutopilot::MAV_AUTOPILOT_PX4, &cancel).await;
+    let mut st = link.state.clone();
+    until(&mut st, "vehicle detected", 5, |s| s.connected).await;
+    // The vehicle reads everything and answers nothing; it counts the writes and take-offs.
+    let parser = fieldpilot::link::udp::Udp::open(&format!("udpout:{gcs}"), None)
+        .unwrap()
+        .unwrap();
+    let seen = std::sync::Arc::new(std::sync::Mutex::new((0usize, 0usize)));
+    let task = {
+        let (raw, seen) = (raw.clone(), seen.clone());
+        tokio::spawn(async move {
+            let mut buf = vec![0u8; 2048];
+            while let Ok((n, from)) = raw.recv_from(&mut buf).await {
+                for (_, m) in parser.parse(&buf[..n], from).messages {
+                    let mut s = seen.lock().unwrap();
+                    match m {
+                        MavMessage::PARAM_SET(p)
+                            if p.param_id.to_str().unwrap() == "MIS_TAKEOFF_ALT" =>
+                        {
+                            s.0 += 1
+                        }
+                        MavMessage::COMMAND_LONG(c)
+                            if c.command
+                                == mavlink::dialects::common::MavCmd::MAV_CMD_NAV_TAKEOFF =>
+                        {
+                            s.1 += 1
+                        }
+                        _ => {}
+                    }
+                }
+            }
+        })
+    };
+    let outcome = link
+        .command(VehicleCommand::Takeoff { altitude_m: 1.2 })
+        .await;
+    task.abort();
+    let CommandOutcome::ParamNotSet { name, outcome: why } = &outcome else {
+        panic!("{outcome:?}");
+    };
+    assert_eq!(*name, "MIS_TAKEOFF_ALT");
+    assert_eq!(**why, CommandOutcome::TimedOut { attempts: 4 });
+    assert_eq!(
+        *seen.lock().unwrap(),
+        (4, 0),
+        "four writes, no take-off sent"
+    );
+    let told = RequestError::Command {
+        command: "the take-off",
+        outcome,
+    }
+    .to_string();
+    assert_eq!(
+        told,
+        "the vehicle did not confirm the parameter MIS_TAKEOFF_ALT (4 attempts), so the take-off was not sent"
+    );
     beat.abort();
     cancel.cancel();
 }

@@ -2,8 +2,9 @@
 //! token: it reads `/api/v1/openapi.json`, generates requests from it (examples, coverage,
 //! fuzzing and stateful phases, bounded), and checks that no request is answered with an
 //! undocumented server error, that every status, content type and response body is the one the
-//! document states. The event stream is left out (it never ends). The 503/504 the vehicle
-//! commands answer by design are allowed in `tests/schemathesis/schemathesis.toml`.
+//! document states, and that a 503 carries its `Retry-After`. The event stream is left out (it
+//! never ends). The only 5xx allowed (`tests/schemathesis/schemathesis.toml`) is the documented
+//! 503 with `Retry-After`, for the daemon's own passing state: a client's mistake is a 4xx.
 //!
 //! Needs `st` from schemathesis 4.32.5 beside `FIELDPILOT_PEER_PYTHON` (else on PATH);
 //! `FIELDPILOT_SCHEMATHESIS_TESTS=1` (CI) makes it mandatory, elsewhere it says loudly that it
@@ -57,7 +58,7 @@ fn run(st: &PathBuf, token: Option<&str>) {
         .arg(format!("http://{}/api/v1/openapi.json", d.addr))
         .args([
             "--checks",
-            "not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance",
+            "not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance,response_headers_conformance",
             "--exclude-path",
             "/api/v1/events",
             "--max-examples",

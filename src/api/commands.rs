@@ -22,7 +22,7 @@ crate::api_type! {
 }
 
 crate::api_type! {
-    /// `POST …/hover` and `…/land`: no body, or `{}`.
+    /// `POST …/hover` and `…/land`: an empty body, or `{}`.
     #[derive(Deserialize)]
     #[serde(deny_unknown_fields)]
     pub(super) struct Empty {}
@@ -39,6 +39,74 @@ crate::api_type! {
 
 /// Wraps the command routes (`POST /vehicles/{name}/{command}`): a refused command is logged,
 /// counted by error code (`/metrics`) and broadcast as an SSE `rejected` event, in one place.
+/// Records every request that may change state (any method but GET, HEAD, OPTIONS) in the
+/// session recording, on `/api/requests`: method, path, body, the answer's status and body,
+/// and who sent it. The body is read here whole (at most the API's 16 KiB limit, or 413).
+pub(super) async fn record_requests(
+    State(st): State<Running>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    use axum::http::Method;
+    let Some(chan) = st.requests_chan.clone() else {
+        return next.run(req).await;
+    };
+    if matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS) {
+        return next.run(req).await;
+    }
+    let at = std::time::Instant::now();
+    let method = req.method().to_string();
+    let path = req.uri().path().to_string();
+    let remote = req
+        .extensions()
+        .get::<axum::extract::ConnectInfo<super::guard::Remote>>()
+        .map(|c| c.0 .0.to_string())
+        .unwrap_or_default();
+    let (head, body) = req.into_parts();
+    let body = match axum::body::to_bytes(body, 16 * 1024).await {
+        Ok(b) => b,
+        Err(_) => {
+            let e = ApiError::new(
+                StatusCode::PAYLOAD_TOO_LARGE,
+                "body_too_large",
+                "the request body is over 16 KiB",
+            );
+            chan.log(
+                at,
+                crate::record::Payload::Json(serde_json::json!({
+                    "method": method, "path": path, "body": "", "status": 413,
+                    "response": "", "remote": remote,
+                })),
+            );
+            return axum::response::IntoResponse::into_response(e);
+        }
+    };
+    let resp = next
+        .run(axum::extract::Request::from_parts(
+            head,
+            axum::body::Body::from(body.clone()),
+        ))
+        .await;
+    let (rhead, rbody) = resp.into_parts();
+    // Our own answers are small JSON; a larger one is passed on unrecorded.
+    let rbytes = match axum::body::to_bytes(rbody, 64 * 1024).await {
+        Ok(b) => b,
+        Err(_) => axum::body::Bytes::new(),
+    };
+    chan.log(
+        at,
+        crate::record::Payload::Json(serde_json::json!({
+            "method": method,
+            "path": path,
+            "body": String::from_utf8_lossy(&body),
+            "status": rhead.status.as_u16(),
+            "response": String::from_utf8_lossy(&rbytes),
+            "remote": remote,
+        })),
+    );
+    Response::from_parts(rhead, axum::body::Body::from(rbytes))
+}
+
 pub(super) async fn note_rejections(
     State(st): State<Running>,
     req: axum::extract::Request,

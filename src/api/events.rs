@@ -3,7 +3,6 @@
 use super::Running;
 use super::*;
 use axum::extract::State;
-use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use serde_json::{json, Value};
 
@@ -34,13 +33,13 @@ pub(super) async fn events(State(st): State<Running>) -> Response {
             max = st.max_event_streams,
             "refusing an event stream: at [api] max_event_streams"
         );
-        return ApiError::new(
-            StatusCode::SERVICE_UNAVAILABLE,
+        return ApiError::retry_after(
             "too_many_event_streams",
             format!(
                 "at most {} event streams are served at once ([api] max_event_streams)",
                 st.max_event_streams
             ),
+            1,
         )
         .into_response();
     }

@@ -372,6 +372,18 @@ impl tokio::io::AsyncWrite for Counted {
 
 const BUSY: &[u8] = b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\nConnection: close\r\nRetry-After: 1\r\nContent-Length: 78\r\n\r\n{\"error\":\"too_many_connections\",\"message\":\"the daemon is at its connection limit\"}";
 
+/// The address a request's connection came from (axum's `ConnectInfo` for [`LimitedListener`]).
+#[derive(Clone, Copy, Debug)]
+pub struct Remote(pub std::net::SocketAddr);
+
+impl axum::extract::connect_info::Connected<axum::serve::IncomingStream<'_, LimitedListener>>
+    for Remote
+{
+    fn connect_info(stream: axum::serve::IncomingStream<'_, LimitedListener>) -> Remote {
+        Remote(*stream.remote_addr())
+    }
+}
+
 impl axum::serve::Listener for LimitedListener {
     type Io = Counted;
     type Addr = std::net::SocketAddr;

@@ -170,14 +170,52 @@ fn write_vehicle_metrics(x: &mut Exposition, st: &Running) {
     }
 }
 
+/// The session recording's state and counters.
+fn write_record_metrics(x: &mut Exposition, st: &Running) {
+    let Some(r) = &st.recorder else {
+        return;
+    };
+    let rs = r.status();
+    x.single(
+        "fieldpilot_recording",
+        "gauge",
+        "1 while the session is recorded; 0 once a write failed (the flight goes on unrecorded) or the file is closed",
+        u8::from(rs.state == crate::record::RecordState::Recording),
+    );
+    x.single(
+        "fieldpilot_record_messages_total",
+        "counter",
+        "messages written to the session recording",
+        rs.messages,
+    );
+    x.single(
+        "fieldpilot_record_dropped_total",
+        "counter",
+        "records lost: the recording queue was full (the disk not keeping up), or the recording had stopped",
+        rs.dropped,
+    );
+    x.single(
+        "fieldpilot_record_bytes",
+        "gauge",
+        "bytes the session's recording files hold (at the last closed chunk)",
+        rs.bytes,
+    );
+}
+
 /// The loop: period, jitter, clock lateness, step work, flight-log drops, mocap → setpoint.
 fn write_loop_metrics(x: &mut Exposition, st: &Running) {
     let sup = &st.supervisor;
     x.single(
         "fieldpilot_tick_period_seconds",
         "gauge",
-        "the control period, 1 / rate_hz",
+        "the shortest control period, 1 / rate_hz",
         sup.period_s,
+    );
+    x.single(
+        "fieldpilot_tick_step_interval_seconds",
+        "gauge",
+        "the interval the control steps run at now: the mocap's frame interval (a step on every frame), or the period when the mocap is faster than rate_hz",
+        sup.step_interval_s(),
     );
     x.single(
         "fieldpilot_tick_step_threads",
@@ -199,6 +237,7 @@ fn write_loop_metrics(x: &mut Exposition, st: &Running) {
         "vehicle steps run by the loop thread's stepping threads (step_threads > 1), not by the loop thread",
         sup.helper_steps.load(std::sync::atomic::Ordering::Relaxed),
     );
+    write_record_metrics(x, st);
     x.single(
         "fieldpilot_loop_realtime_priority",
         "gauge",

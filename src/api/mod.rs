@@ -1,8 +1,10 @@
 //! The HTTP API (axum), JSON under `/api/v1`. Handlers are thin: they parse, call the
 //! supervisor, and map its typed errors to status codes with a JSON body
-//! `{"error": "<code>", "message": "…"}` — 400 malformed, 422 invalid, 401 missing token, 404
-//! unknown vehicle, 409 wrong state or refused by the vehicle, 503 no link / no mocap, 504 the
-//! vehicle did not answer. Request bodies are limited to 16 KiB.
+//! `{"error": "<code>", "message": "…"}` — 400 malformed, 422 invalid or unknown target, 401
+//! missing token, 404 unknown vehicle, 409 wrong state, no link, no mocap, target not tracked or
+//! refused by the vehicle, 503 with `Retry-After` only for the daemon's own passing state (the pose
+//! not settled yet, a connection or stream limit), 504 the vehicle did not answer. Request bodies
+//! are limited to 16 KiB.
 
 mod commands;
 mod error;
@@ -97,21 +99,46 @@ fn authorize(state: &Running, headers: &HeaderMap) -> Result<(), ApiError> {
 
 const MOCAP_TIMEOUT_S: f64 = 0.25;
 
-async fn health() -> Json<Health> {
+async fn health(axum::extract::State(st): axum::extract::State<Running>) -> Json<Health> {
+    let recording = match &st.recorder {
+        None => RecordingView {
+            state: "off".into(),
+            path: None,
+            files: Vec::new(),
+            messages: 0,
+            dropped: 0,
+            bytes: 0,
+            error: None,
+        },
+        Some(r) => {
+            let s = r.status();
+            let shown = |p: &std::path::Path| p.display().to_string();
+            RecordingView {
+                state: serde_json::to_value(&s.state)
+                    .ok()
+                    .and_then(|v| v.as_str().map(str::to_string))
+                    .unwrap_or_default(),
+                path: s.path.as_deref().map(shown),
+                files: s.files.iter().map(|p| shown(p)).collect(),
+                messages: s.messages,
+                dropped: s.dropped,
+                bytes: s.bytes,
+                error: s.error,
+            }
+        }
+    };
     Json(Health {
         status: "ok".into(),
+        recording,
     })
 }
 
-/// `{}`: commands without options still carry a JSON body, so that no HTML form or
-/// `text/plain` request can send them.
+/// A command without options: an empty body or `{}`. The content-type check (every POST is
+/// `application/json`, [`guard`]) is what keeps HTML forms and `text/plain` requests out; an empty
+/// JSON-typed body adds no risk, and a land is never refused for a missing `{}`.
 fn no_body(body: &Bytes) -> Result<(), ApiError> {
     if body.iter().all(|b| b.is_ascii_whitespace()) {
-        return Err(ApiError::new(
-            StatusCode::BAD_REQUEST,
-            "malformed",
-            "a JSON body is required: {} for a command without options",
-        ));
+        return Ok(());
     }
     parse::<Empty>(body).map(|_| ())
 }
@@ -161,6 +188,10 @@ pub fn app(state: Running) -> Router {
         .route("/api/v1/openapi.json", get(openapi_json))
         .fallback(not_found)
         .layer(DefaultBodyLimit::max(16 * 1024))
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            record_requests,
+        ))
         .layer(axum::middleware::from_fn_with_state(guard, guard::guard))
         .with_state(state)
 }
@@ -169,5 +200,26 @@ crate::api_type! {
     #[derive(Serialize)]
     struct Health {
         status: String,
+        /// The session recording.
+        recording: RecordingView,
+    }
+}
+
+crate::api_type! {
+    /// The session recording (`[record]`, docs/recording.md).
+    #[derive(Serialize)]
+    struct RecordingView {
+        /// `off` (`[record] enabled = false`), `recording`, `failed` (a write failed: the
+        /// flight goes on unrecorded; `error` says why), `closed`.
+        state: String,
+        /// The file being written.
+        path: Option<String>,
+        /// This session's files in order (a new one past `max_bytes`).
+        files: Vec<String>,
+        messages: u64,
+        /// Records lost: the queue was full, or the recording had stopped.
+        dropped: u64,
+        bytes: u64,
+        error: Option<String>,
     }
 }

@@ -156,7 +156,7 @@ fn vehicle_operations() -> Vec<crate::openapi::Operation> {
         Op {
             method: "post",
             path: "/vehicles/{name}/hover",
-            summary: "hold the current position (body {})",
+            summary: "hold the current position (an empty body or {})",
             request: Some(schema_of::<Empty>),
             reply: J(200, schema_of::<VehicleView>),
             errors: cmd,
@@ -164,7 +164,7 @@ fn vehicle_operations() -> Vec<crate::openapi::Operation> {
         Op {
             method: "post",
             path: "/vehicles/{name}/land",
-            summary: "land; answers once the vehicle accepted (body {})",
+            summary: "land; answers once the vehicle accepted (an empty body or {})",
             request: Some(schema_of::<Empty>),
             reply: J(200, schema_of::<VehicleView>),
             errors: cmd,

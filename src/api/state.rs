@@ -56,4 +56,8 @@ pub struct Running {
     pub mocap_read_waits: std::sync::Arc<crate::timing::Samples>,
     /// How much later than the fastest frames mocap frames arrived, by the source's own clock.
     pub mocap_arrival_jitter: std::sync::Arc<crate::timing::Samples>,
+    /// The session recording (`None`: `[record] enabled = false`, or its thread did not start).
+    pub recorder: Option<crate::record::Recorder>,
+    /// Its `/api/requests` channel.
+    pub requests_chan: Option<crate::record::Chan>,
 }

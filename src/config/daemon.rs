@@ -207,12 +207,21 @@ crate::api_type! {
     }
 }
 
+/// Above this many vehicles, `config check` warns that recording everything costs the loop
+/// (measured at 500 on the 2-core CI machine: docs/performance.md).
+pub const RECORD_WHOLE_FLEET: usize = 100;
+
+/// `rate_hz` by default: every frame of a 100, 120 or 240 Hz rig is stepped.
+pub const DEFAULT_RATE_HZ: f64 = 250.0;
+
 /// The daemon's whole configuration.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DaemonConfig {
     pub api: ApiConfig,
-    /// Supervisor rate, Hz (10–500).
+    /// The most control steps a second, Hz (10–500; default 250): the loop steps on every mocap
+    /// frame up to this rate, and decimates a faster rig evenly to it. Lower it below the rig's
+    /// rate only to save CPU: a pose change in a skipped frame waits for the next stepped one.
     pub rate_hz: f64,
     /// No longer used (0–2000 still accepted so older files load): the loop once spun this long
     /// before each tick; it is now woken by each mocap frame and nothing spins.
@@ -222,15 +231,18 @@ pub struct DaemonConfig {
     /// `CAP_SYS_NICE` or an `RLIMIT_RTPRIO` at least this high (systemd `LimitRTPRIO=`); when
     /// the OS refuses, the daemon says so and runs at normal priority.
     pub realtime_priority: Option<u8>,
-    /// The most threads a control step runs its vehicles on (1–64; default 1, the loop thread
-    /// alone): a fleet of at least 64 is split in equal parts of at least 32, the first on the
-    /// loop thread, each other on a thread of the step's own, joined before the step ends.
-    pub step_threads: u8,
+    /// The most threads a control step runs its vehicles on (1–64; default: the machine's cores,
+    /// at most 64): a fleet of at least 64 is split in equal parts of at least 32, the first on
+    /// the loop thread, each other on a thread of the step's own, joined before the step ends.
+    /// A smaller fleet steps on the loop thread alone whatever this says.
+    pub step_threads: Option<u8>,
     pub mocap: MocapConfig,
     pub vehicles: Vec<VehicleEntry>,
     pub mock: MockConfig,
     /// Flight logs go here (one CSV + JSON per vehicle per flight); none without it.
     pub log_dir: Option<std::path::PathBuf>,
+    /// The session recording (MCAP): on by default.
+    pub record: crate::record::RecordConfig,
     /// The lab's box geofence, NED (m), shared by every vehicle: the controller brakes at its
     /// walls and a vehicle found outside it hovers at the nearest point inside.
     pub geofence: Option<Fence>,
@@ -242,14 +254,15 @@ impl Default for DaemonConfig {
     fn default() -> Self {
         DaemonConfig {
             api: ApiConfig::default(),
-            rate_hz: 50.0,
+            rate_hz: DEFAULT_RATE_HZ,
             tick_spin_us: 250.0,
             realtime_priority: None,
-            step_threads: 1,
+            step_threads: None,
             mocap: MocapConfig::default(),
             vehicles: Vec::new(),
             mock: MockConfig::default(),
             log_dir: None,
+            record: crate::record::RecordConfig::default(),
             geofence: None,
             waypoints: None,
         }
@@ -367,7 +380,7 @@ impl DaemonConfig {
                 "must be 1 to 99 (SCHED_FIFO), or left out for normal scheduling",
             ));
         }
-        if !(1..=64).contains(&self.step_threads) {
+        if self.step_threads.is_some_and(|n| !(1..=64).contains(&n)) {
             return Err(ParamError::new("step_threads", "must be 1 to 64"));
         }
         if !(0.0..=2000.0).contains(&self.tick_spin_us) {
@@ -376,15 +389,39 @@ impl DaemonConfig {
         Ok(())
     }
 
+    /// `step_threads`, or the machine's cores (at most 64) when it is not set.
+    pub fn step_threads(&self) -> usize {
+        self.step_threads.map_or_else(
+            || std::thread::available_parallelism().map_or(1, |n| n.get().min(64)),
+            usize::from,
+        )
+    }
+
+    /// What a valid configuration may still get wrong, one sentence each: a serial link whose
+    /// baud rate cannot carry the setpoints (up to one a control step) and the vision poses
+    /// (30 Hz), with what fits; a fleet too large to record whole on a small machine.
+    /// `config check` prints them; the daemon logs them at start.
+    pub fn warnings(&self) -> Vec<String> {
+        let mut w: Vec<String> = self
+            .vehicles
+            .iter()
+            .filter_map(|v| serial_budget_warning(&v.name, v, self.rate_hz))
+            .collect();
+        if self.record.enabled && self.vehicles.len() > RECORD_WHOLE_FLEET {
+            w.push(format!(
+                "[record] is on for {} vehicles: on a 2-core machine the recording of 500 doubled the control step's p99 (5.2 → 11.5 ms) and lost 13 % of its records (docs/performance.md); lower record.scene_hz, or set record.enabled = false",
+                self.vehicles.len()
+            ));
+        }
+        w
+    }
+
     pub fn validate(&self) -> Result<(), ParamError> {
         self.check_loop()?;
         self.mocap.validate()?;
-        if self.vehicles.is_empty() {
-            return Err(ParamError::new(
-                "vehicles",
-                "at least one [[vehicles]] entry",
-            ));
-        }
+        self.record.validate()?;
+        // No [[vehicles]] is a daemon of the world alone (a mocap bridge, a rig check): the
+        // world, the page, the API and the metrics, nothing to fly.
         for (i, v) in self.vehicles.iter().enumerate() {
             let k = format!("vehicles[{i}]");
             if v.name.is_empty()
@@ -465,6 +502,42 @@ impl DaemonConfig {
     }
 }
 
+/// The baud rate of a `serial:PATH:BAUD` link address.
+pub fn serial_baud(address: &str) -> Option<u32> {
+    let rest = address.strip_prefix("serial:")?;
+    rest.rsplit_once(':')?.1.trim().parse().ok()
+}
+
+/// A serial link's budget: 8N1 carries baud / 10 bytes a second; the setpoints (one a step, at
+/// most `rate_hz` a second), the vision poses (30 Hz) and a tenth for heartbeats, TIMESYNC and
+/// commands must fit in it. `None` when it fits or the link is not serial.
+fn serial_budget_warning(name: &str, v: &VehicleEntry, rate_hz: f64) -> Option<String> {
+    use crate::link::codec::{external_pose_frame_len, setpoint_frame_len};
+    let baud = serial_baud(&v.link.address)?;
+    let signed = v.link.signing_key_file.is_some();
+    let flavour = v.link.flavour.unwrap_or(v.flavour);
+    let capacity = f64::from(baud) / 10.0 * 0.9;
+    let setpoint = setpoint_frame_len(signed) as f64;
+    let pose_hz = crate::supervisor::tick::POSE_FORWARD_HZ;
+    let pose = external_pose_frame_len(flavour, signed) as f64 * pose_hz;
+    let need = setpoint * rate_hz + pose;
+    if need <= capacity {
+        return None;
+    }
+    let fits = ((capacity - pose) / setpoint).floor();
+    let advice = if fits >= 10.0 {
+        format!("set rate_hz to at most {fits} (the rig is then decimated to it) or raise the baud rate")
+    } else {
+        let min_baud = ((setpoint * 10.0 + pose) / 0.9 * 10.0).ceil();
+        format!(
+            "the vision poses alone need {pose:.0} B/s: raise the baud rate to at least {min_baud} (for rate_hz = 10)"
+        )
+    };
+    Some(format!(
+        "vehicles {name:?}: its serial link at {baud} baud carries about {capacity:.0} B/s, but the setpoints at up to {rate_hz} Hz ({setpoint:.0} B each) and the {flavour:?} vision poses at {pose_hz} Hz need up to {need:.0} B/s: {advice}"
+    ))
+}
+
 /// Why a configured host or origin is not usable.
 fn check_host_entry(h: &str) -> Result<(), String> {
     if h.is_empty() || h.contains(['/', ':', ' ']) {
@@ -503,5 +576,26 @@ mod tests {
         for bad in ["dash.lab", "http://", "http://x/path", "ftp://x"] {
             assert!(check_origin_entry(bad).is_err(), "{bad}");
         }
+    }
+
+    #[test]
+    fn a_large_fleet_recorded_whole_is_warned_about() {
+        let mut cfg = DaemonConfig::demo();
+        assert!(cfg.warnings().is_empty(), "{:?}", cfg.warnings());
+        let one = cfg.vehicles[0].clone();
+        cfg.vehicles = (0..=RECORD_WHOLE_FLEET)
+            .map(|i| VehicleEntry {
+                name: format!("d{i}"),
+                ..one.clone()
+            })
+            .collect();
+        let w = cfg.warnings();
+        assert!(
+            w.iter()
+                .any(|w| w.contains("[record] is on for 101 vehicles")),
+            "{w:?}"
+        );
+        cfg.record.enabled = false;
+        assert!(cfg.warnings().is_empty());
     }
 }

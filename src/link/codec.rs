@@ -120,6 +120,27 @@ pub fn velocity_setpoint(
     ))
 }
 
+/// A MAVLink 2 frame's bytes around its payload: 10 of header, 2 of checksum, and 13 of
+/// signature when signed.
+pub fn frame_overhead(signed: bool) -> usize {
+    12 + if signed { 13 } else { 0 }
+}
+
+/// The most bytes a velocity setpoint (SET_POSITION_TARGET_LOCAL_NED) takes on the wire
+/// (MAVLink 2 trims a payload's trailing zeros: often fewer).
+pub fn setpoint_frame_len(signed: bool) -> usize {
+    SET_POSITION_TARGET_LOCAL_NED_DATA::ENCODED_LEN + frame_overhead(signed)
+}
+
+/// The most bytes the vehicle's mocap pose ([`external_pose`]) takes on the wire.
+pub fn external_pose_frame_len(flavour: Flavour, signed: bool) -> usize {
+    let payload = match flavour {
+        Flavour::Px4 => VISION_POSITION_ESTIMATE_DATA::ENCODED_LEN,
+        Flavour::Ardupilot => ODOMETRY_DATA::ENCODED_LEN,
+    };
+    payload + frame_overhead(signed)
+}
+
 /// The vehicle's own mocap pose for its EKF: VISION_POSITION_ESTIMATE for PX4, ODOMETRY for
 /// ArduPilot (its preferred input).
 ///
@@ -419,9 +440,23 @@ pub enum CommandOutcome {
     },
     /// No vehicle, or the link is down.
     NoLink,
+    /// A parameter the command needs was not confirmed first (PX4's take-off height,
+    /// MIS_TAKEOFF_ALT), so the command itself was not sent: `outcome` is the write's.
+    ParamNotSet {
+        name: &'static str,
+        outcome: Box<CommandOutcome>,
+    },
 }
 
 impl CommandOutcome {
+    /// The outcome behind a parameter's (what the vehicle did: refused, did not answer, …).
+    pub fn root(&self) -> &CommandOutcome {
+        match self {
+            CommandOutcome::ParamNotSet { outcome, .. } => outcome.root(),
+            o => o,
+        }
+    }
+
     pub fn from_result(r: MavResult, reason: Option<String>) -> CommandOutcome {
         match r {
             MavResult::MAV_RESULT_ACCEPTED => CommandOutcome::Accepted,

@@ -293,6 +293,22 @@ pub struct LinkHandle {
 }
 
 impl LinkHandle {
+    /// A handle with no session behind it (`fieldpilot replay`): what is written to it goes
+    /// nowhere, its state is the default (disconnected).
+    pub fn detached() -> LinkHandle {
+        let (requests, _) = mpsc::channel(1);
+        let (setpoint, _) = watch::channel(None);
+        let (_, state) = watch::channel(LinkState::default());
+        LinkHandle {
+            requests,
+            setpoint: Arc::new(setpoint),
+            state,
+            latency: Default::default(),
+            direct: None,
+            loop_seen: Default::default(),
+        }
+    }
+
     /// The control loop stepped this vehicle at `at_ns` ([`super::timesync::now_ns`]; every
     /// step, whatever its mode): the session's watchdog on the loop (see [`LOOP_STALL_S`])
     /// starts with the first.
@@ -311,9 +327,17 @@ impl LinkHandle {
                 .is_some_and(|t| t.flavour == Flavour::Px4);
             if px4 {
                 // PX4 takes the height from MIS_TAKEOFF_ALT (NAV_TAKEOFF's p7 would be AMSL).
-                let set = self.set_param("MIS_TAKEOFF_ALT", altitude_m as f32).await;
-                if set != CommandOutcome::Accepted {
-                    return set;
+                let name = "MIS_TAKEOFF_ALT";
+                let set = self.set_param(name, altitude_m as f32).await;
+                match set {
+                    CommandOutcome::Accepted => {}
+                    CommandOutcome::NoLink => return set,
+                    other => {
+                        return CommandOutcome::ParamNotSet {
+                            name,
+                            outcome: Box::new(other),
+                        }
+                    }
                 }
             }
         }
@@ -433,6 +457,17 @@ impl LinkHandle {
 /// Connects to `cfg.address` and runs the session until `cancel` fires. `udpin:`/`udpout:` use
 /// the link's own UDP transport ([`super::udp`]); TCP and serial the crate's.
 pub async fn spawn(cfg: LinkConfig, cancel: CancellationToken) -> std::io::Result<LinkHandle> {
+    spawn_recorded(cfg, cancel, None).await
+}
+
+/// [`spawn`], recording the link's traffic into `rec` (from the vehicle, to it): raw datagrams
+/// on UDP; on TCP and serial each frame as the crate parsed it or is given it, encoded again
+/// (MAVLink 2, unsigned: the same bytes but for a signature).
+pub async fn spawn_recorded(
+    cfg: LinkConfig,
+    cancel: CancellationToken,
+    rec: Option<(crate::record::Chan, crate::record::Chan)>,
+) -> std::io::Result<LinkHandle> {
     let signing = match &cfg.signing_key_file {
         Some(path) => Some(mavlink::SigningConfig::new(
             read_signing_key(path)?,
@@ -446,7 +481,7 @@ pub async fn spawn(cfg: LinkConfig, cancel: CancellationToken) -> std::io::Resul
         &cfg.address,
         signing.clone().map(mavlink::SigningData::from_config),
     ) {
-        let udp = udp?.with_identity(
+        let udp = udp?.with_recording(rec).with_identity(
             cfg.target_system,
             Duration::from_secs_f64(cfg.link_timeout_s.max(0.1)),
         );
@@ -457,6 +492,7 @@ pub async fn spawn(cfg: LinkConfig, cancel: CancellationToken) -> std::io::Resul
         address: cfg.address.clone(),
         signing,
         current: std::sync::RwLock::new(Arc::new(conn)),
+        rec,
     };
     Ok(spawn_conn(cfg, Conn::Crate(Arc::new(reopening)), cancel))
 }
@@ -477,6 +513,7 @@ pub fn spawn_on(
         address: cfg.address.clone(),
         signing,
         current: std::sync::RwLock::new(Arc::new(conn)),
+        rec: None,
     };
     spawn_conn(cfg, Conn::Crate(Arc::new(reopening)), cancel)
 }
@@ -499,6 +536,15 @@ struct Reopening {
     address: String,
     signing: Option<mavlink::SigningConfig>,
     current: std::sync::RwLock<Arc<mavlink::AsyncConnection<MavMessage>>>,
+    /// The recording's channels (from the vehicle, to it).
+    rec: Option<(crate::record::Chan, crate::record::Chan)>,
+}
+
+/// A frame encoded again for the recording (MAVLink 2, unsigned).
+fn frame_bytes(header: &MavHeader, m: &MavMessage) -> Vec<u8> {
+    let mut out = Vec::with_capacity(64);
+    let _ = mavlink::write_versioned_msg(&mut out, mavlink::MavlinkVersion::V2, *header, m);
+    out
 }
 
 impl Reopening {
@@ -660,7 +706,13 @@ enum Conn {
 impl Conn {
     async fn send(&self, header: &MavHeader, m: &MavMessage) -> bool {
         match self {
-            Conn::Crate(c) => c.get().send(header, m).await.is_ok(),
+            Conn::Crate(c) => {
+                let sent = c.get().send(header, m).await.is_ok();
+                if let (Some((_, tx)), true) = (&c.rec, sent) {
+                    tx.bytes(std::time::Instant::now(), &frame_bytes(header, m));
+                }
+                sent
+            }
             Conn::Udp(u) => u.send(*header, m).is_ok_and(|n| n > 0),
         }
     }
@@ -826,7 +878,12 @@ async fn read_stream(
             r = current.try_recv() => r,
         };
         let item = match r {
-            Ok((h, m)) => Incoming::Message(h, Box::new(m)),
+            Ok((h, m)) => {
+                if let Some((rx, _)) = &conn.rec {
+                    rx.bytes(std::time::Instant::now(), &frame_bytes(&h, &m));
+                }
+                Incoming::Message(h, Box::new(m))
+            }
             Err(MessageReadError::Parse(_)) => Incoming::Undecodable,
             Err(MessageReadError::Io(e)) => {
                 use std::io::ErrorKind as K;

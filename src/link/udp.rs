@@ -68,6 +68,9 @@ pub struct Udp {
     /// `SCHED_FIFO` loop waiting ([`crate::sync`]).
     seq: crate::sync::PiMutex<u8>,
     signing: Option<SigningData>,
+    /// The session recording's channels for this link: datagrams from the vehicle (those
+    /// that held a frame of it) and to it, raw.
+    rec: Option<(crate::record::Chan, crate::record::Chan)>,
 }
 
 #[derive(Debug, Default)]
@@ -126,6 +129,7 @@ impl Udp {
                 v1: std::sync::atomic::AtomicBool::new(false),
                 seq: crate::sync::PiMutex::new(0),
                 signing,
+                rec: None,
             })
         };
         match mode {
@@ -140,6 +144,15 @@ impl Udp {
             })),
             _ => None,
         }
+    }
+
+    /// Records the link's datagrams, received (`rx`) and sent (`tx`), raw.
+    pub fn with_recording(
+        mut self,
+        rec: Option<(crate::record::Chan, crate::record::Chan)>,
+    ) -> Udp {
+        self.rec = rec;
+        self
     }
 
     /// Pins only `system` (when given), and re-pins a vehicle that moved after `repin_after` of
@@ -288,7 +301,12 @@ impl Udp {
         if n == 0 {
             return Ok(0);
         }
-        self.hub.socket.send_to(&buf[..n], dest)
+        let sent = self.hub.socket.send_to(&buf[..n], dest);
+        drop(seq);
+        if let (Some((_, tx)), Ok(_)) = (&self.rec, &sent) {
+            tx.bytes(Instant::now(), &buf[..n]);
+        }
+        sent
     }
 
     /// Parses one datagram from `from` and keeps only the frames the link should believe (see the
@@ -764,7 +782,11 @@ async fn read_loop(hub: Weak<Hub>, sock: tokio::io::unix::AsyncFd<UdpSocket>) {
             // ICMP "port unreachable" from a vehicle not up yet, and the like.
             Some(Err(_)) => tokio::time::sleep(Duration::from_millis(5)).await,
             Some(Ok((n, from))) => {
-                for (udp, got) in hub.dispatch(&buf[..n], from, Instant::now()) {
+                let now = Instant::now();
+                for (udp, got) in hub.dispatch(&buf[..n], from, now) {
+                    if let (Some((rx, _)), false) = (&udp.rec, got.messages.is_empty()) {
+                        rx.bytes(now, &buf[..n]);
+                    }
                     udp.deliver(got);
                 }
             }

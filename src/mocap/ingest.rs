@@ -618,6 +618,7 @@ impl NatnetClient {
             self.publish();
             return;
         }
+        self.world.record_raw(now.into_std(), datagram);
         let (id, payload) = match natnet::split_header(datagram) {
             Ok(x) => x,
             Err(e) => {
@@ -722,7 +723,7 @@ impl NatnetClient {
 /// without this, the reader first tries the socket once more (a `recvmsg` that finds it
 /// empty, and the runtime's bookkeeping) and only then gives the thread to the loop; with it,
 /// the step and its setpoint come first (the publish → step hand-off 5.2–5.8 µs → 2.8–3.1 µs,
-/// p50 of 300 frames, 2026-12-24; docs/performance.md).
+/// p50 of 300 frames, 2026-12-24; docs/performance-history.md).
 pub(crate) async fn let_the_loop_step() {
     tokio::task::yield_now().await;
 }
@@ -741,12 +742,12 @@ pub async fn run_json(
     let mut buf = vec![0u8; 65536];
     stamp_arrivals(&socket, "fieldpilot-json");
     loop {
-        let (n, from, now) = tokio::select! {
+        let (n, from, now, at) = tokio::select! {
             _ = cancel.cancelled() => return,
             r = super::arrival::recv_from(&socket, &mut buf) => match r {
                 Ok(got) => {
                     note_read_wait(&mut world, got.waited);
-                    (got.len, got.from, got.at_s(base))
+                    (got.len, got.from, got.at_s(base), got.at)
                 }
                 Err(_) => continue,
             },
@@ -759,6 +760,7 @@ pub async fn run_json(
             tx.send_modify(|s| world.publish_into(s));
             continue;
         }
+        world.record_raw(at, &buf[..n]);
         match json::decode(&buf[..n], &map) {
             Ok(f) => {
                 if let Some(p) = senders.taken(from, now) {

@@ -285,6 +285,9 @@ async fn session(
             r = super::arrival::recv_from(udp, &mut dbuf) => {
                 let Ok(got) = r else { continue };
                 super::ingest::note_read_wait(world, got.waited);
+                if same_host(got.from, cfg.server) {
+                    world.record_raw(got.at, &dbuf[..got.len]);
+                }
                 if st.on_datagram(&mut ctl, world, &dbuf[..got.len], (got.from, got.at_s(st.base))).await? {
                     tx.send_modify(|s| world.publish_into(s));
                     super::ingest::let_the_loop_step().await;

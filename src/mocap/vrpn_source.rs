@@ -107,6 +107,7 @@ async fn session(
         // The reports read now arrived with the last segment of this read.
         super::ingest::note_read_wait(world, got.waited);
         reports.received_s = got.at_s(base);
+        world.record_raw(got.at, &chunk[..got.len]);
         buf.extend_from_slice(&chunk[..got.len]);
         if !cookie_ok {
             if buf.len() < vrpn::COOKIE_LEN {

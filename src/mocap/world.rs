@@ -225,6 +225,8 @@ pub struct World {
     /// How much later than the fastest frames each frame arrived, by the source's own clock
     /// (while it is believed), s.
     arrival_jitter: Option<std::sync::Arc<crate::timing::Samples>>,
+    /// Where the source's raw bytes are recorded, as received (the session recording).
+    raw: Option<crate::record::Chan>,
 }
 
 /// When a frame arrived and when it was captured, both on the caller's clock, s.
@@ -253,6 +255,21 @@ impl World {
             long_read_waits: 0,
             capture: super::capture::Clock::default(),
             arrival_jitter: None,
+            raw: None,
+        }
+    }
+
+    /// The same, recording the source's raw bytes into `raw` (each datagram, or each read of a
+    /// stream, as received: [`World::record_raw`]).
+    pub fn with_recording(mut self, raw: Option<crate::record::Chan>) -> World {
+        self.raw = raw;
+        self
+    }
+
+    /// Records bytes the source received at `at` (the session recording; nothing without one).
+    pub fn record_raw(&self, at: std::time::Instant, bytes: &[u8]) {
+        if let Some(c) = &self.raw {
+            c.bytes(at, bytes);
         }
     }
 

@@ -152,9 +152,45 @@ pub enum Refusal {
     /// The request itself is invalid (HTTP 422).
     #[error("invalid: {0}")]
     Invalid(String),
-    /// No link, or no mocap for the vehicle (HTTP 503).
-    #[error("unavailable: {0}")]
-    Unavailable(&'static str),
+    /// There is no link to the vehicle (HTTP 409 `no_link`): the vehicle's state, not the
+    /// daemon's.
+    #[error("no link to the vehicle")]
+    NoLink,
+    /// The mocap has no fresh pose of the vehicle (HTTP 409 `no_mocap`).
+    #[error("no fresh mocap pose for the vehicle")]
+    NoMocap,
+    /// The track target is a body the mocap knows but does not track now (HTTP 409
+    /// `target_not_tracked`).
+    #[error("the target is not tracked by the mocap now")]
+    TargetNotTracked,
+    /// The track target names no body the mocap knows (HTTP 422 `unknown_target`).
+    #[error("no body {name:?} in the mocap; known bodies: {}", known_list(.known))]
+    UnknownTarget { name: String, known: Vec<String> },
+    /// The daemon's own passing state (HTTP 503 with `Retry-After`): e.g. the vehicle's pose has
+    /// not been forwarded long enough for its EKF to take it.
+    #[error("{why}; try again in {retry_after_s} s")]
+    Settling {
+        why: &'static str,
+        retry_after_s: u32,
+    },
+}
+
+/// `"a", "b"`, `none`, or the first 20 and how many more (an unknown target's message).
+fn known_list(known: &[String]) -> String {
+    const SHOWN: usize = 20;
+    if known.is_empty() {
+        return "none".into();
+    }
+    let mut s = known
+        .iter()
+        .take(SHOWN)
+        .map(|k| format!("{k:?}"))
+        .collect::<Vec<_>>()
+        .join(", ");
+    if known.len() > SHOWN {
+        s.push_str(&format!(" and {} more", known.len() - SHOWN));
+    }
+    s
 }
 
 /// One vehicle's supervisor state.
@@ -172,6 +208,9 @@ pub struct Machine {
     /// shown offboard since.
     offboard_since: Option<f64>,
     offboard_seen: bool,
+    /// When the climb reached its height and the vehicle was switched to offboard: still
+    /// `TakingOff` until its heartbeat shows the switch (PX4 stays in AUTO.TAKEOFF until then).
+    climbed_s: Option<f64>,
     pub timeouts: Timeouts,
 }
 
@@ -185,6 +224,7 @@ impl Machine {
             takeoff: None,
             offboard_since: None,
             offboard_seen: false,
+            climbed_s: None,
             timeouts,
         }
     }
@@ -193,7 +233,17 @@ impl Machine {
         if self.mode != mode {
             self.mode = mode;
             self.since_s = now_s;
+            if mode != Mode::TakingOff {
+                self.climbed_s = None;
+            }
         }
+    }
+
+    /// Whether the controller flies the vehicle now (its setpoints stream): hovering, tracking,
+    /// and at the end of a take-off while the vehicle's switch to offboard is awaited.
+    pub fn flies(&self) -> bool {
+        matches!(self.mode, Mode::Hovering | Mode::Tracking)
+            || (self.mode == Mode::TakingOff && self.climbed_s.is_some())
     }
 
     fn mocap_fresh(&self, o: &Observation) -> bool {
@@ -201,11 +251,28 @@ impl Machine {
             .is_some_and(|a| a <= self.timeouts.mocap_timeout_s)
     }
 
+    /// Hovers where the vehicle is; the switch to offboard is asked for unless the vehicle is
+    /// flown in it already ([`Machine::in_offboard`]).
     fn hover_here(&mut self, o: &Observation, now_s: f64) -> Vec<Action> {
+        let already = self.in_offboard(o);
         self.hover_point = o.position.or(self.hover_point);
         self.failsafe = None;
         self.enter(Mode::Hovering, now_s);
-        self.start_offboard(now_s)
+        if already {
+            vec![]
+        } else {
+            self.start_offboard(now_s)
+        }
+    }
+
+    /// The controller flies the vehicle and its latest heartbeat shows offboard, as it has
+    /// since the switch: a new goal needs no mode change (none is sent, so none can land after
+    /// a pilot's RC switch and undo it).
+    fn in_offboard(&self, o: &Observation) -> bool {
+        use crate::link::flavour::FlightMode;
+        matches!(self.mode, Mode::Hovering | Mode::Tracking)
+            && self.offboard_seen
+            && o.vehicle_mode == Some(FlightMode::Offboard)
     }
 
     /// The switch to offboard: from now on the vehicle's heartbeat must show it.
@@ -262,7 +329,7 @@ impl Machine {
         self.validate(&r)?;
         let now = o.now_s;
         if !o.link_connected && r != Request::EmergencyStop {
-            return Err(Refusal::Unavailable("no link to the vehicle"));
+            return Err(Refusal::NoLink);
         }
         let wrong = |mode, why| Err(Refusal::WrongState { mode, why });
         match r {
@@ -278,7 +345,7 @@ impl Machine {
                     return wrong(self.mode, "take-off needs the vehicle landed");
                 }
                 if !self.mocap_fresh(o) {
-                    return Err(Refusal::Unavailable("no fresh mocap pose for the vehicle"));
+                    return Err(Refusal::NoMocap);
                 }
                 let ground = o.position.map_or(0.0, |p| -p.z);
                 self.takeoff = Some((altitude_m, ground));
@@ -289,7 +356,7 @@ impl Machine {
             Request::Hover => match self.mode {
                 Mode::Hovering | Mode::Tracking => {
                     if !self.mocap_fresh(o) {
-                        return Err(Refusal::Unavailable("no fresh mocap pose for the vehicle"));
+                        return Err(Refusal::NoMocap);
                     }
                     Ok(self.hover_here(o, now))
                 }
@@ -299,17 +366,20 @@ impl Machine {
             Request::Track => match self.mode {
                 Mode::Hovering | Mode::Tracking => {
                     if !self.mocap_fresh(o) {
-                        return Err(Refusal::Unavailable("no fresh mocap pose for the vehicle"));
+                        return Err(Refusal::NoMocap);
                     }
                     if o.target_age_s
                         .is_some_and(|a| a > self.timeouts.target_timeout_s)
                     {
-                        return Err(Refusal::Unavailable(
-                            "the target is not tracked by the mocap",
-                        ));
+                        return Err(Refusal::TargetNotTracked);
                     }
+                    let already = self.in_offboard(o);
                     self.enter(Mode::Tracking, now);
-                    Ok(self.start_offboard(now))
+                    Ok(if already {
+                        vec![]
+                    } else {
+                        self.start_offboard(now)
+                    })
                 }
                 m => wrong(m, "tracking needs the vehicle hovering or tracking"),
             },
@@ -427,8 +497,10 @@ impl Machine {
         vec![]
     }
 
-    /// Taking off: done at `takeoff_done_fraction` of the altitude (then offboard); refused or
-    /// disarmed on the ground, landed; in a manual or landing mode, someone else has it.
+    /// Taking off: at `takeoff_done_fraction` of the altitude, offboard is asked for, and the
+    /// take-off is over (hovering) when the vehicle's heartbeat shows it (a vehicle-mode
+    /// failsafe if it does not within `mode_switch_timeout_s`); refused or disarmed on the
+    /// ground, landed; in a manual or landing mode, someone else has it.
     fn tick_taking_off(&mut self, o: &Observation, now: f64) -> Vec<Action> {
         use crate::link::flavour::FlightMode;
         let t = self.timeouts;
@@ -446,11 +518,23 @@ impl Machine {
             self.enter(Mode::Landed, now);
             return vec![Action::StopSetpoints];
         }
+        if let Some(climbed) = self.climbed_s {
+            // The climb is done and offboard asked for: hovering once the vehicle's own
+            // heartbeat shows it (an API that said `hovering` while PX4 still flies
+            // AUTO.TAKEOFF would be saying what it asked for, not what the vehicle does).
+            if o.vehicle_mode == Some(FlightMode::Offboard) {
+                self.offboard_seen = true;
+                self.takeoff = None;
+                self.enter(Mode::Hovering, now);
+            } else if o.vehicle_mode.is_some() && now - climbed >= t.mode_switch_timeout_s {
+                return self.vehicle_mode_failsafe(now);
+            }
+            return vec![];
+        }
         let (alt, ground) = self.takeoff.unwrap_or((0.0, 0.0));
         let height = o.position.map_or(0.0, |p| -p.z - ground);
         if height >= t.takeoff_done_fraction * alt {
-            self.takeoff = None;
-            self.enter(Mode::Hovering, now);
+            self.climbed_s = Some(now);
             return self.start_offboard(now);
         }
         vec![]
@@ -509,6 +593,11 @@ mod tests {
         o.on_ground = false;
         o.position = Some(Vec3::new(0.0, 0.0, -0.95));
         assert_eq!(m.tick(&o), vec![Action::StartOffboard]);
+        // Still taking off until the vehicle's heartbeat shows offboard.
+        assert_eq!(m.mode, Mode::TakingOff);
+        assert!(m.flies());
+        o.vehicle_mode = Some(crate::link::flavour::FlightMode::Offboard);
+        assert!(m.tick(&o).is_empty());
         assert_eq!(m.mode, Mode::Hovering);
         o
     }
@@ -551,12 +640,12 @@ mod tests {
         // Land from there; a vehicle that lands by itself is landed.
         let mut m2 = Machine::new(Timeouts::default());
         let mut o2 = airborne(&mut m2);
+        // (Its heartbeat showed offboard at the end of the take-off: another mode now is a
+        // failsafe at once; a switch never shown is tested with the take-off.)
         o2.vehicle_mode = Some(FlightMode::Other);
         o2.now_s = 3.2;
-        m2.tick(&o2);
-        assert_eq!(m2.tick(&o2), vec![]);
-        o2.now_s = 6.1; // never shown offboard: failsafe once the switch timeout is over
         assert_eq!(m2.tick(&o2), vec![Action::StopSetpoints]);
+        assert_eq!(m2.failsafe, Some(Failsafe::VehicleMode));
         o2.on_ground = true;
         o2.armed = false;
         o2.now_s = 9.0;
@@ -603,6 +692,29 @@ mod tests {
     }
 
     #[test]
+    fn a_takeoff_whose_offboard_switch_is_never_shown_is_a_vehicle_mode_failsafe() {
+        use crate::link::flavour::FlightMode;
+        let mut m = Machine::new(Timeouts::default());
+        let mut o = obs(0.0);
+        m.tick(&o);
+        m.request(Request::Takeoff { altitude_m: 1.0 }, &o).unwrap();
+        (o.armed, o.on_ground, o.now_s) = (true, false, 2.0);
+        o.position = Some(Vec3::new(0.0, 0.0, -0.95));
+        o.vehicle_mode = Some(FlightMode::Takeoff);
+        assert_eq!(m.tick(&o), vec![Action::StartOffboard]);
+        o.now_s = 4.9;
+        assert!(m.tick(&o).is_empty());
+        assert_eq!(m.mode, Mode::TakingOff);
+        o.now_s = 5.0;
+        assert_eq!(m.tick(&o), vec![Action::StopSetpoints]);
+        assert_eq!(
+            (m.mode, m.failsafe),
+            (Mode::Failsafe, Some(Failsafe::VehicleMode))
+        );
+        assert!(!m.flies());
+    }
+
+    #[test]
     fn connect_takeoff_hover_track_land() {
         let mut m = Machine::new(Timeouts::default());
         assert_eq!(m.mode, Mode::Disconnected);
@@ -622,13 +734,27 @@ mod tests {
         assert!(m.tick(&o).is_empty());
         o.position = Some(Vec3::new(0.0, 0.0, -0.95));
         assert_eq!(m.tick(&o), vec![Action::StartOffboard]);
+        assert_eq!(m.mode, Mode::TakingOff);
+        o.vehicle_mode = Some(crate::link::flavour::FlightMode::Takeoff);
+        assert!(m.tick(&o).is_empty());
+        assert_eq!(m.mode, Mode::TakingOff, "PX4 still in AUTO.TAKEOFF");
+        o.vehicle_mode = Some(crate::link::flavour::FlightMode::Offboard);
+        assert!(m.tick(&o).is_empty());
         assert_eq!(m.mode, Mode::Hovering);
         assert_eq!(m.hover_point, Some(Vec3::new(0.0, 0.0, -1.0)));
+        // Already in offboard, as its heartbeat says: no mode change is sent for a new goal.
+        assert_eq!(m.request(Request::Track, &o).unwrap(), vec![]);
+        assert_eq!(m.mode, Mode::Tracking);
+        assert_eq!(m.request(Request::Hover, &o).unwrap(), vec![]);
+        assert_eq!(m.mode, Mode::Hovering);
+        // Its heartbeat says otherwise (the switch not shown yet): the switch is asked for.
+        o.vehicle_mode = Some(crate::link::flavour::FlightMode::Hold);
         assert_eq!(
             m.request(Request::Track, &o).unwrap(),
             vec![Action::StartOffboard]
         );
         assert_eq!(m.mode, Mode::Tracking);
+        o.vehicle_mode = Some(crate::link::flavour::FlightMode::Offboard);
         assert_eq!(
             m.request(Request::Hover, &o).unwrap(),
             vec![Action::StartOffboard]
@@ -678,7 +804,7 @@ mod tests {
         stale.mocap_age_s = Some(1.0);
         assert!(matches!(
             m.request(Request::Takeoff { altitude_m: 1.0 }, &stale),
-            Err(Refusal::Unavailable(_))
+            Err(Refusal::NoMocap)
         ));
         let mut flying = Machine::new(Timeouts::default());
         let o = airborne(&mut flying);
@@ -732,10 +858,7 @@ mod tests {
             (m.mode, m.failsafe),
             (Mode::Disconnected, Some(Failsafe::LinkLost))
         );
-        assert!(matches!(
-            m.request(Request::Land, &o),
-            Err(Refusal::Unavailable(_))
-        ));
+        assert!(matches!(m.request(Request::Land, &o), Err(Refusal::NoLink)));
         o.link_connected = true;
         assert_eq!(m.tick(&o), vec![Action::StartOffboard]);
         assert_eq!(m.mode, Mode::Hovering);
@@ -777,7 +900,7 @@ mod tests {
         // Tracking refused while the target is lost.
         assert!(matches!(
             m.request(Request::Track, &o),
-            Err(Refusal::Unavailable(_))
+            Err(Refusal::TargetNotTracked)
         ));
         o.target_age_s = Some(0.1);
         m.request(Request::Track, &o).unwrap();

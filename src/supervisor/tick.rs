@@ -172,6 +172,25 @@ fn describe(o: &CommandOutcome) -> String {
             format!("the vehicle did not answer ({attempts} attempts)")
         }
         CommandOutcome::NoLink => "no link to the vehicle".into(),
+        CommandOutcome::ParamNotSet { name, outcome } => describe_param(name, outcome),
+    }
+}
+
+/// "the vehicle did not confirm the parameter MIS_TAKEOFF_ALT (4 attempts)".
+fn describe_param(name: &str, o: &CommandOutcome) -> String {
+    match o {
+        CommandOutcome::Denied {
+            reason: Some(r), ..
+        } => {
+            format!("the vehicle did not take the parameter {name}: {r}")
+        }
+        CommandOutcome::Denied { code, .. } => {
+            format!("the vehicle did not take the parameter {name} ({code})")
+        }
+        CommandOutcome::TimedOut { attempts } => {
+            format!("the vehicle did not confirm the parameter {name} ({attempts} attempts)")
+        }
+        other => format!("the parameter {name}: {}", describe(other)),
     }
 }
 
@@ -185,6 +204,10 @@ fn describe_command(command: &str, o: &CommandOutcome) -> String {
         CommandOutcome::TimedOut { attempts } => {
             format!("the vehicle did not answer {command} ({attempts} attempts)")
         }
+        CommandOutcome::ParamNotSet { name, outcome } => format!(
+            "{}, so {command} was not sent",
+            describe_param(name, outcome)
+        ),
         other => format!("{command}: {}", describe(other)),
     }
 }
@@ -250,7 +273,7 @@ impl RequestError {
             RequestError::Vehicle(o) | RequestError::Command { outcome: o, .. } => o,
             _ => return None,
         };
-        Some(match o {
+        Some(match o.root() {
             CommandOutcome::TimedOut { .. } => VehicleFailure::TimedOut,
             CommandOutcome::NoLink => VehicleFailure::NoLink,
             _ => VehicleFailure::Refused,
@@ -278,6 +301,25 @@ pub struct VehicleSetup {
     pub log_dir: Option<std::path::PathBuf>,
     /// Written into each log's metadata.
     pub log_meta: crate::flightlog::LogMeta,
+    /// The session recording's channels for this vehicle (`None`: not recorded).
+    pub rec: Option<VehicleRec>,
+}
+
+/// A vehicle's channels in the session recording: each control step (the flight log's row,
+/// every step, flying or not) and each mode change.
+#[derive(Clone)]
+pub struct VehicleRec {
+    pub step: crate::record::Chan,
+    pub mode: crate::record::Chan,
+}
+
+impl std::fmt::Debug for VehicleRec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("VehicleRec")
+            .field("step", &self.step.topic())
+            .field("mode", &self.mode.topic())
+            .finish()
+    }
 }
 
 fn serialize_str<S: serde::Serializer>(s: &std::sync::Arc<str>, ser: S) -> Result<S::Ok, S::Error> {
@@ -474,8 +516,11 @@ pub struct Supervisor {
     stall_until_ns: std::sync::Arc<std::sync::atomic::AtomicI64>,
     /// How late the clock thread woke after each deadline (the OS's part of the jitter), s.
     pub clock_lateness: std::sync::Arc<crate::timing::Samples>,
-    /// The nominal period, s.
+    /// The shortest control period, 1 / `rate_hz`, s.
     pub period_s: f64,
+    /// The interval the steps run at now (the mocap's frame interval, at least `period_s`), s,
+    /// as `f64` bits.
+    step_interval_bits: std::sync::Arc<std::sync::atomic::AtomicU64>,
     /// Each vehicle's mocap → setpoint latency, by name.
     pub latency: std::sync::Arc<[(String, std::sync::Arc<crate::timing::Samples>)]>,
 }
@@ -491,6 +536,15 @@ crate::api_type! {
 }
 
 impl Supervisor {
+    /// The interval the steps run at now, s: the mocap's frame interval (the loop steps on
+    /// every frame), or `period_s` when the mocap is faster than `rate_hz` (decimated).
+    pub fn step_interval_s(&self) -> f64 {
+        f64::from_bits(
+            self.step_interval_bits
+                .load(std::sync::atomic::Ordering::Relaxed),
+        )
+    }
+
     /// Seconds since the loop last finished a step (`None` before the first).
     pub fn step_age_s(&self) -> Option<f64> {
         let last = self.last_step_ns.load(std::sync::atomic::Ordering::Relaxed);
@@ -754,37 +808,64 @@ pub enum StepKind {
     Deadline,
 }
 
-/// When the control steps run: at `rate_hz` on average, on the mocap frames. A frame starts a
-/// step when the next step is due within half a frame interval, so a faster stream is
-/// decimated evenly (240 Hz for 100 Hz: every 2nd, 3rd, 2nd, … frame) and a stream at the
-/// loop's rate is taken frame by frame; the due time advances by the period (not from the step
-/// time), so the average rate is exact. When no frame has come a period after a step was due,
-/// the deadline clock runs the step. **Pure**: time enters as arguments.
+/// When the control steps run: on every mocap frame, at most `rate_hz` a second. A frame starts
+/// a step when the next step is due within half a frame interval, so a stream faster than
+/// `rate_hz` is decimated evenly (240 Hz for 100 Hz: every 2nd, 3rd, 2nd, … frame) and a slower
+/// one is taken frame by frame; the due time advances by the period (not from the step time),
+/// so a decimated rate is exact on average. When frames are missing (none for two and a half
+/// frame intervals) the deadline clock runs a step, and then one a frame interval while none comes:
+/// the setpoint stream and the failsafes keep going at the mocap's own rate, and no step runs
+/// between frames without a new one. Before the first frames the deadline clock runs at
+/// [`IDLE_STEP_HZ`] (or `rate_hz` if lower). **Pure**: time enters as arguments.
 #[derive(Clone, Debug)]
 pub struct Trigger {
+    /// The shortest interval between steps, 1 / `rate_hz`.
     period: Duration,
     due: std::time::Instant,
+    /// When the deadline clock runs a step if no frame comes first.
+    deadline: std::time::Instant,
     last_deadline: std::time::Instant,
+    /// When the loop last saw a new frame.
+    last_frame: Option<std::time::Instant>,
+    /// The mocap's frame interval as the loop sees it (filtered), s; at least the period.
+    frame_interval_s: f64,
 }
+
+/// The deadline clock's rate before any mocap frame has come, Hz.
+pub const IDLE_STEP_HZ: f64 = 50.0;
+
+/// A gap between frames longer than this is a pause of the stream, not its interval, s.
+const FRAME_GAP_S: f64 = 0.1;
 
 impl Trigger {
     pub fn new(period_s: f64, now: std::time::Instant) -> Trigger {
         let period = Duration::from_secs_f64(period_s);
+        let frame_interval_s = period_s.max(1.0 / IDLE_STEP_HZ);
+        let deadline = now + Duration::from_secs_f64(frame_interval_s);
         Trigger {
             period,
             due: now + period,
-            last_deadline: now + period * 2,
+            deadline,
+            last_deadline: deadline,
+            last_frame: None,
+            frame_interval_s,
         }
     }
 
     /// When the deadline clock runs a step if no frame comes first.
     pub fn deadline(&self) -> std::time::Instant {
-        self.due + self.period
+        self.deadline
     }
 
     /// The deadline the last deadline step was for (its wake-up lateness is measured from it).
     pub fn last_deadline(&self) -> std::time::Instant {
         self.last_deadline
+    }
+
+    /// The interval the steps run at now, s: the mocap's frame interval, or the period when
+    /// the mocap is faster than `rate_hz`.
+    pub fn step_interval_s(&self) -> f64 {
+        self.frame_interval_s
     }
 
     /// Whether a step runs now, and why; `new_frame` says a mocap frame arrived since the last
@@ -795,25 +876,52 @@ impl Trigger {
         new_frame: bool,
         mocap_hz: f64,
     ) -> Option<StepKind> {
+        if new_frame {
+            self.note_frame(now);
+        }
         let half_frame = if mocap_hz > 0.0 && mocap_hz.is_finite() {
             Duration::from_secs_f64((0.5 / mocap_hz).min(self.period.as_secs_f64()))
         } else {
             Duration::ZERO
         };
+        let interval = Duration::from_secs_f64(self.frame_interval_s);
         let kind = if new_frame && now + half_frame >= self.due {
+            // The next frame is expected an interval from now: a deadline step only if it and
+            // the one after it are missing (one frame missing is no reason for a step).
+            self.deadline = (now + interval * 5 / 2).max(self.due + self.period * 2);
             StepKind::Frame
-        } else if now >= self.deadline() {
-            self.last_deadline = self.deadline();
+        } else if now >= self.deadline {
+            self.last_deadline = self.deadline;
+            self.deadline += interval;
+            if self.deadline < now {
+                self.deadline = now + interval; // a stall: no burst of steps to catch up
+            }
             StepKind::Deadline
         } else {
             return None;
         };
         self.due += self.period;
         if self.due + self.period < now {
-            // Far behind (a stall, or a long gap in the frames): start again from now.
+            // Far behind (a stream slower than the period, a stall, a gap): from now.
             self.due = now + self.period;
         }
         Some(kind)
+    }
+
+    /// Follows the frame interval: each gap between frames seen, bounded below by the period (a
+    /// burst of frames is not a faster stream) and left out above [`FRAME_GAP_S`] (a pause).
+    fn note_frame(&mut self, now: std::time::Instant) {
+        if let Some(prev) = self.last_frame.replace(now) {
+            let gap = now.saturating_duration_since(prev).as_secs_f64();
+            if gap <= FRAME_GAP_S {
+                let sample = gap.max(self.period.as_secs_f64());
+                self.frame_interval_s = if self.frame_interval_s > 0.0 {
+                    0.9 * self.frame_interval_s + 0.1 * sample
+                } else {
+                    sample
+                };
+            }
+        }
     }
 }
 
@@ -994,17 +1102,19 @@ fn step_lane(vs: &mut [Vehicle], ctx: &StepContext, frame: &Frame, lane: &mut La
         let me = body_of(v, ctx.snapshot);
         let pose = pose_due(v, me, ctx);
         let mut flown = None;
-        if let (Some(b), Mode::Hovering | Mode::Tracking) = (me, v.machine.mode) {
+        let mut detail = None;
+        if let (Some(b), true) = (me, v.machine.flies()) {
             let goal = plan_goal(v, b, ctx);
             gather_obstacles(v, b, frame, lane);
             let cmd = control(v, b, &goal, &lane.obstacles, ctx.period);
             command(v, reflected_from(b, ctx), &cmd, pose, ctx.mocap_base);
             v.status.control_steps += 1;
             flown = Some((goal.pos, cmd.vel_ned));
+            detail = Some((goal, cmd));
         } else if let Some(p) = pose {
             v.link.try_forward_pose(p);
         }
-        record(v, me, ctx, frame, &lane.near, flown);
+        record(v, me, ctx, frame, &lane.near, flown, detail);
         publish(v, me, ctx.now, flown);
     }
 }
@@ -1043,6 +1153,11 @@ fn decide(v: &mut Vehicle, ctx: &StepContext) {
     if !actions.is_empty() {
         execute(v, actions, None);
     }
+}
+
+/// The step's time (`ctx.now`, s on the loop's clock) as an instant: the recording's log time.
+fn loop_instant(ctx: &StepContext) -> std::time::Instant {
+    ctx.mocap_base.into_std() + Duration::from_secs_f64(ctx.now.max(0.0))
 }
 
 /// The vehicle's own pose for its EKF when one is due ([`POSE_FORWARD_HZ`] while the mocap has
@@ -1186,10 +1301,24 @@ fn record(
     frame: &Frame,
     near: &[u32],
     flown: Option<(Vec3, Vec3)>,
+    detail: Option<(Goal, crate::control::Command)>,
 ) {
-    let (true, Some(l)) = (v.logging, ctx.logs) else {
+    // A mode change since the last step (the loop's own, or an operator's request's).
+    if let (Some(r), true) = (&v.setup.rec, v.status.mode != v.machine.mode) {
+        r.mode.log(
+            loop_instant(ctx),
+            crate::record::Payload::Json(serde_json::json!({
+                "t_s": ctx.now,
+                "from": mode_name(v.status.mode),
+                "to": mode_name(v.machine.mode),
+                "failsafe": v.machine.failsafe.and_then(|f| serde_json::to_value(f).ok()),
+            })),
+        );
+    }
+    let log = ctx.logs.filter(|_| v.logging);
+    if log.is_none() && v.setup.rec.is_none() {
         return;
-    };
+    }
     let radius = v.setup.vehicle_radius_m;
     let others = &frame.others;
     let nearest = me.and_then(|b| {
@@ -1210,21 +1339,33 @@ fn record(
             .chain(vehicle)
             .min_by(f64::total_cmp)
     });
-    l.row(
-        v.index,
-        crate::flightlog::Row {
-            t_s: ctx.now,
-            mode: mode_name(v.machine.mode),
-            pos: me.map(|b| b.pos),
-            vel: me.map(|b| b.vel),
-            yaw: me.map(|b| b.yaw),
-            goal: flown.map(|f| f.0),
-            setpoint: flown.map(|f| f.1),
-            nearest_obstacle_m: nearest,
-            mocap_age_s: me.map(|b| b.age(ctx.now)),
-            link_connected: v.link.state.borrow().connected,
-        },
-    );
+    let row = crate::flightlog::Row {
+        t_s: ctx.now,
+        mode: mode_name(v.machine.mode),
+        pos: me.map(|b| b.pos),
+        vel: me.map(|b| b.vel),
+        yaw: me.map(|b| b.yaw),
+        goal: flown.map(|f| f.0),
+        setpoint: flown.map(|f| f.1),
+        nearest_obstacle_m: nearest,
+        mocap_age_s: me.map(|b| b.age(ctx.now)),
+        link_connected: v.link.state.borrow().connected,
+    };
+    if let Some(r) = &v.setup.rec {
+        r.step.log(
+            loop_instant(ctx),
+            crate::record::Payload::Step(Box::new(crate::record::StepRec {
+                row: row.clone(),
+                frames: ctx.snapshot.stats.frames,
+                period_s: ctx.period,
+                goal: detail.map(|d| d.0),
+                cmd: detail.map(|d| d.1),
+            })),
+        );
+    }
+    if let Some(l) = log {
+        l.row(v.index, row);
+    }
 }
 
 /// The vehicle's status for the API: the machine's state, the mocap's pose, the link's — the
@@ -1310,6 +1451,8 @@ struct Loop {
     logs: Option<std::sync::Arc<crate::flightlog::LogWriter>>,
     mocap_base: Instant,
     period: f64,
+    /// [`Supervisor::step_interval_s`].
+    step_interval_bits: std::sync::Arc<std::sync::atomic::AtomicU64>,
     jitter: std::sync::Arc<crate::timing::Samples>,
     busy: std::sync::Arc<crate::timing::Samples>,
     cpu: std::sync::Arc<crate::timing::Samples>,
@@ -1386,13 +1529,16 @@ impl Loop {
             } else {
                 None
             };
+            let interval = trigger.step_interval_s();
             if let Some(prev) = last_step.replace(started) {
                 self.jitter
-                    .record(((started - prev).as_secs_f64() - self.period).abs());
+                    .record(((started - prev).as_secs_f64() - interval).abs());
             }
+            self.step_interval_bits
+                .store(interval.to_bits(), std::sync::atomic::Ordering::Relaxed);
             let stepped = {
                 let _main = main.enter();
-                self.step(&mut scratch)
+                self.step(&mut scratch, interval)
             };
             if !stepped {
                 return;
@@ -1429,8 +1575,9 @@ impl Loop {
         }
     }
 
-    /// One step of every vehicle, then the status list published; false if the state is gone.
-    fn step(&self, scratch: &mut Scratch) -> bool {
+    /// One step of every vehicle, `interval` s after the last (nominally), then the status list
+    /// published; false if the state is gone.
+    fn step(&self, scratch: &mut Scratch, interval: f64) -> bool {
         let Ok(mut guard) = self.shared.lock() else {
             tracing::error!("supervisor state poisoned: the loop stops");
             return false;
@@ -1447,7 +1594,7 @@ impl Loop {
             snapshot: &snapshot,
             now: self.mocap_base.elapsed().as_secs_f64(),
             mocap_base: self.mocap_base,
-            period: self.period,
+            period: interval,
             virtual_obstacles: &virt,
             logs: self.logs.as_deref(),
             first_new_frame_s,
@@ -1522,7 +1669,16 @@ fn handle_request(
         Operator::Hover => (Request::Hover, None),
         Operator::Track(spec) => {
             if let Target::Body(b) = &spec.target {
-                o.target_age_s = Some(snapshot.body(b).map_or(f64::INFINITY, |x| x.age(now)));
+                let Some(body) = snapshot.body(b) else {
+                    let known = snapshot.bodies.iter().map(|x| x.key.clone()).collect();
+                    let name = b.clone();
+                    let _ = reply.send(Err(RequestError::Refused(Refusal::UnknownTarget {
+                        name,
+                        known,
+                    })));
+                    return;
+                };
+                o.target_age_s = Some(body.age(now));
             }
             (Request::Track, Some(spec))
         }
@@ -1537,9 +1693,10 @@ fn handle_request(
         && v.machine.mode == Mode::Landed
         && v.forwarding_since.is_none_or(|t| now - t < POSE_SETTLE_S)
     {
-        let _ = reply.send(Err(RequestError::Refused(Refusal::Unavailable(
-            "the vehicle has not had its mocap pose for a second yet",
-        ))));
+        let _ = reply.send(Err(RequestError::Refused(Refusal::Settling {
+            why: "the vehicle has not had its mocap pose for a second yet",
+            retry_after_s: 1,
+        })));
         return;
     }
     let actions = match v.machine.request(req, &o) {
@@ -1620,6 +1777,9 @@ pub fn spawn(
     let helper_steps = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
     let last_step_ns = std::sync::Arc::new(std::sync::atomic::AtomicI64::new(0));
     let stall_until_ns = std::sync::Arc::new(std::sync::atomic::AtomicI64::new(0));
+    let step_interval_bits = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(
+        period.max(1.0 / IDLE_STEP_HZ).to_bits(),
+    ));
     let clock_lateness = std::sync::Arc::new(crate::timing::Samples::default());
     let latency = vs
         .iter()
@@ -1634,6 +1794,7 @@ pub fn spawn(
         logs: logs.clone(),
         mocap_base,
         period,
+        step_interval_bits: step_interval_bits.clone(),
         jitter: tick_jitter.clone(),
         busy: tick_busy.clone(),
         cpu: tick_cpu.clone(),
@@ -1671,6 +1832,7 @@ pub fn spawn(
         stall_until_ns,
         clock_lateness,
         period_s: period,
+        step_interval_bits,
         latency,
     }
 }
@@ -1742,9 +1904,72 @@ mod tests {
         let (f, _, gaps) = steps(50.0, 120.0, 9.0);
         assert!((99..=101).contains(&f), "{f}");
         assert!(gaps[1..].iter().all(|&g| g == 2 || g == 3), "{gaps:?}");
-        // A mocap slower than the loop: every frame, and the deadline clock fills in.
-        let (f, d, _) = steps(250.0, 100.0, 9.0);
-        assert!((199..=200).contains(&f) && d > 100, "{f} {d}");
+        // A mocap slower than the loop's cap (the default, 250 Hz): every frame, and no step
+        // between frames.
+        for hz in [30.0, 100.0, 120.0, 240.0] {
+            let (f, d, gaps) = steps(250.0, hz, 9.0);
+            let want = (2.0 * hz) as u32;
+            // (A rig slower than the idle rate gets one deadline step before its first frame.)
+            let before_first = u32::from(hz < IDLE_STEP_HZ);
+            assert!(
+                (want - 1..=want).contains(&f) && d == before_first,
+                "{hz} Hz: {f} {d}"
+            );
+            assert!(gaps[1..].iter().all(|&g| g == 1), "{hz} Hz: {gaps:?}");
+        }
+        // Faster than the cap: decimated to it.
+        let (f, d, gaps) = steps(250.0, 360.0, 9.0);
+        assert!((498..=501).contains(&f) && d == 0, "{f} {d}");
+        assert!(gaps[1..].iter().all(|&g| g == 1 || g == 2), "{gaps:?}");
+    }
+
+    /// Steps over 2 s of 100 Hz frames, those `missing` leaves out, the loop capped at 250 Hz:
+    /// (frame steps, deadline steps, the step interval at the end).
+    fn steps_with_gaps(missing: impl Fn(u32) -> bool) -> (u32, u32, f64) {
+        let t0 = std::time::Instant::now();
+        let at = |s: f64| t0 + Duration::from_secs_f64(s);
+        let mut trig = Trigger::new(1.0 / 250.0, t0);
+        let (mut frames, mut deadlines) = (0, 0);
+        let mut k = 1u32;
+        let mut t = 0.0;
+        while t < 2.0 {
+            let next_frame = f64::from(k) / 100.0;
+            let deadline = trig.deadline().duration_since(t0).as_secs_f64();
+            let (now, new_frame) = if next_frame <= deadline {
+                k += 1;
+                (next_frame, !missing(k - 1))
+            } else {
+                (deadline, false)
+            };
+            t = now;
+            match trig.decide(at(now), new_frame, 100.0) {
+                Some(StepKind::Frame) => frames += 1,
+                Some(StepKind::Deadline) => deadlines += 1,
+                None => {}
+            }
+        }
+        (frames, deadlines, trig.step_interval_s())
+    }
+
+    #[test]
+    fn missing_frames_are_stepped_by_the_deadline_at_the_mocaps_rate() {
+        // One frame in ten missing: the next frame comes before the deadline, no extra step.
+        let (f, d, interval) = steps_with_gaps(|k| k % 10 == 5);
+        assert!((179..=180).contains(&f) && d == 0, "{f} {d}");
+        assert!((interval - 0.0105).abs() < 0.002, "{interval}");
+        // 100 ms without frames (a dropout): deadline steps at the mocap's rate through it,
+        // the first 25 ms after the last frame.
+        let (f, d, _) = steps_with_gaps(|k| (101..111).contains(&k));
+        assert!((189..=190).contains(&f), "{f}");
+        assert!((8..=9).contains(&d), "{d}");
+    }
+
+    #[test]
+    fn before_any_frame_the_deadline_clock_runs_at_the_idle_rate() {
+        let (f, d, _) = steps(250.0, 100.0, 0.0);
+        assert_eq!(f, 0);
+        let want = (2.0 * IDLE_STEP_HZ) as u32;
+        assert!((want - 2..=want).contains(&d), "{d}");
     }
 
     #[test]
@@ -1772,3 +1997,5 @@ mod tests {
 
 #[cfg(test)]
 mod step_tests;
+
+pub mod replay;

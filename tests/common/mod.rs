@@ -107,6 +107,34 @@ pub struct Daemon {
     pub process: Killed,
     /// host:port of the API.
     pub addr: String,
+    /// Its `XDG_STATE_HOME`: its session recordings are in `fieldpilot/recordings` below.
+    pub state: PathBuf,
+}
+
+/// The API address a starting daemon prints on its first line ("fieldpilot: API on
+/// http://127.0.0.1:PORT/api/v1 (mock lab)").
+pub fn api_address(child: &mut Child) -> String {
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    line.split_whitespace()
+        .nth(3)
+        .unwrap_or_else(|| panic!("{line:?}"))
+        .trim_start_matches("http://")
+        .trim_end_matches("/api/v1")
+        .to_string()
+}
+
+/// A fresh directory under the test's temporary directory.
+pub fn fresh_dir(what: &str) -> PathBuf {
+    static N: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let p = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("{what}-{}-{n}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&p);
+    std::fs::create_dir_all(&p).unwrap();
+    p
 }
 
 impl Daemon {
@@ -136,6 +164,9 @@ impl Daemon {
             }
             None => Command::new(BIN),
         };
+        // Each daemon records into a directory of its own (not the user's state directory).
+        let state = fresh_dir("state");
+        cmd.env("XDG_STATE_HOME", &state);
         cmd.envs(env.iter().copied());
         cmd.args(["run", "--listen", "127.0.0.1:0"])
             .args(args)
@@ -145,21 +176,11 @@ impl Daemon {
             cmd.env("FIELDPILOT_API_TOKEN", t);
         }
         let mut child = cmd.spawn().expect("start the daemon");
-        let mut line = String::new();
-        BufReader::new(child.stdout.take().unwrap())
-            .read_line(&mut line)
-            .unwrap();
-        // "fieldpilot: API on http://127.0.0.1:PORT/api/v1 (mock lab)"
-        let addr = line
-            .split_whitespace()
-            .nth(3)
-            .unwrap_or_else(|| panic!("{line:?}"))
-            .trim_start_matches("http://")
-            .trim_end_matches("/api/v1")
-            .to_string();
+        let addr = api_address(&mut child);
         Daemon {
             process: Killed(child),
             addr,
+            state,
         }
     }
 
@@ -375,6 +396,23 @@ pub fn take_off(d: &Daemon, ev: &mut Events, vehicle: &str, altitude_m: f64) -> 
     );
     assert_eq!(code, 200, "take-off: {e}");
     ev.mode(vehicle, "hovering", 40.0)
+}
+
+/// `FIELDPILOT_BENCH_RECORD=0`: a `[record] enabled = false` table to append to a bench's daemon
+/// configuration (the session recording off, for its cost side by side); nothing otherwise.
+pub fn record_table_from_env() -> &'static str {
+    match std::env::var("FIELDPILOT_BENCH_RECORD").as_deref() {
+        Ok("0") => "\n[record]\nenabled = false\n",
+        _ => "",
+    }
+}
+
+/// What a bench says about the recording: `recording on` or `recording off`.
+pub fn record_label() -> &'static str {
+    match record_table_from_env() {
+        "" => "recording on",
+        _ => "recording off",
+    }
 }
 
 /// A daemon config line `key = N` from the environment variable `var` (a bench's knob, e.g.

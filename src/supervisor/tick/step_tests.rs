@@ -29,6 +29,7 @@ fn setup(name: &str) -> VehicleSetup {
             own: serde_json::json!({ "vehicle": name }),
             shared: Default::default(),
         },
+        rec: None,
     }
 }
 
@@ -410,9 +411,9 @@ fn record_writes_a_row_only_while_a_flight_is_logged_with_the_nearest_obstacle()
     let me = w.body("drone1");
     // Not logging (landed): nothing queued, even with the log open.
     logs.open(0, &dir, "drone1", &vs[0].setup.log_meta);
-    record(&vs[0], me, &ctx, &frame, &[], None);
+    record(&vs[0], me, &ctx, &frame, &[], None, None);
     vs[0].logging = true;
-    record(&vs[0], me, &ctx, &frame, &[], None);
+    record(&vs[0], me, &ctx, &frame, &[], None, None);
     logs.close(0);
     assert!(logs.sync(Duration::from_secs(5)));
     logs.finish();
@@ -489,7 +490,7 @@ async fn the_request_path_waits_on_the_vehicle_and_a_refused_take_off_disarms_it
     handle_request(&mut v, takeoff(), tx, &w, 10.0);
     assert!(matches!(
         rx.await,
-        Ok(Err(RequestError::Refused(Refusal::Unavailable(_))))
+        Ok(Err(RequestError::Refused(Refusal::Settling { .. })))
     ));
     assert_eq!(v.machine.mode, Mode::Landed);
     v.forwarding_since = Some(8.0);

@@ -1,0 +1,501 @@
+//! `fieldpilot replay FILE`: the recorded mocap bytes go through the same decoders and world,
+//! at their recorded arrival times, and each recorded control step runs again through the
+//! loop's own frame gathering, obstacle choice and controller step
+//! ([`crate::supervisor::tick::replay`]) with the goal it recorded. No socket, no clock: as
+//! fast as the CPU allows. Each command it computes is compared bit for bit with the recorded
+//! one; two replays of a file give the same hash.
+//!
+//! With `--set KEY=VALUE` the configuration is changed first (a gain, a limit, …): the same
+//! inputs through the changed controller, and how far its setpoints are from the flown ones.
+//!
+//! What it does not replay yet: the state machine's decisions (the mode and goal of each step
+//! are the recorded ones), the link's session (heartbeats, commands, TIMESYNC), virtual
+//! obstacles added through the API, and QTM and VRPN recordings.
+
+use crate::config::daemon::DaemonConfig;
+use crate::control::{Goal, YawMode};
+use crate::geometry::Vec3;
+use crate::mocap::world::{World, WorldSnapshot};
+use crate::record::read::{vec3_of, Msg, Recording};
+use serde::Serialize;
+use std::collections::HashMap;
+
+/// One vehicle's replay.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct VehicleReplay {
+    pub name: String,
+    /// Recorded steps, and those that flew (a command to compare).
+    pub steps: u64,
+    pub flown: u64,
+    /// Flown steps whose command was bit for bit the recorded one.
+    pub identical: u64,
+    /// The replayed setpoint against the recorded one over the flown steps, m/s.
+    pub setpoint_diff_rms: f64,
+    pub setpoint_diff_max: f64,
+    /// The largest setpoint speed, recorded and replayed, m/s.
+    pub recorded_speed_max: f64,
+    pub replayed_speed_max: f64,
+}
+
+/// What a replay found.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct ReplayReport {
+    pub vehicles: Vec<VehicleReplay>,
+    /// Mocap messages decoded, and the frames the world took.
+    pub mocap_messages: u64,
+    pub frames: u64,
+    /// The recording's span, s.
+    pub span_s: f64,
+    /// FNV-1a over every replayed command (vehicle, time and command bits, in order).
+    pub hash: String,
+    /// The first step whose command differs from the recorded one.
+    pub first_difference: Option<String>,
+    /// The configuration changes applied (`--set`).
+    pub changed: Vec<String>,
+}
+
+/// A `--set KEY=VALUE`: a dotted path into the configuration (`vehicles.drone1.gains.lambda1`,
+/// `rate_hz`; a vehicle by name or index, `vehicles.*` for each), the value as TOML/JSON (a
+/// number, `true`, a string).
+pub fn apply_set(cfg: &mut serde_json::Value, set: &str) -> Result<(), String> {
+    let (key, value) = set
+        .split_once('=')
+        .ok_or_else(|| format!("--set {set}: KEY=VALUE"))?;
+    let value: serde_json::Value = serde_json::from_str(value.trim())
+        .unwrap_or_else(|_| serde_json::Value::String(value.trim().to_string()));
+    let path: Vec<&str> = key.trim().split('.').collect();
+    fn set_at(
+        node: &mut serde_json::Value,
+        path: &[&str],
+        value: &serde_json::Value,
+        key: &str,
+    ) -> Result<(), String> {
+        let Some((first, rest)) = path.split_first() else {
+            *node = value.clone();
+            return Ok(());
+        };
+        match node {
+            serde_json::Value::Array(items) => {
+                let picked: Vec<&mut serde_json::Value> = if *first == "*" {
+                    items.iter_mut().collect()
+                } else if let Ok(i) = first.parse::<usize>() {
+                    items.get_mut(i).into_iter().collect()
+                } else {
+                    items
+                        .iter_mut()
+                        .filter(|v| v.get("name").and_then(|n| n.as_str()) == Some(first))
+                        .collect()
+                };
+                if picked.is_empty() {
+                    return Err(format!("--set {key}: no {first:?} there"));
+                }
+                for v in picked {
+                    set_at(v, rest, value, key)?;
+                }
+                Ok(())
+            }
+            serde_json::Value::Object(map) => match map.get_mut(*first) {
+                Some(v) => set_at(v, rest, value, key),
+                None => Err(format!("--set {key}: no key {first:?} there")),
+            },
+            _ => Err(format!("--set {key}: {first:?} is below a value")),
+        }
+    }
+    set_at(cfg, &path, &value, key)
+}
+
+/// The recording's configuration, changed by `sets`.
+pub fn config_of(rec: &Recording, sets: &[String]) -> anyhow::Result<DaemonConfig> {
+    let meta = rec.fieldpilot_meta().map_err(anyhow::Error::msg)?;
+    let text = meta
+        .get("config")
+        .ok_or_else(|| anyhow::anyhow!("the recording holds no configuration"))?;
+    let mut v: serde_json::Value = serde_json::from_str(text)
+        .map_err(|e| anyhow::anyhow!("the recorded configuration: {e}"))?;
+    for s in sets {
+        apply_set(&mut v, s).map_err(anyhow::Error::msg)?;
+    }
+    let cfg: DaemonConfig = serde_json::from_value(v)
+        .map_err(|e| anyhow::anyhow!("the configuration after --set: {e}"))?;
+    cfg.validate()
+        .map_err(|e| anyhow::anyhow!("the configuration after --set: {e}"))?;
+    Ok(cfg)
+}
+
+/// The mocap decoders' state between messages, as the live source keeps it.
+enum Decoder {
+    Natnet {
+        version: Option<crate::mocap::natnet::Version>,
+        requested: Option<crate::mocap::natnet::Version>,
+        names: HashMap<i32, String>,
+        clock_hz: u64,
+        frame: Box<crate::mocap::natnet::Frame>,
+    },
+    Json,
+}
+
+impl Decoder {
+    /// Decodes one recorded message into `world` at `now_s`; true when the world took a frame.
+    fn feed(
+        &mut self,
+        data: &[u8],
+        now_s: f64,
+        map: &crate::geometry::AxisMap,
+        world: &mut World,
+        out: &mut crate::mocap::MocapFrame,
+    ) -> bool {
+        use crate::mocap::natnet::{self, msg};
+        let before = world.stats().frames;
+        match self {
+            Decoder::Json => match crate::mocap::json::decode(data, map) {
+                Ok(f) => {
+                    world.ingest(&f, now_s);
+                }
+                Err(_) => world.decode_error(),
+            },
+            Decoder::Natnet {
+                version,
+                requested,
+                names,
+                clock_hz,
+                frame,
+            } => {
+                let Ok((id, payload)) = natnet::split_header(data) else {
+                    world.decode_error();
+                    return false;
+                };
+                match id {
+                    msg::SERVERINFO => match natnet::decode_server_info(payload) {
+                        Ok(i) => {
+                            let v = requested.unwrap_or_else(|| i.version());
+                            if v.is_supported() {
+                                *version = Some(v);
+                                *clock_hz = i.clock_hz;
+                            }
+                        }
+                        Err(_) => world.decode_error(),
+                    },
+                    msg::MODELDEF => {
+                        if let Some(v) = *version {
+                            if let Ok((models, _)) = natnet::decode_modeldef(payload, v) {
+                                *names = models.into_iter().map(|m| (m.id, m.name)).collect();
+                            }
+                        }
+                    }
+                    msg::FRAMEOFDATA => {
+                        let Some(v) = *version else { return false };
+                        if natnet::decode_frame(payload, v, frame).is_err() {
+                            world.decode_error();
+                            return false;
+                        }
+                        crate::mocap::ingest::natnet_to_mocap(frame, names, map, *clock_hz, out);
+                        world.ingest(out, now_s);
+                    }
+                    _ => {}
+                }
+            }
+        }
+        world.stats().frames > before
+    }
+}
+
+fn fnv(h: &mut u64, x: u64) {
+    for b in x.to_le_bytes() {
+        *h ^= u64::from(b);
+        *h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+}
+
+/// A recorded step's goal.
+fn goal_of(v: &serde_json::Value) -> Option<Goal> {
+    let g = v.get("goal").filter(|g| !g.is_null())?;
+    let yaw: YawMode = serde_json::from_value(g.get("yaw")?.clone()).ok()?;
+    Some(Goal {
+        pos: vec3_of(g.get("pos")?)?,
+        vel: vec3_of(g.get("vel")?)?,
+        standoff_m: g.get("standoff_m")?.as_f64()?,
+        yaw,
+    })
+}
+
+/// The decoder for a recording's raw mocap topic.
+fn decoder_for(topic: &str, cfg: &DaemonConfig) -> anyhow::Result<Decoder> {
+    Ok(match topic {
+        "/mocap/natnet/raw" => Decoder::Natnet {
+            version: None,
+            requested: cfg
+                .mocap
+                .source
+                .requested_version()
+                .map_err(anyhow::Error::msg)?,
+            names: HashMap::new(),
+            clock_hz: 0,
+            frame: Box::default(),
+        },
+        "/mocap/fieldpilot-json/raw" => Decoder::Json,
+        other => anyhow::bail!("{other}: only NatNet and fieldpilot-json recordings replay yet"),
+    })
+}
+
+/// Whether the operator added or removed a virtual obstacle (they do not replay yet).
+fn has_virtual_obstacles(rec: &Recording) -> bool {
+    rec.messages.iter().any(|m| {
+        m.topic == "/api/requests"
+            && serde_json::from_slice::<serde_json::Value>(&m.data).is_ok_and(|r| {
+                r["path"]
+                    .as_str()
+                    .is_some_and(|p| p.starts_with("/api/v1/obstacles"))
+                    && r["status"].as_u64().is_some_and(|s| s < 300)
+            })
+    })
+}
+
+/// A replay under way.
+struct Run<'a> {
+    world: World,
+    snapshot: WorldSnapshot,
+    mframe: crate::mocap::MocapFrame,
+    map: crate::geometry::AxisMap,
+    decoder: Decoder,
+    replayer: crate::supervisor::tick::replay::Replayer,
+    mocap: Vec<&'a Msg>,
+    next_mocap: usize,
+    wall_base_ns: u64,
+    report: ReplayReport,
+    /// Per vehicle: the sum of the squared setpoint differences.
+    sq: Vec<f64>,
+    hash: u64,
+    /// The first step whose vehicle pose (from the replayed world) is not the recorded one.
+    world_difference: Option<String>,
+    /// The last replayed step's mocap time since the one before, and its mocap time, s.
+    last_dt: (f64, f64),
+}
+
+impl<'a> Run<'a> {
+    fn new(rec: &'a Recording, cfg: &DaemonConfig, sets: &[String]) -> anyhow::Result<Run<'a>> {
+        let wall_base_ns: u64 = rec
+            .metadata
+            .get("clocks")
+            .and_then(|c| c.get("wall_base_ns"))
+            .and_then(|v| v.parse().ok())
+            .ok_or_else(|| {
+                anyhow::anyhow!("the recording has no `clocks` metadata (wall_base_ns)")
+            })?;
+        let raw_topic = rec
+            .channels
+            .keys()
+            .find(|t| t.starts_with("/mocap/") && t.ends_with("/raw"))
+            .cloned()
+            .ok_or_else(|| anyhow::anyhow!("the recording holds no raw mocap"))?;
+        let decoder = decoder_for(&raw_topic, cfg)?;
+        if has_virtual_obstacles(rec) {
+            anyhow::bail!("the recording adds or removes virtual obstacles through the API: they do not replay yet");
+        }
+        let shared = std::sync::Arc::new(serde_json::Value::Null);
+        let setups = cfg
+            .vehicles
+            .iter()
+            .map(|v| crate::daemon::vehicle_setup(cfg, v, shared.clone(), None))
+            .collect();
+        Ok(Run {
+            world: World::new(cfg.mocap.world.clone()),
+            snapshot: WorldSnapshot::default(),
+            mframe: crate::mocap::MocapFrame::default(),
+            map: cfg.mocap.source.axis_map(),
+            decoder,
+            replayer: crate::supervisor::tick::replay::Replayer::new(setups),
+            mocap: rec
+                .messages
+                .iter()
+                .filter(|m| m.topic == raw_topic)
+                .collect(),
+            next_mocap: 0,
+            wall_base_ns,
+            report: ReplayReport {
+                vehicles: cfg
+                    .vehicles
+                    .iter()
+                    .map(|v| VehicleReplay {
+                        name: v.name.clone(),
+                        ..VehicleReplay::default()
+                    })
+                    .collect(),
+                changed: sets.to_vec(),
+                ..ReplayReport::default()
+            },
+            sq: vec![0.0; cfg.vehicles.len()],
+            hash: 0xcbf2_9ce4_8422_2325,
+            world_difference: None,
+            last_dt: (0.0, 0.0),
+        })
+    }
+
+    /// The world as a step read it: every frame it had taken by then.
+    fn advance_to(&mut self, frames: u64, what: &str) -> anyhow::Result<()> {
+        let mut changed = false;
+        while self.world.stats().frames < frames {
+            let Some(d) = self.mocap.get(self.next_mocap) else {
+                anyhow::bail!(
+                    "{what} read {frames} frames; the recording's mocap gives {}",
+                    self.world.stats().frames
+                );
+            };
+            self.next_mocap += 1;
+            self.report.mocap_messages += 1;
+            let now_s = std::time::Duration::from_nanos(d.log_ns.saturating_sub(self.wall_base_ns))
+                .as_secs_f64();
+            changed |=
+                self.decoder
+                    .feed(&d.data, now_s, &self.map, &mut self.world, &mut self.mframe);
+        }
+        if changed || self.snapshot.stats.frames != self.world.stats().frames {
+            self.world.publish_into(&mut self.snapshot);
+        }
+        Ok(())
+    }
+
+    /// Vehicle `i`'s recorded step `m`, again.
+    fn step(&mut self, i: usize, m: &Msg) -> anyhow::Result<()> {
+        let step: serde_json::Value = serde_json::from_slice(&m.data)
+            .map_err(|e| anyhow::anyhow!("a bad step record of {}: {e}", m.topic))?;
+        let frames = step["frames"].as_u64().ok_or_else(|| {
+            anyhow::anyhow!("a step record without `frames`: a recording of an older fieldpilot")
+        })?;
+        let t_s = step["t_s"].as_f64().unwrap_or(0.0);
+        self.advance_to(frames, &format!("{}: its step at {t_s:.6} s", m.topic))?;
+        let period = step["period_s"].as_f64().ok_or_else(|| {
+            anyhow::anyhow!("a step record without `period_s`: a recording of an older fieldpilot")
+        })?;
+        let stepped = self
+            .replayer
+            .step(i, t_s, period, &self.snapshot, goal_of(&step));
+        if let (Some((_, b, dt)), None) = (&stepped, &self.report.first_difference) {
+            // The world as the step saw it: the recorded pose, or where the replay went apart.
+            let (p, v) = (
+                vec3_of(&step["position_ned"]),
+                vec3_of(&step["velocity_ned"]),
+            );
+            if p != Some(b.pos) || v != Some(b.vel) {
+                self.world_difference.get_or_insert_with(|| {
+                    format!(
+                        "the world differs first at {t_s:.6} s (frame {frames}): recorded pose {:?} velocity {:?}, replayed {:?} {:?} (dt {dt:e} s)",
+                        p.map(|p| [p.x, p.y, p.z]),
+                        v.map(|v| [v.x, v.y, v.z]),
+                        [b.pos.x, b.pos.y, b.pos.z],
+                        [b.vel.x, b.vel.y, b.vel.z]
+                    )
+                });
+            }
+        }
+        if let Some((_, b, dt)) = &stepped {
+            self.last_dt = (*dt, b.t_s);
+        }
+        let got = stepped.map(|s| s.0);
+        if let Some(c) = &got {
+            fnv(&mut self.hash, i as u64);
+            fnv(&mut self.hash, t_s.to_bits());
+            for x in [c.vel_ned.x, c.vel_ned.y, c.vel_ned.z, c.yaw_rate] {
+                fnv(&mut self.hash, x.to_bits());
+            }
+        }
+        let recorded = vec3_of(&step["setpoint_ned"]).zip(step["yaw_rate"].as_f64());
+        self.compare(i, t_s, recorded, got);
+        Ok(())
+    }
+
+    fn compare(
+        &mut self,
+        i: usize,
+        t_s: f64,
+        recorded: Option<(Vec3, f64)>,
+        got: Option<crate::control::Command>,
+    ) {
+        let Some(v) = self.report.vehicles.get_mut(i) else {
+            return;
+        };
+        v.steps += 1;
+        let diff = match (recorded, got) {
+            (None, None) => None,
+            (Some((rv, ry)), Some(c)) => {
+                v.flown += 1;
+                let d = (c.vel_ned - rv).norm();
+                self.sq[i] += d * d;
+                v.setpoint_diff_max = v.setpoint_diff_max.max(d);
+                v.recorded_speed_max = v.recorded_speed_max.max(rv.norm());
+                v.replayed_speed_max = v.replayed_speed_max.max(c.vel_ned.norm());
+                let same = [c.vel_ned.x, c.vel_ned.y, c.vel_ned.z, c.yaw_rate]
+                    .iter()
+                    .zip([rv.x, rv.y, rv.z, ry])
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
+                if same {
+                    v.identical += 1;
+                    None
+                } else {
+                    Some(format!(
+                        "recorded setpoint {:?} yaw rate {ry:e}, replayed {:?} yaw rate {:e}",
+                        [rv.x, rv.y, rv.z],
+                        [c.vel_ned.x, c.vel_ned.y, c.vel_ned.z],
+                        c.yaw_rate
+                    ))
+                }
+            }
+            (r, g) => Some(format!(
+                "{} recorded, {} replayed",
+                if r.is_some() {
+                    "a setpoint"
+                } else {
+                    "no setpoint"
+                },
+                if g.is_some() { "a setpoint" } else { "none" },
+            )),
+        };
+        if let (Some(d), None) = (diff, &self.report.first_difference) {
+            let world = self
+                .world_difference
+                .as_deref()
+                .map_or(String::new(), |w| format!("; {w}"));
+            let (dt, mocap_t) = self.last_dt;
+            self.report.first_difference = Some(format!(
+                "{} step {} at {t_s:.6} s (mocap time {mocap_t:.6} s, {dt:.6} s after the last step's): {d}{world}",
+                v.name, v.steps
+            ));
+        }
+    }
+
+    fn finish(mut self, rec: &Recording) -> ReplayReport {
+        for (v, s) in self.report.vehicles.iter_mut().zip(&self.sq) {
+            v.setpoint_diff_rms = if v.flown > 0 {
+                (s / v.flown as f64).sqrt()
+            } else {
+                0.0
+            };
+        }
+        self.report.frames = self.world.stats().frames;
+        let span = rec
+            .messages
+            .iter()
+            .map(|m| m.log_ns)
+            .fold((u64::MAX, 0), |(a, b), t| (a.min(t), b.max(t)));
+        self.report.span_s = span.1.saturating_sub(span.0) as f64 * 1e-9;
+        self.report.hash = format!("{:016x}", self.hash);
+        self.report
+    }
+}
+
+/// Replays `rec` (its configuration changed by `sets`).
+pub fn replay(rec: &Recording, sets: &[String]) -> anyhow::Result<ReplayReport> {
+    let cfg = config_of(rec, sets)?;
+    let index: HashMap<String, usize> = cfg
+        .vehicles
+        .iter()
+        .enumerate()
+        .map(|(i, v)| (format!("/vehicles/{}/step", v.name), i))
+        .collect();
+    let mut run = Run::new(rec, &cfg, sets)?;
+    for m in &rec.messages {
+        if let Some(&i) = index.get(&m.topic) {
+            run.step(i, m)?;
+        }
+    }
+    Ok(run.finish(rec))
+}

@@ -1,0 +1,75 @@
+//! The control step again on recorded inputs (`fieldpilot replay`): the same vehicles
+//! (`new_vehicle`), the same frame gathering, obstacle choice and controller step
+//! (`Frame::gather`, `gather_obstacles`, `control`) as the loop runs, on a world the
+//! caller rebuilt from the recorded mocap bytes, with the goal each step recorded. No link, no
+//! socket, no clock: the step's time is the recorded one.
+
+use super::*;
+use crate::control::Command;
+
+/// The loop's vehicles, stepped one recorded step at a time.
+pub struct Replayer {
+    vs: Vec<Vehicle>,
+    frame: Frame,
+    lane: Lane,
+    /// The (time, frames) the frame was last gathered for: a step of all vehicles gathers once.
+    gathered: Option<(u64, u64)>,
+    base: Instant,
+}
+
+impl Replayer {
+    /// The vehicles of `setups` (in the configuration's order, as the loop numbers them).
+    pub fn new(setups: Vec<VehicleSetup>) -> Replayer {
+        let vs = setups
+            .into_iter()
+            .enumerate()
+            .map(|(i, s)| new_vehicle(i, s, crate::link::session::LinkHandle::detached()))
+            .collect();
+        Replayer {
+            vs,
+            frame: Frame::default(),
+            lane: Lane::default(),
+            gathered: None,
+            base: Instant::now(),
+        }
+    }
+
+    pub fn vehicles(&self) -> usize {
+        self.vs.len()
+    }
+
+    /// Vehicle `i`'s step at `t_s` on `snapshot`, the loop stepping every `period` s (its
+    /// recorded interval: the controller's `dt` when the frames' own is implausible): the
+    /// controller's command when the step flew (`goal` given), as the loop computed it; `None` when it did not fly or its body is not in
+    /// the snapshot. With it, the vehicle's body as the step saw it, and the `dt` it stepped.
+    pub fn step(
+        &mut self,
+        i: usize,
+        t_s: f64,
+        period: f64,
+        snapshot: &WorldSnapshot,
+        goal: Option<Goal>,
+    ) -> Option<(Command, BodyState, f64)> {
+        let ctx = StepContext {
+            snapshot,
+            now: t_s,
+            mocap_base: self.base,
+            period,
+            virtual_obstacles: &[],
+            logs: None,
+            first_new_frame_s: None,
+        };
+        let key = (t_s.to_bits(), snapshot.stats.frames);
+        if self.gathered != Some(key) {
+            self.frame.gather(&mut self.vs, &ctx);
+            self.gathered = Some(key);
+        }
+        let v = self.vs.get_mut(i)?;
+        let b = body_of(v, snapshot)?;
+        let goal = goal?;
+        gather_obstacles(v, b, &self.frame, &mut self.lane);
+        let last = v.last_step_t_s;
+        let cmd = control(v, b, &goal, &self.lane.obstacles, ctx.period);
+        Some((cmd, b.clone(), b.t_s - last))
+    }
+}
