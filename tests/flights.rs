@@ -331,17 +331,53 @@ fn failsafes_through_the_api() {
     assert_eq!(code, 409, "{e}");
     assert_eq!(e["error"], "wrong_state");
 
-    // Link outage (5 s): disconnected within 3 s of heartbeat silence, hovering when it is back.
+    // Link outage (5 s): disconnected within 3 s of silence. When it is back the vehicle has
+    // flown its own failsafe (PX4 leaves offboard 1 s after the last setpoint): `failsafe`
+    // `link_lost`, its own mode reported, nothing streamed, until the operator's hover.
     let t0 = Instant::now();
     fault("link_outage", "drone1", 5.0);
     let lost = ev.mode("drone1", "disconnected", 6.0);
     let detected = (lost.t - t0).as_secs_f64();
     assert_eq!(lost.vehicle("drone1")["link"]["connected"], false);
-    let back = ev.mode("drone1", "hovering", 10.0);
+    let back = ev.until(
+        "the link back, drone1 in failsafe",
+        10.0,
+        |_| {},
+        |s| s.vehicle("drone1")["link"]["connected"] == true && s.mode("drone1") != "disconnected",
+    );
     let recovered = (back.t - t0).as_secs_f64();
-    let p = back.pos("drone1").unwrap();
+    assert_eq!(back.mode("drone1"), "failsafe");
+    assert_eq!(back.vehicle("drone1")["failsafe"], "link_lost");
+    let sent = back.vehicle("drone1")["link"]["setpoints_sent"].clone();
+    let waited = ev.until(
+        "2 s of waiting",
+        3.0,
+        |_| {},
+        |s| (s.t - back.t).as_secs_f64() >= 2.0,
+    );
+    assert_eq!(
+        waited.mode("drone1"),
+        "failsafe",
+        "it waits for the operator"
+    );
+    assert_eq!(
+        waited.vehicle("drone1")["link"]["setpoints_sent"],
+        sent,
+        "nothing streamed meanwhile"
+    );
+    let own = waited.vehicle("drone1")["vehicle_mode"].clone();
+    assert_ne!(
+        own, "OFFBOARD",
+        "the vehicle's own failsafe mode, as it reports it"
+    );
+    let p = waited.pos("drone1").unwrap();
     assert!(-p[2] > 0.5, "still in the air: {p:?}");
-    println!("failsafes: link outage detected after {detected:.1} s, hovering again {recovered:.1} s after it began");
+    post(&d, "/vehicles/drone1/hover", "{}");
+    let hovering = ev.mode("drone1", "hovering", 5.0);
+    println!(
+        "failsafes: link outage detected after {detected:.1} s, back at {recovered:.1} s in failsafe (the vehicle in {own}), hovering {:.1} s after the operator's hover",
+        (hovering.t - waited.t).as_secs_f64()
+    );
     assert!(detected <= 4.5, "{detected}");
 
     // The vehicle's mocap lost → failsafe (hold) within a few ticks, landing after 2 s, landed.

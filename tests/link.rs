@@ -475,7 +475,7 @@ async fn foreign_systems_garbage_and_silent_vehicles() {
     let started = tokio::time::Instant::now();
     assert_eq!(
         link.command(VehicleCommand::Arm).await,
-        CommandOutcome::TimedOut { attempts: 4 }
+        CommandOutcome::TimedOut { attempts: 10 }
     );
     assert!(started.elapsed() >= Duration::from_millis(1500));
     drop(keepalive);
@@ -1311,7 +1311,7 @@ async fn a_stale_parameter_value_does_not_refuse_a_write() {
             reason: Some("GUID_TIMEOUT is 3 after setting it to 9".into())
         }
     );
-    assert_eq!(written(&writes), 4, "the default four attempts");
+    assert_eq!(written(&writes), 10, "the default ten attempts");
     beat.abort();
     cancel.cancel();
 }
@@ -1366,11 +1366,11 @@ async fn a_takeoff_whose_height_parameter_is_not_confirmed_names_it() {
         panic!("{outcome:?}");
     };
     assert_eq!(*name, "MIS_TAKEOFF_ALT");
-    assert_eq!(**why, CommandOutcome::TimedOut { attempts: 4 });
+    assert_eq!(**why, CommandOutcome::TimedOut { attempts: 10 });
     assert_eq!(
         *seen.lock().unwrap(),
-        (4, 0),
-        "four writes, no take-off sent"
+        (10, 0),
+        "ten writes, no take-off sent"
     );
     let told = RequestError::Command {
         command: "the take-off",
@@ -1379,7 +1379,7 @@ async fn a_takeoff_whose_height_parameter_is_not_confirmed_names_it() {
     .to_string();
     assert_eq!(
         told,
-        "the vehicle did not confirm the parameter MIS_TAKEOFF_ALT (4 attempts), so the take-off was not sent"
+        "the vehicle did not confirm the parameter MIS_TAKEOFF_ALT (10 attempts), so the take-off was not sent"
     );
     beat.abort();
     cancel.cancel();

@@ -29,9 +29,14 @@ impl Schema for Failsafe {
 crate::api_type! {
     #[derive(Serialize)]
     pub(super) struct LinkView {
+        /// A message of the vehicle (of any kind) within `link_timeout_s`.
         connected: bool,
         heartbeat_age_s: Option<f64>,
+        /// Seconds since the vehicle's last message of any kind.
+        rx_age_s: Option<f64>,
         loss_pct: f64,
+        /// The vehicle's frames that came twice (a Wi-Fi's or a router's copy), dropped.
+        duplicate_messages: u64,
         /// MAVLink from systems other than the vehicle, ignored.
         foreign_messages: u64,
         /// Bytes that were not valid MAVLink (noise, bad CRC or signature), ignored.
@@ -119,7 +124,9 @@ pub(super) fn vehicle_view(s: &VehicleStatus, timeout_s: f64) -> VehicleView {
         link: LinkView {
             connected: s.connected,
             heartbeat_age_s: s.heartbeat_age_s,
+            rx_age_s: s.rx_age_s,
             loss_pct: s.loss_pct,
+            duplicate_messages: s.duplicate_messages,
             foreign_messages: s.foreign_messages,
             garbage_bytes: s.garbage_bytes,
             local_address: s.link_local_addr.map(Shown),

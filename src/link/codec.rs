@@ -359,26 +359,62 @@ pub struct Telemetry {
     pub battery_pct: Option<i8>,
     /// Caller's clock of the last vehicle heartbeat, s.
     pub heartbeat_s: Option<f64>,
+    /// Caller's clock of the vehicle's last message of any kind, s: the link's sign of life (a
+    /// lossy Wi-Fi loses three 1 Hz heartbeats in a row long before it loses every one of the
+    /// vehicle's tens of messages a second).
+    pub rx_s: Option<f64>,
     pub last_statustext: Option<String>,
     /// Messages from the vehicle, and how many its sequence numbers say were lost.
     pub received: u64,
     pub lost: u64,
+    /// The newest sequence number seen.
     #[serde(skip)]
     pub last_seq: Option<u8>,
+    /// Frames in a row behind it.
+    #[serde(skip)]
+    pub behind: u8,
+    /// The sequence numbers unwrapped: the newest frame's index, and the index of the frame
+    /// applied last (behind the newest when it came late). An answer in a frame the vehicle
+    /// sent before a request reached it (a late copy of an earlier ACK) has an index at most
+    /// the newest one when the request was sent.
+    #[serde(skip)]
+    pub newest_index: u64,
+    #[serde(skip)]
+    pub frame_index: u64,
 }
 
 impl Telemetry {
     /// Applies one message from the vehicle (already checked to be from it) at `now_s`.
     pub fn apply(&mut self, seq: u8, msg: &MavMessage, now_s: f64) {
         self.received += 1;
-        if let Some(prev) = self.last_seq {
-            let gap = seq.wrapping_sub(prev).wrapping_sub(1);
-            // A gap over 128 is a reordering or a reboot, not a loss of 200 messages.
-            if gap < 128 {
-                self.lost += u64::from(gap);
+        self.rx_s = Some(now_s);
+        match self.last_seq {
+            Some(newest) => {
+                let ahead = seq.wrapping_sub(newest);
+                self.frame_index = self.newest_index;
+                if ahead != 0 && ahead < 128 {
+                    // The frames between were lost, or are late.
+                    self.lost += u64::from(ahead - 1);
+                    self.last_seq = Some(seq);
+                    self.behind = 0;
+                    self.newest_index += u64::from(ahead);
+                    self.frame_index = self.newest_index;
+                } else if ahead >= 128 {
+                    self.frame_index = self.newest_index.saturating_sub(256 - u64::from(ahead));
+                    // Behind the newest: a late frame, counted lost when it was skipped; or,
+                    // 16 in a row, a rebooted vehicle numbering from 0 again.
+                    self.lost = self.lost.saturating_sub(1);
+                    self.behind += 1;
+                    if self.behind >= 16 {
+                        self.last_seq = Some(seq);
+                        self.behind = 0;
+                        self.newest_index += 1;
+                        self.frame_index = self.newest_index;
+                    }
+                }
             }
+            None => self.last_seq = Some(seq),
         }
-        self.last_seq = Some(seq);
         match msg {
             MavMessage::HEARTBEAT(h) => {
                 let flavour = Flavour::from_autopilot(h.autopilot as u8).or(self.flavour);
@@ -422,6 +458,11 @@ impl Telemetry {
     /// Seconds since the last vehicle heartbeat (∞ before the first).
     pub fn heartbeat_age(&self, now_s: f64) -> f64 {
         self.heartbeat_s.map_or(f64::INFINITY, |t| now_s - t)
+    }
+
+    /// Seconds since the vehicle's last message of any kind (∞ before the first).
+    pub fn rx_age(&self, now_s: f64) -> f64 {
+        self.rx_s.map_or(f64::INFINITY, |t| now_s - t)
     }
 }
 

@@ -19,7 +19,10 @@ impl Default for CommandTiming {
     fn default() -> Self {
         CommandTiming {
             retry_s: 0.5,
-            max_attempts: 4,
+            // 5 s: at 30 % loss each way an attempt and its ACK both arrive with p = 0.49, so
+            // four attempts all fail 7 % of the time (a take-off's arm, parameter write and
+            // take-off: one in five), ten 0.1 %.
+            max_attempts: 10,
             in_progress_s: 30.0,
         }
     }

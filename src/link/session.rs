@@ -5,9 +5,10 @@
 //!
 //! Messages from any other system are counted and ignored; on UDP (the link's own transport,
 //! [`super::udp`]) every byte that is not part of a valid frame is counted too, and setpoints
-//! are written straight from the caller's thread. No heartbeat for `link_timeout_s` (3 s) → the link is reported lost and
-//! setpoints stop; when heartbeats return it is reported up again (the supervisor decides what
-//! to do: never resume tracking silently).
+//! //! are written straight from the caller's thread. No message of the vehicle (of any kind, from
+//! its pinned address, system and component) for `link_timeout_s` (3 s) → the link is reported
+//! lost and setpoints stop; when its messages return it is reported up again (the supervisor
+//! decides what to do: nothing by itself, the operator chooses).
 
 use super::codec::{self, CommandOutcome, SetpointFrame, Target, Telemetry, VehicleCommand};
 use super::command::{CommandTiming, Pending, Step};
@@ -41,10 +42,10 @@ pub struct LinkConfig {
     pub setpoint_frame: SetpointFrame,
     /// Setpoint stream rate, Hz (PX4 needs > 2; ArduPilot times out after 3 s).
     pub setpoint_hz: f64,
-    /// No heartbeat for this long = link lost, s.
+    /// No message of the vehicle for this long = link lost, s.
     pub link_timeout_s: f64,
-    /// How often a command is sent before it counts as timed out (0.5 s apart; 4 by default —
-    /// raise it on a lossy radio link).
+    /// How often a command is sent before it counts as timed out (0.5 s apart; 10 by default,
+    /// enough for a Wi-Fi losing 30 % each way).
     pub command_attempts: u8,
     /// The EKF origin sent to ArduPilot at detection: latitude, longitude (degrees), altitude (m).
     pub origin: (f64, f64, f64),
@@ -118,7 +119,7 @@ impl Default for LinkConfig {
 /// What the session publishes.
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct LinkState {
-    /// A vehicle heartbeat within the timeout.
+    /// A message of the vehicle within the timeout.
     pub connected: bool,
     #[serde(skip)]
     pub target: Option<Target>,
@@ -155,8 +156,17 @@ pub struct LinkState {
     pub local_addr: Option<std::net::SocketAddr>,
     /// Times the link was lost.
     pub outages: u64,
+    /// The vehicle's frames that came twice (the same sequence number and message within
+    /// [`DUPLICATE_WINDOW_S`]): the second dropped.
+    pub duplicate_messages: u64,
+    /// COMMAND_ACKs in frames the vehicle sent before the pending command of their kind was
+    /// sent (late copies of an earlier one's): ignored.
+    pub stale_acks: u64,
     /// Seconds since the vehicle's last heartbeat (updated every 50 ms).
     pub heartbeat_age_s: Option<f64>,
+    /// Seconds since the vehicle's last message of any kind (updated every 50 ms): the link is
+    /// connected while this is under `link_timeout_s`.
+    pub rx_age_s: Option<f64>,
     pub setpoints_sent: u64,
     /// The vehicle's clock − fieldpilot's, from TIMESYNC (ns), and the last round trip.
     pub clock: super::timesync::ClockEstimate,
@@ -933,6 +943,9 @@ struct Session {
     /// STATUSTEXT log rate limit: window start, logged in it, suppressed in it.
     text_window: (f64, u32, u64),
     pending: HashMap<u32, (Pending, oneshot::Sender<CommandOutcome>)>,
+    /// Per pending command: the vehicle's newest frame index when it was first sent (its ACK
+    /// comes in a later frame; one in an earlier frame answers an earlier command).
+    acks_after: HashMap<u32, u64>,
     /// One parameter write at a time.
     param: Option<ParamWrite>,
     stream_period_s: f64,
@@ -949,6 +962,56 @@ struct Session {
     loop_seen: Arc<std::sync::atomic::AtomicI64>,
     /// This stall's land command was sent.
     stall_landing: bool,
+    /// The vehicle's last frames, to drop a duplicate.
+    recent: Recent,
+    /// The link was lost since the last setpoint given: the stream's timer repeats nothing.
+    stream_suspended: bool,
+}
+
+/// A frame that comes again within this long (the same sequence number and message) is a
+/// duplicate, s: a Wi-Fi's or a router's copy comes within milliseconds of the first; the same
+/// frame from a vehicle that does not number its frames (its sequence number stays 0) comes a
+/// message period later, and a 1 Hz heartbeat is not mistaken for its own copy.
+pub const DUPLICATE_WINDOW_S: f64 = 0.5;
+
+/// The vehicle's last frames: sequence number, message id, a fingerprint of the payload
+/// (FNV-1a of its bytes), arrival. 32 of them: a copy delayed by a jittery Wi-Fi (up to 0.2 s)
+/// arrives after tens of the vehicle's other frames.
+struct Recent {
+    frames: [(u8, u32, u64, f64); 32],
+    next: usize,
+}
+
+impl Default for Recent {
+    fn default() -> Self {
+        Recent {
+            frames: [(0, 0, 0, f64::NEG_INFINITY); 32],
+            next: 0,
+        }
+    }
+}
+
+impl Recent {
+    /// Whether this frame came already within [`DUPLICATE_WINDOW_S`]; remembers it if not.
+    fn seen(&mut self, seq: u8, msg: &MavMessage, now: f64) -> bool {
+        use mavlink::Message;
+        let id = msg.message_id();
+        let mut payload = [0u8; 255];
+        let n = msg.ser(mavlink::MavlinkVersion::V2, &mut payload);
+        let print = payload[..n.min(payload.len())]
+            .iter()
+            .fold(0xcbf2_9ce4_8422_2325_u64, |h, b| {
+                (h ^ u64::from(*b)).wrapping_mul(0x0100_0000_01b3)
+            });
+        let dup = self.frames.iter().any(|&(s, i, p, t)| {
+            s == seq && i == id && p == print && now - t <= DUPLICATE_WINDOW_S
+        });
+        if !dup {
+            self.frames[self.next] = (seq, id, print, now);
+            self.next = (self.next + 1) % self.frames.len();
+        }
+        dup
+    }
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -1052,8 +1115,11 @@ impl Session {
             timing,
             st,
             last_text: None,
+            recent: Recent::default(),
+            stream_suspended: false,
             text_window: (f64::NEG_INFINITY, 0, 0),
             pending: HashMap::new(),
+            acks_after: HashMap::new(),
             param: None,
             stream_period_s,
             last_arrival: None,
@@ -1114,6 +1180,7 @@ impl Session {
 
     /// A new setpoint from the loop: sent now (unless the loop's thread wrote it already).
     async fn on_new_setpoint(&mut self, sp: &StreamSetpoint) {
+        self.stream_suspended = false;
         if sp.sent {
             // Written by the caller's thread already: the stream's rate is kept from here.
             return;
@@ -1154,6 +1221,9 @@ impl Session {
             }),
             c => c,
         };
+        if self.stream_suspended {
+            return;
+        }
         if let Some(sp) = current.filter(|sp| !(sp.sent && direct_recent)) {
             if send_setpoint(
                 &self.conn,
@@ -1228,8 +1298,11 @@ impl Session {
         let st = &mut self.st;
         let was = st.connected;
         st.heartbeat_age_s = st.telemetry.heartbeat_s.map(|t| now - t);
-        st.connected =
-            st.target.is_some() && st.telemetry.heartbeat_age(now) <= self.cfg.link_timeout_s;
+        st.rx_age_s = st.telemetry.rx_s.map(|t| now - t);
+        // Any message of the vehicle (authenticated: its pinned address, system and component)
+        // is a sign of life, not its 1 Hz heartbeat alone: at 30 % loss three heartbeats in a
+        // row are lost every half minute, every one of its 50 messages a second almost never.
+        st.connected = st.target.is_some() && st.telemetry.rx_age(now) <= self.cfg.link_timeout_s;
         if let Conn::Udp(u) = &self.conn {
             // Only a link declared lost may follow its vehicle to a new address.
             u.set_lost(st.target.is_some() && !st.connected);
@@ -1240,7 +1313,10 @@ impl Session {
             st.clock = super::timesync::ClockEstimate::default(); // and with its clock from 0
             self.rates_next = Some(0); // and with its default rates
             self.rates_awaiting = false;
-            tracing::warn!(address = %self.cfg.address, timeout_s = self.cfg.link_timeout_s, "vehicle link lost: no heartbeat");
+            // Nothing streams again on the link's return until a new setpoint is given (the
+            // supervisor decides then): the last velocity is seconds old.
+            self.stream_suspended = true;
+            tracing::warn!(address = %self.cfg.address, timeout_s = self.cfg.link_timeout_s, "vehicle link lost: no message from the vehicle");
         }
     }
 
@@ -1315,6 +1391,7 @@ impl Session {
                     .send(&codec::command_long(&t, mav_cmd, params, 0))
                     .await;
                 let now = self.now_s();
+                self.acks_after.insert(id, self.st.telemetry.newest_index);
                 self.pending
                     .insert(id, (Pending::new(mav_cmd, params, now), reply));
             }
@@ -1480,6 +1557,19 @@ impl Session {
             }
             return;
         }
+        if self.recent.seen(h.sequence, &msg, now) {
+            // A duplicate (a Wi-Fi's retry, a router's second path): its ACK must not end a
+            // command twice, nor its heartbeat bring back a mode the vehicle has left.
+            self.st.duplicate_messages += 1;
+            if self.st.duplicate_messages.is_power_of_two() {
+                tracing::info!(
+                    system_id = sys,
+                    count = self.st.duplicate_messages,
+                    "ignoring duplicated MAVLink from the vehicle (the same frame again)"
+                );
+            }
+            return;
+        }
         self.st.telemetry.apply(h.sequence, &msg, now);
         if let Some(f) = self.cfg.flavour {
             self.st.telemetry.flavour = Some(f);
@@ -1582,6 +1672,19 @@ impl Session {
         let Some((p, _)) = self.pending.get_mut(&id) else {
             return;
         };
+        let t = &self.st.telemetry;
+        if t.frame_index < t.newest_index
+            && self
+                .acks_after
+                .get(&id)
+                .is_some_and(|&sent| t.frame_index <= sent)
+        {
+            // Sent by the vehicle before our command could reach it: a late copy of the ACK
+            // of an earlier command of the same kind (a reordering Wi-Fi), not this one's.
+            self.st.stale_acks += 1;
+            tracing::info!(command = ?ack.command, count = self.st.stale_acks, "ignoring a stale COMMAND_ACK (sent before the command it would answer)");
+            return;
+        }
         // The vehicle explains a refusal in a STATUSTEXT sent just before it.
         let reason = self
             .last_text

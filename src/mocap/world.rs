@@ -214,6 +214,8 @@ pub struct World {
     tracks: Vec<Track>,
     last_frame: Option<(i64, f64)>,
     last_arrival: Option<f64>,
+    /// The frames' mean arrival interval (an exponential mean), s.
+    interval_s: f64,
     snapshot: WorldSnapshot,
     /// How long each datagram waited in the source's socket before it was read, s.
     read_waits: Option<std::sync::Arc<crate::timing::Samples>>,
@@ -250,6 +252,7 @@ impl World {
             tracks: Vec::new(),
             last_frame: None,
             last_arrival: None,
+            interval_s: 0.0,
             snapshot: WorldSnapshot::default(),
             read_waits: None,
             long_read_waits: 0,
@@ -421,14 +424,18 @@ impl World {
         stats.frames += 1;
         stats.arrivals.note(stats.frames, received_s);
         if let Some(prev) = self.last_arrival {
+            // The mean interval, not the mean of 1/interval: two frames bunched by a busy
+            // machine or a jittery network (1 ms, then 19 ms) are still 100 Hz, not 500.
             let dt = received_s - prev;
-            if dt > 0.0 {
-                let inst = 1.0 / dt;
-                stats.rate_hz = if stats.rate_hz > 0.0 {
-                    0.9 * stats.rate_hz + 0.1 * inst
+            if dt >= 0.0 {
+                self.interval_s = if self.interval_s > 0.0 {
+                    0.95 * self.interval_s + 0.05 * dt
                 } else {
-                    inst
+                    dt
                 };
+                if self.interval_s > 0.0 {
+                    stats.rate_hz = 1.0 / self.interval_s;
+                }
             }
         }
         self.last_arrival = Some(received_s);

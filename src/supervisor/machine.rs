@@ -10,8 +10,10 @@
 //!   hold mode; still lost after `mocap_land_after_s` (2 s) → `landing`. Mocap back before that →
 //!   `hovering` (never back to tracking silently).
 //! - The tracked target lost → `hovering`.
-//! - Link lost (no heartbeat for 3 s) → `disconnected`: stop commanding, report. On reconnect →
-//!   `hovering` if airborne (never resume tracking silently), `landed` if on the ground.
+//! - Link lost (no message of the vehicle for 3 s) → `disconnected`: stop commanding, report.
+//!   On reconnect → `failsafe` `link_lost` if airborne: the vehicle flew its own failsafe, and
+//!   nothing is commanded until the operator asks (hover takes it back, land lands it);
+//!   `landed` if on the ground.
 //! - Outside the geofence → `hovering` at the nearest point inside it.
 //! - **The vehicle's own mode is the truth** (its HEARTBEAT, PROTOCOLS.md D7b): while fieldpilot
 //!   flies it in offboard (hovering, tracking), a vehicle that is not in OFFBOARD/GUIDED
@@ -27,6 +29,7 @@
 //!   reason (the API turns it into 409), and nothing changes.
 
 use crate::geometry::{Vec3, Vec3Ext};
+use crate::link::flavour::FlightMode;
 use serde::Serialize;
 
 /// The vehicle's mode as the operator sees it.
@@ -112,7 +115,14 @@ pub struct Observation {
     pub fence_point: Option<Vec3>,
     /// The mode in the vehicle's latest heartbeat (`None`: not known yet).
     pub vehicle_mode: Option<crate::link::flavour::FlightMode>,
+    /// How old that heartbeat is, s: only a heartbeat that left the vehicle after a switch
+    /// fieldpilot asked for says whether the vehicle made it.
+    pub mode_age_s: Option<f64>,
 }
+
+/// A heartbeat received this long after a mode switch was asked for left the vehicle after it
+/// (a link's delay is well under it), s.
+const MODE_NEWS_AFTER_S: f64 = 0.5;
 
 /// What the supervisor tells the link to do.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
@@ -211,6 +221,9 @@ pub struct Machine {
     /// When the climb reached its height and the vehicle was switched to offboard: still
     /// `TakingOff` until its heartbeat shows the switch (PX4 stays in AUTO.TAKEOFF until then).
     climbed_s: Option<f64>,
+    /// This take-off's heartbeats have shown the vehicle taking off (AUTO.TAKEOFF, or the
+    /// guided/loiter mode it climbs and ends in): from then on a manual mode is a pilot's.
+    takeoff_seen: bool,
     pub timeouts: Timeouts,
 }
 
@@ -225,6 +238,7 @@ impl Machine {
             offboard_since: None,
             offboard_seen: false,
             climbed_s: None,
+            takeoff_seen: false,
             timeouts,
         }
     }
@@ -236,6 +250,7 @@ impl Machine {
             if mode != Mode::TakingOff {
                 self.climbed_s = None;
             }
+            self.takeoff_seen = false;
         }
     }
 
@@ -291,9 +306,40 @@ impl Machine {
         vec![Action::StopSetpoints]
     }
 
+    /// The vehicle's mode as its heartbeats tell it since `asked_s`, when fieldpilot asked for
+    /// a switch: `None` while no heartbeat that left the vehicle after the request has come
+    /// (on a lossy link it may take a few seconds).
+    fn mode_since(o: &Observation, asked_s: f64) -> Option<crate::link::flavour::FlightMode> {
+        let age = o.mode_age_s?;
+        if o.now_s - age >= asked_s + MODE_NEWS_AFTER_S {
+            o.vehicle_mode
+        } else {
+            None
+        }
+    }
+
+    /// A switch asked for at `asked_s` has failed: `mode_switch_timeout_s` later a heartbeat
+    /// sent after the request shows another mode than `ok`, or none has come for twice that
+    /// (the heartbeats a loss allows: at 30 % loss, six in a row are lost once in 1 400 tries).
+    fn switch_failed(
+        &self,
+        o: &Observation,
+        asked_s: f64,
+        ok: impl Fn(FlightMode) -> bool,
+    ) -> bool {
+        let waited = o.now_s - asked_s;
+        let t = self.timeouts.mode_switch_timeout_s;
+        if waited < t {
+            return false;
+        }
+        match Self::mode_since(o, asked_s) {
+            Some(m) => !ok(m),
+            None => waited >= 2.0 * t,
+        }
+    }
+
     /// Whether the vehicle's heartbeat contradicts offboard flight (see the module's doc).
-    fn left_offboard(&mut self, o: &Observation, now_s: f64) -> bool {
-        use crate::link::flavour::FlightMode;
+    fn left_offboard(&mut self, o: &Observation, _now_s: f64) -> bool {
         let Some(vm) = o.vehicle_mode else {
             return false;
         };
@@ -304,7 +350,7 @@ impl Machine {
         self.offboard_seen
             || self
                 .offboard_since
-                .is_some_and(|t| now_s - t >= self.timeouts.mode_switch_timeout_s)
+                .is_some_and(|t| self.switch_failed(o, t, |m| m == FlightMode::Offboard))
     }
 
     /// Checks a request's own values (not the state): what makes it invalid whatever the mode.
@@ -401,6 +447,9 @@ impl Machine {
             if self.mode != Mode::Disconnected {
                 self.enter(Mode::Disconnected, now);
                 self.failsafe = Some(Failsafe::LinkLost);
+                // The stream ends here: a link that comes back must not resume the last
+                // velocity before the machine has seen it back.
+                return vec![Action::StopSetpoints];
             }
             return vec![];
         }
@@ -457,29 +506,33 @@ impl Machine {
     }
 
     /// The link is back: what the vehicle says now decides (it may have landed itself during
-    /// the outage); the heartbeat that brought the link back carries the armed flag.
+    /// the outage); the message that brought the link back may not carry the armed flag, the
+    /// next heartbeat does. Airborne, the vehicle has flown its own failsafe through the outage
+    /// (PX4 leaves offboard `COM_OF_LOSS_T` after the last setpoint for `COM_OBL_RC_ACT`;
+    /// ArduCopter's guided targets stop after 3 s, its GCS failsafe lands): fieldpilot does
+    /// not take it back by itself. It stays `failsafe` `link_lost`, streaming nothing, until
+    /// the operator asks (hover takes it back, land lands it); landed, it is `landed`.
     fn link_back(&mut self, o: &Observation, now: f64) -> Vec<Action> {
-        self.failsafe = None;
         let airborne = o.armed && !o.on_ground;
-        if airborne && self.mocap_fresh(o) {
-            return self.hover_here(o, now);
-        }
         if airborne {
-            self.failsafe = Some(Failsafe::MocapLost);
+            self.failsafe = Some(Failsafe::LinkLost);
+            self.offboard_since = None;
+            self.takeoff = None;
             self.enter(Mode::Failsafe, now);
-            return vec![Action::StopSetpoints, Action::AutopilotHold];
+            return vec![Action::StopSetpoints];
         }
+        self.failsafe = None;
         self.enter(Mode::Landed, now);
         vec![]
     }
 
-    /// In a failsafe: a vehicle-mode or landing-timeout failsafe waits for the operator (a
-    /// vehicle that landed itself is landed); a mocap failsafe hovers when the pose is back and
-    /// lands after `mocap_land_after_s`.
+    /// In a failsafe: a vehicle-mode, landing-timeout or returned link's failsafe waits for
+    /// the operator (a vehicle that landed itself is landed); a mocap failsafe hovers when the
+    /// pose is back and lands after `mocap_land_after_s`.
     fn tick_failsafe(&mut self, o: &Observation, now: f64) -> Vec<Action> {
         if matches!(
             self.failsafe,
-            Some(Failsafe::VehicleMode | Failsafe::LandingTimeout)
+            Some(Failsafe::VehicleMode | Failsafe::LandingTimeout | Failsafe::LinkLost)
         ) {
             if o.on_ground && !o.armed {
                 self.failsafe = None;
@@ -488,7 +541,17 @@ impl Machine {
             return vec![];
         }
         if self.mocap_fresh(o) {
-            return self.hover_here(o, now);
+            // The pose is back; what the vehicle did meanwhile decides. Landing by its own
+            // failsafe (its estimate lost with the mocap): it lands, followed, not fought by a
+            // setpoint stream asking it up. In a manual mode: a pilot has it.
+            return match o.vehicle_mode {
+                Some(FlightMode::Land) => {
+                    self.enter(Mode::Landing, now);
+                    vec![]
+                }
+                Some(FlightMode::Other) if o.armed => self.vehicle_mode_failsafe(now),
+                _ => self.hover_here(o, now),
+            };
         }
         if now - self.since_s >= self.timeouts.mocap_land_after_s {
             self.enter(Mode::Landing, now);
@@ -504,10 +567,17 @@ impl Machine {
     fn tick_taking_off(&mut self, o: &Observation, now: f64) -> Vec<Action> {
         use crate::link::flavour::FlightMode;
         let t = self.timeouts;
-        // After the switch time (it may still show the mode it landed in before), a manual or
-        // landing mode means someone else has the vehicle.
-        if now - self.since_s >= t.mode_switch_timeout_s
-            && o.armed
+        // Once its heartbeats have shown it taking off, a manual or landing mode means someone
+        // else has the vehicle. Before that it may still show the mode it stood in: on a lossy
+        // link the take-off command itself may take seconds of retries to arrive.
+        if matches!(
+            Self::mode_since(o, self.since_s),
+            Some(FlightMode::Takeoff | FlightMode::Offboard | FlightMode::Hold)
+        ) {
+            self.takeoff_seen = true;
+        }
+        if o.armed
+            && self.takeoff_seen
             && matches!(o.vehicle_mode, Some(FlightMode::Other | FlightMode::Land))
         {
             return self.vehicle_mode_failsafe(now);
@@ -526,7 +596,7 @@ impl Machine {
                 self.offboard_seen = true;
                 self.takeoff = None;
                 self.enter(Mode::Hovering, now);
-            } else if o.vehicle_mode.is_some() && now - climbed >= t.mode_switch_timeout_s {
+            } else if self.switch_failed(o, climbed, |m| m == FlightMode::Offboard) {
                 return self.vehicle_mode_failsafe(now);
             }
             return vec![];
@@ -552,7 +622,7 @@ impl Machine {
         }
         let elapsed = now - self.since_s;
         if elapsed >= t.mode_switch_timeout_s
-            && o.vehicle_mode.is_some_and(|m| m != FlightMode::Land)
+            && Self::mode_since(o, self.since_s).is_some_and(|m| m != FlightMode::Land)
         {
             return self.vehicle_mode_failsafe(now);
         }
@@ -580,6 +650,7 @@ mod tests {
             inside_fence: true,
             fence_point: None,
             vehicle_mode: None,
+            mode_age_s: Some(0.0),
         }
     }
 
@@ -845,6 +916,25 @@ mod tests {
         o.now_s = 8.0;
         assert_eq!(m.tick(&o), vec![Action::Land]);
         assert_eq!(m.mode, Mode::Landing);
+        // Back after the vehicle's own failsafe began landing it (its estimate went with the
+        // mocap): it is followed landing, not asked up again.
+        let mut n = Machine::new(Timeouts::default());
+        let mut o = airborne(&mut n);
+        o.now_s = 4.0;
+        o.mocap_age_s = Some(0.3);
+        n.tick(&o);
+        o.now_s = 5.0;
+        o.mocap_age_s = Some(0.01);
+        o.vehicle_mode = Some(FlightMode::Land);
+        assert!(
+            n.tick(&o).is_empty(),
+            "no offboard switch against its landing"
+        );
+        assert_eq!(n.mode, Mode::Landing);
+        o.armed = false;
+        o.on_ground = true;
+        n.tick(&o);
+        assert_eq!(n.mode, Mode::Landed);
     }
 
     #[test]
@@ -853,6 +943,7 @@ mod tests {
         let mut o = airborne(&mut m);
         m.request(Request::Track, &o).unwrap();
         o.link_connected = false;
+        assert_eq!(m.tick(&o), vec![Action::StopSetpoints], "the stream ends");
         assert!(m.tick(&o).is_empty(), "no commands while the link is down");
         assert_eq!(
             (m.mode, m.failsafe),
@@ -860,8 +951,21 @@ mod tests {
         );
         assert!(matches!(m.request(Request::Land, &o), Err(Refusal::NoLink)));
         o.link_connected = true;
-        assert_eq!(m.tick(&o), vec![Action::StartOffboard]);
-        assert_eq!(m.mode, Mode::Hovering);
+        // Back: the vehicle flew its own failsafe meanwhile; nothing is taken back by itself.
+        assert_eq!(m.tick(&o), vec![Action::StopSetpoints]);
+        assert_eq!(
+            (m.mode, m.failsafe),
+            (Mode::Failsafe, Some(Failsafe::LinkLost))
+        );
+        o.now_s += 30.0;
+        assert!(m.tick(&o).is_empty(), "it waits for the operator");
+        assert_eq!(m.mode, Mode::Failsafe);
+        // The operator's hover takes it back.
+        assert_eq!(
+            m.request(Request::Hover, &o).unwrap(),
+            vec![Action::StartOffboard]
+        );
+        assert_eq!((m.mode, m.failsafe), (Mode::Hovering, None));
         // On the ground when the link returns: landed.
         let mut g = Machine::new(Timeouts::default());
         let mut o = obs(0.0);
@@ -883,6 +987,48 @@ mod tests {
         o.position = Some(Vec3::zeros());
         assert!(h.tick(&o).is_empty());
         assert_eq!((h.mode, h.failsafe), (Mode::Landed, None));
+    }
+
+    /// On a lossy link the heartbeat that shows the switch may come seconds late: a heartbeat
+    /// from before the switch is no verdict, the first one after it is, and without any the
+    /// switch fails at twice the timeout.
+    #[test]
+    fn a_mode_switch_waits_for_a_heartbeat_sent_after_it() {
+        let t = Timeouts::default().mode_switch_timeout_s;
+        let mut m = Machine::new(Timeouts::default());
+        let mut o = airborne(&mut m);
+        // Out of offboard by an outage, taken back by the operator at `t0`.
+        let t0 = o.now_s;
+        m.offboard_seen = false;
+        m.offboard_since = Some(t0);
+        o.vehicle_mode = Some(FlightMode::Hold);
+        // Its last heartbeat is from before the switch, and every one since is lost.
+        for k in 1..=4 {
+            o.now_s = t0 + t * 0.45 * f64::from(k);
+            o.mode_age_s = Some(o.now_s - (t0 - 0.2));
+            assert!(m.tick(&o).is_empty(), "no verdict at {} s", o.now_s - t0);
+            assert_eq!(m.mode, Mode::Hovering);
+        }
+        // A heartbeat sent after the switch shows offboard: flying.
+        o.vehicle_mode = Some(FlightMode::Offboard);
+        o.mode_age_s = Some(0.1);
+        assert!(m.tick(&o).is_empty());
+        assert!(m.offboard_seen);
+        // Another switch, and no heartbeat at all after it: failed at twice the timeout.
+        let t1 = o.now_s;
+        m.offboard_seen = false;
+        m.offboard_since = Some(t1);
+        o.vehicle_mode = Some(FlightMode::Hold);
+        o.now_s = t1 + 2.0 * t - 0.01;
+        o.mode_age_s = Some(o.now_s - t1);
+        assert!(m.tick(&o).is_empty());
+        o.now_s = t1 + 2.0 * t;
+        o.mode_age_s = Some(o.now_s - t1);
+        assert_eq!(m.tick(&o), vec![Action::StopSetpoints]);
+        assert_eq!(
+            (m.mode, m.failsafe),
+            (Mode::Failsafe, Some(Failsafe::VehicleMode))
+        );
     }
 
     #[test]

@@ -344,6 +344,8 @@ pub struct VehicleStatus {
     pub goal: Option<Vec3>,
     pub setpoint: Option<Vec3>,
     pub heartbeat_age_s: Option<f64>,
+    pub rx_age_s: Option<f64>,
+    pub duplicate_messages: u64,
     /// Messages lost on the link, %.
     pub loss_pct: f64,
     pub battery_v: Option<f64>,
@@ -393,6 +395,8 @@ impl VehicleStatus {
             goal: None,
             setpoint: None,
             heartbeat_age_s: None,
+            rx_age_s: None,
+            duplicate_messages: 0,
             loss_pct: 0.0,
             battery_v: None,
             pose_forwarded_s: None,
@@ -609,6 +613,7 @@ fn observe(
             _ => None,
         },
         vehicle_mode: link.telemetry.mode,
+        mode_age_s: link.heartbeat_age_s,
     }
 }
 
@@ -1387,6 +1392,8 @@ fn publish(v: &mut Vehicle, me: Option<&BodyState>, now: f64, flown: Option<(Vec
         goal: flown.map(|f| f.0),
         setpoint: flown.map(|f| f.1),
         heartbeat_age_s: link.heartbeat_age_s,
+        rx_age_s: link.rx_age_s,
+        duplicate_messages: link.duplicate_messages,
         loss_pct: if all > 0 {
             100.0 * t.lost as f64 / all as f64
         } else {

@@ -2,6 +2,8 @@
 //! and follow its SSE stream.
 #![allow(dead_code)] // each test file uses a different part
 
+pub mod impair;
+
 use serde_json::Value;
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::TcpStream;

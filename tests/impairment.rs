@@ -1,0 +1,425 @@
+//! A lab's Wi-Fi between the daemon and the vehicle: the real binary against a standalone mock
+//! lab (`fieldpilot mock`, a PX4 mock flying on the mocap the daemon forwards), through the
+//! tests' impairment relay ([`common::impair`]): loss (independent and in bursts), delay with
+//! jitter (reordering), duplication, blackouts. What a lab must see: a whole flight completes
+//! without a false failsafe, and a real outage ends in the link-loss failsafe and waits for the
+//! operator. `cargo test --test impairment -- --nocapture` prints the numbers (docs/daemon.md
+//! has a run's table).
+
+mod common;
+
+use common::impair::{Impairment, Relay};
+use common::{dist, Daemon, Events, MockLab, Sample};
+use std::time::{Duration, Instant};
+
+/// MAVLink message ids counted at the relay.
+const SET_POSITION_TARGET_LOCAL_NED: u32 = 84;
+
+struct Rig {
+    /// The vehicle link's relay, and the mocap's (between the rig and the daemon's NatNet
+    /// client).
+    relay: Relay,
+    mocap: Relay,
+    d: Daemon,
+    _mock: MockLab,
+}
+
+/// The compose file's topology on loopback, the vehicle link through one relay (`imp` both
+/// ways) and the NatNet stream through another (`mocap` on the rig's datagrams).
+fn rig(name: &str, position_source: &str, imp: Impairment, mocap: Impairment, seed: u64) -> Rig {
+    let mock = MockLab::start(
+        1,
+        &[
+            "--flavour",
+            "px4",
+            "--position-source",
+            position_source,
+            "--scenario",
+            "static",
+        ],
+    );
+    let far = mock.links[0].parse().expect("the mock vehicle's address");
+    let relay = Relay::start(far, imp, imp, seed);
+    let rig_addr = mock.natnet.parse().expect("the mock rig's address");
+    let mocap_relay = Relay::start(rig_addr, Impairment::default(), mocap, seed ^ 0x55);
+    let cfg = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/docker-mock-lab.toml"),
+    )
+    .unwrap()
+    .replace("172.28.0.11:1510", &mocap_relay.near.to_string())
+    .replace(
+        "udpout:172.28.0.11:14540",
+        &format!("udpout:{}", relay.near),
+    )
+    .replace("0.0.0.0:0", "127.0.0.1:0");
+    assert!(
+        cfg.contains(&mocap_relay.near.to_string()) && cfg.contains(&relay.near.to_string()),
+        "the relays' addresses in the configuration"
+    );
+    let d = Daemon::with_config(&format!("{name}.toml"), &cfg);
+    Rig {
+        relay,
+        mocap: mocap_relay,
+        d,
+        _mock: mock,
+    }
+}
+
+fn post(d: &Daemon, path: &str, body: &str) {
+    let (code, e) = d.http("POST", path, Some(body));
+    assert_eq!(code, 200, "POST {path} {body}: {e}");
+}
+
+fn p95(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(((v.len().max(1) - 1) as f64 * 0.95).round() as usize)
+        .copied()
+        .unwrap_or(f64::NAN)
+}
+
+/// Every sample of a flight must be free of failsafes and link losses, and (once flown in
+/// offboard) the vehicle's own mode OFFBOARD: PX4's offboard timeout never tripped.
+fn clean(s: &Sample, what: &str) {
+    let v = s.vehicle("drone1");
+    assert!(
+        v["failsafe"].is_null(),
+        "{what}: a failsafe on a lossy but working link: {v}"
+    );
+    assert_eq!(
+        v["link"]["connected"], true,
+        "{what}: link declared lost: {v}"
+    );
+    assert_ne!(s.mode("drone1"), "failsafe", "{what}: {v}");
+    if matches!(s.mode("drone1").as_str(), "hovering" | "tracking") {
+        assert_eq!(
+            v["vehicle_mode"], "OFFBOARD",
+            "{what}: the vehicle left offboard: {v}"
+        );
+    }
+}
+
+/// Follows the stream until `done`, checking every sample with [`clean`].
+fn clean_until(ev: &mut Events, what: &str, secs: f64, done: impl Fn(&Sample) -> bool) -> Sample {
+    ev.until(what, secs, |s| clean(s, what), done)
+}
+
+/// Take-off, 10 s of hover, a 1.5 m leg, land: all through `imp` both ways.
+fn lossy_flight(name: &str, imp: Impairment, seed: u64) {
+    let r = rig(name, "external", imp, Impairment::default(), seed);
+    let d = &r.d;
+    let mut ev = d.events();
+    ev.until(
+        "landed, pose forwarded",
+        30.0,
+        |_| {},
+        |s| {
+            s.mode("drone1") == "landed"
+                && s.vehicle("drone1")["mocap"]["forwarded_s"]
+                    .as_f64()
+                    .is_some_and(|t| t > 1.2)
+        },
+    );
+    let t0 = Instant::now();
+    post(d, "/vehicles/drone1/takeoff", r#"{"altitude_m": 1.0}"#);
+    let up = clean_until(&mut ev, "hovering after the take-off", 40.0, |s| {
+        s.mode("drone1") == "hovering"
+    });
+    let took = (up.t - t0).as_secs_f64();
+    // Hover: the error to the hover point, 10 s.
+    let mut err = Vec::new();
+    let from = up.t;
+    ev.until(
+        "10 s of hover",
+        15.0,
+        |s| {
+            clean(s, "hover");
+            let v = s.vehicle("drone1");
+            if let (Some(p), Some(g)) = (s.pos("drone1"), common::vec3(&v["goal"])) {
+                err.push(dist(p, g));
+            }
+        },
+        |s| (s.t - from).as_secs_f64() >= 10.0,
+    );
+    let hover_p95 = p95(&mut err);
+    // A leg of 1.5 m and back to hovering there.
+    let p = up.pos("drone1").unwrap();
+    let to = [p[0] + 1.5, p[1], -1.0];
+    post(
+        d,
+        "/vehicles/drone1/track",
+        &format!(
+            r#"{{"target": {{"point": [{}, {}, {}]}}}}"#,
+            to[0], to[1], to[2]
+        ),
+    );
+    let t1 = Instant::now();
+    let there = clean_until(&mut ev, "at the leg's end", 20.0, |s| {
+        s.pos("drone1").is_some_and(|q| dist(q, to) < 0.15)
+    });
+    let leg = (there.t - t1).as_secs_f64();
+    post(d, "/vehicles/drone1/land", "{}");
+    let down = clean_until(&mut ev, "landed and disarmed", 40.0, |s| {
+        s.mode("drone1") == "landed" && s.vehicle("drone1")["armed"] == false
+    });
+    let link = &down.vehicle("drone1")["link"];
+    let (to_vehicle, from_vehicle) = r.relay.counts();
+    println!(
+        "{name}: take-off {took:.1} s, hover error p95 {hover_p95:.3} m over {} samples, 1.5 m leg {leg:.1} s; \
+         link outages 0, loss seen by sequence numbers {:.1} %, duplicates dropped {}; \
+         relay to the vehicle {} datagrams, {} lost, {} duplicated; from it {}, {} lost, {} duplicated",
+        err.len(),
+        link["loss_pct"].as_f64().unwrap_or(f64::NAN),
+        link["duplicate_messages"],
+        to_vehicle.received,
+        to_vehicle.lost,
+        to_vehicle.duplicated,
+        from_vehicle.received,
+        from_vehicle.lost,
+        from_vehicle.duplicated,
+    );
+    assert!(hover_p95 <= 0.15, "hover error p95 {hover_p95} m");
+    assert!(
+        from_vehicle.duplicated > 0 && link["duplicate_messages"].as_u64().unwrap_or(0) > 0,
+        "the vehicle's duplicates reached the link and were dropped: {link}"
+    );
+    let lost = from_vehicle.lost as f64 / from_vehicle.received.max(1) as f64;
+    assert!(
+        (lost - imp.loss).abs() < 0.05,
+        "the relay lost {lost} of the vehicle's datagrams, set to {}",
+        imp.loss
+    );
+}
+
+#[test]
+fn a_whole_flight_at_30_percent_loss_100_ms_jitter_and_duplicates() {
+    lossy_flight(
+        "lossy-30-independent",
+        Impairment::lossy(0.30, 100.0, 60.0, 0.10),
+        1,
+    );
+}
+
+#[test]
+fn a_whole_flight_at_30_percent_loss_in_bursts() {
+    lossy_flight(
+        "lossy-30-bursts",
+        Impairment::lossy(0.30, 100.0, 60.0, 0.10).with_bursts(8.0),
+        2,
+    );
+}
+
+#[test]
+fn a_whole_flight_at_10_percent_loss_50_ms_jitter() {
+    lossy_flight(
+        "lossy-10-independent",
+        Impairment::lossy(0.10, 50.0, 30.0, 0.10),
+        3,
+    );
+}
+
+/// A 5 s blackout of the vehicle link while hovering: the link-loss failsafe within the link
+/// timeout; the vehicle flies its own failsafe (PX4 leaves offboard 1 s after the last
+/// setpoint) and reports it; when the link is back nothing is streamed (no setpoint burst, no
+/// silent resume) until the operator's hover, which takes it back; then it lands.
+#[test]
+fn a_five_second_blackout_is_the_link_loss_failsafe_and_waits_for_the_operator() {
+    let r = rig(
+        "blackout",
+        "simulated",
+        Impairment::lossy(0.10, 50.0, 30.0, 0.0),
+        Impairment::default(),
+        4,
+    );
+    let d = &r.d;
+    let mut ev = d.events();
+    let up = common::take_off(d, &mut ev, "drone1", 1.0);
+    let p0 = up.pos("drone1").unwrap();
+    let t0 = Instant::now();
+    r.relay.blackout(Duration::from_secs(5));
+    let lost = ev.mode("drone1", "disconnected", 6.0);
+    let detected = (lost.t - t0).as_secs_f64();
+    assert_eq!(lost.vehicle("drone1")["failsafe"], "link_lost");
+    // Link timeout 3 s, plus its 50 ms check and the stream's 0.1 s.
+    assert!(
+        (3.0..=3.5).contains(&detected),
+        "link loss declared {detected} s into the blackout"
+    );
+    let back = ev.until(
+        "the link back",
+        10.0,
+        |_| {},
+        |s| s.vehicle("drone1")["link"]["connected"] == true,
+    );
+    let returned = (back.t - t0).as_secs_f64();
+    let setpoints = |r: &Relay| {
+        r.counts()
+            .0
+            .by_msg
+            .get(&SET_POSITION_TARGET_LOCAL_NED)
+            .copied()
+            .unwrap_or(0)
+    };
+    let before = setpoints(&r.relay);
+    // Three seconds of the link back: failsafe, the vehicle's own mode, no setpoint.
+    let waited = ev.until(
+        "3 s with the link back",
+        5.0,
+        |s| {
+            assert_ne!(s.mode("drone1"), "hovering", "resumed by itself");
+            assert_ne!(s.mode("drone1"), "tracking", "resumed by itself");
+        },
+        |s| (s.t - back.t).as_secs_f64() >= 3.0 && s.mode("drone1") == "failsafe",
+    );
+    let v = waited.vehicle("drone1");
+    assert_eq!(v["failsafe"], "link_lost", "{v}");
+    assert_eq!(v["link"]["connected"], true, "{v}");
+    let own = v["vehicle_mode"].as_str().unwrap_or("").to_string();
+    assert_eq!(
+        own, "AUTO.LOITER",
+        "PX4's own hold after the offboard loss: {v}"
+    );
+    let burst = setpoints(&r.relay) - before;
+    assert_eq!(burst, 0, "setpoints streamed after the link came back");
+    let p1 = waited.pos("drone1").unwrap();
+    assert!(-p1[2] > 0.7, "held in the air by the vehicle: {p1:?}");
+    // The operator takes it back.
+    post(d, "/vehicles/drone1/hover", "{}");
+    let hovering = ev.mode("drone1", "hovering", 5.0);
+    assert!(
+        setpoints(&r.relay) > before,
+        "streaming again on the operator's hover"
+    );
+    println!(
+        "blackout 5 s: link loss declared at {detected:.2} s, the link back at {returned:.2} s in failsafe link_lost \
+         (the vehicle in {own}, {:.2} m from where it was), 0 setpoints until the operator's hover, hovering {:.2} s after it",
+        dist(p0, p1),
+        (hovering.t - waited.t).as_secs_f64()
+    );
+    post(d, "/vehicles/drone1/land", "{}");
+    ev.until(
+        "landed and disarmed",
+        40.0,
+        |_| {},
+        |s| s.mode("drone1") == "landed" && s.vehicle("drone1")["armed"] == false,
+    );
+}
+
+/// The rig's stream at 50 % loss (independent), then blacked out for 1 s, while hovering on
+/// the mocap the daemon forwards: the hover holds through the loss (a frame every 17 ms on
+/// average, the 0.25 s mocap timeout never reached); the blackout is the mocap-loss failsafe
+/// (the autopilot's hold), and the frames' return, within `mocap_land_after_s` (2 s), hovering
+/// again where it was: no jump, no burst of speed.
+#[test]
+fn mocap_at_50_percent_loss_holds_and_a_1_s_blackout_is_the_mocap_failsafe() {
+    let lossy = Impairment::lossy(0.5, 0.0, 0.0, 0.0);
+    let r = rig("mocap-loss", "external", Impairment::default(), lossy, 5);
+    let d = &r.d;
+    let mut ev = d.events();
+    let up = common::take_off(d, &mut ev, "drone1", 1.0);
+    let mut err = Vec::new();
+    ev.until(
+        "10 s of hover at 50 % mocap loss",
+        15.0,
+        |s| {
+            clean(s, "hover at 50 % mocap loss");
+            if let (Some(p), Some(g)) =
+                (s.pos("drone1"), common::vec3(&s.vehicle("drone1")["goal"]))
+            {
+                err.push(dist(p, g));
+            }
+        },
+        |s| (s.t - up.t).as_secs_f64() >= 10.0,
+    );
+    let hover_p95 = p95(&mut err);
+    let (_, frames) = r.mocap.counts();
+    let seen = frames.lost as f64 / frames.received.max(1) as f64;
+    assert!((seen - 0.5).abs() < 0.05, "{seen} of the frames lost");
+    assert!(
+        hover_p95 <= 0.15,
+        "hover error p95 {hover_p95} m at 50 % mocap loss"
+    );
+    // A 1 s blackout of the rig.
+    let before = ev
+        .next(Duration::from_secs(1))
+        .expect("a sample")
+        .pos("drone1")
+        .unwrap();
+    let t0 = Instant::now();
+    r.mocap.blackout(Duration::from_secs(1));
+    let fs = ev.mode("drone1", "failsafe", 1.5);
+    assert_eq!(fs.vehicle("drone1")["failsafe"], "mocap_lost");
+    let lost_after = (fs.t - t0).as_secs_f64();
+    // Back: hovering where it was, or — when the vehicle's own failsafe began landing it
+    // meanwhile (the mock PX4's estimate lasts 0.5 s without vision) — landing, followed.
+    let next = ev.until(
+        "hovering or landing after the blackout",
+        3.0,
+        |_| {},
+        |s| matches!(s.mode("drone1").as_str(), "hovering" | "landing"),
+    );
+    let back_after = (next.t - t0).as_secs_f64();
+    let (mut far, mut fast, mut rose) = (0.0_f64, 0.0_f64, 0.0_f64);
+    let mut watch = |s: &Sample| {
+        if let Some(p) = s.pos("drone1") {
+            far = far.max(dist([p[0], p[1], 0.0], [before[0], before[1], 0.0]));
+            rose = rose.max(before[2] - p[2]);
+        }
+        let v = common::vec3(&s.vehicle("drone1")["velocity_ned"]).unwrap_or([0.0; 3]);
+        fast = fast.max(dist(v, [0.0; 3]));
+    };
+    let then = next.mode("drone1");
+    let own = next.vehicle("drone1")["vehicle_mode"].clone();
+    if then == "hovering" {
+        ev.until(
+            "3 s of hover after the blackout",
+            5.0,
+            |s| {
+                watch(s);
+                assert_eq!(s.mode("drone1"), "hovering", "{}", s.vehicle("drone1"));
+            },
+            |s| (s.t - next.t).as_secs_f64() >= 3.0,
+        );
+        assert!(fast < 0.5, "{fast} m/s after the blackout");
+    } else {
+        assert_eq!(
+            own,
+            "AUTO.LAND",
+            "landing because the vehicle is: {}",
+            next.vehicle("drone1")
+        );
+        ev.until(
+            "landed after the vehicle's own landing",
+            40.0,
+            |s| {
+                watch(s);
+                assert_eq!(
+                    s.vehicle("drone1")["setpoint"],
+                    serde_json::Value::Null,
+                    "no setpoint against its landing"
+                );
+            },
+            |s| s.mode("drone1") == "landed" && s.vehicle("drone1")["armed"] == false,
+        );
+    }
+    println!(
+        "mocap 50 % loss: hover error p95 {hover_p95:.3} m over {} samples ({:.1} % of {} frames lost); \
+         1 s blackout: failsafe mocap_lost after {lost_after:.2} s, {then} after {back_after:.2} s (the vehicle in {own}), \
+         within {far:.3} m of where it was horizontally, {rose:.3} m above it at most{}",
+        err.len(),
+        100.0 * seen,
+        frames.received,
+        if then == "hovering" { format!(", at most {fast:.2} m/s") } else { String::new() }
+    );
+    assert!(far < 0.2, "moved {far} m sideways after the blackout");
+    assert!(rose < 0.05, "climbed {rose} m after the blackout");
+    if then == "landing" {
+        return;
+    }
+    post(d, "/vehicles/drone1/land", "{}");
+    ev.until(
+        "landed and disarmed",
+        40.0,
+        |_| {},
+        |s| s.mode("drone1") == "landed" && s.vehicle("drone1")["armed"] == false,
+    );
+}
