@@ -1557,17 +1557,7 @@ impl Session {
             }
             return;
         }
-        if self.recent.seen(h.sequence, &msg, now) {
-            // A duplicate (a Wi-Fi's retry, a router's second path): its ACK must not end a
-            // command twice, nor its heartbeat bring back a mode the vehicle has left.
-            self.st.duplicate_messages += 1;
-            if self.st.duplicate_messages.is_power_of_two() {
-                tracing::info!(
-                    system_id = sys,
-                    count = self.st.duplicate_messages,
-                    "ignoring duplicated MAVLink from the vehicle (the same frame again)"
-                );
-            }
+        if self.duplicate(sys, h.sequence, &msg, now) {
             return;
         }
         self.st.telemetry.apply(h.sequence, &msg, now);
@@ -1608,6 +1598,24 @@ impl Session {
             }
             _ => {}
         }
+    }
+
+    /// A duplicate of a frame of the vehicle (a Wi-Fi's retry, a router's second path):
+    /// counted, logged at 1, 2, 4, …, and dropped: its ACK must not end a command twice, nor its
+    /// heartbeat bring back a mode the vehicle has left.
+    fn duplicate(&mut self, sys: u32, seq: u8, msg: &MavMessage, now: f64) -> bool {
+        if !self.recent.seen(seq, msg, now) {
+            return false;
+        }
+        self.st.duplicate_messages += 1;
+        if self.st.duplicate_messages.is_power_of_two() {
+            tracing::info!(
+                system_id = sys,
+                count = self.st.duplicate_messages,
+                "ignoring duplicated MAVLink from the vehicle (the same frame again)"
+            );
+        }
+        true
     }
 
     /// Another ground station's heartbeat with our own system and component ids (both
