@@ -79,6 +79,28 @@ impl Peer {
         )
     }
 
+    /// The pymavlink vehicle with `args`, its link through a relay to the daemon's port, made
+    /// by `relay` from that port's address (the relay's address is where the vehicle sends).
+    fn start_via(
+        what: &str,
+        args: &[&str],
+        relay: impl FnOnce(std::net::SocketAddr) -> common::impair::Relay,
+    ) -> Option<(Peer, common::impair::Relay)> {
+        let (link_port, mocap_port) = (free_udp_port(), free_udp_port());
+        let r = relay(std::net::SocketAddr::from(([127, 0, 0, 1], link_port)));
+        let (gcs, mocap) = (r.near.to_string(), format!("127.0.0.1:{mocap_port}"));
+        let mut all = args.to_vec();
+        all.extend(["--gcs", &gcs, "--mocap-to", &mocap]);
+        let peer = Peer::spawn(
+            "pymavlink_vehicle.py",
+            "pymavlink",
+            what,
+            &all,
+            (link_port, mocap_port),
+        )?;
+        Some((peer, r))
+    }
+
     /// `tests/peers/{script}` (which needs `imports`) with `args`, the daemon's link and mocap
     /// on `ports`.
     fn spawn(
@@ -579,4 +601,60 @@ fn the_daemon_flies_beside_another_ground_station_behind_mavproxy() {
         link["for_other_stations"].as_u64() >= Some(refused / 2),
         "{link}"
     );
+}
+
+/// The pymavlink PX4 through the tests' impairment relay (`tests/common/impair.rs`): 30 % loss,
+/// 100 ± 60 ms, 10 % duplicated, both ways. A whole flight with no failsafe and no link loss
+/// seen on any sample, the vehicle in OFFBOARD whenever the API says it flies it, and the
+/// vehicle's own account (the height it reached, setpoints it took, disarmed on the floor).
+#[test]
+fn the_pymavlink_px4_flies_through_a_lossy_wifi() {
+    use common::impair::{Impairment, Relay};
+    let imp = Impairment::lossy(0.30, 100.0, 60.0, 0.10);
+    let Some((peer, relay)) = Peer::start_via(
+        "tests/vehicle_peer.rs (the pymavlink vehicle through a lossy relay)",
+        &["--flavour", "px4", "--body", "drone1"],
+        |daemon| Relay::start(daemon, imp, imp, 7),
+    ) else {
+        return;
+    };
+    let (link_port, mocap_port) = (peer.link_port, peer.mocap_port);
+    let cfg = config(link_port, mocap_port, &[("drone1", "px4", 1, "")]);
+    let d = Daemon::with_config("peer-lossy.toml", &cfg);
+    let mut ev = d.events();
+    let clean = |s: &common::Sample| {
+        let v = s.vehicle("drone1");
+        assert!(v["failsafe"].is_null(), "a failsafe on a lossy link: {v}");
+        if matches!(s.mode("drone1").as_str(), "hovering" | "tracking") {
+            assert_eq!(v["link"]["connected"], true, "{v}");
+            assert_eq!(v["vehicle_mode"], "OFFBOARD", "{v}");
+        }
+    };
+    common::take_off(&d, &mut ev, "drone1", 1.0);
+    let (code, e) = d.http(
+        "POST",
+        "/vehicles/drone1/track",
+        Some(r#"{"target": {"point": [0.6, 0.0, -1.0]}}"#),
+    );
+    assert_eq!(code, 200, "{e}");
+    ev.until("near the point", 30.0, clean, |s| {
+        s.pos("drone1")
+            .is_some_and(|p| common::dist(p, [0.6, 0.0, -1.0]) < 0.15)
+    });
+    let (code, e) = d.http("POST", "/vehicles/drone1/land", Some("{}"));
+    assert_eq!(code, 200, "{e}");
+    let s = ev.until("landed", 40.0, clean, |s| s.mode("drone1") == "landed");
+    let link = s.vehicle("drone1")["link"].clone();
+    let (to_vehicle, from_vehicle) = relay.counts();
+    let summary = peer.summary("summary");
+    println!(
+        "pymavlink PX4 through 30 % loss, 100 ± 60 ms, 10 % duplicates: link {link}; relay to the vehicle {} of {} lost, \
+         from it {} of {} lost; the vehicle: {summary}",
+        to_vehicle.lost, to_vehicle.received, from_vehicle.lost, from_vehicle.received
+    );
+    assert_eq!(summary["armed"], false, "{summary}");
+    assert_eq!(summary["disarmed_on_ground"], true, "{summary}");
+    let max_alt = summary["max_alt_m"].as_f64().unwrap_or(f64::NAN);
+    assert!((0.9..1.3).contains(&max_alt), "{max_alt}");
+    assert!(link["duplicate_messages"].as_u64() > Some(0), "{link}");
 }
