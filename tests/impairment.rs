@@ -26,12 +26,19 @@ struct Rig {
 
 /// The compose file's topology on loopback, the vehicle link through one relay (`imp` both
 /// ways) and the NatNet stream through another (`mocap` on the rig's datagrams).
-fn rig(name: &str, position_source: &str, imp: Impairment, mocap: Impairment, seed: u64) -> Rig {
+fn rig(
+    name: &str,
+    flavour: &str,
+    position_source: &str,
+    imp: Impairment,
+    mocap: Impairment,
+    seed: u64,
+) -> Rig {
     let mock = MockLab::start(
         1,
         &[
             "--flavour",
-            "px4",
+            flavour,
             "--position-source",
             position_source,
             "--scenario",
@@ -51,7 +58,9 @@ fn rig(name: &str, position_source: &str, imp: Impairment, mocap: Impairment, se
         "udpout:172.28.0.11:14540",
         &format!("udpout:{}", relay.near),
     )
-    .replace("0.0.0.0:0", "127.0.0.1:0");
+    .replace("0.0.0.0:0", "127.0.0.1:0")
+    .replace("flavour = \"px4\"", &format!("flavour = \"{flavour}\""));
+    assert!(cfg.contains(&format!("flavour = \"{flavour}\"")));
     assert!(
         cfg.contains(&mocap_relay.near.to_string()) && cfg.contains(&relay.near.to_string()),
         "the relays' addresses in the configuration"
@@ -78,7 +87,8 @@ fn p95(v: &mut [f64]) -> f64 {
 }
 
 /// Every sample of a flight must be free of failsafes and link losses, and (once flown in
-/// offboard) the vehicle's own mode OFFBOARD: PX4's offboard timeout never tripped.
+/// offboard) the vehicle's own mode OFFBOARD (PX4) or GUIDED (ArduCopter): PX4's offboard
+/// timeout never tripped, nor ArduCopter's guided one.
 fn clean(s: &Sample, what: &str) {
     let v = s.vehicle("drone1");
     assert!(
@@ -91,8 +101,8 @@ fn clean(s: &Sample, what: &str) {
     );
     assert_ne!(s.mode("drone1"), "failsafe", "{what}: {v}");
     if matches!(s.mode("drone1").as_str(), "hovering" | "tracking") {
-        assert_eq!(
-            v["vehicle_mode"], "OFFBOARD",
+        assert!(
+            v["vehicle_mode"] == "OFFBOARD" || v["vehicle_mode"] == "GUIDED",
             "{what}: the vehicle left offboard: {v}"
         );
     }
@@ -104,8 +114,8 @@ fn clean_until(ev: &mut Events, what: &str, secs: f64, done: impl Fn(&Sample) ->
 }
 
 /// Take-off, 10 s of hover, a 1.5 m leg, land: all through `imp` both ways.
-fn lossy_flight(name: &str, imp: Impairment, seed: u64) {
-    let r = rig(name, "external", imp, Impairment::default(), seed);
+fn lossy_flight(name: &str, flavour: &str, imp: Impairment, seed: u64) {
+    let r = rig(name, flavour, "external", imp, Impairment::default(), seed);
     let d = &r.d;
     let mut ev = d.events();
     ev.until(
@@ -194,6 +204,7 @@ fn lossy_flight(name: &str, imp: Impairment, seed: u64) {
 fn a_whole_flight_at_30_percent_loss_100_ms_jitter_and_duplicates() {
     lossy_flight(
         "lossy-30-independent",
+        "px4",
         Impairment::lossy(0.30, 100.0, 60.0, 0.10),
         1,
     );
@@ -203,6 +214,7 @@ fn a_whole_flight_at_30_percent_loss_100_ms_jitter_and_duplicates() {
 fn a_whole_flight_at_30_percent_loss_in_bursts() {
     lossy_flight(
         "lossy-30-bursts",
+        "px4",
         Impairment::lossy(0.30, 100.0, 60.0, 0.10).with_bursts(8.0),
         2,
     );
@@ -212,8 +224,19 @@ fn a_whole_flight_at_30_percent_loss_in_bursts() {
 fn a_whole_flight_at_10_percent_loss_50_ms_jitter() {
     lossy_flight(
         "lossy-10-independent",
+        "px4",
         Impairment::lossy(0.10, 50.0, 30.0, 0.10),
         3,
+    );
+}
+
+#[test]
+fn an_ardupilot_flight_at_30_percent_loss_100_ms_jitter_and_duplicates() {
+    lossy_flight(
+        "lossy-30-ardupilot",
+        "ardupilot",
+        Impairment::lossy(0.30, 100.0, 60.0, 0.10),
+        6,
     );
 }
 
@@ -225,6 +248,7 @@ fn a_whole_flight_at_10_percent_loss_50_ms_jitter() {
 fn a_five_second_blackout_is_the_link_loss_failsafe_and_waits_for_the_operator() {
     let r = rig(
         "blackout",
+        "px4",
         "simulated",
         Impairment::lossy(0.10, 50.0, 30.0, 0.0),
         Impairment::default(),
@@ -312,7 +336,14 @@ fn a_five_second_blackout_is_the_link_loss_failsafe_and_waits_for_the_operator()
 #[test]
 fn mocap_at_50_percent_loss_holds_and_a_1_s_blackout_is_the_mocap_failsafe() {
     let lossy = Impairment::lossy(0.5, 0.0, 0.0, 0.0);
-    let r = rig("mocap-loss", "external", Impairment::default(), lossy, 5);
+    let r = rig(
+        "mocap-loss",
+        "px4",
+        "external",
+        Impairment::default(),
+        lossy,
+        5,
+    );
     let d = &r.d;
     let mut ev = d.events();
     let up = common::take_off(d, &mut ev, "drone1", 1.0);

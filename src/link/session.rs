@@ -1,4 +1,4 @@
-//! One MAVLink session per vehicle (a task): the GCS heartbeat at 1 Hz, vehicle detection from
+//! One MAVLink session per vehicle (a task): the GCS heartbeat at 2 Hz, vehicle detection from
 //! its heartbeat (the configured system id, or the first autopilot seen), the flavour from the
 //! heartbeat (or the config), the command protocol with typed results, the setpoint stream, the
 //! vehicle's own mocap pose forwarded to its EKF, and telemetry on a `watch`.
@@ -966,6 +966,8 @@ struct Session {
     recent: Recent,
     /// The link was lost since the last setpoint given: the stream's timer repeats nothing.
     stream_suspended: bool,
+    /// Our heartbeats sent (2 Hz; the timer's other work on every other one).
+    heartbeats: u64,
 }
 
 /// A frame that comes again within this long (the same sequence number and message) is a
@@ -1031,7 +1033,11 @@ async fn run(
     let mut inbound = Inbound::open(&conn, cancel.clone());
     let mut s = Session::new(cfg, conn, direct, state_tx, latency);
     s.loop_seen = loop_seen;
-    let mut heartbeat = tokio::time::interval(Duration::from_secs(1));
+    // Our heartbeat twice a second (the rest of the timer's work once): ArduPilot's GCS
+    // failsafe listens to the ground station's heartbeats only (GCS_MAVLINK::handle_heartbeat
+    // → sysid_myggcs_seen; FS_GCS_TIMEOUT 5 s), and at 30 % loss five 1 Hz heartbeats in a row
+    // are lost about once in 400 five-second windows, ten 2 Hz ones once in 170 000.
+    let mut heartbeat = tokio::time::interval(Duration::from_millis(500));
     let mut stream = tokio::time::interval(Duration::from_secs_f64(s.stream_period_s));
     let mut tick = tokio::time::interval(Duration::from_millis(50));
     let mut setpoint_open = true;
@@ -1117,6 +1123,7 @@ impl Session {
             last_text: None,
             recent: Recent::default(),
             stream_suspended: false,
+            heartbeats: 0,
             text_window: (f64::NEG_INFINITY, 0, 0),
             pending: HashMap::new(),
             acks_after: HashMap::new(),
@@ -1148,6 +1155,10 @@ impl Session {
     /// confirmed.
     async fn on_heartbeat_timer(&mut self) {
         let _ = self.send(&codec::gcs_heartbeat()).await;
+        self.heartbeats = self.heartbeats.wrapping_add(1);
+        if self.heartbeats.is_multiple_of(2) {
+            return;
+        }
         if let Some(t) = self.connected_target() {
             // Our own question: the vehicle's offset and the round trip, for the operator (only
             // an answer echoing one of these is taken).
@@ -1691,6 +1702,27 @@ impl Session {
             // of an earlier command of the same kind (a reordering Wi-Fi), not this one's.
             self.st.stale_acks += 1;
             tracing::info!(command = ?ack.command, count = self.st.stale_acks, "ignoring a stale COMMAND_ACK (sent before the command it would answer)");
+            return;
+        }
+        // A retried take-off refused because the vehicle is flying: an earlier attempt took off
+        // and its ACK was lost (ArduCopter's Mode::do_user_takeoff refuses a take-off once
+        // airborne, "can't takeoff again", MAV_RESULT_FAILED). The command did what it was sent
+        // for.
+        let refused = matches!(
+            ack.result,
+            MavResult::MAV_RESULT_DENIED | MavResult::MAV_RESULT_FAILED
+        );
+        let t = &self.st.telemetry;
+        if refused
+            && p.cmd == MavCmd::MAV_CMD_NAV_TAKEOFF
+            && p.attempts > 1
+            && t.armed
+            && matches!(t.landed, codec::Landed::InAir | codec::Landed::TakingOff)
+        {
+            tracing::info!(attempts = p.attempts, "a retried take-off was refused while the vehicle climbs: an earlier attempt took off (its ACK was lost)");
+            if let Some((_, reply)) = self.pending.remove(&id) {
+                let _ = reply.send(CommandOutcome::Accepted);
+            }
             return;
         }
         // The vehicle explains a refusal in a STATUSTEXT sent just before it.

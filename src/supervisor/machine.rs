@@ -118,6 +118,9 @@ pub struct Observation {
     /// How old that heartbeat is, s: only a heartbeat that left the vehicle after a switch
     /// fieldpilot asked for says whether the vehicle made it.
     pub mode_age_s: Option<f64>,
+    /// Commands fieldpilot sent are still being retried or confirmed (a take-off's arm on a
+    /// lossy link may take longer than `takeoff_grace_s`).
+    pub commands_busy: bool,
 }
 
 /// A heartbeat received this long after a mode switch was asked for left the vehicle after it
@@ -582,7 +585,7 @@ impl Machine {
         {
             return self.vehicle_mode_failsafe(now);
         }
-        if !o.armed && o.on_ground && now - self.since_s >= t.takeoff_grace_s {
+        if !o.armed && o.on_ground && !o.commands_busy && now - self.since_s >= t.takeoff_grace_s {
             // Refused, or disarmed again: it never left the ground.
             self.takeoff = None;
             self.enter(Mode::Landed, now);
@@ -651,6 +654,7 @@ mod tests {
             fence_point: None,
             vehicle_mode: None,
             mode_age_s: Some(0.0),
+            commands_busy: false,
         }
     }
 

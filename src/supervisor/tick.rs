@@ -614,6 +614,7 @@ fn observe(
         },
         vehicle_mode: link.telemetry.mode,
         mode_age_s: link.heartbeat_age_s,
+        commands_busy: v.commands.running.try_lock().is_err(),
     }
 }
 
