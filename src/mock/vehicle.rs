@@ -740,8 +740,17 @@ impl Autopilot {
         }
         let sp = self.guidance(now_s);
         self.plant.step(&sp, Vec3::zeros(), h);
-        let s = self.plant.state();
-        // The ground.
+        let mut s = self.plant.state();
+        // The ground: nothing flies through it (while the autopilot waits to disarm, its
+        // landing speed would carry the plant on below the floor).
+        if s.pos.z > self.cfg.start.z {
+            self.plant = QuadrotorPlant::new(
+                self.cfg.plant.quadrotor,
+                s.pos.with_z(self.cfg.start.z),
+                s.att.yaw(),
+            );
+            s = self.plant.state();
+        }
         if s.pos.z >= self.cfg.start.z && self.mode() == FlightMode::Land {
             let t0 = *self.touchdown_s.get_or_insert(now_s);
             let delay = match self.cfg.flavour {
