@@ -332,7 +332,9 @@ impl Machine {
     ) -> bool {
         let waited = o.now_s - asked_s;
         let t = self.timeouts.mode_switch_timeout_s;
-        if waited < t {
+        if waited < t || o.commands_busy {
+            // Or the switch's command is still being retried or its report awaited (the link
+            // judges that one itself).
             return false;
         }
         match Self::mode_since(o, asked_s) {

@@ -743,20 +743,40 @@ async fn run_commands(
     Ok(())
 }
 
-/// How long a vehicle may take to show a mode it accepted in its heartbeat (1 Hz), s.
-const MODE_REPORT_TIMEOUT_S: f64 = 3.0;
+/// How long a vehicle may take to show a mode it accepted in its heartbeat (1 Hz), s: six
+/// heartbeats, of which a link losing 30 % loses all once in 1 400 tries (three: once in 37).
+const MODE_REPORT_TIMEOUT_S: f64 = 6.0;
 
-/// Waits until the vehicle's heartbeat shows `mode` (bounded).
+/// A heartbeat received this long after the ACK left the vehicle after the switch, s.
+const MODE_REPORT_AFTER_S: f64 = 0.5;
+
+/// Waits until the vehicle's heartbeat shows `mode`; fails on a heartbeat sent after the switch
+/// that shows another mode, or after [`MODE_REPORT_TIMEOUT_S`] without one.
 async fn mode_reported(
     link: &LinkHandle,
     flavour: Flavour,
     mode: FlightMode,
 ) -> Result<(), RequestError> {
     let mut st = link.state.clone();
+    let asked = std::time::Instant::now();
     let shown = tokio::time::timeout(Duration::from_secs_f64(MODE_REPORT_TIMEOUT_S), async {
         loop {
-            if st.borrow_and_update().telemetry.mode == Some(mode) {
-                return true;
+            let verdict = {
+                let s = st.borrow_and_update();
+                let since = asked.elapsed().as_secs_f64();
+                if s.telemetry.mode == Some(mode) {
+                    Some(true)
+                } else if s
+                    .heartbeat_age_s
+                    .is_some_and(|age| since - age >= MODE_REPORT_AFTER_S)
+                {
+                    Some(false) // a later heartbeat shows another mode
+                } else {
+                    None
+                }
+            };
+            if let Some(v) = verdict {
+                return v;
             }
             if st.changed().await.is_err() {
                 return false;
@@ -779,7 +799,7 @@ async fn mode_reported(
             || "nothing".into(),
             |_| crate::link::flavour::mode_name(flavour, t.custom_mode).into_owned(),
         ),
-        after_s: MODE_REPORT_TIMEOUT_S,
+        after_s: (asked.elapsed().as_secs_f64() * 10.0).round() / 10.0,
     })
 }
 
