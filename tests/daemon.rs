@@ -649,17 +649,7 @@ fn sigterm_lands_the_vehicle_flushes_the_log_and_exits_0() {
 fn kill_9_loses_at_most_the_last_second_of_the_log() {
     let (mut d, dir) = logging_daemon("kill9");
     let mut ev = d.events();
-    ev.until(
-        "drone1 landed with its pose forwarded",
-        30.0,
-        |_| {},
-        |s| {
-            s.mode("drone1") == "landed"
-                && s.vehicle("drone1")["mocap"]["forwarded_s"]
-                    .as_f64()
-                    .is_some_and(|t| t > 1.2)
-        },
-    );
+    common::ready_to_take_off(&mut ev, "drone1");
     let asked = Instant::now();
     let (code, e) = d.http(
         "POST",

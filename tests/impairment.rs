@@ -79,6 +79,17 @@ fn post(d: &Daemon, path: &str, body: &str) {
     assert_eq!(code, 200, "POST {path} {body}: {e}");
 }
 
+/// Lands drone1 and waits until it is landed and disarmed.
+fn land(d: &Daemon, ev: &mut Events) -> Sample {
+    post(d, "/vehicles/drone1/land", "{}");
+    ev.until(
+        "landed and disarmed",
+        40.0,
+        |_| {},
+        |s| s.mode("drone1") == "landed" && s.vehicle("drone1")["armed"] == false,
+    )
+}
+
 fn p95(v: &mut [f64]) -> f64 {
     v.sort_by(f64::total_cmp);
     v.get(((v.len().max(1) - 1) as f64 * 0.95).round() as usize)
@@ -118,17 +129,7 @@ fn lossy_flight(name: &str, flavour: &str, imp: Impairment, seed: u64) {
     let r = rig(name, flavour, "external", imp, Impairment::default(), seed);
     let d = &r.d;
     let mut ev = d.events();
-    ev.until(
-        "landed, pose forwarded",
-        30.0,
-        |_| {},
-        |s| {
-            s.mode("drone1") == "landed"
-                && s.vehicle("drone1")["mocap"]["forwarded_s"]
-                    .as_f64()
-                    .is_some_and(|t| t > 1.2)
-        },
-    );
+    common::ready_to_take_off(&mut ev, "drone1");
     let t0 = Instant::now();
     post(d, "/vehicles/drone1/takeoff", r#"{"altitude_m": 1.0}"#);
     let up = clean_until(&mut ev, "hovering after the take-off", 40.0, |s| {
@@ -319,13 +320,7 @@ fn a_five_second_blackout_is_the_link_loss_failsafe_and_waits_for_the_operator()
         dist(p0, p1),
         (hovering.t - waited.t).as_secs_f64()
     );
-    post(d, "/vehicles/drone1/land", "{}");
-    ev.until(
-        "landed and disarmed",
-        40.0,
-        |_| {},
-        |s| s.mode("drone1") == "landed" && s.vehicle("drone1")["armed"] == false,
-    );
+    land(d, &mut ev);
 }
 
 /// The rig's stream at 50 % loss (independent), then blacked out for 1 s, while hovering on
@@ -446,11 +441,5 @@ fn mocap_at_50_percent_loss_holds_and_a_1_s_blackout_is_the_mocap_failsafe() {
     if then == "landing" {
         return;
     }
-    post(d, "/vehicles/drone1/land", "{}");
-    ev.until(
-        "landed and disarmed",
-        40.0,
-        |_| {},
-        |s| s.mode("drone1") == "landed" && s.vehicle("drone1")["armed"] == false,
-    );
+    land(d, &mut ev);
 }

@@ -377,9 +377,9 @@ impl Events {
     }
 }
 
-/// Takes off once the daemon accepts it (the pose must have been forwarded for a second: 503
-/// until then), and waits for `hovering`.
-pub fn take_off(d: &Daemon, ev: &mut Events, vehicle: &str, altitude_m: f64) -> Sample {
+/// Waits until `vehicle` is landed with its pose forwarded for over a second (what a take-off
+/// needs; 503 before).
+pub fn ready_to_take_off(ev: &mut Events, vehicle: &str) -> Sample {
     ev.until(
         &format!("{vehicle} landed with its pose forwarded"),
         30.0,
@@ -390,7 +390,13 @@ pub fn take_off(d: &Daemon, ev: &mut Events, vehicle: &str, altitude_m: f64) -> 
                     .as_f64()
                     .is_some_and(|t| t > 1.2)
         },
-    );
+    )
+}
+
+/// Takes off once the daemon accepts it (the pose must have been forwarded for a second: 503
+/// until then), and waits for `hovering`.
+pub fn take_off(d: &Daemon, ev: &mut Events, vehicle: &str, altitude_m: f64) -> Sample {
+    ready_to_take_off(ev, vehicle);
     let (code, e) = d.http(
         "POST",
         &format!("/vehicles/{vehicle}/takeoff"),
