@@ -1729,3 +1729,83 @@ async fn telemetry_hz_sets_the_vehicles_rates_and_again_after_a_reboot() {
     cancel.cancel();
     v.stop().await;
 }
+
+/// On a reordering Wi-Fi the vehicle's ACK of an earlier command can arrive again long after
+/// it: a late copy must not answer a newer command of the same kind. A hand-made PX4 that
+/// numbers its frames: it refuses an arm (seq 3), beats on, and once a new arm is pending the
+/// refusal's copy comes again (seq 3, > 0.5 s later: not a mere duplicate); the link ignores
+/// it as sent before the command, and takes the real answer that follows.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_late_copy_of_an_earlier_ack_does_not_answer_a_new_command() {
+    use mavlink::dialects::common::{MavCmd, MavResult, COMMAND_ACK_DATA};
+    let cancel = CancellationToken::new();
+    let raw = std::sync::Arc::new(tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap());
+    let link = link_to(raw.local_addr().unwrap(), &cancel).await;
+    let mut buf = vec![0u8; 2048];
+    let (_, gcs) = timeout(Duration::from_secs(5), raw.recv_from(&mut buf))
+        .await
+        .expect("the link's first heartbeat")
+        .unwrap();
+    let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        custom_mode: 0,
+        mavtype: MavType::MAV_TYPE_QUADROTOR,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+        base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+        system_status: MavState::MAV_STATE_STANDBY,
+        mavlink_version: 3,
+    });
+    let ack = |result| {
+        MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+            command: MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            result,
+            ..Default::default()
+        })
+    };
+    let send = |b: Vec<u8>| {
+        let raw = raw.clone();
+        async move { raw.send_to(&b, gcs).await.unwrap() }
+    };
+    for seq in 1..=2 {
+        send(frame_of(1, 1, seq, &hb)).await;
+    }
+    let mut st = link.state.clone();
+    until(&mut st, "the vehicle detected", 5, |s| s.connected).await;
+    let refusal = frame_of(1, 1, 3, &ack(MavResult::MAV_RESULT_DENIED));
+    send(refusal.clone()).await;
+    send(frame_of(1, 1, 4, &hb)).await;
+    until(&mut st, "seq 4 taken", 5, |s| s.telemetry.received >= 4).await;
+    // Past the duplicate window: the copy is a late one, not a duplicate.
+    tokio::time::sleep(Duration::from_secs_f64(session::DUPLICATE_WINDOW_S + 0.1)).await;
+    let arm = {
+        let link = link.clone();
+        tokio::spawn(async move { link.command(VehicleCommand::Arm).await })
+    };
+    // The COMMAND_LONG arrives; then the late copy, then the real answer.
+    let parser = fieldpilot::link::udp::Udp::open(&format!("udpout:{gcs}"), None)
+        .unwrap()
+        .unwrap();
+    timeout(Duration::from_secs(5), async {
+        loop {
+            let (n, _) = raw.recv_from(&mut buf).await.unwrap();
+            let asked = parser.parse(&buf[..n], gcs).messages.iter().any(|(_, m)| {
+                matches!(m, MavMessage::COMMAND_LONG(c) if c.command == MavCmd::MAV_CMD_COMPONENT_ARM_DISARM)
+            });
+            if asked {
+                return;
+            }
+        }
+    })
+    .await
+    .expect("the arm command");
+    send(refusal).await;
+    until(&mut st, "the late copy seen", 5, |s| s.stale_acks == 1).await;
+    send(frame_of(1, 1, 5, &ack(MavResult::MAV_RESULT_ACCEPTED))).await;
+    let outcome = timeout(Duration::from_secs(5), arm).await.unwrap().unwrap();
+    assert_eq!(
+        outcome,
+        CommandOutcome::Accepted,
+        "the real answer, not the late refusal"
+    );
+    assert_eq!(link.state.borrow().duplicate_messages, 0);
+    cancel.cancel();
+}
