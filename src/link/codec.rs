@@ -381,6 +381,12 @@ pub struct Telemetry {
     pub newest_index: u64,
     #[serde(skip)]
     pub frame_index: u64,
+    /// Which of the last 128 sequence numbers up to the newest arrived (bit k: newest − k),
+    /// and how many of those bits are known (since the first frame).
+    #[serde(skip)]
+    pub seen: u128,
+    #[serde(skip)]
+    pub seen_span: u8,
 }
 
 impl Telemetry {
@@ -399,21 +405,35 @@ impl Telemetry {
                     self.behind = 0;
                     self.newest_index += u64::from(ahead);
                     self.frame_index = self.newest_index;
+                    self.seen = (self.seen << ahead) | 1;
+                    self.seen_span = (u16::from(self.seen_span) + u16::from(ahead)).min(128) as u8;
                 } else if ahead >= 128 {
-                    self.frame_index = self.newest_index.saturating_sub(256 - u64::from(ahead));
-                    // Behind the newest: a late frame, counted lost when it was skipped; or,
-                    // 16 in a row, a rebooted vehicle numbering from 0 again.
-                    self.lost = self.lost.saturating_sub(1);
+                    // Behind the newest by `k`: a late frame — one counted lost when it was
+                    // skipped, unless it came already or is from before the first one seen;
+                    // or, 16 in a row, a rebooted vehicle numbering from 0 again.
+                    let k = 256 - u16::from(ahead);
+                    self.frame_index = self.newest_index.saturating_sub(u64::from(k));
+                    let bit = 1u128 << k.min(127);
+                    if k < u16::from(self.seen_span) && self.seen & bit == 0 {
+                        self.lost = self.lost.saturating_sub(1);
+                        self.seen |= bit;
+                    }
                     self.behind += 1;
                     if self.behind >= 16 {
                         self.last_seq = Some(seq);
                         self.behind = 0;
                         self.newest_index += 1;
                         self.frame_index = self.newest_index;
+                        self.seen = 1;
+                        self.seen_span = 1;
                     }
                 }
             }
-            None => self.last_seq = Some(seq),
+            None => {
+                self.last_seq = Some(seq);
+                self.seen = 1;
+                self.seen_span = 1;
+            }
         }
         match msg {
             MavMessage::HEARTBEAT(h) => {
@@ -672,10 +692,19 @@ mod tests {
         assert_eq!(t.mode, Some(FlightMode::Offboard));
         t.apply(11, &hb, 2.0);
         t.apply(15, &hb, 3.0); // 12, 13, 14 lost
-        t.apply(2, &hb, 4.0); // wraps: 16..=255, 0, 1 → a reboot-size gap, not counted
+        t.apply(2, &hb, 4.0); // 13 behind 15: before the first frame seen, not a lost one
         assert_eq!(t.lost, 3);
         assert_eq!(t.received, 4);
         assert_eq!(t.heartbeat_age(4.5), 0.5);
+        // 13 comes late (a reordering): it was counted lost, and is not any more; again, it
+        // is not taken off twice.
+        t.apply(13, &hb, 4.6);
+        assert_eq!(t.lost, 2);
+        t.apply(13, &hb, 4.7);
+        assert_eq!(t.lost, 2);
+        // The newest is still 15: 16 is no loss.
+        t.apply(16, &hb, 4.8);
+        assert_eq!(t.lost, 2);
     }
     #[test]
     fn ardupilot_odometry_is_local_frd_to_body_frd_with_body_velocity() {

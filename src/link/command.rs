@@ -105,7 +105,10 @@ mod tests {
 
     #[test]
     fn retries_with_incremented_confirmation_then_times_out() {
-        let t = CommandTiming::default();
+        let t = CommandTiming {
+            max_attempts: 4,
+            ..CommandTiming::default()
+        };
         let mut p = Pending::new(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [1.0; 7], 0.0);
         assert_eq!(p.poll(&t, 0.2), Step::Wait);
         assert_eq!(p.poll(&t, 0.5), Step::Send { confirmation: 1 });
