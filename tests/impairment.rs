@@ -193,9 +193,14 @@ fn lossy_flight(name: &str, flavour: &str, imp: Impairment, seed: u64) {
         from_vehicle.duplicated > 0 && link["duplicate_messages"].as_u64().unwrap_or(0) > 0,
         "the vehicle's duplicates reached the link and were dropped: {link}"
     );
-    let lost = from_vehicle.lost as f64 / from_vehicle.received.max(1) as f64;
+    // The relay did what it was set to: within 5 standard deviations of the share lost (bursts
+    // of mean length b make about n/b independent draws).
+    let n = from_vehicle.received.max(1) as f64;
+    let lost = from_vehicle.lost as f64 / n;
+    let draws = n / imp.burst.max(1.0);
+    let sd = (imp.loss * (1.0 - imp.loss) / draws).sqrt();
     assert!(
-        (lost - imp.loss).abs() < 0.05,
+        (lost - imp.loss).abs() < 5.0 * sd,
         "the relay lost {lost} of the vehicle's datagrams, set to {}",
         imp.loss
     );
