@@ -968,6 +968,9 @@ struct Session {
     stream_suspended: bool,
     /// Our heartbeats sent (2 Hz; the timer's other work on every other one).
     heartbeats: u64,
+    /// A take-off's refusal, held until the deadline for the vehicle's reports to say whether
+    /// an earlier attempt (or a copy) took off.
+    takeoff_doubt: Option<(f64, CommandOutcome, oneshot::Sender<CommandOutcome>)>,
 }
 
 /// A frame that comes again within this long (the same sequence number and message) is a
@@ -975,6 +978,9 @@ struct Session {
 /// frame from a vehicle that does not number its frames (its sequence number stays 0) comes a
 /// message period later, and a 1 Hz heartbeat is not mistaken for its own copy.
 pub const DUPLICATE_WINDOW_S: f64 = 0.5;
+
+/// How long a take-off's refusal waits for the vehicle to report itself climbing, s.
+const TAKEOFF_DOUBT_S: f64 = 2.0;
 
 /// The vehicle's last frames: sequence number, message id, a fingerprint of the payload
 /// (FNV-1a of its bytes), arrival. 32 of them: a copy delayed by a jittery Wi-Fi (up to 0.2 s)
@@ -1124,6 +1130,7 @@ impl Session {
             recent: Recent::default(),
             stream_suspended: false,
             heartbeats: 0,
+            takeoff_doubt: None,
             text_window: (f64::NEG_INFINITY, 0, 0),
             pending: HashMap::new(),
             acks_after: HashMap::new(),
@@ -1290,6 +1297,7 @@ impl Session {
         self.check_loop().await;
         self.param_clock(now).await;
         self.command_clock(now).await;
+        self.check_takeoff_doubt(now);
         if let Some(d) = &self.direct {
             if let Some(mut t) = d.target.lock() {
                 *t = self.connected_target();
@@ -1704,40 +1712,60 @@ impl Session {
             tracing::info!(command = ?ack.command, count = self.st.stale_acks, "ignoring a stale COMMAND_ACK (sent before the command it would answer)");
             return;
         }
-        // A retried take-off refused because the vehicle is flying: an earlier attempt took off
-        // and its ACK was lost (ArduCopter's Mode::do_user_takeoff refuses a take-off once
-        // airborne, "can't takeoff again", MAV_RESULT_FAILED). The command did what it was sent
-        // for.
-        let refused = matches!(
-            ack.result,
-            MavResult::MAV_RESULT_DENIED | MavResult::MAV_RESULT_FAILED
-        );
-        let t = &self.st.telemetry;
-        if refused
-            && p.cmd == MavCmd::MAV_CMD_NAV_TAKEOFF
-            && p.attempts > 1
-            && t.armed
-            && matches!(t.landed, codec::Landed::InAir | codec::Landed::TakingOff)
-        {
-            tracing::info!(attempts = p.attempts, "a retried take-off was refused while the vehicle climbs: an earlier attempt took off (its ACK was lost)");
-            if let Some((_, reply)) = self.pending.remove(&id) {
-                let _ = reply.send(CommandOutcome::Accepted);
-            }
-            return;
-        }
         // The vehicle explains a refusal in a STATUSTEXT sent just before it.
         let reason = self
             .last_text
             .as_ref()
             .filter(|(t, _)| now - t <= 1.0)
             .map(|(_, text)| text.clone());
+        let takeoff = p.cmd == MavCmd::MAV_CMD_NAV_TAKEOFF;
         if let Step::Done(outcome) = p.on_ack(ack.result, reason, now) {
+            let Some((_, reply)) = self.pending.remove(&id) else {
+                return;
+            };
+            let refused = matches!(
+                ack.result,
+                MavResult::MAV_RESULT_DENIED | MavResult::MAV_RESULT_FAILED
+            );
+            if refused && takeoff {
+                // A take-off refused: maybe because an earlier attempt, or a copy of this one
+                // (a Wi-Fi duplicates datagrams; autopilots run each COMMAND_LONG they get),
+                // took off and its ACK was lost (ArduCopter's Mode::do_user_takeoff refuses one
+                // once airborne, "can't takeoff again"). The vehicle's own reports decide.
+                tracing::info!(?outcome, "a take-off was refused: is the vehicle climbing (an earlier attempt or a copy taken, its ACK lost)?");
+                self.takeoff_doubt = Some((now + TAKEOFF_DOUBT_S, outcome, reply));
+                return;
+            }
             if outcome != CommandOutcome::Accepted {
                 tracing::warn!(command = ?ack.command, ?outcome, "vehicle refused a command");
             }
-            if let Some((_, reply)) = self.pending.remove(&id) {
-                let _ = reply.send(outcome);
-            }
+            let _ = reply.send(outcome);
+        }
+    }
+
+    /// A take-off's refusal held back ([`Session::on_ack`]): accepted once the vehicle
+    /// reports itself in the air or climbing, the refusal after [`TAKEOFF_DOUBT_S`].
+    fn check_takeoff_doubt(&mut self, now: f64) {
+        let Some((until, _, _)) = &self.takeoff_doubt else {
+            return;
+        };
+        let t = &self.st.telemetry;
+        let airborne = matches!(t.landed, codec::Landed::InAir | codec::Landed::TakingOff)
+            || t.vel_ned.is_some_and(|v| v.z < -0.1);
+        if !airborne && now < *until {
+            return;
+        }
+        if let Some((_, outcome, reply)) = self.takeoff_doubt.take() {
+            let outcome = if airborne {
+                tracing::info!(
+                    "the vehicle is climbing: an earlier take-off attempt was taken (its ACK lost)"
+                );
+                CommandOutcome::Accepted
+            } else {
+                tracing::warn!(?outcome, "vehicle refused a command (take-off)");
+                outcome
+            };
+            let _ = reply.send(outcome);
         }
     }
 

@@ -718,9 +718,14 @@ async fn run_commands(
         let outcome = link.command(c).await;
         if outcome != CommandOutcome::Accepted {
             tracing::warn!(command = ?c, ?outcome, "supervisor command not accepted");
-            if armed_here {
+            let airborne = {
+                let t = &link.state.borrow().telemetry;
+                matches!(t.landed, Landed::InAir | Landed::TakingOff)
+                    || t.vel_ned.is_some_and(|v| v.z < -0.1)
+            };
+            if armed_here && !airborne {
                 // A refused or failed take-off must not leave the vehicle armed on the ground
-                // (it is still there: it never took off).
+                // (it is still there: it never took off; one that climbs is not disarmed).
                 let undo = link.command(VehicleCommand::Disarm { force: false }).await;
                 tracing::warn!(?undo, "take-off failed: disarming what it armed");
             }
