@@ -1746,14 +1746,7 @@ async fn a_late_copy_of_an_earlier_ack_does_not_answer_a_new_command() {
         .await
         .expect("the link's first heartbeat")
         .unwrap();
-    let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-        custom_mode: 0,
-        mavtype: MavType::MAV_TYPE_QUADROTOR,
-        autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
-        base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-        system_status: MavState::MAV_STATE_STANDBY,
-        mavlink_version: 3,
-    });
+    let hb = heartbeat();
     let ack = |result| {
         MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
             command: MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
