@@ -1733,7 +1733,12 @@ impl Session {
                 // took off and its ACK was lost (ArduCopter's Mode::do_user_takeoff refuses one
                 // once airborne, "can't takeoff again"). The vehicle's own reports decide.
                 tracing::info!(?outcome, "a take-off was refused: is the vehicle climbing (an earlier attempt or a copy taken, its ACK lost)?");
-                self.takeoff_doubt = Some((now + TAKEOFF_DOUBT_S, outcome, reply));
+                if let Some((_, earlier, waiting)) =
+                    self.takeoff_doubt
+                        .replace((now + TAKEOFF_DOUBT_S, outcome, reply))
+                {
+                    let _ = waiting.send(earlier); // a newer take-off's refusal replaces it
+                }
                 return;
             }
             if outcome != CommandOutcome::Accepted {
