@@ -63,10 +63,21 @@ impl FlightLog {
         vehicle: &str,
         config: &serde_json::Value,
     ) -> std::io::Result<FlightLog> {
-        std::fs::create_dir_all(dir)?;
         let now = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_secs());
+        FlightLog::create_at(dir, vehicle, now, config)
+    }
+
+    /// The same for a flight that started at `now` (Unix seconds): a recording's flight,
+    /// exported, is named by when it flew.
+    pub fn create_at(
+        dir: &Path,
+        vehicle: &str,
+        now: u64,
+        config: &serde_json::Value,
+    ) -> std::io::Result<FlightLog> {
+        std::fs::create_dir_all(dir)?;
         let mut stem = format!("{vehicle}-{now}");
         let mut k = 1;
         while dir.join(format!("{stem}.csv")).exists() {

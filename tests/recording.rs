@@ -399,6 +399,19 @@ fn a_mock_flight_is_recorded_and_tools_we_did_not_write_read_it() {
     );
     assert!(a.lines().count() > 500);
     assert_eq!(a, b, "the exported flight log differs from the daemon's");
+    // Named by when the flight took off (the recording's clock and the log thread's may fall
+    // on either side of a second).
+    let took_off = |p: &Path| -> i64 {
+        let stem = p.file_stem().and_then(|s| s.to_str()).unwrap_or("");
+        stem.rsplit('-')
+            .next()
+            .and_then(|t| t.parse().ok())
+            .unwrap_or(0)
+    };
+    assert!(
+        (took_off(&live[0]) - took_off(&exported[0])).abs() <= 1,
+        "{live:?} {exported:?}"
+    );
     let out = fieldpilot(&["report", "--json", path.to_str().unwrap()]);
     assert!(
         out.status.success(),

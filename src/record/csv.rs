@@ -65,9 +65,10 @@ pub fn export(rec: &Recording, dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
                 continue;
             };
             if open.is_none() && row.mode == "taking_off" {
-                open = Some(FlightLog::create(
+                open = Some(FlightLog::create_at(
                     dir,
                     &v,
+                    m.log_ns / 1_000_000_000,
                     &serde_json::json!({ "recorded": config }),
                 )?);
             }
