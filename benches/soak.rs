@@ -1,8 +1,11 @@
 //! The soak: hours of flying, as a lab's long day is. The real binary (`fieldpilot run`, the
 //! default configuration: a step on every mocap frame) flies 10 PX4-flavour vehicles of a
-//! separate mock process (`fieldpilot mock --vehicles 10 --rate 100`, the vehicles' position
-//! from the mocap poses the daemon forwards), every one tracking the mock's moving `target`
-//! (the paper's course, past `obstacle1`) at a standoff of its own (1.0, 1.4, … 4.6 m), with the
+//! separate mock process (`fieldpilot mock --vehicles 10 --rate 100 --scenario square`, the
+//! vehicles' position from the mocap poses the daemon forwards), every one tracking the mock's
+//! `target` (going round a 3 m × 2 m rectangle at 0.5 m/s, seamlessly: the paper course's
+//! replay teleports it back to its start when it loops, which the world refuses as a jump and
+//! the vehicles call `target_lost`) past two virtual obstacles on its path (`POST
+//! /api/v1/obstacles`) at a standoff of its own (1.0, 1.4, … 4.6 m), with the
 //! page's event stream open four times, `GET /api/v1/vehicles` every 100 ms, the session
 //! recording on and flight logs written (`--log-dir`). The window is cut into flights: every
 //! vehicle lands and takes off again between them.
@@ -209,13 +212,19 @@ fn main() {
     std::fs::create_dir_all(&logs).unwrap();
     let lab = common::MockLab::start(
         VEHICLES,
-        &["--position-source", "external", "--rate", "100"],
+        &[
+            "--position-source",
+            "external",
+            "--rate",
+            "100",
+            "--scenario",
+            "square",
+        ],
     );
     let mock_pid = lab.process.0.id();
     let mut cfg = format!(
         "[mocap.source]\nkind = \"natnet\"\nserver = \"{}\"\nbind = \"127.0.0.1:0\"\nup_axis = \"y\"\n\
-         [[mocap.world.bodies]]\nname = \"target\"\nrole = \"target\"\n\
-         [[mocap.world.bodies]]\nname = \"obstacle1\"\nrole = \"obstacle\"\nradius_m = 0.1\n",
+         [[mocap.world.bodies]]\nname = \"target\"\nrole = \"target\"\n",
         lab.natnet
     );
     for i in 1..=VEHICLES {
@@ -249,6 +258,16 @@ fn main() {
     println!(
         "soak: {VEHICLES} vehicles, {window_s:.0} s in {flights} flights, 4 event streams, the API at 10 Hz, recording on"
     );
+    // Two obstacles on the target's rectangle (x ±1.5 m, y ±1 m, 1 m up), as the page adds them.
+    for p in ["[1.5, 0.0, -1.0]", "[0.0, -1.0, -1.0]"] {
+        let (code, text) = common::http_text(
+            &addr,
+            "POST",
+            "/api/v1/obstacles",
+            Some(&format!(r#"{{"position_ned": {p}, "radius_m": 0.2}}"#)),
+        );
+        assert_eq!(code, 201, "{text}");
+    }
     let stop = Arc::new(AtomicBool::new(false));
     let streams: Vec<_> = (0..4)
         .map(|_| {

@@ -18,6 +18,8 @@
 //! - [`replay`]: `fieldpilot replay`: a recording's mocap and control steps through the same
 //!   decoders, world and controller again, compared bit for bit; what-ifs with `--set`.
 //! - [`plot`]: the SVG charts both `sim` and the flight logs draw.
+//! - [`fuzzing`]: the fuzzing campaign's entry points, one per target (`fuzz/`, and the corpus
+//!   replayed by `tests/fuzz_corpus.rs`).
 //! - [`config`]: TOML → validated configuration: the shared machinery (errors name the offending
 //!   key), the daemon's configuration, the loading of every configuration file.
 //! - [`supervisor`]: the per-vehicle state machine and failsafes (pure).
@@ -33,6 +35,8 @@ pub mod config;
 pub mod control;
 pub mod daemon;
 pub mod flightlog;
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod geometry;
 pub mod link;
 pub mod mocap;

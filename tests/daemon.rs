@@ -412,6 +412,31 @@ fn config_check_warns_when_a_serial_link_cannot_carry_the_rates() {
     assert!(ok && !err.contains("warning"), "at {fits} Hz: {err}");
     let (ok, err) = config_check("usb.toml", &file("", 921_600));
     assert!(ok && !err.contains("warning"), "921600 baud: {err}");
+    // A radio behind a UDP bridge (`radio_baud`): the same budget, and what goes first.
+    let udp = |extra: &str| {
+        format!(
+            "[[mocap.world.bodies]]\nname = \"cf1\"\nrole = \"vehicle\"\n[[vehicles]]\nname = \"cf1\"\n[vehicles.link]\naddress = \"udpout:192.168.4.1:14555\"\n{extra}"
+        )
+    };
+    let (ok, err) = config_check("sik.toml", &udp("radio_baud = 57600\n"));
+    assert!(ok, "{err}");
+    assert!(
+        err.contains("radio (radio_baud) at 57600 baud")
+            && err.contains("heartbeats and commands first, then every vision pose"),
+        "{err}"
+    );
+    let (ok, err) = config_check("sik-fast.toml", &udp("radio_baud = 921600\n"));
+    assert!(ok && !err.contains("warning"), "921600 baud: {err}");
+    let (ok, err) = config_check("sik-slow.toml", &udp("radio_baud = 300\n"));
+    assert!(!ok && err.contains("radio_baud"), "{err}");
+    let (ok, err) = config_check(
+        "serial-radio.toml",
+        &file("", 57_600).replace(
+            "link.address = \"serial:/dev/ttyUSB0:57600\"\n",
+            "link.address = \"serial:/dev/ttyUSB0:57600\"\nlink.radio_baud = 57600\n",
+        ),
+    );
+    assert!(!ok && err.contains("paces a UDP link"), "{err}");
 }
 
 /// Without `[[vehicles]]` the daemon is the lab's world alone (a mocap bridge, a rig check): the

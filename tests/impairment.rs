@@ -14,6 +14,9 @@ use std::time::{Duration, Instant};
 
 /// MAVLink message ids counted at the relay.
 const SET_POSITION_TARGET_LOCAL_NED: u32 = 84;
+const HEARTBEAT: u32 = 0;
+/// The vision pose PX4 is sent.
+const VISION_POSITION_ESTIMATE: u32 = 102;
 
 struct Rig {
     /// The vehicle link's relay, and the mocap's (between the rig and the daemon's NatNet
@@ -33,6 +36,18 @@ fn rig(
     imp: Impairment,
     mocap: Impairment,
     seed: u64,
+) -> Rig {
+    rig_with(name, flavour, position_source, (imp, mocap), seed, "")
+}
+
+/// The same with `link_extra` added to the vehicle's `[vehicles.link]` (e.g. `radio_baud`).
+fn rig_with(
+    name: &str,
+    flavour: &str,
+    position_source: &str,
+    (imp, mocap): (Impairment, Impairment),
+    seed: u64,
+    link_extra: &str,
 ) -> Rig {
     let mock = MockLab::start(
         1,
@@ -55,8 +70,8 @@ fn rig(
     .unwrap()
     .replace("172.28.0.11:1510", &mocap_relay.near.to_string())
     .replace(
-        "udpout:172.28.0.11:14540",
-        &format!("udpout:{}", relay.near),
+        "\"udpout:172.28.0.11:14540\"",
+        &format!("\"udpout:{}\"\n{link_extra}", relay.near),
     )
     .replace("0.0.0.0:0", "127.0.0.1:0")
     .replace("flavour = \"px4\"", &format!("flavour = \"{flavour}\""));
@@ -450,4 +465,126 @@ fn mocap_at_50_percent_loss_holds_and_a_1_s_blackout_is_the_mocap_failsafe() {
         return;
     }
     land(d, &mut ev);
+}
+
+/// A telemetry radio at 57 600 baud behind the Wi-Fi (5 760 B/s each way, a second's buffer, as
+/// the relay's cap): a setpoint on every frame of the 120 Hz rig and the 30 Hz vision poses need
+/// about twice what it carries. Unpaced, the radio's buffer fills and drops at random — the
+/// vehicle's EKF loses poses and every datagram waits a second. With `radio_baud = 57600` the
+/// link paces itself to it: heartbeats and commands first, then every vision pose, then as many
+/// setpoints as fit; nothing waits in the radio's buffer, and a whole flight completes.
+#[test]
+fn a_57600_baud_radio_sends_commands_and_poses_first_and_the_flight_completes() {
+    let radio = Impairment {
+        bytes_per_s: 5760.0,
+        ..Impairment::default()
+    };
+    // Unpaced, for the comparison: 10 s of hover.
+    let r = rig(
+        "radio-unpaced",
+        "px4",
+        "external",
+        radio,
+        Impairment::default(),
+        7,
+    );
+    let mut ev = r.d.events();
+    let up = common::take_off(&r.d, &mut ev, "drone1", 1.0);
+    let (c0, t0) = (r.relay.counts().0, up.t);
+    ev.until(
+        "10 s of hover, unpaced",
+        15.0,
+        |_| {},
+        |s| (s.t - t0).as_secs_f64() >= 10.0,
+    );
+    let c1 = r.relay.counts().0;
+    let rate = |c1: &common::impair::Counts, c0: &common::impair::Counts, id: u32, s: f64| {
+        (c1.by_msg.get(&id).copied().unwrap_or(0) - c0.by_msg.get(&id).copied().unwrap_or(0)) as f64
+            / s
+    };
+    let unpaced = (
+        c1.capped - c0.capped,
+        c1.max_queue_s,
+        rate(&c1, &c0, VISION_POSITION_ESTIMATE, 10.0),
+        rate(&c1, &c0, SET_POSITION_TARGET_LOCAL_NED, 10.0),
+    );
+    assert!(unpaced.0 > 0, "the radio's cap does not bind: {unpaced:?}");
+    drop(ev);
+    drop(r);
+
+    // Paced: a whole flight.
+    let r = rig_with(
+        "radio-paced",
+        "px4",
+        "external",
+        (radio, Impairment::default()),
+        8,
+        "radio_baud = 57600",
+    );
+    let d = &r.d;
+    let mut ev = d.events();
+    let up = common::take_off(d, &mut ev, "drone1", 1.0);
+    let (c0, t0) = (r.relay.counts().0, up.t);
+    let mut err = Vec::new();
+    ev.until(
+        "10 s of hover, paced",
+        15.0,
+        |s| {
+            clean(s, "hover on the radio");
+            let v = s.vehicle("drone1");
+            if let (Some(p), Some(g)) = (s.pos("drone1"), common::vec3(&v["goal"])) {
+                err.push(dist(p, g));
+            }
+        },
+        |s| (s.t - t0).as_secs_f64() >= 10.0,
+    );
+    let c1 = r.relay.counts().0;
+    let hover_p95 = p95(&mut err);
+    let paced = (
+        c1.capped - c0.capped,
+        c1.max_queue_s,
+        rate(&c1, &c0, VISION_POSITION_ESTIMATE, 10.0),
+        rate(&c1, &c0, SET_POSITION_TARGET_LOCAL_NED, 10.0),
+        rate(&c1, &c0, HEARTBEAT, 10.0),
+    );
+    let p = ev
+        .next(Duration::from_secs(2))
+        .unwrap()
+        .pos("drone1")
+        .unwrap();
+    let to = [p[0] + 1.5, p[1], -1.0];
+    post(
+        d,
+        "/vehicles/drone1/track",
+        &format!(
+            r#"{{"target": {{"point": [{}, {}, {}]}}}}"#,
+            to[0], to[1], to[2]
+        ),
+    );
+    clean_until(&mut ev, "at the leg's end on the radio", 20.0, |s| {
+        s.pos("drone1").is_some_and(|q| dist(q, to) < 0.15)
+    });
+    let down = land(d, &mut ev);
+    let radio_state = down.vehicle("drone1")["link"]["radio"].clone();
+    println!(
+        "57600 baud radio, unpaced: {} datagrams dropped by the radio's buffer in 10 s of hover, the longest wait in it {:.2} s, vision poses {:.1}/s, setpoints {:.1}/s; \
+         paced (radio_baud): {} dropped, the longest wait {:.3} s, vision poses {:.1}/s, setpoints {:.1}/s, heartbeats {:.1}/s, hover error p95 {hover_p95:.3} m; the link's account {radio_state}",
+        unpaced.0, unpaced.1, unpaced.2, unpaced.3, paced.0, paced.1, paced.2, paced.3, paced.4
+    );
+    assert_eq!(paced.0, 0, "the paced link overflowed the radio");
+    assert!(
+        paced.1 < 0.25,
+        "datagrams waited {} s in the radio",
+        paced.1
+    );
+    assert!(paced.2 >= 27.0, "vision poses at {} Hz", paced.2);
+    assert!(paced.3 >= 5.0, "setpoints at {} Hz", paced.3);
+    assert!(paced.4 >= 1.5, "heartbeats at {} Hz", paced.4);
+    assert!(hover_p95 <= 0.15, "hover error p95 {hover_p95} m");
+    assert_eq!(radio_state["bytes_per_s"], 5184.0, "{radio_state}");
+    assert!(
+        radio_state["held_setpoints"].as_u64().unwrap_or(0) > 0,
+        "{radio_state}"
+    );
+    assert_eq!(radio_state["held_poses"], 0, "{radio_state}");
 }

@@ -212,6 +212,12 @@ pub(super) async fn track(
 ) -> Result<Json<Value>, ApiError> {
     authorize(&st, &headers)?;
     let spec: TrackSpec = parse(&body)?;
+    check_track(&spec)?;
+    command(&st, &name, Operator::Track(spec)).await
+}
+
+/// A track request's ranges (its shape is the type's): standoff, a point's coordinates.
+pub(super) fn check_track(spec: &TrackSpec) -> Result<(), ApiError> {
     if !(spec.standoff_m.is_finite() && (0.0..=STANDOFF_MAX_M).contains(&spec.standoff_m)) {
         return Err(ApiError::new(
             StatusCode::UNPROCESSABLE_ENTITY,
@@ -228,7 +234,7 @@ pub(super) async fn track(
             ));
         }
     }
-    command(&st, &name, Operator::Track(spec)).await
+    Ok(())
 }
 
 pub(super) async fn emergency_stop(

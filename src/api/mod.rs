@@ -143,6 +143,23 @@ fn no_body(body: &Bytes) -> Result<(), ApiError> {
     parse::<Empty>(body).map(|_| ())
 }
 
+/// The fuzzing campaign's HTTP target ([`crate::fuzzing::http_body`]): `body` as every JSON body
+/// the API takes, through the same parser and the range checks after it.
+#[doc(hidden)]
+pub fn fuzz_body(body: &[u8]) {
+    let b = Bytes::copy_from_slice(body);
+    let _ = parse::<commands::TakeoffBody>(&b);
+    let _ = parse::<commands::StopBody>(&b);
+    let _ = parse::<faults::FaultBody>(&b);
+    if let Ok(spec) = parse::<crate::supervisor::tick::TrackSpec>(&b) {
+        let _ = commands::check_track(&spec);
+    }
+    if let Ok(o) = parse::<world::NewObstacle>(&b) {
+        let _ = world::check_obstacle(&o);
+    }
+    let _ = no_body(&b);
+}
+
 async fn not_found(uri: axum::http::Uri) -> ApiError {
     ApiError::new(
         StatusCode::NOT_FOUND,

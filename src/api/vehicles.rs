@@ -27,6 +27,22 @@ impl Schema for Failsafe {
 }
 
 crate::api_type! {
+    /// A capped link (`radio_baud`): what it sends first is heartbeats and commands, then the
+    /// vision poses, then as many setpoints as fit, then the rest.
+    #[derive(Serialize)]
+    pub(super) struct RadioView {
+        /// The radio's budget (`radio_baud` / 10, 90 % of it), B/s.
+        bytes_per_s: f64,
+        /// Setpoints held back to fit it (the next step's goes out when there is room).
+        held_setpoints: u64,
+        /// Vision poses held back (only when even the setpoints' share is spent).
+        held_poses: u64,
+        /// TIMESYNC answers and the other messages held back.
+        held_other: u64,
+    }
+}
+
+crate::api_type! {
     #[derive(Serialize)]
     pub(super) struct LinkView {
         /// A message of the vehicle (of any kind) within `link_timeout_s`.
@@ -37,6 +53,8 @@ crate::api_type! {
         loss_pct: f64,
         /// The vehicle's frames that came twice (a Wi-Fi's or a router's copy), dropped.
         duplicate_messages: u64,
+        /// A capped link's budget and what it held back (`null`: no `radio_baud`).
+        radio: Option<RadioView>,
         /// MAVLink from systems other than the vehicle, ignored.
         foreign_messages: u64,
         /// Bytes that were not valid MAVLink (noise, bad CRC or signature), ignored.
@@ -127,6 +145,12 @@ pub(super) fn vehicle_view(s: &VehicleStatus, timeout_s: f64) -> VehicleView {
             rx_age_s: s.rx_age_s,
             loss_pct: s.loss_pct,
             duplicate_messages: s.duplicate_messages,
+            radio: s.radio.map(|r| RadioView {
+                bytes_per_s: r.bytes_per_s,
+                held_setpoints: r.held_setpoints,
+                held_poses: r.held_poses,
+                held_other: r.held_other,
+            }),
             foreign_messages: s.foreign_messages,
             garbage_bytes: s.garbage_bytes,
             local_address: s.link_local_addr.map(Shown),

@@ -154,17 +154,8 @@ crate::api_type! {
     }
 }
 
-pub(super) async fn list_obstacles(State(st): State<Running>) -> Json<Value> {
-    Json(json!(*st.supervisor.virtual_obstacles.borrow()))
-}
-
-pub(super) async fn add_obstacle(
-    State(st): State<Running>,
-    headers: HeaderMap,
-    body: Bytes,
-) -> Result<(StatusCode, Json<Value>), ApiError> {
-    authorize(&st, &headers)?;
-    let o: NewObstacle = parse(&body)?;
+/// A new obstacle's ranges.
+pub(super) fn check_obstacle(o: &NewObstacle) -> Result<(), ApiError> {
     if o.position_ned
         .iter()
         .any(|c| !c.is_finite() || c.abs() > POINT_LIMIT_M)
@@ -176,6 +167,21 @@ pub(super) async fn add_obstacle(
             "position_ned within 100 m and radius_m 0 to 10 m",
         ));
     }
+    Ok(())
+}
+
+pub(super) async fn list_obstacles(State(st): State<Running>) -> Json<Value> {
+    Json(json!(*st.supervisor.virtual_obstacles.borrow()))
+}
+
+pub(super) async fn add_obstacle(
+    State(st): State<Running>,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Result<(StatusCode, Json<Value>), ApiError> {
+    authorize(&st, &headers)?;
+    let o: NewObstacle = parse(&body)?;
+    check_obstacle(&o)?;
     let mut created = None;
     st.supervisor.virtual_obstacles.send_modify(|list| {
         if list.len() < 1000 {

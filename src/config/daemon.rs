@@ -454,6 +454,20 @@ impl DaemonConfig {
                     "must be 0.2 to 500 Hz",
                 ));
             }
+            if let Some(baud) = v.link.radio_baud {
+                if !(1200..=10_000_000).contains(&baud) {
+                    return Err(ParamError::new(
+                        format!("{k}.link.radio_baud"),
+                        "must be 1200 to 10000000 baud",
+                    ));
+                }
+                if !v.link.address.starts_with("udp") {
+                    return Err(ParamError::new(
+                        format!("{k}.link.radio_baud"),
+                        "paces a UDP link (a radio bridged to the network); a serial link is checked against its own baud rate",
+                    ));
+                }
+            }
             // Against a real rig the vehicle's body must be one the world knows (the mock lab
             // configures its own bodies): a typo would otherwise be a vehicle that never gets
             // a pose.
@@ -508,35 +522,46 @@ pub fn serial_baud(address: &str) -> Option<u32> {
     rest.rsplit_once(':')?.1.trim().parse().ok()
 }
 
-/// A serial link's budget: 8N1 carries baud / 10 bytes a second; the setpoints (one a step, at
-/// most `rate_hz` a second), the vision poses (30 Hz) and a tenth for heartbeats, TIMESYNC and
-/// commands must fit in it. `None` when it fits or the link is not serial.
+/// A capped link's budget — a serial link at its baud rate, or a UDP link with a radio behind it
+/// (`radio_baud`): 8N1 carries baud / 10 bytes a second, 90 % of it usable (the link's pacing,
+/// [`crate::link::udp::Budget`]); the setpoints (one a step, at most `rate_hz` a second), the
+/// vision poses (30 Hz) and heartbeats, TIMESYNC and commands (about 60 B/s) must fit in it.
+/// `None` when it fits or the link is not capped.
 fn serial_budget_warning(name: &str, v: &VehicleEntry, rate_hz: f64) -> Option<String> {
     use crate::link::codec::{external_pose_frame_len, setpoint_frame_len};
-    let baud = serial_baud(&v.link.address)?;
+    let (baud, what) = match (serial_baud(&v.link.address), v.link.radio_baud) {
+        (Some(b), _) => (b, "serial link"),
+        (None, Some(b)) => (b, "radio (radio_baud)"),
+        (None, None) => return None,
+    };
     let signed = v.link.signing_key_file.is_some();
     let flavour = v.link.flavour.unwrap_or(v.flavour);
     let capacity = f64::from(baud) / 10.0 * 0.9;
     let setpoint = setpoint_frame_len(signed) as f64;
     let pose_hz = crate::supervisor::tick::POSE_FORWARD_HZ;
     let pose = external_pose_frame_len(flavour, signed) as f64 * pose_hz;
-    let need = setpoint * rate_hz + pose;
+    let control = CONTROL_BYTES_PER_S;
+    let need = setpoint * rate_hz + pose + control;
     if need <= capacity {
         return None;
     }
-    let fits = ((capacity - pose) / setpoint).floor();
+    let fits = ((capacity - pose - control) / setpoint).floor().max(0.0);
     let advice = if fits >= 10.0 {
-        format!("set rate_hz to at most {fits} (the rig is then decimated to it) or raise the baud rate")
+        format!("it sends heartbeats and commands first, then every vision pose, then about {fits} setpoints a second; set rate_hz to at most {fits} (the rig is then decimated to it) or raise the baud rate")
     } else {
-        let min_baud = ((setpoint * 10.0 + pose) / 0.9 * 10.0).ceil();
+        let min_baud = ((setpoint * 10.0 + pose + control) / 0.9 * 10.0).ceil();
         format!(
-            "the vision poses alone need {pose:.0} B/s: raise the baud rate to at least {min_baud} (for rate_hz = 10)"
+            "it sends heartbeats and commands first, then the vision poses, and {fits} setpoints a second are left: raise the baud rate to at least {min_baud} (for 10 setpoints a second)"
         )
     };
     Some(format!(
-        "vehicles {name:?}: its serial link at {baud} baud carries about {capacity:.0} B/s, but the setpoints at up to {rate_hz} Hz ({setpoint:.0} B each) and the {flavour:?} vision poses at {pose_hz} Hz need up to {need:.0} B/s: {advice}"
+        "vehicles {name:?}: its {what} at {baud} baud carries about {capacity:.0} B/s, but the setpoints at up to {rate_hz} Hz ({setpoint:.0} B each), the {flavour:?} vision poses at {pose_hz} Hz and the heartbeats and TIMESYNC need up to {need:.0} B/s: {advice}"
     ))
 }
+
+/// What a link sends besides setpoints and poses, B/s: two heartbeats (21 B), TIMESYNC at
+/// up to 2 Hz (25 B), a command now and then.
+const CONTROL_BYTES_PER_S: f64 = 60.0;
 
 /// Why a configured host or origin is not usable.
 fn check_host_entry(h: &str) -> Result<(), String> {

@@ -60,6 +60,11 @@ pub struct LinkConfig {
     /// these (they feed the API and the page): a swarm on one Wi-Fi can ask for less, and an
     /// ArduPilot whose `SRn_POSITION` and `SRn_EXTRA1` rates are zero gets them at all.
     pub telemetry_hz: Option<f64>,
+    /// The rate of a telemetry radio behind this UDP link (a SiK or RFD900 bridged to the
+    /// network), baud: what the link sends is paced to it, heartbeats and commands first, then
+    /// the vision poses, then as many setpoints as fit, then the rest ([`super::udp::Priority`]).
+    /// A serial link (`serial:PATH:BAUD`) is checked against its own baud rate instead.
+    pub radio_baud: Option<u32>,
 }
 
 /// The telemetry `telemetry_hz` sets: LOCAL_POSITION_NED (32) and ATTITUDE (30).
@@ -112,6 +117,7 @@ impl Default for LinkConfig {
             signing_key_file: None,
             signing_link_id: 0,
             telemetry_hz: None,
+            radio_baud: None,
         }
     }
 }
@@ -168,6 +174,9 @@ pub struct LinkState {
     /// connected while this is under `link_timeout_s`.
     pub rx_age_s: Option<f64>,
     pub setpoints_sent: u64,
+    /// A capped link (`radio_baud`): its budget, B/s, and the messages held back to fit it —
+    /// setpoints, vision poses, the rest (heartbeats and commands are never held).
+    pub radio: Option<RadioState>,
     /// The vehicle's clock − fieldpilot's, from TIMESYNC (ns), and the last round trip.
     pub clock: super::timesync::ClockEstimate,
     /// TIMESYNC requests of the vehicle answered (PX4 learns our clock from them, to convert
@@ -198,6 +207,24 @@ pub struct StreamSetpoint {
     pub sent: bool,
 }
 
+/// What a capped link held back ([`LinkConfig::radio_baud`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct RadioState {
+    pub bytes_per_s: f64,
+    pub held_setpoints: u64,
+    pub held_poses: u64,
+    pub held_other: u64,
+}
+
+/// What [`Direct::send`] put on the wire.
+#[derive(Clone, Copy, Debug, Default)]
+struct DirectSent {
+    setpoint: bool,
+    pose: bool,
+    /// The radio's budget held one back (`radio_baud`): the next step's goes when there is room.
+    paced: bool,
+}
+
 /// Setpoints written from the caller's thread on a UDP link.
 struct Direct {
     udp: Arc<super::udp::Udp>,
@@ -215,27 +242,51 @@ struct Direct {
 }
 
 impl Direct {
-    /// Writes one setpoint now, and `pose` with it in the same datagram; true if it went out.
+    /// Writes one setpoint now, and `pose` with it in the same datagram.
     fn send(
         &self,
         sp: &StreamSetpoint,
         pose: Option<&VisionPose>,
         latency: &crate::timing::Samples,
-    ) -> bool {
+    ) -> DirectSent {
+        let none = DirectSent::default();
         let Some(t) = self.target.lock().and_then(|t| *t) else {
-            return false;
+            return none;
         };
         let ms = self.start.elapsed().as_millis() as u32;
         let Some(m) = codec::velocity_setpoint(&t, ms, sp.vel_ned, sp.yaw_rate, self.frame) else {
-            return false;
+            return none;
         };
         let pose = pose.map(|p| p.message(t.flavour, self.udp.speaks_v1()));
+        // Only this thread writes setpoints and poses while these come: a new hold is theirs.
+        let held = || {
+            self.udp
+                .budget
+                .as_ref()
+                .map_or([0; 4], super::udp::Budget::held)
+        };
+        let before = held();
         let sent = match &pose {
             Some(p) => self.udp.send_all(self.header, &[&m, p]),
             None => self.udp.send(self.header, &m),
         };
         if !matches!(sent, Ok(n) if n > 0) {
-            return false;
+            return none;
+        }
+        let after = held();
+        let (sp_held, pose_held) = (
+            after[super::udp::Priority::Setpoint as usize]
+                != before[super::udp::Priority::Setpoint as usize],
+            after[super::udp::Priority::Pose as usize]
+                != before[super::udp::Priority::Pose as usize],
+        );
+        let out = DirectSent {
+            setpoint: !sp_held,
+            pose: pose.is_some() && !pose_held,
+            paced: sp_held || pose_held,
+        };
+        if sp_held {
+            return out;
         }
         self.sent.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         self.last_send_ns.store(
@@ -249,7 +300,7 @@ impl Direct {
                 *last = Some(a);
             }
         }
-        true
+        out
     }
 
     /// Writes the vehicle's mocap pose now (as the session would: ODOMETRY, or
@@ -415,21 +466,24 @@ impl LinkHandle {
                 sent: false,
             }
         };
-        if let Some(d) = &self.direct {
-            sp.sent = d.send(&sp, pose.as_ref(), &self.latency);
-        }
-        if sp.sent {
-            // Already on the wire: stored for the stream timer without waking the session
-            // (100–250 wake-ups a second of an async task for nothing).
+        let out = match &self.direct {
+            Some(d) => d.send(&sp, pose.as_ref(), &self.latency),
+            None => DirectSent::default(),
+        };
+        sp.sent = out.setpoint;
+        if out.setpoint || out.paced {
+            // Already on the wire, or held for the radio (the stream timer sends it when there
+            // is room): stored without waking the session (100–250 wake-ups a second of an
+            // async task for nothing).
             self.setpoint.send_if_modified(|c| {
                 *c = Some(sp);
                 false
             });
         } else {
             self.setpoint.send_replace(Some(sp));
-            if let Some(p) = pose {
-                self.try_forward_pose(p);
-            }
+        }
+        if let (Some(p), false, false) = (pose, out.pose, out.paced) {
+            self.try_forward_pose(p);
         }
     }
 
@@ -491,10 +545,13 @@ pub async fn spawn_recorded(
         &cfg.address,
         signing.clone().map(mavlink::SigningData::from_config),
     ) {
-        let udp = udp?.with_recording(rec).with_identity(
-            cfg.target_system,
-            Duration::from_secs_f64(cfg.link_timeout_s.max(0.1)),
-        );
+        let udp = udp?
+            .with_recording(rec)
+            .with_radio(cfg.radio_baud)
+            .with_identity(
+                cfg.target_system,
+                Duration::from_secs_f64(cfg.link_timeout_s.max(0.1)),
+            );
         return Ok(spawn_conn(cfg, Conn::Udp(Arc::new(udp)), cancel));
     }
     let conn = open_crate(&cfg.address, signing.clone()).await?;
@@ -1087,6 +1144,43 @@ async fn run(
     inbound.close().await;
 }
 
+/// The fuzzing campaign's MAVLink target ([`crate::fuzzing::mavlink_session`]): `datagrams`,
+/// all from one address, through a UDP link's pinning and parser into a session (its default
+/// configuration: no system pinned yet), the session's timer after every eighth. Its answers
+/// (TIMESYNC, heartbeats) go to that address on 127.0.0.1, where nothing listens.
+#[doc(hidden)]
+pub fn fuzz_datagrams(datagrams: &[&[u8]]) {
+    let Ok(rt) = tokio::runtime::Builder::new_current_thread()
+        .enable_time()
+        .build()
+    else {
+        return;
+    };
+    let Some(Ok(udp)) = super::udp::Udp::open("udpin:127.0.0.1:0", None) else {
+        return;
+    };
+    let udp = Arc::new(udp);
+    let from: std::net::SocketAddr = ([127, 0, 0, 1], 9).into();
+    let (state_tx, _state) = watch::channel(LinkState::default());
+    let latency = Arc::new(crate::timing::Samples::new(16));
+    let conn = Conn::Udp(udp.clone());
+    let mut s = Session::new(LinkConfig::default(), conn, None, state_tx, latency);
+    rt.block_on(async {
+        for (i, d) in datagrams.iter().enumerate() {
+            let got = udp.parse_at(d, from, std::time::Instant::now());
+            for m in Arrived::Datagram(got).items() {
+                if let Some((h, msg)) = s.note_transport(m) {
+                    s.on_message(h, msg).await;
+                }
+            }
+            if i % 8 == 7 {
+                s.on_clock().await;
+            }
+        }
+        s.on_clock().await;
+    });
+}
+
 impl Session {
     fn new(
         cfg: LinkConfig,
@@ -1308,6 +1402,17 @@ impl Session {
                 .direct
                 .as_ref()
                 .map_or(0, |d| d.sent.load(std::sync::atomic::Ordering::Relaxed));
+        if let Conn::Udp(u) = &self.conn {
+            self.st.radio = u.budget.as_ref().map(|b| {
+                let [_, poses, setpoints, other] = b.held();
+                RadioState {
+                    bytes_per_s: b.bytes_per_s,
+                    held_setpoints: setpoints,
+                    held_poses: poses,
+                    held_other: other,
+                }
+            });
+        }
         self.state_tx.send_replace(self.st.clone());
     }
 

@@ -71,6 +71,100 @@ pub struct Udp {
     /// The session recording's channels for this link: datagrams from the vehicle (those
     /// that held a frame of it) and to it, raw.
     rec: Option<(crate::record::Chan, crate::record::Chan)>,
+    /// A radio's rate behind this link (`radio_baud`): what is sent is paced to it.
+    pub budget: Option<Budget>,
+}
+
+/// What a capped link (a telemetry radio behind the UDP bridge, `radio_baud`) sends first when
+/// not everything fits, highest first. A message of a class goes out while the radio's budget
+/// (a token bucket of [`BUCKET_S`]) holds its threshold; a held one is counted.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Priority {
+    /// Heartbeats, commands (mode changes, message rates among them), parameter writes, the EKF
+    /// origin: always, into debt if need be (they are a few bytes a second).
+    Control = 0,
+    /// The vision pose: the vehicle's EKF needs every one (30 Hz); into debt by half a bucket.
+    Pose = 1,
+    /// Velocity setpoints: as many as the rest carries (each step's newest; PX4 needs > 2 Hz,
+    /// ArduPilot one every 3 s); only from a positive budget.
+    Setpoint = 2,
+    /// TIMESYNC answers, the rest: when a quarter bucket is left over.
+    Other = 3,
+}
+
+impl Priority {
+    // SET_GPS_GLOBAL_ORIGIN is deprecated, and ArduPilot still reads it (codec sends it).
+    #[allow(deprecated)]
+    pub fn of(msg: &MavMessage) -> Priority {
+        match msg {
+            MavMessage::HEARTBEAT(_)
+            | MavMessage::COMMAND_LONG(_)
+            | MavMessage::COMMAND_INT(_)
+            | MavMessage::PARAM_SET(_)
+            | MavMessage::SET_GPS_GLOBAL_ORIGIN(_) => Priority::Control,
+            MavMessage::ODOMETRY(_) | MavMessage::VISION_POSITION_ESTIMATE(_) => Priority::Pose,
+            MavMessage::SET_POSITION_TARGET_LOCAL_NED(_) => Priority::Setpoint,
+            _ => Priority::Other,
+        }
+    }
+}
+
+/// The budget's bucket, s of its rate: what may go out in a burst, and the radio's buffer a
+/// burst fills (a datagram waits at most about twice this in it).
+const BUCKET_S: f64 = 0.1;
+
+/// A link's byte budget: `bytes_per_s` refilled continuously, [`BUCKET_S`] of it at most.
+#[derive(Debug)]
+pub struct Budget {
+    pub bytes_per_s: f64,
+    /// (bytes available, possibly negative; when last refilled).
+    bucket: std::sync::Mutex<(f64, Instant)>,
+    /// Messages held back, by [`Priority`].
+    pub held: [std::sync::atomic::AtomicU64; 4],
+}
+
+impl Budget {
+    /// The budget of a radio at `baud` (8N1: baud / 10 bytes a second), 90 % of it: the rest is
+    /// the radio's own framing and the other direction's share on a half-duplex air link.
+    pub fn of_baud(baud: u32) -> Budget {
+        let bytes_per_s = f64::from(baud) / 10.0 * 0.9;
+        Budget {
+            bytes_per_s,
+            bucket: std::sync::Mutex::new((bytes_per_s * BUCKET_S, Instant::now())),
+            held: Default::default(),
+        }
+    }
+
+    /// Whether a message of `class`, `len` bytes, may go out now (and if so, it is spent).
+    pub fn admit(&self, class: Priority, len: usize, now: Instant) -> bool {
+        let cap = self.bytes_per_s * BUCKET_S;
+        let Ok(mut b) = self.bucket.lock() else {
+            return true;
+        };
+        let dt = now.saturating_duration_since(b.1).as_secs_f64();
+        b.0 = (b.0 + dt * self.bytes_per_s).min(cap);
+        b.1 = now;
+        let len = len as f64;
+        let ok = match class {
+            Priority::Control => true,
+            Priority::Pose => b.0 > -cap / 2.0,
+            Priority::Setpoint => b.0 >= len,
+            Priority::Other => b.0 >= len + cap / 4.0,
+        };
+        if ok {
+            b.0 -= len;
+        } else {
+            self.held[class as usize].fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
+        ok
+    }
+
+    /// Messages held back so far: setpoints, poses, the rest (control is never held).
+    pub fn held(&self) -> [u64; 4] {
+        self.held
+            .each_ref()
+            .map(|h| h.load(std::sync::atomic::Ordering::Relaxed))
+    }
 }
 
 #[derive(Debug, Default)]
@@ -130,6 +224,7 @@ impl Udp {
                 seq: crate::sync::PiMutex::new(0),
                 signing,
                 rec: None,
+                budget: None,
             })
         };
         match mode {
@@ -152,6 +247,12 @@ impl Udp {
         rec: Option<(crate::record::Chan, crate::record::Chan)>,
     ) -> Udp {
         self.rec = rec;
+        self
+    }
+
+    /// Paces what is sent to a radio at `baud` behind this link (see [`Priority`]).
+    pub fn with_radio(mut self, baud: Option<u32>) -> Udp {
+        self.budget = baud.map(Budget::of_baud);
         self
     }
 
@@ -288,7 +389,7 @@ impl Udp {
                 ..header
             };
             let mut out = &mut buf[n..];
-            n += mavlink::write_versioned_msg_signed(
+            let len = mavlink::write_versioned_msg_signed(
                 &mut out,
                 version,
                 header,
@@ -296,6 +397,13 @@ impl Udp {
                 self.signing.as_ref(),
             )
             .map_err(|e| std::io::Error::other(format!("encoding: {e}")))?;
+            // A held message leaves no gap in the sequence (the vehicle would count it lost).
+            if let Some(b) = &self.budget {
+                if !b.admit(Priority::of(msg), len, Instant::now()) {
+                    continue;
+                }
+            }
+            n += len;
             *seq = seq.wrapping_add(1);
         }
         if n == 0 {
@@ -798,6 +906,62 @@ async fn read_loop(hub: Weak<Hub>, sock: tokio::io::unix::AsyncFd<UdpSocket>) {
 mod tests {
     use super::*;
     use crate::link::codec;
+
+    /// A spent budget holds setpoints and the rest first, then poses; heartbeats and commands
+    /// always go out; a second later it carries setpoints again.
+    #[test]
+    fn a_capped_budget_sends_control_first_then_poses_then_setpoints() {
+        let b = Budget::of_baud(9600); // 864 B/s, a bucket of 86.4 B
+        let t = Instant::now();
+        assert!(b.admit(Priority::Setpoint, 60, t));
+        // 26.4 B left: a setpoint (60) is held, a pose (60) goes into debt, a heartbeat too.
+        assert!(!b.admit(Priority::Setpoint, 60, t));
+        assert!(b.admit(Priority::Pose, 60, t));
+        assert!(
+            b.admit(Priority::Pose, 60, t),
+            "within half a bucket of debt"
+        );
+        assert!(
+            !b.admit(Priority::Pose, 60, t),
+            "past half a bucket of debt"
+        );
+        assert!(b.admit(Priority::Control, 21, t));
+        assert!(b.admit(Priority::Control, 21, t));
+        assert!(!b.admit(Priority::Other, 20, t));
+        assert_eq!(b.held(), [0, 1, 1, 1]);
+        // A second later the bucket is full again (and no fuller).
+        let later = t + Duration::from_secs(1);
+        assert!(b.admit(Priority::Other, 20, later));
+        assert!(b.admit(Priority::Setpoint, 60, later));
+        assert!(!b.admit(Priority::Setpoint, 60, later));
+    }
+
+    #[test]
+    fn what_a_capped_link_sends_first() {
+        use mavlink::dialects::common::*;
+        assert_eq!(
+            Priority::of(&MavMessage::HEARTBEAT(HEARTBEAT_DATA::default())),
+            Priority::Control
+        );
+        assert_eq!(
+            Priority::of(&MavMessage::COMMAND_LONG(COMMAND_LONG_DATA::default())),
+            Priority::Control
+        );
+        assert_eq!(
+            Priority::of(&MavMessage::ODOMETRY(ODOMETRY_DATA::default())),
+            Priority::Pose
+        );
+        assert_eq!(
+            Priority::of(&MavMessage::SET_POSITION_TARGET_LOCAL_NED(
+                SET_POSITION_TARGET_LOCAL_NED_DATA::default()
+            )),
+            Priority::Setpoint
+        );
+        assert_eq!(
+            Priority::of(&MavMessage::TIMESYNC(TIMESYNC_DATA::default())),
+            Priority::Other
+        );
+    }
 
     fn pair() -> (Udp, Udp) {
         let a = Udp::open("udpin:127.0.0.1:0", None).unwrap().unwrap();

@@ -346,6 +346,8 @@ pub struct VehicleStatus {
     pub heartbeat_age_s: Option<f64>,
     pub rx_age_s: Option<f64>,
     pub duplicate_messages: u64,
+    /// A capped link's budget and what it held back (`radio_baud`).
+    pub radio: Option<crate::link::session::RadioState>,
     /// Messages lost on the link, %.
     pub loss_pct: f64,
     pub battery_v: Option<f64>,
@@ -397,6 +399,7 @@ impl VehicleStatus {
             heartbeat_age_s: None,
             rx_age_s: None,
             duplicate_messages: 0,
+            radio: None,
             loss_pct: 0.0,
             battery_v: None,
             pose_forwarded_s: None,
@@ -1420,6 +1423,7 @@ fn publish(v: &mut Vehicle, me: Option<&BodyState>, now: f64, flown: Option<(Vec
         heartbeat_age_s: link.heartbeat_age_s,
         rx_age_s: link.rx_age_s,
         duplicate_messages: link.duplicate_messages,
+        radio: link.radio,
         loss_pct: if all > 0 {
             100.0 * t.lost as f64 / all as f64
         } else {

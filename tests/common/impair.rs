@@ -56,6 +56,10 @@ pub struct Counts {
     pub duplicated: u64,
     pub delivered: u64,
     pub blacked_out: u64,
+    /// Dropped by the bandwidth cap (its queue a second long, as a radio's buffer).
+    pub capped: u64,
+    /// The longest a datagram waited in the cap's queue, s.
+    pub max_queue_s: f64,
     /// Delivered MAVLink frames by message id.
     pub by_msg: HashMap<u32, u64>,
 }
@@ -123,9 +127,12 @@ impl Direction {
         let mut at = now;
         if self.imp.bytes_per_s > 0.0 {
             let start = self.free_at.max(now);
-            if start.duration_since(now) > Duration::from_secs(1) {
+            let wait = start.duration_since(now);
+            if wait > Duration::from_secs(1) {
+                self.counts.capped += 1;
                 return None;
             }
+            self.counts.max_queue_s = self.counts.max_queue_s.max(wait.as_secs_f64());
             self.free_at = start + Duration::from_secs_f64(len as f64 / self.imp.bytes_per_s);
             at = self.free_at;
         }
