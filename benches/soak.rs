@@ -26,7 +26,7 @@
 //!   the longest gap between events on the four streams, the daemon's CPU.
 //!
 //! `cargo bench --bench soak` runs an hour (`FIELDPILOT_SOAK_S`, s) in 4 flights
-//! (`FIELDPILOT_SOAK_FLIGHTS`). Targets (issue 41): missed steps ≤ 0.1 %, RSS growth ≤ 1 MB,
+//! (`FIELDPILOT_SOAK_FLIGHTS`); `FIELDPILOT_BENCH_RECORD=0` turns the recording off. Targets (issue 41): missed steps ≤ 0.1 %, RSS growth ≤ 1 MB,
 //! every flight log and recording complete.
 
 use serde_json::Value;
@@ -240,7 +240,11 @@ fn main() {
         ));
     }
     // One file for the hour (~1 GB): a flight split across two files would export as two.
-    cfg.push_str("[record]\nmax_bytes = 8589934592\n");
+    // FIELDPILOT_BENCH_RECORD=0: no recording, to tell its share of the memory.
+    match common::record_table_from_env() {
+        "" => cfg.push_str("[record]\nmax_bytes = 8589934592\n"),
+        off => cfg.push_str(off),
+    }
     let path = dir.join("soak.toml");
     std::fs::write(&path, cfg).unwrap();
     let daemon = common::Daemon::start_with_env(
@@ -256,7 +260,8 @@ fn main() {
     let pid = daemon.process.0.id();
     let addr = daemon.addr.clone();
     println!(
-        "soak: {VEHICLES} vehicles, {window_s:.0} s in {flights} flights, 4 event streams, the API at 10 Hz, recording on"
+        "soak: {VEHICLES} vehicles, {window_s:.0} s in {flights} flights, 4 event streams, the API at 10 Hz, {}",
+        common::record_label()
     );
     // Two obstacles on the target's rectangle (x ±1.5 m, y ±1 m, 1 m up), as the page adds them.
     for p in ["[1.5, 0.0, -1.0]", "[0.0, -1.0, -1.0]"] {

@@ -212,6 +212,8 @@ pub struct LogWriter {
     tx: std::sync::mpsc::SyncSender<LogMsg>,
     /// Rows (or open/close requests) dropped because the queue was full.
     pub dropped: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    /// What the disk did with the last writes (`GET /health`'s `flight_logs`).
+    pub health: std::sync::Arc<std::sync::Mutex<LogHealth>>,
     thread: std::sync::Mutex<Option<std::thread::JoinHandle<()>>>,
 }
 
@@ -221,12 +223,15 @@ impl LogWriter {
     /// rows (counted in `dropped`), never the control loop's time.
     pub fn spawn(queue: usize) -> std::io::Result<LogWriter> {
         let (tx, rx) = std::sync::mpsc::sync_channel(queue.max(1));
+        let health = std::sync::Arc::new(std::sync::Mutex::new(LogHealth::default()));
+        let h = health.clone();
         let thread = std::thread::Builder::new()
             .name("fieldpilot-log".into())
-            .spawn(move || write_logs(rx))?;
+            .spawn(move || write_logs(rx, &h))?;
         Ok(LogWriter {
             tx,
             dropped: Default::default(),
+            health,
             thread: std::sync::Mutex::new(Some(thread)),
         })
     }
@@ -289,24 +294,61 @@ impl LogWriter {
     }
 }
 
-fn close_one(vehicle: &str, log: FlightLog) {
-    match log.close() {
-        Ok(p) => tracing::info!(vehicle, log = %p.display(), "flight log closed"),
-        Err(e) => tracing::error!(vehicle, error = %e, "flight log could not be flushed"),
+/// What the log directory did with the last writes: a full, read-only or failing disk shows
+/// here (and in `GET /health`), the flight goes on.
+#[derive(Clone, Debug, Default)]
+pub struct LogHealth {
+    /// Opens, writes, flushes and closes that failed.
+    pub failures: u64,
+    /// The last failure: what failed, and the system's error.
+    pub error: Option<String>,
+    /// The last operation failed (a later one that works clears it).
+    pub failing: bool,
+}
+
+/// Notes the outcome of one operation on the log directory; a failure is logged at the 1st,
+/// 2nd, 4th, 8th… time (a disk that fails every row would otherwise log 100 lines a second).
+fn note<T>(
+    health: &std::sync::Mutex<LogHealth>,
+    vehicle: &str,
+    what: &str,
+    r: std::io::Result<T>,
+) -> Option<T> {
+    let Ok(mut h) = health.lock() else {
+        return r.ok();
+    };
+    match r {
+        Ok(v) => {
+            h.failing = false;
+            Some(v)
+        }
+        Err(e) => {
+            h.failures += 1;
+            h.failing = true;
+            h.error = Some(format!("{what} failed ({vehicle}): {e}"));
+            if h.failures.is_power_of_two() {
+                tracing::error!(vehicle, error = %e, failures = h.failures, "flight log: {what} failed (the flight goes on; the session recording keeps it)");
+            }
+            None
+        }
+    }
+}
+
+fn close_one(health: &std::sync::Mutex<LogHealth>, vehicle: &str, log: FlightLog) {
+    if let Some(p) = note(health, vehicle, "closing a flight log", log.close()) {
+        tracing::info!(vehicle, log = %p.display(), "flight log closed");
     }
 }
 
 /// The log thread: formats and writes rows, flushes every `FLUSH` at the latest.
-fn write_logs(rx: std::sync::mpsc::Receiver<LogMsg>) {
+fn write_logs(rx: std::sync::mpsc::Receiver<LogMsg>, health: &std::sync::Mutex<LogHealth>) {
     const FLUSH: std::time::Duration = std::time::Duration::from_millis(500);
     let mut open: Vec<(usize, String, FlightLog, std::time::Instant)> = Vec::new();
     let flush_due = |open: &mut Vec<(usize, String, FlightLog, std::time::Instant)>| {
         for (_, vehicle, log, last) in open.iter_mut() {
             if last.elapsed() >= FLUSH {
                 *last = std::time::Instant::now();
-                if let Err(e) = log.flush() {
-                    tracing::error!(vehicle = %vehicle, error = %e, "flight log flush failed");
-                }
+                note(health, vehicle, "flushing a flight log", log.flush());
             }
         }
     };
@@ -328,44 +370,36 @@ fn write_logs(rx: std::sync::mpsc::Receiver<LogMsg>) {
             } => {
                 if let Some(i) = open.iter().position(|o| o.0 == id) {
                     let (_, name, log, _) = open.swap_remove(i);
-                    close_one(&name, log);
+                    close_one(health, &name, log);
                 }
-                match FlightLog::create(&dir, &vehicle, &meta) {
-                    Ok(l) => {
-                        tracing::info!(vehicle = %vehicle, log = %l.path().display(), "flight log opened");
-                        open.push((id, vehicle, l, std::time::Instant::now()));
-                    }
-                    Err(e) => {
-                        tracing::error!(vehicle = %vehicle, error = %e, "cannot open a flight log")
-                    }
+                let created = FlightLog::create(&dir, &vehicle, &meta);
+                if let Some(l) = note(health, &vehicle, "opening a flight log", created) {
+                    tracing::info!(vehicle = %vehicle, log = %l.path().display(), "flight log opened");
+                    open.push((id, vehicle, l, std::time::Instant::now()));
                 }
             }
             LogMsg::Row { id, row } => {
                 if let Some((_, vehicle, log, _)) = open.iter_mut().find(|o| o.0 == id) {
-                    if let Err(e) = log.row(&row) {
-                        tracing::error!(vehicle = %vehicle, error = %e, "flight log write failed");
-                    }
+                    note(health, vehicle, "writing a flight log", log.row(&row));
                 }
                 flush_due(&mut open);
             }
             LogMsg::Close { id } => {
                 if let Some(i) = open.iter().position(|o| o.0 == id) {
                     let (_, name, log, _) = open.swap_remove(i);
-                    close_one(&name, log);
+                    close_one(health, &name, log);
                 }
             }
             LogMsg::Sync(done) => {
                 for (_, vehicle, log, last) in open.iter_mut() {
                     *last = std::time::Instant::now();
-                    if let Err(e) = log.flush() {
-                        tracing::error!(vehicle = %vehicle, error = %e, "flight log flush failed");
-                    }
+                    note(health, vehicle, "flushing a flight log", log.flush());
                 }
                 let _ = done.send(());
             }
             LogMsg::Shutdown => {
                 for (_, name, log, _) in open.drain(..) {
-                    close_one(&name, log);
+                    close_one(health, &name, log);
                 }
                 return;
             }

@@ -127,9 +127,27 @@ async fn health(axum::extract::State(st): axum::extract::State<Running>) -> Json
             }
         }
     };
+    let flight_logs = match &st.supervisor.logs {
+        None => FlightLogsView {
+            state: "off".into(),
+            failures: 0,
+            error: None,
+            dropped_rows: 0,
+        },
+        Some(l) => {
+            let h = l.health.lock().map(|h| h.clone()).unwrap_or_default();
+            FlightLogsView {
+                state: if h.failing { "failing" } else { "ok" }.into(),
+                failures: h.failures,
+                error: h.error,
+                dropped_rows: l.dropped.load(std::sync::atomic::Ordering::Relaxed),
+            }
+        }
+    };
     Json(Health {
         status: "ok".into(),
         recording,
+        flight_logs,
     })
 }
 
@@ -219,6 +237,24 @@ crate::api_type! {
         status: String,
         /// The session recording.
         recording: RecordingView,
+        /// The flight logs (`log_dir`).
+        flight_logs: FlightLogsView,
+    }
+}
+
+crate::api_type! {
+    /// The flight logs (`log_dir`, docs/daemon.md): a full, read-only or failing log directory
+    /// shows here; the flight goes on, and the session recording still holds it.
+    #[derive(Serialize)]
+    struct FlightLogsView {
+        /// `off` (no `log_dir`), `ok`, `failing` (the last open, write or flush failed).
+        state: String,
+        /// Opens, writes, flushes and closes that failed.
+        failures: u64,
+        /// The last failure.
+        error: Option<String>,
+        /// Rows dropped because the disk did not keep up (a slow disk: the loop never waits).
+        dropped_rows: u64,
     }
 }
 

@@ -102,6 +102,100 @@ const OP_FOOTER: u8 = 0x02;
 const MAX_CHUNK: u64 = 256 << 20;
 const OP_DATA_END: u8 = 0x0F;
 
+/// A zstd chunk of `size` bytes, decompressed: the buffer is only reserved in full when the
+/// frame itself says it holds that much (a damaged header cannot make a 100-byte chunk reserve
+/// 256 MiB); a frame that does not say grows its buffer as it decompresses.
+fn unzstd(data: &[u8], size: usize) -> Result<Vec<u8>, String> {
+    use std::io::Read as _;
+    match zstd::zstd_safe::get_frame_content_size(data) {
+        Ok(Some(n)) if n != size as u64 => Err(format!(
+            "its zstd frame holds {n} bytes where it says {size}"
+        )),
+        Ok(Some(_)) => zstd::bulk::decompress(data, size).map_err(|e| e.to_string()),
+        _ => {
+            let mut out = Vec::new();
+            zstd::stream::read::Decoder::with_buffer(data)
+                .map_err(|e| e.to_string())?
+                .take(size as u64 + 1)
+                .read_to_end(&mut out)
+                .map_err(|e| e.to_string())?;
+            Ok(out)
+        }
+    }
+}
+
+/// A field of an MCAP record, as the specification lays it out.
+#[derive(Clone, Copy)]
+enum Field {
+    U16,
+    U32,
+    U64,
+    /// A u32 length, then that many bytes (a string, or a u32-prefixed byte array).
+    Bytes32,
+    /// A u64 length, then that many bytes (a chunk's records).
+    Bytes64,
+    /// A u32 byte length, then string → string entries filling it exactly.
+    StrMap,
+}
+
+/// Whether record `op` is one this reader takes (header, schema, channel, message, chunk,
+/// metadata, data end), every length in it within the record: `mcap::parse_record` is given
+/// nothing else. The rest — indexes, statistics, summary offsets, attachments — is skipped:
+/// this reader reads the data section in order and needs none of them. Found by the fuzzing
+/// campaign: mcap 0.26 panics on an attachment shorter than its header (its read.rs,
+/// `&body[header_len..body.len() - 4]`, `fuzz/corpus/recording/crash-mcap-attachment`), and
+/// binrw reserves a string's declared length before reading it (a 70-byte chunk index claimed
+/// 4 GiB).
+fn read_here(op: u8, body: &[u8]) -> Result<bool, String> {
+    use Field::*;
+    let layout: &[Field] = match op {
+        0x01 => &[Bytes32, Bytes32],               // header: profile, library
+        0x03 => &[U16, Bytes32, Bytes32, Bytes32], // schema
+        0x04 => &[U16, U16, Bytes32, Bytes32, StrMap], // channel
+        0x05 => &[U16, U32, U64, U64],             // message (then its data)
+        0x06 => &[U64, U64, U64, U32, Bytes32, Bytes64], // chunk
+        0x0C => &[Bytes32, StrMap],                // metadata
+        OP_DATA_END => &[U32],
+        _ => return Ok(false),
+    };
+    let mut at = 0usize;
+    for f in layout {
+        at = field_end(body, at, *f).ok_or_else(|| {
+            format!(
+                "a field at {at} runs past the record's {} bytes",
+                body.len()
+            )
+        })?;
+    }
+    Ok(true)
+}
+
+/// Where `f` at `at` in `b` ends, if it fits.
+fn field_end(b: &[u8], at: usize, f: Field) -> Option<usize> {
+    let int = |n: usize| -> Option<u64> {
+        let raw = b.get(at..at.checked_add(n)?)?;
+        Some(raw.iter().rev().fold(0u64, |v, x| v << 8 | u64::from(*x)))
+    };
+    let end = match f {
+        Field::U16 => at + 2,
+        Field::U32 => at + 4,
+        Field::U64 => at + 8,
+        Field::Bytes32 => (at + 4).checked_add(usize::try_from(int(4)?).ok()?)?,
+        Field::Bytes64 => (at + 8).checked_add(usize::try_from(int(8)?).ok()?)?,
+        Field::StrMap => {
+            let end = (at + 4).checked_add(usize::try_from(int(4)?).ok()?)?;
+            let map = b.get(..end)?;
+            let mut k = at + 4;
+            while k < end {
+                k = field_end(map, k, Field::Bytes32)?;
+                k = field_end(map, k, Field::Bytes32)?;
+            }
+            (k == end).then_some(end)?
+        }
+    };
+    (end <= b.len()).then_some(end)
+}
+
 /// Reads `path` whole.
 pub fn read_file(path: &Path) -> Result<Recording, ReadError> {
     let buf = std::fs::read(path).map_err(|error| ReadError::Io {
@@ -183,6 +277,11 @@ impl Reader {
             self.rec.complete = buf.get(next..next + 8) == Some(mcap::MAGIC);
             return Ok(None);
         }
+        if !read_here(op, body)
+            .map_err(|e| format!("a bad record (opcode 0x{op:02x}) at byte {at}: {e}"))?
+        {
+            return Ok(Some(next));
+        }
         let record = mcap::parse_record(op, body)
             .map_err(|e| format!("a bad record (opcode 0x{op:02x}) at byte {at}: {e}"))?;
         match record {
@@ -214,7 +313,7 @@ impl Reader {
         }
         let size = header.uncompressed_size as usize;
         let plain = match header.compression.as_str() {
-            "zstd" => zstd::bulk::decompress(data, size).map_err(|e| bad(e.to_string()))?,
+            "zstd" => unzstd(data, size).map_err(bad)?,
             "" => data.to_vec(),
             other => return Err(bad(format!("{other:?} compression is not read here"))),
         };
@@ -238,6 +337,14 @@ impl Reader {
                 .and_then(|len| usize::try_from(len).ok())
                 .and_then(|len| plain.get(k + 9..(k + 9).checked_add(len)?))
                 .ok_or_else(|| bad(format!("a record at {k} in it runs past its end")))?;
+            if !read_here(op, body).map_err(|e| {
+                bad(format!(
+                    "a bad record (opcode 0x{op:02x}) at {k} in it: {e}"
+                ))
+            })? {
+                k += 9 + body.len();
+                continue;
+            }
             let r = mcap::parse_record(op, body).map_err(|e| {
                 bad(format!(
                     "a bad record (opcode 0x{op:02x}) at {k} in it: {e}"

@@ -1,0 +1,213 @@
+//! Disk and clock trouble (#41): a read-only or full log directory never stops a flight — the
+//! error is clear, `GET /health` shows it, the session recording still holds the flight — and a
+//! step of the wall clock (as NTP makes) changes no control period, timeout or failsafe.
+//!
+//! The disks are a tmpfs mounted in a mount namespace of the test's own (`unshare -rm`); the
+//! clock is libfaketime's (`LD_PRELOAD`, the wall clock only: `FAKETIME_DONT_FAKE_MONOTONIC`),
+//! stepped while the vehicle hovers. `FIELDPILOT_NETNS_TESTS=1` makes the first mandatory and
+//! `FIELDPILOT_FAKETIME_TESTS=1` the second (CI sets both and installs libfaketime); elsewhere
+//! they say loudly that they skipped.
+
+mod common;
+
+use common::Daemon;
+use std::process::Command;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+fn can_unshare(test: &str) -> bool {
+    let ok = Command::new("unshare")
+        .args(["-rm", "true"])
+        .status()
+        .is_ok_and(|s| s.success());
+    if !ok {
+        if std::env::var("FIELDPILOT_NETNS_TESTS").as_deref() == Ok("1") {
+            panic!("FIELDPILOT_NETNS_TESTS=1 but `unshare -rm` fails here");
+        }
+        eprintln!("\n*** SKIPPED {test}: `unshare -rm` (user + mount namespace) fails here. ***\n");
+    }
+    ok
+}
+
+/// The demo daemon writing flight logs into `dir`, a tmpfs mounted there by `mount` (a shell
+/// command of `$LOGS`) inside its own mount namespace.
+fn daemon_with_log_disk(dir: &std::path::Path, mount: &str) -> Daemon {
+    Daemon::start_under(
+        &[
+            "unshare",
+            "-rm",
+            "sh",
+            "-c",
+            &format!("{mount} && exec \"$@\""),
+            "sh",
+        ],
+        &["--log-dir", dir.to_str().unwrap()],
+        None,
+        &[("LOGS", dir.to_str().unwrap())],
+    )
+}
+
+/// Takes off, waits until the flight logs say `failing`, checks the flight goes on and lands.
+fn fly_on_a_bad_log_disk(d: &Daemon, expect: &[&str]) {
+    let mut ev = d.events();
+    common::take_off(d, &mut ev, "drone1", 1.0);
+    let s = ev.until(
+        "the flight logs failing",
+        20.0,
+        |_| {},
+        |_| d.http("GET", "/health", None).1["flight_logs"]["state"] == "failing",
+    );
+    let (_, h) = d.http("GET", "/health", None);
+    let err = h["flight_logs"]["error"].as_str().unwrap_or("");
+    println!("flight logs: {}", h["flight_logs"]);
+    assert!(expect.iter().any(|e| err.contains(e)), "{h}");
+    // The flight goes on: hovering, stepping; the recording still records it.
+    let before = s.vehicle("drone1")["link"]["control_steps"]
+        .as_u64()
+        .unwrap();
+    let later = ev.until(
+        "more steps with the log disk failing",
+        5.0,
+        |x| assert!(x.vehicle("drone1")["failsafe"].is_null(), "{x:?}"),
+        |x| {
+            x.vehicle("drone1")["link"]["control_steps"]
+                .as_u64()
+                .unwrap()
+                > before + 100
+        },
+    );
+    assert_eq!(later.mode("drone1"), "hovering");
+    assert_eq!(h["recording"]["state"], "recording", "{h}");
+    let (code, e) = d.http("POST", "/vehicles/drone1/land", None);
+    assert_eq!(code, 200, "{e}");
+    ev.mode("drone1", "landed", 30.0);
+    // Rate-limited: one line at the 1st, 2nd, 4th… failure, not one a row.
+    let (_, h) = d.http("GET", "/health", None);
+    assert!(
+        h["flight_logs"]["failures"].as_u64().unwrap_or(0) >= 1,
+        "{h}"
+    );
+}
+
+#[test]
+fn a_read_only_log_directory_is_reported_and_the_flight_goes_on() {
+    if !can_unshare("a_read_only_log_directory_is_reported_and_the_flight_goes_on") {
+        return;
+    }
+    let dir = common::fresh_dir("ro-logs");
+    let d = daemon_with_log_disk(
+        &dir,
+        "mount -t tmpfs tmpfs \"$LOGS\" && mount -o remount,ro \"$LOGS\"",
+    );
+    fly_on_a_bad_log_disk(&d, &["Read-only file system", "os error 30"]);
+}
+
+#[test]
+fn a_full_log_directory_is_reported_and_the_flight_goes_on() {
+    if !can_unshare("a_full_log_directory_is_reported_and_the_flight_goes_on") {
+        return;
+    }
+    let dir = common::fresh_dir("full-logs");
+    // 16 KiB: the flight log's first half second of rows fills it.
+    let d = daemon_with_log_disk(&dir, "mount -t tmpfs -o size=16384 tmpfs \"$LOGS\"");
+    fly_on_a_bad_log_disk(&d, &["No space left", "os error 28"]);
+}
+
+fn libfaketime() -> Option<&'static str> {
+    let found = [
+        "/usr/lib/x86_64-linux-gnu/faketime/libfaketime.so.1",
+        "/usr/lib/aarch64-linux-gnu/faketime/libfaketime.so.1",
+        "/usr/lib/faketime/libfaketime.so.1",
+    ]
+    .into_iter()
+    .find(|p| std::path::Path::new(p).exists());
+    if found.is_none() {
+        if std::env::var("FIELDPILOT_FAKETIME_TESTS").as_deref() == Ok("1") {
+            panic!("FIELDPILOT_FAKETIME_TESTS=1 but libfaketime is not installed");
+        }
+        eprintln!("\n*** SKIPPED the_wall_clock_stepping_changes_no_timing: libfaketime is not installed (Debian: libfaketime). Set FIELDPILOT_FAKETIME_TESTS=1 to make it mandatory (CI does). ***\n");
+    }
+    found
+}
+
+/// The wall clock steps back an hour before the take-off, then forward two hours and back three
+/// while the vehicle hovers: the control steps keep their rate, the link its liveness, no
+/// failsafe fires; the flight log's name shows the daemon did see the clock it was given.
+#[test]
+fn the_wall_clock_stepping_changes_no_timing() {
+    let Some(lib) = libfaketime() else {
+        return;
+    };
+    let dir = common::fresh_dir("clock");
+    let offset = dir.join("faketime");
+    std::fs::write(&offset, "+0\n").unwrap();
+    let logs = dir.join("logs");
+    let d = Daemon::start_with_env(
+        &["--log-dir", logs.to_str().unwrap()],
+        None,
+        &[
+            ("LD_PRELOAD", lib),
+            ("FAKETIME_TIMESTAMP_FILE", offset.to_str().unwrap()),
+            ("FAKETIME_NO_CACHE", "1"),
+            ("FAKETIME_DONT_FAKE_MONOTONIC", "1"),
+        ],
+    );
+    let mut ev = d.events();
+    common::ready_to_take_off(&mut ev, "drone1");
+    std::fs::write(&offset, "-1h\n").unwrap();
+    let up = common::take_off(&d, &mut ev, "drone1", 1.0);
+    let steps = |s: &common::Sample| {
+        s.vehicle("drone1")["link"]["control_steps"]
+            .as_f64()
+            .unwrap()
+    };
+    let mut rates = Vec::new();
+    let mut last = up.clone();
+    for (at, step) in [(3.0, "+1h\n"), (6.0, "-2h\n"), (9.0, "")] {
+        let s = ev.until(
+            "hovering through a step of the wall clock",
+            at + 5.0,
+            |x| {
+                let v = x.vehicle("drone1");
+                assert!(v["failsafe"].is_null(), "a failsafe on a clock step: {v}");
+                assert_eq!(x.mode("drone1"), "hovering", "{v}");
+                assert_eq!(v["link"]["connected"], true, "{v}");
+            },
+            |x| (x.t - up.t).as_secs_f64() >= at,
+        );
+        let dt = (s.t - last.t).as_secs_f64();
+        rates.push((steps(&s) - steps(&last)) / dt);
+        last = s;
+        if !step.is_empty() {
+            std::fs::write(&offset, step).unwrap();
+        }
+    }
+    println!("control steps a second: an hour behind {:.1}, after two hours forward {:.1}, after three back {:.1}", rates[0], rates[1], rates[2]);
+    for r in &rates[1..] {
+        assert!(
+            (r / rates[0] - 1.0).abs() < 0.1,
+            "the step rate changed with the wall clock: {rates:?}"
+        );
+    }
+    let (code, e) = d.http("POST", "/vehicles/drone1/land", None);
+    assert_eq!(code, 200, "{e}");
+    ev.mode("drone1", "landed", 30.0);
+    // The flight log was named while the clock was an hour behind.
+    let now = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .unwrap_or(Duration::ZERO)
+        .as_secs() as i64;
+    let named: Vec<i64> = std::fs::read_dir(&logs)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let n = e.file_name().to_str()?.to_string();
+            n.strip_suffix(".csv")?.rsplit('-').next()?.parse().ok()
+        })
+        .collect();
+    assert_eq!(named.len(), 1, "{named:?}");
+    let behind = now - named[0];
+    assert!(
+        (3500..=3700).contains(&behind),
+        "the log's name is {behind} s behind the real clock (libfaketime not in effect?)"
+    );
+}
