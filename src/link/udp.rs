@@ -111,7 +111,7 @@ impl Priority {
 
 /// The budget's bucket, s of its rate: what may go out in a burst, and the radio's buffer a
 /// burst fills (a datagram waits at most about twice this in it).
-const BUCKET_S: f64 = 0.1;
+pub const BUCKET_S: f64 = 0.1;
 
 /// A link's byte budget: `bytes_per_s` refilled continuously, [`BUCKET_S`] of it at most.
 #[derive(Debug)]
