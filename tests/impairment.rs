@@ -333,9 +333,12 @@ fn a_five_second_blackout_is_the_link_loss_failsafe_and_waits_for_the_operator()
     // The operator takes it back.
     post(d, "/vehicles/drone1/hover", "{}");
     let hovering = ev.mode("drone1", "hovering", 5.0);
-    assert!(
-        setpoints(&r.relay) > before,
-        "streaming again on the operator's hover"
+    // The relay counts a setpoint once it has delivered it (50 ± 30 ms later, 10 % lost).
+    common::wait_until(
+        "streaming again on the operator's hover",
+        3,
+        Duration::from_millis(20),
+        || setpoints(&r.relay) > before,
     );
     println!(
         "blackout 5 s: link loss declared at {detected:.2} s, the link back at {returned:.2} s in failsafe link_lost \
