@@ -555,15 +555,7 @@ fn a_recording_killed_with_9_reads_to_its_last_second_and_is_recovered() {
 /// so, and the vehicle flies on and lands.
 #[test]
 fn a_full_disk_stops_the_recording_not_the_flight() {
-    let probe = Command::new("unshare")
-        .args(["-rm", "true"])
-        .status()
-        .is_ok_and(|s| s.success());
-    if !probe {
-        if std::env::var("FIELDPILOT_NETNS_TESTS").as_deref() == Ok("1") {
-            panic!("FIELDPILOT_NETNS_TESTS=1 but `unshare -rm` fails here");
-        }
-        eprintln!("\n*** SKIPPED a_full_disk_stops_the_recording_not_the_flight: `unshare -rm` (user + mount namespace) fails here. ***\n");
+    if !common::can_unshare_mount("a_full_disk_stops_the_recording_not_the_flight") {
         return;
     }
     let d = Daemon::start_under(

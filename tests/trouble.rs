@@ -11,22 +11,7 @@
 mod common;
 
 use common::Daemon;
-use std::process::Command;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
-
-fn can_unshare(test: &str) -> bool {
-    let ok = Command::new("unshare")
-        .args(["-rm", "true"])
-        .status()
-        .is_ok_and(|s| s.success());
-    if !ok {
-        if std::env::var("FIELDPILOT_NETNS_TESTS").as_deref() == Ok("1") {
-            panic!("FIELDPILOT_NETNS_TESTS=1 but `unshare -rm` fails here");
-        }
-        eprintln!("\n*** SKIPPED {test}: `unshare -rm` (user + mount namespace) fails here. ***\n");
-    }
-    ok
-}
 
 /// The demo daemon writing flight logs into `dir`, a tmpfs mounted there by `mount` (a shell
 /// command of `$LOGS`) inside its own mount namespace.
@@ -90,7 +75,7 @@ fn fly_on_a_bad_log_disk(d: &Daemon, expect: &[&str]) {
 
 #[test]
 fn a_read_only_log_directory_is_reported_and_the_flight_goes_on() {
-    if !can_unshare("a_read_only_log_directory_is_reported_and_the_flight_goes_on") {
+    if !common::can_unshare_mount("a_read_only_log_directory_is_reported_and_the_flight_goes_on") {
         return;
     }
     let dir = common::fresh_dir("ro-logs");
@@ -103,7 +88,7 @@ fn a_read_only_log_directory_is_reported_and_the_flight_goes_on() {
 
 #[test]
 fn a_full_log_directory_is_reported_and_the_flight_goes_on() {
-    if !can_unshare("a_full_log_directory_is_reported_and_the_flight_goes_on") {
+    if !common::can_unshare_mount("a_full_log_directory_is_reported_and_the_flight_goes_on") {
         return;
     }
     let dir = common::fresh_dir("full-logs");

@@ -117,7 +117,9 @@ pub const BUCKET_S: f64 = 0.1;
 #[derive(Debug)]
 pub struct Budget {
     pub bytes_per_s: f64,
-    /// (bytes available, possibly negative; when last refilled).
+    /// (bytes available, possibly negative; when last refilled). Only [`Udp::send_all`] takes
+    /// it, inside the priority-inheriting `seq` lock: never contended, so a plain mutex cannot
+    /// make the loop thread wait.
     bucket: std::sync::Mutex<(f64, Instant)>,
     /// Messages held back, by [`Priority`].
     pub held: [std::sync::atomic::AtomicU64; 4],

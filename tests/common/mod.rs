@@ -565,6 +565,23 @@ pub fn rss_mb(pid: u32) -> f64 {
     status_kb(pid, "VmRSS:") / 1024.0
 }
 
+/// Whether a user + mount namespace can be made here (`unshare -rm`, for a tmpfs of the test's
+/// own); if not, a loud SKIPPED line naming `test` — a panic instead under
+/// `FIELDPILOT_NETNS_TESTS=1` (CI).
+pub fn can_unshare_mount(test: &str) -> bool {
+    let ok = Command::new("unshare")
+        .args(["-rm", "true"])
+        .status()
+        .is_ok_and(|s| s.success());
+    if !ok {
+        if std::env::var("FIELDPILOT_NETNS_TESTS").as_deref() == Ok("1") {
+            panic!("FIELDPILOT_NETNS_TESTS=1 but `unshare -rm` fails here");
+        }
+        eprintln!("\n*** SKIPPED {test}: `unshare -rm` (user + mount namespace) fails here. ***\n");
+    }
+    ok
+}
+
 /// Polls `f` every `poll` until it holds; panics naming `what` after `secs` seconds.
 pub fn wait_until(what: &str, secs: u64, poll: Duration, mut f: impl FnMut() -> bool) {
     let t0 = Instant::now();
