@@ -442,7 +442,14 @@ fn a_vehicle_that_landed_itself_during_an_outage_is_landed_on_reconnect() {
         r#"{"fault": "link_outage", "target": "drone1", "duration_s": 8}"#,
     );
     ev.mode("drone1", "disconnected", 6.0);
-    let s = ev.mode("drone1", "landed", 15.0);
+    // On the ground first, disarmed a moment later (PX4 disarms once it has detected the
+    // landing): the first `landed` sample may still say armed.
+    let s = ev.until(
+        "landed and disarmed after the outage",
+        15.0,
+        |_| {},
+        |x| x.mode("drone1") == "landed" && x.vehicle("drone1")["armed"] == false,
+    );
     let p = s.pos("drone1").unwrap();
     assert!(-p[2] < 0.1, "on the floor: {p:?}");
     assert_eq!(s.vehicle("drone1")["armed"], false);
