@@ -1,6 +1,7 @@
 //! The hot paths allocate nothing in steady state: the mocap path per frame (decode → NED
 //! mapping → world model → snapshot written in place) and the controller per step (`epfc-safe`
-//! with its safety filter). Counted per thread with a global allocator wrapper (this test
+//! with its safety filter); and the recording's writer holds no more memory after hours of
+//! chunks than after seconds. Counted per thread with a global allocator wrapper (this test
 //! binary only), so tests running in parallel do not count each other.
 
 use fieldpilot::geometry::AxisMap;
@@ -16,10 +17,21 @@ struct Counting;
 thread_local! {
     // Const-initialised and without a destructor: safe to touch from inside the allocator.
     static ALLOCATIONS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+    // Bytes this thread allocated less what it freed.
+    static LIVE: std::cell::Cell<isize> = const { std::cell::Cell::new(0) };
 }
 
 fn count() {
     let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
+}
+
+fn live(delta: isize) {
+    let _ = LIVE.try_with(|c| c.set(c.get() + delta));
+}
+
+/// Heap bytes this thread holds (allocated by it and not freed).
+fn live_bytes() -> isize {
+    LIVE.with(|c| c.get())
 }
 
 /// Allocations made by this thread so far.
@@ -30,13 +42,16 @@ fn allocations() -> usize {
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
         count();
+        live(layout.size() as isize);
         unsafe { System.alloc(layout) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        live(-(layout.size() as isize));
         unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
         count();
+        live(new_size as isize - layout.size() as isize);
         unsafe { System.realloc(ptr, layout, new_size) }
     }
 }
@@ -244,4 +259,58 @@ fn an_epfc_safe_step_does_not_allocate() {
         step(&mut state, &mut obstacles);
     }
     assert_eq!(allocations() - before, 0, "allocations in 2000 steps");
+}
+
+/// The soak's hour of recording grew the daemon by 9 MB when the writer kept each chunk's index
+/// in memory (docs/performance.md#soak): an hour is 3 600 chunks; 70 channels as ten vehicles
+/// record. The writer's heap after 3 600 chunks is what it was after 100.
+#[test]
+fn the_recording_writer_holds_no_more_memory_after_an_hour_of_chunks() {
+    use fieldpilot::record::write::McapWriter;
+    let dir = std::env::temp_dir().join(format!("fieldpilot-alloc-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("hour.mcap");
+    let spool_path = dir.join(".hour.chunk-index");
+    let spool = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(true)
+        .open(&spool_path)
+        .unwrap();
+    std::fs::remove_file(&spool_path).unwrap();
+    let file = std::fs::File::create(&path).unwrap();
+    let mut w = McapWriter::create(file, spool, "fieldpilot", "test").unwrap();
+    let schema = w.add_schema("s", "jsonschema", b"{}").unwrap();
+    let meta = std::collections::BTreeMap::new();
+    let channels: Vec<u16> = (0..70)
+        .map(|i| {
+            w.add_channel(schema, &format!("/topic/{i}"), "json", &meta)
+                .unwrap()
+        })
+        .collect();
+    let data = [b'x'; 40];
+    let mut seq = 0u32;
+    let mut at = Vec::new();
+    for chunk in 0..3_600u64 {
+        for k in 0..20u64 {
+            for &c in &channels {
+                seq += 1;
+                w.write_message(c, seq, chunk * 1_000_000_000 + k, &data)
+                    .unwrap();
+            }
+        }
+        w.flush().unwrap();
+        if chunk == 99 || chunk == 3_599 {
+            at.push(live_bytes());
+        }
+    }
+    let growth = at[1] - at[0];
+    w.finish().unwrap();
+    let summary_len = std::fs::metadata(&path).unwrap().len();
+    std::fs::remove_dir_all(&dir).unwrap();
+    assert!(
+        growth <= 4096,
+        "the writer's heap grew {growth} B from chunk 100 to 3 600 (file {summary_len} B)"
+    );
 }

@@ -20,6 +20,7 @@ pub mod csv;
 pub mod foxglove;
 pub mod read;
 pub mod tlog;
+pub mod write;
 
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
@@ -482,7 +483,7 @@ struct Writer {
     max_bytes: u64,
     meta: BTreeMap<String, String>,
     stats: Arc<Stats>,
-    out: Option<(mcap::Writer<std::io::BufWriter<std::fs::File>>, PathBuf)>,
+    out: Option<(write::McapWriter, PathBuf)>,
     /// Channel ids of the open file, by topic, with the topic's slot in `counts`.
     channels: HashMap<String, (u16, usize)>,
     /// Messages written per topic this session (into [`Stats::per_topic`] at each flush: no
@@ -543,10 +544,7 @@ impl Writer {
             }
             Rec::Meta(name, values) => {
                 if let Some((w, _)) = self.out.as_mut() {
-                    let r = w.write_metadata(&mcap::records::Metadata {
-                        name,
-                        metadata: values,
-                    });
+                    let r = w.write_metadata(&name, &values);
                     if let Err(e) = r {
                         self.fail(&chain(&e));
                     }
@@ -572,20 +570,14 @@ impl Writer {
             .create_new(true)
             .open(&path)
             .map_err(|e| format!("cannot create {}: {e}", path.display()))?;
-        let mut w = mcap::WriteOptions::new()
-            .profile(PROFILE)
-            .library(format!("fieldpilot {}", env!("CARGO_PKG_VERSION")))
-            .compression(Some(mcap::Compression::Zstd))
-            .compression_level(1)
-            .create(std::io::BufWriter::with_capacity(1 << 16, file))
+        let spool = self.spool()?;
+        let library = format!("fieldpilot {}", env!("CARGO_PKG_VERSION"));
+        let mut w = write::McapWriter::create(file, spool, PROFILE, &library)
             .map_err(|e| format!("{}: {}", path.display(), chain(&e)))?;
         let mut meta = self.meta.clone();
         meta.insert("part".into(), self.part.to_string());
-        w.write_metadata(&mcap::records::Metadata {
-            name: "fieldpilot".into(),
-            metadata: meta,
-        })
-        .map_err(|e| format!("{}: {}", path.display(), chain(&e)))?;
+        w.write_metadata("fieldpilot", &meta)
+            .map_err(|e| format!("{}: {}", path.display(), chain(&e)))?;
         if self.part == 0 {
             tracing::info!(path = %path.display(), "recording this session");
         } else {
@@ -598,6 +590,23 @@ impl Writer {
         self.schemas.clear();
         self.out = Some((w, path));
         Ok(())
+    }
+
+    /// The file the open recording's chunk indexes wait in until its summary is written: in the
+    /// recording's directory, unlinked at once (nothing is left behind, even by a `kill -9`).
+    fn spool(&self) -> Result<std::fs::File, String> {
+        let path = self
+            .dir
+            .join(format!(".{}-{}.chunk-index", self.stem, self.part));
+        let file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create_new(true)
+            .open(&path)
+            .map_err(|e| format!("cannot create {}: {e}", path.display()))?;
+        std::fs::remove_file(&path)
+            .map_err(|e| format!("cannot unlink {}: {e}", path.display()))?;
+        Ok(file)
     }
 
     /// The topic's channel id in the open file (added on its first message) and its slot in
@@ -671,16 +680,8 @@ impl Writer {
             return Err("no file".into());
         };
         self.seq = self.seq.wrapping_add(1);
-        w.write_to_known_channel(
-            &mcap::records::MessageHeader {
-                channel_id: id,
-                sequence: self.seq,
-                log_time: log_ns,
-                publish_time: log_ns,
-            },
-            data,
-        )
-        .map_err(|e| chain(&e))?;
+        w.write_message(id, self.seq, log_ns, data)
+            .map_err(|e| chain(&e))?;
         self.stats.written.fetch_add(1, Ordering::Relaxed);
         if let Some(c) = self.counts.get_mut(slot) {
             c.1 += 1;
@@ -732,15 +733,11 @@ impl Writer {
     }
 
     fn finish_file(&mut self) -> Result<(), String> {
-        let Some((mut w, path)) = self.out.take() else {
+        let Some((w, path)) = self.out.take() else {
             return Ok(());
         };
         w.finish()
-            .map_err(|e| format!("{}: {}", path.display(), chain(&e)))?;
-        let mut out = w.into_inner();
-        use std::io::Write as _;
-        out.flush()
-            .and_then(|_| out.get_ref().sync_all())
+            .and_then(|f| f.sync_all())
             .map_err(|e| format!("{}: {}", path.display(), chain(&e)))?;
         Ok(())
     }
