@@ -658,3 +658,78 @@ fn the_pymavlink_px4_flies_through_a_lossy_wifi() {
     assert!((0.9..1.3).contains(&max_alt), "{max_alt}");
     assert!(link["duplicate_messages"].as_u64() > Some(0), "{link}");
 }
+
+/// The pymavlink PX4 behind a 57 600 baud telemetry radio (5 760 B/s each way, a second's
+/// buffer, tests/common/impair.rs), with `radio_baud = 57600`: the daemon paces what it sends
+/// to the radio — commands and heartbeats first, every vision pose, then the setpoints that
+/// fit — so nothing it sends is dropped by the radio's buffer, and a vehicle the project did
+/// not write flies the whole flight on it.
+#[test]
+fn the_pymavlink_px4_flies_behind_a_57600_baud_radio() {
+    use common::impair::{Impairment, Relay};
+    let radio = Impairment {
+        bytes_per_s: 5760.0,
+        ..Impairment::default()
+    };
+    let Some((peer, relay)) = Peer::start_via(
+        "tests/vehicle_peer.rs (the pymavlink vehicle behind a 57 600 baud radio)",
+        &["--flavour", "px4", "--body", "drone1"],
+        |daemon| Relay::start(daemon, radio, radio, 8),
+    ) else {
+        return;
+    };
+    let (link_port, mocap_port) = (peer.link_port, peer.mocap_port);
+    // A step on every one of the peer's 100 Hz frames: more setpoints than the radio carries.
+    let cfg = config(
+        link_port,
+        mocap_port,
+        &[("drone1", "px4", 1, "radio_baud = 57600\n")],
+    )
+    .replace("rate_hz = 50.0", "rate_hz = 100.0");
+    let d = Daemon::with_config("peer-radio.toml", &cfg);
+    let mut ev = d.events();
+    let clean = |s: &common::Sample| {
+        let v = s.vehicle("drone1");
+        assert!(v["failsafe"].is_null(), "a failsafe on the radio: {v}");
+        if matches!(s.mode("drone1").as_str(), "hovering" | "tracking") {
+            assert_eq!(v["vehicle_mode"], "OFFBOARD", "{v}");
+        }
+    };
+    common::take_off(&d, &mut ev, "drone1", 1.0);
+    let (code, e) = d.http(
+        "POST",
+        "/vehicles/drone1/track",
+        Some(r#"{"target": {"point": [0.6, 0.0, -1.0]}}"#),
+    );
+    assert_eq!(code, 200, "{e}");
+    ev.until("near the point", 30.0, clean, |s| {
+        s.pos("drone1")
+            .is_some_and(|p| common::dist(p, [0.6, 0.0, -1.0]) < 0.15)
+    });
+    let (code, e) = d.http("POST", "/vehicles/drone1/land", Some("{}"));
+    assert_eq!(code, 200, "{e}");
+    let s = ev.until("landed", 40.0, clean, |s| s.mode("drone1") == "landed");
+    let radio_state = s.vehicle("drone1")["link"]["radio"].clone();
+    let (to_vehicle, from_vehicle) = relay.counts();
+    let summary = peer.summary("summary");
+    println!(
+        "pymavlink PX4 behind a 57 600 baud radio: the link's account {radio_state}; to the vehicle {} datagrams, {} dropped by the radio, \
+         the longest wait {:.3} s; from it {} dropped; the vehicle: {summary}",
+        to_vehicle.received, to_vehicle.capped, to_vehicle.max_queue_s, from_vehicle.capped
+    );
+    assert_eq!(to_vehicle.capped, 0, "the paced link overflowed the radio");
+    assert!(
+        to_vehicle.max_queue_s < 0.3,
+        "datagrams waited {} s in the radio",
+        to_vehicle.max_queue_s
+    );
+    assert!(
+        radio_state["held_setpoints"].as_u64().unwrap_or(0) > 0,
+        "the radio's budget never bound: {radio_state}"
+    );
+    assert_eq!(radio_state["held_poses"], 0, "{radio_state}");
+    assert_eq!(summary["armed"], false, "{summary}");
+    assert_eq!(summary["disarmed_on_ground"], true, "{summary}");
+    let max_alt = summary["max_alt_m"].as_f64().unwrap_or(f64::NAN);
+    assert!((0.9..1.3).contains(&max_alt), "{max_alt}");
+}
