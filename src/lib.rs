@@ -29,6 +29,8 @@
 //!   threads.
 //! - [`sim`]: plants (lag, ardrone, quadrotor), scenarios and the simulation runner behind
 //!   `fieldpilot sim`.
+//! - [`tune`]: `fieldpilot identify`: a vehicle's velocity loop (a lag with dead time and gain,
+//!   per axis group) fitted from its flight log or recording.
 
 pub mod api;
 pub mod config;
@@ -49,4 +51,5 @@ pub mod sim;
 pub mod supervisor;
 pub mod sync;
 pub mod timing;
+pub mod tune;
 pub mod web;

@@ -45,6 +45,16 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Identify each axis group's velocity loop (a lag with dead time and gain) from a flight
+    /// log, or from each flight of a recording (`.mcap`), with a plot of measured against
+    /// modelled; exit 2 when no group could be identified.
+    Identify {
+        /// The flight log, or a recording.
+        log: PathBuf,
+        /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
     /// Validate a daemon configuration file.
     Config {
         #[command(subcommand)]
@@ -591,6 +601,51 @@ struct RunArgs {
     /// Write flight logs into this directory (log_dir).
     #[arg(long, value_name = "DIR")]
     log_dir: Option<PathBuf>,
+}
+
+fn run_identify(log: &std::path::Path, json: bool) -> anyhow::Result<()> {
+    let logs = if log.extension().is_some_and(|e| e == "mcap") {
+        export_csv(log, None)?
+    } else {
+        vec![log.to_path_buf()]
+    };
+    let mut any = false;
+    for l in &logs {
+        let groups = fieldpilot::tune::identify_log(l)?;
+        any |= groups.iter().any(|g| g.identified.model.is_some());
+        if json {
+            say!("{}", serde_json::json!({"log": l, "groups": groups}));
+            continue;
+        }
+        say!("flight log {}:", l.display());
+        for g in &groups {
+            let x = &g.identified.excitation;
+            let data = format!(
+                "{} samples over {:.1} s every {:.4} s, setpoints {:.3} to {:.3} (σ {:.3})",
+                x.samples, x.duration_s, x.period_s, x.setpoint_min, x.setpoint_max, x.setpoint_std
+            );
+            match (&g.identified.model, &g.identified.refused) {
+                (Some(m), _) => say!(
+                    "  {:<10} τ {:.3} s, dead time {:.3} s, gain {:.3}, fit {:.1} % ({data}); plot {}",
+                    g.group,
+                    m.tau_s,
+                    m.dead_time_s,
+                    m.gain,
+                    m.fit_pct,
+                    g.plot.as_ref().map_or(String::new(), |p| p.display().to_string())
+                ),
+                (None, why) => say!(
+                    "  {:<10} not identified: {} ({data})",
+                    g.group,
+                    why.as_deref().unwrap_or("")
+                ),
+            }
+        }
+    }
+    if !any {
+        std::process::exit(2);
+    }
+    Ok(())
 }
 
 fn run_report(log: &std::path::Path, json: bool) -> anyhow::Result<()> {
@@ -1227,6 +1282,7 @@ fn main() -> ExitCode {
         }),
         Some(Command::Sim(args)) => run_sim(args),
         Some(Command::Report { log, json }) => run_report(&log, json),
+        Some(Command::Identify { log, json }) => run_identify(&log, json),
         Some(Command::Mock(args)) => run_mock(args),
         Some(Command::Health { api, timeout }) => check_health(&api, timeout),
         Some(Command::Export {

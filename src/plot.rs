@@ -48,3 +48,61 @@ pub fn error_series(path: &Path, title: &str, errs: &[(f64, Vec3)]) -> anyhow::R
     root.present()?;
     Ok(())
 }
+
+/// A velocity loop's measured response against its identified model's, with the setpoints:
+/// `fieldpilot identify`'s plot (one per axis group).
+pub fn response(
+    path: &Path,
+    title: &str,
+    measured: &[(f64, f64, f64)],
+    modelled: &[(f64, f64)],
+) -> anyhow::Result<()> {
+    use plotters::prelude::*;
+    let root = SVGBackend::new(path, (900, 500)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let t0 = measured.first().map_or(0.0, |e| e.0);
+    let t1 = measured.last().map_or(t0 + 1.0, |e| e.0.max(t0 + 1.0));
+    let m = measured
+        .iter()
+        .map(|s| s.1.abs().max(s.2.abs()))
+        .chain(modelled.iter().map(|s| s.1.abs()))
+        .fold(0.1, f64::max);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 20))
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(50)
+        .build_cartesian_2d(t0..t1, (-1.05 * m)..(1.05 * m))?;
+    chart
+        .configure_mesh()
+        .x_desc("time (s)")
+        .y_desc("velocity (m/s)")
+        .draw()?;
+    type Line<'a> = (&'a str, RGBColor, Vec<(f64, f64)>);
+    let lines: [Line; 3] = [
+        (
+            "setpoint",
+            RGBColor(150, 150, 150),
+            measured.iter().map(|s| (s.0, s.1)).collect(),
+        ),
+        (
+            "measured",
+            BLUE,
+            measured.iter().map(|s| (s.0, s.2)).collect(),
+        ),
+        ("model", RED, modelled.to_vec()),
+    ];
+    for (name, colour, pts) in lines {
+        chart
+            .draw_series(LineSeries::new(pts, colour.stroke_width(2)))?
+            .label(name)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()?;
+    root.present()?;
+    Ok(())
+}

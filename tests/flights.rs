@@ -753,3 +753,94 @@ fn a_decimating_loop_times_its_reaction_from_the_first_frame_it_skipped() {
         "p50 {latency} s: five skipped frames are 42 ms"
     );
 }
+
+/// The waypoint flight's own log identifies the mock's velocity loop: `fieldpilot identify LOG`
+/// fits the horizontal response (the mock PX4 flies its quadrotor plant, whose cascaded loops
+/// are close to a lag with dead time), says why the vertical one (a level flight: no vertical
+/// setpoints to speak of) is not identified, and draws the measured against the modelled.
+#[test]
+fn identify_fits_the_mock_vehicles_velocity_loop_from_its_flight_log() {
+    let logs = common::fresh_dir("identify-logs");
+    let path = common::temp_file("identify.toml", &lab(0.0, "rectangle", FAR, ""));
+    let d = Daemon::start(
+        &[
+            "--config",
+            path.to_str().unwrap(),
+            "--log-dir",
+            logs.to_str().unwrap(),
+        ],
+        None,
+    );
+    let mut ev = d.events();
+    let up = take_off(&d, &mut ev, "drone1", 1.0);
+    let p = up.pos("drone1").unwrap();
+    let points = [
+        [p[0] + 1.5, p[1], -1.0],
+        [p[0] + 1.5, p[1] + 1.0, -1.0],
+        [p[0], p[1], -1.0],
+    ];
+    let body = format!(
+        r#"{{"target": {{"waypoints": {}, "dwell_s": 1.0, "loop": false}}}}"#,
+        serde_json::to_string(&points).unwrap()
+    );
+    track(&d, &body);
+    for (i, wp) in points.iter().enumerate() {
+        ev.until(
+            &format!("waypoint {}", i + 1),
+            30.0,
+            |_| {},
+            |s| s.pos("drone1").is_some_and(|q| dist(q, *wp) < 0.1),
+        );
+    }
+    post(&d, "/vehicles/drone1/land", "{}");
+    ev.mode("drone1", "landed", 30.0);
+    let log = (0..50)
+        .find_map(|_| {
+            std::thread::sleep(Duration::from_millis(100));
+            std::fs::read_dir(&logs)
+                .ok()?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .find(|p| {
+                    p.extension().is_some_and(|x| x == "csv")
+                        && std::fs::read_to_string(p).is_ok_and(|t| t.contains(",landing,"))
+                })
+        })
+        .expect("the flight log, closed");
+    let out = std::process::Command::new(common::BIN)
+        .args(["identify", log.to_str().unwrap(), "--json"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    println!("identify: {v}");
+    let h = &v["groups"][0];
+    assert_eq!(h["group"], "horizontal");
+    let m = &h["model"];
+    let (tau, dead, gain, fit) = (
+        m["tau_s"].as_f64().unwrap(),
+        m["dead_time_s"].as_f64().unwrap(),
+        m["gain"].as_f64().unwrap(),
+        m["fit_pct"].as_f64().unwrap(),
+    );
+    assert!(fit >= 80.0, "{h}");
+    assert!((0.05..1.5).contains(&tau), "{h}");
+    assert!((0.0..0.3).contains(&dead), "{h}");
+    assert!((0.8..1.2).contains(&gain), "{h}");
+    let svg = std::fs::read_to_string(h["plot"].as_str().unwrap()).unwrap();
+    assert!(svg.contains("<svg") && svg.contains("model"), "the plot");
+    let vz = &v["groups"][1];
+    assert_eq!(vz["group"], "vertical");
+    assert!(vz["model"].is_null(), "{vz}");
+    assert!(
+        vz["refused"].as_str().unwrap().contains("barely change"),
+        "{vz}"
+    );
+    // The text form says the same.
+    let out = std::process::Command::new(common::BIN)
+        .args(["identify", log.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("horizontal") && text.contains("τ "), "{text}");
+    assert!(text.contains("vertical   not identified"), "{text}");
+}

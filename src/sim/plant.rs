@@ -74,6 +74,11 @@ pub struct LagParams {
     pub yaw_tau_s: f64,
     /// Fraction of the wind velocity that ends up as steady drift (0 = wind ignored).
     pub wind_coupling: f64,
+    /// Dead time between a velocity command and the start of its response, s (default 0).
+    pub delay_s: f64,
+    /// Steady-state velocity per commanded velocity (default 1: the vehicle flies what it is
+    /// asked; an autopilot's velocity loop without integral action flies less).
+    pub gain: f64,
 }
 
 impl Default for LagParams {
@@ -83,6 +88,8 @@ impl Default for LagParams {
             max_speed: 3.5,
             yaw_tau_s: 0.2,
             wind_coupling: 0.3,
+            delay_s: 0.0,
+            gain: 1.0,
         }
     }
 }
@@ -259,6 +266,11 @@ impl PlantParams {
         check_nonneg("plant.lag.max_speed", l.max_speed, true)?;
         check_nonneg("plant.lag.yaw_tau_s", l.yaw_tau_s, true)?;
         check_nonneg("plant.lag.wind_coupling", l.wind_coupling, false)?;
+        check_nonneg("plant.lag.delay_s", l.delay_s, false)?;
+        if l.delay_s > 2.0 {
+            return Err(ParamError::new("plant.lag.delay_s", "must be ≤ 2 s"));
+        }
+        check_nonneg("plant.lag.gain", l.gain, true)?;
         let a = &self.ardrone;
         check_nonneg("plant.ardrone.delay_s", a.delay_s, false)?;
         check_nonneg("plant.ardrone.k_pitch", a.k_pitch, true)?;
@@ -389,7 +401,8 @@ impl Plant {
     }
 }
 
-/// `τ v̇ = sat(u) + c·w − v` per axis; yaw rate follows its command with a first-order lag.
+/// `τ v̇ = K·sat(u(t − θ)) + c·w − v` per axis (time constant τ, gain K, dead time θ); yaw rate
+/// follows its command with a first-order lag.
 #[derive(Clone, Debug)]
 pub struct LagPlant {
     params: LagParams,
@@ -397,6 +410,11 @@ pub struct LagPlant {
     vel: Vec3,
     yaw: f64,
     yaw_rate: f64,
+    /// The plant's clock, s, and the commands not yet applied (dead time): (issued at, command).
+    t: f64,
+    pending: VecDeque<(f64, Vec3)>,
+    /// The velocity command in effect (issued `delay_s` ago).
+    applied: Vec3,
 }
 
 impl LagPlant {
@@ -407,15 +425,38 @@ impl LagPlant {
             vel: Vec3::zeros(),
             yaw,
             yaw_rate: 0.0,
+            t: 0.0,
+            pending: VecDeque::new(),
+            applied: Vec3::zeros(),
         }
+    }
+
+    /// The velocity command in effect over the next `h`: the last one issued at least
+    /// `delay_s` ago (to within a step).
+    fn delayed(&mut self, cmd: Vec3, h: f64) -> Vec3 {
+        let delay = self.params.delay_s;
+        if delay <= 0.0 {
+            return cmd;
+        }
+        self.pending.push_back((self.t, cmd));
+        while let Some(&(at, c)) = self.pending.front() {
+            if at > self.t - delay + 0.5 * h {
+                break;
+            }
+            self.applied = c;
+            self.pending.pop_front();
+        }
+        self.applied
     }
 
     /// Exact zero-order-hold solution over `h`: with `e = exp(−h/τ)`,
     /// `v⁺ = u + (v − u)e` and `p⁺ = p + u h + (v − u) τ (1 − e)`.
     pub fn step(&mut self, cmd: &Command, wind: Vec3, h: f64) {
+        let m = self.params.max_speed;
+        let c = self.delayed(cmd.vel_ned, h);
+        self.t += h;
         let p = &self.params;
-        let m = p.max_speed;
-        let u = cmd.vel_ned.map(|c| c.clamp(-m, m)) + p.wind_coupling * wind;
+        let u = p.gain * c.map(|c| c.clamp(-m, m)) + p.wind_coupling * wind;
         let e = (-h / p.tau_s).exp();
         let dv = self.vel - u;
         self.pos += h * u + (p.tau_s * (1.0 - e)) * dv;
