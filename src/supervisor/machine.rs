@@ -227,6 +227,9 @@ pub struct Machine {
     /// This take-off's heartbeats have shown the vehicle taking off (AUTO.TAKEOFF, or the
     /// guided/loiter mode it climbs and ends in): from then on a manual mode is a pilot's.
     takeoff_seen: bool,
+    /// Since when this take-off's commands (arm, mode, take-off) have all been answered or
+    /// given up: only a heartbeat sent after that says whether the vehicle stayed disarmed.
+    commands_done_s: Option<f64>,
     pub timeouts: Timeouts,
 }
 
@@ -242,6 +245,7 @@ impl Machine {
             offboard_seen: false,
             climbed_s: None,
             takeoff_seen: false,
+            commands_done_s: None,
             timeouts,
         }
     }
@@ -254,6 +258,7 @@ impl Machine {
                 self.climbed_s = None;
             }
             self.takeoff_seen = false;
+            self.commands_done_s = None;
         }
     }
 
@@ -587,7 +592,19 @@ impl Machine {
         {
             return self.vehicle_mode_failsafe(now);
         }
-        if !o.armed && o.on_ground && !o.commands_busy && now - self.since_s >= t.takeoff_grace_s {
+        if o.commands_busy {
+            self.commands_done_s = None;
+        } else if self.commands_done_s.is_none() {
+            self.commands_done_s = Some(now);
+        }
+        // A heartbeat sent after the commands were done: the arm's may have been lost (at 30 %
+        // loss, three 1 Hz heartbeats in a row are lost once in 37 tries), and the last one
+        // received still says "disarmed" while the vehicle climbs.
+        let news = self.commands_done_s.is_some_and(|done| {
+            o.mode_age_s
+                .is_some_and(|age| o.now_s - age >= done + MODE_NEWS_AFTER_S)
+        });
+        if !o.armed && o.on_ground && news && now - self.since_s >= t.takeoff_grace_s {
             // Refused, or disarmed again: it never left the ground.
             self.takeoff = None;
             self.enter(Mode::Landed, now);
@@ -730,6 +747,34 @@ mod tests {
         assert_eq!((m2.mode, m2.failsafe), (Mode::Landed, None));
     }
 
+    /// At 30 % loss the heartbeats that would show the vehicle armed can all be lost while it
+    /// climbs: the last one received still says disarmed on the ground. Only a heartbeat sent
+    /// after the take-off's commands were answered ends the take-off as refused (an ArduCopter
+    /// run of tests/impairment.rs went `taking_off` → `landed` → `hovering` at 0.3 m).
+    #[test]
+    fn a_stale_disarmed_heartbeat_does_not_end_a_take_off() {
+        let mut m = Machine::new(Timeouts::default());
+        let mut o = obs(0.0);
+        m.tick(&o);
+        m.request(Request::Takeoff { altitude_m: 1.0 }, &o).unwrap();
+        o.commands_busy = true;
+        o.now_s = 2.0;
+        m.tick(&o);
+        // Commands done at 3 s; the newest heartbeat received left the vehicle at 1.5 s.
+        o.commands_busy = false;
+        for k in 0..40 {
+            o.now_s = 3.0 + 0.1 * k as f64;
+            o.mode_age_s = Some(o.now_s - 1.5);
+            m.tick(&o);
+            assert_eq!(m.mode, Mode::TakingOff, "at {} s", o.now_s);
+        }
+        // A heartbeat from after the commands: still disarmed on the ground → refused.
+        o.now_s = 7.5;
+        o.mode_age_s = Some(0.1);
+        assert_eq!(m.tick(&o), vec![Action::StopSetpoints]);
+        assert_eq!(m.mode, Mode::Landed);
+    }
+
     #[test]
     fn a_refused_takeoff_ends_landed_and_a_stuck_landing_is_reported() {
         use crate::link::flavour::FlightMode;
@@ -737,6 +782,9 @@ mod tests {
         let mut o = obs(0.0);
         m.tick(&o);
         m.request(Request::Takeoff { altitude_m: 1.0 }, &o).unwrap();
+        // Its commands answered at 1 s; the heartbeats since say disarmed on the ground.
+        o.now_s = 1.0;
+        assert_eq!(m.tick(&o), vec![]);
         o.now_s = 4.9;
         assert_eq!(m.tick(&o), vec![]);
         assert_eq!(m.mode, Mode::TakingOff);
