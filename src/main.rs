@@ -601,6 +601,9 @@ struct RunArgs {
     /// Write flight logs into this directory (log_dir).
     #[arg(long, value_name = "DIR")]
     log_dir: Option<PathBuf>,
+    /// Also write each vehicle's MAVLink live into a tlog beside the recording (record.tlog).
+    #[arg(long)]
+    tlog: bool,
 }
 
 fn run_identify(log: &std::path::Path, json: bool) -> anyhow::Result<()> {
@@ -777,6 +780,9 @@ fn run_daemon(args: RunArgs) -> anyhow::Result<()> {
     }
     if let Some(d) = args.log_dir {
         cfg.log_dir = Some(d);
+    }
+    if args.tlog {
+        cfg.record.tlog = true;
     }
     cfg.validate()?;
     let rt = tokio::runtime::Builder::new_multi_thread()

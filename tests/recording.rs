@@ -165,7 +165,7 @@ fn a_mock_flight_is_recorded_and_tools_we_did_not_write_read_it() {
         return;
     };
     let live_logs = common::fresh_dir("live-logs");
-    let mut l = start_logged(&["--log-dir", live_logs.to_str().unwrap()]);
+    let mut l = start_logged(&["--log-dir", live_logs.to_str().unwrap(), "--tlog"]);
     let d = &l.d;
     let (_, h) = d.http("GET", "/health", None);
     assert_eq!(h["recording"]["state"], "recording", "{h}");
@@ -360,6 +360,19 @@ fn a_mock_flight_is_recorded_and_tools_we_did_not_write_read_it() {
     assert_eq!(t["backwards"], 0, "tlog time goes back");
     let span_s = t["last"].as_f64().unwrap() - t["first"].as_f64().unwrap();
     assert!(span_s > 10.0, "the tlog spans {span_s} s");
+    // The live tlog (`run --tlog`), written beside the recording as the frames came: the same
+    // frames, in time order, as the export.
+    let live = path.with_file_name(format!("{stem}-drone1.tlog"));
+    let lt = run_json(
+        Command::new(&py)
+            .arg("tests/recording/read_tlog.py")
+            .arg(&live),
+    );
+    println!("live tlog: {lt}");
+    assert_eq!(lt["types"], t["types"], "live tlog message counts");
+    assert_eq!(lt["backwards"], 0, "the live tlog's time goes back");
+    assert_eq!(lt["first"], t["first"]);
+    assert_eq!(lt["last"], t["last"]);
 
     replays_bit_for_bit(&path, &rec);
 

@@ -54,6 +54,9 @@ pub struct RecordConfig {
     /// Foxglove's scene channels (transforms, poses, the scene) at most this often, Hz
     /// (default 30, 1 to 500): the raw mocap is recorded whole whatever this says.
     pub scene_hz: f64,
+    /// Also write each vehicle's MAVLink, both ways, live into `STEM-VEHICLE.tlog` beside the
+    /// recording, as `fieldpilot export tlog` writes it (default off; `run --tlog`).
+    pub tlog: bool,
 }
 
 impl Default for RecordConfig {
@@ -64,6 +67,7 @@ impl Default for RecordConfig {
             max_bytes: 1 << 30,
             queue: 1 << 16,
             scene_hz: 30.0,
+            tlog: false,
         }
     }
 }
@@ -292,6 +296,7 @@ impl Recorder {
             schemas: HashMap::new(),
             seq: 0,
             buf: Vec::with_capacity(4096),
+            tlogs: cfg.tlog.then(BTreeMap::new),
         };
         // The file is there (or its failure is) before the daemon says it is up: the API and
         // the start-up log name it from the first request.
@@ -492,6 +497,8 @@ struct Writer {
     schemas: HashMap<&'static str, u16>,
     seq: u32,
     buf: Vec<u8>,
+    /// The live tlogs by vehicle (`None`: `record.tlog` off).
+    tlogs: Option<BTreeMap<String, tlog::Live>>,
 }
 
 impl Writer {
@@ -534,6 +541,9 @@ impl Writer {
                 log_ns,
                 payload,
             } => {
+                if let (Some(t), Payload::Bytes(b)) = (self.tlogs.as_mut(), &payload) {
+                    tlog::Live::take(t, &self.dir, &self.stem, &topic.name, log_ns, b);
+                }
                 if self.out.is_none() {
                     self.stats.dropped.fetch_add(1, Ordering::Relaxed);
                     return;
@@ -701,6 +711,9 @@ impl Writer {
     /// past `max_bytes`.
     fn flush(&mut self) -> Result<(), String> {
         self.publish_counts();
+        if let Some(t) = self.tlogs.as_mut() {
+            tlog::Live::flush_all(t, false);
+        }
         let Some((w, path)) = self.out.as_mut() else {
             return Ok(());
         };
@@ -744,6 +757,9 @@ impl Writer {
 
     fn finish(&mut self, state: RecordState) {
         self.publish_counts();
+        if let Some(t) = self.tlogs.as_mut() {
+            tlog::Live::flush_all(t, true);
+        }
         let had = self.out.is_some();
         if let Err(e) = self.finish_file() {
             self.fail(&e);

@@ -4,6 +4,11 @@
 //! direction as MAVProxy stamps them: 0 for what the vehicle sent (the first link), 3 for
 //! what the ground station sent (PROTOCOLS.md G). Frames are cut from the recorded datagrams
 //! by the `mavlink` crate's reader; bytes of a datagram that are not a frame are left out.
+//!
+//! With `record.tlog` ([`Live`]) the recording's thread also writes them as they come, one
+//! file per vehicle beside the recording, in time order (a frame is held back 0.2 s, so one
+//! producer's frame that reaches the queue after another's newer one still goes first), flushed
+//! every second with the recording's chunks: a `kill -9` loses at most the last second or so.
 
 use super::read::Recording;
 use mavlink::dialects::common::MavMessage;
@@ -96,4 +101,105 @@ pub fn export(rec: &Recording, stem: &str, dir: &Path) -> anyhow::Result<Vec<Tlo
         out.push(s);
     }
     Ok(out)
+}
+
+/// A frame is written once the newest frame seen is this much newer, ns.
+const HOLD_NS: u64 = 200_000_000;
+
+/// One vehicle's live tlog ([`super::RecordConfig::tlog`]).
+pub struct Live {
+    path: PathBuf,
+    out: Option<std::io::BufWriter<std::fs::File>>,
+    /// (time stamp with the direction bits, frame), not yet written.
+    pending: Vec<(u64, Vec<u8>)>,
+    newest_ns: u64,
+}
+
+impl Live {
+    /// A datagram of topic `/mavlink/VEHICLE/rx|tx` into that vehicle's tlog (opened on its
+    /// first frame); other topics are not MAVLink of a vehicle.
+    pub fn take(
+        all: &mut BTreeMap<String, Live>,
+        dir: &Path,
+        stem: &str,
+        topic: &str,
+        log_ns: u64,
+        datagram: &[u8],
+    ) {
+        let Some(rest) = topic.strip_prefix("/mavlink/") else {
+            return;
+        };
+        let (vehicle, sent) = match (rest.strip_suffix("/rx"), rest.strip_suffix("/tx")) {
+            (Some(v), _) => (v, false),
+            (_, Some(v)) => (v, true),
+            _ => return,
+        };
+        if !all.contains_key(vehicle) {
+            let path = dir.join(format!("{stem}-{vehicle}.tlog"));
+            let out = match std::fs::File::create(&path) {
+                Ok(f) => {
+                    tracing::info!(path = %path.display(), vehicle, "live tlog");
+                    Some(std::io::BufWriter::new(f))
+                }
+                Err(e) => {
+                    tracing::warn!(path = %path.display(), error = %e, "cannot write the live tlog (the recording goes on)");
+                    None
+                }
+            };
+            all.insert(
+                vehicle.to_string(),
+                Live {
+                    path,
+                    out,
+                    pending: Vec::new(),
+                    newest_ns: 0,
+                },
+            );
+        }
+        let Some(l) = all.get_mut(vehicle) else {
+            return;
+        };
+        if l.out.is_none() {
+            return;
+        }
+        let usec = (log_ns / 1000) & !3 | if sent { 3 } else { 0 };
+        for (frame, _) in frames(datagram) {
+            l.pending.push((usec, frame));
+        }
+        l.newest_ns = l.newest_ns.max(log_ns);
+    }
+
+    /// Writes what is old enough (everything at the end) and flushes.
+    pub fn flush_all(all: &mut BTreeMap<String, Live>, end: bool) {
+        for l in all.values_mut() {
+            let Some(out) = l.out.as_mut() else {
+                continue;
+            };
+            // Stable: one producer's frames keep their order within a stamp.
+            l.pending.sort_by_key(|p| p.0 >> 2);
+            let upto = l.newest_ns.saturating_sub(HOLD_NS) / 1000;
+            let n = if end {
+                l.pending.len()
+            } else {
+                l.pending.partition_point(|p| p.0 >> 2 <= upto >> 2)
+            };
+            let mut r = Ok(());
+            for (usec, frame) in l.pending.drain(..n) {
+                r = r
+                    .and_then(|_| out.write_all(&usec.to_be_bytes()))
+                    .and_then(|_| out.write_all(&frame));
+            }
+            let r = r.and_then(|_| out.flush());
+            let r = if end {
+                r.and_then(|_| out.get_ref().sync_all())
+            } else {
+                r
+            };
+            if let Err(e) = r {
+                tracing::warn!(path = %l.path.display(), error = %e, "the live tlog stopped (the recording goes on)");
+                l.out = None;
+                l.pending.clear();
+            }
+        }
+    }
 }
