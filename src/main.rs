@@ -770,20 +770,25 @@ async fn land_all(sup: &fieldpilot::supervisor::tick::Supervisor) {
     .await;
 }
 
+/// The command line's overrides of the configuration.
+fn apply_run_args(cfg: &mut fieldpilot::daemon::DaemonConfig, args: &RunArgs) {
+    if let Some(l) = args.listen {
+        cfg.api.listen = l;
+    }
+    if let Some(d) = &args.log_dir {
+        cfg.log_dir = Some(d.clone());
+    }
+    if args.tlog {
+        cfg.record.tlog = true;
+    }
+}
+
 fn run_daemon(args: RunArgs) -> anyhow::Result<()> {
     let mut cfg = match &args.config {
         Some(p) => load_daemon_config(p)?,
         None => fieldpilot::daemon::DaemonConfig::demo(),
     };
-    if let Some(l) = args.listen {
-        cfg.api.listen = l;
-    }
-    if let Some(d) = args.log_dir {
-        cfg.log_dir = Some(d);
-    }
-    if args.tlog {
-        cfg.record.tlog = true;
-    }
+    apply_run_args(&mut cfg, &args);
     cfg.validate()?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
