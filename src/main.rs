@@ -940,6 +940,10 @@ struct SimArgs {
     /// Number of obstacles of the random scenario.
     #[arg(long, value_name = "K")]
     obstacles: Option<usize>,
+    /// Identify the plant from a simulated identification flight first (velocity steps on
+    /// each axis), and fly with the epfc-safe gains derived from it (`--json` adds `tuning`).
+    #[arg(long)]
+    tune: bool,
     /// Seed of the random scenario, noise and gusts.
     #[arg(long, value_name = "N", conflicts_with = "seeds")]
     seed: Option<u64>,
@@ -976,6 +980,49 @@ fn scenario_kind(a: ScenarioArg) -> ScenarioKind {
     }
 }
 
+/// `sim --tune`: the plant identified from a simulated identification flight, the gains
+/// derived set in `cfg`; said on stderr unless `json`.
+fn sim_tuning(
+    cfg: &mut SimConfig,
+    tune: bool,
+    json: bool,
+) -> anyhow::Result<Option<fieldpilot::tune::SimTuning>> {
+    if !tune {
+        return Ok(None);
+    }
+    let t = fieldpilot::tune::tune_sim(cfg).map_err(anyhow::Error::msg)?;
+    if !json {
+        let m = t.horizontal.model.as_ref();
+        let f = |x: Option<f64>| x.unwrap_or(f64::NAN);
+        eprintln!(
+            "tuned: identified τ {:.3} s, dead time {:.3} s, gain {:.3} (fit {:.1} %): λ1 {:.3}, ζ {:.2}, lag_s {:.3}, plant_gain {:.3}, λ2 {:.3} (phase margin {:.0}°, gain margin {:.1})",
+            f(m.map(|m| m.tau_s)),
+            f(m.map(|m| m.dead_time_s)),
+            f(m.map(|m| m.gain)),
+            f(m.map(|m| m.fit_pct)),
+            t.gains.lambda1,
+            t.gains.damping_ratio,
+            t.gains.lag_s,
+            t.gains.plant_gain,
+            t.gains.lambda2,
+            t.gains.phase_margin_deg,
+            t.gains.gain_margin
+        );
+    }
+    Ok(Some(t))
+}
+
+/// `sim --json`'s object, with what `--tune` identified and set under `tuning`.
+fn with_tuning(
+    mut v: serde_json::Value,
+    t: &Option<fieldpilot::tune::SimTuning>,
+) -> anyhow::Result<serde_json::Value> {
+    if let (Some(t), Some(o)) = (t, v.as_object_mut()) {
+        o.insert("tuning".into(), serde_json::to_value(t)?);
+    }
+    Ok(v)
+}
+
 fn run_sim(args: SimArgs) -> anyhow::Result<()> {
     let mut cfg = match &args.config {
         Some(path) => SimConfig::load(path)?,
@@ -995,6 +1042,7 @@ fn run_sim(args: SimArgs) -> anyhow::Result<()> {
         cfg.scenario.seed = s;
     }
     cfg.validate()?;
+    let tuning = sim_tuning(&mut cfg, args.tune, args.json)?;
     let scenario = Scenario::build(scenario_kind(args.scenario), &cfg.scenario);
     let kinds: Vec<ControllerKind> = if args.compare {
         vec![
@@ -1020,9 +1068,9 @@ fn run_sim(args: SimArgs) -> anyhow::Result<()> {
                     .iter()
                     .map(|r| Ok((r.controller.to_string(), serde_json::to_value(r)?)))
                     .collect::<Result<_, serde_json::Error>>()?;
-                serde_json::to_string(&map)?
+                serde_json::to_string(&with_tuning(map.into(), &tuning)?)?
             } else {
-                serde_json::to_string(&results[0])?
+                serde_json::to_string(&with_tuning(serde_json::to_value(&results[0])?, &tuning)?)?
             };
             say!("{text}");
         } else {
@@ -1056,9 +1104,12 @@ fn run_sim(args: SimArgs) -> anyhow::Result<()> {
                     ))
                 })
                 .collect::<Result<_, serde_json::Error>>()?;
-            serde_json::to_string(&map)?
+            serde_json::to_string(&with_tuning(map.into(), &tuning)?)?
         } else {
-            serde_json::to_string(&RunJson::new(&results[0]))?
+            serde_json::to_string(&with_tuning(
+                serde_json::to_value(RunJson::new(&results[0]))?,
+                &tuning,
+            )?)?
         };
         say!("{text}");
     } else {

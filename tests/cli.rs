@@ -273,3 +273,97 @@ fn seeds_batch_reports_success_rate() {
         assert!(!out.status.success(), "{bad} accepted");
     }
 }
+
+/// The paper course's control goal (#39): every free leg settled within 4 s and the obstacle
+/// leg (the third of each lap) within 6 s, no overshoot, at least 0.5 m from the obstacle, no
+/// timeout. Returns (the slowest free leg, the obstacle leg), s.
+fn meets_the_goal(v: &Value) -> (f64, f64) {
+    let legs = v["steps"].as_array().unwrap();
+    let (mut free, mut obstacle) = (0.0f64, 0.0f64);
+    for (i, s) in legs.iter().enumerate() {
+        let axes: Vec<&Value> = s["axes"]
+            .as_object()
+            .unwrap()
+            .values()
+            .filter(|a| !a.is_null())
+            .collect();
+        let settle = axes
+            .iter()
+            .map(|a| a["settling_s"].as_f64().unwrap_or(f64::INFINITY))
+            .fold(0.0, f64::max);
+        let over = axes
+            .iter()
+            .map(|a| a["overshoot_pct"].as_f64().unwrap())
+            .fold(0.0, f64::max);
+        assert_eq!(over, 0.0, "leg {i} overshoots: {s}");
+        if i % 4 == 2 {
+            obstacle = obstacle.max(settle);
+        } else {
+            free = free.max(settle);
+        }
+    }
+    assert!(free <= 4.0 && obstacle <= 6.0, "legs {free} / {obstacle} s");
+    assert!(
+        v["min_clearance_m"].as_f64().unwrap() >= 0.5,
+        "{}",
+        v["min_clearance_m"]
+    );
+    assert_eq!(v["timeouts"], 0);
+    (free, obstacle)
+}
+
+/// `sim --tune`: a lag plant with dead time and gain identified from the simulated
+/// identification flight (within 10 %), and the gains derived from it fly the paper course to
+/// the goal — where the default gains do not (the fast, delayed, low-gain plant: free legs past
+/// 4 s and timeouts with them).
+#[test]
+fn sim_tune_identifies_the_plant_and_its_gains_reach_the_goal() {
+    let dir = scratch("tune");
+    let cfg = dir.join("plant.toml");
+    std::fs::write(
+        &cfg,
+        "[plant]\nkind = \"lag\"\n[plant.lag]\ntau_s = 0.1\ndelay_s = 0.08\ngain = 0.7\n",
+    )
+    .unwrap();
+    let c = cfg.to_str().unwrap();
+    let base = ["sim", "--config", c, "--controller", "epfc-safe", "--json"];
+    let plain = json(&base);
+    assert!(plain["tuning"].is_null());
+    assert!(
+        plain["timeouts"].as_u64().unwrap() > 0,
+        "the default gains reach the goal on this plant: {plain}"
+    );
+    let mut args = base.to_vec();
+    args.push("--tune");
+    let v = json(&args);
+    let m = &v["tuning"]["horizontal"]["model"];
+    let within = |got: &Value, want: f64| (got.as_f64().unwrap() - want).abs() <= 0.1 * want + 1e-3;
+    assert!(within(&m["tau_s"], 0.1), "{m}");
+    assert!(within(&m["dead_time_s"], 0.08), "{m}");
+    assert!(within(&m["gain"], 0.7), "{m}");
+    let g = &v["tuning"]["gains"];
+    assert!(g["phase_margin_deg"].as_f64().unwrap() >= 60.0, "{g}");
+    assert!(g["gain_margin"].as_f64().unwrap() >= 2.0, "{g}");
+    let (free, obstacle) = meets_the_goal(&v);
+    println!("tuned {g}: free legs ≤ {free} s, obstacle leg {obstacle} s");
+}
+
+/// A plant the identification cannot describe as a lag with dead time (the ARDrone kit's
+/// higher-order loops) gets no gains: `sim --tune` refuses, naming the fit.
+#[test]
+fn sim_tune_refuses_a_plant_it_cannot_identify() {
+    let out = fieldpilot(&[
+        "sim",
+        "--plant",
+        "ardrone",
+        "--controller",
+        "epfc-safe",
+        "--tune",
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("fits") && err.contains("at least 70 %"),
+        "{err}"
+    );
+}

@@ -78,6 +78,9 @@ pub struct SafeParams {
     pub alpha: f64,
     /// 1, 4. The plant's velocity time constant τ, s (1 s for the `lag` plant).
     pub lag_s: f64,
+    /// 1, 4. The plant's steady-state velocity per commanded velocity K (default 1; an
+    /// identified value from `fieldpilot identify`): `τ v̇ = K u − v`.
+    pub plant_gain: f64,
 }
 
 impl Default for SafeParams {
@@ -95,6 +98,7 @@ impl Default for SafeParams {
             r_safe: 0.5,
             alpha: 2.0,
             lag_s: 1.0,
+            plant_gain: 1.0,
         }
     }
 }
@@ -111,13 +115,22 @@ impl SafeParams {
         check_nonneg(&k("escape_gain"), self.escape_gain, false)?;
         check_nonneg(&k("r_safe"), self.r_safe, false)?;
         check_nonneg(&k("alpha"), self.alpha, true)?;
-        check_nonneg(&k("lag_s"), self.lag_s, false)
+        check_nonneg(&k("lag_s"), self.lag_s, false)?;
+        check_nonneg(&k("plant_gain"), self.plant_gain, true)?;
+        if !(0.1..=10.0).contains(&self.plant_gain) {
+            return Err(ParamError::new(k("plant_gain"), "0.1 to 10"));
+        }
+        Ok(())
     }
 
     /// The damping gain λ2 actually used.
     pub fn lambda2(&self, g: &Gains) -> f64 {
         match self.damping_ratio {
-            Some(z) => (2.0 * z * (self.lag_s * g.lambda1).sqrt() - 1.0).max(0.0),
+            // τ s² + (1 + Kλ2) s + Kλ1 = 0: ζ = (1 + Kλ2) / (2√(τKλ1)).
+            Some(z) => {
+                let k = self.plant_gain;
+                ((2.0 * z * (self.lag_s * k * g.lambda1).sqrt() - 1.0) / k).max(0.0)
+            }
             None => g.lambda2,
         }
     }
@@ -292,7 +305,11 @@ fn barrier(s: &SafeParams, state: &VehicleState, o: &Obstacle, tau: f64) -> Half
     } else {
         n.dot(&o.vel) - a * h
     };
-    HalfSpace { n, b }
+    // τ v̇ = K u − v: the vehicle flies K times the command.
+    HalfSpace {
+        n,
+        b: b / s.plant_gain,
+    }
 }
 
 /// The speed limits as a projection: horizontal disk and vertical slab.

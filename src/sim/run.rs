@@ -450,3 +450,57 @@ fn result(
         log: rec.log,
     }
 }
+
+/// The identification flight's step, s.
+pub const IDENTIFICATION_PERIOD_S: f64 = 0.01;
+
+/// A simulated identification flight (`fieldpilot sim --tune`): from a hover at 1 m, velocity
+/// steps on each axis in turn (north, east: ±0.6 m/s; down: ±0.3 m/s; each held 1.5 s, eight of
+/// them), sent every [`IDENTIFICATION_PERIOD_S`] and held between steps as the daemon holds a
+/// setpoint;
+/// the velocity measured as the controller would see it (the sensor's latency, noise and
+/// estimator). Per NED axis: (time, setpoint, measured velocity) at every step of its part.
+pub fn identification_flight(cfg: &SimConfig) -> [Vec<(f64, f64, f64)>; 3] {
+    // At a lab rig's 100 Hz (the daemon steps on every frame), whatever the simulated
+    // controller's own period: the flight log a real identification reads has a row a frame.
+    let period = IDENTIFICATION_PERIOD_S.max(cfg.plant.substep());
+    let n_sub = (period / cfg.plant.substep()).round().max(1.0) as usize;
+    let h = period / n_sub as f64;
+    let seed = cfg.scenario.seed;
+    let start = Vec3::new(0.0, 0.0, -1.0);
+    let mut plant = Plant::new(&cfg.plant, start, 0.0);
+    let mut wind = Wind::new(cfg.plant.wind, seed);
+    let mut sensor = Sensor::new(cfg.plant.sensor, seed, 0.0, plant.state());
+    const HOLD_S: f64 = 1.5;
+    const STEPS: usize = 8;
+    let part = HOLD_S * STEPS as f64;
+    let mut out: [Vec<(f64, f64, f64)>; 3] = Default::default();
+    let mut k: u64 = 0;
+    loop {
+        let t = k as f64 * period;
+        if t >= 3.0 * part {
+            break;
+        }
+        let axis = (t / part) as usize;
+        let i = ((t - axis as f64 * part) / HOLD_S) as usize;
+        let amplitude = if axis == 2 { 0.3 } else { 0.6 };
+        // +, −, −, +, +, −, −, +: no drift away from the start, both directions twice.
+        let sign = if matches!(i % 4, 0 | 3) { 1.0 } else { -1.0 };
+        let mut vel = Vec3::zeros();
+        vel[axis] = sign * amplitude;
+        let cmd = Command {
+            vel_ned: vel,
+            yaw_rate: 0.0,
+            sanitized: false,
+        };
+        let meas = sensor.measure(t);
+        out[axis].push((t, vel[axis], meas.vel[axis]));
+        for j in 1..=n_sub {
+            let w = wind.step(h);
+            plant.step(&cmd, w, h);
+            sensor.record(t + j as f64 * h, plant.state());
+        }
+        k += 1;
+    }
+    out
+}

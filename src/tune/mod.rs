@@ -2,6 +2,7 @@
 //! ([`identify`]), read from a flight log ([`data`]); `fieldpilot identify` ([`identify_log`]).
 
 pub mod data;
+pub mod gains;
 pub mod identify;
 
 use identify::{Identified, Segment};
@@ -61,6 +62,44 @@ pub fn identify_log(log: &Path) -> anyhow::Result<Vec<GroupResult>> {
         });
     }
     Ok(out)
+}
+
+/// What `fieldpilot sim --tune` found and set.
+#[derive(Clone, Debug, Serialize)]
+pub struct SimTuning {
+    pub horizontal: Identified,
+    pub vertical: Identified,
+    pub gains: gains::Tuned,
+}
+
+/// Identifies the simulator's plant from a simulated identification flight and sets the gains
+/// derived from its horizontal response in `cfg` (λ1, and `[safe]`'s damping ratio, lag and
+/// plant gain). The error says why no gains were derived.
+pub fn tune_sim(cfg: &mut crate::sim::config::SimConfig) -> Result<SimTuning, String> {
+    let [n, e, d] = crate::sim::run::identification_flight(cfg);
+    let horizontal = identify::identify(&[n, e]);
+    let vertical = identify::identify(&[d]);
+    let Some(model) = horizontal.model else {
+        return Err(format!(
+            "the identification flight did not identify the horizontal response: {}",
+            horizontal.refused.clone().unwrap_or_default()
+        ));
+    };
+    let Some(g) = gains::derive(&model, cfg.sim.period_s) else {
+        return Err(format!(
+            "no gains keep the margins on τ {:.3} s, dead time {:.3} s, gain {:.2}",
+            model.tau_s, model.dead_time_s, model.gain
+        ));
+    };
+    cfg.controller.lambda1 = g.lambda1;
+    cfg.safe.damping_ratio = Some(g.damping_ratio);
+    cfg.safe.lag_s = g.lag_s;
+    cfg.safe.plant_gain = g.plant_gain;
+    Ok(SimTuning {
+        horizontal,
+        vertical,
+        gains: g,
+    })
 }
 
 #[cfg(test)]

@@ -1,0 +1,210 @@
+//! `epfc-safe` gains from an identified velocity loop ([`super::identify::Fopdt`]).
+//!
+//! Near its goal `epfc-safe` is `u = λ1 e − λ2 v` (plus the target's velocity as feed-forward)
+//! on the vehicle's `τ v̇ = K u(t − θ) − v`. Without the dead time that is the second-order
+//! `τ s² + (1 + Kλ2) s + Kλ1`, damped by ζ = (1 + Kλ2) / (2√(τKλ1)); `epfc-safe` computes λ2
+//! from ζ, `lag_s` and `plant_gain` ([`crate::control::safe::SafeParams::lambda2`]). The design:
+//!
+//! - `lag_s` = τ + θ (the safety filter's lag, and the damping's: a dead time slows the
+//!   response as a lag does), `plant_gain` = K, ζ = [`DAMPING`] (no overshoot);
+//! - λ1 the largest of a grid up to [`MAX_LAMBDA1`] whose loop, with the dead time θ and half the
+//!   controller period (the command is held for it), keeps a phase margin of at least
+//!   [`MIN_PHASE_MARGIN_DEG`] and a gain margin of at least [`MIN_GAIN_MARGIN`] — the outer loop
+//!   `L = λ1 P / (s (1 + λ2 P))` and the inner velocity damping `λ2 P` both.
+//!
+//! The margins are evaluated on the frequency response, numerically.
+
+use super::identify::Fopdt;
+use serde::Serialize;
+
+/// The damping ratio designed for: critically damped (the control goal: no overshoot).
+pub const DAMPING: f64 = 1.0;
+/// The loop gain Kλ1 is never above this, 1/s (the paper's λ1 on its unit-gain plant, with
+/// which the obstacle terms were designed).
+pub const MAX_LAMBDA1: f64 = 5.0;
+/// The least λ1 proposed, 1/s: a loop that needs less is refused.
+pub const MIN_LAMBDA1: f64 = 0.3;
+pub const MIN_PHASE_MARGIN_DEG: f64 = 60.0;
+/// As a factor (6 dB).
+pub const MIN_GAIN_MARGIN: f64 = 2.0;
+
+/// The gains derived, with the margins they keep.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Tuned {
+    pub lambda1: f64,
+    pub damping_ratio: f64,
+    pub lag_s: f64,
+    pub plant_gain: f64,
+    /// The λ2 these give (`epfc-safe` computes it itself from the above).
+    pub lambda2: f64,
+    pub phase_margin_deg: f64,
+    pub gain_margin: f64,
+    /// The velocity damping loop's own gain margin.
+    pub inner_gain_margin: f64,
+    pub crossover_rad_s: f64,
+}
+
+/// λ2 for `lambda1` on the model (as `SafeParams::lambda2` computes it).
+fn lambda2(m: &Fopdt, lambda1: f64, lag: f64) -> f64 {
+    ((2.0 * DAMPING * (lag * m.gain * lambda1).sqrt() - 1.0) / m.gain).max(0.0)
+}
+
+/// A complex number as (re, im).
+type C = (f64, f64);
+
+fn mul(a: C, b: C) -> C {
+    (a.0 * b.0 - a.1 * b.1, a.0 * b.1 + a.1 * b.0)
+}
+
+fn div(a: C, b: C) -> C {
+    let d = b.0 * b.0 + b.1 * b.1;
+    ((a.0 * b.0 + a.1 * b.1) / d, (a.1 * b.0 - a.0 * b.1) / d)
+}
+
+/// The margins of a loop given by its response at ω, on a log grid: (phase margin °, gain
+/// margin, crossover rad/s). The phase is unwrapped along the grid.
+fn margins(l: impl Fn(f64) -> C) -> (f64, f64, f64) {
+    let (mut pm, mut gm, mut wc) = (180.0, f64::INFINITY, 0.0);
+    let mut prev: Option<(f64, f64, f64)> = None; // (ω, |L|, unwrapped phase °)
+    let mut offset = 0.0;
+    let mut last_raw = 0.0;
+    for i in 0..=4000 {
+        let w = 10f64.powf(-2.0 + 5.0 * i as f64 / 4000.0);
+        let z = l(w);
+        let mag = z.0.hypot(z.1);
+        let raw = z.1.atan2(z.0).to_degrees();
+        if prev.is_some() {
+            let d = raw - last_raw;
+            if d > 180.0 {
+                offset -= 360.0;
+            } else if d < -180.0 {
+                offset += 360.0;
+            }
+        }
+        last_raw = raw;
+        let ph = raw + offset;
+        if let Some((w0, m0, p0)) = prev {
+            if m0 >= 1.0 && mag < 1.0 && wc == 0.0 {
+                wc = w0;
+                pm = 180.0 + p0;
+            }
+            if p0 > -180.0 && ph <= -180.0 && gm.is_infinite() {
+                gm = 1.0 / m0.max(1e-12);
+            }
+            let _ = w0;
+        }
+        prev = Some((w, mag, ph));
+    }
+    (pm, gm, wc)
+}
+
+/// The gains for `m`, the controller stepping every `period_s`; `None` when no λ1 of at least
+/// [`MIN_LAMBDA1`] keeps the margins.
+pub fn derive(m: &Fopdt, period_s: f64) -> Option<Tuned> {
+    let lag = m.tau_s + m.dead_time_s;
+    let theta = m.dead_time_s + 0.5 * period_s.max(0.0);
+    let plant = |w: f64| -> C {
+        let lag_term = div((m.gain, 0.0), (1.0, w * m.tau_s));
+        mul(lag_term, ((-w * theta).cos(), (-w * theta).sin()))
+    };
+    let mut best = None;
+    let mut l1 = MIN_LAMBDA1;
+    while l1 * m.gain <= MAX_LAMBDA1 + 1e-9 {
+        let l2 = lambda2(m, l1, lag);
+        let outer = |w: f64| {
+            let p = plant(w);
+            let inner = (1.0 + l2 * p.0, l2 * p.1);
+            div(mul((l1, 0.0), p), mul((0.0, w), inner))
+        };
+        let (pm, gm, wc) = margins(outer);
+        let inner_gm = if l2 > 0.0 {
+            margins(|w| {
+                let p = plant(w);
+                (l2 * p.0, l2 * p.1)
+            })
+            .1
+        } else {
+            f64::INFINITY
+        };
+        if pm >= MIN_PHASE_MARGIN_DEG && gm >= MIN_GAIN_MARGIN && inner_gm >= MIN_GAIN_MARGIN {
+            best = Some(Tuned {
+                lambda1: l1,
+                damping_ratio: DAMPING,
+                lag_s: lag,
+                plant_gain: m.gain,
+                lambda2: l2,
+                phase_margin_deg: pm,
+                gain_margin: gm,
+                inner_gain_margin: inner_gm,
+                crossover_rad_s: wc,
+            });
+        }
+        l1 = (l1 * 1.02 * 1000.0).round() / 1000.0;
+    }
+    best
+}
+
+/// The configuration snippet for a vehicle (`[vehicles.safe]` and `[vehicles.gains]`).
+pub fn snippet(vehicle: &str, m: &Fopdt, t: &Tuned) -> String {
+    format!(
+        "# {vehicle}: identified τ {:.3} s, dead time {:.3} s, gain {:.3} (fit {:.1} %);\n\
+         # phase margin {:.0}°, gain margin {:.1}, velocity damping's gain margin {:.1}.\n\
+         [vehicles.gains]\nlambda1 = {:.3}\n[vehicles.safe]\ndamping_ratio = {:.2}\n\
+         lag_s = {:.3}\nplant_gain = {:.3}\n",
+        m.tau_s,
+        m.dead_time_s,
+        m.gain,
+        m.fit_pct,
+        t.phase_margin_deg,
+        t.gain_margin,
+        t.inner_gain_margin,
+        t.lambda1,
+        t.damping_ratio,
+        t.lag_s,
+        t.plant_gain
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn model(tau: f64, theta: f64, gain: f64) -> Fopdt {
+        Fopdt {
+            tau_s: tau,
+            dead_time_s: theta,
+            gain,
+            fit_pct: 99.0,
+        }
+    }
+
+    #[test]
+    fn margins_of_a_known_loop() {
+        // L = 1/s: crossover 1 rad/s, phase margin 90°, no phase crossover.
+        let (pm, gm, wc) = margins(|w| div((1.0, 0.0), (0.0, w)));
+        assert!((pm - 90.0).abs() < 0.5 && gm.is_infinite() && (wc - 1.0).abs() < 0.01);
+        // L = e^{-s}/s: phase −90° − ω·57.3°: crossover 1, PM 90 − 57.3; −180° at ω = π/2, GM π/2.
+        let (pm, gm, _) = margins(|w| div(((-w).cos(), (-w).sin()), (0.0, w)));
+        assert!((pm - (90.0 - 57.3)).abs() < 0.6, "{pm}");
+        assert!((gm - std::f64::consts::FRAC_PI_2).abs() < 0.01, "{gm}");
+    }
+
+    #[test]
+    fn a_slower_or_later_vehicle_gets_gentler_gains_with_the_margins_kept() {
+        let fast = derive(&model(0.1, 0.0, 1.0), 0.01).unwrap();
+        let slow = derive(&model(1.0, 0.0, 1.0), 0.01).unwrap();
+        let late = derive(&model(0.3, 0.3, 1.0), 0.01).unwrap();
+        for t in [fast, slow, late] {
+            assert!(t.phase_margin_deg >= MIN_PHASE_MARGIN_DEG, "{t:?}");
+            assert!(t.gain_margin >= MIN_GAIN_MARGIN, "{t:?}");
+        }
+        assert!(late.lambda1 < fast.lambda1, "{late:?} {fast:?}");
+        // A fast vehicle needs almost no velocity damping; a slow one much.
+        assert!(
+            fast.lambda2 < 0.5 && slow.lambda2 > 1.5,
+            "{fast:?} {slow:?}"
+        );
+        // A dead time that no gain survives is refused.
+        assert!(derive(&model(0.1, 2.0, 1.0), 0.01).is_none());
+    }
+}
