@@ -55,6 +55,16 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Derive epfc-safe gains from a flight log's identified horizontal response (or each
+    /// flight of a recording) and print them as a configuration snippet for that vehicle;
+    /// exit 2 when the log supports no gains.
+    Tune {
+        /// The flight log, or a recording.
+        log: PathBuf,
+        /// Print JSON (the model, the gains and their margins, the snippet) instead.
+        #[arg(long)]
+        json: bool,
+    },
     /// Validate a daemon configuration file.
     Config {
         #[command(subcommand)]
@@ -604,6 +614,67 @@ struct RunArgs {
     /// Also write each vehicle's MAVLink live into a tlog beside the recording (record.tlog).
     #[arg(long)]
     tlog: bool,
+}
+
+fn run_tune(log: &std::path::Path, json: bool) -> anyhow::Result<()> {
+    let logs = if log.extension().is_some_and(|e| e == "mcap") {
+        export_csv(log, None)?
+    } else {
+        vec![log.to_path_buf()]
+    };
+    let mut any = false;
+    for l in &logs {
+        // A flight log is named VEHICLE-TAKEOFFTIME.csv.
+        let vehicle = l
+            .file_stem()
+            .and_then(|s| s.to_str())
+            .and_then(|s| s.rsplit_once('-'))
+            .map_or("VEHICLE", |(v, _)| v)
+            .to_string();
+        let groups = fieldpilot::tune::identify_log(l)?;
+        let h = groups.iter().find(|g| g.group == "horizontal");
+        let id = h.map(|g| &g.identified);
+        let model = id.and_then(|i| i.model);
+        let period = id.map_or(0.0, |i| i.excitation.period_s);
+        let tuned = model.and_then(|m| fieldpilot::tune::gains::derive(&m, period));
+        // The flown configuration, from the log's metadata beside it.
+        let meta: serde_json::Value = std::fs::read_to_string(l.with_extension("json"))
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok())
+            .unwrap_or_default();
+        let flown = &meta["config"]["vehicle"];
+        let snippet = match (model, tuned) {
+            (Some(m), Some(t)) => Some(fieldpilot::tune::gains::snippet(
+                &vehicle,
+                &m,
+                &t,
+                &flown["gains"],
+                &flown["safe"],
+            )),
+            _ => None,
+        };
+        let why = match (model, tuned) {
+            (None, _) => id.and_then(|i| i.refused.clone()),
+            (Some(_), None) => Some("no λ1 of at least 0.3 keeps a 60° phase margin and a gain margin of 2 with this dead time".into()),
+            _ => None,
+        };
+        any |= snippet.is_some();
+        if json {
+            say!(
+                "{}",
+                serde_json::json!({"log": l, "vehicle": vehicle, "model": model, "gains": tuned, "snippet": snippet, "refused": why})
+            );
+        } else {
+            match &snippet {
+                Some(s) => say!("# from {}\n{s}", l.display()),
+                None => say!("# {}: no gains: {}", l.display(), why.unwrap_or_default()),
+            }
+        }
+    }
+    if !any {
+        std::process::exit(2);
+    }
+    Ok(())
 }
 
 fn run_identify(log: &std::path::Path, json: bool) -> anyhow::Result<()> {
@@ -1345,6 +1416,7 @@ fn main() -> ExitCode {
         Some(Command::Sim(args)) => run_sim(args),
         Some(Command::Report { log, json }) => run_report(&log, json),
         Some(Command::Identify { log, json }) => run_identify(&log, json),
+        Some(Command::Tune { log, json }) => run_tune(&log, json),
         Some(Command::Mock(args)) => run_mock(args),
         Some(Command::Health { api, timeout }) => check_health(&api, timeout),
         Some(Command::Export {

@@ -759,7 +759,7 @@ fn a_decimating_loop_times_its_reaction_from_the_first_frame_it_skipped() {
 /// are close to a lag with dead time), says why the vertical one (a level flight: no vertical
 /// setpoints to speak of) is not identified, and draws the measured against the modelled.
 #[test]
-fn identify_fits_the_mock_vehicles_velocity_loop_from_its_flight_log() {
+fn identify_and_tune_from_the_mock_vehicles_flight_log() {
     let logs = common::fresh_dir("identify-logs");
     let path = common::temp_file("identify.toml", &lab(0.0, "rectangle", FAR, ""));
     let d = Daemon::start(
@@ -843,4 +843,34 @@ fn identify_fits_the_mock_vehicles_velocity_loop_from_its_flight_log() {
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(text.contains("horizontal") && text.contains("τ "), "{text}");
     assert!(text.contains("vertical   not identified"), "{text}");
+    // `fieldpilot tune LOG`: the gains for that model, as the vehicle's tables whole (the
+    // flown values kept, the tuned ones marked); with them the configuration still checks.
+    let out = std::process::Command::new(common::BIN)
+        .args(["tune", log.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let snippet = String::from_utf8_lossy(&out.stdout).to_string();
+    println!("tune:\n{snippet}");
+    for k in ["lambda1", "damping_ratio", "lag_s", "plant_gain"] {
+        assert!(
+            snippet
+                .lines()
+                .any(|l| l.starts_with(k) && l.ends_with("# tuned")),
+            "{k}: {snippet}"
+        );
+    }
+    assert!(
+        snippet.contains("eta3 = 0.3"),
+        "the flown eta3 kept: {snippet}"
+    );
+    let tuned = common::temp_file(
+        "tuned.toml",
+        &format!("{}{snippet}", lab(0.0, "rectangle", FAR, "")),
+    );
+    let check = std::process::Command::new(common::BIN)
+        .args(["config", "check", tuned.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(check.status.success(), "{check:?}");
 }

@@ -144,13 +144,63 @@ pub fn derive(m: &Fopdt, period_s: f64) -> Option<Tuned> {
     best
 }
 
-/// The configuration snippet for a vehicle (`[vehicles.safe]` and `[vehicles.gains]`).
-pub fn snippet(vehicle: &str, m: &Fopdt, t: &Tuned) -> String {
-    format!(
+/// A TOML value for a JSON scalar (`None`: a null, which TOML leaves out).
+fn toml_value(v: &serde_json::Value) -> Option<String> {
+    match v {
+        serde_json::Value::Bool(b) => Some(b.to_string()),
+        serde_json::Value::Number(n) => {
+            let f = n.as_f64()?;
+            // A float stays a float in TOML (`1.0`, not `1`).
+            Some(if n.is_f64() && f.fract() == 0.0 && f.abs() < 1e15 {
+                format!("{f:.1}")
+            } else {
+                n.to_string()
+            })
+        }
+        serde_json::Value::String(s) => serde_json::to_string(s).ok(),
+        _ => None,
+    }
+}
+
+/// One table of the snippet: every key of `base` (the vehicle's flown configuration), the
+/// tuned ones replaced, each marked.
+fn table(out: &mut String, header: &str, base: &serde_json::Value, tuned: &[(&str, f64)]) {
+    out.push_str(header);
+    out.push('\n');
+    let mut keys: Vec<(String, String, bool)> = base
+        .as_object()
+        .map(|o| {
+            o.iter()
+                .filter_map(|(k, v)| Some((k.clone(), toml_value(v)?, false)))
+                .collect()
+        })
+        .unwrap_or_default();
+    for (k, v) in tuned {
+        let v = format!("{v:.4}");
+        match keys.iter_mut().find(|x| x.0 == *k) {
+            Some(x) => *x = (k.to_string(), v, true),
+            None => keys.push((k.to_string(), v, true)),
+        }
+    }
+    for (k, v, t) in keys {
+        out.push_str(&format!("{k} = {v}{}\n", if t { "  # tuned" } else { "" }));
+    }
+}
+
+/// The configuration snippet for a vehicle: its `[vehicles.gains]` and `[vehicles.safe]`
+/// whole (to replace the vehicle's own), from `base_gains` and `base_safe` — the flown
+/// configuration (`null`: the tuned keys alone) — with the tuned keys set.
+pub fn snippet(
+    vehicle: &str,
+    m: &Fopdt,
+    t: &Tuned,
+    base_gains: &serde_json::Value,
+    base_safe: &serde_json::Value,
+) -> String {
+    let mut out = format!(
         "# {vehicle}: identified τ {:.3} s, dead time {:.3} s, gain {:.3} (fit {:.1} %);\n\
          # phase margin {:.0}°, gain margin {:.1}, velocity damping's gain margin {:.1}.\n\
-         [vehicles.gains]\nlambda1 = {:.3}\n[vehicles.safe]\ndamping_ratio = {:.2}\n\
-         lag_s = {:.3}\nplant_gain = {:.3}\n",
+         # These tables replace the vehicle's own (after its [[vehicles]] line).\n",
         m.tau_s,
         m.dead_time_s,
         m.gain,
@@ -158,11 +208,27 @@ pub fn snippet(vehicle: &str, m: &Fopdt, t: &Tuned) -> String {
         t.phase_margin_deg,
         t.gain_margin,
         t.inner_gain_margin,
-        t.lambda1,
-        t.damping_ratio,
-        t.lag_s,
-        t.plant_gain
-    )
+    );
+    if base_gains.is_null() || base_safe.is_null() {
+        out.push_str("# (the flight log has no configuration: the other keys are not shown)\n");
+    }
+    table(
+        &mut out,
+        "[vehicles.gains]",
+        base_gains,
+        &[("lambda1", t.lambda1)],
+    );
+    table(
+        &mut out,
+        "[vehicles.safe]",
+        base_safe,
+        &[
+            ("damping_ratio", t.damping_ratio),
+            ("lag_s", t.lag_s),
+            ("plant_gain", t.plant_gain),
+        ],
+    );
+    out
 }
 
 #[cfg(test)]
