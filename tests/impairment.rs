@@ -251,10 +251,10 @@ fn a_whole_flight_at_10_percent_loss_50_ms_jitter() {
     );
 }
 
-/// Not yet reliable: after the fixes it passed 4 of 5 runs here; in the fifth the vehicle's
-/// answers to a land command never reached the link in 10 attempts (being looked into).
+/// Not yet reliable: 27 of 28 runs passed after the stale-heartbeat take-off fix; the failure
+/// was the take-off's mode change unanswered in 10 attempts (docs/network.md).
 #[test]
-#[ignore = "ArduCopter at 30 % loss: 1 run in 5 a land command is not answered in 10 attempts (docs/network.md)"]
+#[ignore = "ArduCopter at 30 % loss: 1 run in 28 the take-off's mode change is not answered in 10 attempts (docs/network.md)"]
 fn an_ardupilot_flight_at_30_percent_loss_100_ms_jitter_and_duplicates() {
     lossy_flight(
         "lossy-30-ardupilot",
