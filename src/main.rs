@@ -185,6 +185,14 @@ struct MockArgs {
     /// Where the vehicles' position estimate comes from.
     #[arg(long, value_enum, default_value = "simulated")]
     position_source: PositionSourceArg,
+    /// The vehicles' plant, one of the simulator's (default: the quadrotor, or the kind in
+    /// --plant-config).
+    #[arg(long, value_enum)]
+    plant: Option<PlantArg>,
+    /// A `fieldpilot sim` configuration whose `[plant]` the vehicles fly (e.g. a lag plant's
+    /// `tau_s`, `delay_s` and `gain`).
+    #[arg(long, value_name = "FILE")]
+    plant_config: Option<PathBuf>,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -197,6 +205,28 @@ enum FlavourArg {
 enum PositionSourceArg {
     Simulated,
     External,
+}
+
+/// The mock vehicles' plant: `--plant-config`'s `[plant]` (its kind unless `--plant`), else the
+/// quadrotor or `--plant`'s kind with the simulator's defaults.
+fn mock_plant(args: &MockArgs) -> anyhow::Result<fieldpilot::sim::plant::PlantParams> {
+    let mut p = match &args.plant_config {
+        Some(path) => SimConfig::load(path)?.plant,
+        None => {
+            fieldpilot::mock::vehicle::VehicleConfig::new(fieldpilot::link::flavour::Flavour::Px4)
+                .plant
+        }
+    };
+    if let Some(k) = args.plant {
+        p.kind = match k {
+            PlantArg::Lag => PlantKind::Lag,
+            PlantArg::Ardrone => PlantKind::Ardrone,
+            PlantArg::Quadrotor => PlantKind::Quadrotor,
+        };
+    }
+    p.validate()
+        .map_err(|e| anyhow::anyhow!("the mock's plant: {e}"))?;
+    Ok(p)
 }
 
 /// The address of vehicle `i` of `--vehicles`: the same host, port + i.
@@ -350,6 +380,7 @@ async fn start_mock_vehicles(
     let Some(base) = &args.mavlink else {
         return Ok(vehicles);
     };
+    let plant = mock_plant(args)?;
     // One physics clock for all of them.
     let fleet = fieldpilot::mock::vehicle::Fleet::new();
     for i in 0..args.vehicles {
@@ -366,6 +397,7 @@ async fn start_mock_vehicles(
                 PositionSourceArg::External => PositionSource::External,
             },
             start: fieldpilot::geometry::Vec3::new(0.0, f64::from(i), 0.0),
+            plant,
             ..VehicleConfig::new(match args.flavour {
                 FlavourArg::Px4 => Flavour::Px4,
                 FlavourArg::Ardupilot => Flavour::Ardupilot,

@@ -874,3 +874,114 @@ fn identify_and_tune_from_the_mock_vehicles_flight_log() {
         .unwrap();
     assert!(check.status.success(), "{check:?}");
 }
+
+/// The mock flying one of the simulator's plants (`mock --plant-config`: a lag of 0.3 s with
+/// 40 ms of dead time and a gain of 0.8) through the daemon and the real link: its flight log
+/// identifies the lag and the gain within 10 % (the dead time adds the link's and the mocap's
+/// latency to the plant's own), `tune` derives gains for it, and the daemon flies the same
+/// waypoints with them, sooner than with the vehicle defaults (λ1 1.2 for a quadrotor's loops).
+#[test]
+fn a_lag_plant_on_the_mock_is_identified_tuned_and_flown_again() {
+    let plant = common::temp_file(
+        "mock-plant.toml",
+        "[plant]\nkind = \"lag\"\n[plant.lag]\ntau_s = 0.3\ndelay_s = 0.04\ngain = 0.8\n",
+    );
+    let mock = common::MockLab::start(
+        1,
+        &[
+            "--position-source",
+            "external",
+            "--plant-config",
+            plant.to_str().unwrap(),
+        ],
+    );
+    let base = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/docker-mock-lab.toml"),
+    )
+    .unwrap()
+    .replace("172.28.0.11:1510", &mock.natnet)
+    .replace("172.28.0.11:14540", &mock.links[0])
+    .replace("0.0.0.0:0", "127.0.0.1:0");
+    let fly = |name: &str, cfg: &str| -> (std::path::PathBuf, f64) {
+        let logs = common::fresh_dir(name);
+        let path = common::temp_file(&format!("{name}.toml"), cfg);
+        let d = Daemon::start(
+            &[
+                "--config",
+                path.to_str().unwrap(),
+                "--log-dir",
+                logs.to_str().unwrap(),
+            ],
+            None,
+        );
+        let mut ev = d.events();
+        let up = take_off(&d, &mut ev, "drone1", 1.0);
+        let p = up.pos("drone1").unwrap();
+        let points = [
+            [p[0] + 1.5, p[1], -1.0],
+            [p[0] + 1.5, p[1] + 1.0, -1.0],
+            [p[0], p[1], -1.0],
+        ];
+        let body = format!(
+            r#"{{"target": {{"waypoints": {}, "dwell_s": 1.0, "loop": false}}}}"#,
+            serde_json::to_string(&points).unwrap()
+        );
+        post(&d, "/vehicles/drone1/track", &body);
+        let t0 = Instant::now();
+        for (i, wp) in points.iter().enumerate() {
+            ev.until(
+                &format!("{name}: waypoint {}", i + 1),
+                30.0,
+                |s| assert!(s.vehicle("drone1")["failsafe"].is_null(), "{s:?}"),
+                |s| s.pos("drone1").is_some_and(|q| dist(q, *wp) < 0.15),
+            );
+        }
+        let took = t0.elapsed().as_secs_f64();
+        post(&d, "/vehicles/drone1/land", "{}");
+        ev.mode("drone1", "landed", 30.0);
+        let log = (0..50)
+            .find_map(|_| {
+                std::thread::sleep(Duration::from_millis(100));
+                std::fs::read_dir(&logs)
+                    .ok()?
+                    .filter_map(|e| e.ok().map(|e| e.path()))
+                    .find(|p| {
+                        p.extension().is_some_and(|x| x == "csv")
+                            && std::fs::read_to_string(p).is_ok_and(|t| t.contains(",landing,"))
+                    })
+            })
+            .expect("the flight log, closed");
+        (log, took)
+    };
+    let (log, took) = fly("lag-plant-default", &base);
+    let out = std::process::Command::new(common::BIN)
+        .args(["identify", log.to_str().unwrap(), "--json"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let m = &v["groups"][0]["model"];
+    println!("the lag plant identified through the link: {m}");
+    let (tau, dead, gain) = (
+        m["tau_s"].as_f64().unwrap(),
+        m["dead_time_s"].as_f64().unwrap(),
+        m["gain"].as_f64().unwrap(),
+    );
+    assert!((tau - 0.3).abs() <= 0.03, "τ {m}");
+    assert!((gain - 0.8).abs() <= 0.08, "K {m}");
+    assert!((0.04..0.3).contains(&dead), "θ {m}");
+    let out = std::process::Command::new(common::BIN)
+        .args(["tune", log.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let snippet = String::from_utf8_lossy(&out.stdout).to_string();
+    let (_, tuned_took) = fly("lag-plant-tuned", &format!("{base}{snippet}"));
+    println!(
+        "three waypoints: {took:.2} s with the default gains, {tuned_took:.2} s tuned\n{snippet}"
+    );
+    assert!(
+        tuned_took < took,
+        "the tuned gains flew the waypoints in {tuned_took} s, the default ones in {took} s"
+    );
+}

@@ -1,5 +1,6 @@
 //! The mock vehicle: a MAVLink endpoint (through the `mavlink` crate, like the link) flying the
-//! `quadrotor` plant and behaving, as far as a ground station can see, like the autopilot of its
+//! `quadrotor` plant (or any of the simulator's: `VehicleConfig::plant`, `mock --plant`) and
+//! behaving, as far as a ground station can see, like the autopilot of its
 //! flavour:
 //!
 //! - HEARTBEAT at 1 Hz with `base_mode` (custom mode enabled, armed) and the flavour's
@@ -26,7 +27,7 @@
 use crate::control::Command as Setpoint;
 use crate::geometry::{quat, wrap_pi, Quat, QuatExt, Vec3, Vec3Ext};
 use crate::link::flavour::{self, Flavour, FlightMode};
-use crate::sim::plant::{PlantParams, QuadrotorPlant};
+use crate::sim::plant::{Plant, PlantKind, PlantParams};
 // PING and REQUEST_AUTOPILOT_CAPABILITIES are deprecated in the definitions, but ground stations
 // still send them, so the mock answers them.
 #[allow(deprecated)]
@@ -91,7 +92,11 @@ impl VehicleConfig {
             component_id: 1,
             position_source: PositionSource::Simulated,
             start: Vec3::zeros(),
-            plant: PlantParams::default(),
+            // The quadrotor by default: a vehicle with its own attitude and rate loops.
+            plant: PlantParams {
+                kind: PlantKind::Quadrotor,
+                ..PlantParams::default()
+            },
             offboard_loss_s: 1.0,
             guided_timeout_s: 3.0,
             takeoff_alt_m: 2.5,
@@ -180,7 +185,7 @@ pub struct VehicleState {
 /// The autopilot's behaviour, pure apart from the plant it flies. Time is an argument.
 pub struct Autopilot {
     cfg: VehicleConfig,
-    plant: QuadrotorPlant,
+    plant: Plant,
     armed: bool,
     custom_mode: u32,
     in_air: bool,
@@ -219,7 +224,7 @@ pub const TIMESYNC_CONVERGED: u32 = 10;
 
 impl Autopilot {
     pub fn new(cfg: VehicleConfig) -> Autopilot {
-        let plant = QuadrotorPlant::new(cfg.plant.quadrotor, cfg.start, 0.0);
+        let plant = Plant::new(&cfg.plant, cfg.start, 0.0);
         let idle = flavour::custom_mode(cfg.flavour, FlightMode::Other);
         Autopilot {
             hold_point: cfg.start,
@@ -744,11 +749,7 @@ impl Autopilot {
         // The ground: nothing flies through it (while the autopilot waits to disarm, its
         // landing speed would carry the plant on below the floor).
         if s.pos.z > self.cfg.start.z {
-            self.plant = QuadrotorPlant::new(
-                self.cfg.plant.quadrotor,
-                s.pos.with_z(self.cfg.start.z),
-                s.att.yaw(),
-            );
+            self.plant = Plant::new(&self.cfg.plant, s.pos.with_z(self.cfg.start.z), s.att.yaw());
             s = self.plant.state();
         }
         if s.pos.z >= self.cfg.start.z && self.mode() == FlightMode::Land {
@@ -761,11 +762,8 @@ impl Autopilot {
                 self.in_air = false;
                 self.armed = false;
                 self.touchdown_s = None;
-                self.plant = QuadrotorPlant::new(
-                    self.cfg.plant.quadrotor,
-                    s.pos.with_z(self.cfg.start.z),
-                    s.att.yaw(),
-                );
+                self.plant =
+                    Plant::new(&self.cfg.plant, s.pos.with_z(self.cfg.start.z), s.att.yaw());
                 // The mode stays what it was (LAND): both autopilots report it until the
                 // operator picks another.
                 self.outbox.push((
