@@ -137,6 +137,7 @@ async fn start_mock_lab(
             system_id: i as u8 + 1,
             position_source: cfg.mock.position_source,
             start: Vec3::new(0.0, i as f64, 0.0),
+            plant: cfg.mock.plant,
             ..VehicleConfig::new(cfg.mock.flavour)
         };
         mocks.push(MockVehicle::spawn_in(Some(&fleet), vc, sock).await?);

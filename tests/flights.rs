@@ -985,3 +985,80 @@ fn a_lag_plant_on_the_mock_is_identified_tuned_and_flown_again() {
         "the tuned gains flew the waypoints in {tuned_took} s, the default ones in {took} s"
     );
 }
+
+/// The in-process mock lab flies the plant of `[mock.plant]` (as `sim`'s `[plant]`): a lag of
+/// 0.3 s and gain 0.8 is what `identify` finds in the demo's flight log; a bad parameter is
+/// refused, naming its key.
+#[test]
+fn the_mock_lab_flies_the_plant_of_its_configuration() {
+    let plant =
+        "[mock.plant]\nkind = \"lag\"\n[mock.plant.lag]\ntau_s = 0.3\ndelay_s = 0.04\ngain = 0.8\n";
+    let bad = common::temp_file(
+        "bad-plant.toml",
+        &lab(
+            0.0,
+            "rectangle",
+            FAR,
+            &plant.replace("tau_s = 0.3", "tau_s = -1.0"),
+        ),
+    );
+    let check = std::process::Command::new(common::BIN)
+        .args(["config", "check", bad.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!check.status.success());
+    let err = String::from_utf8_lossy(&check.stderr);
+    assert!(err.contains("mock.plant.lag.tau_s"), "{err}");
+    let logs = common::fresh_dir("mock-plant-logs");
+    let path = common::temp_file("mock-plant.toml", &lab(0.0, "rectangle", FAR, plant));
+    let d = Daemon::start(
+        &[
+            "--config",
+            path.to_str().unwrap(),
+            "--log-dir",
+            logs.to_str().unwrap(),
+        ],
+        None,
+    );
+    let mut ev = d.events();
+    let up = take_off(&d, &mut ev, "drone1", 1.0);
+    let p = up.pos("drone1").unwrap();
+    let points = [[p[0] + 1.5, p[1], -1.0], [p[0], p[1], -1.0]];
+    let body = format!(
+        r#"{{"target": {{"waypoints": {}, "dwell_s": 1.0, "loop": false}}}}"#,
+        serde_json::to_string(&points).unwrap()
+    );
+    track(&d, &body);
+    for (i, wp) in points.iter().enumerate() {
+        ev.until(
+            &format!("waypoint {}", i + 1),
+            40.0,
+            |_| {},
+            |s| s.pos("drone1").is_some_and(|q| dist(q, *wp) < 0.15),
+        );
+    }
+    post(&d, "/vehicles/drone1/land", "{}");
+    ev.mode("drone1", "landed", 30.0);
+    let log = (0..50)
+        .find_map(|_| {
+            std::thread::sleep(Duration::from_millis(100));
+            std::fs::read_dir(&logs)
+                .ok()?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .find(|p| {
+                    p.extension().is_some_and(|x| x == "csv")
+                        && std::fs::read_to_string(p).is_ok_and(|t| t.contains(",landing,"))
+                })
+        })
+        .expect("the flight log, closed");
+    let out = std::process::Command::new(common::BIN)
+        .args(["identify", log.to_str().unwrap(), "--json"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let m = &v["groups"][0]["model"];
+    println!("the mock lab's lag plant identified: {m}");
+    assert!((m["tau_s"].as_f64().unwrap() - 0.3).abs() <= 0.03, "{m}");
+    assert!((m["gain"].as_f64().unwrap() - 0.8).abs() <= 0.08, "{m}");
+}

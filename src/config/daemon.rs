@@ -175,6 +175,10 @@ pub struct MockConfig {
     pub position_source: PositionSource,
     /// A static obstacle: centre (NED, m) and radius (m).
     pub obstacle: Option<([f64; 3], f64)>,
+    /// `[mock.plant]`: what the mock vehicles fly, one of the simulator's plants with its
+    /// parameters (`kind`, `[mock.plant.lag]` …, as `fieldpilot sim`'s `[plant]`); the
+    /// quadrotor by default.
+    pub plant: crate::sim::plant::PlantParams,
 }
 
 impl Default for MockConfig {
@@ -186,6 +190,7 @@ impl Default for MockConfig {
             wand_path: WandPath::Rectangle,
             position_source: PositionSource::External,
             obstacle: Some(([-1.5, 1.5, -1.0], 0.15)),
+            plant: crate::mock::vehicle::VehicleConfig::new(Flavour::Px4).plant,
         }
     }
 }
@@ -416,10 +421,19 @@ impl DaemonConfig {
         w
     }
 
+    /// `[mock.plant]`, its keys named under `mock.`.
+    fn check_mock(&self) -> Result<(), ParamError> {
+        self.mock
+            .plant
+            .validate()
+            .map_err(|e| ParamError::new(format!("mock.{}", e.key), e.message.clone()))
+    }
+
     pub fn validate(&self) -> Result<(), ParamError> {
         self.check_loop()?;
         self.mocap.validate()?;
         self.record.validate()?;
+        self.check_mock()?;
         // No [[vehicles]] is a daemon of the world alone (a mocap bridge, a rig check): the
         // world, the page, the API and the metrics, nothing to fly.
         for (i, v) in self.vehicles.iter().enumerate() {
