@@ -648,12 +648,17 @@ struct RunArgs {
     tlog: bool,
 }
 
-fn run_tune(log: &std::path::Path, json: bool) -> anyhow::Result<()> {
-    let logs = if log.extension().is_some_and(|e| e == "mcap") {
-        export_csv(log, None)?
+/// A flight log, or each flight of a recording as the flight log `export csv` writes beside it.
+fn flight_logs_of(log: &std::path::Path) -> anyhow::Result<Vec<PathBuf>> {
+    if log.extension().is_some_and(|e| e == "mcap") {
+        export_csv(log, None)
     } else {
-        vec![log.to_path_buf()]
-    };
+        Ok(vec![log.to_path_buf()])
+    }
+}
+
+fn run_tune(log: &std::path::Path, json: bool) -> anyhow::Result<()> {
+    let logs = flight_logs_of(log)?;
     let mut any = false;
     for l in &logs {
         // A flight log is named VEHICLE-TAKEOFFTIME.csv.
@@ -710,11 +715,7 @@ fn run_tune(log: &std::path::Path, json: bool) -> anyhow::Result<()> {
 }
 
 fn run_identify(log: &std::path::Path, json: bool) -> anyhow::Result<()> {
-    let logs = if log.extension().is_some_and(|e| e == "mcap") {
-        export_csv(log, None)?
-    } else {
-        vec![log.to_path_buf()]
-    };
+    let logs = flight_logs_of(log)?;
     let mut any = false;
     for l in &logs {
         let groups = fieldpilot::tune::identify_log(l)?;

@@ -7,6 +7,7 @@
 mod common;
 
 use common::{dist, take_off, Daemon, Sample};
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 /// The demo config with the wand and the obstacle changed.
@@ -754,14 +755,13 @@ fn a_decimating_loop_times_its_reaction_from_the_first_frame_it_skipped() {
     );
 }
 
-/// The waypoint flight's own log identifies the mock's velocity loop: `fieldpilot identify LOG`
-/// fits the horizontal response (the mock PX4 flies its quadrotor plant, whose cascaded loops
-/// are close to a lag with dead time), says why the vertical one (a level flight: no vertical
-/// setpoints to speak of) is not identified, and draws the measured against the modelled.
-#[test]
-fn identify_and_tune_from_the_mock_vehicles_flight_log() {
-    let logs = common::fresh_dir("identify-logs");
-    let path = common::temp_file("identify.toml", &lab(0.0, "rectangle", FAR, ""));
+/// A daemon on `config` writing flight logs into a fresh directory `name` takes off, flies the
+/// waypoints `offsets` (north, east from the take-off point, 1 m up; each reached within
+/// `reach` m, no failsafe on the way), lands; the closed flight log and the seconds from the
+/// track request to the last waypoint.
+fn fly_logged(name: &str, config: &str, offsets: &[[f64; 2]], reach: f64) -> (PathBuf, f64) {
+    let logs = common::fresh_dir(name);
+    let path = common::temp_file(&format!("{name}.toml"), config);
     let d = Daemon::start(
         &[
             "--config",
@@ -774,24 +774,25 @@ fn identify_and_tune_from_the_mock_vehicles_flight_log() {
     let mut ev = d.events();
     let up = take_off(&d, &mut ev, "drone1", 1.0);
     let p = up.pos("drone1").unwrap();
-    let points = [
-        [p[0] + 1.5, p[1], -1.0],
-        [p[0] + 1.5, p[1] + 1.0, -1.0],
-        [p[0], p[1], -1.0],
-    ];
+    let points: Vec<[f64; 3]> = offsets
+        .iter()
+        .map(|o| [p[0] + o[0], p[1] + o[1], -1.0])
+        .collect();
     let body = format!(
         r#"{{"target": {{"waypoints": {}, "dwell_s": 1.0, "loop": false}}}}"#,
         serde_json::to_string(&points).unwrap()
     );
     track(&d, &body);
+    let t0 = Instant::now();
     for (i, wp) in points.iter().enumerate() {
         ev.until(
-            &format!("waypoint {}", i + 1),
-            30.0,
-            |_| {},
-            |s| s.pos("drone1").is_some_and(|q| dist(q, *wp) < 0.1),
+            &format!("{name}: waypoint {}", i + 1),
+            40.0,
+            |s| assert!(s.vehicle("drone1")["failsafe"].is_null(), "{s:?}"),
+            |s| s.pos("drone1").is_some_and(|q| dist(q, *wp) < reach),
         );
     }
+    let took = t0.elapsed().as_secs_f64();
     post(&d, "/vehicles/drone1/land", "{}");
     ev.mode("drone1", "landed", 30.0);
     let log = (0..50)
@@ -806,12 +807,35 @@ fn identify_and_tune_from_the_mock_vehicles_flight_log() {
                 })
         })
         .expect("the flight log, closed");
+    (log, took)
+}
+
+/// `fieldpilot ARGS…`, which must succeed: its standard output.
+fn run_ok(args: &[&str]) -> String {
     let out = std::process::Command::new(common::BIN)
-        .args(["identify", log.to_str().unwrap(), "--json"])
+        .args(args)
         .output()
         .unwrap();
-    assert!(out.status.success(), "{out:?}");
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(out.status.success(), "{args:?}: {out:?}");
+    String::from_utf8_lossy(&out.stdout).to_string()
+}
+
+/// `fieldpilot identify LOG --json`.
+fn identify_json(log: &std::path::Path) -> serde_json::Value {
+    serde_json::from_str(&run_ok(&["identify", log.to_str().unwrap(), "--json"])).unwrap()
+}
+
+/// The three waypoints the identification flights fly: 1.5 m north, 1 m east, back.
+const LEGS: [[f64; 2]; 3] = [[1.5, 0.0], [1.5, 1.0], [0.0, 0.0]];
+
+/// The waypoint flight's own log identifies the mock's velocity loop: `fieldpilot identify LOG`
+/// fits the horizontal response (the mock PX4 flies its quadrotor plant, whose cascaded loops
+/// are close to a lag with dead time), says why the vertical one (a level flight: no vertical
+/// setpoints to speak of) is not identified, and draws the measured against the modelled.
+#[test]
+fn identify_and_tune_from_the_mock_vehicles_flight_log() {
+    let (log, _) = fly_logged("identify-logs", &lab(0.0, "rectangle", FAR, ""), &LEGS, 0.1);
+    let v = identify_json(&log);
     println!("identify: {v}");
     let h = &v["groups"][0];
     assert_eq!(h["group"], "horizontal");
@@ -836,21 +860,12 @@ fn identify_and_tune_from_the_mock_vehicles_flight_log() {
         "{vz}"
     );
     // The text form says the same.
-    let out = std::process::Command::new(common::BIN)
-        .args(["identify", log.to_str().unwrap()])
-        .output()
-        .unwrap();
-    let text = String::from_utf8_lossy(&out.stdout);
+    let text = run_ok(&["identify", log.to_str().unwrap()]);
     assert!(text.contains("horizontal") && text.contains("τ "), "{text}");
     assert!(text.contains("vertical   not identified"), "{text}");
     // `fieldpilot tune LOG`: the gains for that model, as the vehicle's tables whole (the
     // flown values kept, the tuned ones marked); with them the configuration still checks.
-    let out = std::process::Command::new(common::BIN)
-        .args(["tune", log.to_str().unwrap()])
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{out:?}");
-    let snippet = String::from_utf8_lossy(&out.stdout).to_string();
+    let snippet = run_ok(&["tune", log.to_str().unwrap()]);
     println!("tune:\n{snippet}");
     for k in ["lambda1", "damping_ratio", "lag_s", "plant_gain"] {
         assert!(
@@ -868,11 +883,7 @@ fn identify_and_tune_from_the_mock_vehicles_flight_log() {
         "tuned.toml",
         &format!("{}{snippet}", lab(0.0, "rectangle", FAR, "")),
     );
-    let check = std::process::Command::new(common::BIN)
-        .args(["config", "check", tuned.to_str().unwrap()])
-        .output()
-        .unwrap();
-    assert!(check.status.success(), "{check:?}");
+    run_ok(&["config", "check", tuned.to_str().unwrap()]);
 }
 
 /// The mock flying one of the simulator's plants (`mock --plant-config`: a lag of 0.3 s with
@@ -902,64 +913,8 @@ fn a_lag_plant_on_the_mock_is_identified_tuned_and_flown_again() {
     .replace("172.28.0.11:1510", &mock.natnet)
     .replace("172.28.0.11:14540", &mock.links[0])
     .replace("0.0.0.0:0", "127.0.0.1:0");
-    let fly = |name: &str, cfg: &str| -> (std::path::PathBuf, f64) {
-        let logs = common::fresh_dir(name);
-        let path = common::temp_file(&format!("{name}.toml"), cfg);
-        let d = Daemon::start(
-            &[
-                "--config",
-                path.to_str().unwrap(),
-                "--log-dir",
-                logs.to_str().unwrap(),
-            ],
-            None,
-        );
-        let mut ev = d.events();
-        let up = take_off(&d, &mut ev, "drone1", 1.0);
-        let p = up.pos("drone1").unwrap();
-        let points = [
-            [p[0] + 1.5, p[1], -1.0],
-            [p[0] + 1.5, p[1] + 1.0, -1.0],
-            [p[0], p[1], -1.0],
-        ];
-        let body = format!(
-            r#"{{"target": {{"waypoints": {}, "dwell_s": 1.0, "loop": false}}}}"#,
-            serde_json::to_string(&points).unwrap()
-        );
-        post(&d, "/vehicles/drone1/track", &body);
-        let t0 = Instant::now();
-        for (i, wp) in points.iter().enumerate() {
-            ev.until(
-                &format!("{name}: waypoint {}", i + 1),
-                30.0,
-                |s| assert!(s.vehicle("drone1")["failsafe"].is_null(), "{s:?}"),
-                |s| s.pos("drone1").is_some_and(|q| dist(q, *wp) < 0.15),
-            );
-        }
-        let took = t0.elapsed().as_secs_f64();
-        post(&d, "/vehicles/drone1/land", "{}");
-        ev.mode("drone1", "landed", 30.0);
-        let log = (0..50)
-            .find_map(|_| {
-                std::thread::sleep(Duration::from_millis(100));
-                std::fs::read_dir(&logs)
-                    .ok()?
-                    .filter_map(|e| e.ok().map(|e| e.path()))
-                    .find(|p| {
-                        p.extension().is_some_and(|x| x == "csv")
-                            && std::fs::read_to_string(p).is_ok_and(|t| t.contains(",landing,"))
-                    })
-            })
-            .expect("the flight log, closed");
-        (log, took)
-    };
-    let (log, took) = fly("lag-plant-default", &base);
-    let out = std::process::Command::new(common::BIN)
-        .args(["identify", log.to_str().unwrap(), "--json"])
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{out:?}");
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let (log, took) = fly_logged("lag-plant-default", &base, &LEGS, 0.15);
+    let v = identify_json(&log);
     let m = &v["groups"][0]["model"];
     println!("the lag plant identified through the link: {m}");
     let (tau, dead, gain) = (
@@ -970,13 +925,8 @@ fn a_lag_plant_on_the_mock_is_identified_tuned_and_flown_again() {
     assert!((tau - 0.3).abs() <= 0.03, "τ {m}");
     assert!((gain - 0.8).abs() <= 0.08, "K {m}");
     assert!((0.04..0.3).contains(&dead), "θ {m}");
-    let out = std::process::Command::new(common::BIN)
-        .args(["tune", log.to_str().unwrap()])
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{out:?}");
-    let snippet = String::from_utf8_lossy(&out.stdout).to_string();
-    let (_, tuned_took) = fly("lag-plant-tuned", &format!("{base}{snippet}"));
+    let snippet = run_ok(&["tune", log.to_str().unwrap()]);
+    let (_, tuned_took) = fly_logged("lag-plant-tuned", &format!("{base}{snippet}"), &LEGS, 0.15);
     println!(
         "three waypoints: {took:.2} s with the default gains, {tuned_took:.2} s tuned\n{snippet}"
     );
@@ -1009,54 +959,13 @@ fn the_mock_lab_flies_the_plant_of_its_configuration() {
     assert!(!check.status.success());
     let err = String::from_utf8_lossy(&check.stderr);
     assert!(err.contains("mock.plant.lag.tau_s"), "{err}");
-    let logs = common::fresh_dir("mock-plant-logs");
-    let path = common::temp_file("mock-plant.toml", &lab(0.0, "rectangle", FAR, plant));
-    let d = Daemon::start(
-        &[
-            "--config",
-            path.to_str().unwrap(),
-            "--log-dir",
-            logs.to_str().unwrap(),
-        ],
-        None,
+    let (log, _) = fly_logged(
+        "mock-plant-logs",
+        &lab(0.0, "rectangle", FAR, plant),
+        &[[1.5, 0.0], [0.0, 0.0]],
+        0.15,
     );
-    let mut ev = d.events();
-    let up = take_off(&d, &mut ev, "drone1", 1.0);
-    let p = up.pos("drone1").unwrap();
-    let points = [[p[0] + 1.5, p[1], -1.0], [p[0], p[1], -1.0]];
-    let body = format!(
-        r#"{{"target": {{"waypoints": {}, "dwell_s": 1.0, "loop": false}}}}"#,
-        serde_json::to_string(&points).unwrap()
-    );
-    track(&d, &body);
-    for (i, wp) in points.iter().enumerate() {
-        ev.until(
-            &format!("waypoint {}", i + 1),
-            40.0,
-            |_| {},
-            |s| s.pos("drone1").is_some_and(|q| dist(q, *wp) < 0.15),
-        );
-    }
-    post(&d, "/vehicles/drone1/land", "{}");
-    ev.mode("drone1", "landed", 30.0);
-    let log = (0..50)
-        .find_map(|_| {
-            std::thread::sleep(Duration::from_millis(100));
-            std::fs::read_dir(&logs)
-                .ok()?
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .find(|p| {
-                    p.extension().is_some_and(|x| x == "csv")
-                        && std::fs::read_to_string(p).is_ok_and(|t| t.contains(",landing,"))
-                })
-        })
-        .expect("the flight log, closed");
-    let out = std::process::Command::new(common::BIN)
-        .args(["identify", log.to_str().unwrap(), "--json"])
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{out:?}");
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = identify_json(&log);
     let m = &v["groups"][0]["model"];
     println!("the mock lab's lag plant identified: {m}");
     assert!((m["tau_s"].as_f64().unwrap() - 0.3).abs() <= 0.03, "{m}");
