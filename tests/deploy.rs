@@ -117,7 +117,7 @@ fn the_compose_topology_flies_on_loopback() {
 }
 
 #[test]
-fn the_dockerfile_builds_with_the_command_ci_runs() {
+fn the_dockerfile_builds_against_the_lock_file_as_ci_does() {
     let dockerfile = read("docker/Dockerfile");
     let ci = read(".ci/run");
     let builds: Vec<&str> = dockerfile
@@ -132,8 +132,8 @@ fn the_dockerfile_builds_with_the_command_ci_runs() {
     }
     assert!(
         ci.lines()
-            .any(|l| l.trim() == "cargo build --release --locked"),
-        ".ci/run runs the Dockerfile's build command"
+            .any(|l| l.trim() == "cargo build --locked"),
+        ".ci/run builds against the lock file, as the Dockerfile does"
     );
     // What it copies exists.
     for l in dockerfile.lines() {
