@@ -77,45 +77,71 @@ pub async fn start(
     }
     let token = cfg.api.resolve_token()?;
     let (notices, _) = tokio::sync::broadcast::channel(64);
-    Ok((
-        Running {
-            loop_realtime_priority,
-            mocap_read_waits: read_waits,
-            mocap_arrival_jitter: jitter,
-            fleet: std::sync::Arc::new(std::sync::Mutex::new(crate::api::FleetJson::new(
-                supervisor.status.clone(),
-            ))),
-            world_json: std::sync::Arc::new(std::sync::Mutex::new(crate::api::WorldJson::new(
-                world_rx.clone(),
-                supervisor.virtual_obstacles.subscribe(),
-            ))),
-            supervisor,
-            world: world_rx,
-            base,
-            lab: std::sync::Arc::new(lab_json(&cfg, token.is_some())),
-            token,
-            notices,
-            mock: mock_lab.map(std::sync::Arc::new),
-            rejections: Default::default(),
-            stopping: cancel.clone(),
-            guard: std::sync::Arc::new(crate::api::guard::Guard::new(
-                &cfg.api.allowed_hosts,
-                &cfg.api.allowed_origins,
-            )),
-            event_streams: Default::default(),
-            max_event_streams: cfg.api.max_event_streams,
-            requests_chan: recorder.as_ref().map(|r| {
-                r.channel(crate::record::Topic::json(
-                    "/api/requests",
-                    "fieldpilot.ApiRequest",
-                    crate::record::REQUEST_SCHEMA,
-                ))
-            }),
-            recorder,
-        },
-        mocks,
-        rig,
-    ))
+    let ros2_stats = cfg
+        .ros2
+        .enabled
+        .then(|| std::sync::Arc::new(crate::api::Ros2Stats::default()));
+    let running = Running {
+        loop_realtime_priority,
+        mocap_read_waits: read_waits,
+        mocap_arrival_jitter: jitter,
+        fleet: std::sync::Arc::new(std::sync::Mutex::new(crate::api::FleetJson::new(
+            supervisor.status.clone(),
+        ))),
+        world_json: std::sync::Arc::new(std::sync::Mutex::new(crate::api::WorldJson::new(
+            world_rx.clone(),
+            supervisor.virtual_obstacles.subscribe(),
+        ))),
+        supervisor,
+        world: world_rx,
+        base,
+        lab: std::sync::Arc::new(lab_json(&cfg, token.is_some())),
+        token,
+        notices,
+        mock: mock_lab.map(std::sync::Arc::new),
+        rejections: Default::default(),
+        stopping: cancel.clone(),
+        guard: std::sync::Arc::new(crate::api::guard::Guard::new(
+            &cfg.api.allowed_hosts,
+            &cfg.api.allowed_origins,
+        )),
+        event_streams: Default::default(),
+        max_event_streams: cfg.api.max_event_streams,
+        requests_chan: recorder.as_ref().map(|r| {
+            r.channel(crate::record::Topic::json(
+                "/api/requests",
+                "fieldpilot.ApiRequest",
+                crate::record::REQUEST_SCHEMA,
+            ))
+        }),
+        recorder,
+        ros2: ros2_stats.clone(),
+    };
+    if let Some(stats) = ros2_stats {
+        start_ros2(&cfg, &running, stats, &cancel)?;
+    }
+    Ok((running, mocks, rig))
+}
+
+/// The ROS 2 node (`[ros2] enabled`), on the API's state: its commands take the API's path.
+fn start_ros2(
+    cfg: &DaemonConfig,
+    running: &Running,
+    stats: std::sync::Arc<crate::api::Ros2Stats>,
+    cancel: &CancellationToken,
+) -> anyhow::Result<()> {
+    let vehicles: Vec<(String, String)> = cfg
+        .vehicles
+        .iter()
+        .map(|v| {
+            (
+                v.name.clone(),
+                v.body.clone().unwrap_or_else(|| v.name.clone()),
+            )
+        })
+        .collect();
+    crate::ros2::node::start(&cfg.ros2, &vehicles, running.clone(), stats, cancel.clone())?;
+    Ok(())
 }
 
 /// The in-process mock lab: a mock vehicle per `[[vehicles]]` entry on a free port (the entry's

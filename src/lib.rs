@@ -29,6 +29,8 @@
 //!   threads.
 //! - [`sim`]: plants (lag, ardrone, quadrotor), scenarios and the simulation runner behind
 //!   `fieldpilot sim`.
+//! - [`ros2`]: the daemon as a ROS 2 node (RustDDS): bodies, vehicles and diagnostics
+//!   published in REP 103's frames, goals and take-off/land/hover services taken.
 //! - [`tune`]: `fieldpilot identify`: a vehicle's velocity loop (a lag with dead time and gain,
 //!   per axis group) fitted from its flight log or recording.
 
@@ -47,6 +49,7 @@ pub mod openapi;
 pub mod plot;
 pub mod record;
 pub mod replay;
+pub mod ros2;
 pub mod sim;
 pub mod supervisor;
 pub mod sync;

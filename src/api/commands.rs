@@ -254,3 +254,86 @@ pub(super) async fn emergency_stop(
     }
     command(&st, &name, Operator::EmergencyStop).await
 }
+
+/// A refused command from outside HTTP: the status and error code the HTTP API would answer.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Refused {
+    pub status: u16,
+    pub code: &'static str,
+    pub message: String,
+}
+
+/// A command from outside HTTP (the ROS 2 node): the HTTP API's checks and state rules, and
+/// its logging, counting (`/metrics`), `rejected` event and recording (on `/api/requests`, the
+/// method naming the source, the path the topic or service it came on, `remote` the source).
+/// Answers the vehicle as `GET /vehicles/{name}` shows it.
+pub async fn external(
+    st: &Running,
+    source: &'static str,
+    path: &str,
+    vehicle: &str,
+    op: Operator,
+) -> Result<Value, Refused> {
+    let at = std::time::Instant::now();
+    let (what, body) = describe(&op);
+    let out = async {
+        if let Operator::Track(spec) = &op {
+            check_track(spec)?;
+        }
+        command(st, vehicle, op).await
+    }
+    .await;
+    let (status, response) = match &out {
+        Ok(Json(v)) => (200u16, v.clone()),
+        Err(e) => (
+            e.status.as_u16(),
+            json!({"error": e.code, "message": e.message}),
+        ),
+    };
+    if let Some(chan) = &st.requests_chan {
+        chan.log(
+            at,
+            crate::record::Payload::Json(json!({
+                "method": source.to_uppercase(), "path": path, "body": body.to_string(),
+                "status": status, "response": response.to_string(), "remote": source,
+            })),
+        );
+    }
+    match out {
+        Ok(Json(v)) => Ok(v),
+        Err(e) => {
+            tracing::warn!(
+                vehicle,
+                command = what,
+                source,
+                status,
+                error = e.code,
+                message = e.message,
+                "command rejected"
+            );
+            if let Ok(mut m) = st.rejections.lock() {
+                *m.entry(e.code.to_string()).or_insert(0) += 1;
+            }
+            let _ = st.notices.send(json!({
+                "vehicle": vehicle, "command": what, "status": status,
+                "error": e.code, "message": e.message, "source": source,
+            }));
+            Err(Refused {
+                status,
+                code: e.code,
+                message: e.message,
+            })
+        }
+    }
+}
+
+/// A command's name and its body as the HTTP API would take it (for the recording).
+fn describe(op: &Operator) -> (&'static str, Value) {
+    match op {
+        Operator::Takeoff { altitude_m } => ("takeoff", json!({ "altitude_m": altitude_m })),
+        Operator::Hover => ("hover", json!({})),
+        Operator::Land => ("land", json!({})),
+        Operator::EmergencyStop => ("emergency-stop", json!({"confirm": true})),
+        Operator::Track(spec) => ("track", serde_json::to_value(spec).unwrap_or(Value::Null)),
+    }
+}

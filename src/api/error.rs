@@ -12,9 +12,9 @@ use serde_json::json;
 /// An API error: status and JSON body (and, for the daemon's own passing states, when to try
 /// again).
 pub struct ApiError {
-    status: StatusCode,
-    code: &'static str,
-    message: String,
+    pub(super) status: StatusCode,
+    pub(super) code: &'static str,
+    pub(super) message: String,
     /// `Retry-After`, s: only on a 503 for a state of the daemon's own that passes by itself.
     retry_after_s: Option<u32>,
 }

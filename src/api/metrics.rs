@@ -65,6 +65,7 @@ pub(super) async fn metrics(State(st): State<Running>) -> impl IntoResponse {
     write_vehicle_metrics(&mut x, &st);
     write_loop_metrics(&mut x, &st);
     write_api_metrics(&mut x, &st);
+    write_ros2_metrics(&mut x, &st);
     write_mocap_metrics(&mut x, &st);
     (
         [(
@@ -329,6 +330,33 @@ fn write_api_metrics(x: &mut Exposition, st: &Running) {
         "open /events streams",
         st.event_streams.load(std::sync::atomic::Ordering::Relaxed),
     );
+}
+
+/// The ROS 2 node's counters (with `[ros2]` on).
+fn write_ros2_metrics(x: &mut Exposition, st: &Running) {
+    let Some(r) = &st.ros2 else {
+        return;
+    };
+    let n = |a: &std::sync::atomic::AtomicU64| a.load(std::sync::atomic::Ordering::Relaxed);
+    for (name, help, v) in [
+        ("fieldpilot_ros2_published_total", "ROS 2 samples written, all topics", n(&r.published)),
+        ("fieldpilot_ros2_publish_errors_total", "ROS 2 writes the DDS refused", n(&r.publish_errors)),
+        ("fieldpilot_ros2_goals_total", "goals from ROS 2 handed to the supervisor", n(&r.goals)),
+        (
+            "fieldpilot_ros2_goals_refused_total",
+            "goals from ROS 2 refused before the supervisor (another frame, not finite, out of range)",
+            n(&r.goals_refused),
+        ),
+        (
+            "fieldpilot_ros2_goals_superseded_total",
+            "goals from ROS 2 replaced by a newer one before they were applied",
+            n(&r.goals_superseded),
+        ),
+        ("fieldpilot_ros2_service_calls_total", "ROS 2 service calls answered", n(&r.service_calls)),
+        ("fieldpilot_ros2_service_refused_total", "ROS 2 service calls answered with success false", n(&r.service_refused)),
+    ] {
+        x.single(name, "counter", help, v);
+    }
 }
 
 /// The mocap source: frames, rate, latency, restarts, drops, rejections by reason.

@@ -34,7 +34,7 @@ pub(super) fn lab_schema() -> Value {
 
 /// Limits the handlers enforce, shared with the OpenAPI document.
 pub(super) const STANDOFF_MAX_M: f64 = 10.0;
-pub(super) const POINT_LIMIT_M: f64 = 100.0;
+pub const POINT_LIMIT_M: f64 = 100.0;
 pub(super) const OBSTACLE_RADIUS_MAX_M: f64 = 10.0;
 pub(super) const FAULT_DURATION_MAX_S: f64 = 60.0;
 

@@ -58,6 +58,26 @@ pub struct Running {
     pub mocap_arrival_jitter: std::sync::Arc<crate::timing::Samples>,
     /// The session recording (`None`: `[record] enabled = false`, or its thread did not start).
     pub recorder: Option<crate::record::Recorder>,
+    /// The ROS 2 node's counters (`None`: `[ros2]` is off).
+    pub ros2: Option<std::sync::Arc<Ros2Stats>>,
     /// Its `/api/requests` channel.
     pub requests_chan: Option<crate::record::Chan>,
+}
+
+/// What the ROS 2 node (`crate::ros2`) has done (`/metrics`: `fieldpilot_ros2_*`).
+#[derive(Debug, Default)]
+pub struct Ros2Stats {
+    /// Samples written, all topics.
+    pub published: std::sync::atomic::AtomicU64,
+    /// Writes the DDS refused (counted, logged at most once a second).
+    pub publish_errors: std::sync::atomic::AtomicU64,
+    /// Goals taken and handed to the supervisor.
+    pub goals: std::sync::atomic::AtomicU64,
+    /// Goals refused before the supervisor (another frame, not finite, out of range).
+    pub goals_refused: std::sync::atomic::AtomicU64,
+    /// Goals a newer one replaced while the vehicle's previous goal was being applied.
+    pub goals_superseded: std::sync::atomic::AtomicU64,
+    /// Service calls answered, and those among them refused.
+    pub service_calls: std::sync::atomic::AtomicU64,
+    pub service_refused: std::sync::atomic::AtomicU64,
 }

@@ -248,6 +248,8 @@ pub struct DaemonConfig {
     pub log_dir: Option<std::path::PathBuf>,
     /// The session recording (MCAP): on by default.
     pub record: crate::record::RecordConfig,
+    /// The ROS 2 node (off by default).
+    pub ros2: super::ros2::Ros2Config,
     /// The lab's box geofence, NED (m), shared by every vehicle: the controller brakes at its
     /// walls and a vehicle found outside it hovers at the nearest point inside.
     pub geofence: Option<Fence>,
@@ -268,6 +270,7 @@ impl Default for DaemonConfig {
             mock: MockConfig::default(),
             log_dir: None,
             record: crate::record::RecordConfig::default(),
+            ros2: super::ros2::Ros2Config::default(),
             geofence: None,
             waypoints: None,
         }
@@ -422,6 +425,25 @@ impl DaemonConfig {
     }
 
     /// `[mock.plant]`, its keys named under `mock.`.
+    /// `[ros2]`: its names as ROS 2 checks them, and each vehicle's name, which becomes a
+    /// namespace of its topics and services.
+    fn check_ros2(&self) -> Result<(), ParamError> {
+        self.ros2
+            .check()
+            .map_err(|(k, e)| ParamError::new(format!("ros2.{k}"), e))?;
+        if self.ros2.enabled {
+            for (i, v) in self.vehicles.iter().enumerate() {
+                super::ros2::check_token(&v.name).map_err(|e| {
+                    ParamError::new(
+                        format!("vehicles[{i}].name"),
+                        format!("with [ros2] enabled a vehicle's name is a ROS 2 name: {e}"),
+                    )
+                })?;
+            }
+        }
+        Ok(())
+    }
+
     fn check_mock(&self) -> Result<(), ParamError> {
         self.mock
             .plant
@@ -434,6 +456,7 @@ impl DaemonConfig {
         self.mocap.validate()?;
         self.record.validate()?;
         self.check_mock()?;
+        self.check_ros2()?;
         // No [[vehicles]] is a daemon of the world alone (a mocap bridge, a rig check): the
         // world, the page, the API and the metrics, nothing to fly.
         for (i, v) in self.vehicles.iter().enumerate() {

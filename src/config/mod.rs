@@ -8,6 +8,7 @@
 
 pub mod daemon;
 mod load;
+pub mod ros2;
 
 use crate::control::ParamError;
 use std::path::PathBuf;
