@@ -131,8 +131,7 @@ fn the_dockerfile_builds_against_the_lock_file_as_ci_does() {
         assert_eq!(b, "--release --locked", "Dockerfile: cargo build {b}");
     }
     assert!(
-        ci.lines()
-            .any(|l| l.trim() == "cargo build --locked"),
+        ci.lines().any(|l| l.trim() == "cargo build --locked"),
         ".ci/run builds against the lock file, as the Dockerfile does"
     );
     // What it copies exists.

@@ -17,25 +17,13 @@ mod common;
 
 use common::{http, Daemon, Events, Killed, MockLab, BIN};
 use serde_json::Value;
-use std::io::{BufRead, BufReader, Write as _};
+use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 const MULTICAST_GROUP: &str = "239.255.42.99";
-const IN_NETNS: &str = "FIELDPILOT_TEST_IN_NETNS";
-
-fn skip(test: &str, why: &str, mandatory_var: &str) {
-    if std::env::var(mandatory_var).as_deref() == Ok("1") {
-        panic!("{mandatory_var}=1 but {why}");
-    }
-    let _ = writeln!(
-        std::io::stderr(),
-        "\n*** SKIPPED tests/natnet_peers.rs {test}: {why}. Set {mandatory_var}=1 to make it \
-         mandatory (CI does). ***\n"
-    );
-}
 
 fn peer_python(test: &str) -> Option<PathBuf> {
     common::python_with(
@@ -224,60 +212,10 @@ fn reference_obstacle(rig: SocketAddr) -> [f64; 3] {
     })
 }
 
-/// Runs the named test of this file again inside a new user + network namespace, with its own
-/// loopback brought up for multicast. Returns true when the caller is the copy inside.
-fn inside_a_private_network_namespace(test: &str) -> bool {
-    if std::env::var_os(IN_NETNS).is_some() {
-        for args in [
-            &["link", "set", "lo", "up"][..],
-            &["link", "set", "lo", "multicast", "on"],
-            &["route", "add", "224.0.0.0/4", "dev", "lo"],
-        ] {
-            let s = Command::new("ip").args(args).status().expect("run ip");
-            assert!(s.success(), "ip {args:?} inside the namespace: {s}");
-        }
-        return true;
-    }
-    let can = Command::new("unshare")
-        .args(["-rn", "ip", "link", "set", "lo", "up"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .is_ok_and(|s| s.success());
-    if !can {
-        skip(
-            test,
-            "cannot create a private network namespace here (`unshare -rn` and `ip` from \
-             util-linux and iproute2, and unprivileged user namespaces or root)",
-            "FIELDPILOT_NETNS_TESTS",
-        );
-        return false;
-    }
-    let exe = std::env::current_exe().expect("the test binary");
-    let out = Command::new("unshare")
-        .arg("-rn")
-        .arg(exe)
-        .args(["--exact", test, "--nocapture", "--test-threads", "1"])
-        .env(IN_NETNS, "1")
-        .output()
-        .expect("run the test inside the namespace");
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let _ = writeln!(std::io::stderr(), "{text}");
-    assert!(
-        out.status.success() && text.contains("1 passed"),
-        "{test} inside the namespace failed"
-    );
-    false
-}
-
 #[test]
 fn natnet_multicast_in_a_private_network_namespace() {
     const TEST: &str = "natnet_multicast_in_a_private_network_namespace";
-    if !inside_a_private_network_namespace(TEST) {
+    if !common::inside_a_private_network_namespace("tests/natnet_peers.rs", TEST) {
         return;
     }
     // libmotioncapture parses frames without the NatNet 4.1 section sizes: the rig streams 4.0,

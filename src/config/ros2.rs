@@ -177,6 +177,29 @@ mod tests {
     }
 
     #[test]
+    fn the_daemon_configuration_names_the_bad_key() {
+        use crate::config::daemon::DaemonConfig;
+        let err = |toml: &str| match DaemonConfig::from_toml_str(toml) {
+            Ok(_) => panic!("accepted: {toml}"),
+            Err(e) => e.to_string(),
+        };
+        let e = err("[ros2]\nenabled = true\nnamespace = \"lab\"\n");
+        assert!(e.starts_with("ros2.namespace: "), "{e}");
+        let fleet = "[[vehicles]]\nname = \"drone-1\"\n[[mocap.world.bodies]]\nname = \"drone-1\"\nrole = \"vehicle\"\n";
+        let e = err(&format!("[ros2]\nenabled = true\n{fleet}"));
+        assert!(e.starts_with("vehicles[0].name: "), "{e}");
+        // Off, a vehicle's name need not be a ROS 2 name.
+        if let Err(e) = DaemonConfig::from_toml_str(fleet) {
+            panic!("{e}");
+        }
+        let c = DaemonConfig::from_toml_str("[ros2]\nenabled = true\ndomain_id = 7\n").unwrap();
+        assert_eq!(
+            (c.ros2.domain_id, c.ros2.node_name.as_str()),
+            (7, "fieldpilot")
+        );
+    }
+
+    #[test]
     fn body_names_become_tokens() {
         assert_eq!(token_of("wand"), "wand");
         assert_eq!(token_of("id:3"), "id_3");

@@ -593,3 +593,60 @@ pub fn wait_until(what: &str, secs: u64, poll: Duration, mut f: impl FnMut() -> 
         std::thread::sleep(poll);
     }
 }
+
+/// Set inside the copy of a test that runs in its own network namespace.
+const IN_NETNS: &str = "FIELDPILOT_TEST_IN_NETNS";
+
+/// Runs the named test of `file` (this test binary) again inside a new user + network namespace, with its own
+/// loopback brought up for multicast. Returns true when the caller is the copy inside.
+pub fn inside_a_private_network_namespace(file: &str, test: &str) -> bool {
+    if std::env::var_os(IN_NETNS).is_some() {
+        for args in [
+            &["link", "set", "lo", "up"][..],
+            &["link", "set", "lo", "multicast", "on"],
+            &["route", "add", "224.0.0.0/4", "dev", "lo"],
+        ] {
+            let s = Command::new("ip").args(args).status().expect("run ip");
+            assert!(s.success(), "ip {args:?} inside the namespace: {s}");
+        }
+        return true;
+    }
+    let can = Command::new("unshare")
+        .args(["-rn", "ip", "link", "set", "lo", "up"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !can {
+        let why = "cannot create a private network namespace here (`unshare -rn` and `ip` from \
+                   util-linux and iproute2, and unprivileged user namespaces or root)";
+        if std::env::var("FIELDPILOT_NETNS_TESTS").as_deref() == Ok("1") {
+            panic!("FIELDPILOT_NETNS_TESTS=1 but {why}");
+        }
+        let _ = writeln!(
+            std::io::stderr(),
+            "\n*** SKIPPED {file} {test}: {why}. Set FIELDPILOT_NETNS_TESTS=1 to make it \
+             mandatory (CI does). ***\n"
+        );
+        return false;
+    }
+    let exe = std::env::current_exe().expect("the test binary");
+    let out = Command::new("unshare")
+        .arg("-rn")
+        .arg(exe)
+        .args(["--exact", test, "--nocapture", "--test-threads", "1"])
+        .env(IN_NETNS, "1")
+        .output()
+        .expect("run the test inside the namespace");
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let _ = writeln!(std::io::stderr(), "{text}");
+    assert!(
+        out.status.success() && text.contains("1 passed"),
+        "{test} inside the namespace failed"
+    );
+    false
+}
