@@ -313,7 +313,7 @@ fn config_check_accepts_the_shipped_files_and_names_bad_keys() {
         "lab-qtm.toml",
         "lab-vicon-vrpn.toml",
         "docker-mock-lab.toml",
-        "ros2-bridge.toml",
+        "lab-ros2-bridge.toml",
     ] {
         let out = std::process::Command::new(env!("CARGO_BIN_EXE_fieldpilot"))
             .env_remove("FIELDPILOT_API_TOKEN")

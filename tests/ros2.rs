@@ -107,7 +107,7 @@ fn config(vehicles: bool) -> String {
     } else {
         demo.split("[[vehicles]]").next().unwrap().to_string()
     };
-    format!("{demo}\n[ros2]\nenabled = true\n")
+    format!("{demo}\n[ros2]\nenabled = true\ncommands = {vehicles}\n")
 }
 
 fn metric(d: &Daemon, name: &str) -> f64 {

@@ -18,6 +18,10 @@ pub struct Ros2Config {
     pub frame_id: String,
     /// History depth of every publisher and subscription (1–1000, default 10).
     pub qos_depth: u16,
+    /// Take goals and take-off/land/hover calls from ROS 2 (default false: publish only).
+    /// Anyone on the DDS domain can send them — DDS here has no authentication — so a lab
+    /// turns them on for a domain only its own computers share.
+    pub commands: bool,
     /// How the take-off service's height is chosen: this many metres above the floor
     /// (0.3–10, default 1.0).
     pub takeoff_altitude_m: f64,
@@ -43,6 +47,7 @@ impl Default for Ros2Config {
             node_name: "fieldpilot".into(),
             frame_id: "world".into(),
             qos_depth: 10,
+            commands: false,
             takeoff_altitude_m: 1.0,
             service_mapping: ServiceMapping::Cyclone,
         }
@@ -169,6 +174,10 @@ mod tests {
     fn topics_sit_under_the_node() {
         let mut c = Ros2Config::default();
         assert_eq!(c.prefix(), "/fieldpilot");
+        assert!(
+            !c.enabled && !c.commands,
+            "off, and publishing only, by default"
+        );
         c.namespace = "/lab".into();
         assert_eq!(c.prefix(), "/lab/fieldpilot");
         assert!(c.check().is_ok());

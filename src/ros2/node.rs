@@ -31,6 +31,9 @@ use std::sync::{mpsc, Arc};
 use std::time::{Duration, Instant};
 use tokio_util::sync::CancellationToken;
 
+/// The most samples taken from one reader in one pass of the node's loop.
+const TAKE_BUDGET: usize = 10_000;
+
 type Trigger = AService<msg::TriggerRequest, msg::TriggerResponse>;
 
 /// A `std_srvs/Trigger` request as rmw_cyclonedds lays it out: its header (the client's id and
@@ -164,7 +167,8 @@ struct VehicleIo {
     body: String,
     odom: Publisher<msg::Odometry>,
     setpoint: Publisher<msg::TwistStamped>,
-    goal: Subscription<msg::PoseStamped>,
+    /// `None` without `[ros2] commands`.
+    goal: Option<Subscription<msg::PoseStamped>>,
     goal_path: String,
     services: Vec<(Operator, String, TriggerServer)>,
     last_odom_t: f64,
@@ -256,7 +260,8 @@ pub fn start(
     tracing::info!(
         node = format!("{}", cfg.prefix()),
         domain_id = cfg.domain_id,
-        "ros2: the node is up"
+        commands = cfg.commands,
+        "ros2: the node is up (commands: goals and take-off/land/hover services, when true)"
     );
     Ok(thread)
 }
@@ -300,8 +305,48 @@ fn vehicle_io(
     qos: &QosPolicies,
 ) -> anyhow::Result<VehicleIo> {
     let ns = format!("{prefix}/{name}");
+    let (goal, services) = if cfg.commands {
+        let (g, s) = vehicle_commands(node, dp, cfg, &ns, qos)?;
+        (Some(g), s)
+    } else {
+        (None, Vec::new())
+    };
+    Ok(VehicleIo {
+        name: name.to_string(),
+        body: body.to_string(),
+        odom: publisher(node, &ns, "odom", ("nav_msgs", "Odometry"), qos)?,
+        setpoint: publisher(
+            node,
+            &ns,
+            "setpoint",
+            ("geometry_msgs", "TwistStamped"),
+            qos,
+        )?,
+        goal,
+        goal_path: format!("{ns}/goal"),
+        services,
+        last_odom_t: f64::NEG_INFINITY,
+        last_steps: 0,
+        goal_in_flight: false,
+        goal_pending: None,
+    })
+}
+
+type Commands = (
+    Subscription<msg::PoseStamped>,
+    Vec<(Operator, String, TriggerServer)>,
+);
+
+/// A vehicle's goal subscription and Trigger services (`[ros2] commands`).
+fn vehicle_commands(
+    node: &mut Node,
+    dp: &rustdds::DomainParticipant,
+    cfg: &Ros2Config,
+    ns: &str,
+    qos: &QosPolicies,
+) -> anyhow::Result<Commands> {
     let goal_name =
-        Name::new(&ns, "goal").map_err(|e| anyhow::anyhow!("ros2: topic {ns}/goal: {e:?}"))?;
+        Name::new(ns, "goal").map_err(|e| anyhow::anyhow!("ros2: topic {ns}/goal: {e:?}"))?;
     let goal_topic = node
         .create_topic(
             &goal_name,
@@ -327,7 +372,7 @@ fn vehicle_io(
         let server = match cfg.service_mapping {
             ServiceMapping::Cyclone => TriggerServer::cyclone(dp, &path, qos)?,
             ServiceMapping::Enhanced => {
-                let sname = Name::new(&ns, what)
+                let sname = Name::new(ns, what)
                     .map_err(|e| anyhow::anyhow!("ros2: service {path}: {e:?}"))?;
                 TriggerServer::Enhanced(
                     node.create_server::<Trigger>(
@@ -343,25 +388,7 @@ fn vehicle_io(
         };
         services.push((op, path, server));
     }
-    Ok(VehicleIo {
-        name: name.to_string(),
-        body: body.to_string(),
-        odom: publisher(node, &ns, "odom", ("nav_msgs", "Odometry"), qos)?,
-        setpoint: publisher(
-            node,
-            &ns,
-            "setpoint",
-            ("geometry_msgs", "TwistStamped"),
-            qos,
-        )?,
-        goal,
-        goal_path: format!("{ns}/goal"),
-        services,
-        last_odom_t: f64::NEG_INFINITY,
-        last_steps: 0,
-        goal_in_flight: false,
-        goal_pending: None,
-    })
+    Ok((goal, services))
 }
 
 fn unix_now() -> f64 {
@@ -613,9 +640,11 @@ impl NodeState {
         done: &mpsc::Sender<Done>,
     ) {
         for i in 0..self.vehicles.len() {
-            loop {
-                let taken = self.vehicles[i].goal.take();
-                let m = match taken {
+            // At most this many a pass (a reader that kept failing would never run dry).
+            let mut budget = TAKE_BUDGET;
+            while let Some(goal) = self.vehicles[i].goal.as_ref().filter(|_| budget > 0) {
+                budget -= 1;
+                let m = match goal.take() {
                     Ok(Some((m, _))) => m,
                     Ok(None) => break,
                     Err(e) => {
@@ -703,7 +732,7 @@ impl NodeState {
         let mut bad = 0u64;
         for (i, v) in self.vehicles.iter_mut().enumerate() {
             for (k, (op, path, server)) in v.services.iter_mut().enumerate() {
-                loop {
+                for _ in 0..TAKE_BUDGET {
                     let id = match server.next() {
                         Ok(Some(id)) => id,
                         Ok(None) => break,
