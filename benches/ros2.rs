@@ -4,7 +4,7 @@
 //! daemon's CPU (of one core) publishing 50 bodies at 240 Hz with `[ros2]` on, against off.
 //!
 //! Processes: the daemon (`fieldpilot run`, no vehicles: the mocap → ROS 2 bridge), the
-//! mocap sender and the Cyclone reader (each its own Python process, `benches/ros2_peer.py`).
+//! mocap sender and the Cyclone reader (each its own Python process, `benches/ros2_load.py`).
 //! Both stamp CLOCK_MONOTONIC; a sample is matched to its datagram by body b0's position,
 //! which moves 0.1 mm a frame. Runs inside a private network namespace it makes itself
 //! (`unshare -rn`: DDS discovery's multicast stays in it).
@@ -35,7 +35,7 @@ fn python() -> PathBuf {
 fn peer(py: &Path, args: &[&str]) -> (common::Killed, std::process::ChildStdout) {
     let mut c = Command::new(py)
         .arg(format!(
-            "{}/benches/ros2_peer.py",
+            "{}/benches/ros2_load.py",
             env!("CARGO_MANIFEST_DIR")
         ))
         .args(args)
@@ -188,14 +188,7 @@ fn floor(py: &Path, secs: f64, dir: &Path) -> Run {
 
 fn in_namespace() -> bool {
     if std::env::var_os(IN_NS).is_some() {
-        for args in [
-            &["link", "set", "lo", "up"][..],
-            &["link", "set", "lo", "multicast", "on"],
-            &["route", "add", "224.0.0.0/4", "dev", "lo"],
-        ] {
-            let s = Command::new("ip").args(args).status().expect("ip");
-            assert!(s.success(), "ip {args:?}");
-        }
+        common::loopback_with_multicast();
         return true;
     }
     let exe = std::env::current_exe().expect("this bench");

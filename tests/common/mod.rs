@@ -594,6 +594,19 @@ pub fn wait_until(what: &str, secs: u64, poll: Duration, mut f: impl FnMut() -> 
     }
 }
 
+/// Inside a new network namespace: its loopback up, with multicast on and a route for
+/// 224.0.0.0/4 (multicast mocap, DDS discovery).
+pub fn loopback_with_multicast() {
+    for args in [
+        &["link", "set", "lo", "up"][..],
+        &["link", "set", "lo", "multicast", "on"],
+        &["route", "add", "224.0.0.0/4", "dev", "lo"],
+    ] {
+        let s = Command::new("ip").args(args).status().expect("run ip");
+        assert!(s.success(), "ip {args:?} inside the namespace: {s}");
+    }
+}
+
 /// Set inside the copy of a test that runs in its own network namespace.
 const IN_NETNS: &str = "FIELDPILOT_TEST_IN_NETNS";
 
@@ -601,14 +614,7 @@ const IN_NETNS: &str = "FIELDPILOT_TEST_IN_NETNS";
 /// loopback brought up for multicast. Returns true when the caller is the copy inside.
 pub fn inside_a_private_network_namespace(file: &str, test: &str) -> bool {
     if std::env::var_os(IN_NETNS).is_some() {
-        for args in [
-            &["link", "set", "lo", "up"][..],
-            &["link", "set", "lo", "multicast", "on"],
-            &["route", "add", "224.0.0.0/4", "dev", "lo"],
-        ] {
-            let s = Command::new("ip").args(args).status().expect("run ip");
-            assert!(s.success(), "ip {args:?} inside the namespace: {s}");
-        }
+        loopback_with_multicast();
         return true;
     }
     let can = Command::new("unshare")

@@ -1,4 +1,4 @@
-"""The ROS 2 benchmark's outside processes (benches/ros2.rs), each its own process:
+"""The ROS 2 benchmark's outside processes (benches/ros2.rs; run as benches/ros2_load.py), each its own process:
 
   send ADDR HZ SECONDS BODIES OUT   fieldpilot-json datagrams to ADDR: body b0 moves by 0.1 mm a
                                     frame (its north coordinate is the frame number × 1e-4), the
@@ -12,50 +12,18 @@ Times are CLOCK_MONOTONIC (time.monotonic_ns), one clock for every process of th
 """
 
 import json
+import os
 import socket
 import sys
 import time
-from dataclasses import dataclass
 
 PRINT_READY = "ready"
 
 
 def cyclone_types():
-    from cyclonedds.idl import IdlStruct
-    from cyclonedds.idl.types import float64, int32, uint32
-
-    @dataclass
-    class Time(IdlStruct, typename="builtin_interfaces::msg::dds_::Time_"):
-        sec: int32
-        nanosec: uint32
-
-    @dataclass
-    class Header(IdlStruct, typename="std_msgs::msg::dds_::Header_"):
-        stamp: Time
-        frame_id: str
-
-    @dataclass
-    class Point(IdlStruct, typename="geometry_msgs::msg::dds_::Point_"):
-        x: float64
-        y: float64
-        z: float64
-
-    @dataclass
-    class Quaternion(IdlStruct, typename="geometry_msgs::msg::dds_::Quaternion_"):
-        x: float64
-        y: float64
-        z: float64
-        w: float64
-
-    @dataclass
-    class Pose(IdlStruct, typename="geometry_msgs::msg::dds_::Pose_"):
-        position: Point
-        orientation: Quaternion
-
-    @dataclass
-    class PoseStamped(IdlStruct, typename="geometry_msgs::msg::dds_::PoseStamped_"):
-        header: Header
-        pose: Pose
+    """The ROS 2 types, as the tests' Cyclone peer defines them (tests/peers/ros2_peer.py)."""
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests", "peers"))
+    from ros2_peer import Header, Point, Pose, PoseStamped, Quaternion, Time
 
     return Time, Header, Point, Quaternion, Pose, PoseStamped
 
