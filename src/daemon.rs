@@ -116,6 +116,7 @@ pub async fn start(
         }),
         recorder,
         ros2: ros2_stats.clone(),
+        identify: Default::default(),
     };
     if let Some(stats) = ros2_stats {
         start_ros2(&cfg, &running, stats, &cancel)?;

@@ -32,7 +32,8 @@
 //! - [`ros2`]: the daemon as a ROS 2 node (RustDDS): bodies, vehicles and diagnostics
 //!   published in REP 103's frames, goals and take-off/land/hover services taken.
 //! - [`tune`]: `fieldpilot identify`: a vehicle's velocity loop (a lag with dead time and gain,
-//!   per axis group) fitted from its flight log or recording.
+//!   per axis group) fitted from its flight log or recording, or from the in-flight manoeuvre
+//!   it plans; the gains derived from the model.
 
 pub mod api;
 pub mod config;

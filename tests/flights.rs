@@ -971,3 +971,82 @@ fn the_mock_lab_flies_the_plant_of_its_configuration() {
     assert!((m["tau_s"].as_f64().unwrap() - 0.3).abs() <= 0.03, "{m}");
     assert!((m["gain"].as_f64().unwrap() - 0.8).abs() <= 0.08, "{m}");
 }
+
+/// `POST /vehicles/drone1/identify` from hovering: the manoeuvre stays inside its box (every
+/// sample of the event stream), refuses a second start while it flies and a start when not
+/// hovering, and fits the mock's lag plant (τ 0.3 s, gain 0.8) from what it flew; the vehicle
+/// ends hovering at its hover point, and nothing was applied.
+#[test]
+fn the_identify_manoeuvre_flies_inside_its_box_and_fits_the_plant() {
+    let plant =
+        "[mock.plant]\nkind = \"lag\"\n[mock.plant.lag]\ntau_s = 0.3\ndelay_s = 0.04\ngain = 0.8\n";
+    let d = Daemon::with_config("identify-flight.toml", &lab(0.0, "rectangle", FAR, plant));
+    let mut ev = d.events();
+    let (code, e) = d.http("POST", "/vehicles/drone1/identify", Some(""));
+    assert_eq!(
+        (code, e["error"].as_str()),
+        (409, Some("wrong_state")),
+        "{e}"
+    );
+    common::take_off(&d, &mut ev, "drone1", 1.0);
+    let (code, e) = d.http("POST", "/vehicles/drone1/identify", Some(r#"{"box_m": 5}"#));
+    assert_eq!((code, e["error"].as_str()), (422, Some("invalid")), "{e}");
+    let (code, started) = d.http(
+        "POST",
+        "/vehicles/drone1/identify",
+        Some(r#"{"box_m": 0.4}"#),
+    );
+    assert_eq!(code, 202, "{started}");
+    assert_eq!(started["state"], "running");
+    let hover = common::vec3(&started["hover_ned"]).unwrap();
+    let (code, e) = d.http("POST", "/vehicles/drone1/identify", Some("{}"));
+    assert_eq!(
+        (code, e["error"].as_str()),
+        (409, Some("identify_running")),
+        "{e}"
+    );
+    let mut farthest: f64 = 0.0;
+    let start = Instant::now();
+    loop {
+        watch(&mut ev, 1.0, |s| {
+            if let Some(p) = s.pos("drone1") {
+                for i in 0..3 {
+                    farthest = farthest.max((p[i] - hover[i]).abs());
+                }
+            }
+        });
+        let (_, st) = d.http("GET", "/vehicles/drone1/identify", None);
+        if st["state"] != "running" {
+            break;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "still running: {st}"
+        );
+    }
+    let (_, r) = d.http("GET", "/vehicles/drone1/identify", None);
+    println!("identify in flight: {r}");
+    assert_eq!(r["state"], "done", "{r}");
+    assert!(farthest <= 0.4 + 0.25, "left the box: {farthest} m");
+    assert!(farthest >= 0.3, "barely moved: {farthest} m");
+    let m = &r["horizontal"]["identified"]["model"];
+    assert!((m["tau_s"].as_f64().unwrap() - 0.3).abs() <= 0.045, "{m}");
+    assert!((m["gain"].as_f64().unwrap() - 0.8).abs() <= 0.08, "{m}");
+    assert!(
+        r["horizontal"]["gains"]["lambda1"].as_f64().unwrap() > 0.0,
+        "{r}"
+    );
+    let mz = &r["vertical"]["identified"]["model"];
+    assert!((mz["tau_s"].as_f64().unwrap() - 0.3).abs() <= 0.045, "{mz}");
+    let s = ev.until(
+        "drone1 hovering at its hover point",
+        20.0,
+        |_| {},
+        |s| {
+            s.mode("drone1") == "hovering"
+                && s.pos("drone1")
+                    .is_some_and(|p| common::dist(p, hover) < 0.1)
+        },
+    );
+    assert_eq!(s.mode("drone1"), "hovering");
+}

@@ -11,6 +11,7 @@ mod error;
 mod events;
 mod faults;
 pub mod guard;
+mod identify;
 mod metrics;
 mod spec;
 mod state;
@@ -199,6 +200,10 @@ pub fn app(state: Running) -> Router {
         .route(
             "/api/v1/vehicles/{name}/emergency-stop",
             post(emergency_stop),
+        )
+        .route(
+            "/api/v1/vehicles/{name}/identify",
+            post(identify::start).get(identify::state),
         )
         .route_layer(axum::middleware::from_fn_with_state(
             state.clone(),

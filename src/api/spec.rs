@@ -51,6 +51,28 @@ pub(super) fn takeoff_request() -> Value {
     s
 }
 
+pub(super) fn identify_request() -> Value {
+    let mut s = super::identify::IdentifyBody::schema();
+    crate::openapi::bound(
+        &mut s,
+        "box_m",
+        Some(crate::tune::flight::BOX_MIN_M),
+        Some(crate::tune::flight::BOX_MAX_M),
+        false,
+    );
+    s
+}
+
+pub(super) fn identify_state() -> Value {
+    json!({"type": "object", "required": ["vehicle", "state"], "properties": {
+        "vehicle": {"type": "string"},
+        "state": {"type": "string", "enum": ["none", "running", "aborted", "done"]},
+        "reason": {"type": "string"}, "box_m": {"type": "number"}, "legs": {"type": "integer"},
+        "hover_ned": <[f64; 3]>::schema(), "duration_s": {"type": "number"},
+        "horizontal": {"type": "object"}, "vertical": {"type": "object"},
+    }})
+}
+
 pub(super) fn stop_request() -> Value {
     let mut s = StopBody::schema();
     s["properties"]["confirm"] = json!({"const": true});
@@ -184,6 +206,22 @@ fn vehicle_operations() -> Vec<crate::openapi::Operation> {
             request: Some(stop_request),
             reply: J(200, schema_of::<VehicleView>),
             errors: cmd,
+        },
+        Op {
+            method: "post",
+            path: "/vehicles/{name}/identify",
+            summary: "from hovering, fly the identification manoeuvre inside a box and fit the vehicle's velocity loop (an empty body, or {\"box_m\": 0.2 to 1}); answers 202 at once, GET for the result",
+            request: Some(identify_request),
+            reply: J(202, identify_state),
+            errors: &[404, 409, 422],
+        },
+        Op {
+            method: "get",
+            path: "/vehicles/{name}/identify",
+            summary: "the identification's state: none, running, aborted (with the reason) or done (each axis group's model and the gains derived from it)",
+            request: None,
+            reply: J(200, identify_state),
+            errors: &[404],
         },
     ]
 }

@@ -58,6 +58,10 @@ pub struct Running {
     pub mocap_arrival_jitter: std::sync::Arc<crate::timing::Samples>,
     /// The session recording (`None`: `[record] enabled = false`, or its thread did not start).
     pub recorder: Option<crate::record::Recorder>,
+    /// Each vehicle's in-flight identification: running, or its last answer
+    /// (`POST/GET /vehicles/{name}/identify`).
+    pub identify:
+        std::sync::Arc<std::sync::Mutex<std::collections::BTreeMap<String, serde_json::Value>>>,
     /// The ROS 2 node's counters (`None`: `[ros2]` is off).
     pub ros2: Option<std::sync::Arc<Ros2Stats>>,
     /// Its `/api/requests` channel.

@@ -2,6 +2,7 @@
 //! ([`identify`]), read from a flight log ([`data`]); `fieldpilot identify` ([`identify_log`]).
 
 pub mod data;
+pub mod flight;
 pub mod gains;
 pub mod identify;
 
