@@ -35,6 +35,9 @@
 //! the daemon: a step on every frame, up to 250 Hz) — the default configuration at 100 Hz is
 //! `FIELDPILOT_BENCH_MOCAP_HZ=100 FIELDPILOT_BENCH_RATE_HZ=default`;
 //! `FIELDPILOT_BENCH_RECORD=0` turns the session recording off (`[record] enabled = false`);
+//! `FIELDPILOT_BENCH_ROS2=1` turns the ROS 2 node on (`[ros2] enabled = true`: every body and
+//! vehicle published) — DDS discovery multicasts on every interface, so the bench then refuses
+//! to run outside a private network namespace (`unshare -rn`, docs/performance.md);
 //! `FIELDPILOT_BENCH_SHARED_PORT=1` puts every vehicle on one ground-station port (the daemon's
 //! `udpin`, each vehicle's own `target_system`; the mock vehicles report to it, as drones behind
 //! a router do; at most 255 vehicles, one MAVLink network). Targets (issue
@@ -172,6 +175,17 @@ fn below_the_daemon(pid: u32) -> bool {
         .is_ok_and(|s| s.success())
 }
 
+/// Whether loopback is this process's network namespace's only interface (`/proc/net/dev`,
+/// which, unlike `/sys/class/net`, follows the namespace without a remount).
+fn only_loopback() -> bool {
+    std::fs::read_to_string("/proc/net/dev").is_ok_and(|t| {
+        t.lines()
+            .skip(2)
+            .filter_map(|l| l.split(':').next())
+            .all(|name| name.trim() == "lo")
+    })
+}
+
 fn run(n: usize, window_s: f64) {
     let dir = std::env::temp_dir().join(format!("fieldpilot-swarm-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -237,6 +251,14 @@ fn run(n: usize, window_s: f64) {
         ));
     }
     cfg.push_str(common::record_table_from_env());
+    if std::env::var("FIELDPILOT_BENCH_ROS2").is_ok_and(|v| v == "1") {
+        assert!(
+            only_loopback(),
+            "FIELDPILOT_BENCH_ROS2=1 outside a private network namespace: DDS discovery would \
+             multicast on this machine's interfaces (run it under `unshare -rn`)"
+        );
+        cfg.push_str("\n[ros2]\nenabled = true\n");
+    }
     let path = dir.join(format!("swarm-{n}.toml"));
     std::fs::write(&path, cfg).unwrap();
     // The daemon logs warnings only (to stderr), unless FIELDPILOT_LOG says otherwise.
