@@ -31,6 +31,9 @@ use std::sync::{mpsc, Arc};
 use std::time::{Duration, Instant};
 use tokio_util::sync::CancellationToken;
 
+/// `/tf`'s history depth at least (tf2's convention).
+const TF_DEPTH: u16 = 100;
+
 /// The most samples taken from one reader in one pass of the node's loop.
 const TAKE_BUDGET: usize = 10_000;
 
@@ -210,7 +213,14 @@ pub fn start(
         .map_err(|e| anyhow::anyhow!("ros2: cannot make the node: {e:?}"))?;
     let qos = qos(cfg.qos_depth);
     let prefix = cfg.prefix();
-    let tf = publisher(&mut node, "/", "tf", ("tf2_msgs", "TFMessage"), &qos)?;
+    // `/tf` is reliable, volatile, depth 100 by convention (tf2's own broadcaster).
+    let tf = publisher(
+        &mut node,
+        "/",
+        "tf",
+        ("tf2_msgs", "TFMessage"),
+        &self::qos(cfg.qos_depth.max(TF_DEPTH)),
+    )?;
     let diagnostics = publisher(
         &mut node,
         "/",
