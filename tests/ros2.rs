@@ -110,6 +110,16 @@ fn config(vehicles: bool) -> String {
     format!("{demo}\n[ros2]\nenabled = true\ncommands = {vehicles}\n")
 }
 
+/// A body of `GET /world`, by name.
+fn world_body(d: &Daemon, name: &str) -> Value {
+    let (_, world) = d.http("GET", "/world", None);
+    world["bodies"]
+        .as_array()
+        .and_then(|a| a.iter().find(|b| b["name"] == name))
+        .unwrap_or_else(|| panic!("no {name} in {world}"))
+        .clone()
+}
+
 fn metric(d: &Daemon, name: &str) -> f64 {
     let (code, text) = common::http_text(&d.addr, "GET", "/api/v1/metrics", None);
     assert_eq!(code, 200);
@@ -159,14 +169,7 @@ fn a_cyclone_dds_peer_reads_the_lab_and_flies_the_mock_vehicle_from_ros_2() {
         "/diagnostics",
     ];
     let r = peer.read_until_matched(&topics, 2.0);
-    let (_, world) = d.http("GET", "/world", None);
-    let wand = world["bodies"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|b| b["name"] == "wand")
-        .unwrap()
-        .clone();
+    let wand = world_body(&d, "wand");
     let p = common::vec3(&wand["position_ned"]).unwrap();
     let pose = &r["last"]["bodies/wand/pose"];
     assert!(close(&pose["position"], enu(p), 1e-6), "{pose} vs {wand}");
@@ -315,17 +318,11 @@ fn a_mocap_only_daemon_is_a_ros_2_bridge() {
     let d = Daemon::with_config("ros2-bridge.toml", &config(false));
     let mut peer = Peer::start(&py, &["-", "wand", "obstacle1"]);
     let r = peer.read_until_matched(&["bodies/wand/pose", "bodies/obstacle1/pose", "/tf"], 2.0);
-    let (_, world) = d.http("GET", "/world", None);
     for (topic, name) in [
         ("bodies/wand/pose", "wand"),
         ("bodies/obstacle1/pose", "obstacle1"),
     ] {
-        let b = world["bodies"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .find(|b| b["name"] == name)
-            .unwrap();
+        let b = world_body(&d, name);
         let p = common::vec3(&b["position_ned"]).unwrap();
         assert!(
             close(&r["last"][topic]["position"], enu(p), 1e-6),
