@@ -427,6 +427,13 @@ impl RateLimit {
     }
 }
 
+/// What a vehicle's setpoint topic needs of its status.
+struct StepCopy {
+    name: std::sync::Arc<str>,
+    control_steps: u64,
+    setpoint: Option<Vec3>,
+}
+
 /// A body as copied out of the world (the borrow is released before anything is sent).
 struct BodyCopy {
     key: String,
@@ -474,10 +481,22 @@ impl NodeState {
             }
             let bodies = copy_bodies(&mut world);
             self.publish_bodies(&bodies);
-            let status: Vec<VehicleStatus> = status_rx.borrow_and_update().clone();
-            self.publish_vehicles(&bodies, &status);
+            // The loop publishes its status every step and waits for readers to let go: only
+            // what the setpoints need is copied here (a name is a reference count), the whole
+            // status once a second for the diagnostics.
+            let steps: Vec<StepCopy> = status_rx
+                .borrow_and_update()
+                .iter()
+                .map(|s| StepCopy {
+                    name: s.name.clone(),
+                    control_steps: s.control_steps,
+                    setpoint: s.setpoint,
+                })
+                .collect();
+            self.publish_vehicles(&bodies, &steps);
             if Instant::now() >= next_diag {
                 next_diag += Duration::from_secs(1);
+                let status: Vec<VehicleStatus> = status_rx.borrow().clone();
                 self.publish_diagnostics(&status);
             }
             while let Ok(d) = done_rx.try_recv() {
@@ -574,7 +593,7 @@ impl NodeState {
         }
     }
 
-    fn publish_vehicles(&mut self, bodies: &[BodyCopy], status: &[VehicleStatus]) {
+    fn publish_vehicles(&mut self, bodies: &[BodyCopy], status: &[StepCopy]) {
         let now_s = unix_now() - self.wall_at_base;
         let mut results = Vec::new();
         for v in &mut self.vehicles {
