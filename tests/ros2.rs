@@ -209,19 +209,47 @@ fn a_cyclone_dds_peer_reads_the_lab_and_flies_the_mock_vehicle_from_ros_2() {
     assert_eq!(diag["values"]["mode"], "landed", "{diag}");
     assert_eq!(diag["values"]["connected"], "true", "{diag}");
 
+    node_lists_every_endpoint_the_peer_matched(&mut peer);
+    fly_from_ros_2(&d, &mut ev, &mut peer);
+}
+
+/// `ros_discovery_info` names the node `/fieldpilot`, and lists as its own every endpoint of the
+/// daemon that the peer's readers and writers matched: the topics' writers, the goal's reader,
+/// each service's request reader and reply writer (what `ros2 node info` shows).
+fn node_lists_every_endpoint_the_peer_matched(peer: &mut Peer) {
     let nodes = peer.ask("discovery", 30);
-    assert!(
-        nodes["nodes"]
+    let node = nodes["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|n| n["name"] == "fieldpilot" && n["namespace"] == "/")
+        .unwrap_or_else(|| panic!("no node /fieldpilot in ros_discovery_info: {nodes}"))
+        .clone();
+    let matched = peer.ask("matched", 30);
+    for (kind, expect) in [("writers", 8), ("readers", 4)] {
+        let listed: Vec<&str> = node[kind]
             .as_array()
             .unwrap()
             .iter()
-            .any(|n| n["name"] == "fieldpilot"
-                && n["namespace"] == "/"
-                && n["writers"].as_u64() >= Some(6)
-                && n["readers"].as_u64() >= Some(1)),
-        "{nodes}"
-    );
-    fly_from_ros_2(&d, &mut ev, &mut peer);
+            .map(|g| g.as_str().unwrap())
+            .collect();
+        let topics = matched[kind].as_object().unwrap();
+        assert!(topics.len() >= expect, "{kind}: {matched}");
+        for (topic, guids) in topics {
+            let guids = guids.as_array().unwrap();
+            assert!(
+                !guids.is_empty(),
+                "the daemon's {topic} not matched: {matched}"
+            );
+            for g in guids {
+                let g = g.as_str().unwrap();
+                assert!(
+                    listed.contains(&g),
+                    "the daemon's {kind} {g} on {topic} is not in the node's list {listed:?}"
+                );
+            }
+        }
+    }
 }
 
 /// Take-off, a goal, a refused second take-off, bad goals, a flood, land: all from ROS 2.

@@ -63,16 +63,12 @@ struct CycloneTriggerReply {
 /// matches the header's id it sent, so its replies would never reach a ROS 2 client
 /// (ros2-client 0.10 `service/wrappers.rs`, "This seems to be completely wrong"). With
 /// `enhanced`, ros2-client's server (the sample identity in the inline QoS, as Fast DDS).
+/// The reader and writer are the node's (made through it), so `ros_discovery_info` lists them
+/// with the node's topics, as rmw lists a service's.
 enum TriggerServer {
     Cyclone {
-        requests: rustdds::no_key::DataReader<
-            CycloneTriggerRequest,
-            rustdds::serialization::CDRDeserializerAdapter<CycloneTriggerRequest>,
-        >,
-        replies: rustdds::no_key::DataWriter<
-            CycloneTriggerReply,
-            rustdds::serialization::CDRSerializerAdapter<CycloneTriggerReply>,
-        >,
+        requests: Subscription<CycloneTriggerRequest>,
+        replies: Publisher<CycloneTriggerReply>,
     },
     Enhanced(Server<Trigger>),
 }
@@ -85,6 +81,7 @@ enum CallId {
 
 impl TriggerServer {
     fn cyclone(
+        node: &mut Node,
         dp: &rustdds::DomainParticipant,
         topic: &str,
         qos: &QosPolicies,
@@ -108,14 +105,12 @@ impl TriggerServer {
                 rustdds::TopicKind::NoKey,
             )
             .map_err(|x| e("reply topic", x))?;
-        let sub = dp.create_subscriber(qos).map_err(|x| e("subscriber", x))?;
-        let publ = dp.create_publisher(qos).map_err(|x| e("publisher", x))?;
         Ok(TriggerServer::Cyclone {
-            requests: sub
-                .create_datareader_no_key_cdr(&rq, Some(qos.clone()))
+            requests: node
+                .create_subscription(&rq, Some(qos.clone()))
                 .map_err(|x| e("reader", x))?,
-            replies: publ
-                .create_datawriter_no_key_cdr(&rr, Some(qos.clone()))
+            replies: node
+                .create_publisher(&rr, Some(qos.clone()))
                 .map_err(|x| e("writer", x))?,
         })
     }
@@ -123,14 +118,11 @@ impl TriggerServer {
     /// The next request, if one waits (`Err`: one that did not decode).
     fn next(&mut self) -> Result<Option<CallId>, String> {
         match self {
-            TriggerServer::Cyclone { requests, .. } => match requests.take_next_sample() {
-                Ok(Some(s)) => {
-                    let r = s.into_value();
-                    Ok(Some(CallId::Cyclone {
-                        client: r.client,
-                        seq: r.seq,
-                    }))
-                }
+            TriggerServer::Cyclone { requests, .. } => match requests.take() {
+                Ok(Some((r, _))) => Ok(Some(CallId::Cyclone {
+                    client: r.client,
+                    seq: r.seq,
+                })),
                 Ok(None) => Ok(None),
                 Err(e) => Err(format!("{e:?}")),
             },
@@ -145,15 +137,12 @@ impl TriggerServer {
     fn reply(&self, id: CallId, r: msg::TriggerResponse) -> Result<(), String> {
         match (self, id) {
             (TriggerServer::Cyclone { replies, .. }, CallId::Cyclone { client, seq }) => replies
-                .write(
-                    CycloneTriggerReply {
-                        client,
-                        seq,
-                        success: r.success,
-                        message: r.message,
-                    },
-                    None,
-                )
+                .publish(CycloneTriggerReply {
+                    client,
+                    seq,
+                    success: r.success,
+                    message: r.message,
+                })
                 .map_err(|e| format!("{e:?}")),
             (TriggerServer::Enhanced(s), CallId::Enhanced(id)) => {
                 s.send_response(id, r).map_err(|e| format!("{e:?}"))
@@ -380,7 +369,7 @@ fn vehicle_commands(
     ] {
         let path = format!("{ns}/{what}");
         let server = match cfg.service_mapping {
-            ServiceMapping::Cyclone => TriggerServer::cyclone(dp, &path, qos)?,
+            ServiceMapping::Cyclone => TriggerServer::cyclone(node, dp, &path, qos)?,
             ServiceMapping::Enhanced => {
                 let sname = Name::new(ns, what)
                     .map_err(|e| anyhow::anyhow!("ros2: service {path}: {e:?}"))?;

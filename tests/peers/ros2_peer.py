@@ -7,7 +7,9 @@ Usage: ros2_peer.py VEHICLE BODY [BODY …] — then commands on stdin, one JSON
   goal X Y Z FRAME [N HZ] N goals (ENU) at HZ on PREFIX/VEHICLE/goal (reliable, keep-last 10);
                           the wand's pose samples taken meanwhile are counted
   call SERVICE            a std_srvs/Trigger call (rmw_cyclonedds' request header), its reply
-  discovery               ros_discovery_info's nodes (transient local, as ROS 2 publishes it)
+  discovery               ros_discovery_info's nodes (transient local, as ROS 2 publishes it),
+                          with their readers' and writers' gids in hex
+  matched                 the GUIDs (hex) of the endpoints each of our readers and writers matched
   quit
 
 Topics are named rather than discovered (PyPI cyclonedds 11.0.1 crashed here when taking builtin
@@ -326,15 +328,39 @@ def main():
                 time.sleep(0.02)
             out({"reply": answer})
         elif cmd == "discovery":
+            # Each sample is a participant's whole list, sent again whenever it changes: the
+            # last one a participant sent is its current list.
             end = time.time() + 5
-            nodes = []
-            while time.time() < end and not nodes:
-                for p in disc.take(N=100):
-                    for n in p.node_entities_info_seq:
-                        nodes.append({"namespace": n.node_namespace, "name": n.node_name,
-                                      "readers": len(n.reader_gid_seq), "writers": len(n.writer_gid_seq)})
-                time.sleep(0.05)
-            out({"nodes": nodes})
+            latest = {}
+            while time.time() < end:
+                got = disc.take(N=100)
+                for p in got:
+                    latest[bytes(p.gid.data).hex()] = [
+                        {"namespace": n.node_namespace, "name": n.node_name,
+                         "readers": [bytes(g.data).hex() for g in n.reader_gid_seq],
+                         "writers": [bytes(g.data).hex() for g in n.writer_gid_seq]}
+                        for n in p.node_entities_info_seq]
+                if latest and not got:
+                    break
+                time.sleep(0.2)
+            out({"nodes": [n for ns in latest.values() for n in ns]})
+        elif cmd == "matched":
+            # The daemon's endpoints that this peer's readers and writers matched, by topic:
+            # its writers (our readers' matched publications) and readers (our writers'
+            # matched subscriptions), as GUIDs in hex.
+            ours = {"writers": {}, "readers": {}}
+            for key, (rel, _) in readers.items():
+                ours["writers"][key] = [rel.get_matched_publication_data(h).key.hex
+                                        for h in rel.get_matched_publications()]
+            if goal_writer is not None:
+                ours["readers"]["goal"] = [goal_writer.get_matched_subscription_data(h).key.hex
+                                           for h in goal_writer.get_matched_subscriptions()]
+            for s, (rq, rr) in services.items():
+                ours["readers"][s] = [rq.get_matched_subscription_data(h).key.hex
+                                      for h in rq.get_matched_subscriptions()]
+                ours["writers"][s] = [rr.get_matched_publication_data(h).key.hex
+                                      for h in rr.get_matched_publications()]
+            out(ours)
         else:
             out({"error": f"unknown command {cmd}"})
 
