@@ -20,6 +20,19 @@ pub fn set_realtime(priority: u8) -> Result<(), String> {
     }
 }
 
+/// Puts the calling thread under `SCHED_BATCH` (no privilege needed), and with it every thread
+/// it starts: the scheduler then never lets it preempt a running thread when it wakes, so a
+/// helper's bursts wait for the control loop's step to end rather than interrupt it. Its share
+/// of the CPU is unchanged. The OS's refusal as its text.
+pub fn set_batch() -> Result<(), String> {
+    let param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: as in `set_realtime`: pid 0 is the calling thread, `param` is only read.
+    match unsafe { libc::sched_setscheduler(0, libc::SCHED_BATCH, &param) } {
+        0 => Ok(()),
+        _ => Err(std::io::Error::last_os_error().to_string()),
+    }
+}
+
 /// CPU time the calling thread has run (`CLOCK_THREAD_CPUTIME_ID`), s: a step's own work,
 /// without the time the thread waited while preempted; `None` if the clock cannot be read.
 pub fn thread_cpu_s() -> Option<f64> {

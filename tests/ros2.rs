@@ -361,4 +361,38 @@ fn a_mocap_only_daemon_is_a_ros_2_bridge() {
     // Nothing to fly: no vehicle in the diagnostics.
     let diag = &r["last"]["/diagnostics"]["status"];
     assert!(diag.as_array().is_none_or(|a| a.is_empty()), "{diag}");
+    the_node_threads_wait_for_the_loop(d.process.0.id());
+}
+
+/// The node's thread and the ones RustDDS started for it run `SCHED_BATCH` (a woken thread
+/// does not preempt a step in progress); the loop and the runtime stay under normal
+/// scheduling. Read from `/proc/PID/task/*/stat` (field 41, the policy: 0 normal, 3 batch).
+fn the_node_threads_wait_for_the_loop(pid: u32) {
+    let mut policies = Vec::new();
+    for t in std::fs::read_dir(format!("/proc/{pid}/task")).unwrap() {
+        let stat = std::fs::read_to_string(t.unwrap().path().join("stat")).unwrap();
+        let (name, rest) = stat.split_once(" (").unwrap().1.rsplit_once(") ").unwrap();
+        // `rest` starts at field 3; the policy is field 41.
+        let policy: u32 = rest.split(' ').nth(38).unwrap().parse().unwrap();
+        policies.push((name.to_string(), policy));
+    }
+    let of = |prefix: &str| -> Vec<u32> {
+        policies
+            .iter()
+            .filter(|(n, _)| n.starts_with(prefix))
+            .map(|(_, p)| *p)
+            .collect()
+    };
+    for dds in ["ros2", "RustDDS"] {
+        let p = of(dds);
+        assert!(
+            !p.is_empty() && p.iter().all(|&p| p == 3),
+            "{dds}: {policies:?}"
+        );
+    }
+    let main_threads = of("fieldpilot");
+    assert!(
+        !main_threads.is_empty() && main_threads.iter().all(|&p| p == 0),
+        "{policies:?}"
+    );
 }

@@ -184,6 +184,12 @@ enum Done {
 
 /// Starts the node: its participant, publishers, subscriptions and services are made here, so
 /// a DDS that cannot start is the daemon's start-up error.
+///
+/// They are made on the node's own thread, which first puts itself under `SCHED_BATCH` (no
+/// privilege needed): the threads RustDDS starts for the participant inherit it, so none of
+/// them preempts the control loop's thread when it wakes (on two cores a woken DDS thread
+/// otherwise took the core from a step in progress: the step's wall-time p99 rose by a third
+/// with its CPU time unchanged, docs/performance.md).
 pub fn start(
     cfg: &Ros2Config,
     vehicles: &[(String, String)],
@@ -191,6 +197,44 @@ pub fn start(
     stats: Arc<Ros2Stats>,
     cancel: CancellationToken,
 ) -> anyhow::Result<std::thread::JoinHandle<()>> {
+    let handle = tokio::runtime::Handle::current();
+    let (made_tx, made_rx) = mpsc::sync_channel::<anyhow::Result<()>>(1);
+    let (cfg2, vehicles) = (cfg.clone(), vehicles.to_vec());
+    let thread = std::thread::Builder::new()
+        .name("ros2".into())
+        .spawn(move || {
+            if let Err(e) = crate::timing::set_batch() {
+                tracing::info!("ros2: the node's threads stay under normal scheduling: {e}");
+            }
+            match make(&cfg2, &vehicles, &st, stats) {
+                Ok(mut state) => {
+                    let _ = made_tx.send(Ok(()));
+                    state.run(st, handle, cancel);
+                }
+                Err(e) => {
+                    let _ = made_tx.send(Err(e));
+                }
+            }
+        })?;
+    made_rx
+        .recv()
+        .map_err(|_| anyhow::anyhow!("ros2: the node's thread ended while starting"))??;
+    tracing::info!(
+        node = format!("{}", cfg.prefix()),
+        domain_id = cfg.domain_id,
+        commands = cfg.commands,
+        "ros2: the node is up (commands: goals and take-off/land/hover services, when true)"
+    );
+    Ok(thread)
+}
+
+/// The participant, the node and its entities, and the thread that spins its discovery.
+fn make(
+    cfg: &Ros2Config,
+    vehicles: &[(String, String)],
+    st: &Running,
+    stats: Arc<Ros2Stats>,
+) -> anyhow::Result<NodeState> {
     let context = Context::with_options(ContextOptions::new().domain_id(cfg.domain_id))
         .map_err(|e| anyhow::anyhow!("ros2: cannot start the DDS participant: {e:?}"))?;
     let mut node = context
@@ -239,7 +283,7 @@ pub fn start(
                 tracing::warn!("ros2: the node's discovery thread ended: {e:?}");
             }
         })?;
-    let mut state = NodeState {
+    Ok(NodeState {
         cfg: cfg.clone(),
         prefix,
         node,
@@ -251,18 +295,7 @@ pub fn start(
         stats,
         wall_at_base: unix_now() - st.base.elapsed().as_secs_f64(),
         errors: RateLimit::default(),
-    };
-    let handle = tokio::runtime::Handle::current();
-    let thread = std::thread::Builder::new()
-        .name("ros2".into())
-        .spawn(move || state.run(st, handle, cancel))?;
-    tracing::info!(
-        node = format!("{}", cfg.prefix()),
-        domain_id = cfg.domain_id,
-        commands = cfg.commands,
-        "ros2: the node is up (commands: goals and take-off/land/hover services, when true)"
-    );
-    Ok(thread)
+    })
 }
 
 /// Reliable (so best-effort and reliable readers both match), volatile, keep-last `depth`.
