@@ -66,14 +66,7 @@ pub async fn start(
         cancel.clone(),
     );
     if let Some(r) = &recorder {
-        tokio::spawn(record_scene(
-            r.clone(),
-            world_rx.clone(),
-            supervisor.status.clone(),
-            scene_layout(&cfg),
-            cfg.record.scene_hz,
-            cancel.clone(),
-        ));
+        spawn_scene_recording(r, &cfg, &world_rx, &supervisor, &cancel);
     }
     let token = cfg.api.resolve_token()?;
     let (notices, _) = tokio::sync::broadcast::channel(64);
@@ -117,11 +110,30 @@ pub async fn start(
         recorder,
         ros2: ros2_stats.clone(),
         identify: Default::default(),
+        gains: Default::default(),
     };
     if let Some(stats) = ros2_stats {
         start_ros2(&cfg, &running, stats, &cancel)?;
     }
     Ok((running, mocks, rig))
+}
+
+/// Foxglove's scene channels, from the world and the loop's status, at `record.scene_hz`.
+fn spawn_scene_recording(
+    r: &crate::record::Recorder,
+    cfg: &DaemonConfig,
+    world: &watch::Receiver<WorldSnapshot>,
+    supervisor: &tick::Supervisor,
+    cancel: &CancellationToken,
+) {
+    tokio::spawn(record_scene(
+        r.clone(),
+        world.clone(),
+        supervisor.status.clone(),
+        scene_layout(cfg),
+        cfg.record.scene_hz,
+        cancel.clone(),
+    ));
 }
 
 /// The ROS 2 node (`[ros2] enabled`), on the API's state: its commands take the API's path.
@@ -519,6 +531,11 @@ async fn start_links(
                 "fieldpilot.ModeChange",
                 crate::record::MODE_SCHEMA,
             )),
+            gains: r.channel(crate::record::Topic::json(
+                format!("/vehicles/{}/gains", v.name),
+                "fieldpilot.GainsApplied",
+                crate::record::GAINS_SCHEMA,
+            )),
         });
         let link = session::spawn_recorded(v.link.clone(), cancel.clone(), raw).await?;
         vehicles.push((vehicle_setup(cfg, v, shared_meta.clone(), rec), link));
@@ -733,6 +750,12 @@ fn lab_json(cfg: &DaemonConfig, token_required: bool) -> serde_json::Value {
             "radius_m": v.radius_m,
             "influence_m": v.gains.p_star,
             "safe_distance_m": v.safe.r_safe,
+            "gains": (v.controller == crate::control::epfc::ControllerKind::EpfcSafe).then(|| serde_json::json!({
+                "lambda1": v.gains.lambda1,
+                "damping_ratio": v.safe.damping_ratio,
+                "lag_s": v.safe.lag_s,
+                "plant_gain": v.safe.plant_gain,
+            })),
         })).collect::<Vec<_>>(),
     })
 }

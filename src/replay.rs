@@ -482,6 +482,18 @@ impl<'a> Run<'a> {
     }
 }
 
+/// Whether `set` (`KEY=VALUE`) changes one of the gains `POST …/gains` changes, for `vehicle`.
+fn sets_a_tuned_gain(set: &str, vehicle: &str) -> bool {
+    let key = set.split('=').next().unwrap_or("");
+    let parts: Vec<&str> = key.split('.').collect();
+    matches!(
+        parts.as_slice(),
+        ["vehicles", v, "gains", "lambda1"]
+            | ["vehicles", v, "safe", "damping_ratio" | "lag_s" | "plant_gain"]
+            if *v == vehicle || *v == "*"
+    )
+}
+
 /// Replays `rec` (its configuration changed by `sets`).
 pub fn replay(rec: &Recording, sets: &[String]) -> anyhow::Result<ReplayReport> {
     let cfg = config_of(rec, sets)?;
@@ -491,10 +503,30 @@ pub fn replay(rec: &Recording, sets: &[String]) -> anyhow::Result<ReplayReport> 
         .enumerate()
         .map(|(i, v)| (format!("/vehicles/{}/step", v.name), i))
         .collect();
+    // Gains applied on request replay where they were, unless a `--set` names one of them for
+    // that vehicle (or `*`): then the `--set` holds the whole session.
+    let gains: HashMap<String, usize> = cfg
+        .vehicles
+        .iter()
+        .enumerate()
+        .filter(|(_, v)| !sets.iter().any(|s| sets_a_tuned_gain(s, &v.name)))
+        .map(|(i, v)| (format!("/vehicles/{}/gains", v.name), i))
+        .collect();
     let mut run = Run::new(rec, &cfg, sets)?;
     for m in &rec.messages {
         if let Some(&i) = index.get(&m.topic) {
             run.step(i, m)?;
+        } else if let Some(&i) = gains.get(&m.topic) {
+            // Gains applied on request during the session, from this point on.
+            let t: crate::supervisor::tick::Tuning =
+                serde_json::from_slice::<serde_json::Value>(&m.data)
+                    .ok()
+                    .and_then(|mut v| {
+                        v.as_object_mut()?.remove("t_s");
+                        serde_json::from_value(v).ok()
+                    })
+                    .ok_or_else(|| anyhow::anyhow!("a bad gains record on {}", m.topic))?;
+            run.replayer.tune(i, &t);
         }
     }
     Ok(run.finish(rec))

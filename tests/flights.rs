@@ -1049,4 +1049,75 @@ fn the_identify_manoeuvre_flies_inside_its_box_and_fits_the_plant() {
         },
     );
     assert_eq!(s.mode("drone1"), "hovering");
+    identified_gains_are_applied_on_request_only(&d, &mut ev, &r, hover);
+}
+
+/// The identification changed nothing; `POST …/gains {"source": "identify"}` applies what it
+/// derived (the previous gains in the answer), `GET` says so, the vehicle flies a leg on them;
+/// a change is refused mid-manoeuvre and out of range.
+fn identified_gains_are_applied_on_request_only(
+    d: &Daemon,
+    ev: &mut common::Events,
+    r: &serde_json::Value,
+    hover: [f64; 3],
+) {
+    let (code, before) = d.http("GET", "/vehicles/drone1/gains", None);
+    assert_eq!(code, 200, "{before}");
+    assert_eq!(before["source"], "configuration", "{before}");
+    let (code, e) = d.http("POST", "/vehicles/drone1/gains", Some("{}"));
+    assert_eq!((code, e["error"].as_str()), (422, Some("invalid")), "{e}");
+    let (code, a) = d.http(
+        "POST",
+        "/vehicles/drone1/gains",
+        Some(r#"{"source": "identify"}"#),
+    );
+    assert_eq!(code, 200, "{a}");
+    let derived = &r["horizontal"]["gains"];
+    for k in ["lambda1", "damping_ratio", "lag_s", "plant_gain"] {
+        assert_eq!(a["gains"][k], derived[k], "{k}: {a} vs {derived}");
+    }
+    assert_eq!(a["previous"], before, "{a}");
+    let (_, now) = d.http("GET", "/vehicles/drone1/gains", None);
+    assert_eq!(
+        (now["source"].as_str(), &now["gains"]),
+        (Some("identify"), &a["gains"])
+    );
+    let to = [hover[0] + 0.5, hover[1], hover[2]];
+    let (code, e) = d.http(
+        "POST",
+        "/vehicles/drone1/track",
+        Some(&format!(r#"{{"target": {{"point": {to:?}}}}}"#)),
+    );
+    assert_eq!(code, 200, "{e}");
+    ev.mode("drone1", "tracking", 5.0);
+    let (code, e) = d.http(
+        "POST",
+        "/vehicles/drone1/gains",
+        Some(r#"{"lambda1": 2.0, "damping_ratio": 1.0, "lag_s": 0.3, "plant_gain": 1.0}"#),
+    );
+    assert_eq!(
+        (code, e["error"].as_str()),
+        (409, Some("wrong_state")),
+        "{e}"
+    );
+    ev.until(
+        "drone1 at the point, on the identified gains",
+        20.0,
+        |_| {},
+        |s| s.pos("drone1").is_some_and(|p| common::dist(p, to) < 0.05),
+    );
+    let (code, e) = d.http("POST", "/vehicles/drone1/hover", None);
+    assert_eq!(code, 200, "{e}");
+    ev.mode("drone1", "hovering", 5.0);
+    let (code, e) = d.http(
+        "POST",
+        "/vehicles/drone1/gains",
+        Some(r#"{"lambda1": 50, "damping_ratio": 1.0, "lag_s": 0.3, "plant_gain": 1.0}"#),
+    );
+    assert_eq!((code, e["error"].as_str()), (422, Some("invalid")), "{e}");
+    let (_, still) = d.http("GET", "/vehicles/drone1/gains", None);
+    assert_eq!(
+        still["gains"], a["gains"],
+        "a refused change changed nothing"
+    );
 }

@@ -180,6 +180,14 @@ fn a_mock_flight_is_recorded_and_tools_we_did_not_write_read_it() {
     // Take off, track the wand round its rectangle (past the obstacle) for a while, land.
     let mut ev = d.events();
     common::take_off(d, &mut ev, "drone1", 1.0);
+    // New gains while hovering: the replay must apply them where they were.
+    let (code, e) = d.http(
+        "POST",
+        "/vehicles/drone1/gains",
+        Some(r#"{"lambda1": 2.5, "damping_ratio": 1.0, "lag_s": 0.35, "plant_gain": 1.0}"#),
+    );
+    assert_eq!(code, 200, "{e}");
+    assert_eq!(e["source"], "request", "{e}");
     let (code, e) = d.http(
         "POST",
         "/vehicles/drone1/track",
@@ -307,10 +315,19 @@ fn a_mock_flight_is_recorded_and_tools_we_did_not_write_read_it() {
         paths,
         [
             "/api/v1/vehicles/drone1/takeoff",
+            "/api/v1/vehicles/drone1/gains",
             "/api/v1/vehicles/drone1/track",
             "/api/v1/vehicles/drone1/land"
         ]
     );
+    let gains: Vec<Value> = rec
+        .messages
+        .iter()
+        .filter(|m| m.topic == "/vehicles/drone1/gains")
+        .map(|m| serde_json::from_slice(&m.data).unwrap())
+        .collect();
+    assert_eq!(gains.len(), 1, "{gains:?}");
+    assert_eq!(gains[0]["lambda1"], 2.5, "{gains:?}");
     for r in &requests {
         assert_eq!(r["status"], 200, "{r}");
         assert!(
@@ -318,7 +335,7 @@ fn a_mock_flight_is_recorded_and_tools_we_did_not_write_read_it() {
             "{r}"
         );
     }
-    assert!(requests[1]["body"].as_str().unwrap().contains("wand"));
+    assert!(requests[2]["body"].as_str().unwrap().contains("wand"));
     // Log time is the loop's clock anchored to the wall clock: within the test's own span.
     let (first, last) = (rec.messages[0].log_ns, rec.messages.last().unwrap().log_ns);
     let wall = |t: std::time::SystemTime| {

@@ -335,5 +335,6 @@ fn describe(op: &Operator) -> (&'static str, Value) {
         Operator::Land => ("land", json!({})),
         Operator::EmergencyStop => ("emergency-stop", json!({"confirm": true})),
         Operator::Track(spec) => ("track", serde_json::to_value(spec).unwrap_or(Value::Null)),
+        Operator::Tune(t) => ("gains", serde_json::to_value(t).unwrap_or(Value::Null)),
     }
 }

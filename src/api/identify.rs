@@ -6,7 +6,8 @@
 //! vehicle out of tracking (a failsafe, an operator's command). The setpoints sent and the
 //! velocities measured are then fitted ([`crate::tune::identify`]) and the gains derived
 //! ([`crate::tune::gains`]); `GET …/identify` answers the state and, once done, the models and
-//! gains. Nothing is applied.
+//! gains. Nothing is applied here: `POST …/gains {"source": "identify"}` does that, on request
+//! ([`super::gains`]).
 
 use super::commands::command;
 use super::{authorize, parse, ApiError, Running};

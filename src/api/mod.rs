@@ -10,6 +10,7 @@ mod commands;
 mod error;
 mod events;
 mod faults;
+mod gains;
 pub mod guard;
 mod identify;
 mod metrics;
@@ -204,6 +205,10 @@ pub fn app(state: Running) -> Router {
         .route(
             "/api/v1/vehicles/{name}/identify",
             post(identify::start).get(identify::state),
+        )
+        .route(
+            "/api/v1/vehicles/{name}/gains",
+            post(gains::apply).get(gains::state),
         )
         .route_layer(axum::middleware::from_fn_with_state(
             state.clone(),

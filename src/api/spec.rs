@@ -73,6 +73,31 @@ pub(super) fn identify_state() -> Value {
     }})
 }
 
+pub(super) fn gains_request() -> Value {
+    let mut s = super::gains::GainsBody::schema();
+    s["properties"]["source"] = json!({"type": "string", "enum": ["identify"]});
+    for (k, lo, hi) in [
+        ("lambda1", 0.1, 20.0),
+        ("damping_ratio", 0.5, 2.0),
+        ("lag_s", 0.01, 3.0),
+        ("plant_gain", 0.2, 5.0),
+    ] {
+        crate::openapi::bound(&mut s, k, Some(lo), Some(hi), false);
+    }
+    s
+}
+
+pub(super) fn gains_state() -> Value {
+    let tuning = crate::supervisor::tick::Tuning::schema();
+    json!({"type": "object", "required": ["vehicle", "source", "gains"], "properties": {
+        "vehicle": {"type": "string"},
+        "source": {"type": "string", "enum": ["configuration", "identify", "request"]},
+        "gains": {"oneOf": [tuning, {"type": "null"}]},
+        "applied_unix_s": {"type": "number"},
+        "previous": {"type": "object"},
+    }})
+}
+
 pub(super) fn stop_request() -> Value {
     let mut s = StopBody::schema();
     s["properties"]["confirm"] = json!({"const": true});
@@ -221,6 +246,22 @@ fn vehicle_operations() -> Vec<crate::openapi::Operation> {
             summary: "the identification's state: none, running, aborted (with the reason) or done (each axis group's model and the gains derived from it)",
             request: None,
             reply: J(200, identify_state),
+            errors: &[404],
+        },
+        Op {
+            method: "post",
+            path: "/vehicles/{name}/gains",
+            summary: "new epfc-safe gains for the vehicle, while it is landed or hovering: {\"source\": \"identify\"} (what its last identification derived; 409 no_identified_gains when the fit gives none) or lambda1, damping_ratio, lag_s and plant_gain",
+            request: Some(gains_request),
+            reply: J(200, gains_state),
+            errors: &[404, 409, 422],
+        },
+        Op {
+            method: "get",
+            path: "/vehicles/{name}/gains",
+            summary: "the epfc-safe gains in force and where they came from (configuration, identify, request)",
+            request: None,
+            reply: J(200, gains_state),
             errors: &[404],
         },
     ]

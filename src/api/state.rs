@@ -62,6 +62,9 @@ pub struct Running {
     /// (`POST/GET /vehicles/{name}/identify`).
     pub identify:
         std::sync::Arc<std::sync::Mutex<std::collections::BTreeMap<String, serde_json::Value>>>,
+    /// Gains applied on request since the start, by vehicle (`POST/GET /vehicles/{name}/gains`).
+    pub gains:
+        std::sync::Arc<std::sync::Mutex<std::collections::BTreeMap<String, serde_json::Value>>>,
     /// The ROS 2 node's counters (`None`: `[ros2]` is off).
     pub ros2: Option<std::sync::Arc<Ros2Stats>>,
     /// Its `/api/requests` channel.

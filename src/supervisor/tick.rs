@@ -151,13 +151,58 @@ crate::api_type! {
     }
 }
 
+crate::api_type! {
+    /// `epfc-safe`'s model-based gains, as `fieldpilot tune` and the in-flight identification
+    /// derive them: λ1 (1/s), the damping ratio λ2 is computed for, and the plant's lag (s) and
+    /// gain (`τ v̇ = K u − v`).
+    #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct Tuning {
+        pub lambda1: f64,
+        pub damping_ratio: f64,
+        pub lag_s: f64,
+        pub plant_gain: f64,
+    }
+}
+
+impl Tuning {
+    /// The ranges a vehicle takes: λ1 0.1–20 1/s, damping 0.5–2, lag 0.01–3 s, gain 0.2–5.
+    pub fn validate(&self) -> Result<(), String> {
+        let within = |what: &str, v: f64, lo: f64, hi: f64| {
+            if v.is_finite() && (lo..=hi).contains(&v) {
+                Ok(())
+            } else {
+                Err(format!("{what} must be {lo} to {hi}, not {v}"))
+            }
+        };
+        within("lambda1", self.lambda1, 0.1, 20.0)?;
+        within("damping_ratio", self.damping_ratio, 0.5, 2.0)?;
+        within("lag_s", self.lag_s, 0.01, 3.0)?;
+        within("plant_gain", self.plant_gain, 0.2, 5.0)
+    }
+
+    /// The gains `setup` flies with now.
+    pub fn of(setup: &VehicleSetup) -> Option<Tuning> {
+        Some(Tuning {
+            lambda1: setup.gains.lambda1,
+            damping_ratio: setup.safe.damping_ratio?,
+            lag_s: setup.safe.lag_s,
+            plant_gain: setup.safe.plant_gain,
+        })
+    }
+}
+
 /// One operator request for one vehicle.
 pub enum Operator {
-    Takeoff { altitude_m: f64 },
+    Takeoff {
+        altitude_m: f64,
+    },
     Hover,
     Track(TrackSpec),
     Land,
     EmergencyStop,
+    /// New `epfc-safe` gains, taken while landed or hovering (never in a manoeuvre).
+    Tune(Tuning),
 }
 
 /// A vehicle's answer as a person reads it.
@@ -311,6 +356,9 @@ pub struct VehicleSetup {
 pub struct VehicleRec {
     pub step: crate::record::Chan,
     pub mode: crate::record::Chan,
+    /// Gains applied on request (`POST …/gains`): `fieldpilot replay` applies them again at
+    /// the same point.
+    pub gains: crate::record::Chan,
 }
 
 impl std::fmt::Debug for VehicleRec {
@@ -318,6 +366,7 @@ impl std::fmt::Debug for VehicleRec {
         f.debug_struct("VehicleRec")
             .field("step", &self.step.topic())
             .field("mode", &self.mode.topic())
+            .field("gains", &self.gains.topic())
             .finish()
     }
 }
@@ -1699,9 +1748,14 @@ fn handle_request(
     snapshot: &WorldSnapshot,
     now: f64,
 ) {
+    if let Operator::Tune(t) = op {
+        let _ = reply.send(tune(v, t, now));
+        return;
+    }
     let me = body_of(v, snapshot);
     let mut o = observe(v, me, snapshot, now);
     let (req, track) = match op {
+        Operator::Tune(_) => return,
         Operator::Takeoff { altitude_m } => (Request::Takeoff { altitude_m }, None),
         Operator::Hover => (Request::Hover, None),
         Operator::Track(spec) => {
@@ -1774,6 +1828,58 @@ fn handle_request(
     } else {
         execute(v, actions, None);
         let _ = reply.send(Ok(()));
+    }
+}
+
+/// New gains for `v`'s `epfc-safe`, from the next step on: only while it is not flying a
+/// manoeuvre (landed, hovering, or without a link), logged and recorded.
+fn tune(v: &mut Vehicle, t: Tuning, now: f64) -> Result<(), RequestError> {
+    if v.setup.controller != crate::control::epfc::ControllerKind::EpfcSafe {
+        return Err(RequestError::Refused(Refusal::Invalid(format!(
+            "model-based gains are epfc-safe's; {} flies {}",
+            v.setup.name,
+            v.setup.controller.name()
+        ))));
+    }
+    if !matches!(
+        v.machine.mode,
+        Mode::Landed | Mode::Hovering | Mode::Disconnected
+    ) {
+        return Err(RequestError::Refused(Refusal::WrongState {
+            mode: v.machine.mode,
+            why: "gains change only while landed or hovering",
+        }));
+    }
+    t.validate()
+        .map_err(|e| RequestError::Refused(Refusal::Invalid(e)))?;
+    set_tuning(v, &t);
+    tracing::info!(
+        vehicle = v.setup.name,
+        lambda1 = t.lambda1,
+        damping_ratio = t.damping_ratio,
+        lag_s = t.lag_s,
+        plant_gain = t.plant_gain,
+        "gains applied on request"
+    );
+    if let Some(r) = &v.setup.rec {
+        let mut j = serde_json::to_value(t).unwrap_or_default();
+        j["t_s"] = serde_json::json!(now);
+        r.gains
+            .log(std::time::Instant::now(), crate::record::Payload::Json(j));
+    }
+    Ok(())
+}
+
+/// `t` into the vehicle's setup and its controller (the controller keeps its memory).
+fn set_tuning(v: &mut Vehicle, t: &Tuning) {
+    for (gains, safe) in [
+        (&mut v.setup.gains, &mut v.setup.safe),
+        (&mut v.controller.gains, &mut v.controller.safe),
+    ] {
+        gains.lambda1 = t.lambda1;
+        safe.damping_ratio = Some(t.damping_ratio);
+        safe.lag_s = t.lag_s;
+        safe.plant_gain = t.plant_gain;
     }
 }
 

@@ -38,6 +38,13 @@ impl Replayer {
         self.vs.len()
     }
 
+    /// Vehicle `i`'s gains changed, as a recorded `POST …/gains` changed them.
+    pub fn tune(&mut self, i: usize, t: &Tuning) {
+        if let Some(v) = self.vs.get_mut(i) {
+            set_tuning(v, t);
+        }
+    }
+
     /// Vehicle `i`'s step at `t_s` on `snapshot`, the loop stepping every `period` s (its
     /// recorded interval: the controller's `dt` when the frames' own is implausible): the
     /// controller's command when the step flew (`goal` given), as the loop computed it; `None` when it did not fly or its body is not in
