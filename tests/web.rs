@@ -389,6 +389,56 @@ fn the_page_flies_the_demo() {
     assert!(up[2] - ground[2] > 0.7, "{ground:?} → {up:?}");
     d.screenshot(&out, "03-hovering.png");
 
+    // Identify from hovering, then apply what it derived: the page asks first, and shows the
+    // gains in force as the daemon reports them.
+    d.type_into("#identify-box", "0.3");
+    d.wait(
+        "identify enabled",
+        10,
+        "return !document.getElementById('btn-identify').disabled",
+    );
+    d.click("#btn-identify");
+    d.wait(
+        "identify running",
+        10,
+        "return document.getElementById('identify-result').textContent.includes('running')",
+    );
+    let done = d.wait(
+        "the identification's end",
+        120,
+        "const t = document.getElementById('identify-result').textContent; return t.includes('running') || t.endsWith('none') ? '' : t",
+    );
+    assert!(done.as_str().unwrap().contains("→ λ1"), "{done}");
+    d.screenshot(&out, "03b-identified.png");
+    d.wait(
+        "apply enabled",
+        10,
+        "return !document.getElementById('btn-apply-gains').disabled",
+    );
+    d.click("#btn-apply-gains");
+    d.wait(
+        "the confirmation",
+        5,
+        "return !document.getElementById('modal').hidden",
+    );
+    d.click("#modal-ok");
+    let gains = d.wait(
+        "the identified gains in force",
+        10,
+        "const t = document.getElementById('gains-now').textContent; return t.startsWith('gains (identify)') ? t : ''",
+    );
+    let lambda1 = done.as_str().unwrap().rsplit("λ1 ").next().unwrap();
+    assert!(
+        gains.as_str().unwrap().contains(&format!("λ1 {lambda1}")),
+        "{gains} vs {done}"
+    );
+    d.wait(
+        "apply disabled once applied",
+        5,
+        "return document.getElementById('btn-apply-gains').disabled",
+    );
+    d.wait("hovering after the manoeuvre", 20, &mode_is("hovering"));
+
     // Track the wand at 1 m: tracking, and the marker follows it.
     d.click("#target option[value='body:wand']");
     d.wait(

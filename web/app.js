@@ -19,6 +19,8 @@ const app = {
   fitted: false,
   token: sessionStorage.getItem('fieldpilot-token'),
   busy: false,
+  identify: null,
+  gains: null,
   targetChosen: false,
 };
 
@@ -59,8 +61,10 @@ async function command(cmd, body) {
       say(`${cmd} refused (${r.status} ${err.error || ''}): ${err.message || 'no reason given'}`, 'error');
       if (r.status === 401) askToken('The daemon needs its API token for commands:');
     }
+    return r.ok;
   } catch (e) {
     say(`${cmd}: the daemon did not answer (${e})`, 'error');
+    return false;
   } finally {
     app.busy = false;
     updateButtons();
@@ -135,6 +139,68 @@ function updateButtons() {
   $('btn-track').disabled = !can('track') || trackTarget() === null;
   $('btn-estop').disabled = app.busy || !v || mode === 'disconnected';
   $('selected-name').textContent = app.selected || '–';
+  $('tune-name').textContent = app.selected || '–';
+  const running = !!app.identify && app.identify.state === 'running';
+  $('btn-identify').disabled = app.busy || mode !== 'hovering' || running;
+  const t = identifiedGains(), g = app.gains && app.gains.gains;
+  const applied = !!t && !!g && ['lambda1', 'damping_ratio', 'lag_s', 'plant_gain'].every((k) => t[k] === g[k]);
+  $('btn-apply-gains').disabled = app.busy || !t || applied || !['landed', 'hovering'].includes(mode);
+}
+
+// ---------- tuning: the in-flight identification and its gains ----------
+
+/// The selected vehicle's identification and gains in force, from the daemon.
+async function refreshTune() {
+  const name = app.selected;
+  if (!name) return;
+  const path = `/vehicles/${encodeURIComponent(name)}`;
+  try {
+    const [i, g] = await Promise.all([call('GET', `${path}/identify`), call('GET', `${path}/gains`)]);
+    if (name !== app.selected) return;
+    app.identify = i.ok ? i.json : null;
+    app.gains = g.ok ? g.json : null;
+  } catch (_) {
+    return;
+  }
+  showTune();
+}
+
+/// The gains the identification derived, when it gives any.
+function identifiedGains() {
+  const i = app.identify;
+  return i && i.state === 'done' && i.horizontal && i.horizontal.gains ? i.horizontal.gains : null;
+}
+
+function showTune() {
+  const i = app.identify, g = app.gains;
+  let text = 'identification: none';
+  if (i && i.state === 'running') text = `identification: running, ${i.legs} legs inside ±${i.box_m} m…`;
+  else if (i && i.state === 'aborted') text = `identification aborted: ${i.reason}`;
+  else if (i && i.state === 'done') {
+    const h = i.horizontal || {}, id = h.identified || {}, m = id.model, t = h.gains;
+    text = m
+      ? `identified (horizontal): lag ${fmt(m.tau_s, 3)} s, dead time ${fmt(m.dead_time_s, 3)} s, gain ${fmt(m.gain, 2)}, fit ${fmt(m.fit_pct, 1)} %`
+      : `identification: no model (${id.refused || 'refused'})`;
+    if (m) text += t ? ` → λ1 ${fmt(t.lambda1, 2)}` : ' → no gains within the margins';
+  }
+  $('identify-result').textContent = text;
+  $('gains-now').textContent = g && g.gains
+    ? `gains (${g.source}): λ1 ${fmt(g.gains.lambda1, 2)}, ζ ${fmt(g.gains.damping_ratio, 2)}, lag ${fmt(g.gains.lag_s, 3)} s, K ${fmt(g.gains.plant_gain, 2)}`
+    : 'gains: –';
+  updateButtons();
+}
+
+async function identify() {
+  const box = parseFloat($('identify-box').value);
+  if (await command('identify', Number.isFinite(box) ? { box_m: box } : {})) refreshTune();
+}
+
+async function applyGains() {
+  const t = identifiedGains(), name = app.selected;
+  if (!t) return;
+  const ok = await modal(`Apply the identified gains to ${name}: λ1 ${fmt(t.lambda1, 2)}, ζ ${fmt(t.damping_ratio, 2)}, lag ${fmt(t.lag_s, 3)} s, K ${fmt(t.plant_gain, 2)}? They hold until the daemon stops (the configuration file is not changed).`, false);
+  if (!ok) { say('gains not applied', ''); return; }
+  if (await command('gains', { source: 'identify' })) refreshTune();
 }
 
 function updateTargets() {
@@ -421,7 +487,12 @@ function redraw() {
 }
 
 function select(name) {
+  const changed = app.selected !== name;
   app.selected = name;
+  if (changed) {
+    app.identify = app.gains = null;
+    refreshTune();
+  }
   redraw();
 }
 
@@ -442,7 +513,7 @@ function connect() {
   es.onerror = () => { $('link-status').textContent = 'daemon unreachable – retrying'; $('link-status').className = 'pill bad'; };
   es.addEventListener('state', (ev) => {
     app.vehicles = JSON.parse(ev.data);
-    if (!app.selected && app.vehicles.length) app.selected = app.vehicles[0].name;
+    if (!app.selected && app.vehicles.length) select(app.vehicles[0].name);
     recordHistory(performance.now() / 1000);
     redraw();
   });
@@ -526,6 +597,10 @@ function setupInput() {
   $('btn-takeoff').onclick = () => command('takeoff', { altitude_m: parseFloat($('altitude').value) });
   $('btn-hover').onclick = () => command('hover');
   $('btn-land').onclick = () => command('land');
+  $('btn-identify').onclick = identify;
+  $('btn-apply-gains').onclick = applyGains;
+  // While an identification runs, its state every second.
+  setInterval(() => { if (app.identify && app.identify.state === 'running') refreshTune(); }, 1000);
   $('btn-track').onclick = () => {
     const target = trackTarget();
     if (!target) { say('choose a target (or click a point on the top view)', 'error'); return; }
