@@ -1090,16 +1090,15 @@ fn identified_gains_are_applied_on_request_only(
     );
     assert_eq!(code, 200, "{e}");
     ev.mode("drone1", "tracking", 5.0);
-    let (code, e) = d.http(
-        "POST",
-        "/vehicles/drone1/gains",
-        Some(r#"{"lambda1": 2.0, "damping_ratio": 1.0, "lag_s": 0.3, "plant_gain": 1.0}"#),
-    );
-    assert_eq!(
-        (code, e["error"].as_str()),
-        (409, Some("wrong_state")),
-        "{e}"
-    );
+    let given = |lambda1: f64| {
+        let body = format!(
+            r#"{{"lambda1": {lambda1}, "damping_ratio": 1.0, "lag_s": 0.3, "plant_gain": 1.0}}"#
+        );
+        let (code, e) = d.http("POST", "/vehicles/drone1/gains", Some(&body));
+        (code, e["error"].as_str().map(str::to_string), e)
+    };
+    let (code, error, e) = given(2.0);
+    assert_eq!((code, error.as_deref()), (409, Some("wrong_state")), "{e}");
     ev.until(
         "drone1 at the point, on the identified gains",
         20.0,
@@ -1109,12 +1108,8 @@ fn identified_gains_are_applied_on_request_only(
     let (code, e) = d.http("POST", "/vehicles/drone1/hover", None);
     assert_eq!(code, 200, "{e}");
     ev.mode("drone1", "hovering", 5.0);
-    let (code, e) = d.http(
-        "POST",
-        "/vehicles/drone1/gains",
-        Some(r#"{"lambda1": 50, "damping_ratio": 1.0, "lag_s": 0.3, "plant_gain": 1.0}"#),
-    );
-    assert_eq!((code, e["error"].as_str()), (422, Some("invalid")), "{e}");
+    let (code, error, e) = given(50.0);
+    assert_eq!((code, error.as_deref()), (422, Some("invalid")), "{e}");
     let (_, still) = d.http("GET", "/vehicles/drone1/gains", None);
     assert_eq!(
         still["gains"], a["gains"],

@@ -301,12 +301,14 @@ fn a_mock_flight_is_recorded_and_tools_we_did_not_write_read_it() {
     for m in ["taking_off", "hovering", "tracking", "landing", "landed"] {
         assert!(modes.contains(&format!("\"{m}\"")), "{m} not in {modes:?}");
     }
-    let requests: Vec<Value> = rec
-        .messages
-        .iter()
-        .filter(|m| m.topic == "/api/requests")
-        .map(|m| serde_json::from_slice(&m.data).unwrap())
-        .collect();
+    let json_on = |topic: &str| -> Vec<Value> {
+        rec.messages
+            .iter()
+            .filter(|m| m.topic == topic)
+            .map(|m| serde_json::from_slice(&m.data).unwrap())
+            .collect()
+    };
+    let requests = json_on("/api/requests");
     let paths: Vec<&str> = requests
         .iter()
         .map(|r| r["path"].as_str().unwrap())
@@ -320,12 +322,7 @@ fn a_mock_flight_is_recorded_and_tools_we_did_not_write_read_it() {
             "/api/v1/vehicles/drone1/land"
         ]
     );
-    let gains: Vec<Value> = rec
-        .messages
-        .iter()
-        .filter(|m| m.topic == "/vehicles/drone1/gains")
-        .map(|m| serde_json::from_slice(&m.data).unwrap())
-        .collect();
+    let gains = json_on("/vehicles/drone1/gains");
     assert_eq!(gains.len(), 1, "{gains:?}");
     assert_eq!(gains[0]["lambda1"], 2.5, "{gains:?}");
     for r in &requests {
