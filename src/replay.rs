@@ -531,3 +531,24 @@ pub fn replay(rec: &Recording, sets: &[String]) -> anyhow::Result<ReplayReport> 
     }
     Ok(run.finish(rec))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::sets_a_tuned_gain;
+
+    #[test]
+    fn a_set_of_a_tuned_gain_is_told_from_other_sets() {
+        for (set, vehicle, want) in [
+            ("vehicles.drone1.gains.lambda1=2.0", "drone1", true),
+            ("vehicles.*.safe.lag_s=0.4", "drone1", true),
+            ("vehicles.drone1.safe.damping_ratio=1", "drone1", true),
+            ("vehicles.drone1.safe.plant_gain=0.9", "drone1", true),
+            ("vehicles.drone2.gains.lambda1=2.0", "drone1", false),
+            ("vehicles.drone1.gains.eta1=2.0", "drone1", false),
+            ("vehicles.drone1.safe.r_safe=0.5", "drone1", false),
+            ("rate_hz=100", "drone1", false),
+        ] {
+            assert_eq!(sets_a_tuned_gain(set, vehicle), want, "{set} for {vehicle}");
+        }
+    }
+}

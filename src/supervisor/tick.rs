@@ -180,16 +180,6 @@ impl Tuning {
         within("lag_s", self.lag_s, 0.01, 3.0)?;
         within("plant_gain", self.plant_gain, 0.2, 5.0)
     }
-
-    /// The gains `setup` flies with now.
-    pub fn of(setup: &VehicleSetup) -> Option<Tuning> {
-        Some(Tuning {
-            lambda1: setup.gains.lambda1,
-            damping_ratio: setup.safe.damping_ratio?,
-            lag_s: setup.safe.lag_s,
-            plant_gain: setup.safe.plant_gain,
-        })
-    }
 }
 
 /// One operator request for one vehicle.
