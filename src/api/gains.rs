@@ -131,6 +131,15 @@ pub(super) async fn apply(
             )),
         };
     let _ = command(&st, &name, Operator::Tune(t)).await?;
+    tracing::info!(
+        vehicle = name,
+        source,
+        lambda1 = t.lambda1,
+        damping_ratio = t.damping_ratio,
+        lag_s = t.lag_s,
+        plant_gain = t.plant_gain,
+        "gains applied on request"
+    );
     let now = json!({
         "vehicle": name, "source": source, "gains": t,
         "applied_unix_s": std::time::SystemTime::now()

@@ -76,12 +76,7 @@ pub(super) fn identify_state() -> Value {
 pub(super) fn gains_request() -> Value {
     let mut s = super::gains::GainsBody::schema();
     s["properties"]["source"] = json!({"type": "string", "enum": ["identify"]});
-    for (k, lo, hi) in [
-        ("lambda1", 0.1, 20.0),
-        ("damping_ratio", 0.5, 2.0),
-        ("lag_s", 0.01, 3.0),
-        ("plant_gain", 0.2, 5.0),
-    ] {
+    for (k, lo, hi) in crate::supervisor::tick::Tuning::RANGES {
         crate::openapi::bound(&mut s, k, Some(lo), Some(hi), false);
     }
     s

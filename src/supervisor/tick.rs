@@ -166,19 +166,28 @@ crate::api_type! {
 }
 
 impl Tuning {
-    /// The ranges a vehicle takes: λ1 0.1–20 1/s, damping 0.5–2, lag 0.01–3 s, gain 0.2–5.
+    /// The range of each gain a vehicle takes (the API's spec states the same table).
+    pub const RANGES: [(&'static str, f64, f64); 4] = [
+        ("lambda1", 0.1, 20.0),
+        ("damping_ratio", 0.5, 2.0),
+        ("lag_s", 0.01, 3.0),
+        ("plant_gain", 0.2, 5.0),
+    ];
+
+    /// Each gain finite and within [`Tuning::RANGES`].
     pub fn validate(&self) -> Result<(), String> {
-        let within = |what: &str, v: f64, lo: f64, hi: f64| {
-            if v.is_finite() && (lo..=hi).contains(&v) {
-                Ok(())
-            } else {
-                Err(format!("{what} must be {lo} to {hi}, not {v}"))
+        let values = [
+            self.lambda1,
+            self.damping_ratio,
+            self.lag_s,
+            self.plant_gain,
+        ];
+        for ((what, lo, hi), v) in Self::RANGES.into_iter().zip(values) {
+            if !(v.is_finite() && (lo..=hi).contains(&v)) {
+                return Err(format!("{what} must be {lo} to {hi}, not {v}"));
             }
-        };
-        within("lambda1", self.lambda1, 0.1, 20.0)?;
-        within("damping_ratio", self.damping_ratio, 0.5, 2.0)?;
-        within("lag_s", self.lag_s, 0.01, 3.0)?;
-        within("plant_gain", self.plant_gain, 0.2, 5.0)
+        }
+        Ok(())
     }
 }
 
@@ -1738,14 +1747,23 @@ fn handle_request(
     snapshot: &WorldSnapshot,
     now: f64,
 ) {
-    if let Operator::Tune(t) = op {
-        let _ = reply.send(tune(v, t, now));
-        return;
-    }
+    let op = match op {
+        // Not the machine's: the controller's parameters, under the same lock as a step.
+        Operator::Tune(t) => {
+            let _ = reply.send(tune(v, t, now));
+            return;
+        }
+        op => op,
+    };
     let me = body_of(v, snapshot);
     let mut o = observe(v, me, snapshot, now);
     let (req, track) = match op {
-        Operator::Tune(_) => return,
+        Operator::Tune(_) => {
+            let _ = reply.send(Err(RequestError::Refused(Refusal::Invalid(
+                "gains are not a flight command".into(),
+            ))));
+            return;
+        }
         Operator::Takeoff { altitude_m } => (Request::Takeoff { altitude_m }, None),
         Operator::Hover => (Request::Hover, None),
         Operator::Track(spec) => {
@@ -1822,7 +1840,8 @@ fn handle_request(
 }
 
 /// New gains for `v`'s `epfc-safe`, from the next step on: only while it is not flying a
-/// manoeuvre (landed, hovering, or without a link), logged and recorded.
+/// manoeuvre (landed, hovering, or without a link), and recorded. The lock the loop steps under
+/// is held here: the API logs the change once it is released.
 fn tune(v: &mut Vehicle, t: Tuning, now: f64) -> Result<(), RequestError> {
     if v.setup.controller != crate::control::epfc::ControllerKind::EpfcSafe {
         return Err(RequestError::Refused(Refusal::Invalid(format!(
@@ -1843,14 +1862,6 @@ fn tune(v: &mut Vehicle, t: Tuning, now: f64) -> Result<(), RequestError> {
     t.validate()
         .map_err(|e| RequestError::Refused(Refusal::Invalid(e)))?;
     set_tuning(v, &t);
-    tracing::info!(
-        vehicle = v.setup.name,
-        lambda1 = t.lambda1,
-        damping_ratio = t.damping_ratio,
-        lag_s = t.lag_s,
-        plant_gain = t.plant_gain,
-        "gains applied on request"
-    );
     if let Some(r) = &v.setup.rec {
         let mut j = serde_json::to_value(t).unwrap_or_default();
         j["t_s"] = serde_json::json!(now);
