@@ -41,7 +41,9 @@ pub async fn start(
         (Vec::new(), None, None)
     };
     let recorder = start_recorder(&cfg, base);
-    let raw_mocap = recorder.as_ref().map(|r| raw_mocap_channel(r, &cfg));
+    let raw_mocap = recorder
+        .as_ref()
+        .map(|r| (raw_mocap_channel(r, &cfg), mocap_session_channel(r, &cfg)));
     let (world_tx, world_rx) = watch::channel(WorldSnapshot::default());
     let read_waits = std::sync::Arc::new(crate::timing::Samples::default());
     let jitter = std::sync::Arc::new(crate::timing::Samples::default());
@@ -349,7 +351,7 @@ async fn start_mocap(
         watch::Sender<WorldSnapshot>,
         std::sync::Arc<crate::timing::Samples>,
         std::sync::Arc<crate::timing::Samples>,
-        Option<crate::record::Chan>,
+        Option<MocapChannels>,
     ),
     base: Instant,
     cancel: &CancellationToken,
@@ -386,8 +388,10 @@ async fn start_mocap(
             };
             let _ = handle_tx.send((runtime.handle().clone(), priority));
             runtime.block_on(async {
+                let (raw, session) = raw.map_or((None, None), |(r, s)| (Some(r), s));
                 let world = World::new(cfg.mocap.world.clone())
                     .with_recording(raw)
+                    .with_session_recording(session)
                     .with_read_waits(read_waits)
                     .with_arrival_jitter(jitter);
                 if run_mocap(cfg, (world, world_tx), base, cancel.clone(), ready_tx).await {
@@ -474,13 +478,7 @@ async fn run_mocap(
             crate::mocap::qtm_source::run_qtm(udp, source, world, world_tx, base, cancel).await
         }
         SourceKind::Vrpn => {
-            let aliases = cfg
-                .mocap
-                .world
-                .bodies
-                .iter()
-                .filter_map(|b| Some((b.tracker.clone()?, b.name.clone()?)))
-                .collect();
+            let aliases = vrpn_aliases(&cfg);
             let _ = ready.send(Ok(()));
             crate::mocap::vrpn_source::run_vrpn(source, aliases, world, world_tx, base, cancel)
                 .await
@@ -570,6 +568,20 @@ pub fn vehicle_setup(
     }
 }
 
+/// The VRPN trackers the configuration names otherwise: (tracker, body name).
+pub fn vrpn_aliases(cfg: &DaemonConfig) -> Vec<(String, String)> {
+    cfg.mocap
+        .world
+        .bodies
+        .iter()
+        .filter_map(|b| Some((b.tracker.clone()?, b.name.clone()?)))
+        .collect()
+}
+
+/// The recording's channels of the mocap source: its raw bytes, and its session events (for
+/// the sources that have them).
+type MocapChannels = (crate::record::Chan, Option<crate::record::Chan>);
+
 /// The recording's channel of the mocap source's raw bytes (`/mocap/KIND/raw`).
 fn raw_mocap_channel(r: &crate::record::Recorder, cfg: &DaemonConfig) -> crate::record::Chan {
     let kind = match cfg.mocap.source.kind {
@@ -582,6 +594,25 @@ fn raw_mocap_channel(r: &crate::record::Recorder, cfg: &DaemonConfig) -> crate::
         crate::record::Topic::raw(format!("/mocap/{kind}/raw"), kind)
             .with("server", cfg.mocap.source.server.to_string()),
     )
+}
+
+/// The recording's channel of a connected source's session events (`/mocap/KIND/session`: QTM
+/// and VRPN, whose raw bytes alone do not say where a connection began or, for QTM, what the
+/// bodies are called); none for the datagram sources.
+fn mocap_session_channel(
+    r: &crate::record::Recorder,
+    cfg: &DaemonConfig,
+) -> Option<crate::record::Chan> {
+    let kind = match cfg.mocap.source.kind {
+        crate::mocap::ingest::SourceKind::Qtm => "qtm-rt",
+        crate::mocap::ingest::SourceKind::Vrpn => "vrpn",
+        _ => return None,
+    };
+    Some(r.channel(crate::record::Topic::json(
+        format!("/mocap/{kind}/session"),
+        "fieldpilot.MocapSession",
+        crate::mocap::session::SESSION_SCHEMA,
+    )))
 }
 
 /// The session recording, when `[record] enabled`: its `fieldpilot` metadata holds the whole

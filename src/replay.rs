@@ -10,7 +10,11 @@
 //!
 //! What it does not replay yet: the state machine's decisions (the mode and goal of each step
 //! are the recorded ones), the link's session (heartbeats, commands, TIMESYNC), virtual
-//! obstacles added through the API, and QTM and VRPN recordings.
+//! obstacles added through the API.
+//!
+//! Every mocap source replays: NatNet and `fieldpilot-json` from their datagrams; QTM and VRPN
+//! from their datagrams or stream reads with the session events recorded between them
+//! (`/mocap/KIND/session`: where a connection began, QTM's body names).
 
 use crate::config::daemon::DaemonConfig;
 use crate::control::{Goal, YawMode};
@@ -132,9 +136,71 @@ enum Decoder {
         frame: Box<crate::mocap::natnet::Frame>,
     },
     Json,
+    /// QTM's frames, once a connection is recorded (with its names).
+    Qtm {
+        map: crate::geometry::AxisMap,
+        frames: Option<Box<crate::mocap::qtm_source::QtmFrames>>,
+    },
+    /// VRPN's stream, once a connection is recorded.
+    Vrpn {
+        source: crate::mocap::ingest::SourceConfig,
+        aliases: Vec<(String, String)>,
+        conn: Option<Box<crate::mocap::vrpn_source::VrpnStream>>,
+        /// Connections recorded so far.
+        connections: u64,
+    },
 }
 
 impl Decoder {
+    /// A recorded session event (`/mocap/KIND/session`), in its place between the raw messages.
+    fn session(&mut self, data: &[u8], world: &mut World) -> anyhow::Result<()> {
+        use crate::mocap::session::SessionEvent;
+        let e = SessionEvent::from_json(data).map_err(anyhow::Error::msg)?;
+        match (self, e) {
+            (Decoder::Qtm { map, frames }, SessionEvent::Connected { names }) => {
+                if frames.is_some() {
+                    world.source_restarted();
+                }
+                *frames = Some(Box::new(crate::mocap::qtm_source::QtmFrames::new(
+                    *map,
+                    names.unwrap_or_default(),
+                )));
+            }
+            (
+                Decoder::Qtm {
+                    frames: Some(f), ..
+                },
+                SessionEvent::Names { names },
+            ) => {
+                f.set_names(names);
+            }
+            (
+                Decoder::Qtm {
+                    frames: Some(f), ..
+                },
+                SessionEvent::AwaitingNames,
+            ) => f.await_names(),
+            (
+                Decoder::Vrpn {
+                    source,
+                    aliases,
+                    conn,
+                    connections,
+                },
+                SessionEvent::Connected { .. },
+            ) => {
+                *conn = Some(Box::new(crate::mocap::vrpn_source::VrpnStream::new(
+                    source,
+                    aliases.clone(),
+                    *connections > 0,
+                )));
+                *connections += 1;
+            }
+            (_, e) => anyhow::bail!("a mocap session event out of place: {e:?}"),
+        }
+        Ok(())
+    }
+
     /// Decodes one recorded message into `world` at `now_s`; true when the world took a frame.
     fn feed(
         &mut self,
@@ -147,6 +213,20 @@ impl Decoder {
         use crate::mocap::natnet::{self, msg};
         let before = world.stats().frames;
         match self {
+            // Before its connection is recorded nothing was read; after a connection's end
+            // (a bad message) nothing more is read from it.
+            Decoder::Qtm { frames, .. } => {
+                if let Some(f) = frames {
+                    f.take(world, data, now_s);
+                }
+            }
+            Decoder::Vrpn { conn, .. } => {
+                if let Some(c) = conn {
+                    if c.feed(data, now_s, world).is_err() {
+                        *conn = None;
+                    }
+                }
+            }
             Decoder::Json => match crate::mocap::json::decode(data, map) {
                 Ok(f) => {
                     world.ingest(&f, now_s);
@@ -233,7 +313,17 @@ fn decoder_for(topic: &str, cfg: &DaemonConfig) -> anyhow::Result<Decoder> {
             frame: Box::default(),
         },
         "/mocap/fieldpilot-json/raw" => Decoder::Json,
-        other => anyhow::bail!("{other}: only NatNet and fieldpilot-json recordings replay yet"),
+        "/mocap/qtm-rt/raw" => Decoder::Qtm {
+            map: cfg.mocap.source.axis_map(),
+            frames: None,
+        },
+        "/mocap/vrpn/raw" => Decoder::Vrpn {
+            source: cfg.mocap.source.clone(),
+            aliases: crate::daemon::vrpn_aliases(cfg),
+            conn: None,
+            connections: 0,
+        },
+        other => anyhow::bail!("{other}: not a mocap source this fieldpilot knows"),
     })
 }
 
@@ -258,7 +348,9 @@ struct Run<'a> {
     map: crate::geometry::AxisMap,
     decoder: Decoder,
     replayer: crate::supervisor::tick::replay::Replayer,
+    /// The raw mocap messages and the source's session events, in the order recorded.
     mocap: Vec<&'a Msg>,
+    session_topic: String,
     next_mocap: usize,
     wall_base_ns: u64,
     report: ReplayReport,
@@ -267,6 +359,8 @@ struct Run<'a> {
     hash: u64,
     /// The first step whose vehicle pose (from the replayed world) is not the recorded one.
     world_difference: Option<String>,
+    /// Whether that difference has been named as one.
+    world_reported: bool,
     /// The last replayed step's mocap time since the one before, and its mocap time, s.
     last_dt: (f64, f64),
 }
@@ -288,6 +382,7 @@ impl<'a> Run<'a> {
             .cloned()
             .ok_or_else(|| anyhow::anyhow!("the recording holds no raw mocap"))?;
         let decoder = decoder_for(&raw_topic, cfg)?;
+        let session_topic = raw_topic.replace("/raw", "/session");
         if has_virtual_obstacles(rec) {
             anyhow::bail!("the recording adds or removes virtual obstacles through the API: they do not replay yet");
         }
@@ -307,8 +402,9 @@ impl<'a> Run<'a> {
             mocap: rec
                 .messages
                 .iter()
-                .filter(|m| m.topic == raw_topic)
+                .filter(|m| m.topic == raw_topic || m.topic == session_topic)
                 .collect(),
+            session_topic: session_topic.clone(),
             next_mocap: 0,
             wall_base_ns,
             report: ReplayReport {
@@ -326,6 +422,7 @@ impl<'a> Run<'a> {
             sq: vec![0.0; cfg.vehicles.len()],
             hash: 0xcbf2_9ce4_8422_2325,
             world_difference: None,
+            world_reported: false,
             last_dt: (0.0, 0.0),
         })
     }
@@ -341,6 +438,10 @@ impl<'a> Run<'a> {
                 );
             };
             self.next_mocap += 1;
+            if d.topic == self.session_topic {
+                self.decoder.session(&d.data, &mut self.world)?;
+                continue;
+            }
             self.report.mocap_messages += 1;
             let now_s = std::time::Duration::from_nanos(d.log_ns.saturating_sub(self.wall_base_ns))
                 .as_secs_f64();
@@ -369,28 +470,26 @@ impl<'a> Run<'a> {
         let stepped = self
             .replayer
             .step(i, t_s, period, &self.snapshot, goal_of(&step));
-        if let (Some((_, b, dt)), None) = (&stepped, &self.report.first_difference) {
-            // The world as the step saw it: the recorded pose, or where the replay went apart.
-            let (p, v) = (
-                vec3_of(&step["position_ned"]),
-                vec3_of(&step["velocity_ned"]),
-            );
-            if p != Some(b.pos) || v != Some(b.vel) {
-                self.world_difference.get_or_insert_with(|| {
-                    format!(
-                        "the world differs first at {t_s:.6} s (frame {frames}): recorded pose {:?} velocity {:?}, replayed {:?} {:?} (dt {dt:e} s)",
-                        p.map(|p| [p.x, p.y, p.z]),
-                        v.map(|v| [v.x, v.y, v.z]),
-                        [b.pos.x, b.pos.y, b.pos.z],
-                        [b.vel.x, b.vel.y, b.vel.z]
-                    )
-                });
-            }
+        // The world as the step saw it: the vehicle's recorded pose (none when its body was not
+        // in the world), or where the replay went apart.
+        let (p, v) = (
+            vec3_of(&step["position_ned"]),
+            vec3_of(&step["velocity_ned"]),
+        );
+        let replayed = stepped.as_ref().map(|s| (s.1.pos, s.1.vel));
+        if self.world_difference.is_none() && (p.zip(v)) != replayed {
+            let dt = stepped.as_ref().map_or(0.0, |s| s.2);
+            self.world_difference = Some(format!(
+                "the world differs first at {t_s:.6} s (frame {frames}): recorded pose {:?} velocity {:?}, replayed {:?} (dt {dt:e} s)",
+                p.map(|p| [p.x, p.y, p.z]),
+                v.map(|v| [v.x, v.y, v.z]),
+                replayed.map(|(p, v)| ([p.x, p.y, p.z], [v.x, v.y, v.z])),
+            ));
         }
         if let Some((_, b, dt)) = &stepped {
             self.last_dt = (*dt, b.t_s);
         }
-        let got = stepped.map(|s| s.0);
+        let got = stepped.and_then(|s| s.0);
         if let Some(c) = &got {
             fnv(&mut self.hash, i as u64);
             fnv(&mut self.hash, t_s.to_bits());
@@ -449,10 +548,20 @@ impl<'a> Run<'a> {
                 if g.is_some() { "a setpoint" } else { "none" },
             )),
         };
+        // A step whose world differs is a difference even when its command does not (a step
+        // that did not fly, say).
+        let diff = diff.or_else(|| {
+            let w = self.world_difference.as_ref()?;
+            (!self.world_reported).then(|| {
+                self.world_reported = true;
+                w.clone()
+            })
+        });
         if let (Some(d), None) = (diff, &self.report.first_difference) {
             let world = self
                 .world_difference
                 .as_deref()
+                .filter(|w| *w != d)
                 .map_or(String::new(), |w| format!("; {w}"));
             let (dt, mocap_t) = self.last_dt;
             self.report.first_difference = Some(format!(

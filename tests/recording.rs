@@ -105,33 +105,8 @@ impl Logged {
     }
 
     fn stop(&mut self) {
-        let pid = self.d.process.0.id().to_string();
-        assert!(Command::new("kill")
-            .args(["-TERM", &pid])
-            .status()
-            .unwrap()
-            .success());
-        let end = Instant::now() + Duration::from_secs(40);
-        loop {
-            if let Some(s) = self.d.process.0.try_wait().unwrap() {
-                assert_eq!(s.code(), Some(0), "exit status {s}");
-                return;
-            }
-            assert!(Instant::now() < end, "the daemon did not exit");
-            std::thread::sleep(Duration::from_millis(20)); // a child's exit has no event here
-        }
+        self.d.stop();
     }
-}
-
-fn recordings(state: &Path) -> Vec<PathBuf> {
-    let dir = state.join("fieldpilot/recordings");
-    let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)
-        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
-        .collect();
-    v.sort();
-    v
 }
 
 fn run_json(cmd: &mut Command) -> Value {
@@ -209,7 +184,7 @@ fn a_mock_flight_is_recorded_and_tools_we_did_not_write_read_it() {
     let closed = l.line("recording closed", 5.0);
     let own: serde_json::Map<String, Value> =
         serde_json::from_str(closed["fields"]["counts"].as_str().unwrap()).unwrap();
-    assert_eq!(recordings(&l.d.state), vec![path.clone()]);
+    assert_eq!(common::recordings(&l.d.state), vec![path.clone()]);
 
     // PyPI mcap, with CRCs validated: the same channels and counts as the daemon's own.
     let got = run_json(

@@ -140,7 +140,7 @@ fn fly_on(rig_flag: &str, label: &str, kind: &str) {
         ],
         &[label],
     );
-    let d = daemon(
+    let mut d = daemon(
         &format!("fly-{kind}.toml"),
         kind,
         &addrs[0],
@@ -178,6 +178,50 @@ fn fly_on(rig_flag: &str, label: &str, kind: &str) {
         timed >= 200.0,
         "{kind}: {timed} frames timed by the rig's clock"
     );
+    // The session's recording replays: the rig's bytes through the same client, every step's
+    // command bit for bit the flown one.
+    let r = replay(&mut d, kind, 1);
+    let v = &r["vehicles"][0];
+    assert!(v["flown"].as_u64().unwrap() > 20, "{kind}: {r}");
+}
+
+/// Stops the daemon, and `fieldpilot replay`s its one recording (which holds `connections`
+/// connections to the rig): no difference, every flown step identical. Returns the report.
+fn replay(d: &mut Daemon, kind: &str, connections: usize) -> Value {
+    d.stop();
+    let recs = d.recordings();
+    assert_eq!(recs.len(), 1, "{recs:?}");
+    let rec = fieldpilot::record::read::read_file(&recs[0]).unwrap();
+    let topic = format!(
+        "/mocap/{}/session",
+        if kind == "qtm" { "qtm-rt" } else { kind }
+    );
+    let connected = rec
+        .messages
+        .iter()
+        .filter(|m| m.topic == topic)
+        .filter(|m| serde_json::from_slice::<Value>(&m.data).unwrap()["event"] == "connected")
+        .count();
+    assert_eq!(
+        connected, connections,
+        "{kind}: connections recorded on {topic}"
+    );
+    let out = Command::new(common::BIN)
+        .args(["replay", "--json"])
+        .arg(&recs[0])
+        .output()
+        .unwrap();
+    let r: Value = serde_json::from_slice(&out.stdout).unwrap_or(Value::Null);
+    assert!(
+        out.status.success(),
+        "{kind}: replay: {r}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    println!("{kind} replay: {r}");
+    assert_eq!(r["first_difference"], Value::Null, "{kind}: {r}");
+    let v = &r["vehicles"][0];
+    assert_eq!(v["identical"], v["flown"], "{kind}: {r}");
+    r
 }
 
 #[test]
@@ -516,7 +560,7 @@ fn the_clients_reconnect_when_the_rig_restarts() {
         let addr = format!("127.0.0.1:{port}");
         let start = || mock(&[flag, &addr, "--rate", "100"], &[label]).0;
         let first = start();
-        let d = daemon(
+        let mut d = daemon(
             &format!("restart-{kind}.toml"),
             kind,
             &addr,
@@ -559,6 +603,10 @@ fn the_clients_reconnect_when_the_rig_restarts() {
             );
             std::thread::sleep(Duration::from_millis(50));
         }
+        // Both connections replay: the frames after the reconnection are decoded too (every
+        // recorded step read its frames from the replayed world).
+        let r = replay(&mut d, kind, 2);
+        assert!(r["frames"].as_u64().unwrap() > frames + 50, "{kind}: {r}");
     }
 }
 
@@ -640,7 +688,7 @@ fn a_restarted_qtm_measurement_renames_the_bodies() {
             std::thread::sleep(Duration::from_millis(10));
         }
     });
-    let d = daemon(
+    let mut d = daemon(
         "qtm-restart.toml",
         "qtm",
         &server,
@@ -662,4 +710,22 @@ fn a_restarted_qtm_measurement_renames_the_bodies() {
     let b = vec3(&body(&w, "b").unwrap()["position_ned"]);
     assert!(common::dist(b, [2.0, 0.0, -1.0]) < 1e-3, "b at {b:?}");
     assert!(common::dist(a, [1.0, 0.0, -1.0]) < 1e-3, "a at {a:?}");
+    // The replay renames them where the session did: every step's pose of "a" is the
+    // recorded one (none flew: the vehicle has no link), before and after the event.
+    let r = replay(&mut d, "qtm", 1);
+    assert!(r["vehicles"][0]["steps"].as_u64().unwrap() > 50, "{r}");
+    let rec = fieldpilot::record::read::read_file(&d.recordings()[0]).unwrap();
+    let events: Vec<Value> = rec
+        .messages
+        .iter()
+        .filter(|m| m.topic == "/mocap/qtm-rt/session")
+        .map(|m| serde_json::from_slice(&m.data).unwrap())
+        .collect();
+    assert_eq!(events[0]["names"], serde_json::json!(["a"]), "{events:?}");
+    assert_eq!(events[1]["event"], "awaiting_names", "{events:?}");
+    assert_eq!(
+        events.last().unwrap()["names"],
+        serde_json::json!(["b", "a"]),
+        "{events:?}"
+    );
 }

@@ -5,6 +5,7 @@
 //! - [`json`]: PURE `fieldpilot-json` datagram decoder.
 //! - [`qtm`]: PURE Qualisys QTM RT packets and 6D frames; [`qtm_source`]: the QTM client.
 //! - [`vrpn`]: PURE VRPN framing and tracker reports; [`vrpn_source`]: the VRPN client.
+//! - [`session`]: PURE a connected source's session events, recorded for the replay.
 //! - [`world`]: PURE world model: roles, velocity filters, rejections with reasons, snapshots.
 //! - [`arrival`]: datagrams with the kernel's receive time.
 //! - [`capture`]: PURE capture times from a source's own clock (the jitter of its delivery
@@ -18,6 +19,7 @@ pub mod json;
 pub mod natnet;
 pub mod qtm;
 pub mod qtm_source;
+pub mod session;
 pub mod vrpn;
 pub mod vrpn_source;
 pub mod world;

@@ -9,6 +9,7 @@
 
 use super::ingest::{same_host, SourceConfig};
 use super::qtm::{self, packet, Frame6d};
+use super::session::SessionEvent;
 use super::world::{World, WorldSnapshot};
 use super::{BodySample, MocapFrame};
 use crate::geometry::{AxisMap, Quat, Vec3};
@@ -242,6 +243,9 @@ async fn session(
         .port();
     ctl.send(&format!("StreamFrames AllFrames UDP:{port} 6D"))
         .await?;
+    world.record_session(&SessionEvent::Connected {
+        names: Some(names.clone()),
+    });
     if *ever {
         tracing::warn!(server = %cfg.server, "QTM reconnected (restarted?)");
         world.source_restarted();
@@ -250,16 +254,11 @@ async fn session(
     }
     *ever = true;
     let mut st = Streaming {
-        map: cfg.axis_map(),
         server: cfg.server,
         base,
-        names,
-        frame: Frame6d::default(),
-        mframe: MocapFrame::default(),
+        frames: QtmFrames::new(cfg.axis_map(), names),
         last_rx: Instant::now(),
         last_names_req: Instant::now(),
-        warned_count: false,
-        awaiting_names: false,
     };
     let mut dbuf = vec![0u8; 65_536];
     let timeout = Duration::from_secs_f64(cfg.server_timeout_s.max(0.2));
@@ -276,8 +275,9 @@ async fn session(
                     Some((packet::EVENT, p)) => events.extend(p.first().copied()),
                     Some((packet::ERROR, p)) => return Err(failed(format!("QTM refused streaming 6D: {}", qtm::text(&p)))),
                     Some((packet::XML, p)) => {
-                        st.names = qtm::parse_6d_names(qtm::text(&p)).map_err(|e| failed(format!("QTM's 6D parameters: {e}")))?;
-                        st.awaiting_names = false;
+                        let names = qtm::parse_6d_names(qtm::text(&p)).map_err(|e| failed(format!("QTM's 6D parameters: {e}")))?;
+                        world.record_session(&SessionEvent::Names { names: names.clone() });
+                        st.frames.set_names(names);
                     }
                     Some(_) => st.last_rx = Instant::now(),
                 }
@@ -295,7 +295,7 @@ async fn session(
             }
         }
         for e in events.drain(..) {
-            st.on_event(&mut ctl, e).await?;
+            st.on_event(&mut ctl, world, e).await?;
         }
         if st.last_rx.elapsed() > timeout {
             return Err(failed(format!(
@@ -307,19 +307,101 @@ async fn session(
     }
 }
 
-/// A streaming session's state: the body names in index order (from the last 6D parameters)
-/// and whether frames wait for new ones.
-struct Streaming {
+/// The frames of a QTM session into the world: the body names in index order (from the last 6D
+/// parameters) and whether frames wait for new ones. The live client and `fieldpilot replay`
+/// both take QTM's datagrams through it.
+pub struct QtmFrames {
     map: AxisMap,
-    server: std::net::SocketAddr,
-    base: Instant,
     names: Vec<String>,
     frame: Frame6d,
     mframe: MocapFrame,
-    last_rx: Instant,
-    last_names_req: Instant,
     warned_count: bool,
     awaiting_names: bool,
+}
+
+/// What a datagram from QTM's host did.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Taken {
+    /// A 6D frame or a bad datagram: the world has news (a frame, or a count) to publish.
+    Publish,
+    /// A decodable 6D frame that waits for the body names: ask QTM for them again.
+    AskNames,
+    /// Another packet type (no more data, an event on UDP): nothing changed.
+    Nothing,
+}
+
+impl QtmFrames {
+    pub fn new(map: AxisMap, names: Vec<String>) -> QtmFrames {
+        QtmFrames {
+            map,
+            names,
+            frame: Frame6d::default(),
+            mframe: MocapFrame::default(),
+            warned_count: false,
+            awaiting_names: false,
+        }
+    }
+
+    /// New 6D parameters: frames are named by these and taken again.
+    pub fn set_names(&mut self, names: Vec<String>) {
+        self.names = names;
+        self.awaiting_names = false;
+    }
+
+    /// The measurement restarted: no frame is taken until new names are in.
+    pub fn await_names(&mut self) {
+        self.awaiting_names = true;
+    }
+
+    /// One datagram from QTM's host, received at `received_s` (the loop's clock): a 6D frame
+    /// goes into the world once its bodies and the names fit.
+    pub fn take(&mut self, world: &mut World, data: &[u8], received_s: f64) -> Taken {
+        let decoded = match qtm::split_packet(data) {
+            Ok(Some((packet::DATA, payload, _))) => qtm::decode_6d(payload, &mut self.frame),
+            Ok(Some(_)) => return Taken::Nothing,
+            Ok(None) => Err(qtm::QtmError::Truncated("datagram")),
+            Err(e) => Err(e),
+        };
+        match decoded {
+            // A restarted measurement's frames may list other bodies in another order: none
+            // is named until its new parameters are in.
+            Ok(()) if self.awaiting_names => Taken::AskNames,
+            Ok(()) if self.frame.bodies.len() != self.names.len() => {
+                // Not taken until the names fit: a body must never get another's name.
+                self.awaiting_names = true;
+                let why = format!("QTM's 6D frames hold {} bodies but its parameters name {}: waiting for the parameters", self.frame.bodies.len(), self.names.len());
+                if !self.warned_count {
+                    tracing::warn!("{why}");
+                    self.warned_count = true;
+                }
+                world.set_problem(Some(&why));
+                Taken::AskNames
+            }
+            Ok(()) => {
+                world.set_problem(self.frame.bodies.is_empty().then_some(NO_BODIES));
+                qtm_to_mocap(&self.frame, &self.names, &self.map, &mut self.mframe);
+                world.ingest(&self.mframe, received_s);
+                Taken::Publish
+            }
+            Err(e) => {
+                world.decode_error();
+                if world.stats().decode_errors.is_power_of_two() {
+                    tracing::warn!(error = %e, count = world.stats().decode_errors, "undecodable QTM datagram");
+                }
+                Taken::Publish
+            }
+        }
+    }
+}
+
+/// A streaming session's state: its frames, and when QTM was last heard and last asked for the
+/// names.
+struct Streaming {
+    server: std::net::SocketAddr,
+    base: Instant,
+    frames: QtmFrames,
+    last_rx: Instant,
+    last_names_req: Instant,
 }
 
 impl Streaming {
@@ -349,47 +431,24 @@ impl Streaming {
             return Ok(true);
         }
         self.last_rx = Instant::now();
-        let decoded = match qtm::split_packet(data) {
-            Ok(Some((packet::DATA, payload, _))) => qtm::decode_6d(payload, &mut self.frame),
-            Ok(Some(_)) => return Ok(false),
-            Ok(None) => Err(qtm::QtmError::Truncated("datagram")),
-            Err(e) => Err(e),
-        };
-        match decoded {
-            Ok(()) if self.awaiting_names => {
-                // A restarted measurement's frames may list other bodies in another order:
-                // none is named until its new parameters are in.
+        match self.frames.take(world, data, received_s) {
+            Taken::Nothing => Ok(false),
+            Taken::Publish => Ok(true),
+            Taken::AskNames => {
                 self.ask_names_again(ctl).await?;
-            }
-            Ok(()) if self.frame.bodies.len() != self.names.len() => {
-                // Not taken until the names fit: a body must never get another's name.
-                self.awaiting_names = true;
-                let why = format!("QTM's 6D frames hold {} bodies but its parameters name {}: waiting for the parameters", self.frame.bodies.len(), self.names.len());
-                if !self.warned_count {
-                    tracing::warn!("{why}");
-                    self.warned_count = true;
-                }
-                world.set_problem(Some(&why));
-                self.ask_names_again(ctl).await?;
-            }
-            Ok(()) => {
-                world.set_problem(self.frame.bodies.is_empty().then_some(NO_BODIES));
-                qtm_to_mocap(&self.frame, &self.names, &self.map, &mut self.mframe);
-                world.ingest(&self.mframe, received_s);
-            }
-            Err(e) => {
-                world.decode_error();
-                if world.stats().decode_errors.is_power_of_two() {
-                    tracing::warn!(%from, error = %e, count = world.stats().decode_errors, "undecodable QTM datagram");
-                }
+                Ok(true)
             }
         }
-        Ok(true)
     }
 
     /// A QTM event: shutting down ends the session; a restarted measurement asks the names
     /// again.
-    async fn on_event(&mut self, ctl: &mut Control, e: u8) -> Result<(), SessionEnd> {
+    async fn on_event(
+        &mut self,
+        ctl: &mut Control,
+        world: &World,
+        e: u8,
+    ) -> Result<(), SessionEnd> {
         if e == qtm::event::QTM_SHUTTING_DOWN {
             return Err(failed(format!("QTM at {} is shutting down", self.server)));
         }
@@ -400,7 +459,8 @@ impl Streaming {
             );
             ctl.send("GetParameters 6D").await?;
             self.last_names_req = Instant::now();
-            self.awaiting_names = true;
+            world.record_session(&SessionEvent::AwaitingNames);
+            self.frames.await_names();
         }
         Ok(())
     }

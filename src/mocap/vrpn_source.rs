@@ -8,6 +8,7 @@
 //! has come for `server_timeout_s`.
 
 use super::ingest::SourceConfig;
+use super::session::SessionEvent;
 use super::vrpn::{self, Names};
 use super::world::{World, WorldSnapshot};
 use super::{BodySample, MocapFrame};
@@ -80,19 +81,9 @@ async fn session(
         Ok(s) => s,
         Err(why) => return why,
     };
-    let mut buf: Vec<u8> = Vec::with_capacity(65_536);
     let mut chunk = vec![0u8; 65_536];
-    let mut cookie_ok = false;
-    let mut reports = Reports {
-        map: cfg.axis_map(),
-        sensor: cfg.sensor,
-        aliases,
-        names: Names::default(),
-        mframe: MocapFrame::default(),
-        frame_len: 0,
-        frames: 0,
-        received_s: 0.0,
-    };
+    world.record_session(&SessionEvent::Connected { names: None });
+    let mut conn = VrpnStream::new(cfg, aliases.to_vec(), *ever);
     let timeout = Duration::from_secs_f64(cfg.server_timeout_s.max(0.2));
     loop {
         let got = tokio::select! {
@@ -106,50 +97,110 @@ async fn session(
         };
         // The reports read now arrived with the last segment of this read.
         super::ingest::note_read_wait(world, got.waited);
-        reports.received_s = got.at_s(base);
         world.record_raw(got.at, &chunk[..got.len]);
-        buf.extend_from_slice(&chunk[..got.len]);
-        if !cookie_ok {
-            if buf.len() < vrpn::COOKIE_LEN {
-                continue;
-            }
-            if let Err(e) = vrpn::check_cookie(&buf[..vrpn::COOKIE_LEN]) {
-                return Some(format!("{server}: {e} (wrong port?)"));
-            }
-            buf.drain(..vrpn::COOKIE_LEN);
-            cookie_ok = true;
+        let fed = match conn.feed(&chunk[..got.len], got.at_s(base), world) {
+            Ok(fed) => fed,
+            Err(e) => return Some(format!("{server}: {e}")),
+        };
+        if fed.connected {
             if *ever {
                 tracing::warn!(%server, "VRPN server reconnected (restarted?)");
-                world.source_restarted();
             } else {
                 tracing::info!(%server, "VRPN server connected");
             }
             *ever = true;
         }
-        let used = match reports.read(&buf, world) {
-            Ok(used) => used,
-            Err(e) => {
-                return Some(format!(
-                    "the VRPN server at {server} sent a bad message ({e})"
-                ))
-            }
-        };
-        if reports.frame_len > 0 {
-            world.set_problem(None);
-            reports.finish(world);
+        if fed.published {
             tx.send_modify(|s| world.publish_into(s));
             super::ingest::let_the_loop_step().await;
         }
-        buf.drain(..used);
+    }
+}
+
+/// One connection's byte stream into the world: the server's cookie, then its messages. The
+/// live client and `fieldpilot replay` both read VRPN's stream through it.
+pub struct VrpnStream {
+    buf: Vec<u8>,
+    cookie_ok: bool,
+    /// A connection after the first: the world restarts its tracks when the cookie is in.
+    reconnect: bool,
+    reports: Reports,
+}
+
+/// What one read of the stream did.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Fed {
+    /// The server's cookie was accepted with this read.
+    pub connected: bool,
+    /// A frame went into the world.
+    pub published: bool,
+}
+
+impl VrpnStream {
+    /// A new connection to the server of `cfg`; `aliases` maps a tracker name to the body name
+    /// the world knows it by.
+    pub fn new(cfg: &SourceConfig, aliases: Vec<(String, String)>, reconnect: bool) -> VrpnStream {
+        VrpnStream {
+            buf: Vec::with_capacity(65_536),
+            cookie_ok: false,
+            reconnect,
+            reports: Reports {
+                map: cfg.axis_map(),
+                sensor: cfg.sensor,
+                aliases,
+                names: Names::default(),
+                mframe: MocapFrame::default(),
+                frame_len: 0,
+                frames: 0,
+                received_s: 0.0,
+            },
+        }
+    }
+
+    /// The bytes of one read, which reached the socket at `received_s` (the loop's clock). The
+    /// error ends the connection: a wrong cookie or a bad message.
+    pub fn feed(
+        &mut self,
+        bytes: &[u8],
+        received_s: f64,
+        world: &mut World,
+    ) -> Result<Fed, String> {
+        let mut fed = Fed::default();
+        self.reports.received_s = received_s;
+        self.buf.extend_from_slice(bytes);
+        if !self.cookie_ok {
+            if self.buf.len() < vrpn::COOKIE_LEN {
+                return Ok(fed);
+            }
+            vrpn::check_cookie(&self.buf[..vrpn::COOKIE_LEN])
+                .map_err(|e| format!("{e} (wrong port?)"))?;
+            self.buf.drain(..vrpn::COOKIE_LEN);
+            self.cookie_ok = true;
+            if self.reconnect {
+                world.source_restarted();
+            }
+            fed.connected = true;
+        }
+        let used = self
+            .reports
+            .read(&self.buf, world)
+            .map_err(|e| format!("the VRPN server sent a bad message ({e})"))?;
+        if self.reports.frame_len > 0 {
+            world.set_problem(None);
+            self.reports.finish(world);
+            fed.published = true;
+        }
+        self.buf.drain(..used);
+        Ok(fed)
     }
 }
 
 /// The tracker reports of a connection, gathered into frames: the reports of one server cycle
 /// arrive together and make one frame of several bodies (a body seen twice starts the next).
-struct Reports<'a> {
+struct Reports {
     map: crate::geometry::AxisMap,
     sensor: i32,
-    aliases: &'a [(String, String)],
+    aliases: Vec<(String, String)>,
     names: Names,
     mframe: MocapFrame,
     /// Bodies in the frame being gathered.
@@ -159,7 +210,7 @@ struct Reports<'a> {
     received_s: f64,
 }
 
-impl Reports<'_> {
+impl Reports {
     /// The frame gathered so far, into the world.
     fn finish(&mut self, world: &mut World) {
         flush(

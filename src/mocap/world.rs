@@ -229,6 +229,8 @@ pub struct World {
     arrival_jitter: Option<std::sync::Arc<crate::timing::Samples>>,
     /// Where the source's raw bytes are recorded, as received (the session recording).
     raw: Option<crate::record::Chan>,
+    /// Where a connected source's session events are recorded ([`World::record_session`]).
+    session: Option<crate::record::Chan>,
 }
 
 /// When a frame arrived and when it was captured, both on the caller's clock, s.
@@ -259,6 +261,7 @@ impl World {
             capture: super::capture::Clock::default(),
             arrival_jitter: None,
             raw: None,
+            session: None,
         }
     }
 
@@ -267,6 +270,25 @@ impl World {
     pub fn with_recording(mut self, raw: Option<crate::record::Chan>) -> World {
         self.raw = raw;
         self
+    }
+
+    /// The same, recording a connected source's session events into `session` (QTM, VRPN:
+    /// [`World::record_session`]).
+    pub fn with_session_recording(mut self, session: Option<crate::record::Chan>) -> World {
+        self.session = session;
+        self
+    }
+
+    /// Records what a connected source's session decided, between its raw messages (a new
+    /// connection, QTM's body names): what `fieldpilot replay` needs besides the raw bytes to
+    /// decode them as the source did ([`crate::mocap::session`]).
+    pub fn record_session(&self, event: &crate::mocap::session::SessionEvent) {
+        if let Some(c) = &self.session {
+            c.log(
+                std::time::Instant::now(),
+                crate::record::Payload::Json(event.to_json()),
+            );
+        }
     }
 
     /// Records bytes the source received at `at` (the session recording; nothing without one).

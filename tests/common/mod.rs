@@ -203,6 +203,43 @@ impl Daemon {
     pub fn events(&self) -> Events {
         Events::open(&self.addr)
     }
+
+    /// Stops the daemon as systemd or Ctrl-C does (SIGTERM) and waits for it to exit 0, its
+    /// recording closed.
+    pub fn stop(&mut self) {
+        let pid = self.process.0.id().to_string();
+        assert!(Command::new("kill")
+            .args(["-TERM", &pid])
+            .status()
+            .unwrap()
+            .success());
+        let end = Instant::now() + Duration::from_secs(40);
+        loop {
+            if let Some(s) = self.process.0.try_wait().unwrap() {
+                assert_eq!(s.code(), Some(0), "exit status {s}");
+                return;
+            }
+            assert!(Instant::now() < end, "the daemon did not exit");
+            std::thread::sleep(Duration::from_millis(20)); // a child's exit has no event here
+        }
+    }
+
+    /// Its session recordings, oldest first.
+    pub fn recordings(&self) -> Vec<PathBuf> {
+        recordings(&self.state)
+    }
+}
+
+/// The session recordings of a daemon whose `XDG_STATE_HOME` is `state`, oldest first.
+pub fn recordings(state: &std::path::Path) -> Vec<PathBuf> {
+    let dir = state.join("fieldpilot/recordings");
+    let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .collect();
+    v.sort();
+    v
 }
 
 pub fn temp_file(name: &str, text: &str) -> PathBuf {

@@ -47,8 +47,9 @@ impl Replayer {
 
     /// Vehicle `i`'s step at `t_s` on `snapshot`, the loop stepping every `period` s (its
     /// recorded interval: the controller's `dt` when the frames' own is implausible): the
-    /// controller's command when the step flew (`goal` given), as the loop computed it; `None` when it did not fly or its body is not in
-    /// the snapshot. With it, the vehicle's body as the step saw it, and the `dt` it stepped.
+    /// vehicle's body as the step saw it and the `dt` since its last flown step (`None` when its
+    /// body is not in the snapshot), with the controller's command when the step flew (`goal`
+    /// given), as the loop computed it.
     pub fn step(
         &mut self,
         i: usize,
@@ -56,7 +57,7 @@ impl Replayer {
         period: f64,
         snapshot: &WorldSnapshot,
         goal: Option<Goal>,
-    ) -> Option<(Command, BodyState, f64)> {
+    ) -> Option<(Option<Command>, BodyState, f64)> {
         let ctx = StepContext {
             snapshot,
             now: t_s,
@@ -73,10 +74,12 @@ impl Replayer {
         }
         let v = self.vs.get_mut(i)?;
         let b = body_of(v, snapshot)?;
-        let goal = goal?;
-        gather_obstacles(v, b, &self.frame, &mut self.lane);
         let last = v.last_step_t_s;
+        let Some(goal) = goal else {
+            return Some((None, b.clone(), b.t_s - last));
+        };
+        gather_obstacles(v, b, &self.frame, &mut self.lane);
         let cmd = control(v, b, &goal, &self.lane.obstacles, ctx.period);
-        Some((cmd, b.clone(), b.t_s - last))
+        Some((Some(cmd), b.clone(), b.t_s - last))
     }
 }
