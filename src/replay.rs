@@ -9,8 +9,9 @@
 //! inputs through the changed controller, and how far its setpoints are from the flown ones.
 //!
 //! What it does not replay yet: the state machine's decisions (the mode and goal of each step
-//! are the recorded ones), the link's session (heartbeats, commands, TIMESYNC), virtual
-//! obstacles added through the API.
+//! are the recorded ones) and the link's session (heartbeats, commands, TIMESYNC).
+//! Virtual obstacles added or removed through the API replay from the steps that first used
+//! them (each such step records the list).
 //!
 //! Every mocap source replays: NatNet and `fieldpilot-json` from their datagrams; QTM and VRPN
 //! from their datagrams or stream reads with the session events recorded between them
@@ -327,9 +328,10 @@ fn decoder_for(topic: &str, cfg: &DaemonConfig) -> anyhow::Result<Decoder> {
     })
 }
 
-/// Whether the operator added or removed a virtual obstacle (they do not replay yet).
-fn has_virtual_obstacles(rec: &Recording) -> bool {
-    rec.messages.iter().any(|m| {
+/// Whether the operator added or removed a virtual obstacle while no step recorded the list
+/// (a recording of an older fieldpilot).
+fn has_unrecorded_virtual_obstacles(rec: &Recording) -> bool {
+    let changed = rec.messages.iter().any(|m| {
         m.topic == "/api/requests"
             && serde_json::from_slice::<serde_json::Value>(&m.data).is_ok_and(|r| {
                 r["path"]
@@ -337,7 +339,12 @@ fn has_virtual_obstacles(rec: &Recording) -> bool {
                     .is_some_and(|p| p.starts_with("/api/v1/obstacles"))
                     && r["status"].as_u64().is_some_and(|s| s < 300)
             })
-    })
+    });
+    let needle = b"\"virtual_obstacles\"";
+    changed
+        && !rec.messages.iter().any(|m| {
+            m.topic.ends_with("/step") && m.data.windows(needle.len()).any(|w| w == needle)
+        })
 }
 
 /// A replay under way.
@@ -383,8 +390,8 @@ impl<'a> Run<'a> {
             .ok_or_else(|| anyhow::anyhow!("the recording holds no raw mocap"))?;
         let decoder = decoder_for(&raw_topic, cfg)?;
         let session_topic = raw_topic.replace("/raw", "/session");
-        if has_virtual_obstacles(rec) {
-            anyhow::bail!("the recording adds or removes virtual obstacles through the API: they do not replay yet");
+        if has_unrecorded_virtual_obstacles(rec) {
+            anyhow::bail!("the recording adds or removes virtual obstacles through the API, and its steps do not carry them (a recording of an older fieldpilot): they cannot replay");
         }
         let shared = std::sync::Arc::new(serde_json::Value::Null);
         let setups = cfg
@@ -464,6 +471,11 @@ impl<'a> Run<'a> {
         })?;
         let t_s = step["t_s"].as_f64().unwrap_or(0.0);
         self.advance_to(frames, &format!("{}: its step at {t_s:.6} s", m.topic))?;
+        if let Some(list) = step.get("virtual_obstacles") {
+            self.replayer
+                .set_virtual_obstacles(list)
+                .map_err(|e| anyhow::anyhow!("{}: its step at {t_s:.6} s: {e}", m.topic))?;
+        }
         let period = step["period_s"].as_f64().ok_or_else(|| {
             anyhow::anyhow!("a step record without `period_s`: a recording of an older fieldpilot")
         })?;

@@ -170,7 +170,26 @@ fn a_mock_flight_is_recorded_and_tools_we_did_not_write_read_it() {
     );
     assert_eq!(code, 200, "{e}");
     ev.mode("drone1", "tracking", 5.0);
-    let end = Instant::now() + Duration::from_secs(6);
+    // A virtual obstacle for a while, near the wand's rectangle: the replay must use it from
+    // the step that first did, and drop it where it was removed.
+    let (code, o) = d.http(
+        "POST",
+        "/obstacles",
+        Some(r#"{"position_ned": [0.5, -0.5, -1.0], "radius_m": 0.1}"#),
+    );
+    assert_eq!(code, 201, "{o}");
+    let end = Instant::now() + Duration::from_secs(3);
+    while let Some(left) = end.checked_duration_since(Instant::now()) {
+        ev.next(left);
+    }
+    let (code, e) = common::http_text(
+        &d.addr,
+        "DELETE",
+        &format!("/api/v1/obstacles/{}", o["id"]),
+        None,
+    );
+    assert_eq!(code, 204, "{e}");
+    let end = Instant::now() + Duration::from_secs(3);
     while let Some(left) = end.checked_duration_since(Instant::now()) {
         ev.next(left);
     }
@@ -294,6 +313,8 @@ fn a_mock_flight_is_recorded_and_tools_we_did_not_write_read_it() {
             "/api/v1/vehicles/drone1/takeoff",
             "/api/v1/vehicles/drone1/gains",
             "/api/v1/vehicles/drone1/track",
+            "/api/v1/obstacles",
+            "/api/v1/obstacles/1",
             "/api/v1/vehicles/drone1/land"
         ]
     );
@@ -301,7 +322,12 @@ fn a_mock_flight_is_recorded_and_tools_we_did_not_write_read_it() {
     assert_eq!(gains.len(), 1, "{gains:?}");
     assert_eq!(gains[0]["lambda1"], 2.5, "{gains:?}");
     for r in &requests {
-        assert_eq!(r["status"], 200, "{r}");
+        let want = match r["method"].as_str() {
+            Some("DELETE") => 204,
+            _ if r["path"] == "/api/v1/obstacles" => 201,
+            _ => 200,
+        };
+        assert_eq!(r["status"], want, "{r}");
         assert!(
             r["remote"].as_str().unwrap().starts_with("127.0.0.1:"),
             "{r}"
@@ -474,6 +500,36 @@ fn replays_bit_for_bit(path: &Path, rec: &fieldpilot::record::read::Recording) {
     let r = fieldpilot::replay::replay(&tampered, &[]).unwrap();
     let d = r.first_difference.expect("the tampered step is found");
     assert!(d.starts_with("drone1 step"), "{d}");
+    // The virtual obstacle: the steps where it came and went carry the list, and without them
+    // the replay flies other setpoints (so it was the one in force).
+    let mut lists = Vec::new();
+    let mut blind = rec.clone();
+    for m in blind
+        .messages
+        .iter_mut()
+        .filter(|m| m.topic == "/vehicles/drone1/step")
+    {
+        let mut step: Value = serde_json::from_slice(&m.data).unwrap();
+        if let Some(l) = step.as_object_mut().unwrap().remove("virtual_obstacles") {
+            lists.push(l.as_array().unwrap().len());
+            m.data = serde_json::to_vec(&step).unwrap();
+        }
+    }
+    assert_eq!(lists, vec![1, 0], "the list each change carried");
+    // (Without the lists, a recording that changed them is refused as an older one's.)
+    let e = fieldpilot::replay::replay(&blind, &[])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("older fieldpilot"), "{e}");
+    blind.messages.retain(|m| {
+        !(m.topic == "/api/requests"
+            && serde_json::from_slice::<Value>(&m.data).unwrap()["path"]
+                .as_str()
+                .unwrap()
+                .starts_with("/api/v1/obstacles"))
+    });
+    let r = fieldpilot::replay::replay(&blind, &[]).unwrap();
+    assert!(r.first_difference.is_some(), "{r:?}");
 }
 
 #[test]

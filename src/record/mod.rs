@@ -158,6 +158,9 @@ pub struct StepRec {
     pub period_s: f64,
     pub goal: Option<crate::control::Goal>,
     pub cmd: Option<crate::control::Command>,
+    /// The virtual obstacles (`POST /api/v1/obstacles`) as this step used them, when they
+    /// changed since the step before (a JSON list of `{id, position_ned, radius_m}`).
+    pub virtual_obstacles: Option<serde_json::Value>,
 }
 
 /// What a record carries; the writer thread turns it into bytes.
@@ -835,6 +838,8 @@ struct StepJson<'a> {
     nearest_obstacle_m: Option<f64>,
     mocap_age_s: Option<f64>,
     link_connected: bool,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    virtual_obstacles: Option<&'a serde_json::Value>,
 }
 
 #[derive(Serialize)]
@@ -868,11 +873,12 @@ fn step_json(s: &StepRec) -> StepJson<'_> {
         nearest_obstacle_m: r.nearest_obstacle_m,
         mocap_age_s: r.mocap_age_s,
         link_connected: r.link_connected,
+        virtual_obstacles: s.virtual_obstacles.as_ref(),
     }
 }
 
 /// The JSON schema of `step_json`.
-pub const STEP_SCHEMA: &str = r#"{"type":"object","properties":{"frames":{"type":"integer"},"period_s":{"type":"number"},"goal":{"type":["object","null"]},"yaw_rate":{"type":["number","null"]},"t_s":{"type":"number"},"mode":{"type":"string"},"position_ned":{"type":["array","null"]},"velocity_ned":{"type":["array","null"]},"yaw_rad":{"type":["number","null"]},"goal_ned":{"type":["array","null"]},"setpoint_ned":{"type":["array","null"]},"nearest_obstacle_m":{"type":["number","null"]},"mocap_age_s":{"type":["number","null"]},"link_connected":{"type":"boolean"}}}"#;
+pub const STEP_SCHEMA: &str = r#"{"type":"object","properties":{"frames":{"type":"integer"},"period_s":{"type":"number"},"goal":{"type":["object","null"]},"yaw_rate":{"type":["number","null"]},"t_s":{"type":"number"},"mode":{"type":"string"},"position_ned":{"type":["array","null"]},"velocity_ned":{"type":["array","null"]},"yaw_rad":{"type":["number","null"]},"goal_ned":{"type":["array","null"]},"setpoint_ned":{"type":["array","null"]},"nearest_obstacle_m":{"type":["number","null"]},"mocap_age_s":{"type":["number","null"]},"link_connected":{"type":"boolean"},"virtual_obstacles":{"type":"array","items":{"type":"object","properties":{"id":{"type":"integer"},"position_ned":{"type":"array"},"radius_m":{"type":"number"}}}}}}"#;
 
 /// The JSON schema of a mode change.
 pub const MODE_SCHEMA: &str = r#"{"type":"object","properties":{"t_s":{"type":"number"},"from":{"type":"string"},"to":{"type":"string"},"failsafe":{"type":["string","null"]}}}"#;

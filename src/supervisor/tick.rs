@@ -1070,6 +1070,9 @@ struct StepContext<'a> {
     mocap_base: Instant,
     period: f64,
     virtual_obstacles: &'a [VirtualObstacle],
+    /// The virtual obstacles changed since the last step (each vehicle's step record then
+    /// carries them, for the replay).
+    virtual_changed: bool,
     logs: Option<&'a crate::flightlog::LogWriter>,
     /// When the first mocap frame since the previous step arrived (s on the mocap clock): a
     /// setpoint reflects it, and the frames the loop skipped after it (a loop slower than the
@@ -1442,6 +1445,10 @@ fn record(
                 period_s: ctx.period,
                 goal: detail.map(|d| d.0),
                 cmd: detail.map(|d| d.1),
+                virtual_obstacles: ctx
+                    .virtual_changed
+                    .then(|| serde_json::to_value(ctx.virtual_obstacles).ok())
+                    .flatten(),
             })),
         );
     }
@@ -1662,14 +1669,15 @@ impl Loop {
 
     /// One step of every vehicle, `interval` s after the last (nominally), then the status list
     /// published; false if the state is gone.
-    fn step(&self, scratch: &mut Scratch, interval: f64) -> bool {
+    fn step(&mut self, scratch: &mut Scratch, interval: f64) -> bool {
         let Ok(mut guard) = self.shared.lock() else {
             tracing::error!("supervisor state poisoned: the loop stops");
             return false;
         };
         let vs: &mut Vec<Vehicle> = &mut guard;
         let snapshot = self.world.borrow();
-        let virt = self.virtual_obstacles.borrow();
+        let virt = self.virtual_obstacles.borrow_and_update();
+        let virtual_changed = virt.has_changed();
         let stats = &snapshot.stats;
         let first_new_frame_s = (stats.frames > scratch.stepped_frames)
             .then(|| stats.arrivals.of(scratch.stepped_frames + 1, stats.frames))
@@ -1681,6 +1689,7 @@ impl Loop {
             mocap_base: self.mocap_base,
             period: interval,
             virtual_obstacles: &virt,
+            virtual_changed,
             logs: self.logs.as_deref(),
             first_new_frame_s,
         };

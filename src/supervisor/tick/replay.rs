@@ -15,6 +15,8 @@ pub struct Replayer {
     /// The (time, frames) the frame was last gathered for: a step of all vehicles gathers once.
     gathered: Option<(u64, u64)>,
     base: Instant,
+    /// The virtual obstacles in force, as the recorded steps carried them.
+    virtual_obstacles: Vec<VirtualObstacle>,
 }
 
 impl Replayer {
@@ -31,11 +33,21 @@ impl Replayer {
             lane: Lane::default(),
             gathered: None,
             base: Instant::now(),
+            virtual_obstacles: Vec::new(),
         }
     }
 
     pub fn vehicles(&self) -> usize {
         self.vs.len()
+    }
+
+    /// The virtual obstacles changed, as a recorded step carried them (`{id, position_ned,
+    /// radius_m}` each); the error says what is wrong with the list.
+    pub fn set_virtual_obstacles(&mut self, list: &serde_json::Value) -> Result<(), String> {
+        self.virtual_obstacles = serde_json::from_value(list.clone())
+            .map_err(|e| format!("a step's virtual obstacles: {e}"))?;
+        self.gathered = None;
+        Ok(())
     }
 
     /// Vehicle `i`'s gains changed, as a recorded `POST …/gains` changed them.
@@ -63,7 +75,8 @@ impl Replayer {
             now: t_s,
             mocap_base: self.base,
             period,
-            virtual_obstacles: &[],
+            virtual_obstacles: &self.virtual_obstacles,
+            virtual_changed: false,
             logs: None,
             first_new_frame_s: None,
         };
