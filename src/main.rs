@@ -87,7 +87,8 @@ enum Command {
     },
     /// Run a recording's mocap through the decoders and its control steps through the
     /// controller again, and compare each command with the recorded one (exit 1 on a
-    /// difference); with --set, the same inputs through a changed configuration.
+    /// difference); with --set, the same inputs through a changed configuration; with --plant,
+    /// the loop closed on a simulated vehicle from the recorded start.
     Replay {
         /// The recording.
         file: PathBuf,
@@ -95,6 +96,17 @@ enum Command {
         /// (`vehicles.drone1.gains.lambda1=1.5`, `vehicles.*.limits.max_speed_xy=1.0`).
         #[arg(long, value_name = "KEY=VALUE")]
         set: Vec<String>,
+        /// Fly each vehicle on this simulator plant instead (from each flown segment's recorded
+        /// start; targets and obstacles move as recorded) and compare the two flights.
+        #[arg(long, value_enum)]
+        plant: Option<PlantArg>,
+        /// A `fieldpilot sim` configuration whose `[plant]` the vehicles fly (its kind unless
+        /// --plant).
+        #[arg(long, value_name = "FILE")]
+        plant_config: Option<PathBuf>,
+        /// With --plant: write each vehicle's top view (SVG) and trace (CSV) into this directory.
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
         /// Print JSON instead of text.
         #[arg(long)]
         json: bool,
@@ -210,22 +222,31 @@ enum PositionSourceArg {
 /// The mock vehicles' plant: `--plant-config`'s `[plant]` (its kind unless `--plant`), else the
 /// quadrotor or `--plant`'s kind with the simulator's defaults.
 fn mock_plant(args: &MockArgs) -> anyhow::Result<fieldpilot::sim::plant::PlantParams> {
-    let mut p = match &args.plant_config {
+    plant_of(args.plant, args.plant_config.as_deref(), || {
+        fieldpilot::mock::vehicle::VehicleConfig::new(fieldpilot::link::flavour::Flavour::Px4).plant
+    })
+    .map_err(|e| anyhow::anyhow!("the mock's plant: {e}"))
+}
+
+/// A plant from `--plant-config`'s `[plant]` (its kind unless `--plant`), else `default`'s with
+/// `--plant`'s kind.
+fn plant_of(
+    kind: Option<PlantArg>,
+    config: Option<&std::path::Path>,
+    default: impl FnOnce() -> fieldpilot::sim::plant::PlantParams,
+) -> anyhow::Result<fieldpilot::sim::plant::PlantParams> {
+    let mut p = match config {
         Some(path) => SimConfig::load(path)?.plant,
-        None => {
-            fieldpilot::mock::vehicle::VehicleConfig::new(fieldpilot::link::flavour::Flavour::Px4)
-                .plant
-        }
+        None => default(),
     };
-    if let Some(k) = args.plant {
+    if let Some(k) = kind {
         p.kind = match k {
             PlantArg::Lag => PlantKind::Lag,
             PlantArg::Ardrone => PlantKind::Ardrone,
             PlantArg::Quadrotor => PlantKind::Quadrotor,
         };
     }
-    p.validate()
-        .map_err(|e| anyhow::anyhow!("the mock's plant: {e}"))?;
+    p.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
     Ok(p)
 }
 
@@ -1319,10 +1340,15 @@ fn export_tlog(file: &std::path::Path, out: Option<PathBuf>) -> anyhow::Result<(
     Ok(())
 }
 
-fn run_replay(file: &std::path::Path, sets: &[String], json: bool) -> anyhow::Result<()> {
+fn run_replay(
+    file: &std::path::Path,
+    sets: &[String],
+    opts: &fieldpilot::replay::Options,
+    json: bool,
+) -> anyhow::Result<()> {
     let rec = read_recording(file)?;
     let started = std::time::Instant::now();
-    let r = fieldpilot::replay::replay(&rec, sets)?;
+    let r = fieldpilot::replay::replay_with(&rec, sets, opts)?;
     let took = started.elapsed().as_secs_f64();
     if json {
         let mut v = serde_json::to_value(&r)?;
@@ -1351,17 +1377,46 @@ fn run_replay(file: &std::path::Path, sets: &[String], json: bool) -> anyhow::Re
                 v.replayed_speed_max
             );
         }
+        for p in &r.plant {
+            say!("{}", plant_summary(p));
+        }
     }
-    match (&r.first_difference, sets.is_empty()) {
+    match (&r.first_difference, sets.is_empty() && opts.plant.is_none()) {
         (Some(d), true) => anyhow::bail!("the replay differs from the recording: {d}"),
         (Some(d), false) => {
-            if !json {
+            if !json && !sets.is_empty() {
                 say!("with {}: first difference {d}", sets.join(" "));
             }
             Ok(())
         }
         (None, _) => Ok(()),
     }
+}
+
+/// One vehicle's `--plant` what-if, for people.
+fn plant_summary(p: &fieldpilot::replay::plant::PlantReplay) -> String {
+    let clear = |c: Option<f64>| c.map_or("—".to_string(), |c| format!("{c:.3} m"));
+    let mut s = format!(
+        "  {} on the {} plant: {} segment(s), {} steps; position {:.3} m RMS, {:.3} m max from the flown\n    goal error RMS / worst final: flown {:.3} / {:.3} m, simulated {:.3} / {:.3} m; nearest obstacle: flown {}, simulated {}; fastest: flown {:.2} m/s, simulated {:.2} m/s",
+        p.name,
+        p.plant,
+        p.segments,
+        p.steps,
+        p.position_diff_rms_m,
+        p.position_diff_max_m,
+        p.recorded.goal_error_rms_m,
+        p.recorded.final_goal_error_m,
+        p.simulated.goal_error_rms_m,
+        p.simulated.final_goal_error_m,
+        clear(p.recorded.min_clearance_m),
+        clear(p.simulated.min_clearance_m),
+        p.recorded.max_speed_m_s,
+        p.simulated.max_speed_m_s,
+    );
+    if let Some(plot) = &p.plot {
+        s.push_str(&format!("\n    {}", plot.display()));
+    }
+    s
 }
 
 fn record_info(file: &std::path::Path, json: bool) -> anyhow::Result<()> {
@@ -1462,7 +1517,26 @@ fn main() -> ExitCode {
                 say!("{}", l.display());
             }
         }),
-        Some(Command::Replay { file, set, json }) => run_replay(&file, &set, json),
+        Some(Command::Replay {
+            file,
+            set,
+            plant,
+            plant_config,
+            out,
+            json,
+        }) => (|| {
+            let opts = fieldpilot::replay::Options {
+                plant: match (plant, &plant_config) {
+                    (None, None) => None,
+                    _ => Some(
+                        plant_of(plant, plant_config.as_deref(), Default::default)
+                            .map_err(|e| anyhow::anyhow!("--plant: {e}"))?,
+                    ),
+                },
+                out,
+            };
+            run_replay(&file, &set, &opts, json)
+        })(),
         Some(Command::Record {
             what: RecordCommand::Info { file, json },
         }) => record_info(&file, json),

@@ -530,6 +530,41 @@ fn replays_bit_for_bit(path: &Path, rec: &fieldpilot::record::read::Recording) {
     });
     let r = fieldpilot::replay::replay(&blind, &[]).unwrap();
     assert!(r.first_difference.is_some(), "{r:?}");
+    plant_what_ifs(&replay);
+}
+
+/// `fieldpilot replay --plant`: the loop closed on the simulator's plants from the recorded
+/// start. The mock vehicle flew the quadrotor plant, so that plant flies nearly the recorded
+/// flight; a slow lag plant (τ 1 s) falls behind it and the goal.
+fn plant_what_ifs(replay: &dyn Fn(&[&str]) -> Value) {
+    let out = common::fresh_dir("plant-out");
+    let q = replay(&["--plant", "quadrotor", "--out", out.to_str().unwrap()]);
+    let again = replay(&["--plant", "quadrotor"]);
+    assert_eq!(q["hash"], again["hash"], "deterministic");
+    let q = &q["plant"][0];
+    let lag = replay(&["--plant", "lag"]);
+    let lag = &lag["plant"][0];
+    println!("plant quadrotor: {q}\nplant lag: {lag}");
+    assert_eq!(q["name"], "drone1");
+    assert_eq!(q["segments"], 1, "hover and track: one flown segment");
+    assert!(q["steps"].as_u64().unwrap() > 500, "{q}");
+    let diff = |v: &Value| v["position_diff_rms_m"].as_f64().unwrap();
+    assert!(diff(q) < 0.05, "the mock's own plant: {q}");
+    assert!(diff(q) > 0.0, "the plant, not the recorded pose: {q}");
+    assert!(diff(lag) > 3.0 * diff(q), "{lag}");
+    let err = |v: &Value| v["simulated"]["goal_error_rms_m"].as_f64().unwrap();
+    assert!(err(lag) > err(q), "{lag}");
+    let flown = q["recorded"]["goal_error_rms_m"].as_f64().unwrap();
+    assert!((err(q) - flown).abs() < 0.05, "{q}");
+    assert!(
+        q["simulated"]["min_clearance_m"].as_f64().unwrap() > 0.3,
+        "{q}"
+    );
+    for ext in ["svg", "csv"] {
+        let f = out.join(format!("drone1.plant-quadrotor.{ext}"));
+        let text = std::fs::read_to_string(&f).unwrap_or_else(|e| panic!("{f:?}: {e}"));
+        assert!(text.len() > 1000, "{f:?}");
+    }
 }
 
 #[test]

@@ -41,6 +41,27 @@ impl Replayer {
         self.vs.len()
     }
 
+    /// Vehicle `i`'s mocap body (its key in the world).
+    pub fn body_key(&self, i: usize) -> Option<&str> {
+        self.vs.get(i).map(|v| v.setup.body.as_str())
+    }
+
+    /// The distance from `pos` to the nearest obstacle's surface (the mocap obstacles of the
+    /// last gathered frame and the virtual ones), m; `None` without obstacles.
+    pub fn nearest_obstacle_m(&self, pos: Vec3) -> Option<f64> {
+        let virt = self
+            .virtual_obstacles
+            .iter()
+            .map(|o| (Vec3::from(o.position_ned), o.radius_m));
+        self.frame
+            .obstacle_bodies
+            .iter()
+            .copied()
+            .chain(virt)
+            .map(|(o, r)| (pos - o).norm() - r)
+            .min_by(f64::total_cmp)
+    }
+
     /// The virtual obstacles changed, as a recorded step carried them (`{id, position_ned,
     /// radius_m}` each); the error says what is wrong with the list.
     pub fn set_virtual_obstacles(&mut self, list: &serde_json::Value) -> Result<(), String> {

@@ -25,6 +25,8 @@ use crate::record::read::{vec3_of, Msg, Recording};
 use serde::Serialize;
 use std::collections::HashMap;
 
+pub mod plant;
+
 /// One vehicle's replay.
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct VehicleReplay {
@@ -57,6 +59,18 @@ pub struct ReplayReport {
     pub first_difference: Option<String>,
     /// The configuration changes applied (`--set`).
     pub changed: Vec<String>,
+    /// With `--plant`: each vehicle flown on the simulator's plant from the recorded start.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub plant: Vec<plant::PlantReplay>,
+}
+
+/// How to replay beyond `--set`.
+#[derive(Clone, Debug, Default)]
+pub struct Options {
+    /// Close the loop on this plant (`--plant`).
+    pub plant: Option<crate::sim::plant::PlantParams>,
+    /// Where `--plant` writes each vehicle's plot and trace.
+    pub out: Option<std::path::PathBuf>,
 }
 
 /// A `--set KEY=VALUE`: a dotted path into the configuration (`vehicles.drone1.gains.lambda1`,
@@ -370,6 +384,8 @@ struct Run<'a> {
     world_reported: bool,
     /// The last replayed step's mocap time since the one before, and its mocap time, s.
     last_dt: (f64, f64),
+    /// With `--plant`: the vehicles' plants.
+    sims: Option<plant::Sims>,
 }
 
 impl<'a> Run<'a> {
@@ -431,6 +447,7 @@ impl<'a> Run<'a> {
             world_difference: None,
             world_reported: false,
             last_dt: (0.0, 0.0),
+            sims: None,
         })
     }
 
@@ -479,9 +496,16 @@ impl<'a> Run<'a> {
         let period = step["period_s"].as_f64().ok_or_else(|| {
             anyhow::anyhow!("a step record without `period_s`: a recording of an older fieldpilot")
         })?;
-        let stepped = self
-            .replayer
-            .step(i, t_s, period, &self.snapshot, goal_of(&step));
+        let goal = goal_of(&step);
+        if let Some(s) = &mut self.sims {
+            s.before_step(i, t_s, goal.is_some(), &mut self.snapshot, &self.replayer);
+        }
+        let stepped = self.replayer.step(i, t_s, period, &self.snapshot, goal);
+        if let Some(s) = &mut self.sims {
+            let recorded = vec3_of(&step["position_ned"]).zip(vec3_of(&step["velocity_ned"]));
+            let cmd = stepped.as_ref().and_then(|s| s.0);
+            s.after_step(i, t_s, cmd, goal.map(|g| g.pos), recorded, &self.replayer);
+        }
         // The world as the step saw it: the vehicle's recorded pose (none when its body was not
         // in the world), or where the replay went apart.
         let (p, v) = (
@@ -617,6 +641,15 @@ fn sets_a_tuned_gain(set: &str, vehicle: &str) -> bool {
 
 /// Replays `rec` (its configuration changed by `sets`).
 pub fn replay(rec: &Recording, sets: &[String]) -> anyhow::Result<ReplayReport> {
+    replay_with(rec, sets, &Options::default())
+}
+
+/// The same, with `opts` (`--plant`).
+pub fn replay_with(
+    rec: &Recording,
+    sets: &[String],
+    opts: &Options,
+) -> anyhow::Result<ReplayReport> {
     let cfg = config_of(rec, sets)?;
     let index: HashMap<String, usize> = cfg
         .vehicles
@@ -634,6 +667,10 @@ pub fn replay(rec: &Recording, sets: &[String]) -> anyhow::Result<ReplayReport> 
         .map(|(i, v)| (format!("/vehicles/{}/gains", v.name), i))
         .collect();
     let mut run = Run::new(rec, &cfg, sets)?;
+    if let Some(p) = &opts.plant {
+        p.validate().map_err(|e| anyhow::anyhow!("--plant: {e}"))?;
+        run.sims = Some(plant::Sims::new(*p, cfg.vehicles.len()));
+    }
     for m in &rec.messages {
         if let Some(&i) = index.get(&m.topic) {
             run.step(i, m)?;
@@ -650,7 +687,13 @@ pub fn replay(rec: &Recording, sets: &[String]) -> anyhow::Result<ReplayReport> 
             run.replayer.tune(i, &t);
         }
     }
-    Ok(run.finish(rec))
+    let sims = run.sims.take();
+    let mut report = run.finish(rec);
+    if let Some(s) = sims {
+        let names: Vec<String> = cfg.vehicles.iter().map(|v| v.name.clone()).collect();
+        report.plant = s.finish(&names, opts.out.as_deref())?;
+    }
+    Ok(report)
 }
 
 #[cfg(test)]
