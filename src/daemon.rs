@@ -786,6 +786,7 @@ fn lab_json(cfg: &DaemonConfig, token_required: bool) -> serde_json::Value {
                 "damping_ratio": v.safe.damping_ratio,
                 "lag_s": v.safe.lag_s,
                 "plant_gain": v.safe.plant_gain,
+                "eta3": v.gains.eta3,
             })),
         })).collect::<Vec<_>>(),
     })

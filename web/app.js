@@ -143,7 +143,7 @@ function updateButtons() {
   const running = !!app.identify && app.identify.state === 'running';
   $('btn-identify').disabled = app.busy || mode !== 'hovering' || running;
   const t = identifiedGains(), g = app.gains && app.gains.gains;
-  const applied = !!t && !!g && ['lambda1', 'damping_ratio', 'lag_s', 'plant_gain'].every((k) => t[k] === g[k]);
+  const applied = !!t && !!g && ['lambda1', 'damping_ratio', 'lag_s', 'plant_gain', 'eta3'].every((k) => t[k] === g[k]);
   $('btn-apply-gains').disabled = app.busy || !t || applied || !['landed', 'hovering'].includes(mode);
 }
 
@@ -185,7 +185,7 @@ function showTune() {
   }
   $('identify-result').textContent = text;
   $('gains-now').textContent = g && g.gains
-    ? `gains (${g.source}): λ1 ${fmt(g.gains.lambda1, 2)}, ζ ${fmt(g.gains.damping_ratio, 2)}, lag ${fmt(g.gains.lag_s, 3)} s, K ${fmt(g.gains.plant_gain, 2)}`
+    ? `gains (${g.source}): λ1 ${fmt(g.gains.lambda1, 2)}, ζ ${fmt(g.gains.damping_ratio, 2)}, lag ${fmt(g.gains.lag_s, 3)} s, K ${fmt(g.gains.plant_gain, 2)}, η3 ${fmt(g.gains.eta3, 2)}`
     : 'gains: –';
   updateButtons();
 }
@@ -198,7 +198,7 @@ async function identify() {
 async function applyGains() {
   const t = identifiedGains(), name = app.selected;
   if (!t) return;
-  const ok = await modal(`Apply the identified gains to ${name}: λ1 ${fmt(t.lambda1, 2)}, ζ ${fmt(t.damping_ratio, 2)}, lag ${fmt(t.lag_s, 3)} s, K ${fmt(t.plant_gain, 2)}? They hold until the daemon stops (the configuration file is not changed).`, false);
+  const ok = await modal(`Apply the identified gains to ${name}: λ1 ${fmt(t.lambda1, 2)}, ζ ${fmt(t.damping_ratio, 2)}, lag ${fmt(t.lag_s, 3)} s, K ${fmt(t.plant_gain, 2)}, η3 ${fmt(t.eta3, 2)}? They hold until the daemon stops (the configuration file is not changed).`, false);
   if (!ok) { say('gains not applied', ''); return; }
   if (await command('gains', { source: 'identify' })) refreshTune();
 }

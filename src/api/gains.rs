@@ -34,6 +34,9 @@ crate::api_type! {
         lag_s: Option<f64>,
         #[serde(default)]
         plant_gain: Option<f64>,
+        /// Optional with the four: the approach-rate repulsion (unchanged when absent).
+        #[serde(default)]
+        eta3: Option<f64>,
     }
 }
 
@@ -89,7 +92,7 @@ fn identified(st: &Running, name: &str) -> Result<Tuning, ApiError> {
     }
     serde_json::from_value(json!({
         "lambda1": g["lambda1"], "damping_ratio": g["damping_ratio"],
-        "lag_s": g["lag_s"], "plant_gain": g["plant_gain"],
+        "lag_s": g["lag_s"], "plant_gain": g["plant_gain"], "eta3": g["eta3"],
     }))
     .map_err(|e| none(format!("{name}'s identification's gains: {e}")))
 }
@@ -106,7 +109,9 @@ pub(super) async fn apply(
     let given = [b.lambda1, b.damping_ratio, b.lag_s, b.plant_gain];
     let (t, source) =
         match (b.source.as_deref(), given) {
-            (Some("identify"), [None, None, None, None]) => (identified(&st, &name)?, "identify"),
+            (Some("identify"), [None, None, None, None]) if b.eta3.is_none() => {
+                (identified(&st, &name)?, "identify")
+            }
             (Some("identify"), _) => {
                 return Err(invalid(
                     "either {\"source\": \"identify\"} or the four gains, not both",
@@ -123,6 +128,7 @@ pub(super) async fn apply(
                     damping_ratio,
                     lag_s,
                     plant_gain,
+                    eta3: b.eta3,
                 },
                 "request",
             ),
@@ -130,6 +136,11 @@ pub(super) async fn apply(
                 "give lambda1, damping_ratio, lag_s and plant_gain, or {\"source\": \"identify\"}",
             )),
         };
+    // η3 not given: the one in force stays, and is said.
+    let mut t = t;
+    if t.eta3.is_none() {
+        t.eta3 = before["gains"]["eta3"].as_f64();
+    }
     let _ = command(&st, &name, Operator::Tune(t)).await?;
     tracing::info!(
         vehicle = name,
@@ -138,6 +149,7 @@ pub(super) async fn apply(
         damping_ratio = t.damping_ratio,
         lag_s = t.lag_s,
         plant_gain = t.plant_gain,
+        eta3 = t.eta3,
         "gains applied on request"
     );
     let now = json!({

@@ -79,6 +79,8 @@ pub(super) fn gains_request() -> Value {
     for (k, lo, hi) in crate::supervisor::tick::Tuning::RANGES {
         crate::openapi::bound(&mut s, k, Some(lo), Some(hi), false);
     }
+    let (lo, hi) = crate::supervisor::tick::Tuning::ETA3_RANGE;
+    crate::openapi::bound(&mut s, "eta3", Some(lo), Some(hi), false);
     s
 }
 

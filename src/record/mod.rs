@@ -884,7 +884,7 @@ pub const STEP_SCHEMA: &str = r#"{"type":"object","properties":{"frames":{"type"
 pub const MODE_SCHEMA: &str = r#"{"type":"object","properties":{"t_s":{"type":"number"},"from":{"type":"string"},"to":{"type":"string"},"failsafe":{"type":["string","null"]}}}"#;
 
 /// The JSON schema of a gains change (`POST /vehicles/{name}/gains`).
-pub const GAINS_SCHEMA: &str = r#"{"type":"object","properties":{"t_s":{"type":"number"},"lambda1":{"type":"number"},"damping_ratio":{"type":"number"},"lag_s":{"type":"number"},"plant_gain":{"type":"number"}}}"#;
+pub const GAINS_SCHEMA: &str = r#"{"type":"object","properties":{"t_s":{"type":"number"},"lambda1":{"type":"number"},"damping_ratio":{"type":"number"},"lag_s":{"type":"number"},"plant_gain":{"type":"number"},"eta3":{"type":"number"}}}"#;
 
 /// The JSON schema of an API request record.
 pub const REQUEST_SCHEMA: &str = r#"{"type":"object","properties":{"method":{"type":"string"},"path":{"type":"string"},"body":{"type":"string"},"status":{"type":"integer"},"response":{"type":"string"},"remote":{"type":"string"}}}"#;

@@ -633,7 +633,7 @@ fn sets_a_tuned_gain(set: &str, vehicle: &str) -> bool {
     let parts: Vec<&str> = key.split('.').collect();
     matches!(
         parts.as_slice(),
-        ["vehicles", v, "gains", "lambda1"]
+        ["vehicles", v, "gains", "lambda1" | "eta3"]
             | ["vehicles", v, "safe", "damping_ratio" | "lag_s" | "plant_gain"]
             if *v == vehicle || *v == "*"
     )

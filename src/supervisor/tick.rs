@@ -154,7 +154,7 @@ crate::api_type! {
 crate::api_type! {
     /// `epfc-safe`'s model-based gains, as `fieldpilot tune` and the in-flight identification
     /// derive them: λ1 (1/s), the damping ratio λ2 is computed for, and the plant's lag (s) and
-    /// gain (`τ v̇ = K u − v`).
+    /// gain (`τ v̇ = K u − v`); and the approach-rate repulsion η3 (absent: unchanged).
     #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
     #[serde(deny_unknown_fields)]
     pub struct Tuning {
@@ -162,6 +162,8 @@ crate::api_type! {
         pub damping_ratio: f64,
         pub lag_s: f64,
         pub plant_gain: f64,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        pub eta3: Option<f64>,
     }
 }
 
@@ -174,8 +176,17 @@ impl Tuning {
         ("plant_gain", 0.2, 5.0),
     ];
 
-    /// Each gain finite and within [`Tuning::RANGES`].
+    /// η3's range.
+    pub const ETA3_RANGE: (f64, f64) = (0.0, 10.0);
+
+    /// Each gain finite and within [`Tuning::RANGES`] (η3 within [`Tuning::ETA3_RANGE`]).
     pub fn validate(&self) -> Result<(), String> {
+        if let Some(e) = self.eta3 {
+            let (lo, hi) = Self::ETA3_RANGE;
+            if !(e.is_finite() && (lo..=hi).contains(&e)) {
+                return Err(format!("eta3 must be {lo} to {hi}, not {e}"));
+            }
+        }
         let values = [
             self.lambda1,
             self.damping_ratio,
@@ -1887,6 +1898,9 @@ fn set_tuning(v: &mut Vehicle, t: &Tuning) {
         (&mut v.controller.gains, &mut v.controller.safe),
     ] {
         gains.lambda1 = t.lambda1;
+        if let Some(e) = t.eta3 {
+            gains.eta3 = e;
+        }
         safe.damping_ratio = Some(t.damping_ratio);
         safe.lag_s = t.lag_s;
         safe.plant_gain = t.plant_gain;

@@ -10,7 +10,13 @@
 //! - λ1 the largest of a grid up to [`MAX_LAMBDA1`] whose loop, with the dead time θ and half the
 //!   controller period (the command is held for it), keeps a phase margin of at least
 //!   [`MIN_PHASE_MARGIN_DEG`] and a gain margin of at least [`MIN_GAIN_MARGIN`] — the outer loop
-//!   `L = λ1 P / (s (1 + λ2 P))` and the inner velocity damping `λ2 P` both.
+//!   `L = λ1 P / (s (1 + λ2 P))` and the inner velocity damping `λ2 P` both;
+//! - η3, the approach-rate repulsion, is velocity feedback too (`η3 f w ρ̇ n̂`: up to η3 along
+//!   an obstacle's direction while the drone closes on it), on top of λ2: it gets what is left
+//!   of the velocity damping's gain margin, `η3 = K_u / MIN_GAIN_MARGIN − λ2` with `K_u` the
+//!   gain at which `K_u P` alone reaches −180°, at most [`MAX_ETA3`] (the paper's, for a plant
+//!   without dead time). With the paper's η3 = 3, a vehicle with a 0.2 s dead time rings near
+//!   obstacles until its legs time out.
 //!
 //! The margins are evaluated on the frequency response, numerically.
 
@@ -27,6 +33,8 @@ pub const MIN_LAMBDA1: f64 = 0.3;
 pub const MIN_PHASE_MARGIN_DEG: f64 = 60.0;
 /// As a factor (6 dB).
 pub const MIN_GAIN_MARGIN: f64 = 2.0;
+/// The most approach-rate repulsion η3 proposed (the paper's).
+pub const MAX_ETA3: f64 = 3.0;
 
 /// The gains derived, with the margins they keep.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
@@ -35,6 +43,8 @@ pub struct Tuned {
     pub damping_ratio: f64,
     pub lag_s: f64,
     pub plant_gain: f64,
+    /// The approach-rate repulsion η3 the velocity damping's margin leaves room for.
+    pub eta3: f64,
     /// The λ2 these give (`epfc-safe` computes it itself from the above).
     pub lambda2: f64,
     pub phase_margin_deg: f64,
@@ -107,6 +117,11 @@ pub fn derive(m: &Fopdt, period_s: f64) -> Option<Tuned> {
         let lag_term = div((m.gain, 0.0), (1.0, w * m.tau_s));
         mul(lag_term, ((-w * theta).cos(), (-w * theta).sin()))
     };
+    // The gain at which the plant alone reaches −180° (none without a dead time).
+    let ultimate = {
+        let (_, gm, _) = margins(plant);
+        gm
+    };
     let mut best = None;
     let mut l1 = MIN_LAMBDA1;
     while l1 * m.gain <= MAX_LAMBDA1 + 1e-9 {
@@ -132,6 +147,7 @@ pub fn derive(m: &Fopdt, period_s: f64) -> Option<Tuned> {
                 damping_ratio: DAMPING,
                 lag_s: lag,
                 plant_gain: m.gain,
+                eta3: (ultimate / MIN_GAIN_MARGIN - l2).clamp(0.0, MAX_ETA3),
                 lambda2: l2,
                 phase_margin_deg: pm,
                 gain_margin: gm,
@@ -216,7 +232,7 @@ pub fn snippet(
         &mut out,
         "[vehicles.gains]",
         base_gains,
-        &[("lambda1", t.lambda1)],
+        &[("lambda1", t.lambda1), ("eta3", t.eta3)],
     );
     table(
         &mut out,
@@ -272,5 +288,27 @@ mod tests {
         );
         // A dead time that no gain survives is refused.
         assert!(derive(&model(0.1, 2.0, 1.0), 0.01).is_none());
+    }
+
+    /// η3 takes what the velocity damping's gain margin leaves: the paper's 3 on a plant with
+    /// no dead time worth the name, much less behind a 0.2 s one, and with it the damping loop
+    /// `(λ2 + η3) P` still keeps its margin.
+    #[test]
+    fn the_approach_rate_repulsion_fits_in_the_velocity_dampings_margin() {
+        let prompt = derive(&model(1.0, 0.0, 1.0), 0.004).unwrap();
+        assert_eq!(prompt.eta3, MAX_ETA3, "{prompt:?}");
+        let m = model(0.23, 0.2, 1.06);
+        let late = derive(&m, 0.004).unwrap();
+        assert!(late.eta3 < 0.5, "{late:?}");
+        let theta = m.dead_time_s + 0.002;
+        let k = late.lambda2 + late.eta3;
+        let (_, gm, _) = margins(|w| {
+            let p = mul(
+                div((m.gain, 0.0), (1.0, w * m.tau_s)),
+                ((-w * theta).cos(), (-w * theta).sin()),
+            );
+            (k * p.0, k * p.1)
+        });
+        assert!(gm >= MIN_GAIN_MARGIN - 1e-3, "{gm} for {late:?}");
     }
 }

@@ -93,6 +93,7 @@ pub fn tune_sim(cfg: &mut crate::sim::config::SimConfig) -> Result<SimTuning, St
         ));
     };
     cfg.controller.lambda1 = g.lambda1;
+    cfg.controller.eta3 = g.eta3;
     cfg.safe.damping_ratio = Some(g.damping_ratio);
     cfg.safe.lag_s = g.lag_s;
     cfg.safe.plant_gain = g.plant_gain;
