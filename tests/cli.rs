@@ -348,6 +348,39 @@ fn sim_tune_identifies_the_plant_and_its_gains_reach_the_goal() {
     println!("tuned {g}: free legs ≤ {free} s, obstacle leg {obstacle} s");
 }
 
+/// `sim --tune` on the 6-DOF quadrotor with lab-like mocap (2 mm noise, 20 ms latency): its
+/// 0.2 s dead time leaves the velocity damping little gain margin, so the tuner gives the
+/// approach-rate repulsion η3 almost none of it. With the paper's η3 = 3 the vehicle rings near
+/// obstacles and no seed of the random field finishes; tuned, 99 % of 200 do, without a
+/// collision, and the paper course has no timeout.
+#[test]
+fn sim_tune_leaves_the_quadrotor_no_ringing_near_obstacles() {
+    let dir = scratch("tune-quadrotor");
+    let cfg = dir.join("plant.toml");
+    std::fs::write(
+        &cfg,
+        "[plant]\nkind = \"quadrotor\"\n[plant.sensor]\nnoise_pos_m = 0.002\nlatency_s = 0.02\n",
+    )
+    .unwrap();
+    let c = cfg.to_str().unwrap();
+    let seeds = ["--scenario", "random", "--seeds", "1..200"];
+    let base = ["sim", "--config", c, "--controller", "epfc-safe", "--json"];
+    let plain = json(&[&base[..], &seeds].concat());
+    let tuned = json(&[&base[..], &seeds, &["--tune"]].concat());
+    println!("default gains: {plain}\ntuned: {tuned}");
+    assert!(plain["clean"].as_u64().unwrap() < 20, "{plain}");
+    assert!(tuned["clean"].as_u64().unwrap() >= 198, "{tuned}");
+    // The safety filter's clearance (r_safe 0.5 m), within the 2 mm noise's reach.
+    assert!(
+        tuned["worst_clearance_m"].as_f64().unwrap() > 0.49,
+        "{tuned}"
+    );
+    let v = json(&[&base[..], &["--tune"]].concat());
+    let g = &v["tuning"]["gains"];
+    assert!(g["eta3"].as_f64().unwrap() < 0.5, "{g}");
+    assert_eq!(v["timeouts"], 0, "{v}");
+}
+
 /// A plant the identification cannot describe as a lag with dead time (the ARDrone kit's
 /// higher-order loops) gets no gains: `sim --tune` refuses, naming the fit.
 #[test]

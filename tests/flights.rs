@@ -867,7 +867,7 @@ fn identify_and_tune_from_the_mock_vehicles_flight_log() {
     // flown values kept, the tuned ones marked); with them the configuration still checks.
     let snippet = run_ok(&["tune", log.to_str().unwrap()]);
     println!("tune:\n{snippet}");
-    for k in ["lambda1", "damping_ratio", "lag_s", "plant_gain"] {
+    for k in ["lambda1", "eta3", "damping_ratio", "lag_s", "plant_gain"] {
         assert!(
             snippet
                 .lines()
@@ -876,8 +876,10 @@ fn identify_and_tune_from_the_mock_vehicles_flight_log() {
         );
     }
     assert!(
-        snippet.contains("eta3 = 0.3"),
-        "the flown eta3 kept: {snippet}"
+        snippet
+            .lines()
+            .any(|l| l.starts_with("eta1 = ") && !l.ends_with("# tuned")),
+        "the flown eta1 kept: {snippet}"
     );
     let tuned = common::temp_file(
         "tuned.toml",
