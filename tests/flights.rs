@@ -1075,7 +1075,7 @@ fn identified_gains_are_applied_on_request_only(
     );
     assert_eq!(code, 200, "{a}");
     let derived = &r["horizontal"]["gains"];
-    for k in ["lambda1", "damping_ratio", "lag_s", "plant_gain"] {
+    for k in ["lambda1", "damping_ratio", "lag_s", "plant_gain", "eta3"] {
         assert_eq!(a["gains"][k], derived[k], "{k}: {a} vs {derived}");
     }
     assert_eq!(a["previous"], before, "{a}");
@@ -1112,9 +1112,20 @@ fn identified_gains_are_applied_on_request_only(
     ev.mode("drone1", "hovering", 5.0);
     let (code, error, e) = given(50.0);
     assert_eq!((code, error.as_deref()), (422, Some("invalid")), "{e}");
+    let (code, e) = d.http(
+        "POST",
+        "/vehicles/drone1/gains",
+        Some(r#"{"lambda1": 2.0, "damping_ratio": 1.0, "lag_s": 0.3, "plant_gain": 1.0, "eta3": 11}"#),
+    );
+    assert_eq!((code, e["error"].as_str()), (422, Some("invalid")), "{e}");
     let (_, still) = d.http("GET", "/vehicles/drone1/gains", None);
     assert_eq!(
         still["gains"], a["gains"],
         "a refused change changed nothing"
     );
+    // Without eta3 the one in force stays, and the answer says which it is.
+    let (code, _, e) = given(2.0);
+    assert_eq!(code, 200, "{e}");
+    assert_eq!(e["gains"]["eta3"], a["gains"]["eta3"], "{e}");
+    assert_eq!(e["gains"]["lambda1"], 2.0, "{e}");
 }
