@@ -478,6 +478,18 @@ fn replays_bit_for_bit(path: &Path, rec: &fieldpilot::record::read::Recording) {
     assert_eq!(v["identical"], v["flown"], "{a}");
     assert_eq!(a["first_difference"], Value::Null);
     assert_eq!(a["hash"], b["hash"], "two replays, two hashes");
+    // The frames sent, encoded again from the replay: every setpoint a step sent, and every
+    // vision pose, byte for byte.
+    let f = &v["frames"];
+    let n = |k: &str| f[k].as_u64().unwrap();
+    assert!(n("setpoints") > 500 && n("poses") > 200, "{f}");
+    assert_eq!(n("setpoints_identical"), n("setpoints_compared"), "{f}");
+    assert!(
+        n("setpoints_compared") + n("setpoints_held") == n("setpoints"),
+        "{f}"
+    );
+    assert!(n("setpoints_held") <= 2, "{f}");
+    assert_eq!(n("poses_identical"), n("poses"), "{f}");
     assert!(a["frames"].as_u64().unwrap() > 500);
     let what_if = replay(&["--set", "vehicles.drone1.gains.lambda1=2.0"]);
     let w = &what_if["vehicles"][0];
@@ -500,6 +512,44 @@ fn replays_bit_for_bit(path: &Path, rec: &fieldpilot::record::read::Recording) {
     let r = fieldpilot::replay::replay(&tampered, &[]).unwrap();
     let d = r.first_difference.expect("the tampered step is found");
     assert!(d.starts_with("drone1 step"), "{d}");
+    // A setpoint frame whose vx was changed by one unit in the last place (its CRC made
+    // again: a frame as valid as the sent one) is named.
+    let mut forged = rec.clone();
+    let k = forged
+        .messages
+        .iter()
+        .rposition(|m| m.topic == "/mavlink/drone1/tx" && m.data.len() == 65)
+        .unwrap();
+    let mut reader = mavlink::MavlinkReader::with_capacity(280, &forged.messages[k].data[..]);
+    let raw = reader
+        .read_any_raw_message_signed::<mavlink::dialects::common::MavMessage>(None)
+        .unwrap();
+    let header = mavlink::MavHeader {
+        system_id: raw.system_id(),
+        component_id: raw.component_id(),
+        sequence: raw.sequence(),
+    };
+    use mavlink::Message as _;
+    let mut msg = mavlink::dialects::common::MavMessage::parse(
+        raw.version(),
+        raw.message_id(),
+        raw.payload(),
+    )
+    .unwrap();
+    let mavlink::dialects::common::MavMessage::SET_POSITION_TARGET_LOCAL_NED(d) = &mut msg else {
+        panic!("not a setpoint: {msg:?}");
+    };
+    d.vx = f32::from_bits(d.vx.to_bits() ^ 1);
+    let mut out = Vec::new();
+    mavlink::write_versioned_msg(&mut out, mavlink::MavlinkVersion::V2, header, &msg).unwrap();
+    forged.messages[k].data = out;
+    let r = fieldpilot::replay::replay(&forged, &[]).unwrap();
+    let d = r.first_difference.expect("the forged frame is found");
+    assert!(d.starts_with("drone1: the setpoint frame"), "{d}");
+    assert_eq!(
+        r.vehicles[0].frames.setpoints_identical + 1,
+        r.vehicles[0].frames.setpoints_compared
+    );
     // The virtual obstacle: the steps where it came and went carry the list, and without them
     // the replay flies other setpoints (so it was the one in force).
     let mut lists = Vec::new();

@@ -8,6 +8,9 @@
 //! With `--set KEY=VALUE` the configuration is changed first (a gain, a limit, …): the same
 //! inputs through the changed controller, and how far its setpoints are from the flown ones.
 //!
+//! The setpoint and vision-pose frames sent are encoded again by the link's encoders and
+//! compared byte for byte ([`frames`]).
+//!
 //! What it does not replay yet: the state machine's decisions (the mode and goal of each step
 //! are the recorded ones) and the link's session (heartbeats, commands, TIMESYNC).
 //! Virtual obstacles added or removed through the API replay from the steps that first used
@@ -25,6 +28,7 @@ use crate::record::read::{vec3_of, Msg, Recording};
 use serde::Serialize;
 use std::collections::HashMap;
 
+pub mod frames;
 pub mod plant;
 
 /// One vehicle's replay.
@@ -42,6 +46,8 @@ pub struct VehicleReplay {
     /// The largest setpoint speed, recorded and replayed, m/s.
     pub recorded_speed_max: f64,
     pub replayed_speed_max: f64,
+    /// The setpoint and vision-pose frames sent to it, encoded again and compared.
+    pub frames: frames::FramesReport,
 }
 
 /// What a replay found.
@@ -386,6 +392,8 @@ struct Run<'a> {
     last_dt: (f64, f64),
     /// With `--plant`: the vehicles' plants.
     sims: Option<plant::Sims>,
+    /// Per vehicle, each replayed step, for the frames sent after it.
+    sent: Vec<Vec<frames::Sent>>,
 }
 
 impl<'a> Run<'a> {
@@ -448,6 +456,7 @@ impl<'a> Run<'a> {
             world_reported: false,
             last_dt: (0.0, 0.0),
             sims: None,
+            sent: vec![Vec::new(); cfg.vehicles.len()],
         })
     }
 
@@ -525,7 +534,15 @@ impl<'a> Run<'a> {
         if let Some((_, b, dt)) = &stepped {
             self.last_dt = (*dt, b.t_s);
         }
+        let body = stepped.as_ref().map(|s| (s.1.pos, s.1.att, s.1.vel));
         let got = stepped.and_then(|s| s.0);
+        if let Some(sent) = self.sent.get_mut(i) {
+            sent.push(frames::Sent {
+                log_ns: m.log_ns,
+                cmd: got,
+                body,
+            });
+        }
         if let Some(c) = &got {
             fnv(&mut self.hash, i as u64);
             fnv(&mut self.hash, t_s.to_bits());
@@ -608,6 +625,15 @@ impl<'a> Run<'a> {
     }
 
     fn finish(mut self, rec: &Recording) -> ReplayReport {
+        // The frames each vehicle was sent, against what the replay computed.
+        for (v, sent) in self.report.vehicles.iter_mut().zip(&self.sent) {
+            let topic = format!("/mavlink/{}/tx", v.name);
+            let tx: Vec<&Msg> = rec.messages.iter().filter(|m| m.topic == topic).collect();
+            v.frames = frames::compare(&tx, sent);
+            if let (Some(d), None) = (&v.frames.first_difference, &self.report.first_difference) {
+                self.report.first_difference = Some(format!("{}: {d}", v.name));
+            }
+        }
         for (v, s) in self.report.vehicles.iter_mut().zip(&self.sq) {
             v.setpoint_diff_rms = if v.flown > 0 {
                 (s / v.flown as f64).sqrt()
