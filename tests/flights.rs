@@ -696,6 +696,35 @@ fn stalled_loop(flavour: &str, land_mode: &str) {
         "landed where it was held: {p2:?} (held at {p1:?})"
     );
     assert_ne!(landed.mode("drone1"), "tracking");
+    // The session's recording: every step's command again, and every setpoint and pose frame
+    // (ODOMETRY to ArduPilot, VISION_POSITION_ESTIMATE to PX4) encoded again, byte for byte;
+    // the zero setpoints the link held the vehicle with while the loop stalled are its own.
+    let mut d = d;
+    d.stop();
+    let rec = d.recordings();
+    let out = std::process::Command::new(common::BIN)
+        .args(["replay", "--json"])
+        .arg(&rec[0])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let f = &r["vehicles"][0]["frames"];
+    println!("loop stall ({flavour}) replay frames: {f}");
+    let n = |k: &str| f[k].as_u64().unwrap();
+    assert_eq!(n("setpoints_identical"), n("setpoints_compared"), "{f}");
+    assert!(
+        n("setpoints_compared") > 30 && n("setpoints_held") > 10,
+        "{f}"
+    );
+    assert!(
+        n("poses") > 100 && n("poses_identical") == n("poses"),
+        "{f}"
+    );
 }
 
 #[test]
