@@ -619,12 +619,7 @@ pub fn plot(path: &Path, track: &[(f64, Vec3, Option<Vec3>)]) -> anyhow::Result<
         ))?
         .label("goal")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], GREEN));
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()?;
-    root.present()?;
+    crate::plot::legend_and_present(&mut chart, &root)?;
     drop(chart);
     drop(root);
     Ok(out)

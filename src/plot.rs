@@ -5,6 +5,34 @@
 use crate::geometry::Vec3;
 use std::path::Path;
 
+/// A chart of f64 axes on an SVG, as every plot here draws one.
+type Chart<'a, 'b> = plotters::prelude::ChartContext<
+    'a,
+    plotters::prelude::SVGBackend<'b>,
+    plotters::prelude::Cartesian2d<
+        plotters::coord::types::RangedCoordf64,
+        plotters::coord::types::RangedCoordf64,
+    >,
+>;
+
+/// The series' legend in its box, and the file written: how every plot here ends.
+pub(crate) fn legend_and_present<'a, 'b: 'a>(
+    chart: &mut Chart<'a, 'b>,
+    root: &plotters::prelude::DrawingArea<
+        plotters::prelude::SVGBackend<'b>,
+        plotters::coord::Shift,
+    >,
+) -> anyhow::Result<()> {
+    use plotters::prelude::*;
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()?;
+    root.present()?;
+    Ok(())
+}
+
 /// Per-axis error (north, east, down) against time: `sim`'s `error.svg`, and `report`'s for a
 /// flight log (position minus goal).
 pub fn error_series(path: &Path, title: &str, errs: &[(f64, Vec3)]) -> anyhow::Result<()> {
@@ -40,13 +68,7 @@ pub fn error_series(path: &Path, title: &str, errs: &[(f64, Vec3)]) -> anyhow::R
             .label(name)
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()?;
-    root.present()?;
-    Ok(())
+    legend_and_present(&mut chart, &root)
 }
 
 /// A velocity loop's measured response against its identified model's, with the setpoints:
@@ -98,13 +120,7 @@ pub fn response(
             .label(name)
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()?;
-    root.present()?;
-    Ok(())
+    legend_and_present(&mut chart, &root)
 }
 
 /// Paths seen from above, north up (each series as (east, north) points, m): `fieldpilot
@@ -142,11 +158,5 @@ pub fn paths(path: &Path, title: &str, series: &[(&str, Vec<(f64, f64)>)]) -> an
             .label(*name)
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()?;
-    root.present()?;
-    Ok(())
+    legend_and_present(&mut chart, &root)
 }

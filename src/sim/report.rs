@@ -277,13 +277,7 @@ fn plot_top(path: &Path, scenario: &Scenario, r: &SimResult, p_star: f64) -> any
         )?
         .label("waypoints / target")
         .legend(|(x, y)| TriangleMarker::new((x + 10, y), 6, BLACK.filled()));
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()?;
-    root.present()?;
-    Ok(())
+    crate::plot::legend_and_present(&mut chart, &root)
 }
 
 fn ring(c: (f64, f64), r: f64) -> Vec<(f64, f64)> {
