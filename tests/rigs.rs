@@ -604,9 +604,13 @@ fn the_clients_reconnect_when_the_rig_restarts() {
             std::thread::sleep(Duration::from_millis(50));
         }
         // Both connections replay: the frames after the reconnection are decoded too (every
-        // recorded step read its frames from the replayed world).
+        // recorded step read its frames from the replayed world). The live loop saw 50 more
+        // before the stop; the replay ends at the last recorded step, a few frames short of it.
         let r = replay(&mut d, kind, 2);
-        assert!(r["frames"].as_u64().unwrap() > frames + 50, "{kind}: {r}");
+        assert!(
+            r["frames"].as_u64().unwrap() > frames + 25,
+            "{kind}: {r} (the first connection's frames: {frames})"
+        );
     }
 }
 
