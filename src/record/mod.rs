@@ -160,7 +160,7 @@ pub struct StepRec {
     pub cmd: Option<crate::control::Command>,
     /// The virtual obstacles (`POST /api/v1/obstacles`) as this step used them, when they
     /// changed since the step before (a JSON list of `{id, position_ned, radius_m}`).
-    pub virtual_obstacles: Option<serde_json::Value>,
+    pub virtual_obstacles: Option<Arc<serde_json::Value>>,
 }
 
 /// What a record carries; the writer thread turns it into bytes.
@@ -873,7 +873,7 @@ fn step_json(s: &StepRec) -> StepJson<'_> {
         nearest_obstacle_m: r.nearest_obstacle_m,
         mocap_age_s: r.mocap_age_s,
         link_connected: r.link_connected,
-        virtual_obstacles: s.virtual_obstacles.as_ref(),
+        virtual_obstacles: s.virtual_obstacles.as_deref(),
     }
 }
 

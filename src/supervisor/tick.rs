@@ -1081,9 +1081,9 @@ struct StepContext<'a> {
     mocap_base: Instant,
     period: f64,
     virtual_obstacles: &'a [VirtualObstacle],
-    /// The virtual obstacles changed since the last step (each vehicle's step record then
-    /// carries them, for the replay).
-    virtual_changed: bool,
+    /// The virtual obstacles as JSON when they changed since the last step (each vehicle's
+    /// step record then carries them, for the replay): made once per change, shared.
+    virtual_changed: Option<std::sync::Arc<serde_json::Value>>,
     logs: Option<&'a crate::flightlog::LogWriter>,
     /// When the first mocap frame since the previous step arrived (s on the mocap clock): a
     /// setpoint reflects it, and the frames the loop skipped after it (a loop slower than the
@@ -1456,10 +1456,7 @@ fn record(
                 period_s: ctx.period,
                 goal: detail.map(|d| d.0),
                 cmd: detail.map(|d| d.1),
-                virtual_obstacles: ctx
-                    .virtual_changed
-                    .then(|| serde_json::to_value(ctx.virtual_obstacles).ok())
-                    .flatten(),
+                virtual_obstacles: ctx.virtual_changed.clone(),
             })),
         );
     }
@@ -1688,7 +1685,11 @@ impl Loop {
         let vs: &mut Vec<Vehicle> = &mut guard;
         let snapshot = self.world.borrow();
         let virt = self.virtual_obstacles.borrow_and_update();
-        let virtual_changed = virt.has_changed();
+        // Made once per change, not per vehicle (a change is rare; a list holds up to 1000).
+        let virtual_changed = virt
+            .has_changed()
+            .then(|| serde_json::to_value(&*virt).ok().map(std::sync::Arc::new))
+            .flatten();
         let stats = &snapshot.stats;
         let first_new_frame_s = (stats.frames > scratch.stepped_frames)
             .then(|| stats.arrivals.of(scratch.stepped_frames + 1, stats.frames))

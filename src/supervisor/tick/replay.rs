@@ -97,7 +97,7 @@ impl Replayer {
             mocap_base: self.base,
             period,
             virtual_obstacles: &self.virtual_obstacles,
-            virtual_changed: false,
+            virtual_changed: None,
             logs: None,
             first_new_frame_s: None,
         };

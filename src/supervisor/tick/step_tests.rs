@@ -87,7 +87,7 @@ fn context<'a>(snapshot: &'a WorldSnapshot, now: f64, base: Instant) -> StepCont
         mocap_base: base,
         period: 0.01,
         virtual_obstacles: &[],
-        virtual_changed: false,
+        virtual_changed: None,
         logs: None,
         first_new_frame_s: None,
     }
