@@ -404,7 +404,7 @@ fn the_daemon_reads_a_real_vrpn_server_and_sees_it_spin() {
             .spawn()
             .expect("start vrpn_server"),
     );
-    let d = daemon(
+    let mut d = daemon(
         "vrpn-spin.toml",
         "vrpn",
         &format!("127.0.0.1:{port}"),
@@ -490,6 +490,11 @@ fn the_daemon_reads_a_real_vrpn_server_and_sees_it_spin() {
         "{timed} reports timed by the server's clock in 3 s"
     );
     assert!((0.0..=0.05).contains(&jitter_p99), "{jitter_p99}");
+    // VRPN's own server's stream, replayed: every step's pose of the spinning tracker is the one
+    // the session recorded.
+    let r = replay(&mut d, "vrpn", 1);
+    assert!(r["vehicles"][0]["steps"].as_u64().unwrap() > 100, "{r}");
+    assert!(r["frames"].as_u64().unwrap() > 100, "{r}");
 }
 
 /// Pointed at the wrong thing, each client says what to fix, in `/world`'s `mocap.problem`
