@@ -227,8 +227,10 @@ pub struct Machine {
     /// This take-off's heartbeats have shown the vehicle taking off (AUTO.TAKEOFF, or the
     /// guided/loiter mode it climbs and ends in): from then on a manual mode is a pilot's.
     takeoff_seen: bool,
-    /// Since when this take-off's commands (arm, mode, take-off) have all been answered or
-    /// given up: only a heartbeat sent after that says whether the vehicle stayed disarmed.
+    /// Since when the commands of this mode (a take-off's arm, mode and take-off; a landing's
+    /// land; a switch to offboard) have all been answered or given up, `None` while one is
+    /// still being sent: only a heartbeat sent after that tells what the vehicle made of them
+    /// (on a lossy link a command can take seconds of retries to arrive).
     commands_done_s: Option<f64>,
     pub timeouts: Timeouts,
 }
@@ -326,6 +328,27 @@ impl Machine {
         }
     }
 
+    /// The vehicle's mode as its heartbeats tell it since the command asked for at `asked_s`
+    /// has been answered: `None` while a command is still being sent, and until a heartbeat
+    /// that left the vehicle after both comes. A heartbeat received after the request but sent
+    /// before the retried command arrived still shows the old mode (a PX4 run of
+    /// tests/impairment.rs at 30 % loss in bursts: the land command's retries took over 2.5 s,
+    /// the vehicle landed, and the heartbeat from before it, still OFFBOARD, made a
+    /// vehicle-mode failsafe).
+    fn mode_after_commands(&self, o: &Observation, asked_s: f64) -> Option<FlightMode> {
+        let done = self.commands_done_s?;
+        Self::mode_since(o, asked_s.max(done))
+    }
+
+    /// Follows the link's command queue: when its commands were last all answered.
+    fn note_commands(&mut self, o: &Observation, now_s: f64) {
+        if o.commands_busy {
+            self.commands_done_s = None;
+        } else if self.commands_done_s.is_none() {
+            self.commands_done_s = Some(now_s);
+        }
+    }
+
     /// A switch asked for at `asked_s` has failed: `mode_switch_timeout_s` later a heartbeat
     /// sent after the request shows another mode than `ok`, or none has come for twice that
     /// (the heartbeats a loss allows: at 30 % loss, six in a row are lost once in 1 400 tries).
@@ -337,14 +360,17 @@ impl Machine {
     ) -> bool {
         let waited = o.now_s - asked_s;
         let t = self.timeouts.mode_switch_timeout_s;
-        if waited < t || o.commands_busy {
-            // Or the switch's command is still being retried or its report awaited (the link
+        let Some(done) = self.commands_done_s else {
+            // The switch's command is still being retried or its report awaited (the link
             // judges that one itself).
             return false;
+        };
+        if waited < t {
+            return false;
         }
-        match Self::mode_since(o, asked_s) {
+        match self.mode_after_commands(o, asked_s) {
             Some(m) => !ok(m),
-            None => waited >= 2.0 * t,
+            None => o.now_s - asked_s.max(done) >= 2.0 * t,
         }
     }
 
@@ -466,6 +492,7 @@ impl Machine {
         if self.mode == Mode::Disconnected {
             return self.link_back(o, now);
         }
+        self.note_commands(o, now);
         let flying = matches!(self.mode, Mode::Hovering | Mode::Tracking | Mode::TakingOff);
         // Mocap for the vehicle.
         if flying && !self.mocap_fresh(o) {
@@ -592,11 +619,6 @@ impl Machine {
         {
             return self.vehicle_mode_failsafe(now);
         }
-        if o.commands_busy {
-            self.commands_done_s = None;
-        } else if self.commands_done_s.is_none() {
-            self.commands_done_s = Some(now);
-        }
         // A heartbeat sent after the commands were done: the arm's may have been lost (at 30 %
         // loss, three 1 Hz heartbeats in a row are lost once in 37 tries), and the last one
         // received still says "disarmed" while the vehicle climbs.
@@ -644,7 +666,9 @@ impl Machine {
         }
         let elapsed = now - self.since_s;
         if elapsed >= t.mode_switch_timeout_s
-            && Self::mode_since(o, self.since_s).is_some_and(|m| m != FlightMode::Land)
+            && self
+                .mode_after_commands(o, self.since_s)
+                .is_some_and(|m| m != FlightMode::Land)
         {
             return self.vehicle_mode_failsafe(now);
         }
@@ -725,6 +749,9 @@ mod tests {
             vec![Action::StartOffboard]
         );
         assert_eq!((m.mode, m.failsafe), (Mode::Hovering, None));
+        // The next tick finds the switch's command answered.
+        o.now_s = 20.01;
+        assert_eq!(m.tick(&o), vec![]);
         // A switch the vehicle never shows: failsafe after the timeout, not before.
         o.now_s = 22.9;
         assert_eq!(m.tick(&o), vec![]);
@@ -813,6 +840,49 @@ mod tests {
         assert_eq!(
             (m.mode, m.failsafe),
             (Mode::Failsafe, Some(Failsafe::LandingTimeout))
+        );
+    }
+
+    /// On a lossy link the land command can be retried for seconds; heartbeats received
+    /// meanwhile, and the first after its answer, left the vehicle before it landed and still
+    /// show offboard. They are no verdict: only one sent after the answer is.
+    #[test]
+    fn a_landing_waits_for_a_heartbeat_sent_after_its_command() {
+        use crate::link::flavour::FlightMode;
+        let t = Timeouts::default().mode_switch_timeout_s;
+        let mut m = Machine::new(Timeouts::default());
+        let mut o = airborne(&mut m);
+        let t0 = o.now_s;
+        m.request(Request::Land, &o).unwrap();
+        // The land command is retried for 2 t; heartbeats keep coming, showing offboard.
+        o.commands_busy = true;
+        for k in 1..=20 {
+            o.now_s = t0 + 0.1 * t * f64::from(k);
+            o.mode_age_s = Some(0.05);
+            assert!(m.tick(&o).is_empty());
+            assert_eq!(m.mode, Mode::Landing, "at {} s", o.now_s - t0);
+        }
+        // Answered; the heartbeat received just after left the vehicle before.
+        let done = o.now_s + 0.1;
+        o.commands_busy = false;
+        for k in 1..=4 {
+            o.now_s = done + 0.1 * f64::from(k);
+            o.mode_age_s = Some(0.1 * f64::from(k));
+            assert!(m.tick(&o).is_empty());
+            assert_eq!(m.mode, Mode::Landing, "at {} s", o.now_s - t0);
+        }
+        // One sent after the answer shows LAND: landing goes on.
+        o.vehicle_mode = Some(FlightMode::Land);
+        o.now_s = done + 1.0;
+        o.mode_age_s = Some(0.05);
+        assert!(m.tick(&o).is_empty());
+        assert_eq!((m.mode, m.failsafe), (Mode::Landing, None));
+        // Had it shown offboard, the vehicle ignored the landing: vehicle-mode failsafe.
+        o.vehicle_mode = Some(FlightMode::Offboard);
+        assert_eq!(m.tick(&o), vec![Action::StopSetpoints]);
+        assert_eq!(
+            (m.mode, m.failsafe),
+            (Mode::Failsafe, Some(Failsafe::VehicleMode))
         );
     }
 
