@@ -25,10 +25,14 @@
 //!    the line that side is undefined; the controller then keeps the side it chose last (or the
 //!    right-hand side, seen along â), so it never chatters between the two. Only the most
 //!    blocking obstacle (largest `b·f`) steers the escape, so two obstacles cannot cancel it. When
-//!    the safety filter holds a blocked drone still for 1.5 s (a gap too narrow for `r_safe`), it
-//!    switches side and, until nothing blocks it any more, flies round the obstacle at the
-//!    attraction's speed instead of being pulled into the gap (switching again after every further
-//!    1.5 s stall: a slow search, never a tick-to-tick chatter).
+//!    the safety filter holds a blocked drone still for 1 s (a gap too narrow for `r_safe`), it
+//!    takes a detour at the attraction's speed instead of being pulled into the gap: round the
+//!    side on which the group of obstacles blocking its line to the goal (joined by gaps under
+//!    2·`r_safe`) reaches out less far across that line, following the group's boundary (the
+//!    nearest obstacle's tangent; in the notch where two nearly touch, the one leading out of it
+//!    and towards the goal), until the straight line to the goal passes every obstacle with
+//!    `r_safe` to spare. A further 1 s stall reverses the side: a slow search, never a
+//!    tick-to-tick chatter.
 //! 4. **Safety filter** (`safety_filter`), applied **last**, after saturation: with
 //!    `h = ‖p_do‖ − r − r_safe` for every obstacle (other vehicles are obstacles too), a
 //!    second-order control-barrier condition that accounts for the plant's velocity lag τ
@@ -46,6 +50,10 @@ use super::limits::Limits;
 use super::{check_nonneg, ParamError};
 use crate::geometry::{Vec3, Vec3Ext};
 use serde::{Deserialize, Serialize};
+
+/// A forced detour follows the boundary of obstacles whose surface is within this much beyond
+/// `r_safe` (farther, it goes round the most blocking one as before), m.
+const FOLLOW_WITHIN_M: f64 = 0.6;
 
 /// Reference distance of the proximity weight f, m.
 const PROXIMITY_REF_M: f64 = 1.0;
@@ -145,6 +153,9 @@ pub struct EscapeMemory {
     pub forced: bool,
     /// How long the drone has been stalled while blocked, s.
     pub stalled_s: f64,
+    /// A first stall: the next tick chooses the side of the shorter way round the obstacles
+    /// that block the line to the goal (a later stall reverses the side).
+    pub choose: bool,
 }
 
 impl EscapeMemory {
@@ -165,7 +176,11 @@ impl EscapeMemory {
             self.stalled_s = 0.0;
         }
         if self.stalled_s >= Self::STALL_FLIP_S {
-            self.side = -self.side;
+            if self.forced {
+                self.side = -self.side;
+            } else {
+                self.choose = true;
+            }
             self.forced = true;
             self.stalled_s = 0.0;
         }
@@ -197,10 +212,15 @@ pub fn terms(
     let a_hat = attraction.try_unit(DIRECTION_EPS);
     let a_mag = attraction.norm().min(s.max_repulsion);
     let mut dominant: Option<(f64, Vec3)> = None;
+    // The nearest surface distance: a forced detour follows the obstacles near it.
+    let mut nearest: Option<f64> = None;
     for o in obstacles {
         let r = Relative::new(state, o, g.min_distance);
         if r.rho_s > g.p_star {
             continue;
+        }
+        if nearest.is_none_or(|d| r.rho_s < d) {
+            nearest = Some(r.rho_s);
         }
         let inv = 1.0 / r.rho_s - 1.0 / g.p_star;
         let prox = (inv * PROXIMITY_REF_M).clamp(0.0, 1.0);
@@ -234,12 +254,14 @@ pub fn terms(
             }
         }
     }
+    if let Some(escape) = forced_detour(g, s, state, goal, obstacles, memory, nearest) {
+        t.escape = escape;
+        return t;
+    }
     match (dominant, a_hat) {
         (Some((b, n)), Some(a_hat)) => {
             if let Some(tangent) = escape_direction(n, a_hat, memory) {
                 t.escape = if memory.forced {
-                    // Stalled in a gap too narrow: go round at the attraction's speed instead
-                    // of pulling into the gap.
                     attraction.norm().min(s.max_repulsion) * tangent - attraction
                 } else {
                     (s.escape_gain * b * a_mag) * tangent
@@ -250,6 +272,155 @@ pub fn terms(
     }
     t
 }
+
+/// The escape of a forced detour (`None`: none, or nothing near enough to follow). Ends the
+/// detour as soon as the straight line to the goal passes every obstacle with `r_safe` to spare:
+/// circling on until nothing is ahead within P* flies a wide arc.
+fn forced_detour(
+    g: &Gains,
+    s: &SafeParams,
+    state: &VehicleState,
+    goal: &Goal,
+    obstacles: &[Obstacle],
+    memory: &mut EscapeMemory,
+    nearest: Option<f64>,
+) -> Option<Vec3> {
+    if memory.forced && line_clear(state.pos, goal.pos, obstacles, s.r_safe) {
+        *memory = EscapeMemory::default();
+    }
+    let attraction = goal.attraction(state.pos, g.lambda1);
+    let a_hat = attraction
+        .try_unit(DIRECTION_EPS)
+        .filter(|_| memory.forced)?;
+    if std::mem::take(&mut memory.choose) {
+        let goal_dist = (goal.pos - state.pos).norm();
+        memory.side = shorter_side(state.pos, a_hat, goal_dist, obstacles, s.r_safe);
+    }
+    let near = nearest.filter(|&d| d < s.r_safe + FOLLOW_WITHIN_M)?;
+    let tangent = boundary_to_follow(state, obstacles, g.min_distance, near, memory.side, a_hat)?;
+    // Stalled in a gap too narrow: follow the obstacles' boundary round, on the chosen side, at
+    // the attraction's speed instead of pulling into the gap.
+    Some(attraction.norm().min(s.max_repulsion) * tangent - attraction)
+}
+
+/// Whether the segment `from`–`to` keeps `margin` from every obstacle's surface.
+fn line_clear(from: Vec3, to: Vec3, obstacles: &[Obstacle], margin: f64) -> bool {
+    let d = to - from;
+    let len2 = d.norm_squared();
+    obstacles.iter().all(|o| {
+        let s = if len2 > 0.0 {
+            ((o.pos - from).dot(&d) / len2).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        (from + s * d - o.pos).norm() >= o.radius + margin
+    })
+}
+
+/// The side (+1 right, −1 left, seen along `a_hat`) on which the obstacles blocking the line
+/// from `pos` to a goal `goal_dist` away are passed with the smaller detour. The obstacles that
+/// block are those whose disk grown by `margin` crosses the line, and every obstacle joined to
+/// them by a gap too narrow to pass (under `2·margin` between surfaces), among those alongside
+/// the line; the side is the one the group reaches out to less far across the line, grown
+/// disks included. Only the first [`GROUP_MAX`] obstacles are looked at (no allocation).
+fn shorter_side(
+    pos: Vec3,
+    a_hat: Vec3,
+    goal_dist: f64,
+    obstacles: &[Obstacle],
+    margin: f64,
+) -> f64 {
+    let fwd = a_hat.with_z(0.0);
+    let right = Vec3::new(-a_hat.y, a_hat.x, 0.0);
+    let obstacles = &obstacles[..obstacles.len().min(GROUP_MAX)];
+    let mut member = [false; GROUP_MAX];
+    let alongside = |o: &Obstacle| {
+        let along = (o.pos - pos).dot(&fwd);
+        along >= -(o.radius + margin) && along <= goal_dist + o.radius + margin
+    };
+    for (i, o) in obstacles.iter().enumerate() {
+        let rel = o.pos - pos;
+        member[i] = alongside(o) && rel.dot(&right).abs() < o.radius + margin;
+    }
+    for _ in 0..obstacles.len() {
+        let mut grew = false;
+        for (i, o) in obstacles.iter().enumerate() {
+            if member[i] || !alongside(o) {
+                continue;
+            }
+            let joined = obstacles.iter().enumerate().any(|(j, p)| {
+                member[j] && (o.pos - p.pos).norm() < o.radius + p.radius + 2.0 * margin
+            });
+            if joined {
+                member[i] = true;
+                grew = true;
+            }
+        }
+        if !grew {
+            break;
+        }
+    }
+    let (mut reach_right, mut reach_left) = (0.0_f64, 0.0_f64);
+    for (i, o) in obstacles.iter().enumerate() {
+        if member[i] {
+            let across = (o.pos - pos).dot(&right);
+            reach_right = reach_right.max(across + o.radius + margin);
+            reach_left = reach_left.max(-across + o.radius + margin);
+        }
+    }
+    if reach_right <= reach_left {
+        1.0
+    } else {
+        -1.0
+    }
+}
+
+/// The obstacle a forced detour follows round on `side` (+1 right of â, as the horizontal
+/// tangent `−side · (ẑ-rotated n̂)`), among those within [`HUG_BAND_M`] of the nearest surface
+/// (`near`, m): the one whose tangent leads least into the others (in the notch between two
+/// obstacles, the one that leads out of it), the nearer on a tie. Returns its tangent.
+fn boundary_to_follow(
+    state: &VehicleState,
+    obstacles: &[Obstacle],
+    min_distance: f64,
+    near: f64,
+    side: f64,
+    a_hat: Vec3,
+) -> Option<Vec3> {
+    let candidate = |o: &Obstacle| {
+        let r = Relative::new(state, o, min_distance);
+        let n = r.n.with_z(0.0).try_unit(DIRECTION_EPS)?;
+        let tangent = -side * Vec3::new(-n.y, n.x, 0.0);
+        (r.rho_s <= near + HUG_BAND_M).then_some((n, r.rho_s, tangent))
+    };
+    let mut best: Option<(f64, (Vec3, f64, Vec3))> = None;
+    for c in obstacles.iter().filter_map(candidate) {
+        let score = obstacles
+            .iter()
+            .filter_map(candidate)
+            .filter(|o| (o.0 - c.0).norm_squared() > 1e-12)
+            .map(|o| c.2.dot(&o.0))
+            .fold(1.0_f64, f64::min);
+        // The one whose tangent leads out rather than into another, and then (where two
+        // barely touch, both tangents along the gap) the one that leads towards the goal.
+        let score = score.min(0.0) + TOWARD_GOAL_WEIGHT * c.2.dot(&a_hat);
+        let better = best.is_none_or(|(s, b)| score > s + 1e-9 || (score > s - 1e-9 && c.1 < b.1));
+        if better {
+            best = Some((score, c));
+        }
+    }
+    best.map(|(_, c)| c.2)
+}
+
+/// Obstacles this much farther than the nearest surface are left out of the boundary a forced
+/// detour follows, m.
+const HUG_BAND_M: f64 = 0.15;
+
+/// The weight of the progress towards the goal in [`boundary_to_follow`]'s choice.
+const TOWARD_GOAL_WEIGHT: f64 = 0.3;
+
+/// How many obstacles [`shorter_side`] groups at most.
+const GROUP_MAX: usize = 64;
 
 /// The horizontal direction round an obstacle (n̂ from it to the drone) for a drone heading along
 /// `a_hat`: perpendicular to n̂, on the side the drone already is, or on the remembered side when
@@ -502,6 +673,107 @@ mod tests {
         let o = [Obstacle::point(Vec3::new(0.5, 0.0, 0.0))];
         let t = terms(&g, &s, &v, &goal, &o, &mut mem);
         assert!((t.rep_rate.x + 1.5).abs() < 1e-12);
+    }
+
+    /// Seed 1 of the random scenario, leg 2: heading south (−x) into the gap between A (west)
+    /// and B (east), 0.86 m between surfaces, with C and D in a column behind B.
+    fn narrow_gap() -> (Vec3, [Obstacle; 4], Goal) {
+        let o = |n, e, r| Obstacle {
+            pos: Vec3::new(n, e, 0.0),
+            vel: Vec3::zeros(),
+            radius: r,
+        };
+        let obstacles = [
+            o(0.820, 0.549, 0.167),
+            o(0.706, 1.758, 0.180),
+            o(0.023, 1.746, 0.235),
+            o(-0.446, 1.795, 0.118),
+        ];
+        (
+            Vec3::new(1.056, 1.174, 0.0),
+            obstacles,
+            Goal::point(Vec3::new(-2.5, 1.0, 0.0), 0.0),
+        )
+    }
+
+    #[test]
+    fn a_stall_in_a_narrow_gap_goes_round_the_shorter_side_and_out_of_the_gap() {
+        let (pos, o, goal) = narrow_gap();
+        let a_hat = (goal.pos - pos).normalize();
+        // West of the line (right, heading south) A alone reaches 1.28 m across it; east, the
+        // column B, C, D 1.36 m: the shorter way is west.
+        assert_eq!(shorter_side(pos, a_hat, 3.6, &o, 0.5), 1.0);
+        // Only A: east of it (the line passes just east of A); only the column: west of it.
+        assert_eq!(shorter_side(pos, a_hat, 3.6, &o[..1], 0.5), -1.0);
+        assert_eq!(shorter_side(pos, a_hat, 3.6, &o[1..], 0.5), 1.0);
+        // Following the boundary west from the notch means round A, not into it along B.
+        let st = state(pos, Vec3::zeros());
+        let rho = |i: usize| (pos - o[i].pos).norm() - o[i].radius;
+        let near = rho(0).min(rho(1));
+        let t = boundary_to_follow(&st, &o, 1e-3, near, 1.0, a_hat).unwrap();
+        let n_a = (pos - o[0].pos).normalize();
+        assert!(t.dot(&n_a) > -1e-9, "leads into A: {t:?}");
+        assert!(t.y < 0.0, "not west: {t:?}");
+        // The stall forces the detour: the escape then moves west, not into the gap.
+        let (g, s) = (Gains::default(), SafeParams::default());
+        let mut mem = EscapeMemory {
+            side: -1.0,
+            forced: true,
+            stalled_s: 0.0,
+            choose: true,
+        };
+        let terms = terms(&g, &s, &st, &goal, &o, &mut mem);
+        assert_eq!(mem.side, 1.0);
+        assert!(!mem.choose);
+        let u = terms.attraction + terms.escape;
+        assert!(u.y < -0.5, "{u:?}");
+    }
+
+    #[test]
+    fn a_forced_detour_ends_when_the_line_to_the_goal_is_clear() {
+        let (g, s) = (Gains::default(), SafeParams::default());
+        let (_, o, goal) = narrow_gap();
+        // West of A, the line to the goal passes A with more than r_safe to spare.
+        let mut mem = EscapeMemory {
+            side: 1.0,
+            forced: true,
+            stalled_s: 0.0,
+            choose: false,
+        };
+        let st = state(Vec3::new(0.8, -0.3, 0.0), Vec3::zeros());
+        assert!(line_clear(st.pos, goal.pos, &o, s.r_safe));
+        terms(&g, &s, &st, &goal, &o, &mut mem);
+        assert!(!mem.forced);
+        // Still in the gap, it is not.
+        let mut mem = EscapeMemory {
+            side: 1.0,
+            forced: true,
+            stalled_s: 0.0,
+            choose: false,
+        };
+        let (pos, _, _) = narrow_gap();
+        assert!(!line_clear(pos, goal.pos, &o, s.r_safe));
+        terms(&g, &s, &state(pos, Vec3::zeros()), &goal, &o, &mut mem);
+        assert!(mem.forced);
+    }
+
+    #[test]
+    fn the_first_stall_chooses_a_side_and_a_second_reverses_it() {
+        let mut mem = EscapeMemory {
+            side: -1.0,
+            ..EscapeMemory::default()
+        };
+        for _ in 0..101 {
+            mem.after_tick(0.0, 0.0, 0.01);
+        }
+        assert!(mem.forced && mem.choose);
+        mem.choose = false;
+        mem.side = 1.0;
+        for _ in 0..101 {
+            mem.after_tick(0.0, 0.0, 0.01);
+        }
+        assert_eq!(mem.side, -1.0);
+        assert!(!mem.choose);
     }
 
     #[test]
