@@ -92,13 +92,13 @@ fn random_fields_on_the_quadrotor_with_noise_and_latency() {
 
 /// The random fields on the default `lag` plant: a stall in a gap narrower than 2·r_safe goes
 /// round the side of the shorter detour, following the obstacles' boundary, and stops going round
-/// as soon as the line to the waypoint is clear (194 of 200 seeds; 189 when the detour circled
+/// as soon as the line to the waypoint is clear (196 of 200 seeds; 189 when the detour circled
 /// the blocking obstacle until nothing was ahead within P*).
 #[test]
 fn random_fields_on_the_lag_plant_get_out_of_narrow_gaps() {
     let cfg = SimConfig::default();
     let b = batch(&cfg, ScenarioKind::Random, ControllerKind::EpfcSafe, 1, 200);
-    assert!(b.clean >= 194, "{b:?}");
+    assert!(b.clean >= 196, "{b:?}");
     assert!(
         b.worst_clearance_m.unwrap() >= cfg.safe.r_safe - 0.02,
         "{b:?}"

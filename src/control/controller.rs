@@ -132,8 +132,7 @@ impl Controller {
             }
         }
         if self.kind == ControllerKind::EpfcSafe {
-            self.escape
-                .after_tick(state.vel.norm(), cmd.vel_ned.norm(), dt);
+            self.escape.after_tick(cmd.vel_ned.norm(), dt);
         }
         cmd
     }

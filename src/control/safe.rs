@@ -159,18 +159,20 @@ pub struct EscapeMemory {
 }
 
 impl EscapeMemory {
-    /// Speed under which a blocked drone counts as stalled, m/s.
+    /// Commanded speed under which a blocked drone counts as stalled, m/s.
     pub const STALL_SPEED: f64 = 0.05;
-    /// A blocked drone stalled this long (s) goes round the other side instead.
+    /// A blocked drone stalled this long (s) takes a detour (a second stall: the other side).
     pub const STALL_FLIP_S: f64 = 1.0;
 
     /// Called once per tick after the command is known.
-    pub fn after_tick(&mut self, measured_speed: f64, command_speed: f64, dt: f64) {
+    pub fn after_tick(&mut self, command_speed: f64, dt: f64) {
         if self.side == 0.0 {
             self.stalled_s = 0.0;
             return;
         }
-        if measured_speed < Self::STALL_SPEED && command_speed < Self::STALL_SPEED {
+        // The command alone, not the measured speed: a lagging vehicle's takes seconds to decay
+        // below the threshold after the safety filter has stopped commanding it forward.
+        if command_speed < Self::STALL_SPEED {
             self.stalled_s += dt.max(0.0);
         } else {
             self.stalled_s = 0.0;
@@ -297,7 +299,15 @@ fn forced_detour(
         memory.side = shorter_side(state.pos, a_hat, goal_dist, obstacles, s.r_safe);
     }
     let near = nearest.filter(|&d| d < s.r_safe + FOLLOW_WITHIN_M)?;
-    let tangent = boundary_to_follow(state, obstacles, g.min_distance, near, memory.side, a_hat)?;
+    let tangent = boundary_to_follow(
+        state,
+        obstacles,
+        g.min_distance,
+        near,
+        memory.side,
+        a_hat,
+        s.r_safe,
+    )?;
     // Stalled in a gap too narrow: follow the obstacles' boundary round, on the chosen side, at
     // the attraction's speed instead of pulling into the gap.
     Some(attraction.norm().min(s.max_repulsion) * tangent - attraction)
@@ -386,30 +396,38 @@ fn boundary_to_follow(
     near: f64,
     side: f64,
     a_hat: Vec3,
+    margin: f64,
 ) -> Option<Vec3> {
-    let candidate = |o: &Obstacle| {
+    // (n̂, surface distance, tangent, the obstacle)
+    let candidate = |o: &'_ Obstacle| {
         let r = Relative::new(state, o, min_distance);
         let n = r.n.with_z(0.0).try_unit(DIRECTION_EPS)?;
         let tangent = -side * Vec3::new(-n.y, n.x, 0.0);
-        (r.rho_s <= near + HUG_BAND_M).then_some((n, r.rho_s, tangent))
+        (r.rho_s <= near + HUG_BAND_M).then_some((n, r.rho_s, tangent, *o))
     };
-    let mut best: Option<(f64, (Vec3, f64, Vec3))> = None;
-    for c in obstacles.iter().filter_map(candidate) {
+    // (score, surface distance, tangent)
+    let mut best: Option<(f64, f64, Vec3)> = None;
+    for (_, rho_s, tangent, o) in obstacles.iter().filter_map(candidate) {
+        // Only a gap too narrow to pass (under 2·margin) makes another obstacle a wall.
         let score = obstacles
             .iter()
             .filter_map(candidate)
-            .filter(|o| (o.0 - c.0).norm_squared() > 1e-12)
-            .map(|o| c.2.dot(&o.0))
+            .filter(|c| {
+                let apart = (c.3.pos - o.pos).norm();
+                apart > 1e-9 && apart < c.3.radius + o.radius + 2.0 * margin
+            })
+            .map(|c| tangent.dot(&c.0))
             .fold(1.0_f64, f64::min);
         // The one whose tangent leads out rather than into another, and then (where two
         // barely touch, both tangents along the gap) the one that leads towards the goal.
-        let score = score.min(0.0) + TOWARD_GOAL_WEIGHT * c.2.dot(&a_hat);
-        let better = best.is_none_or(|(s, b)| score > s + 1e-9 || (score > s - 1e-9 && c.1 < b.1));
+        let score = score.min(0.0) + TOWARD_GOAL_WEIGHT * tangent.dot(&a_hat);
+        let better =
+            best.is_none_or(|(s, d, _)| score > s + 1e-9 || (score > s - 1e-9 && rho_s < d));
         if better {
-            best = Some((score, c));
+            best = Some((score, rho_s, tangent));
         }
     }
-    best.map(|(_, c)| c.2)
+    best.map(|(_, _, t)| t)
 }
 
 /// Obstacles this much farther than the nearest surface are left out of the boundary a forced
@@ -710,7 +728,7 @@ mod tests {
         let st = state(pos, Vec3::zeros());
         let rho = |i: usize| (pos - o[i].pos).norm() - o[i].radius;
         let near = rho(0).min(rho(1));
-        let t = boundary_to_follow(&st, &o, 1e-3, near, 1.0, a_hat).unwrap();
+        let t = boundary_to_follow(&st, &o, 1e-3, near, 1.0, a_hat, 0.5).unwrap();
         let n_a = (pos - o[0].pos).normalize();
         assert!(t.dot(&n_a) > -1e-9, "leads into A: {t:?}");
         assert!(t.y < 0.0, "not west: {t:?}");
@@ -764,13 +782,13 @@ mod tests {
             ..EscapeMemory::default()
         };
         for _ in 0..101 {
-            mem.after_tick(0.0, 0.0, 0.01);
+            mem.after_tick(0.0, 0.01);
         }
         assert!(mem.forced && mem.choose);
         mem.choose = false;
         mem.side = 1.0;
         for _ in 0..101 {
-            mem.after_tick(0.0, 0.0, 0.01);
+            mem.after_tick(0.0, 0.01);
         }
         assert_eq!(mem.side, -1.0);
         assert!(!mem.choose);
