@@ -29,8 +29,8 @@
 //!    takes a detour at the attraction's speed instead of being pulled into the gap: round the
 //!    side on which the group of obstacles blocking its line to the goal (joined by gaps under
 //!    2·`r_safe`) reaches out less far across that line, following the group's boundary (the
-//!    nearest obstacle's tangent; in the notch where two nearly touch, the one leading out of it
-//!    and towards the goal), until the straight line to the goal passes every obstacle with
+//!    nearest obstacle's tangent; in the notch between two, the one not leading into the other,
+//!    and then the one leading towards the goal), until the straight line to the goal passes every obstacle with
 //!    `r_safe` to spare. A further 1 s stall reverses the side: a slow search, never a
 //!    tick-to-tick chatter.
 //! 4. **Safety filter** (`safety_filter`), applied **last**, after saturation: with
@@ -418,9 +418,15 @@ fn boundary_to_follow(
             })
             .map(|c| tangent.dot(&c.0))
             .fold(1.0_f64, f64::min);
-        // The one whose tangent leads out rather than into another, and then (where two
-        // barely touch, both tangents along the gap) the one that leads towards the goal.
-        let score = score.min(0.0) + TOWARD_GOAL_WEIGHT * tangent.dot(&a_hat);
+        // The one whose tangent leads out rather than into another, whatever the goal; among
+        // those (and where two barely touch, both tangents along the gap), the one that leads
+        // towards the goal.
+        let into = if score < -INTO_TOLERANCE {
+            score - 1.0
+        } else {
+            0.0
+        };
+        let score = into + TOWARD_GOAL_WEIGHT * tangent.dot(&a_hat);
         let better =
             best.is_none_or(|(s, d, _)| score > s + 1e-9 || (score > s - 1e-9 && rho_s < d));
         if better {
@@ -433,6 +439,9 @@ fn boundary_to_follow(
 /// Obstacles this much farther than the nearest surface are left out of the boundary a forced
 /// detour follows, m.
 const HUG_BAND_M: f64 = 0.15;
+
+/// A tangent whose cosine with another wall's n̂ is below minus this leads into it.
+const INTO_TOLERANCE: f64 = 0.15;
 
 /// The weight of the progress towards the goal in [`boundary_to_follow`]'s choice.
 const TOWARD_GOAL_WEIGHT: f64 = 0.3;
@@ -745,6 +754,26 @@ mod tests {
         assert!(!mem.choose);
         let u = terms.attraction + terms.escape;
         assert!(u.y < -0.5, "{u:?}");
+    }
+
+    #[test]
+    fn in_a_notch_the_detour_never_follows_a_tangent_into_the_other_obstacle() {
+        // Seed 56, leg 2: heading south into the notch between O (west) and O' (south-east),
+        // 0.97 m between surfaces. Round O the tangent on the left (east) leads south, towards
+        // the waypoint but into O'; round O' it leads out, north-east.
+        let o = |n, e, r| Obstacle {
+            pos: Vec3::new(n, e, 0.0),
+            vel: Vec3::zeros(),
+            radius: r,
+        };
+        let obstacles = [o(1.042, 0.089, 0.190), o(0.791, 1.344, 0.116)];
+        let pos = Vec3::new(1.038, 0.779, 0.0);
+        let a_hat = (Vec3::new(-2.5, 1.0, 0.0) - pos).normalize();
+        let st = state(pos, Vec3::zeros());
+        let n_o2 = (pos - obstacles[1].pos).normalize();
+        let t = boundary_to_follow(&st, &obstacles, 1e-3, 0.5, -1.0, a_hat, 0.5).unwrap();
+        assert!(t.dot(&n_o2) > -INTO_TOLERANCE, "into O': {t:?}");
+        assert!(t.x > 0.5, "not out of the notch: {t:?}");
     }
 
     #[test]
