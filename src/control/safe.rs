@@ -30,9 +30,9 @@
 //!    side on which the group of obstacles blocking its line to the goal (joined by gaps under
 //!    2·`r_safe`) reaches out less far across that line, following the group's boundary (the
 //!    nearest obstacle's tangent; in the notch between two, the one not leading into the other,
-//!    and then the one leading towards the goal), until the straight line to the goal passes every obstacle with
-//!    `r_safe` to spare. A further 1 s stall reverses the side: a slow search, never a
-//!    tick-to-tick chatter.
+//!    and then the one leading towards the goal), until the straight line to the goal passes
+//!    every obstacle with `r_safe` to spare. A further 1 s stall reverses the side: a slow
+//!    search, never a tick-to-tick chatter.
 //! 4. **Safety filter** (`safety_filter`), applied **last**, after saturation: with
 //!    `h = ‖p_do‖ − r − r_safe` for every obstacle (other vehicles are obstacles too), a
 //!    second-order control-barrier condition that accounts for the plant's velocity lag τ
@@ -398,7 +398,7 @@ fn boundary_to_follow(
     a_hat: Vec3,
     margin: f64,
 ) -> Option<Vec3> {
-    // (n̂, surface distance, tangent, the obstacle)
+    // (n̂, surface distance, tangent, the obstacle), for those near enough to follow
     let candidate = |o: &'_ Obstacle| {
         let r = Relative::new(state, o, min_distance);
         let n = r.n.with_z(0.0).try_unit(DIRECTION_EPS)?;
@@ -411,11 +411,11 @@ fn boundary_to_follow(
         // Only a gap too narrow to pass (under 2·margin) makes another obstacle a wall.
         let score = obstacles
             .iter()
-            .filter_map(candidate)
-            .filter(|c| {
-                let apart = (c.3.pos - o.pos).norm();
-                apart > 1e-9 && apart < c.3.radius + o.radius + 2.0 * margin
+            .filter(|w| {
+                let apart = (w.pos - o.pos).norm();
+                apart > 1e-9 && apart < w.radius + o.radius + 2.0 * margin
             })
+            .filter_map(candidate)
             .map(|c| tangent.dot(&c.0))
             .fold(1.0_f64, f64::min);
         // The one whose tangent leads out rather than into another, whatever the goal; among
