@@ -57,14 +57,10 @@ pub(super) async fn start(
         parse(&body)?
     };
     let box_m = b.box_m.unwrap_or(flight::BOX_DEFAULT_M);
-    let (hover, keep) = where_it_may_go(&st, &name)?;
-    let legs = flight::plan(hover, box_m, &keep)
-        .map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid", e))?;
-    let state = json!({
-        "vehicle": name, "state": "running", "box_m": box_m,
-        "hover_ned": hover.as_slice(), "legs": legs.len(),
-    });
-    {
+    // A run in flight is checked first, under the lock the new run is stored with: while the
+    // manoeuvre flies the vehicle is tracking its legs, and a second start must say that it is
+    // running, not that the vehicle is not hovering.
+    let (state, hover, legs) = {
         let mut runs = st
             .identify
             .lock()
@@ -76,8 +72,16 @@ pub(super) async fn start(
                 format!("{name} is already flying its identification manoeuvre"),
             ));
         }
+        let (hover, keep) = where_it_may_go(&st, &name)?;
+        let legs = flight::plan(hover, box_m, &keep)
+            .map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid", e))?;
+        let state = json!({
+            "vehicle": name, "state": "running", "box_m": box_m,
+            "hover_ned": hover.as_slice(), "legs": legs.len(),
+        });
         runs.insert(name.clone(), state.clone());
-    }
+        (state, hover, legs)
+    };
     tokio::spawn(run(st, name, hover, box_m, legs));
     Ok((StatusCode::ACCEPTED, Json(state)))
 }
