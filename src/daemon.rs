@@ -534,6 +534,11 @@ async fn start_links(
                 "fieldpilot.GainsApplied",
                 crate::record::GAINS_SCHEMA,
             )),
+            machine: r.channel(crate::record::Topic::json(
+                format!("/vehicles/{}/machine", v.name),
+                "fieldpilot.MachineRequest",
+                crate::record::MACHINE_SCHEMA,
+            )),
         });
         let link = session::spawn_recorded(v.link.clone(), cancel.clone(), raw).await?;
         vehicles.push((vehicle_setup(cfg, v, shared_meta.clone(), rec), link));

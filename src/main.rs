@@ -1376,6 +1376,18 @@ fn run_replay(
                 v.recorded_speed_max,
                 v.replayed_speed_max
             );
+            let m = &v.machine;
+            if m.replayed {
+                say!(
+                    "    state machine: {} steps, {} with the recorded mode; {} that acted, {} identical; {} requests, {} with the recorded verdict",
+                    m.steps,
+                    m.modes_identical,
+                    m.actions,
+                    m.actions_identical,
+                    m.requests,
+                    m.requests_identical
+                );
+            }
         }
         for p in &r.plant {
             say!("{}", plant_summary(p));

@@ -725,6 +725,17 @@ fn stalled_loop(flavour: &str, land_mode: &str) {
         n("poses") > 100 && n("poses_identical") == n("poses"),
         "{f}"
     );
+    // The state machine again, through the stall's hold and landing: every mode and action,
+    // and the take-off and track requests' verdicts, as recorded.
+    let m = &r["vehicles"][0]["machine"];
+    println!("loop stall ({flavour}) replay machine: {m}");
+    let k = |key: &str| m[key].as_u64().unwrap();
+    assert_eq!(m["replayed"], true, "{m}");
+    assert_eq!(k("modes_identical"), k("steps"), "{m}");
+    assert_eq!(k("actions_identical"), k("actions"), "{m}");
+    assert_eq!(k("requests_identical"), k("requests"), "{m}");
+    assert!(k("requests") >= 2 && k("mode_changes") >= 4, "{m}");
+    assert_eq!(r["first_difference"], serde_json::Value::Null, "{r}");
 }
 
 #[test]

@@ -153,6 +153,8 @@ fn lossy_flight(name: &str, flavour: &str, imp: Impairment, seed: u64) {
     let took = (up.t - t0).as_secs_f64();
     // Hover: the error to the hover point, 10 s.
     let mut err = Vec::new();
+    // The samples past 5 cm (time into the hover, error, position, goal), to show a failure.
+    let mut off = Vec::new();
     let from = up.t;
     ev.until(
         "10 s of hover",
@@ -161,7 +163,14 @@ fn lossy_flight(name: &str, flavour: &str, imp: Impairment, seed: u64) {
             clean(s, "hover");
             let v = s.vehicle("drone1");
             if let (Some(p), Some(g)) = (s.pos("drone1"), common::vec3(&v["goal"])) {
-                err.push(dist(p, g));
+                let e = dist(p, g);
+                err.push(e);
+                if e > 0.05 && off.len() < 40 {
+                    off.push(format!(
+                        "{:.2} s: {e:.3} m at {p:.3?} for {g:.3?}",
+                        (s.t - from).as_secs_f64()
+                    ));
+                }
             }
         },
         |s| (s.t - from).as_secs_f64() >= 10.0,
@@ -203,7 +212,11 @@ fn lossy_flight(name: &str, flavour: &str, imp: Impairment, seed: u64) {
         from_vehicle.lost,
         from_vehicle.duplicated,
     );
-    assert!(hover_p95 <= 0.15, "hover error p95 {hover_p95} m");
+    assert!(
+        hover_p95 <= 0.15,
+        "hover error p95 {hover_p95} m (take-off {took:.1} s); past 5 cm:\n{}",
+        off.join("\n")
+    );
     assert!(
         from_vehicle.duplicated > 0 && link["duplicate_messages"].as_u64().unwrap_or(0) > 0,
         "the vehicle's duplicates reached the link and were dropped: {link}"
@@ -219,6 +232,45 @@ fn lossy_flight(name: &str, flavour: &str, imp: Impairment, seed: u64) {
         "the relay lost {lost} of the vehicle's datagrams, set to {}",
         imp.loss
     );
+    drop(ev);
+    let mut daemon = r.d;
+    machine_replays(&mut daemon, name, 3);
+}
+
+/// The session's recording replays the state machine as it decided on the lossy link: every
+/// step's mode and actions, and every request's verdict, from the recorded link views (the
+/// heartbeats' modes and ages, the commands still being retried).
+fn machine_replays(d: &mut Daemon, name: &str, min_requests: u64) {
+    d.stop();
+    let rec = d.recordings();
+    let out = std::process::Command::new(common::BIN)
+        .args(["replay", "--json"])
+        .arg(&rec[0])
+        .output()
+        .unwrap();
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "{name}: replay: {e}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        )
+    });
+    let m = &r["vehicles"][0]["machine"];
+    println!("{name}: the state machine replayed: {m}");
+    let k = |key: &str| m[key].as_u64().unwrap_or(0);
+    assert_eq!(m["replayed"], true, "{name}: {r}");
+    assert_eq!(
+        m["first_difference"],
+        serde_json::Value::Null,
+        "{name}: {m}"
+    );
+    assert!(
+        k("steps") > 1000 && k("modes_identical") == k("steps"),
+        "{name}: {m}"
+    );
+    assert_eq!(k("actions_identical"), k("actions"), "{name}: {m}");
+    assert!(k("requests") >= min_requests, "{name}: {m}");
+    assert_eq!(k("requests_identical"), k("requests"), "{name}: {m}");
+    assert!(out.status.success(), "{name}: the replay differs: {r}");
 }
 
 #[test]
@@ -347,6 +399,10 @@ fn a_five_second_blackout_is_the_link_loss_failsafe_and_waits_for_the_operator()
         (hovering.t - waited.t).as_secs_f64()
     );
     land(d, &mut ev);
+    // Lost, back in failsafe, taken back: the machine replays it from the recorded link views.
+    drop(ev);
+    let mut daemon = r.d;
+    machine_replays(&mut daemon, "blackout", 3);
 }
 
 /// The rig's stream at 50 % loss (independent), then blacked out for 1 s, while hovering on
@@ -464,10 +520,13 @@ fn mocap_at_50_percent_loss_holds_and_a_1_s_blackout_is_the_mocap_failsafe() {
     );
     assert!(far < 0.2, "moved {far} m sideways after the blackout");
     assert!(rose < 0.05, "climbed {rose} m after the blackout");
-    if then == "landing" {
-        return;
+    if then != "landing" {
+        land(d, &mut ev);
     }
-    land(d, &mut ev);
+    // The mocap failsafe and what followed, replayed from the recorded frames' gaps.
+    drop(ev);
+    let mut daemon = r.d;
+    machine_replays(&mut daemon, &format!("mocap blackout, then {then}"), 1);
 }
 
 /// A telemetry radio at 57 600 baud behind the Wi-Fi (5 760 B/s each way, a second's buffer, as

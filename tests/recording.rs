@@ -491,6 +491,23 @@ fn replays_bit_for_bit(path: &Path, rec: &fieldpilot::record::read::Recording) {
     assert!(n("setpoints_held") <= 2, "{f}");
     assert_eq!(n("poses_identical"), n("poses"), "{f}");
     assert!(a["frames"].as_u64().unwrap() > 500);
+    // The state machine again: every step's tick on the replayed world and the recorded link
+    // view gives the recorded mode and actions, and the take-off, track and land requests the
+    // recorded verdicts.
+    let m = &v["machine"];
+    let k = |key: &str| m[key].as_u64().unwrap();
+    assert_eq!(m["replayed"], true, "{m}");
+    assert_eq!(k("steps"), v["steps"].as_u64().unwrap(), "{m}");
+    assert_eq!(k("modes_identical"), k("steps"), "{m}");
+    assert_eq!(k("actions_identical"), k("actions"), "{m}");
+    assert!(k("actions") >= 1, "the climb's switch to offboard: {m}");
+    assert!(k("requests") >= 3, "take-off, track, land: {m}");
+    assert_eq!(k("requests_identical"), k("requests"), "{m}");
+    assert!(
+        k("mode_changes") >= 4,
+        "landed, taking off, hovering, tracking, landing: {m}"
+    );
+    machine_tampering_is_named(rec);
     let what_if = replay(&["--set", "vehicles.drone1.gains.lambda1=2.0"]);
     let w = &what_if["vehicles"][0];
     assert!(w["setpoint_diff_rms"].as_f64().unwrap() > 0.01, "{w}");
@@ -581,6 +598,56 @@ fn replays_bit_for_bit(path: &Path, rec: &fieldpilot::record::read::Recording) {
     let r = fieldpilot::replay::replay(&blind, &[]).unwrap();
     assert!(r.first_difference.is_some(), "{r:?}");
     plant_what_ifs(&replay);
+}
+
+/// The machine's recorded inputs altered: a link view that says the link was lost, and a
+/// take-off request that observed no mocap. Each is named as the first difference.
+fn machine_tampering_is_named(rec: &fieldpilot::record::read::Recording) {
+    // A step in flight (hovering or tracking) whose link view says the link was lost: the
+    // machine goes to `disconnected` where the recording flew on.
+    let mut lost = rec.clone();
+    let k = lost
+        .messages
+        .iter()
+        .position(|m| {
+            m.topic == "/vehicles/drone1/step"
+                && serde_json::from_slice::<Value>(&m.data).unwrap()["mode"] == "tracking"
+        })
+        .expect("a tracking step");
+    let mut step: Value = serde_json::from_slice(&lost.messages[k].data).unwrap();
+    let link = serde_json::json!({"connected": false, "armed": true, "on_ground": false,
+        "vehicle_mode": "offboard", "heartbeat_age_s": 0.1, "commands_busy": false});
+    step["machine"] = serde_json::json!({ "link": link });
+    lost.messages[k].data = serde_json::to_vec(&step).unwrap();
+    let r = fieldpilot::replay::replay(&lost, &[]).unwrap();
+    let d = r.first_difference.expect("the lost link is found");
+    assert!(
+        d.starts_with("drone1's state machine: step")
+            && d.contains("mode tracking recorded, disconnected replayed"),
+        "{d}"
+    );
+    assert!(r.vehicles[0].machine.modes_identical < r.vehicles[0].machine.steps);
+    // The take-off request as if it had observed no mocap: the replayed machine refuses it.
+    let mut blind = rec.clone();
+    let k = blind
+        .messages
+        .iter()
+        .position(|m| {
+            m.topic == "/vehicles/drone1/machine"
+                && serde_json::from_slice::<Value>(&m.data).unwrap()["request"]["request"]
+                    == "takeoff"
+        })
+        .expect("the take-off's record");
+    let mut req: Value = serde_json::from_slice(&blind.messages[k].data).unwrap();
+    assert_eq!(req["outcome"], "accepted", "{req}");
+    req["observation"]["mocap_age_s"] = Value::Null;
+    blind.messages[k].data = serde_json::to_vec(&req).unwrap();
+    let r = fieldpilot::replay::replay(&blind, &[]).unwrap();
+    let d = r.first_difference.expect("the refused take-off is found");
+    assert!(
+        d.starts_with("drone1's state machine: the request after step") && d.contains("NoMocap"),
+        "{d}"
+    );
 }
 
 /// `fieldpilot replay --plant`: the loop closed on the simulator's plants from the recorded

@@ -161,6 +161,10 @@ pub struct StepRec {
     /// The virtual obstacles (`POST /api/v1/obstacles`) as this step used them, when they
     /// changed since the step before (a JSON list of `{id, position_ned, radius_m}`).
     pub virtual_obstacles: Option<Arc<serde_json::Value>>,
+    /// The state machine's inputs and outputs this step, where there are any: `link`, the
+    /// link's view (connected, armed, on the ground, the heartbeat's mode and age, commands
+    /// running) when it changed since the step before; `actions`, what the machine did.
+    pub machine: Option<Box<serde_json::Value>>,
 }
 
 /// What a record carries; the writer thread turns it into bytes.
@@ -840,6 +844,8 @@ struct StepJson<'a> {
     link_connected: bool,
     #[serde(skip_serializing_if = "Option::is_none")]
     virtual_obstacles: Option<&'a serde_json::Value>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    machine: Option<&'a serde_json::Value>,
 }
 
 #[derive(Serialize)]
@@ -874,17 +880,21 @@ fn step_json(s: &StepRec) -> StepJson<'_> {
         mocap_age_s: r.mocap_age_s,
         link_connected: r.link_connected,
         virtual_obstacles: s.virtual_obstacles.as_deref(),
+        machine: s.machine.as_deref(),
     }
 }
 
 /// The JSON schema of `step_json`.
-pub const STEP_SCHEMA: &str = r#"{"type":"object","properties":{"frames":{"type":"integer"},"period_s":{"type":"number"},"goal":{"type":["object","null"]},"yaw_rate":{"type":["number","null"]},"t_s":{"type":"number"},"mode":{"type":"string"},"position_ned":{"type":["array","null"]},"velocity_ned":{"type":["array","null"]},"yaw_rad":{"type":["number","null"]},"goal_ned":{"type":["array","null"]},"setpoint_ned":{"type":["array","null"]},"nearest_obstacle_m":{"type":["number","null"]},"mocap_age_s":{"type":["number","null"]},"link_connected":{"type":"boolean"},"virtual_obstacles":{"type":"array","items":{"type":"object","properties":{"id":{"type":"integer"},"position_ned":{"type":"array"},"radius_m":{"type":"number"}}}}}}"#;
+pub const STEP_SCHEMA: &str = r#"{"type":"object","properties":{"frames":{"type":"integer"},"period_s":{"type":"number"},"goal":{"type":["object","null"]},"yaw_rate":{"type":["number","null"]},"t_s":{"type":"number"},"mode":{"type":"string"},"position_ned":{"type":["array","null"]},"velocity_ned":{"type":["array","null"]},"yaw_rad":{"type":["number","null"]},"goal_ned":{"type":["array","null"]},"setpoint_ned":{"type":["array","null"]},"nearest_obstacle_m":{"type":["number","null"]},"mocap_age_s":{"type":["number","null"]},"link_connected":{"type":"boolean"},"virtual_obstacles":{"type":"array","items":{"type":"object","properties":{"id":{"type":"integer"},"position_ned":{"type":"array"},"radius_m":{"type":"number"}}}},"machine":{"type":"object","properties":{"link":{"type":"object"},"actions":{"type":"array"}}}}}"#;
 
 /// The JSON schema of a mode change.
 pub const MODE_SCHEMA: &str = r#"{"type":"object","properties":{"t_s":{"type":"number"},"from":{"type":"string"},"to":{"type":"string"},"failsafe":{"type":["string","null"]}}}"#;
 
 /// The JSON schema of a gains change (`POST /vehicles/{name}/gains`).
 pub const GAINS_SCHEMA: &str = r#"{"type":"object","properties":{"t_s":{"type":"number"},"lambda1":{"type":"number"},"damping_ratio":{"type":"number"},"lag_s":{"type":"number"},"plant_gain":{"type":"number"},"eta3":{"type":"number"}}}"#;
+
+/// The JSON schema of a state machine's request record (`/vehicles/NAME/machine`).
+pub const MACHINE_SCHEMA: &str = r#"{"type":"object","properties":{"t_s":{"type":"number"},"after_steps":{"type":"integer"},"request":{"type":"object"},"observation":{"type":"object"},"track":{"type":["object","null"]},"outcome":{},"actions":{"type":"array"}}}"#;
 
 /// The JSON schema of an API request record.
 pub const REQUEST_SCHEMA: &str = r#"{"type":"object","properties":{"method":{"type":"string"},"path":{"type":"string"},"body":{"type":"string"},"status":{"type":"integer"},"response":{"type":"string"},"remote":{"type":"string"}}}"#;

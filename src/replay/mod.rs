@@ -11,8 +11,11 @@
 //! The setpoint and vision-pose frames sent are encoded again by the link's encoders and
 //! compared byte for byte ([`frames`]).
 //!
-//! What it does not replay yet: the state machine's decisions (the mode and goal of each step
-//! are the recorded ones) and the link's session (heartbeats, commands, TIMESYNC).
+//! The state machine ticks again at each recorded step, on the replayed world and the link's
+//! view the step recorded (where it changed), and takes each recorded operator request again;
+//! its modes, actions and verdicts are compared ([`MachineReport`]). What it does not replay
+//! yet: the link's session (heartbeats, commands, TIMESYNC), and the goal planning (each step's
+//! goal is the recorded one).
 //! Virtual obstacles added or removed through the API replay from the steps that first used
 //! them (each such step records the list).
 //!
@@ -48,6 +51,31 @@ pub struct VehicleReplay {
     pub replayed_speed_max: f64,
     /// The setpoint and vision-pose frames sent to it, encoded again and compared.
     pub frames: frames::FramesReport,
+    /// Its state machine, run again on the recorded link view and operator requests.
+    pub machine: MachineReport,
+}
+
+/// A vehicle's state machine, replayed: each recorded step ticks it on the replayed world and
+/// the link's recorded view, each recorded operator request goes to it again, and its modes,
+/// actions and verdicts are compared with the recorded ones.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct MachineReport {
+    /// False for a recording without the machine's inputs (an older fieldpilot), or with
+    /// `--plant` (the plant's flight is another world).
+    pub replayed: bool,
+    /// Steps ticked, and those whose mode after the tick was the recorded one.
+    pub steps: u64,
+    pub modes_identical: u64,
+    /// Steps where the machine acted (recorded or replayed), and those whose actions were the
+    /// recorded ones.
+    pub actions: u64,
+    pub actions_identical: u64,
+    /// Operator requests taken again, and those with the recorded verdict and actions.
+    pub requests: u64,
+    pub requests_identical: u64,
+    /// Mode changes in the replay, from one step to the next (a request's among them).
+    pub mode_changes: u64,
+    pub first_difference: Option<String>,
 }
 
 /// What a replay found.
@@ -367,6 +395,29 @@ fn has_unrecorded_virtual_obstacles(rec: &Recording) -> bool {
         })
 }
 
+/// Vehicle `name`'s recorded operator requests (`/vehicles/NAME/machine`) in the order taken;
+/// `None` when the recording holds no machine inputs (an older fieldpilot).
+fn machine_requests(
+    rec: &Recording,
+    name: &str,
+) -> anyhow::Result<Option<std::collections::VecDeque<serde_json::Value>>> {
+    let topic = format!("/vehicles/{name}/machine");
+    if !rec.channels.contains_key(&topic) {
+        return Ok(None);
+    }
+    let mut out: Vec<serde_json::Value> = rec
+        .messages
+        .iter()
+        .filter(|m| m.topic == topic)
+        .map(|m| {
+            serde_json::from_slice(&m.data)
+                .map_err(|e| anyhow::anyhow!("a bad record on {topic}: {e}"))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    out.sort_by_key(|r| r["after_steps"].as_u64().unwrap_or(0));
+    Ok(Some(out.into()))
+}
+
 /// A replay under way.
 struct Run<'a> {
     world: World,
@@ -394,6 +445,11 @@ struct Run<'a> {
     sims: Option<plant::Sims>,
     /// Per vehicle, each replayed step, for the frames sent after it.
     sent: Vec<Vec<frames::Sent>>,
+    /// Per vehicle, its recorded operator requests not yet taken (`None`: its machine is not
+    /// replayed).
+    requests: Vec<Option<std::collections::VecDeque<serde_json::Value>>>,
+    /// Per vehicle, the replayed mode after its last step.
+    modes: Vec<Option<&'static str>>,
 }
 
 impl<'a> Run<'a> {
@@ -457,7 +513,106 @@ impl<'a> Run<'a> {
             last_dt: (0.0, 0.0),
             sims: None,
             sent: vec![Vec::new(); cfg.vehicles.len()],
+            requests: cfg
+                .vehicles
+                .iter()
+                .map(|v| machine_requests(rec, &v.name))
+                .collect::<anyhow::Result<_>>()?,
+            modes: vec![None; cfg.vehicles.len()],
         })
+    }
+
+    /// Vehicle `i`'s recorded requests taken after `steps` of its steps, to its machine again.
+    fn take_requests(&mut self, i: usize, steps: u64) {
+        let Some(Some(queue)) = self.requests.get_mut(i) else {
+            return;
+        };
+        while queue
+            .front()
+            .is_some_and(|r| r["after_steps"].as_u64().unwrap_or(0) <= steps)
+        {
+            let Some(r) = queue.pop_front() else { break };
+            let got = self.replayer.request(i, &r);
+            let Some(m) = self.report.vehicles.get_mut(i).map(|v| &mut v.machine) else {
+                return;
+            };
+            m.requests += 1;
+            let diff = match got {
+                Ok(v) if v.outcome == r["outcome"] && v.actions == r["actions"] => {
+                    m.requests_identical += 1;
+                    None
+                }
+                Ok(v) => Some(format!(
+                    "recorded {} → {} {}, replayed {} {}",
+                    r["request"], r["outcome"], r["actions"], v.outcome, v.actions
+                )),
+                Err(e) => Some(e),
+            };
+            if let (Some(d), None) = (diff, &m.first_difference) {
+                m.first_difference = Some(format!(
+                    "the request after step {steps} at {:.6} s: {d}",
+                    r["t_s"].as_f64().unwrap_or(f64::NAN)
+                ));
+            }
+        }
+    }
+
+    /// Vehicle `i`'s machine ticks at its recorded `step` (the requests before it first).
+    fn tick_machine(&mut self, i: usize, t_s: f64, step: &serde_json::Value) -> anyhow::Result<()> {
+        if self.sims.is_some() || !matches!(self.requests.get(i), Some(Some(_))) {
+            return Ok(());
+        }
+        let done = self.report.vehicles.get(i).map_or(0, |v| v.steps);
+        self.take_requests(i, done);
+        let note = &step["machine"];
+        let link = match note.get("link") {
+            Some(l) => Some(
+                serde_json::from_value(l.clone())
+                    .map_err(|e| anyhow::anyhow!("a step's link view at {t_s:.6} s: {e}"))?,
+            ),
+            None => None,
+        };
+        let Some((mode, actions)) = self.replayer.decide(i, t_s, &self.snapshot, link) else {
+            return Ok(());
+        };
+        let recorded_actions = note
+            .get("actions")
+            .cloned()
+            .unwrap_or_else(|| serde_json::json!([]));
+        let Some(m) = self.report.vehicles.get_mut(i).map(|v| &mut v.machine) else {
+            return Ok(());
+        };
+        m.replayed = true;
+        m.steps += 1;
+        if let Some(last) = self.modes.get_mut(i) {
+            if last.is_some_and(|l| l != mode) {
+                m.mode_changes += 1;
+            }
+            *last = Some(mode);
+        }
+        let recorded_mode = step["mode"].as_str().unwrap_or("");
+        let mut diff = None;
+        if recorded_mode == mode {
+            m.modes_identical += 1;
+        } else {
+            diff = Some(format!("mode {recorded_mode} recorded, {mode} replayed"));
+        }
+        let acted = recorded_actions.as_array().is_some_and(|a| !a.is_empty())
+            || actions.as_array().is_some_and(|a| !a.is_empty());
+        if acted {
+            m.actions += 1;
+            if recorded_actions == actions {
+                m.actions_identical += 1;
+            } else {
+                diff.get_or_insert(format!(
+                    "actions {recorded_actions} recorded, {actions} replayed"
+                ));
+            }
+        }
+        if let (Some(d), None) = (diff, &m.first_difference) {
+            m.first_difference = Some(format!("step {} at {t_s:.6} s: {d}", done + 1));
+        }
+        Ok(())
     }
 
     /// The world as a step read it: every frame it had taken by then.
@@ -505,6 +660,7 @@ impl<'a> Run<'a> {
         let period = step["period_s"].as_f64().ok_or_else(|| {
             anyhow::anyhow!("a step record without `period_s`: a recording of an older fieldpilot")
         })?;
+        self.tick_machine(i, t_s, &step)?;
         let goal = goal_of(&step);
         if let Some(s) = &mut self.sims {
             s.before_step(i, t_s, goal.is_some(), &mut self.snapshot, &self.replayer);
@@ -625,6 +781,15 @@ impl<'a> Run<'a> {
     }
 
     fn finish(mut self, rec: &Recording) -> ReplayReport {
+        // Requests after each vehicle's last step, and the machines' first differences.
+        for i in 0..self.report.vehicles.len() {
+            let done = self.report.vehicles[i].steps;
+            self.take_requests(i, done);
+            let v = &self.report.vehicles[i];
+            if let (Some(d), None) = (&v.machine.first_difference, &self.report.first_difference) {
+                self.report.first_difference = Some(format!("{}'s state machine: {d}", v.name));
+            }
+        }
         // The frames each vehicle was sent, against what the replay computed.
         for (v, sent) in self.report.vehicles.iter_mut().zip(&self.sent) {
             let topic = format!("/mavlink/{}/tx", v.name);

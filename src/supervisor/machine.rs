@@ -95,8 +95,10 @@ impl Default for Timeouts {
     }
 }
 
-/// What the supervisor observed this tick.
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// What the supervisor observed this tick. It is recorded with each operator request
+/// (`/vehicles/NAME/machine`), so `fieldpilot replay` runs the request again on it; an age may
+/// be infinite (a tracked body gone), which JSON cannot hold: [`age_json`] writes it `"inf"`.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct Observation {
     pub now_s: f64,
     pub link_connected: bool,
@@ -104,10 +106,12 @@ pub struct Observation {
     /// The autopilot says it is on the ground.
     pub on_ground: bool,
     /// The vehicle's own mocap body: age of its last sample, s (`None`: never seen).
+    #[serde(with = "age_json")]
     pub mocap_age_s: Option<f64>,
     /// Mocap position, NED.
     pub position: Option<Vec3>,
     /// Age of the tracked target body, s (`None` when not tracking a body).
+    #[serde(with = "age_json")]
     pub target_age_s: Option<f64>,
     /// The position is inside the geofence (true without a fence).
     pub inside_fence: bool,
@@ -117,10 +121,47 @@ pub struct Observation {
     pub vehicle_mode: Option<crate::link::flavour::FlightMode>,
     /// How old that heartbeat is, s: only a heartbeat that left the vehicle after a switch
     /// fieldpilot asked for says whether the vehicle made it.
+    #[serde(with = "age_json")]
     pub mode_age_s: Option<f64>,
     /// Commands fieldpilot sent are still being retried or confirmed (a take-off's arm on a
     /// lossy link may take longer than `takeoff_grace_s`).
     pub commands_busy: bool,
+}
+
+/// An optional age in JSON: a number, `null`, or `"inf"` / `"-inf"` / `"nan"` for what JSON's
+/// numbers cannot hold (serde_json writes those as `null`, which would read back as `None`).
+pub mod age_json {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &Option<f64>, s: S) -> Result<S::Ok, S::Error> {
+        match v {
+            None => s.serialize_none(),
+            Some(x) if x.is_finite() => s.serialize_some(x),
+            Some(x) if x.is_nan() => s.serialize_some("nan"),
+            Some(x) if *x > 0.0 => s.serialize_some("inf"),
+            Some(_) => s.serialize_some("-inf"),
+        }
+    }
+
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Age {
+        Number(f64),
+        Word(String),
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<f64>, D::Error> {
+        match Option::<Age>::deserialize(d)? {
+            None => Ok(None),
+            Some(Age::Number(x)) => Ok(Some(x)),
+            Some(Age::Word(w)) => match w.as_str() {
+                "inf" => Ok(Some(f64::INFINITY)),
+                "-inf" => Ok(Some(f64::NEG_INFINITY)),
+                "nan" => Ok(Some(f64::NAN)),
+                _ => Err(serde::de::Error::custom(format!("an age, not {w:?}"))),
+            },
+        }
+    }
 }
 
 /// A heartbeat received this long after a mode switch was asked for left the vehicle after it
@@ -147,7 +188,8 @@ pub enum Action {
 }
 
 /// An operator request.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case", tag = "request")]
 pub enum Request {
     Takeoff { altitude_m: f64 },
     Hover,
@@ -699,6 +741,31 @@ mod tests {
             mode_age_s: Some(0.0),
             commands_busy: false,
         }
+    }
+
+    /// What a request record holds reads back as the machine saw it: an infinite age (a
+    /// tracked body gone) too, which plain JSON numbers cannot hold.
+    #[test]
+    fn an_observation_reads_back_from_its_json_exactly() {
+        let mut o = obs(12.345_678_9);
+        o.target_age_s = Some(f64::INFINITY);
+        o.mocap_age_s = Some(1.0 / 3.0);
+        o.position = Some(Vec3::new(0.1, -2.0 / 3.0, -1.0));
+        o.vehicle_mode = Some(crate::link::flavour::FlightMode::Offboard);
+        let j = serde_json::to_value(o).unwrap();
+        assert_eq!(j["target_age_s"], "inf", "{j}");
+        let back: Observation = serde_json::from_value(j.clone()).unwrap();
+        assert_eq!(back, o, "{j}");
+        let r = Request::Takeoff { altitude_m: 1.25 };
+        let rj = serde_json::to_value(r).unwrap();
+        assert_eq!(
+            rj,
+            serde_json::json!({"request": "takeoff", "altitude_m": 1.25})
+        );
+        assert_eq!(serde_json::from_value::<Request>(rj).unwrap(), r);
+        let mut bad = j;
+        bad["mode_age_s"] = serde_json::json!("soon");
+        assert!(serde_json::from_value::<Observation>(bad).is_err());
     }
 
     fn airborne(m: &mut Machine) -> Observation {

@@ -369,6 +369,9 @@ pub struct VehicleRec {
     /// Gains applied on request (`POST …/gains`): `fieldpilot replay` applies them again at
     /// the same point.
     pub gains: crate::record::Chan,
+    /// Each operator request the state machine took, with what it observed and decided:
+    /// `fieldpilot replay` runs the machine again on them.
+    pub machine: crate::record::Chan,
 }
 
 impl std::fmt::Debug for VehicleRec {
@@ -377,6 +380,7 @@ impl std::fmt::Debug for VehicleRec {
             .field("step", &self.step.topic())
             .field("mode", &self.mode.topic())
             .field("gains", &self.gains.topic())
+            .field("machine", &self.machine.topic())
             .finish()
     }
 }
@@ -504,6 +508,42 @@ struct Vehicle {
     /// Command batches: one at a time per vehicle, and a batch stops as soon as a later one
     /// exists (a hover's delayed OFFBOARD switch must never land after a later LAND).
     commands: std::sync::Arc<CommandQueue>,
+    /// The state machine's inputs from the link as the last recorded step saw them (the
+    /// recording holds them where they change), and what this step adds to its record: the
+    /// link's view when it changed, the machine's actions when it took any.
+    last_link: Option<LinkView>,
+    machine_note: Option<Box<serde_json::Value>>,
+    /// Steps recorded so far: an operator request is recorded after this many.
+    steps_recorded: u64,
+}
+
+/// What the state machine sees of the link (its [`Observation`]'s vehicle-reported part): the
+/// link session's state and whether commands are still running. `fieldpilot replay` takes it
+/// from the recording, where it changed, and the rest of the observation from the world it
+/// rebuilds.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LinkView {
+    pub connected: bool,
+    pub armed: bool,
+    pub on_ground: bool,
+    pub vehicle_mode: Option<crate::link::flavour::FlightMode>,
+    #[serde(with = "crate::supervisor::machine::age_json")]
+    pub heartbeat_age_s: Option<f64>,
+    pub commands_busy: bool,
+}
+
+impl Default for LinkView {
+    /// A link not heard from yet: what the machine sees before the session's first state.
+    fn default() -> LinkView {
+        LinkView {
+            connected: false,
+            armed: false,
+            on_ground: true,
+            vehicle_mode: None,
+            heartbeat_age_s: None,
+            commands_busy: false,
+        }
+    }
 }
 
 #[derive(Default)]
@@ -649,7 +689,31 @@ fn observe(
     world: &WorldSnapshot,
     now_s: f64,
 ) -> Observation {
+    observe_with(v, body, world, now_s, &link_view(v))
+}
+
+/// The link's part of the observation, now.
+fn link_view(v: &Vehicle) -> LinkView {
     let link = v.link.state.borrow();
+    LinkView {
+        connected: link.connected,
+        armed: link.telemetry.armed,
+        on_ground: link.telemetry.landed == Landed::OnGround
+            || (link.telemetry.landed == Landed::Unknown && !link.telemetry.armed),
+        vehicle_mode: link.telemetry.mode,
+        heartbeat_age_s: link.heartbeat_age_s,
+        commands_busy: v.commands.running.try_lock().is_err(),
+    }
+}
+
+/// The observation from the link's view `link` and the world (the vehicle's `body` in it).
+fn observe_with(
+    v: &Vehicle,
+    body: Option<&BodyState>,
+    world: &WorldSnapshot,
+    now_s: f64,
+    link: &LinkView,
+) -> Observation {
     let target_age = match &v.track {
         Some(TrackSpec {
             target: Target::Body(name),
@@ -660,9 +724,8 @@ fn observe(
     Observation {
         now_s,
         link_connected: link.connected,
-        armed: link.telemetry.armed,
-        on_ground: link.telemetry.landed == Landed::OnGround
-            || (link.telemetry.landed == Landed::Unknown && !link.telemetry.armed),
+        armed: link.armed,
+        on_ground: link.on_ground,
         mocap_age_s: body.map(|b| b.age(now_s)),
         position: body.map(|b| b.pos),
         target_age_s: target_age,
@@ -674,9 +737,9 @@ fn observe(
             (Some(f), Some(b)) => Some(f.clamp_point(b.pos)),
             _ => None,
         },
-        vehicle_mode: link.telemetry.mode,
+        vehicle_mode: link.vehicle_mode,
         mode_age_s: link.heartbeat_age_s,
-        commands_busy: v.commands.running.try_lock().is_err(),
+        commands_busy: link.commands_busy,
     }
 }
 
@@ -1231,9 +1294,13 @@ fn body_of<'a>(v: &mut Vehicle, snapshot: &'a WorldSnapshot) -> Option<&'a BodyS
 /// take-off opens the flight log, landing closes it.
 fn decide(v: &mut Vehicle, ctx: &StepContext) {
     let me = body_of(v, ctx.snapshot);
-    let o = observe(v, me, ctx.snapshot, ctx.now);
+    let link = link_view(v);
+    let o = observe_with(v, me, ctx.snapshot, ctx.now, &link);
     let before = v.machine.mode;
     let actions = v.machine.tick(&o);
+    if v.setup.rec.is_some() {
+        note_machine(v, link, &actions);
+    }
     if v.machine.mode != before {
         tracing::info!(vehicle = %v.setup.name, from = ?before, to = ?v.machine.mode, failsafe = ?v.machine.failsafe, "mode change");
     }
@@ -1249,6 +1316,25 @@ fn decide(v: &mut Vehicle, ctx: &StepContext) {
     if !actions.is_empty() {
         execute(v, actions, None);
     }
+}
+
+/// What the step's record adds for the machine's replay: the link's view when it changed since
+/// the last recorded step, and the actions the machine took (both rare: the view changes at the
+/// link session's 20 Hz clock at most).
+fn note_machine(v: &mut Vehicle, link: LinkView, actions: &[Action]) {
+    let mut note = serde_json::Map::new();
+    if v.last_link.as_ref() != Some(&link) {
+        if let Ok(j) = serde_json::to_value(&link) {
+            note.insert("link".into(), j);
+        }
+        v.last_link = Some(link);
+    }
+    if !actions.is_empty() {
+        if let Ok(j) = serde_json::to_value(actions) {
+            note.insert("actions".into(), j);
+        }
+    }
+    v.machine_note = (!note.is_empty()).then(|| Box::new(serde_json::Value::Object(note)));
 }
 
 /// The step's time (`ctx.now`, s on the loop's clock) as an instant: the recording's log time.
@@ -1391,7 +1477,7 @@ fn command(
 /// vehicle is found among those within the controller's reach when this step gathered them
 /// (`flown`: nothing outside them is nearer), else among all.
 fn record(
-    v: &Vehicle,
+    v: &mut Vehicle,
     me: Option<&BodyState>,
     ctx: &StepContext,
     frame: &Frame,
@@ -1457,8 +1543,10 @@ fn record(
                 goal: detail.map(|d| d.0),
                 cmd: detail.map(|d| d.1),
                 virtual_obstacles: ctx.virtual_changed.clone(),
+                machine: v.machine_note.take(),
             })),
         );
+        v.steps_recorded += 1;
     }
     if let Some(l) = log {
         l.row(v.index, row);
@@ -1535,6 +1623,9 @@ fn new_vehicle(index: usize, setup: VehicleSetup, link: LinkHandle) -> Vehicle {
         logging: false,
         waypoints: None,
         commands: Default::default(),
+        last_link: None,
+        machine_note: None,
+        steps_recorded: 0,
     }
 }
 
@@ -1759,6 +1850,53 @@ async fn serve_requests(
     }
 }
 
+/// Records the request the machine took, when the session is recorded.
+fn record_request(
+    v: &Vehicle,
+    req: &Request,
+    o: &Observation,
+    track: Option<&TrackSpec>,
+    decided: &Result<Vec<Action>, Refusal>,
+) {
+    if let Some(r) = &v.setup.rec {
+        r.machine.log(
+            std::time::Instant::now(),
+            crate::record::Payload::Json(machine_request_json(
+                v.steps_recorded,
+                req,
+                o,
+                track,
+                decided,
+            )),
+        );
+    }
+}
+
+/// An operator request as the state machine took it (`/vehicles/NAME/machine`): after how many
+/// of the vehicle's recorded steps, what it observed, the track it would fly, and its verdict
+/// (`"accepted"` with its actions, or the refusal).
+pub fn machine_request_json(
+    after_steps: u64,
+    req: &Request,
+    o: &Observation,
+    track: Option<&TrackSpec>,
+    decided: &Result<Vec<Action>, Refusal>,
+) -> serde_json::Value {
+    let (outcome, actions) = match decided {
+        Ok(a) => (serde_json::json!("accepted"), serde_json::json!(a)),
+        Err(e) => (serde_json::json!(e), serde_json::json!([])),
+    };
+    serde_json::json!({
+        "t_s": o.now_s,
+        "after_steps": after_steps,
+        "request": req,
+        "observation": o,
+        "track": track,
+        "outcome": outcome,
+        "actions": actions,
+    })
+}
+
 /// A request for one vehicle: the machine decides, the actions run, the reply is sent (by the
 /// command batch when the request waits on the vehicle).
 fn handle_request(
@@ -1819,7 +1957,9 @@ fn handle_request(
         })));
         return;
     }
-    let actions = match v.machine.request(req, &o) {
+    let decided = v.machine.request(req, &o);
+    record_request(v, &req, &o, track.as_ref(), &decided);
+    let actions = match decided {
         Ok(a) => a,
         Err(e) => {
             let _ = reply.send(Err(RequestError::Refused(e)));

@@ -117,3 +117,65 @@ impl Replayer {
         Some((Some(cmd), b.clone(), b.t_s - last))
     }
 }
+
+/// The state machine's verdict on a recorded operator request, replayed: the outcome
+/// (`"accepted"` or the refusal) and the actions, as `/vehicles/NAME/machine` records them.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Verdict {
+    pub outcome: serde_json::Value,
+    pub actions: serde_json::Value,
+}
+
+impl Replayer {
+    /// Vehicle `i`'s state machine ticks at its recorded step at `t_s` on `snapshot`, as the
+    /// loop's `decide` ticks it: the observation from the world (the vehicle's and its target's
+    /// bodies, the geofence) and the link's view, `link` where the step recorded a change, else
+    /// the last one. The mode after the tick, and its actions (as JSON, as recorded).
+    pub fn decide(
+        &mut self,
+        i: usize,
+        t_s: f64,
+        snapshot: &WorldSnapshot,
+        link: Option<LinkView>,
+    ) -> Option<(&'static str, serde_json::Value)> {
+        let v = self.vs.get_mut(i)?;
+        if link.is_some() {
+            v.last_link = link;
+        }
+        let view = v.last_link.clone().unwrap_or_default();
+        let me = body_of(v, snapshot);
+        let o = observe_with(v, me, snapshot, t_s, &view);
+        let actions = v.machine.tick(&o);
+        Some((mode_name(v.machine.mode), serde_json::json!(actions)))
+    }
+
+    /// Vehicle `i`'s machine takes a recorded operator request (a `/vehicles/NAME/machine`
+    /// record: the request and what it observed) again: its verdict, and the track it then
+    /// flies, as the request task keeps it.
+    pub fn request(&mut self, i: usize, rec: &serde_json::Value) -> Result<Verdict, String> {
+        let v = self
+            .vs
+            .get_mut(i)
+            .ok_or_else(|| format!("no vehicle {i}"))?;
+        let req: Request = serde_json::from_value(rec["request"].clone())
+            .map_err(|e| format!("a machine record's request: {e}"))?;
+        let o: Observation = serde_json::from_value(rec["observation"].clone())
+            .map_err(|e| format!("a machine record's observation: {e}"))?;
+        let track: Option<TrackSpec> = serde_json::from_value(rec["track"].clone())
+            .map_err(|e| format!("a machine record's track: {e}"))?;
+        let decided = v.machine.request(req, &o);
+        let j = machine_request_json(v.steps_recorded, &req, &o, track.as_ref(), &decided);
+        if decided.is_ok() {
+            if track.is_some() {
+                v.track = track;
+            }
+            if req == Request::Hover {
+                v.track = None;
+            }
+        }
+        Ok(Verdict {
+            outcome: j["outcome"].clone(),
+            actions: j["actions"].clone(),
+        })
+    }
+}

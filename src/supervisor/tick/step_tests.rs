@@ -412,9 +412,9 @@ fn record_writes_a_row_only_while_a_flight_is_logged_with_the_nearest_obstacle()
     let me = w.body("drone1");
     // Not logging (landed): nothing queued, even with the log open.
     logs.open(0, &dir, "drone1", &vs[0].setup.log_meta);
-    record(&vs[0], me, &ctx, &frame, &[], None, None);
+    record(&mut vs[0], me, &ctx, &frame, &[], None, None);
     vs[0].logging = true;
-    record(&vs[0], me, &ctx, &frame, &[], None, None);
+    record(&mut vs[0], me, &ctx, &frame, &[], None, None);
     logs.close(0);
     assert!(logs.sync(Duration::from_secs(5)));
     logs.finish();
