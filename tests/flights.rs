@@ -226,6 +226,46 @@ fn table1_4_waypoints_with_an_obstacle() {
     }
     println!("table1-4: waypoints reached at {times:.1?} s; closest to the obstacle's surface {clearance:.3} m (safety distance {R_SAFE} m)");
     assert!(clearance >= R_SAFE - 0.02, "clearance {clearance}");
+    // The recording replays it: the waypoint tracker started again by the replayed track
+    // request plans every step's goal (each waypoint, in turn, after its dwell) as flown.
+    drop(ev);
+    let mut d = d;
+    d.stop();
+    let out = std::process::Command::new(common::BIN)
+        .args(["replay", "--json"])
+        .arg(&d.recordings()[0])
+        .output()
+        .unwrap();
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
+    assert!(
+        out.status.success(),
+        "{r}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let m = &r["vehicles"][0]["machine"];
+    println!("table1-4 replay machine: {m}");
+    let k = |key: &str| m[key].as_u64().unwrap();
+    assert!(
+        k("goals") > 500 && k("goals_identical") == k("goals"),
+        "{m}"
+    );
+    assert_eq!(
+        r["vehicles"][0]["identical"], r["vehicles"][0]["flown"],
+        "{r}"
+    );
+    // Four waypoints, one goal after another: at least four distinct goals were planned.
+    let rec = fieldpilot::record::read::read_file(&d.recordings()[0]).unwrap();
+    let mut goals: Vec<String> = rec
+        .messages
+        .iter()
+        .filter(|m| m.topic == "/vehicles/drone1/step")
+        .filter_map(|m| {
+            let v: serde_json::Value = serde_json::from_slice(&m.data).ok()?;
+            (v["mode"] == "tracking").then(|| v["goal_ned"].to_string())
+        })
+        .collect();
+    goals.dedup();
+    assert!(goals.len() >= 4, "{goals:?}");
 }
 
 /// Table I (5): a target on an irregular path, tracked while facing it.
@@ -735,6 +775,7 @@ fn stalled_loop(flavour: &str, land_mode: &str) {
     assert_eq!(k("actions_identical"), k("actions"), "{m}");
     assert_eq!(k("requests_identical"), k("requests"), "{m}");
     assert!(k("requests") >= 2 && k("mode_changes") >= 4, "{m}");
+    assert!(k("goals") > 30 && k("goals_identical") == k("goals"), "{m}");
     assert_eq!(r["first_difference"], serde_json::Value::Null, "{r}");
 }
 

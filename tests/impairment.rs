@@ -268,6 +268,10 @@ fn machine_replays(d: &mut Daemon, name: &str, min_requests: u64) {
         "{name}: {m}"
     );
     assert_eq!(k("actions_identical"), k("actions"), "{name}: {m}");
+    assert!(
+        k("goals") > 100 && k("goals_identical") == k("goals"),
+        "{name}: {m}"
+    );
     assert!(k("requests") >= min_requests, "{name}: {m}");
     assert_eq!(k("requests_identical"), k("requests"), "{name}: {m}");
     assert!(out.status.success(), "{name}: the replay differs: {r}");

@@ -501,6 +501,10 @@ fn replays_bit_for_bit(path: &Path, rec: &fieldpilot::record::read::Recording) {
     assert_eq!(k("modes_identical"), k("steps"), "{m}");
     assert_eq!(k("actions_identical"), k("actions"), "{m}");
     assert!(k("actions") >= 1, "the climb's switch to offboard: {m}");
+    // Each flown step's goal planned again (the hover point, the wand tracked), bit for bit:
+    // the controller flew those.
+    assert_eq!(k("goals"), v["flown"].as_u64().unwrap(), "{m}");
+    assert_eq!(k("goals_identical"), k("goals"), "{m}");
     assert!(k("requests") >= 3, "take-off, track, land: {m}");
     assert_eq!(k("requests_identical"), k("requests"), "{m}");
     assert!(

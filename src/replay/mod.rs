@@ -1,7 +1,7 @@
 //! `fieldpilot replay FILE`: the recorded mocap bytes go through the same decoders and world,
 //! at their recorded arrival times, and each recorded control step runs again through the
 //! loop's own frame gathering, obstacle choice and controller step
-//! ([`crate::supervisor::tick::replay`]) with the goal it recorded. No socket, no clock: as
+//! ([`crate::supervisor::tick::replay`]). No socket, no clock: as
 //! fast as the CPU allows. Each command it computes is compared bit for bit with the recorded
 //! one; two replays of a file give the same hash.
 //!
@@ -12,10 +12,11 @@
 //! compared byte for byte ([`frames`]).
 //!
 //! The state machine ticks again at each recorded step, on the replayed world and the link's
-//! view the step recorded (where it changed), and takes each recorded operator request again;
-//! its modes, actions and verdicts are compared ([`MachineReport`]). What it does not replay
-//! yet: the link's session (heartbeats, commands, TIMESYNC), and the goal planning (each step's
-//! goal is the recorded one).
+//! view the step recorded (where it changed), takes each recorded operator request again, and
+//! plans the step's goal, which the controller then flies; its modes, actions, verdicts and
+//! goals are compared ([`MachineReport`]). A recording without the machine's inputs (an older
+//! fieldpilot) flies the recorded goals. What it does not replay yet: the link's session
+//! (heartbeats, commands, TIMESYNC).
 //! Virtual obstacles added or removed through the API replay from the steps that first used
 //! them (each such step records the list).
 //!
@@ -70,6 +71,10 @@ pub struct MachineReport {
     /// recorded ones.
     pub actions: u64,
     pub actions_identical: u64,
+    /// Steps with a goal (recorded or planned), and those whose planned goal was the recorded
+    /// one, bit for bit: the controller flies the planned one.
+    pub goals: u64,
+    pub goals_identical: u64,
     /// Operator requests taken again, and those with the recorded verdict and actions.
     pub requests: u64,
     pub requests_identical: u64,
@@ -524,14 +529,17 @@ impl<'a> Run<'a> {
 
     /// Vehicle `i`'s recorded requests taken after `steps` of its steps, to its machine again.
     fn take_requests(&mut self, i: usize, steps: u64) {
-        let Some(Some(queue)) = self.requests.get_mut(i) else {
-            return;
-        };
-        while queue
-            .front()
-            .is_some_and(|r| r["after_steps"].as_u64().unwrap_or(0) <= steps)
-        {
-            let Some(r) = queue.pop_front() else { break };
+        loop {
+            let Some(Some(queue)) = self.requests.get_mut(i) else {
+                return;
+            };
+            if queue
+                .front()
+                .is_none_or(|r| r["after_steps"].as_u64().unwrap_or(0) > steps)
+            {
+                return;
+            }
+            let Some(r) = queue.pop_front() else { return };
             let got = self.replayer.request(i, &r);
             let Some(m) = self.report.vehicles.get_mut(i).map(|v| &mut v.machine) else {
                 return;
@@ -548,19 +556,43 @@ impl<'a> Run<'a> {
                 )),
                 Err(e) => Some(e),
             };
-            if let (Some(d), None) = (diff, &m.first_difference) {
-                m.first_difference = Some(format!(
-                    "the request after step {steps} at {:.6} s: {d}",
-                    r["t_s"].as_f64().unwrap_or(f64::NAN)
-                ));
+            if let Some(d) = diff {
+                let t = r["t_s"].as_f64().unwrap_or(f64::NAN);
+                self.machine_differs(
+                    i,
+                    format!("the request after step {steps} at {t:.6} s: {d}"),
+                );
             }
         }
     }
 
-    /// Vehicle `i`'s machine ticks at its recorded `step` (the requests before it first).
-    fn tick_machine(&mut self, i: usize, t_s: f64, step: &serde_json::Value) -> anyhow::Result<()> {
+    /// Vehicle `i`'s machine differs from the recording: its first difference, and the
+    /// replay's when none came before (a machine's difference at a step comes before the
+    /// command it changes).
+    fn machine_differs(&mut self, i: usize, d: String) {
+        let Some(v) = self.report.vehicles.get_mut(i) else {
+            return;
+        };
+        if v.machine.first_difference.is_none() {
+            if self.report.first_difference.is_none() {
+                self.report.first_difference = Some(format!("{}'s state machine: {d}", v.name));
+            }
+            v.machine.first_difference = Some(d);
+        }
+    }
+
+    /// Vehicle `i`'s machine ticks at its recorded `step` (the requests before it first), and
+    /// plans the step's goal: `None` when the machine is not replayed (the recorded goal
+    /// stands), else the goal it plans (`Some(None)`: it does not fly).
+    fn tick_machine(
+        &mut self,
+        i: usize,
+        t_s: f64,
+        period: f64,
+        step: &serde_json::Value,
+    ) -> anyhow::Result<Option<Option<Goal>>> {
         if self.sims.is_some() || !matches!(self.requests.get(i), Some(Some(_))) {
-            return Ok(());
+            return Ok(None);
         }
         let done = self.report.vehicles.get(i).map_or(0, |v| v.steps);
         self.take_requests(i, done);
@@ -573,14 +605,16 @@ impl<'a> Run<'a> {
             None => None,
         };
         let Some((mode, actions)) = self.replayer.decide(i, t_s, &self.snapshot, link) else {
-            return Ok(());
+            return Ok(None);
         };
+        let goal = self.replayer.plan(i, t_s, period, &self.snapshot);
+        let recorded_goal = goal_of(step);
         let recorded_actions = note
             .get("actions")
             .cloned()
             .unwrap_or_else(|| serde_json::json!([]));
         let Some(m) = self.report.vehicles.get_mut(i).map(|v| &mut v.machine) else {
-            return Ok(());
+            return Ok(None);
         };
         m.replayed = true;
         m.steps += 1;
@@ -609,10 +643,31 @@ impl<'a> Run<'a> {
                 ));
             }
         }
-        if let (Some(d), None) = (diff, &m.first_difference) {
-            m.first_difference = Some(format!("step {} at {t_s:.6} s: {d}", done + 1));
+        if goal.is_some() || recorded_goal.is_some() {
+            m.goals += 1;
+            if goal == recorded_goal {
+                m.goals_identical += 1;
+            } else {
+                let show = |g: Option<Goal>| {
+                    g.map_or("none".to_string(), |g| {
+                        format!(
+                            "{:?} moving {:?}",
+                            [g.pos.x, g.pos.y, g.pos.z],
+                            [g.vel.x, g.vel.y, g.vel.z]
+                        )
+                    })
+                };
+                diff.get_or_insert(format!(
+                    "goal {} recorded, {} replayed",
+                    show(recorded_goal),
+                    show(goal)
+                ));
+            }
         }
-        Ok(())
+        if let Some(d) = diff {
+            self.machine_differs(i, format!("step {} at {t_s:.6} s: {d}", done + 1));
+        }
+        Ok(Some(goal))
     }
 
     /// The world as a step read it: every frame it had taken by then.
@@ -660,8 +715,11 @@ impl<'a> Run<'a> {
         let period = step["period_s"].as_f64().ok_or_else(|| {
             anyhow::anyhow!("a step record without `period_s`: a recording of an older fieldpilot")
         })?;
-        self.tick_machine(i, t_s, &step)?;
-        let goal = goal_of(&step);
+        // The goal the replayed machine plans, where it replays (else the recorded one).
+        let goal = match self.tick_machine(i, t_s, period, &step)? {
+            Some(planned) => planned,
+            None => goal_of(&step),
+        };
         if let Some(s) = &mut self.sims {
             s.before_step(i, t_s, goal.is_some(), &mut self.snapshot, &self.replayer);
         }
@@ -781,14 +839,10 @@ impl<'a> Run<'a> {
     }
 
     fn finish(mut self, rec: &Recording) -> ReplayReport {
-        // Requests after each vehicle's last step, and the machines' first differences.
+        // Requests after each vehicle's last step.
         for i in 0..self.report.vehicles.len() {
             let done = self.report.vehicles[i].steps;
             self.take_requests(i, done);
-            let v = &self.report.vehicles[i];
-            if let (Some(d), None) = (&v.machine.first_difference, &self.report.first_difference) {
-                self.report.first_difference = Some(format!("{}'s state machine: {d}", v.name));
-            }
         }
         // The frames each vehicle was sent, against what the replay computed.
         for (v, sent) in self.report.vehicles.iter_mut().zip(&self.sent) {

@@ -1850,6 +1850,33 @@ async fn serve_requests(
     }
 }
 
+/// What an accepted request makes the vehicle follow: a track request's target (a waypoint
+/// list starts its tracker at `now`), or nothing after a hover.
+fn follow(v: &mut Vehicle, req: &Request, track: Option<TrackSpec>, now: f64) {
+    if let Some(t) = track {
+        v.waypoints = match &t.target {
+            Target::Waypoints {
+                points,
+                dwell_s,
+                looping,
+            } => Some(crate::control::goal::WaypointTracker::new(
+                points.iter().map(|p| Vec3::from(*p)).collect(),
+                crate::control::goal::WaypointRules {
+                    dwell_s: *dwell_s,
+                    ..Default::default()
+                },
+                if *looping { 0 } else { 1 },
+                now,
+            )),
+            _ => None,
+        };
+        v.track = Some(t);
+    }
+    if *req == Request::Hover {
+        v.track = None;
+    }
+}
+
 /// Records the request the machine took, when the session is recorded.
 fn record_request(
     v: &Vehicle,
@@ -1966,28 +1993,7 @@ fn handle_request(
             return;
         }
     };
-    if let Some(t) = track {
-        v.waypoints = match &t.target {
-            Target::Waypoints {
-                points,
-                dwell_s,
-                looping,
-            } => Some(crate::control::goal::WaypointTracker::new(
-                points.iter().map(|p| Vec3::from(*p)).collect(),
-                crate::control::goal::WaypointRules {
-                    dwell_s: *dwell_s,
-                    ..Default::default()
-                },
-                if *looping { 0 } else { 1 },
-                now,
-            )),
-            _ => None,
-        };
-        v.track = Some(t);
-    }
-    if req == Request::Hover {
-        v.track = None;
-    }
+    follow(v, &req, track, now);
     let waits = matches!(
         req,
         Request::Takeoff { .. } | Request::Land | Request::EmergencyStop

@@ -1,8 +1,9 @@
 //! The control step again on recorded inputs (`fieldpilot replay`): the same vehicles
 //! (`new_vehicle`), the same frame gathering, obstacle choice and controller step
 //! (`Frame::gather`, `gather_obstacles`, `control`) as the loop runs, on a world the
-//! caller rebuilt from the recorded mocap bytes, with the goal each step recorded. No link, no
-//! socket, no clock: the step's time is the recorded one.
+//! caller rebuilt from the recorded mocap bytes; the state machine's tick (`decide`'s
+//! observation, on the link's recorded view), its operator requests and the goal's planning
+//! (`plan_goal`) too. No link, no socket, no clock: the step's time is the recorded one.
 
 use super::*;
 use crate::control::Command;
@@ -149,6 +150,33 @@ impl Replayer {
         Some((mode_name(v.machine.mode), serde_json::json!(actions)))
     }
 
+    /// The goal vehicle `i` flies at its step at `t_s`, planned as the loop plans it (the hover
+    /// point, or the tracked body, point or waypoint): `None` when the machine does not fly it.
+    pub fn plan(
+        &mut self,
+        i: usize,
+        t_s: f64,
+        period: f64,
+        snapshot: &WorldSnapshot,
+    ) -> Option<Goal> {
+        let ctx = StepContext {
+            snapshot,
+            now: t_s,
+            mocap_base: self.base,
+            period,
+            virtual_obstacles: &self.virtual_obstacles,
+            virtual_changed: None,
+            logs: None,
+            first_new_frame_s: None,
+        };
+        let v = self.vs.get_mut(i)?;
+        if !v.machine.flies() {
+            return None;
+        }
+        let b = body_of(v, snapshot)?.clone();
+        Some(plan_goal(v, &b, &ctx))
+    }
+
     /// Vehicle `i`'s machine takes a recorded operator request (a `/vehicles/NAME/machine`
     /// record: the request and what it observed) again: its verdict, and the track it then
     /// flies, as the request task keeps it.
@@ -166,12 +194,7 @@ impl Replayer {
         let decided = v.machine.request(req, &o);
         let j = machine_request_json(v.steps_recorded, &req, &o, track.as_ref(), &decided);
         if decided.is_ok() {
-            if track.is_some() {
-                v.track = track;
-            }
-            if req == Request::Hover {
-                v.track = None;
-            }
+            follow(v, &req, track, o.now_s);
         }
         Ok(Verdict {
             outcome: j["outcome"].clone(),
