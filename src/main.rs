@@ -1379,11 +1379,13 @@ fn run_replay(
             let m = &v.machine;
             if m.replayed {
                 say!(
-                    "    state machine: {} steps, {} with the recorded mode; {} that acted, {} identical; {} requests, {} with the recorded verdict",
+                    "    state machine: {} steps, {} with the recorded mode; {} that acted, {} identical; {} goals planned, {} identical; {} requests, {} with the recorded verdict",
                     m.steps,
                     m.modes_identical,
                     m.actions,
                     m.actions_identical,
+                    m.goals,
+                    m.goals_identical,
                     m.requests,
                     m.requests_identical
                 );
