@@ -652,6 +652,25 @@ fn machine_tampering_is_named(rec: &fieldpilot::record::read::Recording) {
         d.starts_with("drone1's state machine: the request after step") && d.contains("NoMocap"),
         "{d}"
     );
+    // Without its requests (the channel gone, as in a session with none), the machine still
+    // ticks on the steps' link views, and never taking off is the first difference.
+    let mut deaf = rec.clone();
+    deaf.messages
+        .retain(|m| m.topic != "/vehicles/drone1/machine");
+    deaf.channels.remove("/vehicles/drone1/machine");
+    let r = fieldpilot::replay::replay(&deaf, &[]).unwrap();
+    assert!(
+        r.vehicles[0].machine.replayed,
+        "{:?}",
+        r.vehicles[0].machine
+    );
+    assert_eq!(r.vehicles[0].machine.requests, 0);
+    let d = r.first_difference.expect("the missing take-off is found");
+    assert!(
+        d.starts_with("drone1's state machine: step")
+            && d.contains("mode taking_off recorded, landed replayed"),
+        "{d}"
+    );
 }
 
 /// `fieldpilot replay --plant`: the loop closed on the simulator's plants from the recorded

@@ -401,14 +401,22 @@ fn has_unrecorded_virtual_obstacles(rec: &Recording) -> bool {
 }
 
 /// Vehicle `name`'s recorded operator requests (`/vehicles/NAME/machine`) in the order taken;
-/// `None` when the recording holds no machine inputs (an older fieldpilot).
+/// `None` when the recording holds no machine inputs (an older fieldpilot). A session without
+/// requests has no such channel (a channel is written where first used), but its first step
+/// carries the link's view.
 fn machine_requests(
     rec: &Recording,
     name: &str,
 ) -> anyhow::Result<Option<std::collections::VecDeque<serde_json::Value>>> {
     let topic = format!("/vehicles/{name}/machine");
     if !rec.channels.contains_key(&topic) {
-        return Ok(None);
+        let steps = format!("/vehicles/{name}/step");
+        let first = rec.messages.iter().find(|m| m.topic == steps);
+        let viewed = first.is_some_and(|m| {
+            serde_json::from_slice::<serde_json::Value>(&m.data)
+                .is_ok_and(|s| s.get("machine").is_some())
+        });
+        return Ok(viewed.then(Default::default));
     }
     let mut out: Vec<serde_json::Value> = rec
         .messages
