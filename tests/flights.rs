@@ -230,13 +230,7 @@ fn table1_4_waypoints_with_an_obstacle() {
     // request plans every step's goal (each waypoint, in turn, after its dwell) as flown.
     drop(ev);
     let mut d = d;
-    d.stop();
-    let out = std::process::Command::new(common::BIN)
-        .args(["replay", "--json"])
-        .arg(&d.recordings()[0])
-        .output()
-        .unwrap();
-    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
+    let (out, r) = d.stop_and_replay();
     assert!(
         out.status.success(),
         "{r}\n{}",
@@ -740,19 +734,12 @@ fn stalled_loop(flavour: &str, land_mode: &str) {
     // (ODOMETRY to ArduPilot, VISION_POSITION_ESTIMATE to PX4) encoded again, byte for byte;
     // the zero setpoints the link held the vehicle with while the loop stalled are its own.
     let mut d = d;
-    d.stop();
-    let rec = d.recordings();
-    let out = std::process::Command::new(common::BIN)
-        .args(["replay", "--json"])
-        .arg(&rec[0])
-        .output()
-        .unwrap();
+    let (out, r) = d.stop_and_replay();
     assert!(
         out.status.success(),
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let f = &r["vehicles"][0]["frames"];
     println!("loop stall ({flavour}) replay frames: {f}");
     let n = |k: &str| f[k].as_u64().unwrap();

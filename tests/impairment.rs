@@ -241,19 +241,12 @@ fn lossy_flight(name: &str, flavour: &str, imp: Impairment, seed: u64) {
 /// step's mode and actions, and every request's verdict, from the recorded link views (the
 /// heartbeats' modes and ages, the commands still being retried).
 fn machine_replays(d: &mut Daemon, name: &str, min_requests: u64) {
-    d.stop();
-    let rec = d.recordings();
-    let out = std::process::Command::new(common::BIN)
-        .args(["replay", "--json"])
-        .arg(&rec[0])
-        .output()
-        .unwrap();
-    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
-        panic!(
-            "{name}: replay: {e}: {}",
-            String::from_utf8_lossy(&out.stderr)
-        )
-    });
+    let (out, r) = d.stop_and_replay();
+    assert!(
+        r.is_object(),
+        "{name}: replay: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let m = &r["vehicles"][0]["machine"];
     println!("{name}: the state machine replayed: {m}");
     let k = |key: &str| m[key].as_u64().unwrap_or(0);

@@ -228,6 +228,19 @@ impl Daemon {
     pub fn recordings(&self) -> Vec<PathBuf> {
         recordings(&self.state)
     }
+
+    /// Stops the daemon and replays its session's recording (`fieldpilot replay --json`): the
+    /// command's output and its report (`null` when it printed none).
+    pub fn stop_and_replay(&mut self) -> (std::process::Output, Value) {
+        self.stop();
+        let out = Command::new(BIN)
+            .args(["replay", "--json"])
+            .arg(&self.recordings()[0])
+            .output()
+            .unwrap();
+        let r = serde_json::from_slice(&out.stdout).unwrap_or(Value::Null);
+        (out, r)
+    }
 }
 
 /// The session recordings of a daemon whose `XDG_STATE_HOME` is `state`, oldest first.

@@ -8,6 +8,27 @@
 use super::*;
 use crate::control::Command;
 
+/// A recorded step's context: its time, interval and world, the virtual obstacles in force; no
+/// flight logs, no new-frame time.
+fn replay_context<'a>(
+    snapshot: &'a WorldSnapshot,
+    t_s: f64,
+    period: f64,
+    base: Instant,
+    virtual_obstacles: &'a [VirtualObstacle],
+) -> StepContext<'a> {
+    StepContext {
+        snapshot,
+        now: t_s,
+        mocap_base: base,
+        period,
+        virtual_obstacles,
+        virtual_changed: None,
+        logs: None,
+        first_new_frame_s: None,
+    }
+}
+
 /// The loop's vehicles, stepped one recorded step at a time.
 pub struct Replayer {
     vs: Vec<Vehicle>,
@@ -92,16 +113,7 @@ impl Replayer {
         snapshot: &WorldSnapshot,
         goal: Option<Goal>,
     ) -> Option<(Option<Command>, BodyState, f64)> {
-        let ctx = StepContext {
-            snapshot,
-            now: t_s,
-            mocap_base: self.base,
-            period,
-            virtual_obstacles: &self.virtual_obstacles,
-            virtual_changed: None,
-            logs: None,
-            first_new_frame_s: None,
-        };
+        let ctx = replay_context(snapshot, t_s, period, self.base, &self.virtual_obstacles);
         let key = (t_s.to_bits(), snapshot.stats.frames);
         if self.gathered != Some(key) {
             self.frame.gather(&mut self.vs, &ctx);
@@ -159,16 +171,7 @@ impl Replayer {
         period: f64,
         snapshot: &WorldSnapshot,
     ) -> Option<Goal> {
-        let ctx = StepContext {
-            snapshot,
-            now: t_s,
-            mocap_base: self.base,
-            period,
-            virtual_obstacles: &self.virtual_obstacles,
-            virtual_changed: None,
-            logs: None,
-            first_new_frame_s: None,
-        };
+        let ctx = replay_context(snapshot, t_s, period, self.base, &self.virtual_obstacles);
         let v = self.vs.get_mut(i)?;
         if !v.machine.flies() {
             return None;
